@@ -3,6 +3,13 @@
 The standard protocol drops samples with any |angle| >= 99 (AFLW2000-3D: 2000 -> 1969); every result
 reports how many were kept and dropped. The paper's tables also give the combined average of an
 occluded and a clean set: the mean of the two sets' average MAEs.
+
+Next to the Euler MAE, the geodesic error (6DRepNet and later) is the angle of the rotation that takes
+the predicted head orientation to the true one, through the dataset's ``Pose_Para`` convention
+(:func:`hpe_jax.synthetic.geometry.rotation_matrix`): no wrap at +-180 and no gimbal-lock artefacts.
+
+Predictions are never filtered, clipped or wrapped: only the labels decide which samples are kept, and
+the Euler error is the plain ``|pred - true|`` (a peer's yaw of 170 against a label of 90 costs 80).
 """
 
 from __future__ import annotations
@@ -13,10 +20,36 @@ import numpy as np
 
 from hpe_jax.bins import in_range_mask
 from hpe_jax.model import ANGLE_NAMES
+from hpe_jax.synthetic.geometry import rotation_matrix
+
+GEODESIC_KEYS = ("geodesic_mean", "geodesic_median")
+
+
+def rotation_matrices(angles) -> np.ndarray:
+    """``[N, 3, 3]`` head-to-camera rotations of ``[N, 3]`` (yaw, pitch, roll) degrees (``Pose_Para``)."""
+    a = np.asarray(angles, np.float64).reshape(-1, 3)
+    return np.stack([rotation_matrix(*row) for row in a]) if len(a) else np.zeros((0, 3, 3))
+
+
+def geodesic_deg(pred, true) -> np.ndarray:
+    """Per-sample geodesic angle in degrees, in [0, 180], between the rotations of two ``[N, 3]`` poses.
+
+    ``theta = atan2(|axis(M)| / 2, (trace(M) - 1) / 2)`` with ``M = R_pred^T R_true``: the rotation angle
+    of ``M`` with full precision near 0 and near 180 (where ``arccos`` of the trace alone loses it).
+    """
+    pred = np.asarray(pred, np.float64).reshape(-1, 3)
+    true = np.asarray(true, np.float64).reshape(-1, 3)
+    if pred.shape != true.shape:
+        raise ValueError(f"predictions {pred.shape} and labels {true.shape} differ in shape")
+    m = np.einsum("nji,njk->nik", rotation_matrices(pred), rotation_matrices(true))
+    axis = np.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], axis=1)
+    cos = (np.trace(m, axis1=1, axis2=2) - 1.0) / 2.0
+    return np.degrees(np.arctan2(np.linalg.norm(axis, axis=1) / 2.0, cos))
 
 
 def mae_metrics(pred, true, valid=None) -> dict:
-    """MAE per angle and mean over samples whose three true angles are in range (and ``valid``)."""
+    """MAE per angle and ``mean`` over samples whose three true angles are in range (and ``valid``),
+    plus ``geodesic_mean`` / ``geodesic_median`` (degrees, :func:`geodesic_deg`) over the same samples."""
     pred = np.asarray(pred, np.float64).reshape(-1, 3)
     true = np.asarray(true, np.float64).reshape(-1, 3)
     if pred.shape != true.shape:
@@ -30,12 +63,17 @@ def mae_metrics(pred, true, valid=None) -> dict:
     for i, name in enumerate(ANGLE_NAMES):
         out[name] = float(err[:, i].mean())
     out["mean"] = float(np.mean([out[n] for n in ANGLE_NAMES]))
+    geo = geodesic_deg(pred[keep], true[keep])
+    out["geodesic_mean"], out["geodesic_median"] = float(geo.mean()), float(np.median(geo))
     return out
 
 
 def combined_average(occluded: dict, clean: dict) -> dict:
     """The paper's combined row: per-angle and mean MAE averaged over the occluded and the clean set."""
     out = {name: (occluded[name] + clean[name]) / 2.0 for name in (*ANGLE_NAMES, "mean")}
+    for name in GEODESIC_KEYS:  # the same rule (mean of the two sets' figures) where both sets have them
+        if name in occluded and name in clean:
+            out[name] = (occluded[name] + clean[name]) / 2.0
     out["count"] = occluded["count"] + clean["count"]
     out["dropped"] = occluded.get("dropped", 0) + clean.get("dropped", 0)
     return out

@@ -1,16 +1,22 @@
 """Published head-pose models ("peers") run on this project's protocol, from their authors' weights.
 
 A peer is a set of model files plus the preprocessing it was trained with (:class:`PeerSpec`): crop rule
-relative to the face box or the landmarks, input size, channel order, normalisation, and the output
-convention. Several files form an ensemble whose outputs are averaged (FSA-Net's usual protocol).
-Predictions always come back as ``[N, 3]`` (yaw, pitch, roll) in degrees, AFLW2000-3D ``Pose_Para``
-convention, so they are scored by the same code, on the same filtered samples, as our own models.
+relative to the face box or the landmarks, input size and layout, channel order, normalisation, the
+output convention and the batch handling. Several files form an ensemble whose outputs are averaged
+(FSA-Net's usual protocol). Predictions always come back as ``[N, 3]`` (yaw, pitch, roll) in degrees,
+AFLW2000-3D ``Pose_Para`` convention, so they are scored by the same code, on the same filtered samples,
+as our own models: a sample is dropped when one of its LABELS is outside [-99, 99); predictions are
+neither filtered nor clipped nor wrapped (WHENet's yaw covers [-180, 180): a frontal face predicted at
+170 costs its full error; see :mod:`hpe_jax.evaluate`).
+
+Registered: ``fsanet`` (FSA-Net, two-model ensemble, 64 px BGR) and ``whenet`` (WHENet, 224 px RGB raw
+0..255, normalised inside the model). A further model is one :class:`PeerSpec` and :func:`register_peer`.
 
 Command line::
 
     python -m hpe_jax.peers list
     python -m hpe_jax.peers evaluate --peer fsanet --dataset aflw2000_3d/clean [--data-dir D] [--split test]
-    python -m hpe_jax.peers evaluate --peer fsanet --dataset-dir ../shared/data/aflw2000_sample
+    python -m hpe_jax.peers evaluate --peer whenet --dataset-dir ../shared/data/aflw2000_sample
 
 onnxruntime is an optional dependency (``pip install 'hpe_jax[peers]'``); it is imported only when a
 peer is loaded.
@@ -30,6 +36,7 @@ from typing import Iterable, Iterator, Literal, Sequence
 import numpy as np
 
 from hpe_jax.bins import in_range_mask
+from hpe_jax.evaluate import mae_metrics
 from hpe_jax.paths import shared_dir
 
 ANGLE_NAMES = ("yaw", "pitch", "roll")
@@ -62,7 +69,9 @@ class PeerSpec:
 
     Input tensor = ``(pixels / pixel_scale - mean) / std`` per channel, channels in ``channel_order``,
     laid out as ``layout``. The output named ``output_name`` holds three angles in ``angle_order`` and
-    ``output_unit``; they are reordered to (yaw, pitch, roll) degrees.
+    ``output_unit``; they are reordered to (yaw, pitch, roll) degrees. Batches: a model whose input has a
+    fixed batch dimension is fed that many at a time; otherwise at most ``max_batch`` per run (None: the
+    whole batch the caller gives).
     """
 
     name: str
@@ -79,6 +88,7 @@ class PeerSpec:
     output_name: str = "output"
     angle_order: tuple[str, str, str] = ("yaw", "pitch", "roll")
     output_unit: Literal["degrees", "radians"] = "degrees"
+    max_batch: int | None = None
     how_to_get: str = ""
     # Reference figures {"set": ..., "yaw": ..., "pitch": ..., "roll": ...}; not hashed (a dict), so specs stay hashable.
     published_mae: dict | None = dataclasses.field(default=None, hash=False)
@@ -88,6 +98,8 @@ class PeerSpec:
             raise PeerError(f"peer {self.name!r}: angle_order must be a permutation of {ANGLE_NAMES}, got {self.angle_order}")
         if not self.files:
             raise PeerError(f"peer {self.name!r}: no model files")
+        if self.max_batch is not None and self.max_batch < 1:
+            raise PeerError(f"peer {self.name!r}: max_batch must be >= 1 or None, got {self.max_batch}")
 
 
 FSANET = PeerSpec(
@@ -102,7 +114,35 @@ FSANET = PeerSpec(
     published_mae={"set": "AFLW2000 (1969)", "yaw": 4.64, "pitch": 6.10, "roll": 4.79},
 )
 
-PEERS: dict[str, PeerSpec] = {FSANET.name: FSANET}
+# WHENet (Zhou & Gregson, BMVC 2020), the released full-range model exported to ONNX (models/whenet/README.md):
+# RGB, raw 0..255 NHWC (the ImageNet normalisation is inside the graph), dynamic batch; the output is already
+# decoded to degrees (yaw over [-180, 180), pitch/roll over [-99, 99)). WHENet has no AFLW2000 crop code of its
+# own: FSA-Net's rule (landmark box + 0.6 each side) is used, as the README there says.
+WHENET = PeerSpec(
+    name="whenet",
+    files=("whenet.onnx",),
+    subdir="whenet",
+    input_size=(224, 224),
+    channel_order="RGB",
+    pixel_scale=1.0,
+    mean=(0.0, 0.0, 0.0),
+    std=(1.0, 1.0, 1.0),
+    layout="NHWC",
+    crop=CropRule(source="landmarks", margins=(0.6, 0.6, 0.6, 0.6)),
+    input_name="input_rgb",
+    output_name="yaw_pitch_roll",
+    angle_order=("yaw", "pitch", "roll"),
+    output_unit="degrees",
+    max_batch=64,  # EfficientNet-B0 at 224 px: bounded memory per run
+    how_to_get=(
+        "WHENet ONNX export (BSD-3-Clause): whenet.onnx of ../shared/models/whenet/ (see its README.md for how "
+        "it was exported from the authors' WHENet.h5), put in <model dir>/whenet/; set $HPE_PEER_DIR or pass --model-dir"
+    ),
+    # Non-occluded AFLW2000 row as printed in Celestino et al. (their protocol; FSA-Net's 0.6 margin gives more).
+    published_mae={"set": "AFLW2000, as printed in the LSR paper", "yaw": 4.475, "pitch": 6.222, "roll": 5.017},
+)
+
+PEERS: dict[str, PeerSpec] = {FSANET.name: FSANET, WHENET.name: WHENET}
 
 
 def register_peer(spec: PeerSpec) -> None:
@@ -245,7 +285,7 @@ class Peer:
             except Exception as e:  # onnxruntime raises its own Fail/InvalidGraph types
                 raise PeerError(f"{p}: not a loadable ONNX model ({type(e).__name__}: {e})") from e
         # The FSA-Net exports fix the batch dim at 1; a fixed dim means we loop (the API stays batched).
-        self.fixed_batch = [self._fixed_batch(s) for s in self.sessions]
+        self.chunk = [self._fixed_batch(s) or spec.max_batch for s in self.sessions]
 
     @property
     def name(self) -> str:
@@ -259,11 +299,12 @@ class Peer:
         return dim if isinstance(dim, int) else None
 
     def _run(self, k: int, x: np.ndarray) -> np.ndarray:
-        session, fixed = self.sessions[k], self.fixed_batch[k]
+        session, step = self.sessions[k], self.chunk[k] or len(x)
+        outputs = {o.name for o in session.get_outputs()}
+        if self.spec.output_name not in outputs:
+            raise PeerError(f"peer {self.spec.name!r}: model has no output {self.spec.output_name!r} (has {sorted(outputs)})")
         feed = self.spec.input_name
-        if fixed is None:
-            return np.asarray(session.run([self.spec.output_name], {feed: x})[0])
-        chunks = [session.run([self.spec.output_name], {feed: x[i : i + fixed]})[0] for i in range(0, len(x), fixed)]
+        chunks = [session.run([self.spec.output_name], {feed: x[i : i + step]})[0] for i in range(0, len(x), step)]
         return np.concatenate(chunks, axis=0)
 
     def predict_crops(self, crops_rgb: Sequence[np.ndarray], *, each: bool = False) -> np.ndarray:
@@ -316,7 +357,7 @@ def decode_rgb(data: bytes, what: str = "image") -> np.ndarray:
 
 
 def iter_folder_records(dataset_dir) -> Iterator[dict]:
-    """AFLW2000-style ``imageNNNNN.jpg`` + ``.mat`` pairs as records (id, image RGB, pose, face_box, landmarks).
+    """AFLW2000-style ``imageNNNNN.jpg`` + ``.mat`` pairs as records (id, image RGB, angles, face_box, landmarks).
 
     The folder is checked now (a clear error before any model is run); the pairs are read lazily.
     """
@@ -340,7 +381,7 @@ def _folder_records(mats: list[Path]) -> Iterator[dict]:
         yield {
             "id": mat.stem,
             "image": decode_rgb(jpg.read_bytes(), str(jpg)),
-            "pose": labels["pose"],
+            "angles": labels["pose"],
             "face_box": landmark_box(labels["landmarks"]),
             "landmarks": labels["landmarks"],
         }
@@ -378,7 +419,7 @@ def _tfds_records(source, dataset: str) -> Iterator[dict]:
         yield {
             "id": ident,
             "image": decode_rgb(ex["image"], f"{dataset}[{ident}]"),
-            "pose": np.array([ex["yaw"], ex["pitch"], ex["roll"]], np.float64),
+            "angles": np.array([ex["yaw"], ex["pitch"], ex["roll"]], np.float64),
             "face_box": np.asarray(ex["face_box"], np.float64),
             "landmarks": np.asarray(ex["landmarks"], np.float64),
         }
@@ -392,7 +433,7 @@ class EvalResult:
     ids: list[str]
     per_model: np.ndarray  # [n_models, n_kept, 3] degrees, one row per ensemble member
     labels: np.ndarray  # [n_kept, 3] degrees
-    dropped: int  # samples with an angle outside [-99, 99)
+    dropped: int  # samples with a label outside [-99, 99) (predictions are never filtered)
     seconds: float
 
     @property
@@ -405,13 +446,15 @@ class EvalResult:
         return len(self.ids)
 
 
-def mae_row(predictions, labels) -> dict:
-    """MAE per angle and their mean (``avg``) in degrees, via :func:`hpe_jax.evaluate.mae_metrics` (the
-    same code that scores our models; it re-applies the in-range filter, a no-op on kept samples)."""
-    from hpe_jax.evaluate import mae_metrics
+ROW_KEYS = ("yaw", "pitch", "roll", "mean", "geodesic_mean", "geodesic_median", "count")
 
+
+def mae_row(predictions, labels) -> dict:
+    """MAE per angle, their ``mean``, the geodesic mean / median (degrees) and ``count``, via
+    :func:`hpe_jax.evaluate.mae_metrics` (the same code that scores our models; it re-applies the
+    in-range label filter, a no-op on kept samples)."""
     m = mae_metrics(predictions, labels)
-    return {"yaw": m["yaw"], "pitch": m["pitch"], "roll": m["roll"], "avg": m["mean"], "n": m["count"]}
+    return {k: m[k] for k in ROW_KEYS}
 
 
 def evaluate_records(peer: Peer, records: Iterable[dict], batch_size: int = 64) -> EvalResult:
@@ -427,11 +470,11 @@ def evaluate_records(peer: Peer, records: Iterable[dict], batch_size: int = 64) 
             batch.clear()
 
     for r in records:
-        if not in_range_mask(r["pose"]):
+        if not in_range_mask(r["angles"]):
             dropped += 1
             continue
         ids.append(r["id"])
-        labels.append(r["pose"])
+        labels.append(r["angles"])
         batch.append(r)
         if len(batch) >= batch_size:
             flush()
@@ -445,11 +488,14 @@ def evaluate_records(peer: Peer, records: Iterable[dict], batch_size: int = 64) 
     )
 
 
+TABLE_HEADER = "| model | set | yaw | pitch | roll | mean | geodesic mean | geodesic median | count |"
+
+
 def markdown_table(rows: Sequence[dict]) -> str:
-    """``| model | set | yaw | pitch | roll | avg | n |`` rows (MAE in degrees, 2 decimals)."""
-    lines = ["| model | set | yaw | pitch | roll | avg | n |", "|---|---|---|---|---|---|---|"]
+    """:data:`TABLE_HEADER` rows (errors in degrees, 2 decimals) of :func:`mae_row` dicts plus model and set."""
+    lines = [TABLE_HEADER, "|" + "---|" * 9]
     for r in rows:
-        cells = [str(r["model"]), str(r["set"])] + [f"{r[k]:.2f}" for k in ("yaw", "pitch", "roll", "avg")] + [str(r["n"])]
+        cells = [str(r["model"]), str(r["set"])] + [f"{r[k]:.2f}" for k in ROW_KEYS[:-1]] + [str(r["count"])]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -504,10 +550,12 @@ def _evaluate_cli(args) -> int:
         for path, member in zip(peer.paths, result.per_model):
             rows.append({"model": f"{peer.spec.name}:{path.stem}", "set": set_name, **mae_row(member, result.labels)})
     print(markdown_table(rows))
-    print(f"\nkept {result.kept}, dropped {result.dropped} (an angle outside [-99, 99)); {result.kept / max(result.seconds, 1e-9):.1f} samples/s")
+    print(f"\nkept {result.kept}, dropped {result.dropped} (a label outside [-99, 99); predictions are not filtered); "
+          f"{result.kept / max(result.seconds, 1e-9):.1f} samples/s")
     if peer.spec.published_mae:
         pm = peer.spec.published_mae
-        print(f"published ({pm['set']}): yaw {pm['yaw']:.2f}, pitch {pm['pitch']:.2f}, roll {pm['roll']:.2f}")
+        mean = np.mean([pm[a] for a in ANGLE_NAMES])
+        print(f"published ({pm['set']}): yaw {pm['yaw']:g}, pitch {pm['pitch']:g}, roll {pm['roll']:g}, mean {mean:.3f}")
     if args.predictions:
         _write_predictions(args.predictions, result)
     return 0

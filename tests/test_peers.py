@@ -1,4 +1,4 @@
-"""Peer models: crop rule, input tensor, output convention, model files, FSA-Net on real AFLW2000 samples."""
+"""Peer models: crop rule, input tensor, output convention, model files, FSA-Net and WHENet on real AFLW2000 samples."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hpe_jax import peers
-from hpe_jax.peers import FSANET, CropRule, PeerError, crop_box, crop_for_peer, to_input_tensor, to_yaw_pitch_roll
+from hpe_jax.peers import FSANET, WHENET, CropRule, PeerError, crop_box, crop_for_peer, to_input_tensor, to_yaw_pitch_roll
 
 # --------------------------------------------------------------------------------------------- no model needed
 
@@ -101,9 +101,33 @@ def test_corrupt_model_file_is_a_clear_error(tmp_path):
 
 
 def test_markdown_table_layout():
-    t = peers.markdown_table([{"model": "m", "set": "s", "yaw": 1, "pitch": 2.345, "roll": 3, "avg": 2.115, "n": 7}])
-    assert t.splitlines()[0] == "| model | set | yaw | pitch | roll | avg | n |"
-    assert t.splitlines()[2] == "| m | s | 1.00 | 2.35 | 3.00 | 2.12 | 7 |"
+    t = peers.markdown_table([{"model": "m", "set": "s", "yaw": 1, "pitch": 2.345, "roll": 3, "mean": 2.115,
+                               "geodesic_mean": 4.5, "geodesic_median": 4.0, "count": 7}])
+    assert t.splitlines()[0] == "| model | set | yaw | pitch | roll | mean | geodesic mean | geodesic median | count |"
+    assert t.splitlines()[2] == "| m | s | 1.00 | 2.35 | 3.00 | 2.12 | 4.50 | 4.00 | 7 |"
+
+
+def test_whenet_spec_is_raw_rgb_nhwc_224_with_fsanet_crop():
+    rng = np.random.default_rng(2)
+    crops = rng.integers(0, 256, size=(2, 224, 224, 3), dtype=np.uint8)
+    x = to_input_tensor(list(crops), WHENET)
+    assert x.shape == (2, 224, 224, 3) and x.dtype == np.float32
+    np.testing.assert_array_equal(x, crops.astype(np.float32))  # RGB, raw 0..255: the model normalises
+    assert WHENET.crop == FSANET.crop
+    img = rng.integers(0, 256, size=(450, 450, 3), dtype=np.uint8)
+    lm = np.array([[100.0, 150.0], [200.0, 250.0]])
+    expected = cv2.resize(img[90:310, 40:260], (224, 224), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(crop_for_peer(img, None, lm, WHENET), expected)
+    raw = np.array([[-170.0, 20.0, -5.0]])  # already (yaw, pitch, roll) degrees; yaw beyond 99 kept as is
+    np.testing.assert_array_equal(to_yaw_pitch_roll(raw, WHENET), raw)
+    with pytest.raises(PeerError, match="max_batch"):
+        dataclasses.replace(WHENET, max_batch=0)
+
+
+def test_predictions_beyond_99_are_scored_not_dropped():
+    # The protocol filter looks at labels only; a wide-range peer's yaw of 170 against 90 costs 80 deg.
+    row = peers.mae_row([[170.0, 0.0, 0.0], [0.0, 0.0, 0.0]], [[90.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    assert row["count"] == 2 and row["yaw"] == pytest.approx(40.0)
 
 
 # --------------------------------------------------------------------------------------------- FSA-Net, real data
@@ -118,6 +142,21 @@ def fsanet(fsanet_dir):
 @pytest.fixture(scope="module")
 def sample_eval(fsanet, aflw_sample):
     return peers.evaluate_records(fsanet, peers.iter_folder_records(aflw_sample))
+
+
+@pytest.fixture(scope="module")
+def built_tfds(aflw_sample, tmp_path_factory):
+    """The sample built as aflw2000_3d/clean (shared feature layout) in a temporary data dir."""
+    mod = pytest.importorskip("data_builders.aflw2000_3d.aflw2000_3d_dataset_builder")
+    import tensorflow_datasets as tfds
+
+    tmp_path = tmp_path_factory.mktemp("built")
+    manual = tmp_path / "manual"
+    manual.mkdir()
+    (manual / "AFLW2000").symlink_to(aflw_sample, target_is_directory=True)
+    builder = mod.Builder(data_dir=str(tmp_path / "tfds"), file_format="array_record", config="clean")
+    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(manual)))
+    return tmp_path / "tfds"
 
 
 def test_filter_counts_match_labels(sample_eval, aflw_sample):
@@ -160,7 +199,7 @@ STD_OVER_MEAN, N_SE, CROP_ALLOWANCE = 2.0, 4.0, 1.0
 
 def test_fsanet_mae_in_published_band(sample_eval):
     row = peers.mae_row(sample_eval.predictions, sample_eval.labels)
-    assert row["n"] == 110
+    assert row["count"] == 110
     for angle, pub in PUBLISHED.items():
         se = STD_OVER_MEAN * pub / math.sqrt(sample_eval.kept)
         lo, hi = max(0.0, pub - N_SE * se - CROP_ALLOWANCE), pub + N_SE * se + CROP_ALLOWANCE
@@ -176,7 +215,7 @@ def test_evaluate_cli_on_folder(fsanet_dir, aflw_sample, tmp_path, capsys):
                      "--threads", "1", "--predictions", str(out)])
     text = capsys.readouterr().out
     assert rc == 0
-    assert "| model | set | yaw | pitch | roll | avg | n |" in text and "| 110 |" in text and "dropped 10" in text
+    assert peers.TABLE_HEADER in text and "| 110 |" in text and "dropped 10" in text
     assert len(out.read_text().splitlines()) == 110 and not list(tmp_path.glob("*.tmp"))
 
 
@@ -185,19 +224,100 @@ def test_evaluate_cli_missing_dataset_exit_2(tmp_path, capsys):
     assert rc == 2 and "nope" in capsys.readouterr().err
 
 
-def test_tfds_dataset_gives_the_same_predictions_as_the_folder(fsanet, sample_eval, aflw_sample, tmp_path):
+def test_tfds_dataset_gives_the_same_predictions_as_the_folder(fsanet, sample_eval, built_tfds):
     # The built dataset (shared feature layout) and the raw folder must give the same samples and predictions.
-    mod = pytest.importorskip("data_builders.aflw2000_3d.aflw2000_3d_dataset_builder")
-    import tensorflow_datasets as tfds
-
-    manual = tmp_path / "manual"
-    manual.mkdir()
-    (manual / "AFLW2000").symlink_to(aflw_sample, target_is_directory=True)
-    builder = mod.Builder(data_dir=str(tmp_path / "tfds"), file_format="array_record", config="clean")
-    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(manual)))
-    built = peers.evaluate_records(fsanet, peers.iter_tfds_records("aflw2000_3d/clean", tmp_path / "tfds", "test"))
+    built = peers.evaluate_records(fsanet, peers.iter_tfds_records("aflw2000_3d/clean", built_tfds, "test"))
     assert (built.kept, built.dropped) == (sample_eval.kept, sample_eval.dropped)
     order = {ident: i for i, ident in enumerate(built.ids)}
     idx = [order[ident] for ident in sample_eval.ids]
     np.testing.assert_allclose(built.labels[idx], sample_eval.labels, atol=1e-4)  # float32 storage
     np.testing.assert_allclose(built.predictions[idx], sample_eval.predictions, atol=1e-3)
+
+
+# --------------------------------------------------------------------------------------------- WHENet, real data
+
+
+@pytest.fixture(scope="module")
+def whenet_dir(shared):
+    d = shared / "models" / "whenet"
+    if not d.is_dir():
+        pytest.skip(f"{d} is absent")
+    return d
+
+
+@pytest.fixture(scope="module")
+def whenet(whenet_dir):
+    pytest.importorskip("onnxruntime")
+    return peers.load_peer("whenet", whenet_dir.parent, threads=1)
+
+
+@pytest.fixture(scope="module")
+def whenet_eval(whenet, aflw_sample):
+    return peers.evaluate_records(whenet, peers.iter_folder_records(aflw_sample))
+
+
+def independent_whenet(model_path, folder):
+    """WHENet on the sample from its README alone (onnxruntime + numpy + cv2 + scipy.io, nothing of hpe_jax):
+    labels from Pose_Para (pitch, yaw, roll rad), the |label| < 99 filter, the pt2d > 0 box widened by
+    int(0.6 w/h) each side and clipped to [0, W-1] x [0, H-1], BGR->RGB, resize to 224, raw float32, batch 1."""
+    import onnxruntime as ort
+    import scipy.io
+
+    session = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    ids, preds, labels = [], [], []
+    for mat_path in sorted(folder.glob("*.mat")):
+        mat = scipy.io.loadmat(str(mat_path))
+        pitch, yaw, roll = np.degrees(mat["Pose_Para"][0, :3].astype(np.float64))
+        if max(abs(yaw), abs(pitch), abs(roll)) >= 99:
+            continue
+        pt = mat["pt2d"]
+        ok = (pt[0] > 0) & (pt[1] > 0)
+        img = cv2.imread(str(mat_path.with_suffix(".jpg")))
+        h, w = img.shape[:2]
+        x0, y0, x1, y1 = int(pt[0, ok].min()), int(pt[1, ok].min()), int(pt[0, ok].max()), int(pt[1, ok].max())
+        bw, bh = x1 - x0, y1 - y0
+        x0, y0 = max(int(x0 - 0.6 * bw), 0), max(int(y0 - 0.6 * bh), 0)
+        x1, y1 = min(int(x1 + 0.6 * bw), w - 1), min(int(y1 + 0.6 * bh), h - 1)
+        crop = cv2.resize(cv2.cvtColor(img[y0:y1, x0:x1], cv2.COLOR_BGR2RGB), (224, 224))
+        preds.append(session.run(["yaw_pitch_roll"], {"input_rgb": crop[None].astype(np.float32)})[0][0])
+        labels.append((yaw, pitch, roll))
+        ids.append(mat_path.stem)
+    return ids, np.asarray(preds, np.float64), np.asarray(labels, np.float64)
+
+
+# peers.py batches 64 at a time and the independent script runs one by one; the README measured batch 1 vs 20 to
+# differ by < 1e-4 deg, so per-sample predictions must agree to 1e-3 deg and the MAEs to 0.01 deg.
+WHENET_PRED_ATOL, WHENET_MAE_TOL = 1e-3, 0.01
+
+
+def test_whenet_matches_an_independent_script(whenet_eval, whenet_dir, aflw_sample):
+    ids, preds, labels = independent_whenet(whenet_dir / "whenet.onnx", aflw_sample)
+    assert whenet_eval.ids == ids and whenet_eval.kept == 110 and whenet_eval.dropped == 10
+    np.testing.assert_allclose(whenet_eval.labels, labels, atol=1e-9)
+    np.testing.assert_allclose(whenet_eval.predictions, preds, atol=WHENET_PRED_ATOL)
+    row = peers.mae_row(whenet_eval.predictions, whenet_eval.labels)
+    for k, angle in enumerate(("yaw", "pitch", "roll")):
+        assert abs(row[angle] - np.abs(preds[:, k] - labels[:, k]).mean()) < WHENET_MAE_TOL
+    # Sanity against breakage that both could share: on this sample WHENet lands near FSA-Net (4.8 / 7.7 / 6.1).
+    assert row["mean"] < 10.0
+
+
+def test_whenet_chunked_batches_equal_one_run(whenet, aflw_sample):
+    recs = [r for _, r in zip(range(5), peers.iter_folder_records(aflw_sample))]
+    imgs, boxes, lms = [r["image"] for r in recs], [r["face_box"] for r in recs], [r["landmarks"] for r in recs]
+    chunked = peers.Peer(dataclasses.replace(WHENET, max_batch=2), whenet.paths, threads=1)
+    assert chunked.chunk == [2] and whenet.chunk == [WHENET.max_batch]  # dynamic batch dim: the spec decides
+    np.testing.assert_allclose(chunked.predict(imgs, boxes, lms), whenet.predict(imgs, boxes, lms), atol=1e-4)
+
+
+def test_whenet_cli_on_folder_and_built_dataset(whenet_dir, aflw_sample, built_tfds, whenet_eval, capsys):
+    pytest.importorskip("onnxruntime")
+    common = ["--peer", "whenet", "--model-dir", str(whenet_dir.parent), "--threads", "1"]
+    assert peers.main(["evaluate", "--dataset-dir", str(aflw_sample), *common]) == 0
+    folder_text = capsys.readouterr().out
+    assert peers.main(["evaluate", "--dataset", "aflw2000_3d/clean", "--data-dir", str(built_tfds), *common]) == 0
+    tfds_text = capsys.readouterr().out
+    row = peers.mae_row(whenet_eval.predictions, whenet_eval.labels)
+    for text in (folder_text, tfds_text):
+        assert "| whenet |" in text and "| 110 |" in text and "dropped 10" in text
+        assert f"| {row['yaw']:.2f} | {row['pitch']:.2f} | {row['roll']:.2f} |" in text
