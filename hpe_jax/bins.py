@@ -80,6 +80,15 @@ def angle_to_bin(angles, *, out_of_range: Literal["raise", "mask"] = "raise"):
     return bins
 
 
+def expectation_points(mode: ExpectationMode = "centre") -> np.ndarray:
+    """The 66 angles (degrees) a softmax is averaged over: bin centres, or Hopenet's left edges."""
+    if mode == "centre":
+        return bin_centres()
+    if mode == "hopenet":
+        return bin_left_edges()
+    raise ValueError(f"expected_angle mode must be one of {EXPECTATION_MODES}, got {mode!r}")
+
+
 def expected_angle(logits, mode: ExpectationMode = "centre", axis: int = -1):
     """Angle in degrees as the softmax expectation over the bins.
 
@@ -87,12 +96,7 @@ def expected_angle(logits, mode: ExpectationMode = "centre", axis: int = -1):
     ``mode="hopenet"``: Hopenet's code, ``sum_i p_i * 3 i - 99`` (left edges, 1.5 deg lower); use it only
     with weights trained that way (imported Hopenet checkpoints record it in their metadata).
     """
-    if mode == "centre":
-        points = bin_centres()
-    elif mode == "hopenet":
-        points = bin_left_edges()
-    else:
-        raise ValueError(f"expected_angle mode must be one of {EXPECTATION_MODES}, got {mode!r}")
+    points = expectation_points(mode)
     if logits.shape[axis] != NUM_BINS:
         raise ValueError(f"expected {NUM_BINS} logits on axis {axis}, got shape {tuple(logits.shape)}")
     probs = jax.nn.softmax(jnp.asarray(logits, jnp.float32), axis=axis)

@@ -6,6 +6,7 @@ scripts can ``fig.savefig(...)``. Nothing here computes results; see :mod:`hpe_j
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -161,3 +162,26 @@ def prediction_pairs_grid(pairs: Sequence[dict], n: int = 8):
         titles += [f"clean: err {p['err_clean']:.1f}°\ntrue y{t[0]:+.0f} p{t[1]:+.0f} r{t[2]:+.0f}",
                    f"occluded {100 * p['occluded_fraction']:.0f}%: err {p['err_occ']:.1f}°"]
     return image_grid(images, titles, ncols=4, size=2.2)
+
+
+def reliability_curve(tables: dict[str, Sequence[dict]], ax=None, title: str = "Error versus uncertainty",
+                      uncertainty_label: str = "predicted std (deg)", path=None):
+    """Mean absolute error per uncertainty decile, one line per model (:func:`hpe_jax.uncertainty.reliability_tables`).
+
+    x is each decile's mean uncertainty; a calibrated model's line rises. With ``path`` the figure is also
+    written as ``path`` with the suffixes ``.png`` and ``.pdf``.
+    """
+    fig, ax = _axes(ax, (5, 3.2))
+    for name, rows in tables.items():
+        ax.plot([r["uncertainty_mean"] for r in rows], [r["error_mean"] for r in rows], marker="o", label=name)
+    ax.set_xlabel(f"{uncertainty_label}, decile mean")
+    ax.set_ylabel("mean absolute error (deg)")
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    if path is not None:
+        for suffix in (".png", ".pdf"):
+            out = Path(path).with_suffix(suffix)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            fig.savefig(out, dpi=120)
+    return fig

@@ -1,0 +1,72 @@
+"""Evaluation metrics: the geodesic error against scipy's Rotation, known pairs, and its place in mae_metrics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from hpe_jax.evaluate import combined_average, geodesic_deg, mae_metrics, rotation_matrices
+
+
+def scipy_pose_para(angles) -> Rotation:
+    """The Pose_Para convention written independently with scipy: R = Rx(-pitch) Ry(yaw) Rz(roll), i.e.
+    intrinsic x-y-z ("XYZ") angles (-pitch, yaw, roll) in degrees."""
+    a = np.asarray(angles, np.float64).reshape(-1, 3)
+    return Rotation.from_euler("XYZ", np.stack([-a[:, 1], a[:, 0], a[:, 2]], axis=1), degrees=True)
+
+
+def random_poses(rng, n):
+    return np.stack([rng.uniform(-99, 99, n), rng.uniform(-99, 99, n), rng.uniform(-99, 99, n)], axis=1)
+
+
+def test_rotation_matrices_are_the_pose_para_convention():
+    poses = random_poses(np.random.default_rng(0), 50)
+    np.testing.assert_allclose(rotation_matrices(poses), scipy_pose_para(poses).as_matrix(), atol=1e-12)
+
+
+def test_geodesic_matches_scipy_on_random_poses():
+    rng = np.random.default_rng(1)
+    a, b = random_poses(rng, 500), random_poses(rng, 500)
+    b[:100] = a[:100] + rng.normal(0, 2, (100, 3))  # small errors too, where arccos(trace) loses precision
+    expected = np.degrees((scipy_pose_para(a).inv() * scipy_pose_para(b)).magnitude())
+    got = geodesic_deg(a, b)
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+    assert got.min() >= 0 and got.max() <= 180
+    np.testing.assert_allclose(geodesic_deg(b, a), got, atol=1e-9)  # symmetric
+
+
+def test_geodesic_known_pairs():
+    rng = np.random.default_rng(2)
+    poses = random_poses(rng, 20)
+    np.testing.assert_allclose(geodesic_deg(poses, poses), 0.0, atol=1e-6)
+    # A pure yaw change of d degrees (pitch = roll = 0) is a rotation of d degrees about one axis.
+    d = np.array([0.5, 3.0, 10.0, 45.0, 90.0, 179.0])
+    start = rng.uniform(-80, 0, len(d))
+    zeros = np.zeros_like(d)
+    np.testing.assert_allclose(geodesic_deg(np.stack([start, zeros, zeros], 1), np.stack([start + d, zeros, zeros], 1)), d, atol=1e-9)
+    # Wrap: yaw 170 vs -170 is 20 degrees apart on the sphere, though the Euler error is 340.
+    assert geodesic_deg([[170.0, 0, 0]], [[-170.0, 0, 0]])[0] == pytest.approx(20.0)
+    # Never more than the sum of the three Euler errors (triangle inequality on the three factors).
+    a, b = random_poses(rng, 200), random_poses(rng, 200)
+    assert np.all(geodesic_deg(a, b) <= np.abs(a - b).sum(1) + 1e-9)
+    with pytest.raises(ValueError, match="differ in shape"):
+        geodesic_deg(np.zeros((2, 3)), np.zeros((3, 3)))
+
+
+def test_mae_metrics_geodesic_on_the_kept_samples_and_keys_kept():
+    rng = np.random.default_rng(3)
+    true = random_poses(rng, 40)
+    true[:5, 0] = 120.0  # out of range: dropped
+    pred = true + rng.normal(0, 5, true.shape)
+    valid = np.ones(40, bool)
+    valid[5] = False
+    m = mae_metrics(pred, true, valid)
+    assert {"count", "dropped", "yaw", "pitch", "roll", "mean", "geodesic_mean", "geodesic_median"} <= set(m)
+    assert m["count"] == 34 and m["dropped"] == 5
+    geo = geodesic_deg(pred[6:], true[6:])
+    assert m["geodesic_mean"] == pytest.approx(geo.mean()) and m["geodesic_median"] == pytest.approx(np.median(geo))
+    assert m["yaw"] == pytest.approx(np.abs(pred[6:, 0] - true[6:, 0]).mean())
+    # The combined row averages the geodesic figures too.
+    c = combined_average(m, mae_metrics(true[6:], true[6:]))
+    assert c["geodesic_mean"] == pytest.approx(m["geodesic_mean"] / 2, abs=1e-6)
