@@ -24,13 +24,18 @@ def memory_source(n: int, side: int = 96):
     """``n`` smooth random 96-px PNG examples (as compressible as the synthetic renderings)."""
     import cv2
 
-    from hpe_jax.data.pipeline import ArraySource, make_in_memory_examples
+    from hpe_jax.data.features import make_example
+    from hpe_jax.data.images import encode_png
+    from hpe_jax.data.pipeline import ArraySource
 
     rng = np.random.default_rng(0)
     images = [cv2.resize(rng.integers(0, 256, (12, 12, 3), np.uint8), (side, side), interpolation=cv2.INTER_CUBIC)
               for _ in range(n)]
     angles = rng.uniform(-80, 80, (n, 3))
-    return ArraySource(make_in_memory_examples(images, angles), name="memory_png96")
+    box = (0.25 * side, 0.35 * side, 0.75 * side, 0.9 * side)
+    return ArraySource([make_example(id=f"ex{i:06d}", image=encode_png(img), yaw=a[0], pitch=a[1], roll=a[2],
+                                     face_box=box) for i, (img, a) in enumerate(zip(images, angles))],
+                       name="memory_png96")
 
 
 def open_bench_source(kind: str, data_dir, n: int):

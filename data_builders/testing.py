@@ -1,4 +1,4 @@
-"""Test support shared by the colocated builder tests (not used at run time)."""
+"""Test support shared by the builder tests (colocated and tests/test_real_data.py; not used at run time)."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import tensorflow_datasets as tfds
 
 
 def load_dummy_generator(dummy_dir: Path, name: str):
@@ -25,3 +26,21 @@ def tiny_library(path: Path) -> Path:
     cup = np.zeros((20, 16, 4), np.uint8)
     cup[2:18, 2:14, :3], cup[2:18, 2:14, 3] = (200, 30, 30), 255
     return write_library(path, [Occluder("spoon_0", "spoon", spoon), Occluder("cup_0", "cup", cup)])
+
+
+def build_and_read(builder_cls, data_dir, config, manual_dir) -> dict[str, list[dict]]:
+    """Build ``config`` (a name or a ``PoseConfig``) of ``builder_cls`` from ``manual_dir`` into
+    ``data_dir`` (array_record) and read every split back with ``tfds.data_source``:
+    ``{split: [example, ...]}`` sorted by id (ids and occluder names as str)."""
+    builder = builder_cls(data_dir=str(data_dir), config=config, file_format="array_record")
+    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(manual_dir)))
+    name = config if isinstance(config, str) else config.name
+    sources_by_split = tfds.data_source(f"{builder.name}/{name}", data_dir=str(data_dir))
+    out = {}
+    for split, source in sources_by_split.items():
+        examples = [dict(source[i]) for i in range(len(source))]
+        for ex in examples:
+            ex["id"] = ex["id"].decode() if isinstance(ex["id"], bytes) else ex["id"]
+            ex["occluder"] = ex["occluder"].decode() if isinstance(ex["occluder"], bytes) else ex["occluder"]
+        out[split] = sorted(examples, key=lambda e: e["id"])
+    return out

@@ -127,7 +127,7 @@ class Config:
 
 
 PRESETS: dict[str, Config] = {
-    # What runs with no flags: the embedded synthetic world, ResNet-18 at 64 px, on a 2-core CPU.
+    # What runs with no flags: the embedded synthetic world, ResNet-18 at 48 px, on a 2-core CPU.
     "default": Config(),
     # Seconds-scale runs for tests and CI.
     "smoke": Config(

@@ -7,8 +7,6 @@ occluded and a clean set: the mean of the two sets' average MAEs.
 
 from __future__ import annotations
 
-from typing import Callable, Iterable
-
 import numpy as np
 
 from hpe_jax.bins import in_range_mask
@@ -41,22 +39,5 @@ def combined_average(occluded: dict, clean: dict) -> dict:
     return out
 
 
-def collect_predictions(predict_fn: Callable, batches: Iterable[dict]):
-    """Run ``predict_fn(batch) -> angles [B, 3]`` over batches; returns (pred, true, ids) of valid rows."""
-    preds, trues, ids = [], [], []
-    for batch in batches:
-        p = np.asarray(predict_fn(batch))
-        v = np.asarray(batch["valid"], bool)
-        preds.append(p[v])
-        trues.append(np.asarray(batch["angles"])[v])
-        ids.extend(np.asarray(batch["id"])[v].tolist())
-    return np.concatenate(preds), np.concatenate(trues), ids
-
-
-def evaluate_batches(predict_fn: Callable, batches: Iterable[dict]) -> dict:
-    pred, true, _ = collect_predictions(predict_fn, batches)
-    return mae_metrics(pred, true)
-
-
 def format_row(name: str, m: dict) -> str:
-    return f"{name}: yaw {m['yaw']:.2f}  pitch {m['pitch']:.2f}  roll {m['roll']:.2f}  avg {m['mean']:.2f}  (n={m['count']}, dropped {m['dropped']})"
+    return f"{name}: yaw {m['yaw']:.2f}  pitch {m['pitch']:.2f}  roll {m['roll']:.2f}  mean {m['mean']:.2f}  (count {m['count']}, dropped {m['dropped']})"

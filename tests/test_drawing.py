@@ -75,12 +75,12 @@ def test_draw_pose_draws_inside_a_copy():
 def test_yaw_sign_matches_aflw2000_landmarks(aflw_sample):
     # Real-data check of the convention: in AFLW2000-3D the nose tip (pt3d_68 index 30) lies left of the
     # jaw midpoint (indices 0 and 16) for positive yaw; the z axis must point the same way.
-    from hpe_jax.data.mat_labels import landmarks_from_mat, load_mat, pose_from_mat
+    from hpe_jax.data.mat_labels import landmarks_from_mat, load_mat, angles_from_mat
 
     checked = 0
     for mat_path in sorted(aflw_sample.glob("*.mat")):
         mat = load_mat(mat_path)
-        yaw, pitch, roll = pose_from_mat(mat, mat_path)
+        yaw, pitch, roll = angles_from_mat(mat, mat_path)
         if not (30 < abs(yaw) < 99 and abs(pitch) < 99 and abs(roll) < 99):
             continue
         lm = landmarks_from_mat(mat, mat_path, key="pt3d_68")

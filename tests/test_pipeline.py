@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 
 from hpe_jax.data.crops import CropSpec, crop_resize, loosen_box, project_points, train_crop
-from hpe_jax.data.pipeline import (ArraySource, ConcatSource, DataError, DatasetRef, Loader, SubsetSource,
-                                   decode_image, make_in_memory_examples, normalize_images)
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.images import decode_image
+from hpe_jax.data.pipeline import ArraySource, ConcatSource, DatasetRef, Loader, SubsetSource, normalize_images
+from tests.helpers.examples import make_in_memory_examples
 
 
 def hopenet_train_box(x_min, y_min, x_max, y_max, k):

@@ -13,7 +13,7 @@ import itertools
 import numpy as np
 import pytest
 
-from hpe_jax.data.mat_labels import load_mat, pose_from_mat
+from hpe_jax.data.mat_labels import load_mat, angles_from_mat
 from hpe_jax.synthetic import head as head_model
 from hpe_jax.synthetic.geometry import rot_x, rot_y, rot_z, rotation_matrix
 from hpe_jax.synthetic.render import Scene, dataset_camera, render
@@ -27,7 +27,7 @@ def _real(aflw_sample):
     out = []
     for m in mats:
         mat = load_mat(m)
-        out.append((pose_from_mat(mat, m), np.asarray(mat["pt3d_68"], np.float64)))
+        out.append((angles_from_mat(mat, m), np.asarray(mat["pt3d_68"], np.float64)))
     return out
 
 

@@ -14,9 +14,11 @@ import pytest
 import scipy.io
 
 from data_builders.aflw2000_3d import aflw2000_3d_dataset_builder as aflw
+from data_builders.testing import build_and_read
 from data_builders.the300w_lp_occluded import the300w_lp_occluded_dataset_builder as w300lp
 from hpe_jax.bins import in_range_mask
-from hpe_jax.data import sources
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.images import decode_image
 
 
 def _independent_labels(mat_path: Path, drop_missing: bool):
@@ -38,7 +40,7 @@ def _link_into(folder: Path, files) -> None:
 def aflw_built(aflw_sample, tmp_path_factory):
     manual = tmp_path_factory.mktemp("manual")
     _link_into(manual / "AFLW2000", sorted(aflw_sample.iterdir()))
-    return sources.build_and_read(aflw.Builder, tmp_path_factory.mktemp("tfds"), "clean", manual)["test"]
+    return build_and_read(aflw.Builder, tmp_path_factory.mktemp("tfds"), "clean", manual)["test"]
 
 
 def test_aflw2000_labels_equal_the_mat_files(aflw_sample, aflw_built):
@@ -76,7 +78,7 @@ def test_300w_lp_sample_parses_the_same_way(w300lp_sample, tmp_path):
         name = "IBUG_image_008_1_0" if subset == "IBUG" else f"{subset}_copy_0"
         os.symlink(jpg, folder / f"{name}.jpg")
         os.symlink(mat, folder / f"{name}.mat")
-    got = sources.build_and_read(w300lp.Builder, tmp_path / "tfds", "clean", manual)["train"]
+    got = build_and_read(w300lp.Builder, tmp_path / "tfds", "clean", manual)["train"]
     assert "IBUG/IBUG_image_008_1_0" in [e["id"] for e in got] and len(got) == 4
     pose, pts = _independent_labels(mat, drop_missing=False)
     for ex in got:
@@ -89,7 +91,7 @@ def test_300w_lp_sample_parses_the_same_way(w300lp_sample, tmp_path):
 
 def test_real_jpegs_pass_the_truncation_check(aflw_sample, w300lp_sample):
     for f in [*sorted(aflw_sample.glob("*.jpg")), *w300lp_sample.glob("*.jpg")]:
-        img = sources.decode_image(f.read_bytes(), str(f))
+        img = decode_image(f.read_bytes(), str(f))
         assert img.ndim == 3 and img.shape[2] == 3
-        with pytest.raises(sources.SourceError, match="truncated JPEG"):
-            sources.decode_image(f.read_bytes()[:-100], str(f))
+        with pytest.raises(DataError, match="truncated JPEG"):
+            decode_image(f.read_bytes()[:-100], str(f))

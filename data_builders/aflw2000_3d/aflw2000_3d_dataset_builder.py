@@ -24,7 +24,8 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from hpe_jax.data import mat_labels, sources
-from hpe_jax.data.features import tfds_features
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.images import decode_image
 
 _VERSION = "1.0.0"
 NUM_EXAMPLES = 2000
@@ -47,9 +48,9 @@ _CITATION = """\
 
 
 def read_label(mat_bytes: bytes, where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(pose (yaw, pitch, roll) deg, landmarks 21x2 with (-1, -1) where missing, face box)."""
+    """(angles (yaw, pitch, roll) deg, landmarks 21x2 with (-1, -1) where missing, face box)."""
     mat = mat_labels.load_mat_bytes(mat_bytes, where)
-    pose = mat_labels.pose_from_mat(mat, where)
+    angles = mat_labels.angles_from_mat(mat, where)
     lm = mat_labels.landmarks_from_mat(mat, where)
     missing = (lm[:, 0] <= 0) | (lm[:, 1] <= 0)
     lm[missing] = -1.0
@@ -57,43 +58,31 @@ def read_label(mat_bytes: bytes, where: str) -> tuple[np.ndarray, np.ndarray, np
         box = mat_labels.landmark_box(lm)
     except mat_labels.LabelFileError as e:
         raise mat_labels.LabelFileError(f"{where}: {e}") from e
-    return pose, lm, box
+    return angles, lm, box
 
 
-class Builder(tfds.core.GeneratorBasedBuilder):
+class Builder(sources.ReleaseBuilder):
     """AFLW2000-3D, split ``test``, configs clean / occluded / spoon_level_1..6."""
 
     VERSION = tfds.core.Version(_VERSION)
     RELEASE_NOTES = {_VERSION: "First release: full images, pose, 21 pt2d landmarks, landmark face box."}
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
     BUILDER_CONFIGS = sources.standard_configs(_VERSION)
-
-    def _info(self) -> tfds.core.DatasetInfo:
-        return self.dataset_info_from_configs(
-            features=tfds_features(),
-            homepage="http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DDFA/main.htm",
-            citation=_CITATION,
-        )
-
-    def _split_generators(self, dl_manager):
-        if self.builder_config.occluded and not sources.superimpose_available():
-            raise sources.SourceError(f"config {self.builder_config.name!r} needs hpe_jax.occlusion.superimpose")
-        manual = sources.manual_dir_of(dl_manager, self.name, MANUAL_DOWNLOAD_INSTRUCTIONS)
-        tree = sources.open_release(manual, folder_name=FOLDER, archive_names=ARCHIVES, builder_name=self.name,
-                                    instructions=MANUAL_DOWNLOAD_INSTRUCTIONS)
-        return {"test": self._generate_examples(tree)}
+    FOLDER, ARCHIVES, SPLIT = FOLDER, ARCHIVES, "test"
+    HOMEPAGE = "http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DDFA/main.htm"
+    CITATION = _CITATION
 
     def _generate_examples(self, tree: sources.FileTree):
         # Only the top-level imageNNNNN pairs (the zip may also hold a Code/ folder).
         files = [f for f in tree.files() if "/" not in f and f.startswith("image")]
         stems = sources.paired_stems(files, ".jpg", ".mat", tree.describe)
         if not stems:
-            raise sources.SourceError(f"{tree.describe('')}: no imageNNNNN.jpg/.mat pairs")
+            raise DataError(f"{tree.describe('')}: no imageNNNNN.jpg/.mat pairs")
         if len(stems) != NUM_EXAMPLES:
             logging.warning("%s: %d image/.mat pairs, the release has %d", tree.describe(""), len(stems), NUM_EXAMPLES)
         for stem in stems:
-            pose, landmarks, box = read_label(tree.read(stem + ".mat"), tree.describe(stem + ".mat"))
+            angles, landmarks, box = read_label(tree.read(stem + ".mat"), tree.describe(stem + ".mat"))
             image_bytes = tree.read(stem + ".jpg")
-            image_rgb = sources.decode_image(image_bytes, tree.describe(stem + ".jpg"))
+            image_rgb = decode_image(image_bytes, tree.describe(stem + ".jpg"))
             yield stem, sources.finish_example(config=self.builder_config, id=stem, image_bytes=image_bytes,
-                                               image_rgb=image_rgb, pose=pose, face_box=box, landmarks=landmarks)
+                                               image_rgb=image_rgb, angles=angles, face_box=box, landmarks=landmarks)

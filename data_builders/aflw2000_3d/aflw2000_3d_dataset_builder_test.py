@@ -11,8 +11,9 @@ import pytest
 
 from data_builders.aflw2000_3d import aflw2000_3d_dataset_builder as mod
 from hpe_jax.bins import in_range_mask
-from data_builders.testing import load_dummy_generator, tiny_library
+from data_builders.testing import build_and_read, load_dummy_generator, tiny_library
 from hpe_jax.data import mat_labels, sources
+from hpe_jax.data.errors import DataError
 
 DUMMY = Path(__file__).parent / "dummy_data"
 
@@ -22,7 +23,7 @@ GEN = load_dummy_generator(DUMMY, "aflw_dummy")
 
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory):
-    return sources.build_and_read(mod.Builder, tmp_path_factory.mktemp("tfds"), "clean", DUMMY)["test"]
+    return build_and_read(mod.Builder, tmp_path_factory.mktemp("tfds"), "clean", DUMMY)["test"]
 
 
 def test_configs_and_split():
@@ -64,15 +65,15 @@ def test_reads_the_official_zip_in_place(tmp_path):
     with zipfile.ZipFile(manual / "AFLW2000-3D.zip", "w") as z:
         for f in sorted((DUMMY / "AFLW2000").iterdir()):
             z.write(f, f"AFLW2000/{f.name}")
-    from_zip = sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)["test"]
+    from_zip = build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)["test"]
     assert [e["id"] for e in from_zip] == sorted(s["id"] for s in GEN.expected())
     assert from_zip[0]["image"] == (DUMMY / "AFLW2000" / f"{from_zip[0]['id']}.jpg").read_bytes()
 
 
 def test_missing_manual_dir_names_it_and_the_instructions(tmp_path):
     missing = tmp_path / "nowhere"
-    with pytest.raises(sources.SourceError) as e:
-        sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", missing)
+    with pytest.raises(DataError) as e:
+        build_and_read(mod.Builder, tmp_path / "tfds", "clean", missing)
     assert str(missing) in str(e.value) and "MANUAL_DOWNLOAD_INSTRUCTIONS" in str(e.value)
 
 
@@ -87,29 +88,29 @@ def _broken_copy(tmp_path, name, damage) -> Path:
 def test_truncated_mat_names_the_file_and_leaves_nothing(tmp_path):
     manual = _broken_copy(tmp_path, "image_fake2.mat", lambda b: b[: len(b) // 2])
     with pytest.raises(mat_labels.LabelFileError, match="image_fake2.mat"):
-        sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
+        build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
     assert not list((tmp_path / "tfds").rglob("dataset_info.json"))
     assert not list((tmp_path / "tfds").rglob("*.array_record*"))
 
 
 def test_corrupt_jpeg_names_the_file(tmp_path):
     manual = _broken_copy(tmp_path, "image_fake3.jpg", lambda b: b[: len(b) - 200])
-    with pytest.raises(sources.SourceError, match=r"image_fake3\.jpg: truncated JPEG"):
-        sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
+    with pytest.raises(DataError, match=r"image_fake3\.jpg: truncated JPEG"):
+        build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
 
 
 def test_image_without_mat_names_it(tmp_path):
     manual = _broken_copy(tmp_path, "image_fake1.jpg", lambda b: b)
     (manual / "AFLW2000" / "image_fake1.mat").unlink()
-    with pytest.raises(sources.SourceError, match=r"image_fake1\.jpg: has no matching \.mat"):
-        sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
+    with pytest.raises(DataError, match=r"image_fake1\.jpg: has no matching \.mat"):
+        build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
 
 
 @pytest.mark.skipif(not sources.superimpose_available(), reason="superimpose not available")
 def test_occluded_and_spoon_configs_keep_ids_and_labels(clean, tmp_path, monkeypatch):
     monkeypatch.setenv(sources.OCCLUDER_LIBRARY_ENV, str(tiny_library(tmp_path / "lib")))
     for config in ("occluded", "spoon_level_3"):
-        occ = sources.build_and_read(mod.Builder, tmp_path / config, config, DUMMY)["test"]
+        occ = build_and_read(mod.Builder, tmp_path / config, config, DUMMY)["test"]
         assert [e["id"] for e in occ] == [e["id"] for e in clean]
         for o, c in zip(occ, clean):
             assert (o["yaw"], o["pitch"], o["roll"]) == (c["yaw"], c["pitch"], c["roll"])

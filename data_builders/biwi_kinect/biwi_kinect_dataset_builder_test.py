@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from data_builders.biwi_kinect import biwi_kinect_dataset_builder as mod
-from data_builders.testing import load_dummy_generator, tiny_library
+from data_builders.testing import build_and_read, load_dummy_generator, tiny_library
 from hpe_jax.data import biwi, sources
 
 DUMMY = Path(__file__).parent / "dummy_data"
@@ -21,7 +21,7 @@ GEN = load_dummy_generator(DUMMY, "biwi_dummy")
 
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory):
-    return sources.build_and_read(mod.Builder, tmp_path_factory.mktemp("tfds"), "clean", DUMMY)
+    return build_and_read(mod.Builder, tmp_path_factory.mktemp("tfds"), "clean", DUMMY)
 
 
 def test_hopenet_worked_example():
@@ -83,7 +83,7 @@ def test_reads_the_official_tgz(tmp_path):
     manual.mkdir()
     with tarfile.open(manual / "kinect_head_pose_db.tgz", "w:gz") as tar:
         tar.add(DUMMY / "hpdb", arcname="hpdb")
-    got = sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
+    got = build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
     assert [e["id"] for e in got["test"]] == sorted(s["id"] for s in GEN.expected())
 
 
@@ -93,16 +93,16 @@ def test_pose_without_frame_and_corrupt_png_are_named(tmp_path):
     png = manual / "hpdb" / "02" / "frame_00003_rgb.png"
     png.write_bytes(png.read_bytes()[:500])
     with pytest.raises(sources.SourceError, match=r"02/frame_00003_rgb\.png: truncated PNG"):
-        sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
+        build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
     png.unlink()
     with pytest.raises(sources.SourceError, match=r"02/frame_00003_pose\.txt: has no matching"):
-        sources.build_and_read(mod.Builder, tmp_path / "tfds2", "clean", manual)
+        build_and_read(mod.Builder, tmp_path / "tfds2", "clean", manual)
 
 
 @pytest.mark.skipif(not sources.superimpose_available(), reason="superimpose not available")
 def test_occluded_keeps_ids_and_labels(clean, tmp_path, monkeypatch):
     monkeypatch.setenv(sources.OCCLUDER_LIBRARY_ENV, str(tiny_library(tmp_path / "lib")))
-    occ = sources.build_and_read(mod.Builder, tmp_path / "tfds", "spoon_level_6", DUMMY)
+    occ = build_and_read(mod.Builder, tmp_path / "tfds", "spoon_level_6", DUMMY)
     for split in ("test", "train70", "test30"):
         assert [e["id"] for e in occ[split]] == [e["id"] for e in clean[split]]
     for o, c in zip(occ["test"], clean["test"]):

@@ -31,7 +31,8 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from hpe_jax.data import sources
-from hpe_jax.data.features import tfds_features
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.images import decode_image
 
 _VERSION = "1.0.0"
 FOLDER = "pandora"
@@ -57,51 +58,44 @@ def read_labels(text: str, where: str) -> list[dict]:
     """Rows of labels.csv as dicts with float angles and a float box; bad rows raise naming the line."""
     reader = csv.DictReader(io.StringIO(text))
     if tuple(reader.fieldnames or ()) != COLUMNS:
-        raise sources.SourceError(f"{where}: header must be {','.join(COLUMNS)}, got {reader.fieldnames}")
+        raise DataError(f"{where}: header must be {','.join(COLUMNS)}, got {reader.fieldnames}")
     rows, seen = [], set()
     for line_no, row in enumerate(reader, start=2):
         try:
             angles = [float(row[k]) for k in ("yaw", "pitch", "roll")]
             box = np.array([float(row[k]) for k in ("x0", "y0", "x1", "y1")])
         except (TypeError, ValueError) as e:
-            raise sources.SourceError(f"{where}:{line_no}: non-numeric angle or box ({e})") from e
+            raise DataError(f"{where}:{line_no}: non-numeric angle or box ({e})") from e
         if not (np.all(np.isfinite(angles)) and np.all(np.isfinite(box)) and box[2] > box[0] and box[3] > box[1]):
-            raise sources.SourceError(f"{where}:{line_no}: angles must be finite and box x0<x1, y0<y1: {row}")
+            raise DataError(f"{where}:{line_no}: angles must be finite and box x0<x1, y0<y1: {row}")
         if not row["id"] or row["id"] in seen:
-            raise sources.SourceError(f"{where}:{line_no}: empty or duplicate id {row['id']!r}")
+            raise DataError(f"{where}:{line_no}: empty or duplicate id {row['id']!r}")
         seen.add(row["id"])
-        rows.append({"id": row["id"], "file": row["file"], "pose": angles, "box": box})
+        rows.append({"id": row["id"], "file": row["file"], "angles": angles, "box": box})
     if not rows:
-        raise sources.SourceError(f"{where}: no rows")
+        raise DataError(f"{where}: no rows")
     return rows
 
 
-class Builder(tfds.core.GeneratorBasedBuilder):
+class Builder(sources.ReleaseBuilder):
     """Pandora (generic converted layout), split ``test``, config ``clean``."""
 
     VERSION = tfds.core.Version(_VERSION)
     RELEASE_NOTES = {_VERSION: "First release: generic labels.csv layout."}
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
     BUILDER_CONFIGS = sources.standard_configs(_VERSION, spoon=False, occluded=False)
-
-    def _info(self) -> tfds.core.DatasetInfo:
-        return self.dataset_info_from_configs(
-            features=tfds_features(), homepage="https://aimagelab.ing.unimore.it/imagelab/", citation=_CITATION)
-
-    def _split_generators(self, dl_manager):
-        manual = sources.manual_dir_of(dl_manager, self.name, MANUAL_DOWNLOAD_INSTRUCTIONS)
-        tree = sources.open_release(manual, folder_name=FOLDER, archive_names=("pandora.zip",),
-                                    builder_name=self.name, instructions=MANUAL_DOWNLOAD_INSTRUCTIONS)
-        return {"test": self._generate_examples(tree)}
+    FOLDER, ARCHIVES, SPLIT = FOLDER, ("pandora.zip",), "test"
+    HOMEPAGE = "https://aimagelab.ing.unimore.it/imagelab/"
+    CITATION = _CITATION
 
     def _generate_examples(self, tree: sources.FileTree):
         try:
             text = tree.read(LABELS).decode("utf-8-sig")
         except UnicodeDecodeError as e:
-            raise sources.SourceError(f"{tree.describe(LABELS)}: not UTF-8 text ({e})") from e
+            raise DataError(f"{tree.describe(LABELS)}: not UTF-8 text ({e})") from e
         for row in read_labels(text, tree.describe(LABELS)):
             image_bytes = tree.read(row["file"])
-            image_rgb = sources.decode_image(image_bytes, tree.describe(row["file"]))
+            image_rgb = decode_image(image_bytes, tree.describe(row["file"]))
             yield row["id"], sources.finish_example(config=self.builder_config, id=row["id"],
                                                     image_bytes=image_bytes, image_rgb=image_rgb,
-                                                    pose=row["pose"], face_box=row["box"])
+                                                    angles=row["angles"], face_box=row["box"])

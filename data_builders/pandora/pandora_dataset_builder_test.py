@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from data_builders.pandora import pandora_dataset_builder as mod
-from data_builders.testing import load_dummy_generator
-from hpe_jax.data import sources
+from data_builders.testing import build_and_read, load_dummy_generator
+from hpe_jax.data.errors import DataError
 
 DUMMY = Path(__file__).parent / "dummy_data"
 
@@ -20,7 +20,7 @@ GEN = load_dummy_generator(DUMMY, "pandora_dummy")
 
 def test_build_reads_labels_and_keeps_bytes(tmp_path):
     assert [c.name for c in mod.Builder.BUILDER_CONFIGS] == ["clean"]
-    got = sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", DUMMY)
+    got = build_and_read(mod.Builder, tmp_path / "tfds", "clean", DUMMY)
     assert list(got) == ["test"]
     want = {s["id"]: s for s in GEN.expected()}
     assert [e["id"] for e in got["test"]] == sorted(want)
@@ -46,13 +46,13 @@ def test_bad_labels_name_the_line(tmp_path, edit, match):
     shutil.copytree(DUMMY / "pandora", manual / "pandora")
     labels = manual / "pandora" / "labels.csv"
     labels.write_text(edit(labels.read_text()))
-    with pytest.raises(sources.SourceError, match=match):
-        sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
+    with pytest.raises(DataError, match=match):
+        build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
 
 
 def test_missing_frame_is_named(tmp_path):
     manual = tmp_path / "manual"
     shutil.copytree(DUMMY / "pandora", manual / "pandora")
     (manual / "pandora" / GEN.SAMPLES[2][1]).unlink()
-    with pytest.raises(sources.SourceError, match="000003_RGB.jpg: cannot read"):
-        sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
+    with pytest.raises(DataError, match="000003_RGB.jpg: cannot read"):
+        build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)

@@ -24,8 +24,9 @@ from pathlib import Path
 import tensorflow_datasets as tfds
 
 from hpe_jax.data.features import make_example, tfds_features
-from hpe_jax.data.pipeline import encode_png
-from hpe_jax.occlusion.superimpose import SPOON_LEVEL_SCALES, occlude_example
+from hpe_jax.data.images import encode_png
+from hpe_jax.data.sources import PoseConfig, paste_occluder
+from hpe_jax.occlusion.superimpose import SPOON_LEVEL_SCALES
 from hpe_jax.synthetic.occluder_library import LIBRARY_NAME, default_library
 from hpe_jax.synthetic.world import render_example
 
@@ -36,9 +37,12 @@ SMOKE_SIZES = {"train": 256, "test": 96}
 
 
 @dataclasses.dataclass(kw_only=True)
-class SyntheticHeadsConfig(tfds.core.BuilderConfig):
-    occlusion: str = "none"  # "none" | "mixed" | "spoon"
-    spoon_level: int = 0
+class SyntheticHeadsConfig(PoseConfig):
+    """:class:`~hpe_jax.data.sources.PoseConfig` (``occlusion``: "none" | "mixed" | "spoon") plus split
+    sizes. The occluders always come from the default library stored next to the built data
+    (``occluder_library`` is not read)."""
+
+    seed: int = OCCLUSION_SEED
     sizes: dict | None = None  # None: Builder.SPLIT_SIZES at build time
 
 
@@ -84,7 +88,7 @@ class Builder(tfds.core.GeneratorBasedBuilder):
 
     def _split_generators(self, dl_manager):
         del dl_manager
-        library = self._library() if self.builder_config.occlusion != "none" else None
+        library = self._library() if self.builder_config.occluded else None
         sizes = self._split_sizes()
         return {split: self._generate_examples(split, sizes[split], library) for split in ("train", "test")}
 
@@ -94,12 +98,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
             ex = render_example(WORLD_SEED, split, index, self.IMAGE_SIZE)
             r = ex.rendering
             image, frac, name = r.image, 0.0, ""
-            if cfg.occlusion == "mixed":
-                res = occlude_example(r.image, r.face_box, library, ex.id, OCCLUSION_SEED, face_mask=r.face_mask)
-                image, frac, name = res.image, res.occluded_fraction, res.occluder_name
-            elif cfg.occlusion == "spoon":
-                res = occlude_example(r.image, r.face_box, library, ex.id, OCCLUSION_SEED, kinds=["spoon"],
-                                      rel_scale=SPOON_LEVEL_SCALES[cfg.spoon_level - 1], face_mask=r.face_mask)
+            if cfg.occluded:
+                res = paste_occluder(r.image, r.face_box, ex.id, cfg, library, face_mask=r.face_mask)
                 image, frac, name = res.image, res.occluded_fraction, res.occluder_name
             yaw, pitch, roll = r.pose
             yield index, make_example(

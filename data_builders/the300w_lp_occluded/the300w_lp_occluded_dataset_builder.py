@@ -25,7 +25,8 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from hpe_jax.data import mat_labels, sources
-from hpe_jax.data.features import tfds_features
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.images import decode_image
 
 _VERSION = "1.0.0"
 SUBSETS = ("AFW", "HELEN", "IBUG", "LFPW")
@@ -50,38 +51,26 @@ _CITATION = """\
 
 
 def read_label(mat_bytes: bytes, where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(pose (yaw, pitch, roll) deg, 68x2 pt2d landmarks, bounding box of all of them)."""
+    """(angles (yaw, pitch, roll) deg, 68x2 pt2d landmarks, bounding box of all of them)."""
     mat = mat_labels.load_mat_bytes(mat_bytes, where)
-    pose = mat_labels.pose_from_mat(mat, where)
+    angles = mat_labels.angles_from_mat(mat, where)
     lm = mat_labels.landmarks_from_mat(mat, where)
     if not np.all(np.isfinite(lm)):
         raise mat_labels.LabelFileError(f"{where}: 'pt2d' has non-finite values")
     box = np.array([lm[:, 0].min(), lm[:, 1].min(), lm[:, 0].max(), lm[:, 1].max()])
-    return pose, lm, box
+    return angles, lm, box
 
 
-class Builder(tfds.core.GeneratorBasedBuilder):
+class Builder(sources.ReleaseBuilder):
     """300W-LP (non-flip subsets), split ``train``, configs clean / occluded."""
 
     VERSION = tfds.core.Version(_VERSION)
     RELEASE_NOTES = {_VERSION: "First release: AFW, HELEN, IBUG, LFPW; full images, pose, 68 pt2d, box."}
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
     BUILDER_CONFIGS = sources.standard_configs(_VERSION, spoon=False)
-
-    def _info(self) -> tfds.core.DatasetInfo:
-        return self.dataset_info_from_configs(
-            features=tfds_features(),
-            homepage="http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DDFA/main.htm",
-            citation=_CITATION,
-        )
-
-    def _split_generators(self, dl_manager):
-        if self.builder_config.occluded and not sources.superimpose_available():
-            raise sources.SourceError(f"config {self.builder_config.name!r} needs hpe_jax.occlusion.superimpose")
-        manual = sources.manual_dir_of(dl_manager, self.name, MANUAL_DOWNLOAD_INSTRUCTIONS)
-        tree = sources.open_release(manual, folder_name=FOLDER, archive_names=ARCHIVES, builder_name=self.name,
-                                    instructions=MANUAL_DOWNLOAD_INSTRUCTIONS)
-        return {"train": self._generate_examples(tree)}
+    FOLDER, ARCHIVES, SPLIT = FOLDER, ARCHIVES, "train"
+    HOMEPAGE = "http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DDFA/main.htm"
+    CITATION = _CITATION
 
     def _generate_examples(self, tree: sources.FileTree):
         all_files = tree.files()
@@ -90,14 +79,14 @@ class Builder(tfds.core.GeneratorBasedBuilder):
             files = [f for f in all_files if f.startswith(subset + "/") and f.count("/") == 1]
             stems = sources.paired_stems(files, ".jpg", ".mat", tree.describe)
             if not stems:
-                raise sources.SourceError(f"{tree.describe(subset)}: subset folder missing or empty")
+                raise DataError(f"{tree.describe(subset)}: subset folder missing or empty")
             total += len(stems)
             for stem in stems:
-                pose, landmarks, box = read_label(tree.read(stem + ".mat"), tree.describe(stem + ".mat"))
+                angles, landmarks, box = read_label(tree.read(stem + ".mat"), tree.describe(stem + ".mat"))
                 image_bytes = tree.read(stem + ".jpg")
-                image_rgb = sources.decode_image(image_bytes, tree.describe(stem + ".jpg"))
+                image_rgb = decode_image(image_bytes, tree.describe(stem + ".jpg"))
                 yield stem, sources.finish_example(config=self.builder_config, id=stem, image_bytes=image_bytes,
-                                                   image_rgb=image_rgb, pose=pose, face_box=box,
+                                                   image_rgb=image_rgb, angles=angles, face_box=box,
                                                    landmarks=landmarks)
         if total != NUM_EXAMPLES:
             logging.warning("%s: %d faces in %s, the release has %d", tree.describe(""), total, SUBSETS, NUM_EXAMPLES)

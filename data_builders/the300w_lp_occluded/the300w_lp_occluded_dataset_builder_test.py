@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from data_builders.the300w_lp_occluded import the300w_lp_occluded_dataset_builder as mod
-from data_builders.testing import load_dummy_generator, tiny_library
+from data_builders.testing import build_and_read, load_dummy_generator, tiny_library
 from hpe_jax.data import mat_labels, sources
+from hpe_jax.data.errors import DataError
 
 DUMMY = Path(__file__).parent / "dummy_data"
 
@@ -21,7 +22,7 @@ GEN = load_dummy_generator(DUMMY, "w300lp_dummy")
 
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory):
-    splits = sources.build_and_read(mod.Builder, tmp_path_factory.mktemp("tfds"), "clean", DUMMY)
+    splits = build_and_read(mod.Builder, tmp_path_factory.mktemp("tfds"), "clean", DUMMY)
     assert list(splits) == ["train"]
     return splits["train"]
 
@@ -56,7 +57,7 @@ def test_reads_the_official_zip_in_place(tmp_path):
         for f in sorted((DUMMY / "300W_LP").rglob("*")):
             if f.is_file():
                 z.write(f, f"300W_LP/{f.relative_to(DUMMY / '300W_LP').as_posix()}")
-    got = sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)["train"]
+    got = build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)["train"]
     assert [e["id"] for e in got] == sorted(s["id"] for s in GEN.expected())
 
 
@@ -64,8 +65,8 @@ def test_missing_subset_is_named(tmp_path):
     manual = tmp_path / "manual"
     shutil.copytree(DUMMY / "300W_LP", manual / "300W_LP")
     shutil.rmtree(manual / "300W_LP" / "IBUG")
-    with pytest.raises(sources.SourceError, match="IBUG: subset folder missing"):
-        sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
+    with pytest.raises(DataError, match="IBUG: subset folder missing"):
+        build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
 
 
 def test_mat_without_pose_para_is_named(tmp_path):
@@ -76,19 +77,19 @@ def test_mat_without_pose_para_is_named(tmp_path):
     bad = manual / "300W_LP" / "HELEN" / "HELEN_232194_1_0.mat"
     scipy.io.savemat(bad, {"pt2d": np.ones((2, 68))})
     with pytest.raises(mat_labels.LabelFileError, match=r"HELEN_232194_1_0\.mat: no 'Pose_Para'"):
-        sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
+        build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
 
 
 @pytest.mark.skipif(not sources.superimpose_available(), reason="superimpose not available")
 def test_occluded_twins_share_ids_and_labels(clean, tmp_path):
     config = sources.with_occluder_library(mod.Builder.builder_configs["occluded"], tiny_library(tmp_path / "lib"),
                                            name="occluded_tiny")
-    occ = sources.build_and_read(mod.Builder, tmp_path / "tfds", config, DUMMY)["train"]
+    occ = build_and_read(mod.Builder, tmp_path / "tfds", config, DUMMY)["train"]
     assert [e["id"] for e in occ] == [e["id"] for e in clean]
     for o, c in zip(occ, clean):
         assert (o["yaw"], o["pitch"], o["roll"]) == (c["yaw"], c["pitch"], c["roll"])
         np.testing.assert_array_equal(o["landmarks"], c["landmarks"])
         assert o["image"][:2] == b"\xff\xd8" and o["image"] != c["image"] and o["occluder"] in {"spoon_0", "cup_0"}
         assert 0.0 < o["occluded_fraction"] <= 1.0
-    again = sources.build_and_read(mod.Builder, tmp_path / "again", config, DUMMY)["train"]
+    again = build_and_read(mod.Builder, tmp_path / "again", config, DUMMY)["train"]
     assert [e["image"] for e in again] == [e["image"] for e in occ]  # deterministic per id

@@ -11,8 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
+from hpe_jax.data.errors import DataError
 
-class LabelFileError(ValueError):
+
+class LabelFileError(DataError):
     """A label file that cannot be read or lacks a required field."""
 
 
@@ -41,7 +43,7 @@ def load_mat_bytes(data: bytes, where: str = "<mat>") -> dict:
         raise LabelFileError(f"{where}: not a readable .mat file ({type(e).__name__}: {e})") from e
 
 
-def pose_from_mat(mat: dict, path="<mat>") -> np.ndarray:
+def angles_from_mat(mat: dict, path="<mat>") -> np.ndarray:
     """(yaw, pitch, roll) in degrees from ``Pose_Para`` (pitch, yaw, roll in radians)."""
     if "Pose_Para" not in mat:
         raise LabelFileError(f"{path}: no 'Pose_Para' field (keys: {sorted(k for k in mat if not k.startswith('__'))})")
@@ -78,4 +80,4 @@ def landmark_box(landmarks) -> np.ndarray:
 def read_pose_mat(path) -> dict:
     """Read one 300W-LP / AFLW2000-3D label file: ``{'pose': (yaw, pitch, roll) deg, 'landmarks': n x 2}``."""
     mat = load_mat(path)
-    return {"pose": pose_from_mat(mat, path), "landmarks": landmarks_from_mat(mat, path)}
+    return {"pose": angles_from_mat(mat, path), "landmarks": landmarks_from_mat(mat, path)}

@@ -20,23 +20,19 @@ from __future__ import annotations
 import collections
 import concurrent.futures as futures
 import dataclasses
-import hashlib
 import importlib
 import os
 from pathlib import Path
 from typing import Callable, Iterator, Protocol, Sequence
 
-import cv2
 import numpy as np
 
 from hpe_jax.data.crops import CropSpec, eval_crop, train_crop
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.images import decode_image
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
-
-
-class DataError(ValueError):
-    """Bad or missing data: names the dataset, file or example."""
 
 
 class Source(Protocol):
@@ -223,19 +219,6 @@ def as_str(x) -> str:
     return x.decode() if isinstance(x, (bytes, np.bytes_)) else str(x)
 
 
-def decode_image(data, where: str) -> np.ndarray:
-    """Encoded bytes -> RGB uint8; a clear error naming the example when corrupt."""
-    if isinstance(data, np.ndarray):
-        if data.dtype == np.uint8 and data.ndim == 3:
-            return data
-        data = data.item()
-    buf = np.frombuffer(bytes(data), np.uint8)
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
-    if img is None:
-        raise DataError(f"{where}: image bytes could not be decoded (corrupt or not PNG/JPEG)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
 def example_angles(rec) -> np.ndarray:
     return np.array([rec["yaw"], rec["pitch"], rec["roll"]], np.float32)
 
@@ -249,10 +232,6 @@ def epoch_order(n: int, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
     if not shuffle:
         return np.arange(n)
     return np.random.default_rng([seed, epoch, 0x5EED]).permutation(n)
-
-
-def stable_hash(text: str) -> int:
-    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
 
 
 class TeacherLookup(Protocol):
@@ -390,40 +369,8 @@ def normalize_images(images_uint8, dtype=None):
     return x if dtype is None else x.astype(dtype)
 
 
-def materialize(source: Source, limit: int | None = None) -> list[dict]:
-    """Read examples into memory (small sources only)."""
-    n = len(source) if limit is None else min(limit, len(source))
-    return [source[i] for i in range(n)]
-
-
-def encode_png(rgb: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise DataError("PNG encoding failed")
-    return buf.tobytes()
-
-
-def make_in_memory_examples(images: Sequence[np.ndarray], angles: np.ndarray, boxes=None, ids=None) -> list[dict]:
-    """Examples in the shared layout from arrays (tests and in-memory training)."""
-    from hpe_jax.data.features import make_example
-
-    out = []
-    for i, img in enumerate(images):
-        h, w = img.shape[:2]
-        box = boxes[i] if boxes is not None else (0.25 * w, 0.35 * h, 0.75 * w, 0.9 * h)
-        out.append(
-            make_example(
-                id=ids[i] if ids is not None else f"ex{i:06d}",
-                image=encode_png(img),
-                yaw=float(angles[i][0]), pitch=float(angles[i][1]), roll=float(angles[i][2]),
-                face_box=box,
-            )
-        )
-    return out
-
-
 __all__ = [
     "ArraySource", "SubsetSource", "ConcatSource", "TfdsSource", "DatasetRef", "Loader", "CropSpec", "DataError",
-    "open_source", "ensure_built", "normalize_images", "decode_image", "make_in_memory_examples",
+    "open_source", "ensure_built", "normalize_images",
     "IMAGENET_MEAN", "IMAGENET_STD", "Callable",
 ]

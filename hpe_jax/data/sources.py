@@ -2,9 +2,13 @@
 
 * Finding the release in TFDS's manual directory, whether the user put the official archive there
   (read in place for ``.zip``, extracted once for ``.tgz``) or its extracted folder.
-* Checking encoded images (truncated / corrupt JPEG or PNG -> one error naming the file).
+* :class:`ReleaseBuilder`, the base of the real-dataset builders (info, finding the release, splits).
 * The configs every builder shares (``clean``, ``occluded``, ``spoon_level_1..6``) and the one
-  occlusion step, :func:`occlude`, which wraps ``hpe_jax.occlusion.superimpose``.
+  occlusion step, :func:`paste_occluder` (also used by the synthetic builder), which wraps
+  ``hpe_jax.occlusion.superimpose``; :func:`occlude` adds the JPEG re-encoding.
+
+Images are decoded by :mod:`hpe_jax.data.images` (truncated / corrupt JPEG or PNG -> one
+:class:`~hpe_jax.data.errors.DataError` naming the file).
 
 Occluded examples are re-encoded as JPEG quality 95 (:data:`OCCLUDED_JPEG_QUALITY`); clean examples
 keep the release's file bytes unchanged.
@@ -22,17 +26,21 @@ import zipfile
 from pathlib import Path, PurePosixPath
 from typing import Callable, Iterable
 
-import cv2
 import numpy as np
 import tensorflow_datasets as tfds
+
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.features import make_example, tfds_features
+from hpe_jax.data.images import decode_image, encode_jpeg  # noqa: F401 (decode_image: an old name, below)
 
 OCCLUDED_JPEG_QUALITY = 95
 OCCLUDER_LIBRARY_ENV = "HPE_OCCLUDER_LIBRARY"
 NUM_SPOON_LEVELS = 6
 
 
-class SourceError(ValueError):
-    """A manual-download source that is missing, incomplete or corrupt (the message names the file)."""
+# Old names, kept only until hpe_jax/data/biwi.py and the BIWI builder use DataError,
+# images.decode_image and finish_example(angles=...); then delete these lines.
+SourceError = DataError
 
 
 # ----------------------------------------------------------------------------------------------
@@ -66,7 +74,7 @@ class DirTree(FileTree):
         try:
             return path.read_bytes()
         except OSError as e:
-            raise SourceError(f"{path}: cannot read ({e})") from e
+            raise DataError(f"{path}: cannot read ({e})") from e
 
     def describe(self, rel: str) -> str:
         return str(self.root / rel)
@@ -80,7 +88,7 @@ class ZipTree(FileTree):
         try:
             self._zip = zipfile.ZipFile(self.path)
         except (zipfile.BadZipFile, OSError) as e:
-            raise SourceError(f"{self.path}: not a readable zip archive ({e})") from e
+            raise DataError(f"{self.path}: not a readable zip archive ({e})") from e
 
     def files(self) -> list[str]:
         return sorted(i.filename for i in self._zip.infolist() if not i.is_dir())
@@ -89,7 +97,7 @@ class ZipTree(FileTree):
         try:
             return self._zip.read(rel)
         except (KeyError, zipfile.BadZipFile, OSError, EOFError) as e:
-            raise SourceError(f"{self.describe(rel)}: cannot read from the archive ({e})") from e
+            raise DataError(f"{self.describe(rel)}: cannot read from the archive ({e})") from e
 
     def describe(self, rel: str) -> str:
         return f"{self.path}:{rel}"
@@ -133,7 +141,7 @@ def manual_dir_of(dl_manager, builder_name: str, instructions: str) -> Path:
     try:
         return Path(os.fspath(dl_manager.manual_dir))
     except AssertionError as e:
-        raise SourceError(
+        raise DataError(
             f"{builder_name}: manual directory {raw} does not exist or is empty. Put the release there as "
             f"described in {builder_name}'s MANUAL_DOWNLOAD_INSTRUCTIONS (pass it with "
             f"DownloadConfig(manual_dir=...) or `tfds build --manual_dir=...`):\n{instructions}"
@@ -157,7 +165,7 @@ def open_release(
     """
     manual_dir = Path(manual_dir)
     if not manual_dir.is_dir():
-        raise SourceError(
+        raise DataError(
             f"{builder_name}: manual directory {manual_dir} does not exist; see MANUAL_DOWNLOAD_INSTRUCTIONS:\n"
             f"{instructions}"
         )
@@ -177,9 +185,9 @@ def open_release(
             tree = DirTree(extract_tar_once(archive, Path(extract_dir or manual_dir.parent / "extracted")))
         prefix = find_prefix(tree, folder_name)
         if prefix is None:
-            raise SourceError(f"{archive}: no {folder_name}/ folder inside the archive")
+            raise DataError(f"{archive}: no {folder_name}/ folder inside the archive")
         return SubTree(tree, prefix) if prefix else tree
-    raise SourceError(
+    raise DataError(
         f"{builder_name}: found neither a {folder_name}/ folder nor any of {list(archive_names)} in manual "
         f"directory {manual_dir}; see MANUAL_DOWNLOAD_INSTRUCTIONS:\n{instructions}"
     )
@@ -199,7 +207,7 @@ def extract_tar_once(archive: Path, extract_root: Path) -> Path:
         os.replace(tmp, dest)
     except (tarfile.TarError, OSError, EOFError) as e:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise SourceError(f"{archive}: cannot extract ({type(e).__name__}: {e})") from e
+        raise DataError(f"{archive}: cannot extract ({type(e).__name__}: {e})") from e
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -211,43 +219,7 @@ def _check_tar_members(tar: tarfile.TarFile, archive: Path) -> None:
     for m in tar.getmembers():
         parts = PurePosixPath(m.name).parts
         if m.name.startswith("/") or ".." in parts or m.issym() or m.islnk() or m.isdev():
-            raise SourceError(f"{archive}: unsafe archive member {m.name!r}")
-
-
-# ----------------------------------------------------------------------------------------------
-# Images
-# ----------------------------------------------------------------------------------------------
-
-_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
-_PNG_SIG, _PNG_IEND = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"
-
-
-def decode_image(data: bytes, where: str) -> np.ndarray:
-    """Decode JPEG/PNG bytes to HxWx3 uint8 RGB; a truncated or corrupt file raises naming ``where``.
-
-    OpenCV decodes a truncated JPEG without failing (grey bottom rows, a warning on stderr), so the
-    end-of-image marker is checked explicitly (trailing NUL/whitespace padding is tolerated).
-    """
-    if data.startswith(_JPEG_SOI):
-        if not data.rstrip(b"\x00\r\n\t ").endswith(_JPEG_EOI):
-            raise SourceError(f"{where}: truncated JPEG (no end-of-image marker)")
-    elif data.startswith(_PNG_SIG):
-        if _PNG_IEND not in data[-64:]:
-            raise SourceError(f"{where}: truncated PNG (no IEND chunk)")
-    else:
-        raise SourceError(f"{where}: not a JPEG or PNG file (starts with {data[:8]!r})")
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None or bgr.size == 0:
-        raise SourceError(f"{where}: corrupt image (OpenCV cannot decode it)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-def encode_jpeg(image_rgb: np.ndarray, quality: int = OCCLUDED_JPEG_QUALITY) -> bytes:
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(np.ascontiguousarray(image_rgb), cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise SourceError("could not encode JPEG")
-    return buf.tobytes()
+            raise DataError(f"{archive}: unsafe archive member {m.name!r}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -257,7 +229,7 @@ def encode_jpeg(image_rgb: np.ndarray, quality: int = OCCLUDED_JPEG_QUALITY) -> 
 
 @dataclasses.dataclass(eq=False)
 class PoseConfig(tfds.core.BuilderConfig):
-    """A builder config: ``occlusion`` is ``"none"``, ``"library"`` (any occluder) or ``"spoon"``.
+    """A builder config: ``occlusion`` is ``"none"``, ``"mixed"`` (an occluder of any kind) or ``"spoon"``.
 
     ``occluder_library``: a library dir (``hpe_jax.occlusion.library`` format); ``None`` means
     ``$HPE_OCCLUDER_LIBRARY`` if set, else the synthetic default library. ``seed`` is combined with each
@@ -279,7 +251,7 @@ def standard_configs(version: str, *, spoon: bool = True, occluded: bool = True)
     configs = [PoseConfig(name="clean", version=version, description="release images, unchanged bytes")]
     if occluded:
         configs.append(PoseConfig(
-            name="occluded", version=version, occlusion="library",
+            name="occluded", version=version, occlusion="mixed",
             description="one occluder from the occluder library pasted on the face box per example "
                         f"(deterministic per id); JPEG quality {OCCLUDED_JPEG_QUALITY}"))
     if spoon:
@@ -336,31 +308,42 @@ class Occluded:
     occluder: str
 
 
-def occlude(image_rgb: np.ndarray, face_box, example_id: str, config: PoseConfig) -> Occluded:
-    """Paste one occluder on ``face_box`` as ``config`` says, deterministically for ``example_id``."""
+def paste_occluder(image_rgb: np.ndarray, face_box, example_id: str, config: PoseConfig, library, *,
+                   face_mask=None):
+    """Paste one occluder of ``library`` on ``face_box`` as ``config`` says (``mixed``: any kind,
+    ``spoon``: the spoon at ``config.spoon_level``), deterministically for (``example_id``,
+    ``config.seed``). Returns ``superimpose.PasteResult`` (the image stays RGB, not encoded)."""
     from hpe_jax.occlusion import superimpose
 
-    library = occluder_library_for(config)
-    if config.occlusion == "library":
-        res = superimpose.occlude_example(image_rgb, face_box, library, example_id, config.seed)
-    elif config.occlusion == "spoon":
+    if config.occlusion == "mixed":
+        return superimpose.occlude_example(image_rgb, face_box, library, example_id, config.seed,
+                                           face_mask=face_mask)
+    if config.occlusion == "spoon":
         if not 1 <= config.spoon_level <= len(superimpose.SPOON_LEVEL_SCALES):
             raise ValueError(f"config {config.name!r}: spoon_level {config.spoon_level} out of range")
-        res = superimpose.occlude_example(
-            image_rgb, face_box, library, example_id, config.seed,
-            kinds=["spoon"], rel_scale=superimpose.SPOON_LEVEL_SCALES[config.spoon_level - 1])
-    else:
-        raise ValueError(f"config {config.name!r}: unknown occlusion {config.occlusion!r}")
-    return Occluded(encode_jpeg(res.image), float(res.occluded_fraction), str(res.occluder_name))
+        return superimpose.occlude_example(
+            image_rgb, face_box, library, example_id, config.seed, kinds=["spoon"],
+            rel_scale=superimpose.SPOON_LEVEL_SCALES[config.spoon_level - 1], face_mask=face_mask)
+    raise ValueError(f"config {config.name!r}: unknown occlusion {config.occlusion!r}")
+
+
+def occlude(image_rgb: np.ndarray, face_box, example_id: str, config: PoseConfig) -> Occluded:
+    """:func:`paste_occluder` with the config's library, re-encoded as JPEG (quality 95)."""
+    res = paste_occluder(image_rgb, face_box, example_id, config, occluder_library_for(config))
+    return Occluded(encode_jpeg(res.image, OCCLUDED_JPEG_QUALITY), float(res.occluded_fraction),
+                    str(res.occluder_name))
 
 
 def finish_example(
-    *, config: PoseConfig, id: str, image_bytes: bytes, image_rgb: np.ndarray, pose, face_box, landmarks=None
+    *, config: PoseConfig, id: str, image_bytes: bytes, image_rgb: np.ndarray, angles=None, face_box,
+    landmarks=None, pose=None,
 ) -> dict:
-    """The example in the shared layout: clean keeps the bytes, occluded configs paste an occluder."""
-    from hpe_jax.data.features import make_example
+    """The example in the shared layout: clean keeps the bytes, occluded configs paste an occluder.
 
-    yaw, pitch, roll = (float(v) for v in pose)
+    ``angles``: (yaw, pitch, roll) in degrees, stored as the ``yaw`` / ``pitch`` / ``roll`` features.
+    ``pose`` is the old name of ``angles`` (the BIWI builder's, until it is switched).
+    """
+    yaw, pitch, roll = (float(v) for v in (angles if angles is not None else pose))
     if config.occluded:
         occ = occlude(image_rgb, face_box, id, config)
         return make_example(id=id, image=occ.image, yaw=yaw, pitch=pitch, roll=roll, face_box=face_box,
@@ -377,23 +360,41 @@ def paired_stems(files: Iterable[str], first_ext: str, second_ext: str, where: C
     b = {f[: -len(second_ext)] for f in files if f.endswith(second_ext)}
     for stem in sorted(a ^ b):
         have, missing = (first_ext, second_ext) if stem in a else (second_ext, first_ext)
-        raise SourceError(f"{where(stem + have)}: has no matching {missing} file")
+        raise DataError(f"{where(stem + have)}: has no matching {missing} file")
     return sorted(a)
 
 
-def build_and_read(builder_cls, data_dir, config, manual_dir) -> dict[str, list[dict]]:
-    """Build ``config`` (a name or a :class:`PoseConfig`) of ``builder_cls`` from ``manual_dir`` into
-    ``data_dir`` (array_record) and read every split back with ``tfds.data_source``:
-    ``{split: [example, ...]}`` sorted by id (ids and occluder names as str)."""
-    builder = builder_cls(data_dir=str(data_dir), config=config, file_format="array_record")
-    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(manual_dir)))
-    name = config if isinstance(config, str) else config.name
-    sources_by_split = tfds.data_source(f"{builder.name}/{name}", data_dir=str(data_dir))
-    out = {}
-    for split, source in sources_by_split.items():
-        examples = [dict(source[i]) for i in range(len(source))]
-        for ex in examples:
-            ex["id"] = ex["id"].decode() if isinstance(ex["id"], bytes) else ex["id"]
-            ex["occluder"] = ex["occluder"].decode() if isinstance(ex["occluder"], bytes) else ex["occluder"]
-        out[split] = sorted(examples, key=lambda e: e["id"])
-    return out
+# ----------------------------------------------------------------------------------------------
+# The base of the real-dataset builders
+# ----------------------------------------------------------------------------------------------
+
+
+class ReleaseBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
+    """A builder that reads one release folder (or its archive) from TFDS's manual directory.
+
+    A subclass sets ``FOLDER`` (the release's folder name), ``ARCHIVES`` (archive names accepted in its
+    place), ``SPLIT``, ``HOMEPAGE``, ``CITATION``, ``MANUAL_DOWNLOAD_INSTRUCTIONS``, ``BUILDER_CONFIGS``
+    and writes ``_generate_examples(tree)``. Builders with several splits override
+    ``_split_generators`` and call :meth:`open_tree`.
+    """
+
+    FOLDER: str = ""
+    ARCHIVES: tuple[str, ...] = ()
+    SPLIT: str = "test"
+    HOMEPAGE: str = ""
+    CITATION: str = ""
+
+    def _info(self) -> tfds.core.DatasetInfo:
+        return self.dataset_info_from_configs(features=tfds_features(), homepage=self.HOMEPAGE,
+                                              citation=self.CITATION)
+
+    def open_tree(self, dl_manager, extract_dir=None) -> FileTree:
+        """The release as a :class:`FileTree` (errors name the manual directory or the archive)."""
+        if self.builder_config.occluded and not superimpose_available():
+            raise DataError(f"config {self.builder_config.name!r} needs hpe_jax.occlusion.superimpose")
+        manual = manual_dir_of(dl_manager, self.name, self.MANUAL_DOWNLOAD_INSTRUCTIONS)
+        return open_release(manual, folder_name=self.FOLDER, archive_names=self.ARCHIVES, builder_name=self.name,
+                            instructions=self.MANUAL_DOWNLOAD_INSTRUCTIONS, extract_dir=extract_dir)
+
+    def _split_generators(self, dl_manager):
+        return {self.SPLIT: self._generate_examples(self.open_tree(dl_manager))}

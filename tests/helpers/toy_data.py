@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from hpe_jax.data.pipeline import make_in_memory_examples
+from tests.helpers.examples import make_in_memory_examples
 
 
 def toy_examples(n: int = 64, size: int = 48, seed: int = 0):
