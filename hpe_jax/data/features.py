@@ -19,6 +19,11 @@ occluder            str            occluder name ('' if clean)
 
 Images are stored encoded (not as ``tfds.features.Image``) so that building and reading need no
 TensorFlow: array_record files are read with ``tfds.data_source``.
+
+Words: the label triple (yaw, pitch, roll) in degrees is called ``angles`` everywhere in code (batches,
+``pipeline.example_angles``, ``sources.finish_example(angles=...)``, ``mat_labels.angles_from_mat``);
+the stored layout keeps the three scalar features ``yaw`` / ``pitch`` / ``roll`` (renaming them would
+change the on-disk layout and force every dataset to be rebuilt).
 """
 
 from __future__ import annotations
