@@ -36,6 +36,7 @@ from typing import Iterable, Iterator, Literal, Sequence
 import numpy as np
 
 from hpe_jax.bins import in_range_mask
+from hpe_jax.data.images import decode_image, read_image
 from hpe_jax.evaluate import mae_metrics
 from hpe_jax.paths import shared_dir
 
@@ -346,16 +347,6 @@ def load_peer(name_or_spec: str | PeerSpec, model_dir=None, threads: int | None 
 # --------------------------------------------------------------------------------------------- data
 
 
-def decode_rgb(data: bytes, what: str = "image") -> np.ndarray:
-    """Encoded bytes -> RGB uint8, with one clear error naming the item."""
-    import cv2
-
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
-    if arr is None:
-        raise ValueError(f"{what}: not a decodable image")
-    return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
-
-
 def iter_folder_records(dataset_dir) -> Iterator[dict]:
     """AFLW2000-style ``imageNNNNN.jpg`` + ``.mat`` pairs as records (id, image RGB, angles, face_box, landmarks).
 
@@ -380,8 +371,8 @@ def _folder_records(mats: list[Path]) -> Iterator[dict]:
         labels = read_pose_mat(mat)
         yield {
             "id": mat.stem,
-            "image": decode_rgb(jpg.read_bytes(), str(jpg)),
-            "angles": labels["pose"],
+            "image": read_image(jpg),
+            "angles": labels["angles"],
             "face_box": landmark_box(labels["landmarks"]),
             "landmarks": labels["landmarks"],
         }
@@ -418,7 +409,7 @@ def _tfds_records(source, dataset: str) -> Iterator[dict]:
         ident = _text(ex["id"])
         yield {
             "id": ident,
-            "image": decode_rgb(ex["image"], f"{dataset}[{ident}]"),
+            "image": decode_image(ex["image"], f"{dataset}[{ident}]"),
             "angles": np.array([ex["yaw"], ex["pitch"], ex["roll"]], np.float64),
             "face_box": np.asarray(ex["face_box"], np.float64),
             "landmarks": np.asarray(ex["landmarks"], np.float64),

@@ -192,7 +192,7 @@ def test_haar_finds_real_frontal_faces(aflw_sample):
 
     labels = {j: read_pose_mat(j.with_suffix(".mat")) for j in sorted(aflw_sample.glob("*.jpg"))}
     # the frontal cascade is only expected to work near frontal: the 3 most frontal sample faces
-    frontal = sorted(labels, key=lambda j: abs(labels[j]["pose"]).max())[:3]
+    frontal = sorted(labels, key=lambda j: abs(labels[j]["angles"]).max())[:3]
     for jpg in frontal:
         box = largest_face(cv2.cvtColor(cv2.imread(str(jpg)), cv2.COLOR_BGR2RGB))
         assert box is not None, f"no face in {jpg}"

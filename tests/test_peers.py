@@ -162,7 +162,7 @@ def built_tfds(aflw_sample, tmp_path_factory):
 def test_filter_counts_match_labels(sample_eval, aflw_sample):
     from hpe_jax.data.mat_labels import read_pose_mat
 
-    poses = np.array([read_pose_mat(p)["pose"] for p in sorted(aflw_sample.glob("*.mat"))])
+    poses = np.array([read_pose_mat(p)["angles"] for p in sorted(aflw_sample.glob("*.mat"))])
     keep = np.all(np.abs(poses) < 99, axis=1)  # the standard protocol, re-derived
     assert sample_eval.kept == keep.sum() == 110 and sample_eval.dropped == (~keep).sum() == 10
     np.testing.assert_allclose(sample_eval.labels, poses[keep])

@@ -78,6 +78,6 @@ def landmark_box(landmarks) -> np.ndarray:
 
 
 def read_pose_mat(path) -> dict:
-    """Read one 300W-LP / AFLW2000-3D label file: ``{'pose': (yaw, pitch, roll) deg, 'landmarks': n x 2}``."""
+    """Read one 300W-LP / AFLW2000-3D label file: ``{'angles': (yaw, pitch, roll) deg, 'landmarks': n x 2}``."""
     mat = load_mat(path)
-    return {"pose": angles_from_mat(mat, path), "landmarks": landmarks_from_mat(mat, path)}
+    return {"angles": angles_from_mat(mat, path), "landmarks": landmarks_from_mat(mat, path)}
