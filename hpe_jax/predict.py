@@ -4,9 +4,11 @@ Usage::
 
     python -m hpe_jax.predict INPUT [INPUT ...] --out OUTDIR [--peer fsanet | --checkpoint CKPT]
                               [--box-file F] [--smooth N] [--model-dir D] [--batch-frames B]
+                              [--detector haar | --detector yunet --detector-model PATH]
 
 INPUT is an image, a video, or a folder (its images and videos, not recursive). Faces come from
-OpenCV's Haar cascade (:mod:`hpe_jax.occlusion.face_detect`) unless a box file lists them: JSON lines
+OpenCV's Haar cascades, frontal + profile (or YuNet with ``--detector yunet``: see
+:mod:`hpe_jax.occlusion.face_detect`) unless a box file lists them: JSON lines
 ``{"file": NAME, "box": [x0, y0, x1, y1]}`` (one line per face; ``"frame": k`` for a video frame, no
 ``frame`` on a video line = every frame). NAME matches the input's path or its file name. Each face is
 cropped as in evaluation (the model's crop rule around the box) and the faces are predicted in batches.
@@ -37,6 +39,8 @@ from pathlib import Path
 from typing import Protocol, Sequence
 
 import numpy as np
+
+from hpe_jax.occlusion.face_detect import DETECTORS, Detector, box_iou, detect_faces, make_detector
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
@@ -188,25 +192,15 @@ class BoxFile:
         return [b for k in keys for b in self.entries.get((k, None), [])]
 
 
-def face_boxes(rgb: np.ndarray, path: Path, frame: int | None, box_file: BoxFile | None) -> list[list[float]]:
+def face_boxes(rgb: np.ndarray, path: Path, frame: int | None, box_file: BoxFile | None,
+               detector: Detector = detect_faces) -> list[list[float]]:
     """Boxes of one image or frame: from the box file when it lists this input, else detected."""
     if box_file is not None and box_file.lists(path):
         return box_file.boxes(path, frame)
-    from hpe_jax.occlusion.face_detect import detect_faces
-
-    return [list(map(float, b)) for b in detect_faces(rgb)]
+    return [list(map(float, b)) for b in detector(rgb)]
 
 
 # --------------------------------------------------------------------------------------------- smoothing
-
-
-def box_iou(a, b) -> float:
-    ax0, ay0, ax1, ay1 = a
-    bx0, by0, bx1, by1 = b
-    iw, ih = max(0.0, min(ax1, bx1) - max(ax0, bx0)), max(0.0, min(ay1, by1) - max(ay0, by0))
-    inter = iw * ih
-    union = (ax1 - ax0) * (ay1 - ay0) + (bx1 - bx0) * (by1 - by0) - inter
-    return inter / union if union > 0 else 0.0
 
 
 class PoseSmoother:
@@ -264,10 +258,11 @@ class ItemReport:
 
 
 class Run:
-    """Shared state of one invocation: model, output dir, box file, timings, open predictions file."""
+    """Shared state of one invocation: model, face detector, output dir, box file, timings, predictions."""
 
-    def __init__(self, predictor: PosePredictor, out_dir: Path, box_file: BoxFile | None, smooth: int, batch_frames: int):
-        self.predictor, self.out_dir, self.box_file = predictor, out_dir, box_file
+    def __init__(self, predictor: PosePredictor, out_dir: Path, box_file: BoxFile | None, smooth: int, batch_frames: int,
+                 detector: Detector = detect_faces):
+        self.predictor, self.out_dir, self.box_file, self.detector = predictor, out_dir, box_file, detector
         self.smooth, self.batch_frames = smooth, max(1, batch_frames)
         self.model_seconds = 0.0
         self.faces = 0
@@ -322,7 +317,7 @@ def process_image(run: Run, path: Path) -> ItemReport:
     if bgr is None:
         raise ItemError("not a readable image")
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    boxes = face_boxes(rgb, path, None, run.box_file)
+    boxes = face_boxes(rgb, path, None, run.box_file, run.detector)
     if not boxes:
         raise ItemError("no face found")
     (poses,) = run.predict([rgb], [boxes])
@@ -389,7 +384,7 @@ def _video_frames(run: Run, path: Path, cap, first: list, writer, report: ItemRe
     smoother = PoseSmoother(run.smooth)
     chunk = first + _read_frames(cap, run.batch_frames - 1)
     while chunk:
-        boxes = [face_boxes(f, path, report.frames + i, run.box_file) for i, f in enumerate(chunk)]
+        boxes = [face_boxes(f, path, report.frames + i, run.box_file, run.detector) for i, f in enumerate(chunk)]
         poses = run.predict(chunk, boxes)
         for frame_rgb, bs, ps in zip(chunk, boxes, poses):
             idx = report.frames
@@ -431,11 +426,11 @@ def _write_json_atomic(path: Path, text: str) -> None:
 
 
 def run_predict(inputs: Sequence[str], out_dir, predictor: PosePredictor, box_file: BoxFile | None = None,
-                smooth: int = 1, batch_frames: int = 16, log=print) -> list[ItemReport]:
+                smooth: int = 1, batch_frames: int = 16, log=print, detector: Detector = detect_faces) -> list[ItemReport]:
     """Process every input; writes ``predictions.jsonl``, annotated files and ``summary.json``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    run = Run(predictor, out_dir, box_file, smooth, batch_frames)
+    run = Run(predictor, out_dir, box_file, smooth, batch_frames, detector)
     t0 = time.perf_counter()
     reports = []
     for path in collect_inputs(inputs):
@@ -464,21 +459,33 @@ def _parse_args(argv):
     model.add_argument("--checkpoint", help="one of our checkpoints (directory)")
     p.add_argument("--model-dir", help="peer model dir (default $HPE_PEER_DIR or ../shared/models)")
     p.add_argument("--box-file", help="JSON lines of face boxes instead of detection")
+    p.add_argument("--detector", choices=DETECTORS, default="haar",
+                   help="face detector: haar (OpenCV's frontal + profile cascades, bundled) or yunet (needs --detector-model)")
+    p.add_argument("--detector-model", metavar="PATH",
+                   help="YuNet ONNX file, face_detection_yunet_2023mar.onnx from opencv_zoo (MIT)")
     p.add_argument("--smooth", type=int, default=1, help="video: moving average over N frames per face track")
     p.add_argument("--batch-frames", type=int, default=16, help="video frames per model call")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
     return p.parse_args(argv)
 
 
+def _load_detector(name: str, model_path) -> Detector:
+    try:
+        return make_detector(name, model_path)
+    except (FileNotFoundError, ValueError) as e:
+        raise UsageError(str(e)) from e
+
+
 def main(argv=None) -> int:
     args = _parse_args(sys.argv[1:] if argv is None else argv)
     try:
         box_file = BoxFile(args.box_file) if args.box_file else None
+        detector = _load_detector(args.detector, args.detector_model)
         predictor = load_predictor(args.peer, args.checkpoint, args.model_dir, args.threads)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    reports = run_predict(args.inputs, args.out, predictor, box_file, args.smooth, args.batch_frames)
+    reports = run_predict(args.inputs, args.out, predictor, box_file, args.smooth, args.batch_frames, detector=detector)
     return EXIT_OK if all(r.ok for r in reports) else EXIT_SOME_FAILED
 
 
