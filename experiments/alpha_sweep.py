@@ -8,7 +8,8 @@ Each cell trains on the occluded training set (add the clean one with
 
 import sys
 
-from experiments.grid import Cell, Sweep, main
+from experiments.grid import Cell, Sweep
+from experiments.grid import main as grid_main
 
 ALPHAS = (0.5, 1.0, 2.0, 5.0, 10.0)
 
@@ -19,5 +20,11 @@ SWEEP = Sweep(
     cells=tuple(Cell(f"alpha_{a:g}", f"α = {a:g}", {"alpha": a, "beta": 0.0}) for a in ALPHAS),
 )
 
+
+def main(argv=None) -> int:
+    """``hpe-alpha-sweep`` / ``python -m experiments.alpha_sweep``."""
+    return grid_main(SWEEP, argv)
+
+
 if __name__ == "__main__":
-    sys.exit(main(SWEEP))
+    sys.exit(main())

@@ -10,7 +10,8 @@ occluded images with ``(1 - beta) * pose + beta * latent`` (alpha fixed, 2 by de
 
 import sys
 
-from experiments.grid import Cell, Sweep, main
+from experiments.grid import Cell, Sweep
+from experiments.grid import main as grid_main
 
 BETAS = (0.0, 0.5, 0.99, 0.999, 1.0)
 
@@ -23,5 +24,11 @@ SWEEP = Sweep(
     teacher_row=True,
 )
 
+
+def main(argv=None) -> int:
+    """``hpe-beta-sweep`` / ``python -m experiments.beta_sweep``."""
+    return grid_main(SWEEP, argv)
+
+
 if __name__ == "__main__":
-    sys.exit(main(SWEEP))
+    sys.exit(main())

@@ -38,8 +38,8 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-from hpe_jax.configs import PRESETS, Config, get_config, parse_overrides
-from hpe_jax.paths import REPO_ROOT, default_workdir
+from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides
+from hpe_jax.paths import default_workdir, source_checkout
 
 TEACHER = "teacher"
 
@@ -93,9 +93,13 @@ def package_versions() -> dict:
 
 
 def git_commit() -> str | None:
+    """The commit of the source checkout hpe_jax runs from (``-dirty`` if modified); None when installed."""
+    root = source_checkout()
+    if root is None:
+        return None
     try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO_ROOT,
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
                                capture_output=True, text=True, timeout=10)
         if sha.returncode != 0:
             return None
@@ -369,14 +373,14 @@ def _summary(name: str, rec: dict, skipped: bool) -> str:
 
 
 def main(sweep: Sweep, argv=None) -> int:
+    """The command line of one sweep (``python -m experiments.<sweep>``, ``hpe-<sweep>``)."""
     p = argparse.ArgumentParser(prog=f"python -m experiments.{sweep.name}", description=sweep.description)
-    p.add_argument("--preset", default="default", choices=sorted(PRESETS))
+    add_config_arguments(p)
     p.add_argument("--workdir", default=None, help=f"results root (default {default_workdir()})")
     p.add_argument("--only", nargs="*", default=None, metavar="CELL", help="run only these cells (and 'teacher')")
     p.add_argument("--seed", type=int, default=0, help="seed of the (single-seed) run")
     p.add_argument("--seeds", type=int, default=1, help="number of seeds per cell (seed, seed+1, ...); tables show mean ± std")
     p.add_argument("--dry-run", action="store_true", help="print the plan (cells, datasets, estimated time) and exit")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides of the base config")
     p.add_argument("--peers", nargs="*", default=[], help="peer models to add as table rows (e.g. fsanet)")
     p.add_argument("--distributed", action="store_true", help="jax.distributed.initialize() first (multi-host)")
     p.add_argument("--no-progress", action="store_true")

@@ -7,7 +7,8 @@ plot of average MAE per level (``tables/severity_<dataset>.png``).
 
 import sys
 
-from experiments.grid import Cell, Sweep, main
+from experiments.grid import Cell, Sweep
+from experiments.grid import main as grid_main
 from experiments.tables import set_parts
 
 
@@ -33,5 +34,11 @@ SWEEP = Sweep(
     tables=("severity",),
 )
 
+
+def main(argv=None) -> int:
+    """``hpe-severity-sweep`` / ``python -m experiments.severity_sweep``."""
+    return grid_main(SWEEP, argv)
+
+
 if __name__ == "__main__":
-    sys.exit(main(SWEEP))
+    sys.exit(main())

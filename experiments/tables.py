@@ -14,6 +14,7 @@ and ``.csv``. Layouts:
 
 from __future__ import annotations
 
+import argparse
 import csv
 import dataclasses
 import io
@@ -299,16 +300,17 @@ def write_tables(root) -> str:
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1 or argv[0].startswith("-"):
-        print("usage: python -m experiments.tables WORKDIR/SWEEP", file=sys.stderr)
-        return 2
+    """``hpe-tables`` / ``python -m experiments.tables WORKDIR/SWEEP``."""
+    p = argparse.ArgumentParser(prog="python -m experiments.tables",
+                                description="Regenerate every table of a sweep from its saved metrics.")
+    p.add_argument("sweep_dir", metavar="WORKDIR/SWEEP", help="a sweep's results folder, e.g. workdir/beta_sweep")
+    args = p.parse_args(argv)
     try:
-        print(write_tables(argv[0]))
+        print(write_tables(args.sweep_dir))
     except FileNotFoundError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"(written to {Path(argv[0]) / 'tables'})")
+    print(f"(written to {Path(args.sweep_dir) / 'tables'})")
     return 0
 
 

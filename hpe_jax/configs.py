@@ -6,8 +6,16 @@ Every field is documented once, here. A sweep is a preset plus a list of overrid
 
 from __future__ import annotations
 
+import argparse
+import ast
 import dataclasses
+import functools
+import inspect
+import io
 import json
+import textwrap
+import tokenize
+import typing
 from typing import Any
 
 from hpe_jax.data.crops import CropSpec
@@ -28,10 +36,10 @@ class Config:
     #                         "frozen" (running stats used and kept, as a BN left in eval mode)
 
     # --- data -----------------------------------------------------------------------------------
-    data_dir: str | None = None  # TFDS data dir (default: $HPE_DATA_DIR or <repo>/workdir/tfds)
+    data_dir: str | None = None  # TFDS data dir (default: $HPE_DATA_DIR, $TFDS_DATA_DIR or ./workdir/tfds)
     train_sets: tuple[str, ...] = ("synthetic_heads/occluded:train",)  # concatenated training sets
     clean_train_set: str = "synthetic_heads/clean:train"  # clean twins (teacher stage, teacher store)
-    eval_sets: tuple[str, ...] = ("synthetic_heads/occluded:test", "synthetic_heads/clean:test")
+    eval_sets: tuple[str, ...] = ("synthetic_heads/occluded:test", "synthetic_heads/clean:test")  # MAE per set
     max_train_examples: int | None = None  # cap per training set (smoke runs)
     max_eval_examples: int | None = None  # cap per evaluation set
     image_size: int = 48  # model input side in pixels (paper: 224)
@@ -155,37 +163,94 @@ def get_config(preset: str = "default", **overrides) -> Config:
 
 
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    """``["alpha=2", "train_sets=a/b:train,c/d:train"]`` -> typed overrides (types from Config)."""
-    fields = {f.name: f for f in dataclasses.fields(Config)}
+    """``["alpha=2", "train_sets=a/b:train,c/d:train"]`` -> overrides typed by the fields' annotations.
+
+    A bad value raises ``ValueError`` naming the field: ``epochs: expected an integer, got 'abc'``.
+    """
+    hints = field_types()
     out: dict[str, Any] = {}
     for p in pairs:
         if "=" not in p:
             raise ValueError(f"override {p!r} must be key=value")
         k, v = p.split("=", 1)
-        if k not in fields:
-            raise ValueError(f"unknown config field {k!r}; see hpe_jax/configs.py")
-        default = getattr(Config(), k)
-        out[k] = _coerce(v, default, k)
+        if k not in hints:
+            raise ValueError(f"unknown config field {k!r}; see hpe_jax/configs.py or --help")
+        out[k] = _coerce(v, hints[k], k)
     return out
 
 
-def _coerce(v: str, default, key):
-    if v.lower() in ("none", "null"):
-        return None
-    if isinstance(default, bool):
-        return v.lower() in ("1", "true", "yes")
-    if isinstance(default, tuple):
+@functools.lru_cache(maxsize=1)
+def field_types() -> dict[str, Any]:
+    """Config field name -> its resolved annotation (``int | None``, ``tuple[str, ...]``, ...)."""
+    return typing.get_type_hints(Config)
+
+
+_TYPE_WORDS = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
+_BOOLS = {"1": True, "true": True, "yes": True, "0": False, "false": False, "no": False}
+
+
+def _coerce(v: str, tp, key: str):
+    """The text ``v`` as a value of annotation ``tp``; ``ValueError`` naming ``key`` if it is not one."""
+    args = typing.get_args(tp)
+    if type(None) in args:  # Optional[X]
+        if v.lower() in ("none", "null"):
+            return None
+        (tp,) = [a for a in args if a is not type(None)]
+        args = typing.get_args(tp)
+    if typing.get_origin(tp) is tuple:
         parts = [x for x in v.split(",") if x]
-        if default and isinstance(default[0], float):
-            return tuple(float(x) for x in parts)
-        return tuple(parts)
-    if isinstance(default, int) and not isinstance(default, bool):
-        return int(v)
-    if isinstance(default, float):
-        return float(v)
-    if default is None:  # Optional fields: int if it looks like one, else the string
-        try:
-            return int(v)
-        except ValueError:
-            return v
-    return v
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(x, args[0], key) for x in parts)
+        if len(parts) != len(args):
+            raise ValueError(f"{key}: expected {len(args)} comma-separated values, got {v!r}")
+        return tuple(_coerce(x, a, key) for x, a in zip(parts, args))
+    try:
+        if tp is bool:
+            return _BOOLS[v.lower()]
+        return tp(v)
+    except (KeyError, ValueError):
+        raise ValueError(f"{key}: expected {_TYPE_WORDS.get(tp, tp)}, got {v!r}") from None
+
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", None) if isinstance(tp, type) else str(tp).replace("typing.", "")
+
+
+@functools.lru_cache(maxsize=1)
+def field_docs() -> dict[str, str]:
+    """Config field name -> its one-line doc: the trailing comment in this file (continuation
+    comment lines joined), read from the source so that the comments stay the one home of the docs."""
+    source = inspect.getsource(Config)
+    comments = {t.start[0]: t.string.lstrip("#").strip() for t in tokenize.generate_tokens(io.StringIO(source).readline)
+                if t.type == tokenize.COMMENT}
+    lines = source.splitlines()
+    fields = [(n.lineno, n.target.id) for n in ast.parse(textwrap.dedent(source)).body[0].body
+              if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)]
+    docs = {}
+    for line, name in fields:
+        parts = [comments.get(line, "")]
+        nxt = line + 1  # continuation: comment-only lines whose text is indented past the "#"
+        while nxt <= len(lines) and lines[nxt - 1].lstrip().startswith("#  ") and nxt in comments:
+            parts.append(comments[nxt])
+            nxt += 1
+        docs[name] = " ".join(p for p in parts if p)
+    return docs
+
+
+def config_help() -> str:
+    """The config fields with their types, ``default`` preset values and docs (for ``--help``)."""
+    hints, docs, default = field_types(), field_docs(), PRESETS["default"]
+    lines = ["config fields (--set KEY=VALUE; tuples comma-separated; none for an optional field):"]
+    for f in dataclasses.fields(Config):
+        lines.append(f"  {f.name} ({_type_name(hints[f.name])}, default {getattr(default, f.name)!r}): {docs.get(f.name, '')}")
+    return "\n".join(lines)
+
+
+def add_config_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``--preset`` (choices from PRESETS) and ``--set KEY=VALUE``, and the fields' docs in ``--help``."""
+    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="config preset (default: default)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="config overrides, e.g. alpha=2 epochs=5 (fields listed below)")
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = "\n\n".join(x for x in (p.epilog, config_help()) if x)
+    return p

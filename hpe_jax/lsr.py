@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.configs import Config, get_config, parse_overrides
+from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides
 from hpe_jax.evaluate import format_row
 from hpe_jax.train import FitResult, run
 
@@ -75,9 +75,8 @@ def run_two_stage(cfg: Config, workdir, *, progress: bool = True) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m hpe_jax.lsr", description="teacher -> store -> LSR student")
-    p.add_argument("--preset", default="default")
+    add_config_arguments(p)
     p.add_argument("--workdir", required=True)
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     try:

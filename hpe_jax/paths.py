@@ -1,18 +1,32 @@
-"""Where things live: the repository, the read-only ../shared folder, default work and data dirs."""
+"""Where things live: the source checkout (if any), the read-only ../shared folder, default work and data dirs.
+
+Defaults never point into an installed package (site-packages): they are relative to the source
+checkout when hpe_jax is imported from one (``pip install -e .`` or ``PYTHONPATH``), else to the
+current directory, and environment variables override them.
+"""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+
+def source_checkout() -> Path | None:
+    """The source tree hpe_jax is imported from (it holds ``pyproject.toml``), or None when installed."""
+    root = Path(__file__).resolve().parent.parent
+    return root if (root / "pyproject.toml").is_file() and (root / "hpe_jax").is_dir() else None
+
+
+def base_dir() -> Path:
+    """What relative defaults hang off: the source checkout, else the current directory."""
+    return source_checkout() or Path.cwd()
 
 
 def shared_dir() -> Path | None:
-    """The read-only shared data folder (``$HPE_SHARED_DIR`` or ``<repo>/../shared``), or None."""
+    """The read-only shared data folder (``$HPE_SHARED_DIR`` or ``<base>/../shared``), or None."""
     env = os.environ.get("HPE_SHARED_DIR")
     candidates = [Path(env)] if env else []
-    candidates.append(REPO_ROOT.parent / "shared")
+    candidates.append(base_dir().parent / "shared")
     for c in candidates:
         if c.is_dir():
             return c
@@ -20,10 +34,12 @@ def shared_dir() -> Path | None:
 
 
 def default_data_dir() -> Path:
-    """TFDS data dir for built datasets (``$HPE_DATA_DIR`` or ``<repo>/workdir/tfds``)."""
-    return Path(os.environ.get("HPE_DATA_DIR", REPO_ROOT / "workdir" / "tfds"))
+    """TFDS data dir for built datasets: ``$HPE_DATA_DIR``, else ``$TFDS_DATA_DIR``, else ``<base>/workdir/tfds``."""
+    env = os.environ.get("HPE_DATA_DIR") or os.environ.get("TFDS_DATA_DIR")
+    return Path(env) if env else base_dir() / "workdir" / "tfds"
 
 
 def default_workdir() -> Path:
-    """Root of experiment outputs (``$HPE_WORKDIR`` or ``<repo>/workdir``)."""
-    return Path(os.environ.get("HPE_WORKDIR", REPO_ROOT / "workdir"))
+    """Root of experiment outputs: ``$HPE_WORKDIR``, else ``<base>/workdir``."""
+    env = os.environ.get("HPE_WORKDIR")
+    return Path(env) if env else base_dir() / "workdir"

@@ -30,7 +30,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.bins import expected_angle
-from hpe_jax.configs import Config, get_config, parse_overrides
+from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides
 from hpe_jax.data.pipeline import Loader, normalize_images, open_source
 from hpe_jax.evaluate import format_row, mae_metrics
 from hpe_jax.losses import latent_loss, lsr_loss, pose_loss
@@ -430,9 +430,8 @@ def run(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m hpe_jax.train", description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default="default", help="config preset (default, smoke, paper)")
+    add_config_arguments(p)
     p.add_argument("--workdir", required=True, help="output directory (resumes if it has checkpoints)")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. alpha=2 epochs=5")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     try:
