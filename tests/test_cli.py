@@ -176,3 +176,13 @@ def test_installed_package_defaults_follow_cwd_and_env_not_site_packages(tmp_pat
 def test_checkout_defaults_stay_in_the_checkout(tmp_path):
     got = _probe(REPO, tmp_path)
     assert got["checkout"] == str(REPO) and got["workdir"] == str(REPO / "workdir")
+
+
+def test_pytest_ignores_only_named_third_party_deprecations():
+    filters = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]["filterwarnings"]
+    for f in filters:
+        action, message, category, module = (f.split(":") + ["", "", ""])[:4]
+        if action == "ignore":
+            assert message or module, f"{f!r} ignores a whole warning category"
+            assert not module.startswith(("hpe_jax", "experiments", "data_builders")), f
+
