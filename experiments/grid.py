@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-from hpe_jax.configs import PRESETS, Config, get_config, parse_overrides
+from hpe_jax.configs import PRESETS, Config, parse_overrides, require_init
 from hpe_jax.paths import REPO_ROOT, default_workdir
 
 TEACHER = "teacher"
@@ -139,10 +139,10 @@ def sweep_root(sweep: Sweep, workdir) -> Path:
 
 
 def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
-    cfg = get_config(preset, **sweep.base_overrides.get(preset, {}))
+    cfg = PRESETS[preset].replace(**sweep.base_overrides.get(preset, {}))  # validated with the overrides
     if sweep.eval_sets is not None:
         cfg = cfg.replace(eval_sets=sweep.eval_sets(cfg))
-    return cfg.replace(**overrides).validate()
+    return require_init(cfg.replace(**overrides).validate(), needs_teacher=sweep.uses_teacher)
 
 
 def plan(sweep: Sweep, preset: str, workdir, *, seeds: Sequence[int] = (0,), only: Sequence[str] | None = None,

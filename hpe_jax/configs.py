@@ -24,8 +24,10 @@ class Config:
     conv_path: str = "auto"  # "auto" (hybrid on CPU, lax elsewhere), "hybrid", "lax" or "im2col"
     dtype: str = "float32"  # compute dtype: "float32" or "bfloat16" (params stay float32)
     angle_mode: str = "centre"  # expected-angle formula: "centre" (paper) or "hopenet" (left edges)
-    bn_mode: str = "train"  # BatchNorm in training: "train" (batch stats, running stats updated) or
-    #                         "frozen" (running stats used and kept, as a BN left in eval mode)
+    bn_mode: str = "train"  # BatchNorm in training: "train" (batch stats, running stats updated),
+    #                         "frozen" (running stats used and kept, as a BN left in eval mode) or
+    #                         "hopenet" (the official fine-tuning: the blocks' bn1/bn2/bn3 frozen, the
+    #                         stem bn1 and the downsample BNs in train mode; hpe_jax.model.bn_use_for)
 
     # --- data -----------------------------------------------------------------------------------
     data_dir: str | None = None  # TFDS data dir (default: $HPE_DATA_DIR or <repo>/workdir/tfds)
@@ -49,7 +51,8 @@ class Config:
     student_lr: float | None = 1e-4  # lr of the LSR student (fine-tuning the teacher); None: same as lr
     student_bn_mode: str = "frozen"  # BatchNorm of the student: the store's latents are the teacher's in
     #                                  eval mode, so a "frozen" student regresses the very latent it
-    #                                  produces at test time; "train" matches batch-stat latents instead
+    #                                  produces at test time; "train" matches batch-stat latents instead;
+    #                                  "hopenet" as bn_mode
     max_steps: int | None = None  # stop early after this many steps (tests)
     lr: float = 3e-4  # Adam learning rate of the residual stages (paper: 1e-5 from pretrained)
     lr_mult_stem: float = 1.0  # multiplier for conv1/bn1 (Hopenet, from ImageNet weights: 0 = frozen;
@@ -61,6 +64,7 @@ class Config:
 
     # --- teacher / student ----------------------------------------------------------------------
     init_checkpoint: str | None = None  # initialise from this model export (student from teacher)
+    teacher_checkpoint: str | None = None  # pretrained teacher model export; with it the sweeps train no teacher
     teacher_store: str | None = None  # teacher-latent store dir (latent loss, store mode)
     teacher_mode: str = "store"  # "store" (precomputed latents) or "online" (frozen teacher in step)
 
@@ -80,7 +84,7 @@ class Config:
     def validate(self) -> "Config":
         from hpe_jax.bins import EXPECTATION_MODES
         from hpe_jax.losses import check_alpha, check_beta
-        from hpe_jax.model import CONV_PATHS, DEPTHS, DTYPES
+        from hpe_jax.model import BN_MODES, CONV_PATHS, DEPTHS, DTYPES
 
         check_alpha(self.alpha)
         check_beta(self.beta)
@@ -89,8 +93,8 @@ class Config:
             (self.conv_path in CONV_PATHS, f"conv_path must be one of {CONV_PATHS}, got {self.conv_path!r}"),
             (self.dtype in DTYPES, f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}"),
             (self.angle_mode in EXPECTATION_MODES, f"angle_mode must be one of {EXPECTATION_MODES}, got {self.angle_mode!r}"),
-            (self.bn_mode in ("train", "frozen"), f"bn_mode must be 'train' or 'frozen', got {self.bn_mode!r}"),
-            (self.student_bn_mode in ("train", "frozen"), f"student_bn_mode must be 'train' or 'frozen', got {self.student_bn_mode!r}"),
+            (self.bn_mode in BN_MODES, f"bn_mode must be one of {BN_MODES}, got {self.bn_mode!r}"),
+            (self.student_bn_mode in BN_MODES, f"student_bn_mode must be one of {BN_MODES}, got {self.student_bn_mode!r}"),
             (self.teacher_mode in ("store", "online"), f"teacher_mode must be 'store' or 'online', got {self.teacher_mode!r}"),
             (self.batch_size > 0, f"batch_size must be positive, got {self.batch_size}"),
             (self.epochs > 0, f"epochs must be positive, got {self.epochs}"),
@@ -101,6 +105,10 @@ class Config:
         for ok, msg in checks:
             if not ok:
                 raise ValueError(f"invalid config: {msg}")
+        if self.lr_mult_stem == 0 and not (self.init_checkpoint or self.teacher_checkpoint):
+            raise ValueError(f"invalid config: lr_mult_stem=0 freezes the stem, but neither init_checkpoint nor "
+                             f"teacher_checkpoint is set (the stem would stay random): set {INIT_HINT}, or "
+                             f"{TEACHER_HINT} (students of a pretrained teacher), or lr_mult_stem=1 to train from scratch")
         return self
 
     def replace(self, **overrides) -> "Config":
@@ -126,6 +134,28 @@ class Config:
         return cls(**kw)
 
 
+INIT_HINT = ("init_checkpoint=workdir/imagenet_r50 after `python -m hpe_jax.pretrained import resnet50-0676ba61.pth "
+             "--out workdir/imagenet_r50`")
+TEACHER_HINT = ("teacher_checkpoint=workdir/hopenet after `python -m hpe_jax.pretrained import hopenet_robust_alpha1.pkl "
+                "--out workdir/hopenet`")
+
+
+def require_init(cfg: Config, needs_teacher: bool) -> Config:
+    """A sweep's weight requirement, checked before any data is touched: with a frozen stem
+    (``lr_mult_stem == 0``) a sweep that trains from ImageNet weights (``needs_teacher=False``, the alpha
+    sweep) needs ``init_checkpoint``; one that needs a teacher (beta, severity) needs
+    ``teacher_checkpoint`` or ``init_checkpoint`` (to train the teacher). Returns ``cfg``."""
+    if cfg.lr_mult_stem != 0:
+        return cfg
+    if needs_teacher and not (cfg.teacher_checkpoint or cfg.init_checkpoint):
+        raise ValueError(f"invalid config: this sweep needs a teacher (lr_mult_stem=0 freezes the stem): set "
+                         f"{TEACHER_HINT} (the pretrained teacher), or {INIT_HINT} to train one")
+    if not needs_teacher and not cfg.init_checkpoint:
+        raise ValueError(f"invalid config: this sweep trains from init_checkpoint (lr_mult_stem=0 freezes the stem): "
+                         f"set {INIT_HINT}")
+    return cfg
+
+
 PRESETS: dict[str, Config] = {
     # What runs with no flags: the embedded synthetic world, ResNet-18 at 64 px, on a 2-core CPU.
     "default": Config(),
@@ -136,13 +166,16 @@ PRESETS: dict[str, Config] = {
         train_sets=("synthetic_heads/occluded_smoke:train",), clean_train_set="synthetic_heads/clean_smoke:train",
         eval_sets=("synthetic_heads/occluded_smoke:test", "synthetic_heads/clean_smoke:test"),
     ),
-    # The paper: ResNet-50, 224 px, 300W-LP (occluded) -> AFLW2000-3D and BIWI, Adam 1e-5 with
-    # Hopenet's parameter groups, 25 epochs of batch 128. Needs the manually downloaded datasets and a GPU.
+    # The paper: ResNet-50, 224 px, 300W-LP (occluded) -> AFLW2000-3D and BIWI sequences 01-05, Adam 1e-5
+    # with Hopenet's parameter groups and BatchNorm modes, 25 epochs of batch 128, occluders kept where
+    # they were recorded (the ``occluded_recorded`` configs). Needs the manually downloaded datasets, an
+    # imported init_checkpoint or teacher_checkpoint (the frozen stem needs weights) and a GPU.
     "paper": Config(
         preset="paper", depth=50, image_size=224, batch_size=128, epochs=25, lr=1e-5, lr_mult_stem=0.0,
-        student_epochs=None, student_lr=None,
-        train_sets=("the300w_lp_occluded/occluded:train",), clean_train_set="the300w_lp_occluded/clean:train",
-        eval_sets=("aflw2000_3d/occluded:test", "aflw2000_3d/clean:test", "biwi_kinect/occluded:test", "biwi_kinect/clean:test"),
+        bn_mode="hopenet", student_bn_mode="hopenet", student_epochs=None, student_lr=None,
+        train_sets=("the300w_lp_occluded/occluded_recorded:train",), clean_train_set="the300w_lp_occluded/clean:train",
+        eval_sets=("aflw2000_3d/occluded_recorded:test", "aflw2000_3d/clean:test",
+                   "biwi_kinect/occluded_recorded:test_01_05", "biwi_kinect/clean:test_01_05"),
         log_every_steps=50, checkpoint_every_steps=1000,
     ),
 }

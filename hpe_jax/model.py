@@ -9,6 +9,12 @@ Forward: ``latent, logits = model(images, train=...)`` with ``images`` NHWC floa
 ``latent`` the pooled vector after the last stage (2048-d for ResNet-50, 512-d for 18/34) and
 ``logits`` of shape ``[batch, 3, 66]`` in the order yaw, pitch, roll.
 
+BatchNorm modes (:data:`BN_MODES`, :func:`bn_use_for`): ``use_running_average`` is one bool for every BN
+or a :class:`BNUse` per BN role (the stem ``bn1``, the blocks' ``bn1``/``bn2``/``bn3``, ``downsample.bn``).
+``"hopenet"`` is how Hopenet-derived training ran (``Train_Latent.py`` puts the modules whose names
+contain "bn" inside ``layer1..4`` in eval mode; the stem's ``bn1`` and the ``downsample.1`` BNs stay in
+train mode).
+
 Convolution paths (same parameters, same results):
 - ``"lax"``: ``lax.conv_general_dilated`` (best on GPU/TPU).
 - ``"im2col"``: each k x k conv as strided slices concatenated into patches + one matmul, 1x1 convs as
@@ -24,6 +30,7 @@ Convolution paths (same parameters, same results):
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Literal
 
 import jax
@@ -37,6 +44,34 @@ CONV_PATHS = ("auto", "lax", "im2col", "hybrid")
 DEPTHS = {18: ("basic", (2, 2, 2, 2)), 34: ("basic", (3, 4, 6, 3)), 50: ("bottleneck", (3, 4, 6, 3))}
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 ANGLE_NAMES = ("yaw", "pitch", "roll")
+BN_MODES = ("train", "frozen", "hopenet")
+
+
+@dataclasses.dataclass(frozen=True)
+class BNUse:
+    """``use_running_average`` per BatchNorm role (True: running stats used and kept, eval mode)."""
+
+    stem: bool  # the stem's bn1
+    blocks: bool  # bn1 / bn2 / bn3 inside the residual blocks
+    downsample: bool  # downsample.bn of the projection shortcuts
+
+    @classmethod
+    def of(cls, use_running_average: "bool | BNUse") -> "BNUse":
+        if isinstance(use_running_average, BNUse):
+            return use_running_average
+        ura = bool(use_running_average)
+        return cls(ura, ura, ura)
+
+
+def bn_use_for(bn_mode: str) -> BNUse:
+    """BatchNorm roles in training: ``"train"`` batch stats everywhere (running stats updated),
+    ``"frozen"`` running stats everywhere (kept), ``"hopenet"`` block BNs frozen, stem and
+    downsample BNs in train mode."""
+    if bn_mode not in BN_MODES:
+        raise ValueError(f"bn_mode must be one of {BN_MODES}, got {bn_mode!r}")
+    if bn_mode == "hopenet":
+        return BNUse(stem=False, blocks=True, downsample=False)
+    return BNUse.of(bn_mode == "frozen")
 
 
 def resolve_conv_path(conv_path: str) -> str:
@@ -129,8 +164,8 @@ class Downsample(nnx.Module):
         self.conv = Conv(in_ch, out_ch, 1, stride=stride, conv_path=conv_path, dtype=dtype, rngs=rngs)
         self.bn = batch_norm(out_ch, dtype, rngs)
 
-    def __call__(self, x, use_running_average: bool):
-        return self.bn(self.conv(x), use_running_average=use_running_average)
+    def __call__(self, x, bn: BNUse):
+        return self.bn(self.conv(x), use_running_average=bn.downsample)
 
 
 class BasicBlock(nnx.Module):
@@ -146,11 +181,11 @@ class BasicBlock(nnx.Module):
         needs_projection = stride != 1 or in_ch != out_ch
         self.downsample = nnx.data(Downsample(in_ch, out_ch, stride, **kw) if needs_projection else None)
 
-    def __call__(self, x, use_running_average: bool):
-        ura = use_running_average
+    def __call__(self, x, bn: BNUse):
+        ura = bn.blocks
         y = jax.nn.relu(self.bn1(self.conv1(x), use_running_average=ura))
         y = self.bn2(self.conv2(y), use_running_average=ura)
-        shortcut = x if self.downsample is None else self.downsample(x, ura)
+        shortcut = x if self.downsample is None else self.downsample(x, bn)
         return jax.nn.relu(y + shortcut)
 
 
@@ -171,12 +206,12 @@ class Bottleneck(nnx.Module):
         needs_projection = stride != 1 or in_ch != out_ch
         self.downsample = nnx.data(Downsample(in_ch, out_ch, stride, **kw) if needs_projection else None)
 
-    def __call__(self, x, use_running_average: bool):
-        ura = use_running_average
+    def __call__(self, x, bn: BNUse):
+        ura = bn.blocks
         y = jax.nn.relu(self.bn1(self.conv1(x), use_running_average=ura))
         y = jax.nn.relu(self.bn2(self.conv2(y), use_running_average=ura))
         y = self.bn3(self.conv3(y), use_running_average=ura)
-        shortcut = x if self.downsample is None else self.downsample(x, ura)
+        shortcut = x if self.downsample is None else self.downsample(x, bn)
         return jax.nn.relu(y + shortcut)
 
 
@@ -232,23 +267,24 @@ class HeadPoseResNet(nnx.Module):
         self.fc_roll = nnx.Linear(in_ch, num_bins, rngs=rngs)
         self.compute_dtype = cdtype
 
-    def embed(self, x, *, train: bool, use_running_average: bool | None = None):
+    def embed(self, x, *, train: bool, use_running_average: bool | BNUse | None = None):
         """The latent: pooled features after the last stage, float32 ``[batch, latent_dim]``."""
-        ura = (not train) if use_running_average is None else use_running_average
+        bn = BNUse.of((not train) if use_running_average is None else use_running_average)
         x = x.astype(self.compute_dtype)
-        x = jax.nn.relu(self.bn1(self.conv1(x), use_running_average=ura))
+        x = jax.nn.relu(self.bn1(self.conv1(x), use_running_average=bn.stem))
         x = max_pool_3x3_s2(x)
         for stage in (self.layer1, self.layer2, self.layer3, self.layer4):
             for block in stage:
-                x = block(x, ura)
+                x = block(x, bn)
         return jnp.mean(x.astype(jnp.float32), axis=(1, 2))
 
     def heads(self, latent):
         """Logits ``[batch, 3, num_bins]`` (yaw, pitch, roll) from the latent."""
         return jnp.stack([self.fc_yaw(latent), self.fc_pitch(latent), self.fc_roll(latent)], axis=1)
 
-    def __call__(self, x, *, train: bool, use_running_average: bool | None = None):
-        """``(latent, logits)``. ``use_running_average`` overrides BatchNorm's mode (default: not train)."""
+    def __call__(self, x, *, train: bool, use_running_average: bool | BNUse | None = None):
+        """``(latent, logits)``. ``use_running_average`` overrides BatchNorm's mode (default: not train),
+        for every BN (a bool) or per role (a :class:`BNUse`, e.g. ``bn_use_for("hopenet")``)."""
         latent = self.embed(x, train=train, use_running_average=use_running_average)
         return latent, self.heads(latent)
 

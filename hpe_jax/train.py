@@ -6,7 +6,8 @@ replicated and batches are sharded over all local devices (``jax.sharding``), an
 
 BatchNorm: ``bn_mode="train"`` (default) normalises with batch statistics and updates the running
 statistics, as a PyTorch model in ``train()`` mode; ``bn_mode="frozen"`` uses and keeps the running
-statistics (a BN left in eval mode while fine-tuning, the behaviour of code that forgets ``train()``).
+statistics (a BN left in eval mode while fine-tuning, the behaviour of code that forgets ``train()``);
+``bn_mode="hopenet"`` freezes the residual blocks' BNs only (:func:`hpe_jax.model.bn_use_for`).
 Non-finite losses never reach a checkpoint: the step keeps the previous state when the loss is not
 finite, and the loop stops with a clear message at the next check.
 """
@@ -34,7 +35,7 @@ from hpe_jax.configs import Config, get_config, parse_overrides
 from hpe_jax.data.pipeline import Loader, normalize_images, open_source
 from hpe_jax.evaluate import format_row, mae_metrics
 from hpe_jax.losses import latent_loss, lsr_loss, pose_loss
-from hpe_jax.model import DTYPES, HeadPoseResNet, create_model
+from hpe_jax.model import DTYPES, HeadPoseResNet, bn_use_for, create_model
 
 
 class NonFiniteLossError(RuntimeError):
@@ -172,7 +173,7 @@ class Trainer:
 
         def loss_fn(params):
             model = merge_model(self.graphdef, params, state.batch_stats)
-            latent, logits = model(x, train=True, use_running_average=cfg.bn_mode == "frozen")
+            latent, logits = model(x, train=True, use_running_average=bn_use_for(cfg.bn_mode))
             pose, terms = pose_loss(logits, batch["angles"], alpha, mode=cfg.angle_mode, valid=valid)
             terms = dict(terms, pose=pose)
             total = pose

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from hpe_jax.model import conv_im2col, conv_lax, create_model
+from hpe_jax.model import bn_use_for, conv_im2col, conv_lax, create_model
 
 
 @pytest.mark.parametrize("k,stride,pad,hw,cin,cout", [
@@ -77,3 +77,23 @@ def test_bfloat16_compute_keeps_float32_params_and_outputs():
     lat, lo = m(jnp.ones((1, 32, 32, 3)), train=False)
     assert lat.dtype == jnp.float32 and lo.dtype == jnp.float32
     assert m.conv1.kernel.value.dtype == jnp.float32
+
+
+@pytest.mark.parametrize("mode,changed_train,changed_eval", [("hopenet", 5, 0), ("train", 5, 48), ("frozen", 0, 0)])
+def test_bn_modes_on_resnet50(mode, changed_train, changed_eval):
+    """ResNet-50: "hopenet" updates the stem bn1 and the 4 downsample BNs, never the 48 block BNs."""
+    model = create_model(50, conv_path="lax")
+    before = nnx.state(model, nnx.BatchStat).to_pure_dict()
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 32, 32, 3)), jnp.float32)
+    model(x, train=True, use_running_average=bn_use_for(mode))
+    after = nnx.state(model, nnx.BatchStat).to_pure_dict()
+    means = lambda t: {jax.tree_util.keystr(p[:-1]): v for p, v in jax.tree_util.tree_flatten_with_path(t)[0]  # noqa: E731
+                       if jax.tree_util.keystr(p[-1:]) == "['mean']"}
+    b, a = means(before), means(after)
+    assert len(b) == 53
+    stem_or_ds = {k for k in b if k == "['bn1']" or "downsample" in k}
+    assert len(stem_or_ds) == 5
+    assert sum(not np.array_equal(b[k], a[k]) for k in stem_or_ds) == changed_train
+    assert sum(not np.array_equal(b[k], a[k]) for k in b if k not in stem_or_ds) == changed_eval
+    with pytest.raises(ValueError, match="bn_mode must be one of"):
+        bn_use_for("eval")

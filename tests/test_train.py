@@ -66,6 +66,22 @@ def test_frozen_bn_keeps_running_statistics():
         assert (not np.array_equal(before, after)) == should_change, mode
 
 
+def test_hopenet_bn_updates_only_stem_and_downsample_statistics():
+    cfg = get_config("smoke", bn_mode="hopenet")
+    tr = Trainer(cfg)
+    state = tr.init_state()
+    before = jax.device_get(state.batch_stats)
+    state, _ = tr.train_step(state, fixed_batch(cfg))
+    after = jax.device_get(state.batch_stats)
+    changed = {jax.tree_util.keystr(path): not np.array_equal(b, a) for (path, b), a in
+               zip(jax.tree_util.tree_flatten_with_path(before)[0], jax.tree_util.tree_leaves(after))}
+    assert changed, "no BatchNorm statistics"
+    for name, did_change in changed.items():
+        is_train_mode = name.startswith("['bn1']") or "['downsample']" in name
+        assert did_change == is_train_mode, name
+    assert sum("['downsample']" in n for n in changed) == 2 * 3  # ResNet-18: 3 projection shortcuts, mean + var
+
+
 def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
     cfg = get_config("smoke", epochs=1, batch_size=8, checkpoint_every_steps=2, log_every_steps=2, num_threads=1)
     examples = toy_examples(48)

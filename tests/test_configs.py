@@ -1,0 +1,50 @@
+"""Config validation: a frozen stem needs weights, and the sweeps' weight requirements (before any data)."""
+
+import pytest
+
+from hpe_jax.configs import PRESETS, get_config, require_init
+
+INIT_CMD = "python -m hpe_jax.pretrained import resnet50-0676ba61.pth --out workdir/imagenet_r50"
+TEACHER_CMD = "python -m hpe_jax.pretrained import hopenet_robust_alpha1.pkl --out workdir/hopenet"
+
+
+def test_frozen_stem_without_weights_is_an_error_naming_fields_and_commands():
+    with pytest.raises(ValueError, match="lr_mult_stem=0") as e:
+        get_config("paper")
+    msg = str(e.value)
+    assert "init_checkpoint=" in msg and INIT_CMD in msg and "teacher_checkpoint=" in msg and TEACHER_CMD in msg
+    with pytest.raises(ValueError, match="lr_mult_stem=0"):
+        get_config("smoke", lr_mult_stem=0.0)
+    get_config("paper", init_checkpoint="workdir/imagenet_r50")
+    get_config("paper", teacher_checkpoint="workdir/hopenet")
+    get_config("paper", lr_mult_stem=1.0)  # training the stem from scratch is a choice, not an error
+
+
+def test_sweep_requirements():
+    teacher_only = get_config("paper", teacher_checkpoint="workdir/hopenet")
+    init_only = get_config("paper", init_checkpoint="workdir/imagenet_r50")
+    with pytest.raises(ValueError, match="trains from init_checkpoint") as e:
+        require_init(teacher_only, needs_teacher=False)  # the alpha sweep
+    assert INIT_CMD in str(e.value)
+    assert require_init(init_only, needs_teacher=False) is init_only
+    assert require_init(teacher_only, needs_teacher=True) is teacher_only  # beta / severity
+    assert require_init(init_only, needs_teacher=True) is init_only  # trains a teacher from ImageNet
+    bare = PRESETS["paper"]  # unvalidated: the hook alone
+    with pytest.raises(ValueError, match="needs a teacher") as e:
+        require_init(bare, needs_teacher=True)
+    assert TEACHER_CMD in str(e.value) and INIT_CMD in str(e.value)
+    for needs_teacher in (False, True):  # a trainable stem has no requirement (synthetic presets)
+        require_init(get_config("smoke"), needs_teacher=needs_teacher)
+
+
+def test_bn_modes_and_paper_preset():
+    for mode in ("train", "frozen", "hopenet"):
+        get_config("smoke", bn_mode=mode, student_bn_mode=mode)
+    with pytest.raises(ValueError, match="bn_mode must be one of"):
+        get_config("smoke", bn_mode="eval")
+    with pytest.raises(ValueError, match="student_bn_mode must be one of"):
+        get_config("smoke", student_bn_mode="eval")
+    paper = PRESETS["paper"]
+    assert paper.bn_mode == paper.student_bn_mode == "hopenet"
+    assert "biwi_kinect/clean:test_01_05" in paper.eval_sets
+    assert "biwi_kinect/occluded_recorded:test_01_05" in paper.eval_sets
