@@ -98,8 +98,8 @@ def test_biwi_calibration_parse(tmp_path):
     R = np.array([[0.99, 0.01, 0], [-0.01, 0.99, 0], [0, 0, 1]])
     write_biwi_cal(tmp_path / "rgb.cal", K, R, np.array([-24.5, 0.3, 1.0]), (640, 480))
     cal = read_biwi_calibration(tmp_path / "rgb.cal")
-    assert np.allclose(cal["K"], K) and np.allclose(cal["R"], R) and np.allclose(cal["T"], [-24.5, 0.3, 1.0])
-    assert cal["size"] == (640, 480)
+    assert np.allclose(cal.intrinsics, K) and np.allclose(cal.rotation, R) and np.allclose(cal.translation, [-24.5, 0.3, 1.0])
+    assert cal.size == (640, 480)
     (tmp_path / "junk.cal").write_text("1 2 3\nfoo\n")
     with pytest.raises(RecordingError, match=r"junk\.cal: not a BIWI calibration"):
         read_biwi_calibration(tmp_path / "junk.cal")

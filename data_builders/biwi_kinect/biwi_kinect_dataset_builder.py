@@ -7,14 +7,22 @@ Read from the raw release ``hpdb/NN/frame_XXXXX_{rgb.png,pose.txt}`` (+ ``rgb.ca
   re-encoded as JPEG quality 95);
 * yaw, pitch, roll: from pose.txt's rotation exactly as Hopenet's ``datasets.BIWI`` (transpose, then
   ``hpe_jax.data.biwi.hopenet_euler``);
-* face_box: no detector. The head centre (pose.txt translation, mm, depth-camera frame) is mapped into
-  the RGB camera with rgb.cal's extrinsics, projected with its intrinsics, and a square of
-  ``HEAD_BOX_HALF_MM`` = 100 mm half-width at that depth is converted to pixels
-  (``hpe_jax.data.biwi.head_box``). Not clipped to the image;
+* face_box: a face-sized box (x0, y0, x1, y1, pixels; not clipped to the image), from the first of
+  1. the face-box file ``Biwi_Dockerface.npz`` (headposeplus's release of Hopenet's Dockerface boxes:
+     ``images`` such as ``01/frame_00003_rgb.png``, ``bbox`` as x, y, w, h) at ``$HPE_BIWI_FACE_BOXES``
+     or in the manual directory (beside ``hpdb/``), for the frames it lists;
+  2. else the head centre (pose.txt translation, mm, depth-camera frame) mapped into the RGB camera with
+     rgb.cal's extrinsics and projected with its intrinsics, with ``hpe_jax.data.biwi.FACE_BOX_MM``
+     (150 x 180 mm) at that depth around it (``hpe_jax.data.biwi.face_box``).
+  The box source is fixed when the dataset is built: rebuild after adding or removing the file.
+  Evaluation crops BIWI with Hopenet's BIWI test rule (``hpe_jax.data.crops.BIWI_EVAL``: k = 0.35,
+  margins 0.6 / 1 / 0.6 / 0.6, then the central square, no squashing);
 * landmarks: none (0 x 2). id = ``NN/frame_XXXXX``.
 
-Splits: ``test`` = every frame (the usual protocol: test on all of BIWI); ``train70`` / ``test30`` = a
-fixed 70/30 split BY SEQUENCE (:data:`TRAIN70_SEQUENCES`, :data:`TEST30_SEQUENCES`: 17 / 7 of the 24).
+Splits: ``test`` = every frame (the usual protocol: test on all of BIWI); ``test_01_05`` = the frames
+of sequences 01-05 found in the tree (the official evaluation of the LSR paper: 3,430 frames);
+``train70`` / ``test30`` = a fixed 70/30 split BY SEQUENCE (:data:`TRAIN70_SEQUENCES`,
+:data:`TEST30_SEQUENCES`: 17 / 7 of the 24).
 It is derived by :func:`sequence_split` from seed 0 and, so no person is on both sides, keeps the
 sequences of a person recorded twice (01/22, 02/21, 03/15, 05/18 per the release README) together.
 
@@ -24,7 +32,9 @@ Configs: ``clean``, ``occluded``, ``spoon_level_1..6`` (see ``hpe_jax.data.sourc
 from __future__ import annotations
 
 import logging
+import os
 import re
+from pathlib import Path
 
 import numpy as np
 import tensorflow_datasets as tfds
@@ -32,7 +42,7 @@ import tensorflow_datasets as tfds
 from hpe_jax.data import biwi, sources
 from hpe_jax.data.features import tfds_features
 
-_VERSION = "1.0.0"
+_VERSION = "1.1.0"
 FOLDER = "hpdb"
 ARCHIVES = ("kinect_head_pose_db.tgz", "kinect_head_pose_db.tar.gz", "hpdb.tgz", "hpdb.zip")
 NUM_FRAMES = 15678
@@ -50,13 +60,17 @@ NUM_TRAIN_SEQUENCES = 17  # round(0.7 * 24)
 TRAIN70_SEQUENCES = ("01", "03", "04", "05", "06", "07", "08", "09", "11", "12", "13", "14", "15", "18", "19",
                      "22", "24")
 TEST30_SEQUENCES = ("02", "10", "16", "17", "20", "21", "23")
+TEST_01_05_SEQUENCES = ("01", "02", "03", "04", "05")  # the LSR paper's BIWI test set (3,430 frames)
+FACE_BOX_FILE = "Biwi_Dockerface.npz"
+FACE_BOX_FILE_ENV = "HPE_BIWI_FACE_BOXES"
 
 MANUAL_DOWNLOAD_INSTRUCTIONS = """\
 Request the Biwi Kinect Head Pose Database (non-commercial research licence) from
 https://icu.ee.ethz.ch/research/datsets.html and put in the manual directory EITHER the official
 archive `kinect_head_pose_db.tgz` (extracted once into the TFDS download dir) OR its extracted
 folder `hpdb/` holding the 24 sequence folders 01..24 with `frame_XXXXX_rgb.png`,
-`frame_XXXXX_pose.txt` (+ depth.bin), `rgb.cal` and `depth.cal`.
+`frame_XXXXX_pose.txt` (+ depth.bin), `rgb.cal` and `depth.cal`. Optionally add headposeplus's
+`Biwi_Dockerface.npz` (Hopenet's face boxes) to use its boxes instead of the derived ones.
 """
 
 _CITATION = """\
@@ -80,10 +94,13 @@ def sequence_split(seed: int = SPLIT_SEED, num_train: int = NUM_TRAIN_SEQUENCES)
 
 
 class Builder(tfds.core.GeneratorBasedBuilder):
-    """BIWI, splits test / train70 / test30, configs clean / occluded / spoon_level_1..6."""
+    """BIWI, splits test / test_01_05 / train70 / test30, configs clean / occluded[_recorded] / spoon_level_1..6."""
 
     VERSION = tfds.core.Version(_VERSION)
-    RELEASE_NOTES = {_VERSION: "First release: full RGB frames, Hopenet Euler angles, head-centre box."}
+    RELEASE_NOTES = {
+        "1.0.0": "First release: full RGB frames, Hopenet Euler angles, head-centre box.",
+        "1.1.0": "Face-sized box (or Biwi_Dockerface.npz boxes), split test_01_05, config occluded_recorded.",
+    }
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
     BUILDER_CONFIGS = sources.standard_configs(_VERSION)
 
@@ -99,13 +116,15 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                                     instructions=MANUAL_DOWNLOAD_INSTRUCTIONS,
                                     extract_dir=f"{dl_manager.download_dir}/extracted")
         frames = list_frames(tree)
+        boxes = face_box_file_boxes(manual)
         return {
-            "test": self._generate_examples(tree, frames, None),
-            "train70": self._generate_examples(tree, frames, TRAIN70_SEQUENCES),
-            "test30": self._generate_examples(tree, frames, TEST30_SEQUENCES),
+            "test": self._generate_examples(tree, frames, None, boxes),
+            "test_01_05": self._generate_examples(tree, frames, TEST_01_05_SEQUENCES, boxes),
+            "train70": self._generate_examples(tree, frames, TRAIN70_SEQUENCES, boxes),
+            "test30": self._generate_examples(tree, frames, TEST30_SEQUENCES, boxes),
         }
 
-    def _generate_examples(self, tree: sources.FileTree, frames: list[str], sequences):
+    def _generate_examples(self, tree: sources.FileTree, frames: list[str], sequences, boxes: dict):
         calibrations: dict[str, biwi.Calibration] = {}
         for frame_id in frames:
             seq = frame_id.split("/")[0]
@@ -117,7 +136,7 @@ class Builder(tfds.core.GeneratorBasedBuilder):
             pose_file = f"{frame_id}_pose.txt"
             pose = biwi.parse_pose_txt(_text(tree, pose_file), tree.describe(pose_file))
             try:
-                box = biwi.head_box(pose.centre_mm, calibrations[seq])
+                box = boxes[frame_id] if frame_id in boxes else biwi.face_box(pose.centre_mm, calibrations[seq])
             except sources.SourceError as e:
                 raise sources.SourceError(f"{tree.describe(pose_file)}: {e}") from e
             image_bytes = tree.read(f"{frame_id}_rgb.png")
@@ -125,6 +144,20 @@ class Builder(tfds.core.GeneratorBasedBuilder):
             yield frame_id, sources.finish_example(config=self.builder_config, id=frame_id, image_bytes=image_bytes,
                                                    image_rgb=image_rgb, pose=biwi.hopenet_euler(pose.rotation),
                                                    face_box=box)
+
+
+def face_box_file_boxes(manual_dir) -> dict:
+    """Boxes of the face-box file at ``$HPE_BIWI_FACE_BOXES`` or ``<manual_dir>/Biwi_Dockerface.npz``
+    (``{}`` when there is none: every box is derived from the head centre)."""
+    env = os.environ.get(FACE_BOX_FILE_ENV)
+    path = Path(env) if env else Path(manual_dir) / FACE_BOX_FILE
+    if not path.is_file():
+        if env:
+            raise sources.SourceError(f"{path}: ${FACE_BOX_FILE_ENV} names no file")
+        return {}
+    boxes = biwi.read_face_box_file(path)
+    logging.info("%s: %d face boxes (the other frames get the derived box)", path, len(boxes))
+    return boxes
 
 
 def _text(tree: sources.FileTree, rel: str) -> str:

@@ -6,12 +6,13 @@ import shutil
 import tarfile
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from data_builders.biwi_kinect import biwi_kinect_dataset_builder as mod
 from data_builders.testing import load_dummy_generator, tiny_library
-from hpe_jax.data import biwi, sources
+from hpe_jax.data import biwi, crops, sources
 
 DUMMY = Path(__file__).parent / "dummy_data"
 
@@ -43,20 +44,27 @@ def test_published_split_is_the_seeded_one_and_disjoint_by_person():
 def test_splits_by_sequence(clean):
     ids = {k: [e["id"] for e in v] for k, v in clean.items()}
     assert ids["test"] == sorted(s["id"] for s in GEN.expected())
+    assert ids["test_01_05"] == sorted(s["id"] for s in GEN.expected() if 1 <= int(s["seq"]) <= 5)
+    assert {i[:2] for i in ids["test_01_05"]} == {"01", "02", "05"} and len(ids["test_01_05"]) < len(ids["test"])
     assert ids["train70"] == [i for i in ids["test"] if i[:2] in mod.TRAIN70_SEQUENCES]
     assert ids["test30"] == [i for i in ids["test"] if i[:2] in mod.TEST30_SEQUENCES]
     assert ids["train70"] and ids["test30"] and sorted(ids["train70"] + ids["test30"]) == ids["test"]
 
 
-def test_labels_and_head_box(clean):
+def derived_box(s):
+    """Independent projection: rgb = R c + t, pinhole with the rgb.cal intrinsics, 150 x 180 mm around it."""
+    u, v, z = GEN.project_rgb(s["centre"])
+    hx, hy = GEN.RGB_K[0, 0] * 75.0 / z, GEN.RGB_K[1, 1] * 90.0 / z
+    return [u - hx, v - hy, u + hx, v + hy]
+
+
+def test_labels_and_face_box(clean):
     want = {s["id"]: s for s in GEN.expected()}
     for ex in clean["test"]:
         s = want[ex["id"]]
         np.testing.assert_allclose([ex["yaw"], ex["pitch"], ex["roll"]], [s["yaw"], s["pitch"], s["roll"]], atol=1e-3)
-        # Independent projection: rgb = R c + t, pinhole with the rgb.cal intrinsics.
-        u, v, z = GEN.project_rgb(s["centre"])
-        half = GEN.RGB_K[0, 0] * biwi.HEAD_BOX_HALF_MM / z
-        np.testing.assert_allclose(ex["face_box"], [u - half, v - half, u + half, v + half], rtol=1e-5)
+        np.testing.assert_allclose(ex["face_box"], derived_box(s), rtol=1e-5)
+        assert 60 < ex["face_box"][2] - ex["face_box"][0] < 110  # a face at ~1 m, not a 200 mm head box
         assert ex["landmarks"].shape == (0, 2)
         assert ex["image"] == (DUMMY / "hpdb" / f"{ex['id']}_rgb.png").read_bytes()
 
@@ -108,3 +116,47 @@ def test_occluded_keeps_ids_and_labels(clean, tmp_path, monkeypatch):
     for o, c in zip(occ["test"], clean["test"]):
         assert (o["yaw"], o["pitch"], o["roll"]) == (c["yaw"], c["pitch"], c["roll"])
         assert o["image"][:2] == b"\xff\xd8" and o["occluder"] == "spoon_0"
+
+
+def test_face_box_file_overrides_the_derived_box(tmp_path, monkeypatch):
+    manual = tmp_path / "manual"
+    shutil.copytree(DUMMY / "hpdb", manual / "hpdb")
+    listed = {"01/frame_00004": (250.0, 180.0, 90.0, 110.0), "05/frame_00012": (300.5, 200.0, 80.0, 96.0)}
+    np.savez(manual / mod.FACE_BOX_FILE, images=np.array([f"{k}_rgb.png" for k in listed]),
+             bbox=np.array(list(listed.values())))
+    monkeypatch.delenv(mod.FACE_BOX_FILE_ENV, raising=False)
+    got = {e["id"]: e for e in sources.build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)["test"]}
+    want = {s["id"]: s for s in GEN.expected()}
+    for ex_id, ex in got.items():
+        if ex_id in listed:
+            x, y, w, h = listed[ex_id]
+            np.testing.assert_allclose(ex["face_box"], [x, y, x + w, y + h])
+        else:
+            np.testing.assert_allclose(ex["face_box"], derived_box(want[ex_id]), rtol=1e-5)
+    monkeypatch.setenv(mod.FACE_BOX_FILE_ENV, str(tmp_path / "missing.npz"))
+    with pytest.raises(sources.SourceError, match=r"missing\.npz: \$HPE_BIWI_FACE_BOXES names no file"):
+        mod.face_box_file_boxes(manual)
+    np.savez(tmp_path / "bad.npz", images=np.array(["01/frame_00003_rgb.png"]), bbox=np.zeros((1, 3)))
+    with pytest.raises(sources.SourceError, match=r"bad\.npz: 'bbox' must be \[N, 4\]"):
+        biwi.read_face_box_file(tmp_path / "bad.npz")
+
+
+def test_biwi_eval_crop_is_hopenets_rule_and_square():
+    spec = crops.eval_spec_for("biwi_kinect/clean:test_01_05", crops.CropSpec(image_size=32))
+    assert (spec.eval_k, spec.eval_margins, spec.eval_square) == (0.35, (0.6, 1.0, 0.6, 0.6), True)
+    assert crops.eval_spec_for("aflw2000_3d/clean:test", crops.CropSpec()) == crops.CropSpec()
+    # Hopenet's BIWI rule by hand on a 100 x 120 box, then the central square of the shorter side.
+    x0, y0, x1, y1 = 100.0, 100.0, 200.0, 220.0
+    x0 -= 0.6 * 0.35 * 100.0
+    y0 -= 0.35 * 120.0
+    x1 += 0.6 * 0.35 * (x1 - x0)
+    y1 += 0.6 * 0.35 * (y1 - y0)
+    side, cx, cy = min(x1 - x0, y1 - y0), (x0 + x1) / 2, (y0 + y1) / 2
+    want = [cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2]
+    np.testing.assert_allclose(crops.eval_box([100, 100, 200, 220], spec), want)
+    # No squashing: a circle in the image stays a circle in the crop.
+    img = np.zeros((400, 400, 3), np.uint8)
+    cv2.circle(img, (int(round(cx)), int(round(cy))), 50, (255, 255, 255), -1)
+    mask = crops.eval_crop(img, [100, 100, 200, 220], spec)[..., 0] > 127
+    ys, xs = np.nonzero(mask)
+    assert abs((xs.max() - xs.min()) - (ys.max() - ys.min())) <= 1

@@ -7,9 +7,20 @@ Per sequence ``NN`` (01..24): ``frame_XXXXX_rgb.png`` (640x480), ``frame_XXXXX_p
 (x, y, z in mm, depth-camera coordinates).
 
 ``*.cal``: 3x3 intrinsics, blank, distortion coefficients, blank, 3x3 extrinsic rotation, blank,
-extrinsic translation (mm). ``depth.cal`` has the identity/zero extrinsics: the depth camera is the
-reference frame, and ``rgb.cal``'s extrinsics map depth-camera points into the RGB camera as
-``X_rgb = R @ X_depth + t`` (OpenCV's world-to-camera convention).
+extrinsic translation (mm), optionally a last ``width height`` line. ``depth.cal`` has the
+identity/zero extrinsics: the depth camera is the reference frame, and ``rgb.cal``'s extrinsics map
+depth-camera points into the RGB camera as ``X_rgb = R @ X_depth + t`` (OpenCV's world-to-camera
+convention).
+
+This module is the one reader of these files: the builder and the occluder-recording reader
+(:mod:`hpe_jax.occlusion.recording`) both use it.
+
+Face box: no detector. Either a published box file (headposeplus's ``Biwi_Dockerface.npz``: Hopenet's
+Dockerface boxes, :func:`read_face_box_file`), or a face-sized box derived from the head centre
+(:func:`face_box`): :data:`FACE_BOX_MM` (width, height) at the head centre's depth, centred on the
+projected head centre. 150 x 180 mm is a face (bizygomatic width ~140 mm, hairline to chin ~180 mm),
+the extent a face detector boxes; the previous 200 mm head box (face and hair) made crops about
+390 mm wide after Hopenet's loosening.
 
 Angles follow Hopenet's ``datasets.BIWI`` exactly (the convention every BIWI number in the
 literature that uses this family of models is computed with).
@@ -24,9 +35,8 @@ import numpy as np
 
 from hpe_jax.data.sources import SourceError
 
-# Half-width of the square head box around the head centre, in mm. A head is ~150 mm wide and
-# ~230 mm tall; 100 mm around its centre covers face and hair at every BIWI pose.
-HEAD_BOX_HALF_MM = 100.0
+FACE_BOX_MM = (150.0, 180.0)  # width, height of the derived face box, mm at the head centre's depth
+MAX_DEPTH_SIDE = 1 << 14  # a larger width/height in a depth.bin header is corruption
 
 
 def _rows(text: str, where: str) -> list[list[float]]:
@@ -73,18 +83,22 @@ class Calibration:
     distortion: np.ndarray  # (k,)
     rotation: np.ndarray  # 3x3 extrinsic
     translation: np.ndarray  # (3,) extrinsic, mm
+    size: tuple[int, int] | None = None  # (width, height) when the file gives it
 
 
 def parse_calibration(text: str, where: str = "<cal>") -> Calibration:
     rows = _rows(text, where)
-    # 3 intrinsic rows, 1 distortion row, 3 rotation rows, 1 translation row.
-    if len(rows) != 8 or any(len(rows[i]) != 3 for i in (0, 1, 2, 4, 5, 6, 7)):
-        raise SourceError(f"{where}: expected 3x3 intrinsics, distortion, 3x3 rotation, translation; got {rows}")
+    # 3 intrinsic rows, 1 distortion row, 3 rotation rows, 1 translation row, optional "width height".
+    ok = len(rows) in (8, 9) and all(len(rows[i]) == 3 for i in (0, 1, 2, 4, 5, 6, 7))
+    if not ok or (len(rows) == 9 and len(rows[8]) != 2):
+        raise SourceError(f"{where}: expected 3x3 intrinsics, distortion, 3x3 rotation, translation "
+                          f"[, width height]; got {rows}")
     k = np.asarray(rows[0:3], np.float64)
     if k[0, 0] <= 0 or k[1, 1] <= 0:
         raise SourceError(f"{where}: focal lengths must be positive, got {k[0, 0]}, {k[1, 1]}")
+    size = (int(rows[8][0]), int(rows[8][1])) if len(rows) == 9 else None
     return Calibration(k, np.asarray(rows[3], np.float64), np.asarray(rows[4:7], np.float64),
-                       np.asarray(rows[7], np.float64))
+                       np.asarray(rows[7], np.float64), size)
 
 
 def project_to_rgb(point_depth_mm, rgb_cal: Calibration) -> tuple[np.ndarray, float]:
@@ -98,37 +112,56 @@ def project_to_rgb(point_depth_mm, rgb_cal: Calibration) -> tuple[np.ndarray, fl
     return np.array([u, v]), float(x[2])
 
 
-def head_box(centre_depth_mm, rgb_cal: Calibration, half_mm: float = HEAD_BOX_HALF_MM) -> np.ndarray:
-    """Square box (x0, y0, x1, y1) in RGB pixels: ``half_mm`` around the projected head centre."""
+def face_box(centre_depth_mm, rgb_cal: Calibration, size_mm=FACE_BOX_MM) -> np.ndarray:
+    """Box (x0, y0, x1, y1) in RGB pixels: ``size_mm`` (width, height) at the head centre's depth,
+    centred on the projected head centre."""
     (u, v), z = project_to_rgb(centre_depth_mm, rgb_cal)
-    hx = rgb_cal.intrinsics[0, 0] * half_mm / z
-    hy = rgb_cal.intrinsics[1, 1] * half_mm / z
+    hx = rgb_cal.intrinsics[0, 0] * size_mm[0] / 2 / z
+    hy = rgb_cal.intrinsics[1, 1] * size_mm[1] / 2 / z
     return np.array([u - hx, v - hy, u + hx, v + hy], np.float64)
 
 
-def read_depth_bin(data: bytes, where: str = "<depth.bin>") -> np.ndarray:
-    """Decode a ``frame_XXXXX_depth.bin`` (int32 width, height, then runs of
-    (int32 n_empty, int32 n_full, n_full x int16)) to an HxW int16 array in mm (0 = no depth)."""
+def read_face_box_file(path) -> dict[str, np.ndarray]:
+    """``{"NN/frame_XXXXX": (x0, y0, x1, y1)}`` from a headposeplus box file (e.g. ``Biwi_Dockerface.npz``:
+    ``images`` such as ``01/frame_00003_rgb.png``, ``bbox`` as x, y, w, h in pixels)."""
     try:
-        w, h = struct.unpack_from("<ii", data, 0)
-        if w <= 0 or h <= 0:
-            raise SourceError(f"{where}: bad size {w}x{h}")
-        out = np.zeros(w * h, np.int16)
-        p, off = 0, 8
-        while p < w * h:
-            n_empty, = struct.unpack_from("<i", data, off)
-            n_full, = struct.unpack_from("<i", data, off + 4)
-            off += 8
-            if n_empty < 0 or n_full < 0 or p + n_empty + n_full > w * h:
-                raise SourceError(f"{where}: corrupt run ({n_empty}, {n_full}) at pixel {p}")
-            p += n_empty
-            out[p:p + n_full] = np.frombuffer(data, "<i2", n_full, off)
-            off += 2 * n_full
-            p += n_full
-    except struct.error as e:
-        raise SourceError(f"{where}: truncated depth file ({e})") from e
-    except ValueError as e:
-        if isinstance(e, SourceError):
-            raise
-        raise SourceError(f"{where}: truncated depth file ({e})") from e
-    return out.reshape(h, w)
+        with np.load(path, allow_pickle=False) as npz:
+            images, bbox = np.asarray(npz["images"]).astype(str), np.asarray(npz["bbox"], np.float64)
+    except (OSError, ValueError, KeyError) as e:
+        raise SourceError(f"{path}: not a face-box file with 'images' and 'bbox' arrays ({e})") from e
+    if bbox.ndim != 2 or bbox.shape[1] != 4 or len(bbox) != len(images):
+        raise SourceError(f"{path}: 'bbox' must be [N, 4] (x, y, w, h) for N images, got {bbox.shape} "
+                          f"for {len(images)} images")
+    if not np.all(np.isfinite(bbox)) or np.any(bbox[:, 2:] <= 0):
+        raise SourceError(f"{path}: 'bbox' has non-finite values or non-positive sizes")
+    ids = [str(name).replace("\\", "/").removesuffix("_rgb.png") for name in images]
+    boxes = np.concatenate([bbox[:, :2], bbox[:, :2] + bbox[:, 2:]], axis=1)
+    return dict(zip(ids, boxes))
+
+
+def read_depth_bin(data: bytes, where: str = "<depth.bin>") -> np.ndarray:
+    """Decode a ``frame_XXXXX_depth.bin`` (the readme's ``loadDepthImageCompressed``: int32 width,
+    height, then runs of (int32 n_empty, int32 n_full, n_full x int16)) to an HxW uint16 array in mm
+    (0 = no depth; negative values, which cannot be depths, also become 0)."""
+    if len(data) < 8:
+        raise SourceError(f"{where}: truncated depth file ({len(data)} bytes)")
+    w, h = struct.unpack_from("<ii", data, 0)
+    if not (0 < w <= MAX_DEPTH_SIDE and 0 < h <= MAX_DEPTH_SIDE):
+        raise SourceError(f"{where}: implausible BIWI depth size {w}x{h}")
+    n = w * h
+    out = np.zeros(n, np.int16)
+    p, off = 0, 8
+    while p < n:
+        if off + 8 > len(data):
+            raise SourceError(f"{where}: truncated depth file at pixel {p} of {n}")
+        n_empty, n_full = struct.unpack_from("<ii", data, off)
+        off += 8
+        if n_empty < 0 or n_full < 0 or p + n_empty + n_full > n:
+            raise SourceError(f"{where}: corrupt BIWI depth run (empty={n_empty}, full={n_full}) at pixel {p}")
+        if off + 2 * n_full > len(data):
+            raise SourceError(f"{where}: truncated depth file at pixel {p} of {n}")
+        p += n_empty
+        out[p:p + n_full] = np.frombuffer(data, "<i2", n_full, off)
+        off += 2 * n_full
+        p += n_full
+    return np.where(out > 0, out, 0).astype(np.uint16).reshape(h, w)

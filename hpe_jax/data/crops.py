@@ -13,6 +13,11 @@ including the sequential updates. The crop is then resized straight to a square 
 shorter side to 240 and random-crops 224; here the random crop becomes a random shift of up to
 ``shift`` of the crop size, and aspect ratio is not kept — documented deviations). Pixels outside the
 image are black, as PIL's ``crop`` gives.
+
+BIWI is evaluated with Hopenet's BIWI rule (``datasets.BIWI``: k = 0.35, margins 0.6 / 1 / 0.6 / 0.6
+around a face box) and with its test transform ``Scale(224)`` + ``CenterCrop(224)``: the central square
+of the loosened box, side = its shorter side, so the aspect ratio is kept (:data:`DATASET_EVAL_RULES`,
+chosen by dataset name with :func:`eval_spec_for`).
 """
 
 from __future__ import annotations
@@ -35,6 +40,8 @@ class CropSpec:
     train_margins: multipliers of k for x_min, y_min, x_max, y_max during training.
     eval_k: fixed k at evaluation.
     eval_margins: multipliers of k for evaluation (Hopenet's AFLW2000 rule by default).
+    eval_square: evaluate on the central square of the loosened box (no squashing; Hopenet's
+        Scale + CenterCrop) instead of the whole box resized to a square.
     flip_prob: probability of a horizontal flip in training (yaw, roll negated).
     blur_prob: probability of a mild blur in training (Hopenet: 0.05, PIL BLUR).
     shift: maximum random translation in training, as a fraction of the crop size (16 / 240).
@@ -45,6 +52,7 @@ class CropSpec:
     train_margins: tuple[float, float, float, float] = TRAIN_MARGINS
     eval_k: float = 0.2
     eval_margins: tuple[float, float, float, float] = EVAL_MARGINS
+    eval_square: bool = False
     flip_prob: float = 0.5
     blur_prob: float = 0.05
     shift: float = 16.0 / 240.0
@@ -72,9 +80,36 @@ def crop_resize(image: np.ndarray, box, size: int, flip: bool = False) -> np.nda
     return np.ascontiguousarray(out[:, ::-1]) if flip else out
 
 
+# Per-dataset evaluation rules (CropSpec fields), keyed by builder name.
+BIWI_EVAL = {"eval_k": 0.35, "eval_margins": (0.6, 1.0, 0.6, 0.6), "eval_square": True}
+DATASET_EVAL_RULES = {"biwi_kinect": BIWI_EVAL}
+
+
+def eval_spec_for(source_name: str, spec: CropSpec) -> CropSpec:
+    """``spec`` with the evaluation rule of the dataset named ``source_name`` (``builder/config:split``,
+    parts joined by ``+``) when all its parts come from one builder that has a rule."""
+    builders = {part.split("/", 1)[0] for part in str(source_name).split("+")}
+    rule = DATASET_EVAL_RULES.get(builders.pop()) if len(builders) == 1 else None
+    return dataclasses.replace(spec, **rule) if rule else spec
+
+
+def centre_square(box) -> np.ndarray:
+    """The central square of ``box`` (x0, y0, x1, y1), side = its shorter side."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    half = min(x1 - x0, y1 - y0) / 2
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    return np.array([cx - half, cy - half, cx + half, cy + half], np.float64)
+
+
+def eval_box(face_box, spec: CropSpec) -> np.ndarray:
+    """The region the evaluation crop shows."""
+    box = loosen_box(face_box, spec.eval_k, spec.eval_margins)
+    return centre_square(box) if spec.eval_square else box
+
+
 def eval_crop(image: np.ndarray, face_box, spec: CropSpec) -> np.ndarray:
     """The fixed evaluation crop."""
-    return crop_resize(image, loosen_box(face_box, spec.eval_k, spec.eval_margins), spec.image_size)
+    return crop_resize(image, eval_box(face_box, spec), spec.image_size)
 
 
 def train_crop(image: np.ndarray, face_box, angles, rng: np.random.Generator, spec: CropSpec):

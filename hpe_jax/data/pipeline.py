@@ -29,7 +29,7 @@ from typing import Callable, Iterator, Protocol, Sequence
 import cv2
 import numpy as np
 
-from hpe_jax.data.crops import CropSpec, eval_crop, train_crop
+from hpe_jax.data.crops import CropSpec, eval_crop, eval_spec_for, train_crop
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -290,6 +290,7 @@ class Loader:
             raise DataError(f"{self.source.name}: no examples")
         if self.train and n < self.batch_size:
             raise DataError(f"{self.source.name}: {n} examples is fewer than one batch of {self.batch_size}")
+        self._eval_crop = eval_spec_for(self.source.name, self.crop)  # BIWI: Hopenet's BIWI rule
         self._twin_index = None
         if self.clean_twin is not None:
             self._twin_index = {as_str(self.clean_twin[i]["id"]): i for i in range(len(self.clean_twin))}
@@ -316,9 +317,9 @@ class Loader:
                 rng.bit_generator.state = state  # the very same crop, flip and blur
                 out["clean_image"], _ = train_crop(decode_image(twin["image"], where), box, angles, rng, self.crop)
         else:
-            out["image"], out["angles"] = eval_crop(image, box, self.crop), angles
+            out["image"], out["angles"] = eval_crop(image, box, self._eval_crop), angles
             if self._twin_index is not None:
-                out["clean_image"] = eval_crop(decode_image(self._twin(ex_id, where)["image"], where), box, self.crop)
+                out["clean_image"] = eval_crop(decode_image(self._twin(ex_id, where)["image"], where), box, self._eval_crop)
         return out
 
     def _twin(self, ex_id, where):

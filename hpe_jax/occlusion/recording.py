@@ -8,8 +8,8 @@ Formats (:func:`open_recording` tells them apart):
 (b) **.npz file** -- ``rgb`` [T,H,W,3] uint8, ``depth`` [T,H,W] and optional ``intrinsics`` [fx,fy,cx,cy].
     The depth unit is told by dtype: integer dtypes are millimetres, floating dtypes are metres
     (converted to mm; NaN/inf/<=0 become 0 = invalid). Frame ids are ``0000``, ``0001``, ...
-(c) **BIWI Kinect** -- ``frame_XXXXX_rgb.png`` + ``frame_XXXXX_depth.bin`` (BIWI's run-length depth,
-    see :func:`read_biwi_depth`), with ``depth.cal`` / ``rgb.cal`` when present. BIWI depth is not
+(c) **BIWI Kinect** -- ``frame_XXXXX_rgb.png`` + ``frame_XXXXX_depth.bin`` (BIWI's run-length depth),
+    with ``depth.cal`` / ``rgb.cal`` when present, read by :mod:`hpe_jax.data.biwi` (the one BIWI reader). BIWI depth is not
     registered to the RGB camera: with ``rgb.cal`` present the depth is re-projected into the RGB image
     (:func:`register_depth`), taking ``rgb.cal``'s rotation R / translation T (mm) as the RGB camera's
     pose relative to the depth camera (``X_rgb = R @ X_depth + T``), as the BIWI readme describes.
@@ -26,12 +26,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
-import struct
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from hpe_jax.data import biwi
+from hpe_jax.data.sources import SourceError
 
 KINECT_V1_FOCAL_PX = 575.8  # at 640x480 (BIWI depth.cal: 575.816)
 KINECT_V1_WIDTH = 640
@@ -136,62 +138,33 @@ def read_depth_png(path: Path) -> np.ndarray:
     return img
 
 
-# ----------------------------------------------------------------------------- BIWI depth.bin
+# ----------------------------------------------------------------------------- BIWI depth.bin / .cal
 
 
 def read_biwi_depth(path) -> np.ndarray:
-    """Decode a BIWI Kinect ``*_depth.bin`` file to uint16 HxW millimetres (0 = invalid).
-
-    Layout (little-endian, BIWI readme's ``loadDepthImageCompressed``): int32 width, int32 height,
-    then until width*height pixels are filled: int32 num_empty (zeros), int32 num_full, num_full int16.
-    """
-    path = Path(path)
-    data = path.read_bytes()
-    if len(data) < 8:
-        raise RecordingError(f"{path}: truncated BIWI depth file ({len(data)} bytes)")
-    width, height = struct.unpack_from("<ii", data, 0)
-    if not (0 < width <= 1 << 14 and 0 < height <= 1 << 14):
-        raise RecordingError(f"{path}: implausible BIWI depth size {width}x{height}")
-    n = width * height
-    out = np.zeros(n, np.int16)
-    p, off = 0, 8
-    while p < n:
-        if off + 8 > len(data):
-            raise RecordingError(f"{path}: truncated BIWI depth file at pixel {p} of {n}")
-        num_empty, num_full = struct.unpack_from("<ii", data, off)
-        off += 8
-        if num_empty < 0 or num_full < 0 or p + num_empty + num_full > n:
-            raise RecordingError(f"{path}: corrupt BIWI depth run (empty={num_empty}, full={num_full}) at pixel {p}")
-        if off + 2 * num_full > len(data):
-            raise RecordingError(f"{path}: truncated BIWI depth file at pixel {p} of {n}")
-        p += num_empty
-        out[p : p + num_full] = np.frombuffer(data, "<i2", num_full, off)
-        off += 2 * num_full
-        p += num_full
-    # Negative int16 cannot be a depth: treat as invalid.
-    return np.where(out > 0, out, 0).astype(np.uint16).reshape(height, width)
-
-
-def read_biwi_calibration(path) -> dict:
-    """Parse a BIWI ``depth.cal`` / ``rgb.cal``: K (3 rows), distortion, R (3 rows), T, then ``width height``.
-
-    Returns ``{"K": 3x3, "dist": (n,), "R": 3x3, "T": (3,), "size": (width, height)}``.
-    """
+    """A BIWI Kinect ``*_depth.bin`` file as uint16 HxW millimetres (0 = invalid), read by
+    :func:`hpe_jax.data.biwi.read_depth_bin` (the one BIWI reader)."""
     path = Path(path)
     try:
-        rows = [[float(x) for x in line.split()] for line in path.read_text().splitlines() if line.strip()]
-        K = np.array(rows[0:3], np.float64).reshape(3, 3)
-        dist = np.array(rows[3], np.float64)
-        R = np.array(rows[4:7], np.float64).reshape(3, 3)
-        T = np.array(rows[7], np.float64).reshape(3)
-        width, height = (int(v) for v in rows[8][:2])
-    except (ValueError, IndexError) as e:
+        return biwi.read_depth_bin(path.read_bytes(), str(path))
+    except (OSError, SourceError) as e:
+        raise RecordingError(str(e)) from e
+
+
+def read_biwi_calibration(path) -> biwi.Calibration:
+    """A BIWI ``depth.cal`` / ``rgb.cal``, read by :func:`hpe_jax.data.biwi.parse_calibration`."""
+    path = Path(path)
+    try:
+        return biwi.parse_calibration(path.read_text(), str(path))
+    except (OSError, UnicodeDecodeError, SourceError) as e:
         raise RecordingError(f"{path}: not a BIWI calibration file ({e})") from e
-    return {"K": K, "dist": dist, "R": R, "T": T, "size": (width, height)}
 
 
-def _intrinsics_from_K(K: np.ndarray, size: tuple[int, int]) -> Intrinsics:
-    return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), *size)
+def _intrinsics_of(cal: biwi.Calibration, where: Path) -> Intrinsics:
+    if cal.size is None:
+        raise RecordingError(f"{where}: no 'width height' line, so the image size of its intrinsics is unknown")
+    k = cal.intrinsics
+    return Intrinsics(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), *cal.size)
 
 
 def register_depth(depth_mm: np.ndarray, depth_K: Intrinsics, rgb_K: Intrinsics, R: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -280,16 +253,16 @@ def _open_biwi_dir(d: Path, register: bool = True) -> Recording:
     intr = None
     transform = None
     if rgb_cal is not None:
-        intr = _intrinsics_from_K(rgb_cal["K"], rgb_cal["size"])
+        intr = _intrinsics_of(rgb_cal, d / "rgb.cal")
         if register:
             depth_K = (
-                _intrinsics_from_K(depth_cal["K"], depth_cal["size"])
+                _intrinsics_of(depth_cal, d / "depth.cal")
                 if depth_cal is not None
-                else Intrinsics.kinect_v1_default(*rgb_cal["size"])
+                else Intrinsics.kinect_v1_default(intr.width, intr.height)
             )
-            transform = (depth_K, intr, rgb_cal["R"], rgb_cal["T"])
+            transform = (depth_K, intr, rgb_cal.rotation, rgb_cal.translation)
     elif depth_cal is not None:
-        intr = _intrinsics_from_K(depth_cal["K"], depth_cal["size"])
+        intr = _intrinsics_of(depth_cal, d / "depth.cal")
 
     def load(fid: str):
         rgb = read_rgb_png(d / f"frame_{fid}_rgb.png")

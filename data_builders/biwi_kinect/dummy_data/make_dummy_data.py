@@ -31,12 +31,13 @@ RGB_T = np.array([-24.0198, 5.8896, -13.2308])
 DEPTH_K = np.array([[575.816, 0, 320], [0, 575.816, 240], [0, 0, 1]])
 
 # (sequence, frame number, yaw, pitch, roll in degrees, head centre mm in the depth camera frame).
-# 01 and 15 are in TRAIN70_SEQUENCES, 02 in TEST30_SEQUENCES.
+# 01, 05 and 15 are in TRAIN70_SEQUENCES, 02 in TEST30_SEQUENCES; 01, 02, 05 in test_01_05, 15 is not.
 SAMPLES = (
     ("01", 3, 10.0, -5.0, 2.0, (43.4, -30.7, 906.9)),
     ("01", 4, 35.0, 12.0, -8.0, (60.0, -20.0, 950.0)),
     ("02", 3, -50.0, 20.0, 5.0, (-80.0, 10.0, 1000.0)),
     ("02", 7, 0.5, -40.0, 25.0, (0.0, 40.0, 850.0)),
+    ("05", 12, 20.0, 8.0, -3.0, (-30.0, 0.0, 980.0)),
     ("15", 3, -70.0, 3.0, -15.0, (20.0, -50.0, 1100.0)),
 )
 
