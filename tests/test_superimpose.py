@@ -107,3 +107,63 @@ def test_spoon_levels_increase_strictly_on_synthetic_faces(tmp_path, monkeypatch
             means[k] += res.occluded_fraction / n
     assert np.all(np.diff(means) > 0.01), means
     assert 0.0 < means[0] < means[-1] < 1.0
+
+
+# ----------------------------------------------------------------------------- recorded placement
+
+
+def _recording(tmp_path, rect=(60, 80, 100, 120), face=(40, 30, 120, 110)):
+    """An .npz RGB-D recording: frame 0 the face plane (1000 mm) before a wall, then an object at 600 mm."""
+    h, w = 120, 160
+    rgb = np.zeros((3, h, w, 3), np.uint8)
+    depth = np.full((3, h, w), 2000, np.uint16)
+    rgb[:] = (90, 90, 90)
+    x0, y0, x1, y1 = face
+    rgb[:, y0:y1, x0:x1] = (180, 150, 130)
+    depth[:, y0:y1, x0:x1] = 1000
+    for i, colour in ((1, (200, 30, 30)), (2, (30, 200, 30))):
+        rx0, ry0, rx1, ry1 = rect if i == 1 else (rect[0] - 20, rect[1] - 40, rect[2] - 20, rect[3] - 40)
+        rgb[i, ry0:ry1, rx0:rx1] = colour
+        depth[i, ry0:ry1, rx0:rx1] = 600
+    np.savez(tmp_path / "rec.npz", rgb=rgb, depth=depth, face_boxes=np.array(face))
+    return tmp_path / "rec.npz"
+
+
+def test_recorded_placement_keeps_the_occluder_where_it_was_recorded(tmp_path):
+    from hpe_jax.occlusion.extract import extract_recording
+    from hpe_jax.occlusion.superimpose import paste_recorded
+
+    occs = extract_recording(_recording(tmp_path), kind="box", keep_masks=False).occluders
+    assert len(occs) == 2
+    red = occs[0]
+    assert red.meta["face_box"] == [40, 30, 120, 110] and red.meta["crop_box"] == [60, 80, 100, 120]
+    img = _grey(200, 200)
+    # Target face box twice as wide, as tall: x scales by 2, y by 1. The part of the object below the
+    # recorded face box (rows 110-119) is not in the recorded face-box region, so it is not pasted.
+    res = paste_recorded(img, (20, 40, 180, 120), red)
+    want = np.zeros((200, 200), bool)
+    want[90:120, 60:140] = True  # x: 20 + (60 - 40) * 2 .. + 40 * 2; y: 40 + (80 - 30) .. + 30
+    iou = (res.occluder_mask & want).sum() / (res.occluder_mask | want).sum()
+    assert iou > 0.95, iou
+    assert not res.occluder_mask[121:].any()
+    np.testing.assert_allclose(res.image[100, 100], (200, 30, 30), atol=2)
+    face = face_region(img.shape, (20, 40, 180, 120))
+    assert res.occluded_fraction == pytest.approx((res.occluder_mask & face).sum() / face.sum())
+
+
+def test_recorded_placement_draws_one_frame_per_example_deterministically(tmp_path):
+    from hpe_jax.occlusion.extract import extract_recording
+
+    lib = OccluderLibrary(None, extract_recording(_recording(tmp_path), kind="box", keep_masks=False).occluders, {}, "x")
+    img, box = _grey(200, 200), (20, 40, 180, 160)
+    names = set()
+    for i in range(12):
+        a = occlude_example(img, box, lib, f"ex{i}", 0, placement="recorded")
+        b = occlude_example(img, box, lib, f"ex{i}", 0, placement="recorded")
+        assert np.array_equal(a.image, b.image) and a.occluder_name == b.occluder_name
+        names.add(a.occluder_name)
+    assert len(names) == 2  # both recorded frames are used
+    with pytest.raises(ValueError, match="placement 'recorded' needs a library cut by hpe_jax.occlusion.extract"):
+        occlude_example(img, box, _lib(), "ex0", 0, placement="recorded")
+    with pytest.raises(ValueError, match="placement must be one of"):
+        occlude_example(img, box, lib, "ex0", 0, placement="centre")

@@ -27,7 +27,7 @@ def clean(tmp_path_factory):
 
 def test_configs_and_split():
     names = [c.name for c in mod.Builder.BUILDER_CONFIGS]
-    assert names == ["clean", "occluded"] + [f"spoon_level_{i}" for i in range(1, 7)]
+    assert names == ["clean", "occluded", "occluded_recorded"] + [f"spoon_level_{i}" for i in range(1, 7)]
 
 
 def test_labels_equal_what_the_generator_wrote(clean):

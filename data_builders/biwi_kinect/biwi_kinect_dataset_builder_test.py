@@ -160,3 +160,22 @@ def test_biwi_eval_crop_is_hopenets_rule_and_square():
     mask = crops.eval_crop(img, [100, 100, 200, 220], spec)[..., 0] > 127
     ys, xs = np.nonzero(mask)
     assert abs((xs.max() - xs.min()) - (ys.max() - ys.min())) <= 1
+
+
+@pytest.mark.skipif(not sources.superimpose_available(), reason="superimpose not available")
+def test_occluded_recorded_pastes_recorded_occluders(clean, tmp_path, monkeypatch):
+    from hpe_jax.occlusion.library import Occluder, write_library
+
+    bar = np.zeros((10, 40, 4), np.uint8)  # recorded over the lower half of a 40 x 40 face box
+    bar[..., :3], bar[..., 3] = (20, 200, 20), 255
+    meta = {"face_box": [0, 0, 40, 40], "crop_box": [0, 25, 40, 35]}
+    lib = write_library(tmp_path / "lib", [Occluder("bar_0", "bar", bar, meta)])
+    monkeypatch.setenv(sources.OCCLUDER_LIBRARY_ENV, str(lib))
+    occ = sources.build_and_read(mod.Builder, tmp_path / "tfds", "occluded_recorded", DUMMY)
+    assert [e["id"] for e in occ["test_01_05"]] == [e["id"] for e in clean["test_01_05"]]
+    for o in occ["test"]:
+        assert o["occluder"] == "bar_0" and 0.1 < o["occluded_fraction"] < 0.5
+        x0, y0, x1, y1 = o["face_box"]
+        image = sources.decode_image(o["image"], o["id"])
+        u, v = int((x0 + x1) / 2), int(y0 + 0.75 * (y1 - y0))  # the bar's recorded place: 25-35 of 40
+        assert image[v, u, 1] > 150 and image[v, u, 0] < 80, o["id"]

@@ -27,7 +27,7 @@ def clean(tmp_path_factory):
 
 
 def test_configs():
-    assert [c.name for c in mod.Builder.BUILDER_CONFIGS] == ["clean", "occluded"]
+    assert [c.name for c in mod.Builder.BUILDER_CONFIGS] == ["clean", "occluded", "occluded_recorded"]
 
 
 def test_ids_skip_flip_and_landmarks_folders(clean):

@@ -261,13 +261,15 @@ class PoseConfig(tfds.core.BuilderConfig):
 
     ``occluder_library``: a library dir (``hpe_jax.occlusion.library`` format); ``None`` means
     ``$HPE_OCCLUDER_LIBRARY`` if set, else the synthetic default library. ``seed`` is combined with each
-    example's id, so the pasted occluder depends only on (config, id).
+    example's id, so the pasted occluder depends only on (config, id). ``placement``: ``"random"`` or
+    ``"recorded"`` (the official generator's: ``hpe_jax.occlusion.superimpose.paste_recorded``).
     """
 
     occlusion: str = "none"
     spoon_level: int = 0
     occluder_library: str | None = None
     seed: int = 0
+    placement: str = "random"
 
     @property
     def occluded(self) -> bool:
@@ -282,6 +284,11 @@ def standard_configs(version: str, *, spoon: bool = True, occluded: bool = True)
             name="occluded", version=version, occlusion="library",
             description="one occluder from the occluder library pasted on the face box per example "
                         f"(deterministic per id); JPEG quality {OCCLUDED_JPEG_QUALITY}"))
+        configs.append(PoseConfig(
+            name="occluded_recorded", version=version, occlusion="library", placement="recorded",
+            description="one recorded occluder frame per example (deterministic per id), kept where it was "
+                        "recorded relative to the face (the official generator's placement; needs a library "
+                        f"cut by hpe_jax.occlusion.extract); JPEG quality {OCCLUDED_JPEG_QUALITY}"))
     if spoon:
         for level in range(1, NUM_SPOON_LEVELS + 1):
             configs.append(PoseConfig(
@@ -342,7 +349,8 @@ def occlude(image_rgb: np.ndarray, face_box, example_id: str, config: PoseConfig
 
     library = occluder_library_for(config)
     if config.occlusion == "library":
-        res = superimpose.occlude_example(image_rgb, face_box, library, example_id, config.seed)
+        res = superimpose.occlude_example(image_rgb, face_box, library, example_id, config.seed,
+                                          placement=config.placement)
     elif config.occlusion == "spoon":
         if not 1 <= config.spoon_level <= len(superimpose.SPOON_LEVEL_SCALES):
             raise ValueError(f"config {config.name!r}: spoon_level {config.spoon_level} out of range")

@@ -9,6 +9,14 @@ Occluded fraction = covered face pixels / face pixels, the face being the render
 given (synthetic data), else the ellipse inscribed in the face box: a documented proxy for real data,
 whose face boxes come from landmarks.
 
+Placement (:data:`PLACEMENTS`): ``"random"`` draws the scale, centre and angle above per example;
+``"recorded"`` is the official ``Synthetic_Occlusion_Generator.m``: the occluder stays where it was
+recorded relative to the face. The recording's face-box region (the occluder's pixels inside the
+recorded face box, zeros elsewhere) is scaled onto the target's face box (x and y separately, as
+the official ``imresize`` to the target crop), using one recorded frame (one library occluder) per
+image, drawn deterministically from the example id. It needs a library cut by
+:mod:`hpe_jax.occlusion.extract`, whose occluders carry ``meta["face_box"]`` and ``meta["crop_box"]``.
+
 Severity study (paper Fig. 7): ``spoon_level_k`` pastes a spoon at ``SPOON_LEVEL_SCALES[k - 1]``.
 Mean % of face pixels covered, 300 synthetic test examples (96 px, default library): 3.3, 7.1, 11.1,
 14.7, 17.9, 19.8 for levels 1..6 (the thin spoon saturates once it overhangs the face).
@@ -29,6 +37,7 @@ SPOON_LEVEL_SCALES: tuple[float, ...] = (0.4, 0.6, 0.8, 1.0, 1.25, 1.5)
 CENTRE_RANGE_X = (0.3, 0.7)
 CENTRE_RANGE_Y = (0.35, 0.75)
 ANGLE_RANGE = (-60.0, 60.0)
+PLACEMENTS = ("random", "recorded")
 
 
 @dataclasses.dataclass
@@ -100,7 +109,13 @@ def paste_occluder(
     lh, lw = layer.shape[:2]
     cx = x0 + centre_rel[0] * (x1 - x0)
     cy = y0 + centre_rel[1] * (y1 - y0)
-    ox, oy = int(round(cx - lw / 2.0)), int(round(cy - lh / 2.0))
+    return _composite(img, layer, int(round(cx - lw / 2.0)), int(round(cy - lh / 2.0)), face, occluder.name)
+
+
+def _composite(img: np.ndarray, layer: np.ndarray, ox: int, oy: int, face: np.ndarray, name: str) -> PasteResult:
+    """Alpha-composite the premultiplied RGBA ``layer`` with its top-left corner at (ox, oy)."""
+    h, w = img.shape[:2]
+    lh, lw = layer.shape[:2]
     # Intersection of the layer with the image.
     ix0, iy0, ix1, iy1 = max(ox, 0), max(oy, 0), min(ox + lw, w), min(oy + lh, h)
     out = img.astype(np.float32)
@@ -113,9 +128,53 @@ def paste_occluder(
         mask[iy0:iy1, ix0:ix1] = alpha[..., 0] >= 0.5
     n_face = int(face.sum())
     if n_face == 0:
-        raise ValueError(f"face region of box {[x0, y0, x1, y1]} is empty in a {w}x{h} image")
+        raise ValueError(f"the face region is empty in a {w}x{h} image")
     frac = float((mask & face).sum()) / n_face
-    return PasteResult(np.clip(out + 0.5, 0, 255).astype(np.uint8), mask, frac, occluder.name)
+    return PasteResult(np.clip(out + 0.5, 0, 255).astype(np.uint8), mask, frac, name)
+
+
+def recorded_boxes(occ: Occluder) -> tuple[np.ndarray, np.ndarray]:
+    """``(face_box, crop_box)`` of an extracted occluder in its recording's frame (x0, y0, x1, y1)."""
+    try:
+        face = np.asarray(occ.meta["face_box"], np.float64).reshape(4)
+        crop = np.asarray(occ.meta["crop_box"], np.float64).reshape(4)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"occluder {occ.name!r} has no recorded face_box / crop_box (placement 'recorded' needs a "
+                         "library cut by hpe_jax.occlusion.extract)") from e
+    rgba = np.asarray(occ.rgba)
+    if face[2] <= face[0] or face[3] <= face[1] or tuple(crop[2:] - crop[:2]) != (rgba.shape[1], rgba.shape[0]):
+        raise ValueError(f"occluder {occ.name!r}: face_box {face.tolist()} / crop_box {crop.tolist()} do not fit "
+                         f"its {rgba.shape[1]}x{rgba.shape[0]} cut-out")
+    return face, crop
+
+
+def paste_recorded(image, face_box, occluder: Occluder, *, face_mask=None) -> PasteResult:
+    """Paste ``occluder`` where it was recorded relative to the face (see the module doc)."""
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"image must be HxWx3 uint8 RGB, got {img.shape} {img.dtype}")
+    tx0, ty0, tx1, ty1 = _box(face_box)
+    face = face_region(img.shape, face_box, face_mask)
+    (fx0, fy0, fx1, fy1), crop = recorded_boxes(occluder)
+    rgba = np.asarray(occluder.rgba)
+    # The recorded face-box region only: occluder pixels outside the recorded face box are dropped.
+    cx0, cy0 = crop[:2].astype(int)
+    kx0, ky0 = max(int(np.ceil(fx0)), cx0), max(int(np.ceil(fy0)), cy0)
+    kx1, ky1 = min(int(np.floor(fx1)), cx0 + rgba.shape[1]), min(int(np.floor(fy1)), cy0 + rgba.shape[0])
+    if kx1 <= kx0 or ky1 <= ky0:
+        return _composite(img, np.zeros((1, 1, 4), np.float32), 0, 0, face, occluder.name)
+    part = rgba[ky0 - cy0 : ky1 - cy0, kx0 - cx0 : kx1 - cx0]
+    a = part[..., 3:].astype(np.float32) / 255.0
+    prem = np.concatenate([part[..., :3].astype(np.float32) * a, a], axis=2)
+    sx, sy = (tx1 - tx0) / (fx1 - fx0), (ty1 - ty0) / (fy1 - fy0)
+    # Destination of the kept part's top-left corner, and the layer that holds the scaled part.
+    dx, dy = tx0 + (kx0 - fx0) * sx, ty0 + (ky0 - fy0) * sy
+    ox, oy = int(np.floor(dx)), int(np.floor(dy))
+    lw, lh = int(np.ceil(dx + part.shape[1] * sx)) - ox, int(np.ceil(dy + part.shape[0] * sy)) - oy
+    m = np.array([[sx, 0.0, dx - ox], [0.0, sy, dy - oy]], np.float64)
+    interp = cv2.INTER_AREA if min(sx, sy) < 1.0 else cv2.INTER_LINEAR
+    layer = cv2.warpAffine(prem, m, (max(lw, 1), max(lh, 1)), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return _composite(img, layer, ox, oy, face, occluder.name)
 
 
 def rng_for_example(example_id: str, seed: int) -> np.random.Generator:
@@ -135,12 +194,16 @@ def occlude_example(
     scale_range=(0.5, 0.9),
     rel_scale: float | None = None,
     face_mask=None,
+    placement: str = "random",
 ) -> PasteResult:
     """Paste one occluder chosen deterministically from (example_id, seed).
 
     Draw order is fixed (occluder, scale, centre, angle) and independent of ``rel_scale``, so the
-    spoon levels place the same spoon at the same spot and angle, only larger.
+    spoon levels place the same spoon at the same spot and angle, only larger. ``placement="recorded"``
+    keeps the drawn occluder where it was recorded (``scale_range`` and ``rel_scale`` do not apply).
     """
+    if placement not in PLACEMENTS:
+        raise ValueError(f"placement must be one of {PLACEMENTS}, got {placement!r}")
     if kinds is None:
         pool = list(library.occluders)
     else:
@@ -149,6 +212,8 @@ def occlude_example(
         raise ValueError(f"occluder library {library.path} is empty")
     rng = rng_for_example(example_id, seed)
     occ = pool[int(rng.integers(len(pool)))]
+    if placement == "recorded":
+        return paste_recorded(image, face_box, occ, face_mask=face_mask)
     drawn_scale = float(rng.uniform(*scale_range))
     centre = (float(rng.uniform(*CENTRE_RANGE_X)), float(rng.uniform(*CENTRE_RANGE_Y)))
     angle = float(rng.uniform(*ANGLE_RANGE))
