@@ -15,7 +15,7 @@ import pytest
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import get_config
 from hpe_jax.data.pipeline import ArraySource, Loader
-from hpe_jax.train import NonFiniteLossError, Trainer, fit, param_group
+from hpe_jax.train import NonFiniteLossError, Trainer, fit, model_meta, param_group
 from tests.helpers.toy_data import toy_examples
 
 REPO = Path(__file__).resolve().parent.parent
@@ -38,8 +38,12 @@ def test_few_steps_reduce_loss_on_a_fixed_batch():
     assert losses[-1] < 0.5 * losses[0], losses
 
 
-def test_parameter_groups_stem_frozen_heads_at_5x():
-    cfg = get_config("smoke", lr=1e-4, lr_mult_stem=0.0)  # stem x0, stages x1, heads x5
+def test_parameter_groups_stem_frozen_heads_at_5x(tmp_path):
+    init = get_config("smoke")  # a frozen stem needs an init: an export of the initial weights
+    st = Trainer(init).init_state()
+    ckpt_lib.export_model(tmp_path / "init", jax.device_get(st.params), jax.device_get(st.batch_stats),
+                          model_meta(init, Trainer(init).model(st)))
+    cfg = get_config("smoke", lr=1e-4, lr_mult_stem=0.0, init_checkpoint=str(tmp_path / "init"))  # stem x0, stages x1, heads x5
     tr = Trainer(cfg)
     state = tr.init_state()
     before = jax.device_get(state.params)
