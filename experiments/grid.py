@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides
+from hpe_jax.configs import PRESETS, Config, add_config_arguments, parse_overrides, require_init
 from hpe_jax.paths import default_workdir, source_checkout
 
 TEACHER = "teacher"
@@ -143,10 +143,10 @@ def sweep_root(sweep: Sweep, workdir) -> Path:
 
 
 def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
-    cfg = get_config(preset, **sweep.base_overrides.get(preset, {}))
+    cfg = PRESETS[preset].replace(**sweep.base_overrides.get(preset, {}))  # validated with the overrides
     if sweep.eval_sets is not None:
         cfg = cfg.replace(eval_sets=sweep.eval_sets(cfg))
-    return cfg.replace(**overrides).validate()
+    return require_init(cfg.replace(**overrides).validate(), needs_teacher=sweep.uses_teacher)
 
 
 def plan(sweep: Sweep, preset: str, workdir, *, seeds: Sequence[int] = (0,), only: Sequence[str] | None = None,

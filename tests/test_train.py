@@ -15,7 +15,7 @@ import pytest
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import get_config
 from hpe_jax.data.pipeline import ArraySource, Loader
-from hpe_jax.train import NonFiniteLossError, Trainer, fit, param_group
+from hpe_jax.train import NonFiniteLossError, Trainer, fit, model_meta, param_group
 from tests.helpers.toy_data import toy_examples
 
 REPO = Path(__file__).resolve().parent.parent
@@ -38,8 +38,12 @@ def test_few_steps_reduce_loss_on_a_fixed_batch():
     assert losses[-1] < 0.5 * losses[0], losses
 
 
-def test_parameter_groups_stem_frozen_heads_at_5x():
-    cfg = get_config("smoke", lr=1e-4, lr_mult_stem=0.0)  # stem x0, stages x1, heads x5
+def test_parameter_groups_stem_frozen_heads_at_5x(tmp_path):
+    init = get_config("smoke")  # a frozen stem needs an init: an export of the initial weights
+    st = Trainer(init).init_state()
+    ckpt_lib.export_model(tmp_path / "init", jax.device_get(st.params), jax.device_get(st.batch_stats),
+                          model_meta(init, Trainer(init).model(st)))
+    cfg = get_config("smoke", lr=1e-4, lr_mult_stem=0.0, init_checkpoint=str(tmp_path / "init"))  # stem x0, stages x1, heads x5
     tr = Trainer(cfg)
     state = tr.init_state()
     before = jax.device_get(state.params)
@@ -64,6 +68,22 @@ def test_frozen_bn_keeps_running_statistics():
         state, _ = tr.train_step(state, fixed_batch(cfg))
         after = jax.device_get(state.batch_stats)["layer1"][0]["bn1"]["mean"]
         assert (not np.array_equal(before, after)) == should_change, mode
+
+
+def test_hopenet_bn_updates_only_stem_and_downsample_statistics():
+    cfg = get_config("smoke", bn_mode="hopenet")
+    tr = Trainer(cfg)
+    state = tr.init_state()
+    before = jax.device_get(state.batch_stats)
+    state, _ = tr.train_step(state, fixed_batch(cfg))
+    after = jax.device_get(state.batch_stats)
+    changed = {jax.tree_util.keystr(path): not np.array_equal(b, a) for (path, b), a in
+               zip(jax.tree_util.tree_flatten_with_path(before)[0], jax.tree_util.tree_leaves(after))}
+    assert changed, "no BatchNorm statistics"
+    for name, did_change in changed.items():
+        is_train_mode = name.startswith("['bn1']") or "['downsample']" in name
+        assert did_change == is_train_mode, name
+    assert sum("['downsample']" in n for n in changed) == 2 * 3  # ResNet-18: 3 projection shortcuts, mean + var
 
 
 def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(tmp_path):

@@ -27,7 +27,7 @@ from typing import Callable, Iterator, Protocol, Sequence
 
 import numpy as np
 
-from hpe_jax.data.crops import CropSpec, eval_crop, train_crop
+from hpe_jax.data.crops import CropSpec, eval_crop, eval_spec_for, train_crop
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 
@@ -269,6 +269,7 @@ class Loader:
             raise DataError(f"{self.source.name}: no examples")
         if self.train and n < self.batch_size:
             raise DataError(f"{self.source.name}: {n} examples is fewer than one batch of {self.batch_size}")
+        self._eval_crop = eval_spec_for(self.source.name, self.crop)  # BIWI: Hopenet's BIWI rule
         self._twin_index = None
         if self.clean_twin is not None:
             self._twin_index = {as_str(self.clean_twin[i]["id"]): i for i in range(len(self.clean_twin))}
@@ -295,9 +296,9 @@ class Loader:
                 rng.bit_generator.state = state  # the very same crop, flip and blur
                 out["clean_image"], _ = train_crop(decode_image(twin["image"], where), box, angles, rng, self.crop)
         else:
-            out["image"], out["angles"] = eval_crop(image, box, self.crop), angles
+            out["image"], out["angles"] = eval_crop(image, box, self._eval_crop), angles
             if self._twin_index is not None:
-                out["clean_image"] = eval_crop(decode_image(self._twin(ex_id, where)["image"], where), box, self.crop)
+                out["clean_image"] = eval_crop(decode_image(self._twin(ex_id, where)["image"], where), box, self._eval_crop)
         return out
 
     def _twin(self, ex_id, where):

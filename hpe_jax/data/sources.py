@@ -31,16 +31,11 @@ import tensorflow_datasets as tfds
 
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.features import make_example, tfds_features
-from hpe_jax.data.images import decode_image, encode_jpeg  # noqa: F401 (decode_image: an old name, below)
+from hpe_jax.data.images import encode_jpeg
 
 OCCLUDED_JPEG_QUALITY = 95
 OCCLUDER_LIBRARY_ENV = "HPE_OCCLUDER_LIBRARY"
 NUM_SPOON_LEVELS = 6
-
-
-# Old names, kept only until hpe_jax/data/biwi.py and the BIWI builder use DataError,
-# images.decode_image and finish_example(angles=...); then delete these lines.
-SourceError = DataError
 
 
 # ----------------------------------------------------------------------------------------------
@@ -233,13 +228,15 @@ class PoseConfig(tfds.core.BuilderConfig):
 
     ``occluder_library``: a library dir (``hpe_jax.occlusion.library`` format); ``None`` means
     ``$HPE_OCCLUDER_LIBRARY`` if set, else the synthetic default library. ``seed`` is combined with each
-    example's id, so the pasted occluder depends only on (config, id).
+    example's id, so the pasted occluder depends only on (config, id). ``placement``: ``"random"`` or
+    ``"recorded"`` (the official generator's: ``hpe_jax.occlusion.superimpose.paste_recorded``).
     """
 
     occlusion: str = "none"
     spoon_level: int = 0
     occluder_library: str | None = None
     seed: int = 0
+    placement: str = "random"
 
     @property
     def occluded(self) -> bool:
@@ -254,6 +251,11 @@ def standard_configs(version: str, *, spoon: bool = True, occluded: bool = True)
             name="occluded", version=version, occlusion="mixed",
             description="one occluder from the occluder library pasted on the face box per example "
                         f"(deterministic per id); JPEG quality {OCCLUDED_JPEG_QUALITY}"))
+        configs.append(PoseConfig(
+            name="occluded_recorded", version=version, occlusion="mixed", placement="recorded",
+            description="one recorded occluder frame per example (deterministic per id), kept where it was "
+                        "recorded relative to the face (the official generator's placement; needs a library "
+                        f"cut by hpe_jax.occlusion.extract); JPEG quality {OCCLUDED_JPEG_QUALITY}"))
     if spoon:
         for level in range(1, NUM_SPOON_LEVELS + 1):
             configs.append(PoseConfig(
@@ -317,7 +319,7 @@ def paste_occluder(image_rgb: np.ndarray, face_box, example_id: str, config: Pos
 
     if config.occlusion == "mixed":
         return superimpose.occlude_example(image_rgb, face_box, library, example_id, config.seed,
-                                           face_mask=face_mask)
+                                           face_mask=face_mask, placement=config.placement)
     if config.occlusion == "spoon":
         if not 1 <= config.spoon_level <= len(superimpose.SPOON_LEVEL_SCALES):
             raise ValueError(f"config {config.name!r}: spoon_level {config.spoon_level} out of range")
@@ -335,15 +337,14 @@ def occlude(image_rgb: np.ndarray, face_box, example_id: str, config: PoseConfig
 
 
 def finish_example(
-    *, config: PoseConfig, id: str, image_bytes: bytes, image_rgb: np.ndarray, angles=None, face_box,
-    landmarks=None, pose=None,
+    *, config: PoseConfig, id: str, image_bytes: bytes, image_rgb: np.ndarray, angles, face_box,
+    landmarks=None,
 ) -> dict:
     """The example in the shared layout: clean keeps the bytes, occluded configs paste an occluder.
 
     ``angles``: (yaw, pitch, roll) in degrees, stored as the ``yaw`` / ``pitch`` / ``roll`` features.
-    ``pose`` is the old name of ``angles`` (the BIWI builder's, until it is switched).
     """
-    yaw, pitch, roll = (float(v) for v in (angles if angles is not None else pose))
+    yaw, pitch, roll = (float(v) for v in angles)
     if config.occluded:
         occ = occlude(image_rgb, face_box, id, config)
         return make_example(id=id, image=occ.image, yaw=yaw, pitch=pitch, roll=roll, face_box=face_box,
