@@ -185,3 +185,34 @@ def reliability_curve(tables: dict[str, Sequence[dict]], ax=None, title: str = "
             out.parent.mkdir(parents=True, exist_ok=True)
             fig.savefig(out, dpi=120)
     return fig
+
+
+def robustness_curve(lines: dict[str, Sequence[tuple[float, float]]], points: dict[str, tuple[float, float]] | None = None,
+                     ax=None, title: str = "Robustness to occlusion", ylabel: str = "mean MAE (deg)",
+                     points_label: str = "mixed occluders", path=None):
+    """Error against the % of face covered, one line per model (:func:`hpe_jax.robustness.curve_lines`).
+
+    ``lines``: per model the (coverage %, error) points of the clean set and the spoon levels, joined;
+    ``points``: per model one unjoined point (the mixed-occluder set) as a hollow marker of the same colour.
+    With ``path`` the figure is also written as ``path`` with the suffixes ``.png`` and ``.pdf``.
+    """
+    fig, ax = _axes(ax, (5.5, 3.6))
+    for name, xy in lines.items():
+        xy = sorted(xy)
+        (line,) = ax.plot([p[0] for p in xy], [p[1] for p in xy], marker="o", label=name)
+        if points and name in points:
+            ax.plot(*points[name], marker="D", markersize=7, markerfacecolor="none", color=line.get_color(),
+                    linestyle="none")
+    if points:
+        ax.plot([], [], marker="D", markerfacecolor="none", color="k", linestyle="none", label=points_label)
+    ax.set_xlabel("face pixels covered (%)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    if path is not None:
+        for suffix in (".png", ".pdf"):
+            out = Path(path).with_suffix(suffix)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            fig.savefig(out, dpi=120)
+    return fig

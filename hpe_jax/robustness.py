@@ -1,0 +1,477 @@
+"""Robustness harness: any list of head-pose models on clean, occluded and spoon levels 1-6 of a dataset.
+
+A *model* is one of our exports (evaluated on its own evaluation crop, :func:`hpe_jax.data.crops.eval_crop`
+with the export's ``image_size`` / ``eval_k``) or a registered peer (:mod:`hpe_jax.peers`, its own crop
+rule from the landmarks or the face box). Every model sees the very same occluded images: the builders
+paste the occluder on the FULL image at build time (``data_builders/synthetic_heads`` and
+:func:`hpe_jax.data.sources.finish_example` -> :func:`hpe_jax.data.sources.occlude`), with the occluder,
+scale, centre and angle drawn from ``(example id, seed)`` relative to the face box, before any crop. So
+each model's own crop cuts the same occluded face out of the same pixels.
+
+Each (model, set) result is a JSON-ready dict (MAE per angle and mean, geodesic mean / median, the mean
+``occluded_fraction`` of the kept examples and, for our exports, the bin uncertainty of
+:mod:`hpe_jax.uncertainty`) and is cached under ``<out>/cache/`` keyed by the model's fingerprint (peer:
+its spec), the set and ``max_examples``: adding one model to a study evaluates only that model.
+The command line is ``python -m experiments.robustness``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import re
+import time
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+
+from hpe_jax import uncertainty as unc_lib
+from hpe_jax.bins import in_range_mask
+from hpe_jax.checkpoint import fingerprint, read_model_meta
+from hpe_jax.data.crops import CropSpec, eval_crop
+from hpe_jax.data.pipeline import DatasetRef, as_str, decode_image, open_source
+from hpe_jax.evaluate import mae_metrics
+from hpe_jax.peers import PeerError, get_spec, load_peer
+
+CACHE_VERSION = 1
+NUM_LEVELS = 6
+# Columns of a robustness table: (config name without suffix, column label).
+COLUMNS = (("clean", "clean"), ("occluded", "occluded")) + tuple(
+    (f"spoon_level_{k}", f"L{k}") for k in range(1, NUM_LEVELS + 1))
+METRIC_KEYS = ("yaw", "pitch", "roll", "mean", "geodesic_mean", "geodesic_median", "count", "dropped")
+
+
+class RobustnessError(ValueError):
+    """A model, peer or dataset that cannot be used (the message names it)."""
+
+
+# --------------------------------------------------------------------------------------------- sets
+
+
+def set_specs(dataset: str, split: str = "test", suffix: str = "") -> list[tuple[str, str]]:
+    """``[(column label, "builder/config<suffix>:split")]`` for clean, occluded and spoon levels 1-6.
+
+    ``suffix`` selects a config family, e.g. ``"_smoke"`` for ``synthetic_heads/clean_smoke``.
+    """
+    if not dataset or "/" in dataset or ":" in dataset:
+        raise RobustnessError(f"dataset {dataset!r}: give a builder name such as synthetic_heads or aflw2000_3d")
+    return [(label, f"{dataset}/{config}{suffix}:{split}") for config, label in COLUMNS]
+
+
+@dataclasses.dataclass
+class Sample:
+    """One decoded example: full RGB image, labels and what the crops need."""
+
+    id: str
+    image: np.ndarray
+    angles: np.ndarray  # (yaw, pitch, roll) degrees
+    face_box: np.ndarray
+    landmarks: np.ndarray
+    occluded_fraction: float
+
+
+def iter_samples(source, max_examples: int | None = None) -> Iterator[Sample]:
+    """Decoded examples of a source (the first ``max_examples``), read lazily."""
+    n = len(source) if max_examples is None else min(int(max_examples), len(source))
+    for i in range(n):
+        rec = source[i]
+        ident = as_str(rec["id"])
+        yield Sample(
+            id=ident,
+            image=decode_image(rec["image"], f"{source.name} example {ident!r}"),
+            angles=np.array([rec["yaw"], rec["pitch"], rec["roll"]], np.float64),
+            face_box=np.asarray(rec["face_box"], np.float64),
+            landmarks=np.asarray(rec["landmarks"], np.float64).reshape(-1, 2),
+            occluded_fraction=float(rec["occluded_fraction"]),
+        )
+
+
+def batches(samples: Iterator[Sample], size: int) -> Iterator[list[Sample]]:
+    batch = []
+    for s in samples:
+        batch.append(s)
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+# --------------------------------------------------------------------------------------------- models
+
+
+def export_forward(export_dir, batch_size: int) -> tuple[CropSpec, str, Callable[[np.ndarray], np.ndarray]]:
+    """Our export behind one jitted forward: ``(eval crop, angle mode, crops uint8 [n, S, S, 3] -> logits
+    [n, 3, 66])``; batches are padded to ``batch_size`` so one shape compiles once.
+
+    TODO(merge): the one place that runs our exports here; to be replaced by the runner of
+    ``hpe_jax.inference`` (which returns the logits) when that lands.
+    """
+    import jax
+    from flax import nnx
+
+    from hpe_jax.checkpoint import load_model
+    from hpe_jax.data.pipeline import normalize_images
+
+    model, meta = load_model(export_dir)
+    crop = CropSpec(image_size=int(meta.get("image_size", CropSpec.image_size)),
+                    eval_k=float(meta.get("eval_k", CropSpec.eval_k)))
+    graphdef, state = nnx.split(model)
+
+    @jax.jit
+    def logits_of(state, images_uint8):
+        _, logits = nnx.merge(graphdef, state)(normalize_images(images_uint8), train=False)
+        return logits
+
+    def run(crops: np.ndarray) -> np.ndarray:
+        n = len(crops)
+        padded = np.zeros((batch_size, *crops.shape[1:]), np.uint8)
+        padded[:n] = crops
+        return np.asarray(logits_of(state, padded), np.float64)[:n]
+
+    return crop, str(meta.get("angle_mode", "centre")), run
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelRef:
+    """A model of a study: ``kind`` "export" (``target`` = export dir) or "peer" (``target`` = peer name)."""
+
+    name: str
+    kind: str
+    target: str
+
+    @property
+    def is_export(self) -> bool:
+        return self.kind == "export"
+
+
+def default_export_name(path) -> str:
+    """``.../teacher/model`` -> ``teacher``; any other dir -> its own name."""
+    p = Path(path).absolute()
+    return p.parent.name if p.name == "model" else p.name
+
+
+def parse_checkpoint(arg: str) -> ModelRef:
+    """``PATH`` or ``NAME=PATH`` -> an export :class:`ModelRef` (checked: it must be an export)."""
+    name, sep, path = arg.partition("=")
+    if not sep:
+        name, path = "", arg
+    if sep and not name:
+        raise RobustnessError(f"--checkpoint {arg!r}: empty name before '='")
+    try:
+        read_model_meta(path)
+    except ValueError as e:  # CheckpointError: no model_meta.json
+        raise RobustnessError(f"--checkpoint {path}: {e}") from None
+    return ModelRef(name or default_export_name(path), "export", str(Path(path)))
+
+
+def parse_peers(arg: str | None) -> list[ModelRef]:
+    """``"fsanet,whenet"`` -> peer :class:`ModelRef` s (unknown names raise naming the known ones)."""
+    out = []
+    for name in (n.strip() for n in (arg or "").split(",")):
+        if name:
+            try:
+                get_spec(name)
+            except PeerError as e:
+                raise RobustnessError(str(e)) from None
+            out.append(ModelRef(name, "peer", name))
+    return out
+
+
+def unique_names(models: Sequence[ModelRef]) -> list[ModelRef]:
+    """Models with distinct names (a repeated name gets ``-2``, ``-3``...)."""
+    seen: dict[str, int] = {}
+    out = []
+    for m in models:
+        seen[m.name] = seen.get(m.name, 0) + 1
+        out.append(m if seen[m.name] == 1 else dataclasses.replace(m, name=f"{m.name}-{seen[m.name]}"))
+    return out
+
+
+def model_key(model: ModelRef) -> str:
+    """What identifies a model's predictions: the export's file fingerprint, or the peer's spec."""
+    if model.is_export:
+        return "export:" + fingerprint(model.target)
+    return "peer:" + repr(get_spec(model.target))
+
+
+# --------------------------------------------------------------------------------------------- evaluation
+
+
+def _result(model: ModelRef, set_spec: str, ids, pred, true, frac, dropped: int, seconds: float, unc=None) -> dict:
+    if not ids:
+        raise RobustnessError(f"{set_spec}: no example with all labels in range for {model.name}")
+    out = {
+        "model": model.name, "kind": model.kind, "set": set_spec, "ids": list(ids),
+        "metrics": {k: v for k, v in mae_metrics(pred, true).items() if k in METRIC_KEYS},
+        "occluded_fraction": float(np.mean(frac)), "seconds": float(seconds),
+    }
+    out["metrics"]["dropped"] = int(dropped)
+    if unc is not None:
+        out["uncertainty"] = uncertainty_summary(unc, true)
+    return out
+
+
+def uncertainty_summary(unc: unc_lib.BinUncertainty, true) -> dict:
+    """Mean std / entropy per angle and overall, the Spearman correlations (std vs absolute error) and the
+    reliability table (deciles of the three-angle mean std against the mean absolute error)."""
+    true = np.asarray(true, np.float64).reshape(-1, 3)
+    err = np.abs(unc.angles - true).mean(axis=1)
+    names = ("yaw", "pitch", "roll")
+    return {
+        "std_mean": float(unc.std.mean()),
+        "entropy_mean": float(unc.entropy.mean()),
+        "std": {a: float(unc.std[:, k].mean()) for k, a in enumerate(names)},
+        "spearman": unc_lib.spearman_per_angle(unc, true, "std"),
+        "spearman_entropy": unc_lib.spearman_per_angle(unc, true, "entropy")["mean"],
+        "reliability": unc_lib.reliability_table(unc.score("std"), err),
+    }
+
+
+class Evaluator:
+    """Loads each model once (lazily) and evaluates it on sets, streaming batches of decoded examples."""
+
+    def __init__(self, data_dir=None, *, batch_size: int = 32, peer_dir=None, threads: int | None = None):
+        self.data_dir, self.batch_size, self.peer_dir, self.threads = data_dir, int(batch_size), peer_dir, threads
+        self._loaded: dict[str, object] = {}
+
+    def _load(self, model: ModelRef):
+        if model.name not in self._loaded:
+            if model.is_export:
+                self._loaded[model.name] = export_forward(model.target, self.batch_size)
+            else:
+                try:
+                    self._loaded[model.name] = load_peer(model.target, self.peer_dir, threads=self.threads)
+                except PeerError as e:
+                    raise RobustnessError(str(e)) from None
+        return self._loaded[model.name]
+
+    def evaluate(self, model: ModelRef, source, set_spec: str, max_examples: int | None = None) -> dict:
+        """The result dict of ``model`` on ``source`` (labels outside [-99, 99) dropped, as everywhere)."""
+        runner = self._load(model)
+        t0 = time.perf_counter()
+        ids, pred, true, frac, logits = [], [], [], [], []
+        dropped = 0
+        for batch in batches(iter_samples(source, max_examples), self.batch_size):
+            kept = [s for s in batch if in_range_mask(s.angles)]
+            dropped += len(batch) - len(kept)
+            if not kept:
+                continue
+            if model.is_export:
+                crop, _, run = runner
+                logits.append(run(np.stack([eval_crop(s.image, s.face_box, crop) for s in kept])))
+            else:
+                pred.append(runner.predict([s.image for s in kept], [s.face_box for s in kept],
+                                           [s.landmarks for s in kept]))
+            ids += [s.id for s in kept]
+            true += [s.angles for s in kept]
+            frac += [s.occluded_fraction for s in kept]
+        true_arr = np.asarray(true, np.float64).reshape(-1, 3)
+        unc = None
+        if model.is_export and logits:
+            unc = unc_lib.bin_uncertainty(np.concatenate(logits), mode=runner[1])
+            pred_arr = unc.angles
+        else:
+            pred_arr = np.concatenate(pred) if pred else np.zeros((0, 3))
+        return _result(model, set_spec, ids, pred_arr, true_arr, frac, dropped, time.perf_counter() - t0, unc)
+
+
+# --------------------------------------------------------------------------------------------- cache
+
+
+def cache_key(model_id: str, set_spec: str, max_examples: int | None) -> str:
+    text = json.dumps({"v": CACHE_VERSION, "model": model_id, "set": set_spec, "max_examples": max_examples},
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "model"
+
+
+class ResultCache:
+    """One JSON per (model, set, max_examples) under ``root``, written atomically."""
+
+    def __init__(self, root):
+        self.root = Path(root)
+
+    def path(self, model: ModelRef, key: str) -> Path:
+        return self.root / f"{_slug(model.name)}-{key}.json"
+
+    def get(self, model: ModelRef, key: str) -> dict | None:
+        p = self.path(model, key)
+        if not p.is_file():
+            return None
+        try:
+            return json.loads(p.read_text())
+        except json.JSONDecodeError:
+            return None  # a damaged entry is recomputed
+
+    def put(self, model: ModelRef, key: str, result: dict) -> None:
+        p = self.path(model, key)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_name(p.name + ".tmp")
+        tmp.write_text(json.dumps(result, indent=1))
+        os.replace(tmp, p)
+
+
+@dataclasses.dataclass
+class Study:
+    """Every model on every set of one dataset: ``results[model][column]`` plus cache statistics."""
+
+    dataset: str
+    sets: list[tuple[str, str]]  # (column label, set spec)
+    models: list[ModelRef]
+    results: dict[str, dict[str, dict]]
+    cache_hits: int = 0
+    evaluated: int = 0
+
+
+def open_set(set_spec: str, data_dir=None):
+    """``open_source`` with the pipeline's DataError turned into one :class:`RobustnessError`."""
+    try:
+        return open_source(DatasetRef.parse(set_spec), data_dir)
+    except ValueError as e:  # DataError (not built, no manual dir, no split), builder ValueErrors
+        raise RobustnessError(str(e).strip().splitlines()[0]) from None  # one line: the instructions follow it
+
+
+def run_study(models: Sequence[ModelRef], dataset: str, *, split: str = "test", suffix: str = "",
+              max_examples: int | None = None, data_dir=None, out=None, evaluator: Evaluator | None = None,
+              log: Callable[[str], None] = lambda s: None) -> Study:
+    """Evaluate ``models`` on the clean / occluded / L1..L6 sets of ``dataset``, reusing cached results
+    under ``<out>/cache`` (no cache when ``out`` is None). Sets are opened (and built) only when a model
+    needs them."""
+    if not models:
+        raise RobustnessError("no model to evaluate: give --checkpoint and/or --peers")
+    models = unique_names(models)
+    sets = set_specs(dataset, split, suffix)
+    evaluator = evaluator or Evaluator(data_dir)
+    cache = ResultCache(Path(out) / "cache") if out is not None else None
+    ids = {m.name: model_key(m) for m in models}
+    study = Study(dataset, sets, list(models), {m.name: {} for m in models})
+    for label, spec in sets:
+        source = None
+        for m in models:
+            key = cache_key(ids[m.name], spec, max_examples)
+            hit = cache.get(m, key) if cache else None
+            if hit is not None:
+                study.results[m.name][label] = hit
+                study.cache_hits += 1
+                continue
+            if source is None:
+                source = open_set(spec, data_dir)
+            log(f"{m.name} on {spec} ...")
+            res = evaluator.evaluate(m, source, spec, max_examples)
+            res["column"] = label
+            if cache:
+                cache.put(m, key, res)
+            study.results[m.name][label] = res
+            study.evaluated += 1
+    return study
+
+
+# --------------------------------------------------------------------------------------------- tables
+
+
+def coverage(study: Study) -> dict[str, float]:
+    """Mean % of face pixels covered per column (the same examples for every model; the first model's)."""
+    first = study.results[study.models[0].name]
+    return {label: 100.0 * first[label]["occluded_fraction"] for label, _ in study.sets}
+
+
+def column_headers(study: Study) -> list[str]:
+    cov = coverage(study)
+    return [label if label == "clean" else f"{label} ({cov[label]:.0f}%)" for label, _ in study.sets]
+
+
+def metric_rows(study: Study, metric: str = "mean") -> list[list]:
+    """``[[model, value per column...]]`` of one metric (``mean`` MAE, ``geodesic_mean``...)."""
+    return [[m.name] + [study.results[m.name][label]["metrics"][metric] for label, _ in study.sets]
+            for m in study.models]
+
+
+def uncertainty_rows(study: Study) -> list[list]:
+    """``[[export, "std / rho" per column...]]``: mean predicted std (deg) and Spearman rho (std vs error)."""
+    rows = []
+    for m in study.models:
+        if not m.is_export:
+            continue
+        cells = []
+        for label, _ in study.sets:
+            u = study.results[m.name][label].get("uncertainty")
+            cells.append(f"{u['std_mean']:.2f} / {u['spearman']['mean']['rho']:.2f}" if u else "-")
+        rows.append([m.name] + cells)
+    return rows
+
+
+def markdown(header: Sequence[str], rows: Sequence[Sequence], digits: int = 2) -> str:
+    def cell(v):
+        return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def report_markdown(study: Study) -> str:
+    """The tables of one study: mean MAE, geodesic mean and (our exports) uncertainty."""
+    header = ["model"] + column_headers(study)
+    count = study.results[study.models[0].name][study.sets[0][0]]["metrics"]["count"]
+    parts = [
+        f"## {study.dataset}: mean MAE (deg), column = set (mean % of face covered), {count} examples per set",
+        markdown(header, metric_rows(study, "mean")),
+        f"\n## {study.dataset}: geodesic error, mean (deg)",
+        markdown(header, metric_rows(study, "geodesic_mean")),
+    ]
+    unc = uncertainty_rows(study)
+    if unc:
+        parts += [f"\n## {study.dataset}: uncertainty of our exports, mean predicted std (deg) / Spearman rho "
+                  "(std vs absolute error)", markdown(header, unc)]
+    return "\n".join(parts) + "\n"
+
+
+def csv_rows(study: Study) -> list[dict]:
+    """One flat row per (model, set): every metric, the coverage and the uncertainty summary."""
+    rows = []
+    for m in study.models:
+        for label, spec in study.sets:
+            r = study.results[m.name][label]
+            row = {"model": m.name, "kind": m.kind, "column": label, "set": spec,
+                   "covered_pct": 100.0 * r["occluded_fraction"], **r["metrics"]}
+            u = r.get("uncertainty")
+            row["std_mean"] = u["std_mean"] if u else ""
+            row["entropy_mean"] = u["entropy_mean"] if u else ""
+            row["spearman_rho"] = u["spearman"]["mean"]["rho"] if u else ""
+            rows.append(row)
+    return rows
+
+
+def study_json(study: Study) -> dict:
+    """Everything of a study (per-sample ids left out) for ``robustness_<dataset>.json``."""
+    results = {name: {label: {k: v for k, v in r.items() if k != "ids"} for label, r in per_set.items()}
+               for name, per_set in study.results.items()}
+    return {"dataset": study.dataset, "sets": [{"column": c, "set": s} for c, s in study.sets],
+            "models": [dataclasses.asdict(m) for m in study.models], "coverage_pct": coverage(study),
+            "results": results}
+
+
+def curve_lines(study: Study, metric: str = "mean") -> tuple[dict, dict]:
+    """For :func:`hpe_jax.plotting.robustness_curve`: per model the (coverage %, metric) points of clean
+    and L1..L6, and the separate point of the mixed-occluder set."""
+    cov = coverage(study)
+    lines, points = {}, {}
+    for m in study.models:
+        res = study.results[m.name]
+        lines[m.name] = [(cov[label], res[label]["metrics"][metric]) for label, _ in study.sets if label != "occluded"]
+        if "occluded" in res:
+            points[m.name] = (cov["occluded"], res["occluded"]["metrics"][metric])
+    return lines, points
+
+
+def reliability_by_set(study: Study, model: str, columns: Sequence[str] = ("clean", "occluded")) -> dict:
+    """``{"<model>, <column>": reliability table}`` for :func:`hpe_jax.plotting.reliability_curve`."""
+    return {f"{model}, {c}": study.results[model][c]["uncertainty"]["reliability"] for c in columns
+            if "uncertainty" in study.results[model].get(c, {})}

@@ -1,0 +1,181 @@
+"""The robustness harness: every model on clean, occluded and spoon levels 1-6, tables, plots, cache.
+
+Smoke scale: the synthetic_heads standard configs built with 12 test images (``Builder.SPLIT_SIZES``
+shrunk, in a temporary data dir) and two untrained ResNet-18 exports at 32 px; the peers run when
+../shared holds their ONNX files. The real AFLW2000 sample is built from ``$HPE_MANUAL_DIR``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+
+import numpy as np
+import pytest
+
+import data_builders.synthetic_heads.synthetic_heads_dataset_builder as shb
+from experiments import robustness as cli
+from hpe_jax import robustness as rb
+from hpe_jax.paths import shared_dir
+
+LABELS = [label for _, label in rb.COLUMNS]
+
+
+def _peers() -> str:
+    d = shared_dir()
+    have = d is not None and all((d / "models" / p).is_dir() for p in ("fsanet", "whenet"))
+    return "fsanet,whenet" if have else ""
+
+
+def _export(path, seed: int):
+    from flax import nnx
+
+    from hpe_jax.checkpoint import export_model
+    from hpe_jax.model import create_model
+
+    _, params, stats = nnx.split(create_model(18, seed=seed), nnx.Param, nnx.BatchStat)
+    return export_model(path, params.to_pure_dict(), stats.to_pure_dict(),
+                        {"depth": 18, "image_size": 32, "eval_k": 0.2, "angle_mode": "centre"})
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("robust")
+    exports = {"teacher": _export(root / "teacher" / "model", 1), "student": _export(root / "student" / "model", 2)}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(shb.Builder, "SPLIT_SIZES", {"train": 1, "test": 12})
+        base = ["--data-dir", str(root / "tfds"), "--out", str(root / "out"), "--batch-size", "8"]
+        first = base + ["--checkpoint", str(exports["teacher"])]
+        if _peers():
+            first += ["--peers", _peers()]
+        assert cli.main(first) == 0  # builds the eight sets on first use
+        second = first + ["--checkpoint", f"lsr={exports['student']}"]
+        yield {"root": root, "out": root / "out", "exports": exports, "second": second, "base": base, "mp": mp}
+
+
+@pytest.fixture(scope="module")
+def rerun(world):
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert cli.main(world["second"]) == 0
+    return buf.getvalue()
+
+
+def test_table_has_every_model_on_every_set(world, rerun):
+    doc = json.loads((world["out"] / "robustness_synthetic_heads.json").read_text())
+    models = ["teacher", "lsr", *filter(None, _peers().split(","))]
+    assert [m["name"] for m in doc["models"]] == models
+    assert [s["column"] for s in doc["sets"]] == LABELS
+    for name in models:
+        assert list(doc["results"][name]) == LABELS
+        for label in LABELS:
+            m = doc["results"][name][label]["metrics"]
+            assert m["count"] == 12 and 0 <= m["geodesic_median"] <= 180 and m["mean"] > 0
+    table = (world["out"] / "robustness_synthetic_heads.md").read_text()
+    for name in models:  # one row per model in both the MAE and the geodesic table
+        assert len(re.findall(rf"^\| {name} \|", table, flags=re.M)) >= 2
+    header = table.splitlines()[1]
+    assert all(f"| {label}" in header for label in LABELS)
+    rows = list(filter(None, (world["out"] / "robustness_synthetic_heads.csv").read_text().splitlines()))
+    assert len(rows) == 1 + len(models) * len(LABELS)
+
+
+def test_every_model_sees_the_same_examples_and_coverage_grows_with_level(world, rerun):
+    cache = [json.loads(p.read_text()) for p in (world["out"] / "cache").glob("*.json")]
+    by_set = {}
+    for r in cache:
+        by_set.setdefault(r["set"], []).append(r)
+    for results in by_set.values():
+        assert len({tuple(r["ids"]) for r in results}) == 1
+        assert len({r["occluded_fraction"] for r in results}) == 1
+    cov = json.loads((world["out"] / "robustness_synthetic_heads.json").read_text())["coverage_pct"]
+    assert cov["clean"] == 0 and cov["occluded"] > 0
+    levels = [cov[f"L{k}"] for k in range(1, 7)]
+    assert all(a < b for a, b in zip(levels, levels[1:])), levels
+
+
+def test_rerun_with_one_more_model_evaluates_only_that_one(world, rerun):
+    n_peers = len(list(filter(None, _peers().split(","))))
+    assert f"{len(LABELS)} evaluated, {len(LABELS) * (1 + n_peers)} from the cache" in rerun
+
+
+def test_uncertainty_of_our_exports(world, rerun):
+    doc = json.loads((world["out"] / "robustness_synthetic_heads.json").read_text())
+    for name in ("teacher", "lsr"):
+        for label in LABELS:
+            u = doc["results"][name][label]["uncertainty"]
+            assert u["std_mean"] > 0 and u["spearman"]["mean"]["count"] == 12
+            assert sum(r["count"] for r in u["reliability"]) == 12
+    for peer in filter(None, _peers().split(",")):
+        assert "uncertainty" not in doc["results"][peer]["clean"]
+    assert "Spearman" in (world["out"] / "robustness_synthetic_heads.md").read_text()
+
+
+def test_plots_are_written(world, rerun):
+    out = world["out"]
+    for stem in ("robustness_synthetic_heads", "reliability_synthetic_heads_teacher", "reliability_synthetic_heads_lsr"):
+        for suffix in (".png", ".pdf"):
+            assert (out / f"{stem}{suffix}").stat().st_size > 1000, stem + suffix
+
+
+def test_robustness_curve_draws_one_line_per_model(agg_backend):
+    from hpe_jax import plotting
+
+    lines = {"a": [(0.0, 5.0), (20.0, 8.0), (10.0, 6.0)], "b": [(0.0, 4.0), (10.0, 9.0)]}
+    fig = plotting.robustness_curve(lines, {"a": (15.0, 7.0), "b": (15.0, 10.0)})
+    drawn = [tuple(line.get_xdata()) for line in fig.axes[0].get_lines() if line.get_linestyle() != "None"]
+    assert drawn == [(0.0, 10.0, 20.0), (0.0, 10.0)]  # sorted by coverage, occluded points unjoined
+
+
+@pytest.fixture
+def agg_backend():
+    import matplotlib
+
+    matplotlib.use("Agg")
+
+
+def _error_line(capsys, argv) -> str:
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    return err[0]
+
+
+def test_errors_are_one_line(world, capsys, tmp_path, monkeypatch):
+    base = world["base"]
+    assert "nosuchpeer" in _error_line(capsys, base + ["--peers", "nosuchpeer"])
+    assert str(tmp_path / "missing") in _error_line(capsys, base + ["--checkpoint", str(tmp_path / "missing")])
+    assert "no model" in _error_line(capsys, base)
+    monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "empty"))
+    monkeypatch.setenv("HOME", str(tmp_path))
+    line = _error_line(capsys, ["--dataset", "aflw2000_3d", "--data-dir", str(tmp_path / "tfds"),
+                                "--out", str(tmp_path / "out"), "--checkpoint", str(world["exports"]["teacher"])])
+    assert "aflw2000_3d" in line and "downloaded by hand" in line
+    assert not (tmp_path / "out" / "robustness_aflw2000_3d.md").exists()
+
+
+def test_peers_on_the_real_aflw2000_sample(aflw_sample, tmp_path, monkeypatch):
+    if not _peers():
+        pytest.skip("peer models absent from ../shared/models")
+    manual = tmp_path / "manual" / "aflw2000_3d" / "AFLW2000"
+    manual.mkdir(parents=True)
+    for f in sorted(aflw_sample.iterdir()):
+        os.symlink(f, manual / f.name)
+    monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "manual"))
+    out = tmp_path / "out"
+    argv = ["--dataset", "aflw2000_3d", "--peers", "fsanet,whenet", "--max-examples", "24",
+            "--data-dir", str(tmp_path / "tfds"), "--out", str(out)]
+    assert cli.main(argv) == 0
+    doc = json.loads((out / "robustness_aflw2000_3d.json").read_text())
+    cov = doc["coverage_pct"]
+    levels = [cov[f"L{k}"] for k in range(1, 7)]
+    assert cov["clean"] == 0 and all(a < b for a, b in zip(levels, levels[1:])), levels
+    for peer in ("fsanet", "whenet"):
+        clean, l6 = (doc["results"][peer][c]["metrics"] for c in ("clean", "L6"))
+        assert 0 < clean["count"] <= 24 and clean["mean"] < 15  # real faces: published-model accuracy
+        assert np.isfinite(l6["geodesic_mean"])
+    assert (out / "robustness_aflw2000_3d.png").is_file() and (out / "robustness_aflw2000_3d.pdf").is_file()
