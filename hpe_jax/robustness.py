@@ -103,6 +103,9 @@ def batches(samples: Iterator[Sample], size: int) -> Iterator[list[Sample]]:
 # --------------------------------------------------------------------------------------------- models
 
 
+_FORWARDS: dict = {}  # graphdef -> jitted forward (see export_forward)
+
+
 def export_forward(export_dir, batch_size: int) -> tuple[CropSpec, str, Callable[[np.ndarray], np.ndarray]]:
     """Our export behind one jitted forward: ``(eval crop, angle mode, crops uint8 [n, S, S, 3] -> logits
     [n, 3, 66])``; batches are padded to ``batch_size`` so one shape compiles once.
@@ -120,11 +123,14 @@ def export_forward(export_dir, batch_size: int) -> tuple[CropSpec, str, Callable
     crop = CropSpec(image_size=int(meta.get("image_size", CropSpec.image_size)),
                     eval_k=float(meta.get("eval_k", CropSpec.eval_k)))
     graphdef, state = nnx.split(model)
+    if graphdef not in _FORWARDS:  # exports of one architecture share one compilation
 
-    @jax.jit
-    def logits_of(state, images_uint8):
-        _, logits = nnx.merge(graphdef, state)(normalize_images(images_uint8), train=False)
-        return logits
+        def logits_of(state, images_uint8):
+            _, logits = nnx.merge(graphdef, state)(normalize_images(images_uint8), train=False)
+            return logits
+
+        _FORWARDS[graphdef] = jax.jit(logits_of)
+    logits_of = _FORWARDS[graphdef]
 
     def run(crops: np.ndarray) -> np.ndarray:
         n = len(crops)
