@@ -2,7 +2,7 @@
 
 Smoke scale: the synthetic_heads standard configs built with 12 test images (``Builder.SPLIT_SIZES``
 shrunk, in a temporary data dir) and two untrained ResNet-18 exports at 32 px; the peers run when
-../shared holds their ONNX files. The real AFLW2000 sample is built from ``$HPE_MANUAL_DIR``.
+../shared holds their ONNX files. The real AFLW2000 sample (24 of its 120 pairs) is built from ``$HPE_MANUAL_DIR``.
 """
 
 from __future__ import annotations
@@ -163,11 +163,12 @@ def test_peers_on_the_real_aflw2000_sample(aflw_sample, tmp_path, monkeypatch):
         pytest.skip("peer models absent from ../shared/models")
     manual = tmp_path / "manual" / "aflw2000_3d" / "AFLW2000"
     manual.mkdir(parents=True)
-    for f in sorted(aflw_sample.iterdir()):
-        os.symlink(f, manual / f.name)
+    for mat in sorted(aflw_sample.glob("*.mat"))[:24]:  # 24 of the 120 pairs: eight configs are built
+        for f in (mat, mat.with_suffix(".jpg")):
+            os.symlink(f, manual / f.name)
     monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "manual"))
     out = tmp_path / "out"
-    argv = ["--dataset", "aflw2000_3d", "--peers", "fsanet,whenet", "--max-examples", "24",
+    argv = ["--dataset", "aflw2000_3d", "--peers", "fsanet,whenet",
             "--data-dir", str(tmp_path / "tfds"), "--out", str(out)]
     assert cli.main(argv) == 0
     doc = json.loads((out / "robustness_aflw2000_3d.json").read_text())
