@@ -25,7 +25,8 @@ def end_to_end_row(depth: int, size: int, batch: int, dtype: str, conv_path: str
                    dataset: str, data_dir) -> dict:
     from benchmarks.train_step import random_batch
     from hpe_jax.configs import get_config
-    from hpe_jax.data.pipeline import Loader, open_source
+    from hpe_jax.data.datasets import open_source
+    from hpe_jax.data.pipeline import Loader
     from hpe_jax.model import resolve_conv_path
     from hpe_jax.train import Trainer
 

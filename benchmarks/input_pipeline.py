@@ -36,7 +36,8 @@ def memory_source(n: int, side: int = 96):
 def open_bench_source(kind: str, data_dir, n: int):
     if kind == "memory":
         return memory_source(n)
-    from hpe_jax.data.pipeline import SubsetSource, open_source
+    from hpe_jax.data.datasets import open_source
+    from hpe_jax.data.pipeline import SubsetSource
 
     return SubsetSource(open_source("synthetic_heads/clean:train", data_dir), n)
 

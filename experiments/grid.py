@@ -39,7 +39,11 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from hpe_jax.configs import PRESETS, Config, get_config, parse_overrides
+from hpe_jax.data.datasets import DatasetRef, builder_module, open_source
+from hpe_jax.data.pipeline import DataError
+from hpe_jax.fsutil import write_json_atomic
 from hpe_jax.paths import REPO_ROOT, default_workdir
+from hpe_jax.results import combined_rows, severity_levels
 
 TEACHER = "teacher"
 
@@ -116,12 +120,6 @@ def config_hash(cfg: Config, extra: str = "") -> str:
     return hashlib.sha256((cfg.to_json() + extra).encode()).hexdigest()[:16]
 
 
-def write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
-    os.replace(tmp, path)
-
-
 # ---------------------------------------------------------------------------------------------------
 # Planning.
 
@@ -176,7 +174,6 @@ def estimate_seconds(cfg: Config, n_train: int, n_eval: int, img_per_s: float) -
 
 def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, int | None]:
     """Example counts from built datasets' metadata or the builder's declared sizes (no building)."""
-    from hpe_jax.data.pipeline import DatasetRef, builder_module
     from hpe_jax.paths import default_data_dir
 
     out = {}
@@ -261,8 +258,6 @@ def _done(directory: Path, key: str) -> dict | None:
 
 
 def _result_record(name: str, sweep: Sweep, cfg: Config, key: str, res, wall: float, extra: dict | None = None) -> dict:
-    from experiments.tables import combined_rows
-
     return {
         "cell": name, "sweep": sweep.name, "key": key, "seed": cfg.seed, "config": cfg.to_dict(),
         "eval": res.metrics, "combined": combined_rows(res.metrics), "wall_s": wall, "train_steps": res.steps,
@@ -322,7 +317,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         teacher_export = root / TEACHER / "model"
         teacher_fp = ckpt_lib.fingerprint(teacher_export)
         store_dir = root / "teacher_store"
-        if any(c.cell.student and c.config.beta > 0 and c.config.teacher_mode == "store" for c in cells):
+        if any(c.cell.student and c.config.latent_loss == "store" for c in cells):
             ensure_store(base, teacher_export, store_dir, progress=progress)
     bar = tqdm(cells, desc=f"{sweep.name} cells", unit="cell", disable=not progress, position=0)
     for pc in bar:
@@ -351,9 +346,6 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
 def write_severity_levels(root: Path, cfg: Config) -> None:
     """Mean fraction of face pixels covered per spoon-level evaluation set (the paper's Fig. 7 figures)."""
     import numpy as np
-
-    from experiments.tables import severity_levels
-    from hpe_jax.data.pipeline import open_source
 
     cover = {}
     for _, spec in severity_levels(cfg.eval_sets):
@@ -389,7 +381,6 @@ def main(sweep: Sweep, argv=None) -> int:
 
     enable_compilation_cache()
     seeds = list(range(args.seed, args.seed + args.seeds))
-    from hpe_jax.data.pipeline import DataError
     from hpe_jax.train import NonFiniteLossError
 
     try:

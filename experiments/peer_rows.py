@@ -6,14 +6,13 @@ import datetime
 from pathlib import Path
 
 from hpe_jax.configs import Config
+from hpe_jax.data.datasets import DatasetRef
+from hpe_jax.evaluate import mae_metrics
+from hpe_jax.fsutil import write_json_atomic
+from hpe_jax.peers import evaluate_records, iter_tfds_records, load_peer
 
 
 def evaluate_peers(peers, cfg: Config, root: Path, out=print) -> None:
-    from experiments.grid import write_json_atomic
-    from hpe_jax.data.pipeline import DatasetRef
-    from hpe_jax.evaluate import mae_metrics
-    from hpe_jax.peers import evaluate_records, iter_tfds_records, load_peer
-
     for name in peers:
         peer = load_peer(name)
         ev = {}

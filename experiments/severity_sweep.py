@@ -8,18 +8,13 @@ plot of average MAE per level (``tables/severity_<dataset>.png``).
 import sys
 
 from experiments.grid import Cell, Sweep, main
-from experiments.tables import set_parts
+from hpe_jax.data.datasets import DatasetRef
 
 
 def spoon_sets(cfg):
-    """spoon_level_1..6 (and the clean set) of every dataset the preset evaluates on."""
-    out = []
-    for spec in cfg.eval_sets:
-        builder, config, split = set_parts(spec)
-        if config.startswith("clean"):
-            suffix = config[len("clean"):]
-            out += [f"{builder}/spoon_level_{k}{suffix}:{split}" for k in range(1, 7)]
-    return tuple(out)
+    """spoon_level_1..6 of every clean dataset the preset evaluates on."""
+    refs = [DatasetRef.try_parse(spec) for spec in cfg.eval_sets]
+    return tuple(str(level) for ref in refs if ref and ref.kind == "clean" for level in ref.severity_levels())
 
 
 SWEEP = Sweep(

@@ -18,95 +18,16 @@ import csv
 import dataclasses
 import io
 import json
-import re
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from hpe_jax.data.datasets import DatasetRef
+from hpe_jax.results import Row, load_rows, markdown_table, pair_sets, severity_levels
+
 ANGLES = ("yaw", "pitch", "roll", "mean")
 ANGLE_HEAD = ("Yaw", "Pitch", "Roll", "Avg")
-
-
-# ---------------------------------------------------------------------------------------------------
-# Pairing occluded / clean evaluation sets.
-
-_SET_RE = re.compile(r"^(?P<builder>[^/]+)/(?P<config>[^:]+):(?P<split>.+)$")
-
-
-def set_parts(spec: str):
-    m = _SET_RE.match(spec)
-    if not m:
-        return spec, "", ""
-    return m["builder"], m["config"], m["split"]
-
-
-def pair_sets(names) -> tuple[list[tuple[str, str, str]], list[str]]:
-    """``([(dataset label, occluded set, clean set), ...], unpaired sets)``.
-
-    ``<b>/occluded<suffix>:<split>`` pairs with ``<b>/clean<suffix>:<split>``.
-    """
-    names = list(names)
-    pairs, used = [], set()
-    for occ in names:
-        b, c, s = set_parts(occ)
-        if not c.startswith("occluded"):
-            continue
-        clean = f"{b}/clean{c[len('occluded'):]}:{s}"
-        if clean in names:
-            pairs.append((f"{b}:{s}" if s != "test" else b, occ, clean))
-            used.update((occ, clean))
-    spoon = [n for n in names if set_parts(n)[1].startswith("spoon_level_")]
-    return pairs, [n for n in names if n not in used and n not in spoon]
-
-
-def combined_rows(eval_metrics: dict) -> dict:
-    """Combined (occluded + clean) averages for every pair of sets in one cell's metrics."""
-    from hpe_jax.evaluate import combined_average
-
-    pairs, _ = pair_sets(eval_metrics.keys())
-    return {label: combined_average(eval_metrics[o], eval_metrics[c]) for label, o, c in pairs}
-
-
-# ---------------------------------------------------------------------------------------------------
-# Loading results.
-
-
-@dataclasses.dataclass
-class Row:
-    label: str
-    kind: str  # "teacher" | "cell" | "peer"
-    value: float | None  # the swept parameter
-    runs: list[dict]  # metrics.json records (one per seed)
-
-    def stat(self, set_name: str, key: str):
-        vals = [r["eval"][set_name][key] for r in self.runs if set_name in r["eval"]]
-        if not vals:
-            return None, None
-        return float(np.mean(vals)), (float(np.std(vals)) if len(vals) > 1 else None)
-
-
-def load_rows(root) -> tuple[dict, list[Row]]:
-    root = Path(root)
-    plan_file = root / "plan.json"
-    if not plan_file.is_file():
-        raise FileNotFoundError(f"{root}: no plan.json — run a sweep first, e.g. python -m experiments.alpha_sweep")
-    plan = json.loads(plan_file.read_text())
-    rows: list[Row] = []
-    if plan.get("teacher_row") and (root / "teacher" / "metrics.json").exists():
-        rows.append(Row("Teacher (Hopenet, clean-trained)", "teacher", None, [json.loads((root / "teacher" / "metrics.json").read_text())]))
-    by_cell: dict[str, Row] = {}
-    for c in plan["cells"]:
-        f = root / c["dir"] / "metrics.json"
-        if not f.exists():
-            continue
-        row = by_cell.setdefault(c["name"], Row(c["label"], "cell", c.get("value"), []))
-        row.runs.append(json.loads(f.read_text()))
-    rows.extend(by_cell.values())
-    for f in sorted((root / "peers").glob("*/metrics.json")):
-        rec = json.loads(f.read_text())
-        rows.append(Row(rec.get("label", f.parent.name), "peer", None, [rec]))
-    return plan, rows
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -140,11 +61,13 @@ def _fmt(mean, std, bold=False, tex=False):
 def to_markdown(t: Table) -> str:
     cols = [f"{g} {c}".strip() for g, cs in t.groups for c in cs]
     best = t.best()
-    out = [f"### {t.title}", "", "| Method | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    rows = []
     for label, means, stds in t.rows:
         cells = [_fmt(m, s, bold=(m is not None and b is not None and abs(m - b) < 1e-9 and len(t.rows) > 1))
                  for m, s, b in zip(means, stds, best)]
-        out.append(f"| {label} | " + " | ".join(cells) + " |")
+        rows.append(dict(enumerate([label, *cells])))
+    table = markdown_table(rows, range(len(cols) + 1), header=["Method", *cols])
+    out = [f"### {t.title}", "", table.rstrip("\n")]
     if t.notes:
         out += ["", t.notes]
     return "\n".join(out) + "\n"
@@ -212,25 +135,18 @@ def single_tables(plan: dict, rows: list[Row]) -> list[Table]:
     tables = []
     for s in singles:
         trows = [(r.label, *map(list, zip(*[r.stat(s, k) for k in ANGLES]))) for r in rows]
-        tables.append(Table(name=f"{plan['sweep']}_{set_parts(s)[0]}_{set_parts(s)[1]}", title=f"{plan['sweep']}: MAE (deg) on {s}",
+        ref = DatasetRef.try_parse(s)
+        builder, config = (ref.builder, ref.config) if ref else (s, "")
+        tables.append(Table(name=f"{plan['sweep']}_{builder}_{config}", title=f"{plan['sweep']}: MAE (deg) on {s}",
                             groups=[("", list(ANGLE_HEAD))], rows=trows))
     return tables
-
-
-def severity_levels(names) -> list[tuple[int, str]]:
-    out = []
-    for s in names:
-        m = re.match(r"spoon_level_(\d)", set_parts(s)[1])
-        if m:
-            out.append((int(m.group(1)), s))
-    return sorted(out)
 
 
 def severity_tables(plan: dict, rows: list[Row], root: Path) -> list[Table]:
     names = sorted({s for r in rows for run in r.runs for s in run["eval"]})
     by_builder: dict[str, list[tuple[int, str]]] = {}
     for lvl, s in severity_levels(names):
-        by_builder.setdefault(set_parts(s)[0], []).append((lvl, s))
+        by_builder.setdefault(DatasetRef.parse(s).builder, []).append((lvl, s))
     cover = {}
     f = root / "severity_levels.json"
     if f.exists():

@@ -17,11 +17,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import re
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
+
+from hpe_jax.data.datasets import DatasetRef, open_source
+from hpe_jax.data.pipeline import Loader, SubsetSource
+from hpe_jax.inference import ExportRunner  # also called from here by the notebooks
+from hpe_jax.results import load_rows, markdown_table, pair_sets, set_kind, severity_levels  # markdown_table: likewise
 
 ANGLES = ("yaw", "pitch", "roll", "mean")
 SWEEPS = ("alpha_sweep", "beta_sweep", "severity_sweep")
@@ -85,8 +89,6 @@ def data_dir_of(root) -> Path:
 
 def occluded_clean_pair(root) -> tuple[str, str]:
     """The first (occluded, clean) pair of evaluation sets of a sweep."""
-    from experiments.tables import pair_sets
-
     pairs, _ = pair_sets(eval_sets(root))
     if not pairs:
         raise ValueError(f"{root}: no occluded/clean pair among its evaluation sets {eval_sets(root)}")
@@ -109,24 +111,8 @@ def model_dir(root, cell: str) -> Path:
 # Tidy rows from saved metrics.
 
 
-def set_kind(spec: str) -> tuple[str, int | None]:
-    """``("occluded" | "clean" | "spoon" | "other", spoon level or None)`` of an evaluation set name."""
-    from experiments.tables import set_parts
-
-    config = set_parts(spec)[1]
-    m = re.match(r"spoon_level_(\d+)", config)
-    if m:
-        return "spoon", int(m.group(1))
-    for kind in ("occluded", "clean"):
-        if config.startswith(kind):
-            return kind, None
-    return "other", None
-
-
 def load_sweep(root) -> list[dict]:
     """Every (method, seed, set) MAE of a sweep as tidy rows (see the module docstring)."""
-    from experiments.tables import load_rows
-
     plan, rows = load_rows(root)
     out = []
     for row in rows:
@@ -224,20 +210,6 @@ def best_per_set(rows: Iterable[dict], angle: str = "mean") -> dict[str, dict]:
     return best
 
 
-def markdown_table(rows: Sequence[dict], columns: Sequence[str], digits: int = 2) -> str:
-    """A Markdown table of ``columns`` of ``rows`` (floats rounded; None as '–')."""
-    def fmt(v):
-        if v is None:
-            return "–"
-        if isinstance(v, float):
-            return f"{v:.{digits}f}"
-        return str(v)
-
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(fmt(r.get(c)) for c in columns) + " |" for r in rows]
-    return "\n".join(lines) + "\n"
-
-
 # ---------------------------------------------------------------------------------------------------
 # Running a model export over a dataset: latents, predictions, crops.
 
@@ -261,47 +233,8 @@ class Latents:
         return np.abs(self.predictions - self.angles)
 
 
-_FORWARDS: dict = {}  # (graphdef, angle mode) -> jitted forward
-
-
-class ExportRunner:
-    """A model export behind one jitted forward: ``run(uint8 crops) -> (latents, angles)``."""
-
-    def __init__(self, export_dir):
-        import jax
-        from flax import nnx
-
-        from hpe_jax.bins import expected_angle
-        from hpe_jax.checkpoint import load_model
-        from hpe_jax.data.crops import CropSpec
-        from hpe_jax.data.pipeline import normalize_images
-
-        model, meta = load_model(export_dir)
-        self.export_dir = Path(export_dir)
-        self.meta = meta
-        self.crop = CropSpec(image_size=int(meta.get("image_size", CropSpec.image_size)),
-                             eval_k=float(meta.get("eval_k", CropSpec.eval_k)))
-        graphdef, state = nnx.split(model)
-        mode = meta.get("angle_mode", "centre")
-        key = (graphdef, mode)
-        if key not in _FORWARDS:  # teacher and student share one architecture: compile once for both
-
-            def forward(state, images_uint8):
-                latent, logits = nnx.merge(graphdef, state)(normalize_images(images_uint8), train=False)
-                return latent, expected_angle(logits, mode=mode)
-
-            _FORWARDS[key] = jax.jit(forward)
-        self._state, self._forward = state, _FORWARDS[key]
-
-    def run(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        latent, angles = self._forward(self._state, crops)
-        return np.asarray(latent, np.float32), np.asarray(angles, np.float32)
-
-
 def open_set(spec, data_dir=None):
     """A source from a set name (``builder/config:split``) or an already open source."""
-    from hpe_jax.data.pipeline import open_source
-
     return open_source(spec, data_dir) if isinstance(spec, str) else spec
 
 
@@ -309,8 +242,6 @@ def compute_latents(export, source, n: int = 96, *, data_dir=None, name: str | N
                     keep_crops: bool = False) -> Latents:
     """Latents and predictions of a model export (path or :class:`ExportRunner`) on the first ``n``
     examples of ``source`` (a set name or a source), on the model's own evaluation crop."""
-    from hpe_jax.data.pipeline import Loader, SubsetSource
-
     runner = export if isinstance(export, ExportRunner) else ExportRunner(export)
     src = open_set(source, data_dir)
     sub = SubsetSource(src, n)
@@ -319,7 +250,7 @@ def compute_latents(export, source, n: int = 96, *, data_dir=None, name: str | N
     lat, pred, true, ids, crops = [], [], [], [], []
     for batch in loader.epoch(0):
         v = batch["valid"]
-        z, a = runner.run(batch["image"])
+        z, a = runner.latents_and_angles(batch["image"])
         lat.append(z[v])
         pred.append(a[v])
         true.append(batch["angles"][v])
@@ -335,8 +266,6 @@ def compute_latents(export, source, n: int = 96, *, data_dir=None, name: str | N
 def latent_study(teacher, student, occluded_set: str, clean_set: str, n: int = 96, *, data_dir=None) -> dict[str, Latents]:
     """Teacher and student (exports or runners) on the first ``n`` clean and occluded twins:
     ``{"teacher, clean", "teacher, occluded", "student, clean", "student, occluded"}``."""
-    from hpe_jax.data.pipeline import open_source
-
     sets = {"clean": open_source(clean_set, data_dir), "occluded": open_source(occluded_set, data_dir)}
     out = {}
     for who, export in (("teacher", teacher), ("student", student)):
@@ -488,17 +417,10 @@ def map_summary(lat: Latents, xy: np.ndarray, *, k: int = 10, seed: int = 0) -> 
 
 def severity_sets(root) -> list[tuple[int, str]]:
     """``[(level, set name), ...]`` of a sweep's spoon-level evaluation sets, by level."""
-    from experiments.tables import severity_levels
-
     levels = severity_levels(eval_sets(root))
     if not levels:
         raise ValueError(f"{root}: no spoon_level_<k> evaluation set; run `{sweep_command('severity_sweep')}` first")
     return levels
-
-
-def clean_twin_set(spoon_set: str) -> str:
-    """``b/spoon_level_<k><suffix>:split`` -> ``b/clean<suffix>:split`` (the same faces, no occluder)."""
-    return re.sub(r"/spoon_level_\d+", "/clean", spoon_set, count=1)
 
 
 def severity_examples(root, indices: Sequence[int] = (0, 1, 2), *, data_dir=None, size: int = 96,
@@ -511,7 +433,7 @@ def severity_examples(root, indices: Sequence[int] = (0, 1, 2), *, data_dir=None
     data_dir = data_dir or data_dir_of(root)
     levels = severity_sets(root)
     if with_clean:
-        levels = [(0, clean_twin_set(levels[0][1]))] + levels
+        levels = [(0, str(DatasetRef.parse(levels[0][1]).clean_twin()))] + levels
     out = []
     ids: dict[int, str] = {}
     for level, spec in levels:

@@ -71,6 +71,12 @@ class Config:
     best_metric: str | None = None  # keep the best checkpoint by this eval metric, e.g. "mean"
     eval_every_epochs: int = 0  # evaluate on eval_sets every N epochs during training (0: end only)
 
+    @property
+    def latent_loss(self) -> str:
+        """Where the latent loss's target comes from: ``"none"`` (beta = 0, pose loss only), ``"store"``
+        (precomputed teacher latents) or ``"online"`` (the frozen teacher inside the train step)."""
+        return self.teacher_mode if self.beta > 0 else "none"
+
     def crop_spec(self) -> CropSpec:
         return CropSpec(
             image_size=self.image_size, train_k=tuple(self.train_k), eval_k=self.eval_k,

@@ -1,8 +1,9 @@
-"""Atomic directory writes: build in a temporary sibling, rename into place only when complete."""
+"""Atomic writes of files and directories: build in a temporary sibling, rename into place only when complete."""
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import tempfile
@@ -27,3 +28,22 @@ def atomic_directory(out_dir):
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def atomic_write_text(path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary sibling and a rename: readers see the old file or
+    the whole new one, never a part."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_json_atomic(path, obj) -> Path:
+    """``obj`` as indented, key-sorted JSON, written atomically (:func:`atomic_write_text`)."""
+    return atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=True))

@@ -38,7 +38,7 @@ def student_config(cfg: Config, teacher_export, store_dir=None) -> Config:
     # student far from the teacher it should start from.
     return cfg.replace(
         init_checkpoint=str(teacher_export), epochs=epochs, lr=cfg.student_lr or cfg.lr, bn_mode=cfg.student_bn_mode,
-        teacher_store=str(store_dir) if (cfg.beta > 0 and cfg.teacher_mode == "store") else None,
+        teacher_store=str(store_dir) if cfg.latent_loss == "store" else None,
     )
 
 
@@ -67,7 +67,7 @@ def run_two_stage(cfg: Config, workdir, *, progress: bool = True) -> dict:
     workdir = Path(workdir)
     teacher = train_teacher(cfg, workdir / "teacher", progress=progress)
     store_dir = workdir / "teacher_store"
-    if cfg.beta > 0 and cfg.teacher_mode == "store":
+    if cfg.latent_loss == "store":
         ensure_store(cfg, teacher.export, store_dir, progress=progress)
     student = run(student_config(cfg, teacher.export, store_dir), workdir / "student", progress=progress)
     return {"teacher": teacher, "student": student}

@@ -38,6 +38,11 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from hpe_jax.checkpoint import CheckpointError
+from hpe_jax.data.crops import eval_crop
+from hpe_jax.fsutil import atomic_write_text
+from hpe_jax.inference import ExportRunner
+
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
 EXIT_OK, EXIT_SOME_FAILED, EXIT_USAGE = 0, 1, 2
@@ -75,7 +80,7 @@ def load_predictor(peer: str | None, checkpoint: str | None, model_dir=None, thr
 
 
 class CheckpointPredictor:
-    """One of our model exports (:func:`hpe_jax.checkpoint.load_model`) behind the predictor interface.
+    """One of our model exports (:class:`hpe_jax.inference.ExportRunner`) behind the predictor interface.
 
     Faces are cropped with the evaluation crop of :mod:`hpe_jax.data.crops` (Hopenet's loosened box, k and
     size from the export's ``model.json``), ImageNet-normalised, and decoded with the export's expected-angle
@@ -83,41 +88,20 @@ class CheckpointPredictor:
     """
 
     def __init__(self, path):
-        import jax
-
-        from hpe_jax.bins import expected_angle
-        from hpe_jax.checkpoint import CheckpointError, load_model
-        from hpe_jax.data.crops import CropSpec
-        from hpe_jax.data.pipeline import normalize_images
-
         try:
-            model, meta = load_model(path)
+            self.runner = ExportRunner(path)
         except (CheckpointError, OSError, KeyError) as e:
             raise UsageError(f"--checkpoint {path}: {e}") from e
-        from flax import nnx
-
-        self.name = str(meta.get("name") or Path(path).name)
-        self.crop = CropSpec(image_size=int(meta.get("image_size", CropSpec.image_size)),
-                             eval_k=float(meta.get("eval_k", CropSpec.eval_k)))
-        graphdef, state = nnx.split(model)
-        mode = meta.get("angle_mode", "centre")
-
-        def forward(state, images_uint8):
-            _, logits = nnx.merge(graphdef, state)(normalize_images(images_uint8), train=False)
-            return expected_angle(logits, mode=mode)
-
-        self._state, self._forward = state, jax.jit(forward)
+        self.name = str(self.runner.meta.get("name") or Path(path).name)
+        self.crop = self.runner.crop
 
     def predict(self, images_rgb, boxes, landmarks=None) -> np.ndarray:
-        from hpe_jax.data.crops import eval_crop
-
         n = len(images_rgb)
         if n == 0:
             return np.zeros((0, 3))
         crops = np.stack([eval_crop(img, box, self.crop) for img, box in zip(images_rgb, boxes)])
-        padded = 1 << (n - 1).bit_length()
-        crops = np.concatenate([crops, np.zeros((padded - n, *crops.shape[1:]), crops.dtype)])
-        return np.asarray(self._forward(self._state, crops), np.float64)[:n]
+        _, angles = self.runner.run_batched(crops, batch_size=1 << (n - 1).bit_length())
+        return angles.astype(np.float64)
 
 
 def _checkpoint_predictor(checkpoint: str) -> PosePredictor:
@@ -424,12 +408,6 @@ def process_item(run: Run, path: Path) -> ItemReport:
 # --------------------------------------------------------------------------------------------- CLI
 
 
-def _write_json_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def run_predict(inputs: Sequence[str], out_dir, predictor: PosePredictor, box_file: BoxFile | None = None,
                 smooth: int = 1, batch_frames: int = 16, log=print) -> list[ItemReport]:
     """Process every input; writes ``predictions.jsonl``, annotated files and ``summary.json``."""
@@ -443,8 +421,8 @@ def run_predict(inputs: Sequence[str], out_dir, predictor: PosePredictor, box_fi
         reports.append(r)
         log(f"{'ok    ' if r.ok else 'FAILED'} {r.path}: " + (f"{r.faces} face(s), {r.frames} frame(s)" if r.ok else r.error))
     wall = time.perf_counter() - t0
-    _write_json_atomic(out_dir / "predictions.jsonl", "".join(json.dumps(rec) + "\n" for rec in run.records))
-    _write_json_atomic(out_dir / "summary.json", json.dumps([dataclasses.asdict(r) for r in reports], indent=1) + "\n")
+    atomic_write_text(out_dir / "predictions.jsonl", "".join(json.dumps(rec) + "\n" for rec in run.records))
+    atomic_write_text(out_dir / "summary.json", json.dumps([dataclasses.asdict(r) for r in reports], indent=1) + "\n")
     failed = sum(not r.ok for r in reports)
     model_rate = run.faces / run.model_seconds if run.model_seconds > 0 else 0.0
     log(

@@ -35,8 +35,13 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from tqdm.auto import tqdm
 
+from hpe_jax import checkpoint as ckpt_lib
+from hpe_jax.data.datasets import open_source
+from hpe_jax.data.pipeline import Loader
 from hpe_jax.fsutil import atomic_directory
+from hpe_jax.inference import ExportRunner
 
 FORMAT = "hpe_jax.teacher_store"
 VERSION = 1
@@ -148,33 +153,24 @@ def build_store(checkpoint, source, out_dir, *, batch_size: int = 64, dtype: str
                 dataset_info: dict | None = None, overwrite: bool = False, progress: bool = True,
                 num_threads: int = 0) -> TeacherStore:
     """Run the teacher export ``checkpoint`` over ``source`` (a clean split) and write a store."""
-    import jax
-    from flax import nnx
-    from tqdm.auto import tqdm
-
-    from hpe_jax import checkpoint as ckpt_lib
-    from hpe_jax.data.crops import CropSpec
-    from hpe_jax.data.pipeline import Loader, normalize_images
-
     if dtype not in DTYPES:
         raise StoreError(f"dtype must be one of {DTYPES}, got {dtype!r}")
     out_dir = Path(out_dir)
     if out_dir.exists():
         if not overwrite:
             raise StoreError(f"{out_dir} exists (pass --overwrite to replace it)")
-    model, meta = ckpt_lib.load_model(checkpoint)
-    crop = CropSpec(image_size=int(meta["image_size"]), eval_k=float(meta.get("eval_k", 0.2)))
+    runner = ExportRunner(checkpoint)
+    meta, crop = runner.meta, runner.crop
+    # The loader pads the last batch: one batch shape, one compilation.
     loader = Loader(source, batch_size, crop, train=False, num_threads=num_threads)
-    graphdef, state = nnx.split(model)
-    embed = jax.jit(lambda st, x: nnx.merge(graphdef, st).embed(normalize_images(x), train=False))
-    n, dim = len(source), int(meta["latent_dim"])
+    n, dim = len(source), runner.latent_dim
     with atomic_directory(out_dir) as tmp:
         latents = np.lib.format.open_memmap(tmp / "latents.npy", mode="w+", dtype=np.dtype(dtype), shape=(n, dim))
         ids: list[str] = [""] * n
         seen = 0
         for batch in tqdm(loader.epoch(0), total=loader.steps_per_epoch, desc="teacher store", disable=not progress):
             v = batch["valid"]
-            lat = np.asarray(embed(state, batch["image"]))[v]
+            lat = runner.latents_and_angles(batch["image"])[0][v]
             rows = batch["index"][v]
             latents[rows] = lat.astype(dtype)
             for r, i in zip(rows, batch["id"][v]):
@@ -199,8 +195,6 @@ def build_store(checkpoint, source, out_dir, *, batch_size: int = 64, dtype: str
 
 def build_store_for_dataset(checkpoint, dataset: str, out_dir, *, data_dir=None, max_examples=None, **kw) -> TeacherStore:
     """:func:`build_store` over ``NAME/CONFIG:SPLIT`` (built on first use for the synthetic world)."""
-    from hpe_jax.data.pipeline import open_source
-
     src = open_source(dataset, data_dir, max_examples=max_examples)
     info = dict(src.base.builder_info) if hasattr(src, "base") else dict(src.builder_info)
     if max_examples is not None:

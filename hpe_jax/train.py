@@ -29,10 +29,11 @@ from flax import nnx, struct
 from jax.sharding import NamedSharding, PartitionSpec as P
 
 from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.bins import expected_angle
 from hpe_jax.configs import Config, get_config, parse_overrides
-from hpe_jax.data.pipeline import Loader, normalize_images, open_source
+from hpe_jax.data.datasets import DatasetRef, open_source
+from hpe_jax.data.pipeline import ConcatSource, Loader, normalize_images
 from hpe_jax.evaluate import format_row, mae_metrics
+from hpe_jax.inference import latents_and_angles
 from hpe_jax.losses import latent_loss, lsr_loss, pose_loss
 from hpe_jax.model import DTYPES, HeadPoseResNet, create_model
 
@@ -127,7 +128,7 @@ class Trainer:
         self.replicated = NamedSharding(self.mesh, P())
         self.data_sharding = NamedSharding(self.mesh, P("data"))
         self.teacher = None
-        if cfg.beta > 0 and cfg.teacher_mode == "online":
+        if cfg.latent_loss == "online":
             teacher_export = teacher_export or init_export
             if not teacher_export:
                 raise ValueError("teacher_mode='online' needs a teacher export (init_checkpoint)")
@@ -161,14 +162,13 @@ class Trainer:
         x = normalize_images(batch["image"], dtype)
         valid = batch["valid"]
         teacher_latent = None
-        if cfg.beta > 0:
-            if cfg.teacher_mode == "online":
-                t_params, t_stats = self.teacher
-                tmodel = merge_model(self.graphdef, t_params, t_stats)
-                teacher_latent = jax.lax.stop_gradient(
-                    tmodel.embed(normalize_images(batch["clean_image"], dtype), train=False))
-            else:
-                teacher_latent = batch["teacher_latent"]
+        if cfg.latent_loss == "online":
+            t_params, t_stats = self.teacher
+            tmodel = merge_model(self.graphdef, t_params, t_stats)
+            teacher_latent = jax.lax.stop_gradient(
+                tmodel.embed(normalize_images(batch["clean_image"], dtype), train=False))
+        elif cfg.latent_loss == "store":
+            teacher_latent = batch["teacher_latent"]
 
         def loss_fn(params):
             model = merge_model(self.graphdef, params, state.batch_stats)
@@ -198,8 +198,8 @@ class Trainer:
 
     def shard_batch(self, batch: dict) -> dict:
         keys = ["image", "angles", "valid"]
-        if self.cfg.beta > 0:
-            keys.append("clean_image" if self.cfg.teacher_mode == "online" else "teacher_latent")
+        extra = {"none": [], "online": ["clean_image"], "store": ["teacher_latent"]}
+        keys += extra[self.cfg.latent_loss]
         missing = [k for k in keys if k not in batch]
         if missing:
             raise KeyError(f"batch lacks {missing} (beta={self.cfg.beta}, teacher_mode={self.cfg.teacher_mode!r})")
@@ -208,8 +208,8 @@ class Trainer:
     # -- inference ------------------------------------------------------------------------------
     def _predict_fn(self, params, batch_stats, images):
         model = merge_model(self.graphdef, params, batch_stats)
-        latent, logits = model(normalize_images(images, DTYPES[self.cfg.dtype]), train=False)
-        return expected_angle(logits, mode=self.cfg.angle_mode), latent
+        latent, angles = latents_and_angles(model, images, self.cfg.angle_mode, DTYPES[self.cfg.dtype])
+        return angles, latent
 
     def predict(self, state: TrainState, images):
         angles, latent = self._predict(state.params, state.batch_stats, jax.device_put(images, self.data_sharding))
@@ -272,7 +272,7 @@ def fit(
     workdir.mkdir(parents=True, exist_ok=True)
     trainer = trainer or Trainer(cfg)
     eval_loaders = eval_loaders or {}
-    ckpts = TrainCheckpoints_for(cfg, workdir)
+    ckpts = train_checkpoints(cfg, workdir)
     spe = train_loader.steps_per_epoch
     total = cfg.epochs * spe if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * spe)
     log_path = workdir / "metrics.jsonl"
@@ -365,7 +365,7 @@ def enable_compilation_cache(directory=None) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def TrainCheckpoints_for(cfg: Config, workdir: Path) -> ckpt_lib.TrainCheckpoints:
+def train_checkpoints(cfg: Config, workdir: Path) -> ckpt_lib.TrainCheckpoints:
     return ckpt_lib.TrainCheckpoints(workdir / "checkpoints", keep=cfg.keep_checkpoints, best_metric=cfg.best_metric)
 
 
@@ -375,18 +375,16 @@ def TrainCheckpoints_for(cfg: Config, workdir: Path) -> ckpt_lib.TrainCheckpoint
 
 def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
     """The training loader of ``cfg`` (several train sets are concatenated)."""
-    from hpe_jax.data.pipeline import ConcatSource
-
     sources = [open_source(s, cfg.data_dir, max_examples=cfg.max_train_examples) for s in cfg.train_sets]
     source = sources[0] if len(sources) == 1 else ConcatSource(sources)
     crop = cfg.crop_spec()
     clean_twin = None
-    if cfg.beta > 0 and cfg.teacher_mode == "store":
+    if cfg.latent_loss == "store":
         # Store latents are computed on the fixed evaluation crop of the clean twin, so the student
         # must see exactly that crop of the occluded twin: no random loosening, shift, flip or blur.
         crop = dataclasses.replace(crop, train_k=(cfg.eval_k, cfg.eval_k), train_margins=crop.eval_margins,
                                    flip_prob=0.0, blur_prob=0.0, shift=0.0)
-    if cfg.beta > 0 and cfg.teacher_mode == "online":
+    if cfg.latent_loss == "online":
         clean_twin = open_source(cfg.clean_train_set, cfg.data_dir)
     return Loader(source, cfg.batch_size, crop, train=True, seed=cfg.seed, num_threads=cfg.num_threads,
                   teacher=teacher, clean_twin=clean_twin)
@@ -403,7 +401,6 @@ def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, L
 
 def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
     """The store of ``cfg.teacher_store``, checked against the student and its training data."""
-    from hpe_jax.data.pipeline import DatasetRef
     from hpe_jax.teacher import TeacherStore, preprocessing_of
 
     if not cfg.teacher_store:
@@ -423,7 +420,7 @@ def run(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
     """Train ``cfg`` on its datasets and evaluate on its eval sets (with the teacher store if beta > 0)."""
     trainer = Trainer(cfg)
     loader = make_train_loader(cfg)
-    if cfg.beta > 0 and cfg.teacher_mode == "store":
+    if cfg.latent_loss == "store":
         loader.teacher = open_teacher_store(cfg, trainer.latent_dim, loader.source)
     return fit(cfg, workdir, loader, make_eval_loaders(cfg), trainer=trainer, progress=progress)
 

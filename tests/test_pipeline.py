@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from hpe_jax.data.crops import CropSpec, crop_resize, loosen_box, project_points, train_crop
-from hpe_jax.data.pipeline import (ArraySource, ConcatSource, DataError, DatasetRef, Loader, SubsetSource,
-                                   decode_image, make_in_memory_examples, normalize_images)
+from hpe_jax.data.datasets import DatasetRef, open_source
+from hpe_jax.data.pipeline import (ArraySource, ConcatSource, DataError, Loader, SubsetSource, decode_image,
+                                   make_in_memory_examples, normalize_images)
 
 
 def hopenet_train_box(x_min, y_min, x_max, y_max, k):
@@ -103,14 +104,10 @@ def test_errors_name_the_example_and_the_spec():
     with pytest.raises(DataError, match="fewer than one batch"):
         Loader(ArraySource(examples(3)), 4, CropSpec(), train=True)
     with pytest.raises(DataError, match="unknown dataset builder"):
-        from hpe_jax.data.pipeline import open_source
-
         open_source("no_such_builder/clean:test")
 
 
 def test_missing_real_dataset_names_the_manual_download(tmp_path, monkeypatch):
-    from hpe_jax.data.pipeline import open_source
-
     monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "manual"))
     monkeypatch.setenv("HOME", str(tmp_path))
     with pytest.raises(DataError, match="downloaded by hand.*aflw2000_3d"):
@@ -129,8 +126,6 @@ def test_concat_subset_and_normalisation():
 def test_real_builder_is_built_from_the_manual_dir_on_first_use(tmp_path, monkeypatch):
     import shutil
     from pathlib import Path
-
-    from hpe_jax.data.pipeline import Loader, open_source
 
     dummy = Path(__file__).resolve().parent.parent / "data_builders" / "aflw2000_3d" / "dummy_data" / "AFLW2000"
     shutil.copytree(dummy, tmp_path / "manual" / "aflw2000_3d" / "AFLW2000")

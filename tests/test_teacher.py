@@ -108,7 +108,8 @@ def two_stage(tmp_path_factory):
 
 
 def test_latent_loss_pulls_occluded_student_latents_to_the_clean_teacher(two_stage):
-    from hpe_jax.data.pipeline import Loader, open_source
+    from hpe_jax.data.datasets import open_source
+    from hpe_jax.data.pipeline import Loader
 
     base, teacher, students, _ = two_stage
     occ = Loader(open_source("synthetic_heads/occluded_smoke:test", base.data_dir), 32, base.crop_spec(), train=False)

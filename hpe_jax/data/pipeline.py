@@ -1,7 +1,8 @@
 """One input pipeline for every builder: decode, crop, resize, label, batch — deterministic and resumable.
 
 A *source* is random access over examples in the shared feature layout (:mod:`hpe_jax.data.features`):
-a built TFDS dataset read with ``tfds.data_source`` (no TensorFlow), or an in-memory list.
+a built TFDS dataset read with ``tfds.data_source`` (no TensorFlow; opened by name through
+:mod:`hpe_jax.data.datasets`), or an in-memory list.
 
 :class:`Loader` turns a source into numpy batches::
 
@@ -21,9 +22,7 @@ import collections
 import concurrent.futures as futures
 import dataclasses
 import hashlib
-import importlib
 import os
-from pathlib import Path
 from typing import Callable, Iterator, Protocol, Sequence
 
 import cv2
@@ -102,117 +101,6 @@ class ConcatSource:
             raise IndexError(index)
         k = int(np.searchsorted(self._offsets, index, side="right") - 1)
         return self.parts[k][index - int(self._offsets[k])]
-
-
-@dataclasses.dataclass
-class TfdsSource:
-    """A split of a built TFDS dataset, read through ``tfds.data_source`` (array_record, no TF)."""
-
-    data_source: object
-    name: str
-    builder_info: dict
-
-    def __len__(self):
-        return len(self.data_source)
-
-    def __getitem__(self, index):
-        return self.data_source[int(index)]
-
-
-# ---------------------------------------------------------------------------------------------------
-# Datasets by name: "<builder>/<config>:<split>", e.g. "synthetic_heads/occluded:test".
-
-SYNTHETIC_BUILDERS = ("synthetic_heads",)  # built on first use: no download needed
-
-
-@dataclasses.dataclass(frozen=True)
-class DatasetRef:
-    builder: str
-    config: str
-    split: str
-
-    @classmethod
-    def parse(cls, spec: str) -> "DatasetRef":
-        try:
-            name, split = spec.split(":") if ":" in spec else (spec, "test")
-            builder, config = name.split("/")
-        except ValueError:
-            raise DataError(f"dataset spec {spec!r} must look like 'builder/config:split', e.g. 'synthetic_heads/clean:test'") from None
-        return cls(builder, config, split)
-
-    @property
-    def tfds_name(self) -> str:
-        return f"{self.builder}/{self.config}"
-
-    def __str__(self):
-        return f"{self.builder}/{self.config}:{self.split}"
-
-
-def builder_module(builder: str):
-    try:
-        return importlib.import_module(f"data_builders.{builder}.{builder}_dataset_builder")
-    except ModuleNotFoundError as e:
-        if e.name and e.name.startswith("data_builders"):
-            raise DataError(f"unknown dataset builder {builder!r}: no module data_builders.{builder}") from None
-        raise
-
-
-def manual_dir_for(builder: str) -> Path | None:
-    """Manual-download dir: ``$HPE_MANUAL_DIR/<builder>`` or ``~/tensorflow_datasets/downloads/manual/<builder>``."""
-    roots = [os.environ.get("HPE_MANUAL_DIR"), str(Path.home() / "tensorflow_datasets" / "downloads" / "manual")]
-    for r in roots:
-        if r and (Path(r) / builder).exists():
-            return Path(r) / builder
-    return None
-
-
-def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=None):
-    """The TFDS builder of ``ref``, built into ``data_dir`` if it is not yet (synthetic: always possible)."""
-    import tensorflow_datasets as tfds
-
-    mod = builder_module(ref.builder)
-    try:
-        builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
-    except ValueError as e:
-        raise DataError(f"{ref}: {e}") from None
-    if builder.is_prepared() if hasattr(builder, "is_prepared") else Path(builder.data_dir).joinpath("dataset_info.json").exists():
-        return builder
-    if not build:
-        raise DataError(f"{ref}: not built in {data_dir}")
-    if ref.builder not in SYNTHETIC_BUILDERS:
-        manual_dir = Path(manual_dir) if manual_dir else manual_dir_for(ref.builder)
-        if manual_dir is None:
-            instructions = getattr(mod.Builder, "MANUAL_DOWNLOAD_INSTRUCTIONS", "")
-            raise DataError(
-                f"{ref}: the dataset must be downloaded by hand and is not built in {data_dir}. "
-                f"Put the files in $HPE_MANUAL_DIR/{ref.builder}/ (or ~/tensorflow_datasets/downloads/manual/"
-                f"{ref.builder}/).\n{instructions.strip()}"
-            )
-        cfg = tfds.download.DownloadConfig(manual_dir=str(manual_dir))
-    else:
-        cfg = None
-    builder.download_and_prepare(download_config=cfg)
-    return builder
-
-
-def open_source(spec: str | DatasetRef, data_dir=None, *, build: bool = True, max_examples: int | None = None) -> Source:
-    """Open ``builder/config:split`` as a random-access source (building it first if needed)."""
-    import tensorflow_datasets as tfds
-
-    from hpe_jax.paths import default_data_dir
-
-    ref = DatasetRef.parse(spec) if isinstance(spec, str) else spec
-    data_dir = Path(data_dir) if data_dir else default_data_dir()
-    builder = ensure_built(ref, data_dir, build=build)
-    splits = builder.info.splits
-    if ref.split not in splits:
-        raise DataError(f"{ref}: no split {ref.split!r} (has {sorted(splits.keys())})")
-    ds = tfds.data_source(ref.tfds_name, split=ref.split, data_dir=str(data_dir))
-    info = {"name": builder.info.name, "config": ref.config, "version": str(builder.info.version), "split": ref.split}
-    src: Source = TfdsSource(ds, str(ref), info)
-    if max_examples is not None:
-        src = SubsetSource(src, int(max_examples))
-    return src
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -423,7 +311,6 @@ def make_in_memory_examples(images: Sequence[np.ndarray], angles: np.ndarray, bo
 
 
 __all__ = [
-    "ArraySource", "SubsetSource", "ConcatSource", "TfdsSource", "DatasetRef", "Loader", "CropSpec", "DataError",
-    "open_source", "ensure_built", "normalize_images", "decode_image", "make_in_memory_examples",
-    "IMAGENET_MEAN", "IMAGENET_STD", "Callable",
+    "ArraySource", "SubsetSource", "ConcatSource", "Loader", "CropSpec", "DataError",
+    "normalize_images", "decode_image", "make_in_memory_examples", "IMAGENET_MEAN", "IMAGENET_STD", "Callable",
 ]

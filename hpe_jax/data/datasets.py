@@ -1,0 +1,195 @@
+"""Datasets by name: ``<builder>/<config>:<split>`` (e.g. ``synthetic_heads/occluded_smoke:test``).
+
+:class:`DatasetRef` is the one type for such names: it parses them and knows the naming scheme of the
+evaluation sets (``occluded<suffix>``, ``clean<suffix>``, ``spoon_level_<k><suffix>``), so no caller
+edits the strings. The registry (``data_builders.<builder>``) and build-on-first-use live here too:
+:func:`open_source` opens a split as a random-access source, building it first when needed (the
+synthetic builders always can; the real ones need their manual download).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import os
+import re
+from pathlib import Path
+
+import tensorflow_datasets as tfds
+
+from hpe_jax.data.pipeline import DataError, Source, SubsetSource
+from hpe_jax.paths import default_data_dir
+
+SYNTHETIC_BUILDERS = ("synthetic_heads",)  # built on first use: no download needed
+KINDS = ("occluded", "clean")  # config prefixes of the twin sets; spoon_level_<k> is the third kind
+SEVERITY_LEVELS = tuple(range(1, 7))  # the paper's six spoon sizes
+_SPOON = re.compile(r"spoon_level_(\d+)")
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetRef:
+    builder: str
+    config: str
+    split: str
+
+    @classmethod
+    def parse(cls, spec: str) -> "DatasetRef":
+        try:
+            name, split = spec.split(":") if ":" in spec else (spec, "test")
+            builder, config = name.split("/")
+        except ValueError:
+            raise DataError(f"dataset spec {spec!r} must look like 'builder/config:split', e.g. 'synthetic_heads/clean:test'") from None
+        return cls(builder, config, split)
+
+    @classmethod
+    def try_parse(cls, name: str) -> "DatasetRef | None":
+        """The ref of a full ``builder/config:split`` name, or None for a name of another shape (result
+        tables pass such names through as they are)."""
+        if ":" not in name:
+            return None
+        try:
+            return cls.parse(name)
+        except DataError:
+            return None
+
+    @property
+    def tfds_name(self) -> str:
+        return f"{self.builder}/{self.config}"
+
+    def __str__(self):
+        return f"{self.builder}/{self.config}:{self.split}"
+
+    # -- the evaluation sets' naming scheme --------------------------------------------------------
+    def _kind_prefix(self) -> tuple[str, int | None, str]:
+        """``(kind, spoon level or None, the config's prefix of that kind)``."""
+        m = _SPOON.match(self.config)
+        if m:
+            return "spoon", int(m.group(1)), m.group(0)
+        for kind in KINDS:
+            if self.config.startswith(kind):
+                return kind, None, kind
+        return "other", None, ""
+
+    @property
+    def kind(self) -> str:
+        """``"occluded" | "clean" | "spoon" | "other"``, from the config's prefix."""
+        return self._kind_prefix()[0]
+
+    @property
+    def level(self) -> int | None:
+        """The spoon level of a ``spoon_level_<k>`` set, else None."""
+        return self._kind_prefix()[1]
+
+    @property
+    def suffix(self) -> str:
+        """What follows the kind in the config (``"_smoke"`` of ``occluded_smoke``); the whole config for
+        an ``other`` set."""
+        return self.config[len(self._kind_prefix()[2]):]
+
+    def with_config(self, config: str) -> "DatasetRef":
+        return dataclasses.replace(self, config=config)
+
+    def clean_twin(self) -> "DatasetRef":
+        """The same faces without the occluder: ``occluded<s>`` / ``spoon_level_<k><s>`` -> ``clean<s>``."""
+        if self.kind == "other":
+            raise DataError(f"{self}: not an occluded, clean or spoon-level set, so it has no clean twin")
+        return self.with_config(f"clean{self.suffix}")
+
+    def severity_level(self, k: int) -> "DatasetRef":
+        """The spoon-level-``k`` twin: ``<kind><s>`` -> ``spoon_level_<k><s>``."""
+        if self.kind == "other":
+            raise DataError(f"{self}: not an occluded, clean or spoon-level set, so it has no spoon-level twins")
+        return self.with_config(f"spoon_level_{int(k)}{self.suffix}")
+
+    def severity_levels(self) -> tuple["DatasetRef", ...]:
+        """The spoon-level twins of every level (1..6)."""
+        return tuple(self.severity_level(k) for k in SEVERITY_LEVELS)
+
+    @property
+    def display_name(self) -> str:
+        """The dataset as a table labels it: the builder, with the split unless it is ``test``."""
+        return self.builder if self.split == "test" else f"{self.builder}:{self.split}"
+
+
+def as_ref(spec: str | DatasetRef) -> DatasetRef:
+    return DatasetRef.parse(spec) if isinstance(spec, str) else spec
+
+
+# ---------------------------------------------------------------------------------------------------
+# The registry and build-on-first-use.
+
+
+@dataclasses.dataclass
+class TfdsSource:
+    """A split of a built TFDS dataset, read through ``tfds.data_source`` (array_record, no TF)."""
+
+    data_source: object
+    name: str
+    builder_info: dict
+
+    def __len__(self):
+        return len(self.data_source)
+
+    def __getitem__(self, index):
+        return self.data_source[int(index)]
+
+
+def builder_module(builder: str):
+    try:
+        return importlib.import_module(f"data_builders.{builder}.{builder}_dataset_builder")
+    except ModuleNotFoundError as e:
+        if e.name and e.name.startswith("data_builders"):
+            raise DataError(f"unknown dataset builder {builder!r}: no module data_builders.{builder}") from None
+        raise
+
+
+def manual_dir_for(builder: str) -> Path | None:
+    """Manual-download dir: ``$HPE_MANUAL_DIR/<builder>`` or ``~/tensorflow_datasets/downloads/manual/<builder>``."""
+    roots = [os.environ.get("HPE_MANUAL_DIR"), str(Path.home() / "tensorflow_datasets" / "downloads" / "manual")]
+    for r in roots:
+        if r and (Path(r) / builder).exists():
+            return Path(r) / builder
+    return None
+
+
+def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=None):
+    """The TFDS builder of ``ref``, built into ``data_dir`` if it is not yet (synthetic: always possible)."""
+    mod = builder_module(ref.builder)
+    try:
+        builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
+    except ValueError as e:
+        raise DataError(f"{ref}: {e}") from None
+    if builder.is_prepared() if hasattr(builder, "is_prepared") else Path(builder.data_dir).joinpath("dataset_info.json").exists():
+        return builder
+    if not build:
+        raise DataError(f"{ref}: not built in {data_dir}")
+    if ref.builder not in SYNTHETIC_BUILDERS:
+        manual_dir = Path(manual_dir) if manual_dir else manual_dir_for(ref.builder)
+        if manual_dir is None:
+            instructions = getattr(mod.Builder, "MANUAL_DOWNLOAD_INSTRUCTIONS", "")
+            raise DataError(
+                f"{ref}: the dataset must be downloaded by hand and is not built in {data_dir}. "
+                f"Put the files in $HPE_MANUAL_DIR/{ref.builder}/ (or ~/tensorflow_datasets/downloads/manual/"
+                f"{ref.builder}/).\n{instructions.strip()}"
+            )
+        cfg = tfds.download.DownloadConfig(manual_dir=str(manual_dir))
+    else:
+        cfg = None
+    builder.download_and_prepare(download_config=cfg)
+    return builder
+
+
+def open_source(spec: str | DatasetRef, data_dir=None, *, build: bool = True, max_examples: int | None = None) -> Source:
+    """Open ``builder/config:split`` as a random-access source (building it first if needed)."""
+    ref = as_ref(spec)
+    data_dir = Path(data_dir) if data_dir else default_data_dir()
+    builder = ensure_built(ref, data_dir, build=build)
+    splits = builder.info.splits
+    if ref.split not in splits:
+        raise DataError(f"{ref}: no split {ref.split!r} (has {sorted(splits.keys())})")
+    ds = tfds.data_source(ref.tfds_name, split=ref.split, data_dir=str(data_dir))
+    info = {"name": builder.info.name, "config": ref.config, "version": str(builder.info.version), "split": ref.split}
+    src: Source = TfdsSource(ds, str(ref), info)
+    if max_examples is not None:
+        src = SubsetSource(src, int(max_examples))
+    return src

@@ -1,0 +1,101 @@
+"""Inference over a saved model export: its crop, its normalisation and one jitted forward.
+
+Every user of a trained model (the analysis notebooks, ``python -m hpe_jax.predict``, the teacher
+store, the trainer's evaluation) runs :func:`latents_and_angles`: uint8 RGB crops, ImageNet-normalised
+on the device, through the network, decoded to degrees with the export's ``angle_mode``.
+:class:`ExportRunner` holds an export behind that forward, jitted once per architecture and decoding
+(a teacher and its students share the compilation); :meth:`ExportRunner.run_batched` runs any number
+of crops in batches of one fixed shape (the last one zero-padded), so nothing recompiles.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+from flax import nnx
+
+from hpe_jax import checkpoint as ckpt_lib
+from hpe_jax.bins import expected_angle
+from hpe_jax.data.crops import CropSpec
+from hpe_jax.data.pipeline import normalize_images
+
+NORMALISATIONS = ("imagenet",)  # what normalize_images does; an export records which one it expects
+
+
+def crop_spec(meta: dict) -> CropSpec:
+    """The evaluation crop an export expects (``image_size``, ``eval_k`` of its ``model.json``)."""
+    return CropSpec(image_size=int(meta.get("image_size", CropSpec.image_size)),
+                    eval_k=float(meta.get("eval_k", CropSpec.eval_k)))
+
+
+def check_normalisation(meta: dict, where) -> None:
+    norm = meta.get("normalisation", "imagenet")
+    if norm not in NORMALISATIONS:
+        raise ckpt_lib.CheckpointError(f"{where}: normalisation {norm!r} is not supported (only {NORMALISATIONS})")
+
+
+def latents_and_angles(model, images_uint8, angle_mode: str = "centre", dtype=None):
+    """The inference forward: uint8 RGB crops ``[B, S, S, 3]`` -> ``(latents [B, D], angles [B, 3])``
+    (degrees, decoded with ``angle_mode``). Pure: call it inside ``jax.jit``."""
+    latent, logits = model(normalize_images(images_uint8, dtype), train=False)
+    return latent, expected_angle(logits, mode=angle_mode)
+
+
+_FORWARDS: dict = {}  # (graphdef, angle mode) -> jitted forward
+
+
+def jitted_forward(graphdef, angle_mode: str):
+    """``forward(state, images_uint8) -> (latents, angles)``, compiled once per (architecture, mode)."""
+    key = (graphdef, angle_mode)
+    if key not in _FORWARDS:
+        _FORWARDS[key] = jax.jit(lambda state, images: latents_and_angles(nnx.merge(graphdef, state), images, angle_mode))
+    return _FORWARDS[key]
+
+
+def run_in_batches(fn, crops: np.ndarray, batch_size: int) -> tuple[np.ndarray, ...]:
+    """``fn`` over ``crops`` in batches of exactly ``batch_size`` (the last zero-padded), each output
+    concatenated over the batches and cut to ``len(crops)`` rows."""
+    if batch_size <= 0:
+        raise ValueError(f"batch_size must be positive, got {batch_size}")
+    crops = np.asarray(crops)
+    n = len(crops)
+    outs = []
+    for start in range(0, n, batch_size):
+        chunk = crops[start:start + batch_size]
+        pad = batch_size - len(chunk)
+        if pad:
+            chunk = np.concatenate([chunk, np.zeros((pad, *chunk.shape[1:]), chunk.dtype)])
+        outs.append([np.asarray(o) for o in fn(chunk)])
+    return tuple(np.concatenate(parts)[:n] for parts in zip(*outs))
+
+
+class ExportRunner:
+    """A model export behind one jitted forward: ``latents_and_angles(uint8 crops) -> (latents, angles)``.
+
+    ``crop`` is the export's evaluation crop (:func:`crop_spec`), ``meta`` its ``model.json``.
+    """
+
+    def __init__(self, export_dir):
+        model, meta = ckpt_lib.load_model(export_dir)
+        check_normalisation(meta, export_dir)
+        self.export_dir = Path(export_dir)
+        self.meta = meta
+        self.crop = crop_spec(meta)
+        self.angle_mode = meta.get("angle_mode", "centre")
+        graphdef, self._state = nnx.split(model)
+        self._forward = jitted_forward(graphdef, self.angle_mode)
+
+    @property
+    def latent_dim(self) -> int:
+        return int(self.meta["latent_dim"])
+
+    def latents_and_angles(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One batch: float32 ``(latents [B, D], angles [B, 3])``; each new batch shape compiles once."""
+        latent, angles = self._forward(self._state, crops)
+        return np.asarray(latent, np.float32), np.asarray(angles, np.float32)
+
+    def run_batched(self, crops: np.ndarray, batch_size: int = 32) -> tuple[np.ndarray, np.ndarray]:
+        """Any number of crops in fixed-shape batches (:func:`run_in_batches`)."""
+        return run_in_batches(self.latents_and_angles, crops, batch_size)
