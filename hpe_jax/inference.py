@@ -56,13 +56,14 @@ def jitted_forward(graphdef, angle_mode: str):
 
 def run_in_batches(fn, crops: np.ndarray, batch_size: int) -> tuple[np.ndarray, ...]:
     """``fn`` over ``crops`` in batches of exactly ``batch_size`` (the last zero-padded), each output
-    concatenated over the batches and cut to ``len(crops)`` rows."""
+    concatenated over the batches and cut to ``len(crops)`` rows (no crops: one batch of padding, so
+    the outputs still have their shapes)."""
     if batch_size <= 0:
         raise ValueError(f"batch_size must be positive, got {batch_size}")
     crops = np.asarray(crops)
     n = len(crops)
     outs = []
-    for start in range(0, n, batch_size):
+    for start in range(0, max(n, 1), batch_size):
         chunk = crops[start:start + batch_size]
         pad = batch_size - len(chunk)
         if pad:

@@ -9,8 +9,6 @@ import pytest
 from hpe_jax import analysis, plotting
 
 
-
-
 @pytest.fixture
 def agg():
     """matplotlib (the notebooks extra) on the Agg backend; figures closed afterwards."""
@@ -267,44 +265,3 @@ def test_figures_draw_what_they_are_given(tmp_path, agg):
     img = np.zeros((48, 48, 3), np.uint8)
     drawn = plotting.with_axes(img, (30, 10, 0))
     assert drawn.any() and not img.any()
-
-
-# ------------------------------------------------------------------ latents from a model export
-
-
-def test_compute_latents_matches_the_predict_path_and_its_own_heads(tmp_path):
-    import cv2
-    from flax import nnx
-
-    import jax.numpy as jnp
-
-    from hpe_jax.bins import expected_angle
-    from hpe_jax.checkpoint import export_model, load_model
-    from hpe_jax.data.features import make_example
-    from hpe_jax.data.pipeline import ArraySource
-    from hpe_jax.model import create_model
-    from hpe_jax.predict import CheckpointPredictor
-
-    model = create_model(18, seed=3)
-    _, params, stats = nnx.split(model, nnx.Param, nnx.BatchStat)
-    export = export_model(tmp_path / "model", params.to_pure_dict(), stats.to_pure_dict(),
-                          {"depth": 18, "image_size": 32, "eval_k": 0.2, "angle_mode": "centre"})
-    rng = np.random.default_rng(0)
-    images = [rng.integers(0, 255, (60, 60, 3), dtype=np.uint8) for _ in range(5)]
-    boxes = [np.array([15 + i, 18, 45, 50 - i], np.float32) for i in range(5)]
-    src = ArraySource([make_example(id=f"ex{i}", image=cv2.imencode(".png", img[..., ::-1])[1].tobytes(), yaw=10.0 * i,
-                                    pitch=-5.0, roll=2.0, face_box=b, occluded_fraction=0.1 * i)
-                       for i, (img, b) in enumerate(zip(images, boxes))])
-    lat = analysis.compute_latents(export, src, n=4, batch_size=3)  # 4 of 5 examples, a padded last batch
-
-    assert lat.ids == ["ex0", "ex1", "ex2", "ex3"] and lat.latents.shape == (4, 512)
-    np.testing.assert_allclose(lat.angles[:, 0], [0, 10, 20, 30])
-    np.testing.assert_allclose(lat.occluded_fraction, [0, 0.1, 0.2, 0.3], atol=1e-6)
-    want = CheckpointPredictor(export).predict(images[:4], boxes[:4])
-    np.testing.assert_allclose(lat.predictions, want, atol=1e-3)
-    # The latents are the ones the heads decode into those predictions (an eager full forward would
-    # cost seconds on CPU; the heads are three small matmuls).
-    loaded, _ = load_model(export)
-    np.testing.assert_allclose(np.asarray(expected_angle(loaded.heads(jnp.asarray(lat.latents)))), want, atol=1e-3)
-    assert np.linalg.norm(lat.latents, axis=1).min() > 0 and not np.allclose(lat.latents[0], lat.latents[1])
-    np.testing.assert_allclose(lat.errors, np.abs(want - lat.angles), atol=1e-3)

@@ -1,0 +1,122 @@
+"""hpe_jax.inference: the one forward over a model export, against the model called directly; padded
+batches; the export's crop and normalisation; the users that share it (analysis, predict)."""
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from hpe_jax import analysis, inference
+from hpe_jax.bins import NUM_BINS, bin_centres, expected_angle
+from hpe_jax.checkpoint import CheckpointError, export_model, load_model
+from hpe_jax.data.crops import CropSpec
+from hpe_jax.data.features import make_example
+from hpe_jax.data.pipeline import ArraySource
+from hpe_jax.model import create_model
+from hpe_jax.predict import CheckpointPredictor
+
+META = {"depth": 18, "image_size": 32, "eval_k": 0.2, "angle_mode": "centre", "latent_dim": 512}
+
+
+@pytest.fixture(scope="module")
+def export(tmp_path_factory):
+    model = create_model(18, seed=3)
+    _, params, stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    return export_model(tmp_path_factory.mktemp("inference") / "model", params.to_pure_dict(), stats.to_pure_dict(), META)
+
+
+@pytest.fixture(scope="module")
+def runner(export):
+    return inference.ExportRunner(export)
+
+
+def crops(n, seed=0, size=32):
+    return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
+
+
+def test_runner_equals_the_model_called_directly(export, runner):
+    x = crops(4)
+    latents, angles = runner.latents_and_angles(x)
+    # Independently: ImageNet normalisation by hand, the loaded model's own embed and heads, and the
+    # softmax expectation over the bin centres in numpy.
+    model, _ = load_model(export)
+    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+    normed = jnp.asarray(((x / 255.0 - mean) / std).astype(np.float32))
+    want_latent = np.asarray(jax.jit(lambda v: model.embed(v, train=False))(normed))
+    logits = np.asarray(model.heads(jnp.asarray(want_latent)), np.float64)
+    assert logits.shape == (4, 3, NUM_BINS)
+    p = np.exp(logits - logits.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    want_angles = p @ bin_centres()
+    assert latents.shape == (4, 512) and latents.dtype == np.float32 and angles.dtype == np.float32
+    np.testing.assert_allclose(latents, want_latent, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(angles, want_angles, atol=1e-3)
+    assert not np.allclose(angles[0], angles[1])  # the crops differ, so must the predictions
+
+
+def test_padding_the_last_batch_does_not_change_results(runner):
+    x = crops(6, seed=1)
+    z, a = runner.run_batched(x, batch_size=4)  # the second batch holds 2 crops and 2 of padding
+    assert z.shape == (6, 512) and a.shape == (6, 3)
+    # References in full batches of the same shape (one compilation): crops 0-3, and crops 2-5.
+    head_z, head_a = runner.latents_and_angles(x[:4])
+    tail_z, tail_a = runner.latents_and_angles(x[2:])
+    np.testing.assert_allclose(z, np.concatenate([head_z, tail_z[2:]]), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(a, np.concatenate([head_a, tail_a[2:]]), atol=1e-3)
+    np.testing.assert_allclose(head_a[2:], tail_a[:2], atol=1e-3)  # a crop's result ignores its batch mates
+
+
+def test_run_in_batches_calls_one_shape_and_cuts_the_padding():
+    shapes = []
+
+    def fn(batch):
+        shapes.append(batch.shape)
+        return batch.reshape(len(batch), -1).sum(1), batch[:, 0, 0, 0]
+
+    x = crops(7, seed=2, size=4)
+    total, first = inference.run_in_batches(fn, x, 3)
+    assert shapes == [(3, 4, 4, 3)] * 3
+    np.testing.assert_array_equal(total, x.reshape(7, -1).sum(1))
+    np.testing.assert_array_equal(first, x[:, 0, 0, 0])
+    total, first = inference.run_in_batches(fn, x[:0], 3)
+    assert total.shape == (0,) and first.shape == (0,)
+    with pytest.raises(ValueError, match="batch_size must be positive"):
+        inference.run_in_batches(fn, x, 0)
+
+
+def test_crop_and_normalisation_come_from_the_export_metadata(export, runner, tmp_path):
+    assert inference.crop_spec({"image_size": 40, "eval_k": 0.3}) == CropSpec(image_size=40, eval_k=0.3)
+    assert inference.crop_spec({}) == CropSpec()
+    assert runner.crop == CropSpec(image_size=32, eval_k=0.2) and runner.latent_dim == 512
+    model = create_model(18, seed=0)
+    _, params, stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    other = export_model(tmp_path / "other", params.to_pure_dict(), stats.to_pure_dict(), dict(META, normalisation="zero_one"))
+    with pytest.raises(CheckpointError, match="normalisation 'zero_one'"):
+        inference.ExportRunner(other)
+
+
+# ------------------------------------------------------------------ the users of the runner
+
+
+def test_compute_latents_matches_the_predict_path_and_its_own_heads(export):
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 255, (60, 60, 3), dtype=np.uint8) for _ in range(5)]
+    boxes = [np.array([15 + i, 18, 45, 50 - i], np.float32) for i in range(5)]
+    src = ArraySource([make_example(id=f"ex{i}", image=cv2.imencode(".png", img[..., ::-1])[1].tobytes(), yaw=10.0 * i,
+                                    pitch=-5.0, roll=2.0, face_box=b, occluded_fraction=0.1 * i)
+                       for i, (img, b) in enumerate(zip(images, boxes))])
+    lat = analysis.compute_latents(export, src, n=4, batch_size=3)  # 4 of 5 examples, a padded last batch
+
+    assert lat.ids == ["ex0", "ex1", "ex2", "ex3"] and lat.latents.shape == (4, 512)
+    np.testing.assert_allclose(lat.angles[:, 0], [0, 10, 20, 30])
+    np.testing.assert_allclose(lat.occluded_fraction, [0, 0.1, 0.2, 0.3], atol=1e-6)
+    want = CheckpointPredictor(export).predict(images[:4], boxes[:4])
+    np.testing.assert_allclose(lat.predictions, want, atol=1e-3)
+    # The latents are the ones the heads decode into those predictions (an eager full forward would
+    # cost seconds on CPU; the heads are three small matmuls).
+    loaded, _ = load_model(export)
+    np.testing.assert_allclose(np.asarray(expected_angle(loaded.heads(jnp.asarray(lat.latents)))), want, atol=1e-3)
+    assert np.linalg.norm(lat.latents, axis=1).min() > 0 and not np.allclose(lat.latents[0], lat.latents[1])
+    np.testing.assert_allclose(lat.errors, np.abs(want - lat.angles), atol=1e-3)
