@@ -1,0 +1,49 @@
+"""hpe_jax.data.datasets: the dataset-name type and the naming scheme of the evaluation sets."""
+
+import pytest
+
+from hpe_jax.data.datasets import DatasetRef
+from hpe_jax.data.pipeline import DataError
+
+
+def test_parse_and_print_round_trip():
+    ref = DatasetRef.parse("synthetic_heads/occluded_smoke:train")
+    assert (ref.builder, ref.config, ref.split, ref.tfds_name) == ("synthetic_heads", "occluded_smoke", "train",
+                                                                   "synthetic_heads/occluded_smoke")
+    assert str(ref) == "synthetic_heads/occluded_smoke:train"
+    assert str(DatasetRef.parse("aflw2000_3d/clean")) == "aflw2000_3d/clean:test"  # the split defaults to test
+    assert DatasetRef.try_parse("aflw2000_3d/clean") is None  # a result name must be complete
+    assert DatasetRef.try_parse("a/b/c:test") is None and DatasetRef.try_parse("x/y:z") == DatasetRef("x", "y", "z")
+
+
+@pytest.mark.parametrize("spec, kind, level, suffix, twin", [
+    ("b/occluded_smoke:test", "occluded", None, "_smoke", "b/clean_smoke:test"),
+    ("b/occluded:train", "occluded", None, "", "b/clean:train"),
+    ("b/clean_smoke:test", "clean", None, "_smoke", "b/clean_smoke:test"),
+    ("b/spoon_level_3_smoke:test", "spoon", 3, "_smoke", "b/clean_smoke:test"),
+    ("b/spoon_level_12:test", "spoon", 12, "", "b/clean:test"),
+    ("pandora/real:test", "other", None, "real", None),
+])
+def test_kind_level_and_clean_twin(spec, kind, level, suffix, twin):
+    ref = DatasetRef.parse(spec)
+    assert (ref.kind, ref.level, ref.suffix) == (kind, level, suffix)
+    if twin is None:
+        with pytest.raises(DataError, match="no clean twin"):
+            ref.clean_twin()
+    else:
+        assert str(ref.clean_twin()) == twin
+
+
+def test_severity_levels_keep_builder_suffix_and_split():
+    ref = DatasetRef.parse("synthetic_heads/clean_smoke:val")
+    assert [str(r) for r in ref.severity_levels()] == [f"synthetic_heads/spoon_level_{k}_smoke:val" for k in range(1, 7)]
+    assert ref.severity_level(4) == DatasetRef.parse("synthetic_heads/occluded_smoke:val").severity_level(4)
+    assert all(r.clean_twin() == ref for r in ref.severity_levels())
+    assert [r.level for r in ref.severity_levels()] == [1, 2, 3, 4, 5, 6]
+    with pytest.raises(DataError, match="spoon-level twins"):
+        DatasetRef.parse("pandora/real:test").severity_level(1)
+
+
+def test_display_name_drops_only_the_test_split():
+    assert DatasetRef.parse("aflw2000_3d/occluded:test").display_name == "aflw2000_3d"
+    assert DatasetRef.parse("the300w_lp_occluded/occluded:train").display_name == "the300w_lp_occluded:train"
