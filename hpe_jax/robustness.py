@@ -32,7 +32,9 @@ from hpe_jax import uncertainty as unc_lib
 from hpe_jax.bins import in_range_mask
 from hpe_jax.checkpoint import fingerprint, read_model_meta
 from hpe_jax.data.crops import CropSpec, eval_crop
-from hpe_jax.data.pipeline import DatasetRef, as_str, decode_image, open_source
+from hpe_jax.data.datasets import DatasetRef, open_source
+from hpe_jax.data.images import decode_image
+from hpe_jax.data.pipeline import as_str
 from hpe_jax.evaluate import mae_metrics
 from hpe_jax.peers import PeerError, get_spec, load_peer
 
