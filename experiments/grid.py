@@ -25,9 +25,9 @@ by every cell; several hosts of one job: ``--distributed`` calls ``jax.distribut
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
-import hashlib
 import json
 import os
 import platform
@@ -38,7 +38,8 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-from hpe_jax.configs import PRESETS, Config, get_config, parse_overrides
+from hpe_jax.configs import PRESETS, Config, get_config, parse_overrides, result_key
+from hpe_jax.locks import holder, lock_path, locked, try_locked
 from hpe_jax.paths import REPO_ROOT, default_workdir
 
 TEACHER = "teacher"
@@ -112,10 +113,6 @@ def device_info() -> dict:
             "processes": jax.process_count(), "host": platform.node(), "cpu_count": os.cpu_count()}
 
 
-def config_hash(cfg: Config, extra: str = "") -> str:
-    return hashlib.sha256((cfg.to_json() + extra).encode()).hexdigest()[:16]
-
-
 def write_json_atomic(path: Path, obj) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
@@ -145,8 +142,16 @@ def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
     return cfg.replace(**overrides).validate()
 
 
+def seed_dir(root: Path, cell: str, seed: int) -> Path:
+    """Every seed of a cell has its own directory, so running one seed never touches another."""
+    return root / cell / f"seed_{seed}"
+
+
 def plan(sweep: Sweep, preset: str, workdir, *, seeds: Sequence[int] = (0,), only: Sequence[str] | None = None,
          overrides: dict | None = None) -> tuple[Config, list[PlannedCell]]:
+    """The cells (x seeds) this job runs: all of them, or those named by ``only``."""
+    if not seeds:
+        raise ValueError("--seeds must be >= 1")
     base = base_config(sweep, preset, overrides or {})
     root = sweep_root(sweep, workdir)
     names = [c.name for c in sweep.cells]
@@ -160,9 +165,52 @@ def plan(sweep: Sweep, preset: str, workdir, *, seeds: Sequence[int] = (0,), onl
             continue
         for seed in seeds:
             cfg = base.replace(seed=seed, **cell.overrides).validate()
-            d = root / cell.name / (f"seed_{seed}" if len(seeds) > 1 else "")
-            cells.append(PlannedCell(cell, seed, cfg, d))
+            cells.append(PlannedCell(cell, seed, cfg, seed_dir(root, cell.name, seed)))
     return base, cells
+
+
+def plan_record(sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequence[int], old: dict | None) -> dict:
+    """``plan.json``: the whole sweep (every cell, whatever ``--only`` says) for every seed run so far."""
+    seen = sorted({*seeds, *((old or {}).get("seeds") or [])})
+    cells = [{"name": c.name, "label": c.label, "seed": s, "dir": str(seed_dir(root, c.name, s).relative_to(root)),
+              "value": c.overrides.get(sweep.param)} for c in sweep.cells for s in seen]
+    return {"sweep": sweep.name, "preset": preset, "seeds": seen, "param": sweep.param,
+            "teacher_row": sweep.teacher_row, "tables": list(sweep.tables), "cells": cells, "base": base.to_dict()}
+
+
+def update_plan(sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequence[int]) -> dict:
+    """Merge this job's seeds into ``root/plan.json`` (under a lock, written atomically)."""
+    root.mkdir(parents=True, exist_ok=True)
+    f = root / "plan.json"
+    with locked(lock_path(f), f"{f}"):
+        old = _read_json(f)
+        for cell in sweep.cells:
+            _migrate_single_seed(root / cell.name)
+        rec = plan_record(sweep, preset, base, root, seeds, old)
+        write_json_atomic(f, rec)
+    return rec
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _migrate_single_seed(cell_dir: Path) -> None:
+    """Older single-seed layout (``<cell>/metrics.json``): move its files into ``<cell>/seed_<n>/``."""
+    entries = [p for p in cell_dir.iterdir() if not p.name.startswith((".", "seed_")) and p.name != "superseded"] \
+        if cell_dir.is_dir() else []
+    if not entries:
+        return
+    rec = _read_json(cell_dir / "metrics.json") or {}
+    seed = rec.get("seed", (_read_json(cell_dir / "config.json") or {}).get("seed", 0))
+    dest = seed_dir(cell_dir.parent, cell_dir.name, int(seed))
+    dest.mkdir(parents=True, exist_ok=True)
+    for e in entries:
+        if not (dest / e.name).exists():
+            os.replace(e, dest / e.name)
 
 
 COMPILE_OVERHEAD_S = 15.0  # jit of the train and eval steps, per cell
@@ -236,27 +284,61 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
 # Running.
 
 
-def _prepare_dir(directory: Path, key: str) -> None:
-    """Make ``directory`` hold work for ``key``: wipe it if it holds another config's work."""
-    marker = directory / "cell.json"
-    if marker.exists():
+KEY_VERSION = 2  # cell.json of result keys (configs.result_key); older ones hashed the whole config
+
+
+def _work_key(directory: Path, key_extra: str) -> str | None:
+    """The key of the work in ``directory``: its ``cell.json``, or recomputed from the config it recorded
+    (work of older versions of this runner); None when there is none."""
+    marker = _read_json(directory / "cell.json") or {}
+    if marker.get("key_version") == KEY_VERSION:
+        return marker.get("key")
+    for name in ("metrics.json", "config.json"):
+        rec = _read_json(directory / name)
+        d = rec.get("config") if (rec and name == "metrics.json") else rec
         try:
-            old = json.loads(marker.read_text()).get("key")
-        except json.JSONDecodeError:
-            old = None
+            return result_key(Config.from_dict(d), key_extra)
+        except (TypeError, ValueError, AttributeError):
+            continue
+    return marker.get("key")
+
+
+def _set_aside(directory: Path, old_key: str | None, out) -> Path:
+    """Move ``directory`` to ``<parent>/superseded/<name>-<old key>/`` (never delete finished work)."""
+    dest_root = directory.parent / "superseded"
+    dest_root.mkdir(parents=True, exist_ok=True)
+    dest = dest_root / f"{directory.name}-{old_key or 'unknown'}"
+    n = 1
+    while dest.exists():
+        n += 1
+        dest = dest_root / f"{directory.name}-{old_key or 'unknown'}-{n}"
+    os.replace(directory, dest)
+    finished = (dest / "metrics.json").exists()
+    out(f"{directory}: {'finished result' if finished else 'unfinished work'} of another config moved to {dest}")
+    return dest
+
+
+def _prepare_dir(directory: Path, key: str, key_extra: str, out) -> None:
+    """Make ``directory`` hold work for ``key``: work of another key is moved aside, never deleted."""
+    if directory.exists() and any(p.name != "superseded" for p in directory.iterdir()):
+        old = _work_key(directory, key_extra)
         if old != key:
-            shutil.rmtree(directory)
+            _set_aside(directory, old, out)
     directory.mkdir(parents=True, exist_ok=True)
-    if not marker.exists():
-        write_json_atomic(marker, {"key": key})
+    write_json_atomic(directory / "cell.json", {"key": key, "key_version": KEY_VERSION})
 
 
-def _done(directory: Path, key: str) -> dict | None:
-    f = directory / "metrics.json"
-    if f.exists():
-        m = json.loads(f.read_text())
-        if m.get("key") == key:
-            return m
+def _done(directory: Path, key: str, key_extra: str) -> dict | None:
+    rec = _read_json(directory / "metrics.json")
+    if rec is None:
+        return None
+    if rec.get("key") == key:
+        return rec
+    if _work_key(directory, key_extra) == key:  # a finished cell of an older runner: adopt it
+        rec["key"] = key
+        write_json_atomic(directory / "metrics.json", rec)
+        write_json_atomic(directory / "cell.json", {"key": key, "key_version": KEY_VERSION})
+        return rec
     return None
 
 
@@ -273,25 +355,49 @@ def _result_record(name: str, sweep: Sweep, cfg: Config, key: str, res, wall: fl
 
 
 def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: str = "", *, progress: bool = True,
-              extra: dict | None = None) -> tuple[dict, bool]:
-    """Train + evaluate one config in ``directory`` unless already done; returns (metrics record, skipped)."""
+              extra: dict | None = None, wait: bool = True, rerun: bool = False, locking: bool = True,
+              out=print) -> tuple[dict | None, bool]:
+    """Train + evaluate one config in ``directory`` unless already done; returns (metrics record, skipped).
+
+    The stage holds ``.<dir>.lock`` beside its directory. ``wait``: a shared stage (the teacher) waits
+    for another job that holds it, then finds it done; a cell (``wait=False``) that another job is
+    running is skipped: ``(None, True)``. ``rerun``: replace a finished result explicitly.
+    """
     from hpe_jax.train import run
 
-    key = config_hash(cfg, key_extra)
-    done = _done(directory, key)
-    if done is not None:
-        return done, True
-    _prepare_dir(directory, key)
-    t0 = time.time()
-    res = run(cfg, directory, progress=progress)
-    record = _result_record(name, sweep, cfg, key, res, time.time() - t0, extra)
-    write_json_atomic(directory / "metrics.json", record)
+    key = result_key(cfg, key_extra)
+    lock = lock_path(directory)
+    ctx = (locked(lock, f"stage {name} ({directory})") if wait else try_locked(lock, f"stage {name}")) \
+        if locking else contextlib.nullcontext(True)
+    with ctx as held:
+        if not held:
+            out(f"[busy] {name}: running in another job ({holder(lock)}); skipped here")
+            return None, True
+        if rerun and directory.exists():
+            shutil.rmtree(directory)
+            out(f"--rerun {name}: removed {directory}")
+        done = _done(directory, key, key_extra)
+        if done is not None:
+            return done, True
+        _prepare_dir(directory, key, key_extra, out)
+        t0 = time.time()
+        res = run(cfg, directory, progress=progress)
+        record = _result_record(name, sweep, cfg, key, res, time.time() - t0, extra)
+        write_json_atomic(directory / "metrics.json", record)
     return record, False
 
 
 def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Sequence[int] = (0,),
               only: Sequence[str] | None = None, overrides: dict | None = None, progress: bool = True,
-              dry_run: bool = False, peers: Sequence[str] = (), out=print) -> list[CellResult]:
+              dry_run: bool = False, peers: Sequence[str] = (), rerun: Sequence[str] = (),
+              out=print) -> list[CellResult]:
+    """Run the sweep's stages this job is asked for, sharing ``workdir`` safely with other jobs.
+
+    Shared stages (datasets, teacher, teacher store) are built once: a second job waits for them. A
+    cell that another job is running is skipped here. Every job writes the tables of what is finished
+    then, so the last job to finish writes the complete tables.
+    """
+    import jax
     from tqdm.auto import tqdm
 
     from hpe_jax import checkpoint as ckpt_lib
@@ -300,23 +406,23 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     workdir = Path(workdir) if workdir else default_workdir()
     base, cells = plan(sweep, preset, workdir, seeds=seeds, only=only, overrides=overrides)
     root = sweep_root(sweep, workdir)
+    unknown = sorted(set(rerun) - {c.name for c in sweep.cells} - {TEACHER})
+    if unknown:
+        raise ValueError(f"--rerun: unknown cell(s) {unknown}")
     if dry_run:
         out(describe_plan(sweep, preset, base, cells, root))
         return []
-    root.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(root / "plan.json", {"sweep": sweep.name, "preset": preset, "seeds": list(seeds),
-                                           "param": sweep.param, "teacher_row": sweep.teacher_row,
-                                           "tables": list(sweep.tables),
-                                           "cells": [{"name": c.cell.name, "label": c.cell.label, "seed": c.seed,
-                                                      "dir": str(c.directory.relative_to(root)),
-                                                      "value": c.cell.overrides.get(sweep.param)} for c in cells],
-                                           "base": base.to_dict()})
+    update_plan(sweep, preset, base, root, seeds)
+    # Several hosts of one job run the same stages together: no locks between them.
+    locking = jax.process_count() == 1
     results: list[CellResult] = []
     teacher_export = store_dir = None
     teacher_fp = ""
     if sweep.uses_teacher and (not only or TEACHER in only or any(c.cell.student for c in cells)):
         tcfg = teacher_config(base)
-        rec, skipped = run_stage(TEACHER, sweep, tcfg, root / TEACHER, progress=progress)
+        init_fp = ckpt_lib.fingerprint(tcfg.init_checkpoint) if tcfg.init_checkpoint else ""
+        rec, skipped = run_stage(TEACHER, sweep, tcfg, root / TEACHER, init_fp, progress=progress,
+                                 rerun=TEACHER in rerun, locking=locking, out=out)
         out(_summary(TEACHER, rec, skipped))
         results.append(CellResult(TEACHER, base.seed, rec, skipped))
         teacher_export = root / TEACHER / "model"
@@ -325,15 +431,23 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         if any(c.cell.student and c.config.beta > 0 and c.config.teacher_mode == "store" for c in cells):
             ensure_store(base, teacher_export, store_dir, progress=progress)
     bar = tqdm(cells, desc=f"{sweep.name} cells", unit="cell", disable=not progress, position=0)
+    busy = []
     for pc in bar:
         cfg = pc.config
+        extra = {"label": pc.cell.label}
         if pc.cell.student:
             cfg = student_config(cfg, teacher_export, store_dir)
+            extra["teacher_fingerprint"] = teacher_fp
         bar.set_postfix(cell=pc.cell.name)
-        rec, skipped = run_stage(pc.cell.name, sweep, cfg, pc.directory, key_extra=teacher_fp, progress=progress,
-                                 extra={"label": pc.cell.label})
+        say = bar.write if progress else out
+        rec, skipped = run_stage(pc.cell.name, sweep, cfg, pc.directory, key_extra=teacher_fp if pc.cell.student else "",
+                                 progress=progress, extra=extra, wait=False, rerun=pc.cell.name in rerun,
+                                 locking=locking, out=say)
+        if rec is None:
+            busy.append(pc.cell.name)
+            continue
         results.append(CellResult(pc.cell.name, pc.seed, rec, skipped))
-        (bar.write if progress else out)(_summary(pc.cell.name, rec, skipped))
+        say(_summary(pc.cell.name, rec, skipped))
     bar.close()
     if "severity" in sweep.tables:
         write_severity_levels(root, base)
@@ -343,8 +457,11 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         evaluate_peers(peers, base, root, out=out)
     from experiments.tables import write_tables
 
-    text = write_tables(root)
+    with locked(root / ".tables.lock", f"the tables of {root}") if locking else contextlib.nullcontext():
+        text = write_tables(root)
     out(text)
+    if busy:
+        out(f"note: {', '.join(busy)} still running in another job; the job that finishes last writes the full tables")
     return results
 
 
@@ -380,6 +497,7 @@ def main(sweep: Sweep, argv=None) -> int:
     p.add_argument("--peers", nargs="*", default=[], help="peer models to add as table rows (e.g. fsanet)")
     p.add_argument("--distributed", action="store_true", help="jax.distributed.initialize() first (multi-host)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--rerun", nargs="*", default=[], metavar="CELL", help="replace these finished cells (or 'teacher')")
     args = p.parse_args(argv)
     if args.distributed:
         import jax
@@ -394,8 +512,8 @@ def main(sweep: Sweep, argv=None) -> int:
 
     try:
         run_sweep(sweep, args.preset, args.workdir, seeds=seeds, only=args.only, overrides=parse_overrides(args.set),
-                  progress=not args.no_progress, dry_run=args.dry_run, peers=args.peers)
-    except (DataError, NonFiniteLossError, ValueError, FileNotFoundError) as e:
+                  progress=not args.no_progress, dry_run=args.dry_run, peers=args.peers, rerun=args.rerun)
+    except (DataError, NonFiniteLossError, ValueError, FileNotFoundError, PermissionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

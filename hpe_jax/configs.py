@@ -7,7 +7,9 @@ Every field is documented once, here. A sweep is a preset plus a list of overrid
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import math
 from typing import Any
 
 from hpe_jax.data.crops import CropSpec
@@ -84,6 +86,7 @@ class Config:
 
         check_alpha(self.alpha)
         check_beta(self.beta)
+        _check_values(self)
         checks = [
             (self.depth in DEPTHS, f"depth must be one of {sorted(DEPTHS)}, got {self.depth!r}"),
             (self.conv_path in CONV_PATHS, f"conv_path must be one of {CONV_PATHS}, got {self.conv_path!r}"),
@@ -124,6 +127,70 @@ class Config:
                 raise ValueError(f"unknown config field {k!r}")
             kw[k] = tuple(v) if isinstance(v, list) else v
         return cls(**kw)
+
+
+def _check_values(cfg: Config) -> None:
+    """Ranges and types of the numeric fields (one ``invalid config:`` error naming the field)."""
+    def is_int(v):
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    checks = [
+        (is_int(cfg.checkpoint_every_steps) and cfg.checkpoint_every_steps > 0,
+         f"checkpoint_every_steps must be a positive integer, got {cfg.checkpoint_every_steps!r}"),
+        (is_int(cfg.log_every_steps) and cfg.log_every_steps > 0,
+         f"log_every_steps must be a positive integer, got {cfg.log_every_steps!r}"),
+        (is_int(cfg.keep_checkpoints) and cfg.keep_checkpoints > 0,
+         f"keep_checkpoints must be a positive integer, got {cfg.keep_checkpoints!r}"),
+        (is_int(cfg.epochs), f"epochs must be an integer, got {cfg.epochs!r}"),
+        (cfg.student_epochs is None or (is_int(cfg.student_epochs) and cfg.student_epochs > 0),
+         f"student_epochs must be a positive integer or None, got {cfg.student_epochs!r}"),
+        (cfg.max_steps is None or (is_int(cfg.max_steps) and cfg.max_steps > 0),
+         f"max_steps must be a positive integer or None, got {cfg.max_steps!r}"),
+        (cfg.max_train_examples is None or (is_int(cfg.max_train_examples) and cfg.max_train_examples > 0),
+         f"max_train_examples must be a positive integer or None, got {cfg.max_train_examples!r}"),
+        (cfg.max_eval_examples is None or (is_int(cfg.max_eval_examples) and cfg.max_eval_examples > 0),
+         f"max_eval_examples must be a positive integer or None, got {cfg.max_eval_examples!r}"),
+        (isinstance(cfg.flip_prob, (int, float)) and 0.0 <= cfg.flip_prob <= 1.0,
+         f"flip_prob must be in [0, 1], got {cfg.flip_prob!r}"),
+        (isinstance(cfg.blur_prob, (int, float)) and 0.0 <= cfg.blur_prob <= 1.0,
+         f"blur_prob must be in [0, 1], got {cfg.blur_prob!r}"),
+        (isinstance(cfg.lr, (int, float)) and math.isfinite(cfg.lr), f"lr must be finite, got {cfg.lr!r}"),
+        (cfg.student_lr is None or (isinstance(cfg.student_lr, (int, float)) and math.isfinite(cfg.student_lr)
+                                    and cfg.student_lr > 0),
+         f"student_lr must be a positive finite number or None, got {cfg.student_lr!r}"),
+        (is_int(cfg.num_threads) and cfg.num_threads >= 0, f"num_threads must be an integer >= 0, got {cfg.num_threads!r}"),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise ValueError(f"invalid config: {msg}")
+
+
+# Fields that cannot change a stage's result: how it runs (threads, convolution kernel: same parameters
+# and the same math within float tolerance), what it logs or keeps on the way, and where the datasets
+# live (their specs and versions are what counts). Never in a cache key.
+BOOKKEEPING_FIELDS = ("conv_path", "num_threads", "log_every_steps", "checkpoint_every_steps", "keep_checkpoints",
+                      "data_dir")
+# Paths of inputs: a key holds whether they are set; the caller adds the identity of their content
+# (the teacher export's fingerprint, see experiments.grid), so a moved work directory keeps its keys.
+PATH_FIELDS = ("init_checkpoint", "teacher_store")
+# Settings of the LSR student only (stage 2): the teacher's config resets them, so they never retrain it.
+STUDENT_FIELDS = ("student_epochs", "student_lr", "student_bn_mode")
+
+
+def result_fields(cfg: Config) -> dict[str, Any]:
+    """The fields of ``cfg`` that decide its result (bookkeeping dropped, paths reduced to set / unset)."""
+    d = cfg.to_dict()
+    for k in BOOKKEEPING_FIELDS:
+        d.pop(k)
+    for k in PATH_FIELDS:
+        d[k] = d[k] is not None
+    return d
+
+
+def result_key(cfg: Config, extra: str = "") -> str:
+    """Cache key of a stage trained with ``cfg``; ``extra`` identifies its inputs (teacher fingerprint)."""
+    text = json.dumps(result_fields(cfg), sort_keys=True) + extra
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 PRESETS: dict[str, Config] = {

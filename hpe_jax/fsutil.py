@@ -27,3 +27,24 @@ def atomic_directory(out_dir):
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def remove_matching(directory, pattern: str) -> list[Path]:
+    """Remove every file or directory in ``directory`` whose name matches ``pattern``; returns them."""
+    directory = Path(directory)
+    gone = sorted(directory.glob(pattern)) if directory.is_dir() else []
+    for p in gone:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    return gone
+
+
+def remove_orphan_temps(out_dir) -> list[Path]:
+    """Remove the temporaries :func:`atomic_directory` left beside ``out_dir`` when a process was killed.
+
+    Call it only while no other process can be writing ``out_dir`` (holding its lock, see hpe_jax.locks).
+    """
+    out_dir = Path(out_dir)
+    return remove_matching(out_dir.parent, f".{out_dir.name}.tmp-*")

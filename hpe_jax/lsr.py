@@ -21,14 +21,20 @@ import sys
 from pathlib import Path
 
 from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.configs import Config, get_config, parse_overrides
+from hpe_jax.configs import STUDENT_FIELDS, Config, get_config, parse_overrides
 from hpe_jax.evaluate import format_row
-from hpe_jax.train import FitResult, run
+from hpe_jax.train import FitResult, NonFiniteLossError, run
 
 
 def teacher_config(cfg: Config) -> Config:
-    """Stage 1: the same model and schedule on the clean twins, pose loss only."""
-    return cfg.replace(train_sets=(cfg.clean_train_set,), beta=0.0, teacher_store=None, teacher_mode="store")
+    """Stage 1: the same model and schedule on the clean twins, pose loss only.
+
+    The student-only settings are reset to their defaults: they are no part of the teacher, so changing
+    them never retrains it (the teacher's cache key is its own config, see configs.result_key).
+    """
+    student_defaults = {k: getattr(Config(), k) for k in STUDENT_FIELDS}
+    return cfg.replace(train_sets=(cfg.clean_train_set,), beta=0.0, teacher_store=None, teacher_mode="store",
+                       **student_defaults)
 
 
 def student_config(cfg: Config, teacher_export, store_dir=None) -> Config:
@@ -46,20 +52,39 @@ def train_teacher(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
     return run(teacher_config(cfg), workdir, progress=progress)
 
 
-def ensure_store(cfg: Config, teacher_export, store_dir, *, progress: bool = True):
-    """Build the teacher store unless one from this very teacher and data already exists."""
+def ensure_store(cfg: Config, teacher_export, store_dir, *, progress: bool = True, out=None):
+    """The teacher store of this very teacher and data, built (or rebuilt) unless a sound one exists.
+
+    Several jobs may call this at once: the build holds ``.teacher_store.lock`` beside the store, so a
+    second job waits and then reuses the store. A store that is damaged, or was built from another
+    teacher or other data, is rebuilt, with one line saying why; temporaries of killed builds are removed.
+    """
+    from hpe_jax.fsutil import remove_orphan_temps
+    from hpe_jax.locks import lock_path, locked
     from hpe_jax.teacher import StoreError, TeacherStore, build_store_for_dataset
 
+    say = out or _stderr
+    store_dir = Path(store_dir)
     fp = ckpt_lib.fingerprint(teacher_export)
-    try:
-        store = TeacherStore.open(store_dir)
-        if store.manifest["teacher"]["fingerprint"] == fp:
-            return store
-    except StoreError:
-        pass
-    return build_store_for_dataset(teacher_export, cfg.clean_train_set, store_dir, data_dir=cfg.data_dir,
-                                   max_examples=cfg.max_train_examples, overwrite=True, progress=progress,
-                                   num_threads=cfg.num_threads)
+    with locked(lock_path(store_dir), f"teacher store {store_dir}", out=say):
+        remove_orphan_temps(store_dir)
+        if (store_dir / "manifest.json").exists():
+            try:
+                store = TeacherStore.open(store_dir)
+                store.check_compatible(dataset_spec=cfg.clean_train_set, teacher_fingerprint=fp)
+                if store.manifest["dataset"].get("max_examples") != cfg.max_train_examples:
+                    raise StoreError(f"{store_dir}: built from {store.manifest['dataset'].get('max_examples')} "
+                                     f"examples at most, not {cfg.max_train_examples}")
+                return store
+            except StoreError as e:
+                say(f"rebuilding the teacher store: {e}")
+        return build_store_for_dataset(teacher_export, cfg.clean_train_set, store_dir, data_dir=cfg.data_dir,
+                                       max_examples=cfg.max_train_examples, overwrite=True, progress=progress,
+                                       num_threads=cfg.num_threads)
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
 
 
 def run_two_stage(cfg: Config, workdir, *, progress: bool = True) -> dict:
@@ -83,7 +108,7 @@ def main(argv=None) -> int:
     try:
         cfg = get_config(args.preset, **parse_overrides(args.set))
         out = run_two_stage(cfg, args.workdir, progress=not args.no_progress)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError, PermissionError, NonFiniteLossError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     for stage, res in out.items():

@@ -56,6 +56,34 @@ def _sha256_files(*paths: Path) -> str:
     return h.hexdigest()
 
 
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise StoreError(f"{path}: damaged (not valid JSON: {e}); rebuild the store") from None
+
+
+def _file_checksums(directory: Path) -> dict[str, str]:
+    return {name: _sha256_files(directory / name) for name in ("latents.npy", "ids.json")}
+
+
+def _verify_files(path: Path, manifest: dict) -> None:
+    """Hash the store's files against the manifest; the error names the file that differs."""
+    files = manifest.get("files")
+    if files:
+        for name, digest in sorted(files.items()):
+            if _sha256_files(path / name) != digest:
+                raise StoreError(f"{path / name}: checksum mismatch (changed or damaged since the store was "
+                                 "built); rebuild the store")
+    elif _sha256_files(path / "latents.npy", path / "ids.json") != manifest["checksum"]:
+        raise StoreError(f"{path}: checksum mismatch (latents.npy or ids.json changed or corrupt)")
+
+
+def dataset_spec_of(info: dict) -> str:
+    """``builder/config:split`` of a store's dataset record."""
+    return info.get("spec") or f"{info.get('name')}/{info.get('config')}:{info.get('split')}"
+
+
 def preprocessing_of(image_size: int, eval_k: float, eval_margins) -> dict:
     return {"crop": "eval", "image_size": int(image_size), "eval_k": float(eval_k),
             "eval_margins": [float(m) for m in eval_margins], "normalisation": "imagenet"}
@@ -74,23 +102,36 @@ class TeacherStore:
             raise StoreError(f"{path}: duplicate ids in ids.json")
 
     @classmethod
-    def open(cls, path, *, verify: bool = False) -> "TeacherStore":
+    def open(cls, path, *, verify: bool = True) -> "TeacherStore":
+        """Open and check a store; ``verify`` (default) also hashes its files against the manifest.
+
+        Every problem is one :class:`StoreError` naming the file: missing, truncated, not JSON, other
+        bytes than those the manifest was written with.
+        """
         path = Path(path)
         mfile = path / "manifest.json"
         if not mfile.is_file():
             raise StoreError(f"{path}: no teacher store here (no manifest.json); build one with "
                              "python -m hpe_jax.teacher build")
-        manifest = json.loads(mfile.read_text())
-        if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
+        manifest = _read_json(mfile)
+        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
             raise StoreError(f"{mfile}: not a {FORMAT} v{VERSION} manifest")
+        missing = [k for k in ("count", "dim", "checksum", "dataset", "teacher", "preprocessing") if k not in manifest]
+        if missing:
+            raise StoreError(f"{mfile}: damaged manifest (no {', '.join(missing)})")
         lfile, ifile = path / "latents.npy", path / "ids.json"
         for f in (lfile, ifile):
             if not f.is_file():
                 raise StoreError(f"{f}: missing from the store")
-        if verify and _sha256_files(lfile, ifile) != manifest["checksum"]:
-            raise StoreError(f"{path}: checksum mismatch (latents.npy or ids.json changed or corrupt)")
-        latents = np.load(lfile, mmap_mode="r")
-        ids = json.loads(ifile.read_text())
+        if verify:
+            _verify_files(path, manifest)
+        try:
+            latents = np.load(lfile, mmap_mode="r")
+        except (ValueError, OSError, EOFError) as e:
+            raise StoreError(f"{lfile}: truncated or damaged ({e}); rebuild the store") from None
+        ids = _read_json(ifile)
+        if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
+            raise StoreError(f"{ifile}: damaged (not a JSON list of example ids)")
         if latents.shape != (manifest["count"], manifest["dim"]) or len(ids) != manifest["count"]:
             raise StoreError(f"{path}: latents {latents.shape} / {len(ids)} ids do not match the manifest "
                              f"({manifest['count']} x {manifest['dim']})")
@@ -125,9 +166,26 @@ class TeacherStore:
         return f"{d['name']}/{d['config']}:{d['split']} v{d['version']}"
 
     def check_compatible(self, *, latent_dim: int | None = None, preprocessing: dict | None = None,
-                         dataset_name: str | None = None, dataset_version: str | None = None) -> None:
-        """Raise :class:`StoreError` when the store cannot serve this student / dataset."""
+                         dataset_name: str | None = None, dataset_version: str | None = None,
+                         dataset_spec: str | None = None, count: int | None = None,
+                         teacher_fingerprint: str | None = None) -> None:
+        """Raise :class:`StoreError` when the store cannot serve this student / dataset.
+
+        ``dataset_spec``: the clean set (``builder/config:split``) the latents must come from; ``count``:
+        the number of training examples they must cover; ``teacher_fingerprint``: the teacher export's.
+        """
         m = self.manifest
+        built_from = dataset_spec_of(m["dataset"])
+        if dataset_spec is not None and built_from != dataset_spec:
+            raise StoreError(f"{self.path}: built from {built_from}, but this student needs the latents of "
+                             f"{dataset_spec} (the clean twin of its training set): rebuild the store")
+        if count is not None and int(count) != len(self):
+            raise StoreError(f"{self.path}: holds {len(self)} examples of {built_from}, but the training set has "
+                             f"{count}: rebuild the store (max_train_examples changed?)")
+        fp = m["teacher"].get("fingerprint")
+        if teacher_fingerprint is not None and fp != teacher_fingerprint:
+            raise StoreError(f"{self.path}: built by another teacher (fingerprint {str(fp)[:12]}, the student's teacher "
+                             f"is {teacher_fingerprint[:12]}): rebuild the store")
         if latent_dim is not None and int(latent_dim) != self.dim:
             raise StoreError(f"{self.path}: store latents are {self.dim}-d but the student's latent is "
                              f"{latent_dim}-d (teacher and student must have the same backbone width)")
@@ -192,6 +250,7 @@ def build_store(checkpoint, source, out_dir, *, batch_size: int = 64, dtype: str
                         "depth": meta["depth"], "angle_mode": meta.get("angle_mode")},
             "dataset": info, "preprocessing": preprocessing_of(crop.image_size, crop.eval_k, crop.eval_margins),
             "dim": dim, "dtype": dtype, "count": n, "checksum": _sha256_files(tmp / "latents.npy", tmp / "ids.json"),
+            "files": _file_checksums(tmp),
         }
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
     return TeacherStore.open(out_dir)
@@ -203,6 +262,7 @@ def build_store_for_dataset(checkpoint, dataset: str, out_dir, *, data_dir=None,
 
     src = open_source(dataset, data_dir, max_examples=max_examples)
     info = dict(src.base.builder_info) if hasattr(src, "base") else dict(src.builder_info)
+    info["spec"] = str(dataset)
     if max_examples is not None:
         info["max_examples"] = int(max_examples)
     return build_store(checkpoint, src, out_dir, dataset_info=info, **kw)

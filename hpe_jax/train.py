@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -30,9 +31,10 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.bins import expected_angle
-from hpe_jax.configs import Config, get_config, parse_overrides
-from hpe_jax.data.pipeline import Loader, normalize_images, open_source
+from hpe_jax.configs import Config, get_config, parse_overrides, result_key
+from hpe_jax.data.pipeline import ConcatSource, Loader, normalize_images, open_source
 from hpe_jax.evaluate import format_row, mae_metrics
+from hpe_jax.fsutil import remove_orphan_temps
 from hpe_jax.losses import latent_loss, lsr_loss, pose_loss
 from hpe_jax.model import DTYPES, HeadPoseResNet, create_model
 
@@ -244,12 +246,47 @@ def _append_jsonl(path: Path, row: dict):
         f.write(json.dumps(row, sort_keys=True) + "\n")
 
 
+def read_jsonl(path: Path) -> list[dict]:
+    """The rows of a training log. A torn last line (the process died mid-write) is dropped; any
+    other damage is a ``ValueError`` naming the file and line."""
+    lines = path.read_bytes().decode("utf-8", errors="replace").splitlines()
+    rows = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            if n == len(lines):
+                break
+            raise ValueError(f"{path}:{n}: damaged line in the training log ({e}); fix or delete the line") from None
+    return rows
+
+
 def _truncate_log(path: Path, step: int):
-    """On resume, drop log lines written after the restored step (they will be written again)."""
+    """On (re)start, drop log lines written after ``step``, the restored checkpoint's (0 when there is
+    none): they will be written again, so a kill never leaves duplicate or torn lines."""
     if not path.exists():
         return
-    keep = [l for l in path.read_text().splitlines() if l and json.loads(l).get("step", 0) <= step]
-    path.write_text("".join(l + "\n" for l in keep))
+    keep = [r for r in read_jsonl(path) if r.get("step", 0) <= step]
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in keep))
+    os.replace(tmp, path)
+
+
+def resume_key(cfg: Config) -> str:
+    """What a checkpoint must have been made with to be resumed by ``cfg``: its result key (so a
+    bookkeeping change such as ``num_threads`` resumes) plus the fingerprint of its initial weights."""
+    return result_key(cfg, ckpt_lib.fingerprint(cfg.init_checkpoint) if cfg.init_checkpoint else "")
+
+
+def _checkpoint_key(meta: dict, extra_of: Config) -> str | None:
+    if "result_key" in meta:
+        return meta["result_key"]
+    if "config_json" in meta:  # checkpoints of older versions: the whole config only
+        old = Config.from_dict(json.loads(meta["config_json"]))
+        return result_key(old, ckpt_lib.fingerprint(extra_of.init_checkpoint) if extra_of.init_checkpoint else "")
+    return None
 
 
 def fit(
@@ -278,14 +315,16 @@ def fit(
     log_path = workdir / "metrics.jsonl"
 
     state = trainer.init_state()
+    key = resume_key(cfg)
     resumed_from = ckpts.latest_step()
     if resumed_from is not None:
         state, meta = ckpts.restore(state)
         state = jax.device_put(state, trainer.replicated)
-        if meta.get("config_json") != cfg.to_json():
+        if _checkpoint_key(meta, cfg) != key:
             raise ckpt_lib.CheckpointError(
                 f"{workdir}: its checkpoints were made with a different config; use a new workdir or delete it")
-        _truncate_log(log_path, resumed_from)
+    _truncate_log(log_path, resumed_from or 0)
+    remove_orphan_temps(workdir / "model")
     step = int(state.step)
     (workdir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, sort_keys=True))
 
@@ -326,13 +365,13 @@ def fit(
                     check_and_log(True)
                 if step % cfg.checkpoint_every_steps == 0 or end_of_epoch or step == total:
                     check_and_log(True)  # never checkpoint a state whose window had a NaN
-                    ckpts.save(step, state, {"step": step, "epoch": step // spe, "config_json": cfg.to_json()})
+                    ckpts.save(step, state, {"step": step, "epoch": step // spe, "config_json": cfg.to_json(), "result_key": key})
                 if end_of_epoch and cfg.eval_every_epochs and (step // spe) % cfg.eval_every_epochs == 0 and eval_loaders:
                     ev = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
                     _append_jsonl(log_path, {"step": step, "eval": ev})
                     if cfg.best_metric:
                         first = next(iter(ev.values()))
-                        ckpts.save_best(step, state, {"step": step, "config_json": cfg.to_json()}, {cfg.best_metric: first[cfg.best_metric]})
+                        ckpts.save_best(step, state, {"step": step, "config_json": cfg.to_json(), "result_key": key}, {cfg.best_metric: first[cfg.best_metric]})
                 if stop_after_steps is not None and step >= stop_after_steps:
                     bar.close()
                     ckpts.close()
@@ -375,8 +414,6 @@ def TrainCheckpoints_for(cfg: Config, workdir: Path) -> ckpt_lib.TrainCheckpoint
 
 def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
     """The training loader of ``cfg`` (several train sets are concatenated)."""
-    from hpe_jax.data.pipeline import ConcatSource
-
     sources = [open_source(s, cfg.data_dir, max_examples=cfg.max_train_examples) for s in cfg.train_sets]
     source = sources[0] if len(sources) == 1 else ConcatSource(sources)
     crop = cfg.crop_spec()
@@ -402,21 +439,43 @@ def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, L
 
 
 def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
-    """The store of ``cfg.teacher_store``, checked against the student and its training data."""
+    """The store of ``cfg.teacher_store``, verified and checked against the student and its training data:
+    built from ``cfg.clean_train_set`` (the clean twin of the training set), by the student's teacher,
+    with as many examples as the training set, on the same crop."""
     from hpe_jax.data.pipeline import DatasetRef
-    from hpe_jax.teacher import TeacherStore, preprocessing_of
+    from hpe_jax.teacher import StoreError, TeacherStore, preprocessing_of
 
     if not cfg.teacher_store:
         raise ValueError("beta > 0 in store mode needs teacher_store (build one with python -m hpe_jax.teacher build)")
+    twin = clean_twin(cfg.train_sets[0])
+    if twin is not None and twin != cfg.clean_train_set:
+        raise StoreError(f"clean_train_set {cfg.clean_train_set} is not the clean twin of the training set "
+                         f"{cfg.train_sets[0]} (expected {twin})")
     store = TeacherStore.open(cfg.teacher_store)
-    info = getattr(getattr(train_loader_source, "base", train_loader_source), "builder_info", None) or {}
+    first = train_loader_source
+    if isinstance(first, ConcatSource):
+        first = first.parts[0]
+    info = getattr(getattr(first, "base", first), "builder_info", None) or {}
+    teacher = getattr(cfg, "teacher_checkpoint", None) or cfg.init_checkpoint
     store.check_compatible(
         latent_dim=latent_dim,
         preprocessing=preprocessing_of(cfg.image_size, cfg.eval_k, cfg.crop_spec().eval_margins),
         dataset_name=DatasetRef.parse(cfg.train_sets[0]).builder,
         dataset_version=info.get("version"),
+        dataset_spec=cfg.clean_train_set,
+        count=len(first) if first is not None else None,
+        teacher_fingerprint=ckpt_lib.fingerprint(teacher) if teacher else None,
     )
     return store
+
+
+def clean_twin(spec: str) -> str | None:
+    """``b/occluded<sfx>:split`` -> ``b/clean<sfx>:split``; None for a set not named ``occluded*``."""
+    b, _, rest = spec.partition("/")
+    config, _, split = rest.partition(":")
+    if not config.startswith("occluded"):
+        return None
+    return f"{b}/clean{config[len('occluded'):]}:{split}"
 
 
 def run(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
@@ -439,7 +498,7 @@ def main(argv=None) -> int:
         cfg = get_config(args.preset, **parse_overrides(args.set))
         enable_compilation_cache()
         res = run(cfg, args.workdir, progress=not args.no_progress)
-    except (ValueError, FileNotFoundError, NonFiniteLossError) as e:
+    except (ValueError, FileNotFoundError, PermissionError, NonFiniteLossError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     for name, m in res.metrics.items():

@@ -30,6 +30,8 @@ import cv2
 import numpy as np
 
 from hpe_jax.data.crops import CropSpec, eval_crop, train_crop
+from hpe_jax.fsutil import remove_matching
+from hpe_jax.locks import locked
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -191,7 +193,12 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
         cfg = tfds.download.DownloadConfig(manual_dir=str(manual_dir))
     else:
         cfg = None
-    builder.download_and_prepare(download_config=cfg)
+    # One build per dataset at a time: a second job waits, then reuses what the first one built.
+    with locked(Path(data_dir) / f".{ref.builder}-{ref.config}.build.lock", f"the build of {ref.tfds_name}"):
+        builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
+        if not builder.is_prepared():
+            remove_matching(Path(builder.data_dir).parent, "incomplete.*")  # left by killed builds
+            builder.download_and_prepare(download_config=cfg)
     return builder
 
 
