@@ -28,6 +28,7 @@ import argparse
 import contextlib
 import dataclasses
 import datetime
+import hashlib
 import json
 import os
 import platform
@@ -287,20 +288,28 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
 KEY_VERSION = 2  # cell.json of result keys (configs.result_key); older ones hashed the whole config
 
 
-def _work_key(directory: Path, key_extra: str) -> str | None:
-    """The key of the work in ``directory``: its ``cell.json``, or recomputed from the config it recorded
-    (work of older versions of this runner); None when there is none."""
+def _legacy_key(config: dict, extra: str) -> str:
+    """The key older versions of this runner gave: a hash of the whole config (and the teacher's fingerprint)."""
+    return hashlib.sha256((json.dumps(config, sort_keys=True) + extra).encode()).hexdigest()[:16]
+
+
+def _work_key(directory: Path, key_extra: str, normalize: Callable[[Config], Config] = lambda c: c) -> str | None:
+    """The key of the work in ``directory`` (None when there is none): its ``cell.json``, or, for work of
+    older versions of this runner, the key of the config it recorded, if its old key proves it was made
+    with the same inputs (``key_extra``). ``normalize`` maps a recorded config to this stage's form."""
     marker = _read_json(directory / "cell.json") or {}
     if marker.get("key_version") == KEY_VERSION:
         return marker.get("key")
-    for name in ("metrics.json", "config.json"):
-        rec = _read_json(directory / name)
-        d = rec.get("config") if (rec and name == "metrics.json") else rec
-        try:
-            return result_key(Config.from_dict(d), key_extra)
-        except (TypeError, ValueError, AttributeError):
+    metrics = _read_json(directory / "metrics.json") or {}
+    legacy = marker.get("key") or metrics.get("key")
+    for d in (metrics.get("config"), _read_json(directory / "config.json")):
+        if not isinstance(d, dict) or legacy not in (_legacy_key(d, key_extra), _legacy_key(d, "")):
             continue
-    return marker.get("key")
+        try:
+            return result_key(normalize(Config.from_dict(d)), key_extra)
+        except (TypeError, ValueError):
+            continue
+    return legacy
 
 
 def _set_aside(directory: Path, old_key: str | None, out) -> Path:
@@ -318,23 +327,23 @@ def _set_aside(directory: Path, old_key: str | None, out) -> Path:
     return dest
 
 
-def _prepare_dir(directory: Path, key: str, key_extra: str, out) -> None:
+def _prepare_dir(directory: Path, key: str, key_extra: str, out, normalize=lambda c: c) -> None:
     """Make ``directory`` hold work for ``key``: work of another key is moved aside, never deleted."""
     if directory.exists() and any(p.name != "superseded" for p in directory.iterdir()):
-        old = _work_key(directory, key_extra)
+        old = _work_key(directory, key_extra, normalize)
         if old != key:
             _set_aside(directory, old, out)
     directory.mkdir(parents=True, exist_ok=True)
     write_json_atomic(directory / "cell.json", {"key": key, "key_version": KEY_VERSION})
 
 
-def _done(directory: Path, key: str, key_extra: str) -> dict | None:
+def _done(directory: Path, key: str, key_extra: str, normalize=lambda c: c) -> dict | None:
     rec = _read_json(directory / "metrics.json")
     if rec is None:
         return None
     if rec.get("key") == key:
         return rec
-    if _work_key(directory, key_extra) == key:  # a finished cell of an older runner: adopt it
+    if _work_key(directory, key_extra, normalize) == key:  # a finished cell of an older runner: adopt it
         rec["key"] = key
         write_json_atomic(directory / "metrics.json", rec)
         write_json_atomic(directory / "cell.json", {"key": key, "key_version": KEY_VERSION})
@@ -356,12 +365,13 @@ def _result_record(name: str, sweep: Sweep, cfg: Config, key: str, res, wall: fl
 
 def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: str = "", *, progress: bool = True,
               extra: dict | None = None, wait: bool = True, rerun: bool = False, locking: bool = True,
-              out=print) -> tuple[dict | None, bool]:
+              normalize: Callable[[Config], Config] = lambda c: c, out=print) -> tuple[dict | None, bool]:
     """Train + evaluate one config in ``directory`` unless already done; returns (metrics record, skipped).
 
     The stage holds ``.<dir>.lock`` beside its directory. ``wait``: a shared stage (the teacher) waits
     for another job that holds it, then finds it done; a cell (``wait=False``) that another job is
-    running is skipped: ``(None, True)``. ``rerun``: replace a finished result explicitly.
+    running is skipped: ``(None, True)``. ``rerun``: replace a finished result explicitly. ``normalize``:
+    how a config recorded by an older runner maps to this stage's config (see :func:`_work_key`).
     """
     from hpe_jax.train import run
 
@@ -376,10 +386,10 @@ def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: 
         if rerun and directory.exists():
             shutil.rmtree(directory)
             out(f"--rerun {name}: removed {directory}")
-        done = _done(directory, key, key_extra)
+        done = _done(directory, key, key_extra, normalize)
         if done is not None:
             return done, True
-        _prepare_dir(directory, key, key_extra, out)
+        _prepare_dir(directory, key, key_extra, out, normalize)
         t0 = time.time()
         res = run(cfg, directory, progress=progress)
         record = _result_record(name, sweep, cfg, key, res, time.time() - t0, extra)
@@ -422,7 +432,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         tcfg = teacher_config(base)
         init_fp = ckpt_lib.fingerprint(tcfg.init_checkpoint) if tcfg.init_checkpoint else ""
         rec, skipped = run_stage(TEACHER, sweep, tcfg, root / TEACHER, init_fp, progress=progress,
-                                 rerun=TEACHER in rerun, locking=locking, out=out)
+                                 rerun=TEACHER in rerun, locking=locking, normalize=teacher_config, out=out)
         out(_summary(TEACHER, rec, skipped))
         results.append(CellResult(TEACHER, base.seed, rec, skipped))
         teacher_export = root / TEACHER / "model"

@@ -1,0 +1,201 @@
+"""Sweep bookkeeping without training (a fake trainer records what would be trained): cache keys, seeds
+side by side, superseded results, merged plans, --rerun, value checks and one-line CLI errors."""
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import grid
+from experiments.beta_sweep import SWEEP as BETA
+from hpe_jax import checkpoint as ckpt_lib
+from hpe_jax.configs import get_config, result_key
+from hpe_jax.evaluate import mae_metrics
+from hpe_jax.train import FitResult
+
+
+@pytest.fixture
+def fake(monkeypatch):
+    """``hpe_jax.train.run`` replaced: writes a model export whose bytes depend on the result key."""
+    calls = []
+
+    def run(cfg, workdir, progress=True):
+        workdir = Path(workdir)
+        calls.append((workdir, cfg))
+        (workdir / "model").mkdir(parents=True, exist_ok=True)
+        (workdir / "model" / "weights").write_text(result_key(cfg))
+        rng = np.random.default_rng(int(hashlib.sha256(result_key(cfg).encode()).hexdigest()[:8], 16))
+        true = rng.uniform(-50, 50, (20, 3))
+        metrics = {s: mae_metrics(true + rng.normal(0, 5, true.shape), true) for s in cfg.eval_sets}
+        return FitResult(None, metrics, workdir / "model", 3, 0.1, None)
+
+    monkeypatch.setattr("hpe_jax.train.run", run)
+    monkeypatch.setattr("hpe_jax.lsr.ensure_store", lambda *a, **k: None)
+    return calls
+
+
+def sweep(workdir, *, seeds=(0,), only=None, rerun=(), **overrides):
+    lines = []
+    grid.run_sweep(BETA, "smoke", workdir, seeds=seeds, only=only, overrides=overrides, progress=False,
+                   rerun=rerun, out=lines.append)
+    return "\n".join(lines)
+
+
+def trained(calls):
+    return sorted(f"{d.parent.name}/{d.name}" if d.name.startswith("seed_") else d.name for d, _ in calls)
+
+
+def test_bookkeeping_settings_and_a_moved_workdir_keep_every_finished_result(fake, tmp_path):
+    sweep(tmp_path / "a", only=["beta_0"])
+    assert trained(fake) == ["beta_0/seed_0", "teacher"]
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    fake.clear()
+    out = sweep(tmp_path / "b", only=["beta_0"], num_threads=1, log_every_steps=3, checkpoint_every_steps=7,
+                keep_checkpoints=1, conv_path="lax", data_dir=str(tmp_path / "elsewhere"))
+    assert fake == [] and out.count("[cached]") == 2, out
+    assert not (tmp_path / "b" / "beta_sweep" / "superseded").exists()
+
+
+def test_student_settings_rerun_the_student_only_and_move_its_old_result_aside(fake, tmp_path):
+    sweep(tmp_path, only=["beta_0"])
+    cell = tmp_path / "beta_sweep" / "beta_0"
+    old = json.loads((cell / "seed_0" / "metrics.json").read_text())
+    fake.clear()
+    out = sweep(tmp_path, only=["beta_0"], student_lr=1e-3, teacher_mode="online", student_bn_mode="train",
+                student_epochs=3)
+    assert trained(fake) == ["beta_0/seed_0"], out
+    (aside,) = (cell / "superseded").iterdir()
+    assert json.loads((aside / "metrics.json").read_text()) == old
+    assert f"moved to {aside}" in out
+
+    # A teacher setting retrains the teacher; the old teacher and the students it taught move aside.
+    fake.clear()
+    out = sweep(tmp_path, only=["beta_0"], lr=1e-3)
+    assert trained(fake) == ["beta_0/seed_0", "teacher"]
+    assert len(list((tmp_path / "beta_sweep" / "superseded").glob("teacher-*/metrics.json"))) == 1
+    assert len(list((cell / "superseded").glob("*/metrics.json"))) == 2
+
+
+def test_seeds_live_side_by_side_and_the_plan_lists_the_whole_sweep(fake, tmp_path):
+    sweep(tmp_path, only=["beta_0"])
+    root = tmp_path / "beta_sweep"
+    seed0 = (root / "beta_0" / "seed_0" / "metrics.json").read_bytes()
+    fake.clear()
+    sweep(tmp_path, seeds=(1,), only=["beta_1"])
+    assert trained(fake) == ["beta_1/seed_1"]  # the teacher (seed 0) is reused
+    sweep(tmp_path, seeds=(1,), only=["beta_0"])
+    assert (root / "beta_0" / "seed_0" / "metrics.json").read_bytes() == seed0
+    plan = json.loads((root / "plan.json").read_text())
+    assert plan["seeds"] == [0, 1]
+    assert {(c["name"], c["seed"]) for c in plan["cells"]} == {(c.name, s) for c in BETA.cells for s in (0, 1)}
+    md = (root / "tables" / "beta_sweep_synthetic_heads.md").read_text()
+    assert "Teacher" in md and "β = 0 " in md and "β = 1 " in md and "±" in md  # beta_0 has two seeds
+
+
+def test_only_jobs_one_after_another_give_the_full_table(fake, tmp_path):
+    """The issue's recipe: --only teacher, then --only beta_0, then --only beta_1."""
+    for only in (["teacher"], ["beta_0"], ["beta_1"]):
+        sweep(tmp_path, only=only)
+    md = (tmp_path / "beta_sweep" / "tables" / "beta_sweep_synthetic_heads.md").read_text()
+    rows = [line.split("|")[1].strip() for line in md.splitlines() if line.startswith("| ") and "Method" not in line]
+    assert rows == ["Teacher (Hopenet, clean-trained)", "β = 0", "β = 1"], md
+    assert trained(fake) == ["beta_0/seed_0", "beta_1/seed_0", "teacher"]
+
+
+def test_rerun_replaces_a_finished_cell(fake, tmp_path):
+    sweep(tmp_path, only=["beta_0"])
+    fake.clear()
+    assert sweep(tmp_path, only=["beta_0"]).count("[cached]") == 2
+    sweep(tmp_path, only=["beta_0"], rerun=["beta_0"])
+    assert trained(fake) == ["beta_0/seed_0"]
+    with pytest.raises(ValueError, match="--rerun: unknown"):
+        sweep(tmp_path, rerun=["beta_7"])
+
+
+def test_results_of_the_older_single_seed_layout_are_adopted(fake, tmp_path):
+    """An older runner kept seed 0 in <cell>/ and keyed it on a hash of the whole config."""
+    sweep(tmp_path, only=["beta_0"])
+    root = tmp_path / "beta_sweep"
+    teacher_fp = ckpt_lib.fingerprint(root / "teacher" / "model")
+    for d, extra in ((root / "teacher", ""), (root / "beta_0" / "seed_0", teacher_fp)):
+        rec = json.loads((d / "metrics.json").read_text())
+        old_key = grid._legacy_key(rec["config"], extra)
+        rec["key"] = old_key
+        (d / "metrics.json").write_text(json.dumps(rec))
+        (d / "cell.json").write_text(json.dumps({"key": old_key}))
+    for f in (root / "beta_0" / "seed_0").iterdir():
+        f.rename(root / "beta_0" / f.name)
+    (root / "beta_0" / "seed_0").rmdir()
+    fake.clear()
+    out = sweep(tmp_path, only=["beta_0"])
+    assert fake == [] and out.count("[cached]") == 2, out
+    assert (root / "beta_0" / "seed_0" / "metrics.json").exists() and not (root / "beta_0" / "metrics.json").exists()
+
+
+# ---------------------------------------------------------------------------------------------------
+# Values and CLI errors.
+
+
+@pytest.mark.parametrize("override, field", [
+    ({"checkpoint_every_steps": 0}, "checkpoint_every_steps"), ({"log_every_steps": 0}, "log_every_steps"),
+    ({"student_epochs": 0}, "student_epochs"), ({"flip_prob": 1.5}, "flip_prob"), ({"blur_prob": -0.1}, "blur_prob"),
+    ({"lr": float("nan")}, "lr"), ({"lr": float("inf")}, "lr"), ({"max_train_examples": "abc"}, "max_train_examples"),
+    ({"max_eval_examples": 2.5}, "max_eval_examples"),
+])
+def test_out_of_range_values_name_the_field(override, field):
+    with pytest.raises(ValueError, match=f"invalid config: {field} "):
+        get_config("smoke", **override)
+
+
+def _one_error_line(capsys, rc):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("error:") and "Traceback" not in err[0], err
+    return err[0]
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--set", "log_every_steps=0"], "log_every_steps"),
+    (["--set", "max_train_examples=abc"], "max_train_examples"),
+    (["--set", "epochs=abc"], "error:"),  # the field's name: parse_overrides (another change)
+    (["--seeds", "0"], "--seeds"),
+])
+def test_sweep_cli_bad_values_are_one_error_line(args, needle, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("HPE_WORKDIR", str(tmp_path))
+    rc = grid.main(BETA, ["--preset", "smoke", "--workdir", str(tmp_path / "w"), "--no-progress", *args])
+    assert needle in _one_error_line(capsys, rc)
+    assert not (tmp_path / "w").exists()
+
+
+def _unwritable(tmp_path) -> Path:
+    import os
+
+    if os.geteuid() == 0:  # root writes anywhere but in /sys
+        return Path("/sys/hpe_jax_test/w")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    return ro / "w"
+
+
+def test_unwritable_output_dir_is_one_error_line(fake, tmp_path, capsys, monkeypatch):
+    from hpe_jax import lsr, train
+
+    monkeypatch.setenv("HPE_WORKDIR", str(tmp_path))
+    out = _unwritable(tmp_path)
+    rc = grid.main(BETA, ["--preset", "smoke", "--workdir", str(out), "--no-progress"])
+    assert str(out.parent) in _one_error_line(capsys, rc)
+    monkeypatch.setattr(train, "run", lambda cfg, workdir, progress=True: Path(workdir).mkdir(parents=True))
+    assert "error:" in _one_error_line(capsys, train.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
+    monkeypatch.setattr(lsr, "train_teacher", lambda cfg, workdir, progress=True: Path(workdir).mkdir(parents=True))
+    assert "error:" in _one_error_line(capsys, lsr.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
+
+
+def test_train_and_lsr_cli_bad_values_are_one_error_line(capsys, tmp_path):
+    from hpe_jax import lsr, train
+
+    for main in (train.main, lsr.main):
+        rc = main(["--preset", "smoke", "--workdir", str(tmp_path), "--set", "checkpoint_every_steps=0"])
+        assert "checkpoint_every_steps" in _one_error_line(capsys, rc)
