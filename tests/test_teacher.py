@@ -29,7 +29,7 @@ def export(tmp_path_factory):
 def store(export, tmp_path_factory):
     path, _, _ = export
     src = ArraySource(toy_examples(21), name="toy")
-    info = {"name": "toy", "config": "clean", "version": "1.0.0", "split": "train"}
+    info = {"name": "toy", "config": "clean", "version": "1.0.0", "split": "train", "spec": "toy/clean:train"}
     return build_store(path, src, tmp_path_factory.mktemp("s") / "store", batch_size=8, dataset_info=info, progress=False)
 
 
@@ -164,3 +164,73 @@ def test_online_teacher_mode_regresses_onto_the_frozen_teacher_of_the_clean_twin
     _, lat = tr0.predict(st0, batch["image"])
     want = np.mean((lat - lat[::-1]) ** 2)
     np.testing.assert_allclose(float(m2["latent"]), want, rtol=1e-3)
+
+
+# ---------------------------------------------------------------------------------------------------
+# A store is verified at open, and checked against the student's data and teacher.
+
+
+def _damaged(store, tmp_path, name, damage):
+    copy = tmp_path / name.replace(".", "_")
+    shutil.copytree(store.path, copy)
+    damage(copy / name)
+    return copy
+
+
+@pytest.mark.parametrize("name, damage, without_hash", [
+    ("latents.npy", lambda f: f.write_bytes(f.read_bytes()[: f.stat().st_size * 3 // 4]), True),  # truncated
+    ("latents.npy", lambda f: f.write_bytes(np.random.default_rng(0).bytes(f.stat().st_size)), False),  # random
+    ("latents.npy", lambda f: f.write_bytes(f.read_bytes()[:128] + bytes(f.stat().st_size - 128)), False),  # zeroed
+    ("ids.json", lambda f: f.write_text(f.read_text()[:-7]), True),
+    ("manifest.json", lambda f: f.write_text(f.read_text()[:-9]), True),
+])
+def test_damaged_store_files_are_one_error_naming_the_file(store, tmp_path, name, damage, without_hash):
+    copy = _damaged(store, tmp_path, name, damage)
+    for verify in (True, False) if without_hash else (True,):
+        with pytest.raises(StoreError) as e:
+            TeacherStore.open(copy, verify=verify)  # verification is the default
+        assert str(copy / name) in str(e.value) and "\n" not in str(e.value), e.value
+
+
+def test_store_records_and_checks_its_dataset_spec_count_and_teacher(store, export):
+    fp = ckpt_lib.fingerprint(export[0])
+    assert store.manifest["files"].keys() == {"latents.npy", "ids.json"}
+    store.check_compatible(dataset_spec="toy/clean:train", count=21, teacher_fingerprint=fp)
+    with pytest.raises(StoreError, match="built from toy/clean:train.*toy/spoon_level_6:train"):
+        store.check_compatible(dataset_spec="toy/spoon_level_6:train")
+    with pytest.raises(StoreError, match="holds 21 examples.*has 30"):
+        store.check_compatible(count=30)
+    with pytest.raises(StoreError, match="another teacher"):
+        store.check_compatible(teacher_fingerprint="0" * 64)
+
+
+def test_student_refuses_a_store_of_the_occluded_set_or_of_another_level(store, export):
+    from hpe_jax.train import open_teacher_store
+
+    cfg = get_config("smoke", beta=0.5, teacher_store=str(store.path), init_checkpoint=str(export[0]),
+                     train_sets=("toy/occluded:train",), clean_train_set="toy/clean:train")
+    src = ArraySource(toy_examples(21), name="toy")
+    assert len(open_teacher_store(cfg, 512, src)) == 21
+    with pytest.raises(StoreError, match="not the clean twin"):
+        open_teacher_store(cfg.replace(clean_train_set="toy/spoon_level_6:train"), 512, src)
+    with pytest.raises(StoreError, match="needs the latents of toy/clean_smoke:train"):
+        open_teacher_store(cfg.replace(train_sets=("toy/occluded_smoke:train",), clean_train_set="toy/clean_smoke:train"), 512, src)
+    with pytest.raises(StoreError, match="training set has 20"):
+        open_teacher_store(cfg, 512, ArraySource(toy_examples(20), name="toy"))
+
+
+def test_sweep_rebuilds_a_damaged_store_and_removes_orphan_temporaries(two_stage, tmp_path):
+    from hpe_jax.lsr import ensure_store
+
+    base, teacher, _, store_dir = two_stage
+    copy = tmp_path / "teacher_store"
+    shutil.copytree(store_dir, copy)
+    (tmp_path / ".teacher_store.tmp-killed").mkdir()
+    lat = copy / "latents.npy"
+    lat.write_bytes(lat.read_bytes()[:1000])
+    lines = []
+    store = ensure_store(base, teacher.export, copy, progress=False, out=lines.append)
+    assert len(lines) == 1 and lines[0].startswith("rebuilding the teacher store") and "latents.npy" in lines[0]
+    assert len(TeacherStore.open(copy)) == len(TeacherStore.open(store_dir)) == len(store)
+    assert not (tmp_path / ".teacher_store.tmp-killed").exists()
+    assert ensure_store(base, teacher.export, copy, progress=False, out=lines.append).path == copy and len(lines) == 1
