@@ -479,6 +479,8 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
     reports = run_predict(args.inputs, args.out, predictor, box_file, args.smooth, args.batch_frames)
+    if not any(r.ok for r in reports):
+        return EXIT_USAGE  # nothing processed
     return EXIT_OK if all(r.ok for r in reports) else EXIT_SOME_FAILED
 
 
