@@ -146,3 +146,36 @@ def test_batch_not_divisible_by_devices_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(jax, "device_count", lambda: 3)
     with pytest.raises(ValueError, match="not divisible"):
         Trainer(get_config("smoke", batch_size=16))
+
+
+def test_training_log_tolerates_a_torn_last_line_and_names_the_file_for_other_damage(tmp_path):
+    from hpe_jax.train import _truncate_log
+
+    log = tmp_path / "metrics.jsonl"
+    rows = [{"step": s, "loss": 1.0 / s} for s in (1, 2, 3, 4)]
+    text = "".join(json.dumps(r) + "\n" for r in rows)
+    log.write_text(text + '{"step": 5, "lo')  # died mid-write
+    _truncate_log(log, 3)
+    assert [json.loads(l)["step"] for l in log.read_text().splitlines()] == [1, 2, 3]
+    log.write_text(text.replace('"step": 2', '"step": 2,,') + text)
+    with pytest.raises(ValueError, match=f"{log}:2: damaged line"):
+        _truncate_log(log, 3)
+
+
+def test_resume_after_a_bookkeeping_change_and_no_duplicate_log_lines(tmp_path):
+    cfg = get_config("smoke", epochs=1, batch_size=8, checkpoint_every_steps=3, log_every_steps=1, num_threads=1)
+    loader = Loader(ArraySource(toy_examples(48)), 8, cfg.crop_spec(), train=True, num_threads=1)
+    tr = Trainer(cfg)
+    # Killed after 2 steps, before the first checkpoint: the rerun must not log steps 1-2 twice.
+    fit(cfg, tmp_path, loader, {}, trainer=tr, progress=False, stop_after_steps=2)
+    fit(cfg, tmp_path, loader, {}, trainer=tr, progress=False, stop_after_steps=4)
+    steps = [json.loads(l)["step"] for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3, 4]
+    # Checkpoint at step 3; log lines up to 4. A bookkeeping change resumes from step 3.
+    changed = cfg.replace(num_threads=2, log_every_steps=2, checkpoint_every_steps=5, keep_checkpoints=3, conv_path="lax")
+    res = fit(changed, tmp_path, loader, {}, trainer=tr, progress=False)
+    assert res.resumed_from == 3 and res.steps == 6
+    steps = [json.loads(l)["step"] for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(set(steps)) and steps[:3] == [1, 2, 3]
+    with pytest.raises(ckpt_lib.CheckpointError, match="different config"):
+        fit(cfg.replace(lr=1e-2), tmp_path, loader, {}, trainer=tr, progress=False)
