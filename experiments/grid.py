@@ -3,23 +3,28 @@
 Layout of a sweep's results::
 
     <workdir>/<sweep>/
-      plan.json                       the resolved plan (cells, datasets)
+      plan.json                       the whole sweep (every cell, every seed run so far), whatever --only says
       teacher/                        shared stage 1 (sweeps that use a teacher): checkpoints, model, metrics.json
-      teacher_store/                  shared teacher-latent store
-      <cell>/[seed_<k>/]              checkpoints/, model/, metrics.jsonl, cell.json, metrics.json
+      teacher_store/                  shared teacher-latent store (verified at open, rebuilt when damaged)
+      <cell>/seed_<n>/                checkpoints/, model/, metrics.jsonl, cell.json, metrics.json
+      <cell>/superseded/, superseded/ finished work whose key changed: moved aside, never deleted
       tables/                         <table>.md / .tex / .csv (see experiments.tables)
 
 Every ``metrics.json`` holds the per-set MAE (yaw, pitch, roll, mean, kept/dropped counts), the paper's
-combined averages, wall time, the full resolved config and its hash, seed, package versions, the git
-commit and the device. A cell is *done* when its ``metrics.json`` carries the hash of the config it
-would run now (including the teacher's fingerprint); a cell whose config changed is wiped and rerun;
-an interrupted cell resumes from its last checkpoint (orbax saves are atomic), so killing the sweep
-at any moment loses at most the work since the last checkpoint.
+combined averages, wall time, the full resolved config and its key, seed, package versions, the git
+commit and the device. A stage's key (:func:`hpe_jax.configs.result_key`) holds only the fields that
+change its result: the teacher's own config, a student's config plus the teacher's fingerprint;
+bookkeeping fields never. A cell is *done* when its ``metrics.json`` carries the key it would run now; a
+finished cell whose key changed is moved to ``superseded/`` and rerun (``--rerun CELL`` replaces one
+explicitly); an interrupted cell resumes from its last checkpoint (orbax saves are atomic), so killing
+the sweep at any moment loses at most the work since the last checkpoint.
 
-Several machines: give each job one cell with ``--only CELL`` (same ``--workdir`` on a shared disk);
-the shared teacher stage is built by whichever job gets there first (run the teacher first, e.g.
-``--only teacher``, to avoid duplicate work). Several devices on one machine are used data-parallel
-by every cell; several hosts of one job: ``--distributed`` calls ``jax.distributed.initialize()``.
+Several jobs on one ``--workdir`` (e.g. one ``--only CELL`` per machine on a shared disk): every stage
+holds an ``fcntl.flock`` lock beside its directory. A job waits for a shared stage (dataset build,
+teacher, teacher store) another job holds, printing whose it is, and skips a cell another job is
+running; each job writes the tables of what is finished, the last one to finish writes them complete.
+Several devices on one machine are used data-parallel by every cell; several hosts of one job:
+``--distributed`` calls ``jax.distributed.initialize()`` (no locks between its processes).
 """
 
 from __future__ import annotations

@@ -44,7 +44,7 @@ def test_sweep_tables_resume_after_sigkill_and_rerun_on_config_change(env):
     csvs = sorted(tables.glob("*.csv"))
     assert csvs and (tables / csvs[0].with_suffix(".tex").name).exists() and "| α = 1 |" in ref.stdout
     for c in CELLS:
-        m = json.loads((root / "ref" / "alpha_sweep" / c / "metrics.json").read_text())
+        m = json.loads((root / "ref" / "alpha_sweep" / c / "seed_0" / "metrics.json").read_text())
         assert m["eval"]["synthetic_heads/occluded_smoke:test"]["count"] == 96
         assert m["versions"]["jax"] and m["device"]["backend"] == "cpu" and m["config"]["alpha"] in (1.0, 10.0)
 
@@ -67,7 +67,7 @@ def test_sweep_tables_resume_after_sigkill_and_rerun_on_config_change(env):
     assert cached.stdout.count("[cached]") == 2, cached.stdout
     changed = sweep("alpha_sweep", root / "run", e, "--only", "alpha_1", "--set", "lr=0.002")
     assert changed.returncode == 0 and "[cached]" not in changed.stdout, changed.stdout + changed.stderr[-2000:]
-    m = json.loads((root / "run" / "alpha_sweep" / "alpha_1" / "metrics.json").read_text())
+    m = json.loads((root / "run" / "alpha_sweep" / "alpha_1" / "seed_0" / "metrics.json").read_text())
     assert m["config"]["lr"] == 0.002
 
 
@@ -82,6 +82,19 @@ def test_beta_sweep_teacher_row_and_store(env):
     t = subprocess.run([sys.executable, "-m", "experiments.tables", str(root / "beta" / "beta_sweep")], cwd=REPO,
                        env=e, capture_output=True, text=True, timeout=120)
     assert t.returncode == 0 and "Combined avg" in t.stdout
+
+
+def test_a_copied_finished_sweep_rerun_with_other_bookkeeping_is_all_cached(env):
+    """The issue's reproduction: copy a finished beta_sweep workdir, rerun it with --set num_threads=1."""
+    import shutil
+
+    root, e = env
+    if not (root / "beta" / "beta_sweep" / "beta_0.999" / "seed_0" / "metrics.json").exists():
+        pytest.skip("needs test_beta_sweep_teacher_row_and_store")
+    shutil.copytree(root / "beta", root / "beta_copy")
+    r = sweep("beta_sweep", root / "beta_copy", e, "--only", "beta_0.999", "--set", "num_threads=1", "conv_path=lax")
+    assert r.returncode == 0 and r.stdout.count("[cached]") == 2, r.stdout + r.stderr[-2000:]
+    assert not (root / "beta_copy" / "beta_sweep" / "superseded").exists()
 
 
 def test_unknown_cell_and_missing_sweep_are_clear_errors(env, tmp_path):
