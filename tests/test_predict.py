@@ -144,3 +144,11 @@ def test_smoother_tracks_by_iou_and_averages_each_track():
     np.testing.assert_allclose(out2[0, 0], 40.0)
     assert box_iou(a, a) == 1.0 and box_iou(a, b) == 0.0
     assert box_iou([0, 0, 10, 10], [5, 0, 15, 10]) == pytest.approx(50 / 150)
+
+
+def test_no_input_ok_exits_2(model_dir, tmp_path):
+    d = tmp_path / "in"
+    d.mkdir()
+    (d / "broken.jpg").write_bytes(b"this is not a jpeg")
+    rc = predict.main([str(d), "--out", str(tmp_path / "out"), "--model-dir", str(model_dir), "--threads", "1"])
+    assert rc == predict.EXIT_USAGE
