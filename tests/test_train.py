@@ -173,8 +173,10 @@ def test_resume_after_a_bookkeeping_change_and_no_duplicate_log_lines(tmp_path):
     assert steps == [1, 2, 3, 4]
     # Checkpoint at step 3; log lines up to 4. A bookkeeping change resumes from step 3.
     changed = cfg.replace(num_threads=2, log_every_steps=2, checkpoint_every_steps=5, keep_checkpoints=3, conv_path="lax")
+    (tmp_path / ".model.tmp-killed").mkdir()  # an export interrupted by a kill
     res = fit(changed, tmp_path, loader, {}, trainer=tr, progress=False)
     assert res.resumed_from == 3 and res.steps == 6
+    assert not (tmp_path / ".model.tmp-killed").exists() and (tmp_path / "model").is_dir()
     steps = [json.loads(l)["step"] for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert steps == sorted(set(steps)) and steps[:3] == [1, 2, 3]
     with pytest.raises(ckpt_lib.CheckpointError, match="different config"):
