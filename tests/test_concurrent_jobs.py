@@ -6,7 +6,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -25,7 +24,6 @@ def test_a_waiting_job_names_the_holder_and_a_killed_holder_frees_the_lock(tmp_p
     assert holder.stdout.readline().strip() == "held"
     assert not FileLock(lock, "me").try_acquire()
     lines = []
-    killer = None
     try:
         def out(msg):
             lines.append(msg)

@@ -3,6 +3,7 @@ side by side, superseded results, merged plans, --rerun, value checks and one-li
 
 import hashlib
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -170,8 +171,6 @@ def test_sweep_cli_bad_values_are_one_error_line(args, needle, tmp_path, capsys,
 
 
 def _unwritable(tmp_path) -> Path:
-    import os
-
     if os.geteuid() == 0:  # root writes anywhere but in /sys
         return Path("/sys/hpe_jax_test/w")
     ro = tmp_path / "ro"
