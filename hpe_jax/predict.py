@@ -463,6 +463,8 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
     reports = run_predict(args.inputs, args.out, predictor, box_file, args.smooth, args.batch_frames, detector=detector)
+    if not any(r.ok for r in reports):
+        return EXIT_USAGE  # nothing processed
     return EXIT_OK if all(r.ok for r in reports) else EXIT_SOME_FAILED
 
 

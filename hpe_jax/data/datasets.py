@@ -18,6 +18,8 @@ from pathlib import Path
 import tensorflow_datasets as tfds
 
 from hpe_jax.data.errors import DataError
+from hpe_jax.fsutil import remove_matching
+from hpe_jax.locks import locked
 from hpe_jax.data.pipeline import Source, SubsetSource
 from hpe_jax.paths import default_data_dir
 
@@ -181,7 +183,12 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
         cfg = tfds.download.DownloadConfig(manual_dir=str(manual_dir))
     else:
         cfg = None
-    builder.download_and_prepare(download_config=cfg)
+    # One build per dataset at a time: a second job waits, then reuses what the first one built.
+    with locked(Path(data_dir) / f".{ref.builder}-{ref.config}.build.lock", f"the build of {ref.tfds_name}"):
+        builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
+        if not builder.is_prepared():
+            remove_matching(Path(builder.data_dir).parent, "incomplete.*")  # left by killed builds
+            builder.download_and_prepare(download_config=cfg)
     return builder
 
 
