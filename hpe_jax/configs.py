@@ -56,6 +56,9 @@ class Config:
     #                            1 here because the synthetic presets train from scratch)
     lr_mult_stages: float = 1.0  # multiplier for layer1..layer4
     lr_mult_heads: float = 5.0  # multiplier for fc_yaw/fc_pitch/fc_roll (Hopenet: 5)
+    lr_schedule: str = "constant"  # "constant", or "cosine": linear warm-up to lr, cosine decay to 0
+    #                                at the run's last step (every group keeps its multiplier)
+    warmup_frac: float = 0.05  # cosine: fraction of the run's steps spent warming up from 0
     alpha: float = 2.0  # regression weight in the multi-loss (paper's best: 2)
     beta: float = 0.0  # latent-loss weight: (1 - beta) * pose + beta * latent (0: no latent loss)
 

@@ -24,6 +24,7 @@ Convolution paths (same parameters, same results):
 
 from __future__ import annotations
 
+import functools
 from typing import Literal
 
 import jax
@@ -32,8 +33,8 @@ from flax import nnx
 
 from hpe_jax.bins import NUM_BINS
 
-ConvPath = Literal["auto", "lax", "im2col", "hybrid"]
-CONV_PATHS = ("auto", "lax", "im2col", "hybrid")
+ConvPath = Literal["auto", "lax", "im2col", "patch_grad", "hybrid"]
+CONV_PATHS = ("auto", "lax", "im2col", "patch_grad", "hybrid")
 DEPTHS = {18: ("basic", (2, 2, 2, 2)), 34: ("basic", (3, 4, 6, 3)), 50: ("bottleneck", (3, 4, 6, 3))}
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 ANGLE_NAMES = ("yaw", "pitch", "roll")
@@ -54,6 +55,23 @@ def conv_lax(x, kernel, stride: int, padding: int):
     )
 
 
+def patches(x, kh: int, kw: int, stride: int, padding: int):
+    """im2col: ``[batch, ho, wo, kh * kw * cin]`` strided slices of the padded input, concatenated.
+
+    The patch channel order (i, j, c) matches ``kernel.reshape(kh * kw * cin, cout)`` in HWIO.
+    """
+    if padding:
+        x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    h, w = x.shape[1], x.shape[2]
+    ho, wo = (h - kh) // stride + 1, (w - kw) // stride + 1
+    cols = [
+        x[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, :]
+        for i in range(kh)
+        for j in range(kw)
+    ]
+    return jnp.concatenate(cols, axis=-1)
+
+
 def conv_im2col(x, kernel, stride: int, padding: int):
     """The same convolution as :func:`conv_lax`, computed as patches + matmul."""
     kh, kw, cin, cout = kernel.shape
@@ -61,22 +79,41 @@ def conv_im2col(x, kernel, stride: int, padding: int):
         if stride > 1:
             x = x[:, ::stride, ::stride, :]
         return jnp.einsum("bhwc,co->bhwo", x, kernel[0, 0])
-    if padding:
-        x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
-    h, w = x.shape[1], x.shape[2]
-    ho, wo = (h - kh) // stride + 1, (w - kw) // stride + 1
-    # Patch channel order (i, j, c) matches kernel.reshape(kh * kw * cin, cout) in HWIO.
-    cols = [
-        x[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, :]
-        for i in range(kh)
-        for j in range(kw)
-    ]
-    patches = jnp.concatenate(cols, axis=-1)
-    return jnp.einsum("bhwk,ko->bhwo", patches, kernel.reshape(kh * kw * cin, cout))
+    cols = patches(x, kh, kw, stride, padding)
+    return jnp.einsum("bhwk,ko->bhwo", cols, kernel.reshape(kh * kw * cin, cout))
 
 
-def hybrid_uses_lax(kernel_shape, stride: int) -> bool:
-    """Whether the ``hybrid`` path runs this conv with XLA's convolution (else im2col / matmul).
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def conv_patch_grad(x, kernel, stride: int, padding: int):
+    """:func:`conv_lax` forward with a custom gradient for XLA:CPU.
+
+    Weight gradient: one matmul over patches, ``im2col(x)^T @ dy`` (XLA:CPU's own weight-gradient
+    convolution is what is slow there). Input gradient: XLA's transposed convolution (the lhs
+    transpose of :func:`conv_lax`), which XLA:CPU runs well. The patches are rebuilt in the
+    backward pass from the saved input, so the forward keeps no 9x copy alive.
+    """
+    return conv_lax(x, kernel, stride, padding)
+
+
+def _conv_patch_grad_fwd(x, kernel, stride, padding):
+    return conv_lax(x, kernel, stride, padding), (x, kernel)
+
+
+def _conv_patch_grad_bwd(stride, padding, res, dy):
+    x, kernel = res
+    kh, kw, cin, cout = kernel.shape
+    cols = patches(x, kh, kw, stride, padding)
+    dw = jnp.einsum("bhwk,bhwo->ko", cols, dy).reshape(kernel.shape)
+    _, input_vjp = jax.vjp(lambda x_: conv_lax(x_, kernel, stride, padding), x)
+    (dx,) = input_vjp(dy)
+    return dx, dw.astype(kernel.dtype)
+
+
+conv_patch_grad.defvjp(_conv_patch_grad_fwd, _conv_patch_grad_bwd)
+
+
+def hybrid_path(kernel_shape, stride: int, in_hw: int) -> str:
+    """The path (``lax``, ``im2col`` or ``patch_grad``) the ``hybrid`` choice runs this conv with.
 
     Measured on a 2-core Xeon (fwd + bwd, ms, batch 32 at 64 px / batch 8 at 224 px, lax vs im2col):
     7x7 stem 314 vs 344 (forward alone 41 vs 163); 3x3 s1 with 64-128 channels on 8-56 px maps
@@ -85,18 +122,17 @@ def hybrid_uses_lax(kernel_shape, stride: int) -> bool:
     """
     kh, kw, cin, _ = kernel_shape
     if kh == 1 and kw == 1:
-        return False
+        return "im2col"
     if cin <= 4:  # the stem: 3 input channels make im2col patches thin and its slicing expensive
-        return True
-    return stride == 1 and cin <= 128
+        return "lax"
+    return "lax" if stride == 1 and cin <= 128 else "im2col"
 
 
 def conv_hybrid(x, kernel, stride: int, padding: int):
-    fn = conv_lax if hybrid_uses_lax(kernel.shape, stride) else conv_im2col
-    return fn(x, kernel, stride, padding)
+    return CONV_FNS[hybrid_path(kernel.shape, stride, x.shape[1])](x, kernel, stride, padding)
 
 
-CONV_FNS = {"lax": conv_lax, "im2col": conv_im2col, "hybrid": conv_hybrid}
+CONV_FNS = {"lax": conv_lax, "im2col": conv_im2col, "patch_grad": conv_patch_grad, "hybrid": conv_hybrid}
 
 
 class Conv(nnx.Module):

@@ -71,10 +71,29 @@ def param_labels(params):
     return jax.tree_util.tree_map_with_path(lambda p, _: param_group(p), params)
 
 
-def make_optimizer(cfg: Config, params) -> optax.GradientTransformation:
-    """Adam per group at lr x multiplier; a group with multiplier 0 is frozen (no Adam state)."""
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def lr_schedule(cfg: Config, base_lr: float, total_steps: int | None) -> optax.ScalarOrSchedule:
+    """``base_lr`` constant, or warm-up + cosine decay to 0 over ``total_steps`` (``cfg.lr_schedule``)."""
+    if cfg.lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {cfg.lr_schedule!r}")
+    if cfg.lr_schedule == "constant":
+        return base_lr
+    if not total_steps or total_steps < 1:
+        raise ValueError(f"lr_schedule={cfg.lr_schedule!r} needs the run's total steps, got {total_steps!r}")
+    warmup = int(round(cfg.warmup_frac * total_steps))
+    return optax.warmup_cosine_decay_schedule(0.0, base_lr, warmup, max(total_steps, warmup + 1), end_value=0.0)
+
+
+def make_optimizer(cfg: Config, params, total_steps: int | None = None) -> optax.GradientTransformation:
+    """Adam per group at lr x multiplier; a group with multiplier 0 is frozen (no Adam state).
+
+    ``total_steps`` (the run's length) is needed by ``lr_schedule="cosine"`` only.
+    """
     mults = {"stem": cfg.lr_mult_stem, "stages": cfg.lr_mult_stages, "heads": cfg.lr_mult_heads}
-    transforms = {g: optax.set_to_zero() if m == 0 else optax.adam(cfg.lr * m) for g, m in mults.items()}
+    transforms = {g: optax.set_to_zero() if m == 0 else optax.adam(lr_schedule(cfg, cfg.lr * m, total_steps))
+                  for g, m in mults.items()}
     return optax.multi_transform(transforms, param_labels(params))
 
 
@@ -105,8 +124,10 @@ def model_meta(cfg: Config, model: HeadPoseResNet, **extra) -> dict:
 class Trainer:
     """Holds the model definition, optimizer, mesh and jitted functions for one config."""
 
-    def __init__(self, cfg: Config, *, init_export: str | None = None, teacher_export: str | None = None):
+    def __init__(self, cfg: Config, *, init_export: str | None = None, teacher_export: str | None = None,
+                 total_steps: int | None = None):
         self.cfg = cfg.validate()
+        self.total_steps = total_steps  # the run's length, for a learning-rate schedule
         model = create_model(cfg.depth, conv_path=cfg.conv_path, dtype=cfg.dtype, seed=cfg.seed)
         self.latent_dim = model.latent_dim
         self.graphdef, params, batch_stats = split_model(model)
@@ -118,7 +139,7 @@ class Trainer:
                 raise ckpt_lib.CheckpointError(
                     f"{init_export}: a ResNet-{self.init_meta['depth']} export cannot initialise a ResNet-{cfg.depth}")
             params, batch_stats = ckpt_lib.load_weights(init_export, params, batch_stats)
-        self.tx = make_optimizer(cfg, params)
+        self.tx = make_optimizer(cfg, params, total_steps)
         # Kept so init_state() needs no second model construction (slow on CPU for ResNet-50).
         self._init_weights = (params, batch_stats)
         if cfg.batch_size % jax.device_count():
@@ -252,6 +273,12 @@ def _truncate_log(path: Path, step: int):
     path.write_text("".join(l + "\n" for l in keep))
 
 
+def run_steps(cfg: Config, steps_per_epoch: int) -> int:
+    """The number of steps a run of ``cfg`` takes: ``epochs`` passes, capped by ``max_steps``."""
+    total = cfg.epochs * steps_per_epoch
+    return total if cfg.max_steps is None else min(cfg.max_steps, total)
+
+
 def fit(
     cfg: Config,
     workdir,
@@ -270,11 +297,14 @@ def fit(
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    trainer = trainer or Trainer(cfg)
     eval_loaders = eval_loaders or {}
     ckpts = TrainCheckpoints_for(cfg, workdir)
     spe = train_loader.steps_per_epoch
-    total = cfg.epochs * spe if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * spe)
+    total = run_steps(cfg, spe)
+    trainer = trainer or Trainer(cfg, total_steps=total)
+    if cfg.lr_schedule != "constant" and trainer.total_steps != total:
+        raise ValueError(f"the trainer's lr schedule spans {trainer.total_steps} steps, this run has {total}: "
+                         f"build it with Trainer(cfg, total_steps={total})")
     log_path = workdir / "metrics.jsonl"
 
     state = trainer.init_state()
@@ -421,8 +451,8 @@ def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
 
 def run(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
     """Train ``cfg`` on its datasets and evaluate on its eval sets (with the teacher store if beta > 0)."""
-    trainer = Trainer(cfg)
     loader = make_train_loader(cfg)
+    trainer = Trainer(cfg, total_steps=run_steps(cfg, loader.steps_per_epoch))
     if cfg.beta > 0 and cfg.teacher_mode == "store":
         loader.teacher = open_teacher_store(cfg, trainer.latent_dim, loader.source)
     return fit(cfg, workdir, loader, make_eval_loaders(cfg), trainer=trainer, progress=progress)

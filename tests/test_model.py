@@ -1,4 +1,4 @@
-"""Model shapes and the im2col convolution path against lax convolutions (forward and gradient)."""
+"""Model shapes and the im2col / patch_grad convolution paths against lax convolutions (forward and gradient)."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from hpe_jax.model import conv_im2col, conv_lax, create_model
+from hpe_jax.model import conv_im2col, conv_lax, conv_patch_grad, create_model, hybrid_path
 
 
 @pytest.mark.parametrize("k,stride,pad,hw,cin,cout", [
@@ -32,11 +32,42 @@ def test_im2col_equals_lax_forward_and_gradient(k, stride, pad, hw, cin, cout):
         np.testing.assert_allclose(np.asarray(v), np.asarray(u), atol=1e-4, rtol=1e-5)
 
 
+def max_rel_err(a, b):
+    return float(np.abs(np.asarray(a) - np.asarray(b)).max() / np.abs(np.asarray(b)).max())
+
+
+@pytest.mark.parametrize("k,stride,pad,hw,cin,cout", [
+    (7, 2, 3, 21, 3, 8),  # stem
+    (3, 1, 1, 9, 16, 8),
+    (3, 2, 1, 9, 8, 16),  # odd map: the last row/column of the padded input is never read
+    (3, 2, 1, 8, 8, 16),
+    (1, 1, 0, 6, 8, 16),
+    (1, 2, 0, 7, 8, 16),
+])
+def test_patch_grad_equals_lax_forward_and_gradients(k, stride, pad, hw, cin, cout):
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(3, hw, hw, cin)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(k, k, cin, cout)) * 0.1, jnp.float32)
+    a, b = conv_lax(x, w, stride, pad), conv_patch_grad(x, w, stride, pad)
+    assert a.shape == b.shape and max_rel_err(b, a) < 1e-5
+    ct = jnp.asarray(rng.normal(size=a.shape), jnp.float32)
+    ga = jax.grad(lambda x, w: jnp.sum(conv_lax(x, w, stride, pad) * ct), argnums=(0, 1))(x, w)
+    gb = jax.jit(jax.grad(lambda x, w: jnp.sum(conv_patch_grad(x, w, stride, pad) * ct), argnums=(0, 1)))(x, w)
+    for name, u, v in zip(("input", "kernel"), ga, gb):
+        assert v.shape == u.shape and max_rel_err(v, u) < 1e-5, name
+
+
+def test_hybrid_paths_cover_every_choice():
+    assert hybrid_path((1, 1, 64, 64), 1, 12) == "im2col"
+    assert {hybrid_path((3, 3, c, c), s, hw) for c, s, hw in ((64, 1, 56), (512, 1, 2), (128, 2, 28))} <= {
+        "lax", "im2col", "patch_grad"}
+
+
 def test_whole_model_paths_agree():
     x = jnp.asarray(np.random.default_rng(1).normal(size=(2, 32, 32, 3)), jnp.float32)
     m_lax = create_model(18, conv_path="lax", seed=3)
     la, lo_a = m_lax(x, train=False)
-    for path in ("im2col", "hybrid"):
+    for path in ("im2col", "patch_grad", "hybrid"):
         lb, lo_b = create_model(18, conv_path=path, seed=3)(x, train=False)
         np.testing.assert_allclose(np.asarray(lb), np.asarray(la), atol=1e-4, rtol=1e-5, err_msg=path)
         np.testing.assert_allclose(np.asarray(lo_b), np.asarray(lo_a), atol=1e-4, rtol=1e-5, err_msg=path)

@@ -15,7 +15,7 @@ import pytest
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import get_config
 from hpe_jax.data.pipeline import ArraySource, Loader
-from hpe_jax.train import NonFiniteLossError, Trainer, fit, param_group
+from hpe_jax.train import NonFiniteLossError, Trainer, fit, make_optimizer, param_group
 from tests.helpers.toy_data import toy_examples
 
 REPO = Path(__file__).resolve().parent.parent
@@ -146,3 +146,36 @@ def test_batch_not_divisible_by_devices_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(jax, "device_count", lambda: 3)
     with pytest.raises(ValueError, match="not divisible"):
         Trainer(get_config("smoke", batch_size=16))
+
+
+def test_cosine_schedule_warms_up_decays_to_zero_and_keeps_group_multipliers():
+    cfg = get_config("smoke", lr=1e-3, lr_mult_stem=1.0, lr_schedule="cosine", warmup_frac=0.2)
+    params = {"conv1": {"kernel": np.zeros(3, np.float32)}, "layer1": {"kernel": np.zeros(3, np.float32)},
+              "fc_yaw": {"kernel": np.zeros(3, np.float32)}}
+    tx = make_optimizer(cfg, params, total_steps=10)
+    state, ones = tx.init(params), jax.tree.map(np.ones_like, params)
+    sizes = []  # Adam's update for a constant gradient has magnitude lr(step) x multiplier
+    for _ in range(10):
+        updates, state = tx.update(ones, state, params)
+        sizes.append({k: float(np.abs(v["kernel"]).max()) for k, v in updates.items()})
+    assert sizes[0]["layer1"] == 0.0  # warm-up starts at 0
+    np.testing.assert_allclose(sizes[1]["layer1"], 0.5e-3, rtol=1e-4)
+    np.testing.assert_allclose(sizes[2]["layer1"], 1e-3, rtol=1e-4)  # peak after 2 = 0.2 x 10 steps
+    assert all(a["layer1"] > b["layer1"] for a, b in zip(sizes[2:], sizes[3:]))  # then decays
+    assert sizes[-1]["layer1"] < 0.05e-3
+    np.testing.assert_allclose(sizes[2]["fc_yaw"], 5e-3, rtol=1e-4)
+    constant = make_optimizer(cfg.replace(lr_schedule="constant"), params)
+    updates, _ = constant.update(ones, constant.init(params), params)
+    np.testing.assert_allclose(np.abs(updates["layer1"]["kernel"]).max(), 1e-3, rtol=1e-4)
+
+
+def test_schedule_needs_the_runs_length(tmp_path):
+    cfg = get_config("smoke", lr_schedule="cosine")
+    params = {"layer1": {"kernel": np.zeros(3, np.float32)}}
+    with pytest.raises(ValueError, match="total steps"):
+        make_optimizer(cfg, params)
+    with pytest.raises(ValueError, match="lr_schedule must be one of"):
+        make_optimizer(cfg.replace(lr_schedule="linear"), params, total_steps=10)
+    loader = Loader(ArraySource(toy_examples(32)), 16, cfg.crop_spec(), train=True, num_threads=1)
+    with pytest.raises(ValueError, match="total_steps=2"):  # a trainer built for another length
+        fit(cfg, tmp_path, loader, {}, trainer=Trainer(cfg, total_steps=5), progress=False)

@@ -1,0 +1,124 @@
+"""Per-layer convolution forward + backward on CPU: ``lax`` vs ``im2col`` vs ``patch_grad`` for every distinct
+k x k conv of a ResNet at a given input size and batch (what :func:`hpe_jax.model.hybrid_path` is derived from).
+
+    python -m benchmarks.conv_layers [--pairs 18x48,18x64] [--batch 32] [--calls 3] [--repeats 5]
+        [--paths lax,im2col,patch_grad] [--json PATH]
+
+The layers are read off the jaxpr of the model's forward (every ``conv_general_dilated`` with its
+input shape, kernel, stride and padding), deduplicated. Each timed call is one jitted
+``grad(sum(conv(x, w) * ct))`` with respect to the kernel and the input (the kernel only for the
+3-channel stem, whose input gradient a training step never needs). Paths and layers are taken in turn
+inside each repeat, so load from other processes hits every path alike; the figure is the median of
+``--repeats`` windows of ``--calls`` calls, in ms per call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+from benchmarks.common import block, parse_str_list, report
+from benchmarks.train_step import parse_pairs
+
+COLUMNS = ("depth", "size", "batch", "in_hw", "k", "stride", "cin", "cout", "count", "lax_ms", "im2col_ms",
+           "patch_grad_ms", "best", "hybrid")
+
+
+def conv_layers(depth: int, size: int, batch: int) -> list[dict]:
+    """Distinct convolutions of the ResNet forward: input shape, kernel shape, stride, padding, count."""
+    import jax
+    import jax.numpy as jnp
+
+    from hpe_jax.model import create_model
+
+    model = create_model(depth, conv_path="lax")
+    jaxpr = jax.make_jaxpr(lambda x: model(x, train=False))(jnp.zeros((batch, size, size, 3), jnp.float32))
+    seen: dict[tuple, dict] = {}
+    for eqn in jaxpr.jaxpr.eqns:
+        if eqn.primitive.name != "conv_general_dilated":
+            continue
+        x_shape, w_shape = eqn.invars[0].aval.shape, eqn.invars[1].aval.shape
+        stride = eqn.params["window_strides"][0]
+        padding = eqn.params["padding"][0][0]
+        key = (tuple(x_shape), tuple(w_shape), stride, padding)
+        if key in seen:
+            seen[key]["count"] += 1
+        else:
+            seen[key] = {"x_shape": key[0], "w_shape": key[1], "stride": stride, "padding": padding, "count": 1}
+    return list(seen.values())
+
+
+def grad_fn(path: str, layer: dict):
+    """A jitted fwd + bwd of one conv through ``path`` and its arguments."""
+    import jax
+    import jax.numpy as jnp
+
+    from hpe_jax.model import CONV_FNS
+
+    conv = CONV_FNS[path]
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=layer["x_shape"]), jnp.float32)
+    w = jnp.asarray(rng.normal(size=layer["w_shape"]) * 0.05, jnp.float32)
+    s, p = layer["stride"], layer["padding"]
+    ct = jnp.asarray(rng.normal(size=jax.eval_shape(lambda: conv(x, w, s, p)).shape), jnp.float32)
+    argnums = (1,) if layer["w_shape"][2] <= 4 else (0, 1)
+    fn = jax.jit(jax.grad(lambda x, w: jnp.sum(conv(x, w, s, p) * ct), argnums=argnums))
+    return lambda: fn(x, w)
+
+
+def measure_layers(layers: list[dict], paths: list[str], calls: int, repeats: int) -> list[dict[str, float]]:
+    """Median ms per call of each path on each layer, the (layer, path) pairs interleaved per repeat."""
+    fns = [{path: grad_fn(path, layer) for path in paths} for layer in layers]
+    for per_layer in fns:  # compile + warm up
+        for f in per_layer.values():
+            block(f())
+    secs = [{path: [] for path in paths} for _ in layers]
+    for _ in range(repeats):
+        for i, per_layer in enumerate(fns):
+            for path, f in per_layer.items():
+                t = time.perf_counter()
+                for _ in range(calls):
+                    out = f()
+                block(out)
+                secs[i][path].append((time.perf_counter() - t) / calls)
+    return [{path: round(1e3 * statistics.median(v), 2) for path, v in per.items()} for per in secs]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.conv_layers", description=__doc__.splitlines()[0])
+    p.add_argument("--pairs", type=parse_pairs, default=[(18, 48), (18, 64)], help="DEPTHxSIZE list")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--paths", type=parse_str_list, default=["lax", "im2col", "patch_grad"])
+    p.add_argument("--calls", type=int, default=3, help="calls per timed window")
+    p.add_argument("--repeats", type=int, default=5, help="windows per (layer, path); the median is reported")
+    p.add_argument("--json", default=None)
+    return p
+
+
+def main(argv=None) -> int:
+    from hpe_jax.model import hybrid_path
+
+    args = build_parser().parse_args(argv)
+    rows = []
+    for depth, size in args.pairs:
+        layers = [l for l in conv_layers(depth, size, args.batch) if l["w_shape"][0] > 1]  # 1x1s are matmuls
+        ms = measure_layers(layers, args.paths, args.calls, args.repeats)
+        for layer, per in zip(layers, ms):
+            k, _, cin, cout = layer["w_shape"]
+            row = {"depth": depth, "size": size, "batch": args.batch, "in_hw": layer["x_shape"][1], "k": k,
+                   "stride": layer["stride"], "cin": cin, "cout": cout, "count": layer["count"],
+                   "best": min(per, key=per.get),
+                   "hybrid": hybrid_path(layer["w_shape"], layer["stride"], layer["x_shape"][1])}
+            row.update({f"{path}_ms": v for path, v in per.items()})
+            print(f"  r{depth} {size}px {row['in_hw']}px k{k} s{row['stride']} {cin}->{cout} x{row['count']}: "
+                  + " ".join(f"{path} {v}" for path, v in per.items()) + f" -> {row['best']}", flush=True)
+            rows.append(row)
+    report("conv_layers", rows, COLUMNS, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
