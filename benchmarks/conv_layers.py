@@ -65,8 +65,9 @@ def grad_fn(path: str, layer: dict):
     s, p = layer["stride"], layer["padding"]
     ct = jnp.asarray(rng.normal(size=jax.eval_shape(lambda: conv(x, w, s, p)).shape), jnp.float32)
     argnums = (1,) if layer["w_shape"][2] <= 4 else (0, 1)
-    fn = jax.jit(jax.grad(lambda x, w: jnp.sum(conv(x, w, s, p) * ct), argnums=argnums))
-    return lambda: fn(x, w)
+    # ct is an argument, not a closure: XLA would constant-fold work on a captured array.
+    fn = jax.jit(jax.grad(lambda x, w, ct: jnp.sum(conv(x, w, s, p) * ct), argnums=argnums))
+    return lambda: fn(x, w, ct)
 
 
 def measure_layers(layers: list[dict], paths: list[str], calls: int, repeats: int) -> list[dict[str, float]]:

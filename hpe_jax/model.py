@@ -15,10 +15,12 @@ Convolution paths (same parameters, same results):
   a matmul. XLA:CPU's convolution (and especially its gradient) is pathological on small feature maps:
   measured on a 2-core machine, a 3x3 conv on 2x2 maps with 512 channels took 895 ms at batch 32 versus
   2.9 ms as im2col + matmul.
-- ``"hybrid"``: per convolution, whichever of the two is faster on XLA:CPU (:func:`hybrid_uses_lax`):
-  ``lax`` for the 7x7 stem and 3x3 stride-1 convs of <= 128 input channels (large maps, where XLA's
-  conv beats building 9x patches), ``im2col`` for stride-2 3x3 convs and the wide small-map stages,
-  a plain matmul for every 1x1 conv.
+- ``"patch_grad"``: lax's forward and input gradient, the weight gradient as one matmul over patches
+  (:func:`conv_patch_grad`, a custom VJP). Measured slower than the best of the others on every
+  ResNet-18/50 layer here; kept to re-measure on other machines (``benchmarks.conv_layers``).
+- ``"hybrid"``: per convolution, whichever path is fastest on XLA:CPU (:func:`hybrid_path`): ``lax``
+  for the 7x7 stem and 3x3 stride-1 convs on maps of >= 8 px, ``im2col`` for stride-2 3x3 convs and
+  the small maps, a plain matmul for every 1x1 conv.
 - ``"auto"``: ``hybrid`` on the CPU backend, ``lax`` elsewhere.
 """
 
@@ -113,19 +115,34 @@ conv_patch_grad.defvjp(_conv_patch_grad_fwd, _conv_patch_grad_bwd)
 
 
 def hybrid_path(kernel_shape, stride: int, in_hw: int) -> str:
-    """The path (``lax``, ``im2col`` or ``patch_grad``) the ``hybrid`` choice runs this conv with.
+    """The path the ``hybrid`` choice runs a conv with: ``lax``, or ``im2col`` (a matmul for 1x1 convs).
 
-    Measured on a 2-core Xeon (fwd + bwd, ms, batch 32 at 64 px / batch 8 at 224 px, lax vs im2col):
-    7x7 stem 314 vs 344 (forward alone 41 vs 163); 3x3 s1 with 64-128 channels on 8-56 px maps
-    16-117 vs 22-279; 3x3 s1 with 256-512 channels on 2-14 px maps 26-2866 vs 22-90; 3x3 stride 2
-    on 56 px 223 vs 148, on 4 px 223 vs 13; 1x1 always slower (52-190 vs 20-71).
+    Rule: 1x1 -> matmul; the 3-channel stem -> lax; stride 2 -> im2col; stride 1 -> lax on maps of
+    >= 8 px, im2col below (XLA:CPU's conv and its gradients collapse on tiny maps, whatever the width).
+    Derived from ``python -m benchmarks.conv_layers`` (2-core Xeon, batch 32, fwd + bwd ms, medians of
+    interleaved calls, load average 3-9; lax / im2col / patch_grad):
+    - stem 7x7 s2: 48 px 12.9 / 20.1 / 21.7; 64 px 31.4 / 70.0 / 55.1; 224 px 1353 / 866 / 1023. It
+      stays on lax: its forward alone is 4x faster as lax, and a frozen stem (paper preset) needs no
+      weight gradient; only the 224 px trainable stem would gain.
+    - 3x3 s1 on >= 8 px: 12-16 px x 64 ch 11.6-28.7 / 19.4-57.3 / 16.1-65.6; 8 px x 128 14.1 / 22.9 /
+      29.2; 224 px input: 56 px x 64 810 / 990 / 1384, 28 px x 128 528 / 595 / 708, 14 px x 256
+      356 / 568 / 640.
+    - 3x3 s1 below 8 px: 6 px x 128 11.1 / 10.3 / 14.7; 3-4 px x 256 10.3-18.0 / 9.3-18.7 / 9.6-20.3;
+      7 px x 512 396 / 337 / 436; 2 px x 512 994-1361 / 13-16 / 971-1917.
+    - 3x3 s2: im2col wins or ties on every map (e.g. 4 px x 256 223 / 10 / 315; 56 px x 128 853 /
+      664 / 1024), the one exception a tie (12 px x 64: 5.7 / 6.3 / 5.5).
+    - 1x1: a plain matmul beats lax's conv everywhere (earlier measurement: 52-190 vs 20-71 ms).
+    ``patch_grad`` (lax forward, patches-matmul weight gradient) never wins: on this XLA the time
+    goes to the convolution forward and input gradient, not to the weight gradient.
     """
     kh, kw, cin, _ = kernel_shape
     if kh == 1 and kw == 1:
         return "im2col"
-    if cin <= 4:  # the stem: 3 input channels make im2col patches thin and its slicing expensive
+    if cin <= 4:  # the stem
         return "lax"
-    return "lax" if stride == 1 and cin <= 128 else "im2col"
+    if stride > 1:
+        return "im2col"
+    return "lax" if in_hw >= 8 else "im2col"
 
 
 def conv_hybrid(x, kernel, stride: int, padding: int):

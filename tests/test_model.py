@@ -57,10 +57,13 @@ def test_patch_grad_equals_lax_forward_and_gradients(k, stride, pad, hw, cin, co
         assert v.shape == u.shape and max_rel_err(v, u) < 1e-5, name
 
 
-def test_hybrid_paths_cover_every_choice():
-    assert hybrid_path((1, 1, 64, 64), 1, 12) == "im2col"
-    assert {hybrid_path((3, 3, c, c), s, hw) for c, s, hw in ((64, 1, 56), (512, 1, 2), (128, 2, 28))} <= {
-        "lax", "im2col", "patch_grad"}
+def test_hybrid_keeps_xla_conv_off_tiny_maps():
+    assert hybrid_path((3, 3, 512, 512), 1, 2) == "im2col"  # where XLA:CPU's conv is ~100x slower
+    assert hybrid_path((3, 3, 128, 128), 1, 6) == "im2col"
+    assert hybrid_path((3, 3, 256, 256), 1, 14) == "lax"
+    assert hybrid_path((3, 3, 64, 128), 2, 56) == "im2col"
+    assert hybrid_path((1, 1, 64, 256), 1, 56) == "im2col"  # a matmul
+    assert hybrid_path((7, 7, 3, 64), 2, 224) == "lax"
 
 
 def test_whole_model_paths_agree():
