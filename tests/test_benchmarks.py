@@ -59,6 +59,25 @@ def test_train_step_pairs_are_validated():
         build_parser().parse_args(["--pairs", "18-64"])
 
 
+def test_conv_layers_reads_the_distinct_convs_and_times_every_path(tmp_path):
+    from benchmarks import conv_layers
+
+    layers = conv_layers.conv_layers(18, 32, 2)
+    shapes = {(l["x_shape"][1], l["w_shape"], l["stride"]): l["count"] for l in layers}
+    assert shapes[(32, (7, 7, 3, 64), 2)] == 1  # the stem
+    assert shapes[(8, (3, 3, 64, 64), 1)] == 4  # layer1's four 3x3 convs, after stem and max-pool
+    assert shapes[(1, (3, 3, 512, 512), 1)] == 3
+    assert sum(shapes.values()) == 20  # 17 convs + 3 projection shortcuts
+    out = tmp_path / "cl.json"
+    assert conv_layers.main(["--pairs", "18x32", "--batch", "2", "--calls", "1", "--repeats", "1",
+                             "--paths", "lax,patch_grad", "--json", str(out)]) == 0
+    rows = read_doc(out, "conv_layers")["rows"]
+    assert len(rows) == len([l for l in layers if l["w_shape"][0] > 1])
+    for r in rows:
+        positive(r, "lax_ms", "patch_grad_ms")
+        assert r["best"] in ("lax", "patch_grad") and r["hybrid"] in ("lax", "im2col")
+
+
 def test_torch_model_matches_the_jax_parameter_count():
     from flax import nnx
 
