@@ -357,6 +357,9 @@ class Loader:
         steps = self.steps_per_epoch
         chunks = [order[i * self.batch_size : (i + 1) * self.batch_size] for i in range(start_step, steps)]
         workers = self.num_threads or os.cpu_count() or 1
+        # One image per loader thread: OpenCV's own pool on top would only oversubscribe the cores the
+        # train step needs (process-wide setting; measured e2e/model 1.03 vs 0.89 with its default pool).
+        cv2.setNumThreads(0)
         # Threads: decoding and warping release the GIL in OpenCV.
         with futures.ThreadPoolExecutor(workers) as pool:
             pending: collections.deque = collections.deque()
