@@ -358,7 +358,8 @@ class Loader:
         chunks = [order[i * self.batch_size : (i + 1) * self.batch_size] for i in range(start_step, steps)]
         workers = self.num_threads or os.cpu_count() or 1
         # One image per loader thread: OpenCV's own pool on top would only oversubscribe the cores the
-        # train step needs (process-wide setting; measured e2e/model 1.03 vs 0.89 with its default pool).
+        # train step needs (process-wide; e2e/model 1.03 vs 0.89 with its default pool, one pair of runs
+        # under load ~18, so within noise but not slower).
         cv2.setNumThreads(0)
         # Threads: decoding and warping release the GIL in OpenCV.
         with futures.ThreadPoolExecutor(workers) as pool:
