@@ -21,16 +21,19 @@ Convolution paths (same parameters, same results):
   a matmul. XLA:CPU's convolution (and especially its gradient) is pathological on small feature maps:
   measured on a 2-core machine, a 3x3 conv on 2x2 maps with 512 channels took 895 ms at batch 32 versus
   2.9 ms as im2col + matmul.
-- ``"hybrid"``: per convolution, whichever of the two is faster on XLA:CPU (:func:`hybrid_uses_lax`):
-  ``lax`` for the 7x7 stem and 3x3 stride-1 convs of <= 128 input channels (large maps, where XLA's
-  conv beats building 9x patches), ``im2col`` for stride-2 3x3 convs and the wide small-map stages,
-  a plain matmul for every 1x1 conv.
+- ``"patch_grad"``: lax's forward and input gradient, the weight gradient as one matmul over patches
+  (:func:`conv_patch_grad`, a custom VJP). Measured slower than the best of the others on every
+  ResNet-18/50 layer here; kept to re-measure on other machines (``benchmarks.conv_layers``).
+- ``"hybrid"``: per convolution, whichever path is fastest on XLA:CPU (:func:`hybrid_path`): ``lax``
+  for the 7x7 stem and 3x3 stride-1 convs on maps of >= 8 px, ``im2col`` for stride-2 3x3 convs and
+  the small maps, a plain matmul for every 1x1 conv.
 - ``"auto"``: ``hybrid`` on the CPU backend, ``lax`` elsewhere.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Literal
 
 import jax
@@ -39,8 +42,8 @@ from flax import nnx
 
 from hpe_jax.bins import NUM_BINS
 
-ConvPath = Literal["auto", "lax", "im2col", "hybrid"]
-CONV_PATHS = ("auto", "lax", "im2col", "hybrid")
+ConvPath = Literal["auto", "lax", "im2col", "patch_grad", "hybrid"]
+CONV_PATHS = ("auto", "lax", "im2col", "patch_grad", "hybrid")
 DEPTHS = {18: ("basic", (2, 2, 2, 2)), 34: ("basic", (3, 4, 6, 3)), 50: ("bottleneck", (3, 4, 6, 3))}
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 ANGLE_NAMES = ("yaw", "pitch", "roll")
@@ -89,6 +92,23 @@ def conv_lax(x, kernel, stride: int, padding: int):
     )
 
 
+def patches(x, kh: int, kw: int, stride: int, padding: int):
+    """im2col: ``[batch, ho, wo, kh * kw * cin]`` strided slices of the padded input, concatenated.
+
+    The patch channel order (i, j, c) matches ``kernel.reshape(kh * kw * cin, cout)`` in HWIO.
+    """
+    if padding:
+        x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    h, w = x.shape[1], x.shape[2]
+    ho, wo = (h - kh) // stride + 1, (w - kw) // stride + 1
+    cols = [
+        x[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, :]
+        for i in range(kh)
+        for j in range(kw)
+    ]
+    return jnp.concatenate(cols, axis=-1)
+
+
 def conv_im2col(x, kernel, stride: int, padding: int):
     """The same convolution as :func:`conv_lax`, computed as patches + matmul."""
     kh, kw, cin, cout = kernel.shape
@@ -96,42 +116,75 @@ def conv_im2col(x, kernel, stride: int, padding: int):
         if stride > 1:
             x = x[:, ::stride, ::stride, :]
         return jnp.einsum("bhwc,co->bhwo", x, kernel[0, 0])
-    if padding:
-        x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
-    h, w = x.shape[1], x.shape[2]
-    ho, wo = (h - kh) // stride + 1, (w - kw) // stride + 1
-    # Patch channel order (i, j, c) matches kernel.reshape(kh * kw * cin, cout) in HWIO.
-    cols = [
-        x[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, :]
-        for i in range(kh)
-        for j in range(kw)
-    ]
-    patches = jnp.concatenate(cols, axis=-1)
-    return jnp.einsum("bhwk,ko->bhwo", patches, kernel.reshape(kh * kw * cin, cout))
+    cols = patches(x, kh, kw, stride, padding)
+    return jnp.einsum("bhwk,ko->bhwo", cols, kernel.reshape(kh * kw * cin, cout))
 
 
-def hybrid_uses_lax(kernel_shape, stride: int) -> bool:
-    """Whether the ``hybrid`` path runs this conv with XLA's convolution (else im2col / matmul).
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def conv_patch_grad(x, kernel, stride: int, padding: int):
+    """:func:`conv_lax` forward with a custom gradient for XLA:CPU.
 
-    Measured on a 2-core Xeon (fwd + bwd, ms, batch 32 at 64 px / batch 8 at 224 px, lax vs im2col):
-    7x7 stem 314 vs 344 (forward alone 41 vs 163); 3x3 s1 with 64-128 channels on 8-56 px maps
-    16-117 vs 22-279; 3x3 s1 with 256-512 channels on 2-14 px maps 26-2866 vs 22-90; 3x3 stride 2
-    on 56 px 223 vs 148, on 4 px 223 vs 13; 1x1 always slower (52-190 vs 20-71).
+    Weight gradient: one matmul over patches, ``im2col(x)^T @ dy`` (XLA:CPU's own weight-gradient
+    convolution is what is slow there). Input gradient: XLA's transposed convolution (the lhs
+    transpose of :func:`conv_lax`), which XLA:CPU runs well. The patches are rebuilt in the
+    backward pass from the saved input, so the forward keeps no 9x copy alive.
+    """
+    return conv_lax(x, kernel, stride, padding)
+
+
+def _conv_patch_grad_fwd(x, kernel, stride, padding):
+    return conv_lax(x, kernel, stride, padding), (x, kernel)
+
+
+def _conv_patch_grad_bwd(stride, padding, res, dy):
+    x, kernel = res
+    kh, kw, cin, cout = kernel.shape
+    cols = patches(x, kh, kw, stride, padding)
+    dw = jnp.einsum("bhwk,bhwo->ko", cols, dy).reshape(kernel.shape)
+    _, input_vjp = jax.vjp(lambda x_: conv_lax(x_, kernel, stride, padding), x)
+    (dx,) = input_vjp(dy)
+    return dx, dw.astype(kernel.dtype)
+
+
+conv_patch_grad.defvjp(_conv_patch_grad_fwd, _conv_patch_grad_bwd)
+
+
+def hybrid_path(kernel_shape, stride: int, in_hw: int) -> str:
+    """The path the ``hybrid`` choice runs a conv with: ``lax``, or ``im2col`` (a matmul for 1x1 convs).
+
+    Rule: 1x1 -> matmul; the 3-channel stem -> lax; stride 2 -> im2col; stride 1 -> lax on maps of
+    >= 8 px, im2col below (XLA:CPU's conv and its gradients collapse on tiny maps, whatever the width).
+    Derived from ``python -m benchmarks.conv_layers`` (2-core Xeon, batch 32, fwd + bwd ms, medians of
+    interleaved calls, load average 3-9; lax / im2col / patch_grad):
+    - stem 7x7 s2: 48 px 12.9 / 20.1 / 21.7; 64 px 31.4 / 70.0 / 55.1; 224 px 1353 / 866 / 1023. It
+      stays on lax: its forward alone is 4x faster as lax, and a frozen stem (paper preset) needs no
+      weight gradient; only the 224 px trainable stem would gain.
+    - 3x3 s1 on >= 8 px: 12-16 px x 64 ch 11.6-28.7 / 19.4-57.3 / 16.1-65.6; 8 px x 128 14.1 / 22.9 /
+      29.2; 224 px input: 56 px x 64 810 / 990 / 1384, 28 px x 128 528 / 595 / 708, 14 px x 256
+      356 / 568 / 640.
+    - 3x3 s1 below 8 px: 6 px x 128 11.1 / 10.3 / 14.7; 3-4 px x 256 10.3-18.0 / 9.3-18.7 / 9.6-20.3;
+      7 px x 512 396 / 337 / 436; 2 px x 512 994-1361 / 13-16 / 971-1917.
+    - 3x3 s2: im2col wins or ties on every map (e.g. 4 px x 256 223 / 10 / 315; 56 px x 128 853 /
+      664 / 1024), the one exception a tie (12 px x 64: 5.7 / 6.3 / 5.5).
+    - 1x1: a plain matmul beats lax's conv everywhere (earlier measurement: 52-190 vs 20-71 ms).
+    ``patch_grad`` (lax forward, patches-matmul weight gradient) never wins: on this XLA the time
+    goes to the convolution forward and input gradient, not to the weight gradient.
     """
     kh, kw, cin, _ = kernel_shape
     if kh == 1 and kw == 1:
-        return False
-    if cin <= 4:  # the stem: 3 input channels make im2col patches thin and its slicing expensive
-        return True
-    return stride == 1 and cin <= 128
+        return "im2col"
+    if cin <= 4:  # the stem
+        return "lax"
+    if stride > 1:
+        return "im2col"
+    return "lax" if in_hw >= 8 else "im2col"
 
 
 def conv_hybrid(x, kernel, stride: int, padding: int):
-    fn = conv_lax if hybrid_uses_lax(kernel.shape, stride) else conv_im2col
-    return fn(x, kernel, stride, padding)
+    return CONV_FNS[hybrid_path(kernel.shape, stride, x.shape[1])](x, kernel, stride, padding)
 
 
-CONV_FNS = {"lax": conv_lax, "im2col": conv_im2col, "hybrid": conv_hybrid}
+CONV_FNS = {"lax": conv_lax, "im2col": conv_im2col, "patch_grad": conv_patch_grad, "hybrid": conv_hybrid}
 
 
 class Conv(nnx.Module):
