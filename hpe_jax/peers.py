@@ -361,6 +361,11 @@ def iter_folder_records(dataset_dir) -> Iterator[dict]:
     return _folder_records(mats)
 
 
+def images_without_labels(dataset_dir) -> list[Path]:
+    """The ``.jpg`` files of an AFLW2000-style folder that have no ``.mat`` (the evaluation skips them)."""
+    return sorted(j for j in Path(dataset_dir).glob("*.jpg") if not j.with_suffix(".mat").is_file())
+
+
 def _folder_records(mats: list[Path]) -> Iterator[dict]:
     from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
 
@@ -529,6 +534,10 @@ def _write_predictions(path, result: EvalResult) -> None:
 def _evaluate_cli(args) -> int:
     if args.dataset_dir:
         records, set_name = iter_folder_records(args.dataset_dir), Path(args.dataset_dir).name
+        unlabelled = images_without_labels(args.dataset_dir)
+        if unlabelled:
+            print(f"skipped {len(unlabelled)} image(s) without a .mat label file, e.g. {unlabelled[0].name}",
+                  file=sys.stderr)
     else:
         records, set_name = iter_tfds_records(args.dataset, args.data_dir, args.split), f"{args.dataset}:{args.split}"
     peer = load_peer(args.peer, args.model_dir, threads=args.threads)

@@ -41,11 +41,14 @@ from typing import Protocol, Sequence
 import numpy as np
 
 from hpe_jax.checkpoint import CheckpointError
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.images import read_image
 from hpe_jax.data.crops import eval_crop
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import ExportRunner
 from hpe_jax.occlusion.face_detect import DETECTORS, Detector, box_iou, detect_faces, make_detector
 
+CHECKED_EXTS = {".jpg", ".jpeg", ".png"}  # formats whose end marker the decoder checks
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
 EXIT_OK, EXIT_SOME_FAILED, EXIT_USAGE = 0, 1, 2
@@ -292,14 +295,26 @@ def _annotate(rgb: np.ndarray, boxes, poses) -> np.ndarray:
     return out
 
 
+def _read_image(path: Path) -> np.ndarray:
+    """JPEG/PNG through the builders' decoder (a truncated file is an error, not grey rows); others via OpenCV."""
+    import cv2
+
+    if path.suffix.lower() in CHECKED_EXTS:
+        try:
+            return read_image(path)
+        except DataError as e:
+            raise ItemError(str(e).removeprefix(f"{path}: ")) from None
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ItemError("not a readable image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
 def process_image(run: Run, path: Path) -> ItemReport:
     import cv2
 
     report = ItemReport(str(path), "image", frames=1)
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ItemError("not a readable image")
-    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    rgb = _read_image(path)
     boxes = face_boxes(rgb, path, None, run.box_file, run.detector)
     if not boxes:
         raise ItemError("no face found")

@@ -5,6 +5,7 @@ import pytest
 
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.errors import DataError
+from hpe_jax.data import images
 from hpe_jax.data.images import decode_image, encode_jpeg, encode_png, read_image
 from hpe_jax.data.pipeline import ArraySource, Loader
 from tests.helpers.examples import make_in_memory_examples
@@ -47,3 +48,16 @@ def test_loader_rejects_a_truncated_jpeg_naming_the_example():
     ex[2] = dict(ex[2], image=encode_jpeg(_image(2), 95)[:-40])
     with pytest.raises(DataError, match="ex000002.*truncated JPEG"):
         list(Loader(ArraySource(ex), 2, CropSpec(image_size=32), train=False, num_threads=1).epoch(0))
+
+
+def test_a_jpeg_corrupt_in_the_middle_decodes_with_the_libjpeg_warning_noted():
+    rgb = (np.arange(64 * 64 * 3) % 251).astype(np.uint8).reshape(64, 64, 3)
+    good = images.encode_jpeg(rgb, 90)
+    m = len(good) // 2
+    bad = good[:m] + bytes(200) + good[m + 200:]
+    _, warning = images.decode_image_noting_corruption(good, "good.jpg")
+    assert warning is None
+    img, warning = images.decode_image_noting_corruption(bad, "bad.jpg")
+    assert img.shape == (64, 64, 3) and warning is not None and warning.startswith("Corrupt JPEG data")
+    png = images.encode_png(rgb)
+    assert images.decode_image_noting_corruption(png, "x.png")[1] is None

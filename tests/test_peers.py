@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import dataclasses
 import math
 import sys
@@ -321,3 +322,17 @@ def test_whenet_cli_on_folder_and_built_dataset(whenet_dir, aflw_sample, built_t
     for text in (folder_text, tfds_text):
         assert "| whenet |" in text and "| 110 |" in text and "dropped 10" in text
         assert f"| {row['yaw']:.2f} | {row['pitch']:.2f} | {row['roll']:.2f} |" in text
+
+
+def test_folder_images_without_a_mat_are_counted_as_skipped(fsanet_dir, aflw_sample, tmp_path, capsys):
+    pytest.importorskip("onnxruntime")
+    d = tmp_path / "folder"
+    d.mkdir()
+    stems = sorted(p.stem for p in aflw_sample.glob("*.mat"))[:3]
+    for stem in stems:
+        shutil.copy(aflw_sample / f"{stem}.jpg", d)
+        if stem != stems[-1]:
+            shutil.copy(aflw_sample / f"{stem}.mat", d)
+    rc = peers.main(["evaluate", "--peer", "fsanet", "--dataset-dir", str(d), "--model-dir", str(fsanet_dir), "--threads", "1"])
+    err = capsys.readouterr().err
+    assert rc in (0, 1) and "skipped 1 image(s) without a .mat" in err and f"{stems[-1]}.jpg" in err

@@ -152,3 +152,15 @@ def test_no_input_ok_exits_2(model_dir, tmp_path):
     (d / "broken.jpg").write_bytes(b"this is not a jpeg")
     rc = predict.main([str(d), "--out", str(tmp_path / "out"), "--model-dir", str(model_dir), "--threads", "1"])
     assert rc == predict.EXIT_USAGE
+
+
+def test_truncated_jpeg_is_a_failed_item_not_a_prediction_on_grey(model_dir, aflw_sample, tmp_path):
+    d = tmp_path / "in"
+    d.mkdir()
+    data = (aflw_sample / f"{FRONTAL[0]}.jpg").read_bytes()
+    (d / "cut.jpg").write_bytes(data[: int(len(data) * 0.85)])  # OpenCV alone decodes it with grey rows
+    rc = predict.main([str(d), "--out", str(tmp_path / "out"), "--model-dir", str(model_dir), "--threads", "1"])
+    assert rc == predict.EXIT_USAGE
+    (item,) = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert not item["ok"] and "truncated JPEG" in item["error"]
+    assert not _records(tmp_path / "out")

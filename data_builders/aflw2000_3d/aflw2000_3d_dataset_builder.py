@@ -25,7 +25,6 @@ import tensorflow_datasets as tfds
 
 from hpe_jax.data import mat_labels, sources
 from hpe_jax.data.errors import DataError
-from hpe_jax.data.images import decode_image
 
 _VERSION = "1.0.0"
 NUM_EXAMPLES = 2000
@@ -83,6 +82,6 @@ class Builder(sources.ReleaseBuilder):
         for stem in stems:
             angles, landmarks, box = read_label(tree.read(stem + ".mat"), tree.describe(stem + ".mat"))
             image_bytes = tree.read(stem + ".jpg")
-            image_rgb = decode_image(image_bytes, tree.describe(stem + ".jpg"))
+            image_rgb = self.decode(image_bytes, tree.describe(stem + ".jpg"))
             yield stem, sources.finish_example(config=self.builder_config, id=stem, image_bytes=image_bytes,
                                                image_rgb=image_rgb, angles=angles, face_box=box, landmarks=landmarks)

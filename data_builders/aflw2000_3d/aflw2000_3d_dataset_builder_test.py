@@ -99,6 +99,19 @@ def test_corrupt_jpeg_names_the_file(tmp_path):
         build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
 
 
+def test_jpeg_corrupt_in_the_middle_is_kept_and_counted_in_the_summary(tmp_path, caplog):
+    def zero_middle(b):  # end marker intact: OpenCV decodes it with only a libjpeg warning
+        m = len(b) // 2
+        return b[:m] + bytes(300) + b[m + 300:]
+
+    manual = _broken_copy(tmp_path, "image_fake3.jpg", zero_middle)
+    with caplog.at_level("WARNING"):
+        got = build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)["test"]
+    assert "image_fake3" in {e["id"] for e in got}
+    summary = [r.getMessage() for r in caplog.records if "corrupt JPEGs" in r.getMessage()]
+    assert len(summary) == 1 and f"1 of {len(got)} images" in summary[0] and "image_fake3.jpg" in summary[0]
+
+
 def test_image_without_mat_names_it(tmp_path):
     manual = _broken_copy(tmp_path, "image_fake1.jpg", lambda b: b)
     (manual / "AFLW2000" / "image_fake1.mat").unlink()

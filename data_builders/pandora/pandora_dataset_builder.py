@@ -32,7 +32,6 @@ import tensorflow_datasets as tfds
 
 from hpe_jax.data import sources
 from hpe_jax.data.errors import DataError
-from hpe_jax.data.images import decode_image
 
 _VERSION = "1.0.0"
 FOLDER = "pandora"
@@ -95,7 +94,7 @@ class Builder(sources.ReleaseBuilder):
             raise DataError(f"{tree.describe(LABELS)}: not UTF-8 text ({e})") from e
         for row in read_labels(text, tree.describe(LABELS)):
             image_bytes = tree.read(row["file"])
-            image_rgb = decode_image(image_bytes, tree.describe(row["file"]))
+            image_rgb = self.decode(image_bytes, tree.describe(row["file"]))
             yield row["id"], sources.finish_example(config=self.builder_config, id=row["id"],
                                                     image_bytes=image_bytes, image_rgb=image_rgb,
                                                     angles=row["angles"], face_box=row["box"])

@@ -6,13 +6,17 @@ the file or example. OpenCV decodes a truncated JPEG without failing (grey botto
 warning on stderr), so the end marker is checked explicitly: JPEG end-of-image (``FFD9``, trailing
 NUL/whitespace padding tolerated) and PNG ``IEND``.
 
-Not detected: a JPEG corrupt in the middle whose end marker is intact. libjpeg only reports that as a
-warning on stderr, which OpenCV does not expose; finding it would need a Huffman decode of the scan.
+A JPEG corrupt in the middle whose end marker is intact decodes too; libjpeg only warns on stderr
+("Corrupt JPEG data: ..."), which OpenCV does not expose. :func:`decode_image_noting_corruption` catches
+that warning from the stderr file descriptor (builders use it to count such files in their summary).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import tempfile
+import threading
 
 import cv2
 import numpy as np
@@ -79,3 +83,40 @@ def encode_jpeg(image_rgb: np.ndarray, quality: int) -> bytes:
     if not ok:
         raise DataError("JPEG encoding failed")
     return buf.tobytes()
+
+
+_STDERR_LOCK = threading.Lock()  # fd 2 is process-wide: one capture at a time
+LIBJPEG_WARNINGS = ("Corrupt JPEG data", "Premature end of JPEG file", "Invalid JPEG file structure")
+
+
+@contextlib.contextmanager
+def _captured_stderr_fd():
+    """What native code writes to file descriptor 2 inside the block (a one-element list, filled at exit)."""
+    out: list[str] = []
+    with _STDERR_LOCK, tempfile.TemporaryFile() as tmp:
+        saved = os.dup(2)
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield out
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            out.append(tmp.read().decode(errors="replace"))
+
+
+def decode_image_noting_corruption(data, where: str) -> tuple[np.ndarray, str | None]:
+    """:func:`decode_image`, plus libjpeg's corruption warning for a JPEG that decodes anyway (else None).
+
+    Serialised (it redirects stderr for the duration of one decode): for builders, not the training loop.
+    """
+    data = data.item() if isinstance(data, np.ndarray) and data.dtype == object else data
+    if not bytes(data[:2]) == JPEG_SOI:
+        return decode_image(data, where), None
+    with _captured_stderr_fd() as err:
+        rgb = decode_image(data, where)
+    text = err[0] if err else ""
+    warning = next((line.strip() for line in text.splitlines() if line.startswith(LIBJPEG_WARNINGS)), None)
+    if text and warning is None:
+        os.write(2, text.encode())  # not ours: pass it on
+    return rgb, warning

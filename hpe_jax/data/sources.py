@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import os
 import shutil
 import tarfile
@@ -31,7 +32,7 @@ import tensorflow_datasets as tfds
 
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.features import make_example, tfds_features
-from hpe_jax.data.images import encode_jpeg
+from hpe_jax.data.images import decode_image_noting_corruption, encode_jpeg
 
 OCCLUDED_JPEG_QUALITY = 95
 OCCLUDER_LIBRARY_ENV = "HPE_OCCLUDER_LIBRARY"
@@ -398,4 +399,24 @@ class ReleaseBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
                             instructions=self.MANUAL_DOWNLOAD_INSTRUCTIONS, extract_dir=extract_dir)
 
     def _split_generators(self, dl_manager):
-        return {self.SPLIT: self._generate_examples(self.open_tree(dl_manager))}
+        return {self.SPLIT: self.reporting(self._generate_examples(self.open_tree(dl_manager)), self.SPLIT)}
+
+    def decode(self, image_bytes: bytes, where: str) -> np.ndarray:
+        """Decode one release image, noting a JPEG that decodes only with libjpeg's corruption warning."""
+        rgb, warning = decode_image_noting_corruption(image_bytes, where)
+        if warning:
+            self.__dict__.setdefault("_corrupt", []).append(f"{where} ({warning})")
+        return rgb
+
+    def reporting(self, examples, split: str):
+        """``examples``, then the build summary: how many images decoded only with corruption warnings."""
+        n = 0
+        for n, ex in enumerate(examples, 1):
+            yield ex
+        corrupt = self.__dict__.pop("_corrupt", [])
+        if corrupt:
+            logging.warning("%s/%s:%s: %d of %d images are corrupt JPEGs that decode with libjpeg warnings "
+                            "(kept; check them): %s", self.name, self.builder_config.name, split, len(corrupt), n,
+                            "; ".join(corrupt[:5]) + (" ..." if len(corrupt) > 5 else ""))
+        else:
+            logging.info("%s/%s:%s: %d examples, no corrupt image", self.name, self.builder_config.name, split, n)
