@@ -141,3 +141,91 @@ def test_real_builder_is_built_from_the_manual_dir_on_first_use(tmp_path, monkey
     assert len(src) == 4 and src.builder_info["name"] == "aflw2000_3d"
     batches = list(Loader(src, 4, CropSpec(image_size=32), train=False).epoch(0))
     assert batches[0]["image"].shape == (4, 32, 32, 3)
+
+
+# --------------------------------------------------------------------------------------------- grain, hosts
+
+
+def batches_of(loader, epoch=0, start_step=0):
+    return list(loader.epoch(epoch, start_step))
+
+
+def assert_same_batches(xs, ys):
+    assert len(xs) == len(ys)
+    for a, b in zip(xs, ys):
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@pytest.mark.parametrize("processes", [0, 2])
+def test_grain_backend_gives_the_threads_batches(processes):
+    src = ArraySource(examples(22))
+    spec = CropSpec(image_size=32)
+    threads = Loader(src, 4, spec, train=True, seed=5, num_threads=2)
+    grain_ld = Loader(src, 4, spec, train=True, seed=5, num_threads=2, backend="grain", num_processes=processes)
+    assert_same_batches(batches_of(threads, 3), batches_of(grain_ld, 3))
+    assert_same_batches(batches_of(threads, 3, 2), batches_of(grain_ld, 3, 2))  # exact resume
+    evals = [batches_of(Loader(src, 4, spec, train=False, backend=b)) for b in ("threads", "grain")]
+    assert_same_batches(*evals)
+    assert [b["valid"].sum() for b in evals[1]] == [4, 4, 4, 4, 4, 2]
+    assert evals[1][-1]["image"].dtype == np.uint8
+
+
+def test_grain_backend_raises_the_examples_error():
+    bad = dict(examples(1)[0], image=b"\x89PNG not really")
+    with pytest.raises(DataError, match="ex000000.*could not be decoded"):
+        next(Loader(ArraySource([bad] * 4), 2, CropSpec(image_size=32), train=True, backend="grain").epoch(0))
+    with pytest.raises(ValueError, match="backend"):
+        Loader(ArraySource(examples(4)), 2, CropSpec(), train=True, backend="tf.data")
+
+
+@pytest.mark.parametrize("backend", ["threads", "grain"])
+@pytest.mark.parametrize("train", [True, False])
+def test_each_host_reads_its_rows_of_the_global_batch(backend, train):
+    # Two simulated jax processes: each decodes only its half, and the halves make the one-process batch.
+    src = ArraySource(examples(11))
+    spec = CropSpec(image_size=32)
+    kw = dict(train=train, seed=1, num_threads=1, backend=backend)
+    whole = batches_of(Loader(src, 4, spec, shard=(0, 1), **kw), 1)
+    hosts = [batches_of(Loader(src, 4, spec, shard=(p, 2), **kw), 1) for p in range(2)]
+    assert len(hosts[0]) == len(hosts[1]) == len(whole)  # every host runs every step
+    for w, h0, h1 in zip(whole, hosts[0], hosts[1]):
+        assert h0["image"].shape[0] == h1["image"].shape[0] == 2
+        for k in w:
+            np.testing.assert_array_equal(np.concatenate([h0[k], h1[k]]), w[k], err_msg=k)
+    if not train:  # 11 = 4 + 4 + 3: the second host's last rows are [10, pad]
+        assert hosts[1][-1]["index"].tolist() == [10, -1] and hosts[1][-1]["valid"].tolist() == [True, False]
+    with pytest.raises(ValueError, match="not divisible by the 3 processes"):
+        next(Loader(src, 4, spec, shard=(0, 3), **kw).epoch(0))
+
+
+def test_shard_defaults_to_the_jax_process(monkeypatch):
+    import jax
+
+    from hpe_jax.data import pipeline
+
+    monkeypatch.setattr(jax, "process_index", lambda: 1)
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    ld = Loader(ArraySource(examples(8)), 4, CropSpec(image_size=32), train=False)
+    assert ld.plan(0).tolist() == [[2, 3], [6, 7]]
+    monkeypatch.setattr(pipeline.os, "sched_getaffinity", lambda pid: {0, 3, 5}, raising=False)
+    assert pipeline.default_workers() == 3
+
+
+def test_a_tfrecord_build_is_named(tmp_path, monkeypatch):
+    import json
+
+    import data_builders.synthetic_heads.synthetic_heads_dataset_builder as shb
+    from hpe_jax.data.pipeline import open_source
+
+    # TFDS cannot write tfrecord without TensorFlow: build as array_record, then mark the build as
+    # tfrecord (tfds build's default) in its dataset_info.json, the file TFDS reads the format from.
+    monkeypatch.setattr(shb.Builder, "SPLIT_SIZES", {"train": 4, "test": 4})
+    open_source("synthetic_heads/clean:test", tmp_path)
+    (info_path,) = tmp_path.glob("synthetic_heads/clean/*/dataset_info.json")
+    info = json.loads(info_path.read_text())
+    assert info["fileFormat"] == "array_record"
+    info_path.write_text(json.dumps(dict(info, fileFormat="tfrecord")))
+    with pytest.raises(DataError, match="built as tfrecord; rebuild with --file_format array_record"):
+        open_source("synthetic_heads/clean:test", tmp_path)

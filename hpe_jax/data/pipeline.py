@@ -13,6 +13,14 @@ Images stay uint8 until the jitted step normalises them (ImageNet mean/std) on t
 to transfer. Order and augmentation are pure functions of (seed, epoch, example index), so resuming at
 (epoch, step) reproduces the uninterrupted stream exactly. Evaluation pads the last batch (``valid``
 False) so every batch has one shape and nothing recompiles.
+
+Scheduling: ``backend="threads"`` (a thread pool; OpenCV releases the GIL) or ``backend="grain"``
+(``grain.MapDataset`` -> ``map`` -> ``batch`` -> ``to_iter_dataset(ReadOptions)``, optionally worker
+processes with ``mp_prefetch(MultiprocessingOptions)``). Both read the same per-epoch plan of indices
+(:func:`epoch_plan`) with the same per-example random numbers (:func:`example_rng`), so they yield
+identical batches; the backend is a speed choice only. Under ``jax.distributed`` each host reads only
+its own rows of every global batch (``batch_size`` is global; a host gets ``batch_size / process_count``),
+the rows ``jax.make_array_from_process_local_data`` places on its devices.
 """
 
 from __future__ import annotations
@@ -20,11 +28,15 @@ from __future__ import annotations
 import collections
 import concurrent.futures as futures
 import dataclasses
+import functools
 import importlib
+import json
 import os
 from pathlib import Path
 from typing import Callable, Iterator, Protocol, Sequence
 
+import grain
+import jax
 import numpy as np
 
 from hpe_jax.data.crops import CropSpec, eval_crop, eval_spec_for, train_crop
@@ -167,6 +179,7 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
     import tensorflow_datasets as tfds
 
     mod = builder_module(ref.builder)
+    check_file_format(mod.Builder, ref, data_dir)
     try:
         builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
     except ValueError as e:
@@ -189,6 +202,20 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
         cfg = None
     builder.download_and_prepare(download_config=cfg)
     return builder
+
+
+def check_file_format(builder_cls, ref: DatasetRef, data_dir) -> None:
+    """A DataError if ``ref`` is prepared in ``data_dir`` in another format than array_record.
+
+    ``tfds build`` writes tfrecord by default, which ``tfds.data_source`` cannot read (and TFDS refuses to
+    open it as array_record: "File format is already set to ...").
+    """
+    folder = Path(data_dir) / ref.builder / ref.config / str(builder_cls.VERSION)
+    info = folder / "dataset_info.json"
+    fmt = json.loads(info.read_text()).get("fileFormat", "array_record") if info.exists() else "array_record"
+    if fmt.lower().replace("_", "") != "arrayrecord":
+        raise DataError(f"{ref}: {folder} was built as {fmt}; rebuild with --file_format array_record "
+                        "(after deleting that folder)")
 
 
 def open_source(spec: str | DatasetRef, data_dir=None, *, build: bool = True, max_examples: int | None = None) -> Source:
@@ -234,10 +261,45 @@ def epoch_order(n: int, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
     return np.random.default_rng([seed, epoch, 0x5EED]).permutation(n)
 
 
+def epoch_plan(n: int, batch_size: int, seed: int, epoch: int, *, train: bool, start_step: int = 0,
+               shard: tuple[int, int] = (0, 1)) -> np.ndarray:
+    """Example indices of one host's batches of one epoch: int64 ``[steps - start_step, batch_size // count]``.
+
+    Global batch ``k`` is ``epoch_order(...)[k * batch_size : (k + 1) * batch_size]`` whatever the number of
+    hosts; host ``p`` of ``count`` takes its ``p``-th contiguous part. Training drops the last partial
+    batch; evaluation pads it with ``-1`` (padding rows, ``valid`` False).
+    """
+    p, count = shard
+    if batch_size % count:
+        raise ValueError(f"batch_size {batch_size} is not divisible by the {count} processes")
+    steps = n // batch_size if train else -(-n // batch_size)
+    plan = np.full(steps * batch_size, -1, np.int64)
+    used = min(n, steps * batch_size)
+    plan[:used] = epoch_order(n, seed, epoch, shuffle=train)[:used]
+    return plan.reshape(steps, count, batch_size // count)[start_step:, p]
+
+
+def default_workers() -> int:
+    """The CPUs this process may use (its affinity mask, as SLURM and containers set it), not the host's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS
+        return os.cpu_count() or 1
+
+
+def host_shard() -> tuple[int, int]:
+    """(``jax.process_index()``, ``jax.process_count()``): (0, 1) unless under ``jax.distributed``."""
+    return jax.process_index(), jax.process_count()
+
+
 class TeacherLookup(Protocol):
     """Teacher latents by example id (see :mod:`hpe_jax.teacher`)."""
 
     def lookup(self, ids: Sequence[str]) -> np.ndarray: ...
+
+
+BACKENDS = ("threads", "grain")
+_PAD = {"pad": True}  # a padding slot of an evaluation batch
 
 
 @dataclasses.dataclass
@@ -249,6 +311,11 @@ class Loader:
     teacher: optional :class:`TeacherLookup`; adds ``teacher_latent`` (looked up by id).
     clean_twin: optional source holding the clean twins (same ids); adds ``clean_image`` with the very
         same crop and flip as ``image`` (the online-teacher mode).
+    backend: ``"threads"`` or ``"grain"`` (same batches; see the module docstring).
+    num_threads: decoding threads (0: :func:`default_workers`); num_processes: grain worker processes
+        (0: none; each runs one thread).
+    shard: (process index, process count); None: :func:`host_shard`. Batches then hold this host's
+        ``batch_size / count`` rows of each global batch.
     """
 
     source: Source
@@ -256,14 +323,21 @@ class Loader:
     crop: CropSpec
     train: bool
     seed: int = 0
-    num_threads: int = 0  # 0: os.cpu_count()
+    num_threads: int = 0
     prefetch: int = 2
     teacher: TeacherLookup | None = None
     clean_twin: Source | None = None
+    backend: str = "threads"
+    num_processes: int = 0
+    shard: tuple[int, int] | None = None
 
     def __post_init__(self):
         if self.batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.num_processes and self.backend != "grain":
+            raise ValueError("num_processes needs backend='grain'")
         n = len(self.source)
         if n == 0:
             raise DataError(f"{self.source.name}: no examples")
@@ -280,6 +354,9 @@ class Loader:
         return n // self.batch_size if self.train else -(-n // self.batch_size)
 
     def _process(self, index: int, epoch: int):
+        index = int(index)
+        if index < 0:
+            return _PAD
         rec = self.source[index]
         ex_id = as_str(rec["id"])
         where = f"{self.source.name} example {ex_id!r}"
@@ -307,10 +384,10 @@ class Loader:
         except KeyError:
             raise DataError(f"{where}: no clean twin with this id in {self.clean_twin.name}") from None
 
-    def _collate(self, items: list[dict], indices: np.ndarray) -> dict:
-        b = self.batch_size
-        s = self.crop.image_size
-        n = len(items)
+    def _collate(self, slots: Sequence[dict]) -> dict:
+        """One batch of ``len(slots)`` rows; padding slots (and rows past the items) have ``valid`` False."""
+        items = [it for it in slots if "pad" not in it]
+        b, n, s = len(slots), len(items), self.crop.image_size
         batch = {
             "image": np.zeros((b, s, s, 3), np.uint8),
             "angles": np.zeros((b, 3), np.float32),
@@ -318,44 +395,71 @@ class Loader:
             "index": np.full((b,), -1, np.int64),
             "id": np.array([it["id"] for it in items] + [""] * (b - n), dtype=object),
         }
-        batch["image"][:n] = np.stack([it["image"] for it in items])
-        batch["angles"][:n] = np.stack([it["angles"] for it in items])
-        batch["valid"][:n] = True
-        batch["index"][:n] = indices
-        if "clean_image" in items[0]:
+        if self.clean_twin is not None:
             batch["clean_image"] = np.zeros_like(batch["image"])
-            batch["clean_image"][:n] = np.stack([it["clean_image"] for it in items])
+        if n:
+            batch["image"][:n] = np.stack([it["image"] for it in items])
+            batch["angles"][:n] = np.stack([it["angles"] for it in items])
+            batch["valid"][:n] = True
+            batch["index"][:n] = [it["index"] for it in items]
+            if self.clean_twin is not None:
+                batch["clean_image"][:n] = np.stack([it["clean_image"] for it in items])
         if self.teacher is not None:
             lat = self.teacher.lookup(list(batch["id"][:n]))
             batch["teacher_latent"] = np.zeros((b, lat.shape[1]), np.float32)
             batch["teacher_latent"][:n] = lat
         return batch
 
+    def plan(self, epoch: int = 0, start_step: int = 0) -> np.ndarray:
+        """This host's example indices of the batches of ``epoch`` from ``start_step`` (:func:`epoch_plan`)."""
+        return epoch_plan(len(self.source), self.batch_size, self.seed, epoch, train=self.train,
+                          start_step=start_step, shard=self.shard or host_shard())
+
     def epoch(self, epoch: int = 0, start_step: int = 0) -> Iterator[dict]:
         """Batches of one epoch, starting at batch ``start_step`` (for exact resume)."""
-        order = epoch_order(len(self.source), self.seed, epoch, shuffle=self.train)
-        steps = self.steps_per_epoch
-        chunks = [order[i * self.batch_size : (i + 1) * self.batch_size] for i in range(start_step, steps)]
-        workers = self.num_threads or os.cpu_count() or 1
+        plan = self.plan(epoch, start_step)
+        workers = self.num_threads or default_workers()
+        if self.backend == "grain":
+            return self._grain_epoch(plan, epoch, workers)
+        return self._threads_epoch(plan, epoch, workers)
+
+    def _threads_epoch(self, plan: np.ndarray, epoch: int, workers: int) -> Iterator[dict]:
         # Threads: decoding and warping release the GIL in OpenCV.
         with futures.ThreadPoolExecutor(workers) as pool:
             pending: collections.deque = collections.deque()
 
-            def submit(chunk):
-                return chunk, [pool.submit(self._process, int(i), epoch) for i in chunk]
+            def submit(row):
+                return [pool.submit(self._process, i, epoch) for i in row]
 
-            it = iter(chunks)
-            for chunk in it:
-                pending.append(submit(chunk))
+            rows = iter(plan)
+            for row in rows:
+                pending.append(submit(row))
                 if len(pending) > self.prefetch:
                     break
             while pending:
-                chunk, fs = pending.popleft()
-                items = [f.result() for f in fs]
-                nxt = next(it, None)
+                items = [f.result() for f in pending.popleft()]
+                nxt = next(rows, None)
                 if nxt is not None:
                     pending.append(submit(nxt))
-                yield self._collate(items, chunk)
+                yield self._collate(items)
+
+    def _grain_epoch(self, plan: np.ndarray, epoch: int, workers: int) -> Iterator[dict]:
+        # The plan's order, not MapDataset.shuffle's: the two backends then give identical batches.
+        ds = (grain.MapDataset.source(plan.reshape(-1))
+              .map(functools.partial(self._process, epoch=epoch))
+              .batch(plan.shape[1], batch_fn=self._collate))
+        if self.num_processes:
+            read = grain.ReadOptions(num_threads=1, prefetch_buffer_size=self.prefetch)
+            it = ds.to_iter_dataset(read).mp_prefetch(
+                grain.MultiprocessingOptions(num_workers=self.num_processes, per_worker_buffer_size=self.prefetch))
+        else:
+            it = ds.to_iter_dataset(grain.ReadOptions(num_threads=workers, prefetch_buffer_size=workers + self.prefetch))
+        iterator = iter(it)
+        try:
+            yield from iterator
+        finally:
+            if hasattr(iterator, "close"):
+                iterator.close()
 
     def __iter__(self):
         return self.epoch(0)
@@ -372,6 +476,6 @@ def normalize_images(images_uint8, dtype=None):
 
 __all__ = [
     "ArraySource", "SubsetSource", "ConcatSource", "TfdsSource", "DatasetRef", "Loader", "CropSpec", "DataError",
-    "open_source", "ensure_built", "normalize_images",
+    "open_source", "ensure_built", "check_file_format", "normalize_images", "epoch_plan", "default_workers",
     "IMAGENET_MEAN", "IMAGENET_STD", "Callable",
 ]
