@@ -37,6 +37,7 @@ import numpy as np
 
 from hpe_jax.bins import in_range_mask
 from hpe_jax.data.images import decode_image, read_image
+from hpe_jax.data.pipeline import open_source
 from hpe_jax.evaluate import mae_metrics
 from hpe_jax.paths import shared_dir
 
@@ -379,23 +380,12 @@ def _folder_records(mats: list[Path]) -> Iterator[dict]:
 
 
 def iter_tfds_records(dataset: str, data_dir=None, split: str = "test") -> Iterator[dict]:
-    """Records of a built TFDS dataset in the shared feature layout (``hpe_jax/data/features.py``).
+    """Records of a TFDS dataset in the shared feature layout (``hpe_jax/data/features.py``).
 
-    The dataset is opened now (a clear error if it is not built); examples are decoded lazily.
+    The dataset is opened now, built on first use like the training pipeline's (``open_source``: from
+    ``$HPE_MANUAL_DIR`` for the real sets); examples are decoded lazily.
     """
-    import tensorflow_datasets as tfds
-
-    from hpe_jax.paths import default_data_dir
-
-    data_dir = Path(data_dir) if data_dir is not None else default_data_dir()
-    try:
-        source = tfds.data_source(dataset, split=split, data_dir=str(data_dir))
-    except Exception as e:  # DatasetNotFoundError and friends; their text lists every TFDS dataset
-        first_line = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise FileNotFoundError(
-            f"dataset {dataset!r} split {split!r} not found under {data_dir} ({type(e).__name__}: {first_line}); "
-            "build it first or evaluate a raw folder with --dataset-dir"
-        ) from e
+    source = open_source(f"{dataset}:{split}", data_dir)
     return _tfds_records(source, dataset)
 
 
@@ -501,7 +491,7 @@ def _parse_args(argv):
     ev = sub.add_parser("evaluate", help="MAE of a peer on a dataset (standard |angle| < 99 filter)")
     ev.add_argument("--peer", default="fsanet", help=f"registered peer ({', '.join(sorted(PEERS))})")
     src = ev.add_mutually_exclusive_group(required=True)
-    src.add_argument("--dataset", help="built TFDS dataset name/config, e.g. aflw2000_3d/clean")
+    src.add_argument("--dataset", help="TFDS dataset builder/config, e.g. aflw2000_3d/clean (built on first use)")
     src.add_argument("--dataset-dir", help="raw folder of AFLW2000-style imageNNNNN.jpg + .mat pairs")
     ev.add_argument("--data-dir", help="TFDS data dir (default $HPE_DATA_DIR or workdir/tfds)")
     ev.add_argument("--split", default="test")

@@ -27,12 +27,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx, struct
+from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec as P
 
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.bins import expected_angle
 from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides
-from hpe_jax.data.pipeline import Loader, normalize_images, open_source
+from hpe_jax.data.pipeline import Loader, host_shard, normalize_images, open_source
 from hpe_jax.evaluate import format_row, mae_metrics
 from hpe_jax.losses import latent_loss, lsr_loss, pose_loss
 from hpe_jax.model import DTYPES, HeadPoseResNet, bn_use_for, create_model
@@ -101,6 +102,14 @@ def model_meta(cfg: Config, model: HeadPoseResNet, **extra) -> dict:
     }
     meta.update(extra)
     return meta
+
+
+def host_rows(x: jax.Array) -> np.ndarray:
+    """This process's rows of a batch-sharded array (the whole array in a single process)."""
+    if jax.process_count() == 1:
+        return np.asarray(x)
+    shards = {s.index[0].start or 0: s.data for s in x.addressable_shards}  # replicas share a start
+    return np.concatenate([np.asarray(shards[k]) for k in sorted(shards)])
 
 
 class Trainer:
@@ -204,7 +213,13 @@ class Trainer:
         missing = [k for k in keys if k not in batch]
         if missing:
             raise KeyError(f"batch lacks {missing} (beta={self.cfg.beta}, teacher_mode={self.cfg.teacher_mode!r})")
-        return {k: jax.device_put(batch[k], self.data_sharding) for k in keys}
+        return {k: self._global(batch[k]) for k in keys}
+
+    def _global(self, rows):
+        # Under jax.distributed the Loader gives each host its rows of the global batch.
+        if jax.process_count() > 1:
+            return jax.make_array_from_process_local_data(self.data_sharding, np.asarray(rows))
+        return jax.device_put(rows, self.data_sharding)
 
     # -- inference ------------------------------------------------------------------------------
     def _predict_fn(self, params, batch_stats, images):
@@ -213,8 +228,9 @@ class Trainer:
         return expected_angle(logits, mode=self.cfg.angle_mode), latent
 
     def predict(self, state: TrainState, images):
-        angles, latent = self._predict(state.params, state.batch_stats, jax.device_put(images, self.data_sharding))
-        return np.asarray(angles), np.asarray(latent)
+        """Angles and latents of ``images`` (under jax.distributed: this host's rows, as it passed them)."""
+        angles, latent = self._predict(state.params, state.batch_stats, self._global(images))
+        return host_rows(angles), host_rows(latent)
 
     def evaluate(self, state: TrainState, loader: Loader) -> dict:
         preds, trues, valids = [], [], []
@@ -223,7 +239,10 @@ class Trainer:
             preds.append(p)
             trues.append(batch["angles"])
             valids.append(batch["valid"])
-        return mae_metrics(np.concatenate(preds), np.concatenate(trues), np.concatenate(valids))
+        arrays = [np.concatenate(a) for a in (preds, trues, valids)]
+        if jax.process_count() > 1:  # every host scores the whole set
+            arrays = [np.asarray(multihost_utils.process_allgather(a, tiled=True)) for a in arrays]
+        return mae_metrics(*arrays)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -390,14 +409,14 @@ def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
     if cfg.beta > 0 and cfg.teacher_mode == "online":
         clean_twin = open_source(cfg.clean_train_set, cfg.data_dir)
     return Loader(source, cfg.batch_size, crop, train=True, seed=cfg.seed, num_threads=cfg.num_threads,
-                  teacher=teacher, clean_twin=clean_twin)
+                  teacher=teacher, clean_twin=clean_twin, shard=host_shard())
 
 
 def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, Loader]:
     bs = batch_size or max(cfg.batch_size, 64 - 64 % max(jax.device_count(), 1))
     return {
         spec: Loader(open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples), bs, cfg.crop_spec(),
-                     train=False, num_threads=cfg.num_threads)
+                     train=False, num_threads=cfg.num_threads, shard=host_shard())
         for spec in cfg.eval_sets
     }
 

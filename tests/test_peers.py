@@ -321,3 +321,23 @@ def test_whenet_cli_on_folder_and_built_dataset(whenet_dir, aflw_sample, built_t
     for text in (folder_text, tfds_text):
         assert "| whenet |" in text and "| 110 |" in text and "dropped 10" in text
         assert f"| {row['yaw']:.2f} | {row['pitch']:.2f} | {row['roll']:.2f} |" in text
+
+
+# --------------------------------------------------------------------------------------------- dataset specs
+
+
+def test_tfds_dataset_is_built_on_first_use(tmp_path, monkeypatch):
+    import data_builders.synthetic_heads.synthetic_heads_dataset_builder as shb
+
+    monkeypatch.setattr(shb.Builder, "SPLIT_SIZES", {"train": 4, "test": 3})
+    records = list(peers.iter_tfds_records("synthetic_heads/clean", tmp_path / "tfds", "test"))
+    assert len(records) == 3 and records[0]["image"].ndim == 3 and records[0]["angles"].shape == (3,)
+    assert list((tmp_path / "tfds" / "synthetic_heads" / "clean").glob("*/dataset_info.json"))
+
+
+def test_evaluate_cli_unbuilt_real_dataset_names_the_manual_dir(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "manual"))
+    monkeypatch.setenv("HOME", str(tmp_path))
+    rc = peers.main(["evaluate", "--dataset", "aflw2000_3d/clean", "--data-dir", str(tmp_path / "tfds")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("error: ") and "$HPE_MANUAL_DIR/aflw2000_3d" in err

@@ -200,15 +200,16 @@ def test_each_host_reads_its_rows_of_the_global_batch(backend, train):
         next(Loader(src, 4, spec, shard=(0, 3), **kw).epoch(0))
 
 
-def test_shard_defaults_to_the_jax_process(monkeypatch):
+def test_host_shard_is_the_jax_process_and_workers_the_affinity(monkeypatch):
     import jax
 
     from hpe_jax.data import pipeline
 
     monkeypatch.setattr(jax, "process_index", lambda: 1)
     monkeypatch.setattr(jax, "process_count", lambda: 2)
-    ld = Loader(ArraySource(examples(8)), 4, CropSpec(image_size=32), train=False)
+    ld = Loader(ArraySource(examples(8)), 4, CropSpec(image_size=32), train=False, shard=pipeline.host_shard())
     assert ld.plan(0).tolist() == [[2, 3], [6, 7]]
+    assert Loader(ArraySource(examples(8)), 4, CropSpec(image_size=32), train=False).plan(0).shape == (2, 4)
     monkeypatch.setattr(pipeline.os, "sched_getaffinity", lambda pid: {0, 3, 5}, raising=False)
     assert pipeline.default_workers() == 3
 

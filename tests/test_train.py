@@ -166,3 +166,25 @@ def test_batch_not_divisible_by_devices_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(jax, "device_count", lambda: 3)
     with pytest.raises(ValueError, match="not divisible"):
         Trainer(get_config("smoke", batch_size=16))
+
+
+def test_multi_process_path_assembles_local_rows_and_reads_back_local_rows(monkeypatch):
+    # One real process posing as one of several: the jax.distributed code path (make_array_from_process_local_data,
+    # per-host read-back) must give what the single-process path gives.
+    from hpe_jax import train as train_mod
+
+    cfg = get_config("smoke", batch_size=8, lr_mult_stem=1.0, num_threads=1)
+    tr = Trainer(cfg)
+    state = tr.init_state()
+    batch = fixed_batch(cfg)
+    one = tr.predict(state, batch["image"])
+    calls = []
+    make = jax.make_array_from_process_local_data
+    monkeypatch.setattr(train_mod.jax, "make_array_from_process_local_data",
+                        lambda sharding, rows: calls.append(rows.shape) or make(sharding, rows))
+    monkeypatch.setattr(train_mod.jax, "process_count", lambda: 2)
+    many = tr.predict(state, batch["image"])
+    assert calls == [batch["image"].shape]
+    for a, b in zip(one, many):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    assert set(tr.shard_batch(batch)) == {"image", "angles", "valid"} and len(calls) == 4

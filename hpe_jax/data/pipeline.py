@@ -18,9 +18,10 @@ Scheduling: ``backend="threads"`` (a thread pool; OpenCV releases the GIL) or ``
 (``grain.MapDataset`` -> ``map`` -> ``batch`` -> ``to_iter_dataset(ReadOptions)``, optionally worker
 processes with ``mp_prefetch(MultiprocessingOptions)``). Both read the same per-epoch plan of indices
 (:func:`epoch_plan`) with the same per-example random numbers (:func:`example_rng`), so they yield
-identical batches; the backend is a speed choice only. Under ``jax.distributed`` each host reads only
-its own rows of every global batch (``batch_size`` is global; a host gets ``batch_size / process_count``),
-the rows ``jax.make_array_from_process_local_data`` places on its devices.
+identical batches; the backend is a speed choice only. With ``shard=host_shard()`` (the training
+loop's loaders) each host under ``jax.distributed`` reads only its own rows of every global batch
+(``batch_size`` is global; a host gets ``batch_size / process_count``), the rows that
+``jax.make_array_from_process_local_data`` places on its devices.
 """
 
 from __future__ import annotations
@@ -314,8 +315,9 @@ class Loader:
     backend: ``"threads"`` or ``"grain"`` (same batches; see the module docstring).
     num_threads: decoding threads (0: :func:`default_workers`); num_processes: grain worker processes
         (0: none; each runs one thread).
-    shard: (process index, process count); None: :func:`host_shard`. Batches then hold this host's
-        ``batch_size / count`` rows of each global batch.
+    shard: (process index, process count): batches hold this host's ``batch_size / count`` rows of
+        each global batch. The training loop passes :func:`host_shard`; the default reads everything
+        (tools such as the teacher store want the whole set on every host).
     """
 
     source: Source
@@ -329,7 +331,7 @@ class Loader:
     clean_twin: Source | None = None
     backend: str = "threads"
     num_processes: int = 0
-    shard: tuple[int, int] | None = None
+    shard: tuple[int, int] = (0, 1)
 
     def __post_init__(self):
         if self.batch_size <= 0:
@@ -413,7 +415,7 @@ class Loader:
     def plan(self, epoch: int = 0, start_step: int = 0) -> np.ndarray:
         """This host's example indices of the batches of ``epoch`` from ``start_step`` (:func:`epoch_plan`)."""
         return epoch_plan(len(self.source), self.batch_size, self.seed, epoch, train=self.train,
-                          start_step=start_step, shard=self.shard or host_shard())
+                          start_step=start_step, shard=self.shard)
 
     def epoch(self, epoch: int = 0, start_step: int = 0) -> Iterator[dict]:
         """Batches of one epoch, starting at batch ``start_step`` (for exact resume)."""
@@ -476,6 +478,6 @@ def normalize_images(images_uint8, dtype=None):
 
 __all__ = [
     "ArraySource", "SubsetSource", "ConcatSource", "TfdsSource", "DatasetRef", "Loader", "CropSpec", "DataError",
-    "open_source", "ensure_built", "check_file_format", "normalize_images", "epoch_plan", "default_workers",
+    "open_source", "ensure_built", "check_file_format", "normalize_images", "epoch_plan", "default_workers", "host_shard",
     "IMAGENET_MEAN", "IMAGENET_STD", "Callable",
 ]
