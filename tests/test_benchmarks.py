@@ -191,3 +191,19 @@ def test_gpu_results_file_is_replaced_atomically(tmp_path):
     doc = json.loads((tmp_path / "r.json").read_text())
     assert doc["measurements"] == [{"what": "model_only", "images_per_s": 1.0}] and doc["complete"] is False
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_input_pipeline_backends_interleaved(tmp_path):
+    from benchmarks import input_pipeline
+
+    out = tmp_path / "ip.json"
+    assert input_pipeline.main(["--source", "memory", "--sizes", "32", "--threads", "1", "--batch", "4",
+                                "--batches", "2", "--backends", "threads,grain,grain-processes", "--repeats", "2",
+                                "--json", str(out)]) == 0
+    rows = read_doc(out, "input_pipeline")["rows"]
+    assert [r["backend"] for r in rows] == ["threads", "grain", "grain-processes"]
+    for r in rows:
+        positive(r, "images_per_s")
+        assert r["repeats"] == 2 and r["load_1min"] >= 0
+    with pytest.raises(SystemExit, match="tf.data"):
+        input_pipeline.main(["--source", "memory", "--backends", "tf.data"])

@@ -15,8 +15,8 @@ to transfer. Order and augmentation are pure functions of (seed, epoch, example 
 False) so every batch has one shape and nothing recompiles.
 
 Scheduling: ``backend="threads"`` (a thread pool; OpenCV releases the GIL) or ``backend="grain"``
-(``grain.MapDataset`` -> ``map`` -> ``batch`` -> ``to_iter_dataset(ReadOptions)``, optionally worker
-processes with ``mp_prefetch(MultiprocessingOptions)``). Both read the same per-epoch plan of indices
+(``grain.MapDataset`` of the epoch's batches -> ``map`` (decode, crop, collate) ->
+``to_iter_dataset(ReadOptions)``, optionally worker processes with ``mp_prefetch(MultiprocessingOptions)``). Both read the same per-epoch plan of indices
 (:func:`epoch_plan`) with the same per-example random numbers (:func:`example_rng`), so they yield
 identical batches; the backend is a speed choice only. With ``shard=host_shard()`` (the training
 loop's loaders) each host under ``jax.distributed`` reads only its own rows of every global batch
@@ -446,10 +446,10 @@ class Loader:
                 yield self._collate(items)
 
     def _grain_epoch(self, plan: np.ndarray, epoch: int, workers: int) -> Iterator[dict]:
-        # The plan's order, not MapDataset.shuffle's: the two backends then give identical batches.
-        ds = (grain.MapDataset.source(plan.reshape(-1))
-              .map(functools.partial(self._process, epoch=epoch))
-              .batch(plan.shape[1], batch_fn=self._collate))
+        # The plan's order, not MapDataset.shuffle's: the two backends then give identical batches. One
+        # grain element is one batch (a row of the plan): a per-example map followed by MapDataset.batch
+        # measured 2x slower here on 2 cores (benchmarks/input_pipeline.py; the README's figures).
+        ds = grain.MapDataset.source(plan).map(functools.partial(self._batch, epoch=epoch))
         if self.num_processes:
             read = grain.ReadOptions(num_threads=1, prefetch_buffer_size=self.prefetch)
             it = ds.to_iter_dataset(read).mp_prefetch(
@@ -462,6 +462,9 @@ class Loader:
         finally:
             if hasattr(iterator, "close"):
                 iterator.close()
+
+    def _batch(self, row: np.ndarray, epoch: int) -> dict:
+        return self._collate([self._process(i, epoch) for i in row])
 
     def __iter__(self):
         return self.epoch(0)
