@@ -50,7 +50,7 @@ class Config:
     flip_prob: float = 0.5  # horizontal flip probability in training
     blur_prob: float = 0.05  # blur probability in training
     shift: float = 16.0 / 240.0  # max random shift in training, fraction of crop size
-    num_threads: int = 0  # input-pipeline threads (0: all cores)
+    num_threads: int = 0  # input-pipeline threads (0: the CPUs this process may use, os.sched_getaffinity)
 
     # --- optimisation ---------------------------------------------------------------------------
     batch_size: int = 32  # global batch (split over devices)
