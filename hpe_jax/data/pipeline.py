@@ -14,9 +14,10 @@ to transfer. Order and augmentation are pure functions of (seed, epoch, example 
 (epoch, step) reproduces the uninterrupted stream exactly. Evaluation pads the last batch (``valid``
 False) so every batch has one shape and nothing recompiles.
 
-Scheduling: ``backend="threads"`` (a thread pool; OpenCV releases the GIL) or ``backend="grain"``
-(``grain.MapDataset`` of the epoch's batches -> ``map`` (decode, crop, collate) ->
-``to_iter_dataset(ReadOptions)``, optionally worker processes with ``mp_prefetch(MultiprocessingOptions)``). Both read the same per-epoch plan of indices
+Scheduling: ``backend="threads"`` (the default, a thread pool; OpenCV releases the GIL) or
+``backend="grain"`` (``grain.MapDataset`` of the epoch's batches -> ``map`` (decode, crop, collate) ->
+``to_iter_dataset(ReadOptions)``, optionally worker processes with ``mp_prefetch(MultiprocessingOptions)``;
+not the default: slower with 2 threads here, see the README). Both read the same per-epoch plan of indices
 (:func:`epoch_plan`) with the same per-example random numbers (:func:`example_rng`), so they yield
 identical batches; the backend is a speed choice only. With ``shard=host_shard()`` (the training
 loop's loaders) each host under ``jax.distributed`` reads only its own rows of every global batch
