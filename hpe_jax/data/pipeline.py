@@ -315,7 +315,7 @@ class Loader:
         same crop and flip as ``image`` (the online-teacher mode).
     backend: ``"threads"`` or ``"grain"`` (same batches; see the module docstring).
     num_threads: decoding threads (0: :func:`default_workers`); num_processes: grain worker processes
-        (0: none; each runs one thread).
+        (0: none; each runs one thread; they are spawned, so a script needs ``if __name__ == "__main__"``).
     shard: (process index, process count): batches hold this host's ``batch_size / count`` rows of
         each global batch. The training loop passes :func:`host_shard`; the default reads everything
         (tools such as the teacher store want the whole set on every host).
