@@ -336,3 +336,23 @@ def test_folder_images_without_a_mat_are_counted_as_skipped(fsanet_dir, aflw_sam
     rc = peers.main(["evaluate", "--peer", "fsanet", "--dataset-dir", str(d), "--model-dir", str(fsanet_dir), "--threads", "1"])
     err = capsys.readouterr().err
     assert rc in (0, 1) and "skipped 1 image(s) without a .mat" in err and f"{stems[-1]}.jpg" in err
+
+
+# --------------------------------------------------------------------------------------------- dataset specs
+
+
+def test_tfds_dataset_is_built_on_first_use(tmp_path, monkeypatch):
+    import data_builders.synthetic_heads.synthetic_heads_dataset_builder as shb
+
+    monkeypatch.setattr(shb.Builder, "SPLIT_SIZES", {"train": 4, "test": 3})
+    records = list(peers.iter_tfds_records("synthetic_heads/clean", tmp_path / "tfds", "test"))
+    assert len(records) == 3 and records[0]["image"].ndim == 3 and records[0]["angles"].shape == (3,)
+    assert list((tmp_path / "tfds" / "synthetic_heads" / "clean").glob("*/dataset_info.json"))
+
+
+def test_evaluate_cli_unbuilt_real_dataset_names_the_manual_dir(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "manual"))
+    monkeypatch.setenv("HOME", str(tmp_path))
+    rc = peers.main(["evaluate", "--dataset", "aflw2000_3d/clean", "--data-dir", str(tmp_path / "tfds")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("error: ") and "$HPE_MANUAL_DIR/aflw2000_3d" in err

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 import os
 import re
 from pathlib import Path
@@ -163,6 +164,7 @@ def manual_dir_for(builder: str) -> Path | None:
 def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=None):
     """The TFDS builder of ``ref``, built into ``data_dir`` if it is not yet (synthetic: always possible)."""
     mod = builder_module(ref.builder)
+    check_file_format(mod.Builder, ref, data_dir)
     try:
         builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
     except ValueError as e:
@@ -190,6 +192,20 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
             remove_matching(Path(builder.data_dir).parent, "incomplete.*")  # left by killed builds
             builder.download_and_prepare(download_config=cfg)
     return builder
+
+
+def check_file_format(builder_cls, ref: DatasetRef, data_dir) -> None:
+    """A DataError if ``ref`` is prepared in ``data_dir`` in another format than array_record.
+
+    ``tfds build`` writes tfrecord by default, which ``tfds.data_source`` cannot read (and TFDS refuses to
+    open it as array_record: "File format is already set to ...").
+    """
+    folder = Path(data_dir) / ref.builder / ref.config / str(builder_cls.VERSION)
+    info = folder / "dataset_info.json"
+    fmt = json.loads(info.read_text()).get("fileFormat", "array_record") if info.exists() else "array_record"
+    if fmt.lower().replace("_", "") != "arrayrecord":
+        raise DataError(f"{ref}: {folder} was built as {fmt}; rebuild with --file_format array_record "
+                        "(after deleting that folder)")
 
 
 def open_source(spec: str | DatasetRef, data_dir=None, *, build: bool = True, max_examples: int | None = None) -> Source:

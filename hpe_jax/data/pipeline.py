@@ -14,6 +14,16 @@ Images stay uint8 until the jitted step normalises them (ImageNet mean/std) on t
 to transfer. Order and augmentation are pure functions of (seed, epoch, example index), so resuming at
 (epoch, step) reproduces the uninterrupted stream exactly. Evaluation pads the last batch (``valid``
 False) so every batch has one shape and nothing recompiles.
+
+Scheduling: ``backend="threads"`` (the default, a thread pool; OpenCV releases the GIL) or
+``backend="grain"`` (``grain.MapDataset`` of the epoch's batches -> ``map`` (decode, crop, collate) ->
+``to_iter_dataset(ReadOptions)``, optionally worker processes with ``mp_prefetch(MultiprocessingOptions)``;
+not the default: slower with 2 threads here, see the README). Both read the same per-epoch plan of indices
+(:func:`epoch_plan`) with the same per-example random numbers (:func:`example_rng`), so they yield
+identical batches; the backend is a speed choice only. With ``shard=host_shard()`` (the training
+loop's loaders) each host under ``jax.distributed`` reads only its own rows of every global batch
+(``batch_size`` is global; a host gets ``batch_size / process_count``), the rows that
+``jax.make_array_from_process_local_data`` places on its devices.
 """
 
 from __future__ import annotations
@@ -21,10 +31,13 @@ from __future__ import annotations
 import collections
 import concurrent.futures as futures
 import dataclasses
+import functools
 import os
 from typing import Callable, Iterator, Protocol, Sequence
 
 import cv2
+import grain
+import jax
 import numpy as np
 
 from hpe_jax.data.crops import CropSpec, eval_crop, eval_spec_for, train_crop
@@ -123,10 +136,45 @@ def epoch_order(n: int, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
     return np.random.default_rng([seed, epoch, 0x5EED]).permutation(n)
 
 
+def epoch_plan(n: int, batch_size: int, seed: int, epoch: int, *, train: bool, start_step: int = 0,
+               shard: tuple[int, int] = (0, 1)) -> np.ndarray:
+    """Example indices of one host's batches of one epoch: int64 ``[steps - start_step, batch_size // count]``.
+
+    Global batch ``k`` is ``epoch_order(...)[k * batch_size : (k + 1) * batch_size]`` whatever the number of
+    hosts; host ``p`` of ``count`` takes its ``p``-th contiguous part. Training drops the last partial
+    batch; evaluation pads it with ``-1`` (padding rows, ``valid`` False).
+    """
+    p, count = shard
+    if batch_size % count:
+        raise ValueError(f"batch_size {batch_size} is not divisible by the {count} processes")
+    steps = n // batch_size if train else -(-n // batch_size)
+    plan = np.full(steps * batch_size, -1, np.int64)
+    used = min(n, steps * batch_size)
+    plan[:used] = epoch_order(n, seed, epoch, shuffle=train)[:used]
+    return plan.reshape(steps, count, batch_size // count)[start_step:, p]
+
+
+def default_workers() -> int:
+    """The CPUs this process may use (its affinity mask, as SLURM and containers set it), not the host's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS
+        return os.cpu_count() or 1
+
+
+def host_shard() -> tuple[int, int]:
+    """(``jax.process_index()``, ``jax.process_count()``): (0, 1) unless under ``jax.distributed``."""
+    return jax.process_index(), jax.process_count()
+
+
 class TeacherLookup(Protocol):
     """Teacher latents by example id (see :mod:`hpe_jax.teacher`)."""
 
     def lookup(self, ids: Sequence[str]) -> np.ndarray: ...
+
+
+BACKENDS = ("threads", "grain")
+_PAD = {"pad": True}  # a padding slot of an evaluation batch
 
 
 @dataclasses.dataclass
@@ -138,6 +186,12 @@ class Loader:
     teacher: optional :class:`TeacherLookup`; adds ``teacher_latent`` (looked up by id).
     clean_twin: optional source holding the clean twins (same ids); adds ``clean_image`` with the very
         same crop and flip as ``image`` (the online-teacher mode).
+    backend: ``"threads"`` or ``"grain"`` (same batches; see the module docstring).
+    num_threads: decoding threads (0: :func:`default_workers`); num_processes: grain worker processes
+        (0: none; each runs one thread; they are spawned, so a script needs ``if __name__ == "__main__"``).
+    shard: (process index, process count): batches hold this host's ``batch_size / count`` rows of
+        each global batch. The training loop passes :func:`host_shard`; the default reads everything
+        (tools such as the teacher store want the whole set on every host).
     """
 
     source: Source
@@ -145,14 +199,21 @@ class Loader:
     crop: CropSpec
     train: bool
     seed: int = 0
-    num_threads: int = 0  # 0: os.cpu_count()
+    num_threads: int = 0
     prefetch: int = 2
     teacher: TeacherLookup | None = None
     clean_twin: Source | None = None
+    backend: str = "threads"
+    num_processes: int = 0
+    shard: tuple[int, int] = (0, 1)
 
     def __post_init__(self):
         if self.batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.num_processes and self.backend != "grain":
+            raise ValueError("num_processes needs backend='grain'")
         n = len(self.source)
         if n == 0:
             raise DataError(f"{self.source.name}: no examples")
@@ -169,6 +230,9 @@ class Loader:
         return n // self.batch_size if self.train else -(-n // self.batch_size)
 
     def _process(self, index: int, epoch: int):
+        index = int(index)
+        if index < 0:
+            return _PAD
         rec = self.source[index]
         ex_id = as_str(rec["id"])
         where = f"{self.source.name} example {ex_id!r}"
@@ -196,10 +260,10 @@ class Loader:
         except KeyError:
             raise DataError(f"{where}: no clean twin with this id in {self.clean_twin.name}") from None
 
-    def _collate(self, items: list[dict], indices: np.ndarray) -> dict:
-        b = self.batch_size
-        s = self.crop.image_size
-        n = len(items)
+    def _collate(self, slots: Sequence[dict]) -> dict:
+        """One batch of ``len(slots)`` rows; padding slots (and rows past the items) have ``valid`` False."""
+        items = [it for it in slots if "pad" not in it]
+        b, n, s = len(slots), len(items), self.crop.image_size
         batch = {
             "image": np.zeros((b, s, s, 3), np.uint8),
             "angles": np.zeros((b, 3), np.float32),
@@ -207,25 +271,35 @@ class Loader:
             "index": np.full((b,), -1, np.int64),
             "id": np.array([it["id"] for it in items] + [""] * (b - n), dtype=object),
         }
-        batch["image"][:n] = np.stack([it["image"] for it in items])
-        batch["angles"][:n] = np.stack([it["angles"] for it in items])
-        batch["valid"][:n] = True
-        batch["index"][:n] = indices
-        if "clean_image" in items[0]:
+        if self.clean_twin is not None:
             batch["clean_image"] = np.zeros_like(batch["image"])
-            batch["clean_image"][:n] = np.stack([it["clean_image"] for it in items])
+        if n:
+            batch["image"][:n] = np.stack([it["image"] for it in items])
+            batch["angles"][:n] = np.stack([it["angles"] for it in items])
+            batch["valid"][:n] = True
+            batch["index"][:n] = [it["index"] for it in items]
+            if self.clean_twin is not None:
+                batch["clean_image"][:n] = np.stack([it["clean_image"] for it in items])
         if self.teacher is not None:
             lat = self.teacher.lookup(list(batch["id"][:n]))
             batch["teacher_latent"] = np.zeros((b, lat.shape[1]), np.float32)
             batch["teacher_latent"][:n] = lat
         return batch
 
+    def plan(self, epoch: int = 0, start_step: int = 0) -> np.ndarray:
+        """This host's example indices of the batches of ``epoch`` from ``start_step`` (:func:`epoch_plan`)."""
+        return epoch_plan(len(self.source), self.batch_size, self.seed, epoch, train=self.train,
+                          start_step=start_step, shard=self.shard)
+
     def epoch(self, epoch: int = 0, start_step: int = 0) -> Iterator[dict]:
         """Batches of one epoch, starting at batch ``start_step`` (for exact resume)."""
-        order = epoch_order(len(self.source), self.seed, epoch, shuffle=self.train)
-        steps = self.steps_per_epoch
-        chunks = [order[i * self.batch_size : (i + 1) * self.batch_size] for i in range(start_step, steps)]
-        workers = self.num_threads or os.cpu_count() or 1
+        plan = self.plan(epoch, start_step)
+        workers = self.num_threads or default_workers()
+        if self.backend == "grain":
+            return self._grain_epoch(plan, epoch, workers)
+        return self._threads_epoch(plan, epoch, workers)
+
+    def _threads_epoch(self, plan: np.ndarray, epoch: int, workers: int) -> Iterator[dict]:
         # One image per loader thread: OpenCV's own pool on top would only oversubscribe the cores the
         # train step needs (process-wide; e2e/model 1.03 vs 0.89 with its default pool, one pair of runs
         # under load ~18, so within noise but not slower).
@@ -234,21 +308,41 @@ class Loader:
         with futures.ThreadPoolExecutor(workers) as pool:
             pending: collections.deque = collections.deque()
 
-            def submit(chunk):
-                return chunk, [pool.submit(self._process, int(i), epoch) for i in chunk]
+            def submit(row):
+                return [pool.submit(self._process, i, epoch) for i in row]
 
-            it = iter(chunks)
-            for chunk in it:
-                pending.append(submit(chunk))
+            rows = iter(plan)
+            for row in rows:
+                pending.append(submit(row))
                 if len(pending) > self.prefetch:
                     break
             while pending:
-                chunk, fs = pending.popleft()
-                items = [f.result() for f in fs]
-                nxt = next(it, None)
+                items = [f.result() for f in pending.popleft()]
+                nxt = next(rows, None)
                 if nxt is not None:
                     pending.append(submit(nxt))
-                yield self._collate(items, chunk)
+                yield self._collate(items)
+
+    def _grain_epoch(self, plan: np.ndarray, epoch: int, workers: int) -> Iterator[dict]:
+        # The plan's order, not MapDataset.shuffle's: the two backends then give identical batches. One
+        # grain element is one batch (a row of the plan): a per-example map followed by MapDataset.batch
+        # measured 2x slower here on 2 cores (benchmarks/input_pipeline.py; the README's figures).
+        ds = grain.MapDataset.source(plan).map(functools.partial(self._batch, epoch=epoch))
+        if self.num_processes:
+            read = grain.ReadOptions(num_threads=1, prefetch_buffer_size=self.prefetch)
+            it = ds.to_iter_dataset(read).mp_prefetch(
+                grain.MultiprocessingOptions(num_workers=self.num_processes, per_worker_buffer_size=self.prefetch))
+        else:
+            it = ds.to_iter_dataset(grain.ReadOptions(num_threads=workers, prefetch_buffer_size=workers + self.prefetch))
+        iterator = iter(it)
+        try:
+            yield from iterator
+        finally:
+            if hasattr(iterator, "close"):
+                iterator.close()
+
+    def _batch(self, row: np.ndarray, epoch: int) -> dict:
+        return self._collate([self._process(i, epoch) for i in row])
 
     def __iter__(self):
         return self.epoch(0)
@@ -265,5 +359,5 @@ def normalize_images(images_uint8, dtype=None):
 
 __all__ = [
     "ArraySource", "SubsetSource", "ConcatSource", "Loader", "CropSpec", "DataError",
-    "normalize_images", "IMAGENET_MEAN", "IMAGENET_STD",
+    "normalize_images", "epoch_plan", "default_workers", "host_shard", "IMAGENET_MEAN", "IMAGENET_STD",
 ]
