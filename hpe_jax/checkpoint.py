@@ -21,8 +21,10 @@ from pathlib import Path
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from flax import nnx
 
 from hpe_jax.fsutil import atomic_directory
+from hpe_jax.model import create_model
 
 MODEL_META = "model.json"
 
@@ -145,10 +147,6 @@ def load_weights(path, abstract_params, abstract_batch_stats):
 
 def load_model(path, *, conv_path: str = "auto"):
     """Restore an export as an NNX model: ``(model, meta)``; ``meta['angle_mode']`` says how to decode."""
-    from flax import nnx
-
-    from hpe_jax.model import create_model
-
     meta = read_model_meta(path)
     # Abstract model: shapes only, no (slow on CPU) initialiser computation before the restore.
     model = nnx.eval_shape(lambda: create_model(int(meta["depth"]), conv_path=conv_path, dtype=meta.get("dtype", "float32")))

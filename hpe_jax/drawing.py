@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 
 # RGB colours: images in this project are RGB arrays (Hopenet drew on BGR with the same visual colours).
@@ -48,8 +49,6 @@ def draw_axis(image: np.ndarray, yaw: float, pitch: float, roll: float, centre=N
     ``centre`` defaults to the image centre and ``size`` to a quarter of the shorter side.
     Returns the drawn image (a copy unless ``copy=False``).
     """
-    import cv2
-
     out = image.copy() if copy else image
     h, w = out.shape[:2]
     cx, cy = (w / 2.0, h / 2.0) if centre is None else (float(centre[0]), float(centre[1]))
@@ -66,8 +65,6 @@ def draw_pose(image: np.ndarray, box, yaw: float, pitch: float, roll: float, lab
               copy: bool = True) -> np.ndarray:
     """Face box, pose axes at the box centre (length half the box height, as Hopenet's test script)
     and an optional ``y/p/r`` text label above the box."""
-    import cv2
-
     out = image.copy() if copy else image
     x0, y0, x1, y1 = (float(v) for v in np.asarray(box, np.float64).reshape(4))
     thick = max(1, int(round((y1 - y0) / 100)))

@@ -47,7 +47,13 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
+import jax
+import ml_dtypes  # numpy has no bfloat16
 import numpy as np
+from flax import nnx
+
+from hpe_jax.checkpoint import MODEL_META, CheckpointError, export_model
+from hpe_jax.model import DEPTHS, create_model
 
 KINDS = ("auto", "torchvision", "hopenet")
 READERS = ("auto", "restricted", "torch")
@@ -82,8 +88,6 @@ class UnsupportedFormatError(WeightsImportError):
 
 
 def _bfloat16():
-    import ml_dtypes  # a jax dependency; numpy has no bfloat16
-
     return np.dtype(ml_dtypes.bfloat16)
 
 
@@ -405,8 +409,6 @@ KNOWN_UNSUPPORTED = {("bottleneck", (3, 4, 23, 3)): "ResNet-101", ("bottleneck",
 
 def detect_depth(keys, source: str = "state dict") -> int:
     """ResNet depth from torchvision-style keys: Bottleneck ``conv3`` -> 50, block counts -> 18 / 34."""
-    from hpe_jax.model import DEPTHS
-
     keys = list(keys)
     if "conv1.weight" not in keys or not any(k.startswith("layer4.") for k in keys):
         raise WeightsImportError(f"{source}: not a torchvision-style ResNet state dict (no conv1.weight / layer4.*; "
@@ -479,10 +481,6 @@ class ImportedWeights:
 
 @functools.lru_cache(maxsize=None)
 def _abstract_model(depth: int):
-    from flax import nnx
-
-    from hpe_jax.model import create_model
-
     # Shapes only: a concrete ResNet-50 init costs ~10 s of CPU here.
     model = nnx.eval_shape(lambda: create_model(depth, conv_path="lax"))
     _, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
@@ -491,11 +489,6 @@ def _abstract_model(depth: int):
 
 def fresh_heads(depth: int, seed: int) -> dict:
     """The heads exactly as ``create_model(depth, seed=seed)`` initialises them (jit drops the backbone)."""
-    import jax
-    from flax import nnx
-
-    from hpe_jax.model import create_model
-
     def heads():
         model = create_model(depth, conv_path="lax", seed=seed)
         return {name: nnx.state(getattr(model, name), nnx.Param).to_pure_dict() for name in HEAD_NAMES}
@@ -595,16 +588,12 @@ def export_meta(w: ImportedWeights, *, source_file: Path, sha256: str, reader: s
 
 def _check_out_dir(out: Path):
     """Refuse to replace anything but an earlier model export (export_model deletes the old directory)."""
-    from hpe_jax.checkpoint import MODEL_META
-
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MODEL_META).is_file())):
         raise WeightsImportError(f"{out}: exists and is not a model export; refusing to overwrite it")
 
 
 def import_weights(weights_file, out_dir, *, kind: str = "auto", seed: int = 0, reader: str = "auto") -> dict:
     """Read, convert and export ``weights_file`` to ``out_dir``; returns the export's metadata."""
-    from hpe_jax.checkpoint import export_model
-
     weights_file, out_dir = Path(weights_file), Path(out_dir)
     _check_out_dir(out_dir)
     obj, used_reader = read_torch_file(weights_file, reader=reader)
@@ -644,8 +633,6 @@ def main(argv=None) -> int:
     imp.add_argument("--seed", type=int, default=0, help="initialisation of fresh heads (torchvision imports)")
     imp.add_argument("--reader", choices=READERS, default="auto", help="restricted (torch-free), torch, or auto")
     args = p.parse_args(argv)
-    from hpe_jax.checkpoint import CheckpointError
-
     try:
         meta = import_weights(args.weights_file, args.out, kind=args.kind, seed=args.seed, reader=args.reader)
     except (WeightsImportError, CheckpointError, OSError) as e:

@@ -29,14 +29,13 @@ change the on-disk layout and force every dataset to be rebuilt).
 from __future__ import annotations
 
 import numpy as np
+import tensorflow_datasets as tfds
 
 FEATURE_KEYS = ("id", "image", "yaw", "pitch", "roll", "face_box", "landmarks", "occluded_fraction", "occluder")
 
 
 def tfds_features():
     """The ``tfds.features.FeaturesDict`` of the layout above."""
-    import tensorflow_datasets as tfds
-
     return tfds.features.FeaturesDict(
         {
             "id": tfds.features.Text(doc="stable id shared by clean and occluded twins"),

@@ -7,9 +7,11 @@ order (yaw, pitch, roll).
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
+import scipy.io
 
 from hpe_jax.data.errors import DataError
 
@@ -20,8 +22,6 @@ class LabelFileError(DataError):
 
 def load_mat(path) -> dict:
     """scipy.io.loadmat with one clear error naming the file when it is truncated or not a .mat."""
-    import scipy.io
-
     path = Path(path)
     if not path.is_file():
         raise LabelFileError(f"{path}: label file not found")
@@ -33,10 +33,6 @@ def load_mat(path) -> dict:
 
 def load_mat_bytes(data: bytes, where: str = "<mat>") -> dict:
     """:func:`load_mat` for bytes read from an archive; errors name ``where``."""
-    import io
-
-    import scipy.io
-
     try:
         return scipy.io.loadmat(io.BytesIO(data))
     except Exception as e:  # same failure modes as load_mat

@@ -38,6 +38,7 @@ from typing import Callable, Iterator, Protocol, Sequence
 import cv2
 import grain
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from hpe_jax.data.crops import CropSpec, eval_crop, eval_spec_for, train_crop
@@ -350,8 +351,6 @@ class Loader:
 
 def normalize_images(images_uint8, dtype=None):
     """uint8 RGB -> float ImageNet-normalised (works on numpy and jax arrays; used inside jit)."""
-    import jax.numpy as jnp
-
     x = jnp.asarray(images_uint8).astype(jnp.float32) / 255.0
     x = (x - IMAGENET_MEAN) / IMAGENET_STD
     return x if dtype is None else x.astype(dtype)

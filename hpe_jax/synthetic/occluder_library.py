@@ -13,6 +13,7 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
+from hpe_jax.occlusion.extract import extract_recording
 from hpe_jax.occlusion.library import LibraryError, OccluderLibrary, load_library, write_library
 from hpe_jax.paths import default_data_dir
 from hpe_jax.synthetic.occluders import OCCLUDER_KINDS
@@ -31,8 +32,6 @@ def default_library_dir(cache_dir=None) -> Path:
 
 def build_occluders(work_dir: Path) -> list:
     """Write the recordings under ``work_dir`` and cut them with the extractor; all kinds, fixed seed."""
-    from hpe_jax.occlusion.extract import extract_recording
-
     occluders = []
     for kind in OCCLUDER_KINDS:
         found = 0
