@@ -41,6 +41,7 @@ from typing import Callable, Sequence
 from hpe_jax.configs import PRESETS, Config, add_config_arguments, parse_overrides, require_init
 from hpe_jax.data.datasets import DatasetRef, builder_module, open_source
 from hpe_jax.data.errors import DataError
+from hpe_jax.evaluate import check_export
 from hpe_jax.fsutil import write_json_atomic
 from hpe_jax.paths import default_workdir, source_checkout
 from hpe_jax.results import combined_rows, severity_levels
@@ -144,7 +145,11 @@ def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
     cfg = PRESETS[preset].replace(**sweep.base_overrides.get(preset, {}))  # validated with the overrides
     if sweep.eval_sets is not None:
         cfg = cfg.replace(eval_sets=sweep.eval_sets(cfg))
-    return require_init(cfg.replace(**overrides).validate(), needs_teacher=sweep.uses_teacher)
+    cfg = require_init(cfg.replace(**overrides).validate(), needs_teacher=sweep.uses_teacher)
+    for path in (cfg.init_checkpoint, cfg.teacher_checkpoint):
+        if path:
+            check_export(path)  # a typo fails here, before any data is touched
+    return cfg
 
 
 def plan(sweep: Sweep, preset: str, workdir, *, seeds: Sequence[int] = (0,), only: Sequence[str] | None = None,
@@ -216,9 +221,14 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
         lines.append(f"    {s}: {n if n is not None else 'not available (manual download)'} examples")
     total = 0.0
     if sweep.uses_teacher:
-        t = estimate_seconds(base, sizes.get(base.clean_train_set) or n_train, n_eval, rate)
-        total += t + (sizes.get(base.clean_train_set) or 0) / (4 * rate)
-        lines.append(f"  stage teacher: ResNet-{base.depth} on {base.clean_train_set}, {base.epochs} epochs (~{t:.0f} s), then the teacher store")
+        store_s = (sizes.get(base.clean_train_set) or 0) / (4 * rate)
+        if base.teacher_checkpoint:  # evaluation and the store only
+            total += COMPILE_OVERHEAD_S + n_eval / (4 * rate) + store_s
+            lines.append(f"  stage teacher: {base.teacher_checkpoint} evaluated as it is (no training), then the teacher store")
+        else:
+            t = estimate_seconds(base, sizes.get(base.clean_train_set) or n_train, n_eval, rate)
+            total += t + store_s
+            lines.append(f"  stage teacher: ResNet-{base.depth} on {base.clean_train_set}, {base.epochs} epochs (~{t:.0f} s), then the teacher store")
     for pc in cells:
         t = estimate_seconds(pc.config, n_train, n_eval, rate)
         total += t
@@ -265,6 +275,7 @@ def _result_record(name: str, sweep: Sweep, cfg: Config, key: str, res, wall: fl
     return {
         "cell": name, "sweep": sweep.name, "key": key, "seed": cfg.seed, "config": cfg.to_dict(),
         "eval": res.metrics, "combined": combined_rows(res.metrics), "wall_s": wall, "train_steps": res.steps,
+        "angle_mode": cfg.angle_mode,
         "resumed_from": res.resumed_from, "versions": package_versions(), "git_commit": git_commit(),
         "device": device_info(), "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(),
         **(extra or {}),
@@ -272,17 +283,19 @@ def _result_record(name: str, sweep: Sweep, cfg: Config, key: str, res, wall: fl
 
 
 def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: str = "", *, progress: bool = True,
-              extra: dict | None = None) -> tuple[dict, bool]:
-    """Train + evaluate one config in ``directory`` unless already done; returns (metrics record, skipped)."""
-    from hpe_jax.train import run
+              extra: dict | None = None, train_fn=None) -> tuple[dict, bool]:
+    """Train + evaluate one config in ``directory`` unless already done; returns (metrics record, skipped).
+    ``train_fn(cfg, directory, progress=) -> FitResult`` replaces training (a pretrained teacher's row)."""
+    from hpe_jax.train import resolve_angle_mode, run
 
+    cfg = resolve_angle_mode(cfg)  # the mode used is part of the key and of metrics.json
     key = config_hash(cfg, key_extra)
     done = _done(directory, key)
     if done is not None:
         return done, True
     _prepare_dir(directory, key)
     t0 = time.time()
-    res = run(cfg, directory, progress=progress)
+    res = (train_fn or run)(cfg, directory, progress=progress)
     record = _result_record(name, sweep, cfg, key, res, time.time() - t0, extra)
     write_json_atomic(directory / "metrics.json", record)
     return record, False
@@ -294,7 +307,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     from tqdm.auto import tqdm
 
     from hpe_jax import checkpoint as ckpt_lib
-    from hpe_jax.lsr import ensure_store, student_config, teacher_config
+    from hpe_jax.lsr import ensure_store, student_config, teacher_config, teacher_export, teacher_runner
 
     workdir = Path(workdir) if workdir else default_workdir()
     base, cells = plan(sweep, preset, workdir, seeds=seeds, only=only, overrides=overrides)
@@ -314,11 +327,13 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     teacher_export = store_dir = None
     teacher_fp = ""
     if sweep.uses_teacher and (not only or TEACHER in only or any(c.cell.student for c in cells)):
-        tcfg = teacher_config(base)
-        rec, skipped = run_stage(TEACHER, sweep, tcfg, root / TEACHER, progress=progress)
+        # With teacher_checkpoint: no training, the row is that export evaluated (keyed by its fingerprint).
+        teacher_export = teacher_export(base, root / TEACHER)
+        pretrained_fp = ckpt_lib.fingerprint(teacher_export) if base.teacher_checkpoint else ""
+        rec, skipped = run_stage(TEACHER, sweep, teacher_config(base), root / TEACHER, key_extra=pretrained_fp,
+                                 progress=progress, train_fn=teacher_runner(base))
         out(_summary(TEACHER, rec, skipped))
         results.append(CellResult(TEACHER, base.seed, rec, skipped))
-        teacher_export = root / TEACHER / "model"
         teacher_fp = ckpt_lib.fingerprint(teacher_export)
         store_dir = root / "teacher_store"
         if any(c.cell.student and c.config.latent_loss == "store" for c in cells):

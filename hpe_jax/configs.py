@@ -31,7 +31,9 @@ class Config:
     depth: int = 18  # ResNet depth: 18, 34 or 50 (paper: 50)
     conv_path: str = "auto"  # "auto" (hybrid on CPU, lax elsewhere), "hybrid", "lax" or "im2col"
     dtype: str = "float32"  # compute dtype: "float32" or "bfloat16" (params stay float32)
-    angle_mode: str = "centre"  # expected-angle formula: "centre" (paper) or "hopenet" (left edges)
+    angle_mode: str | None = None  # expected-angle formula: "centre" (paper) or "hopenet" (left edges);
+    #                                None: the init_checkpoint's (else teacher_checkpoint's) recorded mode,
+    #                                "centre" without either (hpe_jax.train.resolve_angle_mode)
     bn_mode: str = "train"  # BatchNorm in training: "train" (batch stats, running stats updated),
     #                         "frozen" (running stats used and kept, as a BN left in eval mode) or
     #                         "hopenet" (the official fine-tuning: the blocks' bn1/bn2/bn3 frozen, the
@@ -106,7 +108,7 @@ class Config:
             (self.depth in DEPTHS, f"depth must be one of {sorted(DEPTHS)}, got {self.depth!r}"),
             (self.conv_path in CONV_PATHS, f"conv_path must be one of {CONV_PATHS}, got {self.conv_path!r}"),
             (self.dtype in DTYPES, f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}"),
-            (self.angle_mode in EXPECTATION_MODES, f"angle_mode must be one of {EXPECTATION_MODES}, got {self.angle_mode!r}"),
+            (self.angle_mode is None or self.angle_mode in EXPECTATION_MODES, f"angle_mode must be None or one of {EXPECTATION_MODES}, got {self.angle_mode!r}"),
             (self.bn_mode in BN_MODES, f"bn_mode must be one of {BN_MODES}, got {self.bn_mode!r}"),
             (self.student_bn_mode in BN_MODES, f"student_bn_mode must be one of {BN_MODES}, got {self.student_bn_mode!r}"),
             (self.teacher_mode in ("store", "online"), f"teacher_mode must be 'store' or 'online', got {self.teacher_mode!r}"),

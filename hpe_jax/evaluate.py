@@ -10,13 +10,29 @@ the predicted head orientation to the true one, through the dataset's ``Pose_Par
 
 Predictions are never filtered, clipped or wrapped: only the labels decide which samples are kept, and
 the Euler error is the plain ``|pred - true|`` (a peer's yaw of 170 against a label of 90 costs 80).
+
+:func:`evaluate_batches` is the one evaluation loop (the trainer's cells, a pretrained teacher's row,
+this module's command); :func:`evaluate_export` runs it over a model export. CLI::
+
+    python -m hpe_jax.evaluate --checkpoint EXPORT --dataset aflw2000_3d/clean:test [--dataset ...]
 """
 
 from __future__ import annotations
 
+import argparse
+import sys
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
 import numpy as np
 
+from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.bins import in_range_mask
+from hpe_jax.data.crops import CropSpec
+from hpe_jax.data.datasets import DatasetRef, builder_module, open_source
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.pipeline import Loader
+from hpe_jax.inference import ExportRunner
 from hpe_jax.model import ANGLE_NAMES
 from hpe_jax.synthetic.geometry import rotation_matrix
 
@@ -79,3 +95,75 @@ def combined_average(occluded: dict, clean: dict) -> dict:
 
 def format_row(name: str, m: dict) -> str:
     return f"{name}: yaw {m['yaw']:.2f}  pitch {m['pitch']:.2f}  roll {m['roll']:.2f}  mean {m['mean']:.2f}  (count {m['count']}, dropped {m['dropped']})"
+
+
+def evaluate_batches(predict: Callable[[np.ndarray], np.ndarray], batches: Iterable[dict]) -> dict:
+    """:func:`mae_metrics` of ``predict(batch["image"]) -> [B, 3]`` degrees over evaluation batches
+    (``image``, ``angles``, ``valid``: the padding of a last partial batch is not valid)."""
+    preds, trues, valids = [], [], []
+    for batch in batches:
+        preds.append(np.asarray(predict(batch["image"])))
+        trues.append(batch["angles"])
+        valids.append(batch["valid"])
+    return mae_metrics(np.concatenate(preds), np.concatenate(trues), np.concatenate(valids))
+
+
+def evaluate_export(export, specs: Sequence[str], *, data_dir=None, max_examples: int | None = None,
+                    batch_size: int = 64, num_threads: int = 0, crop: CropSpec | None = None,
+                    angle_mode: str | None = None) -> dict:
+    """``{spec: metrics}`` of a model export on evaluation sets (built on first use), with the export's
+    crop and decoding unless ``crop`` / ``angle_mode`` are given."""
+    runner = ExportRunner(export, angle_mode=angle_mode)
+    out = {}
+    for spec in specs:
+        loader = Loader(open_source(spec, data_dir, max_examples=max_examples), batch_size, crop or runner.crop,
+                        train=False, num_threads=num_threads)
+        out[spec] = evaluate_batches(lambda images: runner.run_batched(images, batch_size)[1], loader.epoch(0))
+    return out
+
+
+def check_export(path) -> Path:
+    """``path`` if it holds a model export, else ``FileNotFoundError`` naming it."""
+    path = Path(path)
+    if not (path / ckpt_lib.MODEL_META).is_file():
+        raise FileNotFoundError(f"{path}: not a model export (no {ckpt_lib.MODEL_META}); train one with "
+                                f"python -m hpe_jax.train or import one with python -m hpe_jax.pretrained import")
+    return path
+
+
+def check_dataset(spec: str) -> str:
+    """``spec`` if it names a known builder (``builder/config:split``), else ``DataError``."""
+    builder_module(DatasetRef.parse(spec).builder)
+    return spec
+
+
+def main(argv=None) -> int:
+    """``hpe-evaluate`` / ``python -m hpe_jax.evaluate``: MAE of a model export on built datasets."""
+    from hpe_jax.results import MAE_COLUMNS, MAE_HEADER, markdown_table  # lazy: hpe_jax.results imports this module
+
+    p = argparse.ArgumentParser(prog="python -m hpe_jax.evaluate",
+                                description="MAE (yaw, pitch, roll, average, geodesic) of a model export on datasets")
+    p.add_argument("--checkpoint", required=True, help="model export directory (train/lsr output, or an import)")
+    p.add_argument("--dataset", action="append", required=True, metavar="SPEC",
+                   help="builder/config:split, e.g. aflw2000_3d/clean:test (repeatable; built on first use)")
+    p.add_argument("--data-dir", default=None, help="TFDS data dir (default $HPE_DATA_DIR or workdir/tfds)")
+    p.add_argument("--max-examples", type=int, default=None, help="cap per dataset")
+    p.add_argument("--batch-size", type=int, default=64)
+    args = p.parse_args(argv)
+    try:
+        export = check_export(args.checkpoint)
+        specs = [check_dataset(s) for s in args.dataset]
+        metrics = evaluate_export(export, specs, data_dir=args.data_dir, max_examples=args.max_examples,
+                                  batch_size=args.batch_size)
+    except (ckpt_lib.CheckpointError, DataError, FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    rows = [{"model": export.name, "set": spec, **m} for spec, m in metrics.items()]
+    print(markdown_table(rows, MAE_COLUMNS, digits=3, header=MAE_HEADER), end="")
+    for spec, m in metrics.items():
+        print(f"{spec}: kept {m['count']}, dropped {m['dropped']} (a label outside [-99, 99); predictions are not filtered)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -75,16 +75,17 @@ def run_in_batches(fn, crops: np.ndarray, batch_size: int) -> tuple[np.ndarray, 
 class ExportRunner:
     """A model export behind one jitted forward: ``latents_and_angles(uint8 crops) -> (latents, angles)``.
 
-    ``crop`` is the export's evaluation crop (:func:`crop_spec`), ``meta`` its ``model.json``.
+    ``crop`` is the export's evaluation crop (:func:`crop_spec`), ``meta`` its ``model.json``;
+    ``angle_mode`` overrides the decoding the export records.
     """
 
-    def __init__(self, export_dir):
+    def __init__(self, export_dir, angle_mode: str | None = None):
         model, meta = ckpt_lib.load_model(export_dir)
         check_normalisation(meta, export_dir)
         self.export_dir = Path(export_dir)
         self.meta = meta
         self.crop = crop_spec(meta)
-        self.angle_mode = meta.get("angle_mode", "centre")
+        self.angle_mode = angle_mode or meta.get("angle_mode", "centre")
         graphdef, self._state = nnx.split(model)
         self._forward = jitted_forward(graphdef, self.angle_mode)
 

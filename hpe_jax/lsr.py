@@ -1,7 +1,8 @@
 """The two-stage latent-space-regression pipeline.
 
-1. **Teacher** (stage 1): the model trained on clean data — the paper's "Hopenet" baseline row — or an
-   imported Hopenet export (:mod:`hpe_jax.pretrained`).
+1. **Teacher** (stage 1): the model trained on clean data (from ``init_checkpoint`` when given) — the
+   paper's "Hopenet" baseline row — or, with ``teacher_checkpoint=EXPORT`` (e.g. an imported Hopenet,
+   :mod:`hpe_jax.pretrained`), that export evaluated as it is: no training, its row is its MAE.
 2. **Teacher store**: the teacher's latent of every clean training image (:mod:`hpe_jax.teacher`).
 3. **Student** (stage 2): initialised from the teacher, trained on the occluded images with
    ``(1 - beta) * pose_loss + beta * latent_loss``. ``beta = 0`` is the paper's "no latent" row;
@@ -18,17 +19,53 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides
-from hpe_jax.evaluate import format_row
-from hpe_jax.train import FitResult, run
+from hpe_jax.evaluate import evaluate_export, format_row
+from hpe_jax.train import FitResult, eval_batch_size, resolve_angle_mode, run
 
 
 def teacher_config(cfg: Config) -> Config:
-    """Stage 1: the same model and schedule on the clean twins, pose loss only."""
-    return cfg.replace(train_sets=(cfg.clean_train_set,), beta=0.0, teacher_store=None, teacher_mode="store")
+    """Stage 1: the same model and schedule on the clean twins, pose loss only. With
+    ``teacher_checkpoint`` the stage is that export with no training step (``init_checkpoint`` = the
+    export, ``max_steps=0``), decoded with its recorded ``angle_mode`` unless the config sets one."""
+    cfg = cfg.replace(train_sets=(cfg.clean_train_set,), beta=0.0, teacher_store=None, teacher_mode="store")
+    if cfg.teacher_checkpoint:
+        cfg = cfg.replace(init_checkpoint=cfg.teacher_checkpoint, max_steps=0)
+    return resolve_angle_mode(cfg)
+
+
+def teacher_export(cfg: Config, workdir) -> Path:
+    """Where stage 1's model is: ``teacher_checkpoint``, or the export the stage trains in ``workdir``."""
+    return Path(cfg.teacher_checkpoint) if cfg.teacher_checkpoint else Path(workdir) / "model"
+
+
+def check_teacher_export(cfg: Config) -> None:
+    """The pretrained teacher must fit the config: same depth and input size (the store, the students)."""
+    meta = ckpt_lib.read_model_meta(cfg.teacher_checkpoint)
+    for field in ("depth", "image_size"):
+        if int(meta[field]) != getattr(cfg, field):
+            raise ValueError(f"teacher_checkpoint {cfg.teacher_checkpoint}: {field} {meta[field]} but the config has "
+                             f"{field}={getattr(cfg, field)}; set {field}={meta[field]}")
+
+
+def evaluate_teacher(tcfg: Config, workdir=None, *, progress: bool = True) -> FitResult:
+    """A pretrained teacher's stage: ``tcfg.init_checkpoint`` (see :func:`teacher_config`) evaluated as it
+    is on ``tcfg.eval_sets``, with the crop and decoding every cell of the sweep is evaluated with."""
+    t0 = time.time()
+    check_teacher_export(tcfg)
+    metrics = evaluate_export(tcfg.init_checkpoint, tcfg.eval_sets, data_dir=tcfg.data_dir,
+                              max_examples=tcfg.max_eval_examples, batch_size=eval_batch_size(tcfg),
+                              num_threads=tcfg.num_threads, crop=tcfg.crop_spec(), angle_mode=tcfg.angle_mode)
+    return FitResult(None, metrics, Path(tcfg.init_checkpoint), 0, time.time() - t0, None)
+
+
+def teacher_runner(cfg: Config):
+    """How stage 1 of ``cfg`` runs: ``fn(teacher_config(cfg), workdir, progress=...) -> FitResult``."""
+    return evaluate_teacher if cfg.teacher_checkpoint else run
 
 
 def student_config(cfg: Config, teacher_export, store_dir=None) -> Config:
@@ -36,14 +73,15 @@ def student_config(cfg: Config, teacher_export, store_dir=None) -> Config:
     epochs = cfg.student_epochs or cfg.epochs
     # Fine-tuning: Adam's first steps move every weight by ~lr, so a from-scratch lr would throw the
     # student far from the teacher it should start from.
-    return cfg.replace(
+    return resolve_angle_mode(cfg.replace(
         init_checkpoint=str(teacher_export), epochs=epochs, lr=cfg.student_lr or cfg.lr, bn_mode=cfg.student_bn_mode,
         teacher_store=str(store_dir) if cfg.latent_loss == "store" else None,
-    )
+    ))
 
 
-def train_teacher(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
-    return run(teacher_config(cfg), workdir, progress=progress)
+def teacher_stage(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
+    """Stage 1 of ``cfg`` in ``workdir``: train a teacher, or evaluate ``teacher_checkpoint`` as it is."""
+    return teacher_runner(cfg)(teacher_config(cfg), workdir, progress=progress)
 
 
 def ensure_store(cfg: Config, teacher_export, store_dir, *, progress: bool = True):
@@ -65,7 +103,7 @@ def ensure_store(cfg: Config, teacher_export, store_dir, *, progress: bool = Tru
 def run_two_stage(cfg: Config, workdir, *, progress: bool = True) -> dict:
     """Teacher, store, student in ``workdir/{teacher,teacher_store,student}``; returns both results."""
     workdir = Path(workdir)
-    teacher = train_teacher(cfg, workdir / "teacher", progress=progress)
+    teacher = teacher_stage(cfg, workdir / "teacher", progress=progress)
     store_dir = workdir / "teacher_store"
     if cfg.latent_loss == "store":
         ensure_store(cfg, teacher.export, store_dir, progress=progress)

@@ -73,7 +73,7 @@ class Row:
     runs: list[dict]  # metrics.json records (one per seed)
 
     def stat(self, set_name: str, key: str):
-        vals = [r["eval"][set_name][key] for r in self.runs if set_name in r["eval"]]
+        vals = [r["eval"][set_name][key] for r in self.runs if key in r["eval"].get(set_name, {})]
         if not vals:
             return None, None
         return float(np.mean(vals)), (float(np.std(vals)) if len(vals) > 1 else None)
@@ -105,6 +105,11 @@ def load_rows(root) -> tuple[dict, list[Row]]:
 
 # ---------------------------------------------------------------------------------------------------
 # Markdown.
+
+
+MAE_COLUMNS = ("model", "set", "yaw", "pitch", "roll", "mean", "geodesic_mean", "geodesic_median", "count", "dropped")
+MAE_HEADER = ("model", "set", "yaw", "pitch", "roll", "mean", "geodesic mean", "geodesic median", "count", "dropped")
+# ^ the per-model, per-set table of python -m hpe_jax.evaluate and hpe_jax.peers evaluate (markdown_table)
 
 
 def format_cell(value, digits: int = 2) -> str:

@@ -33,7 +33,7 @@ from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides
 from hpe_jax.data.datasets import DatasetRef, open_source
 from hpe_jax.data.pipeline import ConcatSource, Loader, normalize_images
-from hpe_jax.evaluate import format_row, mae_metrics
+from hpe_jax.evaluate import evaluate_batches, format_row
 from hpe_jax.inference import latents_and_angles
 from hpe_jax.losses import latent_loss, lsr_loss, pose_loss
 from hpe_jax.model import DTYPES, HeadPoseResNet, bn_use_for, create_model
@@ -97,18 +97,30 @@ def model_meta(cfg: Config, model: HeadPoseResNet, **extra) -> dict:
     """What an export needs to be used correctly: architecture, input, decoding, provenance."""
     meta = {
         "format": "hpe_jax.model", "version": 1, "depth": cfg.depth, "dtype": cfg.dtype,
-        "image_size": cfg.image_size, "latent_dim": model.latent_dim, "angle_mode": cfg.angle_mode,
+        "image_size": cfg.image_size, "latent_dim": model.latent_dim,
+        "angle_mode": resolve_angle_mode(cfg).angle_mode,
         "normalisation": "imagenet", "eval_k": cfg.eval_k, "config": cfg.to_dict(),
     }
     meta.update(extra)
     return meta
 
 
+def resolve_angle_mode(cfg: Config) -> Config:
+    """``cfg`` with ``angle_mode`` decided (the one place it is): the config's own when set, else the mode
+    recorded by the weights it starts from (``init_checkpoint``, else ``teacher_checkpoint``: a Hopenet
+    import records ``"hopenet"``), else ``"centre"``."""
+    if cfg.angle_mode is not None:
+        return cfg
+    source = cfg.init_checkpoint or cfg.teacher_checkpoint
+    mode = ckpt_lib.read_model_meta(source).get("angle_mode", "centre") if source else "centre"
+    return cfg.replace(angle_mode=mode)
+
+
 class Trainer:
     """Holds the model definition, optimizer, mesh and jitted functions for one config."""
 
     def __init__(self, cfg: Config, *, init_export: str | None = None, teacher_export: str | None = None):
-        self.cfg = cfg.validate()
+        self.cfg = cfg = resolve_angle_mode(cfg.validate())
         model = create_model(cfg.depth, conv_path=cfg.conv_path, dtype=cfg.dtype, seed=cfg.seed)
         self.latent_dim = model.latent_dim
         self.graphdef, params, batch_stats = split_model(model)
@@ -217,13 +229,7 @@ class Trainer:
         return np.asarray(angles), np.asarray(latent)
 
     def evaluate(self, state: TrainState, loader: Loader) -> dict:
-        preds, trues, valids = [], [], []
-        for batch in loader.epoch(0):
-            p, _ = self.predict(state, batch["image"])
-            preds.append(p)
-            trues.append(batch["angles"])
-            valids.append(batch["valid"])
-        return mae_metrics(np.concatenate(preds), np.concatenate(trues), np.concatenate(valids))
+        return evaluate_batches(lambda images: self.predict(state, images)[0], loader.epoch(0))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -272,6 +278,7 @@ def fit(
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     trainer = trainer or Trainer(cfg)
+    cfg = trainer.cfg  # angle_mode resolved
     eval_loaders = eval_loaders or {}
     ckpts = train_checkpoints(cfg, workdir)
     spe = train_loader.steps_per_epoch
@@ -391,8 +398,13 @@ def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
                   teacher=teacher, clean_twin=clean_twin)
 
 
+def eval_batch_size(cfg: Config) -> int:
+    """The evaluation batch: at least 64 (a multiple of the device count), at least the training batch."""
+    return max(cfg.batch_size, 64 - 64 % max(jax.device_count(), 1))
+
+
 def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, Loader]:
-    bs = batch_size or max(cfg.batch_size, 64 - 64 % max(jax.device_count(), 1))
+    bs = batch_size or eval_batch_size(cfg)
     return {
         spec: Loader(open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples), bs, cfg.crop_spec(),
                      train=False, num_threads=cfg.num_threads)
