@@ -307,7 +307,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     from tqdm.auto import tqdm
 
     from hpe_jax import checkpoint as ckpt_lib
-    from hpe_jax.lsr import ensure_store, student_config, teacher_config, teacher_export, teacher_runner
+    from hpe_jax.lsr import ensure_store, student_config, teacher_config, teacher_export_dir, teacher_runner
 
     workdir = Path(workdir) if workdir else default_workdir()
     base, cells = plan(sweep, preset, workdir, seeds=seeds, only=only, overrides=overrides)
@@ -328,7 +328,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     teacher_fp = ""
     if sweep.uses_teacher and (not only or TEACHER in only or any(c.cell.student for c in cells)):
         # With teacher_checkpoint: no training, the row is that export evaluated (keyed by its fingerprint).
-        teacher_export = teacher_export(base, root / TEACHER)
+        teacher_export = teacher_export_dir(base, root / TEACHER)
         pretrained_fp = ckpt_lib.fingerprint(teacher_export) if base.teacher_checkpoint else ""
         rec, skipped = run_stage(TEACHER, sweep, teacher_config(base), root / TEACHER, key_extra=pretrained_fp,
                                  progress=progress, train_fn=teacher_runner(base))

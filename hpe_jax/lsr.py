@@ -38,7 +38,7 @@ def teacher_config(cfg: Config) -> Config:
     return resolve_angle_mode(cfg)
 
 
-def teacher_export(cfg: Config, workdir) -> Path:
+def teacher_export_dir(cfg: Config, workdir) -> Path:
     """Where stage 1's model is: ``teacher_checkpoint``, or the export the stage trains in ``workdir``."""
     return Path(cfg.teacher_checkpoint) if cfg.teacher_checkpoint else Path(workdir) / "model"
 

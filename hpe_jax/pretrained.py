@@ -579,11 +579,11 @@ def sha256_file(path) -> str:
 
 
 def export_meta(w: ImportedWeights, *, source_file: Path, sha256: str, reader: str, prefix: str | None,
-                seed: int) -> dict:
+                seed: int, image_size: int = IMPORTED_IMAGE_SIZE) -> dict:
     """``model.json`` of an import: the keys of :func:`hpe_jax.train.model_meta` plus provenance."""
     return {
         "format": "hpe_jax.model", "version": 1, "depth": w.depth, "dtype": "float32",
-        "image_size": IMPORTED_IMAGE_SIZE, "latent_dim": w.latent_dim, "angle_mode": w.angle_mode,
+        "image_size": int(image_size), "latent_dim": w.latent_dim, "angle_mode": w.angle_mode,
         "normalisation": "imagenet", "eval_k": IMPORTED_EVAL_K, "config": None, "name": source_file.stem,
         "source": {
             "file": source_file.name, "sha256": sha256, "kind": w.kind, "reader": reader,
@@ -601,8 +601,10 @@ def _check_out_dir(out: Path):
         raise WeightsImportError(f"{out}: exists and is not a model export; refusing to overwrite it")
 
 
-def import_weights(weights_file, out_dir, *, kind: str = "auto", seed: int = 0, reader: str = "auto") -> dict:
-    """Read, convert and export ``weights_file`` to ``out_dir``; returns the export's metadata."""
+def import_weights(weights_file, out_dir, *, kind: str = "auto", seed: int = 0, reader: str = "auto",
+                   image_size: int = IMPORTED_IMAGE_SIZE) -> dict:
+    """Read, convert and export ``weights_file`` to ``out_dir``; returns the export's metadata.
+    ``image_size`` is the input side the export records (a ResNet pools globally: any side >= 32 runs)."""
     from hpe_jax.checkpoint import export_model
 
     weights_file, out_dir = Path(weights_file), Path(out_dir)
@@ -611,7 +613,7 @@ def import_weights(weights_file, out_dir, *, kind: str = "auto", seed: int = 0, 
     state_dict, prefix = extract_state_dict(obj, weights_file.name)
     weights = convert_state_dict(state_dict, kind=kind, seed=seed, source=weights_file.name)
     meta = export_meta(weights, source_file=weights_file, sha256=sha256_file(weights_file), reader=used_reader,
-                       prefix=prefix, seed=seed)
+                       prefix=prefix, seed=seed, image_size=image_size)
     export_model(out_dir, weights.params, weights.batch_stats, meta)
     return meta
 
@@ -643,11 +645,14 @@ def main(argv=None) -> int:
                      help="torchvision (ImageNet backbone, fresh heads) or hopenet (heads too); auto: by the keys")
     imp.add_argument("--seed", type=int, default=0, help="initialisation of fresh heads (torchvision imports)")
     imp.add_argument("--reader", choices=READERS, default="auto", help="restricted (torch-free), torch, or auto")
+    imp.add_argument("--image-size", type=int, default=IMPORTED_IMAGE_SIZE,
+                     help=f"input side the export records (default {IMPORTED_IMAGE_SIZE}; smaller for quick tests)")
     args = p.parse_args(argv)
     from hpe_jax.checkpoint import CheckpointError
 
     try:
-        meta = import_weights(args.weights_file, args.out, kind=args.kind, seed=args.seed, reader=args.reader)
+        meta = import_weights(args.weights_file, args.out, kind=args.kind, seed=args.seed, reader=args.reader,
+                              image_size=args.image_size)
     except (WeightsImportError, CheckpointError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
