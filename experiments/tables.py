@@ -1,15 +1,24 @@
 """Tables in the paper's layout, regenerated from saved metrics only.
 
-``python -m experiments.tables WORKDIR/SWEEP`` prints Markdown and writes ``tables/<name>.md``, ``.tex``
-and ``.csv``. Layouts:
+``python -m experiments.tables WORKDIR/SWEEP [--layout blocks|paper]`` prints Markdown and writes
+``tables/<name>.md``, ``.tex`` and ``.csv``. Errors in degrees with three decimals, as in the paper.
+Tables:
 
 * **pairs** (Tables 1-4): one table per dataset with an occluded and a clean evaluation set: rows are
-  the cells (plus the teacher and peers where present); column blocks "Occluded" (yaw, pitch, roll,
-  avg), "Non-occluded" (same) and the combined average of the two blocks' averages. Best (lowest) per
-  column in bold. Several seeds: mean ± std.
-* **single** (Table 5, e.g. Pandora's real occlusions): sets without a clean twin, yaw/pitch/roll/avg.
-* **severity** (Table 6): average MAE per spoon level (with the mean % of face pixels covered), plus a
-  plot of average MAE per level (``tables/severity.png``, if matplotlib is installed).
+  the cells (plus the teacher and peers where present); column blocks "Occluded", "Non-occluded" and
+  the combined average of the two blocks' averages. Layout ``blocks`` (default): each block is yaw,
+  pitch, roll, avg, geodesic mean, geodesic median. Layout ``paper``: the paper's nine columns first
+  (yaw, pitch, roll, avg per block, then combined), the four geodesic columns (occluded mean / median,
+  non-occluded mean / median) at the end. Best (lowest) per column in bold. Several seeds: mean ± std.
+* **single** (Table 5, e.g. Pandora's real occlusions): sets without a clean twin, yaw/pitch/roll/avg
+  and the geodesic mean / median.
+* **severity** (Table 6): average MAE per spoon level (with the mean % of face pixels covered), the
+  same for the geodesic mean, plus a plot of average MAE per level (``tables/severity_<builder>.png``,
+  if matplotlib is installed).
+
+Results saved before the geodesic error existed show "–" there. When a sweep ran on the real test
+sets (AFLW2000-3D, BIWI), the paper's own rows (:mod:`experiments.paper_results`) follow this run's
+rows, marked "(paper)" (never bold: the best is this run's).
 """
 
 from __future__ import annotations
@@ -24,11 +33,17 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.paper_results import pairs_rows, severity_rows
 from hpe_jax.data.datasets import DatasetRef
 from hpe_jax.results import Row, load_rows, markdown_table, pair_sets, severity_levels
 
 ANGLES = ("yaw", "pitch", "roll", "mean")
 ANGLE_HEAD = ("Yaw", "Pitch", "Roll", "Avg")
+GEODESIC = ("geodesic_mean", "geodesic_median")
+GEODESIC_HEAD = ("Geo mean", "Geo median")
+LAYOUTS = ("blocks", "paper")
+DIGITS = 3  # as in the paper
+PAPER = " (paper)"
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -42,6 +57,12 @@ class Table:
     groups: list[tuple[str, list[str]]]  # (group title, column titles)
     rows: list[tuple[str, list[float | None], list[float | None]]]  # (label, means, stds)
     notes: str = ""
+    reference: list[tuple[str, list[float | None]]] = dataclasses.field(default_factory=list)  # the paper's rows
+
+    def all_rows(self) -> list[tuple[str, list[float | None], list[float | None], bool]]:
+        """This run's rows, then the reference rows: ``(label, means, stds, is_reference)``."""
+        return [(*r, False) for r in self.rows] + [(label, means, [None] * len(means), True)
+                                                  for label, means in self.reference]
 
     def best(self) -> list[float | None]:
         cols = list(zip(*[r[1] for r in self.rows])) if self.rows else []
@@ -51,21 +72,24 @@ class Table:
 def _fmt(mean, std, bold=False, tex=False):
     if mean is None:
         return "–"
-    s = f"{mean:.2f}" + (f" ± {std:.2f}" if std is not None else "")
+    s = f"{mean:.{DIGITS}f}" + (f" ± {std:.{DIGITS}f}" if std is not None else "")
     if tex and std is not None:
-        s = f"{mean:.2f} $\\pm$ {std:.2f}"
+        s = f"{mean:.{DIGITS}f} $\\pm$ {std:.{DIGITS}f}"
     if bold:
         return f"\\textbf{{{s}}}" if tex else f"**{s}**"
     return s
+
+
+def _is_best(m, b, t: Table, ref: bool) -> bool:
+    return not ref and m is not None and b is not None and abs(m - b) < 1e-9 and len(t.rows) > 1
 
 
 def to_markdown(t: Table) -> str:
     cols = [f"{g} {c}".strip() for g, cs in t.groups for c in cs]
     best = t.best()
     rows = []
-    for label, means, stds in t.rows:
-        cells = [_fmt(m, s, bold=(m is not None and b is not None and abs(m - b) < 1e-9 and len(t.rows) > 1))
-                 for m, s, b in zip(means, stds, best)]
+    for label, means, stds, ref in t.all_rows():
+        cells = [_fmt(m, s, bold=_is_best(m, b, t, ref)) for m, s, b in zip(means, stds, best)]
         rows.append(dict(enumerate([label, *cells])))
     table = markdown_table(rows, range(len(cols) + 1), header=["Method", *cols])
     out = [f"### {t.title}", "", table.rstrip("\n")]
@@ -80,9 +104,8 @@ def to_latex(t: Table) -> str:
     head1 = " & ".join(f"\\multicolumn{{{len(cs)}}}{{c}}{{{g}}}" if g else " & ".join([""] * len(cs)) for g, cs in t.groups)
     head2 = " & ".join(c for _, cs in t.groups for c in cs)
     lines = [f"% {t.title}", "\\begin{tabular}{l" + "c" * ncols + "}", "\\toprule", f" & {head1} \\\\", f"Method & {head2} \\\\", "\\midrule"]
-    for label, means, stds in t.rows:
-        cells = [_fmt(m, s, bold=(m is not None and b is not None and abs(m - b) < 1e-9 and len(t.rows) > 1), tex=True)
-                 for m, s, b in zip(means, stds, best)]
+    for label, means, stds, ref in t.all_rows():
+        cells = [_fmt(m, s, bold=_is_best(m, b, t, ref), tex=True) for m, s, b in zip(means, stds, best)]
         lines.append(label.replace("β", "$\\beta$").replace("α", "$\\alpha$") + " & " + " & ".join(cells) + " \\\\")
     lines += ["\\bottomrule", "\\end{tabular}"]
     return "\n".join(lines) + "\n"
@@ -93,7 +116,7 @@ def to_csv(t: Table) -> str:
     w = csv.writer(buf)
     cols = [f"{g} {c}".strip() for g, cs in t.groups for c in cs]
     w.writerow(["method"] + [x for c in cols for x in (c, c + " std")])
-    for label, means, stds in t.rows:
+    for label, means, stds, _ in t.all_rows():
         w.writerow([label] + [x for m, s in zip(means, stds) for x in ("" if m is None else f"{m:.4f}", "" if s is None else f"{s:.4f}")])
     return buf.getvalue()
 
@@ -102,30 +125,59 @@ def to_csv(t: Table) -> str:
 # Table builders.
 
 
-def pairs_tables(plan: dict, rows: list[Row]) -> list[Table]:
+def pairs_columns(occ: str, clean: str, layout: str) -> tuple[list[tuple[str, list[str]]], list[tuple[str, str] | None]]:
+    """``(groups, columns)`` of a pairs table: each column a ``(set, metric key)``, None = the combined avg."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown table layout {layout!r}; choose from {LAYOUTS}")
+    if layout == "paper":
+        groups = [("Occluded", list(ANGLE_HEAD)), ("Non-occluded", list(ANGLE_HEAD)), ("", ["Combined avg"]),
+                  ("Geodesic", ["Occ. mean", "Occ. median", "Non-occ. mean", "Non-occ. median"])]
+        cols = [(occ, k) for k in ANGLES] + [(clean, k) for k in ANGLES] + [None] + [(s, k) for s in (occ, clean) for k in GEODESIC]
+        return groups, cols
+    block = [*ANGLE_HEAD, *GEODESIC_HEAD]
+    groups = [("Occluded", block), ("Non-occluded", list(block)), ("", ["Combined avg"])]
+    return groups, [(s, k) for s in (occ, clean) for k in (*ANGLES, *GEODESIC)] + [None]
+
+
+def paper_reference(sweep: str, occ: str, cols) -> list[tuple[str, list[float | None]]]:
+    """The paper's rows for this table when ``occ`` is a real test set the paper reports on."""
+    ref = DatasetRef.try_parse(occ)
+    published = pairs_rows(sweep, ref.builder) if ref else {}
+    out = []
+    for label, values in published.items():
+        by_col = dict(zip([(s, k) for s in ("occ", "clean") for k in ANGLES] + [None], values))
+        out.append((label + PAPER, [by_col.get(None if c is None else ("occ" if c[0] == occ else "clean", c[1]))
+                                    for c in cols]))
+    return out
+
+
+def pairs_tables(plan: dict, rows: list[Row], layout: str = "blocks") -> list[Table]:
     names = sorted({s for r in rows for run in r.runs for s in run["eval"]})
     pairs, _ = pair_sets(names)
     tables = []
     for label, occ, clean in pairs:
+        groups, cols = pairs_columns(occ, clean, layout)
         trows = []
         for r in rows:
             means, stds = [], []
-            for s in (occ, clean):
-                for k in ANGLES:
-                    m, sd = r.stat(s, k)
-                    means.append(m)
-                    stds.append(sd)
-            comb = [np.mean([run["eval"][occ]["mean"], run["eval"][clean]["mean"]]) for run in r.runs
-                    if occ in run["eval"] and clean in run["eval"]]
-            means.append(float(np.mean(comb)) if comb else None)
-            stds.append(float(np.std(comb)) if len(comb) > 1 else None)
+            for c in cols:
+                if c is None:
+                    comb = [np.mean([run["eval"][occ]["mean"], run["eval"][clean]["mean"]]) for run in r.runs
+                            if occ in run["eval"] and clean in run["eval"]]
+                    m, sd = (float(np.mean(comb)) if comb else None), (float(np.std(comb)) if len(comb) > 1 else None)
+                else:
+                    m, sd = r.stat(*c)
+                means.append(m)
+                stds.append(sd)
             trows.append((r.label, means, stds))
         n = rows[0].runs[0]["eval"].get(occ, {}).get("count") if rows and rows[0].runs else None
+        reference = paper_reference(plan["sweep"], occ, cols)
         tables.append(Table(
             name=f"{plan['sweep']}_{label.replace(':', '_')}",
             title=f"{plan['sweep']}: MAE (deg) on {label} — occluded, non-occluded and combined average",
-            groups=[("Occluded", list(ANGLE_HEAD)), ("Non-occluded", list(ANGLE_HEAD)), ("", ["Combined avg"])],
-            rows=trows, notes=f"Sets: occluded = `{occ}`, non-occluded = `{clean}`" + (f"; n = {n} in-range samples." if n else "."),
+            groups=groups, rows=trows, reference=reference,
+            notes=f"Sets: occluded = `{occ}`, non-occluded = `{clean}`" + (f"; n = {n} in-range samples." if n else ".")
+            + (" Rows marked (paper): the paper's published numbers; the others: this run." if reference else ""),
         ))
     return tables
 
@@ -135,11 +187,11 @@ def single_tables(plan: dict, rows: list[Row]) -> list[Table]:
     _, singles = pair_sets(names)
     tables = []
     for s in singles:
-        trows = [(r.label, *map(list, zip(*[r.stat(s, k) for k in ANGLES]))) for r in rows]
+        trows = [(r.label, *map(list, zip(*[r.stat(s, k) for k in (*ANGLES, *GEODESIC)]))) for r in rows]
         ref = DatasetRef.try_parse(s)
         builder, config = (ref.builder, ref.config) if ref else (s, "")
         tables.append(Table(name=f"{plan['sweep']}_{builder}_{config}", title=f"{plan['sweep']}: MAE (deg) on {s}",
-                            groups=[("", list(ANGLE_HEAD))], rows=trows))
+                            groups=[("", [*ANGLE_HEAD, *GEODESIC_HEAD])], rows=trows))
     return tables
 
 
@@ -155,11 +207,16 @@ def severity_tables(plan: dict, rows: list[Row], root: Path) -> list[Table]:
     tables = []
     for builder, levels in by_builder.items():
         cols = [f"L{lvl}" + (f" ({100 * cover[s]:.1f}%)" if s in cover else "") for lvl, s in levels]
-        trows = [(r.label, *map(list, zip(*[r.stat(s, "mean") for _, s in levels]))) for r in rows]
-        tables.append(Table(name=f"{plan['sweep']}_{builder}",
-                            title=f"{plan['sweep']}: average MAE (deg) per spoon level (face pixels covered) on {builder}",
-                            groups=[("", cols)], rows=trows,
-                            notes="Columns: severity level and the mean percentage of face pixels the spoon covers."))
+        published = severity_rows(builder)
+        for key, what, suffix in (("mean", "average MAE", ""), ("geodesic_mean", "geodesic mean error", "_geodesic")):
+            trows = [(r.label, *map(list, zip(*[r.stat(s, key) for _, s in levels]))) for r in rows]
+            reference = [(label + PAPER, [v[lvl - 1] if 1 <= lvl <= len(v) else None for lvl, _ in levels])
+                         for label, v in published.items()] if key == "mean" else []
+            tables.append(Table(name=f"{plan['sweep']}_{builder}{suffix}",
+                                title=f"{plan['sweep']}: {what} (deg) per spoon level (face pixels covered) on {builder}",
+                                groups=[("", cols)], rows=trows, reference=reference,
+                                notes="Columns: severity level and the mean percentage of face pixels the spoon covers."
+                                + (" Rows marked (paper): the paper's Table 6." if reference else "")))
         _plot_severity(root, builder, levels, rows, cover)
     return tables
 
@@ -186,7 +243,7 @@ def _plot_severity(root: Path, builder, levels, rows, cover):
     plt.close(fig)
 
 
-def build_tables(root) -> list[Table]:
+def build_tables(root, layout: str = "blocks") -> list[Table]:
     root = Path(root)
     plan, rows = load_rows(root)
     if not rows:
@@ -194,19 +251,20 @@ def build_tables(root) -> list[Table]:
     kinds = plan.get("tables", ["pairs"])
     tables = []
     if "pairs" in kinds:
-        tables += pairs_tables(plan, rows) + single_tables(plan, rows)
+        tables += pairs_tables(plan, rows, layout) + single_tables(plan, rows)
     if "severity" in kinds:
         tables += severity_tables(plan, rows, root)
     return tables
 
 
-def write_tables(root) -> str:
+def write_tables(root, layout: str = "blocks") -> str:
     """Write every table of a sweep as .md/.tex/.csv under ``root/tables``; returns the Markdown."""
     root = Path(root)
+    tables = build_tables(root, layout)
     out_dir = root / "tables"
     out_dir.mkdir(parents=True, exist_ok=True)
     md = []
-    for t in build_tables(root):
+    for t in tables:
         text = to_markdown(t)
         (out_dir / f"{t.name}.md").write_text(text)
         (out_dir / f"{t.name}.tex").write_text(to_latex(t))
@@ -220,9 +278,11 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.tables",
                                 description="Regenerate every table of a sweep from its saved metrics.")
     p.add_argument("sweep_dir", metavar="WORKDIR/SWEEP", help="a sweep's results folder, e.g. workdir/beta_sweep")
+    p.add_argument("--layout", choices=LAYOUTS, default="blocks",
+                   help="blocks: geodesic columns inside each block; paper: the paper's columns, geodesic at the end")
     args = p.parse_args(argv)
     try:
-        print(write_tables(args.sweep_dir))
+        print(write_tables(args.sweep_dir, args.layout))
     except FileNotFoundError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

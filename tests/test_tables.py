@@ -1,0 +1,75 @@
+"""Sweep tables from saved metrics: three decimals, geodesic columns (– for old results), the paper
+layout, and the paper's own rows only beside runs on the real test sets."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from experiments import tables
+from experiments.paper_results import PAIRS, SEVERITY
+
+
+def _metrics(offset: float, geodesic: bool = True) -> dict:
+    m = {"yaw": 1.0 + offset, "pitch": 2.0 + offset, "roll": 3.0 + offset, "mean": 2.0 + offset, "count": 10, "dropped": 0}
+    if geodesic:
+        m.update(geodesic_mean=4.0 + offset, geodesic_median=3.5 + offset)
+    return m
+
+
+def write_sweep(root, sweep: str, builder: str, split: str = "test", *, geodesic=(True, False)):
+    """A beta-sweep-shaped result folder: the teacher and two cells on ``builder``'s occluded / clean sets."""
+    sets = (f"{builder}/occluded:{split}", f"{builder}/clean:{split}")
+    cells = [("beta_0", "β = 0", 0.0), ("beta_0.999", "β = 0.999", 0.999)]
+    root.mkdir(parents=True)
+    (root / "plan.json").write_text(json.dumps({
+        "sweep": sweep, "teacher_row": True, "tables": ["pairs"],
+        "cells": [{"name": n, "label": l, "dir": n, "value": v} for n, l, v in cells]}))
+    for i, d in enumerate(["teacher"] + [c[0] for c in cells]):
+        (root / d).mkdir()
+        ev = {s: _metrics(0.1234 * i + j, geodesic[i % 2]) for j, s in enumerate(sets)}
+        (root / d / "metrics.json").write_text(json.dumps({"eval": ev}))
+    return root
+
+
+def test_blocks_layout_three_decimals_geodesic_and_dash_for_old_results(tmp_path):
+    root = write_sweep(tmp_path / "beta_sweep", "beta_sweep", "synthetic_heads")
+    (t,) = tables.build_tables(root)
+    assert [g for g, _ in t.groups] == ["Occluded", "Non-occluded", ""] and len(t.groups[0][1]) == 6
+    md = tables.to_markdown(t)
+    teacher = next(l for l in md.splitlines() if l.startswith("| Teacher"))
+    assert "| **1.000** | **2.000** | **3.000** | **2.000** | **4.000** | **3.500** |" in teacher  # the best
+    old = next(l for l in md.splitlines() if l.startswith("| β = 0 |"))  # saved without geodesic figures
+    assert old.count("–") == 4 and "1.123" in old
+    assert "(paper)" not in md and not t.reference  # the synthetic world: no paper rows
+
+
+def test_paper_layout_and_the_papers_rows_on_the_real_sets(tmp_path):
+    root = write_sweep(tmp_path / "beta_sweep", "beta_sweep", "biwi_kinect", "test_01_05")
+    (t,) = tables.build_tables(root, layout="paper")
+    heads = [c for _, cs in t.groups for c in cs]
+    assert heads[:9] == [*tables.ANGLE_HEAD, *tables.ANGLE_HEAD, "Combined avg"] and len(heads) == 13
+    md = tables.to_markdown(t)
+    paper = PAIRS["beta_sweep"]["biwi_kinect"]["β = 0.999"]
+    row = next(l for l in md.splitlines() if l.startswith("| β = 0.999 (paper) |"))
+    cells = [c.strip() for c in row.strip("|").split("|")][1:]
+    assert cells[:9] == [f"{v:.3f}" for v in paper] and cells[9:] == ["–"] * 4
+    assert "| Hopenet (paper) |" in md and "**" not in row  # reference rows are never the bold best
+    assert "| β = 0.999 |" in md  # this run's row beside it
+    with pytest.raises(ValueError, match="layout"):
+        tables.build_tables(root, layout="wide")
+
+
+def test_severity_tables_carry_the_papers_table_6(tmp_path):
+    root = tmp_path / "severity_sweep"
+    root.mkdir()
+    levels = [f"aflw2000_3d/spoon_level_{k}:test" for k in range(1, 7)]
+    (root / "plan.json").write_text(json.dumps({"sweep": "severity_sweep", "teacher_row": False, "tables": ["severity"],
+                                                "cells": [{"name": "lsr", "label": "LSR", "dir": "lsr"}]}))
+    (root / "lsr").mkdir()
+    (root / "lsr" / "metrics.json").write_text(json.dumps({"eval": {s: _metrics(k) for k, s in enumerate(levels)}}))
+    mae, geo = tables.build_tables(root)
+    md = tables.to_markdown(mae)
+    assert "| LSR (paper) | " + " | ".join(f"{v:.3f}" for v in SEVERITY["aflw2000_3d"]["LSR"]) + " |" in md
+    assert "| LSR | 2.000 | 3.000 |" in md and not geo.reference and "4.000" in tables.to_markdown(geo)
