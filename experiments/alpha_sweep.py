@@ -18,7 +18,7 @@ ALPHAS = (0.5, 1.0, 2.0, 5.0, 10.0)
 
 SWEEP = Sweep(
     name="alpha_sweep",
-    description="alpha in {0.5, 1, 2, 5, 10}, beta = 0, trained on occluded images",
+    description="alpha in {0.5, 1, 2, 5, 10}, beta = 0, trained on the preset's train_sets (paper: occluded + clean)",
     param="alpha",
     cells=tuple(Cell(f"alpha_{a:g}", f"α = {a:g}", {"alpha": a, "beta": 0.0}) for a in ALPHAS),
     base_overrides={"paper": {"train_sets": (*PRESETS["paper"].train_sets, PRESETS["paper"].clean_train_set)}},

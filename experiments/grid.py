@@ -175,14 +175,15 @@ def plan(sweep: Sweep, preset: str, workdir, *, seeds: Sequence[int] = (0,), onl
 COMPILE_OVERHEAD_S = 15.0  # jit of the train and eval steps, per cell
 
 
-def estimate_seconds(cfg: Config, n_train: int, n_eval: int, img_per_s: float) -> float:
-    steps = (cfg.max_steps or 10**12)
-    imgs = min(steps * cfg.batch_size, cfg.epochs * n_train)
-    return COMPILE_OVERHEAD_S + imgs / img_per_s + n_eval / (4 * img_per_s)
+# Published sizes of the manually downloaded datasets, for a plan before they are built: 300W-LP
+# (per config), AFLW2000-3D, BIWI (all frames; sequences 01-05).
+PUBLISHED_SIZES = {("the300w_lp_occluded", "train"): 61225, ("aflw2000_3d", "test"): 2000,
+                   ("biwi_kinect", "test"): 15678, ("biwi_kinect", "test_01_05"): 3430}
 
 
 def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, int | None]:
-    """Example counts from built datasets' metadata or the builder's declared sizes (no building)."""
+    """Example counts from built datasets' metadata, the builder's declared sizes or the published
+    sizes (:data:`PUBLISHED_SIZES`), without building anything."""
     from hpe_jax.paths import default_data_dir
 
     out = {}
@@ -198,8 +199,9 @@ def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, int | None]:
             else:
                 sizes = getattr(b.builder_config, "sizes", None) or getattr(mod.Builder, "SPLIT_SIZES", {})
                 n = sizes.get(ref.split)
-        except Exception:  # a real dataset that is not there: size unknown
+        except Exception:  # a real dataset that is not there: its published size, if any
             n = None
+        n = n if n is not None else PUBLISHED_SIZES.get((ref.builder, ref.split))
         cap = cfg.max_eval_examples if spec in cfg.eval_sets else cfg.max_train_examples
         out[spec] = min(n, cap) if (n is not None and cap) else n
     return out
@@ -212,34 +214,48 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
     # Rough throughput for the estimate: measured figures of the default model on this project's machines.
     img_s = {"cpu": {18: 90.0, 34: 45.0, 50: 3.0}, "gpu": {18: 4000.0, 34: 2500.0, 50: 1500.0}}
     backend = "cpu" if jax.default_backend() == "cpu" else "gpu"
-    rate = img_s[backend].get(base.depth, 50.0) * (64 / base.image_size) ** 2
-    n_train = sizes.get(base.train_sets[0]) or 0
+    rates = {k: v.get(base.depth, 50.0) * (64 / base.image_size) ** 2 for k, v in img_s.items()}
+    rate = rates[backend]
+    n_train = sum(sizes.get(s) or 0 for s in base.train_sets)
+    n_clean = sizes.get(base.clean_train_set) or 0
     n_eval = sum(sizes.get(s) or 0 for s in base.eval_sets)
     lines = [f"sweep {sweep.name} (preset {preset}): {sweep.description}", f"  results: {root}"]
     lines.append("  datasets:")
     for s, n in sizes.items():
-        lines.append(f"    {s}: {n if n is not None else 'not available (manual download)'} examples")
-    total = 0.0
+        ref = DatasetRef.parse(s)
+        published = n is not None and n == PUBLISHED_SIZES.get((ref.builder, ref.split))
+        lines.append(f"    {s}: {n if n is not None else 'not available (manual download)'} examples"
+                     + (" (published size, not built yet)" if published else ""))
+    stages = []  # (training images, evaluated images) per stage; the seconds follow from a rate
     if sweep.uses_teacher:
-        store_s = (sizes.get(base.clean_train_set) or 0) / (4 * rate)
         if base.teacher_checkpoint:  # evaluation and the store only
-            total += COMPILE_OVERHEAD_S + n_eval / (4 * rate) + store_s
+            stages.append((0, n_eval + n_clean))
             lines.append(f"  stage teacher: {base.teacher_checkpoint} evaluated as it is (no training), then the teacher store")
         else:
-            t = estimate_seconds(base, sizes.get(base.clean_train_set) or n_train, n_eval, rate)
-            total += t + store_s
-            lines.append(f"  stage teacher: ResNet-{base.depth} on {base.clean_train_set}, {base.epochs} epochs (~{t:.0f} s), then the teacher store")
+            images = min((base.max_steps or 10**12) * base.batch_size, base.epochs * n_clean)
+            stages.append((images, n_eval + n_clean))
+            lines.append(f"  stage teacher: ResNet-{base.depth} on {base.clean_train_set}, {base.epochs} epochs, "
+                         f"{images:,} training images, then the teacher store")
+
+    def seconds(images: int, evaluated: int, r: float) -> float:
+        return COMPILE_OVERHEAD_S + images / r + evaluated / (4 * r)
+
+    lines.append(f"  train sets: {', '.join(base.train_sets)} ({n_train} examples)")
     for pc in cells:
-        t = estimate_seconds(pc.config, n_train, n_eval, rate)
-        total += t
+        epochs = (pc.config.student_epochs or pc.config.epochs) if pc.cell.student else pc.config.epochs
+        images = min((pc.config.max_steps or 10**12) * pc.config.batch_size, epochs * n_train)
+        stages.append((images, n_eval))
         diff = ", ".join(f"{k}={v}" for k, v in pc.cell.overrides.items())
         lines.append(f"  cell {pc.cell.name} (seed {pc.seed}): {diff}{' [from teacher]' if pc.cell.student else ''}, "
-                     f"{pc.config.student_epochs or pc.config.epochs if pc.cell.student else pc.config.epochs} epochs (~{t:.0f} s)")
+                     f"{epochs} epochs, {images:,} training images (~{seconds(images, n_eval, rate):.0f} s on {backend})")
     lines.append(f"  eval sets: {', '.join(base.eval_sets)}")
     if not n_train:
         lines.append("  estimated time: unknown until the training set is built (see the README's GPU-hour estimate)")
-    else:
-        lines.append(f"  estimated time: ~{total / 60:.1f} min on {backend} (rough: {rate:.1f} img/s assumed)")
+        return "\n".join(lines)
+    total = {k: sum(seconds(i, e, r) for i, e in stages) for k, r in rates.items()}
+    lines.append(f"  estimated time: ~{total[backend] / 60:.1f} min on {backend} (rough: {rate:.1f} img/s assumed)")
+    if backend == "cpu":  # a big sweep is planned on a CPU host and run on a GPU
+        lines.append(f"  on one GPU: ~{total['gpu'] / 3600:.1f} GPU hours (rough: {rates['gpu']:.0f} img/s assumed)")
     return "\n".join(lines)
 
 
