@@ -47,6 +47,7 @@ from typing import Callable, Sequence
 from hpe_jax.configs import PRESETS, Config, add_config_arguments, parse_overrides, require_init, result_key
 from hpe_jax.data.datasets import DatasetRef, builder_module, open_source
 from hpe_jax.data.errors import DataError
+from hpe_jax.evaluate import check_export
 from hpe_jax.fsutil import write_json_atomic
 from hpe_jax.locks import holder, lock_path, locked, try_locked
 from hpe_jax.paths import default_workdir, source_checkout
@@ -149,7 +150,11 @@ def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
     cfg = PRESETS[preset].replace(**sweep.base_overrides.get(preset, {}))  # validated with the overrides
     if sweep.eval_sets is not None:
         cfg = cfg.replace(eval_sets=sweep.eval_sets(cfg))
-    return require_init(cfg.replace(**overrides).validate(), needs_teacher=sweep.uses_teacher)
+    cfg = require_init(cfg.replace(**overrides).validate(), needs_teacher=sweep.uses_teacher)
+    for path in (cfg.init_checkpoint, cfg.teacher_checkpoint):
+        if path:
+            check_export(path)  # a typo fails here, before any data is touched
+    return cfg
 
 
 def seed_dir(root: Path, cell: str, seed: int) -> Path:
@@ -226,14 +231,15 @@ def _migrate_single_seed(cell_dir: Path) -> None:
 COMPILE_OVERHEAD_S = 15.0  # jit of the train and eval steps, per cell
 
 
-def estimate_seconds(cfg: Config, n_train: int, n_eval: int, img_per_s: float) -> float:
-    steps = (cfg.max_steps or 10**12)
-    imgs = min(steps * cfg.batch_size, cfg.epochs * n_train)
-    return COMPILE_OVERHEAD_S + imgs / img_per_s + n_eval / (4 * img_per_s)
+# Published sizes of the manually downloaded datasets, for a plan before they are built: 300W-LP
+# (per config), AFLW2000-3D, BIWI (all frames; sequences 01-05).
+PUBLISHED_SIZES = {("the300w_lp_occluded", "train"): 61225, ("aflw2000_3d", "test"): 2000,
+                   ("biwi_kinect", "test"): 15678, ("biwi_kinect", "test_01_05"): 3430}
 
 
 def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, int | None]:
-    """Example counts from built datasets' metadata or the builder's declared sizes (no building)."""
+    """Example counts from built datasets' metadata, the builder's declared sizes or the published
+    sizes (:data:`PUBLISHED_SIZES`), without building anything."""
     from hpe_jax.paths import default_data_dir
 
     out = {}
@@ -249,8 +255,9 @@ def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, int | None]:
             else:
                 sizes = getattr(b.builder_config, "sizes", None) or getattr(mod.Builder, "SPLIT_SIZES", {})
                 n = sizes.get(ref.split)
-        except Exception:  # a real dataset that is not there: size unknown
+        except Exception:  # a real dataset that is not there: its published size, if any
             n = None
+        n = n if n is not None else PUBLISHED_SIZES.get((ref.builder, ref.split))
         cap = cfg.max_eval_examples if spec in cfg.eval_sets else cfg.max_train_examples
         out[spec] = min(n, cap) if (n is not None and cap) else n
     return out
@@ -263,29 +270,48 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
     # Rough throughput for the estimate: measured figures of the default model on this project's machines.
     img_s = {"cpu": {18: 90.0, 34: 45.0, 50: 3.0}, "gpu": {18: 4000.0, 34: 2500.0, 50: 1500.0}}
     backend = "cpu" if jax.default_backend() == "cpu" else "gpu"
-    rate = img_s[backend].get(base.depth, 50.0) * (64 / base.image_size) ** 2
-    n_train = sizes.get(base.train_sets[0]) or 0
+    rates = {k: v.get(base.depth, 50.0) * (64 / base.image_size) ** 2 for k, v in img_s.items()}
+    rate = rates[backend]
+    n_train = sum(sizes.get(s) or 0 for s in base.train_sets)
+    n_clean = sizes.get(base.clean_train_set) or 0
     n_eval = sum(sizes.get(s) or 0 for s in base.eval_sets)
     lines = [f"sweep {sweep.name} (preset {preset}): {sweep.description}", f"  results: {root}"]
     lines.append("  datasets:")
     for s, n in sizes.items():
-        lines.append(f"    {s}: {n if n is not None else 'not available (manual download)'} examples")
-    total = 0.0
+        ref = DatasetRef.parse(s)
+        published = n is not None and n == PUBLISHED_SIZES.get((ref.builder, ref.split))
+        lines.append(f"    {s}: {n if n is not None else 'not available (manual download)'} examples"
+                     + (" (published size, not built yet)" if published else ""))
+    stages = []  # (training images, evaluated images) per stage; the seconds follow from a rate
     if sweep.uses_teacher:
-        t = estimate_seconds(base, sizes.get(base.clean_train_set) or n_train, n_eval, rate)
-        total += t + (sizes.get(base.clean_train_set) or 0) / (4 * rate)
-        lines.append(f"  stage teacher: ResNet-{base.depth} on {base.clean_train_set}, {base.epochs} epochs (~{t:.0f} s), then the teacher store")
+        if base.teacher_checkpoint:  # evaluation and the store only
+            stages.append((0, n_eval + n_clean))
+            lines.append(f"  stage teacher: {base.teacher_checkpoint} evaluated as it is (no training), then the teacher store")
+        else:
+            images = min((base.max_steps or 10**12) * base.batch_size, base.epochs * n_clean)
+            stages.append((images, n_eval + n_clean))
+            lines.append(f"  stage teacher: ResNet-{base.depth} on {base.clean_train_set}, {base.epochs} epochs, "
+                         f"{images:,} training images, then the teacher store")
+
+    def seconds(images: int, evaluated: int, r: float) -> float:
+        return COMPILE_OVERHEAD_S + images / r + evaluated / (4 * r)
+
+    lines.append(f"  train sets: {', '.join(base.train_sets)} ({n_train} examples)")
     for pc in cells:
-        t = estimate_seconds(pc.config, n_train, n_eval, rate)
-        total += t
+        epochs = (pc.config.student_epochs or pc.config.epochs) if pc.cell.student else pc.config.epochs
+        images = min((pc.config.max_steps or 10**12) * pc.config.batch_size, epochs * n_train)
+        stages.append((images, n_eval))
         diff = ", ".join(f"{k}={v}" for k, v in pc.cell.overrides.items())
         lines.append(f"  cell {pc.cell.name} (seed {pc.seed}): {diff}{' [from teacher]' if pc.cell.student else ''}, "
-                     f"{pc.config.student_epochs or pc.config.epochs if pc.cell.student else pc.config.epochs} epochs (~{t:.0f} s)")
+                     f"{epochs} epochs, {images:,} training images (~{seconds(images, n_eval, rate):.0f} s on {backend})")
     lines.append(f"  eval sets: {', '.join(base.eval_sets)}")
     if not n_train:
         lines.append("  estimated time: unknown until the training set is built (see the README's GPU-hour estimate)")
-    else:
-        lines.append(f"  estimated time: ~{total / 60:.1f} min on {backend} (rough: {rate:.1f} img/s assumed)")
+        return "\n".join(lines)
+    total = {k: sum(seconds(i, e, r) for i, e in stages) for k, r in rates.items()}
+    lines.append(f"  estimated time: ~{total[backend] / 60:.1f} min on {backend} (rough: {rate:.1f} img/s assumed)")
+    if backend == "cpu":  # a big sweep is planned on a CPU host and run on a GPU
+        lines.append(f"  on one GPU: ~{total['gpu'] / 3600:.1f} GPU hours (rough: {rates['gpu']:.0f} img/s assumed)")
     return "\n".join(lines)
 
 
@@ -363,6 +389,7 @@ def _result_record(name: str, sweep: Sweep, cfg: Config, key: str, res, wall: fl
     return {
         "cell": name, "sweep": sweep.name, "key": key, "seed": cfg.seed, "config": cfg.to_dict(),
         "eval": res.metrics, "combined": combined_rows(res.metrics), "wall_s": wall, "train_steps": res.steps,
+        "angle_mode": cfg.angle_mode,
         "resumed_from": res.resumed_from, "versions": package_versions(), "git_commit": git_commit(),
         "device": device_info(), "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(),
         **(extra or {}),
@@ -371,16 +398,19 @@ def _result_record(name: str, sweep: Sweep, cfg: Config, key: str, res, wall: fl
 
 def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: str = "", *, progress: bool = True,
               extra: dict | None = None, wait: bool = True, rerun: bool = False, locking: bool = True,
-              normalize: Callable[[Config], Config] = lambda c: c, out=print) -> tuple[dict | None, bool]:
+              normalize: Callable[[Config], Config] = lambda c: c, out=print,
+              train_fn=None) -> tuple[dict | None, bool]:
     """Train + evaluate one config in ``directory`` unless already done; returns (metrics record, skipped).
 
     The stage holds ``.<dir>.lock`` beside its directory. ``wait``: a shared stage (the teacher) waits
     for another job that holds it, then finds it done; a cell (``wait=False``) that another job is
     running is skipped: ``(None, True)``. ``rerun``: replace a finished result explicitly. ``normalize``:
     how a config recorded by an older runner maps to this stage's config (see :func:`_work_key`).
+    ``train_fn(cfg, directory, progress=) -> FitResult`` replaces training (a pretrained teacher's row).
     """
-    from hpe_jax.train import run
+    from hpe_jax.train import resolve_angle_mode, run
 
+    cfg = resolve_angle_mode(cfg)  # the mode used is part of the key and of metrics.json
     key = result_key(cfg, key_extra)
     lock = lock_path(directory)
     ctx = (locked(lock, f"stage {name} ({directory})") if wait else try_locked(lock, f"stage {name}")) \
@@ -397,7 +427,7 @@ def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: 
             return done, True
         _prepare_dir(directory, key, key_extra, out, normalize)
         t0 = time.time()
-        res = run(cfg, directory, progress=progress)
+        res = (train_fn or run)(cfg, directory, progress=progress)
         record = _result_record(name, sweep, cfg, key, res, time.time() - t0, extra)
         write_json_atomic(directory / "metrics.json", record)
     return record, False
@@ -417,7 +447,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     from tqdm.auto import tqdm
 
     from hpe_jax import checkpoint as ckpt_lib
-    from hpe_jax.lsr import ensure_store, student_config, teacher_config
+    from hpe_jax.lsr import ensure_store, student_config, teacher_config, teacher_export_dir, teacher_runner
 
     workdir = Path(workdir) if workdir else default_workdir()
     base, cells = plan(sweep, preset, workdir, seeds=seeds, only=only, overrides=overrides)
@@ -435,13 +465,16 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     teacher_export = store_dir = None
     teacher_fp = ""
     if sweep.uses_teacher and (not only or TEACHER in only or any(c.cell.student for c in cells)):
+        # With teacher_checkpoint: no training, the row is that export evaluated (keyed by its fingerprint,
+        # as teacher_config makes it the init_checkpoint).
         tcfg = teacher_config(base)
+        teacher_export = teacher_export_dir(base, root / TEACHER)
         init_fp = ckpt_lib.fingerprint(tcfg.init_checkpoint) if tcfg.init_checkpoint else ""
         rec, skipped = run_stage(TEACHER, sweep, tcfg, root / TEACHER, init_fp, progress=progress,
-                                 rerun=TEACHER in rerun, locking=locking, normalize=teacher_config, out=out)
+                                 rerun=TEACHER in rerun, locking=locking, normalize=teacher_config, out=out,
+                                 train_fn=teacher_runner(base))
         out(_summary(TEACHER, rec, skipped))
         results.append(CellResult(TEACHER, base.seed, rec, skipped))
-        teacher_export = root / TEACHER / "model"
         teacher_fp = ckpt_lib.fingerprint(teacher_export)
         store_dir = root / "teacher_store"
         if any(c.cell.student and c.config.latent_loss == "store" for c in cells):

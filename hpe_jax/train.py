@@ -35,7 +35,7 @@ from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides, result_key
 from hpe_jax.data.datasets import DatasetRef, open_source
 from hpe_jax.data.pipeline import ConcatSource, Loader, host_shard, normalize_images
-from hpe_jax.evaluate import format_row, mae_metrics
+from hpe_jax.evaluate import evaluate_batches, format_row
 from hpe_jax.fsutil import remove_orphan_temps
 from hpe_jax.inference import latents_and_angles
 from hpe_jax.losses import latent_loss, lsr_loss, pose_loss
@@ -119,7 +119,8 @@ def model_meta(cfg: Config, model: HeadPoseResNet, **extra) -> dict:
     """What an export needs to be used correctly: architecture, input, decoding, provenance."""
     meta = {
         "format": "hpe_jax.model", "version": 1, "depth": cfg.depth, "dtype": cfg.dtype,
-        "image_size": cfg.image_size, "latent_dim": model.latent_dim, "angle_mode": cfg.angle_mode,
+        "image_size": cfg.image_size, "latent_dim": model.latent_dim,
+        "angle_mode": resolve_angle_mode(cfg).angle_mode,
         "normalisation": "imagenet", "eval_k": cfg.eval_k, "config": cfg.to_dict(),
     }
     meta.update(extra)
@@ -134,12 +135,23 @@ def host_rows(x: jax.Array) -> np.ndarray:
     return np.concatenate([np.asarray(shards[k]) for k in sorted(shards)])
 
 
+def resolve_angle_mode(cfg: Config) -> Config:
+    """``cfg`` with ``angle_mode`` decided (the one place it is): the config's own when set, else the mode
+    recorded by the weights it starts from (``init_checkpoint``, else ``teacher_checkpoint``: a Hopenet
+    import records ``"hopenet"``), else ``"centre"``."""
+    if cfg.angle_mode is not None:
+        return cfg
+    source = cfg.init_checkpoint or cfg.teacher_checkpoint
+    mode = ckpt_lib.read_model_meta(source).get("angle_mode", "centre") if source else "centre"
+    return cfg.replace(angle_mode=mode)
+
+
 class Trainer:
     """Holds the model definition, optimizer, mesh and jitted functions for one config."""
 
     def __init__(self, cfg: Config, *, init_export: str | None = None, teacher_export: str | None = None,
                  total_steps: int | None = None):
-        self.cfg = cfg.validate()
+        self.cfg = cfg = resolve_angle_mode(cfg.validate())
         self.total_steps = total_steps  # the run's length, for a learning-rate schedule
         model = create_model(cfg.depth, conv_path=cfg.conv_path, dtype=cfg.dtype, seed=cfg.seed)
         self.latent_dim = model.latent_dim
@@ -256,16 +268,10 @@ class Trainer:
         return host_rows(angles), host_rows(latent)
 
     def evaluate(self, state: TrainState, loader: Loader) -> dict:
-        preds, trues, valids = [], [], []
-        for batch in loader.epoch(0):
-            p, _ = self.predict(state, batch["image"])
-            preds.append(p)
-            trues.append(batch["angles"])
-            valids.append(batch["valid"])
-        arrays = [np.concatenate(a) for a in (preds, trues, valids)]
-        if jax.process_count() > 1:  # every host scores the whole set
-            arrays = [np.asarray(multihost_utils.process_allgather(a, tiled=True)) for a in arrays]
-        return mae_metrics(*arrays)
+        # Every host scores the whole set: gather the hosts' rows first.
+        gather = None if jax.process_count() == 1 else (
+            lambda a: np.asarray(multihost_utils.process_allgather(a, tiled=True)))
+        return evaluate_batches(lambda images: self.predict(state, images)[0], loader.epoch(0), gather=gather)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -354,6 +360,7 @@ def fit(
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    cfg = trainer.cfg  # angle_mode resolved
     eval_loaders = eval_loaders or {}
     ckpts = train_checkpoints(cfg, workdir)
     spe = train_loader.steps_per_epoch
@@ -479,8 +486,13 @@ def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
                   teacher=teacher, clean_twin=clean_twin, shard=host_shard())
 
 
+def eval_batch_size(cfg: Config) -> int:
+    """The evaluation batch: at least 64 (a multiple of the device count), at least the training batch."""
+    return max(cfg.batch_size, 64 - 64 % max(jax.device_count(), 1))
+
+
 def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, Loader]:
-    bs = batch_size or max(cfg.batch_size, 64 - 64 % max(jax.device_count(), 1))
+    bs = batch_size or eval_batch_size(cfg)
     return {
         spec: Loader(open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples), bs, cfg.crop_spec(),
                      train=False, num_threads=cfg.num_threads, shard=host_shard())
