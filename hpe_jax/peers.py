@@ -37,7 +37,9 @@ import numpy as np
 
 from hpe_jax.bins import in_range_mask
 from hpe_jax.data.images import decode_image, read_image
+from hpe_jax import results
 from hpe_jax.evaluate import mae_metrics
+from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.paths import shared_dir
 
 ANGLE_NAMES = ("yaw", "pitch", "roll")
@@ -479,16 +481,16 @@ def evaluate_records(peer: Peer, records: Iterable[dict], batch_size: int = 64) 
     )
 
 
-TABLE_HEADER = "| model | set | yaw | pitch | roll | mean | geodesic mean | geodesic median | count |"
+TABLE_COLUMNS = ("model", "set") + ROW_KEYS
+TABLE_TITLES = ("model", "set", "yaw", "pitch", "roll", "mean", "geodesic mean", "geodesic median", "count")
+TABLE_HEADER = "| " + " | ".join(TABLE_TITLES) + " |"
 
 
 def markdown_table(rows: Sequence[dict]) -> str:
-    """:data:`TABLE_HEADER` rows (errors in degrees, 2 decimals) of :func:`mae_row` dicts plus model and set."""
-    lines = [TABLE_HEADER, "|" + "---|" * 9]
-    for r in rows:
-        cells = [str(r["model"]), str(r["set"])] + [f"{r[k]:.2f}" for k in ROW_KEYS[:-1]] + [str(r["count"])]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    """:data:`TABLE_HEADER` rows (errors in degrees, 2 decimals) of :func:`mae_row` dicts plus model and
+    set, written by :func:`hpe_jax.results.markdown_table`."""
+    cells = [{**r, **{k: float(r[k]) for k in ROW_KEYS[:-1]}, "count": int(r["count"])} for r in rows]
+    return results.markdown_table(cells, TABLE_COLUMNS, 2, header=TABLE_TITLES).rstrip("\n")
 
 
 # --------------------------------------------------------------------------------------------- CLI
@@ -514,16 +516,16 @@ def _parse_args(argv):
 
 
 def _write_predictions(path, result: EvalResult) -> None:
+    """Per-sample predictions and labels as JSON lines, written whole (:func:`hpe_jax.fsutil.atomic_write_text`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")  # written whole, then renamed: no half file on failure
-    with open(tmp, "w") as f:
-        for i, ident in enumerate(result.ids):
-            rec = {"id": ident}
-            rec.update({a: float(result.predictions[i, k]) for k, a in enumerate(ANGLE_NAMES)})
-            rec.update({f"label_{a}": float(result.labels[i, k]) for k, a in enumerate(ANGLE_NAMES)})
-            f.write(json.dumps(rec) + "\n")
-    os.replace(tmp, path)
+    lines = []
+    for i, ident in enumerate(result.ids):
+        rec = {"id": ident}
+        rec.update({a: float(result.predictions[i, k]) for k, a in enumerate(ANGLE_NAMES)})
+        rec.update({f"label_{a}": float(result.labels[i, k]) for k, a in enumerate(ANGLE_NAMES)})
+        lines.append(json.dumps(rec) + "\n")
+    atomic_write_text(path, "".join(lines))
 
 
 def _evaluate_cli(args) -> int:

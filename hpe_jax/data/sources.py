@@ -19,9 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import shutil
 import tarfile
-import tempfile
 import zipfile
 from pathlib import Path, PurePosixPath
 from typing import Callable, Iterable
@@ -32,6 +30,7 @@ import tensorflow_datasets as tfds
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.features import make_example, tfds_features
 from hpe_jax.data.images import encode_jpeg
+from hpe_jax.fsutil import atomic_directory
 
 OCCLUDED_JPEG_QUALITY = 95
 OCCLUDER_LIBRARY_ENV = "HPE_OCCLUDER_LIBRARY"
@@ -193,19 +192,12 @@ def extract_tar_once(archive: Path, extract_root: Path) -> Path:
     dest = extract_root / archive.name.replace(".", "_")
     if dest.is_dir():
         return dest
-    extract_root.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=extract_root))
     try:
-        with tarfile.open(archive) as tar:
+        with atomic_directory(dest) as tmp, tarfile.open(archive) as tar:
             _check_tar_members(tar, archive)
             tar.extractall(tmp)
-        os.replace(tmp, dest)
     except (tarfile.TarError, OSError, EOFError) as e:
-        shutil.rmtree(tmp, ignore_errors=True)
         raise DataError(f"{archive}: cannot extract ({type(e).__name__}: {e})") from e
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return dest
 
 
