@@ -63,9 +63,10 @@ def draw_axis(image: np.ndarray, yaw: float, pitch: float, roll: float, centre=N
 
 
 def draw_pose(image: np.ndarray, box, yaw: float, pitch: float, roll: float, label: bool = True,
-              copy: bool = True) -> np.ndarray:
+              copy: bool = True, std=None) -> np.ndarray:
     """Face box, pose axes at the box centre (length half the box height, as Hopenet's test script)
-    and an optional ``y/p/r`` text label above the box."""
+    and an optional ``y/p/r`` text label above the box. ``std`` (yaw, pitch, roll) in degrees, the
+    predicted uncertainty, is written as a ``sd y/p/r`` label under the box."""
     import cv2
 
     out = image.copy() if copy else image
@@ -78,4 +79,10 @@ def draw_pose(image: np.ndarray, box, yaw: float, pitch: float, roll: float, lab
         scale = max(0.4, (y1 - y0) / 300)
         org = (int(x0), max(int(y0) - 5, 12))
         cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 0), max(1, thick), cv2.LINE_AA)
+    if std is not None:
+        sy, sp, sr = (float(v) for v in std)
+        scale = max(0.4, (y1 - y0) / 300)
+        org = (int(x0), min(int(y1) + int(22 * scale) + 2, out.shape[0] - 3))
+        cv2.putText(out, f"sd y{sy:.1f} p{sp:.1f} r{sr:.1f}", org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 0, 255),
+                    max(1, thick), cv2.LINE_AA)
     return out

@@ -2,7 +2,10 @@
 
 Every user of a trained model (the analysis notebooks, ``python -m hpe_jax.predict``, the teacher
 store, the trainer's evaluation) runs :func:`latents_and_angles`: uint8 RGB crops, ImageNet-normalised
-on the device, through the network, decoded to degrees with the export's ``angle_mode``.
+on the device, through the network, decoded to degrees with the export's ``angle_mode``. The runner's
+forward also returns the three heads' 66-bin logits, so the uncertainty of :mod:`hpe_jax.uncertainty`
+(std in degrees and entropy per angle) comes from the same call: :meth:`ExportRunner.forward` (one batch,
+latents and logits) and :meth:`ExportRunner.predict_with_uncertainty` (any number of crops).
 :class:`ExportRunner` holds an export behind that forward, jitted once per architecture and decoding
 (a teacher and its students share the compilation); :meth:`ExportRunner.run_batched` runs any number
 of crops in batches of one fixed shape (the last one zero-padded), so nothing recompiles.
@@ -10,6 +13,7 @@ of crops in batches of one fixed shape (the last one zero-padded), so nothing re
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import jax
@@ -20,6 +24,7 @@ from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.bins import expected_angle
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.pipeline import normalize_images
+from hpe_jax.uncertainty import BinUncertainty, bin_uncertainty
 
 NORMALISATIONS = ("imagenet",)  # what normalize_images does; an export records which one it expects
 
@@ -36,10 +41,15 @@ def check_normalisation(meta: dict, where) -> None:
         raise ckpt_lib.CheckpointError(f"{where}: normalisation {norm!r} is not supported (only {NORMALISATIONS})")
 
 
+def latents_and_logits(model, images_uint8, dtype=None):
+    """uint8 RGB crops ``[B, S, S, 3]`` -> ``(latents [B, D], logits [B, 3, 66])``. Pure: call it inside ``jax.jit``."""
+    return model(normalize_images(images_uint8, dtype), train=False)
+
+
 def latents_and_angles(model, images_uint8, angle_mode: str = "centre", dtype=None):
     """The inference forward: uint8 RGB crops ``[B, S, S, 3]`` -> ``(latents [B, D], angles [B, 3])``
     (degrees, decoded with ``angle_mode``). Pure: call it inside ``jax.jit``."""
-    latent, logits = model(normalize_images(images_uint8, dtype), train=False)
+    latent, logits = latents_and_logits(model, images_uint8, dtype)
     return latent, expected_angle(logits, mode=angle_mode)
 
 
@@ -47,11 +57,23 @@ _FORWARDS: dict = {}  # (graphdef, angle mode) -> jitted forward
 
 
 def jitted_forward(graphdef, angle_mode: str):
-    """``forward(state, images_uint8) -> (latents, angles)``, compiled once per (architecture, mode)."""
+    """``forward(state, images_uint8) -> (latents, logits, angles)``, compiled once per (architecture, mode)."""
     key = (graphdef, angle_mode)
     if key not in _FORWARDS:
-        _FORWARDS[key] = jax.jit(lambda state, images: latents_and_angles(nnx.merge(graphdef, state), images, angle_mode))
+
+        def forward(state, images):
+            latent, logits = latents_and_logits(nnx.merge(graphdef, state), images)
+            return latent, logits, expected_angle(logits, mode=angle_mode)
+
+        _FORWARDS[key] = jax.jit(forward)
     return _FORWARDS[key]
+
+
+def uncertainty_of(logits, angles, angle_mode: str = "centre") -> BinUncertainty:
+    """:func:`hpe_jax.uncertainty.bin_uncertainty` of ``logits [N, 3, 66]``, its point estimate replaced by
+    the forward's own ``angles`` (the same expectation in float32: the angles every other path reports)."""
+    unc = bin_uncertainty(logits, angle_mode)
+    return dataclasses.replace(unc, angles=np.asarray(angles, np.float64).reshape(unc.angles.shape))
 
 
 def run_in_batches(fn, crops: np.ndarray, batch_size: int) -> tuple[np.ndarray, ...]:
@@ -92,11 +114,32 @@ class ExportRunner:
     def latent_dim(self) -> int:
         return int(self.meta["latent_dim"])
 
+    def outputs(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One batch: float32 ``(latents [B, D], logits [B, 3, 66], angles [B, 3])``; each new batch shape
+        compiles once."""
+        latent, logits, angles = self._forward(self._state, crops)
+        return np.asarray(latent, np.float32), np.asarray(logits, np.float32), np.asarray(angles, np.float32)
+
+    def forward(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One batch: float32 ``(latents [B, D], logits [B, 3, 66])`` (yaw, pitch, roll heads)."""
+        latent, logits, _ = self.outputs(crops)
+        return latent, logits
+
     def latents_and_angles(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One batch: float32 ``(latents [B, D], angles [B, 3])``; each new batch shape compiles once."""
-        latent, angles = self._forward(self._state, crops)
-        return np.asarray(latent, np.float32), np.asarray(angles, np.float32)
+        latent, _, angles = self.outputs(crops)
+        return latent, angles
 
     def run_batched(self, crops: np.ndarray, batch_size: int = 32) -> tuple[np.ndarray, np.ndarray]:
         """Any number of crops in fixed-shape batches (:func:`run_in_batches`)."""
         return run_in_batches(self.latents_and_angles, crops, batch_size)
+
+    def uncertainty(self, logits, angles) -> BinUncertainty:
+        """:func:`uncertainty_of` with this export's ``angle_mode``."""
+        return uncertainty_of(logits, angles, self.angle_mode)
+
+    def predict_with_uncertainty(self, crops: np.ndarray, batch_size: int = 32) -> tuple[np.ndarray, BinUncertainty]:
+        """Any number of crops: ``(latents [N, D], BinUncertainty)``; its ``angles`` are exactly
+        :meth:`run_batched`'s, its ``std`` (degrees) and ``entropy`` (nats) come from the same logits."""
+        latent, logits, angles = run_in_batches(self.outputs, crops, batch_size)
+        return latent, self.uncertainty(logits, angles)

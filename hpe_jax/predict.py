@@ -4,6 +4,7 @@ Usage::
 
     python -m hpe_jax.predict INPUT [INPUT ...] --out OUTDIR [--peer fsanet | --checkpoint CKPT]
                               [--box-file F] [--smooth N] [--model-dir D] [--batch-frames B]
+                              [--draw-uncertainty]
                               [--detector haar | --detector yunet --detector-model PATH]
 
 INPUT is an image, a video, or a folder (its images and videos, not recursive). Faces come from
@@ -17,8 +18,13 @@ Writes to OUTDIR:
 
 - ``predictions.jsonl``: one line per face: ``file``, ``frame`` (null for an image), ``face`` (index in
   the frame), ``box``, ``yaw``, ``pitch``, ``roll`` (degrees, AFLW2000-3D convention); for videos also
-  ``track`` and, with ``--smooth N > 1``, the unsmoothed ``raw`` angles;
-- ``<name>_pose.<ext>`` for an image and ``<name>_pose.mp4`` (mp4v) for a video, with box and 3-D axes;
+  ``track`` and, with ``--smooth N > 1``, the unsmoothed ``raw`` angles; and ``uncertainty``: for one of
+  our checkpoints ``{"std": {"yaw", "pitch", "roll"}, "entropy": {"yaw", "pitch", "roll"}}``, the standard
+  deviation (degrees) and entropy (nats, 0 .. log 66) of each head's 66-bin softmax
+  (:mod:`hpe_jax.uncertainty`; for a video, of the frame's own unsmoothed prediction); ``null`` for a peer
+  (its ONNX output is the angles only);
+- ``<name>_pose.<ext>`` for an image and ``<name>_pose.mp4`` (mp4v) for a video, with box and 3-D axes
+  (with ``--draw-uncertainty``, checkpoints only: the std of each angle as a label under the box);
 - ``summary.json``: per input, ok / error, faces, frames, outputs.
 
 A bad input (unreadable file, no face found, a video OpenCV cannot decode) is reported and skipped.
@@ -44,6 +50,7 @@ from hpe_jax.checkpoint import CheckpointError
 from hpe_jax.data.crops import eval_crop
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import ExportRunner
+from hpe_jax.uncertainty import BinUncertainty
 from hpe_jax.occlusion.face_detect import DETECTORS, Detector, box_iou, detect_faces, make_detector
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -60,11 +67,17 @@ class UsageError(Exception):
 
 
 class PosePredictor(Protocol):
-    """What predict needs from a model: ``[N, 3]`` (yaw, pitch, roll) degrees of N faces."""
+    """What predict needs from a model: ``[N, 3]`` (yaw, pitch, roll) degrees of N faces. A predictor
+    that also has ``predict_with_uncertainty(images, boxes) -> BinUncertainty`` (our checkpoints) gets
+    its uncertainty written and, on request, drawn."""
 
     name: str
 
     def predict(self, images_rgb: Sequence[np.ndarray], boxes, landmarks=None) -> np.ndarray: ...
+
+
+def has_uncertainty(predictor: PosePredictor) -> bool:
+    return callable(getattr(predictor, "predict_with_uncertainty", None))
 
 
 # --------------------------------------------------------------------------------------------- model
@@ -98,13 +111,22 @@ class CheckpointPredictor:
         self.name = str(self.runner.meta.get("name") or Path(path).name)
         self.crop = self.runner.crop
 
+    def _crops(self, images_rgb, boxes) -> np.ndarray:
+        return np.stack([eval_crop(img, box, self.crop) for img, box in zip(images_rgb, boxes)])
+
     def predict(self, images_rgb, boxes, landmarks=None) -> np.ndarray:
         n = len(images_rgb)
         if n == 0:
             return np.zeros((0, 3))
-        crops = np.stack([eval_crop(img, box, self.crop) for img, box in zip(images_rgb, boxes)])
-        _, angles = self.runner.run_batched(crops, batch_size=1 << (n - 1).bit_length())
+        _, angles = self.runner.run_batched(self._crops(images_rgb, boxes), batch_size=1 << (n - 1).bit_length())
         return angles.astype(np.float64)
+
+    def predict_with_uncertainty(self, images_rgb, boxes, landmarks=None) -> BinUncertainty:
+        """The same angles as :meth:`predict` and the bin uncertainty of each face (N >= 1)."""
+        n = len(images_rgb)
+        _, unc = self.runner.predict_with_uncertainty(self._crops(images_rgb, boxes),
+                                                      batch_size=1 << (n - 1).bit_length())
+        return unc
 
 
 def _checkpoint_predictor(checkpoint: str) -> PosePredictor:
@@ -244,8 +266,9 @@ class Run:
     """Shared state of one invocation: model, face detector, output dir, box file, timings, predictions."""
 
     def __init__(self, predictor: PosePredictor, out_dir: Path, box_file: BoxFile | None, smooth: int, batch_frames: int,
-                 detector: Detector = detect_faces):
+                 detector: Detector = detect_faces, draw_uncertainty: bool = False):
         self.predictor, self.out_dir, self.box_file, self.detector = predictor, out_dir, box_file, detector
+        self.draw_uncertainty = draw_uncertainty
         self.smooth, self.batch_frames = smooth, max(1, batch_frames)
         self.model_seconds = 0.0
         self.faces = 0
@@ -262,33 +285,48 @@ class Run:
         self._names.add(name)
         return self.out_dir / name
 
-    def predict(self, frames: Sequence[np.ndarray], boxes_per_frame: Sequence[list]) -> list[np.ndarray]:
-        """One batched model call for all faces of several frames; returns ``[n_faces, 3]`` per frame."""
+    def predict(self, frames: Sequence[np.ndarray], boxes_per_frame: Sequence[list]) -> tuple[list[np.ndarray], list[list]]:
+        """One batched model call for all faces of several frames: per frame ``[n_faces, 3]`` angles and
+        the faces' uncertainty records (:meth:`BinUncertainty.records`; None when the model has none)."""
         images = [f for f, bs in zip(frames, boxes_per_frame) for _ in bs]
         boxes = [np.asarray(b, np.float64) for bs in boxes_per_frame for b in bs]
         t0 = time.perf_counter()
-        poses = self.predictor.predict(images, boxes, None) if boxes else np.zeros((0, 3))
+        uncs: list = [None] * len(boxes)
+        if not boxes:
+            poses = np.zeros((0, 3))
+        elif has_uncertainty(self.predictor):
+            unc = self.predictor.predict_with_uncertainty(images, boxes, None)
+            poses, uncs = unc.angles, unc.records()
+        else:
+            poses = self.predictor.predict(images, boxes, None)
         self.model_seconds += time.perf_counter() - t0
         self.faces += len(boxes)
         splits = np.cumsum([len(bs) for bs in boxes_per_frame])[:-1]
-        return np.split(np.asarray(poses, np.float64).reshape(-1, 3), splits)
+        bounds = [0, *splits.tolist(), len(boxes)]
+        return (np.split(np.asarray(poses, np.float64).reshape(-1, 3), splits),
+                [uncs[a:b] for a, b in zip(bounds[:-1], bounds[1:])])
 
-    def record(self, path: Path, frame, face: int, box, pose, track=None, raw=None) -> None:
+    def record(self, path: Path, frame, face: int, box, pose, track=None, raw=None, uncertainty=None) -> None:
         rec = {"file": str(path), "frame": frame, "face": face, "box": [round(float(v), 2) for v in box]}
         rec.update(yaw=float(pose[0]), pitch=float(pose[1]), roll=float(pose[2]))
         if track is not None:
             rec["track"] = int(track)
         if raw is not None:
             rec["raw"] = {"yaw": float(raw[0]), "pitch": float(raw[1]), "roll": float(raw[2])}
+        rec["uncertainty"] = uncertainty
         self.records.append(rec)
 
+    def annotate(self, rgb: np.ndarray, boxes, poses, uncertainties) -> np.ndarray:
+        stds = [u["std"] if (self.draw_uncertainty and u) else None for u in uncertainties]
+        return _annotate(rgb, boxes, poses, stds)
 
-def _annotate(rgb: np.ndarray, boxes, poses) -> np.ndarray:
+
+def _annotate(rgb: np.ndarray, boxes, poses, stds=None) -> np.ndarray:
     from hpe_jax.drawing import draw_pose
 
     out = rgb.copy()
-    for b, p in zip(boxes, poses):
-        draw_pose(out, b, *p, copy=False)
+    for b, p, sd in zip(boxes, poses, stds or [None] * len(boxes)):
+        draw_pose(out, b, *p, copy=False, std=None if sd is None else (sd["yaw"], sd["pitch"], sd["roll"]))
     return out
 
 
@@ -303,12 +341,12 @@ def process_image(run: Run, path: Path) -> ItemReport:
     boxes = face_boxes(rgb, path, None, run.box_file, run.detector)
     if not boxes:
         raise ItemError("no face found")
-    (poses,) = run.predict([rgb], [boxes])
+    (poses,), (uncs,) = run.predict([rgb], [boxes])
     out_path = run.output_path(path, path.suffix.lower() if path.suffix.lower() in IMAGE_EXTS else ".png")
-    if not cv2.imwrite(str(out_path), cv2.cvtColor(_annotate(rgb, boxes, poses), cv2.COLOR_RGB2BGR)):
+    if not cv2.imwrite(str(out_path), cv2.cvtColor(run.annotate(rgb, boxes, poses, uncs), cv2.COLOR_RGB2BGR)):
         raise ItemError(f"cannot write {out_path}")
-    for k, (b, p) in enumerate(zip(boxes, poses)):
-        run.record(path, None, k, b, p)
+    for k, (b, p, u) in enumerate(zip(boxes, poses, uncs)):
+        run.record(path, None, k, b, p, uncertainty=u)
     report.ok, report.faces, report.outputs = True, len(boxes), [str(out_path)]
     return report
 
@@ -368,14 +406,14 @@ def _video_frames(run: Run, path: Path, cap, first: list, writer, report: ItemRe
     chunk = first + _read_frames(cap, run.batch_frames - 1)
     while chunk:
         boxes = [face_boxes(f, path, report.frames + i, run.box_file, run.detector) for i, f in enumerate(chunk)]
-        poses = run.predict(chunk, boxes)
-        for frame_rgb, bs, ps in zip(chunk, boxes, poses):
+        poses, uncs = run.predict(chunk, boxes)
+        for frame_rgb, bs, ps, us in zip(chunk, boxes, poses, uncs):
             idx = report.frames
             tracks, smoothed = smoother.update(idx, bs, ps)
             for k in range(len(bs)):
                 raw = ps[k] if run.smooth > 1 else None
-                run.record(path, idx, k, bs[k], smoothed[k], track=tracks[k], raw=raw)
-            writer.write(cv2.cvtColor(_annotate(frame_rgb, bs, smoothed), cv2.COLOR_RGB2BGR))
+                run.record(path, idx, k, bs[k], smoothed[k], track=tracks[k], raw=raw, uncertainty=us[k])
+            writer.write(cv2.cvtColor(run.annotate(frame_rgb, bs, smoothed, us), cv2.COLOR_RGB2BGR))
             report.frames += 1
             report.faces += len(bs)
         chunk = _read_frames(cap, run.batch_frames)
@@ -403,11 +441,14 @@ def process_item(run: Run, path: Path) -> ItemReport:
 
 
 def run_predict(inputs: Sequence[str], out_dir, predictor: PosePredictor, box_file: BoxFile | None = None,
-                smooth: int = 1, batch_frames: int = 16, log=print, detector: Detector = detect_faces) -> list[ItemReport]:
+                smooth: int = 1, batch_frames: int = 16, log=print, detector: Detector = detect_faces,
+                draw_uncertainty: bool = False) -> list[ItemReport]:
     """Process every input; writes ``predictions.jsonl``, annotated files and ``summary.json``."""
+    if draw_uncertainty and not has_uncertainty(predictor):
+        raise UsageError(f"--draw-uncertainty: {predictor.name} gives no uncertainty (only our checkpoints do: --checkpoint)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    run = Run(predictor, out_dir, box_file, smooth, batch_frames, detector)
+    run = Run(predictor, out_dir, box_file, smooth, batch_frames, detector, draw_uncertainty)
     t0 = time.perf_counter()
     reports = []
     for path in collect_inputs(inputs):
@@ -443,6 +484,8 @@ def _parse_args(argv):
     p.add_argument("--smooth", type=int, default=1, help="video: moving average over N frames per face track")
     p.add_argument("--batch-frames", type=int, default=16, help="video frames per model call")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    p.add_argument("--draw-uncertainty", action="store_true",
+                   help="checkpoints: draw each angle's predicted std (deg) as a label under the box")
     return p.parse_args(argv)
 
 
@@ -459,10 +502,13 @@ def main(argv=None) -> int:
         box_file = BoxFile(args.box_file) if args.box_file else None
         detector = _load_detector(args.detector, args.detector_model)
         predictor = load_predictor(args.peer, args.checkpoint, args.model_dir, args.threads)
+        if args.draw_uncertainty and not has_uncertainty(predictor):
+            raise UsageError(f"--draw-uncertainty needs --checkpoint: {predictor.name} gives no uncertainty")
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    reports = run_predict(args.inputs, args.out, predictor, box_file, args.smooth, args.batch_frames, detector=detector)
+    reports = run_predict(args.inputs, args.out, predictor, box_file, args.smooth, args.batch_frames, detector=detector,
+                          draw_uncertainty=args.draw_uncertainty)
     return EXIT_OK if all(r.ok for r in reports) else EXIT_SOME_FAILED
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import re
 import time
 from pathlib import Path
@@ -31,11 +30,13 @@ import numpy as np
 from hpe_jax import uncertainty as unc_lib
 from hpe_jax.bins import in_range_mask
 from hpe_jax.checkpoint import fingerprint, read_model_meta
-from hpe_jax.data.crops import CropSpec, eval_crop
+from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.datasets import DatasetRef, open_source
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import as_str
 from hpe_jax.evaluate import mae_metrics
+from hpe_jax.fsutil import atomic_write_text
+from hpe_jax.inference import ExportRunner, run_in_batches
 from hpe_jax.peers import PeerError, get_spec, load_peer
 
 CACHE_VERSION = 1
@@ -105,42 +106,13 @@ def batches(samples: Iterator[Sample], size: int) -> Iterator[list[Sample]]:
 # --------------------------------------------------------------------------------------------- models
 
 
-_FORWARDS: dict = {}  # graphdef -> jitted forward (see export_forward)
-
-
-def export_forward(export_dir, batch_size: int) -> tuple[CropSpec, str, Callable[[np.ndarray], np.ndarray]]:
-    """Our export behind one jitted forward: ``(eval crop, angle mode, crops uint8 [n, S, S, 3] -> logits
-    [n, 3, 66])``; batches are padded to ``batch_size`` so one shape compiles once.
-
-    TODO(merge): the one place that runs our exports here; to be replaced by the runner of
-    ``hpe_jax.inference`` (which returns the logits) when that lands.
-    """
-    import jax
-    from flax import nnx
-
-    from hpe_jax.checkpoint import load_model
-    from hpe_jax.data.pipeline import normalize_images
-
-    model, meta = load_model(export_dir)
-    crop = CropSpec(image_size=int(meta.get("image_size", CropSpec.image_size)),
-                    eval_k=float(meta.get("eval_k", CropSpec.eval_k)))
-    graphdef, state = nnx.split(model)
-    if graphdef not in _FORWARDS:  # exports of one architecture share one compilation
-
-        def logits_of(state, images_uint8):
-            _, logits = nnx.merge(graphdef, state)(normalize_images(images_uint8), train=False)
-            return logits
-
-        _FORWARDS[graphdef] = jax.jit(logits_of)
-    logits_of = _FORWARDS[graphdef]
-
-    def run(crops: np.ndarray) -> np.ndarray:
-        n = len(crops)
-        padded = np.zeros((batch_size, *crops.shape[1:]), np.uint8)
-        padded[:n] = crops
-        return np.asarray(logits_of(state, padded), np.float64)[:n]
-
-    return crop, str(meta.get("angle_mode", "centre")), run
+def export_runner(export_dir) -> ExportRunner:
+    """Our export behind the one jitted forward of :mod:`hpe_jax.inference` (exports of one architecture
+    share one compilation; batches are padded to one shape). Its logits give the bin uncertainty."""
+    try:
+        return ExportRunner(export_dir)
+    except (ValueError, OSError, KeyError) as e:  # CheckpointError, unreadable files
+        raise RobustnessError(f"--checkpoint {export_dir}: {e}") from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -249,7 +221,7 @@ class Evaluator:
     def _load(self, model: ModelRef):
         if model.name not in self._loaded:
             if model.is_export:
-                self._loaded[model.name] = export_forward(model.target, self.batch_size)
+                self._loaded[model.name] = export_runner(model.target)
             else:
                 try:
                     self._loaded[model.name] = load_peer(model.target, self.peer_dir, threads=self.threads)
@@ -261,7 +233,7 @@ class Evaluator:
         """The result dict of ``model`` on ``source`` (labels outside [-99, 99) dropped, as everywhere)."""
         runner = self._load(model)
         t0 = time.perf_counter()
-        ids, pred, true, frac, logits = [], [], [], [], []
+        ids, pred, true, frac, logits, angles = [], [], [], [], [], []
         dropped = 0
         for batch in batches(iter_samples(source, max_examples), self.batch_size):
             kept = [s for s in batch if in_range_mask(s.angles)]
@@ -269,8 +241,10 @@ class Evaluator:
             if not kept:
                 continue
             if model.is_export:
-                crop, _, run = runner
-                logits.append(run(np.stack([eval_crop(s.image, s.face_box, crop) for s in kept])))
+                crops = np.stack([eval_crop(s.image, s.face_box, runner.crop) for s in kept])
+                _, lg, ang = run_in_batches(runner.outputs, crops, self.batch_size)  # one batch shape
+                logits.append(lg)
+                angles.append(ang)
             else:
                 pred.append(runner.predict([s.image for s in kept], [s.face_box for s in kept],
                                            [s.landmarks for s in kept]))
@@ -280,7 +254,7 @@ class Evaluator:
         true_arr = np.asarray(true, np.float64).reshape(-1, 3)
         unc = None
         if model.is_export and logits:
-            unc = unc_lib.bin_uncertainty(np.concatenate(logits), mode=runner[1])
+            unc = runner.uncertainty(np.concatenate(logits), np.concatenate(angles))
             pred_arr = unc.angles
         else:
             pred_arr = np.concatenate(pred) if pred else np.zeros((0, 3))
@@ -321,9 +295,7 @@ class ResultCache:
     def put(self, model: ModelRef, key: str, result: dict) -> None:
         p = self.path(model, key)
         p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_name(p.name + ".tmp")
-        tmp.write_text(json.dumps(result, indent=1))
-        os.replace(tmp, p)
+        atomic_write_text(p, json.dumps(result, indent=1))
 
 
 @dataclasses.dataclass

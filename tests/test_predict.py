@@ -144,3 +144,80 @@ def test_smoother_tracks_by_iou_and_averages_each_track():
     np.testing.assert_allclose(out2[0, 0], 40.0)
     assert box_iou(a, a) == 1.0 and box_iou(a, b) == 0.0
     assert box_iou([0, 0, 10, 10], [5, 0, 15, 10]) == pytest.approx(50 / 150)
+
+
+# ------------------------------------------------------------------ uncertainty (our checkpoints)
+
+
+@pytest.fixture(scope="module")
+def tiny_export(tmp_path_factory):
+    from flax import nnx
+
+    from hpe_jax.checkpoint import export_model
+    from hpe_jax.model import create_model
+
+    model = create_model(18, seed=5)
+    _, params, stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    meta = {"depth": 18, "image_size": 32, "eval_k": 0.2, "angle_mode": "centre", "latent_dim": 512}
+    return export_model(tmp_path_factory.mktemp("predict") / "model", params.to_pure_dict(), stats.to_pure_dict(), meta)
+
+
+def _uncertainty_inputs(tmp_path):
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "faces.png"), img)
+    boxes = tmp_path / "boxes.jsonl"
+    lines = [{"file": "faces.png", "box": [10, 10, 70, 70]}, {"file": "faces.png", "box": [80, 20, 150, 100]}]
+    boxes.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    return tmp_path / "faces.png", boxes
+
+
+def test_checkpoint_predictions_carry_the_bin_uncertainty_and_can_draw_it(tiny_export, tmp_path):
+    from hpe_jax.data.crops import eval_crop
+    from hpe_jax.inference import ExportRunner
+    from hpe_jax.uncertainty import bin_uncertainty
+
+    image, boxes = _uncertainty_inputs(tmp_path)
+    plain, drawn = tmp_path / "plain", tmp_path / "drawn"
+    for out, extra in ((plain, []), (drawn, ["--draw-uncertainty"])):
+        rc = predict.main([str(image), "--out", str(out), "--checkpoint", str(tiny_export), "--box-file", str(boxes), *extra])
+        assert rc == predict.EXIT_OK
+    recs = _records(plain)
+    assert len(recs) == 2 and _records(drawn) == recs  # drawing changes the picture, not the numbers
+
+    # Independently: the export's forward on the same crops, its logits through hpe_jax.uncertainty.
+    runner = ExportRunner(tiny_export)
+    rgb = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
+    crops = np.stack([eval_crop(rgb, np.asarray(r["box"], np.float64), runner.crop) for r in recs])
+    _, logits = runner.forward(crops)
+    want = bin_uncertainty(logits)
+    _, angles = runner.run_batched(crops, batch_size=2)
+    for i, rec in enumerate(recs):
+        np.testing.assert_allclose([rec[a] for a in ("yaw", "pitch", "roll")], angles[i], atol=1e-4)
+        u = rec["uncertainty"]
+        assert set(u) == {"std", "entropy"}
+        np.testing.assert_allclose([u["std"][a] for a in ("yaw", "pitch", "roll")], want.std[i], rtol=1e-4)
+        np.testing.assert_allclose([u["entropy"][a] for a in ("yaw", "pitch", "roll")], want.entropy[i], rtol=1e-4)
+        assert all(0 < u["entropy"][a] <= np.log(66) + 1e-6 for a in u["entropy"])
+    assert not np.allclose(want.std[0], want.std[1])  # two different faces, two different spreads
+
+    a = cv2.imread(str(plain / "faces_pose.png")).astype(int)
+    b = cv2.imread(str(drawn / "faces_pose.png")).astype(int)
+    below = b[71:, 10:70] != a[71:, 10:70]  # the std label goes under the first box
+    assert below.any() and (b[:10] == a[:10]).all()
+
+
+def test_peer_predictions_have_null_uncertainty_and_cannot_draw_it(inputs, model_dir, tmp_path, capsys):
+    boxes = tmp_path / "boxes.jsonl"
+    boxes.write_text(json.dumps({"file": "image00014.jpg", "box": [110, 120, 350, 360]}) + "\n")
+    out = tmp_path / "out"
+    rc = predict.main([str(inputs / "image00014.jpg"), "--out", str(out), "--box-file", str(boxes),
+                       "--model-dir", str(model_dir), "--threads", "1"])
+    assert rc == predict.EXIT_OK
+    (rec,) = _records(out)
+    assert "uncertainty" in rec and rec["uncertainty"] is None
+    rc = predict.main([str(inputs / "image00014.jpg"), "--out", str(tmp_path / "out2"), "--box-file", str(boxes),
+                       "--model-dir", str(model_dir), "--threads", "1", "--draw-uncertainty"])
+    err = capsys.readouterr().err
+    assert rc == predict.EXIT_USAGE and err.startswith("error: --draw-uncertainty") and "--checkpoint" in err
+    assert not (tmp_path / "out2").exists()
