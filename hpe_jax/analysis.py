@@ -22,10 +22,13 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from hpe_jax import uncertainty as unc_lib
+from hpe_jax.bins import in_range_mask
 from hpe_jax.data.datasets import DatasetRef, open_source
 from hpe_jax.data.pipeline import Loader, SubsetSource
 from hpe_jax.inference import ExportRunner  # also called from here by the notebooks
-from hpe_jax.results import load_rows, markdown_table, pair_sets, set_kind, severity_levels  # markdown_table: likewise
+from hpe_jax.results import TEACHER_LABEL, load_rows, markdown_table, pair_sets, set_kind, severity_levels  # markdown_table: likewise
+from hpe_jax.uncertainty import BinUncertainty
 
 ANGLES = ("yaw", "pitch", "roll", "mean")
 SWEEPS = ("alpha_sweep", "beta_sweep", "severity_sweep")
@@ -226,6 +229,7 @@ class Latents:
     ids: list[str]
     occluded_fraction: np.ndarray  # float32 [n]
     crops: np.ndarray | None = None  # the model's uint8 input crops [n, S, S, 3], when kept
+    uncertainty: BinUncertainty | None = None  # the bin uncertainty of the predictions (hpe_jax.uncertainty)
 
     @property
     def errors(self) -> np.ndarray:
@@ -247,20 +251,22 @@ def compute_latents(export, source, n: int = 96, *, data_dir=None, name: str | N
     sub = SubsetSource(src, n)
     # A fixed batch shape (the loader pads the last batch): one compilation per export.
     loader = Loader(sub, min(batch_size, max(len(sub), 1)), runner.crop, train=False, num_threads=2)
-    lat, pred, true, ids, crops = [], [], [], [], []
+    lat, logits, pred, true, ids, crops = [], [], [], [], [], []
     for batch in loader.epoch(0):
         v = batch["valid"]
-        z, a = runner.latents_and_angles(batch["image"])
+        z, lg, a = runner.outputs(batch["image"])
         lat.append(z[v])
+        logits.append(lg[v])
         pred.append(a[v])
         true.append(batch["angles"][v])
         ids += list(batch["id"][v])
         if keep_crops:
             crops.append(batch["image"][v])
     frac = np.array([float(sub[i]["occluded_fraction"]) for i in range(len(sub))], np.float32)
+    pred = np.concatenate(pred)
     return Latents(name or f"{runner.export_dir.parent.name} on {getattr(src, 'name', source)}", str(getattr(src, "name", source)),
-                   np.concatenate(lat), np.concatenate(true), np.concatenate(pred), [str(i) for i in ids], frac,
-                   np.concatenate(crops) if keep_crops else None)
+                   np.concatenate(lat), np.concatenate(true), pred, [str(i) for i in ids], frac,
+                   np.concatenate(crops) if keep_crops else None, runner.uncertainty(np.concatenate(logits), pred))
 
 
 def latent_study(teacher, student, occluded_set: str, clean_set: str, n: int = 96, *, data_dir=None) -> dict[str, Latents]:
@@ -399,8 +405,6 @@ def latent_distances(student_occ: Latents, teacher_occ: Latents, teacher_clean: 
 def map_summary(lat: Latents, xy: np.ndarray, *, k: int = 10, seed: int = 0) -> dict:
     """Numeric companion of one t-SNE map: kNN yaw error from the map and from the latents, and
     neighbourhood preservation."""
-    from hpe_jax.bins import in_range_mask
-
     keep = in_range_mask(lat.angles)  # the evaluation protocol's filter (|angle| < 99)
     return {
         "map": lat.name, "n": len(xy),
@@ -513,3 +517,70 @@ def prediction_rows(pairs: Sequence[dict]) -> list[dict]:
     return [{"id": p["id"], "true": format_angles(p["true"]), "pred_occ": format_angles(p["pred_occ"]),
              "pred_clean": format_angles(p["pred_clean"]), "err_occ": p["err_occ"], "err_clean": p["err_clean"],
              "occluded_fraction": p["occluded_fraction"]} for p in pairs]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Uncertainty from the bins (hpe_jax.uncertainty): is it informative, and does it rise with occlusion?
+
+
+def sweep_models(root) -> dict[str, Path]:
+    """``{label: model export}`` of a sweep's teacher (when trained) and its finished cells (first seed)."""
+    root = Path(root)
+    out = {}
+    if (root / "teacher" / "model" / "model.json").is_file():
+        out[TEACHER_LABEL] = root / "teacher" / "model"
+    for c in read_plan(root)["cells"]:
+        d = root / c["dir"] / "model"
+        if c["label"] not in out and (d / "model.json").is_file():
+            out[c["label"]] = d
+    if not out:
+        raise FileNotFoundError(f"{root}: no finished model export: run `{sweep_command(root.name)} --workdir {root.parent}` first")
+    return out
+
+
+def severity_uncertainty_sets(root) -> dict[str, str]:
+    """``{"clean": clean twin, "L1": spoon level 1, ..., "L6": ...}`` of a sweep's spoon-level sets."""
+    levels = severity_sets(root)
+    return {"clean": str(DatasetRef.parse(levels[0][1]).clean_twin()), **{f"L{k}": spec for k, spec in levels}}
+
+
+def _kept(unc: BinUncertainty, mask: np.ndarray) -> BinUncertainty:
+    return BinUncertainty(angles=unc.angles[mask], std=unc.std[mask], entropy=unc.entropy[mask])
+
+
+def uncertainty_study(export, sets, n: int = 96, *, data_dir=None, bins: int = 10, kind: unc_lib.Kind = "std",
+                      name: str | None = None) -> dict:
+    """One model export's bin uncertainty on the first ``n`` examples of each set (``{label: set name or
+    source}``, or a sequence of set names labelled by themselves), labels outside [-99, 99) dropped:
+
+    - ``"sets"``: one row per set ``{"model", "set", "count", "covered_pct", "mae", "std_mean",
+      "entropy_mean", "rho", "pvalue", "rho_entropy"}`` (``rho``: Spearman of the three-angle mean
+      ``kind`` against the mean absolute error; ``rho_entropy`` the same for the entropy);
+    - ``"by_set"``: :func:`hpe_jax.uncertainty.uncertainty_by_group` of ``kind`` per set label (mean and
+      median; on spoon levels it should rise with occlusion);
+    - ``"reliability"``: ``{"<model>, <label>": reliability table}`` (:func:`hpe_jax.plotting.reliability_curve`).
+    """
+    runner = export if isinstance(export, ExportRunner) else ExportRunner(export)
+    name = name or runner.export_dir.parent.name
+    named = dict(sets) if isinstance(sets, dict) else {str(s): s for s in sets}
+    rows, scores, groups, tables = [], [], [], {}
+    for label, spec in named.items():
+        lat = compute_latents(runner, spec, n, data_dir=data_dir, name=f"{name}, {label}")
+        keep = in_range_mask(lat.angles)
+        if not keep.any():
+            raise ValueError(f"{lat.source}: none of the first {n} examples has all labels in [-99, 99)")
+        unc, true = _kept(lat.uncertainty, keep), lat.angles[keep]
+        err = np.abs(unc.angles - true).mean(axis=1)
+        rho = unc_lib.spearman(unc.score(kind), err)
+        rows.append({"model": name, "set": label, "count": int(keep.sum()),
+                     "covered_pct": 100.0 * float(lat.occluded_fraction[keep].mean()), "mae": float(err.mean()),
+                     "std_mean": float(unc.std.mean()), "entropy_mean": float(unc.entropy.mean()),
+                     "rho": rho["rho"], "pvalue": rho["pvalue"],
+                     "rho_entropy": unc_lib.spearman(unc.score("entropy"), err)["rho"]})
+        tables[f"{name}, {label}"] = unc_lib.reliability_table(unc.score(kind), err, bins)
+        scores.append(unc.score(kind))
+        groups += [label] * int(keep.sum())
+    by_set = unc_lib.uncertainty_by_group(np.concatenate(scores), np.array(groups))
+    order = {label: i for i, label in enumerate(named)}
+    return {"model": name, "kind": kind, "sets": rows, "reliability": tables,
+            "by_set": sorted(by_set, key=lambda r: order[r["group"]])}

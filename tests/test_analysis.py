@@ -265,3 +265,56 @@ def test_figures_draw_what_they_are_given(tmp_path, agg):
     img = np.zeros((48, 48, 3), np.uint8)
     drawn = plotting.with_axes(img, (30, 10, 0))
     assert drawn.any() and not img.any()
+
+
+# ------------------------------------------------------------------ uncertainty
+
+
+def test_uncertainty_study_rows_groups_and_reliability(tmp_path):
+    import cv2
+    from flax import nnx
+    from scipy import stats
+
+    from hpe_jax.checkpoint import export_model
+    from hpe_jax.data.features import make_example
+    from hpe_jax.data.pipeline import ArraySource
+    from hpe_jax.inference import ExportRunner
+    from hpe_jax.model import create_model
+    from hpe_jax.uncertainty import bin_uncertainty
+
+    model = create_model(18, seed=1)
+    _, params, stats_ = nnx.split(model, nnx.Param, nnx.BatchStat)
+    meta = {"depth": 18, "image_size": 32, "eval_k": 0.2, "angle_mode": "centre", "latent_dim": 512}
+    export = export_model(tmp_path / "m" / "model", params.to_pure_dict(), stats_.to_pure_dict(), meta)
+    rng = np.random.default_rng(0)
+
+    def source(noise, yaws):
+        exs = []
+        for i, yaw in enumerate(yaws):
+            img = np.clip(rng.normal(128, noise, (48, 48, 3)), 0, 255).astype(np.uint8)
+            exs.append(make_example(id=f"ex{i}", image=cv2.imencode(".png", img)[1].tobytes(), yaw=yaw, pitch=-5.0,
+                                    roll=3.0 * i, face_box=np.array([8, 8, 40, 40], np.float32), occluded_fraction=noise / 100))
+        return ArraySource(exs)
+
+    sets = {"clean": source(10, [0, 20, -40, 60, 10, 30]), "L1": source(60, [5, 120, -10, 45, 80, -70])}
+    study = analysis.uncertainty_study(export, sets, n=6, bins=3, name="tiny")
+    rows = {r["set"]: r for r in study["sets"]}
+    assert [r["set"] for r in study["sets"]] == ["clean", "L1"] and rows["L1"]["count"] == 5  # yaw 120 dropped
+    assert rows["clean"]["covered_pct"] == pytest.approx(10.0) and rows["L1"]["covered_pct"] == pytest.approx(60.0)
+    assert [g["group"] for g in study["by_set"]] == ["clean", "L1"]
+
+    # Independently: the runner's logits of the kept crops, their std, and scipy's Spearman.
+    runner = ExportRunner(export)
+    lat = analysis.compute_latents(runner, sets["L1"], n=6, keep_crops=True)
+    keep = np.abs(lat.angles).max(axis=1) < 99
+    _, logits = runner.forward(lat.crops)
+    unc = bin_uncertainty(logits[keep])
+    err = np.abs(lat.predictions[keep] - lat.angles[keep]).mean(axis=1)
+    assert rows["L1"]["std_mean"] == pytest.approx(unc.std.mean(), rel=1e-4)
+    assert study["by_set"][1]["mean"] == pytest.approx(unc.std.mean(), rel=1e-4)
+    assert rows["L1"]["mae"] == pytest.approx(err.mean(), rel=1e-4)
+    assert rows["L1"]["rho"] == pytest.approx(stats.spearmanr(unc.std.mean(axis=1), err).statistic, abs=1e-6)
+    table = study["reliability"]["tiny, L1"]
+    assert [r["count"] for r in table] == [2, 2, 1]
+    assert [r["uncertainty_mean"] for r in table] == sorted(r["uncertainty_mean"] for r in table)
+    assert rows["clean"]["std_mean"] != rows["L1"]["std_mean"]

@@ -120,3 +120,26 @@ def test_compute_latents_matches_the_predict_path_and_its_own_heads(export):
     np.testing.assert_allclose(np.asarray(expected_angle(loaded.heads(jnp.asarray(lat.latents)))), want, atol=1e-3)
     assert np.linalg.norm(lat.latents, axis=1).min() > 0 and not np.allclose(lat.latents[0], lat.latents[1])
     np.testing.assert_allclose(lat.errors, np.abs(want - lat.angles), atol=1e-3)
+
+
+def test_forward_gives_the_logits_behind_the_angles_and_their_uncertainty(export, runner):
+    from hpe_jax.uncertainty import bin_uncertainty
+
+    x = crops(5, seed=4)
+    latents, logits = runner.forward(x[:3])
+    z, a = runner.latents_and_angles(x[:3])
+    assert logits.shape == (3, 3, NUM_BINS) and logits.dtype == np.float32
+    np.testing.assert_array_equal(latents, z)
+    loaded, _ = load_model(export)
+    np.testing.assert_allclose(np.asarray(loaded.heads(jnp.asarray(z))), logits, rtol=1e-4, atol=1e-4)
+
+    # Batched with padding: latents and angles exactly run_batched's, std / entropy from the same logits.
+    lat, unc = runner.predict_with_uncertainty(x, batch_size=4)
+    want_z, want_a = runner.run_batched(x, batch_size=4)
+    np.testing.assert_array_equal(lat, want_z)
+    np.testing.assert_array_equal(unc.angles, want_a.astype(np.float64))
+    ref = bin_uncertainty(runner.forward(x[:4])[1])
+    np.testing.assert_allclose(unc.std[:4], ref.std, rtol=1e-5)
+    np.testing.assert_allclose(unc.entropy[:4], ref.entropy, rtol=1e-5)
+    np.testing.assert_allclose(unc.angles[:4], ref.angles, atol=1e-3)  # float32 expectation vs numpy's
+    assert unc.std.shape == (5, 3) and (unc.std > 0).all()
