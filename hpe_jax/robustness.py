@@ -38,6 +38,7 @@ from hpe_jax.evaluate import mae_metrics
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import ExportRunner, run_in_batches
 from hpe_jax.peers import PeerError, get_spec, load_peer
+from hpe_jax.results import markdown_table
 
 CACHE_VERSION = 1
 NUM_LEVELS = 6
@@ -388,12 +389,8 @@ def uncertainty_rows(study: Study) -> list[list]:
 
 
 def markdown(header: Sequence[str], rows: Sequence[Sequence], digits: int = 2) -> str:
-    def cell(v):
-        return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
-
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
-    return "\n".join(lines)
+    """List rows as a Markdown table (:func:`hpe_jax.results.markdown_table`)."""
+    return markdown_table([dict(enumerate(r)) for r in rows], range(len(header)), digits, header=header).rstrip("\n")
 
 
 def report_markdown(study: Study) -> str:

@@ -21,7 +21,8 @@ SWEEPS = (  # the cells the notebooks read (beta_sweep and severity_sweep also t
 EXPECTED = {
     "01_results": (["| α = 1 |", "| β = 0.999 |", "Teacher (Hopenet, clean-trained)", "delta_mean"], 6),
     "02_latent_space": (["student_occ_vs_teacher_clean", "| student, occluded | 96 |"], 1),
-    "03_occlusion_severity": (["L6 (", "LSR (β = 0.999)", "| Teacher (Hopenet, clean-trained) | 6 |"], 2),
+    "03_occlusion_severity": (["L6 (", "LSR (β = 0.999)", "| Teacher (Hopenet, clean-trained) | 6 |", "rho_entropy",
+                              "| LSR (β = 0.999) | L6 |"], 3),
     "04_predictions": (["worst 8 occluded errors", "| beta_0.999 | 32 |"], 2),
 }
 N_IMAGES = {"02_latent_space": "96", "04_predictions": "32"}
