@@ -35,9 +35,9 @@ from typing import Iterable, Iterator, Literal, Sequence
 
 import numpy as np
 
+from hpe_jax import results
 from hpe_jax.bins import in_range_mask
 from hpe_jax.data.images import decode_image, read_image
-from hpe_jax import results
 from hpe_jax.evaluate import mae_metrics
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.paths import shared_dir

@@ -50,8 +50,8 @@ from hpe_jax.checkpoint import CheckpointError
 from hpe_jax.data.crops import eval_crop
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import ExportRunner
-from hpe_jax.uncertainty import BinUncertainty
 from hpe_jax.occlusion.face_detect import DETECTORS, Detector, box_iou, detect_faces, make_detector
+from hpe_jax.uncertainty import BinUncertainty
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
@@ -443,9 +443,8 @@ def process_item(run: Run, path: Path) -> ItemReport:
 def run_predict(inputs: Sequence[str], out_dir, predictor: PosePredictor, box_file: BoxFile | None = None,
                 smooth: int = 1, batch_frames: int = 16, log=print, detector: Detector = detect_faces,
                 draw_uncertainty: bool = False) -> list[ItemReport]:
-    """Process every input; writes ``predictions.jsonl``, annotated files and ``summary.json``."""
-    if draw_uncertainty and not has_uncertainty(predictor):
-        raise UsageError(f"--draw-uncertainty: {predictor.name} gives no uncertainty (only our checkpoints do: --checkpoint)")
+    """Process every input; writes ``predictions.jsonl``, annotated files and ``summary.json``
+    (``draw_uncertainty``: the std label on faces whose predictor gives one)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     run = Run(predictor, out_dir, box_file, smooth, batch_frames, detector, draw_uncertainty)
