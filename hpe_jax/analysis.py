@@ -1,4 +1,4 @@
-"""Exploring sweep results: tidy rows, curves, latent spaces, occlusion severity and predictions.
+"""Exploring sweep results: tidy rows, curves, latent spaces, occlusion severity, bin uncertainty and predictions.
 
 The notebooks under ``notebooks/`` are short calls into this module (and :mod:`hpe_jax.plotting`), so
 everything here is testable without a notebook. Results come from the sweep layout of
