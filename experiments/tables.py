@@ -222,14 +222,12 @@ def severity_tables(plan: dict, rows: list[Row], root: Path) -> list[Table]:
 
 
 def _plot_severity(root: Path, builder, levels, rows, cover):
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+    try:  # matplotlib is optional; a bare Figure draws to a file without touching pyplot's backend
+        from matplotlib.figure import Figure
     except ImportError:
         return
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig = Figure(figsize=(5, 3.2))
+    ax = fig.subplots()
     x = [100 * cover.get(s, np.nan) if s in cover else lvl for lvl, s in levels]
     for r in rows:
         ax.plot(x, [r.stat(s, "mean")[0] for _, s in levels], marker="o", label=r.label)
@@ -240,7 +238,6 @@ def _plot_severity(root: Path, builder, levels, rows, cover):
     fig.tight_layout()
     (root / "tables").mkdir(exist_ok=True)
     fig.savefig(root / "tables" / f"severity_{builder}.png", dpi=120)
-    plt.close(fig)
 
 
 def build_tables(root, layout: str = "blocks") -> list[Table]:
