@@ -65,7 +65,7 @@ class Config:
     #                                  eval mode, so a "frozen" student regresses the very latent it
     #                                  produces at test time; "train" matches batch-stat latents instead;
     #                                  "hopenet" as bn_mode
-    max_steps: int | None = None  # stop early after this many steps (tests)
+    max_steps: int | None = None  # stop early after this many steps (tests; 0: evaluate the initial weights)
     lr: float = 3e-4  # Adam learning rate of the residual stages (paper: 1e-5 from pretrained)
     lr_mult_stem: float = 1.0  # multiplier for conv1/bn1 (Hopenet, from ImageNet weights: 0 = frozen;
     #                            1 here because the synthetic presets train from scratch)
@@ -193,8 +193,8 @@ def _check_values(cfg: Config) -> None:
         (is_int(cfg.epochs), f"epochs must be an integer, got {cfg.epochs!r}"),
         (cfg.student_epochs is None or (is_int(cfg.student_epochs) and cfg.student_epochs > 0),
          f"student_epochs must be a positive integer or None, got {cfg.student_epochs!r}"),
-        (cfg.max_steps is None or (is_int(cfg.max_steps) and cfg.max_steps > 0),
-         f"max_steps must be a positive integer or None, got {cfg.max_steps!r}"),
+        (cfg.max_steps is None or (is_int(cfg.max_steps) and cfg.max_steps >= 0),
+         f"max_steps must be an integer >= 0 (0: evaluate the initial weights) or None, got {cfg.max_steps!r}"),
         (cfg.max_train_examples is None or (is_int(cfg.max_train_examples) and cfg.max_train_examples > 0),
          f"max_train_examples must be a positive integer or None, got {cfg.max_train_examples!r}"),
         (cfg.max_eval_examples is None or (is_int(cfg.max_eval_examples) and cfg.max_eval_examples > 0),

@@ -72,13 +72,13 @@ def test_pretrained_teacher_row_is_the_export_evaluated_and_nothing_trains_it(ho
 def test_students_start_from_the_export_in_hopenet_mode(hopenet_sweep):
     root, export, _, _ = hopenet_sweep
     d = root / "sweeps" / "beta_sweep"
-    student = json.loads((d / "beta_1" / "metrics.json").read_text())
+    student = json.loads((d / "beta_1" / "seed_0" / "metrics.json").read_text())
     teacher = json.loads((d / "teacher" / "metrics.json").read_text())
     assert student["angle_mode"] == student["config"]["angle_mode"] == "hopenet"
     assert student["config"]["init_checkpoint"] == str(export) and student["train_steps"] == 0
     store = json.loads((d / "teacher_store" / "manifest.json").read_text())
     assert store["teacher"]["angle_mode"] == "hopenet"
-    ours, meta = load_model(d / "beta_1" / "model")
+    ours, meta = load_model(d / "beta_1" / "seed_0" / "model")
     ref, _ = load_model(export)
     assert meta["angle_mode"] == "hopenet"
     from flax import nnx
