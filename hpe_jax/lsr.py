@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 from hpe_jax import checkpoint as ckpt_lib
+from hpe_jax import train as train_lib
 from hpe_jax.configs import STUDENT_FIELDS, Config, add_config_arguments, get_config, parse_overrides
 from hpe_jax.evaluate import evaluate_export, format_row
 from hpe_jax.train import FitResult, NonFiniteLossError, eval_batch_size, resolve_angle_mode, run
@@ -70,8 +71,9 @@ def evaluate_teacher(tcfg: Config, workdir=None, *, progress: bool = True) -> Fi
 
 
 def teacher_runner(cfg: Config):
-    """How stage 1 of ``cfg`` runs: ``fn(teacher_config(cfg), workdir, progress=...) -> FitResult``."""
-    return evaluate_teacher if cfg.teacher_checkpoint else run
+    """How stage 1 of ``cfg`` runs: ``fn(teacher_config(cfg), workdir, progress=...) -> FitResult``
+    (``train.run`` looked up at call time, so a caller's replacement of it is used)."""
+    return evaluate_teacher if cfg.teacher_checkpoint else (lambda *a, **k: train_lib.run(*a, **k))
 
 
 def student_config(cfg: Config, teacher_export, store_dir=None) -> Config:

@@ -360,7 +360,7 @@ def fit(
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    cfg = trainer.cfg  # angle_mode resolved
+    cfg = resolve_angle_mode(cfg)  # as the trainer resolved it
     eval_loaders = eval_loaders or {}
     ckpts = train_checkpoints(cfg, workdir)
     spe = train_loader.steps_per_epoch

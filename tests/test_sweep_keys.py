@@ -28,6 +28,7 @@ def fake(monkeypatch):
         calls.append((workdir, cfg))
         (workdir / "model").mkdir(parents=True, exist_ok=True)
         (workdir / "model" / "weights").write_text(result_key(cfg))
+        (workdir / "model" / "model.json").write_text(json.dumps({"angle_mode": "centre", "depth": cfg.depth}))
         rng = np.random.default_rng(int(hashlib.sha256(result_key(cfg).encode()).hexdigest()[:8], 16))
         true = rng.uniform(-50, 50, (20, 3))
         metrics = {s: mae_metrics(true + rng.normal(0, 5, true.shape), true) for s in cfg.eval_sets}
@@ -188,7 +189,7 @@ def test_unwritable_output_dir_is_one_error_line(fake, tmp_path, capsys, monkeyp
     assert str(out.parent) in _one_error_line(capsys, rc)
     monkeypatch.setattr(train, "run", lambda cfg, workdir, progress=True: Path(workdir).mkdir(parents=True))
     assert "error:" in _one_error_line(capsys, train.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
-    monkeypatch.setattr(lsr, "train_teacher", lambda cfg, workdir, progress=True: Path(workdir).mkdir(parents=True))
+    monkeypatch.setattr(lsr, "teacher_stage", lambda cfg, workdir, progress=True: Path(workdir).mkdir(parents=True))
     assert "error:" in _one_error_line(capsys, lsr.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
 
 
