@@ -21,13 +21,28 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
+from sklearn.decomposition import PCA
+from sklearn.manifold import TSNE
+from sklearn.model_selection import KFold, cross_val_predict
+from sklearn.neighbors import KNeighborsRegressor, NearestNeighbors
+from threadpoolctl import threadpool_limits
 
 from hpe_jax import uncertainty as unc_lib
 from hpe_jax.bins import in_range_mask
+from hpe_jax.data.crops import EVAL_MARGINS, crop_resize, loosen_box
 from hpe_jax.data.datasets import DatasetRef, open_source
-from hpe_jax.data.pipeline import Loader, SubsetSource
+from hpe_jax.data.images import decode_image
+from hpe_jax.data.pipeline import Loader, SubsetSource, as_str
 from hpe_jax.inference import ExportRunner  # also called from here by the notebooks
-from hpe_jax.results import TEACHER_LABEL, load_rows, markdown_table, pair_sets, set_kind, severity_levels  # markdown_table: likewise
+from hpe_jax.paths import default_data_dir
+from hpe_jax.results import (  # markdown_table: likewise
+    TEACHER_LABEL,
+    load_rows,
+    markdown_table,
+    pair_sets,
+    set_kind,
+    severity_levels,
+)
 from hpe_jax.uncertainty import BinUncertainty
 
 ANGLES = ("yaw", "pitch", "roll", "mean")
@@ -84,8 +99,6 @@ def eval_sets(root) -> list[str]:
 
 def data_dir_of(root) -> Path:
     """The TFDS data dir a sweep read (its config's, else ``$HPE_DATA_DIR`` / the default)."""
-    from hpe_jax.paths import default_data_dir
-
     d = read_plan(root)["base"].get("data_dir")
     return Path(d) if d else default_data_dir()
 
@@ -289,9 +302,6 @@ def latent_study(teacher, student, occluded_set: str, clean_set: str, n: int = 9
 def tsne_2d(latents: np.ndarray, seed: int = 0, *, perplexity: float = 30.0, pca_dims: int = 50) -> np.ndarray:
     """2-D t-SNE map of ``latents`` [n, D] after PCA to at most ``pca_dims`` dimensions (the usual
     recipe: PCA removes noise directions and makes t-SNE's neighbour search cheap)."""
-    from sklearn.decomposition import PCA
-    from sklearn.manifold import TSNE
-
     x = np.asarray(latents, np.float64)
     n = len(x)
     if n < 5:
@@ -308,8 +318,6 @@ def single_threaded():
     """OpenMP / BLAS limited to one thread. After JAX has run in the process, XLA's worker threads and
     scikit-learn's OpenMP threads contend for the cores: measured on 2 cores, t-SNE of 96 points took
     5 s with the default threads and 0.4 s with one."""
-    from threadpoolctl import threadpool_limits
-
     return threadpool_limits(limits=1)
 
 
@@ -332,9 +340,6 @@ def yaw_range_names(edges: Sequence[float] = YAW_EDGES) -> list[str]:
 def knn_yaw_error(points: np.ndarray, yaw, *, k: int = 5, folds: int = 5, seed: int = 0) -> float:
     """Cross-validated MAE (degrees) of predicting yaw from ``points`` by k-nearest-neighbour regression:
     low when points of similar yaw lie together (how well a map keeps pose)."""
-    from sklearn.model_selection import KFold, cross_val_predict
-    from sklearn.neighbors import KNeighborsRegressor
-
     points = np.asarray(points, np.float64)
     yaw = np.asarray(yaw, np.float64)
     if len(points) != len(yaw):
@@ -348,8 +353,6 @@ def knn_yaw_error(points: np.ndarray, yaw, *, k: int = 5, folds: int = 5, seed: 
 
 
 def _neighbours(x: np.ndarray, k: int) -> np.ndarray:
-    from sklearn.neighbors import NearestNeighbors
-
     with single_threaded():
         idx = NearestNeighbors(n_neighbors=k + 1).fit(x).kneighbors(x, return_distance=False)
     # Drop each point itself (normally column 0; with duplicate points it may sit elsewhere).
@@ -432,8 +435,6 @@ def severity_examples(root, indices: Sequence[int] = (0, 1, 2), *, data_dir=None
     """The same faces at every spoon level (level 0: the clean twin, when ``with_clean``):
     ``{"level", "set", "index", "id", "image" (display crop), "occluded_fraction"}``, level order then
     index order. Raises if the sets do not hold the same face at an index."""
-    from hpe_jax.data.pipeline import as_str
-
     data_dir = data_dir or data_dir_of(root)
     levels = severity_sets(root)
     if with_clean:
@@ -467,9 +468,6 @@ def severity_mae(root) -> list[dict]:
 
 def display_crop(rec: dict, size: int = 96, k: float = 0.2) -> np.ndarray:
     """The region of the evaluation crop (Hopenet's loosened box), at ``size`` pixels for display."""
-    from hpe_jax.data.crops import EVAL_MARGINS, crop_resize, loosen_box
-    from hpe_jax.data.images import decode_image
-
     image = decode_image(rec["image"], f"example {rec.get('id')!r}")
     return crop_resize(image, loosen_box(rec["face_box"], k, EVAL_MARGINS), size)
 

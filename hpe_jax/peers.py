@@ -33,12 +33,14 @@ import time
 from pathlib import Path
 from typing import Iterable, Iterator, Literal, Sequence
 
+import cv2
 import numpy as np
 
 from hpe_jax import results
 from hpe_jax.bins import in_range_mask
-from hpe_jax.data.images import decode_image, read_image
 from hpe_jax.data.datasets import open_source
+from hpe_jax.data.images import decode_image, read_image
+from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
 from hpe_jax.evaluate import mae_metrics
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.paths import shared_dir
@@ -203,8 +205,6 @@ def crop_box(image_shape, face_box, landmarks, rule: CropRule) -> tuple[int, int
 
 def crop_for_peer(image: np.ndarray, face_box, landmarks, spec: PeerSpec) -> np.ndarray:
     """The model's view of one face: crop by ``spec.crop``, resized to ``spec.input_size``, uint8 RGB."""
-    import cv2
-
     x0, y0, x1, y1 = crop_box(image.shape, face_box, landmarks, spec.crop)
     out_h, out_w = spec.input_size
     return cv2.resize(image[y0:y1, x0:x1], (out_w, out_h), interpolation=cv2.INTER_LINEAR)
@@ -370,8 +370,6 @@ def images_without_labels(dataset_dir) -> list[Path]:
 
 
 def _folder_records(mats: list[Path]) -> Iterator[dict]:
-    from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
-
     for mat in mats:
         jpg = mat.with_suffix(".jpg")
         if not jpg.is_file():

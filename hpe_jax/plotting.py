@@ -12,6 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from hpe_jax.analysis import ANGLES, OUT_OF_RANGE, YAW_EDGES, yaw_range_labels, yaw_range_names
+from hpe_jax.drawing import draw_axis
 
 ANGLE_TITLES = {"yaw": "Yaw", "pitch": "Pitch", "roll": "Roll", "mean": "Avg"}
 # Diverging colours: strong left turn to strong right turn, frontal in the middle (as Figs. 9-10).
@@ -147,8 +148,6 @@ def severity_examples_grid(examples: Sequence[dict]):
 
 def with_axes(image: np.ndarray, angles) -> np.ndarray:
     """A copy of ``image`` with the 3-D pose axes of ``angles`` (yaw, pitch, roll) drawn at its centre."""
-    from hpe_jax.drawing import draw_axis
-
     yaw, pitch, roll = (float(a) for a in angles)
     return draw_axis(image, yaw, pitch, roll, size=image.shape[0] / 3)
 

@@ -44,18 +44,20 @@ import time
 from pathlib import Path
 from typing import Protocol, Sequence
 
+import cv2
 import numpy as np
 
 from hpe_jax.checkpoint import CheckpointError
-from hpe_jax.data.errors import DataError
-from hpe_jax.data.images import read_image
 from hpe_jax.data.crops import eval_crop
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.images import JPEG_SOI, PNG_SIGNATURE, decode_image
+from hpe_jax.drawing import draw_pose
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import ExportRunner
 from hpe_jax.occlusion.face_detect import DETECTORS, Detector, box_iou, detect_faces, make_detector
+from hpe_jax.peers import PeerError, load_peer
 from hpe_jax.uncertainty import BinUncertainty
 
-CHECKED_EXTS = {".jpg", ".jpeg", ".png"}  # formats whose end marker the decoder checks
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
 EXIT_OK, EXIT_SOME_FAILED, EXIT_USAGE = 0, 1, 2
@@ -90,8 +92,6 @@ def load_predictor(peer: str | None, checkpoint: str | None, model_dir=None, thr
     """An ONNX peer (default ``fsanet``) or one of our checkpoints."""
     if checkpoint:
         return _checkpoint_predictor(checkpoint)
-    from hpe_jax.peers import PeerError, load_peer
-
     try:
         return load_peer(peer or "fsanet", model_dir, threads=threads)
     except PeerError as e:
@@ -325,8 +325,6 @@ class Run:
 
 
 def _annotate(rgb: np.ndarray, boxes, poses, stds=None) -> np.ndarray:
-    from hpe_jax.drawing import draw_pose
-
     out = rgb.copy()
     for b, p, sd in zip(boxes, poses, stds or [None] * len(boxes)):
         draw_pose(out, b, *p, copy=False, std=None if sd is None else (sd["yaw"], sd["pitch"], sd["roll"]))
@@ -334,23 +332,24 @@ def _annotate(rgb: np.ndarray, boxes, poses, stds=None) -> np.ndarray:
 
 
 def _read_image(path: Path) -> np.ndarray:
-    """JPEG/PNG through the builders' decoder (a truncated file is an error, not grey rows); others via OpenCV."""
-    import cv2
-
-    if path.suffix.lower() in CHECKED_EXTS:
+    """JPEG/PNG bytes through the builders' decoder (a truncated file is an error, not grey rows);
+    other formats through OpenCV."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise ItemError(f"cannot read ({e.strerror})") from None
+    if data.startswith((JPEG_SOI, PNG_SIGNATURE)):
         try:
-            return read_image(path)
+            return decode_image(data, str(path))
         except DataError as e:
             raise ItemError(str(e).removeprefix(f"{path}: ")) from None
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if bgr is None:
         raise ItemError("not a readable image")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def process_image(run: Run, path: Path) -> ItemReport:
-    import cv2
-
     report = ItemReport(str(path), "image", frames=1)
     rgb = _read_image(path)
     boxes = face_boxes(rgb, path, None, run.box_file, run.detector)
@@ -367,8 +366,6 @@ def process_image(run: Run, path: Path) -> ItemReport:
 
 
 def _read_frames(cap, n: int) -> list[np.ndarray]:
-    import cv2
-
     frames = []
     while len(frames) < n:
         ok, bgr = cap.read()
@@ -379,8 +376,6 @@ def _read_frames(cap, n: int) -> list[np.ndarray]:
 
 
 def process_video(run: Run, path: Path) -> ItemReport:
-    import cv2
-
     report = ItemReport(str(path), "video")
     cap = cv2.VideoCapture(str(path))
     try:
@@ -415,8 +410,6 @@ def process_video(run: Run, path: Path) -> ItemReport:
 
 def _video_frames(run: Run, path: Path, cap, first: list, writer, report: ItemReport) -> None:
     """Detect, predict (``batch_frames`` frames per model call), smooth, draw and write every frame."""
-    import cv2
-
     smoother = PoseSmoother(run.smooth)
     chunk = first + _read_frames(cap, run.batch_frames - 1)
     while chunk:

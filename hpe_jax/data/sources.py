@@ -32,6 +32,8 @@ from hpe_jax.data.errors import DataError
 from hpe_jax.data.features import make_example, tfds_features
 from hpe_jax.data.images import decode_image_noting_corruption, encode_jpeg
 from hpe_jax.fsutil import atomic_directory
+from hpe_jax.occlusion import superimpose
+from hpe_jax.occlusion.library import load_library
 
 OCCLUDED_JPEG_QUALITY = 95
 OCCLUDER_LIBRARY_ENV = "HPE_OCCLUDER_LIBRARY"
@@ -276,8 +278,6 @@ def _load_library(library_dir: str | None):
         from hpe_jax.synthetic.occluder_library import default_library
 
         return default_library()
-    from hpe_jax.occlusion.library import load_library
-
     return load_library(library_dir)
 
 
@@ -308,8 +308,6 @@ def paste_occluder(image_rgb: np.ndarray, face_box, example_id: str, config: Pos
     """Paste one occluder of ``library`` on ``face_box`` as ``config`` says (``mixed``: any kind,
     ``spoon``: the spoon at ``config.spoon_level``), deterministically for (``example_id``,
     ``config.seed``). Returns ``superimpose.PasteResult`` (the image stays RGB, not encoded)."""
-    from hpe_jax.occlusion import superimpose
-
     if config.occlusion == "mixed":
         return superimpose.occlude_example(image_rgb, face_box, library, example_id, config.seed,
                                            face_mask=face_mask, placement=config.placement)
