@@ -5,10 +5,17 @@ Layout of a sweep's results::
     <workdir>/<sweep>/
       plan.json                       the whole sweep (every cell, every seed run so far), whatever --only says
       teacher/                        shared stage 1 (sweeps that use a teacher): checkpoints, model, metrics.json
+                                      (with pretrain_epochs set: metrics.json only, a copy of the pretrained stage's)
       teacher_store/                  shared teacher-latent store (verified at open, rebuilt when damaged)
       <cell>/seed_<n>/                checkpoints/, model/, metrics.jsonl, cell.json, metrics.json
       <cell>/superseded/, superseded/ finished work whose key changed: moved aside, never deleted
       tables/                         <table>.md / .tex / .csv (see experiments.tables)
+
+With ``pretrain_epochs`` set (the synthetic presets), one pretraining stage is shared by every sweep of a
+work directory: ``<workdir>/pretrained/<key>/`` (key: :func:`hpe_jax.configs.result_key` of
+:func:`hpe_jax.lsr.pretrain_config`, built once under a lock, like the datasets). Cells of sweeps without
+a teacher (alpha) start from its backbone with fresh heads (``init_parts="backbone"``); in sweeps with a
+teacher (beta, severity) it *is* the teacher, and its teacher store lives beside it.
 
 Every ``metrics.json`` holds the per-set MAE (yaw, pitch, roll, mean, kept/dropped counts), the paper's
 combined averages, wall time, the full resolved config and its key, seed, package versions, the git
@@ -53,6 +60,7 @@ from hpe_jax.paths import default_workdir, source_checkout
 from hpe_jax.results import combined_rows, severity_levels
 
 TEACHER = "teacher"
+PRETRAINED = "pretrained"  # <workdir>/pretrained/<key>/: the shared pretraining stage (Config.pretrain_epochs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -264,14 +272,23 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
     img_s = {"cpu": {18: 90.0, 34: 45.0, 50: 3.0}, "gpu": {18: 4000.0, 34: 2500.0, 50: 1500.0}}
     backend = "cpu" if jax.default_backend() == "cpu" else "gpu"
     rate = img_s[backend].get(base.depth, 50.0) * (64 / base.image_size) ** 2
-    n_train = sizes.get(base.train_sets[0]) or 0
+    n_train = sum(sizes.get(s) or 0 for s in base.train_sets)
     n_eval = sum(sizes.get(s) or 0 for s in base.eval_sets)
     lines = [f"sweep {sweep.name} (preset {preset}): {sweep.description}", f"  results: {root}"]
     lines.append("  datasets:")
     for s, n in sizes.items():
         lines.append(f"    {s}: {n if n is not None else 'not available (manual download)'} examples")
     total = 0.0
-    if sweep.uses_teacher:
+    if base.pretrain_epochs is not None:
+        from hpe_jax.lsr import pretrain_config
+
+        pcfg = pretrain_config(base)
+        t = estimate_seconds(pcfg, sizes.get(base.clean_train_set) or n_train, n_eval, rate)
+        total += t + (sizes.get(base.clean_train_set) or 0) / (4 * rate) * sweep.uses_teacher
+        role = "the teacher, " if sweep.uses_teacher else "cells fine-tune its backbone, "
+        lines.append(f"  stage pretrained (shared, {role}built once in {pretrained_dir(root.parent, base)}): "
+                     f"ResNet-{base.depth} on {base.clean_train_set}, {pcfg.epochs} epochs (~{t:.0f} s, 0 if built)")
+    elif sweep.uses_teacher:
         t = estimate_seconds(base, sizes.get(base.clean_train_set) or n_train, n_eval, rate)
         total += t + (sizes.get(base.clean_train_set) or 0) / (4 * rate)
         lines.append(f"  stage teacher: ResNet-{base.depth} on {base.clean_train_set}, {base.epochs} epochs (~{t:.0f} s), then the teacher store")
@@ -417,12 +434,12 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     from tqdm.auto import tqdm
 
     from hpe_jax import checkpoint as ckpt_lib
-    from hpe_jax.lsr import ensure_store, student_config, teacher_config
+    from hpe_jax.lsr import ensure_store, pretrain_config, student_config, teacher_config
 
     workdir = Path(workdir) if workdir else default_workdir()
     base, cells = plan(sweep, preset, workdir, seeds=seeds, only=only, overrides=overrides)
     root = sweep_root(sweep, workdir)
-    unknown = sorted(set(rerun) - {c.name for c in sweep.cells} - {TEACHER})
+    unknown = sorted(set(rerun) - {c.name for c in sweep.cells} - {TEACHER, PRETRAINED})
     if unknown:
         raise ValueError(f"--rerun: unknown cell(s) {unknown}")
     if dry_run:
@@ -432,9 +449,20 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     # Several hosts of one job run the same stages together: no locks between them.
     locking = jax.process_count() == 1
     results: list[CellResult] = []
-    teacher_export = store_dir = None
-    teacher_fp = ""
-    if sweep.uses_teacher and (not only or TEACHER in only or any(c.cell.student for c in cells)):
+    teacher_export = store_dir = pre_export = None
+    teacher_fp = pre_fp = ""
+    wants_teacher = sweep.uses_teacher and (not only or TEACHER in only or any(c.cell.student for c in cells))
+    if base.pretrain_epochs is not None and (wants_teacher or any(not c.cell.student for c in cells)):
+        pdir = pretrained_dir(workdir, base)
+        rec, skipped = run_stage(PRETRAINED, sweep, pretrain_config(base), pdir, progress=progress,
+                                 rerun=bool({PRETRAINED, TEACHER} & set(rerun)), locking=locking, out=out)
+        out(_summary(PRETRAINED, rec, skipped))
+        pre_export, pre_fp = pdir / "model", ckpt_lib.fingerprint(pdir / "model")
+        if wants_teacher:  # the pretrained model is the teacher: its row, its store
+            write_teacher_row(root, rec, pdir, out)
+            results.append(CellResult(TEACHER, base.seed, rec, skipped))
+            teacher_export, teacher_fp, store_dir = pre_export, pre_fp, pdir / "teacher_store"
+    elif wants_teacher:
         tcfg = teacher_config(base)
         init_fp = ckpt_lib.fingerprint(tcfg.init_checkpoint) if tcfg.init_checkpoint else ""
         rec, skipped = run_stage(TEACHER, sweep, tcfg, root / TEACHER, init_fp, progress=progress,
@@ -444,6 +472,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         teacher_export = root / TEACHER / "model"
         teacher_fp = ckpt_lib.fingerprint(teacher_export)
         store_dir = root / "teacher_store"
+    if wants_teacher:
         if any(c.cell.student and c.config.latent_loss == "store" for c in cells):
             ensure_store(base, teacher_export, store_dir, progress=progress)
     bar = tqdm(cells, desc=f"{sweep.name} cells", unit="cell", disable=not progress, position=0)
@@ -451,12 +480,16 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     for pc in bar:
         cfg = pc.config
         extra = {"label": pc.cell.label}
+        key_extra = ""
         if pc.cell.student:
             cfg = student_config(cfg, teacher_export, store_dir)
-            extra["teacher_fingerprint"] = teacher_fp
+            extra["teacher_fingerprint"] = key_extra = teacher_fp
+        elif pre_export is not None:  # fine-tunes the pretrained backbone, fresh heads
+            cfg = cfg.replace(init_checkpoint=str(pre_export), init_parts="backbone")
+            extra["pretrained_fingerprint"] = key_extra = pre_fp
         bar.set_postfix(cell=pc.cell.name)
         say = bar.write if progress else out
-        rec, skipped = run_stage(pc.cell.name, sweep, cfg, pc.directory, key_extra=teacher_fp if pc.cell.student else "",
+        rec, skipped = run_stage(pc.cell.name, sweep, cfg, pc.directory, key_extra=key_extra,
                                  progress=progress, extra=extra, wait=False, rerun=pc.cell.name in rerun,
                                  locking=locking, out=say)
         if rec is None:
@@ -479,6 +512,24 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     if busy:
         out(f"note: {', '.join(busy)} still running in another job; the job that finishes last writes the full tables")
     return results
+
+
+def pretrained_dir(workdir, cfg: Config) -> Path:
+    """The shared pretraining stage of ``cfg``: ``<workdir>/pretrained/<key>/``, one per pretraining config."""
+    from hpe_jax.lsr import pretrain_config
+
+    return Path(workdir) / PRETRAINED / result_key(pretrain_config(cfg))
+
+
+def write_teacher_row(root: Path, rec: dict, pdir: Path, out=print) -> None:
+    """``root/teacher/metrics.json``: the pretrained stage's record as the sweep's teacher row (a copy;
+    an older trained teacher there is moved aside, never deleted)."""
+    directory = root / TEACHER
+    done = _done(directory, rec["key"], "")
+    if done is not None and done.get("finished_at") == rec.get("finished_at"):
+        return
+    _prepare_dir(directory, rec["key"], "", out)
+    write_json_atomic(directory / "metrics.json", {**rec, "cell": TEACHER, "pretrained_dir": str(pdir)})
 
 
 def write_severity_levels(root: Path, cfg: Config) -> None:

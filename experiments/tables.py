@@ -6,7 +6,8 @@ and ``.csv``. Layouts:
 * **pairs** (Tables 1-4): one table per dataset with an occluded and a clean evaluation set: rows are
   the cells (plus the teacher and peers where present); column blocks "Occluded" (yaw, pitch, roll,
   avg), "Non-occluded" (same) and the combined average of the two blocks' averages. Best (lowest) per
-  column in bold. Several seeds: mean ± std.
+  column in bold. Several seeds: mean ± std, and a best mean within the seeds' spread of the second
+  best (their difference not above the larger of the two stds) is not bolded.
 * **single** (Table 5, e.g. Pandora's real occlusions): sets without a clean twin, yaw/pitch/roll/avg.
 * **severity** (Table 6): average MAE per spoon level (with the mean % of face pixels covered), plus a
   plot of average MAE per level (``tables/severity.png``, if matplotlib is installed).
@@ -44,8 +45,22 @@ class Table:
     notes: str = ""
 
     def best(self) -> list[float | None]:
-        cols = list(zip(*[r[1] for r in self.rows])) if self.rows else []
-        return [min((v for v in col if v is not None), default=None) for col in cols]
+        """Per column, the lowest mean to bold; None (no winner) when seeds' stds exist and it does not
+        beat the second lowest by more than the larger std of the two."""
+        cols = list(zip(*[list(zip(r[1], r[2])) for r in self.rows])) if self.rows else []
+        out = []
+        for col in cols:
+            ranked = sorted((m, s) for m, s in col if m is not None)
+            if not ranked:
+                out.append(None)
+                continue
+            (m1, s1), rest = ranked[0], ranked[1:]
+            if rest and (s1 is not None or rest[0][1] is not None):
+                m2, s2 = rest[0]
+                if m2 - m1 <= max(s1 or 0.0, s2 or 0.0):
+                    m1 = None
+            out.append(m1)
+        return out
 
 
 def _fmt(mean, std, bold=False, tex=False):

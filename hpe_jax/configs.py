@@ -77,6 +77,12 @@ class Config:
 
     # --- teacher / student ----------------------------------------------------------------------
     init_checkpoint: str | None = None  # initialise from this model export (student from teacher)
+    init_parts: str = "all"  # what init_checkpoint initialises: "all", or "backbone" (everything but
+    #                          fc_yaw/fc_pitch/fc_roll: the heads start fresh, as from ImageNet weights)
+    pretrain_epochs: int | None = None  # epochs of the shared pretraining stage (clean set, pose loss at
+    #                                     alpha 1, built once per config under <workdir>/pretrained/):
+    #                                     alpha cells fine-tune its backbone, it is the beta sweeps'
+    #                                     teacher; None: no pretraining stage (paper: imported weights)
     teacher_checkpoint: str | None = None  # pretrained teacher model export; with it the sweeps train no teacher
     teacher_store: str | None = None  # teacher-latent store dir (latent loss, store mode)
     teacher_mode: str = "store"  # "store" (precomputed latents) or "online" (frozen teacher in step)
@@ -115,6 +121,7 @@ class Config:
             (self.angle_mode in EXPECTATION_MODES, f"angle_mode must be one of {EXPECTATION_MODES}, got {self.angle_mode!r}"),
             (self.bn_mode in BN_MODES, f"bn_mode must be one of {BN_MODES}, got {self.bn_mode!r}"),
             (self.student_bn_mode in BN_MODES, f"student_bn_mode must be one of {BN_MODES}, got {self.student_bn_mode!r}"),
+            (self.init_parts in INIT_PARTS, f"init_parts must be one of {INIT_PARTS}, got {self.init_parts!r}"),
             (self.teacher_mode in ("store", "online"), f"teacher_mode must be 'store' or 'online', got {self.teacher_mode!r}"),
             (self.batch_size > 0, f"batch_size must be positive, got {self.batch_size}"),
             (self.epochs > 0, f"epochs must be positive, got {self.epochs}"),
@@ -154,6 +161,8 @@ class Config:
         return cls(**kw)
 
 
+INIT_PARTS = ("all", "backbone")
+
 INIT_HINT = ("init_checkpoint=workdir/imagenet_r50 after `python -m hpe_jax.pretrained import resnet50-0676ba61.pth "
              "--out workdir/imagenet_r50`")
 TEACHER_HINT = ("teacher_checkpoint=workdir/hopenet after `python -m hpe_jax.pretrained import hopenet_robust_alpha1.pkl "
@@ -191,6 +200,8 @@ def _check_values(cfg: Config) -> None:
         (is_int(cfg.epochs), f"epochs must be an integer, got {cfg.epochs!r}"),
         (cfg.student_epochs is None or (is_int(cfg.student_epochs) and cfg.student_epochs > 0),
          f"student_epochs must be a positive integer or None, got {cfg.student_epochs!r}"),
+        (cfg.pretrain_epochs is None or (is_int(cfg.pretrain_epochs) and cfg.pretrain_epochs > 0),
+         f"pretrain_epochs must be a positive integer or None, got {cfg.pretrain_epochs!r}"),
         (cfg.max_steps is None or (is_int(cfg.max_steps) and cfg.max_steps > 0),
          f"max_steps must be a positive integer or None, got {cfg.max_steps!r}"),
         (cfg.max_train_examples is None or (is_int(cfg.max_train_examples) and cfg.max_train_examples > 0),
@@ -241,8 +252,10 @@ def result_key(cfg: Config, extra: str = "") -> str:
 
 
 PRESETS: dict[str, Config] = {
-    # What runs with no flags: the embedded synthetic world, ResNet-18 at 48 px, on a 2-core CPU.
-    "default": Config(),
+    # What runs with no flags: the embedded synthetic world, ResNet-18 at 32 px, on a 2-core CPU: one
+    # shared pretraining stage (4 epochs on the clean set), then 1 epoch per cell, cosine schedules.
+    "default": Config(image_size=32, lr_schedule="cosine", pretrain_epochs=4, epochs=1, student_epochs=1,
+                      eval_every_epochs=1),
     # Seconds-scale runs for tests and CI.
     "smoke": Config(
         preset="smoke", image_size=32, batch_size=16, epochs=1, student_epochs=1, log_every_steps=4,

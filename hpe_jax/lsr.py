@@ -26,15 +26,31 @@ from hpe_jax.evaluate import format_row
 from hpe_jax.train import FitResult, NonFiniteLossError, run
 
 
+PRETRAIN_ALPHA = 1.0  # the pretraining stage's regression weight (Hopenet's released robust_alpha1)
+
+
 def teacher_config(cfg: Config) -> Config:
-    """Stage 1: the same model and schedule on the clean twins, pose loss only.
+    """Stage 1: the same model and schedule on the clean twins, pose loss only; with ``pretrain_epochs``
+    set, the shared pretraining stage itself (:func:`pretrain_config`).
 
     The student-only settings are reset to their defaults: they are no part of the teacher, so changing
     them never retrains it (the teacher's cache key is its own config, see configs.result_key).
     """
+    if cfg.pretrain_epochs is not None:
+        return pretrain_config(cfg)
     student_defaults = {k: getattr(Config(), k) for k in STUDENT_FIELDS}
     return cfg.replace(train_sets=(cfg.clean_train_set,), beta=0.0, teacher_store=None, teacher_mode="store",
                        **student_defaults)
+
+
+def pretrain_config(cfg: Config) -> Config:
+    """The shared pretraining stage of ``cfg``: ``pretrain_epochs`` epochs on the clean training set from
+    random weights, pose loss at :data:`PRETRAIN_ALPHA`. Nothing a cell varies (alpha, beta, its training
+    sets, student settings) is part of it, so every cell and sweep of one preset shares one stage."""
+    if cfg.pretrain_epochs is None:
+        raise ValueError("pretrain_config: pretrain_epochs is None (no pretraining stage)")
+    return teacher_config(cfg.replace(pretrain_epochs=None)).replace(
+        epochs=cfg.pretrain_epochs, alpha=PRETRAIN_ALPHA, init_checkpoint=None, init_parts="all")
 
 
 def student_config(cfg: Config, teacher_export, store_dir=None) -> Config:
@@ -43,7 +59,7 @@ def student_config(cfg: Config, teacher_export, store_dir=None) -> Config:
     # Fine-tuning: Adam's first steps move every weight by ~lr, so a from-scratch lr would throw the
     # student far from the teacher it should start from.
     return cfg.replace(
-        init_checkpoint=str(teacher_export), epochs=epochs, lr=cfg.student_lr or cfg.lr, bn_mode=cfg.student_bn_mode,
+        init_checkpoint=str(teacher_export), init_parts="all", epochs=epochs, lr=cfg.student_lr or cfg.lr, bn_mode=cfg.student_bn_mode,
         teacher_store=str(store_dir) if cfg.latent_loss == "store" else None,
     )
 

@@ -71,6 +71,11 @@ def param_group(path: tuple) -> str:
     return "stages"
 
 
+def with_fresh_heads(loaded, fresh):
+    """``loaded`` params with the heads (fc_yaw/fc_pitch/fc_roll) of ``fresh``: ``init_parts="backbone"``."""
+    return {k: (fresh[k] if k in HEADS else v) for k, v in loaded.items()}
+
+
 def param_labels(params):
     return jax.tree_util.tree_map_with_path(lambda p, _: param_group(p), params)
 
@@ -142,7 +147,8 @@ class Trainer:
             if int(self.init_meta["depth"]) != cfg.depth:
                 raise ckpt_lib.CheckpointError(
                     f"{init_export}: a ResNet-{self.init_meta['depth']} export cannot initialise a ResNet-{cfg.depth}")
-            params, batch_stats = ckpt_lib.load_weights(init_export, params, batch_stats)
+            loaded, batch_stats = ckpt_lib.load_weights(init_export, params, batch_stats)
+            params = with_fresh_heads(loaded, params) if cfg.init_parts == "backbone" else loaded
         self.tx = make_optimizer(cfg, params, total_steps)
         # Kept so init_state() needs no second model construction (slow on CPU for ResNet-50).
         self._init_weights = (params, batch_stats)

@@ -104,3 +104,15 @@ def test_unknown_cell_and_missing_sweep_are_clear_errors(env, tmp_path):
     t = subprocess.run([sys.executable, "-m", "experiments.tables", str(tmp_path / "nothing")], cwd=REPO, env=e,
                        capture_output=True, text=True, timeout=60)
     assert t.returncode == 2 and "run a sweep first" in t.stderr
+
+
+def test_best_is_bolded_only_when_it_beats_the_runner_up_by_more_than_the_seeds_spread():
+    from experiments.tables import Table
+
+    def best(rows):
+        return Table("t", "t", [("", ["a"])], [(f"r{i}", [m], [s]) for i, (m, s) in enumerate(rows)]).best()
+
+    assert best([(10.0, None), (11.0, None)]) == [10.0]  # one seed: lowest wins
+    assert best([(10.0, 0.3), (11.0, 0.5)]) == [10.0]  # 1.0 apart, spread 0.5
+    assert best([(10.0, 0.3), (10.4, 0.5), (12.0, 0.1)]) == [None]  # within the runner-up's std
+    assert best([(None, None), (9.0, 0.2)]) == [9.0]

@@ -198,3 +198,29 @@ def test_train_and_lsr_cli_bad_values_are_one_error_line(capsys, tmp_path):
     for main in (train.main, lsr.main):
         rc = main(["--preset", "smoke", "--workdir", str(tmp_path), "--set", "checkpoint_every_steps=0"])
         assert "checkpoint_every_steps" in _one_error_line(capsys, rc)
+
+
+def test_pretrained_stage_is_built_once_alpha_cells_fine_tune_its_backbone_and_it_teaches_the_beta_sweep(fake, tmp_path):
+    from experiments.alpha_sweep import SWEEP as ALPHA
+
+    lines = []
+    grid.run_sweep(ALPHA, "smoke", tmp_path, only=["alpha_1", "alpha_2"], overrides={"pretrain_epochs": 2},
+                   progress=False, out=lines.append)
+    (pre,) = [(d, c) for d, c in fake if d.parent.name == "pretrained"]
+    pdir, pcfg = pre
+    assert pcfg.train_sets == (pcfg.clean_train_set,) and pcfg.alpha == 1.0 and pcfg.epochs == 2
+    assert pcfg.init_checkpoint is None and pcfg.pretrain_epochs is None
+    cells = {c.alpha: c for d, c in fake if d.name == "seed_0"}
+    assert sorted(cells) == [1.0, 2.0]
+    for c in cells.values():
+        assert c.init_checkpoint == str(pdir / "model") and c.init_parts == "backbone"
+        assert c.train_sets == ("synthetic_heads/occluded_smoke:train",) and c.epochs == 1
+
+    fake.clear()
+    out = sweep(tmp_path, only=["beta_0.5"], pretrain_epochs=2)
+    assert trained(fake) == ["beta_0.5/seed_0"], out  # the teacher is the pretrained stage: not trained again
+    (student,) = [c for _, c in fake]
+    assert student.init_checkpoint == str(pdir / "model") and student.init_parts == "all"
+    row = json.loads((tmp_path / "beta_sweep" / "teacher" / "metrics.json").read_text())
+    assert row["key"] == json.loads((pdir / "metrics.json").read_text())["key"] == pdir.name
+    assert "[cached] pretrained" in out

@@ -234,3 +234,23 @@ def test_schedule_needs_the_runs_length(tmp_path):
     loader = Loader(ArraySource(toy_examples(32)), 16, cfg.crop_spec(), train=True, num_threads=1)
     with pytest.raises(ValueError, match="total_steps=2"):  # a trainer built for another length
         fit(cfg, tmp_path, loader, {}, trainer=Trainer(cfg, total_steps=5), progress=False)
+
+
+def test_init_parts_backbone_loads_all_but_the_heads(tmp_path):
+    src = get_config("smoke", seed=1)
+    st = Trainer(src).init_state()
+    ckpt_lib.export_model(tmp_path / "init", jax.device_get(st.params), jax.device_get(st.batch_stats),
+                          model_meta(src, Trainer(src).model(st)))
+    saved = jax.device_get(st.params)
+    fresh = jax.device_get(Trainer(get_config("smoke", seed=2)).init_state().params)
+    full = jax.device_get(Trainer(get_config("smoke", seed=2, init_checkpoint=str(tmp_path / "init"))).init_state().params)
+    part = jax.device_get(Trainer(get_config("smoke", seed=2, init_checkpoint=str(tmp_path / "init"),
+                                             init_parts="backbone")).init_state().params)
+    for name in ("conv1", "layer1", "layer4"):
+        jax.tree.map(np.testing.assert_array_equal, part[name], saved[name])
+    for head in ("fc_yaw", "fc_pitch", "fc_roll"):
+        np.testing.assert_array_equal(part[head]["kernel"], fresh[head]["kernel"])
+        np.testing.assert_array_equal(full[head]["kernel"], saved[head]["kernel"])
+        assert not np.array_equal(fresh[head]["kernel"], saved[head]["kernel"])
+    with pytest.raises(ValueError, match="init_parts"):
+        get_config("smoke", init_parts="heads")
