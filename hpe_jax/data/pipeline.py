@@ -24,6 +24,7 @@ import dataclasses
 import os
 from typing import Callable, Iterator, Protocol, Sequence
 
+import cv2
 import numpy as np
 
 from hpe_jax.data.crops import CropSpec, eval_crop, eval_spec_for, train_crop
