@@ -31,7 +31,7 @@ def end_to_end_row(depth: int, size: int, batch: int, dtype: str, conv_path: str
     from hpe_jax.train import Trainer
 
     source = open_source(dataset, data_dir)
-    cfg = get_config("default", depth=depth, image_size=size, batch_size=batch, dtype=dtype, conv_path=conv_path,
+    cfg = get_config("default", lr_schedule="constant", depth=depth, image_size=size, batch_size=batch, dtype=dtype, conv_path=conv_path,
                      num_threads=threads)
     loader = Loader(source, batch, cfg.crop_spec(), train=True, seed=0, num_threads=threads)
     if loader.steps_per_epoch < steps + 1:

@@ -24,7 +24,7 @@ def eval_row(depth: int, size: int, batch: int, dtype: str, conv_path: str, batc
     from hpe_jax.model import resolve_conv_path
     from hpe_jax.train import Trainer
 
-    cfg = get_config("default", depth=depth, image_size=size, batch_size=batch, dtype=dtype, conv_path=conv_path)
+    cfg = get_config("default", lr_schedule="constant", depth=depth, image_size=size, batch_size=batch, dtype=dtype, conv_path=conv_path)
     trainer = Trainer(cfg)
     state = trainer.init_state()
     images = jax.device_put(random_batch(batch, size)["image"], trainer.data_sharding)

@@ -145,7 +145,7 @@ def make_trainer(args, batch: int):
     from hpe_jax.configs import get_config
     from hpe_jax.train import Trainer
 
-    cfg = get_config("default", depth=args.depth, image_size=args.size, batch_size=batch, dtype=args.dtype,
+    cfg = get_config("default", lr_schedule="constant", depth=args.depth, image_size=args.size, batch_size=batch, dtype=args.dtype,
                      conv_path="auto", num_threads=args.loader_threads)
     return cfg, Trainer(cfg)
 

@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     from hpe_jax.configs import get_config
 
-    cfg = get_config("default", depth=args.depth, image_size=args.size, batch_size=args.batch)
+    cfg = get_config("default", lr_schedule="constant", depth=args.depth, image_size=args.size, batch_size=args.batch)
     with tempfile.TemporaryDirectory() as d:
         export = _export(cfg, Path(d))
         rows = [mode_row(m, cfg, export, args.steps, args.windows) for m in ("pose_only", "store", "online")]

@@ -48,7 +48,7 @@ def jax_runner(depth: int, size: int, batch: int, conv_path: str, dtype: str):
     from hpe_jax.model import resolve_conv_path
     from hpe_jax.train import Trainer
 
-    cfg = get_config("default", depth=depth, image_size=size, batch_size=batch, conv_path=conv_path, dtype=dtype)
+    cfg = get_config("default", lr_schedule="constant", depth=depth, image_size=size, batch_size=batch, conv_path=conv_path, dtype=dtype)
     trainer = Trainer(cfg)
     holder = {"state": trainer.init_state()}
     dev_batch = trainer.shard_batch(random_batch(batch, size))
