@@ -360,11 +360,14 @@ def field_docs() -> dict[str, str]:
 
 
 def config_help() -> str:
-    """The config fields with their types, ``default`` preset values and docs (for ``--help``)."""
-    hints, docs, default = field_types(), field_docs(), PRESETS["default"]
+    """The config fields with their types, defaults, docs and, where it differs, the ``default`` preset's
+    value (for ``--help``)."""
+    hints, docs, field_default, preset = field_types(), field_docs(), Config(), PRESETS["default"]
     lines = ["config fields (--set KEY=VALUE; tuples comma-separated; none for an optional field):"]
     for f in dataclasses.fields(Config):
-        lines.append(f"  {f.name} ({_type_name(hints[f.name])}, default {getattr(default, f.name)!r}): {docs.get(f.name, '')}")
+        v, p = getattr(field_default, f.name), getattr(preset, f.name)
+        in_preset = f" (default preset: {p!r})" if p != v else ""
+        lines.append(f"  {f.name} ({_type_name(hints[f.name])}, default {v!r}): {docs.get(f.name, '')}{in_preset}")
     return "\n".join(lines)
 
 
