@@ -5,10 +5,17 @@ Layout of a sweep's results::
     <workdir>/<sweep>/
       plan.json                       the whole sweep (every cell, every seed run so far), whatever --only says
       teacher/                        shared stage 1 (sweeps that use a teacher): checkpoints, model, metrics.json
+                                      (with pretrain_epochs set: metrics.json only, a copy of the pretrained stage's)
       teacher_store/                  shared teacher-latent store (verified at open, rebuilt when damaged)
       <cell>/seed_<n>/                checkpoints/, model/, metrics.jsonl, cell.json, metrics.json
       <cell>/superseded/, superseded/ finished work whose key changed: moved aside, never deleted
       tables/                         <table>.md / .tex / .csv (see experiments.tables)
+
+With ``pretrain_epochs`` set (the synthetic presets), one pretraining stage is shared by every sweep of a
+work directory: ``<workdir>/pretrained/<key>/`` (key: :func:`hpe_jax.configs.result_key` of
+:func:`hpe_jax.lsr.pretrain_config`, built once under a lock, like the datasets). Cells of sweeps without
+a teacher (alpha) start from its backbone with fresh heads (``init_parts="backbone"``); in sweeps with a
+teacher (beta, severity) it *is* the teacher, and its teacher store lives beside it.
 
 Every ``metrics.json`` holds the per-set MAE (yaw, pitch, roll, mean, kept/dropped counts), the paper's
 combined averages, wall time, the full resolved config and its key, seed, package versions, the git
@@ -54,6 +61,7 @@ from hpe_jax.paths import default_workdir, source_checkout
 from hpe_jax.results import combined_rows, severity_levels
 
 TEACHER = "teacher"
+PRETRAINED = "pretrained"  # <workdir>/pretrained/<key>/: the shared pretraining stage (Config.pretrain_epochs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -263,14 +271,25 @@ def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, int | None]:
     return out
 
 
+# Rough training throughput for the plan's estimate: (reference input side, img/s), scaled by the area.
+# CPU: measured on this project's 2-core machine (ResNet-18 at 32 px ~140 img/s, ResNet-50 at 224 px
+# ~2 img/s, quiet); GPU: an assumption for one recent GPU in bfloat16 (no GPU was lent to measure it:
+# `python -m benchmarks.gpu` does).
+THROUGHPUT = {"cpu": {18: (32, 140.0), 34: (32, 70.0), 50: (224, 2.0)},
+              "gpu": {18: (224, 3000.0), 34: (224, 2000.0), 50: (224, 1000.0)}}
+
+
+def throughput(backend: str, depth: int, image_size: int) -> float:
+    side, rate = THROUGHPUT[backend].get(depth, THROUGHPUT[backend][50])
+    return rate * (side / image_size) ** 2
+
+
 def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCell], root: Path) -> str:
     sizes = dataset_sizes([*base.train_sets, base.clean_train_set, *base.eval_sets], base)
     import jax
 
-    # Rough throughput for the estimate: measured figures of the default model on this project's machines.
-    img_s = {"cpu": {18: 90.0, 34: 45.0, 50: 3.0}, "gpu": {18: 4000.0, 34: 2500.0, 50: 1500.0}}
     backend = "cpu" if jax.default_backend() == "cpu" else "gpu"
-    rates = {k: v.get(base.depth, 50.0) * (64 / base.image_size) ** 2 for k, v in img_s.items()}
+    rates = {k: throughput(k, base.depth, base.image_size) for k in THROUGHPUT}
     rate = rates[backend]
     n_train = sum(sizes.get(s) or 0 for s in base.train_sets)
     n_clean = sizes.get(base.clean_train_set) or 0
@@ -283,7 +302,15 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
         lines.append(f"    {s}: {n if n is not None else 'not available (manual download)'} examples"
                      + (" (published size, not built yet)" if published else ""))
     stages = []  # (training images, evaluated images) per stage; the seconds follow from a rate
-    if sweep.uses_teacher:
+    if base.pretrain_epochs is not None and not base.teacher_checkpoint:
+        pcfg = pretrain_config(base)
+        images = min((pcfg.max_steps or 10**12) * pcfg.batch_size, pcfg.epochs * n_clean)
+        stages.append((images, n_eval + (n_clean if sweep.uses_teacher else 0)))
+        role = "the teacher" if sweep.uses_teacher else "the cells fine-tune its backbone"
+        lines.append(f"  stage pretrained (shared, {role}; built once in {pretrained_dir(root.parent, base)}, "
+                     f"0 s if built): ResNet-{base.depth} on {base.clean_train_set}, {pcfg.epochs} epochs, "
+                     f"{images:,} training images")
+    elif sweep.uses_teacher:
         if base.teacher_checkpoint:  # evaluation and the store only
             stages.append((0, n_eval + n_clean))
             lines.append(f"  stage teacher: {base.teacher_checkpoint} evaluated as it is (no training), then the teacher store")
@@ -447,12 +474,12 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     from tqdm.auto import tqdm
 
     from hpe_jax import checkpoint as ckpt_lib
-    from hpe_jax.lsr import ensure_store, student_config, teacher_config, teacher_export_dir, teacher_runner
+    from hpe_jax.lsr import ensure_store, pretrain_config, student_config, teacher_config, teacher_export_dir, teacher_runner
 
     workdir = Path(workdir) if workdir else default_workdir()
     base, cells = plan(sweep, preset, workdir, seeds=seeds, only=only, overrides=overrides)
     root = sweep_root(sweep, workdir)
-    unknown = sorted(set(rerun) - {c.name for c in sweep.cells} - {TEACHER})
+    unknown = sorted(set(rerun) - {c.name for c in sweep.cells} - {TEACHER, PRETRAINED})
     if unknown:
         raise ValueError(f"--rerun: unknown cell(s) {unknown}")
     if dry_run:
@@ -462,9 +489,20 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     # Several hosts of one job run the same stages together: no locks between them.
     locking = jax.process_count() == 1
     results: list[CellResult] = []
-    teacher_export = store_dir = None
-    teacher_fp = ""
-    if sweep.uses_teacher and (not only or TEACHER in only or any(c.cell.student for c in cells)):
+    teacher_export = store_dir = pre_export = None
+    teacher_fp = pre_fp = ""
+    wants_teacher = sweep.uses_teacher and (not only or TEACHER in only or any(c.cell.student for c in cells))
+    if base.pretrain_epochs is not None and not base.teacher_checkpoint and (wants_teacher or any(not c.cell.student for c in cells)):
+        pdir = pretrained_dir(workdir, base)
+        rec, skipped = run_stage(PRETRAINED, sweep, pretrain_config(base), pdir, progress=progress,
+                                 rerun=bool({PRETRAINED, TEACHER} & set(rerun)), locking=locking, out=out)
+        out(_summary(PRETRAINED, rec, skipped))
+        pre_export, pre_fp = pdir / "model", ckpt_lib.fingerprint(pdir / "model")
+        if wants_teacher:  # the pretrained model is the teacher: its row, its store
+            write_teacher_row(root, rec, pdir, out)
+            results.append(CellResult(TEACHER, base.seed, rec, skipped))
+            teacher_export, teacher_fp, store_dir = pre_export, pre_fp, pdir / "teacher_store"
+    elif wants_teacher:
         # With teacher_checkpoint: no training, the row is that export evaluated (keyed by its fingerprint,
         # as teacher_config makes it the init_checkpoint).
         tcfg = teacher_config(base)
@@ -477,6 +515,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         results.append(CellResult(TEACHER, base.seed, rec, skipped))
         teacher_fp = ckpt_lib.fingerprint(teacher_export)
         store_dir = root / "teacher_store"
+    if wants_teacher:
         if any(c.cell.student and c.config.latent_loss == "store" for c in cells):
             ensure_store(base, teacher_export, store_dir, progress=progress)
     bar = tqdm(cells, desc=f"{sweep.name} cells", unit="cell", disable=not progress, position=0)
@@ -484,12 +523,16 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     for pc in bar:
         cfg = pc.config
         extra = {"label": pc.cell.label}
+        key_extra = ""
         if pc.cell.student:
             cfg = student_config(cfg, teacher_export, store_dir)
-            extra["teacher_fingerprint"] = teacher_fp
+            extra["teacher_fingerprint"] = key_extra = teacher_fp
+        elif pre_export is not None:  # fine-tunes the pretrained backbone, fresh heads
+            cfg = cfg.replace(init_checkpoint=str(pre_export), init_parts="backbone")
+            extra["pretrained_fingerprint"] = key_extra = pre_fp
         bar.set_postfix(cell=pc.cell.name)
         say = bar.write if progress else out
-        rec, skipped = run_stage(pc.cell.name, sweep, cfg, pc.directory, key_extra=teacher_fp if pc.cell.student else "",
+        rec, skipped = run_stage(pc.cell.name, sweep, cfg, pc.directory, key_extra=key_extra,
                                  progress=progress, extra=extra, wait=False, rerun=pc.cell.name in rerun,
                                  locking=locking, out=say)
         if rec is None:
@@ -512,6 +555,24 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     if busy:
         out(f"note: {', '.join(busy)} still running in another job; the job that finishes last writes the full tables")
     return results
+
+
+def pretrained_dir(workdir, cfg: Config) -> Path:
+    """The shared pretraining stage of ``cfg``: ``<workdir>/pretrained/<key>/``, one per pretraining config."""
+    from hpe_jax.lsr import pretrain_config
+
+    return Path(workdir) / PRETRAINED / result_key(pretrain_config(cfg))
+
+
+def write_teacher_row(root: Path, rec: dict, pdir: Path, out=print) -> None:
+    """``root/teacher/metrics.json``: the pretrained stage's record as the sweep's teacher row (a copy;
+    an older trained teacher there is moved aside, never deleted)."""
+    directory = root / TEACHER
+    done = _done(directory, rec["key"], "")
+    if done is not None and done.get("finished_at") == rec.get("finished_at"):
+        return
+    _prepare_dir(directory, rec["key"], "", out)
+    write_json_atomic(directory / "metrics.json", {**rec, "cell": TEACHER, "pretrained_dir": str(pdir)})
 
 
 def write_severity_levels(root: Path, cfg: Config) -> None:

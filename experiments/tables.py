@@ -9,7 +9,9 @@ Tables:
   the combined average of the two blocks' averages. Layout ``blocks`` (default): each block is yaw,
   pitch, roll, avg, geodesic mean, geodesic median. Layout ``paper``: the paper's nine columns first
   (yaw, pitch, roll, avg per block, then combined), the four geodesic columns (occluded mean / median,
-  non-occluded mean / median) at the end. Best (lowest) per column in bold. Several seeds: mean ± std.
+  non-occluded mean / median) at the end. Best (lowest) per column in bold. Several seeds: mean ± std,
+  and a best mean within the seeds' spread of the second best (their difference not above the larger
+  of the two stds) is not bolded.
 * **single** (Table 5, e.g. Pandora's real occlusions): sets without a clean twin, yaw/pitch/roll/avg
   and the geodesic mean / median.
 * **severity** (Table 6): average MAE per spoon level (with the mean % of face pixels covered), the
@@ -65,8 +67,22 @@ class Table:
                                                   for label, means in self.reference]
 
     def best(self) -> list[float | None]:
-        cols = list(zip(*[r[1] for r in self.rows])) if self.rows else []
-        return [min((v for v in col if v is not None), default=None) for col in cols]
+        """Per column, the lowest mean to bold; None (no winner) when seeds' stds exist and it does not
+        beat the second lowest by more than the larger std of the two."""
+        cols = list(zip(*[list(zip(r[1], r[2])) for r in self.rows])) if self.rows else []
+        out = []
+        for col in cols:
+            ranked = sorted((m, s) for m, s in col if m is not None)
+            if not ranked:
+                out.append(None)
+                continue
+            (m1, s1), rest = ranked[0], ranked[1:]
+            if rest and (s1 is not None or rest[0][1] is not None):
+                m2, s2 = rest[0]
+                if m2 - m1 <= max(s1 or 0.0, s2 or 0.0):
+                    m1 = None
+            out.append(m1)
+        return out
 
 
 def _fmt(mean, std, bold=False, tex=False):

@@ -29,14 +29,20 @@ from hpe_jax.evaluate import evaluate_export, format_row
 from hpe_jax.train import FitResult, NonFiniteLossError, eval_batch_size, resolve_angle_mode, run
 
 
+PRETRAIN_ALPHA = 1.0  # the pretraining stage's regression weight (Hopenet's released robust_alpha1)
+
+
 def teacher_config(cfg: Config) -> Config:
     """Stage 1: the same model and schedule on the clean twins, pose loss only. With
     ``teacher_checkpoint`` the stage is that export with no training step (``init_checkpoint`` = the
-    export, ``max_steps=0``), decoded with its recorded ``angle_mode`` unless the config sets one.
+    export, ``max_steps=0``), decoded with its recorded ``angle_mode`` unless the config sets one; else,
+    with ``pretrain_epochs`` set, the shared pretraining stage itself (:func:`pretrain_config`).
 
     The student-only settings are reset to their defaults: they are no part of the teacher, so changing
     them never retrains it (the teacher's cache key is its own config, see configs.result_key).
     """
+    if cfg.pretrain_epochs is not None and not cfg.teacher_checkpoint:
+        return pretrain_config(cfg)
     student_defaults = {k: getattr(Config(), k) for k in STUDENT_FIELDS}
     cfg = cfg.replace(train_sets=(cfg.clean_train_set,), beta=0.0, teacher_store=None, teacher_mode="store",
                       **student_defaults)
@@ -76,13 +82,24 @@ def teacher_runner(cfg: Config):
     return evaluate_teacher if cfg.teacher_checkpoint else (lambda *a, **k: train_lib.run(*a, **k))
 
 
+def pretrain_config(cfg: Config) -> Config:
+    """The shared pretraining stage of ``cfg``: ``pretrain_epochs`` epochs on the clean training set from
+    random weights, pose loss at :data:`PRETRAIN_ALPHA`. Nothing a cell varies (alpha, beta, its training
+    sets, student settings) is part of it, so every cell and sweep of one preset shares one stage."""
+    if cfg.pretrain_epochs is None:
+        raise ValueError("pretrain_config: pretrain_epochs is None (no pretraining stage)")
+    return teacher_config(cfg.replace(pretrain_epochs=None)).replace(
+        epochs=cfg.pretrain_epochs, alpha=PRETRAIN_ALPHA, init_checkpoint=None, init_parts="all")
+
+
 def student_config(cfg: Config, teacher_export, store_dir=None) -> Config:
     """Stage 2: initialised from the teacher; the store only when the latent loss is on."""
     epochs = cfg.student_epochs or cfg.epochs
     # Fine-tuning: Adam's first steps move every weight by ~lr, so a from-scratch lr would throw the
     # student far from the teacher it should start from.
     return resolve_angle_mode(cfg.replace(
-        init_checkpoint=str(teacher_export), epochs=epochs, lr=cfg.student_lr or cfg.lr, bn_mode=cfg.student_bn_mode,
+        init_checkpoint=str(teacher_export), init_parts="all", epochs=epochs, lr=cfg.student_lr or cfg.lr,
+        bn_mode=cfg.student_bn_mode,
         teacher_store=str(store_dir) if cfg.latent_loss == "store" else None,
     ))
 

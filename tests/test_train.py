@@ -256,3 +256,23 @@ def test_multi_process_path_assembles_local_rows_and_reads_back_local_rows(monke
     for a, b in zip(one, many):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
     assert set(tr.shard_batch(batch)) == {"image", "angles", "valid"} and len(calls) == 4
+
+
+def test_init_parts_backbone_loads_all_but_the_heads(tmp_path):
+    src = get_config("smoke", seed=1)
+    st = Trainer(src).init_state()
+    ckpt_lib.export_model(tmp_path / "init", jax.device_get(st.params), jax.device_get(st.batch_stats),
+                          model_meta(src, Trainer(src).model(st)))
+    saved = jax.device_get(st.params)
+    fresh = jax.device_get(Trainer(get_config("smoke", seed=2)).init_state().params)
+    full = jax.device_get(Trainer(get_config("smoke", seed=2, init_checkpoint=str(tmp_path / "init"))).init_state().params)
+    part = jax.device_get(Trainer(get_config("smoke", seed=2, init_checkpoint=str(tmp_path / "init"),
+                                             init_parts="backbone")).init_state().params)
+    for name in ("conv1", "layer1", "layer4"):
+        jax.tree.map(np.testing.assert_array_equal, part[name], saved[name])
+    for head in ("fc_yaw", "fc_pitch", "fc_roll"):
+        np.testing.assert_array_equal(part[head]["kernel"], fresh[head]["kernel"])
+        np.testing.assert_array_equal(full[head]["kernel"], saved[head]["kernel"])
+        assert not np.array_equal(fresh[head]["kernel"], saved[head]["kernel"])
+    with pytest.raises(ValueError, match="init_parts"):
+        get_config("smoke", init_parts="heads")
