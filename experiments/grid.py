@@ -48,17 +48,34 @@ import shutil
 import subprocess
 import sys
 import time
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Callable, Sequence
 
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from experiments.peer_rows import evaluate_peers
+from experiments.tables import write_tables
+from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import PRESETS, Config, add_config_arguments, parse_overrides, require_init, result_key
 from hpe_jax.data.datasets import DatasetRef, builder_module, open_source
 from hpe_jax.data.errors import DataError
 from hpe_jax.evaluate import check_export
 from hpe_jax.fsutil import write_json_atomic
 from hpe_jax.locks import holder, lock_path, locked, try_locked
-from hpe_jax.paths import default_workdir, source_checkout
+from hpe_jax.lsr import (
+    ensure_store,
+    pretrain_config,
+    student_config,
+    teacher_config,
+    teacher_export_dir,
+    teacher_runner,
+)
+from hpe_jax.paths import default_data_dir, default_workdir, source_checkout
 from hpe_jax.results import combined_rows, severity_levels
+from hpe_jax.train import NonFiniteLossError, enable_compilation_cache, resolve_angle_mode, run
 
 TEACHER = "teacher"
 PRETRAINED = "pretrained"  # <workdir>/pretrained/<key>/: the shared pretraining stage (Config.pretrain_epochs)
@@ -100,8 +117,6 @@ class CellResult:
 
 
 def package_versions() -> dict:
-    from importlib.metadata import PackageNotFoundError, version
-
     out = {"python": platform.python_version()}
     for pkg in ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "tensorflow-datasets", "numpy",
                 "opencv-python-headless"):
@@ -129,8 +144,6 @@ def git_commit() -> str | None:
 
 
 def device_info() -> dict:
-    import jax
-
     d = jax.devices()
     return {"backend": jax.default_backend(), "count": len(d), "kind": d[0].device_kind,
             "processes": jax.process_count(), "host": platform.node(), "cpu_count": os.cpu_count()}
@@ -248,8 +261,6 @@ PUBLISHED_SIZES = {("the300w_lp_occluded", "train"): 61225, ("aflw2000_3d", "tes
 def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, int | None]:
     """Example counts from built datasets' metadata, the builder's declared sizes or the published
     sizes (:data:`PUBLISHED_SIZES`), without building anything."""
-    from hpe_jax.paths import default_data_dir
-
     out = {}
     for spec in specs:
         ref = DatasetRef.parse(spec)
@@ -286,8 +297,6 @@ def throughput(backend: str, depth: int, image_size: int) -> float:
 
 def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCell], root: Path) -> str:
     sizes = dataset_sizes([*base.train_sets, base.clean_train_set, *base.eval_sets], base)
-    import jax
-
     backend = "cpu" if jax.default_backend() == "cpu" else "gpu"
     rates = {k: throughput(k, base.depth, base.image_size) for k in THROUGHPUT}
     rate = rates[backend]
@@ -435,8 +444,6 @@ def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: 
     how a config recorded by an older runner maps to this stage's config (see :func:`_work_key`).
     ``train_fn(cfg, directory, progress=) -> FitResult`` replaces training (a pretrained teacher's row).
     """
-    from hpe_jax.train import resolve_angle_mode, run
-
     cfg = resolve_angle_mode(cfg)  # the mode used is part of the key and of metrics.json
     key = result_key(cfg, key_extra)
     lock = lock_path(directory)
@@ -470,12 +477,6 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     cell that another job is running is skipped here. Every job writes the tables of what is finished
     then, so the last job to finish writes the complete tables.
     """
-    import jax
-    from tqdm.auto import tqdm
-
-    from hpe_jax import checkpoint as ckpt_lib
-    from hpe_jax.lsr import ensure_store, pretrain_config, student_config, teacher_config, teacher_export_dir, teacher_runner
-
     workdir = Path(workdir) if workdir else default_workdir()
     base, cells = plan(sweep, preset, workdir, seeds=seeds, only=only, overrides=overrides)
     root = sweep_root(sweep, workdir)
@@ -544,11 +545,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     if "severity" in sweep.tables:
         write_severity_levels(root, base)
     if peers:
-        from experiments.peer_rows import evaluate_peers
-
         evaluate_peers(peers, base, root, out=out)
-    from experiments.tables import write_tables
-
     with locked(root / ".tables.lock", f"the tables of {root}") if locking else contextlib.nullcontext():
         text = write_tables(root)
     out(text)
@@ -559,8 +556,6 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
 
 def pretrained_dir(workdir, cfg: Config) -> Path:
     """The shared pretraining stage of ``cfg``: ``<workdir>/pretrained/<key>/``, one per pretraining config."""
-    from hpe_jax.lsr import pretrain_config
-
     return Path(workdir) / PRETRAINED / result_key(pretrain_config(cfg))
 
 
@@ -577,8 +572,6 @@ def write_teacher_row(root: Path, rec: dict, pdir: Path, out=print) -> None:
 
 def write_severity_levels(root: Path, cfg: Config) -> None:
     """Mean fraction of face pixels covered per spoon-level evaluation set (the paper's Fig. 7 figures)."""
-    import numpy as np
-
     cover = {}
     for _, spec in severity_levels(cfg.eval_sets):
         src = open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples)
@@ -607,15 +600,9 @@ def main(sweep: Sweep, argv=None) -> int:
     p.add_argument("--rerun", nargs="*", default=[], metavar="CELL", help="replace these finished cells (or 'teacher')")
     args = p.parse_args(argv)
     if args.distributed:
-        import jax
-
         jax.distributed.initialize()
-    from hpe_jax.train import enable_compilation_cache
-
     enable_compilation_cache()
     seeds = list(range(args.seed, args.seed + args.seeds))
-    from hpe_jax.train import NonFiniteLossError
-
     try:
         run_sweep(sweep, args.preset, args.workdir, seeds=seeds, only=args.only, overrides=parse_overrides(args.set),
                   progress=not args.no_progress, dry_run=args.dry_run, peers=args.peers, rerun=args.rerun)

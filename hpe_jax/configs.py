@@ -20,7 +20,10 @@ import tokenize
 import typing
 from typing import Any
 
+from hpe_jax.bins import EXPECTATION_MODES
 from hpe_jax.data.crops import CropSpec
+from hpe_jax.losses import check_alpha, check_beta
+from hpe_jax.model import BN_MODES, CONV_PATHS, DEPTHS, DTYPES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,10 +112,6 @@ class Config:
         )
 
     def validate(self) -> "Config":
-        from hpe_jax.bins import EXPECTATION_MODES
-        from hpe_jax.losses import check_alpha, check_beta
-        from hpe_jax.model import BN_MODES, CONV_PATHS, DEPTHS, DTYPES
-
         check_alpha(self.alpha)
         check_beta(self.beta)
         _check_values(self)

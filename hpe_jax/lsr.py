@@ -22,12 +22,13 @@ import sys
 import time
 from pathlib import Path
 
-from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax import train as train_lib
+from hpe_jax import checkpoint as ckpt_lib, train as train_lib
 from hpe_jax.configs import STUDENT_FIELDS, Config, add_config_arguments, get_config, parse_overrides
 from hpe_jax.evaluate import evaluate_export, format_row
+from hpe_jax.fsutil import remove_orphan_temps
+from hpe_jax.locks import lock_path, locked
+from hpe_jax.teacher import StoreError, TeacherStore, build_store_for_dataset
 from hpe_jax.train import FitResult, NonFiniteLossError, eval_batch_size, resolve_angle_mode, run
-
 
 PRETRAIN_ALPHA = 1.0  # the pretraining stage's regression weight (Hopenet's released robust_alpha1)
 
@@ -116,10 +117,6 @@ def ensure_store(cfg: Config, teacher_export, store_dir, *, progress: bool = Tru
     second job waits and then reuses the store. A store that is damaged, or was built from another
     teacher or other data, is rebuilt, with one line saying why; temporaries of killed builds are removed.
     """
-    from hpe_jax.fsutil import remove_orphan_temps
-    from hpe_jax.locks import lock_path, locked
-    from hpe_jax.teacher import StoreError, TeacherStore, build_store_for_dataset
-
     say = out or _stderr
     store_dir = Path(store_dir)
     fp = ckpt_lib.fingerprint(teacher_export)

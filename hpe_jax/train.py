@@ -30,6 +30,7 @@ import optax
 from flax import nnx, struct
 from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec as P
+from tqdm.auto import tqdm
 
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides, result_key
@@ -40,6 +41,8 @@ from hpe_jax.fsutil import remove_orphan_temps
 from hpe_jax.inference import latents_and_angles
 from hpe_jax.losses import latent_loss, lsr_loss, pose_loss
 from hpe_jax.model import DTYPES, HeadPoseResNet, bn_use_for, create_model
+from hpe_jax.paths import default_workdir
+from hpe_jax.teacher import StoreError, TeacherStore, preprocessing_of
 
 
 class NonFiniteLossError(RuntimeError):
@@ -362,8 +365,6 @@ def fit(
 
     ``stop_after_steps`` ends the process-local run early without finishing (tests of resume).
     """
-    from tqdm.auto import tqdm
-
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     cfg = resolve_angle_mode(cfg)  # as the trainer resolved it
@@ -458,8 +459,6 @@ def fit(
 
 def enable_compilation_cache(directory=None) -> None:
     """Persist compiled XLA programs (``<workdir>/jax_cache``): later cells and runs skip compiling."""
-    from hpe_jax.paths import default_workdir
-
     d = Path(directory) if directory else default_workdir() / "jax_cache"
     d.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(d))
@@ -510,8 +509,6 @@ def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
     """The store of ``cfg.teacher_store``, verified and checked against the student and its training data:
     built from ``cfg.clean_train_set`` (the clean twin of the training set), by the student's teacher,
     with as many examples as the training set, on the same crop."""
-    from hpe_jax.teacher import StoreError, TeacherStore, preprocessing_of
-
     if not cfg.teacher_store:
         raise ValueError("beta > 0 in store mode needs teacher_store (build one with python -m hpe_jax.teacher build)")
     twin = clean_twin(cfg.train_sets[0])
