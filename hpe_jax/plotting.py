@@ -176,6 +176,11 @@ def reliability_curve(tables: dict[str, Sequence[dict]], ax=None, title: str = "
     ax.set_xlabel(f"{uncertainty_label}, decile mean")
     ax.set_ylabel("mean absolute error (deg)")
     ax.set_title(title)
+    return _finish(fig, ax, path)
+
+
+def _finish(fig, ax, path):
+    """Legend and layout; with ``path``, also saved as ``path`` with the suffixes ``.png`` and ``.pdf``."""
     ax.legend(fontsize=7)
     fig.tight_layout()
     if path is not None:
@@ -207,11 +212,4 @@ def robustness_curve(lines: dict[str, Sequence[tuple[float, float]]], points: di
     ax.set_xlabel("face pixels covered (%)")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    if path is not None:
-        for suffix in (".png", ".pdf"):
-            out = Path(path).with_suffix(suffix)
-            out.parent.mkdir(parents=True, exist_ok=True)
-            fig.savefig(out, dpi=120)
-    return fig
+    return _finish(fig, ax, path)
