@@ -59,6 +59,8 @@ from tqdm.auto import tqdm
 from experiments.peer_rows import evaluate_peers
 from experiments.tables import write_tables
 from hpe_jax import checkpoint as ckpt_lib
+from hpe_jax import lsr as lsr_lib
+from hpe_jax import train as train_lib
 from hpe_jax.configs import PRESETS, Config, add_config_arguments, parse_overrides, require_init, result_key
 from hpe_jax.data.datasets import DatasetRef, builder_module, open_source
 from hpe_jax.data.errors import DataError
@@ -66,7 +68,6 @@ from hpe_jax.evaluate import check_export
 from hpe_jax.fsutil import write_json_atomic
 from hpe_jax.locks import holder, lock_path, locked, try_locked
 from hpe_jax.lsr import (
-    ensure_store,
     pretrain_config,
     student_config,
     teacher_config,
@@ -75,7 +76,7 @@ from hpe_jax.lsr import (
 )
 from hpe_jax.paths import default_data_dir, default_workdir, source_checkout
 from hpe_jax.results import combined_rows, severity_levels
-from hpe_jax.train import NonFiniteLossError, enable_compilation_cache, resolve_angle_mode, run
+from hpe_jax.train import NonFiniteLossError, enable_compilation_cache, resolve_angle_mode
 
 TEACHER = "teacher"
 PRETRAINED = "pretrained"  # <workdir>/pretrained/<key>/: the shared pretraining stage (Config.pretrain_epochs)
@@ -461,7 +462,7 @@ def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: 
             return done, True
         _prepare_dir(directory, key, key_extra, out, normalize)
         t0 = time.time()
-        res = (train_fn or run)(cfg, directory, progress=progress)
+        res = (train_fn or train_lib.run)(cfg, directory, progress=progress)  # looked up now: replaceable
         record = _result_record(name, sweep, cfg, key, res, time.time() - t0, extra)
         write_json_atomic(directory / "metrics.json", record)
     return record, False
@@ -518,7 +519,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         store_dir = root / "teacher_store"
     if wants_teacher:
         if any(c.cell.student and c.config.latent_loss == "store" for c in cells):
-            ensure_store(base, teacher_export, store_dir, progress=progress)
+            lsr_lib.ensure_store(base, teacher_export, store_dir, progress=progress)
     bar = tqdm(cells, desc=f"{sweep.name} cells", unit="cell", disable=not progress, position=0)
     busy = []
     for pc in bar:

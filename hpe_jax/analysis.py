@@ -113,14 +113,23 @@ def occluded_clean_pair(root) -> tuple[str, str]:
 
 
 def model_dir(root, cell: str) -> Path:
-    """A cell's (or the teacher's) model export, checked to exist."""
+    """A cell's (or the teacher's) model export, checked to exist: ``<cell>/seed_<n>/model`` (its first
+    seed), ``<cell>/model`` (older layout), or for a teacher row the export it names (the shared
+    pretrained stage's, or the imported ``teacher_checkpoint`` it evaluated)."""
     root = Path(root)
-    d = root / cell / "model"
-    if not (d / "model.json").is_file():
-        raise FileNotFoundError(
-            f"{d} is not a finished model export: run `{sweep_command(root.name, [cell])} --workdir {root.parent}` first"
-        )
-    return d
+    candidates = [root / cell / "model", *sorted((root / cell).glob("seed_*/model"))]
+    row = root / cell / "metrics.json"
+    rec = json.loads(row.read_text()) if row.is_file() else {}
+    if rec.get("pretrained_dir"):
+        candidates.append(Path(rec["pretrained_dir"]) / "model")
+    if rec.get("config", {}).get("teacher_checkpoint"):
+        candidates.append(Path(rec["config"]["teacher_checkpoint"]))
+    for d in candidates:
+        if (d / "model.json").is_file():
+            return d
+    raise FileNotFoundError(
+        f"{root / cell}: no finished model export: run `{sweep_command(root.name, [cell])} --workdir {root.parent}` first"
+    )
 
 
 # ---------------------------------------------------------------------------------------------------

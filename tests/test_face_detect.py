@@ -52,7 +52,7 @@ def test_profile_finds_more_large_yaw_faces_than_frontal_only(aflw_sample):
     n = 0
     for jpg in sorted(aflw_sample.glob("*.jpg")):
         label = read_pose_mat(jpg.with_suffix(".mat"))
-        if abs(float(label["pose"][0])) < 45:  # large yaw only: where the frontal cascade fails
+        if abs(float(label["angles"][0])) < 45:  # large yaw only: where the frontal cascade fails
             continue
         n += 1
         rgb = cv2.cvtColor(cv2.imread(str(jpg)), cv2.COLOR_BGR2RGB)
