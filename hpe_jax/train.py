@@ -511,7 +511,8 @@ def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
     with as many examples as the training set, on the same crop."""
     if not cfg.teacher_store:
         raise ValueError("beta > 0 in store mode needs teacher_store (build one with python -m hpe_jax.teacher build)")
-    twin = clean_twin(cfg.train_sets[0])
+    ref = DatasetRef.try_parse(cfg.train_sets[0])
+    twin = str(ref.clean_twin()) if ref is not None and ref.kind == "occluded" else None
     if twin is not None and twin != cfg.clean_train_set:
         raise StoreError(f"clean_train_set {cfg.clean_train_set} is not the clean twin of the training set "
                          f"{cfg.train_sets[0]} (expected {twin})")
@@ -531,12 +532,6 @@ def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
         teacher_fingerprint=ckpt_lib.fingerprint(teacher) if teacher else None,
     )
     return store
-
-
-def clean_twin(spec: str) -> str | None:
-    """The clean twin of an occluded training set; None for a set that is not occluded."""
-    ref = DatasetRef.try_parse(spec)
-    return str(ref.clean_twin()) if ref is not None and ref.kind == "occluded" else None
 
 
 def run(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
