@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -161,11 +162,13 @@ class Trainer:
                  total_steps: int | None = None):
         self.cfg = cfg = resolve_angle_mode(cfg.validate())
         self.total_steps = total_steps  # the run's length, for a learning-rate schedule
-        model = create_model(cfg.depth, conv_path=cfg.conv_path, dtype=cfg.dtype, seed=cfg.seed)
+        init_export = init_export or cfg.init_checkpoint
+        build = functools.partial(create_model, cfg.depth, conv_path=cfg.conv_path, dtype=cfg.dtype, seed=cfg.seed)
+        # Every weight comes from the export: shapes suffice (the random initialisers are slow on CPU).
+        model = nnx.eval_shape(build) if init_export and cfg.init_parts == "all" else build()
         self.latent_dim = model.latent_dim
         self.graphdef, params, batch_stats = split_model(model)
         self.init_meta = None
-        init_export = init_export or cfg.init_checkpoint
         if init_export:
             self.init_meta = ckpt_lib.read_model_meta(init_export)
             if int(self.init_meta["depth"]) != cfg.depth:
@@ -396,6 +399,7 @@ def fit(
     bar = tqdm(total=total, initial=step, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
     window: list[dict] = []
     window_t, window_imgs = time.time(), 0
+    last_eval: tuple[int, dict] | None = None  # (step, metrics) of the latest per-epoch evaluation
 
     def check_and_log(force_log: bool):
         nonlocal window, window_t, window_imgs
@@ -432,6 +436,7 @@ def fit(
                     ckpts.save(step, state, {"step": step, "epoch": step // spe, "config_json": cfg.to_json(), "result_key": key})
                 if end_of_epoch and cfg.eval_every_epochs and (step // spe) % cfg.eval_every_epochs == 0 and eval_loaders:
                     ev = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
+                    last_eval = (step, ev)
                     _append_jsonl(log_path, {"step": step, "eval": ev})
                     if cfg.best_metric:
                         first = next(iter(ev.values()))
@@ -445,7 +450,10 @@ def fit(
     finally:
         bar.close()
 
-    metrics = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
+    if last_eval is not None and last_eval[0] == step:  # the last epoch's evaluation is of this very state
+        metrics = last_eval[1]
+    else:
+        metrics = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
     for name, m in metrics.items():
         _append_jsonl(log_path, {"step": step, "eval_set": name, **m})
     model = trainer.model(state)

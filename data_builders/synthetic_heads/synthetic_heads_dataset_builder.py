@@ -19,12 +19,14 @@ byte-identical array_record files.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
+import numpy as np
 import tensorflow_datasets as tfds
 
 from hpe_jax.data.features import make_example, tfds_features
-from hpe_jax.data.images import encode_png
+from hpe_jax.data.images import decode_image, encode_png
 from hpe_jax.data.sources import PoseConfig, paste_occluder
 from hpe_jax.occlusion.superimpose import SPOON_LEVEL_SCALES
 from hpe_jax.synthetic.occluder_library import LIBRARY_NAME, default_library
@@ -34,6 +36,36 @@ WORLD_SEED = 0
 OCCLUSION_SEED = 1
 LARGE_SIZES = {"train": 30000, "test": 3000}
 SMOKE_SIZES = {"train": 256, "test": 96}
+RENDER_CACHE_SIZE = 4096  # base renderings kept per process (~40 KB each): the standard 3000 + 600 fit
+
+
+@dataclasses.dataclass(frozen=True)
+class BaseRendering:
+    """What every config of one example shares, compact: the clean PNG and the packed face mask."""
+
+    id: str
+    png: bytes
+    face_mask_bits: np.ndarray
+    shape: tuple
+    face_box: np.ndarray
+    landmarks: np.ndarray
+    pose: tuple
+
+    def image(self) -> np.ndarray:
+        return decode_image(self.png, self.id)
+
+    def face_mask(self) -> np.ndarray:
+        return np.unpackbits(self.face_mask_bits, count=self.shape[0] * self.shape[1]).reshape(self.shape).astype(bool)
+
+
+@functools.lru_cache(maxsize=RENDER_CACHE_SIZE)
+def base_rendering(split: str, index: int, size: int) -> BaseRendering:
+    """Rendered once per process: the clean, occluded and spoon configs (built one after the other by a
+    sweep) paste onto the same base images, and rendering is most of a build's time."""
+    r = render_example(WORLD_SEED, split, index, size)
+    ren = r.rendering
+    return BaseRendering(r.id, encode_png(ren.image), np.packbits(ren.face_mask), ren.face_mask.shape,
+                         ren.face_box, ren.landmarks, ren.pose)
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -95,14 +127,13 @@ class Builder(tfds.core.GeneratorBasedBuilder):
     def _generate_examples(self, split: str, n: int, library):
         cfg = self.builder_config
         for index in range(n):
-            ex = render_example(WORLD_SEED, split, index, self.IMAGE_SIZE)
-            r = ex.rendering
-            image, frac, name = r.image, 0.0, ""
+            base = base_rendering(split, index, self.IMAGE_SIZE)
+            png, frac, name = base.png, 0.0, ""
             if cfg.occluded:
-                res = paste_occluder(r.image, r.face_box, ex.id, cfg, library, face_mask=r.face_mask)
-                image, frac, name = res.image, res.occluded_fraction, res.occluder_name
-            yaw, pitch, roll = r.pose
+                res = paste_occluder(base.image(), base.face_box, base.id, cfg, library, face_mask=base.face_mask())
+                png, frac, name = encode_png(res.image), res.occluded_fraction, res.occluder_name
+            yaw, pitch, roll = base.pose
             yield index, make_example(
-                id=ex.id, image=encode_png(image), yaw=yaw, pitch=pitch, roll=roll, face_box=r.face_box,
-                landmarks=r.landmarks, occluded_fraction=frac, occluder=name,
+                id=base.id, image=png, yaw=yaw, pitch=pitch, roll=roll, face_box=base.face_box,
+                landmarks=base.landmarks, occluded_fraction=frac, occluder=name,
             )

@@ -62,7 +62,18 @@ def test_configs_share_ids_and_renderings(tiny, tmp_path):
 
 
 def test_build_is_byte_identical(tiny, tmp_path):
+    shb.base_rendering.cache_clear()
     _build(tmp_path / "a", "occluded")
+    shb.base_rendering.cache_clear()  # b renders afresh: the memo must not change a byte
     _build(tmp_path / "b", "occluded")
     ra, rb = _records(tmp_path / "a", "occluded"), _records(tmp_path / "b", "occluded")
     assert ra.keys() == rb.keys() and all(ra[k] == rb[k] for k in ra)
+
+
+def test_later_configs_reuse_the_base_renderings(tiny, tmp_path):
+    shb.base_rendering.cache_clear()
+    _build(tmp_path, "clean")
+    assert shb.base_rendering.cache_info().misses == 16 + 8
+    _build(tmp_path, "spoon_level_1")
+    info = shb.base_rendering.cache_info()
+    assert info.misses == 16 + 8 and info.hits == 16 + 8
