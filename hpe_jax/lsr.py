@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from hpe_jax import checkpoint as ckpt_lib, train as train_lib
-from hpe_jax.configs import STUDENT_FIELDS, Config, add_config_arguments, get_config, parse_overrides
+from hpe_jax.configs import PRESETS, STUDENT_FIELDS, Config, add_config_arguments, get_config, parse_overrides
 from hpe_jax.evaluate import evaluate_export, format_row
 from hpe_jax.fsutil import remove_orphan_temps
 from hpe_jax.locks import lock_path, locked
@@ -85,12 +85,16 @@ def teacher_runner(cfg: Config):
 
 def pretrain_config(cfg: Config) -> Config:
     """The shared pretraining stage of ``cfg``: ``pretrain_epochs`` epochs on the clean training set from
-    random weights, pose loss at :data:`PRETRAIN_ALPHA`. Nothing a cell varies (alpha, beta, its training
-    sets, student settings) is part of it, so every cell and sweep of one preset shares one stage."""
+    random weights, pose loss at :data:`PRETRAIN_ALPHA`, evaluated on the preset's standard sets. Nothing
+    a cell or a sweep varies (alpha, beta, training and evaluation sets, student settings) is part of it,
+    so every cell and sweep of one preset shares one stage (a sweep evaluating on other sets evaluates
+    the stage's export on them for its teacher row)."""
     if cfg.pretrain_epochs is None:
         raise ValueError("pretrain_config: pretrain_epochs is None (no pretraining stage)")
+    eval_sets = PRESETS[cfg.preset].eval_sets if cfg.preset in PRESETS else cfg.eval_sets
     return teacher_config(cfg.replace(pretrain_epochs=None)).replace(
-        epochs=cfg.pretrain_epochs, alpha=PRETRAIN_ALPHA, init_checkpoint=None, init_parts="all")
+        epochs=cfg.pretrain_epochs, alpha=PRETRAIN_ALPHA, init_checkpoint=None, init_parts="all",
+        eval_sets=tuple(eval_sets))
 
 
 def student_config(cfg: Config, teacher_export, store_dir=None) -> Config:

@@ -225,3 +225,36 @@ def test_pretrained_stage_is_built_once_alpha_cells_fine_tune_its_backbone_and_i
     row = json.loads((tmp_path / "beta_sweep" / "teacher" / "metrics.json").read_text())
     assert row["key"] == json.loads((pdir / "metrics.json").read_text())["key"] == pdir.name
     assert "[cached] pretrained" in out
+
+
+def test_a_sweep_on_other_sets_reuses_the_pretrained_stage_and_evaluates_its_export_for_the_teacher_row(fake, tmp_path, monkeypatch):
+    from experiments.severity_sweep import SWEEP as SEVERITY
+    from hpe_jax import lsr
+
+    evaluated = []
+
+    def evaluate_teacher(tcfg, workdir=None, progress=True):
+        evaluated.append(tcfg)
+        metrics = {s: mae_metrics(np.full((4, 3), 1.0), np.zeros((4, 3))) for s in tcfg.eval_sets}
+        return FitResult(None, metrics, Path(tcfg.init_checkpoint), 0, 0.0, None)
+
+    monkeypatch.setattr(lsr, "evaluate_teacher", evaluate_teacher)
+    sweep(tmp_path, only=["beta_0.5"], pretrain_epochs=2)
+    (pdir,) = [d for d, _ in fake if d.parent.name == "pretrained"]
+    fake.clear()
+    lines = []
+    grid.run_sweep(SEVERITY, "smoke", tmp_path, overrides={"pretrain_epochs": 2}, progress=False, out=lines.append)
+    out = "\n".join(lines)
+    assert "[cached] pretrained" in out and trained(fake) == ["lsr_beta_0.999/seed_0"], out
+    (tcfg,) = evaluated
+    assert tcfg.teacher_checkpoint == tcfg.init_checkpoint == str(pdir / "model")
+    spoon = tuple(grid.base_config(SEVERITY, "smoke", {"pretrain_epochs": 2}).eval_sets)
+    assert tuple(tcfg.eval_sets) == spoon and all("spoon" in s for s in spoon)
+    row = json.loads((tmp_path / "severity_sweep" / "teacher" / "metrics.json").read_text())
+    assert sorted(row["eval"]) == sorted(spoon) and row["pretrained_dir"] == str(pdir)
+    (student,) = [c for _, c in fake]
+    assert student.init_checkpoint == str(pdir / "model")
+
+    evaluated.clear()  # a second run finds the evaluated row done
+    grid.run_sweep(SEVERITY, "smoke", tmp_path, overrides={"pretrain_epochs": 2}, progress=False, out=lines.append)
+    assert evaluated == []
