@@ -268,6 +268,7 @@ def test_init_parts_backbone_loads_all_but_the_heads(tmp_path):
     full = jax.device_get(Trainer(get_config("smoke", seed=2, init_checkpoint=str(tmp_path / "init"))).init_state().params)
     part = jax.device_get(Trainer(get_config("smoke", seed=2, init_checkpoint=str(tmp_path / "init"),
                                              init_parts="backbone")).init_state().params)
+    jax.tree.map(np.testing.assert_array_equal, full, saved)  # built from shapes only, every weight loaded
     for name in ("conv1", "layer1", "layer4"):
         jax.tree.map(np.testing.assert_array_equal, part[name], saved[name])
     for head in ("fc_yaw", "fc_pitch", "fc_roll"):
@@ -276,3 +277,18 @@ def test_init_parts_backbone_loads_all_but_the_heads(tmp_path):
         assert not np.array_equal(fresh[head]["kernel"], saved[head]["kernel"])
     with pytest.raises(ValueError, match="init_parts"):
         get_config("smoke", init_parts="heads")
+
+
+def test_the_last_epochs_evaluation_is_the_final_one_not_run_twice(tmp_path):
+    cfg = get_config("smoke", epochs=2, batch_size=8, eval_every_epochs=1, num_threads=1)
+    train = Loader(ArraySource(toy_examples(16)), 8, cfg.crop_spec(), train=True, num_threads=1)
+    evals = {"toy": Loader(ArraySource(toy_examples(8, seed=3)), 8, cfg.crop_spec(), train=False, num_threads=1)}
+    tr = Trainer(cfg, total_steps=4)
+    calls = []
+    evaluate = tr.evaluate
+    tr.evaluate = lambda state, loader: calls.append(int(state.step)) or evaluate(state, loader)
+    res = fit(cfg, tmp_path, train, evals, trainer=tr, progress=False)
+    assert calls == [2, 4]  # once per epoch; the final metrics are epoch 2's
+    rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    (epoch2,) = [r["eval"] for r in rows if "eval" in r and r["step"] == 4]
+    assert res.metrics == epoch2 and res.metrics["toy"]["count"] == 8
