@@ -6,7 +6,7 @@
 JAX: :class:`hpe_jax.train.Trainer`'s jitted step (donated state, default config: Adam with Hopenet's
 groups — stem frozen, heads at 5x — loss CE + alpha * MSE of the expected angle, BatchNorm in train
 mode) on a fixed random uint8 batch already on the device. PyTorch: the same ResNet + three 66-bin
-heads defined below, the same groups, loss, batch and normalisation, ``torch.set_num_threads(cores)``.
+heads (``benchmarks.torch_resnet``), the same groups, loss, batch and normalisation, ``torch.set_num_threads(cores)``.
 Neither side syncs with the host inside a timed window. ``ratio`` = JAX / PyTorch images/s.
 
 ``--pairs 18x64,50x224`` measures just those (depth, size) points instead of the full product.
@@ -68,83 +68,16 @@ def jax_runner(depth: int, size: int, batch: int, conv_path: str, dtype: str):
 
 
 # ---------------------------------------------------------------------------------------------------
-# PyTorch: the same network (torchvision's ResNet v1.5 layout + Hopenet's heads), defined here because
-# torchvision is not importable in this environment.
+# PyTorch: the same network, torchvision's ResNet v1.5 layout + Hopenet's heads (benchmarks.torch_resnet).
 
 
 def torch_model(depth: int):
-    import torch
-    from torch import nn
+    from benchmarks.torch_resnet import BLOCKS, TorchResNet
 
-    class BasicBlock(nn.Module):
-        expansion = 1
-
-        def __init__(self, cin, width, stride):
-            super().__init__()
-            self.conv1 = nn.Conv2d(cin, width, 3, stride, 1, bias=False)
-            self.bn1 = nn.BatchNorm2d(width)
-            self.conv2 = nn.Conv2d(width, width, 3, 1, 1, bias=False)
-            self.bn2 = nn.BatchNorm2d(width)
-            self.relu = nn.ReLU(inplace=True)
-            self.downsample = None
-            if stride != 1 or cin != width:
-                self.downsample = nn.Sequential(nn.Conv2d(cin, width, 1, stride, bias=False), nn.BatchNorm2d(width))
-
-        def forward(self, x):
-            y = self.relu(self.bn1(self.conv1(x)))
-            y = self.bn2(self.conv2(y))
-            return self.relu(y + (x if self.downsample is None else self.downsample(x)))
-
-    class Bottleneck(nn.Module):
-        expansion = 4
-
-        def __init__(self, cin, width, stride):
-            super().__init__()
-            out = width * 4
-            self.conv1 = nn.Conv2d(cin, width, 1, bias=False)
-            self.bn1 = nn.BatchNorm2d(width)
-            self.conv2 = nn.Conv2d(width, width, 3, stride, 1, bias=False)
-            self.bn2 = nn.BatchNorm2d(width)
-            self.conv3 = nn.Conv2d(width, out, 1, bias=False)
-            self.bn3 = nn.BatchNorm2d(out)
-            self.relu = nn.ReLU(inplace=True)
-            self.downsample = None
-            if stride != 1 or cin != out:
-                self.downsample = nn.Sequential(nn.Conv2d(cin, out, 1, stride, bias=False), nn.BatchNorm2d(out))
-
-        def forward(self, x):
-            y = self.relu(self.bn1(self.conv1(x)))
-            y = self.relu(self.bn2(self.conv2(y)))
-            y = self.bn3(self.conv3(y))
-            return self.relu(y + (x if self.downsample is None else self.downsample(x)))
-
-    kinds = {18: (BasicBlock, (2, 2, 2, 2)), 34: (BasicBlock, (3, 4, 6, 3)), 50: (Bottleneck, (3, 4, 6, 3))}
-
-    class HeadPoseNet(nn.Module):
-        def __init__(self):
-            super().__init__()
-            block_cls, counts = kinds[depth]
-            self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
-            self.bn1 = nn.BatchNorm2d(64)
-            self.relu = nn.ReLU(inplace=True)
-            self.maxpool = nn.MaxPool2d(3, 2, 1)
-            layers, cin = [], 64
-            for i, (n, width) in enumerate(zip(counts, (64, 128, 256, 512))):
-                blocks = []
-                for b in range(n):
-                    blocks.append(block_cls(cin, width, 2 if (i > 0 and b == 0) else 1))
-                    cin = width * block_cls.expansion
-                layers.append(nn.Sequential(*blocks))
-            self.layer1, self.layer2, self.layer3, self.layer4 = layers
-            self.fc_yaw, self.fc_pitch, self.fc_roll = (nn.Linear(cin, 66) for _ in range(3))
-
-        def forward(self, x):
-            x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
-            x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
-            latent = torch.flatten(x.mean((2, 3)), 1)
-            return latent, torch.stack([self.fc_yaw(latent), self.fc_pitch(latent), self.fc_roll(latent)], 1)
-
-    return HeadPoseNet()
+    block, layers = BLOCKS[depth]
+    model = TorchResNet(block, layers, hopenet=True)
+    del model.fc_finetune  # vestigial in Hopenet (never called): no part of the step
+    return model
 
 
 def torch_runner(depth: int, size: int, batch: int, dtype: str, *, channels_last: bool = False,
@@ -185,8 +118,8 @@ def torch_runner(depth: int, size: int, batch: int, dtype: str, *, channels_last
     def step():
         x = ((images.float() / 255.0 - mean) / std).permute(0, 3, 1, 2).contiguous(memory_format=fmt)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-            _, logits = model(x)
-        logits = logits.float()
+            _, heads = model(x)
+        logits = torch.stack(heads, 1).float()
         ce = torch.nn.functional.cross_entropy(logits.reshape(-1, 66), bins.reshape(-1), reduction="none").reshape(-1, 3)
         pred = (torch.softmax(logits, -1) * centres).sum(-1)
         loss = (ce.mean(0) + cfg.alpha * ((pred - angles) ** 2).mean(0)).sum()

@@ -33,7 +33,7 @@ def hopenet_sweep(tmp_path_factory):
     """A ResNet-50 Hopenet snapshot (torch.save of its state_dict), imported at 32 px, as the teacher of
     a one-cell beta sweep whose student (beta = 1) takes no step."""
     torch = pytest.importorskip("torch")
-    from tests.helpers.torch_resnet import make_torch_resnet
+    from benchmarks.torch_resnet import make_torch_resnet
 
     torch.set_num_threads(2)
     root = tmp_path_factory.mktemp("paper_path")

@@ -1,6 +1,6 @@
 """Importing torchvision / Hopenet PyTorch weights: safety, strict mapping, and forward equivalence.
 
-The torch reference networks (tests/helpers/torch_resnet.py) are defined with torchvision's exact module names and layout
+The torch reference networks (benchmarks/torch_resnet.py) are defined with torchvision's exact module names and layout
 (torchvision does not import beside the CPU torch build): Bottleneck v1.5 (stride on conv2),
 ``downsample.0`` / ``.1``, a 1000-way ``fc``; Hopenet replaces ``fc`` by ``fc_yaw/fc_pitch/fc_roll``
 (66 bins) and a vestigial ``fc_finetune`` (2048 + 3 -> 3).
@@ -27,7 +27,7 @@ nn = torch.nn
 from hpe_jax import pretrained  # noqa: E402
 from hpe_jax.bins import expected_angle  # noqa: E402
 from hpe_jax.checkpoint import load_model, load_weights, read_model_meta  # noqa: E402
-from tests.helpers.torch_resnet import TorchBasicBlock, TorchResNet, hopenet_angles, make_torch_resnet  # noqa: E402
+from benchmarks.torch_resnet import TorchBasicBlock, TorchResNet, hopenet_angles, make_torch_resnet  # noqa: E402
 
 torch.set_num_threads(2)
 

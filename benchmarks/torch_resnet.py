@@ -1,7 +1,9 @@
-"""torchvision-layout reference networks in torch (tests only; import after ``pytest.importorskip("torch")``).
+"""torchvision-layout reference networks in torch: the PyTorch side of ``benchmarks.train_step`` and the
+reference of the weight-import tests (import only where torch is installed).
 
 Defined with torchvision's exact module names and layout (torchvision does not import beside the CPU
-torch build): Bottleneck v1.5 (stride on conv2), and Hopenet (``fc_yaw`` / ``fc_pitch`` / ``fc_roll``).
+torch build): Bottleneck v1.5 (stride on conv2), in-place ReLUs, and Hopenet (``fc_yaw`` / ``fc_pitch`` /
+``fc_roll``).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ class TorchBasicBlock(nn.Module):
         self.bn1 = nn.BatchNorm2d(planes)
         self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
         self.bn2 = nn.BatchNorm2d(planes)
-        self.relu = nn.ReLU()
+        self.relu = nn.ReLU(inplace=True)
         self.downsample = downsample
 
     def forward(self, x):
@@ -40,7 +42,7 @@ class TorchBottleneck(nn.Module):
         self.bn2 = nn.BatchNorm2d(planes)
         self.conv3 = nn.Conv2d(planes, planes * 4, 1, bias=False)
         self.bn3 = nn.BatchNorm2d(planes * 4)
-        self.relu = nn.ReLU()
+        self.relu = nn.ReLU(inplace=True)
         self.downsample = downsample
 
     def forward(self, x):
@@ -58,7 +60,7 @@ class TorchResNet(nn.Module):
         self.inplanes = 64
         self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
         self.bn1 = nn.BatchNorm2d(64)
-        self.relu = nn.ReLU()
+        self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
         self.layer1 = self._make_layer(block, 64, layers[0])
         self.layer2 = self._make_layer(block, 128, layers[1], 2)
@@ -97,10 +99,12 @@ class TorchResNet(nn.Module):
         return z, self.fc(z)
 
 
+BLOCKS = {18: (TorchBasicBlock, (2, 2, 2, 2)), 34: (TorchBasicBlock, (3, 4, 6, 3)), 50: (TorchBottleneck, (3, 4, 6, 3))}
+
+
 def make_torch_resnet(depth, *, hopenet, seed):
     """A randomly initialised network with realistic, non-trivial BatchNorm statistics, in eval mode."""
-    block, layers = {18: (TorchBasicBlock, (2, 2, 2, 2)), 34: (TorchBasicBlock, (3, 4, 6, 3)),
-                     50: (TorchBottleneck, (3, 4, 6, 3))}[depth]
+    block, layers = BLOCKS[depth]
     torch.manual_seed(seed)
     net = TorchResNet(block, layers, hopenet=hopenet)
     bns = [m for m in net.modules() if isinstance(m, nn.BatchNorm2d)]
@@ -117,7 +121,6 @@ def make_torch_resnet(depth, *, hopenet, seed):
             if hasattr(net, name):  # latents reach ~100: keep the softmax away from one-hot
                 getattr(net, name).weight.mul_(0.1)
     return net.eval()
-
 
 
 def hopenet_angles(logits):
