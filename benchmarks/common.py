@@ -49,6 +49,8 @@ def machine_info() -> dict:
         "jax_backend": jax.default_backend(),
         "jax_devices": [d.device_kind for d in jax.devices()],
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        # glibc's malloc settings move the CPU step by ~10% (README, Performance): record them too.
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
     }
     try:
         import torch

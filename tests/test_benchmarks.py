@@ -28,6 +28,15 @@ def positive(row, *keys):
         assert isinstance(row[k], (int, float)) and row[k] > 0, (k, row)
 
 
+def test_machine_info_records_the_settings_a_figure_depends_on(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_xnnpack=false")
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.arena_max=1")
+    info = common.machine_info()
+    assert info["xla_flags"] == "--xla_cpu_use_xnnpack=false" and info["glibc_tunables"] == "glibc.malloc.arena_max=1"
+    monkeypatch.delenv("GLIBC_TUNABLES")
+    assert common.machine_info()["glibc_tunables"] == ""
+
+
 def test_common_rate_and_table():
     r = common.rate(100, [2.0, 1.0, 4.0])
     assert r["per_s"] == 50.0 and r["best_per_s"] == 100.0  # median and best of 25, 50, 100
