@@ -11,7 +11,8 @@ Tables:
   (yaw, pitch, roll, avg per block, then combined), the four geodesic columns (occluded mean / median,
   non-occluded mean / median) at the end. Best (lowest) per column in bold. Several seeds: mean ± std,
   and a best mean within the seeds' spread of the second best (their difference not above the larger
-  of the two stds) is not bolded.
+  of the two stds) is not bolded. One seed per row: the bold is only the lowest value, and the
+  table's note says so.
 * **single** (Table 5, e.g. Pandora's real occlusions): sets without a clean twin, yaw/pitch/roll/avg
   and the geodesic mean / median.
 * **severity** (Table 6): average MAE per spoon level (with the mean % of face pixels covered), the
@@ -167,6 +168,14 @@ def paper_reference(sweep: str, occ: str, cols) -> list[tuple[str, list[float | 
     return out
 
 
+def one_seed_note(rows: list[Row]) -> str:
+    """What the bold means when no row has several seeds: no spread is known to test it against."""
+    if len(rows) < 2 or any(len(r.runs) > 1 for r in rows):
+        return ""
+    return (" One seed per row: bold marks the lowest value, not a difference beyond the seeds' spread"
+            " (`--seeds 3` prints mean ± std and bolds only a winner beyond it).")
+
+
 def pairs_tables(plan: dict, rows: list[Row], layout: str = "blocks") -> list[Table]:
     names = sorted({s for r in rows for run in r.runs for s in run["eval"]})
     pairs, _ = pair_sets(names)
@@ -193,7 +202,8 @@ def pairs_tables(plan: dict, rows: list[Row], layout: str = "blocks") -> list[Ta
             title=f"{plan['sweep']}: MAE (deg) on {label} — occluded, non-occluded and combined average",
             groups=groups, rows=trows, reference=reference,
             notes=f"Sets: occluded = `{occ}`, non-occluded = `{clean}`" + (f"; n = {n} in-range samples." if n else ".")
-            + (" Rows marked (paper): the paper's published numbers; the others: this run." if reference else ""),
+            + (" Rows marked (paper): the paper's published numbers; the others: this run." if reference else "")
+            + one_seed_note(rows),
         ))
     return tables
 
@@ -207,7 +217,7 @@ def single_tables(plan: dict, rows: list[Row]) -> list[Table]:
         ref = DatasetRef.try_parse(s)
         builder, config = (ref.builder, ref.config) if ref else (s, "")
         tables.append(Table(name=f"{plan['sweep']}_{builder}_{config}", title=f"{plan['sweep']}: MAE (deg) on {s}",
-                            groups=[("", [*ANGLE_HEAD, *GEODESIC_HEAD])], rows=trows))
+                            groups=[("", [*ANGLE_HEAD, *GEODESIC_HEAD])], rows=trows, notes=one_seed_note(rows).strip()))
     return tables
 
 
@@ -232,7 +242,8 @@ def severity_tables(plan: dict, rows: list[Row], root: Path) -> list[Table]:
                                 title=f"{plan['sweep']}: {what} (deg) per spoon level (face pixels covered) on {builder}",
                                 groups=[("", cols)], rows=trows, reference=reference,
                                 notes="Columns: severity level and the mean percentage of face pixels the spoon covers."
-                                + (" Rows marked (paper): the paper's Table 6." if reference else "")))
+                                + (" Rows marked (paper): the paper's Table 6." if reference else "")
+                                + one_seed_note(rows)))
         _plot_severity(root, builder, levels, rows, cover)
     return tables
 

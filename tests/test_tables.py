@@ -43,6 +43,17 @@ def test_blocks_layout_three_decimals_geodesic_and_dash_for_old_results(tmp_path
     old = next(l for l in md.splitlines() if l.startswith("| β = 0 |"))  # saved without geodesic figures
     assert old.count("–") == 4 and "1.123" in old
     assert "(paper)" not in md and not t.reference  # the synthetic world: no paper rows
+    assert "One seed per row: bold marks the lowest value" in md  # one run per row: no spread to test
+
+
+def test_several_seeds_print_mean_and_std_without_the_one_seed_note(tmp_path):
+    root = write_sweep(tmp_path / "beta_sweep", "beta_sweep", "synthetic_heads")
+    plan, rows = tables.load_rows(root)
+    for r in rows:  # a second seed per row, 0.5 deg worse
+        r.runs.append({"eval": {s: {k: v + 0.5 for k, v in m.items()} for s, m in r.runs[0]["eval"].items()}})
+    (t,) = tables.pairs_tables(plan, rows)
+    md = tables.to_markdown(t)
+    assert "One seed" not in md and "1.250 ± 0.250" in md  # the teacher's yaw: mean and std of 1.0, 1.5
 
 
 def test_paper_layout_and_the_papers_rows_on_the_real_sets(tmp_path):
