@@ -504,10 +504,11 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
             if set(base.eval_sets) <= set(rec["eval"]):
                 write_teacher_row(root, rec, pdir, out)
             else:  # other sets than the stage's own (the severity levels): its export evaluated on them
-                rec, skipped = run_stage(TEACHER, sweep, pretrained_teacher_config(base, pre_export), root / TEACHER,
-                                         pre_fp, progress=progress, extra={"pretrained_dir": str(pdir)},
-                                         rerun=TEACHER in rerun, locking=locking, out=out,
-                                         train_fn=evaluate_pretrained)
+                # As an imported teacher: the export evaluated as it is, keyed by its fingerprint.
+                tcfg = teacher_config(base.replace(teacher_checkpoint=str(pre_export)))
+                rec, skipped = run_stage(TEACHER, sweep, tcfg, root / TEACHER, pre_fp, progress=progress,
+                                         extra={"pretrained_dir": str(pdir)}, rerun=TEACHER in rerun,
+                                         locking=locking, out=out, train_fn=lsr_lib.evaluate_teacher)
                 out(_summary(TEACHER, rec, skipped))
             results.append(CellResult(TEACHER, base.seed, rec, skipped))
             teacher_export, teacher_fp, store_dir = pre_export, pre_fp, pdir / "teacher_store"
@@ -565,16 +566,6 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
 def pretrained_dir(workdir, cfg: Config) -> Path:
     """The shared pretraining stage of ``cfg``: ``<workdir>/pretrained/<key>/``, one per pretraining config."""
     return Path(workdir) / PRETRAINED / result_key(pretrain_config(cfg))
-
-
-def pretrained_teacher_config(base: Config, pre_export: Path) -> Config:
-    """The teacher row of a sweep whose evaluation sets the pretrained stage was not evaluated on: its
-    export, untrained, on the sweep's sets. The path is left out of the key (its fingerprint is in)."""
-    return teacher_config(base.replace(teacher_checkpoint=str(pre_export))).replace(teacher_checkpoint=None)
-
-
-def evaluate_pretrained(tcfg: Config, directory, progress: bool = True):
-    return lsr_lib.evaluate_teacher(tcfg.replace(teacher_checkpoint=tcfg.init_checkpoint), directory, progress=progress)
 
 
 def write_teacher_row(root: Path, rec: dict, pdir: Path, out=print) -> None:
