@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 
 # Keep XLA:CPU tests single-process friendly on small CI machines.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -10,6 +11,27 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 import pytest
 
 from hpe_jax.paths import shared_dir
+
+
+@pytest.fixture(scope="module")
+def module_tmp(request, tmp_path_factory):
+    """A directory for one test module's shared fixtures (sweeps, exports), removed when the module
+    ends unless one of its tests failed. The suite writes ~7 GB in all (each finished cell keeps a
+    142 MB ResNet-18 train state); removing it module by module, with pyproject's
+    ``tmp_path_retention_policy = "failed"`` for per-test directories, keeps the peak to ~2 GB, and
+    CI's disk has been seen nearly full."""
+    path = tmp_path_factory.mktemp(request.module.__name__.rsplit(".", 1)[-1])
+    failed_before = request.session.testsfailed
+    yield path
+    if request.session.testsfailed == failed_before:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def jax_cache_dir(tmp_path_factory):
+    """The persistent XLA cache for tests that turn it on: jax keeps the directory for the rest of the
+    process, so it must outlive the test (or module) whose directory is removed."""
+    return tmp_path_factory.mktemp("jax_cache")
 
 
 @pytest.fixture(scope="session")

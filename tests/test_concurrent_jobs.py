@@ -63,8 +63,8 @@ def _table_rows(md: Path):
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return tmp_path_factory.mktemp("jobs")
+def root(module_tmp):
+    return module_tmp
 
 
 def test_readme_cluster_recipe_as_two_concurrent_jobs(root):

@@ -16,8 +16,8 @@ CELLS = ["alpha_1", "alpha_10"]
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    root = tmp_path_factory.mktemp("grid")
+def env(module_tmp):
+    root = module_tmp
     e = {**os.environ, "HPE_DATA_DIR": str(root / "tfds"), "HPE_WORKDIR": str(root / "work"), "PYTHONUNBUFFERED": "1"}
     return root, e
 

@@ -67,10 +67,10 @@ def kernel_name(tmp_path_factory):
     mp.undo()
 
 
-@pytest.fixture(scope="session")
-def smoke_workdir(tmp_path_factory):
+@pytest.fixture(scope="module")
+def smoke_workdir(module_tmp):
     """Smoke sweeps in a fresh workdir and data dir (datasets and the XLA cache shared by the three)."""
-    root = tmp_path_factory.mktemp("nb_smoke")
+    root = module_tmp
     env = {**os.environ, "HPE_WORKDIR": str(root / "work"), "HPE_DATA_DIR": str(root / "tfds"), "PYTHONUNBUFFERED": "1"}
     for module, extra in SWEEPS:
         t0 = time.time()

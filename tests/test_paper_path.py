@@ -29,14 +29,14 @@ def _run(args, env):
 
 
 @pytest.fixture(scope="module")
-def hopenet_sweep(tmp_path_factory):
+def hopenet_sweep(module_tmp):
     """A ResNet-50 Hopenet snapshot (torch.save of its state_dict), imported at 32 px, as the teacher of
     a one-cell beta sweep whose student (beta = 1) takes no step."""
     torch = pytest.importorskip("torch")
     from benchmarks.torch_resnet import make_torch_resnet
 
     torch.set_num_threads(2)
-    root = tmp_path_factory.mktemp("paper_path")
+    root = module_tmp
     snapshot, export = root / "hopenet_robust_alpha1.pkl", root / "hopenet"
     torch.save(make_torch_resnet(50, hopenet=True, seed=3).state_dict(), snapshot)
     env = {**os.environ, "HPE_DATA_DIR": str(root / "tfds"), "HPE_WORKDIR": str(root / "work"), "PYTHONUNBUFFERED": "1"}

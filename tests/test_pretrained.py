@@ -52,8 +52,9 @@ def assert_close(ours, ref, what, tol=1e-4):
 
 
 @pytest.fixture(scope="module")
-def hopenet50(tmp_path_factory):
-    d = tmp_path_factory.mktemp("hopenet50")
+def hopenet50(module_tmp):
+    d = module_tmp / "hopenet50"
+    d.mkdir()
     net = make_torch_resnet(50, hopenet=True, seed=0)
     sd = net.state_dict()
     zip_file = d / "hopenet_robust_alpha1.pkl"

@@ -40,8 +40,8 @@ def _export(path, seed: int):
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    root = tmp_path_factory.mktemp("robust")
+def world(module_tmp):
+    root = module_tmp
     exports = {"teacher": _export(root / "teacher" / "model", 1), "student": _export(root / "student" / "model", 2)}
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(shb.Builder, "SPLIT_SIZES", {"train": 1, "test": 12})

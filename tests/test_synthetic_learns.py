@@ -9,8 +9,8 @@ from hpe_jax.evaluate import mae_metrics
 from hpe_jax.train import enable_compilation_cache, run
 
 
-def test_training_on_synthetic_heads_beats_the_mean_predictor(tmp_path):
-    enable_compilation_cache(tmp_path / "jax_cache")
+def test_training_on_synthetic_heads_beats_the_mean_predictor(tmp_path, jax_cache_dir):
+    enable_compilation_cache(jax_cache_dir)
     # The standard clean set (3000 / 600), not the 256-example smoke set: on that one, 12 epochs landed
     # anywhere between 17.7 and 24.6 deg yaw depending on the (exact-to-tolerance) convolution path.
     cfg = get_config("smoke", data_dir=str(tmp_path / "tfds"), image_size=32, epochs=3, lr=1e-3, batch_size=32,

@@ -91,13 +91,13 @@ def test_interrupted_build_leaves_no_store(export, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def two_stage(tmp_path_factory):
+def two_stage(module_tmp, jax_cache_dir):
     """Teacher on clean smoke data, store, and students with beta = 0 and beta = 0.999."""
     from hpe_jax.lsr import ensure_store, student_config, teacher_stage
     from hpe_jax.train import enable_compilation_cache, run
 
-    root = tmp_path_factory.mktemp("lsr")
-    enable_compilation_cache(root / "jax_cache")
+    root = module_tmp
+    enable_compilation_cache(jax_cache_dir)
     base = get_config("smoke", data_dir=str(root / "tfds"), epochs=2, student_epochs=2)
     teacher = teacher_stage(base, root / "teacher", progress=False)
     store_dir = root / "store"
