@@ -18,7 +18,7 @@ def module_tmp(request, tmp_path_factory):
     """A directory for one test module's shared fixtures (sweeps, exports), removed when the module
     ends unless one of its tests failed. The suite writes ~7 GB in all (each finished cell keeps a
     142 MB ResNet-18 train state); removing it module by module, with pyproject's
-    ``tmp_path_retention_policy = "failed"`` for per-test directories, keeps the peak to ~2 GB, and
+    ``tmp_path_retention_policy = "failed"`` for per-test directories, keeps the peak to ~3 GB, and
     CI's disk has been seen nearly full."""
     path = tmp_path_factory.mktemp(request.module.__name__.rsplit(".", 1)[-1])
     failed_before = request.session.testsfailed
