@@ -84,12 +84,23 @@ PRETRAINED = "pretrained"  # <workdir>/pretrained/<key>/: the shared pretraining
 
 @dataclasses.dataclass(frozen=True)
 class Cell:
-    """One row of a sweep: ``overrides`` on the base config; ``student`` cells start from the teacher."""
+    """One row of a sweep: ``overrides`` on the base config; ``student`` cells start from the teacher.
+
+    ``preset_defaults[preset]``: this cell's settings under that preset, below the user's ``--set`` (e.g.
+    the training length each cell needs to reach its plateau); ``overrides`` (the swept value) always win.
+    """
 
     name: str
     label: str
     overrides: dict
     student: bool = False
+    preset_defaults: dict = dataclasses.field(default_factory=dict)
+
+    def config(self, base: Config, preset: str, user_overrides: dict, seed: int) -> Config:
+        """The cell's config: ``base`` (preset + the user's overrides), then its preset defaults the user
+        did not override, then its own overrides."""
+        defaults = {k: v for k, v in self.preset_defaults.get(preset, {}).items() if k not in user_overrides}
+        return base.replace(seed=seed, **defaults, **self.overrides).validate()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,7 +212,7 @@ def plan(sweep: Sweep, preset: str, workdir, *, seeds: Sequence[int] = (0,), onl
         if only and cell.name not in only:
             continue
         for seed in seeds:
-            cfg = base.replace(seed=seed, **cell.overrides).validate()
+            cfg = cell.config(base, preset, overrides or {}, seed)
             cells.append(PlannedCell(cell, seed, cfg, seed_dir(root, cell.name, seed)))
     return base, cells
 

@@ -7,7 +7,8 @@ plot of average MAE per level (``tables/severity_<dataset>.png``).
 
 import sys
 
-from experiments.grid import Cell, Sweep
+from experiments.beta_sweep import beta_cell
+from experiments.grid import Sweep
 from experiments.grid import main as grid_main
 from hpe_jax.data.datasets import DatasetRef
 
@@ -22,7 +23,7 @@ SWEEP = Sweep(
     name="severity_sweep",
     description="teacher vs the best LSR student (beta = 0.999) on spoon occlusion levels 1-6",
     param="beta",
-    cells=(Cell("lsr_beta_0.999", "LSR (β = 0.999)", {"beta": 0.999}, student=True),),
+    cells=(beta_cell(0.999, "lsr_beta_0.999", "LSR (β = 0.999)"),),
     uses_teacher=True,
     teacher_row=True,
     eval_sets=spoon_sets,

@@ -33,6 +33,7 @@ from hpe_jax.data.crops import EVAL_MARGINS, crop_resize, loosen_box
 from hpe_jax.data.datasets import DatasetRef, open_source
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import Loader, SubsetSource, as_str
+from hpe_jax.evaluate import combined_average
 from hpe_jax.inference import ExportRunner  # also called from here by the notebooks
 from hpe_jax.paths import default_data_dir
 from hpe_jax.results import (  # markdown_table: likewise
@@ -43,6 +44,7 @@ from hpe_jax.results import (  # markdown_table: likewise
     set_kind,
     severity_levels,
 )
+from hpe_jax.train import read_jsonl
 from hpe_jax.uncertainty import BinUncertainty
 
 ANGLES = ("yaw", "pitch", "roll", "mean")
@@ -130,6 +132,75 @@ def model_dir(root, cell: str) -> Path:
     raise FileNotFoundError(
         f"{root / cell}: no finished model export: run `{sweep_command(root.name, [cell])} --workdir {root.parent}` first"
     )
+
+
+# ---------------------------------------------------------------------------------------------------
+# Training curves: the per-epoch evaluation in each run's metrics.jsonl (``eval_every_epochs``).
+
+
+def epoch_curve(log) -> dict:
+    """One run's evaluation after each epoch, from its training log: ``{"epochs", "occluded", "clean",
+    "combined"}`` (average MAE on the first occluded / clean pair of its evaluation sets; combined as in the
+    paper's tables). Empty lists when the run evaluated no pair during training."""
+    out = {"epochs": [], "occluded": [], "clean": [], "combined": []}
+    finished_epoch = 0  # training-window rows carry the 0-based epoch of their last step
+    for row in read_jsonl(Path(log)):
+        if "eval" not in row:
+            if "epoch" in row:
+                finished_epoch = int(row["epoch"]) + 1
+            continue
+        pairs, _ = pair_sets(row["eval"])
+        if not pairs:
+            continue
+        _, occ, clean = pairs[0]
+        out["epochs"].append(finished_epoch)
+        out["occluded"].append(float(row["eval"][occ]["mean"]))
+        out["clean"].append(float(row["eval"][clean]["mean"]))
+        out["combined"].append(float(combined_average(row["eval"][occ], row["eval"][clean])["mean"]))
+    return out
+
+
+def training_logs(root) -> list[tuple[str, int | None, Path]]:
+    """``(name, seed, metrics.jsonl)`` of every training run behind a sweep's rows: the teacher (its own
+    stage, or the shared pretraining stage it is a copy of; an imported teacher has none) and each cell's
+    seeds, whether finished or still running."""
+    root = Path(root)
+    runs = []
+    teacher = root / TEACHER_CELL / "metrics.json"
+    if teacher.is_file():
+        rec = json.loads(teacher.read_text())
+        stage = Path(rec["pretrained_dir"]) if rec.get("pretrained_dir") else root / TEACHER_CELL
+        runs.append((TEACHER_LABEL, rec.get("seed"), stage / "metrics.jsonl"))
+    runs += [(c["label"], c.get("seed"), root / c["dir"] / "metrics.jsonl") for c in read_plan(root)["cells"]]
+    return [r for r in runs if r[2].is_file()]
+
+
+def epoch_curves(root) -> list[dict]:
+    """:func:`epoch_curve` of every run of a sweep that evaluated during training, with ``name``, ``seed``
+    and ``label`` (the name, with the seed where the sweep ran several)."""
+    curves = [{"name": name, "seed": seed, **epoch_curve(log)} for name, seed, log in training_logs(root)]
+    curves = [c for c in curves if c["epochs"]]
+    seeds = {}
+    for c in curves:
+        seeds.setdefault(c["name"], set()).add(c["seed"])
+    for c in curves:
+        c["label"] = f"{c['name']}, seed {c['seed']}" if len(seeds[c["name"]]) > 1 else c["name"]
+    return curves
+
+
+def epoch_table(curves: Sequence[dict]) -> tuple[list[dict], list[str]]:
+    """``(rows, columns)``: each run's combined average after every epoch, and the relative change of its
+    last epoch (the plateau check: a run at its plateau barely moves)."""
+    epochs = sorted({e for c in curves for e in c["epochs"]})
+    columns = ["run", *[f"epoch {e}" for e in epochs], "last epoch change %"]
+    rows = []
+    for c in curves:
+        row = {"run": c["label"]}
+        row.update({f"epoch {e}": v for e, v in zip(c["epochs"], c["combined"])})
+        v = c["combined"]
+        row["last epoch change %"] = 100.0 * (v[-1] - v[-2]) / v[-2] if len(v) > 1 else None
+        rows.append(row)
+    return rows, columns
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -257,10 +257,11 @@ PRESETS: dict[str, Config] = {
     # shared pretraining stage (4 epochs on the clean set), then 1 epoch per cell, cosine schedules.
     "default": Config(image_size=32, lr_schedule="cosine", pretrain_epochs=4, epochs=1, student_epochs=1,
                       eval_every_epochs=1),
-    # Seconds-scale runs for tests and CI.
+    # Seconds-scale runs for tests and CI (evaluated after every epoch, as the default: at 1 epoch that
+    # evaluation is the final one, so it costs nothing).
     "smoke": Config(
         preset="smoke", image_size=32, batch_size=16, epochs=1, student_epochs=1, log_every_steps=4,
-        checkpoint_every_steps=4,
+        checkpoint_every_steps=4, eval_every_epochs=1,
         train_sets=("synthetic_heads/occluded_smoke:train",), clean_train_set="synthetic_heads/clean_smoke:train",
         eval_sets=("synthetic_heads/occluded_smoke:test", "synthetic_heads/clean_smoke:test"),
     ),

@@ -72,6 +72,19 @@ def param_curves(curves: Sequence[dict], ax=None, title: str = ""):
     return fig
 
 
+def epoch_curves(curves: Sequence[dict], ax=None, title: str = "", key: str = "combined"):
+    """Average MAE after each training epoch, one line per run (:func:`hpe_jax.analysis.epoch_curves`)."""
+    fig, ax = _axes(ax, (5, 3.2))
+    for c in curves:
+        ax.plot(c["epochs"], c[key], marker="o", label=c["label"])
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(f"{key} average MAE (deg)")
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def tsne_scatter(xy: np.ndarray, yaw, ax=None, title: str = "", edges: Sequence[float] = YAW_EDGES):
     """A 2-D map coloured by yaw range (the paper's Figs. 9-10)."""
     fig, ax = _axes(ax, (4, 4))

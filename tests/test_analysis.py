@@ -215,6 +215,50 @@ def test_compare_runs_matches_methods_by_label(tmp_path):
     assert "| β = 0.5 | " in md and "–" in md
 
 
+def write_log(path, evals, steps_per_epoch=3, final=True, per_epoch=True):
+    """A training log as hpe_jax.train.fit writes it: training windows every 2 steps and at epoch ends
+    (0-based epoch of their last step), an ``eval`` row after each epoch in ``evals`` ((occluded, clean)
+    average MAEs) unless not ``per_epoch``, and the final per-set rows unless not ``final``."""
+    rows, step = [], 0
+    for occ, clean in evals:
+        for _ in range(steps_per_epoch):
+            step += 1
+            if step % 2 == 0 or step % steps_per_epoch == 0:
+                rows.append({"step": step, "epoch": (step - 1) // steps_per_epoch, "loss": 1.0})
+        ev = metrics(occ - 1, clean - 1)["eval"]  # metrics() gives mean = value + 1
+        if per_epoch:
+            rows.append({"step": step, "eval": ev})
+    if final:
+        rows += [{"step": step, "eval_set": s, **m} for s, m in ev.items()]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_epoch_curves_read_every_run_after_each_epoch_and_the_teacher_from_its_pretraining(tmp_path, agg):
+    root = write_fake_sweep(tmp_path, values=(0.0, 0.999), seeds=(0, 1))
+    pre = tmp_path / "pretrained" / "abc"
+    write_log(pre / "metrics.jsonl", [(14.0, 12.0), (13.0, 11.0), (12.6, 11.2)])
+    rec = json.loads((root / "teacher" / "metrics.json").read_text())
+    (root / "teacher" / "metrics.json").write_text(json.dumps({**rec, "pretrained_dir": str(pre)}))
+    write_log(root / "beta_0.999" / "seed_0" / "metrics.jsonl", [(11.0, 10.0), (9.0, 8.0)], steps_per_epoch=4)
+    write_log(root / "beta_0.999" / "seed_1" / "metrics.jsonl", [(11.5, 10.5)], final=False)  # still running
+    write_log(root / "beta_0" / "seed_0" / "metrics.jsonl", [(9.0, 8.0)], per_epoch=False)  # none during training
+    curves = analysis.epoch_curves(root)
+    by = {c["label"]: c for c in curves}
+    assert sorted(by) == ["Teacher (Hopenet, clean-trained)", "β = 0.999, seed 0", "β = 0.999, seed 1"]
+    t = by["Teacher (Hopenet, clean-trained)"]
+    assert t["epochs"] == [1, 2, 3] and t["occluded"] == [14.0, 13.0, 12.6] and t["clean"] == [12.0, 11.0, 11.2]
+    assert t["combined"] == pytest.approx([13.0, 12.0, 11.9])
+    assert by["β = 0.999, seed 0"]["epochs"] == [1, 2] and by["β = 0.999, seed 1"]["combined"] == [11.0]
+    rows, columns = analysis.epoch_table(curves)
+    assert columns == ["run", "epoch 1", "epoch 2", "epoch 3", "last epoch change %"]
+    first = rows[0]
+    assert first["epoch 3"] == pytest.approx(11.9) and first["last epoch change %"] == pytest.approx(-100 * 0.1 / 12)
+    assert rows[2]["last epoch change %"] is None and "epoch 2" not in rows[2]
+    fig = plotting.epoch_curves(curves)
+    assert [tuple(line.get_xdata()) for line in fig.axes[0].get_lines()] == [(1, 2, 3), (1, 2), (1,)]
+
+
 def test_missing_results_name_the_command_that_creates_them(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"python -m experiments\.beta_sweep"):
         analysis.sweep_dir(tmp_path, "beta_sweep")

@@ -19,7 +19,8 @@ SWEEPS = (  # the cells the notebooks read (beta_sweep and severity_sweep also t
 )
 # What each executed notebook must show: text in its outputs and at least this many figures.
 EXPECTED = {
-    "01_results": (["| α = 1 |", "| β = 0.999 |", "Teacher (Hopenet, clean-trained)", "delta_mean"], 6),
+    "01_results": (["| α = 1 |", "| β = 0.999 |", "Teacher (Hopenet, clean-trained)", "delta_mean",
+                    "| run | epoch 1 | last epoch change % |"], 8),
     "02_latent_space": (["student_occ_vs_teacher_clean", "| student, occluded | 96 |"], 1),
     "03_occlusion_severity": (["L6 (", "LSR (β = 0.999)", "| Teacher (Hopenet, clean-trained) | 6 |", "rho_entropy",
                               "| LSR (β = 0.999) | L6 |"], 3),

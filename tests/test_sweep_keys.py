@@ -258,3 +258,24 @@ def test_a_sweep_on_other_sets_reuses_the_pretrained_stage_and_evaluates_its_exp
     evaluated.clear()  # a second run finds the evaluated row done
     grid.run_sweep(SEVERITY, "smoke", tmp_path, overrides={"pretrain_epochs": 2}, progress=False, out=lines.append)
     assert evaluated == []
+
+
+def test_default_beta_students_train_to_their_plateau_unless_set_says_otherwise(fake, tmp_path):
+    from experiments.beta_sweep import DEFAULT_STUDENT_EPOCHS
+    from experiments.severity_sweep import SWEEP as SEVERITY
+
+    grid.run_sweep(BETA, "default", tmp_path / "a", progress=False, out=lambda _: None)
+    epochs = {c.beta: c.epochs for d, c in fake if d.name == "seed_0"}
+    assert epochs == DEFAULT_STUDENT_EPOCHS and len(set(epochs.values())) > 1
+    (pre,) = [c for d, c in fake if d.parent.name == "pretrained"]
+    assert pre.epochs == get_config("default").pretrain_epochs  # the teacher is no cell: untouched
+
+    # --set wins over the cells' plateau lengths; the swept value stays the cell's own.
+    _, cells = grid.plan(BETA, "default", tmp_path / "b", overrides={"student_epochs": 3, "beta": 0.7})
+    assert {(pc.config.student_epochs, pc.config.beta) for pc in cells} == {(3, b) for b in DEFAULT_STUDENT_EPOCHS}
+    # Other presets keep their own length (smoke: tests; paper: 25 epochs for every cell).
+    for preset in ("smoke", "paper"):
+        _, cells = grid.plan(BETA, preset, tmp_path / "c", overrides={"lr_mult_stem": 1.0})  # paper: no weights here
+        assert {pc.config.student_epochs for pc in cells} == {grid.PRESETS[preset].student_epochs}
+    _, (cell,) = grid.plan(SEVERITY, "default", tmp_path / "d")
+    assert cell.config.student_epochs == DEFAULT_STUDENT_EPOCHS[0.999]
