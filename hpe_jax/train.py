@@ -8,8 +8,8 @@ BatchNorm: ``bn_mode="train"`` (default) normalises with batch statistics and up
 statistics, as a PyTorch model in ``train()`` mode; ``bn_mode="frozen"`` uses and keeps the running
 statistics (a BN left in eval mode while fine-tuning, the behaviour of code that forgets ``train()``);
 ``bn_mode="hopenet"`` freezes the residual blocks' BNs only (:func:`hpe_jax.model.bn_use_for`).
-Non-finite losses never reach a checkpoint: the step keeps the previous state when the loss is not
-finite, and the loop stops with a clear message at the next check.
+Non-finite losses never reach a checkpoint: the step flags them, and the loop checks the flags of every
+window before it saves and stops with a clear message at the first one.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -88,16 +88,47 @@ def param_labels(params):
 LR_SCHEDULES = ("constant", "cosine")
 
 
-def lr_schedule(cfg: Config, base_lr: float, total_steps: int | None) -> optax.ScalarOrSchedule:
-    """``base_lr`` constant, or warm-up + cosine decay to 0 over ``total_steps`` (``cfg.lr_schedule``)."""
+class RunScheduleState(NamedTuple):
+    """The step count and the schedule's length, as state: a compile-time length would give every run
+    length its own compiled train step (a sweep whose cells train for different epochs compiles once)."""
+
+    count: jax.Array  # updates applied so far
+    warmup: jax.Array  # steps of linear warm-up from 0
+    decay: jax.Array  # the schedule's length, warm-up included (>= warmup + 1)
+
+
+def warmup_cosine_lr(peak: float, count, warmup, decay):
+    """``optax.warmup_cosine_decay_schedule(0, peak, warmup, decay, end_value=0)(count)``, the same float
+    operations, with ``warmup`` and ``decay`` traced."""
+    warm = (0.0 - peak) * (1 - jnp.clip(count, 0, warmup) / jnp.maximum(warmup, 1)) + peak
+    t = jnp.minimum(count - warmup, (decay - warmup).astype(jnp.float32))
+    cosine = peak * (0.5 * (1 + jnp.cos(jnp.pi * t / (decay - warmup).astype(jnp.float32))))
+    return jnp.where(count < warmup, warm, cosine)
+
+
+def scale_by_run_schedule(cfg: Config, base_lr: float, total_steps: int | None) -> optax.GradientTransformation:
+    """Updates times ``-lr(step)``: ``base_lr`` constant, or warm-up + cosine decay to 0 over
+    ``total_steps`` (``cfg.lr_schedule``), the length held in the optimizer state."""
     if cfg.lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {cfg.lr_schedule!r}")
     if cfg.lr_schedule == "constant":
-        return base_lr
+        return optax.scale_by_learning_rate(base_lr)
     if not total_steps or total_steps < 1:
         raise ValueError(f"lr_schedule={cfg.lr_schedule!r} needs the run's total steps, got {total_steps!r}")
     warmup = int(round(cfg.warmup_frac * total_steps))
-    return optax.warmup_cosine_decay_schedule(0.0, base_lr, warmup, max(total_steps, warmup + 1), end_value=0.0)
+
+    def init(params):
+        del params
+        return RunScheduleState(jnp.zeros([], jnp.int32), jnp.asarray(warmup, jnp.int32),
+                                jnp.asarray(max(total_steps, warmup + 1), jnp.int32))
+
+    def update(updates, state, params=None):
+        del params
+        lr = warmup_cosine_lr(base_lr, state.count, state.warmup, state.decay)
+        updates = jax.tree.map(lambda u: jnp.array(-lr, dtype=u.dtype) * u, updates)
+        return updates, state._replace(count=optax.safe_int32_increment(state.count))
+
+    return optax.GradientTransformation(init, update)
 
 
 def make_optimizer(cfg: Config, params, total_steps: int | None = None) -> optax.GradientTransformation:
@@ -106,7 +137,8 @@ def make_optimizer(cfg: Config, params, total_steps: int | None = None) -> optax
     ``total_steps`` (the run's length) is needed by ``lr_schedule="cosine"`` only.
     """
     mults = {"stem": cfg.lr_mult_stem, "stages": cfg.lr_mult_stages, "heads": cfg.lr_mult_heads}
-    transforms = {g: optax.set_to_zero() if m == 0 else optax.adam(lr_schedule(cfg, cfg.lr * m, total_steps))
+    transforms = {g: optax.set_to_zero() if m == 0 else
+                  optax.chain(optax.scale_by_adam(), scale_by_run_schedule(cfg, cfg.lr * m, total_steps))
                   for g, m in mults.items()}
     return optax.multi_transform(transforms, param_labels(params))
 
@@ -243,11 +275,10 @@ class Trainer:
         (loss, (terms, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = self.tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        finite = jnp.isfinite(loss)
         new = state.replace(step=state.step + 1, params=params, batch_stats=new_stats, opt_state=opt_state)
-        # A non-finite loss leaves the state as it was (the loop stops at its next check).
-        new = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, state.replace(step=state.step + 1))
-        metrics = dict(terms, loss=loss, nonfinite=(~finite).astype(jnp.int32))
+        # A non-finite loss is flagged, not masked (a select over the whole state cost 5-8% of the step
+        # at 32 px): the loop checks every window before it checkpoints and stops at the first one.
+        metrics = dict(terms, loss=loss, nonfinite=(~jnp.isfinite(loss)).astype(jnp.int32))
         return new, metrics
 
     def train_step(self, state: TrainState, batch: dict):

@@ -224,6 +224,32 @@ def test_cosine_schedule_warms_up_decays_to_zero_and_keeps_group_multipliers():
     np.testing.assert_allclose(np.abs(updates["layer1"]["kernel"]).max(), 1e-3, rtol=1e-4)
 
 
+@pytest.mark.parametrize("total, warmup_frac", [(93, 0.05), (372, 0.05), (10, 0.2), (7, 0.0), (1, 0.05)])
+def test_the_traced_schedule_is_optaxs_warmup_cosine(total, warmup_frac):
+    import optax
+
+    from hpe_jax.train import warmup_cosine_lr
+
+    warmup = int(round(warmup_frac * total))
+    ref = optax.warmup_cosine_decay_schedule(0.0, 3e-4, warmup, max(total, warmup + 1), end_value=0.0)
+    counts = np.arange(total + 3, dtype=np.int32)
+    got = jax.jit(jax.vmap(warmup_cosine_lr, in_axes=(None, 0, None, None)), static_argnums=0)(
+        3e-4, counts, np.int32(warmup), np.int32(max(total, warmup + 1)))
+    np.testing.assert_allclose(got, [float(ref(c)) for c in counts], rtol=1e-6, atol=1e-6 * 3e-4)  # float32 rounding
+
+
+def test_runs_of_any_length_share_one_compiled_train_step():
+    cfg = get_config("smoke", lr_schedule="cosine")
+    programs = []
+    for total in (4, 40):
+        tr = Trainer(cfg, total_steps=total)
+        state = tr.init_state()
+        batch = tr.shard_batch(fixed_batch(cfg))
+        programs.append(tr._train_step.lower(state, batch, tr._hyper).as_text())
+        assert int(state.opt_state.inner_states["stages"].inner_state[1].decay) == total
+    assert programs[0] == programs[1]
+
+
 def test_schedule_needs_the_runs_length(tmp_path):
     cfg = get_config("smoke", lr_schedule="cosine")
     params = {"layer1": {"kernel": np.zeros(3, np.float32)}}
