@@ -98,8 +98,8 @@ class RunScheduleState(NamedTuple):
 
 
 def warmup_cosine_lr(peak: float, count, warmup, decay):
-    """``optax.warmup_cosine_decay_schedule(0, peak, warmup, decay, end_value=0)(count)``, the same float
-    operations, with ``warmup`` and ``decay`` traced."""
+    """``optax.warmup_cosine_decay_schedule(0, peak, warmup, decay, end_value=0)(count)``'s formula with
+    ``warmup`` and ``decay`` traced (equal to float32 rounding: XLA no longer folds them as constants)."""
     warm = (0.0 - peak) * (1 - jnp.clip(count, 0, warmup) / jnp.maximum(warmup, 1)) + peak
     t = jnp.minimum(count - warmup, (decay - warmup).astype(jnp.float32))
     cosine = peak * (0.5 * (1 + jnp.cos(jnp.pi * t / (decay - warmup).astype(jnp.float32))))
