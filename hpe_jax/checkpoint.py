@@ -85,10 +85,18 @@ class TrainCheckpoints:
         step = (mngr.best_step() if best else mngr.latest_step()) if step is None else step
         if step is None:
             raise CheckpointError(f"{self.directory}: no checkpoint to restore")
-        out = mngr.restore(
-            step,
-            args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(abstract_state)), meta=ocp.args.JsonRestore()),
-        )
+        try:
+            out = mngr.restore(
+                step,
+                args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(abstract_state)), meta=ocp.args.JsonRestore()),
+            )
+        except ValueError as e:
+            if "tree structures do not match" not in str(e):
+                raise
+            raise CheckpointError(
+                f"{self.directory}: checkpoint {step} holds a train state of another structure (saved by another "
+                f"version of hpe_jax, e.g. before the lr schedule's length moved into the optimizer state); "
+                f"move {self.directory} aside to train this run from the start") from None
         return out["state"], out["meta"]
 
     def close(self):

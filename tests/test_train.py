@@ -224,6 +224,25 @@ def test_cosine_schedule_warms_up_decays_to_zero_and_keeps_group_multipliers():
     np.testing.assert_allclose(np.abs(updates["layer1"]["kernel"]).max(), 1e-3, rtol=1e-4)
 
 
+def test_a_checkpoint_of_another_state_structure_is_one_clear_error(tmp_path):
+    import optax
+
+    from hpe_jax.train import param_labels
+
+    cfg = get_config("smoke", lr_schedule="cosine")
+    tr = Trainer(cfg, total_steps=10)
+    state = tr.init_state()
+    # The previous version's optimizer: optax.adam with the schedule's length as a constant.
+    old_tx = optax.multi_transform({g: optax.adam(optax.warmup_cosine_decay_schedule(0.0, 1e-3, 1, 10))
+                                    for g in ("stem", "stages", "heads")}, param_labels(state.params))
+    ck = ckpt_lib.TrainCheckpoints(tmp_path / "checkpoints")
+    ck.save(1, state.replace(opt_state=old_tx.init(state.params)), {"step": 1})
+    ck.close()
+    with pytest.raises(ckpt_lib.CheckpointError, match=r"checkpoint 1 holds a train state of another structure.*move .* aside") as e:
+        ckpt_lib.TrainCheckpoints(tmp_path / "checkpoints").restore(tr.init_state())
+    assert "\n" not in str(e.value)
+
+
 @pytest.mark.parametrize("total, warmup_frac", [(93, 0.05), (372, 0.05), (10, 0.2), (7, 0.0), (1, 0.05)])
 def test_the_traced_schedule_is_optaxs_warmup_cosine(total, warmup_frac):
     import optax
