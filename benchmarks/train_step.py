@@ -1,13 +1,26 @@
 """Model-only training step, JAX vs PyTorch (CPU): images/s for depth x resolution x batch x conv path x dtype.
 
     python -m benchmarks.train_step [--depths 18,50] [--sizes 64,224] [--batches 32]
-        [--conv-paths im2col,lax] [--dtypes float32] [--steps 5] [--windows 3] [--no-torch] [--json PATH]
+        [--conv-paths im2col,lax] [--dtypes float32] [--stem frozen|trained] [--steps 5] [--windows 3]
+        [--no-torch] [--json PATH]
 
 JAX: :class:`hpe_jax.train.Trainer`'s jitted step (donated state, default config: Adam with Hopenet's
-groups — stem frozen, heads at 5x — loss CE + alpha * MSE of the expected angle, BatchNorm in train
-mode) on a fixed random uint8 batch already on the device. PyTorch: the same ResNet + three 66-bin
-heads (``benchmarks.torch_resnet``), the same groups, loss, batch and normalisation, ``torch.set_num_threads(cores)``.
-Neither side syncs with the host inside a timed window. ``ratio`` = JAX / PyTorch images/s.
+groups — heads at 5x — loss CE + alpha * MSE of the expected angle, BatchNorm in train mode) on a
+fixed random uint8 batch already on the device. PyTorch: the same ResNet + three 66-bin heads
+(``benchmarks.torch_resnet``), the same groups, loss, batch and normalisation,
+``torch.set_num_threads(cores)``. Neither side syncs with the host inside a timed window.
+``ratio`` = JAX / PyTorch images/s.
+
+Each framework runs in a process of its own (``--isolation process``, the default), its windows
+still taken in turn with the other's: in one process, glibc's dynamic mmap threshold, raised by
+PyTorch's frees of large buffers, moves JAX's later allocations onto the heap, and that alone
+changed both figures (measured, ResNet-50 / 224 px, batch 32, JAX 4.6 -> 4.1 img/s after PyTorch's
+first step, PyTorch 4.6 -> 5.2 after JAX's; with a fixed ``glibc.malloc.mmap_threshold`` JAX kept
+4.57). ``--isolation none`` runs both in this process, as before 2026-12-18.
+
+``--stem frozen`` (the default: Hopenet's and the paper's groups, and the setting the README's
+PyTorch yardstick was measured with) gives the stem lr 0 on both sides, so neither computes any
+gradient below ``layer1``; ``--stem trained`` trains it on both (the ``default`` preset's cells).
 
 ``--pairs 18x64,50x224`` measures just those (depth, size) points instead of the full product.
 """
@@ -16,13 +29,15 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import multiprocessing
 import time
+import traceback
 
 import numpy as np
 
 from benchmarks.common import block, parse_int_list, parse_str_list, rate, report, usable_cores
 
-COLUMNS = ("backend", "depth", "size", "batch", "dtype", "conv_path", "images_per_s", "ms_per_step",
+COLUMNS = ("backend", "depth", "size", "batch", "dtype", "conv_path", "stem", "isolation", "images_per_s", "ms_per_step",
            "compile_s", "ratio_jax_torch")
 
 
@@ -40,17 +55,37 @@ def random_batch(batch: int, size: int, seed: int = 0) -> dict:
 # JAX
 
 
-def jax_runner(depth: int, size: int, batch: int, conv_path: str, dtype: str):
+STEMS = ("frozen", "trained")
+
+
+def frozen_stem_overrides(depth: int, workdir) -> dict:
+    """Config overrides for an lr-0 stem: the config demands weights to start from (a random stem would
+    stay random), so the seed-0 model is exported into ``workdir`` and named as ``init_checkpoint``."""
+    from hpe_jax.checkpoint import export_model
+    from hpe_jax.model import create_model
+    from hpe_jax.train import split_model
+
+    _, params, batch_stats = split_model(create_model(depth, conv_path="lax"))
+    path = export_model(f"{workdir}/init_r{depth}", params, batch_stats, {"depth": depth, "angle_mode": "centre"})
+    return {"lr_mult_stem": 0.0, "init_checkpoint": str(path)}
+
+
+def jax_runner(depth: int, size: int, batch: int, conv_path: str, dtype: str, *, stem: str = "frozen"):
     """``(run(n_steps), row)``: compiled JAX train step on a device batch; ``row`` has its settings."""
+    import tempfile
+
     import jax
 
     from hpe_jax.configs import get_config
     from hpe_jax.model import resolve_conv_path
     from hpe_jax.train import Trainer
 
-    cfg = get_config("default", lr_schedule="constant", depth=depth, image_size=size, batch_size=batch, conv_path=conv_path, dtype=dtype)
-    trainer = Trainer(cfg)
-    holder = {"state": trainer.init_state()}
+    cfg = get_config("default", lr_schedule="constant", depth=depth, image_size=size, batch_size=batch,
+                     conv_path=conv_path, dtype=dtype)
+    with tempfile.TemporaryDirectory(prefix="hpe_bench_") as workdir:  # the weights are read at init
+        trainer = Trainer(cfg.replace(**frozen_stem_overrides(depth, workdir)) if stem == "frozen" else cfg)
+        state = trainer.init_state()
+    holder = {"state": state}
     dev_batch = trainer.shard_batch(random_batch(batch, size))
 
     def run(n):
@@ -63,7 +98,7 @@ def jax_runner(depth: int, size: int, batch: int, conv_path: str, dtype: str):
     t = time.perf_counter()
     run(1)  # compile + first step
     row = {"backend": f"jax-{jax.default_backend()}", "depth": depth, "size": size, "batch": batch, "dtype": dtype,
-           "conv_path": resolve_conv_path(conv_path), "compile_s": round(time.perf_counter() - t, 1)}
+           "conv_path": resolve_conv_path(conv_path), "stem": stem, "compile_s": round(time.perf_counter() - t, 1)}
     return run, row
 
 
@@ -81,7 +116,7 @@ def torch_model(depth: int):
 
 
 def torch_runner(depth: int, size: int, batch: int, dtype: str, *, channels_last: bool = False,
-                 threads: int | None = None):
+                 threads: int | None = None, stem: str = "frozen"):
     """``(run(n_steps), row)`` for the same step in PyTorch."""
     import torch
 
@@ -99,13 +134,16 @@ def torch_runner(depth: int, size: int, batch: int, dtype: str, *, channels_last
     model = torch_model(depth).train()
     fmt = torch.channels_last if channels_last else torch.contiguous_format
     model = model.to(memory_format=fmt)
-    # Hopenet's groups, as the JAX default config: stem frozen (lr 0 -> no weight gradient), heads at 5x.
-    stem = list(model.conv1.parameters()) + list(model.bn1.parameters())
-    for p in stem:
-        p.requires_grad_(False)
+    # The JAX side's groups: heads at 5x; the stem frozen (no gradient below layer1) or at the stages' lr.
+    stem_params = list(model.conv1.parameters()) + list(model.bn1.parameters())
+    for p in stem_params:
+        p.requires_grad_(stem == "trained")
     heads = [p for n, p in model.named_parameters() if n.startswith("fc_")]
     stages = [p for n, p in model.named_parameters() if n.startswith("layer")]
-    opt = torch.optim.Adam([{"params": stages, "lr": cfg.lr}, {"params": heads, "lr": cfg.lr * cfg.lr_mult_heads}])
+    groups = [{"params": stages, "lr": cfg.lr}, {"params": heads, "lr": cfg.lr * cfg.lr_mult_heads}]
+    if stem == "trained":
+        groups.append({"params": stem_params, "lr": cfg.lr * cfg.lr_mult_stem})
+    opt = torch.optim.Adam(groups)
     b = random_batch(batch, size)
     images = torch.from_numpy(b["image"])
     angles = torch.from_numpy(b["angles"])
@@ -137,7 +175,7 @@ def torch_runner(depth: int, size: int, batch: int, dtype: str, *, channels_last
     t = time.perf_counter()
     run(1)
     row = {"backend": "torch-cpu", "depth": depth, "size": size, "batch": batch, "dtype": dtype,
-           "conv_path": "channels_last" if channels_last else "nchw", "compile_s": round(time.perf_counter() - t, 1),
+           "conv_path": "channels_last" if channels_last else "nchw", "stem": stem, "compile_s": round(time.perf_counter() - t, 1),
            "threads": torch.get_num_threads()}
     return run, row
 
@@ -165,6 +203,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batches", type=parse_int_list, default=[32])
     p.add_argument("--conv-paths", type=parse_str_list, default=["auto"])
     p.add_argument("--dtypes", type=parse_str_list, default=["float32"])
+    p.add_argument("--stem", choices=STEMS, default="frozen",
+                   help="frozen: lr 0 on both sides, as Hopenet and the paper (default); trained: both train it")
+    p.add_argument("--isolation", choices=("process", "none"), default="process",
+                   help="process: each framework in a process of its own (default); none: all in this one")
     p.add_argument("--steps", type=int, default=5, help="steps per timed window")
     p.add_argument("--windows", type=int, default=3)
     p.add_argument("--no-torch", action="store_true")
@@ -188,18 +230,85 @@ def measure_interleaved(runners: list, steps: int, windows: int) -> list[list[fl
     return secs
 
 
+def _serve(conn, make, kwargs):
+    """Child process of :class:`RunnerProcess`: build the runner, then run windows on request."""
+    try:
+        run, row = make(**kwargs)
+        conn.send(("ready", row))
+        while (n := conn.recv()) is not None:
+            run(n)
+            conn.send(("done", None))
+    except Exception:  # the parent re-raises it with the child's traceback
+        conn.send(("error", traceback.format_exc()))
+    finally:
+        conn.close()
+
+
+class RunnerProcess:
+    """A runner built and run in a spawned process of its own; ``run(n)`` blocks until its window ends."""
+
+    def __init__(self, make, **kwargs):
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, make, kwargs), daemon=True)
+        self._proc.start()
+        child.close()
+        self.row = self._reply()
+
+    def _reply(self):
+        kind, value = self._conn.recv()
+        if kind == "error":
+            self.close()
+            raise RuntimeError(f"benchmark runner process failed:\n{value}")
+        return value
+
+    def run(self, n: int):
+        self._conn.send(n)
+        self._reply()
+
+    def close(self):
+        if self._proc.is_alive():
+            try:
+                self._conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+            self._proc.join(timeout=30)
+        if self._proc.is_alive():
+            self._proc.kill()
+
+
+def build_runners(args, depth, size, batch, dtype) -> list:
+    """``(run, row, close)`` for PyTorch (unless ``--no-torch``) and each JAX conv path."""
+    specs = []
+    if not args.no_torch:
+        specs.append((torch_runner, dict(depth=depth, size=size, batch=batch, dtype=dtype,
+                                         channels_last=args.torch_channels_last, stem=args.stem)))
+    specs += [(jax_runner, dict(depth=depth, size=size, batch=batch, conv_path=cp, dtype=dtype, stem=args.stem))
+              for cp in args.conv_paths]
+    runners = []
+    for make, kwargs in specs:
+        if args.isolation == "process":
+            proc = RunnerProcess(make, **kwargs)
+            runners.append((proc.run, dict(proc.row, isolation="process"), proc.close))
+        else:
+            run, row = make(**kwargs)
+            runners.append((run, dict(row, isolation="none"), lambda: None))
+    return runners
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     pairs = args.pairs or list(itertools.product(args.depths, args.sizes))
     rows = []
     for (depth, size), batch, dtype in itertools.product(pairs, args.batches, args.dtypes):
-        runners = []
-        if not args.no_torch:
-            runners.append(torch_runner(depth, size, batch, dtype, channels_last=args.torch_channels_last))
-        runners += [jax_runner(depth, size, batch, cp, dtype) for cp in args.conv_paths]
-        secs = measure_interleaved([r for r, _ in runners], args.steps, args.windows)
+        runners = build_runners(args, depth, size, batch, dtype)
+        try:
+            secs = measure_interleaved([run for run, _, _ in runners], args.steps, args.windows)
+        finally:
+            for _, _, close in runners:
+                close()
         group = []
-        for (_, row), s in zip(runners, secs):
+        for (_, row, _), s in zip(runners, secs):
             r = rate(args.steps * batch, s)
             row.update(images_per_s=r["per_s"], best_images_per_s=r["best_per_s"],
                        ms_per_step=round(1e3 * batch / r["per_s"], 1), steps_per_window=args.steps,

@@ -21,12 +21,12 @@ Convolution paths (same parameters, same results):
   a matmul. XLA:CPU's convolution (and especially its gradient) is pathological on small feature maps:
   measured on a 2-core machine, a 3x3 conv on 2x2 maps with 512 channels took 895 ms at batch 32 versus
   2.9 ms as im2col + matmul.
-- ``"patch_grad"``: lax's forward and input gradient, the weight gradient as one matmul over patches
-  (:func:`conv_patch_grad`, a custom VJP). Measured slower than the best of the others on every
-  ResNet-18/50 layer here; kept to re-measure on other machines (``benchmarks.conv_layers``).
-- ``"hybrid"``: per convolution, whichever path is fastest on XLA:CPU (:func:`hybrid_path`): ``lax``
-  for the 7x7 stem and 3x3 stride-1 convs on maps of >= 8 px, ``im2col`` for stride-2 3x3 convs and
-  the small maps, a plain matmul for every 1x1 conv.
+- ``"patch_grad"``: lax's forward and input gradient, the weight gradient as one 2-D matmul per
+  kernel tap (:func:`conv_patch_grad`, a custom VJP): XLA:CPU's YNNPACK weight-gradient convolution
+  is what is slow on the large maps.
+- ``"hybrid"``: per convolution, whichever path is fastest on XLA:CPU (:func:`hybrid_path`). With
+  the Eigen convolutions hpe_jax asks XLA:CPU for (:mod:`hpe_jax.xla_cpu`): ``lax``, except
+  ``im2col`` on the tiny maps where XLA's conv collapses and a 2-D matmul for most 1x1 convs.
 - ``"auto"``: ``hybrid`` on the CPU backend, ``lax`` elsewhere.
 """
 
@@ -39,8 +39,10 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 from flax import nnx
+from jax.sharding import NamedSharding, PartitionSpec as P
 
 from hpe_jax.bins import NUM_BINS
+from hpe_jax.xla_cpu import eigen_convolutions
 
 ConvPath = Literal["auto", "lax", "im2col", "patch_grad", "hybrid"]
 CONV_PATHS = ("auto", "lax", "im2col", "patch_grad", "hybrid")
@@ -109,25 +111,51 @@ def patches(x, kh: int, kw: int, stride: int, padding: int):
     return jnp.concatenate(cols, axis=-1)
 
 
+def matmul_nhwc(x, kernel2d):
+    """``[batch, h, w, k] @ [k, cout]`` as one 2-D matmul.
+
+    Rank 2 on purpose: autodiff of a 4-D einsum contracts the weight gradient over (b, h, w), and
+    XLA:CPU then writes the output gradient in a transposed layout first (measured, 56 px x 64->256,
+    batch 32, fwd + bwd: 323 ms as a 4-D einsum, 101 ms as a 2-D matmul).
+    """
+    b, h, w, k = x.shape
+    return (x.reshape(b * h * w, k) @ kernel2d).reshape(b, h, w, kernel2d.shape[1])
+
+
 def conv_im2col(x, kernel, stride: int, padding: int):
     """The same convolution as :func:`conv_lax`, computed as patches + matmul."""
     kh, kw, cin, cout = kernel.shape
     if kh == 1 and kw == 1 and padding == 0:
         if stride > 1:
             x = x[:, ::stride, ::stride, :]
-        return jnp.einsum("bhwc,co->bhwo", x, kernel[0, 0])
-    cols = patches(x, kh, kw, stride, padding)
-    return jnp.einsum("bhwk,ko->bhwo", cols, kernel.reshape(kh * kw * cin, cout))
+        return matmul_nhwc(x, kernel[0, 0])
+    return matmul_nhwc(patches(x, kh, kw, stride, padding), kernel.reshape(kh * kw * cin, cout))
+
+
+def tap_slices(x, kh: int, kw: int, stride: int, padding: int, out_hw: tuple[int, int]):
+    """The kh * kw strided slices of the padded input that meet each output pixel: tap (i, j) is
+    ``[batch * ho * wo, cin]``, in the order (i, j) of the HWIO kernel."""
+    if padding:
+        x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    ho, wo = out_hw
+    for i in range(kh):
+        for j in range(kw):
+            tap = x[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, :]
+            yield tap.reshape(-1, x.shape[-1])
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
 def conv_patch_grad(x, kernel, stride: int, padding: int):
-    """:func:`conv_lax` forward with a custom gradient for XLA:CPU.
+    """:func:`conv_lax` forward with a custom weight gradient for XLA:CPU.
 
-    Weight gradient: one matmul over patches, ``im2col(x)^T @ dy`` (XLA:CPU's own weight-gradient
-    convolution is what is slow there). Input gradient: XLA's transposed convolution (the lhs
-    transpose of :func:`conv_lax`), which XLA:CPU runs well. The patches are rebuilt in the
-    backward pass from the saved input, so the forward keeps no 9x copy alive.
+    Weight gradient: one 2-D matmul per kernel tap, ``tap(i, j)^T @ dy`` over the strided slice of
+    the input that tap sees (:func:`tap_slices`); XLA:CPU's YNNPACK weight-gradient convolution is
+    what is slow there (measured, 3x3 s1, batch 32: 56 px x 64 ch 507 vs 169 ms, 28 px x 128 219 vs
+    104, 14 px x 256 87 vs 73; its Eigen convolution, :mod:`hpe_jax.xla_cpu`, takes 70 ms on the
+    first). Slices, not the concatenated 9x patches: no 9x copy is written at once.
+    Input gradient: XLA's transposed convolution (the lhs transpose of :func:`conv_lax`), which
+    XLA:CPU runs about as fast as the forward. The slices are rebuilt in the backward pass from the
+    saved input, so the forward keeps nothing extra alive.
     """
     return conv_lax(x, kernel, stride, padding)
 
@@ -136,11 +164,20 @@ def _conv_patch_grad_fwd(x, kernel, stride, padding):
     return conv_lax(x, kernel, stride, padding), (x, kernel)
 
 
+def _replicated(like):
+    """The sharding of a sum over the batch under an explicit mesh (``None`` without one): a
+    contraction over batch-sharded rows must name its output's sharding there."""
+    mesh = jax.typeof(like).sharding.mesh
+    return None if mesh.empty else NamedSharding(mesh, P())
+
+
 def _conv_patch_grad_bwd(stride, padding, res, dy):
     x, kernel = res
     kh, kw, cin, cout = kernel.shape
-    cols = patches(x, kh, kw, stride, padding)
-    dw = jnp.einsum("bhwk,bhwo->ko", cols, dy).reshape(kernel.shape)
+    dy2 = dy.reshape(-1, cout)
+    taps = tap_slices(x, kh, kw, stride, padding, dy.shape[1:3])
+    out = _replicated(kernel)
+    dw = jnp.stack([jnp.matmul(tap.T, dy2, out_sharding=out) for tap in taps]).reshape(kernel.shape)
     _, input_vjp = jax.vjp(lambda x_: conv_lax(x_, kernel, stride, padding), x)
     (dx,) = input_vjp(dy)
     return dx, dw.astype(kernel.dtype)
@@ -149,35 +186,46 @@ def _conv_patch_grad_bwd(stride, padding, res, dy):
 conv_patch_grad.defvjp(_conv_patch_grad_fwd, _conv_patch_grad_bwd)
 
 
-def hybrid_path(kernel_shape, stride: int, in_hw: int) -> str:
-    """The path the ``hybrid`` choice runs a conv with: ``lax``, or ``im2col`` (a matmul for 1x1 convs).
+def hybrid_path(kernel_shape, stride: int, in_hw: int, *, eigen_convs: bool | None = None) -> str:
+    """The path the ``hybrid`` choice runs a conv with: ``lax``, ``patch_grad`` or ``im2col`` (a
+    2-D matmul for 1x1 convs), for the convolutions XLA:CPU runs (``eigen_convs``, default: what
+    :func:`hpe_jax.xla_cpu.eigen_convolutions` says).
 
-    Rule: 1x1 -> matmul; the 3-channel stem -> lax; stride 2 -> im2col; stride 1 -> lax on maps of
-    >= 8 px, im2col below (XLA:CPU's conv and its gradients collapse on tiny maps, whatever the width).
-    Derived from ``python -m benchmarks.conv_layers`` (2-core Xeon, batch 32, fwd + bwd ms, medians of
-    interleaved calls, load average 3-9; lax / im2col / patch_grad):
-    - stem 7x7 s2: 48 px 12.9 / 20.1 / 21.7; 64 px 31.4 / 70.0 / 55.1; 224 px 1353 / 866 / 1023. It
-      stays on lax: its forward alone is 4x faster as lax, and a frozen stem (paper preset) needs no
-      weight gradient; only the 224 px trainable stem would gain.
-    - 3x3 s1 on >= 8 px: 12-16 px x 64 ch 11.6-28.7 / 19.4-57.3 / 16.1-65.6; 8 px x 128 14.1 / 22.9 /
-      29.2; 224 px input: 56 px x 64 810 / 990 / 1384, 28 px x 128 528 / 595 / 708, 14 px x 256
-      356 / 568 / 640.
-    - 3x3 s1 below 8 px: 6 px x 128 11.1 / 10.3 / 14.7; 3-4 px x 256 10.3-18.0 / 9.3-18.7 / 9.6-20.3;
-      7 px x 512 396 / 337 / 436; 2 px x 512 994-1361 / 13-16 / 971-1917.
-    - 3x3 s2: im2col wins or ties on every map (e.g. 4 px x 256 223 / 10 / 315; 56 px x 128 853 /
-      664 / 1024), the one exception a tie (12 px x 64: 5.7 / 6.3 / 5.5).
-    - 1x1: a plain matmul beats lax's conv everywhere (earlier measurement: 52-190 vs 20-71 ms).
-    ``patch_grad`` (lax forward, patches-matmul weight gradient) never wins: on this XLA the time
-    goes to the convolution forward and input gradient, not to the weight gradient.
+    Derived from ``python -m benchmarks.conv_layers`` (2-core AMD EPYC, jax 0.10.2, batch 32, fwd +
+    bwd ms, medians of interleaved calls, load 1.1-1.9, 2026-12-18; lax / im2col / patch_grad; the
+    stem with its weight gradient only).
+
+    Eigen convolutions (hpe_jax's default, :data:`hpe_jax.xla_cpu.EIGEN_CONV_FLAG`): lax, except
+    where XLA's conv collapses on tiny maps, whatever the width.
+    - stem 7x7 s2: 32 px 2.4 / 3.8 / 3.0; 224 px 128 / 269 / 482.
+    - 3x3 s1: 56 px x 64 121 / 260 / 218; 14 px x 256 85 / 122 / 108; 7 px x 512 88 / 103 / 101;
+      4 px x 128 2.4 / 2.7 / 2.9, but 2 px x 256 24.9 / 2.5 / 25.7 and 1 px x 512 21.9 / 3.2 / 21.4.
+    - 3x3 s2: lax from 14 px (14 px x 512 99 / 107 / 121; 56 px x 128 182 / 190 / 199), im2col
+      below (16 px x 64 5.9 / 5.3 / 6.1; 4 px x 128 17.3 / 1.6 / 18.2).
+    - 1x1: a 2-D matmul (56 px 64->256 95 / 64; 56 px 256->512 s2 174 / 120). Alone, lax wins on
+      the reducing ones from 512 channels (14 px 1024->256 48 / 64), but inside a train step XLA
+      then transposes the activations for lax's weight gradient (up to 540 ms a layer at 224 px).
+    YNNPACK convolutions (jaxlib's own default): their weight gradient is what is slow, so
+    patch_grad for the stem and for 3x3 s1 on maps above 8 px (56 px x 64 584 / 257 / 236; 14 px x
+    256 134 / 123 / 112), im2col for 3x3 s2 and small maps (8 px x 64 5.4 / 3.9 / 5.2; 4 px x 256
+    s2 81 / 4.3 / 79), a 2-D matmul for 1x1.
     """
-    kh, kw, cin, _ = kernel_shape
+    kh, kw, cin, cout = kernel_shape
+    if eigen_convs is None:
+        eigen_convs = eigen_convolutions()
+    if not eigen_convs:
+        if kh == 1 and kw == 1:
+            return "im2col"
+        if cin <= 4 or (stride == 1 and in_hw > 8):
+            return "patch_grad"
+        return "im2col"
     if kh == 1 and kw == 1:
         return "im2col"
     if cin <= 4:  # the stem
         return "lax"
-    if stride > 1:
-        return "im2col"
-    return "lax" if in_hw >= 8 else "im2col"
+    if stride == 1:
+        return "lax" if in_hw >= 4 else "im2col"
+    return "lax" if in_hw >= 14 else "im2col"
 
 
 def conv_hybrid(x, kernel, stride: int, padding: int):

@@ -45,20 +45,48 @@ def test_common_rate_and_table():
     assert common.peak_rss_mib() > 10
 
 
-def test_train_step_jax_and_torch(tmp_path):
+@pytest.mark.parametrize("isolation,stem", [("process", "frozen"), ("none", "trained")])
+def test_train_step_jax_and_torch(tmp_path, isolation, stem):
     from benchmarks import train_step
 
     out = tmp_path / "ts.json"
     assert train_step.main(["--pairs", "18x32", "--batches", "2", "--steps", "1", "--windows", "1",
-                            "--json", str(out)]) == 0
+                            "--isolation", isolation, "--stem", stem, "--json", str(out)]) == 0
     rows = read_doc(out, "train_step")["rows"]
     torch_row, jax_row = rows
     assert torch_row["backend"] == "torch-cpu" and jax_row["backend"] == "jax-cpu"
     for r in rows:
         assert (r["depth"], r["size"], r["batch"], r["dtype"]) == (18, 32, 2, "float32")
+        assert (r["isolation"], r["stem"]) == (isolation, stem)
         positive(r, "images_per_s", "ms_per_step")
     assert jax_row["conv_path"] == "hybrid"  # auto on CPU
     assert jax_row["ratio_jax_torch"] == pytest.approx(jax_row["images_per_s"] / torch_row["images_per_s"], rel=0.01)
+
+
+def test_a_failing_runner_process_raises_with_its_traceback():
+    from benchmarks.train_step import RunnerProcess, parse_pairs
+
+    with pytest.raises(RuntimeError, match="must look like DEPTHxSIZE"):
+        RunnerProcess(parse_pairs, text="fifty")
+
+
+def test_frozen_stem_is_not_trained_by_the_jax_step(tmp_path):
+    """``--stem frozen`` on the JAX side: one step moves layer1 but not conv1 / bn1 (as PyTorch's
+    ``requires_grad_(False)`` stem)."""
+    import numpy as np
+
+    from benchmarks.train_step import frozen_stem_overrides, random_batch
+    from hpe_jax.configs import get_config
+    from hpe_jax.train import Trainer
+
+    cfg = get_config("default", lr_schedule="constant", depth=18, image_size=32, batch_size=2)
+    trainer = Trainer(cfg.replace(**frozen_stem_overrides(18, tmp_path)))
+    state = trainer.init_state()
+    before = {k: np.array(state.params[k]["kernel"]) for k in ("conv1",)}
+    before["layer1"] = np.array(state.params["layer1"][0]["conv1"]["kernel"])
+    state, _ = trainer.train_step(state, random_batch(2, 32))
+    np.testing.assert_array_equal(np.asarray(state.params["conv1"]["kernel"]), before["conv1"])
+    assert not np.array_equal(np.asarray(state.params["layer1"][0]["conv1"]["kernel"]), before["layer1"])
 
 
 def test_train_step_pairs_are_validated():
@@ -84,7 +112,7 @@ def test_conv_layers_reads_the_distinct_convs_and_times_every_path(tmp_path):
     assert len(rows) == len([l for l in layers if l["w_shape"][0] > 1])
     for r in rows:
         positive(r, "lax_ms", "patch_grad_ms")
-        assert r["best"] in ("lax", "patch_grad") and r["hybrid"] in ("lax", "im2col")
+        assert r["best"] in ("lax", "patch_grad") and r["hybrid"] in ("lax", "im2col", "patch_grad")
 
 
 def test_torch_model_matches_the_jax_parameter_count():

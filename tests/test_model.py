@@ -1,5 +1,7 @@
 """Model shapes and the im2col / patch_grad convolution paths against lax convolutions (forward and gradient)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +9,7 @@ import pytest
 from flax import nnx
 
 from hpe_jax.model import bn_use_for, conv_im2col, conv_lax, conv_patch_grad, create_model, hybrid_path
+from hpe_jax.xla_cpu import EIGEN_CONV_FLAG
 
 
 @pytest.mark.parametrize("k,stride,pad,hw,cin,cout", [
@@ -58,12 +61,31 @@ def test_patch_grad_equals_lax_forward_and_gradients(k, stride, pad, hw, cin, co
 
 
 def test_hybrid_keeps_xla_conv_off_tiny_maps():
-    assert hybrid_path((3, 3, 512, 512), 1, 2) == "im2col"  # where XLA:CPU's conv is ~100x slower
-    assert hybrid_path((3, 3, 128, 128), 1, 6) == "im2col"
-    assert hybrid_path((3, 3, 256, 256), 1, 14) == "lax"
-    assert hybrid_path((3, 3, 64, 128), 2, 56) == "im2col"
-    assert hybrid_path((1, 1, 64, 256), 1, 56) == "im2col"  # a matmul
-    assert hybrid_path((7, 7, 3, 64), 2, 224) == "lax"
+    eigen = functools.partial(hybrid_path, eigen_convs=True)
+    assert eigen((3, 3, 512, 512), 1, 2) == "im2col"  # where XLA:CPU's conv is ~10x slower
+    assert eigen((3, 3, 256, 512), 2, 4) == "im2col"
+    assert eigen((3, 3, 128, 128), 1, 4) == "lax"
+    assert eigen((3, 3, 64, 64), 1, 56) == "lax"
+    assert eigen((3, 3, 128, 128), 2, 56) == "lax"
+    assert eigen((1, 1, 64, 256), 1, 56) == "im2col"  # a matmul
+    assert eigen((1, 1, 1024, 256), 1, 14) == "im2col"
+    assert eigen((7, 7, 3, 64), 2, 224) == "lax"
+
+
+def test_hybrid_routes_weight_gradients_around_ynnpack_convs():
+    ynn = functools.partial(hybrid_path, eigen_convs=False)
+    assert ynn((3, 3, 64, 64), 1, 56) == "patch_grad"
+    assert ynn((7, 7, 3, 64), 2, 224) == "patch_grad"
+    assert ynn((3, 3, 128, 128), 1, 8) == "im2col"
+    assert ynn((3, 3, 128, 128), 2, 56) == "im2col"
+    assert ynn((1, 1, 1024, 256), 1, 14) == "im2col"
+
+
+def test_hybrid_follows_the_conv_implementation_in_effect(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", EIGEN_CONV_FLAG)
+    assert hybrid_path((3, 3, 64, 64), 1, 56) == "lax"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+    assert hybrid_path((3, 3, 64, 64), 1, 56) == "patch_grad"
 
 
 def test_whole_model_paths_agree():
