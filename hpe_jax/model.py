@@ -26,7 +26,7 @@ Convolution paths (same parameters, same results):
   is what is slow on the large maps.
 - ``"hybrid"``: per convolution, whichever path is fastest on XLA:CPU (:func:`hybrid_path`). With
   the Eigen convolutions hpe_jax asks XLA:CPU for (:mod:`hpe_jax.xla_cpu`): ``lax``, except
-  ``im2col`` on the tiny maps where XLA's conv collapses and a 2-D matmul for most 1x1 convs.
+  ``im2col`` on the tiny maps where XLA's conv collapses, and a 2-D matmul for every 1x1 conv.
 - ``"auto"``: ``hybrid`` on the CPU backend, ``lax`` elsewhere.
 """
 
