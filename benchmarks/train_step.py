@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import multiprocessing
+import tempfile
 import time
 import traceback
 
@@ -72,8 +73,6 @@ def frozen_stem_overrides(depth: int, workdir) -> dict:
 
 def jax_runner(depth: int, size: int, batch: int, conv_path: str, dtype: str, *, stem: str = "frozen"):
     """``(run(n_steps), row)``: compiled JAX train step on a device batch; ``row`` has its settings."""
-    import tempfile
-
     import jax
 
     from hpe_jax.configs import get_config

@@ -94,21 +94,26 @@ def conv_lax(x, kernel, stride: int, padding: int):
     )
 
 
-def patches(x, kh: int, kw: int, stride: int, padding: int):
-    """im2col: ``[batch, ho, wo, kh * kw * cin]`` strided slices of the padded input, concatenated.
-
-    The patch channel order (i, j, c) matches ``kernel.reshape(kh * kw * cin, cout)`` in HWIO.
-    """
+def tap_slices(x, kh: int, kw: int, stride: int, padding: int) -> list:
+    """The kh * kw strided slices of the padded input, ``[batch, ho, wo, cin]`` each, in the (i, j)
+    order of the HWIO kernel: tap (i, j) is what kernel entry (i, j) meets at every output pixel."""
     if padding:
         x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
     h, w = x.shape[1], x.shape[2]
     ho, wo = (h - kh) // stride + 1, (w - kw) // stride + 1
-    cols = [
+    return [
         x[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, :]
         for i in range(kh)
         for j in range(kw)
     ]
-    return jnp.concatenate(cols, axis=-1)
+
+
+def patches(x, kh: int, kw: int, stride: int, padding: int):
+    """im2col: ``[batch, ho, wo, kh * kw * cin]``, the :func:`tap_slices` concatenated.
+
+    The patch channel order (i, j, c) matches ``kernel.reshape(kh * kw * cin, cout)`` in HWIO.
+    """
+    return jnp.concatenate(tap_slices(x, kh, kw, stride, padding), axis=-1)
 
 
 def matmul_nhwc(x, kernel2d):
@@ -130,18 +135,6 @@ def conv_im2col(x, kernel, stride: int, padding: int):
             x = x[:, ::stride, ::stride, :]
         return matmul_nhwc(x, kernel[0, 0])
     return matmul_nhwc(patches(x, kh, kw, stride, padding), kernel.reshape(kh * kw * cin, cout))
-
-
-def tap_slices(x, kh: int, kw: int, stride: int, padding: int, out_hw: tuple[int, int]):
-    """The kh * kw strided slices of the padded input that meet each output pixel: tap (i, j) is
-    ``[batch * ho * wo, cin]``, in the order (i, j) of the HWIO kernel."""
-    if padding:
-        x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
-    ho, wo = out_hw
-    for i in range(kh):
-        for j in range(kw):
-            tap = x[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, :]
-            yield tap.reshape(-1, x.shape[-1])
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
@@ -175,9 +168,9 @@ def _conv_patch_grad_bwd(stride, padding, res, dy):
     x, kernel = res
     kh, kw, cin, cout = kernel.shape
     dy2 = dy.reshape(-1, cout)
-    taps = tap_slices(x, kh, kw, stride, padding, dy.shape[1:3])
     out = _replicated(kernel)
-    dw = jnp.stack([jnp.matmul(tap.T, dy2, out_sharding=out) for tap in taps]).reshape(kernel.shape)
+    dw = jnp.stack([jnp.matmul(tap.reshape(-1, cin).T, dy2, out_sharding=out)
+                    for tap in tap_slices(x, kh, kw, stride, padding)]).reshape(kernel.shape)
     _, input_vjp = jax.vjp(lambda x_: conv_lax(x_, kernel, stride, padding), x)
     (dx,) = input_vjp(dy)
     return dx, dw.astype(kernel.dtype)

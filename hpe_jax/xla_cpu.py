@@ -16,6 +16,7 @@ or when a JAX backend already started before hpe_jax was imported (too late to t
 from __future__ import annotations
 
 import os
+import re
 import sys
 from importlib import metadata
 
@@ -24,16 +25,13 @@ _YNN_OPTION = "xla_cpu_experimental_ynn_fusion_type"
 
 
 def _jaxlib_has_flag() -> bool:
+    """jaxlib 0.10.2 (where :data:`EIGEN_CONV_FLAG` was measured) or a later 0.10.x."""
     try:
         version = metadata.version("jaxlib")
     except metadata.PackageNotFoundError:
         return False
-    parts = version.split(".")
-    try:
-        major, minor, patch = int(parts[0]), int(parts[1]), int("".join(c for c in parts[2] if c.isdigit()) or 0)
-    except (IndexError, ValueError):
-        return False
-    return (major, minor) == (0, 10) and patch >= 2
+    match = re.match(r"0\.10\.(\d+)", version)
+    return bool(match) and int(match.group(1)) >= 2
 
 
 def _backend_started() -> bool:
