@@ -255,7 +255,12 @@ class RunnerProcess:
         self.row = self._reply()
 
     def _reply(self):
-        kind, value = self._conn.recv()
+        try:
+            kind, value = self._conn.recv()
+        except EOFError:  # killed (e.g. out of memory) or exited without a word
+            self._proc.join(timeout=30)
+            raise RuntimeError(f"benchmark runner process exited with code {self._proc.exitcode} "
+                               f"before replying") from None
         if kind == "error":
             self.close()
             raise RuntimeError(f"benchmark runner process failed:\n{value}")

@@ -70,6 +70,15 @@ def test_a_failing_runner_process_raises_with_its_traceback():
         RunnerProcess(parse_pairs, text="fifty")
 
 
+def test_a_runner_process_that_dies_is_one_clear_error():
+    import os
+
+    from benchmarks.train_step import RunnerProcess
+
+    with pytest.raises(RuntimeError, match="exited with code 3 before replying"):
+        RunnerProcess(os._exit, status=3)
+
+
 def test_frozen_stem_is_not_trained_by_the_jax_step(tmp_path):
     """``--stem frozen`` on the JAX side: one step moves layer1 but not conv1 / bn1 (as PyTorch's
     ``requires_grad_(False)`` stem)."""
