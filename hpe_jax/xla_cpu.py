@@ -2,7 +2,7 @@
 
 jaxlib 0.10.2 runs convolutions on XLA:CPU through YNNPACK fusions by default. On the large maps of a
 224 px ResNet-50 they are several times slower than XLA's older Eigen convolutions (measured on the
-2-core AMD EPYC, batch 32, 3x3 conv on 56 px x 64 ch: forward 114 vs 69 ms, input gradient 102 vs
+2-core AMD EPYC, load 0.9-1.5, batch 32, 3x3 conv on 56 px x 64 ch: forward 114 vs 69 ms, input gradient 102 vs
 61, weight gradient 484 vs 70), while YNNPACK's matmuls stay as fast as PyTorch's. So hpe_jax turns
 YNNPACK off for convolutions only (``EIGEN_CONV_FLAG``), through ``XLA_FLAGS``, which XLA reads when
 its first backend starts.
