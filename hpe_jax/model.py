@@ -9,8 +9,10 @@ Forward: ``latent, logits = model(images, train=...)`` with ``images`` NHWC floa
 ``latent`` the pooled vector after the last stage (2048-d for ResNet-50, 512-d for 18/34) and
 ``logits`` of shape ``[batch, 3, 66]`` in the order yaw, pitch, roll.
 
-BatchNorm modes (:data:`BN_MODES`, :func:`bn_use_for`): ``use_running_average`` is one bool for every BN
-or a :class:`BNUse` per BN role (the stem ``bn1``, the blocks' ``bn1``/``bn2``/``bn3``, ``downsample.bn``).
+BatchNorm (:class:`BatchNorm`) is Flax's, with a closed-form gradient in batch-statistics mode
+(:func:`batch_norm_train`). Modes (:data:`BN_MODES`, :func:`bn_use_for`): ``use_running_average`` is
+one bool for every BN or a :class:`BNUse` per BN role (the stem ``bn1``, the blocks'
+``bn1``/``bn2``/``bn3``, ``downsample.bn``).
 ``"hopenet"`` is how Hopenet-derived training ran (``Train_Latent.py`` puts the modules whose names
 contain "bn" inside ``layer1..4`` in eval mode; the stem's ``bn1`` and the ``downsample.1`` BNs stay in
 train mode).
@@ -26,7 +28,8 @@ Convolution paths (same parameters, same results):
   is what is slow on the large maps.
 - ``"hybrid"``: per convolution, whichever path is fastest on XLA:CPU (:func:`hybrid_path`). With
   the Eigen convolutions hpe_jax asks XLA:CPU for (:mod:`hpe_jax.xla_cpu`): ``lax``, except
-  ``im2col`` on the tiny maps where XLA's conv collapses, and a 2-D matmul for every 1x1 conv.
+  ``im2col`` on the tiny maps where XLA's conv collapses, a 2-D matmul for every 1x1 conv, and for
+  the 3x3 stride-2 convs an input gradient without lhs dilation (:func:`conv_phase_dx`).
 - ``"auto"``: ``hybrid`` on the CPU backend, ``lax`` elsewhere.
 """
 
@@ -164,6 +167,13 @@ def _replicated(like):
     return None if mesh.empty else NamedSharding(mesh, P())
 
 
+def _sharding_of(like):
+    """``like``'s sharding under an explicit mesh (``None`` without one), for a reshape that merges
+    axes next to a sharded one: there it must name its output's sharding."""
+    sharding = jax.typeof(like).sharding
+    return None if sharding.mesh.empty else sharding
+
+
 def _conv_patch_grad_bwd(stride, padding, res, dy):
     x, kernel = res
     kh, kw, cin, cout = kernel.shape
@@ -179,9 +189,62 @@ def _conv_patch_grad_bwd(stride, padding, res, dy):
 conv_patch_grad.defvjp(_conv_patch_grad_fwd, _conv_patch_grad_bwd)
 
 
+# Input gradient of a 3x3, stride-2, padding-1 conv, one output phase per axis: input row 2a meets
+# kernel row 1 at dy row a; input row 2a + 1 meets kernel row 2 at dy row a and kernel row 0 at dy
+# row a + 1. Each phase's taps, ordered by the dy shift (0, 1) they meet.
+_S2_PHASE_TAPS = ((1,), (2, 0))
+
+
+def conv_s2_input_grad(dy, kernel, in_hw: tuple[int, int]):
+    """The input gradient of ``conv_lax(x, kernel, 2, 1)`` (3x3 kernel) for ``x`` of spatial size
+    ``in_hw``, as four stride-1 VALID convolutions of ``dy``, one per (row, column) phase of the
+    input, interleaved. XLA's own transpose is a convolution with a 2x lhs dilation, which XLA:CPU
+    runs without its Eigen kernels (measured, batch 32, 2-core AMD EPYC, load 0.9: 56 px x 128 ch
+    135 vs 79 ms, 28 px x 256 80 vs 59, 14 px x 512 72 vs 60)."""
+    n, ho, wo, _ = dy.shape
+    dyp = jnp.pad(dy, ((0, 0), (0, 1), (0, 1), (0, 0)))  # dy row ho (zero) for the last odd row
+    kt = jnp.swapaxes(kernel, 2, 3)  # [kh, kw, cout, cin]: dy -> dx
+
+    def phase(rows, cols):
+        k = jnp.stack([jnp.stack([kt[i, j] for j in cols]) for i in rows])
+        return conv_lax(dyp[:, : ho + len(rows) - 1, : wo + len(cols) - 1], k, 1, 0)
+
+    rows = [jnp.stack([phase(r, c) for c in _S2_PHASE_TAPS], axis=3) for r in _S2_PHASE_TAPS]
+    dx = jnp.stack(rows, axis=2).reshape(n, 2 * ho, 2 * wo, kernel.shape[2], out_sharding=_sharding_of(dy))
+    return dx[:, : in_hw[0], : in_hw[1]]  # an odd input size has no last odd row
+
+
+@jax.custom_vjp
+def conv_phase_dx(x, kernel):
+    """``conv_lax(x, kernel, 2, 1)`` for a 3x3 kernel, with the input gradient computed by
+    :func:`conv_s2_input_grad`; the weight gradient is lax's (Eigen's) own."""
+    return conv_lax(x, kernel, 2, 1)
+
+
+def _conv_phase_dx_fwd(x, kernel):
+    return conv_lax(x, kernel, 2, 1), (x, kernel)
+
+
+def _conv_phase_dx_bwd(res, dy):
+    x, kernel = res
+    _, kernel_vjp = jax.vjp(lambda k: conv_lax(x, k, 2, 1), kernel)
+    (dw,) = kernel_vjp(dy)
+    return conv_s2_input_grad(dy, kernel, x.shape[1:3]).astype(x.dtype), dw
+
+
+conv_phase_dx.defvjp(_conv_phase_dx_fwd, _conv_phase_dx_bwd)
+
+
+def conv_lax_phase_dx(x, kernel, stride: int, padding: int):
+    """:func:`conv_phase_dx` where it applies (3x3, stride 2, padding 1), else :func:`conv_lax`."""
+    if kernel.shape[:2] == (3, 3) and stride == 2 and padding == 1:
+        return conv_phase_dx(x, kernel)
+    return conv_lax(x, kernel, stride, padding)
+
+
 def hybrid_path(kernel_shape, stride: int, in_hw: int, *, eigen_convs: bool | None = None) -> str:
-    """The path the ``hybrid`` choice runs a conv with: ``lax``, ``patch_grad`` or ``im2col`` (a
-    2-D matmul for 1x1 convs), for the convolutions XLA:CPU runs (``eigen_convs``, default: what
+    """The path the ``hybrid`` choice runs a conv with: ``lax``, ``phase_dx``, ``patch_grad`` or
+    ``im2col`` (a 2-D matmul for 1x1 convs), for the convolutions XLA:CPU runs (``eigen_convs``, default: what
     :func:`hpe_jax.xla_cpu.eigen_convolutions` says).
 
     Derived from ``python -m benchmarks.conv_layers`` (2-core AMD EPYC, jax 0.10.2, batch 32, fwd +
@@ -194,7 +257,8 @@ def hybrid_path(kernel_shape, stride: int, in_hw: int, *, eigen_convs: bool | No
     - 3x3 s1: 56 px x 64 121 / 260 / 218; 14 px x 256 85 / 122 / 108; 7 px x 512 88 / 103 / 101;
       4 px x 128 2.4 / 2.7 / 2.9, but 2 px x 256 24.9 / 2.5 / 25.7 and 1 px x 512 21.9 / 3.2 / 21.4.
     - 3x3 s2: lax from 14 px (14 px x 512 99 / 107 / 121; 56 px x 128 182 / 190 / 199), im2col
-      below (16 px x 64 5.9 / 5.3 / 6.1; 4 px x 128 17.3 / 1.6 / 18.2).
+      below (16 px x 64 5.9 / 5.3 / 6.1; 4 px x 128 17.3 / 1.6 / 18.2). From 14 px its input
+      gradient is lax's convs by output phase (``phase_dx``, :func:`conv_s2_input_grad`).
     - 1x1: a 2-D matmul (56 px 64->256 95 / 64; 56 px 256->512 s2 174 / 120). Alone, lax wins on
       the reducing ones from 512 channels (14 px 1024->256 48 / 64), but inside a train step XLA
       then transposes the activations for lax's weight gradient (up to 540 ms a layer at 224 px).
@@ -218,14 +282,15 @@ def hybrid_path(kernel_shape, stride: int, in_hw: int, *, eigen_convs: bool | No
         return "lax"
     if stride == 1:
         return "lax" if in_hw >= 4 else "im2col"
-    return "lax" if in_hw >= 14 else "im2col"
+    return "phase_dx" if in_hw >= 14 else "im2col"
 
 
 def conv_hybrid(x, kernel, stride: int, padding: int):
     return CONV_FNS[hybrid_path(kernel.shape, stride, x.shape[1])](x, kernel, stride, padding)
 
 
-CONV_FNS = {"lax": conv_lax, "im2col": conv_im2col, "patch_grad": conv_patch_grad, "hybrid": conv_hybrid}
+CONV_FNS = {"lax": conv_lax, "im2col": conv_im2col, "patch_grad": conv_patch_grad, "phase_dx": conv_lax_phase_dx,
+            "hybrid": conv_hybrid}
 
 
 class Conv(nnx.Module):
@@ -246,9 +311,70 @@ class Conv(nnx.Module):
         return CONV_FNS[self.conv_path](x.astype(self.dtype), k, self.stride, self.padding)
 
 
-def batch_norm(num_features: int, dtype, rngs: nnx.Rngs) -> nnx.BatchNorm:
+def batch_moments(x):
+    """Float32 per-channel mean and biased variance over every axis but the last (Flax's fast
+    variance, E[x^2] - E[x]^2, clipped at 0)."""
+    x = x.astype(jnp.float32)
+    axes = tuple(range(x.ndim - 1))
+    mean = jnp.mean(x, axes)
+    return mean, jnp.maximum(jnp.mean(jnp.square(x), axes) - jnp.square(mean), 0.0)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def batch_norm_train(x, scale, bias, epsilon: float):
+    """Batch-statistics normalisation ``(x - mean) / sqrt(var + eps) * scale + bias`` over every axis
+    but the last, in float32, returned in ``x``'s dtype.
+
+    A custom VJP, with the closed-form gradient: autodiff of the same formula writes ``x - mean``
+    as a residual in the forward pass and needs more passes in the backward (measured, fwd + bwd
+    with a ReLU, batch 32, 2-core AMD EPYC: 56 px x 256 ch 126 vs 106 ms, 28 px x 512 59 vs 52;
+    a ResNet-50 / 224 px train step 8.35 vs 8.05 s, load 1.4-1.8). The residual kept is ``x``,
+    which the conv before it keeps alive for its own weight gradient anyway.
+    """
+    return _batch_norm_train_fwd(x, scale, bias, epsilon)[0]
+
+
+def _batch_norm_train_fwd(x, scale, bias, epsilon):
+    mean, var = batch_moments(x)
+    inv = jax.lax.rsqrt(var + epsilon)
+    y = (x.astype(jnp.float32) - mean) * (inv * scale) + bias
+    return y.astype(x.dtype), (x, mean, inv, scale)
+
+
+def _batch_norm_train_bwd(epsilon, res, dy):
+    x, mean, inv, scale = res
+    axes = tuple(range(x.ndim - 1))
+    count = x.size // x.shape[-1]
+    dy = dy.astype(jnp.float32)
+    x_hat = (x.astype(jnp.float32) - mean) * inv
+    dbias = jnp.sum(dy, axes)
+    dscale = jnp.sum(dy * x_hat, axes)
+    dx = (scale * inv) * (dy - dbias / count - x_hat * (dscale / count))
+    return dx.astype(x.dtype), dscale.astype(scale.dtype), dbias
+
+
+batch_norm_train.defvjp(_batch_norm_train_fwd, _batch_norm_train_bwd)
+
+
+class BatchNorm(nnx.BatchNorm):
+    """``nnx.BatchNorm`` (same variables, same running-average update) whose batch-statistics mode
+    runs :func:`batch_norm_train`; the running-average mode is Flax's own."""
+
+    def __call__(self, x, use_running_average: bool | None = None, *, mask=None):
+        if use_running_average is None:
+            use_running_average = self.use_running_average
+        if (use_running_average is not False or mask is not None or self.axis_name is not None
+                or self.scale is None or self.bias is None):  # Flax's own (and its error for None)
+            return super().__call__(x, use_running_average=use_running_average, mask=mask)
+        mean, var = jax.lax.stop_gradient(batch_moments(x))  # the same reductions: XLA computes them once
+        self.mean[...] = self.momentum * self.mean[...] + (1 - self.momentum) * mean
+        self.var[...] = self.momentum * self.var[...] + (1 - self.momentum) * var
+        return batch_norm_train(x.astype(self.dtype or x.dtype), self.scale[...], self.bias[...], self.epsilon)
+
+
+def batch_norm(num_features: int, dtype, rngs: nnx.Rngs) -> BatchNorm:
     # PyTorch momentum 0.1 == Flax momentum 0.9; torchvision eps 1e-5.
-    return nnx.BatchNorm(num_features, momentum=0.9, epsilon=1e-5, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    return BatchNorm(num_features, momentum=0.9, epsilon=1e-5, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
 
 
 class Downsample(nnx.Module):

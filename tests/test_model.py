@@ -1,4 +1,5 @@
-"""Model shapes and the im2col / patch_grad convolution paths against lax convolutions (forward and gradient)."""
+"""Model shapes, the im2col / patch_grad / phase_dx convolution paths against lax convolutions (forward and
+gradient), and the custom-VJP BatchNorm against Flax's own."""
 
 import functools
 
@@ -8,7 +9,17 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from hpe_jax.model import bn_use_for, conv_im2col, conv_lax, conv_patch_grad, create_model, hybrid_path
+from hpe_jax.model import (
+    BatchNorm,
+    batch_norm_train,
+    bn_use_for,
+    conv_im2col,
+    conv_lax,
+    conv_lax_phase_dx,
+    conv_patch_grad,
+    create_model,
+    hybrid_path,
+)
 from hpe_jax.xla_cpu import EIGEN_CONV_FLAG
 
 
@@ -60,13 +71,118 @@ def test_patch_grad_equals_lax_forward_and_gradients(k, stride, pad, hw, cin, co
         assert v.shape == u.shape and max_rel_err(v, u) < 1e-5, name
 
 
+@pytest.mark.parametrize("hw", [8, 9, 14, 15])  # odd maps: the input's last row meets only kernel row 1
+def test_phase_dx_equals_lax_forward_and_gradients(hw):
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(3, hw, hw, 8)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(3, 3, 8, 16)) * 0.1, jnp.float32)
+    a, b = conv_lax(x, w, 2, 1), conv_lax_phase_dx(x, w, 2, 1)
+    assert a.shape == b.shape and max_rel_err(b, a) < 1e-6
+    ct = jnp.asarray(rng.normal(size=a.shape), jnp.float32)
+    ga = jax.grad(lambda x, w: jnp.sum(conv_lax(x, w, 2, 1) * ct), argnums=(0, 1))(x, w)
+    gb = jax.jit(jax.grad(lambda x, w: jnp.sum(conv_lax_phase_dx(x, w, 2, 1) * ct), argnums=(0, 1)))(x, w)
+    for name, u, v in zip(("input", "kernel"), ga, gb):
+        assert v.shape == u.shape and max_rel_err(v, u) < 1e-5, name
+
+
+def test_phase_dx_input_gradient_against_numpy():
+    """An independent reference: the input gradient as the scatter of dy through every kernel tap."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(2, 7, 6, 3)).astype(np.float32)
+    w = rng.normal(size=(3, 3, 3, 4)).astype(np.float32)
+    dy = rng.normal(size=(2, 4, 3, 4)).astype(np.float32)
+    dxp = np.zeros((2, 9, 8, 3), np.float64)  # padded by 1
+    for a in range(4):
+        for b in range(3):
+            for i in range(3):
+                for j in range(3):
+                    dxp[:, 2 * a + i, 2 * b + j] += dy[:, a, b] @ w[i, j].T
+    (dx,) = jax.vjp(lambda x: conv_lax_phase_dx(x, jnp.asarray(w), 2, 1), jnp.asarray(x))[1](jnp.asarray(dy))
+    np.testing.assert_allclose(np.asarray(dx), dxp[:, 1:-1, 1:-1], atol=1e-5)
+
+
+def input_grad_jaxpr(conv, k, stride, pad):
+    w = jnp.ones((k, k, 4, 2))
+    return str(jax.make_jaxpr(jax.grad(lambda x: jnp.sum(conv(x, w, stride, pad))))(jnp.ones((1, 8, 8, 4))))
+
+
+def test_phase_dx_input_gradient_has_no_dilated_conv():
+    assert "lhs_dilation=(2, 2)" in input_grad_jaxpr(conv_lax, 3, 2, 1)  # what XLA:CPU runs slowly
+    assert "lhs_dilation=(2, 2)" not in input_grad_jaxpr(conv_lax_phase_dx, 3, 2, 1)
+
+
+@pytest.mark.parametrize("k,stride,pad", [(3, 1, 1), (1, 2, 0), (7, 2, 3)])
+def test_phase_dx_is_lax_where_it_does_not_apply(k, stride, pad):
+    assert input_grad_jaxpr(conv_lax_phase_dx, k, stride, pad) == input_grad_jaxpr(conv_lax, k, stride, pad)
+
+
+def _bn_train_mode(cls, x, ct, dtype=jnp.float32):
+    """Output, updated running stats and (x, params) gradients of one train-mode BatchNorm call + ReLU."""
+    bn = cls(x.shape[-1], momentum=0.9, epsilon=1e-5, dtype=dtype, param_dtype=jnp.float32, rngs=nnx.Rngs(0))
+    bn.scale[...] = jnp.linspace(0.5, 2.0, x.shape[-1])
+    bn.bias[...] = jnp.linspace(-1.0, 1.0, x.shape[-1])
+    bn.mean[...] = jnp.full((x.shape[-1],), 0.3)
+    graphdef, params, stats = nnx.split(bn, nnx.Param, nnx.BatchStat)
+    params, stats = nnx.to_pure_dict(params), nnx.to_pure_dict(stats)
+
+    def loss(params, x):
+        m = nnx.merge(graphdef, nnx.State(params), nnx.State(stats))
+        y = m(x, use_running_average=False)
+        return jnp.sum(jax.nn.relu(y.astype(jnp.float32)) * ct), (y, nnx.to_pure_dict(nnx.state(m, nnx.BatchStat)))
+
+    (_, (y, new_stats)), (g_params, g_x) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(params, x)
+    return y, new_stats, g_params, g_x
+
+
+def test_batch_norm_equals_flax_in_train_mode():
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.normal(2.0, 3.0, size=(4, 5, 6, 8)), jnp.float32)
+    ct = jnp.asarray(rng.normal(size=x.shape), jnp.float32)
+    ref, ours = _bn_train_mode(nnx.BatchNorm, x, ct), _bn_train_mode(BatchNorm, x, ct)
+    for name, u, v in zip(("output", "running stats", "param grads", "input grad"), ref, ours):
+        for a, b in zip(jax.tree.leaves(u), jax.tree.leaves(v)):
+            assert a.shape == b.shape and b.dtype == a.dtype, name
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=2e-5, rtol=1e-5, err_msg=name)
+    y = np.asarray(ours[0])
+    np.testing.assert_allclose(y.mean((0, 1, 2)), np.linspace(-1, 1, 8), atol=1e-5)  # normalised: mean = bias
+
+
+def test_batch_norm_gradient_against_numpy():
+    """The closed form against a central finite difference of a numpy re-derivation (float64)."""
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(3, 2, 2, 4))
+    scale, bias, ct = rng.normal(size=4), rng.normal(size=4), rng.normal(size=x.shape)
+
+    def f(x):
+        mean, var = x.mean((0, 1, 2)), x.var((0, 1, 2))
+        return np.sum(((x - mean) / np.sqrt(var + 1e-5) * scale + bias) * ct)
+
+    num = np.zeros_like(x)
+    for idx in np.ndindex(x.shape):
+        d = np.zeros_like(x); d[idx] = 1e-6
+        num[idx] = (f(x + d) - f(x - d)) / 2e-6
+    to32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    g = jax.grad(lambda x: jnp.sum(batch_norm_train(x, to32(scale), to32(bias), 1e-5) * to32(ct)))(to32(x))
+    np.testing.assert_allclose(np.asarray(g), num, atol=2e-4, rtol=1e-3)
+
+
+def test_batch_norm_bfloat16_keeps_dtype_and_float32_stats():
+    rng = np.random.default_rng(6)
+    x = jnp.asarray(rng.normal(size=(4, 3, 3, 8)), jnp.bfloat16)
+    ct = jnp.asarray(rng.normal(size=x.shape), jnp.float32)
+    ref, ours = _bn_train_mode(nnx.BatchNorm, x, ct, jnp.bfloat16), _bn_train_mode(BatchNorm, x, ct, jnp.bfloat16)
+    assert ours[0].dtype == jnp.bfloat16 and ours[3].dtype == jnp.bfloat16
+    assert all(v.dtype == jnp.float32 for v in jax.tree.leaves(ours[1]) + jax.tree.leaves(ours[2]))
+    np.testing.assert_allclose(np.asarray(ours[0], np.float32), np.asarray(ref[0], np.float32), atol=0.05)
+
+
 def test_hybrid_keeps_xla_conv_off_tiny_maps():
     eigen = functools.partial(hybrid_path, eigen_convs=True)
     assert eigen((3, 3, 512, 512), 1, 2) == "im2col"  # where XLA:CPU's conv is ~10x slower
     assert eigen((3, 3, 256, 512), 2, 4) == "im2col"
     assert eigen((3, 3, 128, 128), 1, 4) == "lax"
     assert eigen((3, 3, 64, 64), 1, 56) == "lax"
-    assert eigen((3, 3, 128, 128), 2, 56) == "lax"
+    assert eigen((3, 3, 128, 128), 2, 56) == "phase_dx"  # lax, but not its lhs-dilated input gradient
     assert eigen((1, 1, 64, 256), 1, 56) == "im2col"  # a matmul
     assert eigen((1, 1, 1024, 256), 1, 14) == "im2col"
     assert eigen((7, 7, 3, 64), 2, 224) == "lax"
