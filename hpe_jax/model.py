@@ -338,11 +338,11 @@ def _batch_norm_train_fwd(x, scale, bias, epsilon):
     mean, var = batch_moments(x)
     inv = jax.lax.rsqrt(var + epsilon)
     y = (x.astype(jnp.float32) - mean) * (inv * scale) + bias
-    return y.astype(x.dtype), (x, mean, inv, scale)
+    return y.astype(x.dtype), (x, mean, inv, scale, bias)
 
 
 def _batch_norm_train_bwd(epsilon, res, dy):
-    x, mean, inv, scale = res
+    x, mean, inv, scale, bias = res
     axes = tuple(range(x.ndim - 1))
     count = x.size // x.shape[-1]
     dy = dy.astype(jnp.float32)
@@ -350,7 +350,7 @@ def _batch_norm_train_bwd(epsilon, res, dy):
     dbias = jnp.sum(dy, axes)
     dscale = jnp.sum(dy * x_hat, axes)
     dx = (scale * inv) * (dy - dbias / count - x_hat * (dscale / count))
-    return dx.astype(x.dtype), dscale.astype(scale.dtype), dbias
+    return dx.astype(x.dtype), dscale.astype(scale.dtype), dbias.astype(bias.dtype)
 
 
 batch_norm_train.defvjp(_batch_norm_train_fwd, _batch_norm_train_bwd)

@@ -85,6 +85,22 @@ def test_phase_dx_equals_lax_forward_and_gradients(hw):
         assert v.shape == u.shape and max_rel_err(v, u) < 1e-5, name
 
 
+def test_phase_dx_gradient_under_the_trainers_explicit_mesh():
+    """The batch-sharded input, as :class:`hpe_jax.train.Trainer` shards it: the phase interleave
+    must name its output sharding there."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    mesh = jax.make_mesh((jax.device_count(),), ("data",))
+    rng = np.random.default_rng(7)
+    x = jax.device_put(jnp.asarray(rng.normal(size=(jax.device_count() * 2, 14, 14, 4)), jnp.float32),
+                       NamedSharding(mesh, PartitionSpec("data")))
+    w = jax.device_put(jnp.asarray(rng.normal(size=(3, 3, 4, 8)), jnp.float32), NamedSharding(mesh, PartitionSpec()))
+    g = jax.jit(jax.grad(lambda x, w: jnp.sum(conv_lax_phase_dx(x, w, 2, 1) ** 2), argnums=(0, 1)))(x, w)
+    ref = jax.grad(lambda x, w: jnp.sum(conv_lax(x, w, 2, 1) ** 2), argnums=(0, 1))(np.asarray(x), np.asarray(w))
+    for u, v in zip(ref, g):
+        assert max_rel_err(v, u) < 1e-5
+
+
 def test_phase_dx_input_gradient_against_numpy():
     """An independent reference: the input gradient as the scatter of dy through every kernel tap."""
     rng = np.random.default_rng(3)
