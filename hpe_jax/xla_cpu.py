@@ -1,4 +1,4 @@
-"""The XLA:CPU setting hpe_jax makes at import, before any JAX backend starts.
+"""The XLA:CPU settings hpe_jax makes at import, before any JAX backend starts.
 
 jaxlib 0.10.2 runs convolutions on XLA:CPU through YNNPACK fusions by default. On the large maps of a
 224 px ResNet-50 they are several times slower than XLA's older Eigen convolutions (measured on the
@@ -7,9 +7,16 @@ jaxlib 0.10.2 runs convolutions on XLA:CPU through YNNPACK fusions by default. O
 YNNPACK off for convolutions only (``EIGEN_CONV_FLAG``), through ``XLA_FLAGS``, which XLA reads when
 its first backend starts.
 
-Left alone when ``XLA_FLAGS`` already says anything about YNN fusions (the user's choice), when
-``HPE_XLA_DEFAULTS=0``, on a jaxlib other than 0.10.2 or a newer 0.10.x (an unknown flag aborts XLA),
-or when a JAX backend already started before hpe_jax was imported (too late to take effect).
+jaxlib 0.10.2 also schedules XLA:CPU programs for concurrency by default, which keeps more
+temporaries alive at once. hpe_jax schedules them for memory instead (``SEQUENTIAL_SCHEDULER_FLAG``):
+the ResNet-50 / 224 px train step at batch 32 took 7.65 s against 8.04-8.51, with 0.61 M page faults
+per step against 1.01 M and 4.0 against 5.5 GB peak RSS; ResNet-18 / 32 px faults 2 times a step
+against 9,400 (same machine, separate processes in turn, load 1.5-1.9). On two cores there is little
+concurrency to gain and the fresh pages of a bigger temporary buffer cost more.
+
+Each flag is left alone when ``XLA_FLAGS`` already names its option (the user's choice). Both are left
+alone when ``HPE_XLA_DEFAULTS=0``, on a jaxlib other than 0.10.2 or a newer 0.10.x (an unknown flag
+aborts XLA), or when a JAX backend already started before hpe_jax was imported (too late to take effect).
 :func:`eigen_convolutions` tells :func:`hpe_jax.model.hybrid_path` which of the two it is tuning for.
 """
 
@@ -21,11 +28,17 @@ import sys
 from importlib import metadata
 
 EIGEN_CONV_FLAG = "--xla_cpu_experimental_ynn_fusion_type=-individual_convolution"
-_YNN_OPTION = "xla_cpu_experimental_ynn_fusion_type"
+SEQUENTIAL_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+DEFAULT_FLAGS = (EIGEN_CONV_FLAG, SEQUENTIAL_SCHEDULER_FLAG)
 
 
-def _jaxlib_has_flag() -> bool:
-    """jaxlib 0.10.2 (where :data:`EIGEN_CONV_FLAG` was measured) or a later 0.10.x."""
+def _option(flag: str) -> str:
+    """The option a flag sets: ``--name=value`` -> ``name``."""
+    return flag.removeprefix("--").split("=", 1)[0]
+
+
+def _jaxlib_has_flags() -> bool:
+    """jaxlib 0.10.2 (where :data:`DEFAULT_FLAGS` were measured) or a later 0.10.x."""
     try:
         version = metadata.version("jaxlib")
     except metadata.PackageNotFoundError:
@@ -41,13 +54,16 @@ def _backend_started() -> bool:
 
 
 def apply_defaults(environ=os.environ) -> bool:
-    """Add :data:`EIGEN_CONV_FLAG` to ``environ["XLA_FLAGS"]`` unless the user decided; True if added."""
+    """Add each of :data:`DEFAULT_FLAGS` whose option ``environ["XLA_FLAGS"]`` does not name yet.
+
+    True if any was added."""
     flags = environ.get("XLA_FLAGS", "")
-    if (environ.get("HPE_XLA_DEFAULTS", "1") == "0" or _YNN_OPTION in flags or not _jaxlib_has_flag()
-            or _backend_started()):
+    if environ.get("HPE_XLA_DEFAULTS", "1") == "0" or not _jaxlib_has_flags() or _backend_started():
         return False
-    environ["XLA_FLAGS"] = f"{flags} {EIGEN_CONV_FLAG}".strip()
-    return True
+    added = [flag for flag in DEFAULT_FLAGS if _option(flag) not in flags]
+    if added:
+        environ["XLA_FLAGS"] = " ".join([flags, *added]).strip()
+    return bool(added)
 
 
 def eigen_convolutions(environ=os.environ) -> bool:

@@ -1,4 +1,4 @@
-"""The XLA:CPU default hpe_jax sets at import: added once, never over the user's choice, and in effect."""
+"""The XLA:CPU defaults hpe_jax sets at import: added once, never over the user's choice, and in effect."""
 
 import json
 import os
@@ -10,17 +10,34 @@ import pytest
 from hpe_jax import xla_cpu
 
 
-def test_adds_the_flag_once_after_the_users_flags(monkeypatch):
+def test_adds_the_flags_once_after_the_users_flags(monkeypatch):
     monkeypatch.setattr(xla_cpu, "_backend_started", lambda: False)  # this test process may have one
     env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     assert xla_cpu.apply_defaults(env) is True
-    assert env["XLA_FLAGS"] == f"--xla_force_host_platform_device_count=2 {xla_cpu.EIGEN_CONV_FLAG}"
+    assert env["XLA_FLAGS"] == ("--xla_force_host_platform_device_count=2 "
+                                f"{xla_cpu.EIGEN_CONV_FLAG} {xla_cpu.SEQUENTIAL_SCHEDULER_FLAG}")
     assert xla_cpu.eigen_convolutions(env)
-    assert xla_cpu.apply_defaults(env) is False and env["XLA_FLAGS"].count("ynn") == 1
+    assert xla_cpu.apply_defaults(env) is False
+    assert env["XLA_FLAGS"].count("ynn") == 1 and env["XLA_FLAGS"].count("scheduler") == 1
+
+
+USERS_YNN = "--xla_cpu_experimental_ynn_fusion_type=+individual_convolution"
+USERS_SCHEDULER = "--xla_cpu_enable_concurrency_optimized_scheduler=true"
+
+
+@pytest.mark.parametrize("users, added", [
+    (USERS_YNN, xla_cpu.SEQUENTIAL_SCHEDULER_FLAG),
+    (USERS_SCHEDULER, xla_cpu.EIGEN_CONV_FLAG),
+])
+def test_each_flag_yields_to_the_users_own_setting_of_its_option(users, added, monkeypatch):
+    monkeypatch.setattr(xla_cpu, "_backend_started", lambda: False)
+    env = {"XLA_FLAGS": users}
+    assert xla_cpu.apply_defaults(env) is True and env["XLA_FLAGS"] == f"{users} {added}"
+    assert xla_cpu.eigen_convolutions(env) == (added == xla_cpu.EIGEN_CONV_FLAG)
 
 
 @pytest.mark.parametrize("env", [
-    {"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=+individual_convolution"},  # the user's choice
+    {"XLA_FLAGS": f"{USERS_YNN} {USERS_SCHEDULER}"},  # the user's choice, both options
     {"HPE_XLA_DEFAULTS": "0"},
 ])
 def test_leaves_the_users_choice_alone(env, monkeypatch):
@@ -30,15 +47,23 @@ def test_leaves_the_users_choice_alone(env, monkeypatch):
     assert not xla_cpu.eigen_convolutions(env)
 
 
+# The gradient of six 3x3 convs: its convolutions show which library runs them, and its temporary
+# buffer which scheduler ordered it (the concurrency-optimised one keeps more alive at once).
 CONV_PROBE = """
 import json, os
 {before}
 import hpe_jax, jax, jax.numpy as jnp
-f = jax.jit(lambda x, w: jax.lax.conv_general_dilated(x, w, (1, 1), [(1, 1)] * 2,
-                                                      dimension_numbers=("NHWC", "HWIO", "NHWC")))
-hlo = f.lower(jax.ShapeDtypeStruct((2, 16, 16, 64), jnp.float32),
-              jax.ShapeDtypeStruct((3, 3, 64, 64), jnp.float32)).compile().as_text()
-print(json.dumps({{"ynn": hlo.count("__ynn_fusion"), "eigen": hpe_jax.xla_cpu.eigen_convolutions()}}))
+def convs(x, ws):
+    for w in ws:
+        x = jax.nn.relu(jax.lax.conv_general_dilated(x, w, (1, 1), [(1, 1)] * 2,
+                                                     dimension_numbers=("NHWC", "HWIO", "NHWC")))
+    return x.sum()
+compiled = jax.jit(jax.grad(convs, argnums=1)).lower(
+    jax.ShapeDtypeStruct((2, 16, 16, 64), jnp.float32),
+    [jax.ShapeDtypeStruct((3, 3, 64, 64), jnp.float32)] * 6).compile()
+print(json.dumps({{"ynn": compiled.as_text().count("__ynn_fusion"),
+                  "temp": compiled.memory_analysis().temp_size_in_bytes,
+                  "eigen": hpe_jax.xla_cpu.eigen_convolutions()}}))
 """
 
 
@@ -49,12 +74,20 @@ def probe(before: str = "", **env) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.skipif(not xla_cpu._jaxlib_has_flag(), reason="this jaxlib has no YNN fusion flag")
-def test_the_flag_takes_convolutions_off_ynnpack():
-    assert probe() == {"ynn": 0, "eigen": True}
-    assert probe(HPE_XLA_DEFAULTS="0") == {"ynn": 1, "eigen": False}  # jaxlib's own default
+needs_flags = pytest.mark.skipif(not xla_cpu._jaxlib_has_flags(), reason="this jaxlib lacks the flags")
 
 
-@pytest.mark.skipif(not xla_cpu._jaxlib_has_flag(), reason="this jaxlib has no YNN fusion flag")
+@needs_flags
+def test_the_flags_take_convolutions_off_ynnpack_and_schedule_for_memory():
+    ours, jaxlibs = probe(), probe(HPE_XLA_DEFAULTS="0")
+    assert (ours["ynn"], ours["eigen"]) == (0, True)
+    assert jaxlibs["ynn"] > 0 and not jaxlibs["eigen"]
+    users_scheduler = probe(XLA_FLAGS=USERS_SCHEDULER)  # Eigen convolutions, concurrency scheduler
+    assert (users_scheduler["ynn"], users_scheduler["eigen"]) == (0, True)
+    assert ours["temp"] < users_scheduler["temp"]
+
+
+@needs_flags
 def test_too_late_after_a_backend_started_so_not_claimed():
-    assert probe(before="import jax; jax.numpy.ones(1).block_until_ready()") == {"ynn": 1, "eigen": False}
+    late = probe(before="import jax; jax.numpy.ones(1).block_until_ready()")
+    assert late["ynn"] > 0 and not late["eigen"]
