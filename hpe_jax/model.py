@@ -377,6 +377,22 @@ def batch_norm(num_features: int, dtype, rngs: nnx.Rngs) -> BatchNorm:
     return BatchNorm(num_features, momentum=0.9, epsilon=1e-5, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
 
 
+def residual_relu(y, shortcut):
+    """``relu(y + shortcut)``, a residual block's output, written as a select.
+
+    Same values as ``jax.nn.relu`` (NaN and infinities included) except the sign of a zero, and a
+    gradient of 1 rather than 0 where the sum is exactly 0. Why a select: XLA:CPU duplicates a
+    ``max(z, 0)`` (one full-size operand) into every consumer, so each block's output fusion
+    recomputed the BatchNorm and residual sums of every block before it in the stage from their
+    conv outputs, and the backward's ReLU masks did the same. A select of two full-size operands is
+    computed once, and its backward keeps a 1-byte mask (train step, batch 32, both versions in one
+    process, windows in turn, 2-core AMD EPYC, load 1.8-2.1: ResNet-18 / 32 px 101.4 -> 94.1 ms,
+    64 px 288.6 -> 271.0, ResNet-50 / 224 px 8.85 -> 8.56 s; medians of 6 windows).
+    """
+    z = y + shortcut
+    return jnp.where(z < 0, jnp.zeros((), z.dtype), z)
+
+
 class Downsample(nnx.Module):
     """Projection shortcut (torchvision ``downsample.0`` conv, ``downsample.1`` bn)."""
 
@@ -406,7 +422,7 @@ class BasicBlock(nnx.Module):
         y = jax.nn.relu(self.bn1(self.conv1(x), use_running_average=ura))
         y = self.bn2(self.conv2(y), use_running_average=ura)
         shortcut = x if self.downsample is None else self.downsample(x, bn)
-        return jax.nn.relu(y + shortcut)
+        return residual_relu(y, shortcut)
 
 
 class Bottleneck(nnx.Module):
@@ -432,7 +448,7 @@ class Bottleneck(nnx.Module):
         y = jax.nn.relu(self.bn2(self.conv2(y), use_running_average=ura))
         y = self.bn3(self.conv3(y), use_running_average=ura)
         shortcut = x if self.downsample is None else self.downsample(x, bn)
-        return jax.nn.relu(y + shortcut)
+        return residual_relu(y, shortcut)
 
 
 def max_pool_3x3_s2(x):

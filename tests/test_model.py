@@ -1,7 +1,8 @@
 """Model shapes, the im2col / patch_grad / phase_dx convolution paths against lax convolutions (forward and
-gradient), and the custom-VJP BatchNorm against Flax's own."""
+gradient), the custom-VJP BatchNorm against Flax's own, and the residual blocks' select ReLU."""
 
 import functools
+import re
 
 import jax
 import jax.numpy as jnp
@@ -19,7 +20,9 @@ from hpe_jax.model import (
     conv_patch_grad,
     create_model,
     hybrid_path,
+    residual_relu,
 )
+from hpe_jax import model as model_module
 from hpe_jax.xla_cpu import EIGEN_CONV_FLAG
 
 
@@ -190,6 +193,42 @@ def test_batch_norm_bfloat16_keeps_dtype_and_float32_stats():
     assert ours[0].dtype == jnp.bfloat16 and ours[3].dtype == jnp.bfloat16
     assert all(v.dtype == jnp.float32 for v in jax.tree.leaves(ours[1]) + jax.tree.leaves(ours[2]))
     np.testing.assert_allclose(np.asarray(ours[0], np.float32), np.asarray(ref[0], np.float32), atol=0.05)
+
+
+def test_residual_relu_is_relu_of_the_sum_nan_and_infinities_included():
+    y = jnp.array([-2.0, -0.5, 0.0, 0.5, 3.0, jnp.nan, jnp.inf, -jnp.inf, 1.0, -1.0])
+    shortcut = jnp.array([1.0, 0.25, 0.0, -1.0, 0.5, 0.0, 1.0, 1.0, jnp.nan, jnp.inf])
+    np.testing.assert_array_equal(residual_relu(y, shortcut), np.maximum(np.asarray(y + shortcut), 0.0))
+    assert residual_relu(y.astype(jnp.bfloat16), shortcut.astype(jnp.bfloat16)).dtype == jnp.bfloat16
+
+
+def test_residual_relu_gradient_is_relus_away_from_zero():
+    y, shortcut = jax.random.normal(jax.random.key(0), (2, 4, 6, 6, 8))
+    grads = jax.grad(lambda a, b: jnp.sum(residual_relu(a, b) * a), argnums=(0, 1))(y, shortcut)
+    expected = jax.grad(lambda a, b: jnp.sum(jax.nn.relu(a + b) * a), argnums=(0, 1))(y, shortcut)
+    for got, want in zip(grads, expected):
+        np.testing.assert_allclose(got, want, rtol=1e-6)
+
+
+def _largest_loop_fusion(depth: int) -> int:
+    """Operands of the widest elementwise fusion in a compiled forward + backward of the model."""
+    model = create_model(depth, conv_path="hybrid")
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+
+    def loss(params, rest, x):  # running averages: nothing to update under the trace
+        latent, _ = nnx.merge(graphdef, params, rest)(x, train=True, use_running_average=True)
+        return jnp.sum(latent)
+
+    hlo = jax.jit(jax.grad(loss)).lower(params, rest, jnp.zeros((8, 32, 32, 3))).compile().as_text()
+    entry = hlo[hlo.index("\nENTRY"):]
+    return max(m.group(1).count("%") for m in re.finditer(r" fusion\(([^)]*)\), kind=kLoop", entry))
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="an XLA:CPU fusion property")
+def test_residual_relu_keeps_xla_from_recomputing_the_stage_in_each_block(monkeypatch):
+    ours = _largest_loop_fusion(34)
+    monkeypatch.setattr(model_module, "residual_relu", lambda y, shortcut: jax.nn.relu(y + shortcut))
+    assert ours < _largest_loop_fusion(34)
 
 
 def test_hybrid_keeps_xla_conv_off_tiny_maps():
