@@ -385,9 +385,9 @@ def residual_relu(y, shortcut):
     ``max(z, 0)`` (one full-size operand) into every consumer, so each block's output fusion
     recomputed the BatchNorm and residual sums of every block before it in the stage from their
     conv outputs, and the backward's ReLU masks did the same. A select of two full-size operands is
-    computed once, and its backward keeps a 1-byte mask (train step, batch 32, both versions in one
-    process, windows in turn, 2-core AMD EPYC, load 1.8-2.1: ResNet-18 / 32 px 101.4 -> 94.1 ms,
-    64 px 288.6 -> 271.0, ResNet-50 / 224 px 8.85 -> 8.56 s; medians of 6 windows).
+    computed once, and its backward keeps a 1-byte mask. Train step, batch 32, both versions in one
+    process, windows in turn, medians of 6 (2-core AMD EPYC, load 1.4-2.1): ResNet-18 / 32 px 101.4
+    -> 94.1 and 95.7 -> 93.9 ms (two runs), 64 px 288.6 -> 271.0, ResNet-50 / 224 px 8.85 -> 8.56 s.
     """
     z = y + shortcut
     return jnp.where(z < 0, jnp.zeros((), z.dtype), z)
