@@ -8,11 +8,12 @@ YNNPACK off for convolutions only (``EIGEN_CONV_FLAG``), through ``XLA_FLAGS``, 
 its first backend starts.
 
 jaxlib 0.10.2 also schedules XLA:CPU programs for concurrency by default, which keeps more
-temporaries alive at once. hpe_jax schedules them for memory instead (``SEQUENTIAL_SCHEDULER_FLAG``):
-the ResNet-50 / 224 px train step at batch 32 took 7.65 s against 8.04-8.51, with 0.61 M page faults
-per step against 1.01 M and 4.0 against 5.5 GB peak RSS; ResNet-18 / 32 px faults 2 times a step
-against 9,400 (same machine, separate processes in turn, load 1.5-1.9). On two cores there is little
-concurrency to gain and the fresh pages of a bigger temporary buffer cost more.
+temporaries alive at once; on two cores there is little concurrency to gain. hpe_jax schedules them
+for memory instead (``SEQUENTIAL_SCHEDULER_FLAG``): the ResNet-50 / 224 px train step at batch 32
+took 7.65-7.88 s against 8.04-8.51, with 0.61 M page faults per step against 1.00-1.01 M and 3.9-4.0
+against 5.5 GB peak RSS; ResNet-18 / 32 px faults 2 times a step against 9,400 (same machine,
+separate processes in turn, two sessions, load 0.7-1.9). The arithmetic is unchanged: the default
+sweeps print bit-identical tables with it.
 
 Each flag is left alone when ``XLA_FLAGS`` already names its option (the user's choice). Both are left
 alone when ``HPE_XLA_DEFAULTS=0``, on a jaxlib other than 0.10.2 or a newer 0.10.x (an unknown flag

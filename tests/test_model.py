@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from hpe_jax import model as model_module
 from hpe_jax.model import (
     BatchNorm,
     batch_norm_train,
@@ -22,7 +23,6 @@ from hpe_jax.model import (
     hybrid_path,
     residual_relu,
 )
-from hpe_jax import model as model_module
 from hpe_jax.xla_cpu import EIGEN_CONV_FLAG
 
 
