@@ -377,20 +377,26 @@ def batch_norm(num_features: int, dtype, rngs: nnx.Rngs) -> BatchNorm:
     return BatchNorm(num_features, momentum=0.9, epsilon=1e-5, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
 
 
-def residual_relu(y, shortcut):
-    """``relu(y + shortcut)``, a residual block's output, written as a select.
+def relu(z):
+    """``jax.nn.relu`` written as a select, for every ReLU of the ResNet.
 
-    Same values as ``jax.nn.relu`` (NaN and infinities included) except the sign of a zero, and a
-    gradient of 1 rather than 0 where the sum is exactly 0. Why a select: XLA:CPU duplicates a
-    ``max(z, 0)`` (one full-size operand) into every consumer, so each block's output fusion
-    recomputed the BatchNorm and residual sums of every block before it in the stage from their
-    conv outputs, and the backward's ReLU masks did the same. A select of two full-size operands is
-    computed once, and its backward keeps a 1-byte mask. Train step, batch 32, both versions in one
-    process, windows in turn, medians of 6 (2-core AMD EPYC, load 1.4-2.1): ResNet-18 / 32 px 101.4
-    -> 94.1 and 95.7 -> 93.9 ms (two runs), 64 px 288.6 -> 271.0, ResNet-50 / 224 px 8.85 -> 8.56 s.
+    Same values (NaN and infinities included) except the sign of a zero, and a gradient of 1 rather
+    than 0 where ``z`` is exactly 0. Why a select: XLA:CPU duplicates a ``max(z, 0)`` (one full-size
+    operand) into every consumer, so each block's output fusion recomputed the BatchNorm and residual
+    sums of every block before it in the stage from their conv outputs, and the backward's ReLU masks
+    did the same. A select of two full-size operands is computed once, and its backward keeps a 1-byte
+    mask. Train step, batch 32, both versions in one process, windows in turn, medians of 6 (2-core
+    AMD EPYC): block outputs only, load 1.4-2.1: ResNet-18 / 32 px 101.4 -> 94.1 and 95.7 -> 93.9 ms
+    (two runs), 64 px 288.6 -> 271.0, ResNet-50 / 224 px 8.85 -> 8.56 s. The inner ReLUs as well
+    (their masks kept too: the step's temporaries grow 7%, ResNet-50 / 64 px 50.5 -> 54.1 MB), load
+    1.3-1.9: ResNet-18 / 32 px 92.8 -> 91.8 ms, ResNet-50 / 224 px 7.42 -> 7.31 s (5 windows of 6).
     """
-    z = y + shortcut
     return jnp.where(z < 0, jnp.zeros((), z.dtype), z)
+
+
+def residual_relu(y, shortcut):
+    """``relu(y + shortcut)``, a residual block's output."""
+    return relu(y + shortcut)
 
 
 class Downsample(nnx.Module):
@@ -419,7 +425,7 @@ class BasicBlock(nnx.Module):
 
     def __call__(self, x, bn: BNUse):
         ura = bn.blocks
-        y = jax.nn.relu(self.bn1(self.conv1(x), use_running_average=ura))
+        y = relu(self.bn1(self.conv1(x), use_running_average=ura))
         y = self.bn2(self.conv2(y), use_running_average=ura)
         shortcut = x if self.downsample is None else self.downsample(x, bn)
         return residual_relu(y, shortcut)
@@ -444,8 +450,8 @@ class Bottleneck(nnx.Module):
 
     def __call__(self, x, bn: BNUse):
         ura = bn.blocks
-        y = jax.nn.relu(self.bn1(self.conv1(x), use_running_average=ura))
-        y = jax.nn.relu(self.bn2(self.conv2(y), use_running_average=ura))
+        y = relu(self.bn1(self.conv1(x), use_running_average=ura))
+        y = relu(self.bn2(self.conv2(y), use_running_average=ura))
         y = self.bn3(self.conv3(y), use_running_average=ura)
         shortcut = x if self.downsample is None else self.downsample(x, bn)
         return residual_relu(y, shortcut)
@@ -507,7 +513,7 @@ class HeadPoseResNet(nnx.Module):
         """The latent: pooled features after the last stage, float32 ``[batch, latent_dim]``."""
         bn = BNUse.of((not train) if use_running_average is None else use_running_average)
         x = x.astype(self.compute_dtype)
-        x = jax.nn.relu(self.bn1(self.conv1(x), use_running_average=bn.stem))
+        x = relu(self.bn1(self.conv1(x), use_running_average=bn.stem))
         x = max_pool_3x3_s2(x)
         for stage in (self.layer1, self.layer2, self.layer3, self.layer4):
             for block in stage:

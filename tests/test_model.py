@@ -21,6 +21,7 @@ from hpe_jax.model import (
     conv_patch_grad,
     create_model,
     hybrid_path,
+    relu,
     residual_relu,
 )
 from hpe_jax.xla_cpu import EIGEN_CONV_FLAG
@@ -195,6 +196,12 @@ def test_batch_norm_bfloat16_keeps_dtype_and_float32_stats():
     np.testing.assert_allclose(np.asarray(ours[0], np.float32), np.asarray(ref[0], np.float32), atol=0.05)
 
 
+def test_relu_is_relu_nan_and_infinities_included():
+    z = jnp.array([-2.0, -0.5, 0.0, 0.5, 3.0, jnp.nan, jnp.inf, -jnp.inf, -1e-30, 1e-30])
+    np.testing.assert_array_equal(relu(z), np.maximum(np.asarray(z), 0.0))
+    assert relu(z.astype(jnp.bfloat16)).dtype == jnp.bfloat16
+
+
 def test_residual_relu_is_relu_of_the_sum_nan_and_infinities_included():
     y = jnp.array([-2.0, -0.5, 0.0, 0.5, 3.0, jnp.nan, jnp.inf, -jnp.inf, 1.0, -1.0])
     shortcut = jnp.array([1.0, 0.25, 0.0, -1.0, 0.5, 0.0, 1.0, 1.0, jnp.nan, jnp.inf])
@@ -202,12 +209,20 @@ def test_residual_relu_is_relu_of_the_sum_nan_and_infinities_included():
     assert residual_relu(y.astype(jnp.bfloat16), shortcut.astype(jnp.bfloat16)).dtype == jnp.bfloat16
 
 
-def test_residual_relu_gradient_is_relus_away_from_zero():
+def test_relu_gradients_are_relus_away_from_zero():
     y, shortcut = jax.random.normal(jax.random.key(0), (2, 4, 6, 6, 8))
-    grads = jax.grad(lambda a, b: jnp.sum(residual_relu(a, b) * a), argnums=(0, 1))(y, shortcut)
-    expected = jax.grad(lambda a, b: jnp.sum(jax.nn.relu(a + b) * a), argnums=(0, 1))(y, shortcut)
+    grads = jax.grad(lambda a, b: jnp.sum(residual_relu(a, b) * a + relu(a) * b), argnums=(0, 1))(y, shortcut)
+    expected = jax.grad(lambda a, b: jnp.sum(jax.nn.relu(a + b) * a + jax.nn.relu(a) * b), argnums=(0, 1))(y, shortcut)
     for got, want in zip(grads, expected):
         np.testing.assert_allclose(got, want, rtol=1e-6)
+
+
+def test_every_relu_of_the_resnet_is_the_select():
+    model = create_model(18, conv_path="hybrid")
+    jaxpr = jax.make_jaxpr(lambda x: model(x, train=True, use_running_average=True))(jnp.zeros((2, 32, 32, 3)))
+    assert "custom_jvp_call" not in str(jaxpr)  # jax.nn.relu's: the max that XLA:CPU copies into its consumers
+    wheres = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "jit" and e.params["name"] == "_where"]
+    assert len(wheres) == 1 + 2 * 8  # the stem's, then two per BasicBlock (inner, output)
 
 
 def _largest_loop_fusion(depth: int) -> int:
@@ -227,7 +242,7 @@ def _largest_loop_fusion(depth: int) -> int:
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="an XLA:CPU fusion property")
 def test_residual_relu_keeps_xla_from_recomputing_the_stage_in_each_block(monkeypatch):
     ours = _largest_loop_fusion(34)
-    monkeypatch.setattr(model_module, "residual_relu", lambda y, shortcut: jax.nn.relu(y + shortcut))
+    monkeypatch.setattr(model_module, "relu", jax.nn.relu)  # residual_relu calls it too
     assert ours < _largest_loop_fusion(34)
 
 
