@@ -62,7 +62,7 @@ from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax import lsr as lsr_lib
 from hpe_jax import train as train_lib
 from hpe_jax.configs import PRESETS, Config, add_config_arguments, parse_overrides, require_init, result_key
-from hpe_jax.data.datasets import DatasetRef, builder_module, open_source
+from hpe_jax.data.datasets import DatasetRef, builder_module, open_source, show_build_progress
 from hpe_jax.data.errors import DataError
 from hpe_jax.evaluate import check_export
 from hpe_jax.fsutil import write_json_atomic
@@ -616,9 +616,10 @@ def main(sweep: Sweep, argv=None) -> int:
     p.add_argument("--dry-run", action="store_true", help="print the plan (cells, datasets, estimated time) and exit")
     p.add_argument("--peers", nargs="*", default=[], help="peer models to add as table rows (e.g. fsanet)")
     p.add_argument("--distributed", action="store_true", help="jax.distributed.initialize() first (multi-host)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (dataset builds included)")
     p.add_argument("--rerun", nargs="*", default=[], metavar="CELL", help="replace these finished cells (or 'teacher')")
     args = p.parse_args(argv)
+    show_build_progress(not args.no_progress)
     if args.distributed:
         jax.distributed.initialize()
     enable_compilation_cache()

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from hpe_jax import checkpoint as ckpt_lib, train as train_lib
 from hpe_jax.configs import PRESETS, STUDENT_FIELDS, Config, add_config_arguments, get_config, parse_overrides
+from hpe_jax.data.datasets import show_build_progress
 from hpe_jax.evaluate import evaluate_export, format_row
 from hpe_jax.fsutil import remove_orphan_temps
 from hpe_jax.locks import lock_path, locked
@@ -160,8 +161,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m hpe_jax.lsr", description="teacher -> store -> LSR student")
     add_config_arguments(p)
     p.add_argument("--workdir", required=True)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (dataset builds included)")
     args = p.parse_args(argv)
+    show_build_progress(not args.no_progress)
     try:
         cfg = get_config(args.preset, **parse_overrides(args.set))
         out = run_two_stage(cfg, args.workdir, progress=not args.no_progress)

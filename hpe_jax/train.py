@@ -35,7 +35,7 @@ from tqdm.auto import tqdm
 
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides, result_key
-from hpe_jax.data.datasets import DatasetRef, open_source
+from hpe_jax.data.datasets import DatasetRef, open_source, show_build_progress
 from hpe_jax.data.pipeline import ConcatSource, Loader, host_shard, normalize_images
 from hpe_jax.evaluate import evaluate_batches, format_row
 from hpe_jax.fsutil import remove_orphan_temps
@@ -586,8 +586,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m hpe_jax.train", description=__doc__.splitlines()[0])
     add_config_arguments(p)
     p.add_argument("--workdir", required=True, help="output directory (resumes if it has checkpoints)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (dataset builds included)")
     args = p.parse_args(argv)
+    show_build_progress(not args.no_progress)
     try:
         cfg = get_config(args.preset, **parse_overrides(args.set))
         enable_compilation_cache()

@@ -1,4 +1,4 @@
-"""hpe_jax.data.datasets: the dataset-name type and the naming scheme of the evaluation sets."""
+"""hpe_jax.data.datasets: the dataset-name type, the naming scheme of the evaluation sets, and the builds' progress bars."""
 
 import pytest
 
@@ -54,3 +54,18 @@ def test_recorded_placement_pairs_with_the_plain_clean_set():
     assert ref.kind == "occluded"
     assert str(ref.clean_twin()) == "aflw2000_3d/clean:test"
     assert str(DatasetRef.parse("synthetic_heads/occluded_smoke:test").clean_twin()) == "synthetic_heads/clean_smoke:test"
+
+
+def test_build_progress_bars_follow_the_switch(tmp_path, capfd):
+    from hpe_jax.data import datasets
+
+    ref = DatasetRef.parse("synthetic_heads/clean_smoke:test")
+    try:
+        datasets.show_build_progress(False)
+        datasets.ensure_built(ref, tmp_path / "quiet")
+        assert "Generating splits" not in capfd.readouterr().err
+        datasets.show_build_progress(True)
+        datasets.ensure_built(ref, tmp_path / "shown")
+        assert "Generating splits" in capfd.readouterr().err
+    finally:
+        datasets.show_build_progress(True)

@@ -40,6 +40,7 @@ def test_sweep_tables_resume_after_sigkill_and_rerun_on_config_change(env):
     root, e = env
     ref = sweep("alpha_sweep", root / "ref", e, "--only", *CELLS)
     assert ref.returncode == 0, ref.stderr[-3000:]
+    assert "Generating splits" not in ref.stderr  # it built the sets: --no-progress silences TFDS's bars too
     tables = root / "ref" / "alpha_sweep" / "tables"
     csvs = sorted(tables.glob("*.csv"))
     assert csvs and (tables / csvs[0].with_suffix(".tex").name).exists() and "| α = 1 |" in ref.stdout

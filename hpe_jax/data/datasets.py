@@ -194,6 +194,11 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
     return builder
 
 
+def show_build_progress(enabled: bool) -> None:
+    """TFDS's own progress bars (those of dataset builds) on or off; TFDS keeps this switch per process."""
+    tfds.display_progress_bar(enabled)
+
+
 def check_file_format(builder_cls, ref: DatasetRef, data_dir) -> None:
     """A DataError if ``ref`` is prepared in ``data_dir`` in another format than array_record.
 
