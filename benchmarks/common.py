@@ -30,7 +30,11 @@ def cpu_model() -> str:
 
 
 def usable_cores() -> int:
-    """Cores this process may run on (the affinity mask, not the host's total)."""
+    """Cores this process may run on (the affinity mask, not the host's total).
+
+    ``hpe_jax.data.pipeline.default_workers`` again, repeated so that this module never imports jax: the
+    PyTorch side of ``train_step`` runs in a spawned process of its own, without jax.
+    """
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:
