@@ -15,17 +15,11 @@ from experiments.grid import main as grid_main
 
 BETAS = (0.0, 0.5, 0.99, 0.999, 1.0)
 
-# Student epochs each beta needs to reach its plateau in the ``default`` preset (measured: doubling them
-# moves the combined average by less than 5%, see the README). The latent loss converges slower the more
-# it shares the gradient with the pose loss, so an equal budget would compare converged pose-only and
-# latent-only students with half-trained mixtures. ``--set student_epochs=N`` sets every cell to N.
-DEFAULT_STUDENT_EPOCHS = {0.0: 1, 0.5: 4, 0.99: 4, 0.999: 2, 1.0: 1}
-
 
 def beta_cell(beta: float, name: str | None = None, label: str | None = None) -> Cell:
-    """The student cell of ``beta``, trained to its plateau in the ``default`` preset."""
-    return Cell(name or f"beta_{beta:g}", label or f"β = {beta:g}", {"beta": beta}, student=True,
-                preset_defaults={"default": {"student_epochs": DEFAULT_STUDENT_EPOCHS[beta]}})
+    """The student cell of ``beta``: the base config with only ``beta`` set (every student of a sweep
+    trains on the same images, crops and budget; ``student_epochs`` is the sweep's one budget)."""
+    return Cell(name or f"beta_{beta:g}", label or f"β = {beta:g}", {"beta": beta}, student=True)
 
 
 SWEEP = Sweep(

@@ -84,23 +84,16 @@ PRETRAINED = "pretrained"  # <workdir>/pretrained/<key>/: the shared pretraining
 
 @dataclasses.dataclass(frozen=True)
 class Cell:
-    """One row of a sweep: ``overrides`` on the base config; ``student`` cells start from the teacher.
-
-    ``preset_defaults[preset]``: this cell's settings under that preset, below the user's ``--set`` (e.g.
-    the training length each cell needs to reach its plateau); ``overrides`` (the swept value) always win.
-    """
+    """One row of a sweep: ``overrides`` on the base config; ``student`` cells start from the teacher."""
 
     name: str
     label: str
     overrides: dict
     student: bool = False
-    preset_defaults: dict = dataclasses.field(default_factory=dict)
 
-    def config(self, base: Config, preset: str, user_overrides: dict, seed: int) -> Config:
-        """The cell's config: ``base`` (preset + the user's overrides), then its preset defaults the user
-        did not override, then its own overrides."""
-        defaults = {k: v for k, v in self.preset_defaults.get(preset, {}).items() if k not in user_overrides}
-        return base.replace(seed=seed, **defaults, **self.overrides).validate()
+    def config(self, base: Config, seed: int) -> Config:
+        """The cell's config: ``base`` (preset + the sweep's and the user's overrides), then its own."""
+        return base.replace(seed=seed, **self.overrides).validate()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +107,15 @@ class Sweep:
     base_overrides: dict = dataclasses.field(default_factory=dict)  # per-preset tweaks of this sweep
     eval_sets: Callable[[Config], tuple[str, ...]] | None = None  # evaluation sets other than the preset's
     tables: tuple[str, ...] = ("pairs",)  # which table builders apply (see experiments.tables)
+
+    def __post_init__(self):
+        # A controlled experiment: the cells differ in the swept field only. Any other override must be
+        # the same in every cell (e.g. the alpha sweep's beta = 0), so it is part of the shared treatment.
+        for key in {k for c in self.cells for k in c.overrides} - {self.param}:
+            values = {repr(c.overrides.get(key, "<unset>")) for c in self.cells}
+            if len(values) > 1:
+                raise ValueError(f"sweep {self.name}: cells differ in {key!r} ({', '.join(sorted(values))}), "
+                                 f"not only in the swept {self.param!r}")
 
 
 @dataclasses.dataclass
@@ -212,7 +214,7 @@ def plan(sweep: Sweep, preset: str, workdir, *, seeds: Sequence[int] = (0,), onl
         if only and cell.name not in only:
             continue
         for seed in seeds:
-            cfg = cell.config(base, preset, overrides or {}, seed)
+            cfg = cell.config(base, seed)
             cells.append(PlannedCell(cell, seed, cfg, seed_dir(root, cell.name, seed)))
     return base, cells
 
@@ -542,14 +544,12 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     bar = tqdm(cells, desc=f"{sweep.name} cells", unit="cell", disable=not progress, position=0)
     busy = []
     for pc in bar:
-        cfg = pc.config
+        cfg = cell_training_config(pc, teacher_export=teacher_export, store_dir=store_dir, pre_export=pre_export)
         extra = {"label": pc.cell.label}
         key_extra = ""
         if pc.cell.student:
-            cfg = student_config(cfg, teacher_export, store_dir)
             extra["teacher_fingerprint"] = key_extra = teacher_fp
-        elif pre_export is not None:  # fine-tunes the pretrained backbone, fresh heads
-            cfg = cfg.replace(init_checkpoint=str(pre_export), init_parts="backbone")
+        elif pre_export is not None:
             extra["pretrained_fingerprint"] = key_extra = pre_fp
         bar.set_postfix(cell=pc.cell.name)
         say = bar.write if progress else out
@@ -572,6 +572,16 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     if busy:
         out(f"note: {', '.join(busy)} still running in another job; the job that finishes last writes the full tables")
     return results
+
+
+def cell_training_config(pc: PlannedCell, *, teacher_export=None, store_dir=None, pre_export=None) -> Config:
+    """The config a cell trains with: a student of the teacher (``student_config``), a fine-tuning of the
+    pretrained backbone with fresh heads, or the cell's own config."""
+    if pc.cell.student:
+        return student_config(pc.config, teacher_export, store_dir)
+    if pre_export is not None:
+        return pc.config.replace(init_checkpoint=str(pre_export), init_parts="backbone")
+    return pc.config
 
 
 def pretrained_dir(workdir, cfg: Config) -> Path:

@@ -1,8 +1,9 @@
-"""Occlusion-severity sweep (the paper's Table 6 and Fig. 7): teacher vs the LSR student on the spoon
-occluder at six increasing sizes, reported with the mean % of face pixels covered per level, plus a
-plot of average MAE per level (``tables/severity_<dataset>.png``).
+"""Occlusion-severity sweep (the paper's Table 6 and Fig. 7): teacher vs the LSR student, with a
+beta = 0 student as the control, on the spoon occluder at six increasing sizes, reported with the
+mean % of face pixels covered per level, plus a plot of average MAE per level
+(``tables/severity_<dataset>.png``).
 
-    python -m experiments.severity_sweep [--preset default|smoke|paper] [--set beta=0.99]
+    python -m experiments.severity_sweep [--preset default|smoke|paper] [--set student_epochs=4]
 """
 
 import sys
@@ -21,9 +22,11 @@ def spoon_sets(cfg):
 
 SWEEP = Sweep(
     name="severity_sweep",
-    description="teacher vs the best LSR student (beta = 0.999) on spoon occlusion levels 1-6",
+    description="teacher, a beta = 0 control student and the LSR student (beta = 0.999) on spoon occlusion levels 1-6",
     param="beta",
-    cells=(beta_cell(0.999, "lsr_beta_0.999", "LSR (β = 0.999)"),),
+    # The beta = 0 student is the control: the same data, crops and budget, no latent loss, so the
+    # table shows what the latent term adds beyond fine-tuning on occluded images.
+    cells=(beta_cell(0.0, "beta_0", "β = 0 (no latent loss)"), beta_cell(0.999, "lsr_beta_0.999", "LSR (β = 0.999)")),
     uses_teacher=True,
     teacher_row=True,
     eval_sets=spoon_sets,

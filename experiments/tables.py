@@ -176,6 +176,37 @@ def one_seed_note(rows: list[Row]) -> str:
             " (`--seeds 3` prints mean ± std and bolds only a winner beyond it).")
 
 
+# Config fields that may differ between the cells of a controlled sweep besides the swept one: the seed,
+# and the latent target's store, which only the cells with a latent loss need.
+DEPENDENT_FIELDS = ("seed", "teacher_store")
+
+
+def cell_differences(plan: dict, rows: list[Row]) -> dict[str, dict[str, str]]:
+    """``{field: {row label: value}}`` of the training-config fields other than the swept one in which
+    the cells' saved results differ (read from their ``metrics.json``, not from the sweep's definition)."""
+    cells = [(r.label, run.get("config") or {}) for r in rows if r.kind == "cell" for run in r.runs]
+    skip = {plan.get("param"), *DEPENDENT_FIELDS}
+    fields = sorted({k for _, c in cells for k in c} - skip)
+    out = {}
+    for f in fields:
+        values = {label: json.dumps(c.get(f)) for label, c in cells}
+        if len(set(values.values())) > 1:
+            out[f] = values
+    return out
+
+
+def treatment_note(plan: dict, rows: list[Row]) -> str:
+    """Whether the cells differ in the swept parameter only: the table's claim of a controlled comparison."""
+    if sum(r.kind == "cell" for r in rows) < 2:
+        return ""
+    diffs = cell_differences(plan, rows)
+    if not diffs:
+        return f" Controlled: the cells' training configs differ only in {plan.get('param')}."
+    parts = ["{} ({})".format(f, "; ".join(f"{label}: {v}" for label, v in sorted(vals.items())))
+             for f, vals in diffs.items()]
+    return f" **Not controlled**: besides {plan.get('param')}, the cells differ in " + ", ".join(parts) + "."
+
+
 def pairs_tables(plan: dict, rows: list[Row], layout: str = "blocks") -> list[Table]:
     names = sorted({s for r in rows for run in r.runs for s in run["eval"]})
     pairs, _ = pair_sets(names)
@@ -203,7 +234,7 @@ def pairs_tables(plan: dict, rows: list[Row], layout: str = "blocks") -> list[Ta
             groups=groups, rows=trows, reference=reference,
             notes=f"Sets: occluded = `{occ}`, non-occluded = `{clean}`" + (f"; n = {n} in-range samples." if n else ".")
             + (" Rows marked (paper): the paper's published numbers; the others: this run." if reference else "")
-            + one_seed_note(rows),
+            + treatment_note(plan, rows) + one_seed_note(rows),
         ))
     return tables
 
@@ -217,7 +248,8 @@ def single_tables(plan: dict, rows: list[Row]) -> list[Table]:
         ref = DatasetRef.try_parse(s)
         builder, config = (ref.builder, ref.config) if ref else (s, "")
         tables.append(Table(name=f"{plan['sweep']}_{builder}_{config}", title=f"{plan['sweep']}: MAE (deg) on {s}",
-                            groups=[("", [*ANGLE_HEAD, *GEODESIC_HEAD])], rows=trows, notes=one_seed_note(rows).strip()))
+                            groups=[("", [*ANGLE_HEAD, *GEODESIC_HEAD])], rows=trows,
+                            notes=(treatment_note(plan, rows) + one_seed_note(rows)).strip()))
     return tables
 
 
@@ -243,7 +275,7 @@ def severity_tables(plan: dict, rows: list[Row], root: Path) -> list[Table]:
                                 groups=[("", cols)], rows=trows, reference=reference,
                                 notes="Columns: severity level and the mean percentage of face pixels the spoon covers."
                                 + (" Rows marked (paper): the paper's Table 6." if reference else "")
-                                + one_seed_note(rows)))
+                                + treatment_note(plan, rows) + one_seed_note(rows)))
         _plot_severity(root, builder, levels, rows, cover)
     return tables
 

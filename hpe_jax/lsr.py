@@ -130,7 +130,8 @@ def ensure_store(cfg: Config, teacher_export, store_dir, *, progress: bool = Tru
         if (store_dir / "manifest.json").exists():
             try:
                 store = TeacherStore.open(store_dir)
-                store.check_compatible(dataset_spec=cfg.clean_train_set, teacher_fingerprint=fp)
+                store.check_compatible(dataset_spec=cfg.clean_train_set, teacher_fingerprint=fp,
+                                       mirrored=cfg.flip_prob > 0)
                 if store.manifest["dataset"].get("max_examples") != cfg.max_train_examples:
                     raise StoreError(f"{store_dir}: built from {store.manifest['dataset'].get('max_examples')} "
                                      f"examples at most, not {cfg.max_train_examples}")
@@ -139,7 +140,7 @@ def ensure_store(cfg: Config, teacher_export, store_dir, *, progress: bool = Tru
                 say(f"rebuilding the teacher store: {e}")
         return build_store_for_dataset(teacher_export, cfg.clean_train_set, store_dir, data_dir=cfg.data_dir,
                                        max_examples=cfg.max_train_examples, overwrite=True, progress=progress,
-                                       num_threads=cfg.num_threads)
+                                       num_threads=cfg.num_threads, mirrored=cfg.flip_prob > 0)
 
 
 def _stderr(msg: str) -> None:

@@ -1,23 +1,26 @@
 """Teacher-embedding store: the teacher's latent of every clean training image, keyed by example id.
 
-The official code kept one ``.mat`` per image matched by sorted file order, and computed the teacher
-vector on a different crop than the student saw. Here a store is one directory::
+The official code kept one ``.mat`` per image matched by sorted file order. Here a store is one
+directory::
 
     STORE/
-      latents.npy     float32 (or float16) [count, dim], memory-mapped on open (never loaded whole)
-      ids.json        the example ids, row order
-      manifest.json   format, teacher fingerprint, dataset (name/config/version/split),
-                      preprocessing (crop rule, k, margins, resolution, normalisation), dim, dtype,
-                      count, sha256 checksum of latents.npy and ids.json
+      latents.npy           float32 (or float16) [count, dim], memory-mapped on open (never loaded whole)
+      latents_mirrored.npy  optional: the same of each image's mirror (students trained with flips)
+      ids.json              the example ids, row order
+      manifest.json         format, teacher fingerprint, dataset (name/config/version/split),
+                            preprocessing (crop rule, k, margins, resolution, normalisation), dim, dtype,
+                            count, mirrored, sha256 checksums of the files
 
 It is written to a temporary sibling directory and renamed into place only when complete, so an
 interrupted build leaves nothing that looks like a store.
 
-Crop consistency. ``store`` mode computes each latent on the fixed evaluation crop of the clean image;
-the training loader then gives the student exactly that crop of the occluded twin (no random
-loosening, shift, flip or blur — see :func:`hpe_jax.train.make_train_loader`). ``online`` mode keeps
-full augmentation and runs the frozen teacher on the clean twin with the very same crop inside the
-train step (one extra forward per step; see ``benchmarks``).
+The target, as in the official ``Train_Latent.py``: each latent is the teacher's of the clean image
+under the fixed evaluation crop, computed once, while the student sees its own augmented training crop
+of the occluded twin (the same crops, whatever beta, as every other cell of a sweep). A flip mirrors
+the face, so a mirrored training crop is paired with the latent of the mirrored evaluation crop
+(``latents_mirrored.npy``, built when the students train with ``flip_prob > 0``). ``online`` mode
+(:mod:`hpe_jax.train`) instead runs the frozen teacher on the clean twin under the very same augmented
+crop inside the train step.
 
 CLI::
 
@@ -68,8 +71,11 @@ def _read_json(path: Path):
         raise StoreError(f"{path}: damaged (not valid JSON: {e}); rebuild the store") from None
 
 
+STORE_FILES = ("latents.npy", "latents_mirrored.npy", "ids.json")
+
+
 def _file_checksums(directory: Path) -> dict[str, str]:
-    return {name: _sha256_files(directory / name) for name in ("latents.npy", "ids.json")}
+    return {name: _sha256_files(directory / name) for name in STORE_FILES if (directory / name).exists()}
 
 
 def _verify_files(path: Path, manifest: dict) -> None:
@@ -97,10 +103,12 @@ def preprocessing_of(image_size: int, eval_k: float, eval_margins) -> dict:
 class TeacherStore:
     """An opened store: ``lookup(ids)`` gives float32 latents ``[len(ids), dim]``."""
 
-    def __init__(self, path: Path, manifest: dict, latents: np.ndarray, ids: list[str]):
+    def __init__(self, path: Path, manifest: dict, latents: np.ndarray, ids: list[str],
+                 mirrored: np.ndarray | None = None):
         self.path = path
         self.manifest = manifest
         self.latents = latents
+        self.mirrored = mirrored  # latents of the mirrored crops, or None
         self.ids = ids
         self._row = {i: r for r, i in enumerate(ids)}
         if len(self._row) != len(ids):
@@ -128,19 +136,20 @@ class TeacherStore:
         for f in (lfile, ifile):
             if not f.is_file():
                 raise StoreError(f"{f}: missing from the store")
+        if manifest.get("mirrored") and not (path / "latents_mirrored.npy").is_file():
+            raise StoreError(f"{path / 'latents_mirrored.npy'}: missing from the store")
         if verify:
             _verify_files(path, manifest)
-        try:
-            latents = np.load(lfile, mmap_mode="r")
-        except (ValueError, OSError, EOFError) as e:
-            raise StoreError(f"{lfile}: truncated or damaged ({e}); rebuild the store") from None
+        latents = _load_latents(lfile)
+        mirrored = _load_latents(path / "latents_mirrored.npy") if manifest.get("mirrored") else None
         ids = _read_json(ifile)
         if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
             raise StoreError(f"{ifile}: damaged (not a JSON list of example ids)")
-        if latents.shape != (manifest["count"], manifest["dim"]) or len(ids) != manifest["count"]:
-            raise StoreError(f"{path}: latents {latents.shape} / {len(ids)} ids do not match the manifest "
-                             f"({manifest['count']} x {manifest['dim']})")
-        return cls(path, manifest, latents, ids)
+        for arr, f in ((latents, lfile), (mirrored, path / "latents_mirrored.npy")):
+            if arr is not None and (arr.shape != (manifest["count"], manifest["dim"]) or len(ids) != manifest["count"]):
+                raise StoreError(f"{f}: latents {arr.shape} / {len(ids)} ids do not match the manifest "
+                                 f"({manifest['count']} x {manifest['dim']})")
+        return cls(path, manifest, latents, ids, mirrored)
 
     @property
     def dim(self) -> int:
@@ -157,13 +166,21 @@ class TeacherStore:
             raise StoreError(f"{self.path}: {len(missing)} of {len(ids)} ids are not in the store, e.g. "
                              f"{missing[:3]} (store built from {self.dataset_str()})") from None
 
-    def lookup(self, ids: Sequence[str]) -> np.ndarray:
-        """Latents of ``ids`` (any order) as float32; a clear error for ids not in the store."""
+    def lookup(self, ids: Sequence[str], flipped: Sequence[bool] | None = None) -> np.ndarray:
+        """Latents of ``ids`` (any order) as float32, of the mirrored crop where ``flipped``; a clear error
+        for ids not in the store, or for a flipped row of a store built without mirrored latents."""
         rows = self.rows(ids)
-        # Sorted reads from the memory map, then back to the requested order.
-        order = np.argsort(rows, kind="stable")
+        flipped = np.zeros(len(rows), bool) if flipped is None else np.asarray(flipped, bool)
+        if flipped.any() and self.mirrored is None:
+            raise StoreError(f"{self.path}: built without mirrored latents, but the student's crops are flipped "
+                             "(flip_prob > 0): rebuild the store (the sweeps do) or set flip_prob=0")
         out = np.empty((len(rows), self.dim), np.float32)
-        out[order] = self.latents[rows[order]]
+        for table, take in ((self.latents, ~flipped), (self.mirrored, flipped)):
+            if take.any():
+                # Sorted reads from the memory map, then back to the requested order.
+                where = np.flatnonzero(take)
+                order = where[np.argsort(rows[where], kind="stable")]
+                out[order] = table[rows[order]]
         return out
 
     def dataset_str(self) -> str:
@@ -173,13 +190,17 @@ class TeacherStore:
     def check_compatible(self, *, latent_dim: int | None = None, preprocessing: dict | None = None,
                          dataset_name: str | None = None, dataset_version: str | None = None,
                          dataset_spec: str | None = None, count: int | None = None,
-                         teacher_fingerprint: str | None = None) -> None:
+                         teacher_fingerprint: str | None = None, mirrored: bool = False) -> None:
         """Raise :class:`StoreError` when the store cannot serve this student / dataset.
 
         ``dataset_spec``: the clean set (``builder/config:split``) the latents must come from; ``count``:
-        the number of training examples they must cover; ``teacher_fingerprint``: the teacher export's.
+        the number of training examples they must cover; ``teacher_fingerprint``: the teacher export's;
+        ``mirrored``: the student's crops may be flipped, so the store needs the mirrored latents.
         """
         m = self.manifest
+        if mirrored and self.mirrored is None:
+            raise StoreError(f"{self.path}: built without mirrored latents, but the student trains with flips "
+                             "(flip_prob > 0): rebuild the store with mirrored latents")
         built_from = dataset_spec_of(m["dataset"])
         if dataset_spec is not None and built_from != dataset_spec:
             raise StoreError(f"{self.path}: built from {built_from}, but this student needs the latents of "
@@ -207,10 +228,18 @@ class TeacherStore:
                              f"is version {dataset_version}: rebuild the store")
 
 
+def _load_latents(f: Path) -> np.ndarray:
+    try:
+        return np.load(f, mmap_mode="r")
+    except (ValueError, OSError, EOFError) as e:
+        raise StoreError(f"{f}: truncated or damaged ({e}); rebuild the store") from None
+
+
 def build_store(checkpoint, source, out_dir, *, batch_size: int = 64, dtype: str = "float32",
                 dataset_info: dict | None = None, overwrite: bool = False, progress: bool = True,
-                num_threads: int = 0) -> TeacherStore:
-    """Run the teacher export ``checkpoint`` over ``source`` (a clean split) and write a store."""
+                num_threads: int = 0, mirrored: bool = False) -> TeacherStore:
+    """Run the teacher export ``checkpoint`` over ``source`` (a clean split) and write a store
+    (``mirrored``: also the latents of the mirrored crops)."""
     if dtype not in DTYPES:
         raise StoreError(f"dtype must be one of {DTYPES}, got {dtype!r}")
     out_dir = Path(out_dir)
@@ -223,19 +252,24 @@ def build_store(checkpoint, source, out_dir, *, batch_size: int = 64, dtype: str
     loader = Loader(source, batch_size, crop, train=False, num_threads=num_threads)
     n, dim = len(source), runner.latent_dim
     with atomic_directory(out_dir) as tmp:
-        latents = np.lib.format.open_memmap(tmp / "latents.npy", mode="w+", dtype=np.dtype(dtype), shape=(n, dim))
+        views = {"latents.npy": lambda im: im}
+        if mirrored:
+            views["latents_mirrored.npy"] = lambda im: np.ascontiguousarray(im[:, :, ::-1])  # NHWC: mirror w
+        tables = {f: np.lib.format.open_memmap(tmp / f, mode="w+", dtype=np.dtype(dtype), shape=(n, dim))
+                  for f in views}
         ids: list[str] = [""] * n
         seen = 0
         for batch in tqdm(loader.epoch(0), total=loader.steps_per_epoch, desc="teacher store", disable=not progress):
             v = batch["valid"]
-            lat = runner.latents_and_angles(batch["image"])[0][v]
             rows = batch["index"][v]
-            latents[rows] = lat.astype(dtype)
+            for f, view in views.items():
+                tables[f][rows] = runner.latents_and_angles(view(batch["image"]))[0][v].astype(dtype)
             for r, i in zip(rows, batch["id"][v]):
                 ids[int(r)] = str(i)
             seen += int(v.sum())
-        latents.flush()
-        del latents
+        for t in tables.values():
+            t.flush()
+        del tables
         if seen != n:
             raise StoreError(f"teacher store: wrote {seen} of {n} rows")
         (tmp / "ids.json").write_text(json.dumps(ids))
@@ -245,7 +279,7 @@ def build_store(checkpoint, source, out_dir, *, batch_size: int = 64, dtype: str
             "teacher": {"path": str(Path(checkpoint).absolute()), "fingerprint": ckpt_lib.fingerprint(checkpoint),
                         "depth": meta["depth"], "angle_mode": meta.get("angle_mode")},
             "dataset": info, "preprocessing": preprocessing_of(crop.image_size, crop.eval_k, crop.eval_margins),
-            "dim": dim, "dtype": dtype, "count": n, "checksum": _sha256_files(tmp / "latents.npy", tmp / "ids.json"),
+            "dim": dim, "dtype": dtype, "count": n, "mirrored": bool(mirrored), "checksum": _sha256_files(tmp / "latents.npy", tmp / "ids.json"),
             "files": _file_checksums(tmp),
         }
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
@@ -275,6 +309,8 @@ def main(argv=None) -> int:
     b.add_argument("--batch-size", type=int, default=64)
     b.add_argument("--max-examples", type=int, default=None)
     b.add_argument("--overwrite", action="store_true")
+    b.add_argument("--mirrored", action="store_true",
+                   help="also store the latents of the mirrored crops (students trained with flips need them)")
     i = sub.add_parser("info", help="print a store's manifest (and verify its checksum)")
     i.add_argument("store")
     args = p.parse_args(argv)
@@ -283,7 +319,8 @@ def main(argv=None) -> int:
             spec = args.dataset if ":" in args.dataset else f"{args.dataset}:{args.split}"
             store = build_store_for_dataset(args.checkpoint, spec, args.out, data_dir=args.data_dir,
                                             max_examples=args.max_examples, dtype=args.dtype,
-                                            batch_size=args.batch_size, overwrite=args.overwrite)
+                                            batch_size=args.batch_size, overwrite=args.overwrite,
+                                            mirrored=args.mirrored)
             print(f"wrote {len(store)} x {store.dim} {store.manifest['dtype']} latents of {store.dataset_str()} to {store.path}")
         else:
             store = TeacherStore.open(args.store, verify=True)

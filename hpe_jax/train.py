@@ -517,16 +517,10 @@ def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
     """The training loader of ``cfg`` (several train sets are concatenated)."""
     sources = [open_source(s, cfg.data_dir, max_examples=cfg.max_train_examples) for s in cfg.train_sets]
     source = sources[0] if len(sources) == 1 else ConcatSource(sources)
-    crop = cfg.crop_spec()
-    clean_twin = None
-    if cfg.latent_loss == "store":
-        # Store latents are computed on the fixed evaluation crop of the clean twin, so the student
-        # must see exactly that crop of the occluded twin: no random loosening, shift, flip or blur.
-        crop = dataclasses.replace(crop, train_k=(cfg.eval_k, cfg.eval_k), train_margins=crop.eval_margins,
-                                   flip_prob=0.0, blur_prob=0.0, shift=0.0)
-    if cfg.latent_loss == "online":
-        clean_twin = open_source(cfg.clean_train_set, cfg.data_dir)
-    return Loader(source, cfg.batch_size, crop, train=True, seed=cfg.seed, num_threads=cfg.num_threads,
+    # The crops come from the config alone, never from the latent loss: every cell of a sweep, whatever
+    # its beta or teacher mode, sees the same images under the same crops (tests/test_train.py checks it).
+    clean_twin = open_source(cfg.clean_train_set, cfg.data_dir) if cfg.latent_loss == "online" else None
+    return Loader(source, cfg.batch_size, cfg.crop_spec(), train=True, seed=cfg.seed, num_threads=cfg.num_threads,
                   teacher=teacher, clean_twin=clean_twin, shard=host_shard())
 
 
@@ -569,6 +563,7 @@ def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
         dataset_spec=cfg.clean_train_set,
         count=len(first) if first is not None else None,
         teacher_fingerprint=ckpt_lib.fingerprint(teacher) if teacher else None,
+        mirrored=cfg.flip_prob > 0,
     )
     return store
 

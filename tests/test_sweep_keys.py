@@ -245,37 +245,62 @@ def test_a_sweep_on_other_sets_reuses_the_pretrained_stage_and_evaluates_its_exp
     lines = []
     grid.run_sweep(SEVERITY, "smoke", tmp_path, overrides={"pretrain_epochs": 2}, progress=False, out=lines.append)
     out = "\n".join(lines)
-    assert "[cached] pretrained" in out and trained(fake) == ["lsr_beta_0.999/seed_0"], out
+    assert "[cached] pretrained" in out and trained(fake) == ["beta_0/seed_0", "lsr_beta_0.999/seed_0"], out
     (tcfg,) = evaluated
     assert tcfg.teacher_checkpoint == tcfg.init_checkpoint == str(pdir / "model")
     spoon = tuple(grid.base_config(SEVERITY, "smoke", {"pretrain_epochs": 2}).eval_sets)
     assert tuple(tcfg.eval_sets) == spoon and all("spoon" in s for s in spoon)
     row = json.loads((tmp_path / "severity_sweep" / "teacher" / "metrics.json").read_text())
     assert sorted(row["eval"]) == sorted(spoon) and row["pretrained_dir"] == str(pdir)
-    (student,) = [c for _, c in fake]
-    assert student.init_checkpoint == str(pdir / "model")
+    assert {c.init_checkpoint for _, c in fake} == {str(pdir / "model")}
 
     evaluated.clear()  # a second run finds the evaluated row done
     grid.run_sweep(SEVERITY, "smoke", tmp_path, overrides={"pretrain_epochs": 2}, progress=False, out=lines.append)
     assert evaluated == []
 
 
-def test_default_beta_students_train_to_their_plateau_unless_set_says_otherwise(fake, tmp_path):
-    from experiments.beta_sweep import DEFAULT_STUDENT_EPOCHS
+def test_every_student_of_a_sweep_trains_for_the_one_budget_and_only_the_swept_value_differs(fake, tmp_path):
     from experiments.severity_sweep import SWEEP as SEVERITY
 
     grid.run_sweep(BETA, "default", tmp_path / "a", progress=False, out=lambda _: None)
-    epochs = {c.beta: c.epochs for d, c in fake if d.name == "seed_0"}
-    assert epochs == DEFAULT_STUDENT_EPOCHS and len(set(epochs.values())) > 1
+    students = [c for d, c in fake if d.name == "seed_0"]
+    assert {c.beta for c in students} == {0.0, 0.5, 0.99, 0.999, 1.0}
+    assert {c.epochs for c in students} == {get_config("default").student_epochs}
+    # Apart from beta (and the store that only beta > 0 needs), the students' configs are identical.
+    def rest(c):
+        return {k: v for k, v in c.to_dict().items() if k not in ("beta", "teacher_store")}
+    assert all(rest(c) == rest(students[0]) for c in students)
     (pre,) = [c for d, c in fake if d.parent.name == "pretrained"]
     assert pre.epochs == get_config("default").pretrain_epochs  # the teacher is no cell: untouched
+    md = (tmp_path / "a" / "beta_sweep" / "tables" / "beta_sweep_synthetic_heads.md").read_text()
+    assert "Controlled: the cells' training configs differ only in beta." in md, md
 
-    # --set wins over the cells' plateau lengths; the swept value stays the cell's own.
+    # --set applies to every cell alike; the swept value stays each cell's own.
     _, cells = grid.plan(BETA, "default", tmp_path / "b", overrides={"student_epochs": 3, "beta": 0.7})
-    assert {(pc.config.student_epochs, pc.config.beta) for pc in cells} == {(3, b) for b in DEFAULT_STUDENT_EPOCHS}
-    # Other presets keep their own length (smoke: tests; paper: 25 epochs for every cell).
-    for preset in ("smoke", "paper"):
-        _, cells = grid.plan(BETA, preset, tmp_path / "c", overrides={"lr_mult_stem": 1.0})  # paper: no weights here
-        assert {pc.config.student_epochs for pc in cells} == {grid.PRESETS[preset].student_epochs}
-    _, (cell,) = grid.plan(SEVERITY, "default", tmp_path / "d")
-    assert cell.config.student_epochs == DEFAULT_STUDENT_EPOCHS[0.999]
+    assert {(pc.config.student_epochs, pc.config.beta) for pc in cells} == {(3, b) for b in (0.0, 0.5, 0.99, 0.999, 1.0)}
+    _, cells = grid.plan(SEVERITY, "default", tmp_path / "d")
+    assert [pc.cell.name for pc in cells] == ["beta_0", "lsr_beta_0.999"]  # the control and the LSR student
+    assert {pc.config.student_epochs for pc in cells} == {get_config("default").student_epochs}
+
+
+def test_a_sweep_whose_cells_differ_in_more_than_the_swept_field_is_refused():
+    with pytest.raises(ValueError, match="cells differ in 'student_epochs'.*not only in the swept 'beta'"):
+        grid.Sweep("s", "d", (grid.Cell("a", "a", {"beta": 0.0, "student_epochs": 1}, student=True),
+                              grid.Cell("b", "b", {"beta": 0.5, "student_epochs": 4}, student=True)), param="beta")
+    grid.Sweep("s", "d", (grid.Cell("a", "a", {"alpha": 1.0, "beta": 0.0}), grid.Cell("b", "b", {"alpha": 2.0, "beta": 0.0})),
+               param="alpha")
+
+
+def test_a_table_of_results_whose_configs_differ_says_it_is_not_controlled(fake, tmp_path):
+    from experiments.tables import write_tables
+
+    sweep(tmp_path, only=["beta_0", "beta_1"])
+    root = tmp_path / "beta_sweep"
+    md = write_tables(root)
+    assert "Controlled: the cells' training configs differ only in beta." in md
+    f = root / "beta_1" / "seed_0" / "metrics.json"
+    rec = json.loads(f.read_text())
+    rec["config"]["epochs"] = 4  # e.g. a cell trained longer by hand
+    f.write_text(json.dumps(rec))
+    md = write_tables(root)
+    assert "**Not controlled**: besides beta, the cells differ in epochs (β = 0: 1; β = 1: 4)." in md, md

@@ -30,7 +30,8 @@ def store(export, tmp_path_factory):
     path, _, _ = export
     src = ArraySource(toy_examples(21), name="toy")
     info = {"name": "toy", "config": "clean", "version": "1.0.0", "split": "train", "spec": "toy/clean:train"}
-    return build_store(path, src, tmp_path_factory.mktemp("s") / "store", batch_size=8, dataset_info=info, progress=False)
+    return build_store(path, src, tmp_path_factory.mktemp("s") / "store", batch_size=8, dataset_info=info, progress=False,
+                       mirrored=True)
 
 
 def test_round_trip_matches_the_model_and_lookup_is_order_independent(export, store):
@@ -45,6 +46,13 @@ def test_round_trip_matches_the_model_and_lookup_is_order_independent(export, st
     np.testing.assert_allclose(store.lookup(ids), latents, atol=1e-4, rtol=1e-4)
     perm = np.random.default_rng(0).permutation(21)
     np.testing.assert_array_equal(store.lookup([ids[i] for i in perm]), store.lookup(ids)[perm])
+    # Mirrored rows: the teacher's latents of the mirrored evaluation crops, picked per row by ``flipped``.
+    _, mirrored = tr.predict(st, np.ascontiguousarray(batch["image"][:, :, ::-1]))
+    flipped = np.arange(21) % 3 == 0
+    np.testing.assert_allclose(store.lookup(ids, flipped=np.ones(21, bool)), mirrored, atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(store.lookup([ids[i] for i in perm], flipped=flipped[perm]),
+                               np.where(flipped[:, None], mirrored, latents)[perm], atol=1e-4, rtol=1e-4)
+    assert np.abs(mirrored - latents).max() > 1e-3  # a mirrored face is another latent
     assert isinstance(store.latents, np.memmap) and store.latents.shape == (21, 512)
     reopened = TeacherStore.open(store.path, verify=True)
     assert reopened.manifest["teacher"]["fingerprint"] == ckpt_lib.fingerprint(export[0])
@@ -182,6 +190,7 @@ def _damaged(store, tmp_path, name, damage):
     ("latents.npy", lambda f: f.write_bytes(f.read_bytes()[: f.stat().st_size * 3 // 4]), True),  # truncated
     ("latents.npy", lambda f: f.write_bytes(np.random.default_rng(0).bytes(f.stat().st_size)), False),  # random
     ("latents.npy", lambda f: f.write_bytes(f.read_bytes()[:128] + bytes(f.stat().st_size - 128)), False),  # zeroed
+    ("latents_mirrored.npy", lambda f: f.write_bytes(f.read_bytes()[: f.stat().st_size // 2]), True),
     ("ids.json", lambda f: f.write_text(f.read_text()[:-7]), True),
     ("manifest.json", lambda f: f.write_text(f.read_text()[:-9]), True),
 ])
@@ -193,9 +202,21 @@ def test_damaged_store_files_are_one_error_naming_the_file(store, tmp_path, name
         assert str(copy / name) in str(e.value) and "\n" not in str(e.value), e.value
 
 
+def test_a_store_without_mirrored_latents_refuses_flipped_students(export, tmp_path):
+    src = ArraySource(toy_examples(9), name="toy")
+    plain = build_store(export[0], src, tmp_path / "plain", batch_size=8, progress=False)
+    assert plain.mirrored is None and plain.manifest["mirrored"] is False
+    plain.lookup(["ex000000"], flipped=[False])
+    with pytest.raises(StoreError, match="without mirrored latents"):
+        plain.lookup(["ex000000", "ex000001"], flipped=[False, True])
+    with pytest.raises(StoreError, match="without mirrored latents.*flip_prob > 0"):
+        plain.check_compatible(mirrored=True)
+    plain.check_compatible(mirrored=False)
+
+
 def test_store_records_and_checks_its_dataset_spec_count_and_teacher(store, export):
     fp = ckpt_lib.fingerprint(export[0])
-    assert store.manifest["files"].keys() == {"latents.npy", "ids.json"}
+    assert store.manifest["files"].keys() == {"latents.npy", "latents_mirrored.npy", "ids.json"}
     store.check_compatible(dataset_spec="toy/clean:train", count=21, teacher_fingerprint=fp)
     with pytest.raises(StoreError, match="built from toy/clean:train.*toy/spoon_level_6:train"):
         store.check_compatible(dataset_spec="toy/spoon_level_6:train")

@@ -337,3 +337,60 @@ def test_the_last_epochs_evaluation_is_the_final_one_not_run_twice(tmp_path):
     rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     (epoch2,) = [r["eval"] for r in rows if "eval" in r and r["step"] == 4]
     assert res.metrics == epoch2 and res.metrics["toy"]["count"] == 8
+
+
+# ---------------------------------------------------------------------------------------------------
+# One data treatment per sweep: whatever the swept value or the latent loss, every cell trains on the
+# same images under the same crops (issue 28: store-mode students used to train on the evaluation crop).
+
+
+@pytest.fixture(scope="module")
+def smoke_teacher(module_tmp):
+    """A smoke-size teacher export and its (mirrored) store; untrained weights suffice here."""
+    from hpe_jax.lsr import ensure_store
+
+    cfg = get_config("smoke", data_dir=str(module_tmp / "tfds"))
+    tr = Trainer(cfg)
+    st = tr.init_state()
+    export = module_tmp / "teacher" / "model"
+    ckpt_lib.export_model(export, jax.device_get(st.params), jax.device_get(st.batch_stats), model_meta(cfg, tr.model(st)))
+    store_dir = module_tmp / "teacher_store"
+    ensure_store(cfg, export, store_dir, progress=False)
+    return cfg, export, store_dir
+
+
+def _sweep(name):
+    import importlib
+
+    return importlib.import_module(f"experiments.{name}").SWEEP
+
+
+@pytest.mark.parametrize("sweep_name, overrides", [
+    ("beta_sweep", {}), ("beta_sweep", {"teacher_mode": "online"}), ("severity_sweep", {}), ("alpha_sweep", {}),
+])
+def test_every_cell_of_a_sweep_trains_on_bit_identical_batches(smoke_teacher, tmp_path, sweep_name, overrides):
+    import itertools
+
+    from experiments import grid
+    from hpe_jax.train import make_train_loader, open_teacher_store
+
+    base, export, store_dir = smoke_teacher
+    _, cells = grid.plan(_sweep(sweep_name), "smoke", tmp_path, overrides={"data_dir": base.data_dir, **overrides})
+    assert len(cells) >= 2
+    streams = {}
+    for pc in cells:
+        cfg = grid.cell_training_config(pc, teacher_export=export, store_dir=store_dir)
+        loader = make_train_loader(cfg)
+        if cfg.latent_loss == "store":
+            loader.teacher = open_teacher_store(cfg, 512, loader.source)
+        batches = list(itertools.islice(loader.epoch(0), 3))
+        if cfg.latent_loss != "none":  # the cells with a latent target get one for every row
+            key = "teacher_latent" if cfg.latent_loss == "store" else "clean_image"
+            assert all(key in b for b in batches), (pc.cell.name, cfg.latent_loss)
+        streams[pc.cell.name] = batches
+    (first, ref), *others = streams.items()
+    assert any(b["flipped"].any() for b in ref) and any(not b["flipped"].all() for b in ref)  # augmented
+    for name, batches in others:
+        for a, b in zip(ref, batches):
+            for k in ("image", "angles", "id", "flipped"):
+                np.testing.assert_array_equal(a[k], b[k], err_msg=f"{sweep_name}: {name} vs {first}: {k}")

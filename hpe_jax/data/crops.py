@@ -23,6 +23,7 @@ chosen by dataset name with :func:`eval_spec_for`).
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -112,22 +113,42 @@ def eval_crop(image: np.ndarray, face_box, spec: CropSpec) -> np.ndarray:
     return crop_resize(image, eval_box(face_box, spec), spec.image_size)
 
 
-def train_crop(image: np.ndarray, face_box, angles, rng: np.random.Generator, spec: CropSpec):
-    """Random Hopenet-style crop; returns ``(crop, angles)`` with angles flipped when the image is."""
-    k = rng.uniform(*spec.train_k)
-    box = loosen_box(face_box, k, spec.train_margins)
+class TrainDraw(NamedTuple):
+    """The random choices of one training crop (drawn once, applied to an image and its clean twin)."""
+
+    k: float  # Hopenet's loosening factor
+    shift: tuple[float, float]  # translation as fractions of the loosened box's width and height
+    flip: bool
+    blur: bool
+
+
+def draw_train_crop(rng: np.random.Generator, spec: CropSpec) -> TrainDraw:
+    """The random choices of one training crop, in a fixed order (k, shift, flip, blur)."""
+    k = float(rng.uniform(*spec.train_k))
+    dx, dy = rng.uniform(-spec.shift, spec.shift, size=2)
+    flip = bool(rng.random() < spec.flip_prob)
+    blur = bool(rng.random() < spec.blur_prob)
+    return TrainDraw(k, (float(dx), float(dy)), flip, blur)
+
+
+def apply_train_crop(image: np.ndarray, face_box, angles, draw: TrainDraw, spec: CropSpec):
+    """The crop ``draw`` describes; returns ``(crop, angles)`` with angles flipped when the image is."""
+    box = loosen_box(face_box, draw.k, spec.train_margins)
     w, h = box[2] - box[0], box[3] - box[1]
-    dx, dy = rng.uniform(-spec.shift, spec.shift, size=2) * (w, h)
+    dx, dy = draw.shift[0] * w, draw.shift[1] * h
     box = box + np.array([dx, dy, dx, dy])
-    flip = rng.random() < spec.flip_prob
-    blur = rng.random() < spec.blur_prob
-    crop = crop_resize(image, box, spec.image_size, flip=flip)
-    if blur:
+    crop = crop_resize(image, box, spec.image_size, flip=draw.flip)
+    if draw.blur:
         crop = cv2.GaussianBlur(crop, (3, 3), 0)
     angles = np.asarray(angles, np.float32).copy()
-    if flip:
+    if draw.flip:
         angles[0], angles[2] = -angles[0], -angles[2]
     return crop, angles
+
+
+def train_crop(image: np.ndarray, face_box, angles, rng: np.random.Generator, spec: CropSpec):
+    """Random Hopenet-style crop; returns ``(crop, angles)`` with angles flipped when the image is."""
+    return apply_train_crop(image, face_box, angles, draw_train_crop(rng, spec), spec)
 
 
 def project_points(points, box, size: int, flip: bool = False) -> np.ndarray:

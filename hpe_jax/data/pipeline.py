@@ -7,7 +7,7 @@ a built TFDS dataset read with ``tfds.data_source`` (no TensorFlow; opened by na
 :class:`Loader` turns a source into numpy batches::
 
     {"image": uint8 [B, S, S, 3] RGB, "angles": float32 [B, 3] (yaw, pitch, roll, degrees),
-     "valid": bool [B], "index": int64 [B], "id": object [B],
+     "valid": bool [B], "index": int64 [B], "id": object [B], "flipped": bool [B],
      optional "teacher_latent": float32 [B, D], optional "clean_image": uint8 [B, S, S, 3]}
 
 Images stay uint8 until the jitted step normalises them (ImageNet mean/std) on the device: 4x less
@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hpe_jax.data.crops import CropSpec, eval_crop, eval_spec_for, train_crop
+from hpe_jax.data.crops import CropSpec, apply_train_crop, draw_train_crop, eval_crop, eval_spec_for
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 
@@ -169,9 +169,9 @@ def host_shard() -> tuple[int, int]:
 
 
 class TeacherLookup(Protocol):
-    """Teacher latents by example id (see :mod:`hpe_jax.teacher`)."""
+    """Teacher latents by example id, of the unflipped or the mirrored crop (see :mod:`hpe_jax.teacher`)."""
 
-    def lookup(self, ids: Sequence[str]) -> np.ndarray: ...
+    def lookup(self, ids: Sequence[str], flipped: Sequence[bool] | None = None) -> np.ndarray: ...
 
 
 BACKENDS = ("threads", "grain")
@@ -242,15 +242,15 @@ class Loader:
         box = np.asarray(rec["face_box"], np.float64)
         out = {"id": ex_id, "index": index}
         if self.train:
-            rng = example_rng(self.seed, epoch, index)
-            state = rng.bit_generator.state
-            out["image"], out["angles"] = train_crop(image, box, angles, rng, self.crop)
-            if self._twin_index is not None:
-                twin = self._twin(ex_id, where)
-                rng.bit_generator.state = state  # the very same crop, flip and blur
-                out["clean_image"], _ = train_crop(decode_image(twin["image"], where), box, angles, rng, self.crop)
+            draw = draw_train_crop(example_rng(self.seed, epoch, index), self.crop)
+            out["image"], out["angles"] = apply_train_crop(image, box, angles, draw, self.crop)
+            out["flipped"] = draw.flip
+            if self._twin_index is not None:  # the very same crop, flip and blur
+                twin = decode_image(self._twin(ex_id, where)["image"], where)
+                out["clean_image"], _ = apply_train_crop(twin, box, angles, draw, self.crop)
         else:
             out["image"], out["angles"] = eval_crop(image, box, self._eval_crop), angles
+            out["flipped"] = False
             if self._twin_index is not None:
                 out["clean_image"] = eval_crop(decode_image(self._twin(ex_id, where)["image"], where), box, self._eval_crop)
         return out
@@ -271,6 +271,7 @@ class Loader:
             "valid": np.zeros((b,), bool),
             "index": np.full((b,), -1, np.int64),
             "id": np.array([it["id"] for it in items] + [""] * (b - n), dtype=object),
+            "flipped": np.zeros((b,), bool),
         }
         if self.clean_twin is not None:
             batch["clean_image"] = np.zeros_like(batch["image"])
@@ -279,10 +280,12 @@ class Loader:
             batch["angles"][:n] = np.stack([it["angles"] for it in items])
             batch["valid"][:n] = True
             batch["index"][:n] = [it["index"] for it in items]
+            batch["flipped"][:n] = [it["flipped"] for it in items]
             if self.clean_twin is not None:
                 batch["clean_image"][:n] = np.stack([it["clean_image"] for it in items])
         if self.teacher is not None:
-            lat = self.teacher.lookup(list(batch["id"][:n]))
+            # The latent of the crop the student sees: a mirrored crop gets the mirrored row.
+            lat = self.teacher.lookup(list(batch["id"][:n]), flipped=batch["flipped"][:n])
             batch["teacher_latent"] = np.zeros((b, lat.shape[1]), np.float32)
             batch["teacher_latent"][:n] = lat
         return batch
