@@ -62,12 +62,12 @@ STEMS = ("frozen", "trained")
 def frozen_stem_overrides(depth: int, workdir) -> dict:
     """Config overrides for an lr-0 stem: the config demands weights to start from (a random stem would
     stay random), so the seed-0 model is exported into ``workdir`` and named as ``init_checkpoint``."""
-    from hpe_jax.checkpoint import export_model
+    from hpe_jax.checkpoint import export_model, model_record
     from hpe_jax.model import create_model
     from hpe_jax.train import split_model
 
     _, params, batch_stats = split_model(create_model(depth, conv_path="lax"))
-    path = export_model(f"{workdir}/init_r{depth}", params, batch_stats, {"depth": depth, "angle_mode": "centre"})
+    path = export_model(f"{workdir}/init_r{depth}", params, batch_stats, model_record(depth, 224))
     return {"lr_mult_stem": 0.0, "init_checkpoint": str(path)}
 
 

@@ -219,16 +219,33 @@ def plan(sweep: Sweep, preset: str, workdir, *, seeds: Sequence[int] = (0,), onl
     return base, cells
 
 
-def plan_record(sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequence[int], old: dict | None) -> dict:
-    """``plan.json``: the whole sweep (every cell, whatever ``--only`` says) for every seed run so far."""
-    seen = sorted({*seeds, *((old or {}).get("seeds") or [])})
+def plan_record(sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequence[int], old: dict | None,
+                overrides: dict | None = None) -> dict:
+    """``plan.json``: the whole sweep (every cell, whatever ``--only`` says) for every seed run so far, the
+    config of the latest job (``base``, its ``--set`` overrides) and, once its shared stages are known,
+    the keys its results must carry (``expected``, :func:`record_expected`; kept while the config is
+    the same)."""
+    old = old or {}
+    seen = sorted({*seeds, *(old.get("seeds") or [])})
     cells = [{"name": c.name, "label": c.label, "seed": s, "dir": str(seed_dir(root, c.name, s).relative_to(root)),
               "value": c.overrides.get(sweep.param)} for c in sweep.cells for s in seen]
-    return {"sweep": sweep.name, "preset": preset, "seeds": seen, "param": sweep.param,
-            "teacher_row": sweep.teacher_row, "tables": list(sweep.tables), "cells": cells, "base": base.to_dict()}
+    rec = {"sweep": sweep.name, "preset": preset, "seeds": seen, "param": sweep.param,
+           "teacher_row": sweep.teacher_row, "tables": list(sweep.tables), "cells": cells, "base": base.to_dict(),
+           "overrides": override_args(overrides or {})}
+    if old.get("base") == rec["base"] and old.get("seeds") == seen and "expected" in old:
+        rec["expected"] = old["expected"]
+    return rec
 
 
-def update_plan(sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequence[int]) -> dict:
+def override_args(overrides: dict) -> list[str]:
+    """``--set`` arguments that give ``overrides`` again (tuples comma-separated)."""
+    def text(v):
+        return ",".join(map(str, v)) if isinstance(v, (tuple, list)) else ("none" if v is None else str(v))
+    return [f"{k}={text(v)}" for k, v in sorted(overrides.items())]
+
+
+def update_plan(sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequence[int],
+                overrides: dict | None = None) -> dict:
     """Merge this job's seeds into ``root/plan.json`` (under a lock, written atomically)."""
     root.mkdir(parents=True, exist_ok=True)
     f = root / "plan.json"
@@ -236,7 +253,7 @@ def update_plan(sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequ
         old = _read_json(f)
         for cell in sweep.cells:
             _migrate_single_seed(root / cell.name)
-        rec = plan_record(sweep, preset, base, root, seeds, old)
+        rec = plan_record(sweep, preset, base, root, seeds, old, overrides)
         write_json_atomic(f, rec)
     return rec
 
@@ -459,7 +476,7 @@ def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: 
     ``train_fn(cfg, directory, progress=) -> FitResult`` replaces training (a pretrained teacher's row).
     """
     cfg = resolve_angle_mode(cfg)  # the mode used is part of the key and of metrics.json
-    key = result_key(cfg, key_extra)
+    key = stage_key(cfg, key_extra)
     lock = lock_path(directory)
     ctx = (locked(lock, f"stage {name} ({directory})") if wait else try_locked(lock, f"stage {name}")) \
         if locking else contextlib.nullcontext(True)
@@ -500,7 +517,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     if dry_run:
         out(describe_plan(sweep, preset, base, cells, root))
         return []
-    update_plan(sweep, preset, base, root, seeds)
+    update_plan(sweep, preset, base, root, seeds, overrides)
     # Several hosts of one job run the same stages together: no locks between them.
     locking = jax.process_count() == 1
     results: list[CellResult] = []
@@ -541,16 +558,13 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     if wants_teacher:
         if any(c.cell.student and c.config.latent_loss == "store" for c in cells):
             lsr_lib.ensure_store(base, teacher_export, store_dir, progress=progress)
+    shared = SharedStages(teacher_export, store_dir, pre_export, teacher_fp, pre_fp)
+    teacher_key = next((r.metrics["key"] for r in results if r.name == TEACHER), None)
+    record_expected(sweep, base, root, shared, teacher_key)
     bar = tqdm(cells, desc=f"{sweep.name} cells", unit="cell", disable=not progress, position=0)
     busy = []
     for pc in bar:
-        cfg = cell_training_config(pc, teacher_export=teacher_export, store_dir=store_dir, pre_export=pre_export)
-        extra = {"label": pc.cell.label}
-        key_extra = ""
-        if pc.cell.student:
-            extra["teacher_fingerprint"] = key_extra = teacher_fp
-        elif pre_export is not None:
-            extra["pretrained_fingerprint"] = key_extra = pre_fp
+        cfg, key_extra, extra = cell_stage(pc, shared)
         bar.set_postfix(cell=pc.cell.name)
         say = bar.write if progress else out
         rec, skipped = run_stage(pc.cell.name, sweep, cfg, pc.directory, key_extra=key_extra,
@@ -572,6 +586,56 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     if busy:
         out(f"note: {', '.join(busy)} still running in another job; the job that finishes last writes the full tables")
     return results
+
+
+@dataclasses.dataclass(frozen=True)
+class SharedStages:
+    """What the cells of one job start from: the teacher (export, its store, fingerprint) and the shared
+    pretrained model (export, fingerprint); None / "" where the sweep has none."""
+
+    teacher_export: Path | None = None
+    store_dir: Path | None = None
+    pre_export: Path | None = None
+    teacher_fp: str = ""
+    pre_fp: str = ""
+
+
+def cell_stage(pc: PlannedCell, shared: SharedStages) -> tuple[Config, str, dict]:
+    """``(training config, key extra, record extra)`` of a cell: what it trains with, the identity of the
+    weights it starts from (part of its key) and what its ``metrics.json`` records of them."""
+    cfg = cell_training_config(pc, teacher_export=shared.teacher_export, store_dir=shared.store_dir,
+                               pre_export=shared.pre_export)
+    extra = {"label": pc.cell.label}
+    key_extra = ""
+    if pc.cell.student:
+        extra["teacher_fingerprint"] = key_extra = shared.teacher_fp
+    elif shared.pre_export is not None:
+        extra["pretrained_fingerprint"] = key_extra = shared.pre_fp
+    return cfg, key_extra, extra
+
+
+def stage_key(cfg: Config, key_extra: str = "") -> str:
+    """The key a stage of ``cfg`` is recorded under (its angle decoding resolved, as it trains)."""
+    return result_key(resolve_angle_mode(cfg), key_extra)
+
+
+def record_expected(sweep: Sweep, base: Config, root: Path, shared: SharedStages, teacher_key: str | None) -> dict:
+    """Write into ``plan.json`` the key every (cell, seed) of the plan must carry to be part of the tables
+    under this job's config (and the teacher row's), so that a table never mixes results of another
+    config or teacher (:func:`hpe_jax.results.load_rows` leaves those out and lists them)."""
+    f = root / "plan.json"
+    with locked(lock_path(f), f"{f}"):
+        rec = _read_json(f) or {}
+        cells = {}
+        for cell in sweep.cells:
+            for seed in rec.get("seeds", [base.seed]):
+                pc = PlannedCell(cell, seed, cell.config(base, seed), seed_dir(root, cell.name, seed))
+                cfg, key_extra, _ = cell_stage(pc, shared)
+                cells[str(pc.directory.relative_to(root))] = stage_key(cfg, key_extra)
+        rec["expected"] = {"cells": cells, "teacher": teacher_key, "teacher_fingerprint": shared.teacher_fp or None,
+                           "pretrained_fingerprint": shared.pre_fp or None}
+        write_json_atomic(f, rec)
+    return rec["expected"]
 
 
 def cell_training_config(pc: PlannedCell, *, teacher_export=None, store_dir=None, pre_export=None) -> Config:

@@ -207,6 +207,31 @@ def treatment_note(plan: dict, rows: list[Row]) -> str:
     return f" **Not controlled**: besides {plan.get('param')}, the cells differ in " + ", ".join(parts) + "."
 
 
+def stale_note(plan: dict) -> str:
+    """The results the rows leave out (:func:`hpe_jax.results.load_rows`), with the command that reruns them
+    under the plan's config; or that nothing could be checked."""
+    if plan.get("unverified"):
+        return (" Unverified: the plan records no expected keys (a sweep of an older version, or one stopped "
+                "before its shared stages), so the rows are not checked against one config.")
+    stale = plan.get("stale") or []
+    if not stale:
+        return ""
+    items = "; ".join(f"{s.label}" + (f" seed {s.seed}" if s.seed is not None else "") + f" ({s.reason})"
+                      for s in stale)
+    cells = sorted({s.directory.split("/")[0] for s in stale if s.directory != "teacher" and s.seed is not None})
+    seeds = sorted({s.seed for s in stale if s.seed is not None})
+    cmd = " ".join(["python -m experiments." + plan["sweep"], "--preset", plan.get("preset", "default"),
+                    *(["--set", *plan["overrides"]] if plan.get("overrides") else []),
+                    *(["--only", *cells] if cells else []), *_seed_args(seeds)])
+    return f" Left out, not results of this plan's config: {items}. Rerun them with `{cmd}`."
+
+
+def _seed_args(seeds: list[int]) -> list[str]:
+    if not seeds or seeds == [0]:
+        return []
+    return ([f"--seed {seeds[0]}"] if seeds[0] else []) + ([f"--seeds {seeds[-1] - seeds[0] + 1}"] if len(seeds) > 1 else [])
+
+
 def pairs_tables(plan: dict, rows: list[Row], layout: str = "blocks") -> list[Table]:
     names = sorted({s for r in rows for run in r.runs for s in run["eval"]})
     pairs, _ = pair_sets(names)
@@ -234,7 +259,7 @@ def pairs_tables(plan: dict, rows: list[Row], layout: str = "blocks") -> list[Ta
             groups=groups, rows=trows, reference=reference,
             notes=f"Sets: occluded = `{occ}`, non-occluded = `{clean}`" + (f"; n = {n} in-range samples." if n else ".")
             + (" Rows marked (paper): the paper's published numbers; the others: this run." if reference else "")
-            + treatment_note(plan, rows) + one_seed_note(rows),
+            + treatment_note(plan, rows) + one_seed_note(rows) + stale_note(plan),
         ))
     return tables
 
@@ -249,7 +274,7 @@ def single_tables(plan: dict, rows: list[Row]) -> list[Table]:
         builder, config = (ref.builder, ref.config) if ref else (s, "")
         tables.append(Table(name=f"{plan['sweep']}_{builder}_{config}", title=f"{plan['sweep']}: MAE (deg) on {s}",
                             groups=[("", [*ANGLE_HEAD, *GEODESIC_HEAD])], rows=trows,
-                            notes=(treatment_note(plan, rows) + one_seed_note(rows)).strip()))
+                            notes=(treatment_note(plan, rows) + one_seed_note(rows) + stale_note(plan)).strip()))
     return tables
 
 
@@ -275,7 +300,7 @@ def severity_tables(plan: dict, rows: list[Row], root: Path) -> list[Table]:
                                 groups=[("", cols)], rows=trows, reference=reference,
                                 notes="Columns: severity level and the mean percentage of face pixels the spoon covers."
                                 + (" Rows marked (paper): the paper's Table 6." if reference else "")
-                                + treatment_note(plan, rows) + one_seed_note(rows)))
+                                + treatment_note(plan, rows) + one_seed_note(rows) + stale_note(plan)))
         _plot_severity(root, builder, levels, rows, cover)
     return tables
 
@@ -303,7 +328,9 @@ def build_tables(root, layout: str = "blocks") -> list[Table]:
     root = Path(root)
     plan, rows = load_rows(root)
     if not rows:
-        raise FileNotFoundError(f"{root}: no finished cell yet (no metrics.json)")
+        stale = plan.get("stale")
+        raise FileNotFoundError(f"{root}: no finished cell yet (no metrics.json)" if not stale else
+                                f"{root}: no result of this plan's config yet ({len(stale)} of other configs left out)")
     kinds = plan.get("tables", ["pairs"])
     tables = []
     if "pairs" in kinds:
@@ -339,7 +366,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         print(write_tables(args.sweep_dir, args.layout))
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"(written to {Path(args.sweep_dir) / 'tables'})")

@@ -23,8 +23,9 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
+from hpe_jax.bins import EXPECTATION_MODES, NUM_BINS
 from hpe_jax.fsutil import atomic_directory
-from hpe_jax.model import create_model
+from hpe_jax.model import DEPTHS, DTYPES, create_model, latent_dim_of
 
 MODEL_META = "model.json"
 
@@ -131,23 +132,125 @@ def _json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
+EXPORT_FORMAT, EXPORT_VERSION = "hpe_jax.model", 1
+NORMALISATIONS = ("imagenet",)  # input normalisations an export may record
+MAX_IMAGE_SIZE = 1024  # the largest input side an export (or a config) may ask for: 1024^2 crops
+
+
+def model_record(depth: int, image_size: int, *, angle_mode: str = "centre", eval_k: float = 0.2,
+                 dtype: str = "float32", config: dict | None = None, **extra) -> dict:
+    """A complete ``model.json`` for a ResNet-``depth`` export (what :func:`validate_model_meta` checks),
+    plus ``extra`` keys (provenance)."""
+    return {"format": EXPORT_FORMAT, "version": EXPORT_VERSION, "depth": depth, "dtype": dtype,
+            "image_size": int(image_size), "latent_dim": latent_dim_of(depth), "angle_mode": angle_mode,
+            "normalisation": "imagenet", "eval_k": eval_k, "config": config, **extra}
+
+
 def read_model_meta(path) -> dict:
+    """An export's ``model.json``, validated (:func:`validate_model_meta`): one :class:`CheckpointError`
+    naming the file and the field for anything missing, mistyped or out of range."""
     path = Path(path)
     meta_file = path / MODEL_META
     if not meta_file.is_file():
         raise CheckpointError(f"{path}: not a model export (no {MODEL_META}); train one or import weights first")
-    return json.loads(meta_file.read_text())
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{meta_file}: damaged, not valid JSON ({e})") from None
+    validate_model_meta(meta, meta_file)
+    return meta
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def validate_model_meta(meta, where) -> None:
+    """Schema, types and ranges of an export's metadata, and its agreement with the config it records."""
+    def bad(field, why):
+        raise CheckpointError(f"{where}: field {field!r} {why}")
+
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{where}: not a JSON object (a {type(meta).__name__}); not a model export's {MODEL_META}")
+    if meta.get("format") != EXPORT_FORMAT:
+        bad("format", f"is {meta.get('format')!r}, not {EXPORT_FORMAT!r}")
+    if meta.get("version") != EXPORT_VERSION:
+        bad("version", f"is {meta.get('version')!r}; this hpe_jax reads version {EXPORT_VERSION}")
+    depth = meta.get("depth")
+    if not _is_int(depth) or depth not in DEPTHS:
+        bad("depth", f"must be one of {sorted(DEPTHS)}, got {depth!r}")
+    if meta.get("dtype", "float32") not in DTYPES:
+        bad("dtype", f"must be one of {sorted(DTYPES)}, got {meta.get('dtype')!r}")
+    size = meta.get("image_size")
+    if not _is_int(size) or not 32 <= size <= MAX_IMAGE_SIZE:
+        bad("image_size", f"must be an integer in [32, {MAX_IMAGE_SIZE}], got {size!r}")
+    if meta.get("latent_dim") != latent_dim_of(depth):
+        bad("latent_dim", f"is {meta.get('latent_dim')!r}, but a ResNet-{depth} pools {latent_dim_of(depth)}-d latents")
+    if meta.get("angle_mode", "centre") not in EXPECTATION_MODES:
+        bad("angle_mode", f"must be one of {EXPECTATION_MODES}, got {meta.get('angle_mode')!r}")
+    norm = meta.get("normalisation", "imagenet")
+    if norm not in NORMALISATIONS:
+        raise CheckpointError(f"{where}: field 'normalisation': normalisation {norm!r} is not supported "
+                              f"(only {NORMALISATIONS})")
+    k = meta.get("eval_k", 0.2)
+    if not isinstance(k, (int, float)) or isinstance(k, bool) or not 0 < k <= 1:
+        bad("eval_k", f"must be a number in (0, 1], got {k!r}")
+    cfg = meta.get("config")
+    if cfg is not None:
+        if not isinstance(cfg, dict):
+            bad("config", f"must be an object or null, got a {type(cfg).__name__}")
+        for field in ("depth", "image_size", "eval_k"):
+            if field in cfg and field in meta and cfg[field] != meta[field]:
+                bad(field, f"is {meta[field]!r}, but the config the model was trained with has {cfg[field]!r}")
+
+
+def weights_summary(path) -> dict:
+    """What an export's weights are, read from orbax's metadata without loading them: ``depth`` (from the
+    blocks per stage and the block type), ``latent_dim`` and ``bins`` (from the yaw head's kernel)."""
+    path = Path(path).absolute()
+    try:
+        tree = ocp.StandardCheckpointer().metadata(path / "weights").item_metadata.tree
+    except Exception as e:  # orbax raises several types for a missing or damaged checkpoint
+        raise CheckpointError(f"{path / 'weights'}: unreadable weights ({type(e).__name__}: {_first_line(e)})") from None
+    params = tree.get("params", {})
+    try:
+        blocks = tuple(len(params[f"layer{i}"]) for i in range(1, 5))
+        kind = "bottleneck" if "conv3" in params["layer1"]["0"] else "basic"
+        kernel = params["fc_yaw"]["kernel"].shape
+    except (KeyError, TypeError, AttributeError):
+        raise CheckpointError(f"{path / 'weights'}: not a HeadPoseResNet's weights (no layer1-4 / fc_yaw)") from None
+    depth = next((d for d, spec in DEPTHS.items() if spec == (kind, blocks)), None)
+    return {"depth": depth, "blocks": blocks, "block": kind, "latent_dim": int(kernel[0]), "bins": int(kernel[1])}
+
+
+def check_weights_agree(path, meta: dict) -> None:
+    """The recorded depth and latent size agree with the weights, and the heads have the 66 bins."""
+    w = weights_summary(path)
+    where = Path(path) / MODEL_META
+    if w["depth"] != meta["depth"]:
+        raise CheckpointError(f"{where}: field 'depth' is {meta['depth']}, but the weights are "
+                              + (f"a ResNet-{w['depth']}" if w["depth"] else f"{w['block']} blocks {w['blocks']}"))
+    if w["latent_dim"] != meta["latent_dim"] or w["bins"] != NUM_BINS:
+        raise CheckpointError(f"{where}: the heads' kernels are {w['latent_dim']} x {w['bins']}, expected "
+                              f"{meta['latent_dim']} x {NUM_BINS} (field 'latent_dim', {NUM_BINS} bins)")
+
+
+def _first_line(e: Exception, limit: int = 200) -> str:
+    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    return text if len(text) <= limit else text[:limit] + " ..."
 
 
 def load_weights(path, abstract_params, abstract_batch_stats):
-    """``(params, batch_stats)`` of an export, checked against the expected tree."""
+    """``(params, batch_stats)`` of an export, checked against its metadata and the expected tree."""
     path = Path(path).absolute()
-    read_model_meta(path)
+    meta = read_model_meta(path)
+    check_weights_agree(path, meta)
     ckpt = ocp.StandardCheckpointer()
     try:
         out = ckpt.restore(path / "weights", {"params": _abstract(abstract_params), "batch_stats": _abstract(abstract_batch_stats)})
     except Exception as e:  # orbax raises several types for structure/shape mismatches
-        raise CheckpointError(f"{path}: weights do not match the expected model ({type(e).__name__}: {e})") from e
+        raise CheckpointError(f"{path}: weights do not match the expected model ({type(e).__name__}: "
+                              f"{_first_line(e)})") from None
     finally:
         ckpt.close()
     return out["params"], out["batch_stats"]

@@ -128,11 +128,13 @@ def evaluate_export(export, specs: Sequence[str], *, data_dir=None, max_examples
 
 
 def check_export(path) -> Path:
-    """``path`` if it holds a model export, else ``FileNotFoundError`` naming it."""
+    """``path`` if it holds a valid model export (its metadata validated and checked against its weights),
+    else ``FileNotFoundError`` / :class:`~hpe_jax.checkpoint.CheckpointError` naming the file and field."""
     path = Path(path)
     if not (path / ckpt_lib.MODEL_META).is_file():
         raise FileNotFoundError(f"{path}: not a model export (no {ckpt_lib.MODEL_META}); train one with "
                                 f"python -m hpe_jax.train or import one with python -m hpe_jax.pretrained import")
+    ckpt_lib.check_weights_agree(path, ckpt_lib.read_model_meta(path))
     return path
 
 
@@ -156,8 +158,8 @@ def main(argv=None) -> int:
     p.add_argument("--batch-size", type=int, default=64)
     args = p.parse_args(argv)
     try:
+        specs = [check_dataset(s) for s in args.dataset]  # names first: they cost nothing to check
         export = check_export(args.checkpoint)
-        specs = [check_dataset(s) for s in args.dataset]
         metrics = evaluate_export(export, specs, data_dir=args.data_dir, max_examples=args.max_examples,
                                   batch_size=args.batch_size)
     except (ckpt_lib.CheckpointError, DataError, FileNotFoundError, ValueError) as e:

@@ -26,7 +26,7 @@ from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.pipeline import normalize_images
 from hpe_jax.uncertainty import BinUncertainty, bin_uncertainty
 
-NORMALISATIONS = ("imagenet",)  # what normalize_images does; an export records which one it expects
+NORMALISATIONS = ckpt_lib.NORMALISATIONS  # what normalize_images does; an export records which one it expects
 
 
 def crop_spec(meta: dict) -> CropSpec:

@@ -55,6 +55,11 @@ ANGLE_NAMES = ("yaw", "pitch", "roll")
 BN_MODES = ("train", "frozen", "hopenet")
 
 
+def latent_dim_of(depth: int) -> int:
+    """The pooled latent's size of a ResNet-``depth``: 512 (basic blocks), 2048 (bottlenecks)."""
+    return 512 * (4 if DEPTHS[depth][0] == "bottleneck" else 1)
+
+
 @dataclasses.dataclass(frozen=True)
 class BNUse:
     """``use_running_average`` per BatchNorm role (True: running stats used and kept, eval mode)."""

@@ -52,7 +52,7 @@ import ml_dtypes  # numpy has no bfloat16
 import numpy as np
 from flax import nnx
 
-from hpe_jax.checkpoint import MODEL_META, CheckpointError, export_model
+from hpe_jax.checkpoint import MODEL_META, CheckpointError, export_model, model_record
 from hpe_jax.model import DEPTHS, create_model
 
 KINDS = ("auto", "torchvision", "hopenet")
@@ -574,16 +574,14 @@ def sha256_file(path) -> str:
 def export_meta(w: ImportedWeights, *, source_file: Path, sha256: str, reader: str, prefix: str | None,
                 seed: int, image_size: int = IMPORTED_IMAGE_SIZE) -> dict:
     """``model.json`` of an import: the keys of :func:`hpe_jax.train.model_meta` plus provenance."""
-    return {
-        "format": "hpe_jax.model", "version": 1, "depth": w.depth, "dtype": "float32",
-        "image_size": int(image_size), "latent_dim": w.latent_dim, "angle_mode": w.angle_mode,
-        "normalisation": "imagenet", "eval_k": IMPORTED_EVAL_K, "config": None, "name": source_file.stem,
-        "source": {
+    return model_record(
+        w.depth, image_size, angle_mode=w.angle_mode, eval_k=IMPORTED_EVAL_K, name=source_file.stem,
+        source={
             "file": source_file.name, "sha256": sha256, "kind": w.kind, "reader": reader,
             "stripped_prefix": prefix, "imported_tensors": len(w.imported_keys), "ignored_keys": w.ignored_keys,
             "initialised": w.initialised, "seed": seed if w.initialised else None,
         },
-    }
+    )
 
 
 def _check_out_dir(out: Path):

@@ -79,27 +79,86 @@ class Row:
         return float(np.mean(vals)), (float(np.std(vals)) if len(vals) > 1 else None)
 
 
+@dataclasses.dataclass
+class Stale:
+    """A finished result left out of the tables: it does not carry the key the current plan expects."""
+
+    label: str
+    seed: int | None
+    directory: str
+    reason: str
+
+
+def read_record(path: Path) -> dict:
+    """A saved ``metrics.json`` / ``plan.json``; a damaged one is one ``ValueError`` naming the file."""
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: damaged ({type(e).__name__}: {e}); rerun the stage that wrote it or move "
+                         "the file aside") from None
+    if not isinstance(rec, dict):
+        raise ValueError(f"{path}: damaged (a JSON {type(rec).__name__}, not an object); rerun the stage that "
+                         "wrote it or move the file aside")
+    return rec
+
+
+def _stale_reason(rec: dict, expected: dict) -> str:
+    fp = expected.get("teacher_fingerprint")
+    if fp and rec.get("teacher_fingerprint") not in (None, fp):
+        return "trained from another teacher"
+    fp = expected.get("pretrained_fingerprint")
+    if fp and rec.get("pretrained_fingerprint") not in (None, fp):
+        return "fine-tuned from another pretrained model"
+    return "trained with another config"
+
+
 def load_rows(root) -> tuple[dict, list[Row]]:
-    """``(plan, rows)`` of a sweep directory: the teacher (when the plan shows it), each cell, each peer."""
+    """``(plan, rows)`` of a sweep directory: the teacher (when the plan shows it), each cell, each peer.
+
+    Only results that carry the key the plan expects under its latest job's config (``plan["expected"]``,
+    written by the runner) make rows, so a table never mixes results of other configs or teachers, nor
+    a mean ± std over seeds of different configs; those left out are listed in ``plan["stale"]``
+    (:class:`Stale`). A plan without expected keys (a sweep still planning, or an older runner's) makes
+    rows of everything and says so in ``plan["unverified"]``."""
     root = Path(root)
     plan_file = root / "plan.json"
     if not plan_file.is_file():
         raise FileNotFoundError(f"{root}: no plan.json — run a sweep first, e.g. python -m experiments.alpha_sweep")
-    plan = json.loads(plan_file.read_text())
+    plan = read_record(plan_file)
+    expected = plan.get("expected")
+    plan["stale"], plan["unverified"] = [], expected is None
     rows: list[Row] = []
-    if plan.get("teacher_row") and (root / "teacher" / "metrics.json").exists():
-        rows.append(Row(TEACHER_LABEL, "teacher", None, [json.loads((root / "teacher" / "metrics.json").read_text())]))
+
+    def keep(rec: dict, want: str | None, label: str, seed, directory: str) -> bool:
+        if expected is None or rec.get("key") == want:
+            return True
+        plan["stale"].append(Stale(label, seed, directory, _stale_reason(rec, expected)))
+        return False
+
+    teacher_file = root / "teacher" / "metrics.json"
+    if plan.get("teacher_row") and teacher_file.exists():
+        rec = read_record(teacher_file)
+        if keep(rec, (expected or {}).get("teacher"), "teacher", None, "teacher"):
+            rows.append(Row(TEACHER_LABEL, "teacher", None, [rec]))
     by_cell: dict[str, Row] = {}
     for c in plan["cells"]:
         f = root / c["dir"] / "metrics.json"
         if not f.exists():
             continue
+        rec = read_record(f)
+        if not keep(rec, (expected or {}).get("cells", {}).get(c["dir"]), c["label"], c.get("seed"), c["dir"]):
+            continue
         row = by_cell.setdefault(c["name"], Row(c["label"], "cell", c.get("value"), []))
-        row.runs.append(json.loads(f.read_text()))
+        row.runs.append(rec)
     rows.extend(by_cell.values())
+    eval_sets = sorted((plan.get("base") or {}).get("eval_sets") or [])
     for f in sorted((root / "peers").glob("*/metrics.json")):
-        rec = json.loads(f.read_text())
-        rows.append(Row(rec.get("label", f.parent.name), "peer", None, [rec]))
+        rec = read_record(f)
+        label = rec.get("label", f.parent.name)
+        if expected is not None and eval_sets and sorted(rec.get("eval", {})) != eval_sets:
+            plan["stale"].append(Stale(label, None, str(f.parent.relative_to(root)), "evaluated on other sets"))
+            continue
+        rows.append(Row(label, "peer", None, [rec]))
     return plan, rows
 
 

@@ -158,14 +158,9 @@ def merge_model(graphdef, params, batch_stats) -> HeadPoseResNet:
 
 def model_meta(cfg: Config, model: HeadPoseResNet, **extra) -> dict:
     """What an export needs to be used correctly: architecture, input, decoding, provenance."""
-    meta = {
-        "format": "hpe_jax.model", "version": 1, "depth": cfg.depth, "dtype": cfg.dtype,
-        "image_size": cfg.image_size, "latent_dim": model.latent_dim,
-        "angle_mode": resolve_angle_mode(cfg).angle_mode,
-        "normalisation": "imagenet", "eval_k": cfg.eval_k, "config": cfg.to_dict(),
-    }
-    meta.update(extra)
-    return meta
+    del model  # its latent size follows from the depth (checked against the weights when opened)
+    return ckpt_lib.model_record(cfg.depth, cfg.image_size, angle_mode=resolve_angle_mode(cfg).angle_mode,
+                                 eval_k=cfg.eval_k, dtype=cfg.dtype, config=cfg.to_dict(), **extra)
 
 
 def host_rows(x: jax.Array) -> np.ndarray:
@@ -203,6 +198,7 @@ class Trainer:
         self.init_meta = None
         if init_export:
             self.init_meta = ckpt_lib.read_model_meta(init_export)
+            ckpt_lib.check_weights_agree(init_export, self.init_meta)
             if int(self.init_meta["depth"]) != cfg.depth:
                 raise ckpt_lib.CheckpointError(
                     f"{init_export}: a ResNet-{self.init_meta['depth']} export cannot initialise a ResNet-{cfg.depth}")

@@ -319,7 +319,7 @@ def test_uncertainty_study_rows_groups_and_reliability(tmp_path):
     from flax import nnx
     from scipy import stats
 
-    from hpe_jax.checkpoint import export_model
+    from hpe_jax.checkpoint import export_model, model_record
     from hpe_jax.data.features import make_example
     from hpe_jax.data.pipeline import ArraySource
     from hpe_jax.inference import ExportRunner
@@ -328,7 +328,7 @@ def test_uncertainty_study_rows_groups_and_reliability(tmp_path):
 
     model = create_model(18, seed=1)
     _, params, stats_ = nnx.split(model, nnx.Param, nnx.BatchStat)
-    meta = {"depth": 18, "image_size": 32, "eval_k": 0.2, "angle_mode": "centre", "latent_dim": 512}
+    meta = model_record(18, 32)
     export = export_model(tmp_path / "m" / "model", params.to_pure_dict(), stats_.to_pure_dict(), meta)
     rng = np.random.default_rng(0)
 

@@ -2,6 +2,7 @@
 
 import pytest
 
+from hpe_jax.data import datasets
 from hpe_jax.data.datasets import DatasetRef
 from hpe_jax.data.errors import DataError
 
@@ -69,3 +70,26 @@ def test_build_progress_bars_follow_the_switch(tmp_path, capfd):
         assert "Generating splits" in capfd.readouterr().err
     finally:
         datasets.show_build_progress(True)
+
+
+def test_a_real_dataset_is_rebuilt_when_its_manual_directory_changes(tmp_path, monkeypatch, capsys):
+    """Issue 33: a set built from a few files was reused without a word after more were put in place."""
+    import shutil
+    from pathlib import Path
+
+    dummy = Path(datasets.__file__).resolve().parents[2] / "data_builders" / "aflw2000_3d" / "dummy_data" / "AFLW2000"
+    manual = tmp_path / "manual" / "aflw2000_3d" / "AFLW2000"
+    shutil.copytree(dummy, manual)
+    monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "manual"))
+    n = len(datasets.open_source("aflw2000_3d/clean:test", tmp_path / "tfds"))
+    assert n == len(list(manual.glob("*.jpg")))
+    again = datasets.open_source("aflw2000_3d/clean:test", tmp_path / "tfds")  # unchanged: reused as it is
+    assert len(again) == n and "rebuilding" not in capsys.readouterr().err
+    first = sorted(manual.glob("*.jpg"))[0]
+    for ext in (".jpg", ".mat"):  # one more release file pair
+        shutil.copy(first.with_suffix(ext), manual / f"image_more{ext}")
+    grown = datasets.open_source("aflw2000_3d/clean:test", tmp_path / "tfds")
+    lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith("rebuilding")]
+    assert len(grown) == n + 1
+    assert len(lines) == 1 and lines[0].startswith("rebuilding aflw2000_3d/clean: its manual directory changed"), lines
+    assert f"{2 * n} files" in lines[0] and f"{2 * n + 2} files" in lines[0], lines

@@ -10,14 +10,14 @@ from flax import nnx
 
 from hpe_jax import analysis, inference
 from hpe_jax.bins import NUM_BINS, bin_centres, expected_angle
-from hpe_jax.checkpoint import CheckpointError, export_model, load_model
+from hpe_jax.checkpoint import CheckpointError, export_model, load_model, model_record
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.features import make_example
 from hpe_jax.data.pipeline import ArraySource
 from hpe_jax.model import create_model
 from hpe_jax.predict import CheckpointPredictor
 
-META = {"depth": 18, "image_size": 32, "eval_k": 0.2, "angle_mode": "centre", "latent_dim": 512}
+META = model_record(18, 32)
 
 
 @pytest.fixture(scope="module")

@@ -173,12 +173,12 @@ def test_truncated_jpeg_is_a_failed_item_not_a_prediction_on_grey(model_dir, afl
 def tiny_export(tmp_path_factory):
     from flax import nnx
 
-    from hpe_jax.checkpoint import export_model
+    from hpe_jax.checkpoint import export_model, model_record
     from hpe_jax.model import create_model
 
     model = create_model(18, seed=5)
     _, params, stats = nnx.split(model, nnx.Param, nnx.BatchStat)
-    meta = {"depth": 18, "image_size": 32, "eval_k": 0.2, "angle_mode": "centre", "latent_dim": 512}
+    meta = model_record(18, 32)
     return export_model(tmp_path_factory.mktemp("predict") / "model", params.to_pure_dict(), stats.to_pure_dict(), meta)
 
 

@@ -31,12 +31,12 @@ def _peers() -> str:
 def _export(path, seed: int):
     from flax import nnx
 
-    from hpe_jax.checkpoint import export_model
+    from hpe_jax.checkpoint import export_model, model_record
     from hpe_jax.model import create_model
 
     _, params, stats = nnx.split(create_model(18, seed=seed), nnx.Param, nnx.BatchStat)
     return export_model(path, params.to_pure_dict(), stats.to_pure_dict(),
-                        {"depth": 18, "image_size": 32, "eval_k": 0.2, "angle_mode": "centre"})
+                        model_record(18, 32))
 
 
 @pytest.fixture(scope="module")

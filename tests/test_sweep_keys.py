@@ -304,3 +304,35 @@ def test_a_table_of_results_whose_configs_differ_says_it_is_not_controlled(fake,
     f.write_text(json.dumps(rec))
     md = write_tables(root)
     assert "**Not controlled**: besides beta, the cells differ in epochs (β = 0: 1; β = 1: 4)." in md, md
+
+
+def test_a_table_never_mixes_results_of_another_config_or_teacher(fake, tmp_path):
+    """Issue 33's probe: a beta sweep, then --seed 1 --only beta_1, then --set lr=... --only beta_1."""
+    sweep(tmp_path)
+    sweep(tmp_path, seeds=(1,), only=["beta_1"])
+    out = sweep(tmp_path, only=["beta_1"], lr=0.0005)  # a teacher change
+    md = (tmp_path / "beta_sweep" / "tables" / "beta_sweep_synthetic_heads.md").read_text()
+    rows = [line.split("|")[1].strip() for line in md.splitlines() if line.startswith("| ") and "Method" not in line]
+    assert rows == ["Teacher (Hopenet, clean-trained)", "β = 1"], md  # the new teacher and its one student
+    beta1 = next(line for line in md.splitlines() if line.startswith("| β = 1 |"))
+    assert "±" not in beta1  # seed 1 was trained with the old config: no mean ± std over both
+    for label in ("β = 0 seed 0", "β = 0.5 seed 0", "β = 0.99 seed 0", "β = 0.999 seed 0"):
+        assert f"{label} (trained from another teacher)" in md, md
+    assert "β = 1 seed 1 (trained from another teacher)" in md
+    assert ("Rerun them with `python -m experiments.beta_sweep --preset smoke --set lr=0.0005 --only beta_0 "
+            "beta_0.5 beta_0.99 beta_0.999 beta_1 --seeds 2`") in md, md
+    assert md in out
+    # The old runs are still there: nothing was deleted.
+    assert (tmp_path / "beta_sweep" / "beta_1" / "seed_1" / "metrics.json").exists()
+
+
+@pytest.mark.parametrize("damage", ["", "{\"eval\": ", "\x00\xff garbage", "[1, 2]"])
+def test_tables_of_a_damaged_metrics_file_are_one_error_naming_it(fake, tmp_path, capsys, damage):
+    from experiments.tables import main as tables_main
+
+    sweep(tmp_path, only=["beta_0"])
+    f = tmp_path / "beta_sweep" / "beta_0" / "seed_0" / "metrics.json"
+    f.write_bytes(damage.encode("latin-1"))
+    assert tables_main([str(tmp_path / "beta_sweep")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: {f}: damaged") and "\n" not in err, err

@@ -10,10 +10,13 @@ synthetic builders always can; the real ones need their manual download).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import importlib
 import json
 import os
 import re
+import shutil
+import sys
 from pathlib import Path
 
 import tensorflow_datasets as tfds
@@ -161,20 +164,67 @@ def manual_dir_for(builder: str) -> Path | None:
     return None
 
 
-def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=None):
-    """The TFDS builder of ``ref``, built into ``data_dir`` if it is not yet (synthetic: always possible)."""
+SOURCE_RECORD = "hpe_source.json"  # beside a built real dataset: what its manual directory held
+
+
+def source_fingerprint(manual_dir) -> dict:
+    """What a manual directory holds, cheaply: the number of files, their total size and a sha256 over
+    (relative path, size) of each. A build records it; a later use compares (:func:`ensure_built`)."""
+    root = Path(manual_dir)
+    h, n, total = hashlib.sha256(), 0, 0
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+        dirnames.sort()
+        for name in sorted(filenames):
+            f = Path(dirpath) / name
+            size = f.stat().st_size
+            h.update(f"{f.relative_to(root).as_posix()}\0{size}\n".encode())
+            n, total = n + 1, total + size
+    return {"manual_dir": str(root.absolute()), "files": n, "bytes": total, "sha256": h.hexdigest()}
+
+
+def _describe_source(fp: dict) -> str:
+    return f"{fp['files']} files, {fp['bytes'] / 1e6:.1f} MB"
+
+
+def source_changed(builder, manual_dir) -> str | None:
+    """Why a prepared real dataset no longer matches its manual directory, or None when it does (or when
+    nothing can be compared: no record, e.g. a ``tfds build`` from the command line, or no manual dir)."""
+    record = Path(builder.data_dir) / SOURCE_RECORD
+    if manual_dir is None or not record.is_file():
+        return None
+    try:
+        built = json.loads(record.read_text())
+    except (OSError, ValueError):
+        return f"{record} is damaged"
+    now = source_fingerprint(manual_dir)
+    if built.get("sha256") == now["sha256"]:
+        return None
+    return (f"its manual directory changed since it was built ({_describe_source(built)} in "
+            f"{built.get('manual_dir')} then; {_describe_source(now)} in {now['manual_dir']} now)")
+
+
+def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=None, out=None):
+    """The TFDS builder of ``ref``, built into ``data_dir`` if it is not yet (synthetic: always possible).
+
+    A real dataset records what its manual directory held when it was built; if that has changed (the
+    120-image sample replaced by the full release, say), it is rebuilt, with one line saying why."""
+    say = out or (lambda msg: print(msg, file=sys.stderr, flush=True))
     mod = builder_module(ref.builder)
     check_file_format(mod.Builder, ref, data_dir)
     try:
         builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
     except ValueError as e:
         raise DataError(f"{ref}: {e}") from None
-    if builder.is_prepared() if hasattr(builder, "is_prepared") else Path(builder.data_dir).joinpath("dataset_info.json").exists():
+    real = ref.builder not in SYNTHETIC_BUILDERS
+    if real:
+        manual_dir = Path(manual_dir) if manual_dir else manual_dir_for(ref.builder)
+    prepared = builder.is_prepared() if hasattr(builder, "is_prepared") else Path(builder.data_dir).joinpath("dataset_info.json").exists()
+    stale = source_changed(builder, manual_dir) if prepared and real else None
+    if prepared and stale is None:
         return builder
     if not build:
-        raise DataError(f"{ref}: not built in {data_dir}")
-    if ref.builder not in SYNTHETIC_BUILDERS:
-        manual_dir = Path(manual_dir) if manual_dir else manual_dir_for(ref.builder)
+        raise DataError(f"{ref}: not built in {data_dir}" if not prepared else f"{ref}: {stale}; rebuild it")
+    if real:
         if manual_dir is None:
             instructions = getattr(mod.Builder, "MANUAL_DOWNLOAD_INSTRUCTIONS", "")
             raise DataError(
@@ -188,9 +238,17 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
     # One build per dataset at a time: a second job waits, then reuses what the first one built.
     with locked(Path(data_dir) / f".{ref.builder}-{ref.config}.build.lock", f"the build of {ref.tfds_name}"):
         builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
+        stale = source_changed(builder, manual_dir) if real and builder.is_prepared() else None
+        if stale is not None:  # a derived copy of a source that is gone: rebuilt from the new one
+            say(f"rebuilding {ref.tfds_name}: {stale}")
+            shutil.rmtree(builder.data_dir)
+            builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
         if not builder.is_prepared():
             remove_matching(Path(builder.data_dir).parent, "incomplete.*")  # left by killed builds
+            fingerprint = source_fingerprint(manual_dir) if real else None
             builder.download_and_prepare(download_config=cfg)
+            if fingerprint is not None:
+                (Path(builder.data_dir) / SOURCE_RECORD).write_text(json.dumps(fingerprint, indent=1))
     return builder
 
 
