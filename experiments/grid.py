@@ -76,7 +76,7 @@ from hpe_jax.lsr import (
 )
 from hpe_jax.paths import default_data_dir, default_workdir, source_checkout
 from hpe_jax.results import combined_rows, severity_levels
-from hpe_jax.train import NonFiniteLossError, enable_compilation_cache, resolve_angle_mode
+from hpe_jax.train import NonFiniteLossError, Preempted, enable_compilation_cache, resolve_angle_mode
 
 TEACHER = "teacher"
 PRETRAINED = "pretrained"  # <workdir>/pretrained/<key>/: the shared pretraining stage (Config.pretrain_epochs)
@@ -701,6 +701,9 @@ def main(sweep: Sweep, argv=None) -> int:
     try:
         run_sweep(sweep, args.preset, args.workdir, seeds=seeds, only=args.only, overrides=parse_overrides(args.set),
                   progress=not args.no_progress, dry_run=args.dry_run, peers=args.peers, rerun=args.rerun)
+    except Preempted as e:
+        print(f"preempted: {e}", file=sys.stderr)
+        return e.exit_code
     except (DataError, NonFiniteLossError, ValueError, FileNotFoundError, PermissionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -14,8 +14,10 @@ Two kinds of artefact:
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import jax
@@ -32,6 +34,34 @@ MODEL_META = "model.json"
 
 class CheckpointError(ValueError):
     """A checkpoint or model export that is missing or does not match."""
+
+
+class DiskFullError(CheckpointError):
+    """Not enough free space for a checkpoint or export: checked before writing, so nothing is half-written."""
+
+
+def tree_nbytes(tree) -> int:
+    """Bytes of the arrays in ``tree`` (what a checkpoint of it writes, before its few KB of metadata)."""
+    return int(sum(np.dtype(x.dtype).itemsize * int(np.prod(x.shape)) for x in jax.tree.leaves(tree)
+                   if hasattr(x, "shape") and hasattr(x, "dtype")))
+
+
+def check_free_space(directory, needed: int, what: str) -> None:
+    """A :class:`DiskFullError` naming ``directory`` and its free space when ``needed`` bytes (plus 5% and
+    16 MB of slack for metadata) will not fit."""
+    d = Path(directory).absolute()
+    while not d.exists() and d != d.parent:
+        d = d.parent
+    free = shutil.disk_usage(d).free
+    want = int(needed * 1.05) + (16 << 20)
+    if free < want:
+        raise DiskFullError(f"{directory}: disk full: {what} needs {want / 1e6:.0f} MB, {free / 1e6:.0f} MB free "
+                            f"on {d}; free some space (or move the work directory) and rerun to resume")
+
+
+def _is_disk_full(e: BaseException) -> bool:
+    return isinstance(e, OSError) and e.errno == errno.ENOSPC or "No space left on device" in str(e) \
+        or "RESOURCE_EXHAUSTED" in str(e)
 
 
 def _abstract(tree):
@@ -63,12 +93,23 @@ class TrainCheckpoints:
     def save(self, step: int, state, meta: dict) -> None:
         if step in self._latest.all_steps():
             return
-        self._latest.save(step, args=self._args(state, meta), force=True)
-        self._latest.wait_until_finished()
+        check_free_space(self.directory, tree_nbytes(state), f"the checkpoint of step {step}")
+        try:
+            self._latest.save(step, args=self._args(state, meta), force=True)
+            self._latest.wait_until_finished()
+        except Exception as e:  # a disk that filled up meanwhile: one line, not orbax's asyncio traces
+            if not _is_disk_full(e):
+                raise
+            for tmp in (self.directory / "latest").glob(f"{step}.orbax-checkpoint-tmp*"):
+                shutil.rmtree(tmp, ignore_errors=True)
+            raise DiskFullError(f"{self.directory}: disk full while writing the checkpoint of step {step} "
+                                f"({shutil.disk_usage(self.directory).free / 1e6:.0f} MB free); free some space "
+                                "and rerun to resume from the previous checkpoint") from None
 
     def save_best(self, step: int, state, meta: dict, metrics: dict) -> None:
         if self._best is None or step in self._best.all_steps():
             return
+        check_free_space(self.directory, tree_nbytes(state), f"the best checkpoint (step {step})")
         self._best.save(step, args=self._args(state, meta), metrics={k: float(v) for k, v in metrics.items()}, force=True)
         self._best.wait_until_finished()
 
@@ -115,6 +156,7 @@ def export_model(path, params, batch_stats, meta: dict, *, overwrite: bool = Tru
     path = Path(path).absolute()
     if path.exists() and not overwrite:
         raise CheckpointError(f"{path} exists")
+    check_free_space(path.parent, tree_nbytes((params, batch_stats)), "the model export")
     with atomic_directory(path) as tmp:
         ckpt = ocp.StandardCheckpointer()
         ckpt.save(tmp / "weights", {"params": params, "batch_stats": batch_stats})

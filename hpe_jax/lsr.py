@@ -29,7 +29,7 @@ from hpe_jax.evaluate import evaluate_export, format_row
 from hpe_jax.fsutil import remove_orphan_temps
 from hpe_jax.locks import lock_path, locked
 from hpe_jax.teacher import StoreError, TeacherStore, build_store_for_dataset
-from hpe_jax.train import FitResult, NonFiniteLossError, eval_batch_size, resolve_angle_mode, run
+from hpe_jax.train import FitResult, NonFiniteLossError, Preempted, eval_batch_size, resolve_angle_mode, run
 
 PRETRAIN_ALPHA = 1.0  # the pretraining stage's regression weight (Hopenet's released robust_alpha1)
 
@@ -168,6 +168,9 @@ def main(argv=None) -> int:
     try:
         cfg = get_config(args.preset, **parse_overrides(args.set))
         out = run_two_stage(cfg, args.workdir, progress=not args.no_progress)
+    except Preempted as e:
+        print(f"preempted: {e}", file=sys.stderr)
+        return e.exit_code
     except (ValueError, FileNotFoundError, PermissionError, NonFiniteLossError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -19,7 +19,9 @@ import dataclasses
 import functools
 import json
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -48,6 +50,41 @@ from hpe_jax.teacher import StoreError, TeacherStore, preprocessing_of
 
 class NonFiniteLossError(RuntimeError):
     """The loss became NaN/Inf; the last good checkpoint is kept."""
+
+
+class Preempted(RuntimeError):
+    """SIGTERM (a scheduler's preemption) or SIGINT during training: the current step finished and was
+    checkpointed. The command line exits with 128 + the signal's number (143, 130); rerun it to resume."""
+
+    def __init__(self, signum: int, step: int, directory):
+        self.signum, self.step, self.exit_code = signum, step, 128 + signum
+        super().__init__(f"stopped by {signal.Signals(signum).name} after step {step}; checkpoint saved in "
+                         f"{directory} (step {step}): rerun the same command to resume from it")
+
+
+class StopSignals:
+    """While active, SIGTERM and SIGINT only set ``received`` (the loop stops after the current step);
+    a second SIGINT interrupts at once. Only the main thread can install handlers: elsewhere a no-op."""
+
+    def __init__(self):
+        self.received: int | None = None
+        self._old = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.received == signal.SIGINT and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.received = signum
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        return False
 
 
 @struct.dataclass
@@ -446,34 +483,43 @@ def fit(
         bar.set_postfix(loss=f"{mean['loss']:.3f}", img_s=f"{row['images_per_s']:.0f}")
         window, window_t, window_imgs = [], time.time(), 0
 
+    def save(at: int):
+        ckpts.save(at, state, {"step": at, "epoch": at // spe, "config_json": cfg.to_json(), "result_key": key})
+
     try:
-        while step < total:
-            epoch, pos = divmod(step, spe)
-            for batch in train_loader.epoch(epoch, pos):
-                state, m = trainer.train_step(state, batch)
-                step += 1
-                window.append(m)
-                window_imgs += int(batch["valid"].sum())
-                bar.update(1)
-                end_of_epoch = step % spe == 0
-                if step % cfg.log_every_steps == 0 or end_of_epoch or step == total:
-                    check_and_log(True)
-                if step % cfg.checkpoint_every_steps == 0 or end_of_epoch or step == total:
-                    check_and_log(True)  # never checkpoint a state whose window had a NaN
-                    ckpts.save(step, state, {"step": step, "epoch": step // spe, "config_json": cfg.to_json(), "result_key": key})
-                if end_of_epoch and cfg.eval_every_epochs and (step // spe) % cfg.eval_every_epochs == 0 and eval_loaders:
-                    ev = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
-                    last_eval = (step, ev)
-                    _append_jsonl(log_path, {"step": step, "eval": ev})
-                    if cfg.best_metric:
-                        first = next(iter(ev.values()))
-                        ckpts.save_best(step, state, {"step": step, "config_json": cfg.to_json(), "result_key": key}, {cfg.best_metric: first[cfg.best_metric]})
-                if stop_after_steps is not None and step >= stop_after_steps:
-                    bar.close()
-                    ckpts.close()
-                    return FitResult(state, {}, workdir / "model", step, time.time() - t0, resumed_from)
-                if step >= total:
-                    break
+        with StopSignals() as stop:
+            while step < total:
+                epoch, pos = divmod(step, spe)
+                for batch in train_loader.epoch(epoch, pos):
+                    state, m = trainer.train_step(state, batch)
+                    step += 1
+                    window.append(m)
+                    window_imgs += int(batch["valid"].sum())
+                    bar.update(1)
+                    end_of_epoch = step % spe == 0
+                    if step % cfg.log_every_steps == 0 or end_of_epoch or step == total:
+                        check_and_log(True)
+                    if step % cfg.checkpoint_every_steps == 0 or end_of_epoch or step == total:
+                        check_and_log(True)  # never checkpoint a state whose window had a NaN
+                        save(step)
+                    if end_of_epoch and cfg.eval_every_epochs and (step // spe) % cfg.eval_every_epochs == 0 and eval_loaders:
+                        ev = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
+                        last_eval = (step, ev)
+                        _append_jsonl(log_path, {"step": step, "eval": ev})
+                        if cfg.best_metric:
+                            first = next(iter(ev.values()))
+                            ckpts.save_best(step, state, {"step": step, "config_json": cfg.to_json(), "result_key": key}, {cfg.best_metric: first[cfg.best_metric]})
+                    if stop.received:  # preempted: checkpoint this step, so that nothing finished is lost
+                        check_and_log(True)
+                        save(step)
+                        ckpts.close()
+                        raise Preempted(stop.received, step, ckpts.directory)
+                    if stop_after_steps is not None and step >= stop_after_steps:
+                        bar.close()
+                        ckpts.close()
+                        return FitResult(state, {}, workdir / "model", step, time.time() - t0, resumed_from)
+                    if step >= total:
+                        break
     finally:
         bar.close()
 
@@ -584,6 +630,9 @@ def main(argv=None) -> int:
         cfg = get_config(args.preset, **parse_overrides(args.set))
         enable_compilation_cache()
         res = run(cfg, args.workdir, progress=not args.no_progress)
+    except Preempted as e:
+        print(f"preempted: {e}", file=sys.stderr)
+        return e.exit_code
     except (ValueError, FileNotFoundError, PermissionError, NonFiniteLossError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

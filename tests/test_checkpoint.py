@@ -88,3 +88,60 @@ def test_the_evaluate_command_prints_one_error_line(export, tmp_path, capsys):
 def test_a_valid_export_opens(export):
     assert check_export(export) == export
     assert ExportRunner(export).crop.image_size == 32
+
+
+# ---------------------------------------------------------------------------------------------------
+# A full disk is one error line naming the path and the free space, and leaves nothing half-written.
+
+
+def test_a_checkpoint_that_does_not_fit_is_refused_before_writing(tmp_path, monkeypatch):
+    import collections
+
+    from hpe_jax.train import Trainer
+
+    tr = Trainer(get_config("smoke"))
+    st = tr.init_state()
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(ckpt_lib.shutil, "disk_usage", lambda p: usage(1 << 30, 1 << 30, 5 << 20))
+    ckpts = ckpt_lib.TrainCheckpoints(tmp_path / "checkpoints")
+    with pytest.raises(ckpt_lib.DiskFullError) as e:
+        ckpts.save(4, st, {"step": 4})
+    msg = str(e.value)
+    assert msg.startswith(f"{tmp_path / 'checkpoints'}: disk full") and "5 MB free" in msg and "\n" not in msg, msg
+    assert not list((tmp_path / "checkpoints").rglob("*orbax*")) and ckpts.latest_step() is None
+    with pytest.raises(ckpt_lib.DiskFullError, match="the model export needs"):
+        ckpt_lib.export_model(tmp_path / "model", jax.device_get(st.params), jax.device_get(st.batch_stats),
+                              ckpt_lib.model_record(18, 32))
+    assert not (tmp_path / "model").exists()
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real 40 MB file system (tmpfs), where the test may mount one (root); skipped elsewhere."""
+    import subprocess
+
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=40m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or r.returncode})")
+    yield mnt
+    subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_training_on_a_full_disk_is_one_error_line(small_disk, tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "HPE_DATA_DIR": str(tmp_path / "tfds"), "HPE_WORKDIR": str(tmp_path / "work")}
+    r = subprocess.run([sys.executable, "-m", "hpe_jax.train", "--preset", "smoke", "--workdir", str(small_disk / "w"),
+                        "--no-progress", "--set", "max_steps=4"], cwd=repo, env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 2, r.stderr[-3000:]
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {small_disk / 'w' / 'checkpoints'}: disk full"), r.stderr[-3000:]
+    assert "MB free" in lines[0]
+    assert not list((small_disk / "w").rglob("*orbax-checkpoint-tmp*"))

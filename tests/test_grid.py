@@ -72,6 +72,38 @@ def test_sweep_tables_resume_after_sigkill_and_rerun_on_config_change(env):
     assert m["config"]["lr"] == 0.002
 
 
+def test_sigterm_mid_epoch_checkpoints_the_finished_step_and_the_rerun_gives_the_same_table(env):
+    """A scheduler's preemption: SIGTERM mid-epoch finishes the step, checkpoints it and exits 143; the
+    rerun resumes from that very step (no periodic checkpoint in between) and gives the same table."""
+    root, e = env
+    ref_tables = root / "ref" / "alpha_sweep" / "tables"
+    if not ref_tables.is_dir():  # the reference sweep of the test above (run it if this one runs alone)
+        assert sweep("alpha_sweep", root / "ref", e, "--only", *CELLS).returncode == 0
+    bookkeeping = ["--set", "checkpoint_every_steps=1000", "log_every_steps=1"]  # no key change: same table
+    cmd = [sys.executable, "-m", "experiments.alpha_sweep", "--preset", "smoke", "--workdir", str(root / "term"),
+           "--no-progress", "--only", CELLS[0], *bookkeeping]
+    p = subprocess.Popen(cmd, cwd=REPO, env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = root / "term" / "alpha_sweep" / CELLS[0] / "seed_0" / "metrics.jsonl"
+    deadline = time.time() + 300
+    while time.time() < deadline and not (log.exists() and log.read_text().count("\n") >= 3):
+        time.sleep(0.2)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 143, err[-3000:]
+    line = [x for x in err.splitlines() if x.startswith("preempted:")]
+    assert len(line) == 1 and "stopped by SIGTERM after step" in line[0], err[-3000:]
+    stopped = int(line[0].split("after step ")[1].split(";")[0])
+    ckpt_dir = root / "term" / "alpha_sweep" / CELLS[0] / "seed_0" / "checkpoints" / "latest"
+    assert sorted(int(d.name) for d in ckpt_dir.iterdir() if d.name.isdigit()) == [stopped]
+    assert 3 <= stopped < 16  # mid-epoch: 256 examples / batch 16
+    again = sweep("alpha_sweep", root / "term", e, "--only", CELLS[0], *bookkeeping)
+    assert again.returncode == 0, again.stderr[-3000:]
+    m = json.loads((root / "term" / "alpha_sweep" / CELLS[0] / "seed_0" / "metrics.json").read_text())
+    assert m["resumed_from"] == stopped
+    ref = json.loads((root / "ref" / "alpha_sweep" / CELLS[0] / "seed_0" / "metrics.json").read_text())
+    assert m["eval"] == ref["eval"]  # bit-identical to the unbroken run
+
+
 def test_beta_sweep_teacher_row_and_store(env):
     root, e = env
     r = sweep("beta_sweep", root / "beta", e, "--only", "beta_0.999")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +111,14 @@ class Builder(tfds.core.GeneratorBasedBuilder):
             supervised_keys=None,
             homepage="https://example.invalid/hpe_jax",  # generated locally, nothing to download
         )
+
+    # TFDS prints "Downloading and preparing dataset Unknown size ..." and "... downloaded and prepared"
+    # for every build; nothing is downloaded here, so the build says nothing (the sweeps report stages).
+    def _log_download_bytes(self) -> None:
+        logging.info("building %s/%s: rendered locally, nothing to download", self.name, self.builder_config.name)
+
+    def _log_download_done(self) -> None:
+        logging.info("built %s/%s in %s", self.name, self.builder_config.name, self.data_dir)
 
     def _split_sizes(self) -> dict:
         return dict(self.builder_config.sizes or self.SPLIT_SIZES)

@@ -13,6 +13,7 @@ import dataclasses
 import hashlib
 import importlib
 import json
+import logging
 import os
 import re
 import shutil
@@ -28,6 +29,19 @@ from hpe_jax.data.pipeline import Source, SubsetSource
 from hpe_jax.paths import default_data_dir
 
 SYNTHETIC_BUILDERS = ("synthetic_heads",)  # built on first use: no download needed
+
+
+class _QuietTfdsChecks(logging.Filter):
+    """Drops TFDS's warning about a version folder without ``dataset_info.json``: TFDS checks for prepared
+    variants while a build is writing one (and before the first build), so it is noise, printed twice per
+    build; everything else TFDS logs passes."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.msg == "Variant folder %s has no %s" and record.args and
+                    str(record.args[-1]) == "dataset_info.json")
+
+
+logging.getLogger("absl").addFilter(_QuietTfdsChecks())
 KINDS = ("occluded", "clean")  # config prefixes of the twin sets; spoon_level_<k> is the third kind
 # Occluded configs that differ in how the occluder is placed, not in the faces: their clean twin is
 # ``clean<suffix>`` too (``occluded_recorded`` -> ``clean``).
