@@ -75,6 +75,7 @@ from hpe_jax.lsr import (
     teacher_runner,
 )
 from hpe_jax.paths import default_data_dir, default_workdir, source_checkout
+from hpe_jax.peers import PeerError, load_peer
 from hpe_jax.results import combined_rows, severity_levels
 from hpe_jax.train import NonFiniteLossError, Preempted, enable_compilation_cache, resolve_angle_mode
 
@@ -514,6 +515,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     unknown = sorted(set(rerun) - {c.name for c in sweep.cells} - {TEACHER, PRETRAINED})
     if unknown:
         raise ValueError(f"--rerun: unknown cell(s) {unknown}")
+    check_peers(peers)  # before anything trains: a typo or a broken ONNX file fails now, not after hours
     if dry_run:
         out(describe_plan(sweep, preset, base, cells, root))
         return []
@@ -646,6 +648,20 @@ def cell_training_config(pc: PlannedCell, *, teacher_export=None, store_dir=None
     if pre_export is not None:
         return pc.config.replace(init_checkpoint=str(pre_export), init_parts="backbone")
     return pc.config
+
+
+def check_peers(names: Sequence[str]) -> None:
+    """Each ``--peers`` name resolves, its files exist and load, and they have the inputs and outputs its
+    spec names; else one ``ValueError`` naming the peer and the file."""
+    for name in names:
+        try:
+            peer = load_peer(name)
+            for path, session in zip(peer.paths, peer.sessions):
+                outputs = {o.name for o in session.get_outputs()}
+                if peer.spec.output_name not in outputs:
+                    raise PeerError(f"{path}: no output {peer.spec.output_name!r} (has {sorted(outputs)})")
+        except PeerError as e:
+            raise ValueError(f"--peers {name}: {e}") from None
 
 
 def pretrained_dir(workdir, cfg: Config) -> Path:

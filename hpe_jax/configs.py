@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import difflib
 import functools
 import hashlib
 import inspect
@@ -21,6 +22,7 @@ import typing
 from typing import Any
 
 from hpe_jax.bins import EXPECTATION_MODES
+from hpe_jax.checkpoint import MAX_IMAGE_SIZE
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.losses import check_alpha, check_beta
 from hpe_jax.model import BN_MODES, CONV_PATHS, DEPTHS, DTYPES
@@ -112,6 +114,7 @@ class Config:
         )
 
     def validate(self) -> "Config":
+        is_int = _is_int
         check_alpha(self.alpha)
         check_beta(self.beta)
         _check_values(self)
@@ -127,7 +130,16 @@ class Config:
             (self.batch_size > 0, f"batch_size must be positive, got {self.batch_size}"),
             (self.epochs > 0, f"epochs must be positive, got {self.epochs}"),
             (self.lr > 0, f"lr must be positive, got {self.lr}"),
-            (self.image_size >= 32, f"image_size must be >= 32, got {self.image_size}"),
+            (is_int(self.image_size) and 32 <= self.image_size <= MAX_IMAGE_SIZE,
+             f"image_size must be an integer in [32, {MAX_IMAGE_SIZE}], got {self.image_size!r}"),
+            (is_int(self.batch_size) and self.batch_size <= MAX_BATCH_SIZE,
+             f"batch_size must be an integer <= {MAX_BATCH_SIZE}, got {self.batch_size!r}"),
+            (isinstance(self.eval_k, (int, float)) and 0 < self.eval_k <= 1, f"eval_k must be in (0, 1], got {self.eval_k!r}"),
+            (len(self.train_k) == 2 and 0 < self.train_k[0] <= self.train_k[1] <= 1,
+             f"train_k must be (lo, hi) with 0 < lo <= hi <= 1, got {self.train_k!r}"),
+            (isinstance(self.shift, (int, float)) and 0 <= self.shift <= 0.5, f"shift must be in [0, 0.5], got {self.shift!r}"),
+            (isinstance(self.warmup_frac, (int, float)) and 0 <= self.warmup_frac < 1,
+             f"warmup_frac must be in [0, 1), got {self.warmup_frac!r}"),
             (len(self.train_sets) > 0, "train_sets is empty"),
         ]
         for ok, msg in checks:
@@ -140,9 +152,10 @@ class Config:
         return self
 
     def replace(self, **overrides) -> "Config":
-        unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(self)})
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(overrides) - names)
         if unknown:
-            raise ValueError(f"unknown config field(s) {unknown}; see hpe_jax/configs.py")
+            raise unknown_field_error(unknown[0], names)
         return dataclasses.replace(self, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
@@ -157,7 +170,7 @@ class Config:
         kw = {}
         for k, v in d.items():
             if k not in names:
-                raise ValueError(f"unknown config field {k!r}")
+                raise unknown_field_error(k, names)
             kw[k] = tuple(v) if isinstance(v, list) else v
         return cls(**kw)
 
@@ -186,10 +199,23 @@ def require_init(cfg: Config, needs_teacher: bool) -> Config:
     return cfg
 
 
+MAX_BATCH_SIZE = 16384  # a bound on the global batch: beyond it, a typo (and an out-of-memory crash)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def unknown_field_error(name: str, known) -> ValueError:
+    """``unknown config field 'batchsize'; did you mean 'batch_size'?`` (difflib's closest names)."""
+    close = difflib.get_close_matches(name, list(known), n=2)
+    hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else "; see --help for the fields"
+    return ValueError(f"unknown config field {name!r}{hint}")
+
+
 def _check_values(cfg: Config) -> None:
     """Ranges and types of the numeric fields (one ``invalid config:`` error naming the field)."""
-    def is_int(v):
-        return isinstance(v, int) and not isinstance(v, bool)
+    is_int = _is_int
 
     checks = [
         (is_int(cfg.checkpoint_every_steps) and cfg.checkpoint_every_steps > 0,
@@ -299,7 +325,7 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
             raise ValueError(f"override {p!r} must be key=value")
         k, v = p.split("=", 1)
         if k not in hints:
-            raise ValueError(f"unknown config field {k!r}; see hpe_jax/configs.py or --help")
+            raise unknown_field_error(k, hints)
         out[k] = _coerce(v, hints[k], k)
     return out
 

@@ -77,7 +77,7 @@ def test_readme_cluster_recipe_as_two_concurrent_jobs(root):
                    _start("beta_sweep", root / "w", e, "--only", "beta_1", *FAST))
     assert _computed(text, "teacher") == 1 and _computed(text, "beta_0") == 1 and _computed(text, "beta_1") == 1, text
     for config in ("clean_smoke", "occluded_smoke"):
-        assert text.count(f"synthetic_heads/{config}/1.0.0. Subsequent calls") == 1, text
+        assert text.count(f"built synthetic_heads/{config} in ") == 1, text
     assert not orphan.exists()
     assert "waiting for" in text  # the second job said whose stage it waited for
     md = root / "w" / "beta_sweep" / "tables" / "beta_sweep_synthetic_heads.md"

@@ -28,7 +28,7 @@ def fake(monkeypatch):
         calls.append((workdir, cfg))
         (workdir / "model").mkdir(parents=True, exist_ok=True)
         (workdir / "model" / "weights").write_text(result_key(cfg))
-        (workdir / "model" / "model.json").write_text(json.dumps({"angle_mode": "centre", "depth": cfg.depth}))
+        (workdir / "model" / "model.json").write_text(json.dumps(ckpt_lib.model_record(cfg.depth, cfg.image_size)))
         rng = np.random.default_rng(int(hashlib.sha256(result_key(cfg).encode()).hexdigest()[:8], 16))
         true = rng.uniform(-50, 50, (20, 3))
         metrics = {s: mae_metrics(true + rng.normal(0, 5, true.shape), true) for s in cfg.eval_sets}
@@ -146,6 +146,8 @@ def test_results_of_the_older_single_seed_layout_are_adopted(fake, tmp_path):
     ({"student_epochs": 0}, "student_epochs"), ({"flip_prob": 1.5}, "flip_prob"), ({"blur_prob": -0.1}, "blur_prob"),
     ({"lr": float("nan")}, "lr"), ({"lr": float("inf")}, "lr"), ({"max_train_examples": "abc"}, "max_train_examples"),
     ({"max_eval_examples": 2.5}, "max_eval_examples"),
+    ({"image_size": 100000}, "image_size"), ({"batch_size": 10**6}, "batch_size"), ({"eval_k": -5.0}, "eval_k"),
+    ({"train_k": (0.5, 0.2)}, "train_k"), ({"shift": 2.0}, "shift"), ({"warmup_frac": 1.0}, "warmup_frac"),
 ])
 def test_out_of_range_values_name_the_field(override, field):
     with pytest.raises(ValueError, match=f"invalid config: {field} "):
@@ -163,6 +165,8 @@ def _one_error_line(capsys, rc):
     (["--set", "max_train_examples=abc"], "max_train_examples"),
     (["--set", "epochs=abc"], "error:"),  # the field's name: parse_overrides (another change)
     (["--seeds", "0"], "--seeds"),
+    (["--set", "batchsize=64"], "unknown config field 'batchsize'; did you mean 'batch_size'?"),
+    (["--set", "image_size=100000"], "image_size must be an integer in [32, 1024]"),
 ])
 def test_sweep_cli_bad_values_are_one_error_line(args, needle, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("HPE_WORKDIR", str(tmp_path))
@@ -336,3 +340,18 @@ def test_tables_of_a_damaged_metrics_file_are_one_error_naming_it(fake, tmp_path
     assert tables_main([str(tmp_path / "beta_sweep")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"error: {f}: damaged") and "\n" not in err, err
+
+
+def test_peers_are_checked_before_anything_trains(fake, tmp_path, monkeypatch):
+    for dry_run in (True, False):
+        with pytest.raises(ValueError, match="--peers nosuch: unknown peer 'nosuch'"):
+            grid.run_sweep(BETA, "smoke", tmp_path, peers=["nosuch"], dry_run=dry_run, progress=False, out=lambda _: None)
+    assert fake == [] and not (tmp_path / "beta_sweep").exists()
+    broken = tmp_path / "peers" / "whenet"
+    broken.mkdir(parents=True)
+    (broken / "whenet.onnx").write_bytes(b"not an onnx model")
+    monkeypatch.setenv("HPE_PEER_DIR", str(tmp_path / "peers"))
+    with pytest.raises(ValueError) as e:
+        grid.run_sweep(BETA, "smoke", tmp_path, peers=["whenet"], progress=False, out=lambda _: None)
+    assert str(e.value).startswith(f"--peers whenet: {broken / 'whenet.onnx'}: not a loadable ONNX model"), e.value
+    assert fake == []

@@ -5,6 +5,7 @@ Configs (all share ids and base renderings; occluded = clean image + pasted occl
 - ``clean``: no occluder (``occluded_fraction`` 0, ``occluder`` '').
 - ``occluded``: one cut-out of the default synthetic occluder library (all six kinds) per image,
   scale 0.5-0.9 of the face box, placed over eyes/nose/mouth, rotated +-60 deg.
+- ``occluded_heavy``: the same occluders, larger (1.0-1.4 of the face box); its clean twin is ``clean``.
 - ``spoon_level_1`` .. ``spoon_level_6``: a spoon at ``SPOON_LEVEL_SCALES[k-1]`` (severity study).
 - ``clean_large``, ``occluded_large``: the same with ``LARGE_SIZES`` examples, for GPU runs.
 - ``<any of the above but large>_smoke``: the same with ``SMOKE_SIZES`` (256 / 96) examples, for tests.
@@ -37,6 +38,7 @@ WORLD_SEED = 0
 OCCLUSION_SEED = 1
 LARGE_SIZES = {"train": 30000, "test": 3000}
 SMOKE_SIZES = {"train": 256, "test": 96}
+HEAVY_SCALE_RANGE = (1.0, 1.4)  # occluded_heavy: occluders 1-1.4 x the face box (occluded: 0.5-0.9)
 RENDER_CACHE_SIZE = 4096  # base renderings kept per process (~40 KB each): the standard 3000 + 600 fit
 
 
@@ -83,6 +85,9 @@ def _configs():
     cfgs = [
         SyntheticHeadsConfig(name="clean", description="No occluder."),
         SyntheticHeadsConfig(name="occluded", occlusion="mixed", description="One occluder of any kind per image."),
+        SyntheticHeadsConfig(name="occluded_heavy", occlusion="mixed", scale_range=HEAVY_SCALE_RANGE,
+                             description="One occluder of any kind per image, larger: "
+                                         f"{HEAVY_SCALE_RANGE[0]}-{HEAVY_SCALE_RANGE[1]} of the face box."),
     ]
     for k, s in enumerate(SPOON_LEVEL_SCALES, start=1):
         cfgs.append(SyntheticHeadsConfig(name=f"spoon_level_{k}", occlusion="spoon", spoon_level=k,

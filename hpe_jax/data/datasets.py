@@ -43,9 +43,9 @@ class _QuietTfdsChecks(logging.Filter):
 
 logging.getLogger("absl").addFilter(_QuietTfdsChecks())
 KINDS = ("occluded", "clean")  # config prefixes of the twin sets; spoon_level_<k> is the third kind
-# Occluded configs that differ in how the occluder is placed, not in the faces: their clean twin is
-# ``clean<suffix>`` too (``occluded_recorded`` -> ``clean``).
-OCCLUDED_PLACEMENTS = ("occluded_recorded", "occluded")
+# Occluded configs that differ in how the occluder is placed or sized, not in the faces: their clean twin
+# is ``clean<suffix>`` too (``occluded_recorded`` -> ``clean``).
+OCCLUDED_PLACEMENTS = ("occluded_recorded", "occluded_heavy", "occluded")
 SEVERITY_LEVELS = tuple(range(1, 7))  # the paper's six spoon sizes
 _SPOON = re.compile(r"spoon_level_(\d+)")
 
@@ -263,6 +263,7 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
             builder.download_and_prepare(download_config=cfg)
             if fingerprint is not None:
                 (Path(builder.data_dir) / SOURCE_RECORD).write_text(json.dumps(fingerprint, indent=1))
+            say(f"built {ref.tfds_name} in {builder.data_dir}")
     return builder
 
 

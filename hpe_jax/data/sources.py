@@ -232,6 +232,7 @@ class PoseConfig(tfds.core.BuilderConfig):
     occluder_library: str | None = None
     seed: int = 0
     placement: str = "random"
+    scale_range: tuple[float, float] = (0.5, 0.9)  # "mixed", "random": the occluder's size / the face box's
 
     @property
     def occluded(self) -> bool:
@@ -310,7 +311,8 @@ def paste_occluder(image_rgb: np.ndarray, face_box, example_id: str, config: Pos
     ``config.seed``). Returns ``superimpose.PasteResult`` (the image stays RGB, not encoded)."""
     if config.occlusion == "mixed":
         return superimpose.occlude_example(image_rgb, face_box, library, example_id, config.seed,
-                                           face_mask=face_mask, placement=config.placement)
+                                           face_mask=face_mask, placement=config.placement,
+                                           scale_range=tuple(config.scale_range))
     if config.occlusion == "spoon":
         if not 1 <= config.spoon_level <= len(superimpose.SPOON_LEVEL_SCALES):
             raise ValueError(f"config {config.name!r}: spoon_level {config.spoon_level} out of range")
