@@ -65,7 +65,7 @@ from hpe_jax.configs import PRESETS, Config, add_config_arguments, parse_overrid
 from hpe_jax.data.datasets import DatasetRef, builder_module, open_source, show_build_progress
 from hpe_jax.data.errors import DataError
 from hpe_jax.evaluate import check_export
-from hpe_jax.fsutil import write_json_atomic
+from hpe_jax.fsutil import check_writable, write_json_atomic
 from hpe_jax.locks import holder, lock_path, locked, try_locked
 from hpe_jax.lsr import (
     pretrain_config,
@@ -519,6 +519,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     if dry_run:
         out(describe_plan(sweep, preset, base, cells, root))
         return []
+    check_writable(root)
     update_plan(sweep, preset, base, root, seeds, overrides)
     # Several hosts of one job run the same stages together: no locks between them.
     locking = jax.process_count() == 1

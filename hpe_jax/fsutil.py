@@ -30,6 +30,19 @@ def atomic_directory(out_dir):
         raise
 
 
+def check_writable(directory) -> Path:
+    """``directory``, created if needed, after proving a file can be written in it; else one
+    ``PermissionError`` naming it (raised before any work, not after hours of it)."""
+    d = Path(directory)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=d, prefix=".write-check-"):
+            pass
+    except OSError as e:
+        raise PermissionError(f"{d}: not writable ({e.strerror or e}); choose another output directory") from None
+    return d
+
+
 def atomic_write_text(path, text: str) -> Path:
     """Write ``text`` to ``path`` through a temporary sibling and a rename: readers see the old file or
     the whole new one, never a part."""

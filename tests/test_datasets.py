@@ -93,3 +93,30 @@ def test_a_real_dataset_is_rebuilt_when_its_manual_directory_changes(tmp_path, m
     assert len(grown) == n + 1
     assert len(lines) == 1 and lines[0].startswith("rebuilding aflw2000_3d/clean: its manual directory changed"), lines
     assert f"{2 * n} files" in lines[0] and f"{2 * n + 2} files" in lines[0], lines
+
+
+def test_a_damaged_shard_is_one_error_naming_its_file(tmp_path):
+    """Issue 33: array_record said only "Corrupted Riegeli/records file ... at byte 934504"."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    src = datasets.open_source("synthetic_heads/clean_smoke:train", tmp_path / "tfds")
+    (shard, _), = src.shards
+    data = bytearray(Path(shard).read_bytes())
+    data[len(data) // 3: len(data) // 3 + 2000] = b"\xab" * 2000
+    Path(shard).write_bytes(bytes(data))
+    damaged = datasets.open_source("synthetic_heads/clean_smoke:train", tmp_path / "tfds")
+    with pytest.raises(DataError) as e:
+        for i in range(len(damaged)):
+            damaged[i]
+    assert str(e.value).startswith(f"{shard}: damaged record of synthetic_heads/clean_smoke:train example ")
+    repo = Path(__file__).resolve().parent.parent
+    r = subprocess.run([sys.executable, "-m", "hpe_jax.train", "--preset", "smoke", "--workdir", str(tmp_path / "w"),
+                        "--no-progress", "--set", "train_sets=synthetic_heads/clean_smoke:train", "max_steps=16"],
+                       cwd=repo, env={**os.environ, "HPE_DATA_DIR": str(tmp_path / "tfds")}, capture_output=True,
+                       text=True, timeout=600)
+    errors = [x for x in r.stderr.splitlines() if x.startswith("error:")]
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert len(errors) == 1 and errors[0].startswith(f"error: {shard}: damaged record"), r.stderr[-3000:]

@@ -197,6 +197,19 @@ def test_unwritable_output_dir_is_one_error_line(fake, tmp_path, capsys, monkeyp
     assert "error:" in _one_error_line(capsys, lsr.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
 
 
+def test_an_unwritable_workdir_fails_before_any_data_is_built(tmp_path, capsys, monkeypatch):
+    from hpe_jax import lsr, train
+
+    monkeypatch.setenv("HPE_DATA_DIR", str(tmp_path / "tfds"))
+    out = _unwritable(tmp_path)
+    for main in (train.main, lsr.main):
+        line = _one_error_line(capsys, main(["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
+        assert line.startswith(f"error: {out}: not writable"), line
+    line = _one_error_line(capsys, grid.main(BETA, ["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
+    assert str(out.parent) in line
+    assert not (tmp_path / "tfds").exists()  # nothing was built first
+
+
 def test_train_and_lsr_cli_bad_values_are_one_error_line(capsys, tmp_path):
     from hpe_jax import lsr, train
 

@@ -147,17 +147,35 @@ def as_ref(spec: str | DatasetRef) -> DatasetRef:
 
 @dataclasses.dataclass
 class TfdsSource:
-    """A split of a built TFDS dataset, read through ``tfds.data_source`` (array_record, no TF)."""
+    """A split of a built TFDS dataset, read through ``tfds.data_source`` (array_record, no TF).
+
+    ``shards``: ``(file, examples)`` of the split in order, so that a damaged record is one
+    :class:`DataError` naming its file (array_record's own error names only a byte offset)."""
 
     data_source: object
     name: str
     builder_info: dict
+    shards: tuple[tuple[str, int], ...] = ()
 
     def __len__(self):
         return len(self.data_source)
 
     def __getitem__(self, index):
-        return self.data_source[int(index)]
+        try:
+            return self.data_source[int(index)]
+        except (RuntimeError, OSError, ValueError) as e:  # array_record's damaged-file errors
+            raise DataError(f"{self.shard_of(int(index))}: damaged record of {self.name} example {int(index)} "
+                            f"({str(e).splitlines()[0][:200]}); delete {Path(self.shard_of(int(index))).parent} "
+                            "to rebuild the dataset") from None
+
+    def shard_of(self, index: int) -> str:
+        """The file that holds example ``index`` (the split's folder if the shards are unknown)."""
+        start = 0
+        for f, n in self.shards:
+            if index < start + n:
+                return f
+            start += n
+        return self.shards[-1][0] if self.shards else self.name
 
 
 def builder_module(builder: str):
@@ -296,7 +314,9 @@ def open_source(spec: str | DatasetRef, data_dir=None, *, build: bool = True, ma
         raise DataError(f"{ref}: no split {ref.split!r} (has {sorted(splits.keys())})")
     ds = tfds.data_source(ref.tfds_name, split=ref.split, data_dir=str(data_dir))
     info = {"name": builder.info.name, "config": ref.config, "version": str(builder.info.version), "split": ref.split}
-    src: Source = TfdsSource(ds, str(ref), info)
+    split = splits[ref.split]
+    shards = tuple(zip((str(f) for f in split.filepaths), (int(n) for n in split.shard_lengths)))
+    src: Source = TfdsSource(ds, str(ref), info, shards)
     if max_examples is not None:
         src = SubsetSource(src, int(max_examples))
     return src
