@@ -189,7 +189,11 @@ def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
     cfg = require_init(cfg.replace(**overrides).validate(), needs_teacher=sweep.uses_teacher)
     for path in (cfg.init_checkpoint, cfg.teacher_checkpoint):
         if path:
-            check_export(path)  # a typo fails here, before any data is touched
+            check_export(path)  # a typo or a damaged export fails here, before any data is touched
+    if cfg.teacher_checkpoint:
+        lsr_lib.check_teacher_export(cfg)  # the dry-run too: a 32 px ResNet-18 cannot teach the paper preset
+    if cfg.init_checkpoint and (depth := ckpt_lib.read_model_meta(cfg.init_checkpoint)["depth"]) != cfg.depth:
+        raise ValueError(f"init_checkpoint {cfg.init_checkpoint}: depth {depth} but the config has depth={cfg.depth}")
     return cfg
 
 

@@ -59,12 +59,14 @@ def teacher_export_dir(cfg: Config, workdir) -> Path:
 
 
 def check_teacher_export(cfg: Config) -> None:
-    """The pretrained teacher must fit the config: same depth and input size (the store, the students)."""
+    """The pretrained teacher must fit the config: same depth and input size (the store, the students);
+    one error naming every field that differs."""
     meta = ckpt_lib.read_model_meta(cfg.teacher_checkpoint)
-    for field in ("depth", "image_size"):
-        if int(meta[field]) != getattr(cfg, field):
-            raise ValueError(f"teacher_checkpoint {cfg.teacher_checkpoint}: {field} {meta[field]} but the config has "
-                             f"{field}={getattr(cfg, field)}; set {field}={meta[field]}")
+    diffs = [(f, meta[f], getattr(cfg, f)) for f in ("depth", "image_size") if int(meta[f]) != getattr(cfg, f)]
+    if diffs:
+        raise ValueError(f"teacher_checkpoint {cfg.teacher_checkpoint}: " + ", ".join(
+            f"{f} {have} but the config has {f}={want}" for f, have, want in diffs)
+            + "; use a teacher of this config, or set " + " ".join(f"{f}={have}" for f, have, _ in diffs))
 
 
 def evaluate_teacher(tcfg: Config, workdir=None, *, progress: bool = True) -> FitResult:

@@ -127,3 +127,24 @@ def test_evaluate_errors_name_the_export_and_the_dataset(tmp_path, capsys):
     assert evaluate.main(["--checkpoint", str(tmp_path / "e"), "--dataset", "no_such_set/clean:test"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and "no_such_set" in err
+
+
+def test_the_dry_run_refuses_a_teacher_of_another_depth_and_size(tmp_path):
+    """Issue 29: --dry-run accepted a ResNet-18 / 32 px export as the teacher of a ResNet-50 / 224 px run."""
+    import jax
+
+    from hpe_jax import checkpoint as ckpt_lib
+    from hpe_jax.train import Trainer, model_meta
+
+    cfg = get_config("smoke")
+    tr = Trainer(cfg)
+    st = tr.init_state()
+    small = ckpt_lib.export_model(tmp_path / "r18_32", jax.device_get(st.params), jax.device_get(st.batch_stats),
+                                  model_meta(cfg, tr.model(st)))
+    env = {**os.environ, "HPE_DATA_DIR": str(tmp_path / "tfds"), "HPE_WORKDIR": str(tmp_path / "work")}
+    r = _run(["-m", "experiments.beta_sweep", "--preset", "paper", "--dry-run", "--set", f"teacher_checkpoint={small}"], env)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(err) == 1, r.stderr[-2000:]
+    assert "depth 18 but the config has depth=50" in err[0] and "image_size 32 but the config has image_size=224" in err[0]
+    r = _run(["-m", "experiments.alpha_sweep", "--preset", "paper", "--dry-run", "--set", f"init_checkpoint={small}"], env)
+    assert r.returncode == 2 and "init_checkpoint" in r.stderr and "depth 18 but the config has depth=50" in r.stderr
