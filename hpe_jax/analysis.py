@@ -44,7 +44,7 @@ from hpe_jax.results import (  # markdown_table: likewise
     set_kind,
     severity_levels,
 )
-from hpe_jax.train import read_jsonl
+from hpe_jax.metrics_log import read_jsonl
 from hpe_jax.uncertainty import BinUncertainty
 
 ANGLES = ("yaw", "pitch", "roll", "mean")

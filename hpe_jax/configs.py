@@ -100,6 +100,8 @@ class Config:
     keep_checkpoints: int = 2  # periodic checkpoints kept for resume
     best_metric: str | None = None  # keep the best checkpoint by this eval metric, e.g. "mean"
     eval_every_epochs: int = 0  # evaluate on eval_sets every N epochs during training (0: end only)
+    tensorboard: bool = False  # also write the logged scalars as TensorBoard events (<run>/tensorboard/;
+    #                            needs the tensorboard extra: tensorboardX)
 
     @property
     def latent_loss(self) -> str:
@@ -254,7 +256,7 @@ def _check_values(cfg: Config) -> None:
 # and the same math within float tolerance), what it logs or keeps on the way, and where the datasets
 # live (their specs and versions are what counts). Never in a cache key.
 BOOKKEEPING_FIELDS = ("conv_path", "num_threads", "log_every_steps", "checkpoint_every_steps", "keep_checkpoints",
-                      "data_dir")
+                      "data_dir", "tensorboard")
 # Paths of inputs: a key holds whether they are set; the caller adds the identity of their content
 # (the teacher export's fingerprint, see experiments.grid), so a moved work directory keeps its keys.
 PATH_FIELDS = ("init_checkpoint", "teacher_store")

@@ -43,6 +43,7 @@ from hpe_jax.evaluate import evaluate_batches, format_row
 from hpe_jax.fsutil import check_writable, remove_orphan_temps
 from hpe_jax.inference import latents_and_angles
 from hpe_jax.losses import latent_loss, lsr_loss, pose_loss
+from hpe_jax.metrics_log import MetricsLog
 from hpe_jax.model import DTYPES, HeadPoseResNet, bn_use_for, create_model
 from hpe_jax.paths import default_workdir
 from hpe_jax.teacher import StoreError, TeacherStore, preprocessing_of
@@ -274,6 +275,15 @@ class Trainer:
     def model(self, state: TrainState) -> HeadPoseResNet:
         return merge_model(self.graphdef, state.params, state.batch_stats)
 
+    def learning_rate(self, step: int) -> float:
+        """The residual stages' learning rate at update ``step`` (0-based): ``lr``, or the cosine schedule's
+        value there (the stem and the heads train at their multiples of it)."""
+        if self.cfg.lr_schedule == "constant" or not self.total_steps:
+            return float(self.cfg.lr)
+        warmup = int(round(self.cfg.warmup_frac * self.total_steps))
+        decay = max(self.total_steps, warmup + 1)
+        return float(warmup_cosine_lr(self.cfg.lr, jnp.asarray(step), jnp.asarray(warmup), jnp.asarray(decay)))
+
     # -- step -----------------------------------------------------------------------------------
     def _step(self, state: TrainState, batch: dict, hyper: dict):
         # alpha and beta are traced, not baked in: cells of a sweep then share one compiled step
@@ -364,39 +374,6 @@ class FitResult:
     resumed_from: int | None
 
 
-def _append_jsonl(path: Path, row: dict):
-    with path.open("a") as f:
-        f.write(json.dumps(row, sort_keys=True) + "\n")
-
-
-def read_jsonl(path: Path) -> list[dict]:
-    """The rows of a training log. A torn last line (the process died mid-write) is dropped; any
-    other damage is a ``ValueError`` naming the file and line."""
-    lines = path.read_bytes().decode("utf-8", errors="replace").splitlines()
-    rows = []
-    for n, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError as e:
-            if n == len(lines):
-                break
-            raise ValueError(f"{path}:{n}: damaged line in the training log ({e}); fix or delete the line") from None
-    return rows
-
-
-def _truncate_log(path: Path, step: int):
-    """On (re)start, drop log lines written after ``step``, the restored checkpoint's (0 when there is
-    none): they will be written again, so a kill never leaves duplicate or torn lines."""
-    if not path.exists():
-        return
-    keep = [r for r in read_jsonl(path) if r.get("step", 0) <= step]
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in keep))
-    os.replace(tmp, path)
-
-
 def resume_key(cfg: Config) -> str:
     """What a checkpoint must have been made with to be resumed by ``cfg``: its result key (so a
     bookkeeping change such as ``num_threads`` resumes) plus the fingerprint of its initial weights."""
@@ -443,8 +420,6 @@ def fit(
     if cfg.lr_schedule != "constant" and trainer.total_steps != total:
         raise ValueError(f"the trainer's lr schedule spans {trainer.total_steps} steps, this run has {total}: "
                          f"build it with Trainer(cfg, total_steps={total})")
-    log_path = workdir / "metrics.jsonl"
-
     state = trainer.init_state()
     key = resume_key(cfg)
     resumed_from = ckpts.latest_step()
@@ -454,7 +429,7 @@ def fit(
         if _checkpoint_key(meta, cfg) != key:
             raise ckpt_lib.CheckpointError(
                 f"{workdir}: its checkpoints were made with a different config; use a new workdir or delete it")
-    _truncate_log(log_path, resumed_from or 0)
+    log = MetricsLog(workdir, resume_step=resumed_from or 0, tensorboard=cfg.tensorboard)
     remove_orphan_temps(workdir / "model")
     step = int(state.step)
     (workdir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, sort_keys=True))
@@ -478,8 +453,9 @@ def fit(
                 f"training stopped, last good checkpoint kept in {ckpts.directory} (step {ckpts.latest_step()})")
         mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "nonfinite"}
         dt = max(time.time() - window_t, 1e-9)
-        row = {"step": step, "epoch": (step - 1) // spe, "images_per_s": window_imgs / dt, **mean}
-        _append_jsonl(log_path, row)
+        row = {"step": step, "epoch": (step - 1) // spe, "images_per_s": window_imgs / dt,
+               "lr": trainer.learning_rate(step - 1), **mean}
+        log.append(row)
         bar.set_postfix(loss=f"{mean['loss']:.3f}", img_s=f"{row['images_per_s']:.0f}")
         window, window_t, window_imgs = [], time.time(), 0
 
@@ -505,7 +481,7 @@ def fit(
                     if end_of_epoch and cfg.eval_every_epochs and (step // spe) % cfg.eval_every_epochs == 0 and eval_loaders:
                         ev = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
                         last_eval = (step, ev)
-                        _append_jsonl(log_path, {"step": step, "eval": ev})
+                        log.append({"step": step, "eval": ev})
                         if cfg.best_metric:
                             first = next(iter(ev.values()))
                             ckpts.save_best(step, state, {"step": step, "config_json": cfg.to_json(), "result_key": key}, {cfg.best_metric: first[cfg.best_metric]})
@@ -522,13 +498,14 @@ def fit(
                         break
     finally:
         bar.close()
+        log.close()
 
     if last_eval is not None and last_eval[0] == step:  # the last epoch's evaluation is of this very state
         metrics = last_eval[1]
     else:
         metrics = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
     for name, m in metrics.items():
-        _append_jsonl(log_path, {"step": step, "eval_set": name, **m})
+        log.append({"step": step, "eval_set": name, **m})
     model = trainer.model(state)
     export = ckpt_lib.export_model(
         workdir / "model", state.params, state.batch_stats,

@@ -162,6 +162,39 @@ def test_two_devices_shard_the_batch_and_match_one_device():
     assert r["frac_params_differing"] < 1e-3, r
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_processes_on_localhost_train_as_one_process_on_the_whole_batch(tmp_path):
+    """jax.distributed for real: two CPU processes (coordinator on 127.0.0.1, gloo collectives), each fed
+    its half of every global batch (the loader's host shard), take the step one process takes on the
+    whole batch. One step, for the reason above."""
+    port = _free_port()
+    procs = [subprocess.Popen([sys.executable, "-m", "tests.helpers.distributed_worker", str(i), "2", str(port),
+                               str(tmp_path / f"p{i}.npz"), "1"], cwd=REPO, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err[-3000:]
+    one = subprocess.run([sys.executable, "-m", "tests.helpers.distributed_worker", "0", "1", "0",
+                          str(tmp_path / "one.npz"), "1"], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert one.returncode == 0, one.stderr[-3000:]
+    p0, p1, ref = (np.load(tmp_path / f) for f in ("p0.npz", "p1.npz", "one.npz"))
+    assert int(p0["__processes__"]) == 2 and list(p0["__rows__"]) == [4] and list(ref["__rows__"]) == [8]
+    keys = [k for k in ref.files if not k.startswith("__")]
+    for k in keys:  # the state is replicated: both processes hold the same copy
+        np.testing.assert_array_equal(p0[k], p1[k], err_msg=k)
+    assert float(p0["__losses__"][0]) == pytest.approx(float(ref["__losses__"][0]), rel=1e-5)
+    diff = np.concatenate([np.abs(p0[k] - ref[k]).ravel() for k in keys])
+    assert float((diff > 1e-6).mean()) < 1e-3  # Adam's first step: only ~0-gradient elements may flip
+
+
 def test_batch_not_divisible_by_devices_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(jax, "device_count", lambda: 3)
     with pytest.raises(ValueError, match="not divisible"):
@@ -169,7 +202,7 @@ def test_batch_not_divisible_by_devices_is_a_clear_error(monkeypatch):
 
 
 def test_training_log_tolerates_a_torn_last_line_and_names_the_file_for_other_damage(tmp_path):
-    from hpe_jax.train import _truncate_log
+    from hpe_jax.metrics_log import truncate_log as _truncate_log
 
     log = tmp_path / "metrics.jsonl"
     rows = [{"step": s, "loss": 1.0 / s} for s in (1, 2, 3, 4)]
