@@ -8,6 +8,7 @@ from hpe_jax.data.errors import DataError
 from hpe_jax.data import images
 from hpe_jax.data.images import decode_image, encode_jpeg, encode_png, read_image
 from hpe_jax.data.pipeline import ArraySource, Loader
+from tests.helpers.bombs import jpeg_declaring
 from tests.helpers.examples import make_in_memory_examples
 
 
@@ -61,3 +62,61 @@ def test_a_jpeg_corrupt_in_the_middle_decodes_with_the_libjpeg_warning_noted():
     assert img.shape == (64, 64, 3) and warning is not None and warning.startswith("Corrupt JPEG data")
     png = images.encode_png(rgb)
     assert images.decode_image_noting_corruption(png, "x.png")[1] is None
+
+
+def test_declared_size_is_read_from_the_header_of_every_format():
+    import cv2
+
+    img = _image()  # 32 wide, 24 high
+    for ext in (".jpg", ".png", ".bmp", ".webp", ".tiff"):
+        ok, buf = cv2.imencode(ext, img)
+        assert ok and images.declared_size(buf.tobytes()) == (32, 24), ext
+    assert images.declared_size(jpeg_declaring(30000, 20000)) == (30000, 20000)
+    assert images.declared_size(b"GIF89a....") is None
+
+
+def test_a_decompression_bomb_is_refused_naming_the_file_size_and_cap(tmp_path, monkeypatch):
+    bomb = jpeg_declaring(30000, 30000)
+    assert len(bomb) < 1000
+    with pytest.raises(images.ImageTooLargeError, match=r"bomb\.jpg: image declares 30000 x 30000 pixels "
+                                                        r"\(900\.0 MP\), over the cap of 50000000 pixels \(50 MP\)"):
+        decode_image(bomb, "bomb.jpg")
+    assert issubclass(images.ImageTooLargeError, DataError)
+    # The cap is an argument or an environment variable; an image under it decodes as before.
+    big = encode_png(np.zeros((100, 200, 3), np.uint8))
+    with pytest.raises(images.ImageTooLargeError, match=r"200 x 100 pixels \(0\.0 MP\), over the cap of 10000 pixels"):
+        decode_image(big, "big.png", max_pixels=10_000)
+    assert decode_image(big, "big.png", max_pixels=20_000).shape == (100, 200, 3)
+    (tmp_path / "big.png").write_bytes(big)
+    monkeypatch.setenv(images.MAX_PIXELS_ENV, "19999")
+    with pytest.raises(images.ImageTooLargeError, match=r"big\.png"):
+        read_image(tmp_path / "big.png")
+    monkeypatch.setenv(images.MAX_PIXELS_ENV, "lots")
+    with pytest.raises(DataError, match=r"\$HPE_MAX_IMAGE_PIXELS: expected a positive integer"):
+        read_image(tmp_path / "big.png")
+
+
+_BOMB_RSS = """
+import resource, sys
+from hpe_jax.data.images import decode_image
+from tests.helpers.bombs import jpeg_declaring
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+try:
+    decode_image(jpeg_declaring(30000, 30000), "bomb.jpg")
+    outcome = "decoded"
+except Exception as e:
+    outcome = type(e).__name__
+print(outcome, (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) // 1024)
+"""
+
+
+def test_a_decompression_bomb_allocates_nothing(tmp_path):
+    # In a fresh process, so the peak RSS is this decode's: 30000 x 30000 x 3 would be 2.7 GB.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-c", _BOMB_RSS], cwd=repo, capture_output=True, text=True, timeout=120)
+    outcome, growth_mb = out.stdout.split()
+    assert outcome == "ImageTooLargeError" and int(growth_mb) < 50, out
