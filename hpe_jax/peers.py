@@ -1,22 +1,26 @@
 """Published head-pose models ("peers") run on this project's protocol, from their authors' weights.
 
-A peer is a set of model files plus the preprocessing it was trained with (:class:`PeerSpec`): crop rule
-relative to the face box or the landmarks, input size and layout, channel order, normalisation, the
-output convention and the batch handling. Several files form an ensemble whose outputs are averaged
-(FSA-Net's usual protocol). Predictions always come back as ``[N, 3]`` (yaw, pitch, roll) in degrees,
-AFLW2000-3D ``Pose_Para`` convention, so they are scored by the same code, on the same filtered samples,
-as our own models: a sample is dropped when one of its LABELS is outside [-99, 99); predictions are
-neither filtered nor clipped nor wrapped (WHENet's yaw covers [-180, 180): a frontal face predicted at
-170 costs its full error; see :mod:`hpe_jax.evaluate`).
+A peer is a set of ONNX model files plus the preprocessing it was trained with (:class:`PeerSpec`, from
+:mod:`hpe_jax.peer_spec`): crop rule relative to the face box or the landmarks, input size and layout,
+channel order, normalisation, the outputs and their decoding, and the batch handling. Several files
+form an ensemble whose outputs are averaged (FSA-Net's usual protocol). Predictions always come back as
+``[N, 3]`` (yaw, pitch, roll) in degrees, AFLW2000-3D ``Pose_Para`` convention, so they are scored by
+the same code, on the same filtered samples, as our own models: a sample is dropped when one of its
+LABELS is outside [-99, 99); predictions are neither filtered nor clipped nor wrapped (WHENet's yaw
+covers [-180, 180): a frontal face predicted at 170 costs its full error; see :mod:`hpe_jax.evaluate`).
 
-Registered: ``fsanet`` (FSA-Net, two-model ensemble, 64 px BGR) and ``whenet`` (WHENet, 224 px RGB raw
-0..255, normalised inside the model). A further model is one :class:`PeerSpec` and :func:`register_peer`.
+Shipped (spec files in ``hpe_jax/peer_specs/``): ``fsanet`` (FSA-Net, two-model ensemble, 64 px BGR),
+``whenet`` (WHENet, 224 px RGB raw 0..255, normalised inside the model) and ``lightweight``
+(Lightweight, 224 px RGB ImageNet-normalised, the authors' ``scale_bbox`` crop). Any other ONNX model is
+one spec file (JSON or TOML, see :mod:`hpe_jax.peer_spec`), given wherever a peer name goes.
 
 Command line::
 
     python -m hpe_jax.peers list
+    python -m hpe_jax.peers check --peer-spec my_model.toml
     python -m hpe_jax.peers evaluate --peer fsanet --dataset aflw2000_3d/clean [--data-dir D] [--split test]
-    python -m hpe_jax.peers evaluate --peer whenet --dataset-dir ../shared/data/aflw2000_sample
+    python -m hpe_jax.peers evaluate --peer lightweight --dataset-dir ../shared/data/aflw2000_sample
+    python -m hpe_jax.peers evaluate --peer-spec my_model.toml --dataset aflw2000_3d/clean
 
 onnxruntime is an optional dependency (``pip install 'hpe_jax[peers]'``); it is imported only when a
 peer is loaded.
@@ -31,124 +35,27 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Iterable, Iterator, Literal, Sequence
+from typing import Iterable, Iterator, Sequence
 
 import cv2
 import numpy as np
 
 from hpe_jax import results
 from hpe_jax.bins import in_range_mask
+from hpe_jax.data.crops import CropSpec, eval_crop
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.images import decode_image, read_image
 from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
 from hpe_jax.evaluate import mae_metrics
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.paths import shared_dir
+from hpe_jax.peer_spec import (ANGLE_NAMES, Bins, CropRule, PeerError, PeerSpec, PeerSpecError, load_spec_file,
+                               looks_like_spec_path, shipped_specs)
 
-ANGLE_NAMES = ("yaw", "pitch", "roll")
+# --------------------------------------------------------------------------------------------- registry
 
-
-class PeerError(RuntimeError):
-    """A peer that cannot be loaded or run (missing file, missing onnxruntime, bad spec)."""
-
-
-# --------------------------------------------------------------------------------------------- spec
-
-
-@dataclasses.dataclass(frozen=True)
-class CropRule:
-    """Which square-or-not region of the full image a model sees.
-
-    ``source="landmarks"``: bounding box of the landmarks that are present (> 0 in x and y), falling
-    back to the face box when a sample has none; ``source="box"``: the face box. The base box is then
-    widened by ``margins`` = (left, top, right, bottom) as fractions of its width (left/right) or height
-    (top/bottom) and clipped to the image, in FSA-Net's integer arithmetic (see :func:`crop_box`).
-    """
-
-    source: Literal["landmarks", "box"] = "landmarks"
-    margins: tuple[float, float, float, float] = (0.6, 0.6, 0.6, 0.6)
-
-
-@dataclasses.dataclass(frozen=True)
-class PeerSpec:
-    """Model files and preprocessing of one published head-pose model.
-
-    Input tensor = ``(pixels / pixel_scale - mean) / std`` per channel, channels in ``channel_order``,
-    laid out as ``layout``. The output named ``output_name`` holds three angles in ``angle_order`` and
-    ``output_unit``; they are reordered to (yaw, pitch, roll) degrees. Batches: a model whose input has a
-    fixed batch dimension is fed that many at a time; otherwise at most ``max_batch`` per run (None: the
-    whole batch the caller gives).
-    """
-
-    name: str
-    files: tuple[str, ...]
-    subdir: str
-    input_size: tuple[int, int] = (64, 64)  # (height, width)
-    channel_order: Literal["RGB", "BGR"] = "BGR"
-    pixel_scale: float = 1.0
-    mean: tuple[float, float, float] = (127.5, 127.5, 127.5)
-    std: tuple[float, float, float] = (128.0, 128.0, 128.0)
-    layout: Literal["NCHW", "NHWC"] = "NCHW"
-    crop: CropRule = CropRule()
-    input_name: str = "input"
-    output_name: str = "output"
-    angle_order: tuple[str, str, str] = ("yaw", "pitch", "roll")
-    output_unit: Literal["degrees", "radians"] = "degrees"
-    max_batch: int | None = None
-    how_to_get: str = ""
-    # Reference figures {"set": ..., "yaw": ..., "pitch": ..., "roll": ...}; not hashed (a dict), so specs stay hashable.
-    published_mae: dict | None = dataclasses.field(default=None, hash=False)
-
-    def __post_init__(self):
-        if sorted(self.angle_order) != sorted(ANGLE_NAMES):
-            raise PeerError(f"peer {self.name!r}: angle_order must be a permutation of {ANGLE_NAMES}, got {self.angle_order}")
-        if not self.files:
-            raise PeerError(f"peer {self.name!r}: no model files")
-        if self.max_batch is not None and self.max_batch < 1:
-            raise PeerError(f"peer {self.name!r}: max_batch must be >= 1 or None, got {self.max_batch}")
-
-
-FSANET = PeerSpec(
-    name="fsanet",
-    files=("fsanet-1x1-iter-688590.onnx", "fsanet-var-iter-688590.onnx"),
-    subdir="fsanet",
-    how_to_get=(
-        "FSA-Net ONNX exports (MIT licence): the two files of ../shared/models/fsanet/, or export them from "
-        "https://github.com/shamangary/FSA-Net (pre-trained 300W-LP models) and put them in "
-        "<model dir>/fsanet/; set $HPE_PEER_DIR or pass --model-dir"
-    ),
-    published_mae={"set": "AFLW2000 (1969)", "yaw": 4.64, "pitch": 6.10, "roll": 4.79},
-)
-
-# WHENet (Zhou & Gregson, BMVC 2020), the released full-range model exported to ONNX (models/whenet/README.md):
-# RGB, raw 0..255 NHWC (the ImageNet normalisation is inside the graph), dynamic batch; the output is already
-# decoded to degrees (yaw over [-180, 180), pitch/roll over [-99, 99)). WHENet has no AFLW2000 crop code of its
-# own: FSA-Net's rule (landmark box + 0.6 each side) is used, as the README there says.
-WHENET = PeerSpec(
-    name="whenet",
-    files=("whenet.onnx",),
-    subdir="whenet",
-    input_size=(224, 224),
-    channel_order="RGB",
-    pixel_scale=1.0,
-    mean=(0.0, 0.0, 0.0),
-    std=(1.0, 1.0, 1.0),
-    layout="NHWC",
-    crop=CropRule(source="landmarks", margins=(0.6, 0.6, 0.6, 0.6)),
-    input_name="input_rgb",
-    output_name="yaw_pitch_roll",
-    angle_order=("yaw", "pitch", "roll"),
-    output_unit="degrees",
-    max_batch=64,  # EfficientNet-B0 at 224 px: bounded memory per run
-    how_to_get=(
-        "WHENet ONNX export (BSD-3-Clause): whenet.onnx of ../shared/models/whenet/ (see its README.md for how "
-        "it was exported from the authors' WHENet.h5), put in <model dir>/whenet/; set $HPE_PEER_DIR or pass --model-dir"
-    ),
-    # Non-occluded AFLW2000 row as printed in Celestino et al. (their protocol; FSA-Net's 0.6 margin gives more).
-    published_mae={"set": "AFLW2000, as printed in the LSR paper", "yaw": 4.475, "pitch": 6.222, "roll": 5.017},
-)
-
-PEERS: dict[str, PeerSpec] = {FSANET.name: FSANET, WHENET.name: WHENET}
+PEERS: dict[str, PeerSpec] = shipped_specs()
+FSANET, WHENET, LIGHTWEIGHT = PEERS["fsanet"], PEERS["whenet"], PEERS["lightweight"]
 
 
 def register_peer(spec: PeerSpec) -> None:
@@ -156,48 +63,87 @@ def register_peer(spec: PeerSpec) -> None:
     PEERS[spec.name] = spec
 
 
-def get_spec(name_or_spec: str | PeerSpec) -> PeerSpec:
-    if isinstance(name_or_spec, PeerSpec):
-        return name_or_spec
-    if name_or_spec not in PEERS:
-        raise PeerError(f"unknown peer {name_or_spec!r}; known peers: {', '.join(sorted(PEERS))}")
-    return PEERS[name_or_spec]
+def resolve_peer(name_or_path: str | os.PathLike | PeerSpec) -> PeerSpec:
+    """A registered peer's spec, or the spec in a ``.json`` / ``.toml`` file (validated: a malformed one
+    raises :class:`PeerSpecError` naming the file and the field). Files are not opened: see :func:`check_peer`."""
+    if isinstance(name_or_path, PeerSpec):
+        return name_or_path
+    text = str(name_or_path)
+    if text in PEERS:
+        return PEERS[text]
+    if looks_like_spec_path(text) or Path(text).is_file():
+        if not Path(text).is_file():
+            raise PeerSpecError(f"{text}: peer spec file not found")
+        return load_spec_file(text)
+    raise PeerError(f"unknown peer {text!r}; known peers: {', '.join(sorted(PEERS))} (or give a spec file, "
+                    f"NAME.json / NAME.toml: see hpe_jax/peer_spec.py)")
+
+
+get_spec = resolve_peer  # the older name
+
+
+def check_peer(name_or_spec: str | os.PathLike | PeerSpec, model_dir=None) -> list[Path]:
+    """Resolve a peer and check it can run: its files exist, onnxruntime loads each, and each model's
+    input and outputs match the spec (name, layout, channels, size, output names and widths). Returns
+    the model paths; raises one :class:`PeerError` naming the file and the field."""
+    spec = resolve_peer(name_or_spec)
+    paths = model_paths(spec, model_dir)
+    Peer(spec, paths, threads=1)
+    return paths
 
 
 # --------------------------------------------------------------------------------------------- crop
 
 
-def present_landmarks(landmarks) -> np.ndarray:
-    """The landmarks with positive x and y (AFLW2000-3D marks missing ones -1 in x or y)."""
+def present_landmarks(landmarks, strict: bool = True) -> np.ndarray:
+    """The landmarks AFLW2000-3D marks as present: x and y > 0 (``strict``, FSA-Net's test) or >= 0
+    (Lightweight's: a column with a negative coordinate is missing; missing ones are (-1, 452))."""
     if landmarks is None:
         return np.zeros((0, 2), np.float64)
     lm = np.asarray(landmarks, np.float64).reshape(-1, 2)
-    return lm[(lm[:, 0] > 0) & (lm[:, 1] > 0)]
+    ok = (lm[:, 0] > 0) & (lm[:, 1] > 0) if strict else (lm[:, 0] >= 0) & (lm[:, 1] >= 0)
+    return lm[ok]
+
+
+def base_box(face_box, landmarks, rule: CropRule) -> tuple[float, float, float, float]:
+    """The box a rule starts from: the present landmarks' min / max (``source="landmarks"``, falling back
+    to the face box when a sample has none) or the face box, as floats (x0, y0, x1, y1)."""
+    lm = present_landmarks(landmarks, strict=rule.rule != "scale_bbox") if rule.source == "landmarks" else np.zeros((0, 2))
+    if len(lm):
+        (x0, y0), (x1, y1) = lm.min(axis=0), lm.max(axis=0)
+        return float(x0), float(y0), float(x1), float(y1)
+    if face_box is not None:
+        x0, y0, x1, y1 = (float(v) for v in np.asarray(face_box, np.float64).reshape(4))
+        return x0, y0, x1, y1
+    raise ValueError("crop needs a face box or landmarks, got neither")
 
 
 def crop_box(image_shape, face_box, landmarks, rule: CropRule) -> tuple[int, int, int, int]:
-    """Integer crop (x0, y0, x1, y1) of the rule on an image of ``image_shape`` (H, W, ...).
+    """Integer crop (x0, y0, x1, y1) of a ``margin`` or ``scale_bbox`` rule on an image of ``image_shape``
+    (H, W, ...); the crop is ``image[y0:y1, x0:x1]``.
 
-    Integer arithmetic as FSA-Net's ``create_db_type1.py`` (the published AFLW2000 protocol): the base
-    box is truncated to int, widened by ``int(x - margin * w)`` etc., and clipped to ``[0, W - 1]`` x
-    ``[0, H - 1]``; the crop is ``image[y0:y1, x0:x1]``.
+    ``margin``: integer arithmetic as FSA-Net's ``create_db_type1.py`` (the published AFLW2000 protocol):
+    the base box is truncated to int, widened by ``int(x - margin * w)`` etc., and clipped to
+    ``[0, W - 1]`` x ``[0, H - 1]``. ``scale_bbox``: Lightweight's ``scale_bbox``: side ``max(w, h) * s``
+    centred on the box, corner clipped at 0, all three truncated to int, the far edges clipped by slicing.
     """
     h, w = int(image_shape[0]), int(image_shape[1])
-    lm = present_landmarks(landmarks) if rule.source == "landmarks" else np.zeros((0, 2))
-    if len(lm):
-        bx0, by0 = lm.min(axis=0)
-        bx1, by1 = lm.max(axis=0)
-    elif face_box is not None:
-        bx0, by0, bx1, by1 = (float(v) for v in np.asarray(face_box, np.float64).reshape(4))
+    bx0, by0, bx1, by1 = base_box(face_box, landmarks, rule)
+    if rule.rule == "scale_bbox":
+        bw, bh = bx1 - bx0, by1 - by0
+        side = max(bw, bh) * rule.scale
+        x0, y0 = int(max(bx0 + bw / 2 - side / 2, 0)), int(max(by0 + bh / 2 - side / 2, 0))
+        x1, y1 = min(x0 + int(side), w), min(y0 + int(side), h)
+    elif rule.rule == "margin":
+        bx0, by0, bx1, by1 = int(bx0), int(by0), int(bx1), int(by1)
+        bw, bh = bx1 - bx0, by1 - by0
+        left, top, right, bottom = rule.margins
+        x0 = max(int(bx0 - left * bw), 0)
+        y0 = max(int(by0 - top * bh), 0)
+        x1 = min(int(bx1 + right * bw), w - 1)
+        y1 = min(int(by1 + bottom * bh), h - 1)
     else:
-        raise ValueError("crop needs a face box or landmarks, got neither")
-    bx0, by0, bx1, by1 = int(bx0), int(by0), int(bx1), int(by1)
-    bw, bh = bx1 - bx0, by1 - by0
-    left, top, right, bottom = rule.margins
-    x0 = max(int(bx0 - left * bw), 0)
-    y0 = max(int(by0 - top * bh), 0)
-    x1 = min(int(bx1 + right * bw), w - 1)
-    y1 = min(int(by1 + bottom * bh), h - 1)
+        raise ValueError(f"crop_box: rule {rule.rule!r} is not a slice of the image (see crop_for_peer)")
     if x1 <= x0 or y1 <= y0:
         raise ValueError(f"empty crop {(x0, y0, x1, y1)} from box {(bx0, by0, bx1, by1)} on a {w}x{h} image")
     return x0, y0, x1, y1
@@ -205,7 +151,11 @@ def crop_box(image_shape, face_box, landmarks, rule: CropRule) -> tuple[int, int
 
 def crop_for_peer(image: np.ndarray, face_box, landmarks, spec: PeerSpec) -> np.ndarray:
     """The model's view of one face: crop by ``spec.crop``, resized to ``spec.input_size``, uint8 RGB."""
-    x0, y0, x1, y1 = crop_box(image.shape, face_box, landmarks, spec.crop)
+    rule = spec.crop
+    if rule.rule == "hopenet":
+        crop = CropSpec(image_size=spec.input_size[0], eval_k=rule.k, eval_margins=rule.margins, eval_square=rule.square)
+        return eval_crop(image, base_box(face_box, landmarks, rule), crop)
+    x0, y0, x1, y1 = crop_box(image.shape, face_box, landmarks, rule)
     out_h, out_w = spec.input_size
     return cv2.resize(image[y0:y1, x0:x1], (out_w, out_h), interpolation=cv2.INTER_LINEAR)
 
@@ -222,10 +172,30 @@ def to_input_tensor(crops_rgb: Sequence[np.ndarray], spec: PeerSpec) -> np.ndarr
 
 
 def to_yaw_pitch_roll(raw: np.ndarray, spec: PeerSpec) -> np.ndarray:
-    """Model outputs [N, 3] in the spec's order/unit -> (yaw, pitch, roll) degrees."""
+    """Angles ``[N, 3]`` in the spec's order and unit (degrees / radians) -> (yaw, pitch, roll) degrees."""
     raw = np.asarray(raw, np.float64).reshape(-1, 3)
     out = raw[:, [spec.angle_order.index(a) for a in ANGLE_NAMES]]
-    return np.degrees(out) if spec.output_unit == "radians" else out
+    return np.degrees(out) if spec.decoding == "radians" else out
+
+
+def expected_from_logits(logits: np.ndarray, bins: Bins) -> np.ndarray:
+    """Softmax expectation of ``[N, count]`` logits over the bins' points, float64 degrees ``[N]``."""
+    z = np.asarray(logits, np.float64).reshape(len(logits), -1)
+    if z.shape[1] != bins.count:
+        raise PeerError(f"output.bins.count is {bins.count} but the model gives {z.shape[1]} logits")
+    p = np.exp(z - z.max(axis=1, keepdims=True))
+    return (p / p.sum(axis=1, keepdims=True)) @ bins.points()
+
+
+def decode_outputs(outputs: Sequence[np.ndarray], spec: PeerSpec) -> np.ndarray:
+    """The model's outputs (one per ``spec.output_names``) -> ``[N, 3]`` (yaw, pitch, roll) degrees."""
+    n = len(outputs[0])
+    if spec.decoding != "bins":
+        stacked = outputs[0] if len(outputs) == 1 else np.stack([np.asarray(o).reshape(n) for o in outputs], axis=1)
+        return to_yaw_pitch_roll(stacked, spec)
+    per_angle = list(np.moveaxis(np.asarray(outputs[0]), 1, 0)) if len(outputs) == 1 else list(outputs)
+    by_name = dict(zip(spec.angle_order, per_angle))
+    return np.stack([expected_from_logits(by_name[a], b) for a, b in zip(ANGLE_NAMES, spec.bins)], axis=1)
 
 
 # --------------------------------------------------------------------------------------------- runner
@@ -245,15 +215,17 @@ def resolve_model_dir(model_dir=None) -> Path:
 
 
 def model_paths(spec: PeerSpec, model_dir=None) -> list[Path]:
-    """Paths of the spec's files: ``<dir>/<subdir>/<file>``, or ``<dir>/<file>`` when the dir is the peer's own."""
-    root = resolve_model_dir(model_dir)
+    """Paths of the spec's files: a spec file's are in its folder (``base_dir``); a shipped peer's in
+    ``<dir>/<subdir>/<file>``, or ``<dir>/<file>`` when the dir is the peer's own."""
+    root = Path(spec.base_dir) if spec.base_dir else resolve_model_dir(model_dir)
     paths = []
     for f in spec.files:
-        candidates = [root / spec.subdir / f, root / f]
+        candidates = [root / f] if spec.base_dir else [root / spec.subdir / f, root / f]
         found = next((c for c in candidates if c.is_file()), None)
         if found is None:
+            looked = " and ".join(str(c) for c in dict.fromkeys(candidates))
             raise PeerError(
-                f"peer {spec.name!r}: model file {f!r} not found (looked for {candidates[0]} and {candidates[1]}). "
+                f"peer {spec.name!r}: model file {f!r} not found (looked for {looked}). "
                 f"How to get it: {spec.how_to_get or 'see the peer documentation'}"
             )
         paths.append(found)
@@ -271,8 +243,66 @@ def _import_onnxruntime():
     return onnxruntime
 
 
+def _dims(shape) -> list:
+    """An ONNX shape with symbolic dims as their names (None when unnamed)."""
+    return [d if isinstance(d, int) else (d or None) for d in shape]
+
+
+def check_session(session, spec: PeerSpec, path) -> int | None:
+    """Raise :class:`PeerError` naming ``path`` and the spec field when the model's input or outputs do
+    not match ``spec``; returns the model's fixed batch size (None when dynamic)."""
+    where = f"peer {spec.name!r}: {path}"
+    inputs = {i.name: i for i in session.get_inputs()}
+    if spec.input_name not in inputs:
+        raise PeerError(f"{where}: input.name {spec.input_name!r} is not an input of the model (it has {sorted(inputs)})")
+    if len(inputs) > 1:
+        raise PeerError(f"{where}: the model has {len(inputs)} inputs {sorted(inputs)}; a peer has one image input")
+    info = inputs[spec.input_name]
+    if info.type != "tensor(float)":
+        raise PeerError(f"{where}: input {spec.input_name!r} is {info.type}; peers feed float32 images")
+    shape = _dims(info.shape)
+    if len(shape) != 4:
+        raise PeerError(f"{where}: input {spec.input_name!r} has shape {shape}; expected 4-d ({spec.layout})")
+    channels, hw = (shape[1], shape[2:4]) if spec.layout == "NCHW" else (shape[3], shape[1:3])
+    if isinstance(channels, int) and channels != 3:
+        raise PeerError(f"{where}: input.layout {spec.layout} puts channels on a dim of size {channels} "
+                        f"(input shape {shape})")
+    for want, got in zip(spec.input_size, hw):
+        if isinstance(got, int) and got != want:
+            raise PeerError(f"{where}: input.size {list(spec.input_size)} does not match the model's input "
+                            f"shape {shape} ({spec.layout})")
+    outputs = {o.name: _dims(o.shape) for o in session.get_outputs()}
+    for name in spec.output_names:
+        if name not in outputs:
+            raise PeerError(f"{where}: output.names: {name!r} is not an output of the model (it has {sorted(outputs)})")
+    _check_output_widths(where, spec, outputs)
+    return shape[0] if isinstance(shape[0], int) else None
+
+
+def _check_output_widths(where: str, spec: PeerSpec, outputs: dict) -> None:
+    names = spec.output_names
+    if spec.decoding != "bins":
+        want = [3] if len(names) == 1 else [1] * 3
+        for name, w in zip(names, want):
+            tail = outputs[name][1:]
+            width = int(np.prod(tail)) if tail and all(isinstance(d, int) for d in tail) else (1 if not tail else None)
+            if width is not None and width != w:
+                raise PeerError(f"{where}: output {name!r} has shape {outputs[name]}: with output.names {list(names)} "
+                                f"it should hold {w} angle(s) per image")
+        return
+    counts = dict(zip(ANGLE_NAMES, (b.count for b in spec.bins)))
+    for k, name in enumerate(names):
+        angle = spec.angle_order[k] if len(names) == 3 else None
+        last = outputs[name][-1] if outputs[name] else None
+        want = counts[angle] if angle else counts["yaw"]
+        if isinstance(last, int) and last != want:
+            field = f"output.bins.{angle}.count" if angle else "output.bins.count"
+            raise PeerError(f"{where}: {field} is {want} but output {name!r} has shape {outputs[name]}")
+
+
 class Peer:
-    """A loaded peer: one ONNX session per file; outputs averaged over the ensemble."""
+    """A loaded peer: one ONNX session per file, each checked against the spec; outputs averaged over
+    the ensemble."""
 
     def __init__(self, spec: PeerSpec, paths: Sequence[Path], threads: int | None = None):
         ort = _import_onnxruntime()
@@ -289,34 +319,26 @@ class Peer:
             except Exception as e:  # onnxruntime raises its own Fail/InvalidGraph types
                 raise PeerError(f"{p}: not a loadable ONNX model ({type(e).__name__}: {e})") from e
         # The FSA-Net exports fix the batch dim at 1; a fixed dim means we loop (the API stays batched).
-        self.chunk = [self._fixed_batch(s) or spec.max_batch for s in self.sessions]
+        self.chunk = [check_session(s, spec, p) or spec.max_batch for s, p in zip(self.sessions, self.paths)]
 
     @property
     def name(self) -> str:
         return self.spec.name
 
-    def _fixed_batch(self, session) -> int | None:
-        inputs = {i.name: i for i in session.get_inputs()}
-        if self.spec.input_name not in inputs:
-            raise PeerError(f"peer {self.spec.name!r}: model has no input {self.spec.input_name!r} (has {sorted(inputs)})")
-        dim = inputs[self.spec.input_name].shape[0]
-        return dim if isinstance(dim, int) else None
-
     def _run(self, k: int, x: np.ndarray) -> np.ndarray:
+        """Model ``k`` on ``x`` in chunks, decoded to ``[N, 3]`` degrees."""
         session, step = self.sessions[k], self.chunk[k] or len(x)
-        outputs = {o.name for o in session.get_outputs()}
-        if self.spec.output_name not in outputs:
-            raise PeerError(f"peer {self.spec.name!r}: model has no output {self.spec.output_name!r} (has {sorted(outputs)})")
-        feed = self.spec.input_name
-        chunks = [session.run([self.spec.output_name], {feed: x[i : i + step]})[0] for i in range(0, len(x), step)]
-        return np.concatenate(chunks, axis=0)
+        names, feed = list(self.spec.output_names), self.spec.input_name
+        chunks = [session.run(names, {feed: x[i:i + step]}) for i in range(0, len(x), step)]
+        outputs = [np.concatenate([c[j] for c in chunks], axis=0) for j in range(len(names))]
+        return decode_outputs(outputs, self.spec)
 
     def predict_crops(self, crops_rgb: Sequence[np.ndarray], *, each: bool = False) -> np.ndarray:
         """Angles of already-cropped RGB faces: ``[N, 3]`` degrees, or ``[n_models, N, 3]`` with ``each``."""
         if len(crops_rgb) == 0:
             return np.zeros((len(self.sessions), 0, 3) if each else (0, 3), np.float64)
         x = to_input_tensor(crops_rgb, self.spec)
-        per_model = np.stack([to_yaw_pitch_roll(self._run(k, x), self.spec) for k in range(len(self.sessions))])
+        per_model = np.stack([self._run(k, x) for k in range(len(self.sessions))])
         return per_model if each else per_model.mean(axis=0)
 
     def crops(self, images_rgb, boxes=None, landmarks=None) -> list[np.ndarray]:
@@ -340,9 +362,9 @@ class Peer:
         return self.predict_crops(self.crops(images_rgb, boxes, landmarks), each=each)
 
 
-def load_peer(name_or_spec: str | PeerSpec, model_dir=None, threads: int | None = None) -> Peer:
-    """Load a registered peer (or a spec) with its files from the resolved model dir."""
-    spec = get_spec(name_or_spec)
+def load_peer(name_or_spec: str | os.PathLike | PeerSpec, model_dir=None, threads: int | None = None) -> Peer:
+    """Load a registered peer, a spec file or a spec with its files (checked against the spec)."""
+    spec = resolve_peer(name_or_spec)
     paths = model_paths(spec, model_dir)  # raises naming the missing file before onnxruntime is needed
     return Peer(spec, paths, threads=threads)
 
@@ -479,22 +501,44 @@ TABLE_TITLES = ("model", "set", "yaw", "pitch", "roll", "mean", "geodesic mean",
 TABLE_HEADER = "| " + " | ".join(TABLE_TITLES) + " |"
 
 
-def markdown_table(rows: Sequence[dict]) -> str:
-    """:data:`TABLE_HEADER` rows (errors in degrees, 2 decimals) of :func:`mae_row` dicts plus model and
-    set, written by :func:`hpe_jax.results.markdown_table`."""
+def markdown_table(rows: Sequence[dict], digits: int = 2) -> str:
+    """:data:`TABLE_HEADER` rows (errors in degrees, ``digits`` decimals) of :func:`mae_row` dicts plus model
+    and set, written by :func:`hpe_jax.results.markdown_table`."""
     cells = [{**r, **{k: float(r[k]) for k in ROW_KEYS[:-1]}, "count": int(r["count"])} for r in rows]
-    return results.markdown_table(cells, TABLE_COLUMNS, 2, header=TABLE_TITLES).rstrip("\n")
+    return results.markdown_table(cells, TABLE_COLUMNS, digits, header=TABLE_TITLES).rstrip("\n")
 
 
 # --------------------------------------------------------------------------------------------- CLI
 
 
+def add_peer_arguments(parser, default: str | None = "fsanet") -> None:
+    """``--peer NAME_OR_FILE`` / ``--peer-spec FILE`` (mutually exclusive), for every command that runs a peer."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--peer", default=None, metavar="NAME_OR_FILE",
+                       help=f"shipped peer ({', '.join(sorted(PEERS))}) or a peer spec file (.json / .toml)"
+                            + (f"; default {default}" if default else ""))
+    group.add_argument("--peer-spec", metavar="FILE", help="a peer spec file (.json / .toml) for your own ONNX model")
+    parser.set_defaults(default_peer=default)
+
+
+def peer_argument(args) -> str | None:
+    """What :func:`add_peer_arguments` parsed: the spec file, the peer, or the default."""
+    if getattr(args, "peer_spec", None):
+        if not Path(args.peer_spec).is_file():
+            raise PeerSpecError(f"--peer-spec {args.peer_spec}: file not found")
+        return args.peer_spec
+    return args.peer or args.default_peer
+
+
 def _parse_args(argv):
     p = argparse.ArgumentParser(prog="python -m hpe_jax.peers", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
-    sub.add_parser("list", help="list registered peers")
+    sub.add_parser("list", help="list shipped peers")
+    ck = sub.add_parser("check", help="check a peer's files and that its models match its spec")
+    add_peer_arguments(ck)
+    ck.add_argument("--model-dir", help="peer model dir (default $HPE_PEER_DIR or ../shared/models)")
     ev = sub.add_parser("evaluate", help="MAE of a peer on a dataset (standard |angle| < 99 filter)")
-    ev.add_argument("--peer", default="fsanet", help=f"registered peer ({', '.join(sorted(PEERS))})")
+    add_peer_arguments(ev)
     src = ev.add_mutually_exclusive_group(required=True)
     src.add_argument("--dataset", help="TFDS dataset builder/config, e.g. aflw2000_3d/clean (built on first use)")
     src.add_argument("--dataset-dir", help="raw folder of AFLW2000-style imageNNNNN.jpg + .mat pairs")
@@ -505,6 +549,7 @@ def _parse_args(argv):
     ev.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
     ev.add_argument("--predictions", help="write per-sample predictions as JSON lines here")
     ev.add_argument("--each", action="store_true", help="also report each ensemble member")
+    ev.add_argument("--digits", type=int, default=2, help="decimals of the table (default 2)")
     return p.parse_args(argv)
 
 
@@ -522,6 +567,7 @@ def _write_predictions(path, result: EvalResult) -> None:
 
 
 def _evaluate_cli(args) -> int:
+    spec = resolve_peer(peer_argument(args))  # a bad spec file fails before any data is read
     if args.dataset_dir:
         records, set_name = iter_folder_records(args.dataset_dir), Path(args.dataset_dir).name
         unlabelled = images_without_labels(args.dataset_dir)
@@ -530,7 +576,7 @@ def _evaluate_cli(args) -> int:
                   file=sys.stderr)
     else:
         records, set_name = iter_tfds_records(args.dataset, args.data_dir, args.split), f"{args.dataset}:{args.split}"
-    peer = load_peer(args.peer, args.model_dir, threads=args.threads)
+    peer = load_peer(spec, args.model_dir, threads=args.threads)
     result = evaluate_records(peer, records, batch_size=args.batch_size)
     if result.kept == 0:
         print(f"no in-range samples in {set_name} ({result.dropped} dropped)", file=sys.stderr)
@@ -539,7 +585,7 @@ def _evaluate_cli(args) -> int:
     if args.each and len(peer.paths) > 1:
         for path, member in zip(peer.paths, result.per_model):
             rows.append({"model": f"{peer.spec.name}:{path.stem}", "set": set_name, **mae_row(member, result.labels)})
-    print(markdown_table(rows))
+    print(markdown_table(rows, args.digits))
     print(f"\nkept {result.kept}, dropped {result.dropped} (a label outside [-99, 99); predictions are not filtered); "
           f"{result.kept / max(result.seconds, 1e-9):.1f} samples/s")
     if peer.spec.published_mae:
@@ -556,7 +602,14 @@ def main(argv=None) -> int:
     try:
         if args.command == "list":
             for name, spec in sorted(PEERS.items()):
-                print(f"{name}: {len(spec.files)} file(s) in <model dir>/{spec.subdir}/, input {spec.input_size} {spec.channel_order}")
+                print(f"{name}: {len(spec.files)} file(s) in <model dir>/{spec.subdir}/, input {spec.layout} "
+                      f"{spec.input_size} {spec.channel_order}, crop {spec.crop.rule}, output {spec.decoding}")
+            return 0
+        if args.command == "check":
+            spec = resolve_peer(peer_argument(args))
+            paths = check_peer(spec, args.model_dir)
+            print(f"ok: peer {spec.name!r}: {', '.join(map(str, paths))} match the spec "
+                  f"(input {spec.input_name!r} {spec.layout} {list(spec.input_size)}, outputs {list(spec.output_names)})")
             return 0
         return _evaluate_cli(args)
     except (PeerError, FileNotFoundError, ValueError) as e:

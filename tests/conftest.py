@@ -64,3 +64,19 @@ def fsanet_dir(shared):
     if not d.is_dir():
         pytest.skip(f"{d} is absent")
     return d
+
+
+@pytest.fixture(scope="session")
+def whenet_dir(shared):
+    d = shared / "models" / "whenet"
+    if not d.is_dir():
+        pytest.skip(f"{d} is absent")
+    return d
+
+
+@pytest.fixture(scope="session")
+def lightweight_dir(shared):
+    d = shared / "models" / "lightweight"
+    if not d.is_dir():
+        pytest.skip(f"{d} is absent")
+    return d

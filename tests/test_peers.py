@@ -1,10 +1,13 @@
-"""Peer models: crop rule, input tensor, output convention, model files, FSA-Net and WHENet on real AFLW2000 samples."""
+"""Peer models: crop rules, input tensor, output decoding, spec files, model checks, model files, and FSA-Net,
+WHENet and Lightweight on real AFLW2000 samples."""
 
 from __future__ import annotations
 
-import shutil
 import dataclasses
+import json
 import math
+import re
+import shutil
 import sys
 
 import cv2
@@ -12,7 +15,9 @@ import numpy as np
 import pytest
 
 from hpe_jax import peers
-from hpe_jax.peers import FSANET, WHENET, CropRule, PeerError, crop_box, crop_for_peer, to_input_tensor, to_yaw_pitch_roll
+from hpe_jax.peer_spec import Bins, PeerSpecError, spec_from_dict, spec_to_dict
+from hpe_jax.peers import (FSANET, LIGHTWEIGHT, WHENET, CropRule, PeerError, crop_box, crop_for_peer, to_input_tensor,
+                           to_yaw_pitch_roll)
 
 # --------------------------------------------------------------------------------------------- no model needed
 
@@ -60,7 +65,7 @@ def test_input_tensor_is_bgr_nchw_scaled():
 
 
 def test_output_convention_reordered_to_yaw_pitch_roll_degrees():
-    spec = dataclasses.replace(FSANET, angle_order=("pitch", "yaw", "roll"), output_unit="radians")
+    spec = dataclasses.replace(FSANET, angle_order=("pitch", "yaw", "roll"), decoding="radians")
     raw = np.array([[0.1, 0.2, 0.3]])  # pitch, yaw, roll in radians
     np.testing.assert_allclose(to_yaw_pitch_roll(raw, spec), [[math.degrees(0.2), math.degrees(0.1), math.degrees(0.3)]])
     with pytest.raises(PeerError, match="permutation"):
@@ -239,14 +244,6 @@ def test_tfds_dataset_gives_the_same_predictions_as_the_folder(fsanet, sample_ev
 
 
 @pytest.fixture(scope="module")
-def whenet_dir(shared):
-    d = shared / "models" / "whenet"
-    if not d.is_dir():
-        pytest.skip(f"{d} is absent")
-    return d
-
-
-@pytest.fixture(scope="module")
 def whenet(whenet_dir):
     pytest.importorskip("onnxruntime")
     return peers.load_peer("whenet", whenet_dir.parent, threads=1)
@@ -356,3 +353,252 @@ def test_evaluate_cli_unbuilt_real_dataset_names_the_manual_dir(tmp_path, monkey
     rc = peers.main(["evaluate", "--dataset", "aflw2000_3d/clean", "--data-dir", str(tmp_path / "tfds")])
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("error: ") and "$HPE_MANUAL_DIR/aflw2000_3d" in err
+
+
+# --------------------------------------------------------------------------------------------- crop rules, specs
+
+
+def test_scale_bbox_crop_hand_computed():
+    # Landmarks span x 100.5..180.5 (w 80), y 150..250 (h 100); (-1, 452) is missing. Side = 100 * 1.2 = 120,
+    # centre (140.5, 200): x0 = int(140.5 - 60) = 80, y0 = int(200 - 60) = 140, the crop is [140:260, 80:200].
+    lm = np.array([[100.5, 150.0], [180.5, 250.0], [-1.0, 452.0]])
+    assert crop_box((450, 450, 3), None, lm, LIGHTWEIGHT.crop) == (80, 140, 200, 260)
+    # Near the top-left corner the corner is clipped at 0 and the side kept: not re-centred.
+    assert crop_box((450, 450, 3), None, np.array([[10.0, 5.0], [110.0, 105.0]]), LIGHTWEIGHT.crop) == (0, 0, 120, 120)
+    # Near the far edges the slice is cut short (not padded): a non-square crop.
+    assert crop_box((300, 400, 3), None, np.array([[340.0, 250.0], [390.0, 295.0]]), LIGHTWEIGHT.crop) == (335, 242, 395, 300)
+    # A coordinate of exactly 0 counts as present for this rule (only negative ones are missing), not for FSA-Net's.
+    lm0 = np.array([[0.0, 100.0], [100.0, 200.0]])
+    assert crop_box((450, 450, 3), None, lm0, LIGHTWEIGHT.crop) == (0, 90, 120, 210)
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, size=(450, 450, 3), dtype=np.uint8)
+    expected = cv2.resize(img[140:260, 80:200], (224, 224), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(crop_for_peer(img, None, lm, LIGHTWEIGHT), expected)
+
+
+def test_hopenet_rule_is_our_evaluation_crop():
+    from hpe_jax.data.crops import CropSpec, eval_crop
+
+    spec = dataclasses.replace(FSANET, input_size=(32, 32), crop=CropRule(rule="hopenet", source="box", k=0.3))
+    assert spec.crop.margins == (2.0, 2.0, 2.0, 0.6)  # the rule's default, not FSA-Net's 0.6
+    img = np.random.default_rng(4).integers(0, 256, size=(120, 160, 3), dtype=np.uint8)
+    box = np.array([40.0, 30.0, 90.0, 100.0])
+    want = eval_crop(img, box, CropSpec(image_size=32, eval_k=0.3))
+    np.testing.assert_array_equal(crop_for_peer(img, box, np.full((3, 2), 50.0), spec), want)  # landmarks ignored
+    with pytest.raises(ValueError, match="not a slice"):
+        crop_box(img.shape, box, None, spec.crop)
+    with pytest.raises(PeerSpecError, match="square"):
+        dataclasses.replace(spec, input_size=(32, 48))
+
+
+def test_bins_decoding_is_the_softmax_expectation():
+    spec = dataclasses.replace(FSANET, output_names=("p", "y", "r"), angle_order=("pitch", "yaw", "roll"), decoding="bins",
+                               bins=(Bins(4, -6.0, 4.0), Bins(3, -3.0, 3.0), Bins(3, -3.0, 3.0)))  # yaw, pitch, roll
+    yaw_logits = np.log([[0.1, 0.2, 0.3, 0.4]])  # expectation -6 * .1 - 2 * .2 + 2 * .3 + 6 * .4 = 2.0
+    pitch_logits = np.array([[0.0, 0.0, 50.0]])  # all mass on the last point: 3.0
+    roll_logits = np.zeros((1, 3))  # uniform: 0.0
+    out = peers.decode_outputs([pitch_logits, yaw_logits, roll_logits], spec)
+    np.testing.assert_allclose(out, [[2.0, 3.0, 0.0]], atol=1e-9)
+    one = dataclasses.replace(spec, output_names=("all",), bins=(Bins(3, -3.0, 3.0),) * 3)
+    stacked = np.stack([pitch_logits, np.zeros((1, 3)), roll_logits], axis=1)  # [N, 3, bins] in angle_order
+    np.testing.assert_allclose(peers.decode_outputs([stacked], one), [[0.0, 3.0, 0.0]], atol=1e-9)
+    with pytest.raises(PeerError, match="bins.count is 4 but the model gives 3"):
+        peers.expected_from_logits(np.zeros((1, 3)), Bins(4, 0.0, 1.0))
+
+
+def test_shipped_peers_are_spec_files_in_the_package():
+    from hpe_jax.peer_spec import SHIPPED_DIR, load_spec_file
+
+    assert sorted(p.stem for p in SHIPPED_DIR.glob("*.toml")) == ["fsanet", "lightweight", "whenet"]
+    for spec in (FSANET, WHENET, LIGHTWEIGHT):
+        assert peers.resolve_peer(spec.name) is spec
+        assert load_spec_file(SHIPPED_DIR / f"{spec.name}.toml", shipped=True) == spec
+        # The spec-file form reads back to the same spec (what export_onnx writes for our models).
+        assert spec_from_dict(json.loads(json.dumps(spec_to_dict(spec))), "x") == spec
+    assert (FSANET.layout, FSANET.channel_order, FSANET.input_size, FSANET.output_names) == ("NCHW", "BGR", (64, 64), ("output",))
+    assert LIGHTWEIGHT.crop == CropRule(rule="scale_bbox", source="landmarks", scale=1.2)
+    assert LIGHTWEIGHT.output_names == ("yaw", "pitch", "roll") and LIGHTWEIGHT.pixel_scale == 255.0
+
+
+def _user_spec_doc(**changes) -> dict:
+    doc = spec_to_dict(LIGHTWEIGHT)
+    doc.pop("subdir"), doc.pop("how_to_get"), doc.pop("published_mae")
+    doc["name"] = "mine"
+    for path, value in changes.items():
+        *parents, key = path.split(".")
+        table = doc
+        for p in parents:
+            table = table[p]
+        if value is None:
+            table.pop(key, None)
+        else:
+            table[key] = value
+    return doc
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"input.nmae": "x"}, r"input\.nmae: unknown field"),
+    ({"input.size": [224]}, r"input\.size: expected 2 values"),
+    ({"input.layout": "HWC"}, r"input\.layout: 'HWC'; choose from NCHW, NHWC"),
+    ({"input.std": [0.2, 0.0, 0.2]}, r"input\.std: must be nonzero"),
+    ({"input.name": None}, r"input\.name: missing \(required\)"),
+    ({"crop.rule": "mtcnn"}, r"crop\.rule: 'mtcnn'; choose from margin, scale_bbox, hopenet"),
+    ({"crop.margins": [0.1] * 4}, r"crop\.margins: unknown field; expected one of rule, source, scale"),
+    ({"crop.scale": "big"}, r"crop\.scale: expected a number, got 'big'"),
+    ({"output.decoding": "bins"}, r"output\.bins: missing \(required\)"),
+    ({"output.order": ["yaw", "yaw", "roll"]}, r"output\.order: must be a permutation"),
+    ({"output.names": ["a", "b"]}, r"output\.names: one output or three"),
+    ({"files": []}, r"files: expected a list of strings"),
+    ({"max_batch": 0}, r"max_batch: must be >= 1"),
+])
+def test_a_malformed_spec_file_names_the_field(tmp_path, change, message):
+    path = tmp_path / "mine.json"
+    path.write_text(json.dumps(_user_spec_doc(**change)))
+    with pytest.raises(PeerSpecError, match=rf"^{re.escape(str(path))}: {message}"):
+        peers.resolve_peer(str(path))
+
+
+def test_spec_file_syntax_errors_and_missing_files_are_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = 'x'\n[input\n")
+    with pytest.raises(PeerSpecError, match=r"bad\.toml: not valid TOML"):
+        peers.resolve_peer(bad)
+    with pytest.raises(PeerSpecError, match=r"nope\.json: peer spec file not found"):
+        peers.resolve_peer(str(tmp_path / "nope.json"))
+    with pytest.raises(PeerError, match="unknown peer 'hopenet'.*lightweight.*spec file"):
+        peers.resolve_peer("hopenet")
+    rc = peers.main(["evaluate", "--peer-spec", str(bad), "--dataset-dir", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("error: ") and err.count("\n") == 1 and "bad.toml" in err
+
+
+def test_model_files_of_a_spec_file_are_next_to_it(tmp_path):
+    path = tmp_path / "mine.toml"
+    path.write_text('name = "mine"\nfiles = ["sub/m.onnx"]\n[input]\nname = "x"\nlayout = "NHWC"\nchannels = "RGB"\n'
+                    'size = [8, 8]\n[crop]\nrule = "margin"\nmargins = 0.25\n[output]\ndecoding = "degrees"\nnames = ["y"]\n')
+    spec = peers.resolve_peer(path)
+    assert spec.crop.margins == (0.25,) * 4 and spec.base_dir == str(tmp_path)
+    with pytest.raises(PeerError, match=re.escape(f"model file 'sub/m.onnx' not found (looked for {tmp_path / 'sub' / 'm.onnx'})")):
+        peers.check_peer(spec)
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "m.onnx").write_bytes(b"x")
+    assert peers.model_paths(spec, model_dir="/elsewhere") == [tmp_path / "sub" / "m.onnx"]  # the model dir is for shipped peers
+
+
+# --------------------------------------------------------------------------------------------- Lightweight, real data
+
+
+@pytest.fixture(scope="module")
+def lightweight(lightweight_dir):
+    pytest.importorskip("onnxruntime")
+    return peers.load_peer("lightweight", lightweight_dir.parent, threads=1)
+
+
+@pytest.fixture(scope="module")
+def lightweight_eval(lightweight, aflw_sample):
+    return peers.evaluate_records(lightweight, peers.iter_folder_records(aflw_sample))
+
+
+def independent_lightweight(model_path, folder):
+    """Lightweight on the sample from its README alone (onnxruntime + numpy + cv2 + scipy.io, nothing of hpe_jax):
+    labels from Pose_Para, the |label| < 99 filter, the box of the pt2d columns without a negative coordinate,
+    the authors' scale_bbox (s = 1.2) as their test_network.py writes it, array slicing, cv2.resize of the BGR
+    crop to 224, BGR -> RGB, ToTensor + ImageNet Normalize, NCHW, batch 1."""
+    import onnxruntime as ort
+    import scipy.io
+
+    def scale_bbox(bbox, scale):  # verbatim from the authors' test_network.py
+        w = max(bbox[2], bbox[3]) * scale
+        x = max(bbox[0] + bbox[2] / 2 - w / 2, 0)
+        y = max(bbox[1] + bbox[3] / 2 - w / 2, 0)
+        return np.asarray([x, y, w, w], np.int64)
+
+    session = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    mean, std = np.array([0.485, 0.456, 0.406], np.float32), np.array([0.229, 0.224, 0.225], np.float32)
+    ids, preds, labels = [], [], []
+    for mat_path in sorted(folder.glob("*.mat")):
+        mat = scipy.io.loadmat(str(mat_path))
+        pitch, yaw, roll = np.degrees(mat["Pose_Para"][0, :3].astype(np.float64))
+        if max(abs(yaw), abs(pitch), abs(roll)) >= 99:
+            continue
+        pt = mat["pt2d"][:, (mat["pt2d"][0] >= 0) & (mat["pt2d"][1] >= 0)]
+        x0, y0, x1, y1 = pt[0].min(), pt[1].min(), pt[0].max(), pt[1].max()
+        x, y, w, h = scale_bbox((x0, y0, x1 - x0, y1 - y0), 1.2)
+        img = cv2.imread(str(mat_path.with_suffix(".jpg")))
+        rgb = cv2.cvtColor(cv2.resize(img[y:y + h, x:x + w], (224, 224)), cv2.COLOR_BGR2RGB)
+        tensor = ((rgb.astype(np.float32) / 255 - mean) / std).transpose(2, 0, 1)[None]
+        out = session.run(["yaw", "pitch", "roll"], {"input": np.ascontiguousarray(tensor)})
+        preds.append([float(np.ravel(o)[0]) for o in out])
+        labels.append((yaw, pitch, roll))
+        ids.append(mat_path.stem)
+    return ids, np.asarray(preds, np.float64), np.asarray(labels, np.float64)
+
+
+# ../shared/models/lightweight/README.md, the s = 1.2 row on the 120-image sample (110 in range).
+LIGHTWEIGHT_README = {"yaw": 4.135, "pitch": 5.760, "roll": 4.842, "mean": 4.912}
+
+
+def test_lightweight_reproduces_the_readme_sample_figures(lightweight_eval, lightweight_dir, aflw_sample):
+    ids, preds, labels = independent_lightweight(lightweight_dir / "lightweight.onnx", aflw_sample)
+    assert lightweight_eval.ids == ids and lightweight_eval.kept == 110 and lightweight_eval.dropped == 10
+    np.testing.assert_allclose(lightweight_eval.labels, labels, atol=1e-9)
+    np.testing.assert_allclose(lightweight_eval.predictions, preds, atol=1e-3)  # batch 64 vs batch 1
+    independent = np.abs(preds - labels).mean(axis=0)
+    row = peers.mae_row(lightweight_eval.predictions, lightweight_eval.labels)
+    for k, angle in enumerate(("yaw", "pitch", "roll")):
+        assert round(independent[k], 3) == LIGHTWEIGHT_README[angle]
+        assert round(row[angle], 3) == LIGHTWEIGHT_README[angle]
+    assert round(row["mean"], 3) == LIGHTWEIGHT_README["mean"]
+
+
+def test_lightweight_cli_prints_the_readme_figures(lightweight_dir, aflw_sample, capsys):
+    rc = peers.main(["evaluate", "--peer", "lightweight", "--dataset-dir", str(aflw_sample),
+                     "--model-dir", str(lightweight_dir.parent), "--threads", "1", "--digits", "3"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "| lightweight | aflw2000_sample | 4.135 | 5.760 | 4.842 | 4.912 |" in out and "| 110 |" in out
+
+
+def test_a_user_spec_file_evaluates_a_model_without_code(lightweight_eval, lightweight_dir, aflw_sample, tmp_path, capsys):
+    pytest.importorskip("onnxruntime")
+    shutil.copy(lightweight_dir / "lightweight.onnx", tmp_path / "my_model.onnx")
+    doc = _user_spec_doc(files=["my_model.onnx"])
+    (tmp_path / "my_model.json").write_text(json.dumps(doc))
+    rc = peers.main(["evaluate", "--peer-spec", str(tmp_path / "my_model.json"), "--dataset-dir", str(aflw_sample),
+                     "--threads", "1", "--digits", "3", "--predictions", str(tmp_path / "pred.jsonl")])
+    assert rc == 0 and "| mine | aflw2000_sample | 4.135 | 5.760 | 4.842 | 4.912 |" in capsys.readouterr().out
+    got = np.array([[json.loads(line)[a] for a in ("yaw", "pitch", "roll")]
+                    for line in (tmp_path / "pred.jsonl").read_text().splitlines()])
+    np.testing.assert_allclose(got, lightweight_eval.predictions, atol=1e-9)
+    assert peers.main(["check", "--peer", str(tmp_path / "my_model.json")]) == 0
+    assert "ok: peer 'mine'" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"input.size": [112, 112]}, r"input\.size \[112, 112\] does not match the model's input shape \['N', 3, 224, 224\]"),
+    ({"input.layout": "NHWC"}, r"input\.layout NHWC puts channels on a dim of size 224"),
+    ({"input.name": "image"}, r"input\.name 'image' is not an input of the model \(it has \['input'\]\)"),
+    ({"output.names": ["yaw", "pitch", "rol"]}, r"output\.names: 'rol' is not an output of the model"),
+    ({"output.names": ["yaw"]}, r"output 'yaw' has shape \['N'\]: with output\.names \['yaw'\] it should hold 3"),
+])
+def test_check_peer_names_the_field_the_model_disagrees_with(lightweight_dir, tmp_path, change, message):
+    pytest.importorskip("onnxruntime")
+    path = tmp_path / "mine.json"  # an absolute path in files is used as it is
+    path.write_text(json.dumps(_user_spec_doc(files=[str(lightweight_dir / "lightweight.onnx")], **change)))
+    with pytest.raises(PeerError, match=rf"peer 'mine': {re.escape(str(lightweight_dir / 'lightweight.onnx'))}: {message}"):
+        peers.check_peer(str(path))
+
+
+def test_whenet_logits_decoded_by_a_bins_spec_equal_its_degrees(whenet, aflw_sample):
+    recs = [r for _, r in zip(range(6), peers.iter_folder_records(aflw_sample))]
+    args = [r["image"] for r in recs], [r["face_box"] for r in recs], [r["landmarks"] for r in recs]
+    # WHENet's get_angle: yaw = sum(softmax * arange(120)) * 3 - 180, pitch / roll the same over 66 bins from -99.
+    bins = spec_to_dict(WHENET) | {"output": {"decoding": "bins", "names": ["yaw_logits", "pitch_logits", "roll_logits"],
+                                              "bins": {"yaw": {"count": 120, "first": -180.0, "step": 3.0},
+                                                       "pitch": {"count": 66, "first": -99.0, "step": 3.0},
+                                                       "roll": {"count": 66, "first": -99.0, "step": 3.0}}}}
+    spec = spec_from_dict(bins, "whenet-bins")
+    from_logits = peers.Peer(spec, whenet.paths, threads=1).predict(*args)
+    np.testing.assert_allclose(from_logits, whenet.predict(*args), atol=1e-3)
+    wrong = spec_from_dict(bins | {"output": bins["output"] | {"bins": {"count": 66, "first": -99.0, "step": 3.0}}}, "w")
+    with pytest.raises(PeerError, match=r"output\.bins\.yaw\.count is 66 but output 'yaw_logits' has shape"):
+        peers.Peer(wrong, whenet.paths, threads=1)
