@@ -13,8 +13,9 @@ from hpe_jax.peers import evaluate_records, iter_tfds_records, load_peer
 
 
 def evaluate_peers(peers, cfg: Config, root: Path, out=print) -> None:
-    for name in peers:
-        peer = load_peer(name)
+    for target in peers:  # a shipped peer's name or a spec file (hpe_jax.peers.resolve_peer)
+        peer = load_peer(target)
+        name = peer.spec.name
         ev = {}
         for spec in cfg.eval_sets:
             ref = DatasetRef.parse(spec)

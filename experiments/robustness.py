@@ -1,7 +1,7 @@
 """Every model on every occlusion level: our exports and the peers on clean, occluded and spoon levels 1-6.
 
     python -m experiments.robustness --checkpoint teacher=W/teacher/model --checkpoint lsr=W/student/model \
-        --peers fsanet,whenet [--dataset synthetic_heads] [--suffix _smoke] [--split test] \
+        --peers fsanet,whenet,lightweight [--peer-spec my_model.toml] [--dataset synthetic_heads] [--suffix _smoke] [--split test] \
         [--max-examples N] [--data-dir D] [--out workdir/robustness]
 
 Each model uses its own crop (our exports: their export's evaluation crop; peers: their crop rule) on the
@@ -31,7 +31,10 @@ def _parse_args(argv):
     p = argparse.ArgumentParser(prog="python -m experiments.robustness", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]PATH",
                    help="one of our model exports (repeatable); NAME labels its row")
-    p.add_argument("--peers", default="", help="comma-separated registered peers, e.g. fsanet,whenet")
+    p.add_argument("--peers", default="", help="comma-separated peers: shipped names (fsanet,whenet,lightweight) or "
+                                               "spec files")
+    p.add_argument("--peer-spec", action="append", default=[], metavar="FILE",
+                   help="a peer spec file (.json / .toml) for your own ONNX model (repeatable)")
     p.add_argument("--dataset", action="append", default=None,
                    help="builder name (repeatable): synthetic_heads (default, built on first use), aflw2000_3d, "
                         "biwi_kinect (built from $HPE_MANUAL_DIR/<builder>)")
@@ -90,7 +93,8 @@ def main(argv=None) -> int:
     args = _parse_args(sys.argv[1:] if argv is None else argv)
     out = Path(args.out) if args.out else default_workdir() / "robustness"
     try:
-        models = [rb.parse_checkpoint(c) for c in args.checkpoint] + rb.parse_peers(args.peers)
+        models = ([rb.parse_checkpoint(c) for c in args.checkpoint] + rb.parse_peers(args.peers)
+                  + rb.parse_peers(",".join(args.peer_spec)))
         if args.max_examples is not None and args.max_examples < 1:
             raise rb.RobustnessError(f"--max-examples must be >= 1, got {args.max_examples}")
         evaluator = rb.Evaluator(args.data_dir, batch_size=args.batch_size, peer_dir=args.model_dir,

@@ -1,8 +1,8 @@
 """Robustness harness: any list of head-pose models on clean, occluded and spoon levels 1-6 of a dataset.
 
 A *model* is one of our exports (evaluated on its own evaluation crop, :func:`hpe_jax.data.crops.eval_crop`
-with the export's ``image_size`` / ``eval_k``) or a registered peer (:mod:`hpe_jax.peers`, its own crop
-rule from the landmarks or the face box). Every model sees the very same occluded images: the builders
+with the export's ``image_size`` / ``eval_k``) or a peer (:mod:`hpe_jax.peers`: a shipped one by name or
+any ONNX model by its spec file, with its own crop rule from the landmarks or the face box). Every model sees the very same occluded images: the builders
 paste the occluder on the FULL image at build time (``data_builders/synthetic_heads`` and
 :func:`hpe_jax.data.sources.finish_example` -> :func:`hpe_jax.data.sources.occlude`), with the occluder,
 scale, centre and angle drawn from ``(example id, seed)`` relative to the face box, before any crop. So
@@ -37,7 +37,7 @@ from hpe_jax.data.pipeline import as_str
 from hpe_jax.evaluate import mae_metrics
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import ExportRunner, run_in_batches
-from hpe_jax.peers import PeerError, get_spec, load_peer
+from hpe_jax.peers import PeerError, load_peer, resolve_peer
 from hpe_jax.results import markdown_table
 
 CACHE_VERSION = 1
@@ -118,7 +118,8 @@ def export_runner(export_dir) -> ExportRunner:
 
 @dataclasses.dataclass(frozen=True)
 class ModelRef:
-    """A model of a study: ``kind`` "export" (``target`` = export dir) or "peer" (``target`` = peer name)."""
+    """A model of a study: ``kind`` "export" (``target`` = export dir) or "peer" (``target`` = peer name
+    or spec file)."""
 
     name: str
     kind: str
@@ -150,15 +151,16 @@ def parse_checkpoint(arg: str) -> ModelRef:
 
 
 def parse_peers(arg: str | None) -> list[ModelRef]:
-    """``"fsanet,whenet"`` -> peer :class:`ModelRef` s (unknown names raise naming the known ones)."""
+    """``"fsanet,whenet,my_model.toml"`` -> peer :class:`ModelRef` s named by their specs (unknown names raise
+    naming the known ones; a malformed spec file raises naming the field)."""
     out = []
-    for name in (n.strip() for n in (arg or "").split(",")):
-        if name:
+    for target in (n.strip() for n in (arg or "").split(",")):
+        if target:
             try:
-                get_spec(name)
+                spec = resolve_peer(target)
             except PeerError as e:
                 raise RobustnessError(str(e)) from None
-            out.append(ModelRef(name, "peer", name))
+            out.append(ModelRef(spec.name, "peer", target))
     return out
 
 
@@ -176,7 +178,7 @@ def model_key(model: ModelRef) -> str:
     """What identifies a model's predictions: the export's file fingerprint, or the peer's spec."""
     if model.is_export:
         return "export:" + fingerprint(model.target)
-    return "peer:" + repr(get_spec(model.target))
+    return "peer:" + repr(resolve_peer(model.target))
 
 
 # --------------------------------------------------------------------------------------------- evaluation

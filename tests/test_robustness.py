@@ -22,10 +22,13 @@ from hpe_jax.paths import shared_dir
 LABELS = [label for _, label in rb.COLUMNS]
 
 
+SHIPPED_PEERS = ("fsanet", "whenet", "lightweight")
+
+
 def _peers() -> str:
     d = shared_dir()
-    have = d is not None and all((d / "models" / p).is_dir() for p in ("fsanet", "whenet"))
-    return "fsanet,whenet" if have else ""
+    have = d is not None and all((d / "models" / p).is_dir() for p in SHIPPED_PEERS)
+    return ",".join(SHIPPED_PEERS) if have else ""
 
 
 def _export(path, seed: int):
@@ -148,6 +151,9 @@ def _error_line(capsys, argv) -> str:
 def test_errors_are_one_line(world, capsys, tmp_path, monkeypatch):
     base = world["base"]
     assert "nosuchpeer" in _error_line(capsys, base + ["--peers", "nosuchpeer"])
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"name": "bad", "files": ["x.onnx"], "input": {"name": "x"}}')
+    assert f"{bad}: input.size: missing" in _error_line(capsys, base + ["--peer-spec", str(bad)])
     assert str(tmp_path / "missing") in _error_line(capsys, base + ["--checkpoint", str(tmp_path / "missing")])
     assert "no model" in _error_line(capsys, base)
     monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "empty"))
@@ -167,15 +173,26 @@ def test_peers_on_the_real_aflw2000_sample(aflw_sample, tmp_path, monkeypatch):
         for f in (mat, mat.with_suffix(".jpg")):
             os.symlink(f, manual / f.name)
     monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "manual"))
+    # A user's own model by its spec file: here Lightweight's ONNX under another name, next to the spec.
+    from hpe_jax.peer_spec import spec_to_dict
+    from hpe_jax.peers import LIGHTWEIGHT
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    os.symlink(shared_dir() / "models" / "lightweight" / "lightweight.onnx", mine / "m.onnx")
+    (mine / "mine.json").write_text(json.dumps(spec_to_dict(LIGHTWEIGHT) | {"name": "mine", "files": ["m.onnx"]}))
     out = tmp_path / "out"
-    argv = ["--dataset", "aflw2000_3d", "--peers", "fsanet,whenet",
+    argv = ["--dataset", "aflw2000_3d", "--peers", _peers(), "--peer-spec", str(mine / "mine.json"),
             "--data-dir", str(tmp_path / "tfds"), "--out", str(out)]
     assert cli.main(argv) == 0
     doc = json.loads((out / "robustness_aflw2000_3d.json").read_text())
     cov = doc["coverage_pct"]
     levels = [cov[f"L{k}"] for k in range(1, 7)]
     assert cov["clean"] == 0 and all(a < b for a, b in zip(levels, levels[1:])), levels
-    for peer in ("fsanet", "whenet"):
+    assert [m["name"] for m in doc["models"]] == [*SHIPPED_PEERS, "mine"]
+    for column in ("clean", "L3"):  # the same model under its spec file: the same figures
+        assert doc["results"]["mine"][column]["metrics"] == doc["results"]["lightweight"][column]["metrics"]
+    for peer in SHIPPED_PEERS:
         clean, l6 = (doc["results"][peer][c]["metrics"] for c in ("clean", "L6"))
         assert 0 < clean["count"] <= 24 and clean["mean"] < 15  # real faces: published-model accuracy
         assert np.isfinite(l6["geodesic_mean"])
