@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -68,3 +69,23 @@ def remove_orphan_temps(out_dir) -> list[Path]:
     """
     out_dir = Path(out_dir)
     return remove_matching(out_dir.parent, f".{out_dir.name}.tmp-*")
+
+
+def check_writable_dir(path) -> Path:
+    """``path`` if a directory there can be written (it exists, or can be created: its nearest existing
+    ancestor is a writable directory); else ``OSError`` naming what is in the way. The probe is a
+    temporary file, removed at once: nothing is created."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, f"{path} exists and is not a directory")
+    probe = path
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, f"{probe} is a file, so no directory can be made under it")
+    try:
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as e:
+        raise PermissionError(errno.EACCES, f"{probe} is not writable ({e.strerror})") from None
+    return path

@@ -142,7 +142,7 @@ def check_pixel_cap(data: bytes, where: str, max_pixels: int | None = None) -> t
     if w * h > cap:
         raise ImageTooLargeError(
             f"{where}: image declares {w} x {h} pixels ({w * h / 1e6:.1f} MP), over the cap of {cap} pixels ({cap / 1e6:g} MP) "
-            f"(raise it with ${MAX_PIXELS_ENV} or max_pixels)")
+            f"(raise the cap with ${MAX_PIXELS_ENV}, --max-pixels or max_pixels)")
     return w, h
 
 
