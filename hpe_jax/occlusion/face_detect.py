@@ -4,7 +4,7 @@
   ships the three networks as ONNX and runs them with OpenCV's dnn module: offline once installed
   (``pip install 'hpe_jax[detect]'``), no other dependency. It finds profile faces the Haar cascades miss
   (``docs/harness.md``, the AFLW2000 sample by |yaw| < 30 / 30-60 / > 60: 99 / 90 / 88% against Haar's
-  84 / 62 / 36%, with fewer false boxes and a sixth of the CPU time), so it is the default (``auto``) when
+  84 / 62 / 36%, with a fifth of the false boxes and of the CPU time), so it is the default (``auto``) when
   installed.
 * ``haar``: the dependency-free fallback: the frontal cascade, plus the profile cascade on the image and
   on its mirror (the bundled profile cascade sees faces turned one way only), merged by non-maximum
