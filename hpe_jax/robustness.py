@@ -37,7 +37,7 @@ from hpe_jax.data.pipeline import as_str
 from hpe_jax.evaluate import mae_metrics
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import ExportRunner, run_in_batches
-from hpe_jax.peers import PeerError, load_peer, resolve_peer
+from hpe_jax.peers import PeerError, load_peer, model_paths, resolve_peer
 from hpe_jax.results import markdown_table
 
 CACHE_VERSION = 1
@@ -174,11 +174,17 @@ def unique_names(models: Sequence[ModelRef]) -> list[ModelRef]:
     return out
 
 
-def model_key(model: ModelRef) -> str:
-    """What identifies a model's predictions: the export's file fingerprint, or the peer's spec."""
+def model_key(model: ModelRef, peer_dir=None) -> str:
+    """What identifies a model's predictions: the export's file fingerprint, or the peer's spec and the
+    sha256 of its model files (a user's ONNX re-exported under the same name is a new model)."""
     if model.is_export:
         return "export:" + fingerprint(model.target)
-    return "peer:" + repr(resolve_peer(model.target))
+    try:
+        spec = resolve_peer(model.target)
+        digests = [hashlib.sha256(p.read_bytes()).hexdigest()[:16] for p in model_paths(spec, peer_dir)]
+    except PeerError as e:
+        raise RobustnessError(str(e)) from None
+    return "peer:" + repr(spec) + ":" + ",".join(digests)
 
 
 # --------------------------------------------------------------------------------------------- evaluation
@@ -333,7 +339,7 @@ def run_study(models: Sequence[ModelRef], dataset: str, *, split: str = "test", 
     sets = set_specs(dataset, split, suffix)
     evaluator = evaluator or Evaluator(data_dir)
     cache = ResultCache(Path(out) / "cache") if out is not None else None
-    ids = {m.name: model_key(m) for m in models}
+    ids = {m.name: model_key(m, evaluator.peer_dir) for m in models}
     study = Study(dataset, sets, list(models), {m.name: {} for m in models})
     for label, spec in sets:
         source = None

@@ -197,3 +197,19 @@ def test_peers_on_the_real_aflw2000_sample(aflw_sample, tmp_path, monkeypatch):
         assert 0 < clean["count"] <= 24 and clean["mean"] < 15  # real faces: published-model accuracy
         assert np.isfinite(l6["geodesic_mean"])
     assert (out / "robustness_aflw2000_3d.png").is_file() and (out / "robustness_aflw2000_3d.pdf").is_file()
+
+
+def test_a_peers_cache_key_follows_its_model_files(tmp_path):
+    from hpe_jax.peer_spec import spec_to_dict
+    from hpe_jax.peers import LIGHTWEIGHT
+
+    spec = tmp_path / "mine.json"
+    spec.write_text(json.dumps(spec_to_dict(LIGHTWEIGHT) | {"name": "mine", "files": ["m.onnx"]}))
+    (ref,) = rb.parse_peers(str(spec))
+    assert (ref.name, ref.kind, ref.target) == ("mine", "peer", str(spec))
+    with pytest.raises(rb.RobustnessError, match=r"model file 'm\.onnx' not found"):
+        rb.model_key(ref)
+    (tmp_path / "m.onnx").write_bytes(b"weights, first export")
+    first = rb.model_key(ref)
+    (tmp_path / "m.onnx").write_bytes(b"weights, re-exported")  # same spec, same file name, a new model
+    assert rb.model_key(ref) != first and rb.model_key(ref) == rb.model_key(ref)
