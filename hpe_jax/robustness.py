@@ -1,8 +1,8 @@
 """Robustness harness: any list of head-pose models on clean, occluded and spoon levels 1-6 of a dataset.
 
 A *model* is one of our exports (evaluated on its own evaluation crop, :func:`hpe_jax.data.crops.eval_crop`
-with the export's ``image_size`` / ``eval_k``) or a registered peer (:mod:`hpe_jax.peers`, its own crop
-rule from the landmarks or the face box). Every model sees the very same occluded images: the builders
+with the export's ``image_size`` / ``eval_k``) or a peer (:mod:`hpe_jax.peers`: a shipped one by name or
+any ONNX model by its spec file, with its own crop rule from the landmarks or the face box). Every model sees the very same occluded images: the builders
 paste the occluder on the FULL image at build time (``data_builders/synthetic_heads`` and
 :func:`hpe_jax.data.sources.finish_example` -> :func:`hpe_jax.data.sources.occlude`), with the occluder,
 scale, centre and angle drawn from ``(example id, seed)`` relative to the face box, before any crop. So
@@ -37,7 +37,7 @@ from hpe_jax.data.pipeline import as_str
 from hpe_jax.evaluate import mae_metrics
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import ExportRunner, run_in_batches
-from hpe_jax.peers import PeerError, get_spec, load_peer
+from hpe_jax.peers import PeerError, load_peer, model_paths, resolve_peer
 from hpe_jax.results import markdown_table
 
 CACHE_VERSION = 1
@@ -118,7 +118,8 @@ def export_runner(export_dir) -> ExportRunner:
 
 @dataclasses.dataclass(frozen=True)
 class ModelRef:
-    """A model of a study: ``kind`` "export" (``target`` = export dir) or "peer" (``target`` = peer name)."""
+    """A model of a study: ``kind`` "export" (``target`` = export dir) or "peer" (``target`` = peer name
+    or spec file)."""
 
     name: str
     kind: str
@@ -150,15 +151,16 @@ def parse_checkpoint(arg: str) -> ModelRef:
 
 
 def parse_peers(arg: str | None) -> list[ModelRef]:
-    """``"fsanet,whenet"`` -> peer :class:`ModelRef` s (unknown names raise naming the known ones)."""
+    """``"fsanet,whenet,my_model.toml"`` -> peer :class:`ModelRef` s named by their specs (unknown names raise
+    naming the known ones; a malformed spec file raises naming the field)."""
     out = []
-    for name in (n.strip() for n in (arg or "").split(",")):
-        if name:
+    for target in (n.strip() for n in (arg or "").split(",")):
+        if target:
             try:
-                get_spec(name)
+                spec = resolve_peer(target)
             except PeerError as e:
                 raise RobustnessError(str(e)) from None
-            out.append(ModelRef(name, "peer", name))
+            out.append(ModelRef(spec.name, "peer", target))
     return out
 
 
@@ -172,11 +174,17 @@ def unique_names(models: Sequence[ModelRef]) -> list[ModelRef]:
     return out
 
 
-def model_key(model: ModelRef) -> str:
-    """What identifies a model's predictions: the export's file fingerprint, or the peer's spec."""
+def model_key(model: ModelRef, peer_dir=None) -> str:
+    """What identifies a model's predictions: the export's file fingerprint, or the peer's spec and the
+    sha256 of its model files (a user's ONNX re-exported under the same name is a new model)."""
     if model.is_export:
         return "export:" + fingerprint(model.target)
-    return "peer:" + repr(get_spec(model.target))
+    try:
+        spec = resolve_peer(model.target)
+        digests = [hashlib.sha256(p.read_bytes()).hexdigest()[:16] for p in model_paths(spec, peer_dir)]
+    except PeerError as e:
+        raise RobustnessError(str(e)) from None
+    return "peer:" + repr(spec) + ":" + ",".join(digests)
 
 
 # --------------------------------------------------------------------------------------------- evaluation
@@ -331,7 +339,7 @@ def run_study(models: Sequence[ModelRef], dataset: str, *, split: str = "test", 
     sets = set_specs(dataset, split, suffix)
     evaluator = evaluator or Evaluator(data_dir)
     cache = ResultCache(Path(out) / "cache") if out is not None else None
-    ids = {m.name: model_key(m) for m in models}
+    ids = {m.name: model_key(m, evaluator.peer_dir) for m in models}
     study = Study(dataset, sets, list(models), {m.name: {} for m in models})
     for label, spec in sets:
         source = None
