@@ -65,7 +65,7 @@ from hpe_jax.configs import PRESETS, Config, add_config_arguments, parse_overrid
 from hpe_jax.data.datasets import DatasetRef, builder_module, open_source, show_build_progress
 from hpe_jax.data.errors import DataError
 from hpe_jax.evaluate import check_export
-from hpe_jax.fsutil import check_writable, write_json_atomic
+from hpe_jax.fsutil import check_writable_dir, write_json_atomic
 from hpe_jax.locks import holder, lock_path, locked, try_locked
 from hpe_jax.lsr import (
     pretrain_config,
@@ -75,7 +75,7 @@ from hpe_jax.lsr import (
     teacher_runner,
 )
 from hpe_jax.paths import default_data_dir, default_workdir, source_checkout
-from hpe_jax.peers import PeerError, load_peer
+from hpe_jax.peers import PeerError, check_peer
 from hpe_jax.results import combined_rows, severity_levels
 from hpe_jax.train import NonFiniteLossError, Preempted, enable_compilation_cache, resolve_angle_mode
 
@@ -523,7 +523,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     if dry_run:
         out(describe_plan(sweep, preset, base, cells, root))
         return []
-    check_writable(root)
+    check_writable_dir(root)
     update_plan(sweep, preset, base, root, seeds, overrides)
     # Several hosts of one job run the same stages together: no locks between them.
     locking = jax.process_count() == 1
@@ -660,11 +660,7 @@ def check_peers(names: Sequence[str]) -> None:
     spec names; else one ``ValueError`` naming the peer and the file."""
     for name in names:
         try:
-            peer = load_peer(name)
-            for path, session in zip(peer.paths, peer.sessions):
-                outputs = {o.name for o in session.get_outputs()}
-                if peer.spec.output_name not in outputs:
-                    raise PeerError(f"{path}: no output {peer.spec.output_name!r} (has {sorted(outputs)})")
+            check_peer(name)
         except PeerError as e:
             raise ValueError(f"--peers {name}: {e}") from None
 

@@ -31,19 +31,6 @@ def atomic_directory(out_dir):
         raise
 
 
-def check_writable(directory) -> Path:
-    """``directory``, created if needed, after proving a file can be written in it; else one
-    ``PermissionError`` naming it (raised before any work, not after hours of it)."""
-    d = Path(directory)
-    try:
-        d.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=d, prefix=".write-check-"):
-            pass
-    except OSError as e:
-        raise PermissionError(f"{d}: not writable ({e.strerror or e}); choose another output directory") from None
-    return d
-
-
 def atomic_write_text(path, text: str) -> Path:
     """Write ``text`` to ``path`` through a temporary sibling and a rename: readers see the old file or
     the whole new one, never a part."""
@@ -86,19 +73,20 @@ def remove_orphan_temps(out_dir) -> list[Path]:
 
 def check_writable_dir(path) -> Path:
     """``path`` if a directory there can be written (it exists, or can be created: its nearest existing
-    ancestor is a writable directory); else ``OSError`` naming what is in the way. The probe is a
-    temporary file, removed at once: nothing is created."""
+    ancestor is a writable directory); else one ``OSError`` whose message starts with ``path`` and says
+    what is in the way. Checked before any work, not after hours of it. The probe is a temporary file,
+    removed at once: nothing is created."""
     path = Path(path)
     if path.exists() and not path.is_dir():
-        raise NotADirectoryError(errno.ENOTDIR, f"{path} exists and is not a directory")
+        raise NotADirectoryError(f"{path}: exists and is not a directory")
     probe = path
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent
     if not probe.is_dir():
-        raise NotADirectoryError(errno.ENOTDIR, f"{probe} is a file, so no directory can be made under it")
+        raise NotADirectoryError(f"{path}: {probe} is a file, so no directory can be made under it")
     try:
         with tempfile.TemporaryFile(dir=probe):
             pass
     except OSError as e:
-        raise PermissionError(errno.EACCES, f"{probe} is not writable ({e.strerror})") from None
+        raise PermissionError(f"{path}: not writable ({probe}: {e.strerror}); choose another directory") from None
     return path

@@ -26,7 +26,7 @@ from hpe_jax import checkpoint as ckpt_lib, train as train_lib
 from hpe_jax.configs import PRESETS, STUDENT_FIELDS, Config, add_config_arguments, get_config, parse_overrides
 from hpe_jax.data.datasets import show_build_progress
 from hpe_jax.evaluate import evaluate_export, format_row
-from hpe_jax.fsutil import check_writable, remove_orphan_temps
+from hpe_jax.fsutil import check_writable_dir, remove_orphan_temps
 from hpe_jax.locks import lock_path, locked
 from hpe_jax.teacher import StoreError, TeacherStore, build_store_for_dataset
 from hpe_jax.train import FitResult, NonFiniteLossError, Preempted, eval_batch_size, resolve_angle_mode, run
@@ -169,7 +169,7 @@ def main(argv=None) -> int:
     show_build_progress(not args.no_progress)
     try:
         cfg = get_config(args.preset, **parse_overrides(args.set))
-        check_writable(args.workdir)
+        check_writable_dir(args.workdir)
         out = run_two_stage(cfg, args.workdir, progress=not args.no_progress)
     except Preempted as e:
         print(f"preempted: {e}", file=sys.stderr)

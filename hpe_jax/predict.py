@@ -623,7 +623,7 @@ def _check_out_dir(out) -> None:
     try:
         check_writable_dir(out)
     except OSError as e:
-        raise UsageError(f"--out {out}: {e.strerror or e}") from None
+        raise UsageError(f"--out {e}") from None
 
 
 def main(argv=None) -> int:

@@ -40,7 +40,7 @@ from hpe_jax.configs import Config, add_config_arguments, get_config, parse_over
 from hpe_jax.data.datasets import DatasetRef, open_source, show_build_progress
 from hpe_jax.data.pipeline import ConcatSource, Loader, host_shard, normalize_images
 from hpe_jax.evaluate import evaluate_batches, format_row
-from hpe_jax.fsutil import check_writable, remove_orphan_temps
+from hpe_jax.fsutil import check_writable_dir, remove_orphan_temps
 from hpe_jax.inference import latents_and_angles
 from hpe_jax.losses import latent_loss, lsr_loss, pose_loss
 from hpe_jax.metrics_log import MetricsLog
@@ -605,7 +605,7 @@ def main(argv=None) -> int:
     show_build_progress(not args.no_progress)
     try:
         cfg = get_config(args.preset, **parse_overrides(args.set))
-        check_writable(args.workdir)
+        check_writable_dir(args.workdir)
         enable_compilation_cache()
         res = run(cfg, args.workdir, progress=not args.no_progress)
     except Preempted as e:

@@ -83,5 +83,7 @@ class Builder(sources.ReleaseBuilder):
             angles, landmarks, box = read_label(tree.read(stem + ".mat"), tree.describe(stem + ".mat"))
             image_bytes = tree.read(stem + ".jpg")
             image_rgb = self.decode(image_bytes, tree.describe(stem + ".jpg"))
+            if image_rgb is None:  # over the pixel cap: skipped, named in the build's summary
+                continue
             yield stem, sources.finish_example(config=self.builder_config, id=stem, image_bytes=image_bytes,
                                                image_rgb=image_rgb, angles=angles, face_box=box, landmarks=landmarks)

@@ -112,6 +112,19 @@ def test_jpeg_corrupt_in_the_middle_is_kept_and_counted_in_the_summary(tmp_path,
     assert len(summary) == 1 and f"1 of {len(got)} images" in summary[0] and "image_fake3.jpg" in summary[0]
 
 
+def test_an_image_over_the_pixel_cap_is_skipped_and_named_and_the_build_goes_on(tmp_path, caplog):
+    """Issue 33: a 1 kB JPEG declaring 30000 x 30000 pixels (5+ GB per decode) was kept by the builders."""
+    from tests.helpers.bombs import jpeg_declaring
+
+    manual = _broken_copy(tmp_path, "image_fake3.jpg", lambda b: jpeg_declaring(30000, 30000))
+    with caplog.at_level("WARNING"):
+        got = build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)["test"]
+    ids = {e["id"] for e in got}
+    assert "image_fake3" not in ids and len(ids) == len(list((manual / "AFLW2000").glob("*.jpg"))) - 1
+    summary = [r.getMessage() for r in caplog.records if "over the pixel cap" in r.getMessage()]
+    assert len(summary) == 1 and "skipped 1 image(s)" in summary[0] and "image_fake3.jpg" in summary[0], summary
+
+
 def test_image_without_mat_names_it(tmp_path):
     manual = _broken_copy(tmp_path, "image_fake1.jpg", lambda b: b)
     (manual / "AFLW2000" / "image_fake1.mat").unlink()

@@ -41,7 +41,7 @@ import tensorflow_datasets as tfds
 
 from hpe_jax.data import biwi, sources
 from hpe_jax.data.errors import DataError
-from hpe_jax.data.images import decode_image
+from hpe_jax.data.images import ImageTooLargeError, decode_image
 from hpe_jax.data.features import tfds_features
 
 _VERSION = "1.1.0"
@@ -142,7 +142,11 @@ class Builder(tfds.core.GeneratorBasedBuilder):
             except DataError as e:
                 raise DataError(f"{tree.describe(pose_file)}: {e}") from e
             image_bytes = tree.read(f"{frame_id}_rgb.png")
-            image_rgb = decode_image(image_bytes, tree.describe(f"{frame_id}_rgb.png"))
+            try:
+                image_rgb = decode_image(image_bytes, tree.describe(f"{frame_id}_rgb.png"))
+            except ImageTooLargeError as e:  # over the pixel cap: skipped and named, the build goes on
+                logging.warning("biwi_kinect: skipped an image over the pixel cap (not decoded): %s", e)
+                continue
             yield frame_id, sources.finish_example(config=self.builder_config, id=frame_id, image_bytes=image_bytes,
                                                    image_rgb=image_rgb, angles=biwi.hopenet_euler(pose.rotation),
                                                    face_box=box)

@@ -95,6 +95,8 @@ class Builder(sources.ReleaseBuilder):
         for row in read_labels(text, tree.describe(LABELS)):
             image_bytes = tree.read(row["file"])
             image_rgb = self.decode(image_bytes, tree.describe(row["file"]))
+            if image_rgb is None:  # over the pixel cap: skipped, named in the build's summary
+                continue
             yield row["id"], sources.finish_example(config=self.builder_config, id=row["id"],
                                                     image_bytes=image_bytes, image_rgb=image_rgb,
                                                     angles=row["angles"], face_box=row["box"])

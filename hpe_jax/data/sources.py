@@ -30,7 +30,7 @@ import tensorflow_datasets as tfds
 
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.features import make_example, tfds_features
-from hpe_jax.data.images import decode_image_noting_corruption, encode_jpeg
+from hpe_jax.data.images import ImageTooLargeError, decode_image_noting_corruption, encode_jpeg
 from hpe_jax.fsutil import atomic_directory
 from hpe_jax.occlusion import superimpose
 from hpe_jax.occlusion.library import load_library
@@ -393,9 +393,15 @@ class ReleaseBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     def _split_generators(self, dl_manager):
         return {self.SPLIT: self.reporting(self._generate_examples(self.open_tree(dl_manager)), self.SPLIT)}
 
-    def decode(self, image_bytes: bytes, where: str) -> np.ndarray:
-        """Decode one release image, noting a JPEG that decodes only with libjpeg's corruption warning."""
-        rgb, warning = decode_image_noting_corruption(image_bytes, where)
+    def decode(self, image_bytes: bytes, where: str) -> np.ndarray | None:
+        """Decode one release image, noting a JPEG that decodes only with libjpeg's corruption warning;
+        None (the example is skipped, and named in the build's summary) for an image whose header
+        declares more pixels than the cap (:class:`~hpe_jax.data.images.ImageTooLargeError`)."""
+        try:
+            rgb, warning = decode_image_noting_corruption(image_bytes, where)
+        except ImageTooLargeError as e:
+            self.__dict__.setdefault("_skipped", []).append(str(e))
+            return None
         if warning:
             self.__dict__.setdefault("_corrupt", []).append(f"{where} ({warning})")
         return rgb
@@ -405,6 +411,11 @@ class ReleaseBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
         n = 0
         for n, ex in enumerate(examples, 1):
             yield ex
+        skipped = self.__dict__.pop("_skipped", [])
+        if skipped:
+            logging.warning("%s/%s:%s: skipped %d image(s) over the pixel cap (not decoded): %s", self.name,
+                            self.builder_config.name, split, len(skipped), "; ".join(skipped[:5]) +
+                            (" ..." if len(skipped) > 5 else ""))
         corrupt = self.__dict__.pop("_corrupt", [])
         if corrupt:
             logging.warning("%s/%s:%s: %d of %d images are corrupt JPEGs that decode with libjpeg warnings "
