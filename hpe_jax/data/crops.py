@@ -18,18 +18,41 @@ BIWI is evaluated with Hopenet's BIWI rule (``datasets.BIWI``: k = 0.35, margins
 around a face box) and with its test transform ``Scale(224)`` + ``CenterCrop(224)``: the central square
 of the loosened box, side = its shorter side, so the aspect ratio is kept (:data:`DATASET_EVAL_RULES`,
 chosen by dataset name with :func:`eval_spec_for`).
+
+Geometries (``CropSpec.geometry``):
+
+* ``"squash"`` (the default and smoke presets): the box above, warped straight to a square in one
+  OpenCV warp. Kept there because their published tables and the tests' batches are made with it, and
+  the synthetic world's boxes are near-square, so squashing changes little.
+* ``"keep_aspect"`` (the paper preset): Hopenet's own pipeline, exact to torchvision's PIL transforms:
+  the loosened box cut as PIL's ``img.crop((int(x0), int(y0), int(x1), int(y1)))`` (black outside),
+  flipped / blurred (``ImageFilter.BLUR``) as Hopenet's dataset does, then ``Scale(N)`` (shorter side to
+  N, the long side ``int(N * long / short)``, PIL bilinear) and ``RandomCrop(S)`` in training
+  (``train_hopenet.py``: N = 240 for S = 224) or ``CenterCrop(S)`` at evaluation (``test_hopenet.py``:
+  N = 224; offset ``int(round((h - S) / 2))``).
+* ``"whole_image"`` (the official pre-cropped sets of OcclusionHPE, forced by :data:`OFFICIAL_RULES`
+  whatever the preset): the same Resize + crop on the whole image, no face box (``Train_Latent.py``:
+  ``Resize(240) + RandomCrop(224)``; ``Test_Latent_Datasets.ipynb``: AFLW2000 ``Resize(260) +
+  CenterCrop(224)``, BIWI ``Resize(224) + CenterCrop(224)``).
+
+The RandomCrop position is part of the draw (:class:`TrainDraw`), so an image and its clean twin get
+the very same crop.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import re
 from typing import NamedTuple
 
 import cv2
 import numpy as np
+from PIL import Image, ImageFilter
 
 TRAIN_MARGINS = (0.6, 2.0, 0.6, 0.6)  # x_min, y_min, x_max, y_max multipliers of k
 EVAL_MARGINS = (2.0, 2.0, 2.0, 0.6)
+GEOMETRIES = ("squash", "keep_aspect", "whole_image")
+HOPENET_TRAIN_RESIZE = 240 / 224  # Scale(240) before RandomCrop(224), as a multiple of the input side
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,7 +68,12 @@ class CropSpec:
         Scale + CenterCrop) instead of the whole box resized to a square.
     flip_prob: probability of a horizontal flip in training (yaw, roll negated).
     blur_prob: probability of a mild blur in training (Hopenet: 0.05, PIL BLUR).
-    shift: maximum random translation in training, as a fraction of the crop size (16 / 240).
+    shift: maximum random translation in training, as a fraction of the crop size (16 / 240); squash only.
+    geometry: ``"squash"``, ``"keep_aspect"`` or ``"whole_image"`` (module docstring).
+    train_resize: keep_aspect / whole_image: the shorter side ``Scale`` / ``Resize`` gives before the
+        RandomCrop, as a multiple of ``image_size`` (240 / 224: Hopenet's and Train_Latent.py's 240).
+    eval_resize: the same before the CenterCrop at evaluation (1: Hopenet's Scale(224); the official
+        AFLW2000 sets: 260 / 224).
     """
 
     image_size: int = 64
@@ -57,6 +85,21 @@ class CropSpec:
     flip_prob: float = 0.5
     blur_prob: float = 0.05
     shift: float = 16.0 / 240.0
+    geometry: str = "squash"
+    train_resize: float = HOPENET_TRAIN_RESIZE
+    eval_resize: float = 1.0
+
+    def __post_init__(self):
+        if self.geometry not in GEOMETRIES:
+            raise ValueError(f"crop geometry must be one of {GEOMETRIES}, got {self.geometry!r}")
+        for name in ("train_resize", "eval_resize"):
+            if not getattr(self, name) >= 1.0:
+                raise ValueError(f"{name} must be >= 1 (the crop is cut from the resized image), "
+                                 f"got {getattr(self, name)!r}")
+
+    def resize_side(self, scale: float) -> int:
+        """The shorter side ``Resize`` gives, ``scale`` times ``image_size`` (260 for 260 / 224 at 224 px)."""
+        return int(round(scale * self.image_size))
 
 
 def loosen_box(box, k: float, margins=TRAIN_MARGINS) -> np.ndarray:
@@ -81,17 +124,140 @@ def crop_resize(image: np.ndarray, box, size: int, flip: bool = False) -> np.nda
     return np.ascontiguousarray(out[:, ::-1]) if flip else out
 
 
-# Per-dataset evaluation rules (CropSpec fields), keyed by builder name.
+# ---------------------------------------------------------------------------------------------------
+# torchvision's PIL transforms (the keep_aspect and whole_image geometries), exactly.
+
+
+def pil_crop(image: np.ndarray, box) -> np.ndarray:
+    """PIL's ``img.crop((int(x0), int(y0), int(x1), int(y1)))`` of an RGB array: coordinates truncated
+    toward zero as Hopenet's ``int()``, pixels outside the image black."""
+    x0, y0, x1, y1 = (int(float(v)) for v in box)
+    h, w = image.shape[:2]
+    out = np.zeros((max(y1 - y0, 0), max(x1 - x0, 0), image.shape[2]), image.dtype)
+    sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if sx1 > sx0 and sy1 > sy0:
+        out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = image[sy0:sy1, sx0:sx1]
+    return out
+
+
+def resized_size(width: int, height: int, size: int) -> tuple[int, int]:
+    """``(width, height)`` after torchvision's ``Resize(size)`` (``_compute_resized_output_size``): the
+    shorter side becomes ``size``, the longer ``int(size * long / short)``."""
+    short, long = (width, height) if width <= height else (height, width)
+    if short == size:
+        return width, height
+    new_long = int(size * long / short)
+    return (size, new_long) if width <= height else (new_long, size)
+
+
+def resize_shorter(image: np.ndarray, size: int) -> np.ndarray:
+    """torchvision's ``Resize(size)`` (``Scale`` in Hopenet's torchvision) on a PIL image: PIL bilinear
+    (the filter torchvision asks PIL for) to :func:`resized_size`."""
+    h, w = image.shape[:2]
+    if min(h, w) < 1:
+        raise ValueError(f"cannot resize an empty {w}x{h} crop")
+    new = resized_size(w, h, size)
+    if new == (w, h):
+        return image
+    return np.asarray(Image.fromarray(np.ascontiguousarray(image)).resize(new, Image.BILINEAR))
+
+
+def centre_crop_offset(height: int, width: int, size: int) -> tuple[int, int]:
+    """``(top, left)`` of torchvision's ``CenterCrop(size)``: ``int(round((h - size) / 2.0))`` (Python's
+    round: halves to even)."""
+    return int(round((height - size) / 2.0)), int(round((width - size) / 2.0))
+
+
+def random_crop_offset(height: int, width: int, size: int, offset: tuple[float, float]) -> tuple[int, int]:
+    """``(top, left)`` of ``RandomCrop(size)`` from the draw's fractions in [0, 1): each of the
+    ``h - size + 1`` (``w - size + 1``) positions equally likely, as ``torch.randint(0, h - size + 1)``."""
+    fx, fy = offset
+    return int(fy * (height - size + 1)), int(fx * (width - size + 1))
+
+
+def cut(image: np.ndarray, top: int, left: int, size: int) -> np.ndarray:
+    if top < 0 or left < 0 or top + size > image.shape[0] or left + size > image.shape[1]:
+        raise ValueError(f"a {size}x{size} crop at ({top}, {left}) leaves the {image.shape[1]}x{image.shape[0]} image")
+    return np.ascontiguousarray(image[top:top + size, left:left + size])
+
+
+def pil_blur(image: np.ndarray) -> np.ndarray:
+    """PIL's ``ImageFilter.BLUR`` (Hopenet's 5 % training blur)."""
+    return np.asarray(Image.fromarray(np.ascontiguousarray(image)).filter(ImageFilter.BLUR))
+
+
+def resize_centre_crop(image: np.ndarray, resize: int, size: int) -> np.ndarray:
+    """``Resize(resize) + CenterCrop(size)``."""
+    scaled = resize_shorter(image, resize)
+    return cut(scaled, *centre_crop_offset(scaled.shape[0], scaled.shape[1], size), size)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Per-dataset rules (CropSpec fields), chosen by dataset name.
+
+# Evaluation rules keyed by builder name.
 BIWI_EVAL = {"eval_k": 0.35, "eval_margins": (0.6, 1.0, 0.6, 0.6), "eval_square": True}
 DATASET_EVAL_RULES = {"biwi_kinect": BIWI_EVAL}
+
+# The official pre-cropped sets of OcclusionHPE (configs ``official``, ``official_occluded``,
+# ``official_spoon_level_<k>``): the whole image, with the official transforms, whatever the preset.
+OFFICIAL_FAMILY = "official"
+OFFICIAL_RULES = {
+    # Test_Latent_Datasets.ipynb / Test_Occlusion_Dimension_Inference.ipynb: Resize(260) + CenterCrop(224),
+    # the spoon levels included.
+    "aflw2000_3d": {"geometry": "whole_image", "eval_resize": 260 / 224},
+    # The same notebooks: Resize(224) + CenterCrop(224).
+    "biwi_kinect": {"geometry": "whole_image", "eval_resize": 1.0},
+    # Train_Latent.py: Resize(240) + RandomCrop(224); no official evaluation transform (a teacher store
+    # of our own is made with Resize(240) + CenterCrop(224), the deterministic version of it).
+    "the300w_lp_occluded": {"geometry": "whole_image", "train_resize": HOPENET_TRAIN_RESIZE,
+                            "eval_resize": HOPENET_TRAIN_RESIZE},
+}
+_NAME = re.compile(r"^([^/+]+)/([^:+\[]+)")
+
+
+def _builder_configs(source_name: str) -> set[tuple[str, str]]:
+    """``{(builder, config)}`` of a source name (``builder/config:split``, parts joined by ``+``)."""
+    out = set()
+    for part in str(source_name).split("+"):
+        m = _NAME.match(part)
+        out.add((m.group(1), m.group(2)) if m else (part, ""))
+    return out
+
+
+def is_official(config: str) -> bool:
+    """Whether a config belongs to the official pre-cropped family (``official``, ``official_*``)."""
+    return config == OFFICIAL_FAMILY or config.startswith(OFFICIAL_FAMILY + "_")
+
+
+def _official_rule(parts: set[tuple[str, str]]) -> dict | None:
+    if not parts or not all(is_official(c) for _, c in parts):
+        return None
+    builders = {b for b, _ in parts}
+    return OFFICIAL_RULES.get(builders.pop()) if len(builders) == 1 else None
 
 
 def eval_spec_for(source_name: str, spec: CropSpec) -> CropSpec:
     """``spec`` with the evaluation rule of the dataset named ``source_name`` (``builder/config:split``,
-    parts joined by ``+``) when all its parts come from one builder that has a rule."""
-    builders = {part.split("/", 1)[0] for part in str(source_name).split("+")}
-    rule = DATASET_EVAL_RULES.get(builders.pop()) if len(builders) == 1 else None
+    parts joined by ``+``) when all its parts come from one builder that has a rule: the official
+    pre-cropped sets' (:data:`OFFICIAL_RULES`), else the builder's (:data:`DATASET_EVAL_RULES`)."""
+    parts = _builder_configs(source_name)
+    rule = _official_rule(parts)
+    if rule is None:
+        builders = {b for b, _ in parts}
+        rule = DATASET_EVAL_RULES.get(builders.pop()) if len(builders) == 1 else None
     return dataclasses.replace(spec, **rule) if rule else spec
+
+
+def train_spec_for(source_name: str, spec: CropSpec) -> CropSpec:
+    """``spec`` with the training rule of ``source_name``: the official sets' whole-image Resize +
+    RandomCrop (:data:`OFFICIAL_RULES`), else ``spec`` unchanged."""
+    rule = _official_rule(_builder_configs(source_name))
+    return dataclasses.replace(spec, **rule) if rule else spec
+
+
+# ---------------------------------------------------------------------------------------------------
+# Evaluation crops.
 
 
 def centre_square(box) -> np.ndarray:
@@ -103,43 +269,67 @@ def centre_square(box) -> np.ndarray:
 
 
 def eval_box(face_box, spec: CropSpec) -> np.ndarray:
-    """The region the evaluation crop shows."""
+    """The region the evaluation crop starts from (squash: the region it shows)."""
     box = loosen_box(face_box, spec.eval_k, spec.eval_margins)
-    return centre_square(box) if spec.eval_square else box
+    return centre_square(box) if spec.eval_square and spec.geometry == "squash" else box
 
 
 def eval_crop(image: np.ndarray, face_box, spec: CropSpec) -> np.ndarray:
-    """The fixed evaluation crop."""
-    return crop_resize(image, eval_box(face_box, spec), spec.image_size)
+    """The fixed evaluation crop of ``spec.geometry``."""
+    if spec.geometry == "squash":
+        return crop_resize(image, eval_box(face_box, spec), spec.image_size)
+    region = image if spec.geometry == "whole_image" else pil_crop(image, eval_box(face_box, spec))
+    return resize_centre_crop(region, spec.resize_side(spec.eval_resize), spec.image_size)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Training crops.
 
 
 class TrainDraw(NamedTuple):
     """The random choices of one training crop (drawn once, applied to an image and its clean twin)."""
 
     k: float  # Hopenet's loosening factor
-    shift: tuple[float, float]  # translation as fractions of the loosened box's width and height
+    shift: tuple[float, float]  # squash: translation as fractions of the loosened box's width and height
     flip: bool
     blur: bool
+    offset: tuple[float, float] = (0.0, 0.0)  # keep_aspect / whole_image: RandomCrop's (x, y) in [0, 1)
 
 
 def draw_train_crop(rng: np.random.Generator, spec: CropSpec) -> TrainDraw:
-    """The random choices of one training crop, in a fixed order (k, shift, flip, blur)."""
+    """The random choices of one training crop, in a fixed order (k, shift or offset, flip, blur)."""
     k = float(rng.uniform(*spec.train_k))
-    dx, dy = rng.uniform(-spec.shift, spec.shift, size=2)
+    if spec.geometry == "squash":
+        dx, dy = rng.uniform(-spec.shift, spec.shift, size=2)
+        shift, offset = (float(dx), float(dy)), (0.0, 0.0)
+    else:
+        ox, oy = rng.random(2)
+        shift, offset = (0.0, 0.0), (float(ox), float(oy))
     flip = bool(rng.random() < spec.flip_prob)
     blur = bool(rng.random() < spec.blur_prob)
-    return TrainDraw(k, (float(dx), float(dy)), flip, blur)
+    return TrainDraw(k, shift, flip, blur, offset)
 
 
 def apply_train_crop(image: np.ndarray, face_box, angles, draw: TrainDraw, spec: CropSpec):
     """The crop ``draw`` describes; returns ``(crop, angles)`` with angles flipped when the image is."""
-    box = loosen_box(face_box, draw.k, spec.train_margins)
-    w, h = box[2] - box[0], box[3] - box[1]
-    dx, dy = draw.shift[0] * w, draw.shift[1] * h
-    box = box + np.array([dx, dy, dx, dy])
-    crop = crop_resize(image, box, spec.image_size, flip=draw.flip)
-    if draw.blur:
-        crop = cv2.GaussianBlur(crop, (3, 3), 0)
+    if spec.geometry == "squash":
+        box = loosen_box(face_box, draw.k, spec.train_margins)
+        w, h = box[2] - box[0], box[3] - box[1]
+        dx, dy = draw.shift[0] * w, draw.shift[1] * h
+        box = box + np.array([dx, dy, dx, dy])
+        crop = crop_resize(image, box, spec.image_size, flip=draw.flip)
+        if draw.blur:
+            crop = cv2.GaussianBlur(crop, (3, 3), 0)
+    else:
+        # Hopenet's order: crop, flip, blur, then the transform (Scale + RandomCrop).
+        region = image if spec.geometry == "whole_image" else pil_crop(image, loosen_box(face_box, draw.k, spec.train_margins))
+        if draw.flip:
+            region = region[:, ::-1]
+        if draw.blur:
+            region = pil_blur(region)
+        scaled = resize_shorter(region, spec.resize_side(spec.train_resize))
+        top, left = random_crop_offset(scaled.shape[0], scaled.shape[1], spec.image_size, draw.offset)
+        crop = cut(scaled, top, left, spec.image_size)
     angles = np.asarray(angles, np.float32).copy()
     if draw.flip:
         angles[0], angles[2] = -angles[0], -angles[2]

@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hpe_jax.data.crops import CropSpec, apply_train_crop, draw_train_crop, eval_crop, eval_spec_for
+from hpe_jax.data.crops import CropSpec, apply_train_crop, draw_train_crop, eval_crop, eval_spec_for, train_spec_for
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 
@@ -183,6 +183,8 @@ class Loader:
     """Batches from a source.
 
     train: random Hopenet crops, flips and shuffling; else fixed evaluation crops in source order.
+    crop: the crop; the dataset's rule may change it (:func:`~hpe_jax.data.crops.eval_spec_for`,
+        :func:`~hpe_jax.data.crops.train_spec_for`: BIWI's box, the official sets' whole image).
     drop_remainder: training drops the last partial batch (fixed steps per epoch); evaluation pads it.
     teacher: optional :class:`TeacherLookup`; adds ``teacher_latent`` (looked up by id).
     clean_twin: optional source holding the clean twins (same ids); adds ``clean_image`` with the very
@@ -220,10 +222,22 @@ class Loader:
             raise DataError(f"{self.source.name}: no examples")
         if self.train and n < self.batch_size:
             raise DataError(f"{self.source.name}: {n} examples is fewer than one batch of {self.batch_size}")
-        self._eval_crop = eval_spec_for(self.source.name, self.crop)  # BIWI: Hopenet's BIWI rule
+        # The dataset's rules: BIWI's box, the official pre-cropped sets' whole-image transforms.
+        self._eval_crop = eval_spec_for(self.source.name, self.crop)
+        self._train_crop = train_spec_for(self.source.name, self.crop)
         self._twin_index = None
         if self.clean_twin is not None:
             self._twin_index = {as_str(self.clean_twin[i]["id"]): i for i in range(len(self.clean_twin))}
+
+    @property
+    def eval_spec(self) -> CropSpec:
+        """The crop evaluation batches are made with (``crop`` with the dataset's rule)."""
+        return self._eval_crop
+
+    @property
+    def train_spec(self) -> CropSpec:
+        """The crop training batches are made with (``crop`` with the dataset's rule)."""
+        return self._train_crop
 
     @property
     def steps_per_epoch(self) -> int:
@@ -242,12 +256,12 @@ class Loader:
         box = np.asarray(rec["face_box"], np.float64)
         out = {"id": ex_id, "index": index}
         if self.train:
-            draw = draw_train_crop(example_rng(self.seed, epoch, index), self.crop)
-            out["image"], out["angles"] = apply_train_crop(image, box, angles, draw, self.crop)
+            draw = draw_train_crop(example_rng(self.seed, epoch, index), self._train_crop)
+            out["image"], out["angles"] = apply_train_crop(image, box, angles, draw, self._train_crop)
             out["flipped"] = draw.flip
             if self._twin_index is not None:  # the very same crop, flip and blur
                 twin = decode_image(self._twin(ex_id, where)["image"], where)
-                out["clean_image"], _ = apply_train_crop(twin, box, angles, draw, self.crop)
+                out["clean_image"], _ = apply_train_crop(twin, box, angles, draw, self._train_crop)
         else:
             out["image"], out["angles"] = eval_crop(image, box, self._eval_crop), angles
             out["flipped"] = False
