@@ -14,16 +14,26 @@ pasted on the face box, deterministic per id) and ``spoon_level_1..6`` (the spoo
 sizes); occluded images are re-encoded as JPEG quality 95. The library is
 ``$HPE_OCCLUDER_LIBRARY`` when set, else the synthetic default library; for another library build a
 renamed config with ``hpe_jax.data.sources.with_occluder_library``.
+
+Face box, two rules: the configs above store the box of the PRESENT landmarks (FSA-Net's and the peers'
+reference); their ``<config>_hopenet_box`` twins store Hopenet's AFLW2000 box (``datasets.AFLW2000``:
+min / max over ALL ``pt2d`` entries, the -1 / 452 placeholders of missing points included), the box the
+paper preset evaluates on. A twin's occluder is pasted on the present-landmark face, so its pixels are
+those of its twin config; only the stored box differs.
+
+The official pre-cropped sets of OcclusionHPE are the configs ``official``, ``official_occluded`` and
+``official_spoon_level_1..6`` (:mod:`hpe_jax.data.official`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
 import tensorflow_datasets as tfds
 
-from hpe_jax.data import mat_labels, sources
+from hpe_jax.data import mat_labels, official, sources
 from hpe_jax.data.errors import DataError
 
 _VERSION = "1.0.0"
@@ -36,7 +46,8 @@ Download AFLW2000-3D from http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DD
 (non-commercial research licence) and put in the manual directory EITHER the official zip
 `AFLW2000-3D.zip` (read in place) OR its extracted folder `AFLW2000/` holding the 2000 pairs
 `imageNNNNN.jpg` + `imageNNNNN.mat`.
-"""
+""" + official.manual_instructions("aflw2000_3d")
+HOPENET_BOX_SUFFIX = "_hopenet_box"
 
 _CITATION = """\
 @inproceedings{zhu2016face,
@@ -46,27 +57,57 @@ _CITATION = """\
 """
 
 
-def read_label(mat_bytes: bytes, where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(angles (yaw, pitch, roll) deg, landmarks 21x2 with (-1, -1) where missing, face box)."""
+def hopenet_box(raw_landmarks) -> np.ndarray:
+    """Hopenet's AFLW2000 box (``datasets.AFLW2000``): min / max over every ``pt2d`` entry as stored,
+    the placeholders of missing points (x = -1, y often 452) included."""
+    lm = np.asarray(raw_landmarks, np.float64)
+    return np.array([lm[:, 0].min(), lm[:, 1].min(), lm[:, 0].max(), lm[:, 1].max()], np.float64)
+
+
+def read_label(mat_bytes: bytes, where: str) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """(angles (yaw, pitch, roll) deg, landmarks 21x2 with (-1, -1) where missing, face box per rule:
+    ``{"present": box of the present landmarks, "hopenet": Hopenet's box}``)."""
     mat = mat_labels.load_mat_bytes(mat_bytes, where)
     angles = mat_labels.angles_from_mat(mat, where)
     lm = mat_labels.landmarks_from_mat(mat, where)
+    boxes = {"hopenet": hopenet_box(lm)}
     missing = (lm[:, 0] <= 0) | (lm[:, 1] <= 0)
     lm[missing] = -1.0
     try:
-        box = mat_labels.landmark_box(lm)
+        boxes["present"] = mat_labels.landmark_box(lm)
     except mat_labels.LabelFileError as e:
         raise mat_labels.LabelFileError(f"{where}: {e}") from e
-    return angles, lm, box
+    return angles, lm, boxes
 
 
-class Builder(sources.ReleaseBuilder):
-    """AFLW2000-3D, split ``test``, configs clean / occluded / spoon_level_1..6."""
+@dataclasses.dataclass(eq=False)
+class AflwConfig(sources.PoseConfig):
+    """A config with its face-box rule: ``"present"`` (the present landmarks) or ``"hopenet"``."""
+
+    box_rule: str = "present"
+
+
+def hopenet_box_twin(config: sources.PoseConfig) -> AflwConfig:
+    """``config`` storing Hopenet's AFLW2000 box, named ``<config>_hopenet_box``."""
+    kw = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    kw.update(name=config.name + HOPENET_BOX_SUFFIX, box_rule="hopenet",
+              description=f"{config.description}; face_box: Hopenet's AFLW2000 box (every pt2d entry)")
+    return AflwConfig(**kw)
+
+
+def builder_configs() -> list[sources.PoseConfig]:
+    standard = sources.standard_configs(_VERSION)
+    return standard + [hopenet_box_twin(c) for c in standard] + official.official_configs("aflw2000_3d", _VERSION, "test")
+
+
+class Builder(official.OfficialSplits, sources.ReleaseBuilder):
+    """AFLW2000-3D, split ``test``, configs clean / occluded / spoon_level_1..6, their ``_hopenet_box``
+    twins and the official pre-cropped sets."""
 
     VERSION = tfds.core.Version(_VERSION)
     RELEASE_NOTES = {_VERSION: "First release: full images, pose, 21 pt2d landmarks, landmark face box."}
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
-    BUILDER_CONFIGS = sources.standard_configs(_VERSION)
+    BUILDER_CONFIGS = builder_configs()
     FOLDER, ARCHIVES, SPLIT = FOLDER, ARCHIVES, "test"
     HOMEPAGE = "http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DDFA/main.htm"
     CITATION = _CITATION
@@ -79,9 +120,11 @@ class Builder(sources.ReleaseBuilder):
             raise DataError(f"{tree.describe('')}: no imageNNNNN.jpg/.mat pairs")
         if len(stems) != NUM_EXAMPLES:
             logging.warning("%s: %d image/.mat pairs, the release has %d", tree.describe(""), len(stems), NUM_EXAMPLES)
+        rule = getattr(self.builder_config, "box_rule", "present")
         for stem in stems:
-            angles, landmarks, box = read_label(tree.read(stem + ".mat"), tree.describe(stem + ".mat"))
+            angles, landmarks, boxes = read_label(tree.read(stem + ".mat"), tree.describe(stem + ".mat"))
             image_bytes = tree.read(stem + ".jpg")
             image_rgb = self.decode(image_bytes, tree.describe(stem + ".jpg"))
             yield stem, sources.finish_example(config=self.builder_config, id=stem, image_bytes=image_bytes,
-                                               image_rgb=image_rgb, angles=angles, face_box=box, landmarks=landmarks)
+                                               image_rgb=image_rgb, angles=angles, face_box=boxes[rule], landmarks=landmarks,
+                                               occluder_box=boxes["present"])

@@ -8,10 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from data_builders.aflw2000_3d import aflw2000_3d_dataset_builder as mod
 from hpe_jax.bins import in_range_mask
-from data_builders.testing import build_and_read, load_dummy_generator, tiny_library
+from data_builders.testing import build_and_read, fabricate_official_aflw, load_dummy_generator, tiny_library
 from hpe_jax.data import mat_labels, sources
 from hpe_jax.data.errors import DataError
 
@@ -28,7 +29,9 @@ def clean(tmp_path_factory):
 
 def test_configs_and_split():
     names = [c.name for c in mod.Builder.BUILDER_CONFIGS]
-    assert names == ["clean", "occluded", "occluded_recorded"] + [f"spoon_level_{i}" for i in range(1, 7)]
+    standard = ["clean", "occluded", "occluded_recorded"] + [f"spoon_level_{i}" for i in range(1, 7)]
+    official_names = ["official", "official_occluded"] + [f"official_spoon_level_{i}" for i in range(1, 7)]
+    assert names == standard + [f"{n}_hopenet_box" for n in standard] + official_names
 
 
 def test_labels_equal_what_the_generator_wrote(clean):
@@ -133,3 +136,50 @@ def test_occluded_and_spoon_configs_keep_ids_and_labels(clean, tmp_path, monkeyp
             assert o["occluder"] in {"spoon_0", "cup_0"}  # from the library $HPE_OCCLUDER_LIBRARY names
         if config.startswith("spoon"):
             assert {o["occluder"] for o in occ} == {"spoon_0"}
+
+
+def test_hopenet_box_is_the_min_max_of_every_pt2d_entry_placeholders_included(clean, tmp_path):
+    """Hopenet's datasets.AFLW2000: x_min = min(pt2d[0, :]) etc. over the raw entries, so a missing point's
+    -1 (x) and 452 (y, when the generator wrote it) widen the box."""
+    got = build_and_read(mod.Builder, tmp_path / "tfds", "clean_hopenet_box", DUMMY)["test"]
+    assert [e["id"] for e in got] == [e["id"] for e in clean]
+    widened = 0
+    for ex, c in zip(got, clean):
+        raw = mat_labels.read_pose_mat(DUMMY / "AFLW2000" / f"{ex['id']}.mat")["landmarks"]
+        np.testing.assert_allclose(ex["face_box"], [raw[:, 0].min(), raw[:, 1].min(), raw[:, 0].max(), raw[:, 1].max()])
+        widened += not np.allclose(ex["face_box"], c["face_box"])
+        assert ex["image"] == c["image"] and np.array_equal(ex["landmarks"], c["landmarks"])
+    assert widened  # some dummy samples have missing points: the two rules differ there
+
+
+@pytest.mark.skipif(not sources.superimpose_available(), reason="superimpose not available")
+def test_hopenet_box_twin_keeps_its_twins_occluded_pixels(tmp_path, monkeypatch):
+    monkeypatch.setenv(sources.OCCLUDER_LIBRARY_ENV, str(tiny_library(tmp_path / "lib")))
+    a = build_and_read(mod.Builder, tmp_path / "a", "spoon_level_2", DUMMY)["test"]
+    b = build_and_read(mod.Builder, tmp_path / "b", "spoon_level_2_hopenet_box", DUMMY)["test"]
+    for x, y in zip(a, b):
+        assert x["image"] == y["image"] and x["occluder"] == y["occluder"]
+
+
+def test_official_configs_read_the_pre_cropped_layout(tmp_path):
+    samples = fabricate_official_aflw(tmp_path / "manual", DUMMY / "AFLW2000", n=12,
+                                      configs=["official", "official_occluded", "official_spoon_level_5"])
+    by_id = {s.id: s for s in samples}
+    for config in ("official", "official_occluded", "official_spoon_level_5"):
+        got = build_and_read(mod.Builder, tmp_path / "tfds", config, tmp_path / "manual")["test"]
+        assert sorted(by_id) == [e["id"] for e in got]
+        for ex in got:
+            s = by_id[ex["id"]]
+            assert ex["image"] == s.images[config].read_bytes()  # the release's bytes, nothing pasted
+            np.testing.assert_allclose([ex["yaw"], ex["pitch"], ex["roll"]], s.angles, atol=1e-4)
+            h, w = np.asarray(Image.open(s.images[config])).shape[:2]
+            np.testing.assert_array_equal(ex["face_box"], [0, 0, w, h])  # already a face crop: the whole image
+            assert ex["landmarks"].shape == (0, 2) and ex["occluder"] == ""
+
+
+def test_official_count_mismatch_fails_the_build_naming_both_folders(tmp_path):
+    fabricate_official_aflw(tmp_path / "manual", DUMMY / "AFLW2000", n=5, configs=["official"])
+    (tmp_path / "manual" / "AFLW2000-3D" / "AFLW2000" / "image5.mat").unlink()
+    with pytest.raises(DataError, match=r"AFLW2000_3D_Full_Faces holds 5 \.jpg images but .*AFLW2000 holds 4 \.mat labels"):
+        build_and_read(mod.Builder, tmp_path / "tfds", "official", tmp_path / "manual")
+    assert not list((tmp_path / "tfds").rglob("dataset_info.json"))

@@ -26,7 +26,11 @@ of sequences 01-05 found in the tree (the official evaluation of the LSR paper: 
 It is derived by :func:`sequence_split` from seed 0 and, so no person is on both sides, keeps the
 sequences of a person recorded twice (01/22, 02/21, 03/15, 05/18 per the release README) together.
 
-Configs: ``clean``, ``occluded``, ``spoon_level_1..6`` (see ``hpe_jax.data.sources``).
+Configs: ``clean``, ``occluded``, ``spoon_level_1..6`` (see ``hpe_jax.data.sources``). The official
+pre-cropped sets of OcclusionHPE (sequences 01-05, 3,430 frames, split ``test``) are the configs
+``official`` (``faces_biwi_wide``), ``official_occluded`` (``faces_biwi_wide_oclusion``) and
+``official_spoon_level_1..6``, paired with the natsorted ``faces_biwi/01..05/*.txt``
+(:mod:`hpe_jax.data.official`).
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import tensorflow_datasets as tfds
 
-from hpe_jax.data import biwi, sources
+from hpe_jax.data import biwi, official, sources
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.features import tfds_features
@@ -73,7 +77,7 @@ archive `kinect_head_pose_db.tgz` (extracted once into the TFDS download dir) OR
 folder `hpdb/` holding the 24 sequence folders 01..24 with `frame_XXXXX_rgb.png`,
 `frame_XXXXX_pose.txt` (+ depth.bin), `rgb.cal` and `depth.cal`. Optionally add headposeplus's
 `Biwi_Dockerface.npz` (Hopenet's face boxes) to use its boxes instead of the derived ones.
-"""
+""" + official.manual_instructions("biwi_kinect")
 
 _CITATION = """\
 @article{fanelli_IJCV,
@@ -95,7 +99,7 @@ def sequence_split(seed: int = SPLIT_SEED, num_train: int = NUM_TRAIN_SEQUENCES)
     return tuple(sorted(train)), tuple(sorted(test))
 
 
-class Builder(tfds.core.GeneratorBasedBuilder):
+class Builder(official.OfficialSplits, tfds.core.GeneratorBasedBuilder):
     """BIWI, splits test / test_01_05 / train70 / test30, configs clean / occluded[_recorded] / spoon_level_1..6."""
 
     VERSION = tfds.core.Version(_VERSION)
@@ -104,13 +108,15 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         "1.1.0": "Face-sized box (or Biwi_Dockerface.npz boxes), split test_01_05, config occluded_recorded.",
     }
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
-    BUILDER_CONFIGS = sources.standard_configs(_VERSION)
+    BUILDER_CONFIGS = sources.standard_configs(_VERSION) + official.official_configs("biwi_kinect", _VERSION, "test")
 
     def _info(self) -> tfds.core.DatasetInfo:
         return self.dataset_info_from_configs(
             features=tfds_features(), homepage="https://icu.ee.ethz.ch/research/datsets.html", citation=_CITATION)
 
     def _split_generators(self, dl_manager):
+        if isinstance(self.builder_config, official.OfficialConfig):
+            return self.official_splits(dl_manager)
         if self.builder_config.occluded and not sources.superimpose_available():
             raise DataError(f"config {self.builder_config.name!r} needs hpe_jax.occlusion.superimpose")
         manual = sources.manual_dir_of(dl_manager, self.name, MANUAL_DOWNLOAD_INSTRUCTIONS)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from data_builders.biwi_kinect import biwi_kinect_dataset_builder as mod
-from data_builders.testing import build_and_read, load_dummy_generator, tiny_library
+from data_builders.testing import build_and_read, fabricate_official_biwi, load_dummy_generator, tiny_library
 from hpe_jax.data import biwi, crops, sources
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
@@ -181,3 +181,21 @@ def test_occluded_recorded_pastes_recorded_occluders(clean, tmp_path, monkeypatc
         image = decode_image(o["image"], o["id"])
         u, v = int((x0 + x1) / 2), int(y0 + 0.75 * (y1 - y0))  # the bar's recorded place: 25-35 of 40
         assert image[v, u, 1] > 150 and image[v, u, 0] < 80, o["id"]
+
+
+def test_official_configs_read_faces_biwi_wide_with_the_notebooks_euler_angles(tmp_path):
+    """Sequences 01-05, each natsorted, concatenated; pose through the notebook's formula on the
+    transposed matrix (the fabricator writes the rotations with scipy, independently)."""
+    samples = fabricate_official_biwi(tmp_path / "manual", DUMMY / "hpdb", per_sequence=3,
+                                      configs=["official", "official_occluded", "official_spoon_level_1"])
+    assert [c.name for c in mod.Builder.BUILDER_CONFIGS][-8:] == (
+        ["official", "official_occluded"] + [f"official_spoon_level_{k}" for k in range(1, 7)])
+    by_id = {s.id: s for s in samples}
+    for config in ("official", "official_occluded", "official_spoon_level_1"):
+        splits = build_and_read(mod.Builder, tmp_path / "tfds", config, tmp_path / "manual")
+        assert list(splits) == ["test"]
+        assert sorted(by_id) == [e["id"] for e in splits["test"]]
+        for ex in splits["test"]:
+            s = by_id[ex["id"]]
+            assert ex["image"] == s.images[config].read_bytes()
+            np.testing.assert_allclose([ex["yaw"], ex["pitch"], ex["roll"]], s.angles, atol=1e-3)

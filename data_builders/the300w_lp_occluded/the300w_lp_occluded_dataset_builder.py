@@ -15,6 +15,11 @@ Configs: ``clean`` and ``occluded`` (one occluder from the occluder library per 
 face box, deterministic per id; JPEG quality 95). The library is ``$HPE_OCCLUDER_LIBRARY`` when set,
 else the synthetic default library; for another library build a renamed config with
 ``hpe_jax.data.sources.with_occluder_library``. Split ``train``.
+
+The official pre-cropped training sets of OcclusionHPE (``Train_Latent.py``) are the configs ``official``
+(``300W-LP_Full``) and ``official_occluded`` (``Data_Ocluded_300WLP_FULL_25_2``), paired with the
+natsorted ``300W_LP/{AFW,HELEN,IBUG,LFPW}/*.mat`` (:mod:`hpe_jax.data.official`); the official teacher
+latents (``Xi/*.mat``) pair with them by id (``python -m hpe_jax.teacher import-official``).
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import logging
 import numpy as np
 import tensorflow_datasets as tfds
 
-from hpe_jax.data import mat_labels, sources
+from hpe_jax.data import mat_labels, official, sources
 from hpe_jax.data.errors import DataError
 
 _VERSION = "1.0.0"
@@ -39,7 +44,7 @@ Download 300W-LP from http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DDFA/m
 `300W-LP.zip` (read in place, no extraction needed) OR its extracted folder `300W_LP/` with the subset
 folders AFW/, HELEN/, IBUG/, LFPW/ of `<name>.jpg` + `<name>.mat` pairs (the *_Flip/ and landmarks/
 folders may be present; they are not read).
-"""
+""" + official.manual_instructions("the300w_lp_occluded")
 
 _CITATION = """\
 @inproceedings{zhu2016face,
@@ -60,13 +65,14 @@ def read_label(mat_bytes: bytes, where: str) -> tuple[np.ndarray, np.ndarray, np
     return angles, lm, box
 
 
-class Builder(sources.ReleaseBuilder):
-    """300W-LP (non-flip subsets), split ``train``, configs clean / occluded."""
+class Builder(official.OfficialSplits, sources.ReleaseBuilder):
+    """300W-LP (non-flip subsets), split ``train``, configs clean / occluded and the official pre-cropped sets."""
 
     VERSION = tfds.core.Version(_VERSION)
     RELEASE_NOTES = {_VERSION: "First release: AFW, HELEN, IBUG, LFPW; full images, pose, 68 pt2d, box."}
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
-    BUILDER_CONFIGS = sources.standard_configs(_VERSION, spoon=False)
+    BUILDER_CONFIGS = (sources.standard_configs(_VERSION, spoon=False)
+                       + official.official_configs("the300w_lp_occluded", _VERSION, "train"))
     FOLDER, ARCHIVES, SPLIT = FOLDER, ARCHIVES, "train"
     HOMEPAGE = "http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DDFA/main.htm"
     CITATION = _CITATION

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from data_builders.the300w_lp_occluded import the300w_lp_occluded_dataset_builder as mod
-from data_builders.testing import build_and_read, load_dummy_generator, tiny_library
+from data_builders.testing import build_and_read, fabricate_official_300wlp, load_dummy_generator, tiny_library
 from hpe_jax.data import mat_labels, sources
 from hpe_jax.data.errors import DataError
 
@@ -28,7 +28,20 @@ def clean(tmp_path_factory):
 
 
 def test_configs():
-    assert [c.name for c in mod.Builder.BUILDER_CONFIGS] == ["clean", "occluded", "occluded_recorded"]
+    assert [c.name for c in mod.Builder.BUILDER_CONFIGS] == ["clean", "occluded", "occluded_recorded", "official",
+                                                             "official_occluded"]
+
+
+def test_official_configs_pair_the_natsorted_subsets_in_the_official_order(tmp_path):
+    samples = fabricate_official_300wlp(tmp_path / "manual", DUMMY / "300W_LP", per_subset=3)
+    by_id = {s.id: s for s in samples}
+    for config in ("official", "official_occluded"):
+        splits = build_and_read(mod.Builder, tmp_path / "tfds", config, tmp_path / "manual")
+        assert list(splits) == ["train"]
+        assert sorted(by_id) == [e["id"] for e in splits["train"]]
+        for ex in splits["train"]:
+            assert ex["image"] == by_id[ex["id"]].images[config].read_bytes()
+            np.testing.assert_allclose([ex["yaw"], ex["pitch"], ex["roll"]], by_id[ex["id"]].angles, atol=1e-4)
 
 
 def test_ids_skip_flip_and_landmarks_folders(clean):

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import tensorflow_datasets as tfds
 
+from hpe_jax.data.crops import OFFICIAL_FAMILY
 from hpe_jax.data.errors import DataError
 from hpe_jax.fsutil import remove_matching
 from hpe_jax.locks import locked
@@ -31,6 +32,9 @@ KINDS = ("occluded", "clean")  # config prefixes of the twin sets; spoon_level_<
 OCCLUDED_PLACEMENTS = ("occluded_recorded", "occluded")
 SEVERITY_LEVELS = tuple(range(1, 7))  # the paper's six spoon sizes
 _SPOON = re.compile(r"spoon_level_(\d+)")
+# Config families named ``<family>`` (clean), ``<family>_occluded`` and ``<family>_spoon_level_<k>``: the
+# official pre-cropped sets of OcclusionHPE (hpe_jax.data.official), their twins paired by id.
+FAMILIES = (OFFICIAL_FAMILY,)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,8 +71,20 @@ class DatasetRef:
         return f"{self.builder}/{self.config}:{self.split}"
 
     # -- the evaluation sets' naming scheme --------------------------------------------------------
+    @property
+    def family(self) -> str:
+        """The config's family (``"official"`` for ``official``, ``official_occluded``, ...), else ``""``."""
+        return next((f for f in FAMILIES if self.config == f or self.config.startswith(f + "_")), "")
+
     def _kind_prefix(self) -> tuple[str, int | None, str]:
         """``(kind, spoon level or None, the config's prefix of that kind)``."""
+        if self.family:  # exactly <family>, <family>_occluded, <family>_spoon_level_<k>: no suffix
+            rest = self.config[len(self.family) + 1:]
+            m = _SPOON.fullmatch(rest)
+            if m:
+                return "spoon", int(m.group(1)), self.config
+            kind = {"": "clean", "occluded": "occluded"}.get(rest, "other")
+            return kind, None, self.config if kind != "other" else ""
         m = _SPOON.match(self.config)
         if m:
             return "spoon", int(m.group(1)), m.group(0)
@@ -99,15 +115,19 @@ class DatasetRef:
         return dataclasses.replace(self, config=config)
 
     def clean_twin(self) -> "DatasetRef":
-        """The same faces without the occluder: ``occluded<s>`` / ``spoon_level_<k><s>`` -> ``clean<s>``."""
+        """The same faces without the occluder: ``occluded<s>`` / ``spoon_level_<k><s>`` -> ``clean<s>``
+        (``official_occluded`` -> ``official``)."""
         if self.kind == "other":
             raise DataError(f"{self}: not an occluded, clean or spoon-level set, so it has no clean twin")
-        return self.with_config(f"clean{self.suffix}")
+        return self.with_config(self.family or f"clean{self.suffix}")
 
     def severity_level(self, k: int) -> "DatasetRef":
-        """The spoon-level-``k`` twin: ``<kind><s>`` -> ``spoon_level_<k><s>``."""
+        """The spoon-level-``k`` twin: ``<kind><s>`` -> ``spoon_level_<k><s>`` (``official*`` ->
+        ``official_spoon_level_<k>``)."""
         if self.kind == "other":
             raise DataError(f"{self}: not an occluded, clean or spoon-level set, so it has no spoon-level twins")
+        if self.family:
+            return self.with_config(f"{self.family}_spoon_level_{int(k)}")
         return self.with_config(f"spoon_level_{int(k)}{self.suffix}")
 
     def severity_levels(self) -> tuple["DatasetRef", ...]:

@@ -329,15 +329,17 @@ def occlude(image_rgb: np.ndarray, face_box, example_id: str, config: PoseConfig
 
 def finish_example(
     *, config: PoseConfig, id: str, image_bytes: bytes, image_rgb: np.ndarray, angles, face_box,
-    landmarks=None,
+    landmarks=None, occluder_box=None,
 ) -> dict:
     """The example in the shared layout: clean keeps the bytes, occluded configs paste an occluder.
 
     ``angles``: (yaw, pitch, roll) in degrees, stored as the ``yaw`` / ``pitch`` / ``roll`` features.
+    ``occluder_box``: the face the occluder is pasted on when it is not the stored ``face_box`` (a config
+    that stores another crop reference keeps the very occluded pixels of its twin config).
     """
     yaw, pitch, roll = (float(v) for v in angles)
     if config.occluded:
-        occ = occlude(image_rgb, face_box, id, config)
+        occ = occlude(image_rgb, face_box if occluder_box is None else occluder_box, id, config)
         return make_example(id=id, image=occ.image, yaw=yaw, pitch=pitch, roll=roll, face_box=face_box,
                             landmarks=landmarks, occluded_fraction=occ.occluded_fraction, occluder=occ.occluder)
     return make_example(id=id, image=image_bytes, yaw=yaw, pitch=pitch, roll=roll, face_box=face_box,

@@ -1,0 +1,230 @@
+"""The official pre-cropped release of OcclusionHPE (Celestino et al.; links in the official repository's
+``datasets/datasets``): its folder layout, the official pairing of images with labels, and the builder
+configs that read it.
+
+The official code pairs images and labels BY POSITION: each list sorted as ``natsort.natsorted`` sorts
+it, the label folders concatenated in a fixed order (``Train_Latent.py``, ``Test_Latent_Datasets.ipynb``,
+``Test_Occlusion_Dimension_Inference.ipynb``). This module does exactly that, with :mod:`natsort` itself:
+
+* ``aflw2000_3d/official``: ``AFLW2000_3D_Full_Faces/*.jpg``; ``official_occluded``:
+  ``Data_Ocluded_AFLW2000_Full_Faces/*.jpg``; ``official_spoon_level_<k>``: ``Occlusion Level
+  Datasets/AFLW_Spoon_Level<k>/*.jpg``; all paired with ``AFLW2000-3D/AFLW2000/*.mat``.
+* ``biwi_kinect/official``: ``faces_biwi_wide/*.jpg``; ``official_occluded``: ``faces_biwi_wide_oclusion/*.jpg``;
+  ``official_spoon_level_<k>``: ``Occlusion Level Datasets/BIWI_Spoon_Level<k>/*.jpg``; all paired with
+  ``faces_biwi/01/*.txt`` + ... + ``faces_biwi/05/*.txt`` (each natsorted, in that order).
+* ``the300w_lp_occluded/official``: ``300W-LP_Full/*.jpg``; ``official_occluded``:
+  ``Data_Ocluded_300WLP_FULL_25_2/*.jpg``; both paired with ``300W_LP/AFW/*.mat`` + ``HELEN`` + ``IBUG`` +
+  ``LFPW`` (each natsorted, in that order).
+
+Every path is relative to the builder's manual directory (``$HPE_MANUAL_DIR/<builder>/``), or to one or
+two folders below it (e.g. the official repository's ``datasets/`` folder). The images are already face
+crops: no landmark box, no occluder is pasted, the bytes are kept; the pipeline applies the official
+transforms to the whole image (:data:`hpe_jax.data.crops.OFFICIAL_RULES`). The image and label counts
+must match, else one error names both folders and both counts. Example ids come from the label files
+(``image00002``, ``01/frame_00003``, ``AFW/AFW_134212_1_0``: the raw builders' ids), so the clean and
+occluded twins, the spoon levels and the official teacher latents (:mod:`hpe_jax.teacher`) pair by id.
+Angles: ``Pose_Para`` of the .mat (pitch, yaw, roll radians -> degrees); BIWI's pose.txt through the
+notebook's Euler formula on the transposed rotation (:func:`hpe_jax.data.biwi.hopenet_euler`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+from typing import Iterator
+
+import natsort
+import numpy as np
+
+from hpe_jax.data import biwi, mat_labels, sources
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.features import make_example
+from hpe_jax.data.images import decode_image
+
+IMAGE_EXT = ".jpg"
+SPOON_DIR = "Occlusion Level Datasets"
+AFLW_LABELS = ("AFLW2000-3D/AFLW2000",)
+BIWI_LABELS = tuple(f"faces_biwi/{s:02d}" for s in range(1, 6))  # the paper's BIWI test set: 01-05
+W300LP_LABELS = tuple(f"300W_LP/{s}" for s in ("AFW", "HELEN", "IBUG", "LFPW"))
+NUM_SPOON_LEVELS = 6
+SEARCH_DEPTH = 2  # the layout may sit this many folders below the manual dir (e.g. datasets/)
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """One official set: its image folder and its label folders (relative to the manual dir)."""
+
+    images: str
+    labels: tuple[str, ...]
+    label_ext: str
+
+    def describe_labels(self) -> str:
+        if len(self.labels) == 1:
+            return self.labels[0]
+        head = self.labels[0].rsplit("/", 1)[0]
+        return f"{head}/{{{','.join(l.rsplit('/', 1)[1] for l in self.labels)}}}"
+
+
+def _family(images: str, occluded: str, spoon: str, labels: tuple[str, ...], ext: str) -> dict[str, Layout]:
+    out = {"official": Layout(images, labels, ext), "official_occluded": Layout(occluded, labels, ext)}
+    for k in range(1, NUM_SPOON_LEVELS + 1):
+        out[f"official_spoon_level_{k}"] = Layout(f"{SPOON_DIR}/{spoon}{k}", labels, ext)
+    return out
+
+
+LAYOUTS: dict[str, dict[str, Layout]] = {
+    "aflw2000_3d": _family("AFLW2000_3D_Full_Faces", "Data_Ocluded_AFLW2000_Full_Faces", "AFLW_Spoon_Level",
+                           AFLW_LABELS, ".mat"),
+    "biwi_kinect": _family("faces_biwi_wide", "faces_biwi_wide_oclusion", "BIWI_Spoon_Level", BIWI_LABELS, ".txt"),
+    "the300w_lp_occluded": {"official": Layout("300W-LP_Full", W300LP_LABELS, ".mat"),
+                            "official_occluded": Layout("Data_Ocluded_300WLP_FULL_25_2", W300LP_LABELS, ".mat")},
+}
+
+
+def layout_of(builder: str, config: str) -> Layout:
+    try:
+        return LAYOUTS[builder][config]
+    except KeyError:
+        known = ", ".join(f"{b}/{c}" for b in LAYOUTS for c in LAYOUTS[b])
+        raise DataError(f"{builder}/{config}: not an official OcclusionHPE set (known: {known})") from None
+
+
+# ---------------------------------------------------------------------------------------------------
+# Builder configs.
+
+
+@dataclasses.dataclass(eq=False)
+class OfficialConfig(sources.PoseConfig):
+    """A config reading an official pre-cropped set (``layout``) into split ``official_split``; nothing
+    is pasted (``occlusion`` stays ``"none"``: the occluded sets come occluded)."""
+
+    layout: Layout | None = None
+    official_split: str = "test"
+
+
+def official_configs(builder: str, version: str, split: str) -> list[OfficialConfig]:
+    """The official configs of ``builder`` (:data:`LAYOUTS`), all in ``split``."""
+    return [OfficialConfig(name=name, version=version, layout=layout, official_split=split,
+                           description=f"official OcclusionHPE pre-cropped {layout.images}/*.jpg, labels "
+                                       f"{layout.describe_labels()}/*{layout.label_ext}, natsorted and paired by position")
+            for name, layout in LAYOUTS[builder].items()]
+
+
+def manual_instructions(builder: str) -> str:
+    """The official folders of ``builder``, for its MANUAL_DOWNLOAD_INSTRUCTIONS."""
+    lines = [f"  {name}: {layout.images}/*.jpg with {layout.describe_labels()}/*{layout.label_ext}"
+             for name, layout in LAYOUTS[builder].items()]
+    return ("For the official pre-cropped configs (links in OcclusionHPE's datasets/datasets), extract the "
+            "official zips into the manual directory (or a folder below it) keeping the official folder names:\n"
+            + "\n".join(lines) + "\n")
+
+
+# ---------------------------------------------------------------------------------------------------
+# The official pairing.
+
+
+def natural_files(folder: Path, ext: str) -> list[str]:
+    """Names of the ``*<ext>`` files of ``folder`` (extension case-insensitive, as the official code's
+    Windows glob; dot files skipped, as glob skips them), sorted by ``natsort.natsorted``."""
+    names = [p.name for p in folder.iterdir() if p.name.lower().endswith(ext) and not p.name.startswith(".")
+             and p.is_file()]
+    return natsort.natsorted(names)
+
+
+def find_folder(manual_dir: Path, rel: str, where: str) -> Path:
+    """``manual_dir/rel``, else ``manual_dir/*/rel`` or ``manual_dir/*/*/rel`` (first in sorted order)."""
+    manual_dir = Path(manual_dir)
+    for depth in range(SEARCH_DEPTH + 1):
+        hits = sorted(p for p in manual_dir.glob("/".join(["*"] * depth + [rel])) if p.is_dir())
+        if hits:
+            return hits[0]
+    raise DataError(f"{where}: no folder {rel!r} in the manual directory {manual_dir} (nor up to {SEARCH_DEPTH} "
+                    "folders below it); extract the official zip there with its folder names")
+
+
+@dataclasses.dataclass(frozen=True)
+class OfficialExample:
+    id: str
+    image: Path
+    label: Path
+
+
+def example_id(label_folder: str, name: str, several_folders: bool) -> str:
+    """The id of a label file: its stem (a trailing BIWI ``_pose`` dropped), under its folder's name when
+    the labels come from several folders (``AFW/AFW_134212_1_0``, ``01/frame_00003``)."""
+    stem = name.rsplit(".", 1)[0].removesuffix("_pose")
+    return f"{label_folder.rsplit('/', 1)[-1]}/{stem}" if several_folders else stem
+
+
+def official_pairs(manual_dir, layout: Layout, where: str) -> list[OfficialExample]:
+    """The examples of one official set, images and labels natsorted and paired by position."""
+    image_dir = find_folder(manual_dir, layout.images, where)
+    images = natural_files(image_dir, IMAGE_EXT)
+    labels: list[tuple[str, Path, str]] = []
+    label_dirs = []
+    for rel in layout.labels:
+        d = find_folder(manual_dir, rel, where)
+        label_dirs.append(d)
+        labels += [(rel, d / name, name) for name in natural_files(d, layout.label_ext)]
+    label_where = label_dirs[0] if len(label_dirs) == 1 else \
+        Path(label_dirs[0]).parent / layout.describe_labels().rsplit("/", 1)[-1]
+    if len(images) != len(labels) or not images:
+        raise DataError(f"{where}: {image_dir} holds {len(images)} {IMAGE_EXT} images but {label_where} holds "
+                        f"{len(labels)} {layout.label_ext} labels; the official code pairs them by position "
+                        "(each list natsorted), so the counts must match (and not be 0)")
+    several = len(layout.labels) > 1
+    pairs = [OfficialExample(example_id(rel, name, several), image_dir / img, path)
+             for img, (rel, path, name) in zip(images, labels)]
+    ids = [p.id for p in pairs]
+    if len(set(ids)) != len(ids):
+        raise DataError(f"{where}: duplicate label names in {label_where}")
+    return pairs
+
+
+def example_ids(manual_dir, builder: str, config: str) -> list[str]:
+    """The ids of an official set in the official order (the order of its natsorted labels)."""
+    return [p.id for p in official_pairs(manual_dir, layout_of(builder, config), f"{builder}/{config}")]
+
+
+def read_angles(label: Path) -> np.ndarray:
+    """(yaw, pitch, roll) degrees of one label file, as the official datasets.py reads it."""
+    if label.suffix.lower() == ".mat":
+        return mat_labels.angles_from_mat(mat_labels.load_mat(label), label)
+    try:
+        text = label.read_text(encoding="ascii")
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataError(f"{label}: not a readable pose file ({e})") from e
+    return biwi.hopenet_euler(biwi.parse_pose_txt(text, str(label)).rotation)
+
+
+def generate_examples(manual_dir, config: OfficialConfig, builder: str) -> Iterator[tuple[str, dict]]:
+    """``(id, example)`` of an official set in the shared layout: the release's JPEG bytes, the label's
+    angles, the whole image as the face box, no landmarks."""
+    where = f"{builder}/{config.name}"
+    pairs = official_pairs(manual_dir, config.layout, where)
+    for p in pairs:
+        try:
+            data = p.image.read_bytes()
+        except OSError as e:
+            raise DataError(f"{p.image}: cannot read ({e})") from e
+        h, w = decode_image(data, str(p.image)).shape[:2]
+        yaw, pitch, roll = (float(v) for v in read_angles(p.label))
+        yield p.id, make_example(id=p.id, image=data, yaw=yaw, pitch=pitch, roll=roll, face_box=(0, 0, w, h))
+    logging.info("%s: %d official examples from %s", where, len(pairs), manual_dir)
+
+
+class OfficialSplits:
+    """Builder mixin: an :class:`OfficialConfig` is read from the official layout in the manual dir
+    (:meth:`official_splits`), any other config by the next class's ``_split_generators`` (a builder that
+    defines its own calls :meth:`official_splits` first)."""
+
+    def official_splits(self, dl_manager):
+        cfg = self.builder_config
+        manual = sources.manual_dir_of(dl_manager, self.name, self.MANUAL_DOWNLOAD_INSTRUCTIONS)
+        return {cfg.official_split: generate_examples(manual, cfg, self.name)}
+
+    def _split_generators(self, dl_manager):
+        if isinstance(self.builder_config, OfficialConfig):
+            return self.official_splits(dl_manager)
+        return super()._split_generators(dl_manager)
