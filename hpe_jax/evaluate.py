@@ -10,6 +10,11 @@ the predicted head orientation to the true one, through the dataset's ``Pose_Par
 
 Predictions are never filtered, clipped or wrapped: only the labels decide which samples are kept, and
 the Euler error is the plain ``|pred - true|`` (a peer's yaw of 170 against a label of 90 costs 80).
+Which labels are kept is a filter of :data:`LABEL_FILTERS`: ``"standard"`` (every angle in [-99, 99)),
+``"official"`` (OcclusionHPE's ``Test_Latent_Datasets.ipynb``: every ``|angle| <= 99``; the same samples
+unless a label is exactly +99) or ``"official_spoon"``, the one-sided test of its occlusion-level
+notebook (``label > abs(99)`` drops only angles above +99, angles below -99 are kept; its severity
+table, the paper's Table 6, was computed with it).
 
 :func:`evaluate_batches` is the one evaluation loop (the trainer's cells, a pretrained teacher's row,
 this module's command); :func:`evaluate_export` runs it over a model export. CLI::
@@ -39,6 +44,29 @@ from hpe_jax.synthetic.geometry import rotation_matrix
 GEODESIC_KEYS = ("geodesic_mean", "geodesic_median")
 
 
+def official_spoon_mask(angles) -> np.ndarray:
+    """The occlusion-level notebook's filter (``Test_Occlusion_Dimension_Inference.ipynb``): a sample is
+    skipped when ``label > abs(99)``, i.e. one of its angles is above +99; angles below -99 are kept."""
+    a = np.asarray(angles, np.float64).reshape(-1, 3)
+    return np.isfinite(a).all(axis=1) & (a <= 99).all(axis=1)
+
+
+def official_mask(angles) -> np.ndarray:
+    """``Test_Latent_Datasets.ipynb``'s filter: a sample is skipped when ``abs(label) > 99`` for an angle."""
+    a = np.asarray(angles, np.float64).reshape(-1, 3)
+    return np.isfinite(a).all(axis=1) & (np.abs(a) <= 99).all(axis=1)
+
+
+LABEL_FILTERS = {"standard": in_range_mask, "official": official_mask, "official_spoon": official_spoon_mask}
+
+
+def label_mask(angles, label_filter: str = "standard") -> np.ndarray:
+    """Which samples ``label_filter`` keeps (per sample, from the true angles only)."""
+    if label_filter not in LABEL_FILTERS:
+        raise ValueError(f"label_filter must be one of {sorted(LABEL_FILTERS)}, got {label_filter!r}")
+    return LABEL_FILTERS[label_filter](angles)
+
+
 def rotation_matrices(angles) -> np.ndarray:
     """``[N, 3, 3]`` head-to-camera rotations of ``[N, 3]`` (yaw, pitch, roll) degrees (``Pose_Para``)."""
     a = np.asarray(angles, np.float64).reshape(-1, 3)
@@ -61,15 +89,16 @@ def geodesic_deg(pred, true) -> np.ndarray:
     return np.degrees(np.arctan2(np.linalg.norm(axis, axis=1) / 2.0, cos))
 
 
-def mae_metrics(pred, true, valid=None) -> dict:
+def mae_metrics(pred, true, valid=None, label_filter: str = "standard") -> dict:
     """MAE per angle and ``mean`` over samples whose three true angles are in range (and ``valid``),
-    plus ``geodesic_mean`` / ``geodesic_median`` (degrees, :func:`geodesic_deg`) over the same samples."""
+    plus ``geodesic_mean`` / ``geodesic_median`` (degrees, :func:`geodesic_deg`) over the same samples.
+    ``label_filter``: which labels count as in range (:data:`LABEL_FILTERS`)."""
     pred = np.asarray(pred, np.float64).reshape(-1, 3)
     true = np.asarray(true, np.float64).reshape(-1, 3)
     if pred.shape != true.shape:
         raise ValueError(f"predictions {pred.shape} and labels {true.shape} differ in shape")
     base = np.ones(len(true), bool) if valid is None else np.asarray(valid, bool).reshape(-1)
-    keep = base & in_range_mask(true)
+    keep = base & label_mask(true, label_filter)
     out = {"count": int(keep.sum()), "dropped": int((base & ~keep).sum())}
     if out["count"] == 0:
         raise ValueError("no in-range sample to evaluate")
@@ -98,7 +127,7 @@ def format_row(name: str, m: dict) -> str:
 
 
 def evaluate_batches(predict: Callable[[np.ndarray], np.ndarray], batches: Iterable[dict], *,
-                     gather: Callable[[np.ndarray], np.ndarray] | None = None) -> dict:
+                     gather: Callable[[np.ndarray], np.ndarray] | None = None, label_filter: str = "standard") -> dict:
     """:func:`mae_metrics` of ``predict(batch["image"]) -> [B, 3]`` degrees over evaluation batches
     (``image``, ``angles``, ``valid``: the padding of a last partial batch is not valid). ``gather``
     maps each concatenated array before scoring (several hosts: all hosts' rows)."""
@@ -110,20 +139,22 @@ def evaluate_batches(predict: Callable[[np.ndarray], np.ndarray], batches: Itera
     arrays = [np.concatenate(a) for a in (preds, trues, valids)]
     if gather is not None:
         arrays = [gather(a) for a in arrays]
-    return mae_metrics(*arrays)
+    return mae_metrics(*arrays, label_filter=label_filter)
 
 
 def evaluate_export(export, specs: Sequence[str], *, data_dir=None, max_examples: int | None = None,
                     batch_size: int = 64, num_threads: int = 0, crop: CropSpec | None = None,
-                    angle_mode: str | None = None) -> dict:
+                    angle_mode: str | None = None, label_filter: str = "standard") -> dict:
     """``{spec: metrics}`` of a model export on evaluation sets (built on first use), with the export's
-    crop and decoding unless ``crop`` / ``angle_mode`` are given."""
+    crop and decoding unless ``crop`` / ``angle_mode`` are given (each set's own rule applies on top:
+    :func:`hpe_jax.data.crops.eval_spec_for`)."""
     runner = ExportRunner(export, angle_mode=angle_mode)
     out = {}
     for spec in specs:
         loader = Loader(open_source(spec, data_dir, max_examples=max_examples), batch_size, crop or runner.crop,
                         train=False, num_threads=num_threads)
-        out[spec] = evaluate_batches(lambda images: runner.run_batched(images, batch_size)[1], loader.epoch(0))
+        out[spec] = evaluate_batches(lambda images: runner.run_batched(images, batch_size)[1], loader.epoch(0),
+                                     label_filter=label_filter)
     return out
 
 

@@ -22,9 +22,16 @@ the face, so a mirrored training crop is paired with the latent of the mirrored 
 (:mod:`hpe_jax.train`) instead runs the frozen teacher on the clean twin under the very same augmented
 crop inside the train step.
 
+The official teacher latents of OcclusionHPE (``Xi/*.mat``, one ``Xi_values`` 1 x 2048 vector per
+training image) are imported as a store too: natsorted and paired by position with the natsorted labels
+of the official training set, as ``Train_Latent.py`` pairs them (:func:`import_official`). Its
+manifest's preprocessing is ``{"crop": "official_xi", ...}``: it serves only a student trained as
+``Train_Latent.py`` trains (:meth:`TeacherStore.check_official_student`).
+
 CLI::
 
     python -m hpe_jax.teacher build --checkpoint CKPT --dataset NAME/CONFIG --split train --out DIR
+    python -m hpe_jax.teacher import-official XI_DIR --dataset the300w_lp_occluded/official:train --out DIR
     python -m hpe_jax.teacher info DIR
 """
 
@@ -41,7 +48,9 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.data.datasets import open_source
+from hpe_jax.data import mat_labels, official
+from hpe_jax.data.crops import CropSpec, OFFICIAL_FAMILY
+from hpe_jax.data.datasets import DatasetRef, builder_module, manual_dir_for, open_source
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.fsutil import atomic_directory
 from hpe_jax.inference import ExportRunner
@@ -49,6 +58,10 @@ from hpe_jax.inference import ExportRunner
 FORMAT = "hpe_jax.teacher_store"
 VERSION = 1
 DTYPES = ("float32", "float16")
+OFFICIAL_XI_CROP = "official_xi"  # preprocessing["crop"] of an imported official store
+OFFICIAL_XI_KEY = "Xi_values"  # utils.get_xi_from_mat: mat["Xi_values"][0]
+OFFICIAL_XI_DIM = 2048  # LantentNet's latent: ResNet-50's pooled features
+OFFICIAL_IMAGE_SIZE = 224  # Train_Latent.py: Resize(240) + RandomCrop(224)
 
 
 class StoreError(ValueError):
@@ -95,9 +108,21 @@ def dataset_spec_of(info: dict) -> str:
     return info.get("spec") or f"{info.get('name')}/{info.get('config')}:{info.get('split')}"
 
 
-def preprocessing_of(image_size: int, eval_k: float, eval_margins) -> dict:
-    return {"crop": "eval", "image_size": int(image_size), "eval_k": float(eval_k),
-            "eval_margins": [float(m) for m in eval_margins], "normalisation": "imagenet"}
+def preprocessing_of(image_size: int, eval_k: float, eval_margins, *, geometry: str = "squash",
+                     eval_resize: float = 1.0) -> dict:
+    """The crop a store's latents were made with (squash: the fields of every store so far; other
+    geometries add theirs, so a store of another geometry never matches)."""
+    out = {"crop": "eval", "image_size": int(image_size), "eval_k": float(eval_k),
+           "eval_margins": [float(m) for m in eval_margins], "normalisation": "imagenet"}
+    if geometry != "squash":
+        out.update(geometry=geometry, eval_resize=float(eval_resize))
+    return out
+
+
+def preprocessing_of_spec(spec: CropSpec) -> dict:
+    """:func:`preprocessing_of` a resolved evaluation crop (``Loader.eval_spec``, ``crops.eval_spec_for``)."""
+    return preprocessing_of(spec.image_size, spec.eval_k, spec.eval_margins, geometry=spec.geometry,
+                            eval_resize=spec.eval_resize)
 
 
 class TeacherStore:
@@ -216,7 +241,9 @@ class TeacherStore:
             raise StoreError(f"{self.path}: store latents are {self.dim}-d but the student's latent is "
                              f"{latent_dim}-d (teacher and student must have the same backbone width)")
         if preprocessing is not None:
-            diffs = {k: (m["preprocessing"].get(k), v) for k, v in preprocessing.items() if m["preprocessing"].get(k) != v}
+            keys = sorted(set(preprocessing) | set(m["preprocessing"]))  # a field only one side has differs too
+            diffs = {k: (m["preprocessing"].get(k), preprocessing.get(k)) for k in keys
+                     if m["preprocessing"].get(k) != preprocessing.get(k)}
             if diffs:
                 raise StoreError(f"{self.path}: built with other preprocessing: " +
                                  ", ".join(f"{k} store={a!r} student={b!r}" for k, (a, b) in diffs.items()))
@@ -228,6 +255,35 @@ class TeacherStore:
                              f"is version {dataset_version}: rebuild the store")
 
 
+    @property
+    def is_official(self) -> bool:
+        """Whether this store holds the imported official teacher latents (:func:`import_official`)."""
+        return self.manifest["preprocessing"].get("crop") == OFFICIAL_XI_CROP
+
+    def check_official_student(self, *, train_sets, image_size: int, flip_prob: float, blur_prob: float,
+                               geometry: str) -> None:
+        """Raise :class:`StoreError` unless the student trains as ``Train_Latent.py`` does: on the official
+        pre-cropped images of the store's builder (``geometry`` "whole_image": Resize(240) +
+        RandomCrop(224)), at 224 px, without flips or blur; the error lists every difference."""
+        builder = self.manifest["dataset"]["name"]
+        refs = [DatasetRef.try_parse(str(t)) for t in train_sets]
+        problems = []
+        if not refs or any(r is None or r.builder != builder or r.family != OFFICIAL_FAMILY for r in refs):
+            problems.append(f"train_sets={','.join(map(str, train_sets))} (must be {builder}/{OFFICIAL_FAMILY}_occluded:"
+                            f"{self.manifest['dataset'].get('split')}, whose images the latents pair with by id)")
+        if geometry != "whole_image":
+            problems.append(f"crop {geometry!r} (must be the official sets' whole-image Resize + RandomCrop)")
+        if int(image_size) != OFFICIAL_IMAGE_SIZE:
+            problems.append(f"image_size={image_size} (must be {OFFICIAL_IMAGE_SIZE})")
+        if flip_prob:
+            problems.append(f"flip_prob={flip_prob} (must be 0: the official training has no flips)")
+        if blur_prob:
+            problems.append(f"blur_prob={blur_prob} (must be 0: the official training has no blur)")
+        if problems:
+            raise StoreError(f"{self.path}: holds the official OcclusionHPE teacher latents, which serve only a "
+                             f"student trained as Train_Latent.py; this student has " + "; ".join(problems))
+
+
 def _load_latents(f: Path) -> np.ndarray:
     try:
         return np.load(f, mmap_mode="r")
@@ -235,19 +291,35 @@ def _load_latents(f: Path) -> np.ndarray:
         raise StoreError(f"{f}: truncated or damaged ({e}); rebuild the store") from None
 
 
-def build_store(checkpoint, source, out_dir, *, batch_size: int = 64, dtype: str = "float32",
-                dataset_info: dict | None = None, overwrite: bool = False, progress: bool = True,
-                num_threads: int = 0, mirrored: bool = False) -> TeacherStore:
-    """Run the teacher export ``checkpoint`` over ``source`` (a clean split) and write a store
-    (``mirrored``: also the latents of the mirrored crops)."""
+def _check_out(out_dir, dtype: str, overwrite: bool) -> Path:
     if dtype not in DTYPES:
         raise StoreError(f"dtype must be one of {DTYPES}, got {dtype!r}")
     out_dir = Path(out_dir)
-    if out_dir.exists():
-        if not overwrite:
-            raise StoreError(f"{out_dir} exists (pass --overwrite to replace it)")
+    if out_dir.exists() and not overwrite:
+        raise StoreError(f"{out_dir} exists (pass --overwrite to replace it)")
+    return out_dir
+
+
+def _write_manifest(tmp: Path, *, teacher: dict, dataset: dict, preprocessing: dict, dim: int, dtype: str, count: int,
+                    mirrored: bool) -> None:
+    """``manifest.json`` of the store files already in ``tmp`` (their checksums included)."""
+    manifest = {
+        "format": FORMAT, "version": VERSION, "teacher": teacher, "dataset": dataset, "preprocessing": preprocessing,
+        "dim": int(dim), "dtype": dtype, "count": int(count), "mirrored": bool(mirrored),
+        "checksum": _sha256_files(tmp / "latents.npy", tmp / "ids.json"), "files": _file_checksums(tmp),
+    }
+    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
+
+
+def build_store(checkpoint, source, out_dir, *, batch_size: int = 64, dtype: str = "float32",
+                dataset_info: dict | None = None, overwrite: bool = False, progress: bool = True,
+                num_threads: int = 0, mirrored: bool = False, crop: CropSpec | None = None) -> TeacherStore:
+    """Run the teacher export ``checkpoint`` over ``source`` (a clean split) and write a store
+    (``mirrored``: also the latents of the mirrored crops). ``crop``: the students' crop (its evaluation
+    crop, with the dataset's rule, makes the latents); default the export's."""
+    out_dir = _check_out(out_dir, dtype, overwrite)
     runner = ExportRunner(checkpoint)
-    meta, crop = runner.meta, runner.crop
+    meta, crop = runner.meta, crop or runner.crop
     # The loader pads the last batch: one batch shape, one compilation.
     loader = Loader(source, batch_size, crop, train=False, num_threads=num_threads)
     n, dim = len(source), runner.latent_dim
@@ -274,15 +346,10 @@ def build_store(checkpoint, source, out_dir, *, batch_size: int = 64, dtype: str
             raise StoreError(f"teacher store: wrote {seen} of {n} rows")
         (tmp / "ids.json").write_text(json.dumps(ids))
         info = dataset_info or {"name": getattr(source, "name", "unknown"), "config": "", "version": "", "split": ""}
-        manifest = {
-            "format": FORMAT, "version": VERSION,
-            "teacher": {"path": str(Path(checkpoint).absolute()), "fingerprint": ckpt_lib.fingerprint(checkpoint),
-                        "depth": meta["depth"], "angle_mode": meta.get("angle_mode")},
-            "dataset": info, "preprocessing": preprocessing_of(crop.image_size, crop.eval_k, crop.eval_margins),
-            "dim": dim, "dtype": dtype, "count": n, "mirrored": bool(mirrored), "checksum": _sha256_files(tmp / "latents.npy", tmp / "ids.json"),
-            "files": _file_checksums(tmp),
-        }
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
+        teacher = {"path": str(Path(checkpoint).absolute()), "fingerprint": ckpt_lib.fingerprint(checkpoint),
+                   "depth": meta["depth"], "angle_mode": meta.get("angle_mode")}
+        _write_manifest(tmp, teacher=teacher, dataset=info, preprocessing=preprocessing_of_spec(loader.eval_spec),
+                        dim=dim, dtype=dtype, count=n, mirrored=mirrored)
     return TeacherStore.open(out_dir)
 
 
@@ -294,6 +361,70 @@ def build_store_for_dataset(checkpoint, dataset: str, out_dir, *, data_dir=None,
     if max_examples is not None:
         info["max_examples"] = int(max_examples)
     return build_store(checkpoint, src, out_dir, dataset_info=info, **kw)
+
+
+def read_official_xi(path: Path) -> np.ndarray:
+    """The latent of one official ``Xi/*.mat`` (``mat["Xi_values"][0]``, as utils.get_xi_from_mat), float32."""
+    mat = mat_labels.load_mat(path)
+    if OFFICIAL_XI_KEY not in mat:
+        raise StoreError(f"{path}: no {OFFICIAL_XI_KEY!r} field (keys: {sorted(k for k in mat if not k.startswith('__'))})")
+    xi = np.asarray(mat[OFFICIAL_XI_KEY], np.float64)
+    if xi.ndim != 2 or xi.shape[0] != 1 or xi.shape[1] != OFFICIAL_XI_DIM:
+        raise StoreError(f"{path}: {OFFICIAL_XI_KEY!r} has shape {xi.shape}, expected (1, {OFFICIAL_XI_DIM}) "
+                         f"(the official latent size)")
+    if not np.all(np.isfinite(xi)):
+        raise StoreError(f"{path}: {OFFICIAL_XI_KEY!r} has non-finite values")
+    return xi[0].astype(np.float32)
+
+
+def import_official(xi_dir, dataset: str, out_dir, *, manual_dir=None, dtype: str = "float32", overwrite: bool = False,
+                    progress: bool = True) -> TeacherStore:
+    """The official teacher latents (``xi_dir/*.mat``) as a verified store for ``dataset`` (an official clean
+    training set, e.g. ``the300w_lp_occluded/official:train``): the latent files natsorted and paired by
+    position with the set's natsorted labels (``Train_Latent.py``), so row ``i`` gets the id of label ``i``.
+    Checks the count (one error naming both folders) and the latent size (2048); the manifest names the
+    origin. ``manual_dir``: the builder's manual dir (default ``$HPE_MANUAL_DIR/<builder>``)."""
+    out_dir = _check_out(out_dir, dtype, overwrite)
+    ref = DatasetRef.parse(dataset)
+    if ref.family != OFFICIAL_FAMILY or ref.kind != "clean" or ref.builder not in official.LAYOUTS:
+        raise StoreError(f"{ref}: the official latents are the teacher's of the clean official training images: "
+                         f"pass --dataset the300w_lp_occluded/{OFFICIAL_FAMILY}:train")
+    builder = builder_module(ref.builder).Builder
+    split = next(c.official_split for c in builder.BUILDER_CONFIGS if c.name == ref.config)
+    if ref.split != split:
+        raise StoreError(f"{ref}: the official set {ref.tfds_name} has the split {split!r}, not {ref.split!r}")
+    manual = Path(manual_dir) if manual_dir else manual_dir_for(ref.builder)
+    if manual is None:
+        raise StoreError(f"{ref}: no manual directory: pass --manual-dir or put the official folders in "
+                         f"$HPE_MANUAL_DIR/{ref.builder}/")
+    ids = official.example_ids(manual, ref.builder, ref.config)
+    xi_dir = Path(xi_dir)
+    if not xi_dir.is_dir():
+        raise StoreError(f"{xi_dir}: no such folder (the official Xi/ folder of *.mat latents)")
+    files = official.natural_files(xi_dir, ".mat")
+    if len(files) != len(ids):
+        layout = official.layout_of(ref.builder, ref.config)
+        raise StoreError(f"{xi_dir} holds {len(files)} .mat latents but {manual}/{layout.describe_labels()} holds "
+                         f"{len(ids)} labels of {ref.tfds_name}; the official code pairs them by position, so the "
+                         "counts must match")
+    with atomic_directory(out_dir) as tmp:
+        table = np.lib.format.open_memmap(tmp / "latents.npy", mode="w+", dtype=np.dtype(dtype),
+                                          shape=(len(files), OFFICIAL_XI_DIM))
+        for row, name in enumerate(tqdm(files, desc="official latents", disable=not progress)):
+            table[row] = read_official_xi(xi_dir / name)
+        table.flush()
+        del table
+        (tmp / "ids.json").write_text(json.dumps(ids))
+        teacher = {"origin": "OcclusionHPE official Xi (the authors' teacher latents)", "path": str(xi_dir.absolute()),
+                   "fingerprint": None, "depth": 50, "angle_mode": None}
+        info = {"name": ref.builder, "config": ref.config, "version": str(builder.VERSION), "split": ref.split,
+                "spec": str(ref)}
+        preprocessing = {"crop": OFFICIAL_XI_CROP, "image_size": OFFICIAL_IMAGE_SIZE, "normalisation": "imagenet",
+                         "pairing": f"natsorted {xi_dir.name}/*.mat by position with the natsorted labels of "
+                                    f"{ref.tfds_name} (Train_Latent.py)"}
+        _write_manifest(tmp, teacher=teacher, dataset=info, preprocessing=preprocessing, dim=OFFICIAL_XI_DIM,
+                        dtype=dtype, count=len(ids), mirrored=False)
+    return TeacherStore.open(out_dir)
 
 
 def main(argv=None) -> int:
@@ -311,6 +442,14 @@ def main(argv=None) -> int:
     b.add_argument("--overwrite", action="store_true")
     b.add_argument("--mirrored", action="store_true",
                    help="also store the latents of the mirrored crops (students trained with flips need them)")
+    o = sub.add_parser("import-official", help="import OcclusionHPE's official teacher latents (Xi/*.mat) as a store")
+    o.add_argument("xi_dir", help="the official Xi/ folder (one Xi_values 1 x 2048 .mat per training image)")
+    o.add_argument("--dataset", required=True, help="the official clean training set, the300w_lp_occluded/official:train")
+    o.add_argument("--out", required=True)
+    o.add_argument("--manual-dir", default=None, help="the builder's manual dir (default $HPE_MANUAL_DIR/<builder>)")
+    o.add_argument("--dtype", default="float32", choices=DTYPES)
+    o.add_argument("--overwrite", action="store_true")
+    o.add_argument("--no-progress", action="store_true")
     i = sub.add_parser("info", help="print a store's manifest (and verify its checksum)")
     i.add_argument("store")
     args = p.parse_args(argv)
@@ -322,6 +461,11 @@ def main(argv=None) -> int:
                                             batch_size=args.batch_size, overwrite=args.overwrite,
                                             mirrored=args.mirrored)
             print(f"wrote {len(store)} x {store.dim} {store.manifest['dtype']} latents of {store.dataset_str()} to {store.path}")
+        elif args.cmd == "import-official":
+            store = import_official(args.xi_dir, args.dataset, args.out, manual_dir=args.manual_dir, dtype=args.dtype,
+                                    overwrite=args.overwrite, progress=not args.no_progress)
+            print(f"imported {len(store)} x {store.dim} official latents of {store.dataset_str()} to {store.path} "
+                  "(verified)")
         else:
             store = TeacherStore.open(args.store, verify=True)
             print(json.dumps(store.manifest, indent=1, sort_keys=True))

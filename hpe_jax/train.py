@@ -35,6 +35,7 @@ from tqdm.auto import tqdm
 
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides, result_key
+from hpe_jax.data.crops import eval_spec_for, train_spec_for
 from hpe_jax.data.datasets import DatasetRef, open_source, show_build_progress
 from hpe_jax.data.pipeline import ConcatSource, Loader, host_shard, normalize_images
 from hpe_jax.evaluate import evaluate_batches, format_row
@@ -43,7 +44,7 @@ from hpe_jax.inference import latents_and_angles
 from hpe_jax.losses import latent_loss, lsr_loss, pose_loss
 from hpe_jax.model import DTYPES, HeadPoseResNet, bn_use_for, create_model
 from hpe_jax.paths import default_workdir
-from hpe_jax.teacher import StoreError, TeacherStore, preprocessing_of
+from hpe_jax.teacher import StoreError, TeacherStore, preprocessing_of_spec
 
 
 class NonFiniteLossError(RuntimeError):
@@ -541,7 +542,10 @@ def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, L
 def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
     """The store of ``cfg.teacher_store``, verified and checked against the student and its training data:
     built from ``cfg.clean_train_set`` (the clean twin of the training set), by the student's teacher,
-    with as many examples as the training set, on the same crop."""
+    with as many examples as the training set, on the same crop. An imported official store (the
+    authors' ``Xi``, :func:`hpe_jax.teacher.import_official`) has no teacher export and its own crop: it
+    serves a student trained as ``Train_Latent.py`` (official 300W-LP sets, whole-image Resize(240) +
+    RandomCrop(224), no flip, no blur) and is refused for any other, naming what differs."""
     if not cfg.teacher_store:
         raise ValueError("beta > 0 in store mode needs teacher_store (build one with python -m hpe_jax.teacher build)")
     ref = DatasetRef.try_parse(cfg.train_sets[0])
@@ -555,14 +559,18 @@ def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
         first = first.parts[0]
     info = getattr(getattr(first, "base", first), "builder_info", None) or {}
     teacher = getattr(cfg, "teacher_checkpoint", None) or cfg.init_checkpoint
+    if store.is_official:  # the authors' latents: no teacher export to match, the official crop
+        store.check_official_student(train_sets=cfg.train_sets, image_size=cfg.image_size, flip_prob=cfg.flip_prob,
+                                     blur_prob=cfg.blur_prob,
+                                     geometry=train_spec_for("+".join(cfg.train_sets), cfg.crop_spec()).geometry)
     store.check_compatible(
         latent_dim=latent_dim,
-        preprocessing=preprocessing_of(cfg.image_size, cfg.eval_k, cfg.crop_spec().eval_margins),
+        preprocessing=None if store.is_official else preprocessing_of_spec(eval_spec_for(cfg.clean_train_set, cfg.crop_spec())),
         dataset_name=DatasetRef.parse(cfg.train_sets[0]).builder,
         dataset_version=info.get("version"),
         dataset_spec=cfg.clean_train_set,
         count=len(first) if first is not None else None,
-        teacher_fingerprint=ckpt_lib.fingerprint(teacher) if teacher else None,
+        teacher_fingerprint=ckpt_lib.fingerprint(teacher) if teacher and not store.is_official else None,
         mirrored=cfg.flip_prob > 0,
     )
     return store

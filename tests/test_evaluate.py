@@ -70,3 +70,14 @@ def test_mae_metrics_geodesic_on_the_kept_samples_and_keys_kept():
     # The combined row averages the geodesic figures too.
     c = combined_average(m, mae_metrics(true[6:], true[6:]))
     assert c["geodesic_mean"] == pytest.approx(m["geodesic_mean"] / 2, abs=1e-6)
+
+
+def test_label_filters_standard_official_and_the_occlusion_level_notebooks_one_sided():
+    true = np.array([[10, 20, 30], [99.0, 0, 0], [-99.0, 0, 0], [-120, 0, 0], [0, 0, 130], [0, -99.5, 0]], float)
+    pred = np.zeros_like(true)
+    counts = {f: mae_metrics(pred, true, label_filter=f)["count"] for f in ("standard", "official", "official_spoon")}
+    # standard [-99, 99); official |a| <= 99; official_spoon: a <= 99 (below -99 kept, as `label > abs(99)`).
+    assert counts == {"standard": 2, "official": 3, "official_spoon": 5}
+    assert mae_metrics(pred, true, label_filter="official_spoon")["yaw"] == pytest.approx((10 + 99 + 99 + 120 + 0) / 5)
+    with pytest.raises(ValueError, match="label_filter must be one of"):
+        mae_metrics(pred, true, label_filter="nope")

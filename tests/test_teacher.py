@@ -2,17 +2,22 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+import scipy.io
 
+from data_builders.testing import fabricate_official_300wlp, write_official_xi
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import get_config
 from hpe_jax.data.pipeline import ArraySource
 from hpe_jax.teacher import StoreError, TeacherStore, build_store, main as teacher_main, preprocessing_of
 from hpe_jax.train import Trainer, model_meta
 from tests.helpers.toy_data import toy_examples
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
@@ -256,3 +261,57 @@ def test_sweep_rebuilds_a_damaged_store_and_removes_orphan_temporaries(two_stage
     assert len(TeacherStore.open(copy)) == len(TeacherStore.open(store_dir)) == len(store)
     assert not (tmp_path / ".teacher_store.tmp-killed").exists()
     assert ensure_store(base, teacher.export, copy, progress=False, out=lines.append).path == copy and len(lines) == 1
+
+
+# ---------------------------------------------------------------------------------------------------
+# The official teacher latents (Xi/*.mat) imported as a store.
+
+W300_DUMMY = REPO / "data_builders" / "the300w_lp_occluded" / "dummy_data" / "300W_LP"
+
+
+@pytest.fixture(scope="module")
+def official_tree(tmp_path_factory):
+    root = tmp_path_factory.mktemp("official")
+    manual = root / "the300w_lp_occluded"
+    samples = fabricate_official_300wlp(manual, W300_DUMMY, per_subset=3)
+    xi = write_official_xi(root / "Xi", len(samples), seed=4)
+    return root, manual, samples, xi
+
+
+def import_official_cli(xi_dir, manual, out, dataset="the300w_lp_occluded/official:train"):
+    return teacher_main(["import-official", str(xi_dir), "--dataset", dataset, "--out", str(out),
+                         "--manual-dir", str(manual), "--no-progress"])
+
+
+def test_import_official_pairs_the_natsorted_latents_with_the_natsorted_labels(official_tree, tmp_path, capsys):
+    root, manual, samples, xi = official_tree
+    assert import_official_cli(root / "Xi", manual, tmp_path / "store") == 0
+    assert "imported 12 x 2048 official latents" in capsys.readouterr().out
+    store = TeacherStore.open(tmp_path / "store", verify=True)
+    # Train_Latent.py: Xi_path[i] (xi1, xi2, ..., xi10: natural order) goes with pose_path[i] (AFW, HELEN, IBUG,
+    # LFPW, each natsorted): the id of label i.
+    assert store.ids == [s.id for s in samples]
+    np.testing.assert_array_equal(store.lookup([samples[10].id, samples[1].id]), xi[[10, 1]])
+    m = store.manifest
+    assert m["preprocessing"]["crop"] == "official_xi" and m["mirrored"] is False and store.is_official
+    assert m["dataset"]["spec"] == "the300w_lp_occluded/official:train" and m["dataset"]["version"] == "1.0.0"
+    assert "official Xi" in m["teacher"]["origin"] and m["teacher"]["path"] == str((root / "Xi").absolute())
+
+
+def test_import_official_checks_count_size_and_dataset_leaving_nothing(official_tree, tmp_path, capsys):
+    root, manual, samples, _ = official_tree
+    few = tmp_path / "Xi_few"
+    shutil.copytree(root / "Xi", few)
+    (few / "xi7.mat").unlink()
+    assert import_official_cli(few, manual, tmp_path / "s1") == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err
+    assert f"{few} holds 11 .mat latents" in err and "300W_LP/{AFW,HELEN,IBUG,LFPW} holds 12 labels" in err
+    small = tmp_path / "Xi_small"
+    shutil.copytree(root / "Xi", small)
+    scipy.io.savemat(small / "xi3.mat", {"Xi_values": np.zeros((1, 512))})
+    assert import_official_cli(small, manual, tmp_path / "s2") == 2
+    assert "xi3.mat: 'Xi_values' has shape (1, 512), expected (1, 2048)" in capsys.readouterr().err
+    assert import_official_cli(root / "Xi", manual, tmp_path / "s3", "the300w_lp_occluded/official_occluded:train") == 2
+    assert "clean official training images" in capsys.readouterr().err
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith((".s", "s"))]  # nothing half-written

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -12,10 +13,14 @@ import jax
 import numpy as np
 import pytest
 
+from data_builders.testing import fabricate_official_300wlp, write_official_xi
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import get_config
+from hpe_jax.data.datasets import DatasetRef, ensure_built
 from hpe_jax.data.pipeline import ArraySource, Loader
-from hpe_jax.train import NonFiniteLossError, Trainer, fit, make_optimizer, model_meta, param_group
+from hpe_jax.teacher import StoreError, import_official
+from hpe_jax.train import (NonFiniteLossError, Trainer, fit, make_optimizer, make_train_loader, model_meta,
+                           open_teacher_store, param_group, run)
 from tests.helpers.toy_data import toy_examples
 
 REPO = Path(__file__).resolve().parent.parent
@@ -394,3 +399,63 @@ def test_every_cell_of_a_sweep_trains_on_bit_identical_batches(smoke_teacher, tm
         for a, b in zip(ref, batches):
             for k in ("image", "angles", "id", "flipped"):
                 np.testing.assert_array_equal(a[k], b[k], err_msg=f"{sweep_name}: {name} vs {first}: {k}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Training as Train_Latent.py on the official 300W-LP layout, regressing the imported official latents.
+
+
+@pytest.fixture(scope="module")
+def official_training(module_tmp):
+    """A fabricated official 300W-LP tree (8 faces), its official latents imported as a store, both
+    official sets built, and the config of a ResNet-50 / 224 px student trained as Train_Latent.py."""
+    root = module_tmp / "official"
+    manual = root / "manual" / "the300w_lp_occluded"
+    samples = fabricate_official_300wlp(manual, REPO / "data_builders" / "the300w_lp_occluded" / "dummy_data" / "300W_LP",
+                                        per_subset=2)
+    xi = write_official_xi(root / "Xi", len(samples), seed=1)
+    store = import_official(root / "Xi", "the300w_lp_occluded/official:train", root / "store", manual_dir=manual,
+                            progress=False)
+    for config in ("official", "official_occluded"):
+        ensure_built(DatasetRef("the300w_lp_occluded", config, "train"), root / "tfds", manual_dir=manual)
+    cfg = get_config("smoke", depth=50, image_size=224, batch_size=4, beta=0.999, teacher_store=str(store.path),
+                     flip_prob=0.0, blur_prob=0.0, data_dir=str(root / "tfds"),
+                     train_sets=("the300w_lp_occluded/official_occluded:train",),
+                     clean_train_set="the300w_lp_occluded/official:train",
+                     eval_sets=("the300w_lp_occluded/official_occluded:train",), max_eval_examples=4)
+    return root, samples, xi, cfg
+
+
+def test_the_official_store_feeds_each_training_crop_its_own_latent(official_training):
+    root, samples, xi, cfg = official_training
+    loader = make_train_loader(cfg)
+    loader.teacher = open_teacher_store(cfg, 2048, loader.source)
+    assert loader.train_spec.geometry == "whole_image"  # Resize(240) + RandomCrop(224), whatever the preset
+    row = {s.id: k for k, s in enumerate(samples)}
+    batch = next(loader.epoch(0))
+    assert batch["image"].shape == (4, 224, 224, 3) and not batch["flipped"].any()
+    np.testing.assert_array_equal(batch["teacher_latent"], xi[[row[i] for i in batch["id"]]])
+
+
+@pytest.mark.parametrize("overrides, needle", [
+    ({"flip_prob": 0.5}, "flip_prob=0.5 (must be 0"),
+    ({"blur_prob": 0.05}, "blur_prob=0.05 (must be 0"),
+    ({"image_size": 32}, "image_size=32 (must be 224)"),
+])
+def test_the_official_store_refuses_a_student_not_trained_as_train_latent(official_training, overrides, needle):
+    _, _, _, cfg = official_training
+    with pytest.raises(StoreError, match=re.escape(needle)) as e:
+        open_teacher_store(cfg.replace(**overrides), 2048)
+    assert "serve only a student trained as Train_Latent.py" in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.slow
+def test_run_trains_a_student_on_the_official_layout_with_the_official_store(official_training, tmp_path):
+    """hpe_jax.train.run with teacher_store= the imported store: two steps of ResNet-50 at 224 px."""
+    _, _, _, cfg = official_training
+    res = run(cfg.replace(max_steps=2), tmp_path / "run", progress=False)
+    assert res.steps == 2 and res.export.is_dir()
+    rows = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    lat = [r["latent"] for r in rows if "latent" in r]
+    assert lat and all(np.isfinite(lat))
+    assert set(res.metrics) == {"the300w_lp_occluded/official_occluded:train"}
