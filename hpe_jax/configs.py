@@ -56,7 +56,11 @@ class Config:
     eval_k: float = 0.2  # fixed loosening factor at evaluation
     flip_prob: float = 0.5  # horizontal flip probability in training
     blur_prob: float = 0.05  # blur probability in training
-    shift: float = 16.0 / 240.0  # max random shift in training, fraction of crop size
+    shift: float = 16.0 / 240.0  # max random shift in training, fraction of crop size (squash only)
+    crop_geometry: str = "squash"  # "squash" (the loosened box warped to a square) or "keep_aspect"
+    #                                (Hopenet's box, then Scale(240) + RandomCrop(224) in training, Scale(224)
+    #                                + CenterCrop(224) at evaluation, as torchvision's PIL transforms); the
+    #                                official pre-cropped sets always use the whole image (hpe_jax.data.crops)
     num_threads: int = 0  # input-pipeline threads (0: the CPUs this process may use, os.sched_getaffinity)
 
     # --- optimisation ---------------------------------------------------------------------------
@@ -108,7 +112,7 @@ class Config:
     def crop_spec(self) -> CropSpec:
         return CropSpec(
             image_size=self.image_size, train_k=tuple(self.train_k), eval_k=self.eval_k,
-            flip_prob=self.flip_prob, blur_prob=self.blur_prob, shift=self.shift,
+            flip_prob=self.flip_prob, blur_prob=self.blur_prob, shift=self.shift, geometry=self.crop_geometry,
         )
 
     def validate(self) -> "Config":
@@ -121,6 +125,7 @@ class Config:
             (self.dtype in DTYPES, f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}"),
             (self.angle_mode is None or self.angle_mode in EXPECTATION_MODES, f"angle_mode must be None or one of {EXPECTATION_MODES}, got {self.angle_mode!r}"),
             (self.bn_mode in BN_MODES, f"bn_mode must be one of {BN_MODES}, got {self.bn_mode!r}"),
+            (self.crop_geometry in CROP_GEOMETRIES, f"crop_geometry must be one of {CROP_GEOMETRIES}, got {self.crop_geometry!r}"),
             (self.student_bn_mode in BN_MODES, f"student_bn_mode must be one of {BN_MODES}, got {self.student_bn_mode!r}"),
             (self.init_parts in INIT_PARTS, f"init_parts must be one of {INIT_PARTS}, got {self.init_parts!r}"),
             (self.teacher_mode in ("store", "online"), f"teacher_mode must be 'store' or 'online', got {self.teacher_mode!r}"),
@@ -163,6 +168,7 @@ class Config:
 
 
 INIT_PARTS = ("all", "backbone")
+CROP_GEOMETRIES = ("squash", "keep_aspect")  # "whole_image" is the official sets' own rule, not a choice
 
 INIT_HINT = ("init_checkpoint=workdir/imagenet_r50 after `python -m hpe_jax.pretrained import resnet50-0676ba61.pth "
              "--out workdir/imagenet_r50`")
@@ -268,13 +274,17 @@ PRESETS: dict[str, Config] = {
     ),
     # The paper: ResNet-50, 224 px, 300W-LP (occluded) -> AFLW2000-3D and BIWI sequences 01-05, Adam 1e-5
     # with Hopenet's parameter groups and BatchNorm modes, 25 epochs of batch 128, occluders kept where
-    # they were recorded (the ``occluded_recorded`` configs). Needs the manually downloaded datasets, an
-    # imported init_checkpoint or teacher_checkpoint (the frozen stem needs weights) and a GPU.
+    # they were recorded (the ``occluded_recorded`` configs), Hopenet's crops with their aspect ratio kept
+    # (``keep_aspect``: Scale(240) + RandomCrop(224) / Scale(224) + CenterCrop(224)) and, on AFLW2000,
+    # Hopenet's own box (``*_hopenet_box``: min / max of every pt2d entry, the -1 placeholders included).
+    # Needs the manually downloaded datasets, an imported init_checkpoint or teacher_checkpoint (the frozen
+    # stem needs weights) and a GPU.
     "paper": Config(
         preset="paper", depth=50, image_size=224, batch_size=128, epochs=25, lr=1e-5, lr_mult_stem=0.0,
         bn_mode="hopenet", student_bn_mode="hopenet", student_epochs=None, student_lr=None,
+        crop_geometry="keep_aspect",
         train_sets=("the300w_lp_occluded/occluded_recorded:train",), clean_train_set="the300w_lp_occluded/clean:train",
-        eval_sets=("aflw2000_3d/occluded_recorded:test", "aflw2000_3d/clean:test",
+        eval_sets=("aflw2000_3d/occluded_recorded_hopenet_box:test", "aflw2000_3d/clean_hopenet_box:test",
                    "biwi_kinect/occluded_recorded:test_01_05", "biwi_kinect/clean:test_01_05"),
         log_every_steps=50, checkpoint_every_steps=1000,
     ),

@@ -2,7 +2,9 @@
 
 import pytest
 
+from data_builders.aflw2000_3d import aflw2000_3d_dataset_builder as aflw
 from hpe_jax.configs import PRESETS, get_config, require_init
+from hpe_jax.data.datasets import DatasetRef
 
 INIT_CMD = "python -m hpe_jax.pretrained import resnet50-0676ba61.pth --out workdir/imagenet_r50"
 TEACHER_CMD = "python -m hpe_jax.pretrained import hopenet_robust_alpha1.pkl --out workdir/hopenet"
@@ -48,3 +50,15 @@ def test_bn_modes_and_paper_preset():
     assert paper.bn_mode == paper.student_bn_mode == "hopenet"
     assert "biwi_kinect/clean:test_01_05" in paper.eval_sets
     assert "biwi_kinect/occluded_recorded:test_01_05" in paper.eval_sets
+
+
+def test_the_paper_preset_keeps_the_aspect_on_hopenets_boxes_and_the_synthetic_presets_squash():
+    paper = get_config("paper", teacher_checkpoint="workdir/hopenet")
+    assert paper.crop_spec().geometry == "keep_aspect"
+    assert "aflw2000_3d/clean_hopenet_box:test" in paper.eval_sets
+    assert "aflw2000_3d/occluded_recorded_hopenet_box:test" in paper.eval_sets
+    configs = {c.name for c in aflw.Builder.BUILDER_CONFIGS}
+    assert {DatasetRef.parse(s).config for s in paper.eval_sets if s.startswith("aflw")} <= configs
+    assert get_config("default").crop_spec().geometry == get_config("smoke").crop_spec().geometry == "squash"
+    with pytest.raises(ValueError, match="crop_geometry must be one of"):
+        get_config("smoke", crop_geometry="whole_image")  # the official sets' own rule, not a choice
