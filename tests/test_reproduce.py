@@ -259,3 +259,18 @@ def test_sets_selects_what_is_evaluated(release, tmp_path, capsys):
     assert "imported" not in out.err  # the exports of the first run are reused (same sha256)
     assert "2 models x 1 sets" in out.out and "| my Hopenet | occluded yaw |" in out.out
     assert "| β = 0.999 | non-occluded yaw | – | 3.813 | – |" in out.out  # a missing set: this run "–"
+
+
+def test_peers_get_rows_beside_the_models(release, fsanet_dir, tmp_path, capsys):
+    """--peers: FSA-Net on the same pre-cropped images (the whole crop: no landmarks), scored by the same
+    filters; its rows carry no paper value."""
+    pytest.importorskip("onnxruntime")
+    argv = ["--models", str(release.models), "--data", str(release.manual), "--workdir", str(release.root / "work"),
+            "--data-dir", str(release.data_dir), "--batch-size", "8", "--sets",
+            "aflw2000_3d/official_occluded,aflw2000_3d/official", "--peers", "fsanet", "--peer-dir", str(fsanet_dir.parent)]
+    assert reproduce.main(argv) == 0
+    out = capsys.readouterr().out
+    rows = table_rows(out, "aflw2000_3d: the paper's β table")
+    peer = [r for r in rows if r[0] == "fsanet (peer)"]
+    assert len(peer) == 9 and all(r[3] == "–" and r[4] == "–" for r in peer)
+    assert all(0 < float(r[2]) < 180 for r in peer)
