@@ -30,7 +30,7 @@ def _entry_point(target: str):
 
 def test_console_scripts_cover_the_tools():
     expected = {"hpe-alpha-sweep", "hpe-beta-sweep", "hpe-severity-sweep", "hpe-tables", "hpe-train", "hpe-predict",
-                "hpe-peers", "hpe-import-weights", "hpe-extract-occluders", "hpe-teacher"}
+                "hpe-peers", "hpe-import-weights", "hpe-extract-occluders", "hpe-teacher", "hpe-reproduce"}
     assert expected <= set(SCRIPTS)
     if hasattr(importlib.import_module("hpe_jax.evaluate"), "main"):
         assert SCRIPTS.get("hpe-evaluate") == "hpe_jax.evaluate:main"

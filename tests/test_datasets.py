@@ -4,6 +4,7 @@ import pytest
 
 from hpe_jax.data.datasets import DatasetRef
 from hpe_jax.data.errors import DataError
+from hpe_jax.results import pair_sets, severity_levels
 
 
 def test_parse_and_print_round_trip():
@@ -23,6 +24,12 @@ def test_parse_and_print_round_trip():
     ("b/spoon_level_3_smoke:test", "spoon", 3, "_smoke", "b/clean_smoke:test"),
     ("b/spoon_level_12:test", "spoon", 12, "", "b/clean:test"),
     ("pandora/real:test", "other", None, "real", None),
+    # The official family: official (clean), official_occluded, official_spoon_level_<k>; no suffix.
+    ("b/official:test", "clean", None, "", "b/official:test"),
+    ("b/official_occluded:train", "occluded", None, "", "b/official:train"),
+    ("b/official_spoon_level_4:test", "spoon", 4, "", "b/official:test"),
+    ("b/official_other:test", "other", None, "official_other", None),
+    ("b/occluded_recorded_hopenet_box:test", "occluded", None, "_hopenet_box", "b/clean_hopenet_box:test"),
 ])
 def test_kind_level_and_clean_twin(spec, kind, level, suffix, twin):
     ref = DatasetRef.parse(spec)
@@ -69,3 +76,11 @@ def test_build_progress_bars_follow_the_switch(tmp_path, capfd):
         assert "Generating splits" in capfd.readouterr().err
     finally:
         datasets.show_build_progress(True)
+
+
+def test_the_official_family_pairs_within_itself():
+    ref = DatasetRef.parse("aflw2000_3d/official_occluded:test")
+    assert [str(r) for r in ref.severity_levels()] == [f"aflw2000_3d/official_spoon_level_{k}:test" for k in range(1, 7)]
+    names = ["aflw2000_3d/official_occluded:test", "aflw2000_3d/official:test", "aflw2000_3d/official_spoon_level_2:test"]
+    assert pair_sets(names) == ([("aflw2000_3d", names[0], names[1])], [])
+    assert severity_levels(names) == [(2, names[2])]
