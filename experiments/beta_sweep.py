@@ -14,6 +14,9 @@ from experiments.grid import Cell, Sweep
 from experiments.grid import main as grid_main
 
 BETAS = (0.0, 0.5, 0.99, 0.999, 1.0)
+# The paper's students train as the official Train_Latent.py: Resize(240) + RandomCrop(224), no flip, no
+# blur (the paper preset's alpha cells keep Hopenet's flips and blur, as train_hopenet.py).
+PAPER_STUDENTS = {"flip_prob": 0.0, "blur_prob": 0.0}
 
 
 def beta_cell(beta: float, name: str | None = None, label: str | None = None) -> Cell:
@@ -29,6 +32,7 @@ SWEEP = Sweep(
     cells=tuple(beta_cell(b) for b in BETAS),
     uses_teacher=True,
     teacher_row=True,
+    base_overrides={"paper": PAPER_STUDENTS},
 )
 
 

@@ -77,6 +77,7 @@ from hpe_jax.lsr import (
 from hpe_jax.paths import default_data_dir, default_workdir, source_checkout
 from hpe_jax.peers import PeerError, check_peer
 from hpe_jax.results import combined_rows, severity_levels
+from hpe_jax.teacher import TeacherStore
 from hpe_jax.train import NonFiniteLossError, Preempted, enable_compilation_cache, resolve_angle_mode
 
 TEACHER = "teacher"
@@ -562,10 +563,12 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         results.append(CellResult(TEACHER, base.seed, rec, skipped))
         teacher_fp = ckpt_lib.fingerprint(teacher_export)
         store_dir = root / "teacher_store"
-    if wants_teacher:
-        if any(c.cell.student and c.config.latent_loss == "store" for c in cells):
-            lsr_lib.ensure_store(base, teacher_export, store_dir, progress=progress)
-    shared = SharedStages(teacher_export, store_dir, pre_export, teacher_fp, pre_fp)
+    store_id = ""
+    if wants_teacher and any(c.cell.student and c.config.latent_loss == "store" for c in cells):
+        store_dir = lsr_lib.students_store(base, teacher_export, store_dir, progress=progress)
+        if base.teacher_store:  # the user's store (e.g. the official latents): its content is part of the keys
+            store_id = TeacherStore.open(store_dir, verify=False).manifest["checksum"]
+    shared = SharedStages(teacher_export, store_dir, pre_export, teacher_fp, pre_fp, store_id)
     teacher_key = next((r.metrics["key"] for r in results if r.name == TEACHER), None)
     record_expected(sweep, base, root, shared, teacher_key)
     bar = tqdm(cells, desc=f"{sweep.name} cells", unit="cell", disable=not progress, position=0)
@@ -605,6 +608,7 @@ class SharedStages:
     pre_export: Path | None = None
     teacher_fp: str = ""
     pre_fp: str = ""
+    store_id: str = ""  # the checksum of a store the user gave (teacher_store=); "" for the sweep's own
 
 
 def cell_stage(pc: PlannedCell, shared: SharedStages) -> tuple[Config, str, dict]:
@@ -616,6 +620,9 @@ def cell_stage(pc: PlannedCell, shared: SharedStages) -> tuple[Config, str, dict
     key_extra = ""
     if pc.cell.student:
         extra["teacher_fingerprint"] = key_extra = shared.teacher_fp
+        if shared.store_id and cfg.latent_loss == "store":
+            extra["teacher_store_checksum"] = shared.store_id
+            key_extra += shared.store_id
     elif shared.pre_export is not None:
         extra["pretrained_fingerprint"] = key_extra = shared.pre_fp
     return cfg, key_extra, extra

@@ -8,7 +8,7 @@ mean % of face pixels covered per level, plus a plot of average MAE per level
 
 import sys
 
-from experiments.beta_sweep import beta_cell
+from experiments.beta_sweep import PAPER_STUDENTS, beta_cell
 from experiments.grid import Sweep
 from experiments.grid import main as grid_main
 from hpe_jax.data.datasets import DatasetRef
@@ -31,6 +31,7 @@ SWEEP = Sweep(
     teacher_row=True,
     eval_sets=spoon_sets,
     tables=("severity",),
+    base_overrides={"paper": PAPER_STUDENTS},
 )
 
 

@@ -270,11 +270,19 @@ PATH_FIELDS = ("init_checkpoint", "teacher_store")
 STUDENT_FIELDS = ("student_epochs", "student_lr", "student_bn_mode")
 
 
+# Result fields added after results were saved with keys: omitted from a key while at their default
+# (which reproduces what those results were trained with), so finished work keeps its key.
+ADDED_FIELDS = {"crop_geometry": "squash"}
+
+
 def result_fields(cfg: Config) -> dict[str, Any]:
     """The fields of ``cfg`` that decide its result (bookkeeping dropped, paths reduced to set / unset)."""
     d = cfg.to_dict()
     for k in BOOKKEEPING_FIELDS:
         d.pop(k)
+    for k, default in ADDED_FIELDS.items():
+        if d.get(k) == default:
+            d.pop(k)
     for k in PATH_FIELDS:
         d[k] = d[k] is not None
     return d

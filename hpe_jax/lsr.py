@@ -28,7 +28,8 @@ from hpe_jax.data.datasets import show_build_progress
 from hpe_jax.evaluate import evaluate_export, format_row
 from hpe_jax.fsutil import check_writable_dir, remove_orphan_temps
 from hpe_jax.locks import lock_path, locked
-from hpe_jax.teacher import StoreError, TeacherStore, build_store_for_dataset
+from hpe_jax.data.crops import eval_spec_for
+from hpe_jax.teacher import StoreError, TeacherStore, build_store_for_dataset, preprocessing_of_spec
 from hpe_jax.train import FitResult, NonFiniteLossError, Preempted, eval_batch_size, resolve_angle_mode, run
 
 PRETRAIN_ALPHA = 1.0  # the pretraining stage's regression weight (Hopenet's released robust_alpha1)
@@ -133,7 +134,7 @@ def ensure_store(cfg: Config, teacher_export, store_dir, *, progress: bool = Tru
             try:
                 store = TeacherStore.open(store_dir)
                 store.check_compatible(dataset_spec=cfg.clean_train_set, teacher_fingerprint=fp,
-                                       mirrored=cfg.flip_prob > 0)
+                                       mirrored=cfg.flip_prob > 0, preprocessing=store_preprocessing(cfg))
                 if store.manifest["dataset"].get("max_examples") != cfg.max_train_examples:
                     raise StoreError(f"{store_dir}: built from {store.manifest['dataset'].get('max_examples')} "
                                      f"examples at most, not {cfg.max_train_examples}")
@@ -142,7 +143,23 @@ def ensure_store(cfg: Config, teacher_export, store_dir, *, progress: bool = Tru
                 say(f"rebuilding the teacher store: {e}")
         return build_store_for_dataset(teacher_export, cfg.clean_train_set, store_dir, data_dir=cfg.data_dir,
                                        max_examples=cfg.max_train_examples, overwrite=True, progress=progress,
-                                       num_threads=cfg.num_threads, mirrored=cfg.flip_prob > 0)
+                                       num_threads=cfg.num_threads, mirrored=cfg.flip_prob > 0, crop=cfg.crop_spec())
+
+
+def store_preprocessing(cfg: Config) -> dict:
+    """The crop the students' store must have been made with: the evaluation crop of their clean set."""
+    return preprocessing_of_spec(eval_spec_for(cfg.clean_train_set, cfg.crop_spec()))
+
+
+def students_store(cfg: Config, teacher_export, store_dir, *, progress: bool = True, out=None) -> Path:
+    """Where the students' latent targets are: the user's ``teacher_store`` (an imported official one, say:
+    used as it is, never rebuilt; :func:`hpe_jax.train.open_teacher_store` checks it against each
+    student), else this teacher's store in ``store_dir``, built unless a sound one exists."""
+    if cfg.teacher_store:
+        TeacherStore.open(cfg.teacher_store)  # verified now, before any student trains
+        return Path(cfg.teacher_store)
+    ensure_store(cfg, teacher_export, store_dir, progress=progress, out=out)
+    return Path(store_dir)
 
 
 def _stderr(msg: str) -> None:
@@ -155,7 +172,7 @@ def run_two_stage(cfg: Config, workdir, *, progress: bool = True) -> dict:
     teacher = teacher_stage(cfg, workdir / "teacher", progress=progress)
     store_dir = workdir / "teacher_store"
     if cfg.latent_loss == "store":
-        ensure_store(cfg, teacher.export, store_dir, progress=progress)
+        store_dir = students_store(cfg, teacher.export, store_dir, progress=progress)
     student = run(student_config(cfg, teacher.export, store_dir), workdir / "student", progress=progress)
     return {"teacher": teacher, "student": student}
 
