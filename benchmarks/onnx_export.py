@@ -55,7 +55,7 @@ def random_export(path, depth: int, size: int, seed: int = 0, angle_mode: str = 
     trained model's rather than a flat softmax)."""
     from flax import nnx
 
-    from hpe_jax.checkpoint import export_model
+    from hpe_jax.checkpoint import export_model, model_record
     from hpe_jax.model import create_model
 
     _, params, stats = nnx.split(nnx.eval_shape(lambda: create_model(depth)), nnx.Param, nnx.BatchStat)
@@ -63,7 +63,7 @@ def random_export(path, depth: int, size: int, seed: int = 0, angle_mode: str = 
     params, stats = random_weights(params.to_pure_dict(), rng), random_weights(stats.to_pure_dict(), rng)
     for head in ("fc_yaw", "fc_pitch", "fc_roll"):
         params[head]["kernel"] = params[head]["kernel"] * head_gain
-    meta = {"depth": depth, "image_size": size, "eval_k": 0.2, "angle_mode": angle_mode, "name": f"r{depth}_{size}"}
+    meta = model_record(depth, size, angle_mode=angle_mode, name=f"r{depth}_{size}")
     return export_model(path, params, stats, meta)
 
 

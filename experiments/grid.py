@@ -56,6 +56,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+from experiments.launch import LAUNCHERS, JobSpec, launch
 from experiments.peer_rows import evaluate_peers
 from experiments.tables import write_tables
 from hpe_jax import checkpoint as ckpt_lib
@@ -472,7 +473,7 @@ def _result_record(name: str, sweep: Sweep, cfg: Config, key: str, res, wall: fl
 def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: str = "", *, progress: bool = True,
               extra: dict | None = None, wait: bool = True, rerun: bool = False, locking: bool = True,
               normalize: Callable[[Config], Config] = lambda c: c, out=print,
-              train_fn=None) -> tuple[dict | None, bool]:
+              train_fn=None, checkpoints: str = "best") -> tuple[dict | None, bool]:
     """Train + evaluate one config in ``directory`` unless already done; returns (metrics record, skipped).
 
     The stage holds ``.<dir>.lock`` beside its directory. ``wait``: a shared stage (the teacher) waits
@@ -501,19 +502,45 @@ def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: 
         res = (train_fn or train_lib.run)(cfg, directory, progress=progress)  # looked up now: replaceable
         record = _result_record(name, sweep, cfg, key, res, time.time() - t0, extra)
         write_json_atomic(directory / "metrics.json", record)
+        if checkpoints != "all":  # --keep-checkpoints: a finished stage needs no resume checkpoint
+            prune_checkpoints(directory)
     return record, False
+
+
+KEEP_CHECKPOINTS = ("best", "all")
+
+
+def prune_checkpoints(directory: Path) -> int:
+    """A finished stage's resume checkpoints (``checkpoints/latest``) removed: its result, export, logs
+    and best checkpoint (``checkpoints/best``, with ``best_metric``) stay. Bytes freed."""
+    latest = Path(directory) / "checkpoints" / "latest"
+    if not latest.is_dir():
+        return 0
+    freed = sum(f.stat().st_size for f in latest.rglob("*") if f.is_file())
+    shutil.rmtree(latest)
+    return freed
+
+
+STAGES = ("all", "shared", "finish")
 
 
 def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Sequence[int] = (0,),
               only: Sequence[str] | None = None, overrides: dict | None = None, progress: bool = True,
               dry_run: bool = False, peers: Sequence[str] = (), rerun: Sequence[str] = (),
-              out=print) -> list[CellResult]:
+              stages: str = "all", checkpoints: str = "best", out=print) -> list[CellResult]:
     """Run the sweep's stages this job is asked for, sharing ``workdir`` safely with other jobs.
 
     Shared stages (datasets, teacher, teacher store) are built once: a second job waits for them. A
     cell that another job is running is skipped here. Every job writes the tables of what is finished
-    then, so the last job to finish writes the complete tables.
+    then, so the last job to finish writes the complete tables. ``stages``: ``"shared"`` runs the shared
+    stages only, ``"finish"`` trains nothing and evaluates the peers and writes the tables (the first
+    and last jobs of a launch, :mod:`experiments.launch`).
     """
+    if stages not in STAGES:
+        raise ValueError(f"--stages must be one of {STAGES}, got {stages!r}")
+    if checkpoints not in KEEP_CHECKPOINTS:
+        raise ValueError(f"--keep-checkpoints must be one of {KEEP_CHECKPOINTS}, got {checkpoints!r}")
+    keep = {"checkpoints": checkpoints}
     workdir = Path(workdir) if workdir else default_workdir()
     base, cells = plan(sweep, preset, workdir, seeds=seeds, only=only, overrides=overrides)
     root = sweep_root(sweep, workdir)
@@ -525,6 +552,8 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         out(describe_plan(sweep, preset, base, cells, root))
         return []
     check_writable_dir(root)
+    if stages == "finish":
+        return finish_sweep(sweep, base, root, peers, locking=jax.process_count() == 1, out=out)
     update_plan(sweep, preset, base, root, seeds, overrides)
     # Several hosts of one job run the same stages together: no locks between them.
     locking = jax.process_count() == 1
@@ -535,7 +564,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     if base.pretrain_epochs is not None and not base.teacher_checkpoint and (wants_teacher or any(not c.cell.student for c in cells)):
         pdir = pretrained_dir(workdir, base)
         rec, skipped = run_stage(PRETRAINED, sweep, pretrain_config(base), pdir, progress=progress,
-                                 rerun=bool({PRETRAINED, TEACHER} & set(rerun)), locking=locking, out=out)
+                                 rerun=bool({PRETRAINED, TEACHER} & set(rerun)), locking=locking, out=out, **keep)
         out(_summary(PRETRAINED, rec, skipped))
         pre_export, pre_fp = pdir / "model", ckpt_lib.fingerprint(pdir / "model")
         if wants_teacher:  # the pretrained model is the teacher: its row, its store
@@ -546,7 +575,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
                 tcfg = teacher_config(base.replace(teacher_checkpoint=str(pre_export)))
                 rec, skipped = run_stage(TEACHER, sweep, tcfg, root / TEACHER, pre_fp, progress=progress,
                                          extra={"pretrained_dir": str(pdir)}, rerun=TEACHER in rerun,
-                                         locking=locking, out=out, train_fn=lsr_lib.evaluate_teacher)
+                                         locking=locking, out=out, train_fn=lsr_lib.evaluate_teacher, **keep)
                 out(_summary(TEACHER, rec, skipped))
             results.append(CellResult(TEACHER, base.seed, rec, skipped))
             teacher_export, teacher_fp, store_dir = pre_export, pre_fp, pdir / "teacher_store"
@@ -558,7 +587,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         init_fp = ckpt_lib.fingerprint(tcfg.init_checkpoint) if tcfg.init_checkpoint else ""
         rec, skipped = run_stage(TEACHER, sweep, tcfg, root / TEACHER, init_fp, progress=progress,
                                  rerun=TEACHER in rerun, locking=locking, normalize=teacher_config, out=out,
-                                 train_fn=teacher_runner(base))
+                                 train_fn=teacher_runner(base), **keep)
         out(_summary(TEACHER, rec, skipped))
         results.append(CellResult(TEACHER, base.seed, rec, skipped))
         teacher_fp = ckpt_lib.fingerprint(teacher_export)
@@ -571,6 +600,8 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     shared = SharedStages(teacher_export, store_dir, pre_export, teacher_fp, pre_fp, store_id)
     teacher_key = next((r.metrics["key"] for r in results if r.name == TEACHER), None)
     record_expected(sweep, base, root, shared, teacher_key)
+    if stages == "shared":
+        return results
     bar = tqdm(cells, desc=f"{sweep.name} cells", unit="cell", disable=not progress, position=0)
     busy = []
     for pc in bar:
@@ -579,23 +610,28 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         say = bar.write if progress else out
         rec, skipped = run_stage(pc.cell.name, sweep, cfg, pc.directory, key_extra=key_extra,
                                  progress=progress, extra=extra, wait=False, rerun=pc.cell.name in rerun,
-                                 locking=locking, out=say)
+                                 locking=locking, out=say, **keep)
         if rec is None:
             busy.append(pc.cell.name)
             continue
         results.append(CellResult(pc.cell.name, pc.seed, rec, skipped))
         say(_summary(pc.cell.name, rec, skipped))
     bar.close()
+    finish_sweep(sweep, base, root, peers, locking=locking, out=out)
+    if busy:
+        out(f"note: {', '.join(busy)} still running in another job; the job that finishes last writes the full tables")
+    return results
+
+
+def finish_sweep(sweep: Sweep, base: Config, root: Path, peers: Sequence[str], *, locking: bool, out=print) -> list:
+    """What follows the cells: the spoon levels' coverage, the peers' rows and the tables."""
     if "severity" in sweep.tables:
         write_severity_levels(root, base)
     if peers:
         evaluate_peers(peers, base, root, out=out)
     with locked(root / ".tables.lock", f"the tables of {root}") if locking else contextlib.nullcontext():
-        text = write_tables(root)
-    out(text)
-    if busy:
-        out(f"note: {', '.join(busy)} still running in another job; the job that finishes last writes the full tables")
-    return results
+        out(write_tables(root))
+    return []
 
 
 @dataclasses.dataclass(frozen=True)
@@ -716,6 +752,19 @@ def main(sweep: Sweep, argv=None) -> int:
     p.add_argument("--distributed", action="store_true", help="jax.distributed.initialize() first (multi-host)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (dataset builds included)")
     p.add_argument("--rerun", nargs="*", default=[], metavar="CELL", help="replace these finished cells (or 'teacher')")
+    p.add_argument("--keep-checkpoints", choices=KEEP_CHECKPOINTS, default="best",
+                   help="best (default): a finished stage keeps its export, logs and best checkpoint, its resume "
+                        "checkpoints are removed; all: keep everything")
+    p.add_argument("--stages", choices=STAGES, default="all",
+                   help="shared: the shared stages only; finish: peers and tables only (a launch's first and last jobs)")
+    g = p.add_argument_group("cluster launch (experiments.launch, submitit)")
+    g.add_argument("--launcher", choices=LAUNCHERS, default=None,
+                   help="submit the shared stages, one job per cell and a tables job: slurm, or local subprocesses")
+    g.add_argument("--slurm-partition", default=None, help="SLURM partition of the jobs")
+    g.add_argument("--gpus-per-job", type=int, default=0, help="GPUs per job (SLURM)")
+    g.add_argument("--cpus-per-job", type=int, default=None, help="CPUs per job (SLURM)")
+    g.add_argument("--mem-gb", type=int, default=None, help="memory per job in GB (SLURM)")
+    g.add_argument("--timeout-min", type=int, default=24 * 60, help="time limit per job in minutes")
     args = p.parse_args(argv)
     show_build_progress(not args.no_progress)
     if args.distributed:
@@ -723,12 +772,39 @@ def main(sweep: Sweep, argv=None) -> int:
     enable_compilation_cache()
     seeds = list(range(args.seed, args.seed + args.seeds))
     try:
+        if args.launcher and not args.dry_run:
+            return launch_sweep(sweep, args, seeds)
         run_sweep(sweep, args.preset, args.workdir, seeds=seeds, only=args.only, overrides=parse_overrides(args.set),
-                  progress=not args.no_progress, dry_run=args.dry_run, peers=args.peers, rerun=args.rerun)
+                  progress=not args.no_progress, dry_run=args.dry_run, peers=args.peers, rerun=args.rerun,
+                  stages=args.stages, checkpoints=args.keep_checkpoints)
     except Preempted as e:
         print(f"preempted: {e}", file=sys.stderr)
         return e.exit_code
     except (DataError, NonFiniteLossError, ValueError, FileNotFoundError, PermissionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    return 0
+
+
+def launch_sweep(sweep: Sweep, args, seeds: list[int]) -> int:
+    """``--launcher``: check the plan and the peers here, then hand the jobs to :func:`experiments.launch.launch`."""
+    overrides = parse_overrides(args.set)
+    workdir = Path(args.workdir or default_workdir()).absolute()
+    _, cells = plan(sweep, args.preset, workdir, seeds=seeds, only=args.only, overrides=overrides)
+    check_peers(args.peers)
+    root = check_writable_dir(sweep_root(sweep, workdir))
+    base = ["--preset", args.preset, "--workdir", str(workdir), "--no-progress",
+            "--keep-checkpoints", args.keep_checkpoints,
+            *(["--set", *args.set] if args.set else []), *(["--rerun", *args.rerun] if args.rerun else [])]
+    spec = JobSpec(sweep.name, tuple(base), root / "jobs", partition=args.slurm_partition,
+                   gpus_per_job=args.gpus_per_job, cpus_per_job=args.cpus_per_job, mem_gb=args.mem_gb,
+                   timeout_min=args.timeout_min)
+    finish = ["--peers", *args.peers] if args.peers else []
+    failed = launch(spec, args.launcher, [(pc.cell.name, pc.seed) for pc in cells], finish_args=finish)
+    if failed:
+        print(f"error: {failed} job(s) failed (logs in {spec.folder}); rerun the command to resume them", file=sys.stderr)
+        return 2
+    if args.launcher == "local":  # the tables job wrote them: show them here too
+        for f in sorted((root / "tables").glob("*.md")):
+            print(f.read_text())
     return 0

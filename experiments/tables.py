@@ -356,20 +356,37 @@ def write_tables(root, layout: str = "blocks") -> str:
     return "\n".join(md)
 
 
+def sweep_dirs(path) -> list[Path]:
+    """``path`` if it is a sweep's folder (it has ``plan.json``), else the sweep folders in it (a work
+    directory: ``workdir/alpha_sweep``, ``workdir/beta_sweep``, ...)."""
+    path = Path(path)
+    if (path / "plan.json").is_file():
+        return [path]
+    found = sorted(p.parent for p in path.glob("*/plan.json"))
+    if not found:
+        raise FileNotFoundError(f"{path}: no plan.json here or in its folders — run a sweep first, e.g. "
+                                "python -m experiments.alpha_sweep")
+    return found
+
+
 def main(argv=None) -> int:
-    """``hpe-tables`` / ``python -m experiments.tables WORKDIR/SWEEP``."""
+    """``hpe-tables`` / ``python -m experiments.tables WORKDIR[/SWEEP]``."""
     p = argparse.ArgumentParser(prog="python -m experiments.tables",
-                                description="Regenerate every table of a sweep from its saved metrics.")
-    p.add_argument("sweep_dir", metavar="WORKDIR/SWEEP", help="a sweep's results folder, e.g. workdir/beta_sweep")
+                                description="Regenerate every table of a sweep (or of every sweep in a work "
+                                            "directory) from its saved metrics.")
+    p.add_argument("sweep_dir", metavar="WORKDIR[/SWEEP]",
+                   help="a sweep's results folder (workdir/beta_sweep), or a work directory: every sweep in it")
     p.add_argument("--layout", choices=LAYOUTS, default="blocks",
                    help="blocks: geodesic columns inside each block; paper: the paper's columns, geodesic at the end")
     args = p.parse_args(argv)
     try:
-        print(write_tables(args.sweep_dir, args.layout))
+        roots = sweep_dirs(args.sweep_dir)
+        for root in roots:
+            print(write_tables(root, args.layout))
+            print(f"(written to {root / 'tables'})")
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"(written to {Path(args.sweep_dir) / 'tables'})")
     return 0
 
 

@@ -16,7 +16,7 @@ separate processes in turn, two sessions, load 0.7-1.9). The arithmetic is uncha
 sweeps print bit-identical tables with it.
 
 Each flag is left alone when ``XLA_FLAGS`` already names its option (the user's choice). Both are left
-alone when ``HPE_XLA_DEFAULTS=0``, on a jaxlib other than 0.10.2 or a newer 0.10.x (an unknown flag
+alone when JAX will run on a GPU (``JAX_PLATFORMS``, or a GPU plugin installed), when ``HPE_XLA_DEFAULTS=0``, on a jaxlib other than 0.10.2 or a newer 0.10.x (an unknown flag
 aborts XLA), or when a JAX backend already started before hpe_jax was imported (too late to take effect).
 :func:`eigen_convolutions` tells :func:`hpe_jax.model.hybrid_path` which of the two it is tuning for.
 """
@@ -54,12 +54,33 @@ def _backend_started() -> bool:
     return bool(getattr(bridge, "_backends", None))
 
 
+GPU_PLUGINS = ("jax-cuda12-plugin", "jax-cuda13-plugin", "jax-rocm60-plugin", "jax-rocm7-plugin")
+
+
+def _gpu_expected(environ=os.environ) -> bool:
+    """JAX will run on a GPU: ``JAX_PLATFORMS`` names a non-CPU platform first, or (unset) a GPU plugin is
+    installed (the ``cuda12`` extra). Then these CPU settings are not made: the model's convolutions
+    run on XLA's GPU kernels (``conv_path="auto"`` is ``lax`` there), and XLA_FLAGS stays the user's."""
+    platforms = environ.get("JAX_PLATFORMS", "").strip().lower()
+    if platforms:
+        return platforms.split(",")[0] not in ("cpu", "")
+    for name in GPU_PLUGINS:
+        try:
+            metadata.version(name)
+            return True
+        except metadata.PackageNotFoundError:
+            continue
+    return False
+
+
 def apply_defaults(environ=os.environ) -> bool:
-    """Add each of :data:`DEFAULT_FLAGS` whose option ``environ["XLA_FLAGS"]`` does not name yet.
+    """Add each of :data:`DEFAULT_FLAGS` whose option ``environ["XLA_FLAGS"]`` does not name yet (not when
+    JAX will run on a GPU, :func:`_gpu_expected`).
 
     True if any was added."""
     flags = environ.get("XLA_FLAGS", "")
-    if environ.get("HPE_XLA_DEFAULTS", "1") == "0" or not _jaxlib_has_flags() or _backend_started():
+    if environ.get("HPE_XLA_DEFAULTS", "1") == "0" or not _jaxlib_has_flags() or _backend_started() \
+            or _gpu_expected(environ):
         return False
     added = [flag for flag in DEFAULT_FLAGS if _option(flag) not in flags]
     if added:

@@ -28,6 +28,9 @@ def fake(monkeypatch):
         calls.append((workdir, cfg))
         (workdir / "model").mkdir(parents=True, exist_ok=True)
         (workdir / "model" / "weights").write_text(result_key(cfg))
+        for kind in ("latest", "best"):  # resume checkpoints and a best one, as fit() leaves them
+            (workdir / "checkpoints" / kind / "4").mkdir(parents=True, exist_ok=True)
+            (workdir / "checkpoints" / kind / "4" / "state").write_bytes(bytes(1000))
         (workdir / "model" / "model.json").write_text(json.dumps(ckpt_lib.model_record(cfg.depth, cfg.image_size)))
         rng = np.random.default_rng(int(hashlib.sha256(result_key(cfg).encode()).hexdigest()[:8], 16))
         true = rng.uniform(-50, 50, (20, 3))
@@ -39,10 +42,10 @@ def fake(monkeypatch):
     return calls
 
 
-def sweep(workdir, *, seeds=(0,), only=None, rerun=(), **overrides):
+def sweep(workdir, *, seeds=(0,), only=None, rerun=(), checkpoints="best", **overrides):
     lines = []
     grid.run_sweep(BETA, "smoke", workdir, seeds=seeds, only=only, overrides=overrides, progress=False,
-                   rerun=rerun, out=lines.append)
+                   rerun=rerun, checkpoints=checkpoints, out=lines.append)
     return "\n".join(lines)
 
 
@@ -368,3 +371,30 @@ def test_peers_are_checked_before_anything_trains(fake, tmp_path, monkeypatch):
         grid.run_sweep(BETA, "smoke", tmp_path, peers=["whenet"], progress=False, out=lambda _: None)
     assert str(e.value).startswith(f"--peers whenet: {broken / 'whenet.onnx'}: not a loadable ONNX model"), e.value
     assert fake == []
+
+
+def test_finished_stages_keep_their_export_and_best_checkpoint_but_not_their_resume_checkpoints(fake, tmp_path):
+    sweep(tmp_path / "pruned", only=["beta_0"])
+    sweep(tmp_path / "kept", only=["beta_0"], checkpoints="all")
+    for stage in ("teacher", "beta_0/seed_0"):
+        pruned, kept = tmp_path / "pruned" / "beta_sweep" / stage, tmp_path / "kept" / "beta_sweep" / stage
+        assert (pruned / "model" / "weights").exists() and (pruned / "metrics.json").exists()
+        assert (pruned / "checkpoints" / "best" / "4").exists() and not (pruned / "checkpoints" / "latest").exists()
+        assert (kept / "checkpoints" / "latest" / "4").exists()
+    with pytest.raises(ValueError, match="--keep-checkpoints"):
+        sweep(tmp_path / "x", checkpoints="some")
+
+
+def test_tables_of_a_work_directory_regenerate_every_sweep_in_it(fake, tmp_path, capsys):
+    from experiments.alpha_sweep import SWEEP as ALPHA
+    from experiments.tables import main as tables_main
+
+    sweep(tmp_path, only=["beta_0"])
+    grid.run_sweep(ALPHA, "smoke", tmp_path, only=["alpha_1"], progress=False, out=lambda _: None)
+    for f in tmp_path.glob("*/tables/*.md"):
+        f.unlink()
+    assert tables_main([str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "### alpha_sweep:" in out and "### beta_sweep:" in out
+    assert (tmp_path / "alpha_sweep" / "tables" / "alpha_sweep_synthetic_heads.md").exists()
+    assert (tmp_path / "beta_sweep" / "tables" / "beta_sweep_synthetic_heads.md").exists()

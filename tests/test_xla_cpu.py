@@ -91,3 +91,32 @@ def test_the_flags_take_convolutions_off_ynnpack_and_schedule_for_memory():
 def test_too_late_after_a_backend_started_so_not_claimed():
     late = probe(before="import jax; jax.numpy.ones(1).block_until_ready()")
     assert late["ynn"] > 0 and not late["eigen"]
+
+
+@pytest.mark.parametrize("env, plugin, applies", [
+    ({}, False, True),  # a CPU machine: the CPU settings
+    ({}, True, False),  # the cuda12 extra installed: JAX starts on the GPU, no CPU flag is set
+    ({"JAX_PLATFORMS": "cuda"}, False, False),
+    ({"JAX_PLATFORMS": "cuda,cpu"}, True, False),
+    ({"JAX_PLATFORMS": "cpu"}, True, True),  # the user asks for the CPU despite the plugin
+])
+def test_the_cpu_flags_are_not_set_when_jax_will_run_on_a_gpu(env, plugin, applies, monkeypatch):
+    from importlib import metadata
+
+    monkeypatch.setattr(xla_cpu, "_backend_started", lambda: False)
+    real = metadata.version
+
+    def version(name):
+        if name in xla_cpu.GPU_PLUGINS:
+            if plugin and name == "jax-cuda12-plugin":
+                return "0.10.2"
+            raise metadata.PackageNotFoundError(name)
+        return real(name)
+
+    monkeypatch.setattr(xla_cpu.metadata, "version", version)
+    env = dict(env)
+    assert xla_cpu.apply_defaults(env) is applies
+    assert ("XLA_FLAGS" in env) is applies
+    from hpe_jax.model import resolve_conv_path
+
+    assert resolve_conv_path("auto") in ("hybrid", "lax")  # hybrid on this CPU, lax on a GPU backend
