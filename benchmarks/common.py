@@ -7,6 +7,7 @@ conv path, threads). ``--json PATH`` also writes the document to a file.
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import platform
@@ -41,11 +42,18 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+LOAD_AT_START = os.getloadavg()[0]  # the 1-minute load average when the benchmark's process started
+
+
 def machine_info() -> dict:
-    """What a figure depends on besides its own settings."""
-    import jax
+    """What a figure depends on besides its own settings, and when it was taken: the date (UTC) and the
+    1-minute load average at the benchmark's start and now (other jobs on the machine skew figures)."""
+    import jax  # here, not at the top: the PyTorch side of train_step imports this module without jax
 
     info = {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes"),
+        "load_start": round(LOAD_AT_START, 2),
+        "load_end": round(os.getloadavg()[0], 2),
         "cpu": cpu_model(),
         "cores": usable_cores(),
         "python": platform.python_version(),

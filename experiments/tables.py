@@ -374,8 +374,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.tables",
                                 description="Regenerate every table of a sweep (or of every sweep in a work "
                                             "directory) from its saved metrics.")
-    p.add_argument("sweep_dir", metavar="WORKDIR[/SWEEP]",
-                   help="a sweep's results folder (workdir/beta_sweep), or a work directory: every sweep in it")
+    p.add_argument("sweep_dir", metavar="WORKDIR/SWEEP",
+                   help="a sweep's results folder (workdir/beta_sweep), or a work directory (workdir): every sweep in it")
     p.add_argument("--layout", choices=LAYOUTS, default="blocks",
                    help="blocks: geodesic columns inside each block; paper: the paper's columns, geodesic at the end")
     args = p.parse_args(argv)

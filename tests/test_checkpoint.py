@@ -140,8 +140,8 @@ def test_training_on_a_full_disk_is_one_error_line(small_disk, tmp_path):
     r = subprocess.run([sys.executable, "-m", "hpe_jax.train", "--preset", "smoke", "--workdir", str(small_disk / "w"),
                         "--no-progress", "--set", "max_steps=4"], cwd=repo, env=env, capture_output=True, text=True,
                        timeout=600)
-    assert r.returncode == 2, r.stderr[-3000:]
-    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "RESOURCE_EXHAUSTED" not in r.stderr, r.stderr[-3000:]
+    lines = [x for x in r.stderr.strip().splitlines() if not x.startswith("built ")]  # the data builds' notes
     assert len(lines) == 1 and lines[0].startswith(f"error: {small_disk / 'w' / 'checkpoints'}: disk full"), r.stderr[-3000:]
     assert "MB free" in lines[0]
     assert not list((small_disk / "w").rglob("*orbax-checkpoint-tmp*"))
