@@ -54,11 +54,17 @@ def main(argv=None) -> int:
     p.add_argument("--sweeps", type=parse_str_list, default=["beta_sweep", "alpha_sweep"])
     p.add_argument("--preset", default="default")
     p.add_argument("--json", default=None)
+    p.add_argument("--keep", default=None, metavar="DIR",
+                   help="run in DIR/<sweep>/ (data dir and work dir) and keep it, instead of a temporary directory")
     args = p.parse_args(argv)
     rows = []
     for sweep in args.sweeps:
         with tempfile.TemporaryDirectory(prefix=f"sweep_time_{sweep}_") as tmp:
-            env = {**os.environ, "HPE_DATA_DIR": f"{tmp}/tfds", "HPE_WORKDIR": f"{tmp}/work"}
+            root = Path(args.keep) / sweep if args.keep else Path(tmp)
+            if args.keep and root.exists():
+                print(f"error: {root} exists: a timed sweep starts from nothing", file=sys.stderr)
+                return 2
+            env = {**os.environ, "HPE_DATA_DIR": f"{root}/tfds", "HPE_WORKDIR": f"{root}/work"}
             before = yardstick()
             run = timed([sys.executable, "-m", f"experiments.{sweep}", "--preset", args.preset, "--no-progress"], env)
             after = yardstick()

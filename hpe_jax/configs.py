@@ -298,11 +298,14 @@ PRESETS: dict[str, Config] = {
     # What runs with no flags: the embedded synthetic world, ResNet-18 at 32 px, on a 2-core CPU: one
     # shared pretraining stage (4 epochs on the clean set), then 1 epoch per alpha cell and 2 per beta
     # student (every cell the same budget: doubling it moves no cell by 5%, docs/results.md), cosine
-    # schedules. The latent target is the frozen teacher on the clean twin under the student's own
-    # augmented crop (teacher_mode="online"): measured better than the store's fixed evaluation crop in
-    # every beta > 0 cell (docs/results.md).
+    # schedules. Occluders cover 58% of the face on average (occluded_heavy): at the lighter `occluded`
+    # (30%) no beta differs measurably from beta = 0 (docs/results.md). The latent target is the frozen
+    # teacher on the clean twin under the student's own augmented crop (teacher_mode="online"): measured
+    # better than the store's fixed evaluation crop in every beta > 0 cell (docs/results.md).
     "default": Config(image_size=32, lr_schedule="cosine", pretrain_epochs=4, epochs=1, student_epochs=2,
-                      teacher_mode="online", eval_every_epochs=1),
+                      teacher_mode="online", eval_every_epochs=1,
+                      train_sets=("synthetic_heads/occluded_heavy:train",),
+                      eval_sets=("synthetic_heads/occluded_heavy:test", "synthetic_heads/clean:test")),
     # Seconds-scale runs for tests and CI (evaluated after every epoch, as the default: at 1 epoch that
     # evaluation is the final one, so it costs nothing).
     "smoke": Config(
