@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     import cv2
 
     from hpe_jax.occlusion.library import load_library
-    from hpe_jax.synthetic.occluder_library import default_library
+    from hpe_jax.occlusion.default_library import default_library
 
     args = build_parser().parse_args(argv)
     cv2.setNumThreads(1)  # per core

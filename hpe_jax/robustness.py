@@ -4,7 +4,7 @@ A *model* is one of our exports (evaluated on its own evaluation crop, :func:`hp
 with the export's ``image_size`` / ``eval_k``) or a peer (:mod:`hpe_jax.peers`: a shipped one by name or
 any ONNX model by its spec file, with its own crop rule from the landmarks or the face box). Every model sees the very same occluded images: the builders
 paste the occluder on the FULL image at build time (``data_builders/synthetic_heads`` and
-:func:`hpe_jax.data.sources.finish_example` -> :func:`hpe_jax.data.sources.occlude`), with the occluder,
+:func:`data_builders.common.finish_example` -> :func:`data_builders.common.occlude`), with the occluder,
 scale, centre and angle drawn from ``(example id, seed)`` relative to the face box, before any crop. So
 each model's own crop cuts the same occluded face out of the same pixels.
 

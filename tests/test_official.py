@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from data_builders.testing import fabricate_official_300wlp, fabricate_official_aflw, fabricate_official_biwi
+from data_builders import official_configs
 from hpe_jax.data import official
 from hpe_jax.data.datasets import DatasetRef
 from hpe_jax.data.errors import DataError
@@ -91,7 +92,7 @@ def test_the_layout_may_sit_below_the_manual_dir_and_a_missing_folder_is_named(t
 
 
 def test_configs_cover_the_official_sets_and_name_the_kinds():
-    names = {b: [c.name for c in official.official_configs(b, "1.0.0", "test")] for b in official.LAYOUTS}
+    names = {b: [c.name for c in official_configs.official_configs(b, "1.0.0", "test")] for b in official.LAYOUTS}
     spoons = [f"official_spoon_level_{k}" for k in range(1, 7)]
     assert names["aflw2000_3d"] == names["biwi_kinect"] == ["official", "official_occluded"] + spoons
     assert names["the300w_lp_occluded"] == ["official", "official_occluded"]

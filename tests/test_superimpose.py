@@ -90,7 +90,7 @@ def test_occlude_example_is_deterministic_and_respects_kinds():
 
 def test_spoon_levels_increase_strictly_on_synthetic_faces(tmp_path, monkeypatch):
     """Mean occluded fraction over 200 synthetic faces rises strictly with the level."""
-    from hpe_jax.synthetic import occluder_library
+    from hpe_jax.occlusion import default_library as occluder_library
     from hpe_jax.synthetic.world import render_example
 
     monkeypatch.setattr(occluder_library, "RECORDINGS_PER_KIND", 1)

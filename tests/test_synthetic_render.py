@@ -124,7 +124,7 @@ def test_recording_bad_arguments_leave_nothing(tmp_path):
 
 
 def test_default_library_kinds_cache_and_determinism(tmp_path, monkeypatch):
-    from hpe_jax.synthetic import occluder_library
+    from hpe_jax.occlusion import default_library as occluder_library
 
     monkeypatch.setattr(occluder_library, "RECORDINGS_PER_KIND", 1)
     monkeypatch.setattr(occluder_library, "FRAMES_PER_RECORDING", 3)

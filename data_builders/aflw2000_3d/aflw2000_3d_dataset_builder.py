@@ -13,7 +13,7 @@ Configs: ``clean`` (release JPEG bytes unchanged), ``occluded`` (one occluder of
 pasted on the face box, deterministic per id) and ``spoon_level_1..6`` (the spoon occluder at six
 sizes); occluded images are re-encoded as JPEG quality 95. The library is
 ``$HPE_OCCLUDER_LIBRARY`` when set, else the synthetic default library; for another library build a
-renamed config with ``hpe_jax.data.sources.with_occluder_library``.
+renamed config with ``data_builders.common.with_occluder_library``.
 
 Face box, two rules: the configs above store the box of the PRESENT landmarks (FSA-Net's and the peers'
 reference); their ``<config>_hopenet_box`` twins store Hopenet's AFLW2000 box (``datasets.AFLW2000``:
@@ -33,7 +33,8 @@ import logging
 import numpy as np
 import tensorflow_datasets as tfds
 
-from hpe_jax.data import mat_labels, official, sources
+from hpe_jax.data import mat_labels
+from data_builders import common, official_configs
 from hpe_jax.data.errors import DataError
 
 _VERSION = "1.0.0"
@@ -46,7 +47,7 @@ Download AFLW2000-3D from http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DD
 (non-commercial research licence) and put in the manual directory EITHER the official zip
 `AFLW2000-3D.zip` (read in place) OR its extracted folder `AFLW2000/` holding the 2000 pairs
 `imageNNNNN.jpg` + `imageNNNNN.mat`.
-""" + official.manual_instructions("aflw2000_3d")
+""" + official_configs.manual_instructions("aflw2000_3d")
 HOPENET_BOX_SUFFIX = "_hopenet_box"
 
 _CITATION = """\
@@ -81,13 +82,13 @@ def read_label(mat_bytes: bytes, where: str) -> tuple[np.ndarray, np.ndarray, di
 
 
 @dataclasses.dataclass(eq=False)
-class AflwConfig(sources.PoseConfig):
+class AflwConfig(common.PoseConfig):
     """A config with its face-box rule: ``"present"`` (the present landmarks) or ``"hopenet"``."""
 
     box_rule: str = "present"
 
 
-def hopenet_box_twin(config: sources.PoseConfig) -> AflwConfig:
+def hopenet_box_twin(config: common.PoseConfig) -> AflwConfig:
     """``config`` storing Hopenet's AFLW2000 box, named ``<config>_hopenet_box``."""
     kw = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
     kw.update(name=config.name + HOPENET_BOX_SUFFIX, box_rule="hopenet",
@@ -95,12 +96,12 @@ def hopenet_box_twin(config: sources.PoseConfig) -> AflwConfig:
     return AflwConfig(**kw)
 
 
-def builder_configs() -> list[sources.PoseConfig]:
-    standard = sources.standard_configs(_VERSION)
-    return standard + [hopenet_box_twin(c) for c in standard] + official.official_configs("aflw2000_3d", _VERSION, "test")
+def builder_configs() -> list[common.PoseConfig]:
+    standard = common.standard_configs(_VERSION)
+    return standard + [hopenet_box_twin(c) for c in standard] + official_configs.official_configs("aflw2000_3d", _VERSION, "test")
 
 
-class Builder(official.OfficialSplits, sources.ReleaseBuilder):
+class Builder(official_configs.OfficialSplits, common.ReleaseBuilder):
     """AFLW2000-3D, split ``test``, configs clean / occluded / spoon_level_1..6, their ``_hopenet_box``
     twins and the official pre-cropped sets."""
 
@@ -112,10 +113,10 @@ class Builder(official.OfficialSplits, sources.ReleaseBuilder):
     HOMEPAGE = "http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DDFA/main.htm"
     CITATION = _CITATION
 
-    def _generate_examples(self, tree: sources.FileTree):
+    def _generate_examples(self, tree: common.FileTree):
         # Only the top-level imageNNNNN pairs (the zip may also hold a Code/ folder).
         files = [f for f in tree.files() if "/" not in f and f.startswith("image")]
-        stems = sources.paired_stems(files, ".jpg", ".mat", tree.describe)
+        stems = common.paired_stems(files, ".jpg", ".mat", tree.describe)
         if not stems:
             raise DataError(f"{tree.describe('')}: no imageNNNNN.jpg/.mat pairs")
         if len(stems) != NUM_EXAMPLES:
@@ -127,6 +128,6 @@ class Builder(official.OfficialSplits, sources.ReleaseBuilder):
             image_rgb = self.decode(image_bytes, tree.describe(stem + ".jpg"))
             if image_rgb is None:  # over the pixel cap: skipped, named in the build's summary
                 continue
-            yield stem, sources.finish_example(config=self.builder_config, id=stem, image_bytes=image_bytes,
+            yield stem, common.finish_example(config=self.builder_config, id=stem, image_bytes=image_bytes,
                                                image_rgb=image_rgb, angles=angles, face_box=boxes[rule], landmarks=landmarks,
                                                occluder_box=boxes["present"])

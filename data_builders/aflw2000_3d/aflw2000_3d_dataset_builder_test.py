@@ -13,7 +13,8 @@ from PIL import Image
 from data_builders.aflw2000_3d import aflw2000_3d_dataset_builder as mod
 from hpe_jax.bins import in_range_mask
 from data_builders.testing import build_and_read, fabricate_official_aflw, load_dummy_generator, tiny_library
-from hpe_jax.data import mat_labels, sources
+from hpe_jax.data import mat_labels
+from data_builders import common
 from hpe_jax.data.errors import DataError
 
 DUMMY = Path(__file__).parent / "dummy_data"
@@ -135,9 +136,8 @@ def test_image_without_mat_names_it(tmp_path):
         build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
 
 
-@pytest.mark.skipif(not sources.superimpose_available(), reason="superimpose not available")
 def test_occluded_and_spoon_configs_keep_ids_and_labels(clean, tmp_path, monkeypatch):
-    monkeypatch.setenv(sources.OCCLUDER_LIBRARY_ENV, str(tiny_library(tmp_path / "lib")))
+    monkeypatch.setenv(common.OCCLUDER_LIBRARY_ENV, str(tiny_library(tmp_path / "lib")))
     for config in ("occluded", "spoon_level_3"):
         occ = build_and_read(mod.Builder, tmp_path / config, config, DUMMY)["test"]
         assert [e["id"] for e in occ] == [e["id"] for e in clean]
@@ -165,9 +165,8 @@ def test_hopenet_box_is_the_min_max_of_every_pt2d_entry_placeholders_included(cl
     assert widened  # some dummy samples have missing points: the two rules differ there
 
 
-@pytest.mark.skipif(not sources.superimpose_available(), reason="superimpose not available")
 def test_hopenet_box_twin_keeps_its_twins_occluded_pixels(tmp_path, monkeypatch):
-    monkeypatch.setenv(sources.OCCLUDER_LIBRARY_ENV, str(tiny_library(tmp_path / "lib")))
+    monkeypatch.setenv(common.OCCLUDER_LIBRARY_ENV, str(tiny_library(tmp_path / "lib")))
     a = build_and_read(mod.Builder, tmp_path / "a", "spoon_level_2", DUMMY)["test"]
     b = build_and_read(mod.Builder, tmp_path / "b", "spoon_level_2_hopenet_box", DUMMY)["test"]
     for x, y in zip(a, b):

@@ -26,7 +26,7 @@ of sequences 01-05 found in the tree (the official evaluation of the LSR paper: 
 It is derived by :func:`sequence_split` from seed 0 and, so no person is on both sides, keeps the
 sequences of a person recorded twice (01/22, 02/21, 03/15, 05/18 per the release README) together.
 
-Configs: ``clean``, ``occluded``, ``spoon_level_1..6`` (see ``hpe_jax.data.sources``). The official
+Configs: ``clean``, ``occluded``, ``spoon_level_1..6`` (see ``data_builders.common``). The official
 pre-cropped sets of OcclusionHPE (sequences 01-05, 3,430 frames, split ``test``) are the configs
 ``official`` (``faces_biwi_wide``), ``official_occluded`` (``faces_biwi_wide_oclusion``) and
 ``official_spoon_level_1..6``, paired with the natsorted ``faces_biwi/01..05/*.txt``
@@ -43,7 +43,8 @@ from pathlib import Path
 import numpy as np
 import tensorflow_datasets as tfds
 
-from hpe_jax.data import biwi, official, sources
+from hpe_jax.data import biwi
+from data_builders import common, official_configs
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import ImageTooLargeError, decode_image
 from hpe_jax.data.features import tfds_features
@@ -77,7 +78,7 @@ archive `kinect_head_pose_db.tgz` (extracted once into the TFDS download dir) OR
 folder `hpdb/` holding the 24 sequence folders 01..24 with `frame_XXXXX_rgb.png`,
 `frame_XXXXX_pose.txt` (+ depth.bin), `rgb.cal` and `depth.cal`. Optionally add headposeplus's
 `Biwi_Dockerface.npz` (Hopenet's face boxes) to use its boxes instead of the derived ones.
-""" + official.manual_instructions("biwi_kinect")
+""" + official_configs.manual_instructions("biwi_kinect")
 
 _CITATION = """\
 @article{fanelli_IJCV,
@@ -99,7 +100,7 @@ def sequence_split(seed: int = SPLIT_SEED, num_train: int = NUM_TRAIN_SEQUENCES)
     return tuple(sorted(train)), tuple(sorted(test))
 
 
-class Builder(official.OfficialSplits, tfds.core.GeneratorBasedBuilder):
+class Builder(official_configs.OfficialSplits, tfds.core.GeneratorBasedBuilder):
     """BIWI, splits test / test_01_05 / train70 / test30, configs clean / occluded[_recorded] / spoon_level_1..6."""
 
     VERSION = tfds.core.Version(_VERSION)
@@ -108,19 +109,17 @@ class Builder(official.OfficialSplits, tfds.core.GeneratorBasedBuilder):
         "1.1.0": "Face-sized box (or Biwi_Dockerface.npz boxes), split test_01_05, config occluded_recorded.",
     }
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
-    BUILDER_CONFIGS = sources.standard_configs(_VERSION) + official.official_configs("biwi_kinect", _VERSION, "test")
+    BUILDER_CONFIGS = common.standard_configs(_VERSION) + official_configs.official_configs("biwi_kinect", _VERSION, "test")
 
     def _info(self) -> tfds.core.DatasetInfo:
         return self.dataset_info_from_configs(
             features=tfds_features(), homepage="https://icu.ee.ethz.ch/research/datsets.html", citation=_CITATION)
 
     def _split_generators(self, dl_manager):
-        if isinstance(self.builder_config, official.OfficialConfig):
+        if isinstance(self.builder_config, official_configs.OfficialConfig):
             return self.official_splits(dl_manager)
-        if self.builder_config.occluded and not sources.superimpose_available():
-            raise DataError(f"config {self.builder_config.name!r} needs hpe_jax.occlusion.superimpose")
-        manual = sources.manual_dir_of(dl_manager, self.name, MANUAL_DOWNLOAD_INSTRUCTIONS)
-        tree = sources.open_release(manual, folder_name=FOLDER, archive_names=ARCHIVES, builder_name=self.name,
+        manual = common.manual_dir_of(dl_manager, self.name, MANUAL_DOWNLOAD_INSTRUCTIONS)
+        tree = common.open_release(manual, folder_name=FOLDER, archive_names=ARCHIVES, builder_name=self.name,
                                     instructions=MANUAL_DOWNLOAD_INSTRUCTIONS,
                                     extract_dir=f"{dl_manager.download_dir}/extracted")
         frames = list_frames(tree)
@@ -132,7 +131,7 @@ class Builder(official.OfficialSplits, tfds.core.GeneratorBasedBuilder):
             "test30": self._generate_examples(tree, frames, TEST30_SEQUENCES, boxes),
         }
 
-    def _generate_examples(self, tree: sources.FileTree, frames: list[str], sequences, boxes: dict):
+    def _generate_examples(self, tree: common.FileTree, frames: list[str], sequences, boxes: dict):
         calibrations: dict[str, biwi.Calibration] = {}
         for frame_id in frames:
             seq = frame_id.split("/")[0]
@@ -153,7 +152,7 @@ class Builder(official.OfficialSplits, tfds.core.GeneratorBasedBuilder):
             except ImageTooLargeError as e:  # over the pixel cap: skipped and named, the build goes on
                 logging.warning("biwi_kinect: skipped an image over the pixel cap (not decoded): %s", e)
                 continue
-            yield frame_id, sources.finish_example(config=self.builder_config, id=frame_id, image_bytes=image_bytes,
+            yield frame_id, common.finish_example(config=self.builder_config, id=frame_id, image_bytes=image_bytes,
                                                    image_rgb=image_rgb, angles=biwi.hopenet_euler(pose.rotation),
                                                    face_box=box)
 
@@ -172,17 +171,17 @@ def face_box_file_boxes(manual_dir) -> dict:
     return boxes
 
 
-def _text(tree: sources.FileTree, rel: str) -> str:
+def _text(tree: common.FileTree, rel: str) -> str:
     try:
         return tree.read(rel).decode("ascii")
     except UnicodeDecodeError as e:
         raise DataError(f"{tree.describe(rel)}: not a text file ({e})") from e
 
 
-def list_frames(tree: sources.FileTree) -> list[str]:
+def list_frames(tree: common.FileTree) -> list[str]:
     """``NN/frame_XXXXX`` of every frame; an rgb.png without pose.txt (or the reverse) raises."""
     files = [f for f in tree.files() if re.match(r"^\d\d/frame_\d+_(rgb\.png|pose\.txt)$", f)]
-    frames = sources.paired_stems(
+    frames = common.paired_stems(
         [f.replace("_rgb.png", ".png").replace("_pose.txt", ".txt") for f in files], ".png", ".txt",
         lambda f: tree.describe(f.replace(".png", "_rgb.png").replace(".txt", "_pose.txt")))
     if not frames:

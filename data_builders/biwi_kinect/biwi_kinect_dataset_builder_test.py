@@ -12,7 +12,8 @@ import pytest
 
 from data_builders.biwi_kinect import biwi_kinect_dataset_builder as mod
 from data_builders.testing import build_and_read, fabricate_official_biwi, load_dummy_generator, tiny_library
-from hpe_jax.data import biwi, crops, sources
+from hpe_jax.data import biwi, crops
+from data_builders import common
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 
@@ -109,9 +110,8 @@ def test_pose_without_frame_and_corrupt_png_are_named(tmp_path):
         build_and_read(mod.Builder, tmp_path / "tfds2", "clean", manual)
 
 
-@pytest.mark.skipif(not sources.superimpose_available(), reason="superimpose not available")
 def test_occluded_keeps_ids_and_labels(clean, tmp_path, monkeypatch):
-    monkeypatch.setenv(sources.OCCLUDER_LIBRARY_ENV, str(tiny_library(tmp_path / "lib")))
+    monkeypatch.setenv(common.OCCLUDER_LIBRARY_ENV, str(tiny_library(tmp_path / "lib")))
     occ = build_and_read(mod.Builder, tmp_path / "tfds", "spoon_level_6", DUMMY)
     for split in ("test", "train70", "test30"):
         assert [e["id"] for e in occ[split]] == [e["id"] for e in clean[split]]
@@ -164,7 +164,6 @@ def test_biwi_eval_crop_is_hopenets_rule_and_square():
     assert abs((xs.max() - xs.min()) - (ys.max() - ys.min())) <= 1
 
 
-@pytest.mark.skipif(not sources.superimpose_available(), reason="superimpose not available")
 def test_occluded_recorded_pastes_recorded_occluders(clean, tmp_path, monkeypatch):
     from hpe_jax.occlusion.library import Occluder, write_library
 
@@ -172,7 +171,7 @@ def test_occluded_recorded_pastes_recorded_occluders(clean, tmp_path, monkeypatc
     bar[..., :3], bar[..., 3] = (20, 200, 20), 255
     meta = {"face_box": [0, 0, 40, 40], "crop_box": [0, 25, 40, 35]}
     lib = write_library(tmp_path / "lib", [Occluder("bar_0", "bar", bar, meta)])
-    monkeypatch.setenv(sources.OCCLUDER_LIBRARY_ENV, str(lib))
+    monkeypatch.setenv(common.OCCLUDER_LIBRARY_ENV, str(lib))
     occ = build_and_read(mod.Builder, tmp_path / "tfds", "occluded_recorded", DUMMY)
     assert [e["id"] for e in occ["test_01_05"]] == [e["id"] for e in clean["test_01_05"]]
     for o in occ["test"]:

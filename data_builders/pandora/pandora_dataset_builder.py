@@ -30,7 +30,7 @@ import io
 import numpy as np
 import tensorflow_datasets as tfds
 
-from hpe_jax.data import sources
+from data_builders import common
 from hpe_jax.data.errors import DataError
 
 _VERSION = "1.0.0"
@@ -76,18 +76,18 @@ def read_labels(text: str, where: str) -> list[dict]:
     return rows
 
 
-class Builder(sources.ReleaseBuilder):
+class Builder(common.ReleaseBuilder):
     """Pandora (generic converted layout), split ``test``, config ``clean``."""
 
     VERSION = tfds.core.Version(_VERSION)
     RELEASE_NOTES = {_VERSION: "First release: generic labels.csv layout."}
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
-    BUILDER_CONFIGS = sources.standard_configs(_VERSION, spoon=False, occluded=False)
+    BUILDER_CONFIGS = common.standard_configs(_VERSION, spoon=False, occluded=False)
     FOLDER, ARCHIVES, SPLIT = FOLDER, ("pandora.zip",), "test"
     HOMEPAGE = "https://aimagelab.ing.unimore.it/imagelab/"
     CITATION = _CITATION
 
-    def _generate_examples(self, tree: sources.FileTree):
+    def _generate_examples(self, tree: common.FileTree):
         try:
             text = tree.read(LABELS).decode("utf-8-sig")
         except UnicodeDecodeError as e:
@@ -97,6 +97,6 @@ class Builder(sources.ReleaseBuilder):
             image_rgb = self.decode(image_bytes, tree.describe(row["file"]))
             if image_rgb is None:  # over the pixel cap: skipped, named in the build's summary
                 continue
-            yield row["id"], sources.finish_example(config=self.builder_config, id=row["id"],
+            yield row["id"], common.finish_example(config=self.builder_config, id=row["id"],
                                                     image_bytes=image_bytes, image_rgb=image_rgb,
                                                     angles=row["angles"], face_box=row["box"])

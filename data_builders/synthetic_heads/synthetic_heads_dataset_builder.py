@@ -29,9 +29,9 @@ import tensorflow_datasets as tfds
 
 from hpe_jax.data.features import make_example, tfds_features
 from hpe_jax.data.images import decode_image, encode_png
-from hpe_jax.data.sources import PoseConfig, paste_occluder
+from data_builders.common import PoseConfig, paste_occluder
 from hpe_jax.occlusion.superimpose import SPOON_LEVEL_SCALES
-from hpe_jax.synthetic.occluder_library import LIBRARY_NAME, default_library
+from hpe_jax.occlusion.default_library import LIBRARY_NAME, default_library
 from hpe_jax.synthetic.world import render_example
 
 WORLD_SEED = 0
@@ -73,7 +73,7 @@ def base_rendering(split: str, index: int, size: int) -> BaseRendering:
 
 @dataclasses.dataclass(kw_only=True)
 class SyntheticHeadsConfig(PoseConfig):
-    """:class:`~hpe_jax.data.sources.PoseConfig` (``occlusion``: "none" | "mixed" | "spoon") plus split
+    """:class:`~data_builders.common.PoseConfig` (``occlusion``: "none" | "mixed" | "spoon") plus split
     sizes. The occluders always come from the default library stored next to the built data
     (``occluder_library`` is not read)."""
 

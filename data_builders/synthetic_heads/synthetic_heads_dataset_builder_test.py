@@ -9,7 +9,7 @@ import tensorflow_datasets as tfds
 
 from data_builders.synthetic_heads import synthetic_heads_dataset_builder as shb
 from hpe_jax.data.features import FEATURE_KEYS
-from hpe_jax.synthetic import occluder_library
+from hpe_jax.occlusion import default_library as occluder_library
 
 
 @pytest.fixture()

@@ -14,7 +14,7 @@ e.g. ``IBUG/IBUG_image_008_1_0``, identical in both configs.
 Configs: ``clean`` and ``occluded`` (one occluder from the occluder library per example, pasted on the
 face box, deterministic per id; JPEG quality 95). The library is ``$HPE_OCCLUDER_LIBRARY`` when set,
 else the synthetic default library; for another library build a renamed config with
-``hpe_jax.data.sources.with_occluder_library``. Split ``train``.
+``data_builders.common.with_occluder_library``. Split ``train``.
 
 The official pre-cropped training sets of OcclusionHPE (``Train_Latent.py``) are the configs ``official``
 (``300W-LP_Full``) and ``official_occluded`` (``Data_Ocluded_300WLP_FULL_25_2``), paired with the
@@ -29,7 +29,8 @@ import logging
 import numpy as np
 import tensorflow_datasets as tfds
 
-from hpe_jax.data import mat_labels, official, sources
+from hpe_jax.data import mat_labels
+from data_builders import common, official_configs
 from hpe_jax.data.errors import DataError
 
 _VERSION = "1.0.0"
@@ -44,7 +45,7 @@ Download 300W-LP from http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DDFA/m
 `300W-LP.zip` (read in place, no extraction needed) OR its extracted folder `300W_LP/` with the subset
 folders AFW/, HELEN/, IBUG/, LFPW/ of `<name>.jpg` + `<name>.mat` pairs (the *_Flip/ and landmarks/
 folders may be present; they are not read).
-""" + official.manual_instructions("the300w_lp_occluded")
+""" + official_configs.manual_instructions("the300w_lp_occluded")
 
 _CITATION = """\
 @inproceedings{zhu2016face,
@@ -65,24 +66,24 @@ def read_label(mat_bytes: bytes, where: str) -> tuple[np.ndarray, np.ndarray, np
     return angles, lm, box
 
 
-class Builder(official.OfficialSplits, sources.ReleaseBuilder):
+class Builder(official_configs.OfficialSplits, common.ReleaseBuilder):
     """300W-LP (non-flip subsets), split ``train``, configs clean / occluded and the official pre-cropped sets."""
 
     VERSION = tfds.core.Version(_VERSION)
     RELEASE_NOTES = {_VERSION: "First release: AFW, HELEN, IBUG, LFPW; full images, pose, 68 pt2d, box."}
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
-    BUILDER_CONFIGS = (sources.standard_configs(_VERSION, spoon=False)
-                       + official.official_configs("the300w_lp_occluded", _VERSION, "train"))
+    BUILDER_CONFIGS = (common.standard_configs(_VERSION, spoon=False)
+                       + official_configs.official_configs("the300w_lp_occluded", _VERSION, "train"))
     FOLDER, ARCHIVES, SPLIT = FOLDER, ARCHIVES, "train"
     HOMEPAGE = "http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DDFA/main.htm"
     CITATION = _CITATION
 
-    def _generate_examples(self, tree: sources.FileTree):
+    def _generate_examples(self, tree: common.FileTree):
         all_files = tree.files()
         total = 0
         for subset in SUBSETS:
             files = [f for f in all_files if f.startswith(subset + "/") and f.count("/") == 1]
-            stems = sources.paired_stems(files, ".jpg", ".mat", tree.describe)
+            stems = common.paired_stems(files, ".jpg", ".mat", tree.describe)
             if not stems:
                 raise DataError(f"{tree.describe(subset)}: subset folder missing or empty")
             total += len(stems)
@@ -92,7 +93,7 @@ class Builder(official.OfficialSplits, sources.ReleaseBuilder):
                 image_rgb = self.decode(image_bytes, tree.describe(stem + ".jpg"))
                 if image_rgb is None:  # over the pixel cap: skipped, named in the build's summary
                     continue
-                yield stem, sources.finish_example(config=self.builder_config, id=stem, image_bytes=image_bytes,
+                yield stem, common.finish_example(config=self.builder_config, id=stem, image_bytes=image_bytes,
                                                    image_rgb=image_rgb, angles=angles, face_box=box,
                                                    landmarks=landmarks)
         if total != NUM_EXAMPLES:

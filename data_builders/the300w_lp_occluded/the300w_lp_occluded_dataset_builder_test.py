@@ -11,7 +11,8 @@ import pytest
 
 from data_builders.the300w_lp_occluded import the300w_lp_occluded_dataset_builder as mod
 from data_builders.testing import build_and_read, fabricate_official_300wlp, load_dummy_generator, tiny_library
-from hpe_jax.data import mat_labels, sources
+from hpe_jax.data import mat_labels
+from data_builders import common
 from hpe_jax.data.errors import DataError
 
 DUMMY = Path(__file__).parent / "dummy_data"
@@ -93,9 +94,8 @@ def test_mat_without_pose_para_is_named(tmp_path):
         build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
 
 
-@pytest.mark.skipif(not sources.superimpose_available(), reason="superimpose not available")
 def test_occluded_twins_share_ids_and_labels(clean, tmp_path):
-    config = sources.with_occluder_library(mod.Builder.builder_configs["occluded"], tiny_library(tmp_path / "lib"),
+    config = common.with_occluder_library(mod.Builder.builder_configs["occluded"], tiny_library(tmp_path / "lib"),
                                            name="occluded_tiny")
     occ = build_and_read(mod.Builder, tmp_path / "tfds", config, DUMMY)["train"]
     assert [e["id"] for e in occ] == [e["id"] for e in clean]

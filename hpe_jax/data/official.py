@@ -37,7 +37,7 @@ from typing import Iterator
 import natsort
 import numpy as np
 
-from hpe_jax.data import biwi, mat_labels, sources
+from hpe_jax.data import biwi, mat_labels
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.features import make_example
 from hpe_jax.data.images import decode_image
@@ -92,32 +92,6 @@ def layout_of(builder: str, config: str) -> Layout:
 
 # ---------------------------------------------------------------------------------------------------
 # Builder configs.
-
-
-@dataclasses.dataclass(eq=False)
-class OfficialConfig(sources.PoseConfig):
-    """A config reading an official pre-cropped set (``layout``) into split ``official_split``; nothing
-    is pasted (``occlusion`` stays ``"none"``: the occluded sets come occluded)."""
-
-    layout: Layout | None = None
-    official_split: str = "test"
-
-
-def official_configs(builder: str, version: str, split: str) -> list[OfficialConfig]:
-    """The official configs of ``builder`` (:data:`LAYOUTS`), all in ``split``."""
-    return [OfficialConfig(name=name, version=version, layout=layout, official_split=split,
-                           description=f"official OcclusionHPE pre-cropped {layout.images}/*.jpg, labels "
-                                       f"{layout.describe_labels()}/*{layout.label_ext}, natsorted and paired by position")
-            for name, layout in LAYOUTS[builder].items()]
-
-
-def manual_instructions(builder: str) -> str:
-    """The official folders of ``builder``, for its MANUAL_DOWNLOAD_INSTRUCTIONS."""
-    lines = [f"  {name}: {layout.images}/*.jpg with {layout.describe_labels()}/*{layout.label_ext}"
-             for name, layout in LAYOUTS[builder].items()]
-    return ("For the official pre-cropped configs (links in OcclusionHPE's datasets/datasets), extract the "
-            "official zips into the manual directory (or a folder below it) keeping the official folder names:\n"
-            + "\n".join(lines) + "\n")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -196,35 +170,3 @@ def read_angles(label: Path) -> np.ndarray:
     except (OSError, UnicodeDecodeError) as e:
         raise DataError(f"{label}: not a readable pose file ({e})") from e
     return biwi.hopenet_euler(biwi.parse_pose_txt(text, str(label)).rotation)
-
-
-def generate_examples(manual_dir, config: OfficialConfig, builder: str) -> Iterator[tuple[str, dict]]:
-    """``(id, example)`` of an official set in the shared layout: the release's JPEG bytes, the label's
-    angles, the whole image as the face box, no landmarks."""
-    where = f"{builder}/{config.name}"
-    pairs = official_pairs(manual_dir, config.layout, where)
-    for p in pairs:
-        try:
-            data = p.image.read_bytes()
-        except OSError as e:
-            raise DataError(f"{p.image}: cannot read ({e})") from e
-        h, w = decode_image(data, str(p.image)).shape[:2]
-        yaw, pitch, roll = (float(v) for v in read_angles(p.label))
-        yield p.id, make_example(id=p.id, image=data, yaw=yaw, pitch=pitch, roll=roll, face_box=(0, 0, w, h))
-    logging.info("%s: %d official examples from %s", where, len(pairs), manual_dir)
-
-
-class OfficialSplits:
-    """Builder mixin: an :class:`OfficialConfig` is read from the official layout in the manual dir
-    (:meth:`official_splits`), any other config by the next class's ``_split_generators`` (a builder that
-    defines its own calls :meth:`official_splits` first)."""
-
-    def official_splits(self, dl_manager):
-        cfg = self.builder_config
-        manual = sources.manual_dir_of(dl_manager, self.name, self.MANUAL_DOWNLOAD_INSTRUCTIONS)
-        return {cfg.official_split: generate_examples(manual, cfg, self.name)}
-
-    def _split_generators(self, dl_manager):
-        if isinstance(self.builder_config, OfficialConfig):
-            return self.official_splits(dl_manager)
-        return super()._split_generators(dl_manager)

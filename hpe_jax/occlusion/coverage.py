@@ -21,7 +21,7 @@ import numpy as np
 from hpe_jax.data import mat_labels
 from hpe_jax.occlusion.library import load_library
 from hpe_jax.occlusion.superimpose import PLACEMENTS, occlude_example
-from hpe_jax.synthetic.occluder_library import default_library
+from hpe_jax.occlusion.default_library import default_library
 
 
 def face_hull(shape, points) -> np.ndarray:

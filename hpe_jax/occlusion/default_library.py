@@ -58,7 +58,7 @@ def default_library(cache_dir=None) -> OccluderLibrary:
         with tempfile.TemporaryDirectory(prefix=".recordings-", dir=path.parent) as work:
             occluders = build_occluders(Path(work))
         source = {
-            "generator": "hpe_jax.synthetic.occluder_library", "name": LIBRARY_NAME, "seed": LIBRARY_SEED,
+            "generator": "hpe_jax.occlusion.default_library", "name": LIBRARY_NAME, "seed": LIBRARY_SEED,
             "kinds": list(OCCLUDER_KINDS), "recordings_per_kind": RECORDINGS_PER_KIND,
             "frames_per_recording": FRAMES_PER_RECORDING, "recording_size": list(RECORDING_SIZE),
             "noise": "kinect", "cutter": "hpe_jax.occlusion.extract.extract_recording",

@@ -33,6 +33,7 @@ from hpe_jax.data.features import make_example, tfds_features
 from hpe_jax.data.images import ImageTooLargeError, decode_image_noting_corruption, encode_jpeg
 from hpe_jax.fsutil import atomic_directory
 from hpe_jax.occlusion import superimpose
+from hpe_jax.occlusion.default_library import default_library
 from hpe_jax.occlusion.library import load_library
 
 OCCLUDED_JPEG_QUALITY = 95
@@ -276,8 +277,6 @@ def library_dir_for(config: PoseConfig) -> str | None:
 @functools.lru_cache(maxsize=4)
 def _load_library(library_dir: str | None):
     if library_dir is None:
-        from hpe_jax.synthetic.occluder_library import default_library
-
         return default_library()
     return load_library(library_dir)
 
@@ -285,16 +284,6 @@ def _load_library(library_dir: str | None):
 def occluder_library_for(config: PoseConfig):
     """The (cached) ``OccluderLibrary`` an occluded config pastes from."""
     return _load_library(library_dir_for(config))
-
-
-def superimpose_available() -> bool:
-    """Whether the shared superimposition code and default library can be imported."""
-    try:
-        import hpe_jax.occlusion.superimpose  # noqa: F401
-        import hpe_jax.synthetic.occluder_library  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 @dataclasses.dataclass
@@ -386,8 +375,6 @@ class ReleaseBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
 
     def open_tree(self, dl_manager, extract_dir=None) -> FileTree:
         """The release as a :class:`FileTree` (errors name the manual directory or the archive)."""
-        if self.builder_config.occluded and not superimpose_available():
-            raise DataError(f"config {self.builder_config.name!r} needs hpe_jax.occlusion.superimpose")
         manual = manual_dir_of(dl_manager, self.name, self.MANUAL_DOWNLOAD_INSTRUCTIONS)
         return open_release(manual, folder_name=self.FOLDER, archive_names=self.ARCHIVES, builder_name=self.name,
                             instructions=self.MANUAL_DOWNLOAD_INSTRUCTIONS, extract_dir=extract_dir)
