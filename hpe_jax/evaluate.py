@@ -6,7 +6,7 @@ occluded and a clean set: the mean of the two sets' average MAEs.
 
 Next to the Euler MAE, the geodesic error (6DRepNet and later) is the angle of the rotation that takes
 the predicted head orientation to the true one, through the dataset's ``Pose_Para`` convention
-(:func:`hpe_jax.synthetic.geometry.rotation_matrix`): no wrap at +-180 and no gimbal-lock artefacts.
+(:func:`hpe_jax.pose.rotation_matrix`): no wrap at +-180 and no gimbal-lock artefacts.
 
 Predictions are never filtered, clipped or wrapped: only the labels decide which samples are kept, and
 the Euler error is the plain ``|pred - true|`` (a peer's yaw of 170 against a label of 90 costs 80).
@@ -39,7 +39,7 @@ from hpe_jax.data.errors import DataError
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.inference import ExportRunner
 from hpe_jax.model import ANGLE_NAMES
-from hpe_jax.synthetic.geometry import rotation_matrix
+from hpe_jax.pose import rotation_matrix
 
 GEODESIC_KEYS = ("geodesic_mean", "geodesic_median")
 

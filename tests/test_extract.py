@@ -22,10 +22,11 @@ import pytest
 from hpe_jax.occlusion import extract as ex
 from hpe_jax.occlusion.face_detect import CASCADE_PATH, detect_faces, largest_face
 from hpe_jax.occlusion.library import LibraryError, load_library
-from hpe_jax.occlusion.recording import Intrinsics, RecordingError, open_recording
+from hpe_jax.occlusion.recording import RecordingError, open_recording
+from hpe_jax.pose import Camera
 
 W, H = 640, 480
-K = Intrinsics(575.8, 575.8, W / 2, H / 2, W, H)
+K = Camera(575.8, 575.8, W / 2, H / 2, W, H)
 HEAD_C = np.array([0.0, -10.0, 900.0])  # mm, camera frame
 HEAD_AXES = np.array([80.0, 105.0, 90.0])
 WALL_MM = 2000.0

@@ -15,7 +15,7 @@ import pytest
 
 from hpe_jax.data.mat_labels import load_mat, angles_from_mat
 from hpe_jax.synthetic import head as head_model
-from hpe_jax.synthetic.geometry import rot_x, rot_y, rot_z, rotation_matrix
+from hpe_jax.pose import rot_x, rot_y, rot_z, rotation_matrix
 from hpe_jax.synthetic.render import Scene, dataset_camera, render
 
 RIGHT_EYE, LEFT_EYE, NOSE_TIP, MOUTH = slice(36, 42), slice(42, 48), 30, slice(48, 68)  # 68-point scheme

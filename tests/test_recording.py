@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from hpe_jax.occlusion.recording import (
-    Intrinsics,
     RecordingError,
     open_recording,
     read_biwi_calibration,
     read_biwi_depth,
     register_depth,
 )
+from hpe_jax.pose import Camera
 
 
 def write_biwi_depth(path, depth):
@@ -107,7 +107,7 @@ def test_biwi_calibration_parse(tmp_path):
 
 def test_register_depth_shifts_a_plane_by_baseline_disparity():
     # A fronto-parallel plane at Z seen from a camera translated by T=(tx,0,0) moves by fx*tx/Z pixels.
-    K = Intrinsics(100.0, 100.0, 32.0, 24.0, 64, 48)
+    K = Camera(100.0, 100.0, 32.0, 24.0, 64, 48)
     depth = np.zeros((48, 64), np.uint16)
     depth[10:30, 10:40] = 1000
     out = register_depth(depth, K, K, np.eye(3), np.array([50.0, 0.0, 0.0]))
@@ -132,7 +132,7 @@ def test_biwi_directory(tmp_path):
     write_biwi_cal(d / "rgb.cal", K)  # identity extrinsics: registration must leave depth unchanged
     rec = open_recording(d)
     assert rec.name == "07" and rec.frame_ids == ["00003", "00004", "00010"]
-    assert rec.intrinsics == Intrinsics(60.0, 60.0, 32.0, 24.0, 64, 48)
+    assert rec.intrinsics == Camera(60.0, 60.0, 32.0, 24.0, 64, 48)
     for (fid, rgb, depth), want in zip(rec.frames(), depths):
         assert rgb.shape == (48, 64, 3) and np.array_equal(depth, want)
     (d / "frame_00004_depth.bin").unlink()
@@ -154,7 +154,7 @@ def test_frame_dir_reads_frames_intrinsics_and_boxes(tmp_path):
     for (fid, rgb, depth), (want_rgb, want_depth) in zip(rec.frames(), frames):
         assert np.array_equal(rgb, want_rgb) and np.array_equal(depth, want_depth)
     # calibrated at 128x96, images are 64x48: everything halves
-    assert rec.intrinsics_for(64, 48) == Intrinsics(500, 450, 32, 24, 64, 48)
+    assert rec.intrinsics_for(64, 48) == Camera(500, 450, 32, 24, 64, 48)
 
 
 def test_default_intrinsics_are_kinect_v1_scaled(tmp_path):
@@ -200,7 +200,7 @@ def test_npz_metres_and_millimetres_agree(tmp_path):
     assert a.frame_ids == b.frame_ids == ["0000", "0001"] and a.name == "mm"
     for (_, ra, da), (_, rb, db) in zip(a.frames(), b.frames()):
         assert np.array_equal(ra, rb) and db.dtype == np.uint16 and np.array_equal(da, db)
-    assert a.intrinsics is None and b.intrinsics == Intrinsics(50.0, 51.0, 30.0, 20.0, 64, 48)
+    assert a.intrinsics is None and b.intrinsics == Camera(50.0, 51.0, 30.0, 20.0, 64, 48)
 
 
 def test_npz_shape_errors(tmp_path):

@@ -47,7 +47,8 @@ from tqdm import tqdm
 
 from hpe_jax.occlusion.face_detect import largest_face
 from hpe_jax.occlusion.library import LibraryError, Occluder, write_library
-from hpe_jax.occlusion.recording import Box, Intrinsics, Recording, RecordingError, open_recording, parse_box
+from hpe_jax.occlusion.recording import Box, Recording, RecordingError, open_recording, parse_box
+from hpe_jax.pose import Camera
 
 FaceBoxProvider = Box | Callable[[np.ndarray], Box | None] | None
 
@@ -141,7 +142,7 @@ def _largest_dbscan_cluster(points: np.ndarray, eps: float, min_samples: int) ->
     return labels == np.bincount(kept).argmax()
 
 
-def face_depth(depth_mm: np.ndarray, box: Box, intrinsics: Intrinsics, params: ExtractParams, where: str) -> FaceDepth:
+def face_depth(depth_mm: np.ndarray, box: Box, intrinsics: Camera, params: ExtractParams, where: str) -> FaceDepth:
     """Nearest face depth and occluder threshold from the occluder-free frame."""
     h, w = depth_mm.shape
     x0, y0, x1, y1 = clip_box(box, w, h)

@@ -32,6 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hpe_jax.pose import Camera
 from hpe_jax.data import biwi
 from hpe_jax.data.errors import DataError
 
@@ -45,31 +46,10 @@ class RecordingError(ValueError):
     """A recording that is missing files, inconsistent or unreadable."""
 
 
-@dataclasses.dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics (pixels) for images of ``width`` x ``height``."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    @classmethod
-    def kinect_v1_default(cls, width: int, height: int) -> Intrinsics:
-        f = KINECT_V1_FOCAL_PX * width / KINECT_V1_WIDTH
-        return cls(f, f, width / 2.0, height / 2.0, width, height)
-
-    def scaled_to(self, width: int, height: int) -> Intrinsics:
-        """The same camera for images resized to ``width`` x ``height``."""
-        sx, sy = width / self.width, height / self.height
-        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
-
-    def backproject(self, u: np.ndarray, v: np.ndarray, z_mm: np.ndarray) -> np.ndarray:
-        """Pixel coordinates + depth (mm) -> Nx3 camera-space points in mm."""
-        z = np.asarray(z_mm, np.float64)
-        return np.stack([(u - self.cx) * z / self.fx, (v - self.cy) * z / self.fy, z], axis=-1)
+def kinect_v1_camera(width: int, height: int) -> Camera:
+    """A Kinect v1's RGB camera for images of ``width`` x ``height`` (when a recording gives none)."""
+    f = KINECT_V1_FOCAL_PX * width / KINECT_V1_WIDTH
+    return Camera(f, f, width / 2.0, height / 2.0, width, height)
 
 
 @dataclasses.dataclass
@@ -82,7 +62,7 @@ class Recording:
     source: Path
     name: str
     frame_ids: list[str]
-    intrinsics: Intrinsics | None  # None: not known until the first frame gives the image size
+    intrinsics: Camera | None  # None: not known until the first frame gives the image size
     face_boxes: dict[str, Box]
     _load: Callable[[str], tuple[np.ndarray, np.ndarray]]
     _describe: Callable[[str], str]
@@ -110,10 +90,10 @@ class Recording:
             rgb, depth = self.read_frame(fid)
             yield fid, rgb, depth
 
-    def intrinsics_for(self, width: int, height: int) -> Intrinsics:
-        """Intrinsics for this recording's image size (Kinect v1 defaults when none were given)."""
+    def intrinsics_for(self, width: int, height: int) -> Camera:
+        """Camera for this recording's image size (Kinect v1 defaults when none were given)."""
         if self.intrinsics is None:
-            return Intrinsics.kinect_v1_default(width, height)
+            return kinect_v1_camera(width, height)
         if (self.intrinsics.width, self.intrinsics.height) != (width, height):
             return self.intrinsics.scaled_to(width, height)
         return self.intrinsics
@@ -160,14 +140,14 @@ def read_biwi_calibration(path) -> biwi.Calibration:
         raise RecordingError(f"{path}: not a BIWI calibration file ({e})") from e
 
 
-def _intrinsics_of(cal: biwi.Calibration, where: Path) -> Intrinsics:
+def _intrinsics_of(cal: biwi.Calibration, where: Path) -> Camera:
     if cal.size is None:
         raise RecordingError(f"{where}: no 'width height' line, so the image size of its intrinsics is unknown")
     k = cal.intrinsics
-    return Intrinsics(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), *cal.size)
+    return Camera(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), *cal.size)
 
 
-def register_depth(depth_mm: np.ndarray, depth_K: Intrinsics, rgb_K: Intrinsics, R: np.ndarray, T: np.ndarray) -> np.ndarray:
+def register_depth(depth_mm: np.ndarray, depth_K: Camera, rgb_K: Camera, R: np.ndarray, T: np.ndarray) -> np.ndarray:
     """Re-project a depth image into the RGB camera (``X_rgb = R @ X_depth + T``, mm); nearest point wins."""
     v, u = np.nonzero(depth_mm)
     pts = depth_K.backproject(u.astype(np.float64), v.astype(np.float64), depth_mm[v, u]) @ R.T + T
@@ -194,10 +174,10 @@ def _read_json(path: Path):
         raise RecordingError(f"{path}: unreadable JSON ({e})") from e
 
 
-def _read_intrinsics_json(path: Path) -> Intrinsics:
+def _read_intrinsics_json(path: Path) -> Camera:
     d = _read_json(path)
     try:
-        return Intrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
+        return Camera(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
     except (KeyError, TypeError, ValueError) as e:
         raise RecordingError(f"{path}: intrinsics need numeric fx, fy, cx, cy, width, height ({e!r})") from e
 
@@ -258,7 +238,7 @@ def _open_biwi_dir(d: Path, register: bool = True) -> Recording:
             depth_K = (
                 _intrinsics_of(depth_cal, d / "depth.cal")
                 if depth_cal is not None
-                else Intrinsics.kinect_v1_default(intr.width, intr.height)
+                else kinect_v1_camera(intr.width, intr.height)
             )
             transform = (depth_K, intr, rgb_cal.rotation, rgb_cal.translation)
     elif depth_cal is not None:
@@ -305,7 +285,7 @@ def _open_npz(path: Path) -> Recording:
         k = np.asarray(arrays["intrinsics"], np.float64).reshape(-1)
         if k.size != 4:
             raise RecordingError(f"{path}: 'intrinsics' must be [fx, fy, cx, cy], got {k.size} values")
-        intr = Intrinsics(*(float(x) for x in k), depth.shape[2], depth.shape[1])
+        intr = Camera(*(float(x) for x in k), depth.shape[2], depth.shape[1])
     ids = [f"{i:04d}" for i in range(len(rgb))]
     face_boxes = {}
     if "face_boxes" in arrays:  # optional [T?,4] or [4] (frame 0)

@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 
-from hpe_jax.synthetic.geometry import Camera
+from hpe_jax.pose import Camera
 
 NEAR = 0.02  # metres: surfaces nearer than this to the camera are ignored
 
@@ -120,7 +120,7 @@ def draw(buf: Buffers, parts, cam: Camera, R=None, t=None, scale: float = 1.0) -
     Ms = (Q / radii[:, None, :]).transpose(0, 2, 1).astype(np.float32)  # diag(1/r) Q^T per part
     Mcs = np.einsum("pij,pj->pi", Ms, C.astype(np.float32))
     boxes = _pixel_boxes(C, Q, radii, cam)
-    rays = cam.rays()
+    rays = camera_rays(cam)
     depth_flat = buf.depth.reshape(-1)
     label_flat, albedo_flat = buf.label.reshape(-1), buf.albedo.reshape(-1, 3)
     normal_flat, spec_flat = buf.normal.reshape(-1, 3), buf.specular.reshape(-1)
@@ -189,3 +189,22 @@ def shade(buf: Buffers, light_dir, ambient: float, diffuse: float) -> np.ndarray
     spec = buf.specular * ndh**24
     rgb = buf.albedo * (ambient + diffuse * ndl)[..., None] + spec[..., None]
     return np.clip(rgb, 0.0, 1.0)
+
+
+_RAY_CACHE: dict[Camera, np.ndarray] = {}
+
+
+def camera_rays(cam: Camera) -> np.ndarray:
+    """H x W x 3 ray directions of ``cam``'s pixels with z = 1 (a ray parameter t is the depth z); cached."""
+    r = _RAY_CACHE.get(cam)
+    if r is None:
+        u = (np.arange(cam.width, dtype=np.float32) + 0.5 - cam.cx) / cam.fx
+        v = (np.arange(cam.height, dtype=np.float32) + 0.5 - cam.cy) / cam.fy
+        r = np.empty((cam.height, cam.width, 3), np.float32)
+        r[..., 0] = u[None, :]
+        r[..., 1] = v[:, None]
+        r[..., 2] = 1.0
+        if len(_RAY_CACHE) > 16:
+            _RAY_CACHE.clear()
+        _RAY_CACHE[cam] = r
+    return r

@@ -29,7 +29,7 @@ import numpy as np
 
 from hpe_jax.fsutil import atomic_directory
 from hpe_jax.synthetic import head as head_model
-from hpe_jax.synthetic.geometry import Camera, rotation_matrix
+from hpe_jax.pose import Camera, rotation_matrix
 from hpe_jax.synthetic.occluders import OCCLUDER_KINDS, occluder_parts, place_in_front
 from hpe_jax.synthetic.render import Scene, render
 

@@ -1,4 +1,5 @@
-"""Camera frame, head-pose rotation and the pinhole camera of the synthetic world.
+"""Head pose and the pinhole camera: the one home of the rotation convention (evaluation's geodesic error,
+the synthetic renderer) and of the camera (the renderer, the RGB-D recordings occluders are cut from).
 
 Camera frame (OpenCV's): x to the image right, y to the image bottom, z away from the camera. A
 frontal head looks down -z (its nose points at the camera); head-frame axes coincide with the camera's
@@ -51,7 +52,8 @@ def euler_rotation(rx: float = 0.0, ry: float = 0.0, rz: float = 0.0) -> np.ndar
 
 @dataclasses.dataclass(frozen=True)
 class Camera:
-    """Pinhole camera (pixels); pixel (i, j) has its centre at (j + 0.5, i + 0.5)."""
+    """Pinhole camera (pixels) of images ``width`` x ``height``; pixel (i, j) has its centre at
+    (j + 0.5, i + 0.5)."""
 
     fx: float
     fy: float
@@ -65,27 +67,15 @@ class Camera:
         p = np.asarray(points, np.float64)
         return np.stack([self.fx * p[:, 0] / p[:, 2] + self.cx, self.fy * p[:, 1] / p[:, 2] + self.cy], axis=1)
 
-    def rays(self) -> np.ndarray:
-        """H x W x 3 ray directions with z = 1 (so a ray parameter t is the depth z)."""
-        return _rays(self)
+    def backproject(self, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Pixel coordinates + depth -> N x 3 camera-frame points (in the depth's unit)."""
+        z = np.asarray(z, np.float64)
+        return np.stack([(u - self.cx) * z / self.fx, (v - self.cy) * z / self.fy, z], axis=-1)
+
+    def scaled_to(self, width: int, height: int) -> "Camera":
+        """The same camera for images resized to ``width`` x ``height``."""
+        sx, sy = width / self.width, height / self.height
+        return Camera(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
 
     def as_json(self) -> dict:
         return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
-
-
-_RAY_CACHE: dict[Camera, np.ndarray] = {}
-
-
-def _rays(cam: Camera) -> np.ndarray:
-    r = _RAY_CACHE.get(cam)
-    if r is None:
-        u = (np.arange(cam.width, dtype=np.float32) + 0.5 - cam.cx) / cam.fx
-        v = (np.arange(cam.height, dtype=np.float32) + 0.5 - cam.cy) / cam.fy
-        r = np.empty((cam.height, cam.width, 3), np.float32)
-        r[..., 0] = u[None, :]
-        r[..., 1] = v[:, None]
-        r[..., 2] = 1.0
-        if len(_RAY_CACHE) > 16:
-            _RAY_CACHE.clear()
-        _RAY_CACHE[cam] = r
-    return r
