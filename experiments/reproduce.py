@@ -11,7 +11,7 @@
    ``biwi_kinect``: ``official``, ``official_occluded``, ``official_spoon_level_1..6``;
    :mod:`hpe_jax.data.official`) and evaluates each model on each set with the official transforms and
    the notebooks' label filters (``|angle| <= 99``; the occlusion-level sets with that notebook's
-   one-sided ``label > 99``, :data:`hpe_jax.evaluate.LABEL_FILTERS`), plus the peers of ``--peers``;
+   one-sided ``label > 99``, :data:`hpe_jax.metrics.LABEL_FILTERS`), plus the peers of ``--peers``;
 3. prints the paper's tables in long form, one line per (model, column): "this run", "paper"
    (:mod:`experiments.paper_results`) and their difference, and writes them to ``WORKDIR/tables.md``
    with every metric in ``WORKDIR/results.json``.
@@ -40,19 +40,19 @@ from hpe_jax.data.datasets import DatasetRef, ensure_built, open_source, show_bu
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import Loader
-from hpe_jax.evaluate import evaluate_batches, mae_metrics
+from hpe_jax.evaluate import evaluate_batches
+from hpe_jax.metrics import MAE_KEYS, mae_metrics, markdown_table
 from hpe_jax.fsutil import atomic_write_text, write_json_atomic
 from hpe_jax.inference import ExportRunner
 from hpe_jax.paths import default_data_dir, default_workdir
 from hpe_jax.peers import PeerError, load_peer
 from hpe_jax.pretrained import WeightsImportError, import_weights, sha256_file
-from hpe_jax.results import markdown_table
 
 BUILDERS = ("aflw2000_3d", "biwi_kinect")
 MODEL_PATTERNS = ("*.pkl", "*.pth", "*.pt")
 HOPENET_STEM = "hopenet_robust_alpha1"
 LSR_LABEL = "β = 0.999"  # the official occlusion-level notebook's model, the severity table's "LSR"
-ANGLES = ("yaw", "pitch", "roll", "mean")
+ANGLES = MAE_KEYS
 PAIR_COLUMNS = tuple(f"{block} {a}" for block in ("occluded", "non-occluded") for a in ("yaw", "pitch", "roll", "avg")) + ("combined",)
 DIGITS = 3  # as in the paper
 SWEEPS = (("beta_sweep", "β"), ("alpha_sweep", "α"))

@@ -38,11 +38,12 @@ import numpy as np
 
 from experiments.paper_results import pairs_rows, severity_rows
 from hpe_jax.data.datasets import DatasetRef
-from hpe_jax.results import Row, load_rows, markdown_table, pair_sets, severity_levels
+from hpe_jax.metrics import GEODESIC_KEYS, MAE_KEYS, markdown_table
+from hpe_jax.results import Row, load_rows, pair_sets, severity_levels
 
-ANGLES = ("yaw", "pitch", "roll", "mean")
+ANGLES = MAE_KEYS
 ANGLE_HEAD = ("Yaw", "Pitch", "Roll", "Avg")
-GEODESIC = ("geodesic_mean", "geodesic_median")
+GEODESIC = GEODESIC_KEYS
 GEODESIC_HEAD = ("Geo mean", "Geo median")
 LAYOUTS = ("blocks", "paper")
 DIGITS = 3  # as in the paper

@@ -32,94 +32,12 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.bins import in_range_mask
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.datasets import DatasetRef, builder_module, open_source
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.inference import ExportRunner
-from hpe_jax.model import ANGLE_NAMES
-from hpe_jax.pose import rotation_matrix
-
-GEODESIC_KEYS = ("geodesic_mean", "geodesic_median")
-
-
-def official_spoon_mask(angles) -> np.ndarray:
-    """The occlusion-level notebook's filter (``Test_Occlusion_Dimension_Inference.ipynb``): a sample is
-    skipped when ``label > abs(99)``, i.e. one of its angles is above +99; angles below -99 are kept."""
-    a = np.asarray(angles, np.float64).reshape(-1, 3)
-    return np.isfinite(a).all(axis=1) & (a <= 99).all(axis=1)
-
-
-def official_mask(angles) -> np.ndarray:
-    """``Test_Latent_Datasets.ipynb``'s filter: a sample is skipped when ``abs(label) > 99`` for an angle."""
-    a = np.asarray(angles, np.float64).reshape(-1, 3)
-    return np.isfinite(a).all(axis=1) & (np.abs(a) <= 99).all(axis=1)
-
-
-LABEL_FILTERS = {"standard": in_range_mask, "official": official_mask, "official_spoon": official_spoon_mask}
-
-
-def label_mask(angles, label_filter: str = "standard") -> np.ndarray:
-    """Which samples ``label_filter`` keeps (per sample, from the true angles only)."""
-    if label_filter not in LABEL_FILTERS:
-        raise ValueError(f"label_filter must be one of {sorted(LABEL_FILTERS)}, got {label_filter!r}")
-    return LABEL_FILTERS[label_filter](angles)
-
-
-def rotation_matrices(angles) -> np.ndarray:
-    """``[N, 3, 3]`` head-to-camera rotations of ``[N, 3]`` (yaw, pitch, roll) degrees (``Pose_Para``)."""
-    a = np.asarray(angles, np.float64).reshape(-1, 3)
-    return np.stack([rotation_matrix(*row) for row in a]) if len(a) else np.zeros((0, 3, 3))
-
-
-def geodesic_deg(pred, true) -> np.ndarray:
-    """Per-sample geodesic angle in degrees, in [0, 180], between the rotations of two ``[N, 3]`` poses.
-
-    ``theta = atan2(|axis(M)| / 2, (trace(M) - 1) / 2)`` with ``M = R_pred^T R_true``: the rotation angle
-    of ``M`` with full precision near 0 and near 180 (where ``arccos`` of the trace alone loses it).
-    """
-    pred = np.asarray(pred, np.float64).reshape(-1, 3)
-    true = np.asarray(true, np.float64).reshape(-1, 3)
-    if pred.shape != true.shape:
-        raise ValueError(f"predictions {pred.shape} and labels {true.shape} differ in shape")
-    m = np.einsum("nji,njk->nik", rotation_matrices(pred), rotation_matrices(true))
-    axis = np.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], axis=1)
-    cos = (np.trace(m, axis1=1, axis2=2) - 1.0) / 2.0
-    return np.degrees(np.arctan2(np.linalg.norm(axis, axis=1) / 2.0, cos))
-
-
-def mae_metrics(pred, true, valid=None, label_filter: str = "standard") -> dict:
-    """MAE per angle and ``mean`` over samples whose three true angles are in range (and ``valid``),
-    plus ``geodesic_mean`` / ``geodesic_median`` (degrees, :func:`geodesic_deg`) over the same samples.
-    ``label_filter``: which labels count as in range (:data:`LABEL_FILTERS`)."""
-    pred = np.asarray(pred, np.float64).reshape(-1, 3)
-    true = np.asarray(true, np.float64).reshape(-1, 3)
-    if pred.shape != true.shape:
-        raise ValueError(f"predictions {pred.shape} and labels {true.shape} differ in shape")
-    base = np.ones(len(true), bool) if valid is None else np.asarray(valid, bool).reshape(-1)
-    keep = base & label_mask(true, label_filter)
-    out = {"count": int(keep.sum()), "dropped": int((base & ~keep).sum())}
-    if out["count"] == 0:
-        raise ValueError("no in-range sample to evaluate")
-    err = np.abs(pred[keep] - true[keep])
-    for i, name in enumerate(ANGLE_NAMES):
-        out[name] = float(err[:, i].mean())
-    out["mean"] = float(np.mean([out[n] for n in ANGLE_NAMES]))
-    geo = geodesic_deg(pred[keep], true[keep])
-    out["geodesic_mean"], out["geodesic_median"] = float(geo.mean()), float(np.median(geo))
-    return out
-
-
-def combined_average(occluded: dict, clean: dict) -> dict:
-    """The paper's combined row: per-angle and mean MAE averaged over the occluded and the clean set."""
-    out = {name: (occluded[name] + clean[name]) / 2.0 for name in (*ANGLE_NAMES, "mean")}
-    for name in GEODESIC_KEYS:  # the same rule (mean of the two sets' figures) where both sets have them
-        if name in occluded and name in clean:
-            out[name] = (occluded[name] + clean[name]) / 2.0
-    out["count"] = occluded["count"] + clean["count"]
-    out["dropped"] = occluded.get("dropped", 0) + clean.get("dropped", 0)
-    return out
+from hpe_jax.metrics import MAE_COLUMNS, MAE_HEADER, mae_metrics, markdown_table
 
 
 def format_row(name: str, m: dict) -> str:
@@ -177,7 +95,6 @@ def check_dataset(spec: str) -> str:
 
 def main(argv=None) -> int:
     """``hpe-evaluate`` / ``python -m hpe_jax.evaluate``: MAE of a model export on built datasets."""
-    from hpe_jax.results import MAE_COLUMNS, MAE_HEADER, markdown_table  # lazy: hpe_jax.results imports this module
 
     p = argparse.ArgumentParser(prog="python -m hpe_jax.evaluate",
                                 description="MAE (yaw, pitch, roll, average, geodesic) of a model export on datasets")

@@ -40,7 +40,7 @@ import numpy as np
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import check_normalisation, crop_spec
-from hpe_jax.model import ANGLE_NAMES
+from hpe_jax.metrics import ANGLE_NAMES
 from hpe_jax.peer_spec import CropRule, PeerSpec, spec_to_dict
 
 INPUT_NAME = "input"

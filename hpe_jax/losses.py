@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from hpe_jax.bins import ExpectationMode, angle_to_bin, expected_angle
-from hpe_jax.model import ANGLE_NAMES
+from hpe_jax.metrics import ANGLE_NAMES
 
 
 def check_alpha(alpha) -> None:

@@ -51,7 +51,6 @@ ConvPath = Literal["auto", "lax", "im2col", "patch_grad", "hybrid"]
 CONV_PATHS = ("auto", "lax", "im2col", "patch_grad", "hybrid")
 DEPTHS = {18: ("basic", (2, 2, 2, 2)), 34: ("basic", (3, 4, 6, 3)), 50: ("bottleneck", (3, 4, 6, 3))}
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
-ANGLE_NAMES = ("yaw", "pitch", "roll")
 BN_MODES = ("train", "frozen", "hopenet")
 
 

@@ -52,7 +52,8 @@ from typing import Literal
 
 import numpy as np
 
-ANGLE_NAMES = ("yaw", "pitch", "roll")
+from hpe_jax.metrics import ANGLE_NAMES
+
 SPEC_SUFFIXES = (".json", ".toml")
 SHIPPED_DIR = Path(__file__).with_name("peer_specs")
 LAYOUTS = ("NCHW", "NHWC")

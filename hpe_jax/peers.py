@@ -40,16 +40,16 @@ from typing import Iterable, Iterator, Sequence
 import cv2
 import numpy as np
 
-from hpe_jax import results
 from hpe_jax.bins import in_range_mask
 from hpe_jax.data.crops import CropSpec, eval_crop
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.images import decode_image, read_image
 from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
-from hpe_jax.evaluate import mae_metrics
+from hpe_jax import metrics
+from hpe_jax.metrics import ANGLE_NAMES, GEODESIC_KEYS, MAE_KEYS, METRIC_TITLES, mae_metrics
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.paths import shared_dir
-from hpe_jax.peer_spec import (ANGLE_NAMES, Bins, CropRule, PeerError, PeerSpec, PeerSpecError, load_spec_file,
+from hpe_jax.peer_spec import (Bins, CropRule, PeerError, PeerSpec, PeerSpecError, load_spec_file,
                                looks_like_spec_path, shipped_specs)
 
 # --------------------------------------------------------------------------------------------- registry
@@ -454,12 +454,12 @@ class EvalResult:
         return len(self.ids)
 
 
-ROW_KEYS = ("yaw", "pitch", "roll", "mean", "geodesic_mean", "geodesic_median", "count")
+ROW_KEYS = (*MAE_KEYS, *GEODESIC_KEYS, "count")
 
 
 def mae_row(predictions, labels) -> dict:
     """MAE per angle, their ``mean``, the geodesic mean / median (degrees) and ``count``, via
-    :func:`hpe_jax.evaluate.mae_metrics` (the same code that scores our models; it re-applies the
+    :func:`hpe_jax.metrics.mae_metrics` (the same code that scores our models; it re-applies the
     in-range label filter, a no-op on kept samples)."""
     m = mae_metrics(predictions, labels)
     return {k: m[k] for k in ROW_KEYS}
@@ -497,15 +497,15 @@ def evaluate_records(peer: Peer, records: Iterable[dict], batch_size: int = 64) 
 
 
 TABLE_COLUMNS = ("model", "set") + ROW_KEYS
-TABLE_TITLES = ("model", "set", "yaw", "pitch", "roll", "mean", "geodesic mean", "geodesic median", "count")
+TABLE_TITLES = ("model", "set", *(METRIC_TITLES[k] for k in ROW_KEYS))
 TABLE_HEADER = "| " + " | ".join(TABLE_TITLES) + " |"
 
 
 def markdown_table(rows: Sequence[dict], digits: int = 2) -> str:
     """:data:`TABLE_HEADER` rows (errors in degrees, ``digits`` decimals) of :func:`mae_row` dicts plus model
-    and set, written by :func:`hpe_jax.results.markdown_table`."""
+    and set, written by :func:`hpe_jax.metrics.markdown_table`."""
     cells = [{**r, **{k: float(r[k]) for k in ROW_KEYS[:-1]}, "count": int(r["count"])} for r in rows]
-    return results.markdown_table(cells, TABLE_COLUMNS, digits, header=TABLE_TITLES).rstrip("\n")
+    return metrics.markdown_table(cells, TABLE_COLUMNS, digits, header=TABLE_TITLES).rstrip("\n")
 
 
 # --------------------------------------------------------------------------------------------- CLI

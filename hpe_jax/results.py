@@ -16,7 +16,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from hpe_jax.data.datasets import DatasetRef
-from hpe_jax.evaluate import combined_average
+from hpe_jax.metrics import combined_average
 
 TEACHER_LABEL = "Teacher (Hopenet, clean-trained)"
 
@@ -160,31 +160,3 @@ def load_rows(root) -> tuple[dict, list[Row]]:
             continue
         rows.append(Row(label, "peer", None, [rec]))
     return plan, rows
-
-
-# ---------------------------------------------------------------------------------------------------
-# Markdown.
-
-
-MAE_COLUMNS = ("model", "set", "yaw", "pitch", "roll", "mean", "geodesic_mean", "geodesic_median", "count", "dropped")
-MAE_HEADER = ("model", "set", "yaw", "pitch", "roll", "mean", "geodesic mean", "geodesic median", "count", "dropped")
-# ^ the per-model, per-set table of python -m hpe_jax.evaluate and hpe_jax.peers evaluate (markdown_table)
-
-
-def format_cell(value, digits: int = 2) -> str:
-    """A table cell: floats rounded to ``digits``, None as '–', anything else as text."""
-    if value is None:
-        return "–"
-    if isinstance(value, float):
-        return f"{value:.{digits}f}"
-    return str(value)
-
-
-def markdown_table(rows: Sequence[Mapping], columns: Sequence, digits: int = 2, *,
-                   header: Sequence[str] | None = None) -> str:
-    """A Markdown table of ``columns`` (keys) of ``rows`` (see :func:`format_cell`; text cells as given),
-    headed by ``header`` (default: the keys)."""
-    header = [str(c) for c in columns] if header is None else list(header)
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(format_cell(r.get(c), digits) for c in columns) + " |" for r in rows]
-    return "\n".join(lines) + "\n"

@@ -34,18 +34,16 @@ from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.datasets import DatasetRef, open_source
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import as_str
-from hpe_jax.evaluate import mae_metrics
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import ExportRunner, run_in_batches
 from hpe_jax.peers import PeerError, load_peer, model_paths, resolve_peer
-from hpe_jax.results import markdown_table
+from hpe_jax.metrics import ANGLE_NAMES, METRIC_KEYS, mae_metrics, markdown_table
 
 CACHE_VERSION = 1
 NUM_LEVELS = 6
 # Columns of a robustness table: (config name without suffix, column label).
 COLUMNS = (("clean", "clean"), ("occluded", "occluded")) + tuple(
     (f"spoon_level_{k}", f"L{k}") for k in range(1, NUM_LEVELS + 1))
-METRIC_KEYS = ("yaw", "pitch", "roll", "mean", "geodesic_mean", "geodesic_median", "count", "dropped")
 
 
 class RobustnessError(ValueError):
@@ -209,7 +207,7 @@ def uncertainty_summary(unc: unc_lib.BinUncertainty, true) -> dict:
     reliability table (deciles of the three-angle mean std against the mean absolute error)."""
     true = np.asarray(true, np.float64).reshape(-1, 3)
     err = np.abs(unc.angles - true).mean(axis=1)
-    names = ("yaw", "pitch", "roll")
+    names = ANGLE_NAMES
     return {
         "std_mean": float(unc.std.mean()),
         "entropy_mean": float(unc.entropy.mean()),
@@ -397,7 +395,7 @@ def uncertainty_rows(study: Study) -> list[list]:
 
 
 def markdown(header: Sequence[str], rows: Sequence[Sequence], digits: int = 2) -> str:
-    """List rows as a Markdown table (:func:`hpe_jax.results.markdown_table`)."""
+    """List rows as a Markdown table (:func:`hpe_jax.metrics.markdown_table`)."""
     return markdown_table([dict(enumerate(r)) for r in rows], range(len(header)), digits, header=header).rstrip("\n")
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from scipy import stats
 
 from hpe_jax.bins import NUM_BINS, ExpectationMode, expectation_points
-from hpe_jax.model import ANGLE_NAMES
+from hpe_jax.metrics import ANGLE_NAMES
 
 Kind = Literal["std", "entropy"]
 KINDS = ("std", "entropy")

@@ -25,10 +25,3 @@ def test_combined_rows_average_the_two_blocks():
 
     out = results.combined_rows({OCC: m(10.0), CLEAN: m(4.0), "pandora/real:test": m(1.0)})
     assert list(out) == ["b"] and out["b"]["mean"] == pytest.approx(7.0) and out["b"]["count"] == 20
-
-
-def test_markdown_table_formats_cells_and_takes_a_header():
-    md = results.markdown_table([{"x": 1.23456, "y": None, "z": "text"}, {"x": 2}], ["x", "y", "z"], digits=3)
-    assert md.splitlines() == ["| x | y | z |", "|---|---|---|", "| 1.235 | – | text |", "| 2 | – | – |"]
-    md = results.markdown_table([{0: "a", 1: "b"}], range(2), header=["A", "A"])  # repeated titles, distinct keys
-    assert md.splitlines()[0] == "| A | A |" and md.splitlines()[2] == "| a | b |"

@@ -5,7 +5,7 @@ import numpy as np
 from hpe_jax.configs import get_config
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.pipeline import example_angles
-from hpe_jax.evaluate import mae_metrics
+from hpe_jax.metrics import mae_metrics
 from hpe_jax.train import enable_compilation_cache, run
 
 

@@ -1,4 +1,5 @@
-"""Evaluation metrics: the geodesic error against scipy's Rotation, known pairs, and its place in mae_metrics."""
+"""The metrics: the geodesic error against scipy's Rotation, known pairs, its place in mae_metrics, the
+label filters, and the per-set Markdown table."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hpe_jax.evaluate import combined_average, geodesic_deg, mae_metrics, rotation_matrices
+from hpe_jax import metrics
+from hpe_jax.metrics import combined_average, geodesic_deg, mae_metrics, rotation_matrices
 
 
 def scipy_pose_para(angles) -> Rotation:
@@ -81,3 +83,10 @@ def test_label_filters_standard_official_and_the_occlusion_level_notebooks_one_s
     assert mae_metrics(pred, true, label_filter="official_spoon")["yaw"] == pytest.approx((10 + 99 + 99 + 120 + 0) / 5)
     with pytest.raises(ValueError, match="label_filter must be one of"):
         mae_metrics(pred, true, label_filter="nope")
+
+
+def test_markdown_table_formats_cells_and_takes_a_header():
+    md = metrics.markdown_table([{"x": 1.23456, "y": None, "z": "text"}, {"x": 2}], ["x", "y", "z"], digits=3)
+    assert md.splitlines() == ["| x | y | z |", "|---|---|---|", "| 1.235 | – | text |", "| 2 | – | – |"]
+    md = metrics.markdown_table([{0: "a", 1: "b"}], range(2), header=["A", "A"])  # repeated titles, distinct keys
+    assert md.splitlines()[0] == "| A | A |" and md.splitlines()[2] == "| a | b |"
