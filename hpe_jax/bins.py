@@ -12,13 +12,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-NUM_BINS = 66
-BIN_WIDTH = 3.0
-ANGLE_MIN = -99.0
-ANGLE_MAX = ANGLE_MIN + NUM_BINS * BIN_WIDTH  # 99.0, exclusive
+from hpe_jax.spec import ANGLE_MAX, ANGLE_MIN, BIN_WIDTH, EXPECTATION_MODES, NUM_BINS
 
-ExpectationMode = Literal["centre", "hopenet"]
-EXPECTATION_MODES = ("centre", "hopenet")
+ExpectationMode = Literal["centre", "hopenet"]  # spec.EXPECTATION_MODES
 
 
 def bin_centres() -> np.ndarray:

@@ -25,9 +25,9 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
-from hpe_jax.bins import EXPECTATION_MODES, NUM_BINS
 from hpe_jax.fsutil import atomic_directory
-from hpe_jax.model import DEPTHS, DTYPES, create_model, latent_dim_of
+from hpe_jax.model import create_model
+from hpe_jax.spec import DEPTHS, DTYPE_NAMES, EXPECTATION_MODES, MAX_IMAGE_SIZE, NORMALISATIONS, NUM_BINS, latent_dim_of
 
 MODEL_META = "model.json"
 
@@ -175,8 +175,6 @@ def _json_default(x):
 
 
 EXPORT_FORMAT, EXPORT_VERSION = "hpe_jax.model", 1
-NORMALISATIONS = ("imagenet",)  # input normalisations an export may record
-MAX_IMAGE_SIZE = 1024  # the largest input side an export (or a config) may ask for: 1024^2 crops
 
 
 def model_record(depth: int, image_size: int, *, angle_mode: str = "centre", eval_k: float = 0.2,
@@ -221,8 +219,8 @@ def validate_model_meta(meta, where) -> None:
     depth = meta.get("depth")
     if not _is_int(depth) or depth not in DEPTHS:
         bad("depth", f"must be one of {sorted(DEPTHS)}, got {depth!r}")
-    if meta.get("dtype", "float32") not in DTYPES:
-        bad("dtype", f"must be one of {sorted(DTYPES)}, got {meta.get('dtype')!r}")
+    if meta.get("dtype", "float32") not in DTYPE_NAMES:
+        bad("dtype", f"must be one of {list(DTYPE_NAMES)}, got {meta.get('dtype')!r}")
     size = meta.get("image_size")
     if not _is_int(size) or not 32 <= size <= MAX_IMAGE_SIZE:
         bad("image_size", f"must be an integer in [32, {MAX_IMAGE_SIZE}], got {size!r}")

@@ -21,11 +21,8 @@ import tokenize
 import typing
 from typing import Any
 
-from hpe_jax.bins import EXPECTATION_MODES
-from hpe_jax.checkpoint import MAX_IMAGE_SIZE
 from hpe_jax.data.crops import CropSpec
-from hpe_jax.losses import check_alpha, check_beta
-from hpe_jax.model import BN_MODES, CONV_PATHS, DEPTHS, DTYPES
+from hpe_jax.spec import BN_MODES, CONV_PATHS, DEPTHS, DTYPE_NAMES, EXPECTATION_MODES, MAX_IMAGE_SIZE, check_alpha, check_beta
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,7 +124,7 @@ class Config:
         checks = [
             (self.depth in DEPTHS, f"depth must be one of {sorted(DEPTHS)}, got {self.depth!r}"),
             (self.conv_path in CONV_PATHS, f"conv_path must be one of {CONV_PATHS}, got {self.conv_path!r}"),
-            (self.dtype in DTYPES, f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}"),
+            (self.dtype in DTYPE_NAMES, f"dtype must be one of {sorted(DTYPE_NAMES)}, got {self.dtype!r}"),
             (self.angle_mode is None or self.angle_mode in EXPECTATION_MODES, f"angle_mode must be None or one of {EXPECTATION_MODES}, got {self.angle_mode!r}"),
             (self.bn_mode in BN_MODES, f"bn_mode must be one of {BN_MODES}, got {self.bn_mode!r}"),
             (self.crop_geometry in CROP_GEOMETRIES, f"crop_geometry must be one of {CROP_GEOMETRIES}, got {self.crop_geometry!r}"),

@@ -21,12 +21,12 @@ import numpy as np
 from flax import nnx
 
 from hpe_jax import checkpoint as ckpt_lib
+from hpe_jax.spec import NORMALISATIONS  # what normalize_images does; an export records which one it expects
 from hpe_jax.bins import expected_angle
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.pipeline import normalize_images
 from hpe_jax.uncertainty import BinUncertainty, bin_uncertainty
 
-NORMALISATIONS = ckpt_lib.NORMALISATIONS  # what normalize_images does; an export records which one it expects
 
 
 def crop_spec(meta: dict) -> CropSpec:

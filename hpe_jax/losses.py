@@ -10,23 +10,13 @@ Samples can be weighted by a ``valid`` mask (padding, out-of-range labels): mean
 
 from __future__ import annotations
 
-import numbers
 
 import jax
 import jax.numpy as jnp
 
 from hpe_jax.bins import ExpectationMode, angle_to_bin, expected_angle
 from hpe_jax.metrics import ANGLE_NAMES
-
-
-def check_alpha(alpha) -> None:
-    if isinstance(alpha, numbers.Number) and not (alpha >= 0):
-        raise ValueError(f"alpha (regression weight) must be >= 0, got {alpha!r}")
-
-
-def check_beta(beta) -> None:
-    if isinstance(beta, numbers.Number) and not (0.0 <= beta <= 1.0):
-        raise ValueError(f"beta (latent-loss weight) must be in [0, 1], got {beta!r}")
+from hpe_jax.spec import check_alpha, check_beta
 
 
 def _masked_mean(x, valid):

@@ -44,19 +44,11 @@ import jax.numpy as jnp
 from flax import nnx
 from jax.sharding import NamedSharding, PartitionSpec as P
 
-from hpe_jax.bins import NUM_BINS
+from hpe_jax.spec import BN_MODES, CONV_PATHS, DEPTHS, NUM_BINS
 from hpe_jax.xla_cpu import eigen_convolutions
 
 ConvPath = Literal["auto", "lax", "im2col", "patch_grad", "hybrid"]
-CONV_PATHS = ("auto", "lax", "im2col", "patch_grad", "hybrid")
-DEPTHS = {18: ("basic", (2, 2, 2, 2)), 34: ("basic", (3, 4, 6, 3)), 50: ("bottleneck", (3, 4, 6, 3))}
-DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
-BN_MODES = ("train", "frozen", "hopenet")
-
-
-def latent_dim_of(depth: int) -> int:
-    """The pooled latent's size of a ResNet-``depth``: 512 (basic blocks), 2048 (bottlenecks)."""
-    return 512 * (4 if DEPTHS[depth][0] == "bottleneck" else 1)
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}  # spec.DTYPE_NAMES
 
 
 @dataclasses.dataclass(frozen=True)

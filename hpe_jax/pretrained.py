@@ -53,7 +53,8 @@ import numpy as np
 from flax import nnx
 
 from hpe_jax.checkpoint import MODEL_META, CheckpointError, export_model, model_record
-from hpe_jax.model import DEPTHS, create_model
+from hpe_jax.model import create_model
+from hpe_jax.spec import DEPTHS
 
 KINDS = ("auto", "torchvision", "hopenet")
 READERS = ("auto", "restricted", "torch")

@@ -22,7 +22,8 @@ from typing import Literal
 import numpy as np
 from scipy import stats
 
-from hpe_jax.bins import NUM_BINS, ExpectationMode, expectation_points
+from hpe_jax.bins import ExpectationMode, expectation_points
+from hpe_jax.spec import NUM_BINS
 from hpe_jax.metrics import ANGLE_NAMES
 
 Kind = Literal["std", "entropy"]

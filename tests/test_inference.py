@@ -9,7 +9,8 @@ import pytest
 from flax import nnx
 
 from hpe_jax import analysis, inference
-from hpe_jax.bins import NUM_BINS, bin_centres, expected_angle
+from hpe_jax.bins import bin_centres, expected_angle
+from hpe_jax.spec import NUM_BINS
 from hpe_jax.checkpoint import CheckpointError, export_model, load_model, model_record
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.features import make_example

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from hpe_jax import uncertainty as U
-from hpe_jax.bins import NUM_BINS, bin_centres, bin_left_edges, expected_angle
+from hpe_jax.bins import bin_centres, bin_left_edges, expected_angle
+from hpe_jax.spec import NUM_BINS
 
 
 def gaussian_logits(mu, sigma):

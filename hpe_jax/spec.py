@@ -1,0 +1,41 @@
+"""The names and ranges every layer agrees on, importable without jax (so configs, ``--help`` and the
+sweep plans stay light): model depths, compute dtypes, convolution paths, BatchNorm modes, angle bins
+and decodings, input sizes, and the loss weights' ranges. The modules that use them import them from
+here (:mod:`hpe_jax.model`, :mod:`hpe_jax.bins`, :mod:`hpe_jax.checkpoint`, :mod:`hpe_jax.losses`,
+:mod:`hpe_jax.configs`).
+"""
+
+from __future__ import annotations
+
+import numbers
+
+# ResNet depth -> (block type, blocks per stage), torchvision's layouts.
+DEPTHS = {18: ("basic", (2, 2, 2, 2)), 34: ("basic", (3, 4, 6, 3)), 50: ("bottleneck", (3, 4, 6, 3))}
+DTYPE_NAMES = ("float32", "bfloat16")  # compute dtypes (parameters stay float32)
+CONV_PATHS = ("auto", "lax", "im2col", "patch_grad", "hybrid")  # same parameters and math, other kernels
+BN_MODES = ("train", "frozen", "hopenet")
+
+# Hopenet's bins: 66 of 3 degrees covering [-99, 99).
+NUM_BINS = 66
+BIN_WIDTH = 3.0
+ANGLE_MIN = -99.0
+ANGLE_MAX = ANGLE_MIN + NUM_BINS * BIN_WIDTH  # 99.0, exclusive
+EXPECTATION_MODES = ("centre", "hopenet")  # the paper's bin centres; Hopenet's left edges
+
+NORMALISATIONS = ("imagenet",)  # input normalisations an export may record
+MAX_IMAGE_SIZE = 1024  # the largest input side an export or a config may ask for: 1024^2 crops
+
+
+def latent_dim_of(depth: int) -> int:
+    """The pooled latent's size of a ResNet-``depth``: 512 (basic blocks), 2048 (bottlenecks)."""
+    return 512 * (4 if DEPTHS[depth][0] == "bottleneck" else 1)
+
+
+def check_alpha(alpha) -> None:
+    if isinstance(alpha, numbers.Number) and not (alpha >= 0):
+        raise ValueError(f"alpha (regression weight) must be >= 0, got {alpha!r}")
+
+
+def check_beta(beta) -> None:
+    if isinstance(beta, numbers.Number) and not (0.0 <= beta <= 1.0):
+        raise ValueError(f"beta (latent-loss weight) must be in [0, 1], got {beta!r}")
