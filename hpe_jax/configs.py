@@ -7,17 +7,12 @@ Every field is documented once, here. A sweep is a preset plus a list of overrid
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import difflib
 import functools
 import hashlib
-import inspect
-import io
 import json
 import math
-import textwrap
-import tokenize
 import typing
 from typing import Any
 
@@ -25,84 +20,93 @@ from hpe_jax.data.crops import CropSpec
 from hpe_jax.spec import BN_MODES, CONV_PATHS, DEPTHS, DTYPE_NAMES, EXPECTATION_MODES, MAX_IMAGE_SIZE, check_alpha, check_beta
 
 
+def doc(default, text: str):
+    """A config field's default and its one-line doc, carried by the field (``--help`` lists them)."""
+    return dataclasses.field(default=default, metadata={"doc": text})
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     # --- identity -------------------------------------------------------------------------------
-    preset: str = "default"  # name of the preset this config was derived from
-    seed: int = 0  # model init, data order and augmentation
+    preset: str = doc("default", 'name of the preset this config was derived from')
+    seed: int = doc(0, 'model init, data order and augmentation')
 
     # --- model ----------------------------------------------------------------------------------
-    depth: int = 18  # ResNet depth: 18, 34 or 50 (paper: 50)
-    conv_path: str = "auto"  # "auto" (hybrid on CPU, lax elsewhere), "hybrid", "lax" or "im2col"
-    dtype: str = "float32"  # compute dtype: "float32" or "bfloat16" (params stay float32)
-    angle_mode: str | None = None  # expected-angle formula: "centre" (paper) or "hopenet" (left edges);
-    #                                None: the init_checkpoint's (else teacher_checkpoint's) recorded mode,
-    #                                "centre" without either (hpe_jax.train.resolve_angle_mode)
-    bn_mode: str = "train"  # BatchNorm in training: "train" (batch stats, running stats updated),
-    #                         "frozen" (running stats used and kept, as a BN left in eval mode) or
-    #                         "hopenet" (the official fine-tuning: the blocks' bn1/bn2/bn3 frozen, the
-    #                         stem bn1 and the downsample BNs in train mode; hpe_jax.model.bn_use_for)
+    depth: int = doc(18, 'ResNet depth: 18, 34 or 50 (paper: 50)')
+    conv_path: str = doc("auto", '"auto" (hybrid on CPU, lax elsewhere), "hybrid", "lax" or "im2col"')
+    dtype: str = doc("float32", 'compute dtype: "float32" or "bfloat16" (params stay float32)')
+    angle_mode: str | None = doc(None,
+        'expected-angle formula: "centre" (paper) or "hopenet" (left edges); None: the init_checkpoint\'s (else '
+        'teacher_checkpoint\'s) recorded mode, "centre" without either (hpe_jax.train.resolve_angle_mode)')
+    bn_mode: str = doc("train",
+        'BatchNorm in training: "train" (batch stats, running stats updated), "frozen" (running stats used and kept, '
+        'as a BN left in eval mode) or "hopenet" (the official fine-tuning: the blocks\' bn1/bn2/bn3 frozen, the stem '
+        'bn1 and the downsample BNs in train mode; hpe_jax.model.bn_use_for)')
 
     # --- data -----------------------------------------------------------------------------------
-    data_dir: str | None = None  # TFDS data dir (default: $HPE_DATA_DIR, $TFDS_DATA_DIR or ./workdir/tfds)
-    train_sets: tuple[str, ...] = ("synthetic_heads/occluded:train",)  # concatenated training sets
-    clean_train_set: str = "synthetic_heads/clean:train"  # clean twins (teacher stage, teacher store)
-    eval_sets: tuple[str, ...] = ("synthetic_heads/occluded:test", "synthetic_heads/clean:test")  # MAE per set
-    max_train_examples: int | None = None  # cap per training set (smoke runs)
-    max_eval_examples: int | None = None  # cap per evaluation set
-    image_size: int = 48  # model input side in pixels (paper: 224)
-    train_k: tuple[float, float] = (0.2, 0.4)  # Hopenet's loosening factor range in training
-    eval_k: float = 0.2  # fixed loosening factor at evaluation
-    flip_prob: float = 0.5  # horizontal flip probability in training
-    blur_prob: float = 0.05  # blur probability in training
-    shift: float = 16.0 / 240.0  # max random shift in training, fraction of crop size (squash only)
-    crop_geometry: str = "squash"  # "squash" (the loosened box warped to a square) or "keep_aspect"
-    #                                (Hopenet's box, then Scale(240) + RandomCrop(224) in training, Scale(224)
-    #                                + CenterCrop(224) at evaluation, as torchvision's PIL transforms); the
-    #                                official pre-cropped sets always use the whole image (hpe_jax.data.crops)
-    num_threads: int = 0  # input-pipeline threads (0: the CPUs this process may use, os.sched_getaffinity)
+    data_dir: str | None = doc(None, 'TFDS data dir (default: $HPE_DATA_DIR, $TFDS_DATA_DIR or ./workdir/tfds)')
+    train_sets: tuple[str, ...] = doc(("synthetic_heads/occluded:train",), 'concatenated training sets')
+    clean_train_set: str = doc("synthetic_heads/clean:train", 'clean twins (teacher stage, teacher store)')
+    eval_sets: tuple[str, ...] = doc(("synthetic_heads/occluded:test", "synthetic_heads/clean:test"), 'MAE per set')
+    max_train_examples: int | None = doc(None, 'cap per training set (smoke runs)')
+    max_eval_examples: int | None = doc(None, 'cap per evaluation set')
+    image_size: int = doc(48, 'model input side in pixels (paper: 224)')
+    train_k: tuple[float, float] = doc((0.2, 0.4), "Hopenet's loosening factor range in training")
+    eval_k: float = doc(0.2, 'fixed loosening factor at evaluation')
+    flip_prob: float = doc(0.5, 'horizontal flip probability in training')
+    blur_prob: float = doc(0.05, 'blur probability in training')
+    shift: float = doc(16.0 / 240.0, 'max random shift in training, fraction of crop size (squash only)')
+    crop_geometry: str = doc("squash",
+        '"squash" (the loosened box warped to a square) or "keep_aspect" (Hopenet\'s box, then Scale(240) + '
+        "RandomCrop(224) in training, Scale(224) + CenterCrop(224) at evaluation, as torchvision's PIL transforms); "
+        'the official pre-cropped sets always use the whole image (hpe_jax.data.crops)')
+    num_threads: int = doc(0, 'input-pipeline threads (0: the CPUs this process may use, os.sched_getaffinity)')
 
     # --- optimisation ---------------------------------------------------------------------------
-    batch_size: int = 32  # global batch (split over devices)
-    epochs: int = 4  # passes over the training data
-    student_epochs: int | None = 2  # epochs of the LSR student (stage 2); None: same as epochs
-    student_lr: float | None = 1e-4  # lr of the LSR student (fine-tuning the teacher); None: same as lr
-    student_bn_mode: str = "frozen"  # BatchNorm of the student: the store's latents are the teacher's in
-    #                                  eval mode, so a "frozen" student regresses the very latent it
-    #                                  produces at test time; "train" matches batch-stat latents instead;
-    #                                  "hopenet" as bn_mode
-    max_steps: int | None = None  # stop early after this many steps (tests; 0: evaluate the initial weights)
-    lr: float = 3e-4  # Adam learning rate of the residual stages (paper: 1e-5 from pretrained)
-    lr_mult_stem: float = 1.0  # multiplier for conv1/bn1 (Hopenet, from ImageNet weights: 0 = frozen;
-    #                            1 here because the synthetic presets train from scratch)
-    lr_mult_stages: float = 1.0  # multiplier for layer1..layer4
-    lr_mult_heads: float = 5.0  # multiplier for fc_yaw/fc_pitch/fc_roll (Hopenet: 5)
-    lr_schedule: str = "constant"  # "constant", or "cosine": linear warm-up to lr, cosine decay to 0
-    #                                at the run's last step (every group keeps its multiplier)
-    warmup_frac: float = 0.05  # cosine: fraction of the run's steps spent warming up from 0
-    alpha: float = 2.0  # regression weight in the multi-loss (paper's best: 2)
-    beta: float = 0.0  # latent-loss weight: (1 - beta) * pose + beta * latent (0: no latent loss)
+    batch_size: int = doc(32, 'global batch (split over devices)')
+    epochs: int = doc(4, 'passes over the training data')
+    student_epochs: int | None = doc(2, 'epochs of the LSR student (stage 2); None: same as epochs')
+    student_lr: float | None = doc(1e-4, 'lr of the LSR student (fine-tuning the teacher); None: same as lr')
+    student_bn_mode: str = doc("frozen",
+        'BatchNorm of the student: the store\'s latents are the teacher\'s in eval mode, so a "frozen" student '
+        'regresses the very latent it produces at test time; "train" matches batch-stat latents instead; "hopenet" as '
+        'bn_mode')
+    max_steps: int | None = doc(None, 'stop early after this many steps (tests; 0: evaluate the initial weights)')
+    lr: float = doc(3e-4, 'Adam learning rate of the residual stages (paper: 1e-5 from pretrained)')
+    lr_mult_stem: float = doc(1.0,
+        'multiplier for conv1/bn1 (Hopenet, from ImageNet weights: 0 = frozen; 1 here because the synthetic presets '
+        'train from scratch)')
+    lr_mult_stages: float = doc(1.0, 'multiplier for layer1..layer4')
+    lr_mult_heads: float = doc(5.0, 'multiplier for fc_yaw/fc_pitch/fc_roll (Hopenet: 5)')
+    lr_schedule: str = doc("constant",
+        '"constant", or "cosine": linear warm-up to lr, cosine decay to 0 at the run\'s last step (every group keeps '
+        'its multiplier)')
+    warmup_frac: float = doc(0.05, "cosine: fraction of the run's steps spent warming up from 0")
+    alpha: float = doc(2.0, "regression weight in the multi-loss (paper's best: 2)")
+    beta: float = doc(0.0, 'latent-loss weight: (1 - beta) * pose + beta * latent (0: no latent loss)')
 
     # --- teacher / student ----------------------------------------------------------------------
-    init_checkpoint: str | None = None  # initialise from this model export (student from teacher)
-    init_parts: str = "all"  # what init_checkpoint initialises: "all", or "backbone" (everything but
-    #                          fc_yaw/fc_pitch/fc_roll: the heads start fresh, as from ImageNet weights)
-    pretrain_epochs: int | None = None  # epochs of the shared pretraining stage (clean set, pose loss at
-    #                                     alpha 1, built once per config under <workdir>/pretrained/):
-    #                                     alpha cells fine-tune its backbone, it is the beta sweeps'
-    #                                     teacher; None: no pretraining stage (paper: imported weights)
-    teacher_checkpoint: str | None = None  # pretrained teacher model export; with it the sweeps train no teacher
-    teacher_store: str | None = None  # teacher-latent store dir (latent loss, store mode)
-    teacher_mode: str = "store"  # "store" (precomputed latents) or "online" (frozen teacher in step)
+    init_checkpoint: str | None = doc(None, 'initialise from this model export (student from teacher)')
+    init_parts: str = doc("all",
+        'what init_checkpoint initialises: "all", or "backbone" (everything but fc_yaw/fc_pitch/fc_roll: the heads '
+        'start fresh, as from ImageNet weights)')
+    pretrain_epochs: int | None = doc(None,
+        'epochs of the shared pretraining stage (clean set, pose loss at alpha 1, built once per config under '
+        "<workdir>/pretrained/): alpha cells fine-tune its backbone, it is the beta sweeps' teacher; None: no "
+        'pretraining stage (paper: imported weights)')
+    teacher_checkpoint: str | None = doc(None, 'pretrained teacher model export; with it the sweeps train no teacher')
+    teacher_store: str | None = doc(None, 'teacher-latent store dir (latent loss, store mode)')
+    teacher_mode: str = doc("store", '"store" (precomputed latents) or "online" (frozen teacher in step)')
 
     # --- bookkeeping ----------------------------------------------------------------------------
-    log_every_steps: int = 20  # metrics.jsonl / progress-bar refresh interval
-    checkpoint_every_steps: int = 200  # periodic checkpoint interval (plus end of every epoch)
-    keep_checkpoints: int = 2  # periodic checkpoints kept for resume
-    best_metric: str | None = None  # keep the best checkpoint by this eval metric, e.g. "mean"
-    eval_every_epochs: int = 0  # evaluate on eval_sets every N epochs during training (0: end only)
-    tensorboard: bool = False  # also write the logged scalars as TensorBoard events (<run>/tensorboard/;
-    #                            needs the tensorboard extra: tensorboardX)
+    log_every_steps: int = doc(20, 'metrics.jsonl / progress-bar refresh interval')
+    checkpoint_every_steps: int = doc(200, 'periodic checkpoint interval (plus end of every epoch)')
+    keep_checkpoints: int = doc(2, 'periodic checkpoints kept for resume')
+    best_metric: str | None = doc(None, 'keep the best checkpoint by this eval metric, e.g. "mean"')
+    eval_every_epochs: int = doc(0, 'evaluate on eval_sets every N epochs during training (0: end only)')
+    tensorboard: bool = doc(False,
+        'also write the logged scalars as TensorBoard events (<run>/tensorboard/; needs the tensorboard extra: '
+        'tensorboardX)')
 
     @property
     def latent_loss(self) -> str:
@@ -390,25 +394,9 @@ def _type_name(tp) -> str:
     return getattr(tp, "__name__", None) if isinstance(tp, type) else str(tp).replace("typing.", "")
 
 
-@functools.lru_cache(maxsize=1)
 def field_docs() -> dict[str, str]:
-    """Config field name -> its one-line doc: the trailing comment in this file (continuation
-    comment lines joined), read from the source so that the comments stay the one home of the docs."""
-    source = inspect.getsource(Config)
-    comments = {t.start[0]: t.string.lstrip("#").strip() for t in tokenize.generate_tokens(io.StringIO(source).readline)
-                if t.type == tokenize.COMMENT}
-    lines = source.splitlines()
-    fields = [(n.lineno, n.target.id) for n in ast.parse(textwrap.dedent(source)).body[0].body
-              if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)]
-    docs = {}
-    for line, name in fields:
-        parts = [comments.get(line, "")]
-        nxt = line + 1  # continuation: comment-only lines whose text is indented past the "#"
-        while nxt <= len(lines) and lines[nxt - 1].lstrip().startswith("#  ") and nxt in comments:
-            parts.append(comments[nxt])
-            nxt += 1
-        docs[name] = " ".join(p for p in parts if p)
-    return docs
+    """Config field name -> its one-line doc (the field's metadata)."""
+    return {f.name: f.metadata.get("doc", "") for f in dataclasses.fields(Config)}
 
 
 def config_help() -> str:
