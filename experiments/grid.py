@@ -12,14 +12,14 @@ Layout of a sweep's results::
       tables/                         <table>.md / .tex / .csv (see experiments.tables)
 
 With ``pretrain_epochs`` set (the synthetic presets), one pretraining stage is shared by every sweep of a
-work directory: ``<workdir>/pretrained/<key>/`` (key: :func:`hpe_jax.configs.result_key` of
+work directory: ``<workdir>/pretrained/<key>/`` (key: :func:`hpe_jax.keys.result_key` of
 :func:`hpe_jax.lsr.pretrain_config`, built once under a lock, like the datasets). Cells of sweeps without
 a teacher (alpha) start from its backbone with fresh heads (``init_parts="backbone"``); in sweeps with a
 teacher (beta, severity) it *is* the teacher, and its teacher store lives beside it.
 
 Every ``metrics.json`` holds the per-set MAE (yaw, pitch, roll, mean, kept/dropped counts), the paper's
 combined averages, wall time, the full resolved config and its key, seed, package versions, the git
-commit and the device. A stage's key (:func:`hpe_jax.configs.result_key`) holds only the fields that
+commit and the device. A stage's key (:func:`hpe_jax.keys.result_key`) holds only the fields that
 change its result: the teacher's own config, a student's config plus the teacher's fingerprint;
 bookkeeping fields never. A cell is *done* when its ``metrics.json`` carries the key it would run now; a
 finished cell whose key changed is moved to ``superseded/`` and rerun (``--rerun CELL`` replaces one
@@ -62,7 +62,8 @@ from experiments.tables import write_tables
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax import lsr as lsr_lib
 from hpe_jax import train as train_lib
-from hpe_jax.configs import PRESETS, Config, add_config_arguments, parse_overrides, require_init, result_key
+from hpe_jax.configs import PRESETS, Config, add_config_arguments, parse_overrides, require_init
+from hpe_jax.keys import result_key
 from hpe_jax.data.datasets import DatasetRef, builder_module, open_source, show_build_progress
 from hpe_jax.data.errors import DataError
 from hpe_jax.evaluate import check_export
@@ -393,7 +394,7 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
 # Running.
 
 
-KEY_VERSION = 2  # cell.json of result keys (configs.result_key); older ones hashed the whole config
+KEY_VERSION = 2  # cell.json of result keys (keys.result_key); older ones hashed the whole config
 
 
 def _legacy_key(config: dict, extra: str) -> str:

@@ -42,7 +42,7 @@ def teacher_config(cfg: Config) -> Config:
     with ``pretrain_epochs`` set, the shared pretraining stage itself (:func:`pretrain_config`).
 
     The student-only settings are reset to their defaults: they are no part of the teacher, so changing
-    them never retrains it (the teacher's cache key is its own config, see configs.result_key).
+    them never retrains it (the teacher's cache key is its own config, see keys.result_key).
     """
     if cfg.pretrain_epochs is not None and not cfg.teacher_checkpoint:
         return pretrain_config(cfg)

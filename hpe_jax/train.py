@@ -36,7 +36,8 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 from tqdm.auto import tqdm
 
 from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides, result_key
+from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides
+from hpe_jax.keys import result_key
 from hpe_jax.data.crops import eval_spec_for, train_spec_for
 from hpe_jax.data.datasets import DatasetRef, open_source, show_build_progress
 from hpe_jax.data.pipeline import ConcatSource, Loader, host_shard, normalize_images

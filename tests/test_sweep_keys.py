@@ -13,7 +13,8 @@ import pytest
 from experiments import grid
 from experiments.beta_sweep import SWEEP as BETA
 from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.configs import get_config, result_key
+from hpe_jax.configs import get_config
+from hpe_jax.keys import result_key
 from hpe_jax.metrics import mae_metrics
 from hpe_jax.train import FitResult
 
