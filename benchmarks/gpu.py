@@ -154,7 +154,6 @@ def model_only(args, batch: int, results: Results, peak: float | None):
     """Compile, warm up, time ``args.steps`` steps on one device-resident batch; returns (cfg, trainer, state)."""
     import itertools
 
-    import jax
 
     from benchmarks.train_step import random_batch
 

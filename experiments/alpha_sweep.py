@@ -10,8 +10,8 @@ non-occluded images"); the beta sweep keeps occluded images only, as the officia
 
 import sys
 
-from experiments.grid import Cell, Sweep
-from experiments.grid import main as grid_main
+from experiments.cli import main as sweep_main
+from experiments.sweep import Cell, Sweep
 from hpe_jax.configs import PRESETS
 
 ALPHAS = (0.5, 1.0, 2.0, 5.0, 10.0)
@@ -27,7 +27,7 @@ SWEEP = Sweep(
 
 def main(argv=None) -> int:
     """``hpe-alpha-sweep`` / ``python -m experiments.alpha_sweep``."""
-    return grid_main(SWEEP, argv)
+    return sweep_main(SWEEP, argv)
 
 
 if __name__ == "__main__":

@@ -10,8 +10,8 @@ occluded images with ``(1 - beta) * pose + beta * latent`` (alpha fixed, 2 by de
 
 import sys
 
-from experiments.grid import Cell, Sweep
-from experiments.grid import main as grid_main
+from experiments.cli import main as sweep_main
+from experiments.sweep import Cell, Sweep
 
 BETAS = (0.0, 0.5, 0.99, 0.999, 1.0)
 # The paper's students train as the official Train_Latent.py: Resize(240) + RandomCrop(224), no flip, no
@@ -38,7 +38,7 @@ SWEEP = Sweep(
 
 def main(argv=None) -> int:
     """``hpe-beta-sweep`` / ``python -m experiments.beta_sweep``."""
-    return grid_main(SWEEP, argv)
+    return sweep_main(SWEEP, argv)
 
 
 if __name__ == "__main__":

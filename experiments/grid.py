@@ -36,39 +36,32 @@ Several devices on one machine are used data-parallel by every cell; several hos
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
-import datetime
-import hashlib
-import json
 import os
-import platform
-import shutil
-import subprocess
 import sys
-import time
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from experiments.launch import LAUNCHERS, JobSpec, launch
+from experiments.estimate import describe_plan
+from experiments.stages import _done, _prepare_dir, _read_json, _summary, pretrained_dir, run_stage, stage_key
+from experiments.sweep import KEEP_CHECKPOINTS, PRETRAINED, STAGES, TEACHER, PlannedCell, Sweep, seed_dir, sweep_root
+
+from experiments.launch import JobSpec, launch
 from experiments.peer_rows import evaluate_peers
 from experiments.tables import write_tables
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax import lsr as lsr_lib
-from hpe_jax import train as train_lib
-from hpe_jax.configs import PRESETS, Config, add_config_arguments, parse_overrides, require_init
-from hpe_jax.keys import result_key
-from hpe_jax.data.datasets import DatasetRef, builder_module, open_source, show_build_progress
+from hpe_jax.configs import PRESETS, Config, parse_overrides, require_init
+from hpe_jax.data.datasets import open_source, show_build_progress
 from hpe_jax.data.errors import DataError
 from hpe_jax.evaluate import check_export
 from hpe_jax.fsutil import check_writable_dir, write_json_atomic
-from hpe_jax.locks import holder, lock_path, locked, try_locked
+from hpe_jax.locks import lock_path, locked
 from hpe_jax.lsr import (
     pretrain_config,
     student_config,
@@ -76,50 +69,11 @@ from hpe_jax.lsr import (
     teacher_export_dir,
     teacher_runner,
 )
-from hpe_jax.paths import default_data_dir, default_workdir, source_checkout
+from hpe_jax.paths import default_workdir
 from hpe_jax.peers import PeerError, check_peer
-from hpe_jax.results import combined_rows, severity_levels
+from hpe_jax.results import severity_levels
 from hpe_jax.teacher import TeacherStore
-from hpe_jax.train import NonFiniteLossError, Preempted, enable_compilation_cache, resolve_angle_mode
-
-TEACHER = "teacher"
-PRETRAINED = "pretrained"  # <workdir>/pretrained/<key>/: the shared pretraining stage (Config.pretrain_epochs)
-
-
-@dataclasses.dataclass(frozen=True)
-class Cell:
-    """One row of a sweep: ``overrides`` on the base config; ``student`` cells start from the teacher."""
-
-    name: str
-    label: str
-    overrides: dict
-    student: bool = False
-
-    def config(self, base: Config, seed: int) -> Config:
-        """The cell's config: ``base`` (preset + the sweep's and the user's overrides), then its own."""
-        return base.replace(seed=seed, **self.overrides).validate()
-
-
-@dataclasses.dataclass(frozen=True)
-class Sweep:
-    name: str
-    description: str
-    cells: tuple[Cell, ...]
-    param: str  # the swept config field, for tables and curves ("alpha", "beta", ...)
-    uses_teacher: bool = False
-    teacher_row: bool = False  # show the teacher as a row of the table (the paper's "Hopenet")
-    base_overrides: dict = dataclasses.field(default_factory=dict)  # per-preset tweaks of this sweep
-    eval_sets: Callable[[Config], tuple[str, ...]] | None = None  # evaluation sets other than the preset's
-    tables: tuple[str, ...] = ("pairs",)  # which table builders apply (see experiments.tables)
-
-    def __post_init__(self):
-        # A controlled experiment: the cells differ in the swept field only. Any other override must be
-        # the same in every cell (e.g. the alpha sweep's beta = 0), so it is part of the shared treatment.
-        for key in {k for c in self.cells for k in c.overrides} - {self.param}:
-            values = {repr(c.overrides.get(key, "<unset>")) for c in self.cells}
-            if len(values) > 1:
-                raise ValueError(f"sweep {self.name}: cells differ in {key!r} ({', '.join(sorted(values))}), "
-                                 f"not only in the swept {self.param!r}")
+from hpe_jax.train import NonFiniteLossError, Preempted, enable_compilation_cache
 
 
 @dataclasses.dataclass
@@ -134,55 +88,8 @@ class CellResult:
 # Provenance.
 
 
-def package_versions() -> dict:
-    out = {"python": platform.python_version()}
-    for pkg in ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "tensorflow-datasets", "numpy",
-                "opencv-python-headless"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = None
-    return out
-
-
-def git_commit() -> str | None:
-    """The commit of the source checkout hpe_jax runs from (``-dirty`` if modified); None when installed."""
-    root = source_checkout()
-    if root is None:
-        return None
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=10)
-        if sha.returncode != 0:
-            return None
-        return sha.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
-def device_info() -> dict:
-    d = jax.devices()
-    return {"backend": jax.default_backend(), "count": len(d), "kind": d[0].device_kind,
-            "processes": jax.process_count(), "host": platform.node(), "cpu_count": os.cpu_count()}
-
-
-
-
 # ---------------------------------------------------------------------------------------------------
 # Planning.
-
-
-@dataclasses.dataclass
-class PlannedCell:
-    cell: Cell
-    seed: int
-    config: Config  # resolved, except the teacher paths filled in at run time
-    directory: Path
-
-
-def sweep_root(sweep: Sweep, workdir) -> Path:
-    return Path(workdir) / sweep.name
 
 
 def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
@@ -198,11 +105,6 @@ def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
     if cfg.init_checkpoint and (depth := ckpt_lib.read_model_meta(cfg.init_checkpoint)["depth"]) != cfg.depth:
         raise ValueError(f"init_checkpoint {cfg.init_checkpoint}: depth {depth} but the config has depth={cfg.depth}")
     return cfg
-
-
-def seed_dir(root: Path, cell: str, seed: int) -> Path:
-    """Every seed of a cell has its own directory, so running one seed never touches another."""
-    return root / cell / f"seed_{seed}"
 
 
 def plan(sweep: Sweep, preset: str, workdir, *, seeds: Sequence[int] = (0,), only: Sequence[str] | None = None,
@@ -266,13 +168,6 @@ def update_plan(sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequ
     return rec
 
 
-def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def _migrate_single_seed(cell_dir: Path) -> None:
     """Older single-seed layout (``<cell>/metrics.json``): move its files into ``<cell>/seed_<n>/``."""
     entries = [p for p in cell_dir.iterdir() if not p.name.startswith((".", "seed_")) and p.name != "superseded"] \
@@ -288,241 +183,8 @@ def _migrate_single_seed(cell_dir: Path) -> None:
             os.replace(e, dest / e.name)
 
 
-COMPILE_OVERHEAD_S = 15.0  # jit of the train and eval steps, per cell
-
-
-# Published sizes of the manually downloaded datasets, for a plan before they are built: 300W-LP
-# (per config), AFLW2000-3D, BIWI (all frames; sequences 01-05).
-PUBLISHED_SIZES = {("the300w_lp_occluded", "train"): 61225, ("aflw2000_3d", "test"): 2000,
-                   ("biwi_kinect", "test"): 15678, ("biwi_kinect", "test_01_05"): 3430}
-
-
-def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, int | None]:
-    """Example counts from built datasets' metadata, the builder's declared sizes or the published
-    sizes (:data:`PUBLISHED_SIZES`), without building anything."""
-    out = {}
-    for spec in specs:
-        ref = DatasetRef.parse(spec)
-        n = None
-        try:
-            mod = builder_module(ref.builder)
-            b = mod.Builder(data_dir=str(cfg.data_dir or default_data_dir()), config=ref.config)
-            split = b.info.splits.get(ref.split) if b.info.splits else None
-            if split is not None and split.num_examples:
-                n = int(split.num_examples)
-            else:
-                sizes = getattr(b.builder_config, "sizes", None) or getattr(mod.Builder, "SPLIT_SIZES", {})
-                n = sizes.get(ref.split)
-        except Exception:  # a real dataset that is not there: its published size, if any
-            n = None
-        n = n if n is not None else PUBLISHED_SIZES.get((ref.builder, ref.split))
-        cap = cfg.max_eval_examples if spec in cfg.eval_sets else cfg.max_train_examples
-        out[spec] = min(n, cap) if (n is not None and cap) else n
-    return out
-
-
-# Rough training throughput for the plan's estimate: (reference input side, img/s), scaled by the area.
-# CPU: measured on this project's 2-core machine (ResNet-18 at 32 px ~140 img/s, ResNet-50 at 224 px
-# ~2 img/s, quiet); GPU: an assumption for one recent GPU in bfloat16 (no GPU was lent to measure it:
-# `python -m benchmarks.gpu` does).
-THROUGHPUT = {"cpu": {18: (32, 140.0), 34: (32, 70.0), 50: (224, 2.0)},
-              "gpu": {18: (224, 3000.0), 34: (224, 2000.0), 50: (224, 1000.0)}}
-
-
-def throughput(backend: str, depth: int, image_size: int) -> float:
-    side, rate = THROUGHPUT[backend].get(depth, THROUGHPUT[backend][50])
-    return rate * (side / image_size) ** 2
-
-
-def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCell], root: Path) -> str:
-    sizes = dataset_sizes([*base.train_sets, base.clean_train_set, *base.eval_sets], base)
-    backend = "cpu" if jax.default_backend() == "cpu" else "gpu"
-    rates = {k: throughput(k, base.depth, base.image_size) for k in THROUGHPUT}
-    rate = rates[backend]
-    n_train = sum(sizes.get(s) or 0 for s in base.train_sets)
-    n_clean = sizes.get(base.clean_train_set) or 0
-    n_eval = sum(sizes.get(s) or 0 for s in base.eval_sets)
-    lines = [f"sweep {sweep.name} (preset {preset}): {sweep.description}", f"  results: {root}"]
-    lines.append("  datasets:")
-    for s, n in sizes.items():
-        ref = DatasetRef.parse(s)
-        published = n is not None and n == PUBLISHED_SIZES.get((ref.builder, ref.split))
-        lines.append(f"    {s}: {n if n is not None else 'not available (manual download)'} examples"
-                     + (" (published size, not built yet)" if published else ""))
-    stages = []  # (training images, evaluated images) per stage; the seconds follow from a rate
-    if base.pretrain_epochs is not None and not base.teacher_checkpoint:
-        pcfg = pretrain_config(base)
-        images = min((pcfg.max_steps or 10**12) * pcfg.batch_size, pcfg.epochs * n_clean)
-        stages.append((images, n_eval + (n_clean if sweep.uses_teacher else 0)))
-        role = "the teacher" if sweep.uses_teacher else "the cells fine-tune its backbone"
-        lines.append(f"  stage pretrained (shared, {role}; built once in {pretrained_dir(root.parent, base)}, "
-                     f"0 s if built): ResNet-{base.depth} on {base.clean_train_set}, {pcfg.epochs} epochs, "
-                     f"{images:,} training images")
-    elif sweep.uses_teacher:
-        if base.teacher_checkpoint:  # evaluation and the store only
-            stages.append((0, n_eval + n_clean))
-            lines.append(f"  stage teacher: {base.teacher_checkpoint} evaluated as it is (no training), then the teacher store")
-        else:
-            images = min((base.max_steps or 10**12) * base.batch_size, base.epochs * n_clean)
-            stages.append((images, n_eval + n_clean))
-            lines.append(f"  stage teacher: ResNet-{base.depth} on {base.clean_train_set}, {base.epochs} epochs, "
-                         f"{images:,} training images, then the teacher store")
-
-    def seconds(images: int, evaluated: int, r: float) -> float:
-        return COMPILE_OVERHEAD_S + images / r + evaluated / (4 * r)
-
-    lines.append(f"  train sets: {', '.join(base.train_sets)} ({n_train} examples)")
-    for pc in cells:
-        epochs = (pc.config.student_epochs or pc.config.epochs) if pc.cell.student else pc.config.epochs
-        images = min((pc.config.max_steps or 10**12) * pc.config.batch_size, epochs * n_train)
-        stages.append((images, n_eval))
-        diff = ", ".join(f"{k}={v}" for k, v in pc.cell.overrides.items())
-        lines.append(f"  cell {pc.cell.name} (seed {pc.seed}): {diff}{' [from teacher]' if pc.cell.student else ''}, "
-                     f"{epochs} epochs, {images:,} training images (~{seconds(images, n_eval, rate):.0f} s on {backend})")
-    lines.append(f"  eval sets: {', '.join(base.eval_sets)}")
-    if not n_train:
-        lines.append("  estimated time: unknown until the training set is built (see the README's GPU-hour estimate)")
-        return "\n".join(lines)
-    total = {k: sum(seconds(i, e, r) for i, e in stages) for k, r in rates.items()}
-    lines.append(f"  estimated time: ~{total[backend] / 60:.1f} min on {backend} (rough: {rate:.1f} img/s assumed)")
-    if backend == "cpu":  # a big sweep is planned on a CPU host and run on a GPU
-        lines.append(f"  on one GPU: ~{total['gpu'] / 3600:.1f} GPU hours (rough: {rates['gpu']:.0f} img/s assumed)")
-    return "\n".join(lines)
-
-
 # ---------------------------------------------------------------------------------------------------
 # Running.
-
-
-KEY_VERSION = 2  # cell.json of result keys (keys.result_key); older ones hashed the whole config
-
-
-def _legacy_key(config: dict, extra: str) -> str:
-    """The key older versions of this runner gave: a hash of the whole config (and the teacher's fingerprint)."""
-    return hashlib.sha256((json.dumps(config, sort_keys=True) + extra).encode()).hexdigest()[:16]
-
-
-def _work_key(directory: Path, key_extra: str, normalize: Callable[[Config], Config] = lambda c: c) -> str | None:
-    """The key of the work in ``directory`` (None when there is none): its ``cell.json``, or, for work of
-    older versions of this runner, the key of the config it recorded, if its old key proves it was made
-    with the same inputs (``key_extra``). ``normalize`` maps a recorded config to this stage's form."""
-    marker = _read_json(directory / "cell.json") or {}
-    if marker.get("key_version") == KEY_VERSION:
-        return marker.get("key")
-    metrics = _read_json(directory / "metrics.json") or {}
-    legacy = marker.get("key") or metrics.get("key")
-    for d in (metrics.get("config"), _read_json(directory / "config.json")):
-        if not isinstance(d, dict) or legacy not in (_legacy_key(d, key_extra), _legacy_key(d, "")):
-            continue
-        try:
-            return result_key(normalize(Config.from_dict(d)), key_extra)
-        except (TypeError, ValueError):
-            continue
-    return legacy
-
-
-def _set_aside(directory: Path, old_key: str | None, out) -> Path:
-    """Move ``directory`` to ``<parent>/superseded/<name>-<old key>/`` (never delete finished work)."""
-    dest_root = directory.parent / "superseded"
-    dest_root.mkdir(parents=True, exist_ok=True)
-    dest = dest_root / f"{directory.name}-{old_key or 'unknown'}"
-    n = 1
-    while dest.exists():
-        n += 1
-        dest = dest_root / f"{directory.name}-{old_key or 'unknown'}-{n}"
-    os.replace(directory, dest)
-    finished = (dest / "metrics.json").exists()
-    out(f"{directory}: {'finished result' if finished else 'unfinished work'} of another config moved to {dest}")
-    return dest
-
-
-def _prepare_dir(directory: Path, key: str, key_extra: str, out, normalize=lambda c: c) -> None:
-    """Make ``directory`` hold work for ``key``: work of another key is moved aside, never deleted."""
-    if directory.exists() and any(p.name != "superseded" for p in directory.iterdir()):
-        old = _work_key(directory, key_extra, normalize)
-        if old != key:
-            _set_aside(directory, old, out)
-    directory.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(directory / "cell.json", {"key": key, "key_version": KEY_VERSION})
-
-
-def _done(directory: Path, key: str, key_extra: str, normalize=lambda c: c) -> dict | None:
-    rec = _read_json(directory / "metrics.json")
-    if rec is None:
-        return None
-    if rec.get("key") == key:
-        return rec
-    if _work_key(directory, key_extra, normalize) == key:  # a finished cell of an older runner: adopt it
-        rec["key"] = key
-        write_json_atomic(directory / "metrics.json", rec)
-        write_json_atomic(directory / "cell.json", {"key": key, "key_version": KEY_VERSION})
-        return rec
-    return None
-
-
-def _result_record(name: str, sweep: Sweep, cfg: Config, key: str, res, wall: float, extra: dict | None = None) -> dict:
-    return {
-        "cell": name, "sweep": sweep.name, "key": key, "seed": cfg.seed, "config": cfg.to_dict(),
-        "eval": res.metrics, "combined": combined_rows(res.metrics), "wall_s": wall, "train_steps": res.steps,
-        "angle_mode": cfg.angle_mode,
-        "resumed_from": res.resumed_from, "versions": package_versions(), "git_commit": git_commit(),
-        "device": device_info(), "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        **(extra or {}),
-    }
-
-
-def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: str = "", *, progress: bool = True,
-              extra: dict | None = None, wait: bool = True, rerun: bool = False, locking: bool = True,
-              normalize: Callable[[Config], Config] = lambda c: c, out=print,
-              train_fn=None, checkpoints: str = "best") -> tuple[dict | None, bool]:
-    """Train + evaluate one config in ``directory`` unless already done; returns (metrics record, skipped).
-
-    The stage holds ``.<dir>.lock`` beside its directory. ``wait``: a shared stage (the teacher) waits
-    for another job that holds it, then finds it done; a cell (``wait=False``) that another job is
-    running is skipped: ``(None, True)``. ``rerun``: replace a finished result explicitly. ``normalize``:
-    how a config recorded by an older runner maps to this stage's config (see :func:`_work_key`).
-    ``train_fn(cfg, directory, progress=) -> FitResult`` replaces training (a pretrained teacher's row).
-    """
-    cfg = resolve_angle_mode(cfg)  # the mode used is part of the key and of metrics.json
-    key = stage_key(cfg, key_extra)
-    lock = lock_path(directory)
-    ctx = (locked(lock, f"stage {name} ({directory})") if wait else try_locked(lock, f"stage {name}")) \
-        if locking else contextlib.nullcontext(True)
-    with ctx as held:
-        if not held:
-            out(f"[busy] {name}: running in another job ({holder(lock)}); skipped here")
-            return None, True
-        if rerun and directory.exists():
-            shutil.rmtree(directory)
-            out(f"--rerun {name}: removed {directory}")
-        done = _done(directory, key, key_extra, normalize)
-        if done is not None:
-            return done, True
-        _prepare_dir(directory, key, key_extra, out, normalize)
-        t0 = time.time()
-        res = (train_fn or train_lib.run)(cfg, directory, progress=progress)  # looked up now: replaceable
-        record = _result_record(name, sweep, cfg, key, res, time.time() - t0, extra)
-        write_json_atomic(directory / "metrics.json", record)
-        if checkpoints != "all":  # --keep-checkpoints: a finished stage needs no resume checkpoint
-            prune_checkpoints(directory)
-    return record, False
-
-
-KEEP_CHECKPOINTS = ("best", "all")
-
-
-def prune_checkpoints(directory: Path) -> int:
-    """A finished stage's resume checkpoints (``checkpoints/latest``) removed: its result, export, logs
-    and best checkpoint (``checkpoints/best``, with ``best_metric``) stay. Bytes freed."""
-    latest = Path(directory) / "checkpoints" / "latest"
-    if not latest.is_dir():
-        return 0
-    freed = sum(f.stat().st_size for f in latest.rglob("*") if f.is_file())
-    shutil.rmtree(latest)
-    return freed
-
-
-STAGES = ("all", "shared", "finish")
 
 
 def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Sequence[int] = (0,),
@@ -626,7 +288,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
 
 def finish_sweep(sweep: Sweep, base: Config, root: Path, peers: Sequence[str], *, locking: bool, out=print) -> list:
     """What follows the cells: the spoon levels' coverage, the peers' rows and the tables."""
-    if "severity" in sweep.tables:
+    if sweep.coverage:
         write_severity_levels(root, base)
     if peers:
         evaluate_peers(peers, base, root, out=out)
@@ -663,11 +325,6 @@ def cell_stage(pc: PlannedCell, shared: SharedStages) -> tuple[Config, str, dict
     elif shared.pre_export is not None:
         extra["pretrained_fingerprint"] = key_extra = shared.pre_fp
     return cfg, key_extra, extra
-
-
-def stage_key(cfg: Config, key_extra: str = "") -> str:
-    """The key a stage of ``cfg`` is recorded under (its angle decoding resolved, as it trains)."""
-    return result_key(resolve_angle_mode(cfg), key_extra)
 
 
 def record_expected(sweep: Sweep, base: Config, root: Path, shared: SharedStages, teacher_key: str | None) -> dict:
@@ -709,11 +366,6 @@ def check_peers(names: Sequence[str]) -> None:
             raise ValueError(f"--peers {name}: {e}") from None
 
 
-def pretrained_dir(workdir, cfg: Config) -> Path:
-    """The shared pretraining stage of ``cfg``: ``<workdir>/pretrained/<key>/``, one per pretraining config."""
-    return Path(workdir) / PRETRAINED / result_key(pretrain_config(cfg))
-
-
 def write_teacher_row(root: Path, rec: dict, pdir: Path, out=print) -> None:
     """``root/teacher/metrics.json``: the pretrained stage's record as the sweep's teacher row (a copy;
     an older trained teacher there is moved aside, never deleted)."""
@@ -734,39 +386,8 @@ def write_severity_levels(root: Path, cfg: Config) -> None:
     write_json_atomic(root / "severity_levels.json", cover)
 
 
-def _summary(name: str, rec: dict, skipped: bool) -> str:
-    parts = [f"{s.split('/')[-1]} {m['mean']:.2f}" for s, m in rec["eval"].items()]
-    tag = "cached" if skipped else f"{rec['wall_s']:.0f} s"
-    return f"[{tag}] {name}: avg MAE " + ", ".join(parts)
-
-
-def main(sweep: Sweep, argv=None) -> int:
-    """The command line of one sweep (``python -m experiments.<sweep>``, ``hpe-<sweep>``)."""
-    p = argparse.ArgumentParser(prog=f"python -m experiments.{sweep.name}", description=sweep.description)
-    add_config_arguments(p)
-    p.add_argument("--workdir", default=None, help=f"results root (default {default_workdir()})")
-    p.add_argument("--only", nargs="*", default=None, metavar="CELL", help="run only these cells (and 'teacher')")
-    p.add_argument("--seed", type=int, default=0, help="seed of the (single-seed) run")
-    p.add_argument("--seeds", type=int, default=1, help="number of seeds per cell (seed, seed+1, ...); tables show mean ± std")
-    p.add_argument("--dry-run", action="store_true", help="print the plan (cells, datasets, estimated time) and exit")
-    p.add_argument("--peers", nargs="*", default=[], help="peer models to add as table rows (e.g. fsanet)")
-    p.add_argument("--distributed", action="store_true", help="jax.distributed.initialize() first (multi-host)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars (dataset builds included)")
-    p.add_argument("--rerun", nargs="*", default=[], metavar="CELL", help="replace these finished cells (or 'teacher')")
-    p.add_argument("--keep-checkpoints", choices=KEEP_CHECKPOINTS, default="best",
-                   help="best (default): a finished stage keeps its export, logs and best checkpoint, its resume "
-                        "checkpoints are removed; all: keep everything")
-    p.add_argument("--stages", choices=STAGES, default="all",
-                   help="shared: the shared stages only; finish: peers and tables only (a launch's first and last jobs)")
-    g = p.add_argument_group("cluster launch (experiments.launch, submitit)")
-    g.add_argument("--launcher", choices=LAUNCHERS, default=None,
-                   help="submit the shared stages, one job per cell and a tables job: slurm, or local subprocesses")
-    g.add_argument("--slurm-partition", default=None, help="SLURM partition of the jobs")
-    g.add_argument("--gpus-per-job", type=int, default=0, help="GPUs per job (SLURM)")
-    g.add_argument("--cpus-per-job", type=int, default=None, help="CPUs per job (SLURM)")
-    g.add_argument("--mem-gb", type=int, default=None, help="memory per job in GB (SLURM)")
-    g.add_argument("--timeout-min", type=int, default=24 * 60, help="time limit per job in minutes")
-    args = p.parse_args(argv)
+def run_cli(sweep: Sweep, args) -> int:
+    """The sweep's command line once parsed (:func:`experiments.cli.main`): run it, or launch its jobs."""
     show_build_progress(not args.no_progress)
     if args.distributed:
         jax.distributed.initialize()

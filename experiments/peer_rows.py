@@ -6,7 +6,7 @@ import datetime
 from pathlib import Path
 
 from hpe_jax.configs import Config
-from hpe_jax.data.datasets import DatasetRef
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.metrics import mae_metrics
 from hpe_jax.fsutil import write_json_atomic
 from hpe_jax.peers import evaluate_records, iter_tfds_records, load_peer

@@ -36,7 +36,8 @@ import numpy as np
 from experiments.paper_results import pairs_rows, severity_rows
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.data import official
-from hpe_jax.data.datasets import DatasetRef, ensure_built, open_source, show_build_progress
+from hpe_jax.data.datasets import ensure_built, open_source, show_build_progress
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import Loader

@@ -9,9 +9,9 @@ mean % of face pixels covered per level, plus a plot of average MAE per level
 import sys
 
 from experiments.beta_sweep import PAPER_STUDENTS, beta_cell
-from experiments.grid import Sweep
-from experiments.grid import main as grid_main
-from hpe_jax.data.datasets import DatasetRef
+from experiments.cli import main as sweep_main
+from experiments.sweep import Sweep
+from hpe_jax.data.refs import DatasetRef
 
 
 def spoon_sets(cfg):
@@ -31,13 +31,14 @@ SWEEP = Sweep(
     teacher_row=True,
     eval_sets=spoon_sets,
     tables=("severity",),
+    coverage=True,
     base_overrides={"paper": PAPER_STUDENTS},
 )
 
 
 def main(argv=None) -> int:
     """``hpe-severity-sweep`` / ``python -m experiments.severity_sweep``."""
-    return grid_main(SWEEP, argv)
+    return sweep_main(SWEEP, argv)
 
 
 if __name__ == "__main__":

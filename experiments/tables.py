@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.paper_results import pairs_rows, severity_rows
-from hpe_jax.data.datasets import DatasetRef
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.metrics import GEODESIC_KEYS, MAE_KEYS, markdown_table
 from hpe_jax.results import Row, load_rows, pair_sets, severity_levels
 

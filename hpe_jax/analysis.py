@@ -30,12 +30,13 @@ from threadpoolctl import threadpool_limits
 from hpe_jax import uncertainty as unc_lib
 from hpe_jax.bins import in_range_mask
 from hpe_jax.data.crops import EVAL_MARGINS, crop_resize, loosen_box
-from hpe_jax.data.datasets import DatasetRef, open_source
+from hpe_jax.data.datasets import open_source
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import Loader, SubsetSource, as_str
 from hpe_jax.inference import ExportRunner  # also called from here by the notebooks
 from hpe_jax.paths import default_data_dir
-from hpe_jax.metrics import MAE_KEYS, combined_average, markdown_table  # markdown_table: likewise
+from hpe_jax.metrics import MAE_KEYS, combined_average, markdown_table  # noqa: F401  (markdown_table: the notebooks call it from here)
 from hpe_jax.results import TEACHER_LABEL, load_rows, pair_sets, set_kind, severity_levels
 from hpe_jax.metrics_log import read_jsonl
 from hpe_jax.uncertainty import BinUncertainty

@@ -33,7 +33,8 @@ import numpy as np
 
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.data.crops import CropSpec
-from hpe_jax.data.datasets import DatasetRef, builder_module, open_source
+from hpe_jax.data.datasets import builder_module, open_source
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.inference import ExportRunner

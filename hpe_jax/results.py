@@ -11,11 +11,11 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
+from typing import Iterable
 
 import numpy as np
 
-from hpe_jax.data.datasets import DatasetRef
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.metrics import combined_average
 
 TEACHER_LABEL = "Teacher (Hopenet, clean-trained)"

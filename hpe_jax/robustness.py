@@ -31,7 +31,8 @@ from hpe_jax import uncertainty as unc_lib
 from hpe_jax.bins import in_range_mask
 from hpe_jax.checkpoint import fingerprint, read_model_meta
 from hpe_jax.data.crops import eval_crop
-from hpe_jax.data.datasets import DatasetRef, open_source
+from hpe_jax.data.datasets import open_source
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import as_str
 from hpe_jax.fsutil import atomic_write_text

@@ -50,7 +50,8 @@ from tqdm.auto import tqdm
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.data import mat_labels, official
 from hpe_jax.data.crops import CropSpec, OFFICIAL_FAMILY
-from hpe_jax.data.datasets import DatasetRef, builder_module, manual_dir_for, open_source
+from hpe_jax.data.datasets import builder_module, manual_dir_for, open_source
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.fsutil import atomic_directory
 from hpe_jax.inference import ExportRunner

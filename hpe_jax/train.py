@@ -18,7 +18,6 @@ import argparse
 import dataclasses
 import functools
 import json
-import os
 import signal
 import sys
 import threading
@@ -39,7 +38,8 @@ from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides
 from hpe_jax.keys import result_key
 from hpe_jax.data.crops import eval_spec_for, train_spec_for
-from hpe_jax.data.datasets import DatasetRef, open_source, show_build_progress
+from hpe_jax.data.datasets import open_source, show_build_progress
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.pipeline import ConcatSource, Loader, host_shard, normalize_images
 from hpe_jax.evaluate import evaluate_batches, format_row
 from hpe_jax.fsutil import check_writable_dir, remove_orphan_temps

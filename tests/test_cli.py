@@ -140,7 +140,7 @@ def test_sweep_help_lists_the_config_fields(capsys):
 _PROBE = textwrap.dedent("""
     import json, sys
     import hpe_jax.paths as p
-    from experiments.grid import git_commit
+    from experiments.stages import git_commit
     print(json.dumps({"module": p.__file__, "checkout": str(p.source_checkout()), "workdir": str(p.default_workdir()),
                       "data_dir": str(p.default_data_dir()), "shared": str(p.shared_dir()), "commit": git_commit()}))
 """)

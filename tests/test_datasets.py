@@ -3,7 +3,7 @@
 import pytest
 
 from hpe_jax.data import datasets
-from hpe_jax.data.datasets import DatasetRef
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.errors import DataError
 from hpe_jax.results import pair_sets, severity_levels
 

@@ -14,7 +14,7 @@ import pytest
 from data_builders.testing import fabricate_official_300wlp, fabricate_official_aflw, fabricate_official_biwi
 from data_builders import official_configs
 from hpe_jax.data import official
-from hpe_jax.data.datasets import DatasetRef
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.errors import DataError
 
 DUMMY = Path(__file__).resolve().parent.parent / "data_builders"

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import grid
+from experiments import cli, grid, stages, sweep as sweep_schema
 from experiments.beta_sweep import SWEEP as BETA
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import get_config
@@ -128,7 +128,7 @@ def test_results_of_the_older_single_seed_layout_are_adopted(fake, tmp_path):
     teacher_fp = ckpt_lib.fingerprint(root / "teacher" / "model")
     for d, extra in ((root / "teacher", ""), (root / "beta_0" / "seed_0", teacher_fp)):
         rec = json.loads((d / "metrics.json").read_text())
-        old_key = grid._legacy_key(rec["config"], extra)
+        old_key = stages._legacy_key(rec["config"], extra)
         rec["key"] = old_key
         (d / "metrics.json").write_text(json.dumps(rec))
         (d / "cell.json").write_text(json.dumps({"key": old_key}))
@@ -174,7 +174,7 @@ def _one_error_line(capsys, rc):
 ])
 def test_sweep_cli_bad_values_are_one_error_line(args, needle, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("HPE_WORKDIR", str(tmp_path))
-    rc = grid.main(BETA, ["--preset", "smoke", "--workdir", str(tmp_path / "w"), "--no-progress", *args])
+    rc = cli.main(BETA, ["--preset", "smoke", "--workdir", str(tmp_path / "w"), "--no-progress", *args])
     assert needle in _one_error_line(capsys, rc)
     assert not (tmp_path / "w").exists()
 
@@ -193,7 +193,7 @@ def test_unwritable_output_dir_is_one_error_line(fake, tmp_path, capsys, monkeyp
 
     monkeypatch.setenv("HPE_WORKDIR", str(tmp_path))
     out = _unwritable(tmp_path)
-    rc = grid.main(BETA, ["--preset", "smoke", "--workdir", str(out), "--no-progress"])
+    rc = cli.main(BETA, ["--preset", "smoke", "--workdir", str(out), "--no-progress"])
     assert str(out.parent) in _one_error_line(capsys, rc)
     monkeypatch.setattr(train, "run", lambda cfg, workdir, progress=True: Path(workdir).mkdir(parents=True))
     assert "error:" in _one_error_line(capsys, train.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
@@ -209,7 +209,7 @@ def test_an_unwritable_workdir_fails_before_any_data_is_built(tmp_path, capsys, 
     for main in (train.main, lsr.main):
         line = _one_error_line(capsys, main(["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
         assert line.startswith(f"error: {out}: not writable"), line
-    line = _one_error_line(capsys, grid.main(BETA, ["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
+    line = _one_error_line(capsys, cli.main(BETA, ["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
     assert str(out.parent) in line
     assert not (tmp_path / "tfds").exists()  # nothing was built first
 
@@ -306,9 +306,9 @@ def test_every_student_of_a_sweep_trains_for_the_one_budget_and_only_the_swept_v
 
 def test_a_sweep_whose_cells_differ_in_more_than_the_swept_field_is_refused():
     with pytest.raises(ValueError, match="cells differ in 'student_epochs'.*not only in the swept 'beta'"):
-        grid.Sweep("s", "d", (grid.Cell("a", "a", {"beta": 0.0, "student_epochs": 1}, student=True),
-                              grid.Cell("b", "b", {"beta": 0.5, "student_epochs": 4}, student=True)), param="beta")
-    grid.Sweep("s", "d", (grid.Cell("a", "a", {"alpha": 1.0, "beta": 0.0}), grid.Cell("b", "b", {"alpha": 2.0, "beta": 0.0})),
+        sweep_schema.Sweep("s", "d", (sweep_schema.Cell("a", "a", {"beta": 0.0, "student_epochs": 1}, student=True),
+                              sweep_schema.Cell("b", "b", {"beta": 0.5, "student_epochs": 4}, student=True)), param="beta")
+    sweep_schema.Sweep("s", "d", (sweep_schema.Cell("a", "a", {"alpha": 1.0, "beta": 0.0}), sweep_schema.Cell("b", "b", {"alpha": 2.0, "beta": 0.0})),
                param="alpha")
 
 

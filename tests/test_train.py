@@ -16,7 +16,8 @@ import pytest
 from data_builders.testing import fabricate_official_300wlp, write_official_xi
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import get_config
-from hpe_jax.data.datasets import DatasetRef, ensure_built
+from hpe_jax.data.datasets import ensure_built
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.pipeline import ArraySource, Loader
 from hpe_jax.teacher import StoreError, import_official
 from hpe_jax.train import (NonFiniteLossError, Trainer, fit, make_optimizer, make_train_loader, model_meta,

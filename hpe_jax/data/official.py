@@ -30,17 +30,13 @@ notebook's Euler formula on the transposed rotation (:func:`hpe_jax.data.biwi.ho
 from __future__ import annotations
 
 import dataclasses
-import logging
 from pathlib import Path
-from typing import Iterator
 
 import natsort
 import numpy as np
 
 from hpe_jax.data import biwi, mat_labels
 from hpe_jax.data.errors import DataError
-from hpe_jax.data.features import make_example
-from hpe_jax.data.images import decode_image
 
 IMAGE_EXT = ".jpg"
 SPOON_DIR = "Occlusion Level Datasets"

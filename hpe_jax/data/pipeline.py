@@ -33,7 +33,7 @@ import concurrent.futures as futures
 import dataclasses
 import functools
 import os
-from typing import Callable, Iterator, Protocol, Sequence
+from typing import Iterator, Protocol, Sequence
 
 import cv2
 import grain
