@@ -99,7 +99,7 @@ def detection_row(name: str, samples, boxes, cpu_s: float) -> dict:
 
 
 def mae_rows(peer, detector: str, samples, matched) -> dict:
-    from hpe_jax.bins import in_range_mask
+    from hpe_jax.metrics import in_range_mask
     from hpe_jax.metrics import mae_metrics
 
     kept = [i for i, s in enumerate(samples) if in_range_mask(s["angles"])]

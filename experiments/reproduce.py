@@ -24,7 +24,6 @@ one the official occlusion-level notebook loads.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import re
 import sys
@@ -33,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import cli
 from experiments.paper_results import pairs_rows, severity_rows
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.data import official
@@ -331,22 +331,12 @@ def reproduce(models_dir, data_root, *, workdir=None, data_dir=None, peers=(), p
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.reproduce", description=__doc__.splitlines()[0],
-                                epilog="See docs/official_release.md for the folder layout and the whole sequence.")
-    p.add_argument("--models", required=True, help="folder of the official models (*.pkl / *.pth)")
-    p.add_argument("--data", required=True, help="the manual root holding <builder>/ folders ($HPE_MANUAL_DIR)")
-    p.add_argument("--workdir", default=None, help="imports, results.json and tables.md (default WORKDIR/reproduce)")
-    p.add_argument("--data-dir", default=None, help="TFDS data dir the official sets are built into")
-    p.add_argument("--peers", default="", help="comma-separated peer models evaluated too (e.g. fsanet,whenet)")
-    p.add_argument("--peer-dir", default=None, help="peer model dir (default $HPE_PEER_DIR or ../shared/models)")
-    p.add_argument("--label", action="append", metavar="FILE=LABEL", help="the paper row of a model file")
-    p.add_argument("--sets", default="", help="comma-separated builder/config names to evaluate (default: every "
-                                                "official set found), e.g. aflw2000_3d/official_occluded")
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--max-examples", type=int, default=None, help="cap per set (a quick look; not the paper's rows)")
-    p.add_argument("--num-threads", type=int, default=0, help="input-pipeline threads (0: all CPUs)")
-    p.add_argument("--no-progress", action="store_true", help="no dataset-build progress bars")
-    args = p.parse_args(argv)
+    """``python -m experiments.reproduce``: the arguments of :func:`experiments.cli.reproduce_parser`."""
+    return run_cli(cli.reproduce_parser().parse_args(sys.argv[1:] if argv is None else argv))
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`experiments.cli`)."""
     show_build_progress(not args.no_progress)
     if args.batch_size <= 0:
         print(f"error: --batch-size must be positive, got {args.batch_size}", file=sys.stderr)

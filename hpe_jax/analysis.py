@@ -28,7 +28,7 @@ from sklearn.neighbors import KNeighborsRegressor, NearestNeighbors
 from threadpoolctl import threadpool_limits
 
 from hpe_jax import uncertainty as unc_lib
-from hpe_jax.bins import in_range_mask
+from hpe_jax.metrics import in_range_mask
 from hpe_jax.data.crops import EVAL_MARGINS, crop_resize, loosen_box
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.refs import DatasetRef

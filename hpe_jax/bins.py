@@ -27,20 +27,6 @@ def bin_left_edges() -> np.ndarray:
     return ANGLE_MIN + BIN_WIDTH * np.arange(NUM_BINS, dtype=np.float64)
 
 
-def in_range_mask(angles) -> np.ndarray:
-    """True where every angle of a sample lies in [-99, 99).
-
-    ``angles`` is ``[..., 3]`` (yaw, pitch, roll) or any array of angles; for a ``[..., 3]`` array the
-    mask is per sample (all three in range), which is the standard evaluation filter
-    (AFLW2000-3D: 2000 -> 1969).
-    """
-    a = np.asarray(angles, dtype=np.float64)
-    ok = np.isfinite(a) & (a >= ANGLE_MIN) & (a < ANGLE_MAX)
-    if a.ndim >= 1 and a.shape[-1] == 3:
-        return ok.all(axis=-1)
-    return ok
-
-
 def angle_to_bin(angles, *, out_of_range: Literal["raise", "mask"] = "raise"):
     """Integer bin of each angle (degrees): ``floor((angle + 99) / 3)``.
 

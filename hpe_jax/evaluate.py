@@ -24,13 +24,13 @@ this module's command); :func:`evaluate_export` runs it over a model export. CLI
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
+from hpe_jax import cli
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.datasets import builder_module, open_source
@@ -95,17 +95,12 @@ def check_dataset(spec: str) -> str:
 
 
 def main(argv=None) -> int:
-    """``hpe-evaluate`` / ``python -m hpe_jax.evaluate``: MAE of a model export on built datasets."""
+    """``python -m hpe_jax.evaluate``: the arguments of :func:`hpe_jax.cli.evaluate_parser`."""
+    return run_cli(cli.evaluate_parser().parse_args(sys.argv[1:] if argv is None else argv))
 
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.evaluate",
-                                description="MAE (yaw, pitch, roll, average, geodesic) of a model export on datasets")
-    p.add_argument("--checkpoint", required=True, help="model export directory (train/lsr output, or an import)")
-    p.add_argument("--dataset", action="append", required=True, metavar="SPEC",
-                   help="builder/config:split, e.g. aflw2000_3d/clean:test (repeatable; built on first use)")
-    p.add_argument("--data-dir", default=None, help="TFDS data dir (default $HPE_DATA_DIR or workdir/tfds)")
-    p.add_argument("--max-examples", type=int, default=None, help="cap per dataset")
-    p.add_argument("--batch-size", type=int, default=64)
-    args = p.parse_args(argv)
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     try:
         specs = [check_dataset(s) for s in args.dataset]  # names first: they cost nothing to check
         export = check_export(args.checkpoint)

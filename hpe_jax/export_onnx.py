@@ -26,7 +26,6 @@ Needs the ``onnx`` extra (``pip install 'hpe_jax[onnx]'``: jax2onnx, onnx; onnxr
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import io
 import json
@@ -37,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hpe_jax.spec import ONNX_LAYOUTS, ONNX_OPSET
+from hpe_jax import cli
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import check_normalisation, crop_spec
@@ -45,8 +46,6 @@ from hpe_jax.peer_spec import CropRule, PeerSpec, spec_to_dict
 
 INPUT_NAME = "input"
 OUTPUT_NAMES = (*ANGLE_NAMES, "logits", "latent")
-LAYOUTS = ("NHWC", "NCHW")
-OPSET = 18  # ReduceMean with axes as an input (jax2onnx emits it) is opset 18; onnxruntime >= 1.14 runs it
 CHECK_TOLERANCE_DEG = 1e-2
 
 
@@ -80,10 +79,10 @@ def inference_function(model, angle_mode: str):
     return forward
 
 
-def convert(export_dir, layout: str = "NHWC", opset: int = OPSET):
+def convert(export_dir, layout: str = "NHWC", opset: int = ONNX_OPSET):
     """The ONNX ``ModelProto`` of a model export and the export's ``model.json``."""
-    if layout not in LAYOUTS:
-        raise ExportOnnxError(f"--layout must be one of {LAYOUTS}, got {layout!r}")
+    if layout not in ONNX_LAYOUTS:
+        raise ExportOnnxError(f"--layout must be one of {ONNX_LAYOUTS}, got {layout!r}")
     jax2onnx = _import_jax2onnx()
     # lax convolutions: what jax2onnx turns into ONNX Conv (the CPU im2col path would become slices + matmuls).
     model, meta = ckpt_lib.load_model(export_dir, conv_path="lax")
@@ -145,7 +144,7 @@ def _write_bytes_atomic(path: Path, data: bytes) -> None:
         raise
 
 
-def export_onnx(export_dir, out_path, layout: str = "NHWC", opset: int = OPSET) -> tuple[Path, Path]:
+def export_onnx(export_dir, out_path, layout: str = "NHWC", opset: int = ONNX_OPSET) -> tuple[Path, Path]:
     """Write ``out_path`` (the ONNX file) and its peer spec; returns both paths."""
     export_dir, out_path = Path(export_dir), Path(out_path)
     if not (export_dir / ckpt_lib.MODEL_META).is_file():
@@ -195,15 +194,12 @@ def _check(export_dir, onnx_path, layout: str, size: int) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.export_onnx", description=__doc__.split("\n\n")[0],
-                                epilog="Writes OUT.onnx and OUT.peer.json. Exit status: 0 written (and checked), "
-                                       "1 written but the check failed, 2 nothing written.")
-    p.add_argument("export", metavar="EXPORT", help="model export directory (model.json + weights)")
-    p.add_argument("out", metavar="OUT.onnx", help="ONNX file to write (its peer spec goes next to it)")
-    p.add_argument("--layout", choices=LAYOUTS, default="NHWC", help="input layout (default NHWC)")
-    p.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset (default {OPSET})")
-    p.add_argument("--no-check", action="store_true", help="skip the onnxruntime-vs-JAX check")
-    args = p.parse_args(argv)
+    """``python -m hpe_jax.export_onnx``: the arguments of :func:`hpe_jax.cli.export_onnx_parser`."""
+    return run_cli(cli.export_onnx_parser().parse_args(sys.argv[1:] if argv is None else argv))
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     try:
         onnx_path, spec_path = export_onnx(args.export, args.out, args.layout, args.opset)
     except (ExportOnnxError, ckpt_lib.CheckpointError, OSError) as e:

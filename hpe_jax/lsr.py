@@ -16,14 +16,14 @@ between cells. CLI::
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from pathlib import Path
 
+from hpe_jax import cli
 from hpe_jax import checkpoint as ckpt_lib, train as train_lib
-from hpe_jax.configs import PRESETS, STUDENT_FIELDS, Config, add_config_arguments, get_config, parse_overrides
+from hpe_jax.configs import PRESETS, STUDENT_FIELDS, Config, get_config, parse_overrides
 from hpe_jax.data.datasets import show_build_progress
 from hpe_jax.evaluate import evaluate_export, format_row
 from hpe_jax.fsutil import check_writable_dir, remove_orphan_temps
@@ -178,11 +178,12 @@ def run_two_stage(cfg: Config, workdir, *, progress: bool = True) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.lsr", description="teacher -> store -> LSR student")
-    add_config_arguments(p)
-    p.add_argument("--workdir", required=True)
-    p.add_argument("--no-progress", action="store_true", help="no progress bars (dataset builds included)")
-    args = p.parse_args(argv)
+    """``python -m hpe_jax.lsr``: the arguments of :func:`hpe_jax.cli.lsr_parser`."""
+    return run_cli(cli.lsr_parser().parse_args(sys.argv[1:] if argv is None else argv))
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     show_build_progress(not args.no_progress)
     try:
         cfg = get_config(args.preset, **parse_overrides(args.set))

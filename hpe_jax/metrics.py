@@ -16,8 +16,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from hpe_jax.bins import in_range_mask
 from hpe_jax.pose import rotation_matrix
+from hpe_jax.spec import ANGLE_MAX, ANGLE_MIN
 
 ANGLE_NAMES = ("yaw", "pitch", "roll")
 MAE_KEYS = (*ANGLE_NAMES, "mean")  # the per-angle MAE and their average
@@ -27,6 +27,20 @@ METRIC_TITLES = {"yaw": "yaw", "pitch": "pitch", "roll": "roll", "mean": "mean",
                  "geodesic_median": "geodesic median", "count": "count", "dropped": "dropped"}
 MAE_COLUMNS = ("model", "set", *METRIC_KEYS)  # the per-model, per-set table (markdown_table)
 MAE_HEADER = ("model", "set", *(METRIC_TITLES[k] for k in METRIC_KEYS))
+
+
+def in_range_mask(angles) -> np.ndarray:
+    """True where every angle of a sample lies in [-99, 99).
+
+    ``angles`` is ``[..., 3]`` (yaw, pitch, roll) or any array of angles; for a ``[..., 3]`` array the
+    mask is per sample (all three in range), which is the standard evaluation filter
+    (AFLW2000-3D: 2000 -> 1969).
+    """
+    a = np.asarray(angles, dtype=np.float64)
+    ok = np.isfinite(a) & (a >= ANGLE_MIN) & (a < ANGLE_MAX)
+    if a.ndim >= 1 and a.shape[-1] == 3:
+        return ok.all(axis=-1)
+    return ok
 
 
 def official_spoon_mask(angles) -> np.ndarray:

@@ -28,7 +28,6 @@ peer is loaded.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -40,7 +39,8 @@ from typing import Iterable, Iterator, Sequence
 import cv2
 import numpy as np
 
-from hpe_jax.bins import in_range_mask
+from hpe_jax import cli
+from hpe_jax.metrics import in_range_mask
 from hpe_jax.data.crops import CropSpec, eval_crop
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.images import decode_image, read_image
@@ -511,16 +511,6 @@ def markdown_table(rows: Sequence[dict], digits: int = 2) -> str:
 # --------------------------------------------------------------------------------------------- CLI
 
 
-def add_peer_arguments(parser, default: str | None = "fsanet") -> None:
-    """``--peer NAME_OR_FILE`` / ``--peer-spec FILE`` (mutually exclusive), for every command that runs a peer."""
-    group = parser.add_mutually_exclusive_group()
-    group.add_argument("--peer", default=None, metavar="NAME_OR_FILE",
-                       help=f"shipped peer ({', '.join(sorted(PEERS))}) or a peer spec file (.json / .toml)"
-                            + (f"; default {default}" if default else ""))
-    group.add_argument("--peer-spec", metavar="FILE", help="a peer spec file (.json / .toml) for your own ONNX model")
-    parser.set_defaults(default_peer=default)
-
-
 def peer_argument(args) -> str | None:
     """What :func:`add_peer_arguments` parsed: the spec file, the peer, or the default."""
     if getattr(args, "peer_spec", None):
@@ -528,29 +518,6 @@ def peer_argument(args) -> str | None:
             raise PeerSpecError(f"--peer-spec {args.peer_spec}: file not found")
         return args.peer_spec
     return args.peer or args.default_peer
-
-
-def _parse_args(argv):
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.peers", description=__doc__.split("\n\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
-    sub.add_parser("list", help="list shipped peers")
-    ck = sub.add_parser("check", help="check a peer's files and that its models match its spec")
-    add_peer_arguments(ck)
-    ck.add_argument("--model-dir", help="peer model dir (default $HPE_PEER_DIR or ../shared/models)")
-    ev = sub.add_parser("evaluate", help="MAE of a peer on a dataset (standard |angle| < 99 filter)")
-    add_peer_arguments(ev)
-    src = ev.add_mutually_exclusive_group(required=True)
-    src.add_argument("--dataset", help="TFDS dataset builder/config, e.g. aflw2000_3d/clean (built on first use)")
-    src.add_argument("--dataset-dir", help="raw folder of AFLW2000-style imageNNNNN.jpg + .mat pairs")
-    ev.add_argument("--data-dir", help="TFDS data dir (default $HPE_DATA_DIR or workdir/tfds)")
-    ev.add_argument("--split", default="test")
-    ev.add_argument("--model-dir", help="peer model dir (default $HPE_PEER_DIR or ../shared/models)")
-    ev.add_argument("--batch-size", type=int, default=64)
-    ev.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
-    ev.add_argument("--predictions", help="write per-sample predictions as JSON lines here")
-    ev.add_argument("--each", action="store_true", help="also report each ensemble member")
-    ev.add_argument("--digits", type=int, default=2, help="decimals of the table (default 2)")
-    return p.parse_args(argv)
 
 
 def _write_predictions(path, result: EvalResult) -> None:
@@ -598,7 +565,12 @@ def _evaluate_cli(args) -> int:
 
 
 def main(argv=None) -> int:
-    args = _parse_args(sys.argv[1:] if argv is None else argv)
+    """``python -m hpe_jax.peers``: the arguments of :func:`hpe_jax.cli.peers_parser`."""
+    return run_cli(cli.peers_parser().parse_args(sys.argv[1:] if argv is None else argv))
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     try:
         if args.command == "list":
             for name, spec in sorted(PEERS.items()):

@@ -47,7 +47,6 @@ processed); 2 nothing was processed (bad arguments, output folder, model or box 
 
 from __future__ import annotations
 
-import argparse
 import collections
 import dataclasses
 import json
@@ -60,6 +59,7 @@ from typing import Protocol, Sequence
 import cv2
 import numpy as np
 
+from hpe_jax import cli
 from hpe_jax.checkpoint import CheckpointError
 from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.errors import DataError
@@ -68,7 +68,7 @@ from hpe_jax.data.images import (JPEG_SOI, PNG_SIGNATURE, check_pixel_cap, decla
 from hpe_jax.drawing import draw_pose
 from hpe_jax.fsutil import atomic_write_text, check_writable_dir
 from hpe_jax.inference import ExportRunner
-from hpe_jax.occlusion.face_detect import (DETECTORS, MTCNN_PACKAGE, Detector, box_area, box_iou, detect_faces,
+from hpe_jax.occlusion.face_detect import (MTCNN_PACKAGE, Detector, box_area, box_iou, detect_faces,
                                            make_detector, resolve_detector_name)
 from hpe_jax.peers import PeerError, load_peer
 from hpe_jax.uncertainty import BinUncertainty
@@ -579,35 +579,6 @@ def run_predict(inputs: Sequence[str], out_dir, predictor: PosePredictor, box_fi
     return reports
 
 
-def _parse_args(argv):
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.predict", description=__doc__.split("\n\n")[0],
-                                epilog="Exit status: 0 all inputs ok, 1 some input failed, 2 nothing processed.")
-    p.add_argument("inputs", nargs="+", metavar="INPUT", help="image, video or folder")
-    p.add_argument("--out", required=True, help="output folder")
-    model = p.add_mutually_exclusive_group()
-    model.add_argument("--peer", metavar="NAME_OR_FILE",
-                       help="ONNX peer: shipped (fsanet, the default; whenet; lightweight) or a spec file (.json / .toml)")
-    model.add_argument("--peer-spec", metavar="FILE", help="a peer spec file (.json / .toml) for your own ONNX model")
-    model.add_argument("--checkpoint", help="one of our checkpoints (directory)")
-    p.add_argument("--model-dir", help="peer model dir (default $HPE_PEER_DIR or ../shared/models)")
-    p.add_argument("--box-file", help="JSON lines of face boxes instead of detection")
-    p.add_argument("--detector", choices=DETECTORS, default="auto",
-                   help=f"face detector: mtcnn (weights in the {MTCNN_PACKAGE} wheel: finds profile faces), haar "
-                        "(OpenCV's frontal + profile cascades, no extra package), yunet (needs --detector-model); "
-                        f"auto (default): mtcnn when {MTCNN_PACKAGE} is installed, else haar")
-    p.add_argument("--detector-model", metavar="PATH",
-                   help="YuNet ONNX file, face_detection_yunet_2023mar.onnx from opencv_zoo (MIT)")
-    p.add_argument("--smooth", type=int, default=1, help="video: moving average over N frames per face track")
-    p.add_argument("--batch-frames", type=int, default=16, help="video frames per model call")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
-    p.add_argument("--draw-uncertainty", action="store_true",
-                   help="checkpoints: draw each angle's predicted std (deg) as a label under the box")
-    p.add_argument("--max-pixels", type=int, default=None,
-                   help="refuse images (and video frames) larger than this many pixels, read from the header "
-                        "before decoding (default $HPE_MAX_IMAGE_PIXELS or 50000000)")
-    return p.parse_args(argv)
-
-
 def _load_detector(name: str, model_path, log=print) -> Detector:
     resolved = resolve_detector_name(name)
     if name == "auto" and resolved == "haar":
@@ -627,7 +598,12 @@ def _check_out_dir(out) -> None:
 
 
 def main(argv=None) -> int:
-    args = _parse_args(sys.argv[1:] if argv is None else argv)
+    """``python -m hpe_jax.predict``: the arguments of :func:`hpe_jax.cli.predict_parser`."""
+    return run_cli(cli.predict_parser().parse_args(sys.argv[1:] if argv is None else argv))
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     try:
         _check_out_dir(args.out)  # before any model is loaded or any input read
         if args.max_pixels is not None and args.max_pixels < 1:

@@ -31,7 +31,6 @@ Hopenet imports record ``angle_mode: "hopenet"``; torchvision imports record ``"
 
 from __future__ import annotations
 
-import argparse
 import collections
 import dataclasses
 import functools
@@ -52,14 +51,13 @@ import ml_dtypes  # numpy has no bfloat16
 import numpy as np
 from flax import nnx
 
+from hpe_jax.spec import IMPORT_KINDS, IMPORT_READERS, IMPORTED_IMAGE_SIZE
+from hpe_jax import cli
 from hpe_jax.checkpoint import MODEL_META, CheckpointError, export_model, model_record
 from hpe_jax.model import create_model
 from hpe_jax.spec import DEPTHS
 
-KINDS = ("auto", "torchvision", "hopenet")
-READERS = ("auto", "restricted", "torch")
 HEAD_NAMES = ("fc_yaw", "fc_pitch", "fc_roll")
-IMPORTED_IMAGE_SIZE = 224  # torchvision's ImageNet and Hopenet's training resolution
 IMPORTED_EVAL_K = 0.2  # Hopenet's test-time box loosening
 # Keys a torchvision / Hopenet file has that the model does not: the ImageNet classifier, Hopenet's
 # vestigial fc_finetune (2048 + 3 -> 3, never used in its forward), BatchNorm's step counter.
@@ -359,8 +357,8 @@ def _first_line(e: BaseException) -> str:
 
 def read_torch_file(path, *, reader: str = "auto") -> tuple[Any, str]:
     """``(object, reader used)`` of a ``torch.save`` file; tensors come back as numpy arrays."""
-    if reader not in READERS:
-        raise ValueError(f"reader must be one of {READERS}, got {reader!r}")
+    if reader not in IMPORT_READERS:
+        raise ValueError(f"reader must be one of {IMPORT_READERS}, got {reader!r}")
     path = Path(path)
     if not path.is_file():
         raise WeightsImportError(f"{path}: no such file" if not path.exists() else f"{path}: not a file")
@@ -498,8 +496,8 @@ def fresh_heads(depth: int, seed: int) -> dict:
 
 
 def resolve_kind(keys, kind: str, source: str) -> str:
-    if kind not in KINDS:
-        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    if kind not in IMPORT_KINDS:
+        raise ValueError(f"kind must be one of {IMPORT_KINDS}, got {kind!r}")
     has_heads = any(k.split(".")[0] in HEAD_NAMES for k in keys)
     if kind == "auto":
         return "hopenet" if has_heads else "torchvision"
@@ -624,18 +622,12 @@ def summary(meta: dict, out_dir) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.pretrained", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="command", required=True)
-    imp = sub.add_parser("import", help="import a torchvision ResNet or Hopenet .pth/.pkl as a model export")
-    imp.add_argument("weights_file")
-    imp.add_argument("--out", required=True, help="export directory to write")
-    imp.add_argument("--kind", choices=KINDS, default="auto",
-                     help="torchvision (ImageNet backbone, fresh heads) or hopenet (heads too); auto: by the keys")
-    imp.add_argument("--seed", type=int, default=0, help="initialisation of fresh heads (torchvision imports)")
-    imp.add_argument("--reader", choices=READERS, default="auto", help="restricted (torch-free), torch, or auto")
-    imp.add_argument("--image-size", type=int, default=IMPORTED_IMAGE_SIZE,
-                     help=f"input side the export records (default {IMPORTED_IMAGE_SIZE}; smaller for quick tests)")
-    args = p.parse_args(argv)
+    """``python -m hpe_jax.pretrained``: the arguments of :func:`hpe_jax.cli.pretrained_parser`."""
+    return run_cli(cli.pretrained_parser().parse_args(sys.argv[1:] if argv is None else argv))
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     try:
         meta = import_weights(args.weights_file, args.out, kind=args.kind, seed=args.seed, reader=args.reader,
                               image_size=args.image_size)

@@ -28,7 +28,7 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from hpe_jax import uncertainty as unc_lib
-from hpe_jax.bins import in_range_mask
+from hpe_jax.metrics import in_range_mask
 from hpe_jax.checkpoint import fingerprint, read_model_meta
 from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.datasets import open_source

@@ -25,6 +25,14 @@ EXPECTATION_MODES = ("centre", "hopenet")  # the paper's bin centres; Hopenet's 
 NORMALISATIONS = ("imagenet",)  # input normalisations an export may record
 MAX_IMAGE_SIZE = 1024  # the largest input side an export or a config may ask for: 1024^2 crops
 
+# The tools' choices (their command lines are parsed before the tools load: hpe_jax.cli).
+IMPORT_KINDS = ("auto", "torchvision", "hopenet")  # hpe_jax.pretrained: what a weights file holds
+IMPORT_READERS = ("auto", "restricted", "torch")  # hpe_jax.pretrained: how it is read
+IMPORTED_IMAGE_SIZE = 224  # torchvision's ImageNet and Hopenet's training resolution
+STORE_DTYPES = ("float32", "float16")  # hpe_jax.teacher: a store's latents
+ONNX_LAYOUTS = ("NHWC", "NCHW")  # hpe_jax.export_onnx: the exported model's input
+ONNX_OPSET = 18  # ReduceMean with axes as an input (jax2onnx emits it) is opset 18; onnxruntime >= 1.14 runs it
+
 
 def latent_dim_of(depth: int) -> int:
     """The pooled latent's size of a ResNet-``depth``: 512 (basic blocks), 2048 (bottlenecks)."""

@@ -37,7 +37,6 @@ CLI::
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import sys
@@ -47,6 +46,8 @@ from typing import Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
+from hpe_jax.spec import STORE_DTYPES
+from hpe_jax import cli
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.data import mat_labels, official
 from hpe_jax.data.crops import CropSpec, OFFICIAL_FAMILY
@@ -58,7 +59,6 @@ from hpe_jax.inference import ExportRunner
 
 FORMAT = "hpe_jax.teacher_store"
 VERSION = 1
-DTYPES = ("float32", "float16")
 OFFICIAL_XI_CROP = "official_xi"  # preprocessing["crop"] of an imported official store
 OFFICIAL_XI_KEY = "Xi_values"  # utils.get_xi_from_mat: mat["Xi_values"][0]
 OFFICIAL_XI_DIM = 2048  # LantentNet's latent: ResNet-50's pooled features
@@ -293,8 +293,8 @@ def _load_latents(f: Path) -> np.ndarray:
 
 
 def _check_out(out_dir, dtype: str, overwrite: bool) -> Path:
-    if dtype not in DTYPES:
-        raise StoreError(f"dtype must be one of {DTYPES}, got {dtype!r}")
+    if dtype not in STORE_DTYPES:
+        raise StoreError(f"dtype must be one of {STORE_DTYPES}, got {dtype!r}")
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
         raise StoreError(f"{out_dir} exists (pass --overwrite to replace it)")
@@ -429,31 +429,12 @@ def import_official(xi_dir, dataset: str, out_dir, *, manual_dir=None, dtype: st
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.teacher", description="Teacher-embedding store")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    b = sub.add_parser("build", help="run a teacher over a clean split and write a store")
-    b.add_argument("--checkpoint", required=True, help="teacher model export (e.g. WORKDIR/model)")
-    b.add_argument("--dataset", required=True, help="NAME/CONFIG, e.g. synthetic_heads/clean")
-    b.add_argument("--split", default="train")
-    b.add_argument("--out", required=True)
-    b.add_argument("--data-dir", default=None)
-    b.add_argument("--dtype", default="float32", choices=DTYPES)
-    b.add_argument("--batch-size", type=int, default=64)
-    b.add_argument("--max-examples", type=int, default=None)
-    b.add_argument("--overwrite", action="store_true")
-    b.add_argument("--mirrored", action="store_true",
-                   help="also store the latents of the mirrored crops (students trained with flips need them)")
-    o = sub.add_parser("import-official", help="import OcclusionHPE's official teacher latents (Xi/*.mat) as a store")
-    o.add_argument("xi_dir", help="the official Xi/ folder (one Xi_values 1 x 2048 .mat per training image)")
-    o.add_argument("--dataset", required=True, help="the official clean training set, the300w_lp_occluded/official:train")
-    o.add_argument("--out", required=True)
-    o.add_argument("--manual-dir", default=None, help="the builder's manual dir (default $HPE_MANUAL_DIR/<builder>)")
-    o.add_argument("--dtype", default="float32", choices=DTYPES)
-    o.add_argument("--overwrite", action="store_true")
-    o.add_argument("--no-progress", action="store_true")
-    i = sub.add_parser("info", help="print a store's manifest (and verify its checksum)")
-    i.add_argument("store")
-    args = p.parse_args(argv)
+    """``python -m hpe_jax.teacher``: the arguments of :func:`hpe_jax.cli.teacher_parser`."""
+    return run_cli(cli.teacher_parser().parse_args(sys.argv[1:] if argv is None else argv))
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     try:
         if args.cmd == "build":
             spec = args.dataset if ":" in args.dataset else f"{args.dataset}:{args.split}"

@@ -14,7 +14,6 @@ window before it saves and stops with a clear message at the first one.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
@@ -34,8 +33,9 @@ from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec as P
 from tqdm.auto import tqdm
 
+from hpe_jax import cli
 from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.configs import Config, add_config_arguments, get_config, parse_overrides
+from hpe_jax.configs import Config, get_config, parse_overrides
 from hpe_jax.keys import result_key
 from hpe_jax.data.crops import eval_spec_for, train_spec_for
 from hpe_jax.data.datasets import open_source, show_build_progress
@@ -606,11 +606,12 @@ def run(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.train", description=__doc__.splitlines()[0])
-    add_config_arguments(p)
-    p.add_argument("--workdir", required=True, help="output directory (resumes if it has checkpoints)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars (dataset builds included)")
-    args = p.parse_args(argv)
+    """``python -m hpe_jax.train``: the arguments of :func:`hpe_jax.cli.train_parser`."""
+    return run_cli(cli.train_parser().parse_args(sys.argv[1:] if argv is None else argv))
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     show_build_progress(not args.no_progress)
     try:
         cfg = get_config(args.preset, **parse_overrides(args.set))

@@ -51,11 +51,6 @@ def test_mask_mode_traced_matches_numpy():
     np.testing.assert_array_equal(np.asarray(b_j)[ok_np], b_np[ok_np])
 
 
-def test_in_range_mask_per_sample():
-    a = np.array([[0, 0, 0], [0, 99, 0], [-98.9, 50, 98.9], [np.nan, 0, 0]])
-    assert bins.in_range_mask(a).tolist() == [True, False, True, False]
-
-
 def test_expected_angle_and_hopenet_offset():
     z = np.random.default_rng(2).normal(size=(7, 3, 66)) * 3
     p = np_softmax(z)

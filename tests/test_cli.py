@@ -32,8 +32,18 @@ def test_console_scripts_cover_the_tools():
     expected = {"hpe-alpha-sweep", "hpe-beta-sweep", "hpe-severity-sweep", "hpe-tables", "hpe-train", "hpe-predict",
                 "hpe-peers", "hpe-import-weights", "hpe-extract-occluders", "hpe-teacher", "hpe-reproduce"}
     assert expected <= set(SCRIPTS)
-    if hasattr(importlib.import_module("hpe_jax.evaluate"), "main"):
-        assert SCRIPTS.get("hpe-evaluate") == "hpe_jax.evaluate:main"
+    assert SCRIPTS.get("hpe-evaluate") == "hpe_jax.cli:evaluate"  # parses, then loads hpe_jax.evaluate
+
+
+@pytest.mark.parametrize("name", sorted(SCRIPTS))
+def test_console_script_help_answers_without_loading_jax(name):
+    """Issue 30: ``hpe-* --help`` parsed before any tool (or JAX) is imported, so it answers at once."""
+    module, func = SCRIPTS[name].split(":")
+    code = (f"import sys; sys.argv = [{name!r}, '--help']; import {module}\n"
+            f"try:\n    {module}.{func}()\nexcept SystemExit as e:\n    assert e.code == 0, e.code\n"
+            "assert 'jax' not in sys.modules, sorted(m for m in sys.modules if m.startswith('jax'))[:3]")
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "usage:" in r.stdout, r.stderr[-2000:]
 
 
 @pytest.mark.parametrize("name", sorted(SCRIPTS))

@@ -90,3 +90,8 @@ def test_markdown_table_formats_cells_and_takes_a_header():
     assert md.splitlines() == ["| x | y | z |", "|---|---|---|", "| 1.235 | – | text |", "| 2 | – | – |"]
     md = metrics.markdown_table([{0: "a", 1: "b"}], range(2), header=["A", "A"])  # repeated titles, distinct keys
     assert md.splitlines()[0] == "| A | A |" and md.splitlines()[2] == "| a | b |"
+
+
+def test_in_range_mask_per_sample():
+    a = np.array([[0, 0, 0], [0, 99, 0], [-98.9, 50, 98.9], [np.nan, 0, 0]])
+    assert metrics.in_range_mask(a).tolist() == [True, False, True, False]

@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from data_builders.aflw2000_3d import aflw2000_3d_dataset_builder as mod
-from hpe_jax.bins import in_range_mask
+from hpe_jax.metrics import in_range_mask
 from data_builders.testing import build_and_read, fabricate_official_aflw, load_dummy_generator, tiny_library
 from hpe_jax.data import mat_labels
 from data_builders import common

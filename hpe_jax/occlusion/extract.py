@@ -32,7 +32,6 @@ CLI::
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import re
@@ -45,6 +44,7 @@ import numpy as np
 from sklearn.cluster import DBSCAN
 from tqdm import tqdm
 
+from hpe_jax import cli
 from hpe_jax.occlusion.face_detect import largest_face
 from hpe_jax.occlusion.library import LibraryError, Occluder, write_library
 from hpe_jax.occlusion.recording import Box, Recording, RecordingError, open_recording, parse_box
@@ -374,20 +374,13 @@ def extract_to_library(
 # ----------------------------------------------------------------------------- CLI
 
 
-def _parse_args(argv):
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.occlusion.extract", description=__doc__.split("\n\n")[0])
-    p.add_argument("recordings", nargs="+", metavar="RECORDING_DIR", help="recording directories or .npz files")
-    p.add_argument("--out", required=True, metavar="LIBRARY_DIR", help="occluder library directory to write")
-    p.add_argument("--kind", help="occluder kind (default: each recording's directory name)")
-    p.add_argument("--face-box", metavar="x0,y0,x1,y1", help="face box in the first frame (default: face_boxes.json or detector)")
-    p.add_argument("--margin-mm", type=float, default=10.0, help="occluder must be this much nearer than the face (mm)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing library")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    return p.parse_args(argv)
+def main(argv=None) -> int:
+    """``python -m hpe_jax.occlusion.extract``: the arguments of :func:`hpe_jax.cli.extract_parser`."""
+    return run_cli(cli.extract_parser().parse_args(sys.argv[1:] if argv is None else argv))
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = _parse_args(argv)
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     try:
         face_box = parse_box(args.face_box, "--face-box") if args.face_box else None
         out, results = extract_to_library(
