@@ -24,7 +24,9 @@ this module's command); :func:`evaluate_export` runs it over a model export. CLI
 
 from __future__ import annotations
 
+import dataclasses
 import sys
+import time
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -38,11 +40,61 @@ from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.inference import ExportRunner
-from hpe_jax.metrics import MAE_COLUMNS, MAE_HEADER, mae_metrics, markdown_table
+from hpe_jax.metrics import MAE_COLUMNS, MAE_HEADER, label_mask, mae_metrics, markdown_table
 
 
 def format_row(name: str, m: dict) -> str:
     return f"{name}: yaw {m['yaw']:.2f}  pitch {m['pitch']:.2f}  roll {m['roll']:.2f}  mean {m['mean']:.2f}  (count {m['count']}, dropped {m['dropped']})"
+
+
+@dataclasses.dataclass
+class SamplePredictions:
+    """What :func:`predict_samples` collected: the kept samples' ids, labels and ``extra`` values in order,
+    the model's output of each batch, how many samples the label filter dropped, and the time taken."""
+
+    ids: list
+    labels: np.ndarray  # [n_kept, 3] degrees
+    extra: list
+    outputs: list  # one entry per batch: whatever ``predict`` returned for it
+    dropped: int
+    seconds: float
+
+
+def _field(sample, key):
+    return sample[key] if isinstance(sample, dict) else getattr(sample, key)
+
+
+def predict_samples(predict: Callable[[list], object], samples: Iterable, batch_size: int, *,
+                    extra: str | None = None, label_filter: str = "standard") -> SamplePredictions:
+    """The evaluation loop over decoded samples (dicts or objects with ``id``, ``angles``, ``image``,
+    ``face_box``, ``landmarks``), each model cropping them its own way: samples whose labels the filter
+    rejects are dropped (and counted) before any prediction, the rest predicted ``batch_size`` at a time
+    by ``predict(samples) -> output`` (peers, exports: :mod:`hpe_jax.peers`, :mod:`hpe_jax.robustness`).
+    ``extra``: a field to collect per kept sample (e.g. ``occluded_fraction``)."""
+    t0 = time.perf_counter()
+    ids, labels, extras, outputs, batch = [], [], [], [], []
+    dropped = 0
+
+    def flush():
+        if batch:
+            outputs.append(predict(list(batch)))
+            batch.clear()
+
+    for s in samples:
+        angles = np.asarray(_field(s, "angles"), np.float64)
+        if not label_mask(angles.reshape(1, 3), label_filter)[0]:
+            dropped += 1
+            continue
+        ids.append(_field(s, "id"))
+        labels.append(angles)
+        if extra is not None:
+            extras.append(_field(s, extra))
+        batch.append(s)
+        if len(batch) >= batch_size:
+            flush()
+    flush()
+    return SamplePredictions(ids, np.asarray(labels, np.float64).reshape(-1, 3), extras, outputs, dropped,
+                             time.perf_counter() - t0)
 
 
 def evaluate_batches(predict: Callable[[np.ndarray], np.ndarray], batches: Iterable[dict], *,

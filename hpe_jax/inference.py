@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Protocol, Sequence
 
 import jax
 import numpy as np
@@ -23,7 +24,7 @@ from flax import nnx
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.spec import NORMALISATIONS  # what normalize_images does; an export records which one it expects
 from hpe_jax.bins import expected_angle
-from hpe_jax.data.crops import CropSpec
+from hpe_jax.data.crops import CropSpec, eval_crop
 from hpe_jax.data.pipeline import normalize_images
 from hpe_jax.uncertainty import BinUncertainty, bin_uncertainty
 
@@ -144,3 +145,52 @@ class ExportRunner:
         :meth:`run_batched`'s, its ``std`` (degrees) and ``entropy`` (nats) come from the same logits."""
         latent, logits, angles = run_in_batches(self.outputs, crops, batch_size)
         return latent, self.uncertainty(logits, angles)
+
+
+# --------------------------------------------------------------------------------------------- predictors
+
+
+class Predictor(Protocol):
+    """A head-pose model behind one interface, ours (:class:`ExportPredictor`) or a peer
+    (:class:`hpe_jax.peers.Peer`): ``[N, 3]`` (yaw, pitch, roll) degrees of N faces in full images, each
+    model cropping them its own way. One that also has ``predict_with_uncertainty(images, boxes) ->
+    BinUncertainty`` (our exports) gives its bin uncertainty too (``hpe_jax.predict`` writes and draws it)."""
+
+    name: str
+
+    def predict(self, images_rgb: Sequence[np.ndarray], boxes, landmarks=None) -> np.ndarray: ...
+
+
+def has_uncertainty(predictor: Predictor) -> bool:
+    return callable(getattr(predictor, "predict_with_uncertainty", None))
+
+
+class ExportPredictor:
+    """One of our model exports (:class:`ExportRunner`) behind the :class:`Predictor` interface.
+
+    Faces are cropped with the evaluation crop of :mod:`hpe_jax.data.crops` (Hopenet's loosened box, k and
+    size from the export's ``model.json``), ImageNet-normalised, and decoded with the export's expected-angle
+    mode. Batches are padded to powers of two so that jit compiles a few shapes only.
+    """
+
+    def __init__(self, path):
+        self.runner = ExportRunner(path)
+        self.name = str(self.runner.meta.get("name") or Path(path).name)
+        self.crop = self.runner.crop
+
+    def _crops(self, images_rgb, boxes) -> np.ndarray:
+        return np.stack([eval_crop(img, box, self.crop) for img, box in zip(images_rgb, boxes)])
+
+    def predict(self, images_rgb, boxes, landmarks=None) -> np.ndarray:
+        n = len(images_rgb)
+        if n == 0:
+            return np.zeros((0, 3))
+        _, angles = self.runner.run_batched(self._crops(images_rgb, boxes), batch_size=1 << (n - 1).bit_length())
+        return angles.astype(np.float64)
+
+    def predict_with_uncertainty(self, images_rgb, boxes, landmarks=None) -> BinUncertainty:
+        """The same angles as :meth:`predict` and the bin uncertainty of each face (N >= 1)."""
+        n = len(images_rgb)
+        _, unc = self.runner.predict_with_uncertainty(self._crops(images_rgb, boxes),
+                                                      batch_size=1 << (n - 1).bit_length())
+        return unc

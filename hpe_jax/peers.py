@@ -32,7 +32,6 @@ import dataclasses
 import json
 import os
 import sys
-import time
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
@@ -40,12 +39,12 @@ import cv2
 import numpy as np
 
 from hpe_jax import cli
-from hpe_jax.metrics import in_range_mask
 from hpe_jax.data.crops import CropSpec, eval_crop
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.images import decode_image, read_image
 from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
 from hpe_jax import metrics
+from hpe_jax.evaluate import predict_samples
 from hpe_jax.metrics import ANGLE_NAMES, GEODESIC_KEYS, MAE_KEYS, METRIC_TITLES, mae_metrics
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.paths import shared_dir
@@ -466,34 +465,13 @@ def mae_row(predictions, labels) -> dict:
 
 
 def evaluate_records(peer: Peer, records: Iterable[dict], batch_size: int = 64) -> EvalResult:
-    """Predict the in-range records (standard filter: every |angle| < 99) in batches."""
-    t0 = time.perf_counter()
-    ids, preds, labels, batch = [], [], [], []
-    dropped = 0
-
-    def flush():
-        if batch:
-            images, boxes, lms = ([r[k] for r in batch] for k in ("image", "face_box", "landmarks"))
-            preds.append(peer.predict(images, boxes, lms, each=True))
-            batch.clear()
-
-    for r in records:
-        if not in_range_mask(r["angles"]):
-            dropped += 1
-            continue
-        ids.append(r["id"])
-        labels.append(r["angles"])
-        batch.append(r)
-        if len(batch) >= batch_size:
-            flush()
-    flush()
-    return EvalResult(
-        ids=ids,
-        per_model=np.concatenate(preds, axis=1) if preds else np.zeros((len(peer.sessions), 0, 3)),
-        labels=np.asarray(labels, np.float64).reshape(-1, 3),
-        dropped=dropped,
-        seconds=time.perf_counter() - t0,
-    )
+    """Predict the in-range records (standard filter: every |angle| < 99) in batches
+    (:func:`hpe_jax.evaluate.predict_samples`, the loop every model is scored by)."""
+    got = predict_samples(lambda batch: peer.predict([r["image"] for r in batch], [r["face_box"] for r in batch],
+                                                     [r["landmarks"] for r in batch], each=True),
+                          records, batch_size)
+    per_model = np.concatenate(got.outputs, axis=1) if got.outputs else np.zeros((len(peer.sessions), 0, 3))
+    return EvalResult(ids=got.ids, per_model=per_model, labels=got.labels, dropped=got.dropped, seconds=got.seconds)
 
 
 TABLE_COLUMNS = ("model", "set") + ROW_KEYS

@@ -54,24 +54,22 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Protocol, Sequence
+from typing import Sequence
 
 import cv2
 import numpy as np
 
 from hpe_jax import cli
 from hpe_jax.checkpoint import CheckpointError
-from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import (JPEG_SOI, PNG_SIGNATURE, check_pixel_cap, declared_size, decode_image,
                                  max_pixels_from_env)
 from hpe_jax.drawing import draw_pose
 from hpe_jax.fsutil import atomic_write_text, check_writable_dir
-from hpe_jax.inference import ExportRunner
+from hpe_jax.inference import ExportPredictor, Predictor, has_uncertainty
 from hpe_jax.occlusion.face_detect import (MTCNN_PACKAGE, Detector, box_area, box_iou, detect_faces,
                                            make_detector, resolve_detector_name)
 from hpe_jax.peers import PeerError, load_peer
-from hpe_jax.uncertainty import BinUncertainty
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
@@ -86,24 +84,10 @@ class UsageError(Exception):
     """The run cannot start (bad arguments, model or box file)."""
 
 
-class PosePredictor(Protocol):
-    """What predict needs from a model: ``[N, 3]`` (yaw, pitch, roll) degrees of N faces. A predictor
-    that also has ``predict_with_uncertainty(images, boxes) -> BinUncertainty`` (our checkpoints) gets
-    its uncertainty written and, on request, drawn."""
-
-    name: str
-
-    def predict(self, images_rgb: Sequence[np.ndarray], boxes, landmarks=None) -> np.ndarray: ...
-
-
-def has_uncertainty(predictor: PosePredictor) -> bool:
-    return callable(getattr(predictor, "predict_with_uncertainty", None))
-
-
 # --------------------------------------------------------------------------------------------- model
 
 
-def load_predictor(peer: str | None, checkpoint: str | None, model_dir=None, threads: int | None = None) -> PosePredictor:
+def load_predictor(peer: str | None, checkpoint: str | None, model_dir=None, threads: int | None = None) -> Predictor:
     """An ONNX peer (a shipped name or a spec file; default ``fsanet``) or one of our checkpoints."""
     if checkpoint:
         return _checkpoint_predictor(checkpoint)
@@ -113,44 +97,13 @@ def load_predictor(peer: str | None, checkpoint: str | None, model_dir=None, thr
         raise UsageError(str(e)) from e
 
 
-class CheckpointPredictor:
-    """One of our model exports (:class:`hpe_jax.inference.ExportRunner`) behind the predictor interface.
-
-    Faces are cropped with the evaluation crop of :mod:`hpe_jax.data.crops` (Hopenet's loosened box, k and
-    size from the export's ``model.json``), ImageNet-normalised, and decoded with the export's expected-angle
-    mode. Batches are padded to powers of two so that jit compiles a few shapes only.
-    """
-
-    def __init__(self, path):
-        try:
-            self.runner = ExportRunner(path)
-        except (CheckpointError, OSError, KeyError) as e:
-            raise UsageError(f"--checkpoint {path}: {e}") from e
-        self.name = str(self.runner.meta.get("name") or Path(path).name)
-        self.crop = self.runner.crop
-
-    def _crops(self, images_rgb, boxes) -> np.ndarray:
-        return np.stack([eval_crop(img, box, self.crop) for img, box in zip(images_rgb, boxes)])
-
-    def predict(self, images_rgb, boxes, landmarks=None) -> np.ndarray:
-        n = len(images_rgb)
-        if n == 0:
-            return np.zeros((0, 3))
-        _, angles = self.runner.run_batched(self._crops(images_rgb, boxes), batch_size=1 << (n - 1).bit_length())
-        return angles.astype(np.float64)
-
-    def predict_with_uncertainty(self, images_rgb, boxes, landmarks=None) -> BinUncertainty:
-        """The same angles as :meth:`predict` and the bin uncertainty of each face (N >= 1)."""
-        n = len(images_rgb)
-        _, unc = self.runner.predict_with_uncertainty(self._crops(images_rgb, boxes),
-                                                      batch_size=1 << (n - 1).bit_length())
-        return unc
-
-
-def _checkpoint_predictor(checkpoint: str) -> PosePredictor:
+def _checkpoint_predictor(checkpoint: str) -> Predictor:
     if not Path(checkpoint).exists():
         raise UsageError(f"--checkpoint {checkpoint}: not found")
-    return CheckpointPredictor(checkpoint)
+    try:
+        return ExportPredictor(checkpoint)
+    except (CheckpointError, OSError, KeyError) as e:
+        raise UsageError(f"--checkpoint {checkpoint}: {e}") from e
 
 
 # --------------------------------------------------------------------------------------------- inputs
@@ -330,7 +283,7 @@ class ItemReport:
 class Run:
     """Shared state of one invocation: model, face detector, output dir, box file, timings, predictions."""
 
-    def __init__(self, predictor: PosePredictor, out_dir: Path, box_file: BoxFile | None, smooth: int, batch_frames: int,
+    def __init__(self, predictor: Predictor, out_dir: Path, box_file: BoxFile | None, smooth: int, batch_frames: int,
                  detector: Detector = detect_faces, draw_uncertainty: bool = False, max_pixels: int | None = None):
         self.predictor, self.out_dir, self.box_file, self.detector = predictor, out_dir, box_file, detector
         self.draw_uncertainty = draw_uncertainty
@@ -547,7 +500,7 @@ class OutputFiles:
         self.write_summary()
 
 
-def run_predict(inputs: Sequence[str], out_dir, predictor: PosePredictor, box_file: BoxFile | None = None,
+def run_predict(inputs: Sequence[str], out_dir, predictor: Predictor, box_file: BoxFile | None = None,
                 smooth: int = 1, batch_frames: int = 16, log=print, detector: Detector | None = None,
                 draw_uncertainty: bool = False, max_pixels: int | None = None) -> list[ItemReport]:
     """Process every input; writes ``predictions.jsonl``, annotated files and ``summary.json`` as it goes

@@ -28,7 +28,6 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from hpe_jax import uncertainty as unc_lib
-from hpe_jax.metrics import in_range_mask
 from hpe_jax.checkpoint import fingerprint, read_model_meta
 from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.datasets import open_source
@@ -38,6 +37,7 @@ from hpe_jax.data.pipeline import as_str
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import ExportRunner, run_in_batches
 from hpe_jax.peers import PeerError, load_peer, model_paths, resolve_peer
+from hpe_jax.evaluate import predict_samples
 from hpe_jax.metrics import ANGLE_NAMES, METRIC_KEYS, mae_metrics, markdown_table
 
 CACHE_VERSION = 1
@@ -240,32 +240,23 @@ class Evaluator:
     def evaluate(self, model: ModelRef, source, set_spec: str, max_examples: int | None = None) -> dict:
         """The result dict of ``model`` on ``source`` (labels outside [-99, 99) dropped, as everywhere)."""
         runner = self._load(model)
-        t0 = time.perf_counter()
-        ids, pred, true, frac, logits, angles = [], [], [], [], [], []
-        dropped = 0
-        for batch in batches(iter_samples(source, max_examples), self.batch_size):
-            kept = [s for s in batch if in_range_mask(s.angles)]
-            dropped += len(batch) - len(kept)
-            if not kept:
-                continue
-            if model.is_export:
+        if model.is_export:
+            def predict(kept):
                 crops = np.stack([eval_crop(s.image, s.face_box, runner.crop) for s in kept])
                 _, lg, ang = run_in_batches(runner.outputs, crops, self.batch_size)  # one batch shape
-                logits.append(lg)
-                angles.append(ang)
-            else:
-                pred.append(runner.predict([s.image for s in kept], [s.face_box for s in kept],
-                                           [s.landmarks for s in kept]))
-            ids += [s.id for s in kept]
-            true += [s.angles for s in kept]
-            frac += [s.occluded_fraction for s in kept]
-        true_arr = np.asarray(true, np.float64).reshape(-1, 3)
+                return lg, ang
+        else:
+            def predict(kept):
+                return runner.predict([s.image for s in kept], [s.face_box for s in kept], [s.landmarks for s in kept])
+        got = predict_samples(predict, iter_samples(source, max_examples), self.batch_size, extra="occluded_fraction")
         unc = None
-        if model.is_export and logits:
-            unc = runner.uncertainty(np.concatenate(logits), np.concatenate(angles))
+        if model.is_export and got.outputs:
+            unc = runner.uncertainty(np.concatenate([o[0] for o in got.outputs]), np.concatenate([o[1] for o in got.outputs]))
             pred_arr = unc.angles
         else:
-            pred_arr = np.concatenate(pred) if pred else np.zeros((0, 3))
+            pred_arr = np.concatenate(got.outputs) if got.outputs else np.zeros((0, 3))
+        ids, true_arr, frac, dropped = got.ids, got.labels, got.extra, got.dropped
+        t0 = time.perf_counter() - got.seconds
         return _result(model, set_spec, ids, pred_arr, true_arr, frac, dropped, time.perf_counter() - t0, unc)
 
 

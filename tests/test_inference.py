@@ -16,7 +16,7 @@ from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.features import make_example
 from hpe_jax.data.pipeline import ArraySource
 from hpe_jax.model import create_model
-from hpe_jax.predict import CheckpointPredictor
+from hpe_jax.inference import ExportPredictor
 
 META = model_record(18, 32)
 
@@ -113,7 +113,7 @@ def test_compute_latents_matches_the_predict_path_and_its_own_heads(export):
     assert lat.ids == ["ex0", "ex1", "ex2", "ex3"] and lat.latents.shape == (4, 512)
     np.testing.assert_allclose(lat.angles[:, 0], [0, 10, 20, 30])
     np.testing.assert_allclose(lat.occluded_fraction, [0, 0.1, 0.2, 0.3], atol=1e-6)
-    want = CheckpointPredictor(export).predict(images[:4], boxes[:4])
+    want = ExportPredictor(export).predict(images[:4], boxes[:4])
     np.testing.assert_allclose(lat.predictions, want, atol=1e-3)
     # The latents are the ones the heads decode into those predictions (an eager full forward would
     # cost seconds on CPU; the heads are three small matmuls).
