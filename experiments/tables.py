@@ -1,7 +1,7 @@
 """Tables in the paper's layout, regenerated from saved metrics only.
 
-``python -m experiments.tables WORKDIR/SWEEP [--layout blocks|paper]`` prints Markdown and writes
-``tables/<name>.md``, ``.tex`` and ``.csv``. Errors in degrees with three decimals, as in the paper.
+``python -m experiments.tables WORKDIR/SWEEP [--layout blocks|paper]`` writes ``tables/<name>.md``,
+``.tex`` and ``.csv``, and prints each table's summary columns in at most 100 columns. Errors in degrees with three decimals, as in the paper.
 Tables:
 
 * **pairs** (Tables 1-4): one table per dataset with an occluded and a clean evaluation set: rows are
@@ -32,6 +32,7 @@ import dataclasses
 import io
 import json
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +49,7 @@ GEODESIC_HEAD = ("Geo mean", "Geo median")
 LAYOUTS = ("blocks", "paper")
 DIGITS = 3  # as in the paper
 PAPER = " (paper)"
+TERMINAL_WIDTH = 100  # what a sweep prints fits a terminal; the files keep every column
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -62,6 +64,7 @@ class Table:
     rows: list[tuple[str, list[float | None], list[float | None]]]  # (label, means, stds)
     notes: str = ""
     reference: list[tuple[str, list[float | None]]] = dataclasses.field(default_factory=list)  # the paper's rows
+    summary: list[tuple[int, str]] | None = None  # the (column, short title)s printed on a terminal; None: all
 
     def all_rows(self) -> list[tuple[str, list[float | None], list[float | None], bool]]:
         """This run's rows, then the reference rows: ``(label, means, stds, is_reference)``."""
@@ -116,6 +119,40 @@ def to_markdown(t: Table) -> str:
     return "\n".join(out) + "\n"
 
 
+def to_text(t: Table, width: int = TERMINAL_WIDTH) -> str:
+    """An aligned plain-text table of the summary columns, at most ``width`` wide: with the seeds'
+    stds where they fit, else the means alone (the files keep both)."""
+    titles = [f"{g} {c}".strip() for g, cs in t.groups for c in cs]
+    summary = t.summary if t.summary is not None else list(enumerate(titles))
+    cols = [i for i, _ in summary]
+    best = t.best()
+
+    def render(with_std: bool) -> list[str]:
+        grid = [["Method", *(title for _, title in summary)]]
+        for label, means, stds, ref in t.all_rows():
+            cells = []
+            for i in cols:
+                cell = _fmt(means[i], stds[i] if with_std else None)
+                cells.append(cell + ("*" if _is_best(means[i], best[i], t, ref) else ""))
+            grid.append([label, *cells])
+        widths = [max(len(r[j]) for r in grid) for j in range(len(grid[0]))]
+        lines = ["  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths))).rstrip()
+                 for r in grid]
+        return [lines[0], "-" * max(map(len, lines)), *lines[1:]]
+
+    lines, dropped = render(with_std=True), False
+    if max(map(len, lines)) > width:
+        lines, dropped = render(with_std=False), any(s is not None for _, _, stds, _ in t.all_rows() for s in stds)
+    wrap = lambda text: textwrap.wrap(text, width) or [""]  # noqa: E731
+    out = [*wrap(t.title), "", *lines]
+    if t.rows and len(t.rows) > 1:
+        out.append("* lowest in its column" + ("; means over the seeds (their stds are in the files)" if dropped else ""))
+    if t.notes:
+        notes = t.notes.replace("**", "").replace("`", "").replace("bold marks", "* marks").replace("bolds only", "stars only")
+        out += ["", *wrap(notes)]
+    return "\n".join(out) + "\n"
+
+
 def to_latex(t: Table) -> str:
     ncols = sum(len(cs) for _, cs in t.groups)
     best = t.best()
@@ -155,6 +192,14 @@ def pairs_columns(occ: str, clean: str, layout: str) -> tuple[list[tuple[str, li
     block = [*ANGLE_HEAD, *GEODESIC_HEAD]
     groups = [("Occluded", block), ("Non-occluded", list(block)), ("", ["Combined avg"])]
     return groups, [(s, k) for s in (occ, clean) for k in (*ANGLES, *GEODESIC)] + [None]
+
+
+def summary_columns(cols) -> list[tuple[int, str]]:
+    """Of a pairs table's columns, per set the average MAE and the geodesic mean, then the combined."""
+    occ, clean = dict.fromkeys(c[0] for c in cols if c)
+    want = [((occ, "mean"), "Occ avg"), ((occ, "geodesic_mean"), "Occ geo"), ((clean, "mean"), "Clean avg"),
+            ((clean, "geodesic_mean"), "Clean geo"), (None, "Combined")]
+    return [(cols.index(c), title) for c, title in want if c in cols]
 
 
 def paper_reference(sweep: str, occ: str, cols) -> list[tuple[str, list[float | None]]]:
@@ -257,7 +302,7 @@ def pairs_tables(plan: dict, rows: list[Row], layout: str = "blocks") -> list[Ta
         tables.append(Table(
             name=f"{plan['sweep']}_{label.replace(':', '_')}",
             title=f"{plan['sweep']}: MAE (deg) on {label} — occluded, non-occluded and combined average",
-            groups=groups, rows=trows, reference=reference,
+            groups=groups, rows=trows, reference=reference, summary=summary_columns(cols),
             notes=f"Sets: occluded = `{occ}`, non-occluded = `{clean}`" + (f"; n = {n} in-range samples." if n else ".")
             + (" Rows marked (paper): the paper's published numbers; the others: this run." if reference else "")
             + treatment_note(plan, rows) + one_seed_note(rows) + stale_note(plan),
@@ -275,6 +320,7 @@ def single_tables(plan: dict, rows: list[Row]) -> list[Table]:
         builder, config = (ref.builder, ref.config) if ref else (s, "")
         tables.append(Table(name=f"{plan['sweep']}_{builder}_{config}", title=f"{plan['sweep']}: MAE (deg) on {s}",
                             groups=[("", [*ANGLE_HEAD, *GEODESIC_HEAD])], rows=trows,
+                            summary=[(len(ANGLES) - 1, "Avg"), (len(ANGLES), "Geo mean")],
                             notes=(treatment_note(plan, rows) + one_seed_note(rows) + stale_note(plan)).strip()))
     return tables
 
@@ -342,19 +388,19 @@ def build_tables(root, layout: str = "blocks") -> list[Table]:
 
 
 def write_tables(root, layout: str = "blocks") -> str:
-    """Write every table of a sweep as .md/.tex/.csv under ``root/tables``; returns the Markdown."""
+    """Write every table of a sweep as .md/.tex/.csv under ``root/tables``; returns them as terminal
+    text (:func:`to_text`) with the path of the full Markdown."""
     root = Path(root)
     tables = build_tables(root, layout)
     out_dir = root / "tables"
     out_dir.mkdir(parents=True, exist_ok=True)
-    md = []
+    text = []
     for t in tables:
-        text = to_markdown(t)
-        (out_dir / f"{t.name}.md").write_text(text)
+        (out_dir / f"{t.name}.md").write_text(to_markdown(t))
         (out_dir / f"{t.name}.tex").write_text(to_latex(t))
         (out_dir / f"{t.name}.csv").write_text(to_csv(t))
-        md.append(text)
-    return "\n".join(md)
+        text.append(to_text(t) + f"(every column: {out_dir / t.name}.md)\n")
+    return "\n".join(text)
 
 
 def sweep_dirs(path) -> list[Path]:

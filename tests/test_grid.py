@@ -43,7 +43,7 @@ def test_sweep_tables_resume_after_sigkill_and_rerun_on_config_change(env):
     assert "Generating splits" not in ref.stderr  # it built the sets: --no-progress silences TFDS's bars too
     tables = root / "ref" / "alpha_sweep" / "tables"
     csvs = sorted(tables.glob("*.csv"))
-    assert csvs and (tables / csvs[0].with_suffix(".tex").name).exists() and "| α = 1 |" in ref.stdout
+    assert csvs and (tables / csvs[0].with_suffix(".tex").name).exists() and "α = 1 " in ref.stdout
     for c in CELLS:
         m = json.loads((root / "ref" / "alpha_sweep" / c / "seed_0" / "metrics.json").read_text())
         assert m["eval"]["synthetic_heads/occluded_smoke:test"]["count"] == 96
@@ -114,7 +114,7 @@ def test_beta_sweep_teacher_row_and_store(env):
     # the tables command regenerates the same Markdown from the saved metrics alone
     t = subprocess.run([sys.executable, "-m", "experiments.tables", str(root / "beta" / "beta_sweep")], cwd=REPO,
                        env=e, capture_output=True, text=True, timeout=120)
-    assert t.returncode == 0 and "Combined avg" in t.stdout
+    assert t.returncode == 0 and "Combined" in t.stdout and "Occ geo" in t.stdout
 
 
 def test_a_copied_finished_sweep_rerun_with_other_bookkeeping_is_all_cached(env):

@@ -317,13 +317,16 @@ def test_a_table_of_results_whose_configs_differ_says_it_is_not_controlled(fake,
 
     sweep(tmp_path, only=["beta_0", "beta_1"])
     root = tmp_path / "beta_sweep"
-    md = write_tables(root)
+    md_file = root / "tables" / "beta_sweep_synthetic_heads.md"
+    write_tables(root)
+    md = md_file.read_text()
     assert "Controlled: the cells' training configs differ only in beta." in md
     f = root / "beta_1" / "seed_0" / "metrics.json"
     rec = json.loads(f.read_text())
     rec["config"]["epochs"] = 4  # e.g. a cell trained longer by hand
     f.write_text(json.dumps(rec))
-    md = write_tables(root)
+    write_tables(root)
+    md = md_file.read_text()
     assert "**Not controlled**: besides beta, the cells differ in epochs (β = 0: 1; β = 1: 4)." in md, md
 
 
@@ -342,7 +345,8 @@ def test_a_table_never_mixes_results_of_another_config_or_teacher(fake, tmp_path
     assert "β = 1 seed 1 (trained from another teacher)" in md
     assert ("Rerun them with `python -m experiments.beta_sweep --preset smoke --set lr=0.0005 --only beta_0 "
             "beta_0.5 beta_0.99 beta_0.999 beta_1 --seeds 2`") in md, md
-    assert md in out
+    from experiments.tables import build_tables, to_text
+    assert to_text(build_tables(tmp_path / "beta_sweep")[0]) in out  # the run printed that same table
     # The old runs are still there: nothing was deleted.
     assert (tmp_path / "beta_sweep" / "beta_1" / "seed_1" / "metrics.json").exists()
 
@@ -396,6 +400,6 @@ def test_tables_of_a_work_directory_regenerate_every_sweep_in_it(fake, tmp_path,
         f.unlink()
     assert tables_main([str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "### alpha_sweep:" in out and "### beta_sweep:" in out
+    assert "alpha_sweep: MAE" in out and "beta_sweep: MAE" in out
     assert (tmp_path / "alpha_sweep" / "tables" / "alpha_sweep_synthetic_heads.md").exists()
     assert (tmp_path / "beta_sweep" / "tables" / "beta_sweep_synthetic_heads.md").exists()

@@ -84,3 +84,29 @@ def test_severity_tables_carry_the_papers_table_6(tmp_path):
     md = tables.to_markdown(mae)
     assert "| LSR (paper) | " + " | ".join(f"{v:.3f}" for v in SEVERITY["aflw2000_3d"]["LSR"]) + " |" in md
     assert "| LSR | 2.000 | 3.000 |" in md and not geo.reference and "4.000" in tables.to_markdown(geo)
+
+
+def test_the_terminal_table_fits_100_columns_with_the_summary_columns(tmp_path):
+    root = write_sweep(tmp_path / "beta_sweep", "beta_sweep", "synthetic_heads")
+    plan, rows = tables.load_rows(root)
+    rows[0].label = "Teacher (Hopenet, clean-trained)"  # the longest label a sweep prints
+    (t,) = tables.pairs_tables(plan, rows)
+    text = tables.to_text(t)
+    assert max(map(len, text.splitlines())) <= 100
+    head = next(l for l in text.splitlines() if l.startswith("Method"))
+    assert head.split() == ["Method", "Occ", "avg", "Occ", "geo", "Clean", "avg", "Clean", "geo", "Combined"]
+    teacher = next(l for l in text.splitlines() if l.startswith("Teacher")).split()
+    assert teacher[-5:] == ["2.000*", "4.000*", "3.000*", "5.000*", "2.500*"]  # occ 2.0 / clean 3.0 -> combined 2.5
+    for r in rows:  # seeds whose stds no longer fit: the means alone, and the table says so
+        r.runs.append({"eval": {s: {k: v + 0.5 for k, v in m.items()} for s, m in r.runs[0]["eval"].items()}})
+    text = tables.to_text(tables.pairs_tables(plan, rows)[0])
+    assert max(map(len, text.splitlines())) <= 100 and "±" not in text.split("\n\n")[1]
+    assert "their stds are in the files" in text
+
+
+def test_write_tables_prints_text_and_writes_the_full_markdown(tmp_path):
+    root = write_sweep(tmp_path / "beta_sweep", "beta_sweep", "synthetic_heads")
+    printed = tables.write_tables(root)
+    md = (root / "tables" / "beta_sweep_synthetic_heads.md").read_text()
+    assert "|" not in printed and md.count("|") > 40 and "Geo median" in md
+    assert str(root / "tables" / "beta_sweep_synthetic_heads.md") in printed
