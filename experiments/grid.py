@@ -220,6 +220,39 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     update_plan(sweep, preset, base, root, seeds, overrides)
     # Several hosts of one job run the same stages together: no locks between them.
     locking = jax.process_count() == 1
+    results, shared = run_shared_stages(sweep, base, cells, workdir, root, only=only, rerun=rerun,
+                                        progress=progress, locking=locking, out=out, keep=keep)
+    teacher_key = next((r.metrics["key"] for r in results if r.name == TEACHER), None)
+    record_expected(sweep, base, root, shared, teacher_key)
+    if stages == "shared":
+        return results
+    bar = tqdm(cells, desc=f"{sweep.name} cells", unit="cell", disable=not progress, position=0)
+    busy = []
+    for pc in bar:
+        cfg, key_extra, extra = cell_stage(pc, shared)
+        bar.set_postfix(cell=pc.cell.name)
+        say = bar.write if progress else out
+        rec, skipped = run_stage(pc.cell.name, sweep, cfg, pc.directory, key_extra=key_extra,
+                                 progress=progress, extra=extra, wait=False, rerun=pc.cell.name in rerun,
+                                 locking=locking, out=say, **keep)
+        if rec is None:
+            busy.append(pc.cell.name)
+            continue
+        results.append(CellResult(pc.cell.name, pc.seed, rec, skipped))
+        say(_summary(pc.cell.name, rec, skipped))
+    bar.close()
+    finish_sweep(sweep, base, root, peers, locking=locking, out=out)
+    if busy:
+        out(f"note: {', '.join(busy)} still running in another job; the job that finishes last writes the full tables")
+    return results
+
+
+def run_shared_stages(sweep: Sweep, base: Config, cells: Sequence[PlannedCell], workdir: Path, root: Path, *,
+                      only, rerun, progress: bool, locking: bool, out, keep: dict) -> tuple[list[CellResult], SharedStages]:
+    """The stages every cell starts from, each cached and locked: the pretrained model (the sweep's
+    teacher when no ``teacher_checkpoint`` is given), else the given teacher evaluated as it is, and the
+    teacher store of the students that read one. Which configs those stages train with is
+    :mod:`hpe_jax.lsr`'s (``pretrain_config``, ``teacher_config``, ``students_store``)."""
     results: list[CellResult] = []
     teacher_export = store_dir = pre_export = None
     teacher_fp = pre_fp = ""
@@ -260,30 +293,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         store_dir = lsr_lib.students_store(base, teacher_export, store_dir, progress=progress)
         if base.teacher_store:  # the user's store (e.g. the official latents): its content is part of the keys
             store_id = TeacherStore.open(store_dir, verify=False).manifest["checksum"]
-    shared = SharedStages(teacher_export, store_dir, pre_export, teacher_fp, pre_fp, store_id)
-    teacher_key = next((r.metrics["key"] for r in results if r.name == TEACHER), None)
-    record_expected(sweep, base, root, shared, teacher_key)
-    if stages == "shared":
-        return results
-    bar = tqdm(cells, desc=f"{sweep.name} cells", unit="cell", disable=not progress, position=0)
-    busy = []
-    for pc in bar:
-        cfg, key_extra, extra = cell_stage(pc, shared)
-        bar.set_postfix(cell=pc.cell.name)
-        say = bar.write if progress else out
-        rec, skipped = run_stage(pc.cell.name, sweep, cfg, pc.directory, key_extra=key_extra,
-                                 progress=progress, extra=extra, wait=False, rerun=pc.cell.name in rerun,
-                                 locking=locking, out=say, **keep)
-        if rec is None:
-            busy.append(pc.cell.name)
-            continue
-        results.append(CellResult(pc.cell.name, pc.seed, rec, skipped))
-        say(_summary(pc.cell.name, rec, skipped))
-    bar.close()
-    finish_sweep(sweep, base, root, peers, locking=locking, out=out)
-    if busy:
-        out(f"note: {', '.join(busy)} still running in another job; the job that finishes last writes the full tables")
-    return results
+    return results, SharedStages(teacher_export, store_dir, pre_export, teacher_fp, pre_fp, store_id)
 
 
 def finish_sweep(sweep: Sweep, base: Config, root: Path, peers: Sequence[str], *, locking: bool, out=print) -> list:
