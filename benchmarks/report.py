@@ -18,6 +18,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_INPUTS = REPO / "docs" / "benchmarks"
 DEFAULT_OUT = REPO / "docs" / "performance.md"
+MEASUREMENTS = DEFAULT_INPUTS / "measurements.md"  # hand-kept: the figures behind the code's choices
 
 # Per benchmark: the keys that say what a row measured (its settings) and the figures it reports.
 LAYOUT = {
@@ -94,6 +95,8 @@ def render(rows: dict[str, list[tuple[dict, dict]]]) -> str:
         for row, machine in items:
             lines.append("| " + " | ".join(str(row.get(c, "–")) for c in cols[:-1]) + f" | {_machine(machine)} |")
         lines.append("")
+    if MEASUREMENTS.is_file():
+        lines += [MEASUREMENTS.read_text().rstrip("\n"), ""]
     return "\n".join(lines)
 
 

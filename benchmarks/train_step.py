@@ -13,10 +13,8 @@ fixed random uint8 batch already on the device. PyTorch: the same ResNet + three
 
 Each framework runs in a process of its own (``--isolation process``, the default), its windows
 still taken in turn with the other's: in one process, glibc's dynamic mmap threshold, raised by
-PyTorch's frees of large buffers, moves JAX's later allocations onto the heap, and that alone
-changed both figures (measured, ResNet-50 / 224 px, batch 32, JAX 4.6 -> 4.1 img/s after PyTorch's
-first step, PyTorch 4.6 -> 5.2 after JAX's; with a fixed ``glibc.malloc.mmap_threshold`` JAX kept
-4.57). ``--isolation none`` runs both in this process, as before 2026-12-18.
+PyTorch's frees of large buffers, moves JAX's later allocations onto the heap and changes both
+figures by about 10% (``docs/performance.md``). ``--isolation none`` runs both in one process.
 
 ``--stem frozen`` (the default: Hopenet's and the paper's groups, and the setting the README's
 PyTorch yardstick was measured with) gives the stem lr 0 on both sides, so neither computes any
@@ -124,8 +122,8 @@ def torch_runner(depth: int, size: int, batch: int, dtype: str, *, channels_last
     from hpe_jax.data.pipeline import IMAGENET_MEAN, IMAGENET_STD
 
     cfg = get_config("default")
-    # XLA:CPU flushes denormals; PyTorch does not by default, and this step produces them: measured
-    # 12.6 vs 149 img/s (ResNet-18, 64 px). Compare against PyTorch's fast setting. The flag is per
+    # XLA:CPU flushes denormals; PyTorch does not by default, and this step produces them (12x slower
+    # without: docs/performance.md). Compare against PyTorch's fast setting. The flag is per
     # thread and OpenMP workers copy it when created, so it must precede set_num_threads.
     torch.set_flush_denormal(True)
     torch.set_num_threads(threads or usable_cores())

@@ -20,9 +20,8 @@ train mode).
 Convolution paths (same parameters, same results):
 - ``"lax"``: ``lax.conv_general_dilated`` (best on GPU/TPU).
 - ``"im2col"``: each k x k conv as strided slices concatenated into patches + one matmul, 1x1 convs as
-  a matmul. XLA:CPU's convolution (and especially its gradient) is pathological on small feature maps:
-  measured on a 2-core machine, a 3x3 conv on 2x2 maps with 512 channels took 895 ms at batch 32 versus
-  2.9 ms as im2col + matmul.
+  a matmul. XLA:CPU's convolution (and especially its gradient) is pathological on small feature maps
+  (two orders of magnitude slower on 2x2 maps: ``docs/performance.md``).
 - ``"patch_grad"``: lax's forward and input gradient, the weight gradient as one 2-D matmul per
   kernel tap (:func:`conv_patch_grad`, a custom VJP): XLA:CPU's YNNPACK weight-gradient convolution
   is what is slow on the large maps.
@@ -119,8 +118,8 @@ def matmul_nhwc(x, kernel2d):
     """``[batch, h, w, k] @ [k, cout]`` as one 2-D matmul.
 
     Rank 2 on purpose: autodiff of a 4-D einsum contracts the weight gradient over (b, h, w), and
-    XLA:CPU then writes the output gradient in a transposed layout first (measured, 56 px x 64->256,
-    batch 32, fwd + bwd: 323 ms as a 4-D einsum, 101 ms as a 2-D matmul).
+    XLA:CPU then writes the output gradient in a transposed layout first (3x slower:
+    ``docs/performance.md``).
     """
     b, h, w, k = x.shape
     return (x.reshape(b * h * w, k) @ kernel2d).reshape(b, h, w, kernel2d.shape[1])
@@ -142,9 +141,7 @@ def conv_patch_grad(x, kernel, stride: int, padding: int):
 
     Weight gradient: one 2-D matmul per kernel tap, ``tap(i, j)^T @ dy`` over the strided slice of
     the input that tap sees (:func:`tap_slices`); XLA:CPU's YNNPACK weight-gradient convolution is
-    what is slow there (measured, 3x3 s1, batch 32: 56 px x 64 ch 507 vs 169 ms, 28 px x 128 219 vs
-    104, 14 px x 256 87 vs 73; its Eigen convolution, :mod:`hpe_jax.xla_cpu`, takes 70 ms on the
-    first). Slices, not the concatenated 9x patches: no 9x copy is written at once.
+    what is slow there (up to 3x: ``docs/performance.md``). Slices, not the concatenated 9x patches: no 9x copy is written at once.
     Input gradient: XLA's transposed convolution (the lhs transpose of :func:`conv_lax`), which
     XLA:CPU runs about as fast as the forward. The slices are rebuilt in the backward pass from the
     saved input, so the forward keeps nothing extra alive.
@@ -195,8 +192,7 @@ def conv_s2_input_grad(dy, kernel, in_hw: tuple[int, int]):
     """The input gradient of ``conv_lax(x, kernel, 2, 1)`` (3x3 kernel) for ``x`` of spatial size
     ``in_hw``, as four stride-1 VALID convolutions of ``dy``, one per (row, column) phase of the
     input, interleaved. XLA's own transpose is a convolution with a 2x lhs dilation, which XLA:CPU
-    runs without its Eigen kernels (measured, batch 32, 2-core AMD EPYC, load 0.9: 56 px x 128 ch
-    135 vs 79 ms, 28 px x 256 80 vs 59, 14 px x 512 72 vs 60)."""
+    runs without its Eigen kernels (1.2-1.7x slower: ``docs/performance.md``)."""
     n, ho, wo, _ = dy.shape
     dyp = jnp.pad(dy, ((0, 0), (0, 1), (0, 1), (0, 0)))  # dy row ho (zero) for the last odd row
     kt = jnp.swapaxes(kernel, 2, 3)  # [kh, kw, cout, cin]: dy -> dx
@@ -243,25 +239,13 @@ def hybrid_path(kernel_shape, stride: int, in_hw: int, *, eigen_convs: bool | No
     ``im2col`` (a 2-D matmul for 1x1 convs), for the convolutions XLA:CPU runs (``eigen_convs``, default: what
     :func:`hpe_jax.xla_cpu.eigen_convolutions` says).
 
-    Derived from ``python -m benchmarks.conv_layers`` (2-core AMD EPYC, jax 0.10.2, batch 32, fwd +
-    bwd ms, medians of interleaved calls, load 1.1-1.9, 2026-12-18; lax / im2col / patch_grad; the
-    stem with its weight gradient only).
-
     Eigen convolutions (hpe_jax's default, :data:`hpe_jax.xla_cpu.EIGEN_CONV_FLAG`): lax, except
-    where XLA's conv collapses on tiny maps, whatever the width.
-    - stem 7x7 s2: 32 px 2.4 / 3.8 / 3.0; 224 px 128 / 269 / 482.
-    - 3x3 s1: 56 px x 64 121 / 260 / 218; 14 px x 256 85 / 122 / 108; 7 px x 512 88 / 103 / 101;
-      4 px x 128 2.4 / 2.7 / 2.9, but 2 px x 256 24.9 / 2.5 / 25.7 and 1 px x 512 21.9 / 3.2 / 21.4.
-    - 3x3 s2: lax from 14 px (14 px x 512 99 / 107 / 121; 56 px x 128 182 / 190 / 199), im2col
-      below (16 px x 64 5.9 / 5.3 / 6.1; 4 px x 128 17.3 / 1.6 / 18.2). From 14 px its input
-      gradient is lax's convs by output phase (``phase_dx``, :func:`conv_s2_input_grad`).
-    - 1x1: a 2-D matmul (56 px 64->256 95 / 64; 56 px 256->512 s2 174 / 120). Alone, lax wins on
-      the reducing ones from 512 channels (14 px 1024->256 48 / 64), but inside a train step XLA
-      then transposes the activations for lax's weight gradient (up to 540 ms a layer at 224 px).
-    YNNPACK convolutions (jaxlib's own default): their weight gradient is what is slow, so
-    patch_grad for the stem and for 3x3 s1 on maps above 8 px (56 px x 64 584 / 257 / 236; 14 px x
-    256 134 / 123 / 112), im2col for 3x3 s2 and small maps (8 px x 64 5.4 / 3.9 / 5.2; 4 px x 256
-    s2 81 / 4.3 / 79), a 2-D matmul for 1x1.
+    im2col where XLA's conv collapses on tiny maps, a 2-D matmul for 1x1 convs (lax's weight gradient
+    transposes the activations inside a train step), and lax by output phase (``phase_dx``) for the
+    input gradient of 3x3 stride-2 convs from 14 px. YNNPACK convolutions (jaxlib's own default): their
+    weight gradient is what is slow, so patch_grad for the stem and 3x3 s1 above 8 px, im2col for the
+    rest, a 2-D matmul for 1x1. The per-layer timings behind each threshold (``python -m
+    benchmarks.conv_layers``): ``docs/performance.md``, "Convolution paths".
     """
     kh, kw, cin, cout = kernel_shape
     if eigen_convs is None:
@@ -322,9 +306,8 @@ def batch_norm_train(x, scale, bias, epsilon: float):
     but the last, in float32, returned in ``x``'s dtype.
 
     A custom VJP, with the closed-form gradient: autodiff of the same formula writes ``x - mean``
-    as a residual in the forward pass and needs more passes in the backward (measured, fwd + bwd
-    with a ReLU, batch 32, 2-core AMD EPYC: 56 px x 256 ch 126 vs 106 ms, 28 px x 512 59 vs 52;
-    a ResNet-50 / 224 px train step 8.35 vs 8.05 s, load 1.4-1.8). The residual kept is ``x``,
+    as a residual in the forward pass and needs more passes in the backward (a ResNet-50 train step
+    about 4% slower: ``docs/performance.md``). The residual kept is ``x``,
     which the conv before it keeps alive for its own weight gradient anyway.
     """
     return _batch_norm_train_fwd(x, scale, bias, epsilon)[0]

@@ -1,20 +1,13 @@
 """The XLA:CPU settings hpe_jax makes at import, before any JAX backend starts.
 
-jaxlib 0.10.2 runs convolutions on XLA:CPU through YNNPACK fusions by default. On the large maps of a
-224 px ResNet-50 they are several times slower than XLA's older Eigen convolutions (measured on the
-2-core AMD EPYC, load 0.9-1.5, batch 32, 3x3 conv on 56 px x 64 ch: forward 114 vs 69 ms, input gradient 102 vs
-61, weight gradient 484 vs 70), while YNNPACK's matmuls stay as fast as PyTorch's. So hpe_jax turns
-YNNPACK off for convolutions only (``EIGEN_CONV_FLAG``), through ``XLA_FLAGS``, which XLA reads when
-its first backend starts.
+Two flags, each chosen by measurement on XLA:CPU (figures: ``docs/performance.md``, "XLA:CPU flags"):
 
-jaxlib 0.10.2 also schedules XLA:CPU programs for concurrency by default, which keeps more
-temporaries alive at once; on two cores there is little concurrency to gain. hpe_jax schedules them
-for memory instead (``SEQUENTIAL_SCHEDULER_FLAG``): the ResNet-50 / 224 px train step at batch 32
-took 7.65-7.88 s against 8.04-8.51, with 0.61 M page faults per step against 1.00-1.01 M and 3.9-4.0
-against 5.5 GB peak RSS; ResNet-18 / 32 px faults 2 times a step against 9,400 (same machine,
-separate processes in turn, two sessions, load 0.7-1.9). The arithmetic is unchanged: the default
-sweeps print bit-identical tables with it.
+- ``EIGEN_CONV_FLAG``: convolutions through XLA's Eigen kernels instead of jaxlib 0.10.2's default
+  YNNPACK fusions, several times slower on a 224 px ResNet-50's large maps (YNNPACK's matmuls stay).
+- ``SEQUENTIAL_SCHEDULER_FLAG``: programs scheduled for memory instead of concurrency, of which two
+  cores have little: a faster step, fewer page faults and a lower peak RSS, with bit-identical results.
 
+Both go through ``XLA_FLAGS``, which XLA reads when its first backend starts.
 Each flag is left alone when ``XLA_FLAGS`` already names its option (the user's choice). Both are left
 alone when JAX will run on a GPU (``JAX_PLATFORMS``, or a GPU plugin installed), when ``HPE_XLA_DEFAULTS=0``, on a jaxlib other than 0.10.2 or a newer 0.10.x (an unknown flag
 aborts XLA), or when a JAX backend already started before hpe_jax was imported (too late to take effect).
