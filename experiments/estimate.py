@@ -1,9 +1,12 @@
 """The dry-run's plan: what each stage and cell trains on, and a rough time estimate from the datasets'
-sizes and a training rate (:data:`THROUGHPUT`), without building or training anything.
+sizes and a training rate, without building or training anything. The rate is the last
+``benchmarks.train_step`` measurement in ``docs/benchmarks/train_step.json`` where a checkout has one,
+else the documented constant :data:`THROUGHPUT`; the plan says which.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Sequence
 
@@ -51,23 +54,47 @@ def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, int | None]:
     return out
 
 
-# Rough training throughput for the plan's estimate: (reference input side, img/s), scaled by the area.
-# CPU: measured on this project's 2-core machine (ResNet-18 at 32 px ~140 img/s, ResNet-50 at 224 px
-# ~2 img/s, quiet); GPU: an assumption for one recent GPU in bfloat16 (no GPU was lent to measure it:
-# `python -m benchmarks.gpu` does).
+# Training throughput when no benchmark document is at hand: (reference input side, img/s), scaled by
+# the area. CPU: a whole cell's rate on the 2-core AMD EPYC, below the model-only step (data, eval,
+# bookkeeping); GPU: an assumption for one recent GPU in bfloat16 (`python -m benchmarks.gpu` measures it).
 THROUGHPUT = {"cpu": {18: (32, 140.0), 34: (32, 70.0), 50: (224, 2.0)},
               "gpu": {18: (224, 3000.0), 34: (224, 2000.0), 50: (224, 1000.0)}}
+TRAIN_STEP_JSON = Path(__file__).resolve().parent.parent / "docs" / "benchmarks" / "train_step.json"
 
 
-def throughput(backend: str, depth: int, image_size: int) -> float:
-    side, rate = THROUGHPUT[backend].get(depth, THROUGHPUT[backend][50])
-    return rate * (side / image_size) ** 2
+def measured_throughput(path: Path = TRAIN_STEP_JSON) -> tuple[dict, str] | None:
+    """``({depth: (side, img/s)}, source)`` of JAX's CPU train step in a ``benchmarks.train_step``
+    document (the largest batch per depth), or None when there is none or it cannot be read."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    rates: dict[int, tuple[int, int, float]] = {}
+    for row in doc.get("rows", []):
+        if row.get("backend") == "cpu" and row.get("images_per_s"):
+            d, side, batch = int(row["depth"]), int(row["size"]), int(row.get("batch", 0))
+            if d not in rates or batch > rates[d][1]:
+                rates[d] = (side, batch, float(row["images_per_s"]))
+    if not rates:
+        return None
+    return {d: (side, rate) for d, (side, _, rate) in rates.items()}, f"{path.name} ({doc.get('machine', {}).get('date', 'undated')})"
+
+
+def throughput(backend: str, depth: int, image_size: int) -> tuple[float, str]:
+    """``(img/s, where it came from)`` for training ``depth`` at ``image_size`` on ``backend``."""
+    table, source = THROUGHPUT[backend], "estimate.THROUGHPUT, a documented guess"
+    measured = measured_throughput() if backend == "cpu" else None
+    if measured and depth in measured[0]:
+        table, source = measured[0], f"model-only step in {measured[1]}"
+    side, rate = table.get(depth, table.get(50) or next(iter(table.values())))
+    return rate * (side / image_size) ** 2, source
 
 
 def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCell], root: Path) -> str:
     sizes = dataset_sizes([*base.train_sets, base.clean_train_set, *base.eval_sets], base)
     backend = "cpu" if jax.default_backend() == "cpu" else "gpu"
-    rates = {k: throughput(k, base.depth, base.image_size) for k in THROUGHPUT}
+    sourced = {k: throughput(k, base.depth, base.image_size) for k in THROUGHPUT}
+    rates = {k: r for k, (r, _) in sourced.items()}
     rate = rates[backend]
     n_train = sum(sizes.get(s) or 0 for s in base.train_sets)
     n_clean = sizes.get(base.clean_train_set) or 0
@@ -114,7 +141,9 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
         lines.append("  estimated time: unknown until the training set is built (see the README's GPU-hour estimate)")
         return "\n".join(lines)
     total = {k: sum(seconds(i, e, r) for i, e in stages) for k, r in rates.items()}
-    lines.append(f"  estimated time: ~{total[backend] / 60:.1f} min on {backend} (rough: {rate:.1f} img/s assumed)")
+    lines.append(f"  estimated time: ~{total[backend] / 60:.1f} min on {backend} (rough: {rate:.1f} img/s, "
+                 f"from {sourced[backend][1]})")
     if backend == "cpu":  # a big sweep is planned on a CPU host and run on a GPU
-        lines.append(f"  on one GPU: ~{total['gpu'] / 3600:.1f} GPU hours (rough: {rates['gpu']:.0f} img/s assumed)")
+        lines.append(f"  on one GPU: ~{total['gpu'] / 3600:.1f} GPU hours (rough: {rates['gpu']:.0f} img/s, "
+                     f"from {sourced['gpu'][1]})")
     return "\n".join(lines)
