@@ -61,11 +61,11 @@ def machine_info() -> dict:
         "jax_backend": jax.default_backend(),
         "jax_devices": [d.device_kind for d in jax.devices()],
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        # glibc's malloc settings move the CPU step by ~10% (README, Performance): record them too.
+        # glibc's malloc settings move the CPU step by ~10% (docs/performance.md): record them too.
         "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
     }
     try:
-        import torch
+        import torch  # optional (the torch extra)
 
         info["torch"] = torch.__version__
     except ImportError:
@@ -75,7 +75,7 @@ def machine_info() -> dict:
 
 def block(tree):
     """Wait for every array in ``tree`` (JAX dispatch is asynchronous)."""
-    import jax
+    import jax  # lazy, as in machine_info
 
     return jax.block_until_ready(tree)
 

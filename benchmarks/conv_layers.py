@@ -18,10 +18,13 @@ import argparse
 import statistics
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import block, parse_str_list, report
 from benchmarks.train_step import parse_pairs
+from hpe_jax.model import CONV_FNS, create_model, hybrid_path
 
 COLUMNS = ("depth", "size", "batch", "in_hw", "k", "stride", "cin", "cout", "count", "lax_ms", "im2col_ms",
            "patch_grad_ms", "best", "hybrid")
@@ -29,11 +32,6 @@ COLUMNS = ("depth", "size", "batch", "in_hw", "k", "stride", "cin", "cout", "cou
 
 def conv_layers(depth: int, size: int, batch: int) -> list[dict]:
     """Distinct convolutions of the ResNet forward: input shape, kernel shape, stride, padding, count."""
-    import jax
-    import jax.numpy as jnp
-
-    from hpe_jax.model import create_model
-
     model = create_model(depth, conv_path="lax")
     jaxpr = jax.make_jaxpr(lambda x: model(x, train=False))(jnp.zeros((batch, size, size, 3), jnp.float32))
     seen: dict[tuple, dict] = {}
@@ -53,11 +51,6 @@ def conv_layers(depth: int, size: int, batch: int) -> list[dict]:
 
 def grad_fn(path: str, layer: dict):
     """A jitted fwd + bwd of one conv through ``path`` and its arguments."""
-    import jax
-    import jax.numpy as jnp
-
-    from hpe_jax.model import CONV_FNS
-
     conv = CONV_FNS[path]
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=layer["x_shape"]), jnp.float32)
@@ -100,8 +93,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from hpe_jax.model import hybrid_path
-
     args = build_parser().parse_args(argv)
     rows = []
     for depth, size in args.pairs:

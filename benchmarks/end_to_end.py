@@ -16,6 +16,12 @@ import argparse
 import time
 
 from benchmarks.common import block, peak_rss_mib, rate, report, usable_cores
+from benchmarks.train_step import random_batch
+from hpe_jax.configs import get_config
+from hpe_jax.data.datasets import open_source
+from hpe_jax.data.pipeline import Loader
+from hpe_jax.model import resolve_conv_path
+from hpe_jax.train import Trainer
 
 COLUMNS = ("depth", "size", "batch", "dtype", "conv_path", "loader_threads", "e2e_images_per_s",
            "model_images_per_s", "e2e_over_model", "peak_rss_mib")
@@ -23,13 +29,6 @@ COLUMNS = ("depth", "size", "batch", "dtype", "conv_path", "loader_threads", "e2
 
 def end_to_end_row(depth: int, size: int, batch: int, dtype: str, conv_path: str, steps: int, threads: int,
                    dataset: str, data_dir) -> dict:
-    from benchmarks.train_step import random_batch
-    from hpe_jax.configs import get_config
-    from hpe_jax.data.datasets import open_source
-    from hpe_jax.data.pipeline import Loader
-    from hpe_jax.model import resolve_conv_path
-    from hpe_jax.train import Trainer
-
     source = open_source(dataset, data_dir)
     cfg = get_config("default", lr_schedule="constant", depth=depth, image_size=size, batch_size=batch, dtype=dtype, conv_path=conv_path,
                      num_threads=threads)

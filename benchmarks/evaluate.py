@@ -10,20 +10,20 @@ from __future__ import annotations
 import argparse
 import time
 
+import jax
+
 from benchmarks.common import parse_int_list, rate, report
+from benchmarks.input_pipeline import open_bench_source
+from benchmarks.train_step import random_batch
+from hpe_jax.configs import get_config
+from hpe_jax.data.pipeline import Loader, SubsetSource
+from hpe_jax.model import resolve_conv_path
+from hpe_jax.train import Trainer
 
 COLUMNS = ("depth", "size", "batch", "dtype", "conv_path", "predict_images_per_s", "evaluate_images_per_s")
 
 
 def eval_row(depth: int, size: int, batch: int, dtype: str, conv_path: str, batches: int, source) -> dict:
-    import jax
-
-    from benchmarks.train_step import random_batch
-    from hpe_jax.configs import get_config
-    from hpe_jax.data.pipeline import Loader, SubsetSource
-    from hpe_jax.model import resolve_conv_path
-    from hpe_jax.train import Trainer
-
     cfg = get_config("default", lr_schedule="constant", depth=depth, image_size=size, batch_size=batch, dtype=dtype, conv_path=conv_path)
     trainer = Trainer(cfg)
     state = trainer.init_state()
@@ -57,8 +57,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from benchmarks.input_pipeline import open_bench_source
-
     args = build_parser().parse_args(argv)
     source = open_bench_source(args.source, args.data_dir, args.batches * args.batch)
     rows = [eval_row(d, s, args.batch, args.dtype, args.conv_path, args.batches, source)

@@ -21,9 +21,17 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from benchmarks.common import parse_str_list, report
+from hpe_jax.data.images import read_image
+from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
+from hpe_jax.metrics import in_range_mask, mae_metrics
+from hpe_jax.occlusion import face_detect
+from hpe_jax.occlusion.face_detect import box_iou
+from hpe_jax.paths import shared_dir
+from hpe_jax.peers import load_peer
 
 BUCKETS = (("<30", 0.0, 30.0), ("30-60", 30.0, 60.0), (">60", 60.0, 1e9))
 MATCH_IOU = 0.3
@@ -34,8 +42,6 @@ MAE_COLUMNS = ("peer", "detector", "images", "detected yaw", "detected pitch", "
 
 def candidate(name: str):
     """A detector ``rgb -> [(x0, y0, x1, y1)]`` by benchmark name."""
-    from hpe_jax.occlusion import face_detect
-
     if name == "haar_frontal":
         return lambda rgb: face_detect.detect_faces(rgb, profile=False)
     if name == "haar":
@@ -44,7 +50,7 @@ def candidate(name: str):
         _, _, conf = name.partition("_")
         return face_detect.MTCNN(**({"min_confidence": float(conf)} if conf else {}))
     if name.startswith("dlib_hog"):
-        import dlib
+        import dlib  # optional (pip install dlib-bin; no extra of hpe_jax): imported only when measured
 
         hog = dlib.get_frontal_face_detector()  # built into dlib: no model file
         return lambda rgb: [(r.left(), r.top(), r.right(), r.bottom()) for r in hog(np.ascontiguousarray(rgb), 0)]
@@ -52,9 +58,6 @@ def candidate(name: str):
 
 
 def load_sample(folder: Path, limit: int | None):
-    from hpe_jax.data.images import read_image
-    from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
-
     out = []
     for mat in sorted(folder.glob("*.mat"))[:limit]:
         labels = read_pose_mat(mat)
@@ -75,8 +78,6 @@ def run_detector(detect, samples) -> tuple[list, float]:
 
 
 def best_match(boxes, truth):
-    from hpe_jax.occlusion.face_detect import box_iou
-
     scored = [(box_iou(b, truth), b) for b in boxes]
     best = max(scored, default=(0.0, None))
     return best[1] if best[0] >= MATCH_IOU else None
@@ -99,9 +100,6 @@ def detection_row(name: str, samples, boxes, cpu_s: float) -> dict:
 
 
 def mae_rows(peer, detector: str, samples, matched) -> dict:
-    from hpe_jax.metrics import in_range_mask
-    from hpe_jax.metrics import mae_metrics
-
     kept = [i for i, s in enumerate(samples) if in_range_mask(s["angles"])]
     found = [i for i in kept if matched[i] is not None]
     labels = np.array([samples[i]["angles"] for i in kept])
@@ -135,11 +133,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    import cv2
-
-    from hpe_jax.paths import shared_dir
-    from hpe_jax.peers import load_peer
-
     args = build_parser().parse_args(argv)
     cv2.setNumThreads(1)  # CPU time of one thread
     folder = Path(args.dataset_dir) if args.dataset_dir else shared_dir() / "data" / "aflw2000_sample"

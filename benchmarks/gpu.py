@@ -23,6 +23,8 @@ the script at the budget, writing what it has.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as futures
+import itertools
 import json
 import os
 import signal
@@ -30,7 +32,17 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
+import jax
 import numpy as np
+
+from benchmarks.common import machine_info
+from benchmarks.train_step import random_batch
+from hpe_jax.configs import get_config
+from hpe_jax.data.features import make_example
+from hpe_jax.data.pipeline import ArraySource, Loader
+from hpe_jax.model import resolve_conv_path
+from hpe_jax.train import Trainer
 
 # Dense bf16 peak FLOP/s by device kind (vendor datasheets, without sparsity).
 PEAK_BF16_FLOPS = {
@@ -92,12 +104,6 @@ class Results:
 def jpeg_records(n: int, side: int, threads: int, quality: int = 90) -> list[dict]:
     """``n`` JPEG-encoded ``side``-px examples with a face box in the middle (content: smooth colour
     fields plus noise, so files are photo-sized, ~20-40 KB at 256 px)."""
-    import concurrent.futures as futures
-
-    import cv2
-
-    from hpe_jax.data.features import make_example
-
     def one(i: int) -> dict:
         rng = np.random.default_rng(i)
         base = cv2.resize(rng.integers(0, 256, (8, 8, 3), np.uint8), (side, side), interpolation=cv2.INTER_CUBIC)
@@ -128,8 +134,6 @@ def endless_batches(loader):
 
 def timed_steps(trainer, state, batches, steps: int, max_s: float):
     """Run up to ``steps`` train steps (stopping early after ``max_s``); one host sync at the end."""
-    import jax
-
     t = time.perf_counter()
     done = 0
     for batch in batches:
@@ -142,9 +146,6 @@ def timed_steps(trainer, state, batches, steps: int, max_s: float):
 
 
 def make_trainer(args, batch: int):
-    from hpe_jax.configs import get_config
-    from hpe_jax.train import Trainer
-
     cfg = get_config("default", lr_schedule="constant", depth=args.depth, image_size=args.size, batch_size=batch, dtype=args.dtype,
                      conv_path="auto", num_threads=args.loader_threads)
     return cfg, Trainer(cfg)
@@ -152,11 +153,6 @@ def make_trainer(args, batch: int):
 
 def model_only(args, batch: int, results: Results, peak: float | None):
     """Compile, warm up, time ``args.steps`` steps on one device-resident batch; returns (cfg, trainer, state)."""
-    import itertools
-
-
-    from benchmarks.train_step import random_batch
-
     cfg, trainer = make_trainer(args, batch)
     state = trainer.init_state()
     dev_batch = trainer.shard_batch(random_batch(batch, args.size))
@@ -182,14 +178,10 @@ def model_only(args, batch: int, results: Results, peak: float | None):
 
 
 def trainer_conv_path() -> str:
-    from hpe_jax.model import resolve_conv_path
-
     return resolve_conv_path("auto")
 
 
 def device_memory():
-    import jax
-
     try:
         stats = jax.devices()[0].memory_stats() or {}
     except Exception:  # not every backend has memory stats (CPU)
@@ -198,8 +190,6 @@ def device_memory():
 
 
 def end_to_end(args, cfg, trainer, state, source, model_row: dict, results: Results):
-    from hpe_jax.data.pipeline import Loader
-
     batch = cfg.batch_size
     loader = Loader(source, batch, cfg.crop_spec(), train=True, seed=0, num_threads=args.loader_threads)
     batches = endless_batches(loader)
@@ -216,8 +206,6 @@ def end_to_end(args, cfg, trainer, state, source, model_row: dict, results: Resu
 
 
 def loader_alone(args, cfg, source, results: Results):
-    from hpe_jax.data.pipeline import Loader
-
     batch = cfg.batch_size
     loader = Loader(source, batch, cfg.crop_spec(), train=True, seed=0, num_threads=args.loader_threads)
     batches = endless_batches(loader)
@@ -275,16 +263,12 @@ def resolve_args(args):
 def main(argv=None) -> int:
     t_start = time.time()
     args = resolve_args(build_parser().parse_args(argv))
-    import jax
-
     devices = jax.devices()
     log(f"jax {jax.__version__}, backend {jax.default_backend()}, devices {devices}")
     if jax.default_backend() != "gpu" and not args.tiny:
         print(f"error: no GPU visible to JAX (backend {jax.default_backend()!r}, devices {devices}); "
               "install jax with CUDA, or run with --tiny for the CPU dry run", file=sys.stderr)
         return 2
-    from benchmarks.common import machine_info
-
     kind = devices[0].device_kind
     peak = peak_flops(kind)
     results = Results(Path(args.out), {
@@ -302,8 +286,6 @@ def main(argv=None) -> int:
     try:
         t = time.time()
         source_records = jpeg_records(args.records, args.record_side, max(args.loader_threads, 1))
-        from hpe_jax.data.pipeline import ArraySource
-
         source = ArraySource(source_records, name=f"jpeg{args.record_side}x{len(source_records)}")
         mean_kb = np.mean([len(r["image"]) for r in source_records]) / 1024
         log(f"{len(source)} JPEG records ({mean_kb:.1f} KB mean) in {time.time() - t:.1f} s")

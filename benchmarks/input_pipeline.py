@@ -20,9 +20,15 @@ import os
 import statistics
 import time
 
+import cv2
 import numpy as np
 
 from benchmarks.common import parse_int_list, rate, report, usable_cores
+from hpe_jax.data.crops import CropSpec
+from hpe_jax.data.datasets import open_source
+from hpe_jax.data.features import make_example
+from hpe_jax.data.images import encode_png
+from hpe_jax.data.pipeline import ArraySource, Loader, SubsetSource
 
 COLUMNS = ("source", "backend", "size", "batch", "threads", "images_per_s", "images_per_s_per_core", "repeats",
            "load_1min")
@@ -31,12 +37,6 @@ BACKENDS = ("threads", "grain", "grain-processes")
 
 def memory_source(n: int, side: int = 96):
     """``n`` smooth random 96-px PNG examples (as compressible as the synthetic renderings)."""
-    import cv2
-
-    from hpe_jax.data.features import make_example
-    from hpe_jax.data.images import encode_png
-    from hpe_jax.data.pipeline import ArraySource
-
     rng = np.random.default_rng(0)
     images = [cv2.resize(rng.integers(0, 256, (12, 12, 3), np.uint8), (side, side), interpolation=cv2.INTER_CUBIC)
               for _ in range(n)]
@@ -50,9 +50,6 @@ def memory_source(n: int, side: int = 96):
 def open_bench_source(kind: str, data_dir, n: int):
     if kind == "memory":
         return memory_source(n)
-    from hpe_jax.data.datasets import open_source
-    from hpe_jax.data.pipeline import SubsetSource
-
     return SubsetSource(open_source("synthetic_heads/clean:train", data_dir), n)
 
 
@@ -64,9 +61,6 @@ def loader_kwargs(backend: str, threads: int) -> dict:
 
 def loader_seconds(source, size: int, batch: int, threads: int, batches: int, backend: str = "threads") -> float:
     """Seconds for ``batches`` batches after the first (workers up, first batch out)."""
-    from hpe_jax.data.crops import CropSpec
-    from hpe_jax.data.pipeline import Loader
-
     loader = Loader(source, batch, CropSpec(image_size=size), train=True, seed=0, **loader_kwargs(backend, threads))
     it = loader.epoch(0)
     next(it)
@@ -120,8 +114,6 @@ def main(argv=None) -> int:
     bad = [b for b in args.backends if b not in BACKENDS]
     if bad:
         raise SystemExit(f"error: --backends {','.join(bad)}: not one of {', '.join(BACKENDS)}")
-    import cv2
-
     cv2.setNumThreads(1)  # the Loader's threads are the parallelism; OpenCV's own pool would oversubscribe
     source = open_bench_source(args.source, args.data_dir, (args.batches + 1) * args.batch)
     rows = interleaved_rows(source, args.sizes, args.threads, args.backends, args.batch, args.batches, args.repeats)

@@ -12,16 +12,18 @@ from __future__ import annotations
 import argparse
 import time
 
+import cv2
 import numpy as np
 
 from benchmarks.common import parse_int_list, rate, report
+from hpe_jax.occlusion.default_library import default_library
+from hpe_jax.occlusion.library import load_library
+from hpe_jax.occlusion.superimpose import occlude_example
 
 COLUMNS = ("size", "n", "library_size", "images_per_s", "ms_per_image", "mean_occluded_fraction")
 
 
 def occlusion_row(library, size: int, n: int) -> dict:
-    from hpe_jax.occlusion.superimpose import occlude_example
-
     rng = np.random.default_rng(0)
     image = rng.integers(0, 256, (size, size, 3), np.uint8)
     box = (0.25 * size, 0.25 * size, 0.75 * size, 0.75 * size)
@@ -45,11 +47,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    import cv2
-
-    from hpe_jax.occlusion.library import load_library
-    from hpe_jax.occlusion.default_library import default_library
-
     args = build_parser().parse_args(argv)
     cv2.setNumThreads(1)  # per core
     library = load_library(args.library) if args.library else default_library()

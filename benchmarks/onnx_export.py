@@ -20,9 +20,19 @@ import tempfile
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
+from flax import nnx
 
 from benchmarks.common import block, rate, report, usable_cores
+from hpe_jax import export_onnx
+from hpe_jax.checkpoint import export_model, model_record
+from hpe_jax.data.crops import CropSpec, eval_crop
+from hpe_jax.data.images import read_image
+from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
+from hpe_jax.inference import ExportRunner
+from hpe_jax.model import create_model
+from hpe_jax.paths import shared_dir
 
 COLUMNS = ("depth", "size", "crops", "max_angle_diff_deg", "max_logit_diff", "max_latent_diff", "batch",
            "jax_images_per_s", "onnxruntime_images_per_s", "ratio_ort_jax", "onnx_mb", "convert_s")
@@ -33,8 +43,6 @@ def random_weights(tree, rng: np.random.Generator):
     25 s on 2 cores): He-normal kernels; BatchNorm scale / bias / running statistics away from the identity
     (so the converted BatchNorm is exercised); the last BatchNorms of each residual branch at 0.1-0.3 so
     activations do not grow block after block."""
-    import jax
-
     def draw(keys, x):
         names = [str(getattr(k, "key", k)) for k in keys]
         name, shape = names[-1], x.shape
@@ -53,11 +61,6 @@ def random_weights(tree, rng: np.random.Generator):
 def random_export(path, depth: int, size: int, seed: int = 0, angle_mode: str = "centre", head_gain: float = 6.0):
     """A model export with :func:`random_weights` (heads x ``head_gain``: logits std ~3, peaks like a
     trained model's rather than a flat softmax)."""
-    from flax import nnx
-
-    from hpe_jax.checkpoint import export_model, model_record
-    from hpe_jax.model import create_model
-
     _, params, stats = nnx.split(nnx.eval_shape(lambda: create_model(depth)), nnx.Param, nnx.BatchStat)
     rng = np.random.default_rng(seed)
     params, stats = random_weights(params.to_pure_dict(), rng), random_weights(stats.to_pure_dict(), rng)
@@ -70,10 +73,6 @@ def random_export(path, depth: int, size: int, seed: int = 0, angle_mode: str = 
 def sample_crops(folder, size: int, n: int) -> np.ndarray:
     """Evaluation crops (Hopenet's box, k = 0.2, around the landmark box) of the first ``n`` sample images
     (cycled when the folder has fewer)."""
-    from hpe_jax.data.crops import CropSpec, eval_crop
-    from hpe_jax.data.images import read_image
-    from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
-
     mats = sorted(Path(folder).glob("*.mat"))
     picked = [mats[i % len(mats)] for i in range(n)]
     return np.stack([eval_crop(read_image(m.with_suffix(".jpg")), landmark_box(read_pose_mat(m)["landmarks"]),
@@ -81,10 +80,7 @@ def sample_crops(folder, size: int, n: int) -> np.ndarray:
 
 
 def pair_row(depth: int, size: int, crops: np.ndarray, batch: int, windows: int, workdir: Path) -> dict:
-    import onnxruntime as ort
-
-    from hpe_jax import export_onnx
-    from hpe_jax.inference import ExportRunner
+    import onnxruntime as ort  # optional (the peers extra): only this function needs it
 
     export = random_export(workdir / f"r{depth}_{size}" / "model", depth, size, seed=depth)
     t = time.perf_counter()
@@ -132,8 +128,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from hpe_jax.paths import shared_dir
-
     args = build_parser().parse_args(argv)
     folder = Path(args.dataset_dir) if args.dataset_dir else (shared_dir() or Path("/nonexistent")) / "data" / "aflw2000_sample"
     real = folder.is_dir()

@@ -12,6 +12,7 @@ the data dir on first use (~17 s).
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import time
 import traceback
@@ -44,8 +45,6 @@ def suite(data_dir: str | None, quick: bool) -> list[tuple[str, list[str]]]:
 
 
 def run_one(name: str, argv: list[str], out_dir: Path) -> dict:
-    import importlib
-
     mod = importlib.import_module(f"benchmarks.{name}")
     path = out_dir / f"{name}.json"
     t = time.perf_counter()

@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import report
+from benchmarks.train_step import jax_runner
+from hpe_jax.teacher import TeacherStore
 
 COLUMNS = ("count", "dim", "batch", "lookup_ms", "step_ms", "lookup_over_step")
 
 
 def mmap_store(directory: Path, count: int, dim: int):
-    from hpe_jax.teacher import TeacherStore
-
     np.save(directory / "latents.npy", np.random.default_rng(0).normal(size=(count, dim)).astype(np.float32))
     ids = [f"train/{i:06d}" for i in range(count)]
     manifest = {"count": count, "dim": dim, "dataset": {"name": "benchmark"}}
@@ -42,8 +42,6 @@ def lookup_ms(store, ids: list[str], batch: int, lookups: int) -> float:
 
 
 def step_ms(depth: int, size: int, batch: int, steps: int = 3) -> float:
-    from benchmarks.train_step import jax_runner
-
     run, _ = jax_runner(depth, size, batch, "auto", "float32")
     run(1)
     t = time.perf_counter()

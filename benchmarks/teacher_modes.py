@@ -14,19 +14,18 @@ import argparse
 import tempfile
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from benchmarks.common import block, rate, report, time_windows
+from hpe_jax import checkpoint as ckpt_lib
+from hpe_jax.configs import get_config
+from hpe_jax.train import Trainer, model_meta
 
 COLUMNS = ("mode", "depth", "size", "batch", "images_per_s", "ms_per_step", "over_pose_only")
 
 
 def _export(cfg, directory: Path) -> Path:
-    import jax
-
-    from hpe_jax import checkpoint as ckpt_lib
-    from hpe_jax.train import Trainer, model_meta
-
     tr = Trainer(cfg.replace(beta=0.0))
     st = tr.init_state()
     return ckpt_lib.export_model(directory / "teacher", jax.device_get(st.params), jax.device_get(st.batch_stats),
@@ -34,8 +33,6 @@ def _export(cfg, directory: Path) -> Path:
 
 
 def mode_row(mode: str, cfg, export: Path, steps: int, windows: int) -> dict:
-    from hpe_jax.train import Trainer
-
     beta = 0.0 if mode == "pose_only" else 0.999
     c = cfg.replace(beta=beta, teacher_mode="online" if mode == "online" else "store", init_checkpoint=str(export))
     tr = Trainer(c)
@@ -66,8 +63,6 @@ def main(argv=None) -> int:
     p.add_argument("--windows", type=int, default=2)
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
-    from hpe_jax.configs import get_config
-
     cfg = get_config("default", lr_schedule="constant", depth=args.depth, image_size=args.size, batch_size=args.batch)
     with tempfile.TemporaryDirectory() as d:
         export = _export(cfg, Path(d))

@@ -16,7 +16,7 @@ still taken in turn with the other's: in one process, glibc's dynamic mmap thres
 PyTorch's frees of large buffers, moves JAX's later allocations onto the heap and changes both
 figures by about 10% (``docs/performance.md``). ``--isolation none`` runs both in one process.
 
-``--stem frozen`` (the default: Hopenet's and the paper's groups, and the setting the README's
+``--stem frozen`` (the default: Hopenet's and the paper's groups, and the setting the
 PyTorch yardstick was measured with) gives the stem lr 0 on both sides, so neither computes any
 gradient below ``layer1``; ``--stem trained`` trains it on both (the ``default`` preset's cells).
 
@@ -35,6 +35,11 @@ import traceback
 import numpy as np
 
 from benchmarks.common import block, parse_int_list, parse_str_list, rate, report, usable_cores
+from hpe_jax.configs import get_config
+
+# jax, torch and the hpe_jax modules that import jax stay inside the functions that need them: each
+# runner's spawned process (RunnerProcess) re-imports this module, and the PyTorch one must not load jax
+# nor the JAX one torch.
 
 COLUMNS = ("backend", "depth", "size", "batch", "dtype", "conv_path", "stem", "isolation", "images_per_s", "ms_per_step",
            "compile_s", "ratio_jax_torch")
@@ -73,7 +78,6 @@ def jax_runner(depth: int, size: int, batch: int, conv_path: str, dtype: str, *,
     """``(run(n_steps), row)``: compiled JAX train step on a device batch; ``row`` has its settings."""
     import jax
 
-    from hpe_jax.configs import get_config
     from hpe_jax.model import resolve_conv_path
     from hpe_jax.train import Trainer
 
@@ -118,7 +122,6 @@ def torch_runner(depth: int, size: int, batch: int, dtype: str, *, channels_last
     import torch
 
     from hpe_jax.bins import bin_centres
-    from hpe_jax.configs import get_config
     from hpe_jax.data.pipeline import IMAGENET_MEAN, IMAGENET_STD
 
     cfg = get_config("default")
