@@ -31,13 +31,13 @@ import tensorflow_datasets as tfds
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.features import make_example, tfds_features
 from hpe_jax.data.images import ImageTooLargeError, decode_image_noting_corruption, encode_jpeg
+from hpe_jax.data.occluder_source import OCCLUDER_LIBRARY_ENV
 from hpe_jax.fsutil import atomic_directory
 from hpe_jax.occlusion import superimpose
 from hpe_jax.occlusion.default_library import default_library
 from hpe_jax.occlusion.library import load_library
 
 OCCLUDED_JPEG_QUALITY = 95
-OCCLUDER_LIBRARY_ENV = "HPE_OCCLUDER_LIBRARY"
 NUM_SPOON_LEVELS = 6
 
 

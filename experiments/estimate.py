@@ -15,6 +15,7 @@ import jax
 from experiments.stages import pretrained_dir
 from experiments.sweep import PlannedCell, Sweep
 from hpe_jax.configs import Config
+from hpe_jax.data import occluder_source
 from hpe_jax.data.datasets import builder_module
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.lsr import pretrain_config
@@ -90,6 +91,42 @@ def throughput(backend: str, depth: int, image_size: int) -> tuple[float, str]:
     return rate * (side / image_size) ** 2, source
 
 
+# Where a missing weights file comes from, by the name the paper's pipeline gives it.
+WEIGHT_SOURCES = {
+    "imagenet": "torchvision's resnet50-0676ba61.pth (https://download.pytorch.org/models/resnet50-0676ba61.pth), "
+                "then `python -m hpe_jax.pretrained import resnet50-0676ba61.pth --out DIR`",
+    "hopenet": "hopenet_robust_alpha1.pkl (the official OcclusionHPE models/models links, or Hopenet's release), "
+               "then `python -m hpe_jax.pretrained import hopenet_robust_alpha1.pkl --out DIR`",
+}
+
+
+def augmentation(cfg: Config) -> str:
+    return (f"crop {cfg.crop_geometry}, train_k {tuple(cfg.train_k)}, shift {cfg.shift:.3g}, flip {cfg.flip_prob}, "
+            f"blur {cfg.blur_prob}, {cfg.image_size} px")
+
+
+def _weights(path: str | None, kind: str) -> str:
+    if not path:
+        return "random"
+    if Path(path).exists():
+        return str(path)
+    return f"{path} (MISSING: {WEIGHT_SOURCES[kind]})"
+
+
+def starting_weights(cfg: Config) -> str:
+    """What the stages start from, and how their angles are decoded."""
+    decoding = cfg.angle_mode or "as recorded by the export it starts from (a Hopenet import: left edges), else bin centres"
+    if cfg.teacher_checkpoint:
+        start = f"teacher {_weights(cfg.teacher_checkpoint, 'hopenet')}; students from the teacher"
+    elif cfg.init_checkpoint:
+        start = f"{_weights(cfg.init_checkpoint, 'imagenet')} ({cfg.init_parts})"
+    elif cfg.pretrain_epochs is not None:
+        start = "the shared pretrained model (trained here from random weights)"
+    else:
+        start = "random"
+    return f"{start}; angle decoding: {decoding}"
+
+
 def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCell], root: Path) -> str:
     sizes = dataset_sizes([*base.train_sets, base.clean_train_set, *base.eval_sets], base)
     backend = "cpu" if jax.default_backend() == "cpu" else "gpu"
@@ -104,8 +141,12 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
     for s, n in sizes.items():
         ref = DatasetRef.parse(s)
         published = n is not None and n == PUBLISHED_SIZES.get((ref.builder, ref.split))
-        lines.append(f"    {s}: {n if n is not None else 'not available (manual download)'} examples"
-                     + (" (published size, not built yet)" if published else ""))
+        where = f"; manual download into $HPE_MANUAL_DIR/{ref.builder}/" if n is None or published else ""
+        lines.append(f"    {s}: {n if n is not None else 'not available'} examples"
+                     + (" (published size, not built yet)" if published else "") + where
+                     + f"; occluders: {occluder_source.describe(s, base.occluder_library)}")
+    lines += [f"  augmentation (every cell alike): {augmentation(base)}",
+              f"  starting weights: {starting_weights(base)}"]
     stages = []  # (training images, evaluated images) per stage; the seconds follow from a rate
     if base.pretrain_epochs is not None and not base.teacher_checkpoint:
         pcfg = pretrain_config(base)
@@ -138,7 +179,7 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
                      f"{epochs} epochs, {images:,} training images (~{seconds(images, n_eval, rate):.0f} s on {backend})")
     lines.append(f"  eval sets: {', '.join(base.eval_sets)}")
     if not n_train:
-        lines.append("  estimated time: unknown until the training set is built (see the README's GPU-hour estimate)")
+        lines.append("  estimated time: unknown until the training set is built (the README gives the paper preset's GPU hours)")
         return "\n".join(lines)
     total = {k: sum(seconds(i, e, r) for i, e in stages) for k, r in rates.items()}
     lines.append(f"  estimated time: ~{total[backend] / 60:.1f} min on {backend} (rough: {rate:.1f} img/s, "

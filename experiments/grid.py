@@ -47,7 +47,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from experiments.estimate import describe_plan
+from experiments.estimate import describe_plan, WEIGHT_SOURCES
 from experiments.stages import _done, _prepare_dir, _read_json, _summary, pretrained_dir, run_stage, stage_key
 from experiments.sweep import KEEP_CHECKPOINTS, PRETRAINED, STAGES, TEACHER, PlannedCell, Sweep, seed_dir, sweep_root
 
@@ -58,6 +58,7 @@ from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax import lsr as lsr_lib
 from hpe_jax.configs import PRESETS, Config, parse_overrides, require_init
 from hpe_jax.data.datasets import open_source, show_build_progress
+from hpe_jax.data.occluder_source import apply_occluder_library
 from hpe_jax.data.errors import DataError
 from hpe_jax.evaluate import check_export
 from hpe_jax.fsutil import check_writable_dir, write_json_atomic
@@ -96,8 +97,11 @@ def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
     cfg = PRESETS[preset].replace(**sweep.base_overrides.get(preset, {}))  # validated with the overrides
     if sweep.eval_sets is not None:
         cfg = cfg.replace(eval_sets=sweep.eval_sets(cfg))
-    cfg = require_init(cfg.replace(**overrides).validate(), needs_teacher=sweep.uses_teacher)
-    for path in (cfg.init_checkpoint, cfg.teacher_checkpoint):
+    cfg = require_init(cfg.replace(**overrides).validate(), needs_teacher=sweep.uses_teacher).check_occluders()
+    for field, path, kind in (("init_checkpoint", cfg.init_checkpoint, "imagenet"),
+                              ("teacher_checkpoint", cfg.teacher_checkpoint, "hopenet")):
+        if path and not Path(path).exists():  # the dry-run says where the paper's weights come from
+            raise ValueError(f"{field}={path}: no such model export; it comes from {WEIGHT_SOURCES[kind]}")
         if path:
             check_export(path)  # a typo or a damaged export fails here, before any data is touched
     if cfg.teacher_checkpoint:
@@ -215,6 +219,7 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         out(describe_plan(sweep, preset, base, cells, root))
         return []
     check_writable_dir(root)
+    apply_occluder_library(base.occluder_library)  # every stage of this process builds with it
     if stages == "finish":
         return finish_sweep(sweep, base, root, peers, locking=jax.process_count() == 1, out=out)
     update_plan(sweep, preset, base, root, seeds, overrides)

@@ -16,6 +16,7 @@ import typing
 from typing import Any
 
 from hpe_jax.data.crops import CropSpec
+from hpe_jax.data.occluder_source import check_paper_occluders
 from hpe_jax.spec import BN_MODES, CONV_PATHS, DEPTHS, DTYPE_NAMES, EXPECTATION_MODES, MAX_IMAGE_SIZE, check_alpha, check_beta
 
 
@@ -96,6 +97,10 @@ class Config:
     teacher_checkpoint: str | None = doc(None, 'pretrained teacher model export; with it the sweeps train no teacher')
     teacher_store: str | None = doc(None, 'teacher-latent store dir (latent loss, store mode)')
     teacher_mode: str = doc("store", '"store" (precomputed latents) or "online" (frozen teacher in step)')
+    occluder_library: str | None = doc(None,
+        'where occluders pasted on real faces come from while this run builds its datasets: a library dir '
+        '(hpe-extract-occluders) or "synthetic" (the embedded default library); None: $HPE_OCCLUDER_LIBRARY, '
+        'else the synthetic library (refused by the paper preset)')
 
     # --- bookkeeping ----------------------------------------------------------------------------
     log_every_steps: int = doc(20, 'metrics.jsonl / progress-bar refresh interval')
@@ -106,6 +111,13 @@ class Config:
     tensorboard: bool = doc(False,
         'also write the logged scalars as TensorBoard events (<run>/tensorboard/; needs the tensorboard extra: '
         'tensorboardX)')
+
+    def check_occluders(self) -> "Config":
+        """What a run checks before it builds data (not part of :meth:`validate`, which describes a
+        config, not a run): the paper preset pastes occluders on real faces only from a named library."""
+        check_paper_occluders(self.preset, (*self.train_sets, self.clean_train_set, *self.eval_sets),
+                              self.occluder_library)
+        return self
 
     @property
     def latent_loss(self) -> str:

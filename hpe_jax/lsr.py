@@ -186,7 +186,7 @@ def run_cli(args) -> int:
     """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     show_build_progress(not args.no_progress)
     try:
-        cfg = get_config(args.preset, **parse_overrides(args.set))
+        cfg = get_config(args.preset, **parse_overrides(args.set)).check_occluders()
         check_writable_dir(args.workdir)
         out = run_two_stage(cfg, args.workdir, progress=not args.no_progress)
     except Preempted as e:

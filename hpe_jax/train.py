@@ -39,6 +39,7 @@ from hpe_jax.configs import Config, get_config, parse_overrides
 from hpe_jax.keys import result_key
 from hpe_jax.data.crops import eval_spec_for, train_spec_for
 from hpe_jax.data.datasets import open_source, show_build_progress
+from hpe_jax.data.occluder_source import occluder_library_env
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.pipeline import ConcatSource, Loader, host_shard, normalize_images
 from hpe_jax.evaluate import evaluate_batches, format_row
@@ -536,7 +537,8 @@ def train_checkpoints(cfg: Config, workdir: Path) -> ckpt_lib.TrainCheckpoints:
 
 def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
     """The training loader of ``cfg`` (several train sets are concatenated)."""
-    sources = [open_source(s, cfg.data_dir, max_examples=cfg.max_train_examples) for s in cfg.train_sets]
+    with occluder_library_env(cfg.occluder_library):  # what a first build pastes
+        sources = [open_source(s, cfg.data_dir, max_examples=cfg.max_train_examples) for s in cfg.train_sets]
     source = sources[0] if len(sources) == 1 else ConcatSource(sources)
     # The crops come from the config alone, never from the latent loss: every cell of a sweep, whatever
     # its beta or teacher mode, sees the same images under the same crops (tests/test_train.py checks it).
@@ -552,11 +554,12 @@ def eval_batch_size(cfg: Config) -> int:
 
 def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, Loader]:
     bs = batch_size or eval_batch_size(cfg)
-    return {
-        spec: Loader(open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples), bs, cfg.crop_spec(),
-                     train=False, num_threads=cfg.num_threads, shard=host_shard())
-        for spec in cfg.eval_sets
-    }
+    with occluder_library_env(cfg.occluder_library):
+        return {
+            spec: Loader(open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples), bs, cfg.crop_spec(),
+                         train=False, num_threads=cfg.num_threads, shard=host_shard())
+            for spec in cfg.eval_sets
+        }
 
 
 def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
@@ -614,7 +617,7 @@ def run_cli(args) -> int:
     """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     show_build_progress(not args.no_progress)
     try:
-        cfg = get_config(args.preset, **parse_overrides(args.set))
+        cfg = get_config(args.preset, **parse_overrides(args.set)).check_occluders()
         check_writable_dir(args.workdir)
         enable_compilation_cache()
         res = run(cfg, args.workdir, progress=not args.no_progress)

@@ -108,8 +108,14 @@ def test_paper_sweeps_without_weights_fail_at_validation(sweep, field, tmp_path)
 def test_frozen_stem_without_init_fails_and_a_missing_export_is_named(tmp_path):
     with pytest.raises(ValueError, match="lr_mult_stem=0 freezes the stem"):
         get_config("smoke", lr_mult_stem=0.0)
+    with pytest.raises(ValueError, match=r"teacher_checkpoint=.*nope: no such model export; it comes from "
+                                         r"hopenet_robust_alpha1.pkl"):
+        plan(beta_sweep.SWEEP, "paper", tmp_path, overrides={"teacher_checkpoint": str(tmp_path / "nope"),
+                                                             "occluder_library": "synthetic"})
+    (tmp_path / "damaged").mkdir()
     with pytest.raises(FileNotFoundError, match="not a model export"):
-        plan(beta_sweep.SWEEP, "paper", tmp_path, overrides={"teacher_checkpoint": str(tmp_path / "nope")})
+        plan(beta_sweep.SWEEP, "paper", tmp_path, overrides={"teacher_checkpoint": str(tmp_path / "damaged"),
+                                                             "occluder_library": "synthetic"})
 
 
 def test_dry_run_reports_the_misconfiguration(tmp_path):
@@ -142,9 +148,11 @@ def test_the_dry_run_refuses_a_teacher_of_another_depth_and_size(tmp_path):
     small = ckpt_lib.export_model(tmp_path / "r18_32", jax.device_get(st.params), jax.device_get(st.batch_stats),
                                   model_meta(cfg, tr.model(st)))
     env = {**os.environ, "HPE_DATA_DIR": str(tmp_path / "tfds"), "HPE_WORKDIR": str(tmp_path / "work")}
-    r = _run(["-m", "experiments.beta_sweep", "--preset", "paper", "--dry-run", "--set", f"teacher_checkpoint={small}"], env)
+    r = _run(["-m", "experiments.beta_sweep", "--preset", "paper", "--dry-run", "--set", f"teacher_checkpoint={small}",
+              "occluder_library=synthetic"], env)
     err = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(err) == 1, r.stderr[-2000:]
     assert "depth 18 but the config has depth=50" in err[0] and "image_size 32 but the config has image_size=224" in err[0]
-    r = _run(["-m", "experiments.alpha_sweep", "--preset", "paper", "--dry-run", "--set", f"init_checkpoint={small}"], env)
+    r = _run(["-m", "experiments.alpha_sweep", "--preset", "paper", "--dry-run", "--set", f"init_checkpoint={small}",
+              "occluder_library=synthetic"], env)
     assert r.returncode == 2 and "init_checkpoint" in r.stderr and "depth 18 but the config has depth=50" in r.stderr

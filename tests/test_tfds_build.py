@@ -2,7 +2,7 @@
 TensorFlow, and the pipeline reads what it wrote.
 
 The ``tfds`` launcher itself needs TensorFlow (its ``convert_format`` command uses ``tf.train.Example`` at
-import), so the README runs the same ``build`` command through ``python -c`` (``TFDS_BUILD`` below).
+import), so docs/datasets.md runs the same ``build`` command through ``python -c`` (``TFDS_BUILD`` below).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 DUMMY = REPO / "data_builders" / "aflw2000_3d" / "dummy_data"
-# Verbatim in the README (checked below).
+# Verbatim in docs/datasets.md (checked below).
 TFDS_BUILD = ("import sys, simple_parsing; from tensorflow_datasets.scripts.cli import build; "
               "simple_parsing.parse(build.Args, args=sys.argv[1:]).execute()")
 
@@ -46,8 +46,8 @@ def test_tfds_build_command_builds_our_builder_and_the_pipeline_reads_it(tmp_pat
     assert {"image", "yaw", "pitch", "roll"} <= set(src[0])
 
 
-def test_readme_shows_the_build_command():
-    readme = (REPO / "README.md").read_text()
+def test_the_datasets_guide_shows_the_build_command():
+    readme = (REPO / "docs" / "datasets.md").read_text()
     assert TFDS_BUILD in readme
     assert "data_builders/aflw2000_3d --config clean --manual_dir" in readme
     assert "--imports data_builders.aflw2000_3d.aflw2000_3d_dataset_builder" in readme

@@ -18,6 +18,7 @@ from pathlib import Path
 import tensorflow_datasets as tfds
 
 from hpe_jax.data.errors import DataError
+from hpe_jax.data.occluder_source import library_identity, pastes_on_real_faces
 from hpe_jax.fsutil import remove_matching
 from hpe_jax.locks import locked
 from hpe_jax.data.pipeline import Source, SubsetSource
@@ -115,9 +116,16 @@ def _describe_source(fp: dict) -> str:
     return f"{fp['files']} files, {fp['bytes'] / 1e6:.1f} MB"
 
 
-def source_changed(builder, manual_dir) -> str | None:
-    """Why a prepared real dataset no longer matches its manual directory, or None when it does (or when
-    nothing can be compared: no record, e.g. a ``tfds build`` from the command line, or no manual dir)."""
+def build_record(manual_dir, pasted: bool) -> dict:
+    """What a real dataset is built from: its manual directory and, where occluders are pasted at build
+    time, the occluder library (:func:`hpe_jax.data.occluder_source.library_identity`)."""
+    return {**source_fingerprint(manual_dir), **(library_identity() if pasted else {})}
+
+
+def source_changed(builder, manual_dir, pasted: bool = False) -> str | None:
+    """Why a prepared real dataset no longer matches its manual directory (or, ``pasted``, its occluder
+    library), or None when it does (or when nothing can be compared: no record, e.g. a ``tfds build``
+    from the command line, or no manual dir)."""
     record = Path(builder.data_dir) / SOURCE_RECORD
     if manual_dir is None or not record.is_file():
         return None
@@ -125,7 +133,10 @@ def source_changed(builder, manual_dir) -> str | None:
         built = json.loads(record.read_text())
     except (OSError, ValueError):
         return f"{record} is damaged"
-    now = source_fingerprint(manual_dir)
+    now = build_record(manual_dir, pasted)
+    if pasted and "occluder_library" in built and built["occluder_library"] != now["occluder_library"]:
+        return (f"its occluders were pasted from {built['occluder_library']}; this run pastes from "
+                f"{now['occluder_library']}")
     if built.get("sha256") == now["sha256"]:
         return None
     return (f"its manual directory changed since it was built ({_describe_source(built)} in "
@@ -148,7 +159,8 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
     if real:
         manual_dir = Path(manual_dir) if manual_dir else manual_dir_for(ref.builder)
     prepared = builder.is_prepared() if hasattr(builder, "is_prepared") else Path(builder.data_dir).joinpath("dataset_info.json").exists()
-    stale = source_changed(builder, manual_dir) if prepared and real else None
+    pasted = pastes_on_real_faces(ref)
+    stale = source_changed(builder, manual_dir, pasted) if prepared and real else None
     if prepared and stale is None:
         return builder
     if not build:
@@ -167,14 +179,14 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
     # One build per dataset at a time: a second job waits, then reuses what the first one built.
     with locked(Path(data_dir) / f".{ref.builder}-{ref.config}.build.lock", f"the build of {ref.tfds_name}"):
         builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
-        stale = source_changed(builder, manual_dir) if real and builder.is_prepared() else None
+        stale = source_changed(builder, manual_dir, pasted) if real and builder.is_prepared() else None
         if stale is not None:  # a derived copy of a source that is gone: rebuilt from the new one
             say(f"rebuilding {ref.tfds_name}: {stale}")
             shutil.rmtree(builder.data_dir)
             builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
         if not builder.is_prepared():
             remove_matching(Path(builder.data_dir).parent, "incomplete.*")  # left by killed builds
-            fingerprint = source_fingerprint(manual_dir) if real else None
+            fingerprint = build_record(manual_dir, pasted) if real else None
             builder.download_and_prepare(download_config=cfg)
             if fingerprint is not None:
                 (Path(builder.data_dir) / SOURCE_RECORD).write_text(json.dumps(fingerprint, indent=1))

@@ -18,7 +18,7 @@ False) so every batch has one shape and nothing recompiles.
 Scheduling: ``backend="threads"`` (the default, a thread pool; OpenCV releases the GIL) or
 ``backend="grain"`` (``grain.MapDataset`` of the epoch's batches -> ``map`` (decode, crop, collate) ->
 ``to_iter_dataset(ReadOptions)``, optionally worker processes with ``mp_prefetch(MultiprocessingOptions)``;
-not the default: slower with 2 threads here, see the README). Both read the same per-epoch plan of indices
+not the default: slower with 2 threads here, see docs/performance.md). Both read the same per-epoch plan of indices
 (:func:`epoch_plan`) with the same per-example random numbers (:func:`example_rng`), so they yield
 identical batches; the backend is a speed choice only. With ``shard=host_shard()`` (the training
 loop's loaders) each host under ``jax.distributed`` reads only its own rows of every global batch
@@ -344,7 +344,7 @@ class Loader:
     def _grain_epoch(self, plan: np.ndarray, epoch: int, workers: int) -> Iterator[dict]:
         # The plan's order, not MapDataset.shuffle's: the two backends then give identical batches. One
         # grain element is one batch (a row of the plan): a per-example map followed by MapDataset.batch
-        # measured 2x slower here on 2 cores (benchmarks/input_pipeline.py; the README's figures).
+        # measured 2x slower here on 2 cores (benchmarks/input_pipeline.py).
         ds = grain.MapDataset.source(plan).map(functools.partial(self._batch, epoch=epoch))
         if self.num_processes:
             read = grain.ReadOptions(num_threads=1, prefetch_buffer_size=self.prefetch)

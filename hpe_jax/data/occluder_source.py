@@ -1,0 +1,105 @@
+"""Where a dataset's pasted occluders come from, said out loud.
+
+Occluded configs of the real builders paste occluders from ``$HPE_OCCLUDER_LIBRARY`` (a library cut
+from RGB-D recordings by ``hpe-extract-occluders``), else the synthetic default library. The official
+pre-cropped sets (``official_*``) and the synthetic world's own sets paste nothing here. A config's
+``occluder_library`` field (a library dir, or ``"synthetic"``) is what a run sets the variable to while
+it builds its datasets, so that the ``paper`` preset never pastes synthetic occluders on real faces
+unless asked to (:func:`check_paper_occluders`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+
+from hpe_jax.data.refs import DatasetRef
+
+OCCLUDER_LIBRARY_ENV = "HPE_OCCLUDER_LIBRARY"
+SYNTHETIC = "synthetic"  # the embedded default library, by choice
+SYNTHETIC_BUILDERS = ("synthetic_heads",)  # their occluders are part of the synthetic world
+
+
+def pastes_on_real_faces(spec: str | DatasetRef) -> bool:
+    """Whether ``spec`` (``builder/config:split``) is a real dataset whose images get occluders pasted
+    at build time (not an official pre-occluded folder, not the synthetic world)."""
+    ref = spec if isinstance(spec, DatasetRef) else DatasetRef.parse(spec)
+    config = ref.config or ""
+    return (ref.builder not in SYNTHETIC_BUILDERS and not config.startswith("official")
+            and ("occluded" in config or "spoon_level" in config))
+
+
+def library_choice(occluder_library: str | None) -> str | None:
+    """The library a run pastes from: its config's ``occluder_library``, else ``$HPE_OCCLUDER_LIBRARY``,
+    else None (the synthetic default, unasked)."""
+    return occluder_library or os.environ.get(OCCLUDER_LIBRARY_ENV) or None
+
+
+def describe(spec: str, occluder_library: str | None) -> str:
+    """The occluder source of ``spec`` in words, for a plan."""
+    ref = DatasetRef.parse(spec)
+    if ref.builder in SYNTHETIC_BUILDERS:
+        return "the synthetic world's own occluders" if "occluded" in (ref.config or "") or "spoon" in (ref.config or "") else "no occluders"
+    if (ref.config or "").startswith("official"):
+        return "the official release's images as they are"
+    if not pastes_on_real_faces(spec):
+        return "no occluders"
+    choice = library_choice(occluder_library)
+    if choice in (None, SYNTHETIC):
+        return "the synthetic default library" + ("" if choice else " (unasked)")
+    return f"the occluder library {choice}"
+
+
+def check_paper_occluders(preset: str, sets, occluder_library: str | None) -> None:
+    """The ``paper`` preset pastes occluders on real faces only from a library the user named: a dir
+    (``occluder_library=DIR`` or ``$HPE_OCCLUDER_LIBRARY``) or ``occluder_library=synthetic``."""
+    choice = library_choice(occluder_library)
+    if choice not in (None, SYNTHETIC) and not Path(choice).is_dir():
+        raise ValueError(f"invalid config: occluder_library={choice}: no such directory (a library cut by "
+                         "hpe-extract-occluders, or 'synthetic')")
+    pasted = [s for s in sets if pastes_on_real_faces(s)]
+    if preset == "paper" and pasted and choice is None:
+        raise ValueError(
+            f"invalid config: the paper preset pastes occluders on real faces ({', '.join(pasted)}) but no occluder "
+            "library is named: set occluder_library=DIR (cut from real RGB-D recordings by hpe-extract-occluders), or "
+            "occluder_library=synthetic to paste the synthetic default library, or use the official occluded sets "
+            "(e.g. aflw2000_3d/official_occluded:test)")
+
+
+def apply_occluder_library(occluder_library: str | None) -> None:
+    """Set ``$HPE_OCCLUDER_LIBRARY`` for the rest of this process as the config says (a sweep's process
+    builds every stage's datasets with it): a dir sets it, ``"synthetic"`` unsets it, None leaves it."""
+    if occluder_library == SYNTHETIC:
+        os.environ.pop(OCCLUDER_LIBRARY_ENV, None)
+    elif occluder_library is not None:
+        os.environ[OCCLUDER_LIBRARY_ENV] = str(Path(occluder_library).absolute())
+
+
+@contextlib.contextmanager
+def occluder_library_env(occluder_library: str | None):
+    """``$HPE_OCCLUDER_LIBRARY`` as the config says while datasets are built: a dir sets it,
+    ``"synthetic"`` unsets it, None leaves it alone."""
+    if occluder_library is None:
+        yield
+        return
+    old = os.environ.get(OCCLUDER_LIBRARY_ENV)
+    apply_occluder_library(occluder_library)
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(OCCLUDER_LIBRARY_ENV, None)
+        else:
+            os.environ[OCCLUDER_LIBRARY_ENV] = old
+
+
+def library_identity() -> dict:
+    """What the builds of this process paste from, for a built dataset's source record: a change rebuilds."""
+    choice = os.environ.get(OCCLUDER_LIBRARY_ENV)
+    if not choice:
+        return {"occluder_library": SYNTHETIC}
+    manifest = Path(choice) / "manifest.json"
+    stat = manifest.stat() if manifest.is_file() else None
+    return {"occluder_library": str(Path(choice).absolute()),
+            "occluder_manifest": [stat.st_size, int(stat.st_mtime)] if stat else None}

@@ -1,0 +1,102 @@
+"""Where pasted occluders come from: the paper preset names its library, a run builds with the library
+its config names, a built set records it (a change rebuilds), and the dry-run prints it."""
+
+from __future__ import annotations
+
+import json
+import os
+import types
+
+import pytest
+
+from hpe_jax.configs import get_config
+from hpe_jax.data import datasets, occluder_source
+from hpe_jax.data.occluder_source import OCCLUDER_LIBRARY_ENV
+
+PAPER_TEACHER = {"teacher_checkpoint": "workdir/hopenet"}  # validation does not open it
+
+
+@pytest.fixture(autouse=True)
+def no_library_env(monkeypatch):
+    monkeypatch.delenv(OCCLUDER_LIBRARY_ENV, raising=False)
+
+
+def test_the_paper_preset_refuses_to_paste_the_synthetic_library_on_real_faces_unasked():
+    with pytest.raises(ValueError, match=r"paper preset pastes occluders on real faces \(the300w_lp_occluded/"
+                                         r"occluded_recorded:train.*occluder_library=synthetic"):
+        get_config("paper", **PAPER_TEACHER).check_occluders()
+    assert get_config("paper", occluder_library="synthetic", **PAPER_TEACHER).check_occluders().occluder_library == "synthetic"
+    official = dict(train_sets=("the300w_lp_occluded/official_occluded:train",),
+                    eval_sets=("aflw2000_3d/official_occluded:test", "aflw2000_3d/official:test"))
+    get_config("paper", **official, **PAPER_TEACHER).check_occluders()  # the official folders paste nothing
+    get_config("default").check_occluders()  # the synthetic world's own occluders
+
+
+def test_a_named_library_must_exist_and_the_variable_counts_as_named(tmp_path, monkeypatch):
+    with pytest.raises(ValueError, match=f"occluder_library={tmp_path / 'none'}: no such directory"):
+        get_config("paper", occluder_library=str(tmp_path / "none"), **PAPER_TEACHER).check_occluders()
+    monkeypatch.setenv(OCCLUDER_LIBRARY_ENV, str(tmp_path))
+    get_config("paper", **PAPER_TEACHER).check_occluders()
+
+
+def test_which_sets_paste_and_what_the_plan_says(tmp_path):
+    assert occluder_source.pastes_on_real_faces("aflw2000_3d/spoon_level_3:test")
+    assert not occluder_source.pastes_on_real_faces("aflw2000_3d/official_spoon_level_3:test")
+    assert not occluder_source.pastes_on_real_faces("synthetic_heads/occluded:test")
+    assert not occluder_source.pastes_on_real_faces("aflw2000_3d/clean:test")
+    say = occluder_source.describe
+    assert say("aflw2000_3d/occluded:test", None) == "the synthetic default library (unasked)"
+    assert say("aflw2000_3d/occluded:test", "synthetic") == "the synthetic default library"
+    assert say("aflw2000_3d/occluded:test", str(tmp_path)) == f"the occluder library {tmp_path}"
+    assert say("aflw2000_3d/official_occluded:test", None) == "the official release's images as they are"
+    assert say("aflw2000_3d/clean:test", None) == "no occluders"
+
+
+def test_the_config_sets_the_variable_while_datasets_are_built_and_restores_it(tmp_path, monkeypatch):
+    monkeypatch.setenv(OCCLUDER_LIBRARY_ENV, "/theirs")
+    with occluder_source.occluder_library_env(str(tmp_path)):
+        assert os.environ[OCCLUDER_LIBRARY_ENV] == str(tmp_path)
+    with occluder_source.occluder_library_env("synthetic"):
+        assert OCCLUDER_LIBRARY_ENV not in os.environ
+    with occluder_source.occluder_library_env(None):
+        assert os.environ[OCCLUDER_LIBRARY_ENV] == "/theirs"
+    assert os.environ[OCCLUDER_LIBRARY_ENV] == "/theirs"
+
+
+def test_a_set_built_with_another_occluder_library_is_stale(tmp_path, monkeypatch):
+    manual, built, lib = tmp_path / "manual", tmp_path / "built", tmp_path / "lib"
+    for d in (manual, built, lib):
+        d.mkdir()
+    (manual / "a.jpg").write_bytes(b"x")
+    (lib / "manifest.json").write_text("{}")
+    record = datasets.build_record(manual, pasted=True)  # built with the synthetic library
+    (built / datasets.SOURCE_RECORD).write_text(json.dumps(record))
+    builder = types.SimpleNamespace(data_dir=str(built))
+    assert datasets.source_changed(builder, manual, pasted=True) is None
+    monkeypatch.setenv(OCCLUDER_LIBRARY_ENV, str(lib))
+    why = datasets.source_changed(builder, manual, pasted=True)
+    assert why == f"its occluders were pasted from synthetic; this run pastes from {lib}"
+    assert datasets.source_changed(builder, manual, pasted=False) is None  # a clean set pastes nothing
+
+
+def test_a_paper_sweep_without_a_library_fails_before_anything_is_built(tmp_path, capsys):
+    from experiments.beta_sweep import main
+
+    assert main(["--preset", "paper", "--workdir", str(tmp_path), "--dry-run", "--set",
+                 f"teacher_checkpoint={tmp_path / 'hopenet'}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: invalid config: the paper preset pastes occluders"), err
+
+
+def test_the_dry_run_prints_each_sets_occluders_the_augmentation_and_the_starting_weights(tmp_path):
+    from experiments import grid
+    from experiments.beta_sweep import SWEEP
+
+    lines = []
+    grid.run_sweep(SWEEP, "smoke", tmp_path, dry_run=True, out=lines.append)
+    plan = "\n".join(lines)
+    assert "synthetic_heads/clean_smoke:test" in plan or "clean" in plan
+    assert "; occluders: the synthetic world's own occluders" in plan and "; occluders: no occluders" in plan
+    assert "augmentation (every cell alike): crop " in plan and "flip " in plan
+    assert "starting weights: " in plan and "angle decoding: " in plan
+    assert not (tmp_path / "beta_sweep").exists()  # a plan builds and writes nothing
