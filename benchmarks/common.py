@@ -15,8 +15,8 @@ import resource
 import statistics
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 
 def cpu_model() -> str:
@@ -51,7 +51,7 @@ def machine_info() -> dict:
     import jax  # here, not at the top: the PyTorch side of train_step imports this module without jax
 
     info = {
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes"),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="minutes"),
         "load_start": round(LOAD_AT_START, 2),
         "load_end": round(os.getloadavg()[0], 2),
         "cpu": cpu_model(),
@@ -80,8 +80,9 @@ def block(tree):
     return jax.block_until_ready(tree)
 
 
-def time_windows(run_window: Callable[[], None], *, warmup: Callable[[], None] | None = None,
-                 windows: int = 3) -> list[float]:
+def time_windows(
+    run_window: Callable[[], None], *, warmup: Callable[[], None] | None = None, windows: int = 3
+) -> list[float]:
     """Seconds taken by each of ``windows`` calls of ``run_window`` after one ``warmup`` call.
 
     ``run_window`` must block on its own results (``block``) before returning, and only at its end:
@@ -100,8 +101,12 @@ def time_windows(run_window: Callable[[], None], *, warmup: Callable[[], None] |
 def rate(items_per_window: int, seconds: Sequence[float]) -> dict:
     """Median and best items/s over timed windows (the median is the figure; best shows the noise)."""
     per_s = [items_per_window / s for s in seconds]
-    return {"per_s": round(statistics.median(per_s), 2), "best_per_s": round(max(per_s), 2),
-            "windows": len(per_s), "items_per_window": items_per_window}
+    return {
+        "per_s": round(statistics.median(per_s), 2),
+        "best_per_s": round(max(per_s), 2),
+        "windows": len(per_s),
+        "items_per_window": items_per_window,
+    }
 
 
 def peak_rss_mib() -> float:
@@ -119,12 +124,15 @@ def format_table(rows: Sequence[dict], columns: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
-def report(name: str, rows: list[dict], columns: Sequence[str], json_path: str | None = None,
-           extra: dict | None = None) -> dict:
+def report(
+    name: str, rows: list[dict], columns: Sequence[str], json_path: str | None = None, extra: dict | None = None
+) -> dict:
     """Print the table and the JSON document (and write it to ``json_path``); returns the document."""
     doc = {"benchmark": name, "machine": machine_info(), "rows": rows, **(extra or {})}
-    print(f"\n== {name} ({doc['machine']['cpu']}, {doc['machine']['cores']} cores, "
-          f"jax {doc['machine']['jax_backend']}) ==")
+    print(
+        f"\n== {name} ({doc['machine']['cpu']}, {doc['machine']['cores']} cores, "
+        f"jax {doc['machine']['jax_backend']}) =="
+    )
     print(format_table(rows, columns))
     text = json.dumps(doc, sort_keys=True)
     print(text, flush=True)

@@ -26,8 +26,22 @@ from benchmarks.common import block, parse_str_list, report
 from benchmarks.train_step import parse_pairs
 from hpe_jax.model import CONV_FNS, create_model, hybrid_path
 
-COLUMNS = ("depth", "size", "batch", "in_hw", "k", "stride", "cin", "cout", "count", "lax_ms", "im2col_ms",
-           "patch_grad_ms", "best", "hybrid")
+COLUMNS = (
+    "depth",
+    "size",
+    "batch",
+    "in_hw",
+    "k",
+    "stride",
+    "cin",
+    "cout",
+    "count",
+    "lax_ms",
+    "im2col_ms",
+    "patch_grad_ms",
+    "best",
+    "hybrid",
+)
 
 
 def conv_layers(depth: int, size: int, batch: int) -> list[dict]:
@@ -100,13 +114,26 @@ def main(argv=None) -> int:
         ms = measure_layers(layers, args.paths, args.calls, args.repeats)
         for layer, per in zip(layers, ms):
             k, _, cin, cout = layer["w_shape"]
-            row = {"depth": depth, "size": size, "batch": args.batch, "in_hw": layer["x_shape"][1], "k": k,
-                   "stride": layer["stride"], "cin": cin, "cout": cout, "count": layer["count"],
-                   "best": min(per, key=per.get),
-                   "hybrid": hybrid_path(layer["w_shape"], layer["stride"], layer["x_shape"][1])}
+            row = {
+                "depth": depth,
+                "size": size,
+                "batch": args.batch,
+                "in_hw": layer["x_shape"][1],
+                "k": k,
+                "stride": layer["stride"],
+                "cin": cin,
+                "cout": cout,
+                "count": layer["count"],
+                "best": min(per, key=per.get),
+                "hybrid": hybrid_path(layer["w_shape"], layer["stride"], layer["x_shape"][1]),
+            }
             row.update({f"{path}_ms": v for path, v in per.items()})
-            print(f"  r{depth} {size}px {row['in_hw']}px k{k} s{row['stride']} {cin}->{cout} x{row['count']}: "
-                  + " ".join(f"{path} {v}" for path, v in per.items()) + f" -> {row['best']}", flush=True)
+            print(
+                f"  r{depth} {size}px {row['in_hw']}px k{k} s{row['stride']} {cin}->{cout} x{row['count']}: "
+                + " ".join(f"{path} {v}" for path, v in per.items())
+                + f" -> {row['best']}",
+                flush=True,
+            )
             rows.append(row)
     report("conv_layers", rows, COLUMNS, args.json)
     return 0

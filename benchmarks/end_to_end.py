@@ -23,18 +23,39 @@ from hpe_jax.data.pipeline import Loader
 from hpe_jax.model import resolve_conv_path
 from hpe_jax.train import Trainer
 
-COLUMNS = ("depth", "size", "batch", "dtype", "conv_path", "loader_threads", "e2e_images_per_s",
-           "model_images_per_s", "e2e_over_model", "peak_rss_mib")
+COLUMNS = (
+    "depth",
+    "size",
+    "batch",
+    "dtype",
+    "conv_path",
+    "loader_threads",
+    "e2e_images_per_s",
+    "model_images_per_s",
+    "e2e_over_model",
+    "peak_rss_mib",
+)
 
 
-def end_to_end_row(depth: int, size: int, batch: int, dtype: str, conv_path: str, steps: int, threads: int,
-                   dataset: str, data_dir) -> dict:
+def end_to_end_row(
+    depth: int, size: int, batch: int, dtype: str, conv_path: str, steps: int, threads: int, dataset: str, data_dir
+) -> dict:
     source = open_source(dataset, data_dir)
-    cfg = get_config("default", lr_schedule="constant", depth=depth, image_size=size, batch_size=batch, dtype=dtype, conv_path=conv_path,
-                     num_threads=threads)
+    cfg = get_config(
+        "default",
+        lr_schedule="constant",
+        depth=depth,
+        image_size=size,
+        batch_size=batch,
+        dtype=dtype,
+        conv_path=conv_path,
+        num_threads=threads,
+    )
     loader = Loader(source, batch, cfg.crop_spec(), train=True, seed=0, num_threads=threads)
     if loader.steps_per_epoch < steps + 1:
-        raise ValueError(f"{dataset} has {loader.steps_per_epoch} batches of {batch}; --steps {steps} needs {steps + 1}")
+        raise ValueError(
+            f"{dataset} has {loader.steps_per_epoch} batches of {batch}; --steps {steps} needs {steps + 1}"
+        )
     trainer = Trainer(cfg)
     state = trainer.init_state()
     batches = loader.epoch(0)
@@ -55,10 +76,21 @@ def end_to_end_row(depth: int, size: int, batch: int, dtype: str, conv_path: str
         state, m = trainer.train_step(state, dev_batch)
     block((state, m))
     model = rate(steps * batch, [time.perf_counter() - t])
-    return {"backend": "jax-cpu", "depth": depth, "size": size, "batch": batch, "dtype": dtype,
-            "conv_path": resolve_conv_path(conv_path), "loader_threads": threads or usable_cores(), "steps": steps,
-            "dataset": dataset, "e2e_images_per_s": e2e["per_s"], "model_images_per_s": model["per_s"],
-            "e2e_over_model": round(e2e["per_s"] / model["per_s"], 2), "peak_rss_mib": peak_rss_mib()}
+    return {
+        "backend": "jax-cpu",
+        "depth": depth,
+        "size": size,
+        "batch": batch,
+        "dtype": dtype,
+        "conv_path": resolve_conv_path(conv_path),
+        "loader_threads": threads or usable_cores(),
+        "steps": steps,
+        "dataset": dataset,
+        "e2e_images_per_s": e2e["per_s"],
+        "model_images_per_s": model["per_s"],
+        "e2e_over_model": round(e2e["per_s"] / model["per_s"], 2),
+        "peak_rss_mib": peak_rss_mib(),
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,8 +110,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    row = end_to_end_row(args.depth, args.size, args.batch, args.dtype, args.conv_path, args.steps, args.threads,
-                         args.dataset, args.data_dir)
+    row = end_to_end_row(
+        args.depth,
+        args.size,
+        args.batch,
+        args.dtype,
+        args.conv_path,
+        args.steps,
+        args.threads,
+        args.dataset,
+        args.data_dir,
+    )
     report("end_to_end", [row], COLUMNS, args.json)
     return 0
 

@@ -24,7 +24,15 @@ COLUMNS = ("depth", "size", "batch", "dtype", "conv_path", "predict_images_per_s
 
 
 def eval_row(depth: int, size: int, batch: int, dtype: str, conv_path: str, batches: int, source) -> dict:
-    cfg = get_config("default", lr_schedule="constant", depth=depth, image_size=size, batch_size=batch, dtype=dtype, conv_path=conv_path)
+    cfg = get_config(
+        "default",
+        lr_schedule="constant",
+        depth=depth,
+        image_size=size,
+        batch_size=batch,
+        dtype=dtype,
+        conv_path=conv_path,
+    )
     trainer = Trainer(cfg)
     state = trainer.init_state()
     images = jax.device_put(random_batch(batch, size)["image"], trainer.data_sharding)
@@ -37,9 +45,18 @@ def eval_row(depth: int, size: int, batch: int, dtype: str, conv_path: str, batc
     t = time.perf_counter()
     trainer.evaluate(state, loader)
     evaluate = rate(batches * batch, [time.perf_counter() - t])
-    return {"backend": f"jax-{jax.default_backend()}", "depth": depth, "size": size, "batch": batch, "dtype": dtype,
-            "conv_path": resolve_conv_path(conv_path), "batches": batches, "source": source.name,
-            "predict_images_per_s": predict["per_s"], "evaluate_images_per_s": evaluate["per_s"]}
+    return {
+        "backend": f"jax-{jax.default_backend()}",
+        "depth": depth,
+        "size": size,
+        "batch": batch,
+        "dtype": dtype,
+        "conv_path": resolve_conv_path(conv_path),
+        "batches": batches,
+        "source": source.name,
+        "predict_images_per_s": predict["per_s"],
+        "evaluate_images_per_s": evaluate["per_s"],
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,8 +76,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     source = open_bench_source(args.source, args.data_dir, args.batches * args.batch)
-    rows = [eval_row(d, s, args.batch, args.dtype, args.conv_path, args.batches, source)
-            for d in args.depths for s in args.sizes]
+    rows = [
+        eval_row(d, s, args.batch, args.dtype, args.conv_path, args.batches, source)
+        for d in args.depths
+        for s in args.sizes
+    ]
     report("evaluate", rows, COLUMNS, args.json)
     return 0
 

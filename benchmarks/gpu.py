@@ -104,6 +104,7 @@ class Results:
 def jpeg_records(n: int, side: int, threads: int, quality: int = 90) -> list[dict]:
     """``n`` JPEG-encoded ``side``-px examples with a face box in the middle (content: smooth colour
     fields plus noise, so files are photo-sized, ~20-40 KB at 256 px)."""
+
     def one(i: int) -> dict:
         rng = np.random.default_rng(i)
         base = cv2.resize(rng.integers(0, 256, (8, 8, 3), np.uint8), (side, side), interpolation=cv2.INTER_CUBIC)
@@ -113,8 +114,14 @@ def jpeg_records(n: int, side: int, threads: int, quality: int = 90) -> list[dic
             raise RuntimeError("JPEG encoding failed")
         s = float(side)
         yaw, pitch, roll = rng.uniform(-80, 80, 3)
-        return make_example(id=f"gpu{i:06d}", image=buf.tobytes(), yaw=float(yaw), pitch=float(pitch), roll=float(roll),
-                            face_box=(0.3 * s, 0.35 * s, 0.7 * s, 0.8 * s))
+        return make_example(
+            id=f"gpu{i:06d}",
+            image=buf.tobytes(),
+            yaw=float(yaw),
+            pitch=float(pitch),
+            roll=float(roll),
+            face_box=(0.3 * s, 0.35 * s, 0.7 * s, 0.8 * s),
+        )
 
     with futures.ThreadPoolExecutor(threads) as pool:
         return list(pool.map(one, range(n)))
@@ -146,8 +153,16 @@ def timed_steps(trainer, state, batches, steps: int, max_s: float):
 
 
 def make_trainer(args, batch: int):
-    cfg = get_config("default", lr_schedule="constant", depth=args.depth, image_size=args.size, batch_size=batch, dtype=args.dtype,
-                     conv_path="auto", num_threads=args.loader_threads)
+    cfg = get_config(
+        "default",
+        lr_schedule="constant",
+        depth=args.depth,
+        image_size=args.size,
+        batch_size=batch,
+        dtype=args.dtype,
+        conv_path="auto",
+        num_threads=args.loader_threads,
+    )
     return cfg, Trainer(cfg)
 
 
@@ -163,10 +178,20 @@ def model_only(args, batch: int, results: Results, peak: float | None):
     state, _, _ = timed_steps(trainer, state, itertools.repeat(dev_batch), args.warmup, 1e9)
     state, done, secs = timed_steps(trainer, state, itertools.repeat(dev_batch), args.steps, args.max_measure_s)
     ips = done * batch / secs
-    row = {"what": "model_only", "depth": args.depth, "size": args.size, "batch": batch, "dtype": args.dtype,
-           "conv_path": trainer_conv_path(), "steps": done, "seconds": round(secs, 3),
-           "images_per_s": round(ips, 1), "ms_per_step": round(1e3 * secs / done, 2), "compile_s": round(compile_s, 1),
-           "train_flops_per_image": args.flops_per_image}
+    row = {
+        "what": "model_only",
+        "depth": args.depth,
+        "size": args.size,
+        "batch": batch,
+        "dtype": args.dtype,
+        "conv_path": trainer_conv_path(),
+        "steps": done,
+        "seconds": round(secs, 3),
+        "images_per_s": round(ips, 1),
+        "ms_per_step": round(1e3 * secs / done, 2),
+        "compile_s": round(compile_s, 1),
+        "train_flops_per_image": args.flops_per_image,
+    }
     if peak:
         row["mfu"] = round(ips * args.flops_per_image / peak, 4)
         row["peak_flops"] = peak
@@ -197,11 +222,25 @@ def end_to_end(args, cfg, trainer, state, source, model_row: dict, results: Resu
     state, done, secs = timed_steps(trainer, state, batches, args.steps, args.max_measure_s)
     batches.close()
     ips = done * batch / secs
-    results.add({"what": "end_to_end", "depth": args.depth, "size": args.size, "batch": batch, "dtype": args.dtype,
-                 "conv_path": trainer_conv_path(), "loader_threads": args.loader_threads, "records": len(source),
-                 "record_side_px": args.record_side, "record_format": "jpeg", "steps": done,
-                 "seconds": round(secs, 3), "images_per_s": round(ips, 1),
-                 "e2e_over_model": round(ips / model_row["images_per_s"], 3), "target_e2e_over_model": 0.6})
+    results.add(
+        {
+            "what": "end_to_end",
+            "depth": args.depth,
+            "size": args.size,
+            "batch": batch,
+            "dtype": args.dtype,
+            "conv_path": trainer_conv_path(),
+            "loader_threads": args.loader_threads,
+            "records": len(source),
+            "record_side_px": args.record_side,
+            "record_format": "jpeg",
+            "steps": done,
+            "seconds": round(secs, 3),
+            "images_per_s": round(ips, 1),
+            "e2e_over_model": round(ips / model_row["images_per_s"], 3),
+            "target_e2e_over_model": 0.6,
+        }
+    )
     return state
 
 
@@ -220,10 +259,19 @@ def loader_alone(args, cfg, source, results: Results):
         done += 1
     secs = time.perf_counter() - t
     batches.close()
-    results.add({"what": "loader_only", "size": args.size, "batch": batch, "loader_threads": args.loader_threads,
-                 "host_cores": os.cpu_count(), "batches": done, "prefetched_at_start": loader.prefetch,
-                 "seconds": round(secs, 3),
-                 "images_per_s": round(done * batch / secs, 1)})
+    results.add(
+        {
+            "what": "loader_only",
+            "size": args.size,
+            "batch": batch,
+            "loader_threads": args.loader_threads,
+            "host_cores": os.cpu_count(),
+            "batches": done,
+            "prefetched_at_start": loader.prefetch,
+            "seconds": round(secs, 3),
+            "images_per_s": round(done * batch / secs, 1),
+        }
+    )
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -231,8 +279,13 @@ def loader_alone(args, cfg, source, results: Results):
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m benchmarks.gpu", description=__doc__.splitlines()[0])
-    p.add_argument("--tiny", "--dry-run", dest="tiny", action="store_true",
-                   help="same code on CPU at small sizes (ResNet-18, 64 px, batches 8/16), < 2 min")
+    p.add_argument(
+        "--tiny",
+        "--dry-run",
+        dest="tiny",
+        action="store_true",
+        help="same code on CPU at small sizes (ResNet-18, 64 px, batches 8/16), < 2 min",
+    )
     p.add_argument("--batches", default=None, help="model-only batch sizes (default 128,256; tiny 8,16)")
     p.add_argument("--steps", type=int, default=None, help="timed steps per measurement (default 20; tiny 3)")
     p.add_argument("--warmup", type=int, default=None, help="untimed steps after compile (default 3; tiny 1)")
@@ -248,7 +301,9 @@ def resolve_args(args):
     tiny = args.tiny
     args.depth, args.size, args.record_side = (18, 64, 96) if tiny else (50, 224, 256)
     args.dtype = "bfloat16"
-    args.flops_per_image = RESNET50_224_TRAIN_FLOPS if not tiny else RESNET50_224_TRAIN_FLOPS * (1.82 / 4.1) * (64 / 224) ** 2
+    args.flops_per_image = (
+        RESNET50_224_TRAIN_FLOPS if not tiny else RESNET50_224_TRAIN_FLOPS * (1.82 / 4.1) * (64 / 224) ** 2
+    )
     args.batches = [int(b) for b in (args.batches or ("8,16" if tiny else "128,256")).split(",")]
     args.steps = args.steps or (3 if tiny else 20)
     args.warmup = args.warmup if args.warmup is not None else (1 if tiny else 3)
@@ -266,15 +321,25 @@ def main(argv=None) -> int:
     devices = jax.devices()
     log(f"jax {jax.__version__}, backend {jax.default_backend()}, devices {devices}")
     if jax.default_backend() != "gpu" and not args.tiny:
-        print(f"error: no GPU visible to JAX (backend {jax.default_backend()!r}, devices {devices}); "
-              "install jax with CUDA, or run with --tiny for the CPU dry run", file=sys.stderr)
+        print(
+            f"error: no GPU visible to JAX (backend {jax.default_backend()!r}, devices {devices}); "
+            "install jax with CUDA, or run with --tiny for the CPU dry run",
+            file=sys.stderr,
+        )
         return 2
     kind = devices[0].device_kind
     peak = peak_flops(kind)
-    results = Results(Path(args.out), {
-        "machine": machine_info(), "device_kind": kind, "device_count": len(devices), "peak_bf16_flops": peak,
-        "tiny": args.tiny, "settings": {k: v for k, v in vars(args).items() if k != "out"},
-    })
+    results = Results(
+        Path(args.out),
+        {
+            "machine": machine_info(),
+            "device_kind": kind,
+            "device_count": len(devices),
+            "peak_bf16_flops": peak,
+            "tiny": args.tiny,
+            "settings": {k: v for k, v in vars(args).items() if k != "out"},
+        },
+    )
     log(f"device kind {kind!r}, peak bf16 {peak}, writing {args.out}")
 
     def on_alarm(signum, frame):

@@ -30,21 +30,36 @@ from hpe_jax.data.features import make_example
 from hpe_jax.data.images import encode_png
 from hpe_jax.data.pipeline import ArraySource, Loader, SubsetSource
 
-COLUMNS = ("source", "backend", "size", "batch", "threads", "images_per_s", "images_per_s_per_core", "repeats",
-           "load_1min")
+COLUMNS = (
+    "source",
+    "backend",
+    "size",
+    "batch",
+    "threads",
+    "images_per_s",
+    "images_per_s_per_core",
+    "repeats",
+    "load_1min",
+)
 BACKENDS = ("threads", "grain", "grain-processes")
 
 
 def memory_source(n: int, side: int = 96):
     """``n`` smooth random 96-px PNG examples (as compressible as the synthetic renderings)."""
     rng = np.random.default_rng(0)
-    images = [cv2.resize(rng.integers(0, 256, (12, 12, 3), np.uint8), (side, side), interpolation=cv2.INTER_CUBIC)
-              for _ in range(n)]
+    images = [
+        cv2.resize(rng.integers(0, 256, (12, 12, 3), np.uint8), (side, side), interpolation=cv2.INTER_CUBIC)
+        for _ in range(n)
+    ]
     angles = rng.uniform(-80, 80, (n, 3))
     box = (0.25 * side, 0.35 * side, 0.75 * side, 0.9 * side)
-    return ArraySource([make_example(id=f"ex{i:06d}", image=encode_png(img), yaw=a[0], pitch=a[1], roll=a[2],
-                                     face_box=box) for i, (img, a) in enumerate(zip(images, angles))],
-                       name="memory_png96")
+    return ArraySource(
+        [
+            make_example(id=f"ex{i:06d}", image=encode_png(img), yaw=a[0], pitch=a[1], roll=a[2], face_box=box)
+            for i, (img, a) in enumerate(zip(images, angles))
+        ],
+        name="memory_png96",
+    )
 
 
 def open_bench_source(kind: str, data_dir, n: int):
@@ -72,14 +87,23 @@ def loader_seconds(source, size: int, batch: int, threads: int, batches: int, ba
     return secs
 
 
-def loader_rate(source, size: int, batch: int, threads: int, batches: int, backend: str,
-                seconds: list[float], loads: list[float]) -> dict:
+def loader_rate(
+    source, size: int, batch: int, threads: int, batches: int, backend: str, seconds: list[float], loads: list[float]
+) -> dict:
     """One row: the median of the repeats' ``seconds``."""
     r = rate(batches * batch, [statistics.median(seconds)])
     n_threads = threads or usable_cores()
-    return {"source": source.name, "backend": backend, "size": size, "batch": batch, "threads": n_threads,
-            "images_per_s": r["per_s"], "images_per_s_per_core": round(r["per_s"] / min(n_threads, usable_cores()), 1),
-            "repeats": len(seconds), "load_1min": round(statistics.median(loads), 2)}
+    return {
+        "source": source.name,
+        "backend": backend,
+        "size": size,
+        "batch": batch,
+        "threads": n_threads,
+        "images_per_s": r["per_s"],
+        "images_per_s_per_core": round(r["per_s"] / min(n_threads, usable_cores()), 1),
+        "repeats": len(seconds),
+        "load_1min": round(statistics.median(loads), 2),
+    }
 
 
 def interleaved_rows(source, sizes, threads_list, backends, batch: int, batches: int, repeats: int) -> list[dict]:
@@ -90,8 +114,19 @@ def interleaved_rows(source, sizes, threads_list, backends, batch: int, batches:
         for p in points:
             loads[p].append(os.getloadavg()[0])
             seconds[p].append(loader_seconds(source, p[0], batch, p[1], batches, p[2]))
-    return [loader_rate(source, size, batch, threads, batches, backend, seconds[(size, threads, backend)],
-                        loads[(size, threads, backend)]) for size, threads, backend in points]
+    return [
+        loader_rate(
+            source,
+            size,
+            batch,
+            threads,
+            batches,
+            backend,
+            seconds[(size, threads, backend)],
+            loads[(size, threads, backend)],
+        )
+        for size, threads, backend in points
+    ]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -100,8 +135,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=parse_int_list, default=[1, 0], help="loader threads (0: all cores)")
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--batches", type=int, default=20, help="timed batches per point")
-    p.add_argument("--backends", type=lambda v: v.split(","), default=["threads"],
-                   help=f"comma-separated, of {', '.join(BACKENDS)}")
+    p.add_argument(
+        "--backends",
+        type=lambda v: v.split(","),
+        default=["threads"],
+        help=f"comma-separated, of {', '.join(BACKENDS)}",
+    )
     p.add_argument("--repeats", type=int, default=1, help="measure every point this often, interleaved; report medians")
     p.add_argument("--source", choices=("tfds", "memory"), default="tfds")
     p.add_argument("--data-dir", default=None)

@@ -33,8 +33,15 @@ def occlusion_row(library, size: int, n: int) -> dict:
     for i in range(n):
         fracs.append(occlude_example(image, box, library, f"ex{i:06d}", 1).occluded_fraction)
     r = rate(n, [time.perf_counter() - t])
-    return {"size": size, "n": n, "library_size": len(library), "threads": 1, "images_per_s": r["per_s"],
-            "ms_per_image": round(1e3 / r["per_s"], 3), "mean_occluded_fraction": round(float(np.mean(fracs)), 3)}
+    return {
+        "size": size,
+        "n": n,
+        "library_size": len(library),
+        "threads": 1,
+        "images_per_s": r["per_s"],
+        "ms_per_image": round(1e3 / r["per_s"], 3),
+        "mean_occluded_fraction": round(float(np.mean(fracs)), 3),
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -34,8 +34,20 @@ from hpe_jax.inference import ExportRunner
 from hpe_jax.model import create_model
 from hpe_jax.paths import shared_dir
 
-COLUMNS = ("depth", "size", "crops", "max_angle_diff_deg", "max_logit_diff", "max_latent_diff", "batch",
-           "jax_images_per_s", "onnxruntime_images_per_s", "ratio_ort_jax", "onnx_mb", "convert_s")
+COLUMNS = (
+    "depth",
+    "size",
+    "crops",
+    "max_angle_diff_deg",
+    "max_logit_diff",
+    "max_latent_diff",
+    "batch",
+    "jax_images_per_s",
+    "onnxruntime_images_per_s",
+    "ratio_ort_jax",
+    "onnx_mb",
+    "convert_s",
+)
 
 
 def random_weights(tree, rng: np.random.Generator):
@@ -43,6 +55,7 @@ def random_weights(tree, rng: np.random.Generator):
     25 s on 2 cores): He-normal kernels; BatchNorm scale / bias / running statistics away from the identity
     (so the converted BatchNorm is exercised); the last BatchNorms of each residual branch at 0.1-0.3 so
     activations do not grow block after block."""
+
     def draw(keys, x):
         names = [str(getattr(k, "key", k)) for k in keys]
         name, shape = names[-1], x.shape
@@ -75,8 +88,16 @@ def sample_crops(folder, size: int, n: int) -> np.ndarray:
     (cycled when the folder has fewer)."""
     mats = sorted(Path(folder).glob("*.mat"))
     picked = [mats[i % len(mats)] for i in range(n)]
-    return np.stack([eval_crop(read_image(m.with_suffix(".jpg")), landmark_box(read_pose_mat(m)["landmarks"]),
-                               CropSpec(image_size=size)) for m in picked])
+    return np.stack(
+        [
+            eval_crop(
+                read_image(m.with_suffix(".jpg")),
+                landmark_box(read_pose_mat(m)["landmarks"]),
+                CropSpec(image_size=size),
+            )
+            for m in picked
+        ]
+    )
 
 
 def pair_row(depth: int, size: int, crops: np.ndarray, batch: int, windows: int, workdir: Path) -> dict:
@@ -101,12 +122,23 @@ def pair_row(depth: int, size: int, crops: np.ndarray, batch: int, windows: int,
             fn()
             out.append(time.perf_counter() - t)
     jax_rate, ort_rate = rate(batch, jax_s)["per_s"], rate(batch, ort_s)["per_s"]
-    return {"depth": depth, "size": size, "crops": diff["count"], "max_angle_diff_deg": f"{diff['angles']:.2e}",
-            "max_logit_diff": f"{diff['logits']:.2e}", "max_latent_diff": f"{diff['latent']:.2e}", "batch": batch,
-            "jax_images_per_s": jax_rate, "onnxruntime_images_per_s": ort_rate,
-            "ratio_ort_jax": round(ort_rate / jax_rate, 3), "onnx_mb": round(onnx_path.stat().st_size / 1e6, 1),
-            "convert_s": round(convert_s, 1), "threads": usable_cores(), "backend": "cpu",
-            "onnxruntime": ort.__version__}
+    return {
+        "depth": depth,
+        "size": size,
+        "crops": diff["count"],
+        "max_angle_diff_deg": f"{diff['angles']:.2e}",
+        "max_logit_diff": f"{diff['logits']:.2e}",
+        "max_latent_diff": f"{diff['latent']:.2e}",
+        "batch": batch,
+        "jax_images_per_s": jax_rate,
+        "onnxruntime_images_per_s": ort_rate,
+        "ratio_ort_jax": round(ort_rate / jax_rate, 3),
+        "onnx_mb": round(onnx_path.stat().st_size / 1e6, 1),
+        "convert_s": round(convert_s, 1),
+        "threads": usable_cores(),
+        "backend": "cpu",
+        "onnxruntime": ort.__version__,
+    }
 
 
 def parse_pairs(text: str) -> list[tuple[int, int]]:
@@ -118,7 +150,9 @@ def parse_pairs(text: str) -> list[tuple[int, int]]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m benchmarks.onnx_export", description=__doc__.splitlines()[0])
-    p.add_argument("--pairs", type=parse_pairs, default=[(18, 64), (50, 224)], help="DEPTHxSIZE,... (default 18x64,50x224)")
+    p.add_argument(
+        "--pairs", type=parse_pairs, default=[(18, 64), (50, 224)], help="DEPTHxSIZE,... (default 18x64,50x224)"
+    )
     p.add_argument("--crops", type=int, default=64, help="real crops for the parity check (default 64)")
     p.add_argument("--batch", type=int, default=16, help="batch of the speed comparison (default 16)")
     p.add_argument("--windows", type=int, default=5)
@@ -129,13 +163,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    folder = Path(args.dataset_dir) if args.dataset_dir else (shared_dir() or Path("/nonexistent")) / "data" / "aflw2000_sample"
+    folder = (
+        Path(args.dataset_dir)
+        if args.dataset_dir
+        else (shared_dir() or Path("/nonexistent")) / "data" / "aflw2000_sample"
+    )
     real = folder.is_dir()
     rows = []
     with tempfile.TemporaryDirectory(prefix="onnx_export_bench_") as tmp:
         for depth, size in args.pairs:
-            crops = (sample_crops(folder, size, args.crops) if real else
-                     np.random.default_rng(0).integers(0, 256, (args.crops, size, size, 3), dtype=np.uint8))
+            crops = (
+                sample_crops(folder, size, args.crops)
+                if real
+                else np.random.default_rng(0).integers(0, 256, (args.crops, size, size, 3), dtype=np.uint8)
+            )
             rows.append(pair_row(depth, size, crops, args.batch, args.windows, Path(tmp)))
     report("onnx_export", rows, COLUMNS, args.json, extra={"crops_from": str(folder) if real else "random images"})
     return 0

@@ -24,15 +24,30 @@ from benchmarks.common import parse_str_list, report
 
 SLOW_MACHINE_IMG_S = 58.0  # PyTorch ResNet-18 / 64 px, batch 32, on the machine the budget is stated for
 REPO = Path(__file__).resolve().parent.parent
-COLUMNS = ("sweep", "preset", "wall_s", "user_s", "sys_s", "peak_rss_gb", "torch_before", "torch_after",
-           "scaled_min")
+COLUMNS = ("sweep", "preset", "wall_s", "user_s", "sys_s", "peak_rss_gb", "torch_before", "torch_after", "scaled_min")
 
 
 def yardstick() -> float:
     """PyTorch's ResNet-18 / 64 px train step, img/s, as the budget's issue measured it (one process)."""
-    out = subprocess.run([sys.executable, "-m", "benchmarks.train_step", "--pairs", "18x64", "--steps", "5",
-                          "--windows", "3", "--isolation", "none"], cwd=REPO, capture_output=True, text=True,
-                         check=True)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "benchmarks.train_step",
+            "--pairs",
+            "18x64",
+            "--steps",
+            "5",
+            "--windows",
+            "3",
+            "--isolation",
+            "none",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     doc = json.loads([line for line in out.stdout.splitlines() if line.startswith("{")][-1])
     return next(r["images_per_s"] for r in doc["rows"] if r["backend"] == "torch-cpu")
 
@@ -44,9 +59,14 @@ def timed(cmd: list[str], env: dict) -> dict:
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
     err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
-    return {"wall_s": round(wall, 1), "user_s": round(usage.ru_utime, 1), "sys_s": round(usage.ru_stime, 1),
-            "peak_rss_gb": round(usage.ru_maxrss / 1024 ** 2, 2), "status": os.waitstatus_to_exitcode(status),
-            "stderr_tail": err[-2000:]}
+    return {
+        "wall_s": round(wall, 1),
+        "user_s": round(usage.ru_utime, 1),
+        "sys_s": round(usage.ru_stime, 1),
+        "peak_rss_gb": round(usage.ru_maxrss / 1024**2, 2),
+        "status": os.waitstatus_to_exitcode(status),
+        "stderr_tail": err[-2000:],
+    }
 
 
 def main(argv=None) -> int:
@@ -54,8 +74,12 @@ def main(argv=None) -> int:
     p.add_argument("--sweeps", type=parse_str_list, default=["beta_sweep", "alpha_sweep"])
     p.add_argument("--preset", default="default")
     p.add_argument("--json", default=None)
-    p.add_argument("--keep", default=None, metavar="DIR",
-                   help="run in DIR/<sweep>/ (data dir and work dir) and keep it, instead of a temporary directory")
+    p.add_argument(
+        "--keep",
+        default=None,
+        metavar="DIR",
+        help="run in DIR/<sweep>/ (data dir and work dir) and keep it, instead of a temporary directory",
+    )
     args = p.parse_args(argv)
     rows = []
     for sweep in args.sweeps:
@@ -73,8 +97,16 @@ def main(argv=None) -> int:
             print(f"error: experiments.{sweep} exited with status {run['status']}", file=sys.stderr)
             return 2
         scaled = run["wall_s"] * (before + after) / 2 / SLOW_MACHINE_IMG_S / 60
-        rows.append({"sweep": sweep, "preset": args.preset, **{k: run[k] for k in COLUMNS if k in run},
-                     "torch_before": before, "torch_after": after, "scaled_min": round(scaled, 1)})
+        rows.append(
+            {
+                "sweep": sweep,
+                "preset": args.preset,
+                **{k: run[k] for k in COLUMNS if k in run},
+                "torch_before": before,
+                "torch_after": after,
+                "scaled_min": round(scaled, 1),
+            }
+        )
     report("sweep_time", rows, COLUMNS, args.json)
     return 0
 

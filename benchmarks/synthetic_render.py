@@ -26,7 +26,14 @@ def images_per_second(size: int, n: int) -> float:
     jobs = []
     for i in range(n):  # sample outside the timed loop: measure rendering
         rng = rng_for("bench", size, i)
-        jobs.append((head_model.sample_identity(rng), head_model.sample_expression(rng), sample_pose(rng), sample_scene(rng, size)))
+        jobs.append(
+            (
+                head_model.sample_identity(rng),
+                head_model.sample_expression(rng),
+                sample_pose(rng),
+                sample_scene(rng, size),
+            )
+        )
     render(*jobs[0][:3], jobs[0][3], cam)  # warm the ray cache
     t = time.perf_counter()
     for ident, expr, pose, scene in jobs:

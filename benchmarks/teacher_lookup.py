@@ -70,9 +70,17 @@ def main(argv=None) -> int:
         lk = lookup_ms(store, ids, args.batch, args.lookups)
         del store  # release the memory map before the directory goes
     st = args.step_ms if args.step_ms else step_ms(args.depth, args.size, args.batch, args.steps)
-    row = {"count": args.count, "dim": args.dim, "batch": args.batch, "lookup_ms": float(f"{lk:.4g}"),
-           "step_ms": round(st, 1), "lookup_over_step": float(f"{lk / st:.4g}"), "depth": args.depth, "size": args.size,
-           "step_measured": not args.step_ms}
+    row = {
+        "count": args.count,
+        "dim": args.dim,
+        "batch": args.batch,
+        "lookup_ms": float(f"{lk:.4g}"),
+        "step_ms": round(st, 1),
+        "lookup_over_step": float(f"{lk / st:.4g}"),
+        "depth": args.depth,
+        "size": args.size,
+        "step_measured": not args.step_ms,
+    }
     report("teacher_lookup", [row], COLUMNS, args.json)
     return 0
 

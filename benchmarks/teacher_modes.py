@@ -28,8 +28,9 @@ COLUMNS = ("mode", "depth", "size", "batch", "images_per_s", "ms_per_step", "ove
 def _export(cfg, directory: Path) -> Path:
     tr = Trainer(cfg.replace(beta=0.0))
     st = tr.init_state()
-    return ckpt_lib.export_model(directory / "teacher", jax.device_get(st.params), jax.device_get(st.batch_stats),
-                                 model_meta(cfg, tr.model(st)))
+    return ckpt_lib.export_model(
+        directory / "teacher", jax.device_get(st.params), jax.device_get(st.batch_stats), model_meta(cfg, tr.model(st))
+    )
 
 
 def mode_row(mode: str, cfg, export: Path, steps: int, windows: int) -> dict:
@@ -38,9 +39,13 @@ def mode_row(mode: str, cfg, export: Path, steps: int, windows: int) -> dict:
     tr = Trainer(c)
     rng = np.random.default_rng(0)
     b, s = c.batch_size, c.image_size
-    batch = {"image": rng.integers(0, 255, (b, s, s, 3), np.uint8), "angles": rng.uniform(-60, 60, (b, 3)).astype(np.float32),
-             "valid": np.ones(b, bool), "clean_image": rng.integers(0, 255, (b, s, s, 3), np.uint8),
-             "teacher_latent": rng.normal(size=(b, tr.latent_dim)).astype(np.float32)}
+    batch = {
+        "image": rng.integers(0, 255, (b, s, s, 3), np.uint8),
+        "angles": rng.uniform(-60, 60, (b, 3)).astype(np.float32),
+        "valid": np.ones(b, bool),
+        "clean_image": rng.integers(0, 255, (b, s, s, 3), np.uint8),
+        "teacher_latent": rng.normal(size=(b, tr.latent_dim)).astype(np.float32),
+    }
     dev = tr.shard_batch(batch)
     state = {"s": tr.init_state()}
 
@@ -50,8 +55,14 @@ def mode_row(mode: str, cfg, export: Path, steps: int, windows: int) -> dict:
         block(m["loss"])
 
     r = rate(steps * b, time_windows(window, warmup=window, windows=windows))
-    return {"mode": mode, "depth": c.depth, "size": s, "batch": b, "images_per_s": r["per_s"],
-            "ms_per_step": round(1e3 * b / r["per_s"], 1)}
+    return {
+        "mode": mode,
+        "depth": c.depth,
+        "size": s,
+        "batch": b,
+        "images_per_s": r["per_s"],
+        "ms_per_step": round(1e3 * b / r["per_s"], 1),
+    }
 
 
 def main(argv=None) -> int:

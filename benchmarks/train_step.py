@@ -41,8 +41,20 @@ from hpe_jax.configs import get_config
 # runner's spawned process (RunnerProcess) re-imports this module, and the PyTorch one must not load jax
 # nor the JAX one torch.
 
-COLUMNS = ("backend", "depth", "size", "batch", "dtype", "conv_path", "stem", "isolation", "images_per_s", "ms_per_step",
-           "compile_s", "ratio_jax_torch")
+COLUMNS = (
+    "backend",
+    "depth",
+    "size",
+    "batch",
+    "dtype",
+    "conv_path",
+    "stem",
+    "isolation",
+    "images_per_s",
+    "ms_per_step",
+    "compile_s",
+    "ratio_jax_torch",
+)
 
 
 def random_batch(batch: int, size: int, seed: int = 0) -> dict:
@@ -81,8 +93,15 @@ def jax_runner(depth: int, size: int, batch: int, conv_path: str, dtype: str, *,
     from hpe_jax.model import resolve_conv_path
     from hpe_jax.train import Trainer
 
-    cfg = get_config("default", lr_schedule="constant", depth=depth, image_size=size, batch_size=batch,
-                     conv_path=conv_path, dtype=dtype)
+    cfg = get_config(
+        "default",
+        lr_schedule="constant",
+        depth=depth,
+        image_size=size,
+        batch_size=batch,
+        conv_path=conv_path,
+        dtype=dtype,
+    )
     with tempfile.TemporaryDirectory(prefix="hpe_bench_") as workdir:  # the weights are read at init
         trainer = Trainer(cfg.replace(**frozen_stem_overrides(depth, workdir)) if stem == "frozen" else cfg)
         state = trainer.init_state()
@@ -98,8 +117,16 @@ def jax_runner(depth: int, size: int, batch: int, conv_path: str, dtype: str, *,
 
     t = time.perf_counter()
     run(1)  # compile + first step
-    row = {"backend": f"jax-{jax.default_backend()}", "depth": depth, "size": size, "batch": batch, "dtype": dtype,
-           "conv_path": resolve_conv_path(conv_path), "stem": stem, "compile_s": round(time.perf_counter() - t, 1)}
+    row = {
+        "backend": f"jax-{jax.default_backend()}",
+        "depth": depth,
+        "size": size,
+        "batch": batch,
+        "dtype": dtype,
+        "conv_path": resolve_conv_path(conv_path),
+        "stem": stem,
+        "compile_s": round(time.perf_counter() - t, 1),
+    }
     return run, row
 
 
@@ -116,8 +143,16 @@ def torch_model(depth: int):
     return model
 
 
-def torch_runner(depth: int, size: int, batch: int, dtype: str, *, channels_last: bool = False,
-                 threads: int | None = None, stem: str = "frozen"):
+def torch_runner(
+    depth: int,
+    size: int,
+    batch: int,
+    dtype: str,
+    *,
+    channels_last: bool = False,
+    threads: int | None = None,
+    stem: str = "frozen",
+):
     """``(run(n_steps), row)`` for the same step in PyTorch."""
     import torch
 
@@ -158,7 +193,9 @@ def torch_runner(depth: int, size: int, batch: int, dtype: str, *, channels_last
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
             _, heads = model(x)
         logits = torch.stack(heads, 1).float()
-        ce = torch.nn.functional.cross_entropy(logits.reshape(-1, 66), bins.reshape(-1), reduction="none").reshape(-1, 3)
+        ce = torch.nn.functional.cross_entropy(logits.reshape(-1, 66), bins.reshape(-1), reduction="none").reshape(
+            -1, 3
+        )
         pred = (torch.softmax(logits, -1) * centres).sum(-1)
         loss = (ce.mean(0) + cfg.alpha * ((pred - angles) ** 2).mean(0)).sum()
         opt.zero_grad(set_to_none=True)
@@ -174,9 +211,17 @@ def torch_runner(depth: int, size: int, batch: int, dtype: str, *, channels_last
 
     t = time.perf_counter()
     run(1)
-    row = {"backend": "torch-cpu", "depth": depth, "size": size, "batch": batch, "dtype": dtype,
-           "conv_path": "channels_last" if channels_last else "nchw", "stem": stem, "compile_s": round(time.perf_counter() - t, 1),
-           "threads": torch.get_num_threads()}
+    row = {
+        "backend": "torch-cpu",
+        "depth": depth,
+        "size": size,
+        "batch": batch,
+        "dtype": dtype,
+        "conv_path": "channels_last" if channels_last else "nchw",
+        "stem": stem,
+        "compile_s": round(time.perf_counter() - t, 1),
+        "threads": torch.get_num_threads(),
+    }
     return run, row
 
 
@@ -203,15 +248,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batches", type=parse_int_list, default=[32])
     p.add_argument("--conv-paths", type=parse_str_list, default=["auto"])
     p.add_argument("--dtypes", type=parse_str_list, default=["float32"])
-    p.add_argument("--stem", choices=STEMS, default="frozen",
-                   help="frozen: lr 0 on both sides, as Hopenet and the paper (default); trained: both train it")
-    p.add_argument("--isolation", choices=("process", "none"), default="process",
-                   help="process: each framework in a process of its own (default); none: all in this one")
+    p.add_argument(
+        "--stem",
+        choices=STEMS,
+        default="frozen",
+        help="frozen: lr 0 on both sides, as Hopenet and the paper (default); trained: both train it",
+    )
+    p.add_argument(
+        "--isolation",
+        choices=("process", "none"),
+        default="process",
+        help="process: each framework in a process of its own (default); none: all in this one",
+    )
     p.add_argument("--steps", type=int, default=5, help="steps per timed window")
     p.add_argument("--windows", type=int, default=3)
     p.add_argument("--no-torch", action="store_true")
-    p.add_argument("--torch-channels-last", action="store_true",
-                   help="PyTorch in channels_last (measured ~10x slower here than its default NCHW)")
+    p.add_argument(
+        "--torch-channels-last",
+        action="store_true",
+        help="PyTorch in channels_last (measured ~10x slower here than its default NCHW)",
+    )
     p.add_argument("--json", default=None)
     return p
 
@@ -260,8 +316,9 @@ class RunnerProcess:
             kind, value = self._conn.recv()
         except EOFError:  # killed (e.g. out of memory) or exited without a word
             self._proc.join(timeout=30)
-            raise RuntimeError(f"benchmark runner process exited with code {self._proc.exitcode} "
-                               f"before replying") from None
+            raise RuntimeError(
+                f"benchmark runner process exited with code {self._proc.exitcode} before replying"
+            ) from None
         if kind == "error":
             self.close()
             raise RuntimeError(f"benchmark runner process failed:\n{value}")
@@ -286,10 +343,23 @@ def build_runners(args, depth, size, batch, dtype) -> list:
     """``(run, row, close)`` for PyTorch (unless ``--no-torch``) and each JAX conv path."""
     specs = []
     if not args.no_torch:
-        specs.append((torch_runner, dict(depth=depth, size=size, batch=batch, dtype=dtype,
-                                         channels_last=args.torch_channels_last, stem=args.stem)))
-    specs += [(jax_runner, dict(depth=depth, size=size, batch=batch, conv_path=cp, dtype=dtype, stem=args.stem))
-              for cp in args.conv_paths]
+        specs.append(
+            (
+                torch_runner,
+                dict(
+                    depth=depth,
+                    size=size,
+                    batch=batch,
+                    dtype=dtype,
+                    channels_last=args.torch_channels_last,
+                    stem=args.stem,
+                ),
+            )
+        )
+    specs += [
+        (jax_runner, dict(depth=depth, size=size, batch=batch, conv_path=cp, dtype=dtype, stem=args.stem))
+        for cp in args.conv_paths
+    ]
     runners = []
     for make, kwargs in specs:
         if args.isolation == "process":
@@ -315,16 +385,23 @@ def main(argv=None) -> int:
         group = []
         for (_, row, _), s in zip(runners, secs):
             r = rate(args.steps * batch, s)
-            row.update(images_per_s=r["per_s"], best_images_per_s=r["best_per_s"],
-                       ms_per_step=round(1e3 * batch / r["per_s"], 1), steps_per_window=args.steps,
-                       windows=args.windows)
+            row.update(
+                images_per_s=r["per_s"],
+                best_images_per_s=r["best_per_s"],
+                ms_per_step=round(1e3 * batch / r["per_s"], 1),
+                steps_per_window=args.steps,
+                windows=args.windows,
+            )
             group.append(row)
         if not args.no_torch:
             for row in group[1:]:
                 row["ratio_jax_torch"] = round(row["images_per_s"] / group[0]["images_per_s"], 2)
         for row in group:
-            print(f"  {row['backend']} r{depth} {size}px b{batch} {dtype} {row['conv_path']}: "
-                  f"{row['images_per_s']} img/s", flush=True)
+            print(
+                f"  {row['backend']} r{depth} {size}px b{batch} {dtype} {row['conv_path']}: "
+                f"{row['images_per_s']} img/s",
+                flush=True,
+            )
         rows += group
     report("train_step", rows, COLUMNS, args.json)
     return 0

@@ -22,8 +22,8 @@ import logging
 import os
 import tarfile
 import zipfile
+from collections.abc import Callable, Iterable
 from pathlib import Path, PurePosixPath
-from typing import Callable, Iterable
 
 import numpy as np
 import tensorflow_datasets as tfds
@@ -244,21 +244,38 @@ def standard_configs(version: str, *, spoon: bool = True, occluded: bool = True)
     """``clean``, ``occluded`` and (``spoon=True``) ``spoon_level_1..6``."""
     configs = [PoseConfig(name="clean", version=version, description="release images, unchanged bytes")]
     if occluded:
-        configs.append(PoseConfig(
-            name="occluded", version=version, occlusion="mixed",
-            description="one occluder from the occluder library pasted on the face box per example "
-                        f"(deterministic per id); JPEG quality {OCCLUDED_JPEG_QUALITY}"))
-        configs.append(PoseConfig(
-            name="occluded_recorded", version=version, occlusion="mixed", placement="recorded",
-            description="one recorded occluder frame per example (deterministic per id), kept where it was "
-                        "recorded relative to the face (the official generator's placement; needs a library "
-                        f"cut by hpe_jax.occlusion.extract); JPEG quality {OCCLUDED_JPEG_QUALITY}"))
+        configs.append(
+            PoseConfig(
+                name="occluded",
+                version=version,
+                occlusion="mixed",
+                description="one occluder from the occluder library pasted on the face box per example "
+                f"(deterministic per id); JPEG quality {OCCLUDED_JPEG_QUALITY}",
+            )
+        )
+        configs.append(
+            PoseConfig(
+                name="occluded_recorded",
+                version=version,
+                occlusion="mixed",
+                placement="recorded",
+                description="one recorded occluder frame per example (deterministic per id), kept where it was "
+                "recorded relative to the face (the official generator's placement; needs a library "
+                f"cut by hpe_jax.occlusion.extract); JPEG quality {OCCLUDED_JPEG_QUALITY}",
+            )
+        )
     if spoon:
         for level in range(1, NUM_SPOON_LEVELS + 1):
-            configs.append(PoseConfig(
-                name=f"spoon_level_{level}", version=version, occlusion="spoon", spoon_level=level,
-                description=f"spoon occluder at SPOON_LEVEL_SCALES[{level - 1}] of the face box; "
-                            f"JPEG quality {OCCLUDED_JPEG_QUALITY}"))
+            configs.append(
+                PoseConfig(
+                    name=f"spoon_level_{level}",
+                    version=version,
+                    occlusion="spoon",
+                    spoon_level=level,
+                    description=f"spoon occluder at SPOON_LEVEL_SCALES[{level - 1}] of the face box; "
+                    f"JPEG quality {OCCLUDED_JPEG_QUALITY}",
+                )
+            )
     return configs
 
 
@@ -293,34 +310,53 @@ class Occluded:
     occluder: str
 
 
-def paste_occluder(image_rgb: np.ndarray, face_box, example_id: str, config: PoseConfig, library, *,
-                   face_mask=None):
+def paste_occluder(image_rgb: np.ndarray, face_box, example_id: str, config: PoseConfig, library, *, face_mask=None):
     """Paste one occluder of ``library`` on ``face_box`` as ``config`` says (``mixed``: any kind,
     ``spoon``: the spoon at ``config.spoon_level``), deterministically for (``example_id``,
     ``config.seed``). Returns ``superimpose.PasteResult`` (the image stays RGB, not encoded)."""
     if config.occlusion == "mixed":
-        return superimpose.occlude_example(image_rgb, face_box, library, example_id, config.seed,
-                                           face_mask=face_mask, placement=config.placement,
-                                           scale_range=tuple(config.scale_range))
+        return superimpose.occlude_example(
+            image_rgb,
+            face_box,
+            library,
+            example_id,
+            config.seed,
+            face_mask=face_mask,
+            placement=config.placement,
+            scale_range=tuple(config.scale_range),
+        )
     if config.occlusion == "spoon":
         if not 1 <= config.spoon_level <= len(superimpose.SPOON_LEVEL_SCALES):
             raise ValueError(f"config {config.name!r}: spoon_level {config.spoon_level} out of range")
         return superimpose.occlude_example(
-            image_rgb, face_box, library, example_id, config.seed, kinds=["spoon"],
-            rel_scale=superimpose.SPOON_LEVEL_SCALES[config.spoon_level - 1], face_mask=face_mask)
+            image_rgb,
+            face_box,
+            library,
+            example_id,
+            config.seed,
+            kinds=["spoon"],
+            rel_scale=superimpose.SPOON_LEVEL_SCALES[config.spoon_level - 1],
+            face_mask=face_mask,
+        )
     raise ValueError(f"config {config.name!r}: unknown occlusion {config.occlusion!r}")
 
 
 def occlude(image_rgb: np.ndarray, face_box, example_id: str, config: PoseConfig) -> Occluded:
     """:func:`paste_occluder` with the config's library, re-encoded as JPEG (quality 95)."""
     res = paste_occluder(image_rgb, face_box, example_id, config, occluder_library_for(config))
-    return Occluded(encode_jpeg(res.image, OCCLUDED_JPEG_QUALITY), float(res.occluded_fraction),
-                    str(res.occluder_name))
+    return Occluded(encode_jpeg(res.image, OCCLUDED_JPEG_QUALITY), float(res.occluded_fraction), str(res.occluder_name))
 
 
 def finish_example(
-    *, config: PoseConfig, id: str, image_bytes: bytes, image_rgb: np.ndarray, angles, face_box,
-    landmarks=None, occluder_box=None,
+    *,
+    config: PoseConfig,
+    id: str,
+    image_bytes: bytes,
+    image_rgb: np.ndarray,
+    angles,
+    face_box,
+    landmarks=None,
+    occluder_box=None,
 ) -> dict:
     """The example in the shared layout: clean keeps the bytes, occluded configs paste an occluder.
 
@@ -331,10 +367,20 @@ def finish_example(
     yaw, pitch, roll = (float(v) for v in angles)
     if config.occluded:
         occ = occlude(image_rgb, face_box if occluder_box is None else occluder_box, id, config)
-        return make_example(id=id, image=occ.image, yaw=yaw, pitch=pitch, roll=roll, face_box=face_box,
-                            landmarks=landmarks, occluded_fraction=occ.occluded_fraction, occluder=occ.occluder)
-    return make_example(id=id, image=image_bytes, yaw=yaw, pitch=pitch, roll=roll, face_box=face_box,
-                        landmarks=landmarks)
+        return make_example(
+            id=id,
+            image=occ.image,
+            yaw=yaw,
+            pitch=pitch,
+            roll=roll,
+            face_box=face_box,
+            landmarks=landmarks,
+            occluded_fraction=occ.occluded_fraction,
+            occluder=occ.occluder,
+        )
+    return make_example(
+        id=id, image=image_bytes, yaw=yaw, pitch=pitch, roll=roll, face_box=face_box, landmarks=landmarks
+    )
 
 
 def paired_stems(files: Iterable[str], first_ext: str, second_ext: str, where: Callable[[str], str]) -> list[str]:
@@ -370,14 +416,19 @@ class ReleaseBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     CITATION: str = ""
 
     def _info(self) -> tfds.core.DatasetInfo:
-        return self.dataset_info_from_configs(features=tfds_features(), homepage=self.HOMEPAGE,
-                                              citation=self.CITATION)
+        return self.dataset_info_from_configs(features=tfds_features(), homepage=self.HOMEPAGE, citation=self.CITATION)
 
     def open_tree(self, dl_manager, extract_dir=None) -> FileTree:
         """The release as a :class:`FileTree` (errors name the manual directory or the archive)."""
         manual = manual_dir_of(dl_manager, self.name, self.MANUAL_DOWNLOAD_INSTRUCTIONS)
-        return open_release(manual, folder_name=self.FOLDER, archive_names=self.ARCHIVES, builder_name=self.name,
-                            instructions=self.MANUAL_DOWNLOAD_INSTRUCTIONS, extract_dir=extract_dir)
+        return open_release(
+            manual,
+            folder_name=self.FOLDER,
+            archive_names=self.ARCHIVES,
+            builder_name=self.name,
+            instructions=self.MANUAL_DOWNLOAD_INSTRUCTIONS,
+            extract_dir=extract_dir,
+        )
 
     def _split_generators(self, dl_manager):
         return {self.SPLIT: self.reporting(self._generate_examples(self.open_tree(dl_manager)), self.SPLIT)}
@@ -398,17 +449,28 @@ class ReleaseBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     def reporting(self, examples, split: str):
         """``examples``, then the build summary: how many images decoded only with corruption warnings."""
         n = 0
-        for n, ex in enumerate(examples, 1):
+        for n, ex in enumerate(examples, 1):  # noqa: B007  n: the count, read after the loop
             yield ex
         skipped = self.__dict__.pop("_skipped", [])
         if skipped:
-            logging.warning("%s/%s:%s: skipped %d image(s) over the pixel cap (not decoded): %s", self.name,
-                            self.builder_config.name, split, len(skipped), "; ".join(skipped[:5]) +
-                            (" ..." if len(skipped) > 5 else ""))
+            logging.warning(
+                "%s/%s:%s: skipped %d image(s) over the pixel cap (not decoded): %s",
+                self.name,
+                self.builder_config.name,
+                split,
+                len(skipped),
+                "; ".join(skipped[:5]) + (" ..." if len(skipped) > 5 else ""),
+            )
         corrupt = self.__dict__.pop("_corrupt", [])
         if corrupt:
-            logging.warning("%s/%s:%s: %d of %d images are corrupt JPEGs that decode with libjpeg warnings "
-                            "(kept; check them): %s", self.name, self.builder_config.name, split, len(corrupt), n,
-                            "; ".join(corrupt[:5]) + (" ..." if len(corrupt) > 5 else ""))
+            logging.warning(
+                "%s/%s:%s: %d of %d images are corrupt JPEGs that decode with libjpeg warnings (kept; check them): %s",
+                self.name,
+                self.builder_config.name,
+                split,
+                len(corrupt),
+                n,
+                "; ".join(corrupt[:5]) + (" ..." if len(corrupt) > 5 else ""),
+            )
         else:
             logging.info("%s/%s:%s: %d examples, no corrupt image", self.name, self.builder_config.name, split, n)

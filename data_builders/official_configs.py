@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from typing import Iterator
+from collections.abc import Iterator
 
 from data_builders import common
 from hpe_jax.data.errors import DataError
@@ -28,19 +28,31 @@ class OfficialConfig(common.PoseConfig):
 
 def official_configs(builder: str, version: str, split: str) -> list[OfficialConfig]:
     """The official configs of ``builder`` (:data:`LAYOUTS`), all in ``split``."""
-    return [OfficialConfig(name=name, version=version, layout=layout, official_split=split,
-                           description=f"official OcclusionHPE pre-cropped {layout.images}/*.jpg, labels "
-                                       f"{layout.describe_labels()}/*{layout.label_ext}, natsorted and paired by position")
-            for name, layout in LAYOUTS[builder].items()]
+    return [
+        OfficialConfig(
+            name=name,
+            version=version,
+            layout=layout,
+            official_split=split,
+            description=f"official OcclusionHPE pre-cropped {layout.images}/*.jpg, labels "
+            f"{layout.describe_labels()}/*{layout.label_ext}, natsorted and paired by position",
+        )
+        for name, layout in LAYOUTS[builder].items()
+    ]
 
 
 def manual_instructions(builder: str) -> str:
     """The official folders of ``builder``, for its MANUAL_DOWNLOAD_INSTRUCTIONS."""
-    lines = [f"  {name}: {layout.images}/*.jpg with {layout.describe_labels()}/*{layout.label_ext}"
-             for name, layout in LAYOUTS[builder].items()]
-    return ("For the official pre-cropped configs (links in OcclusionHPE's datasets/datasets), extract the "
-            "official zips into the manual directory (or a folder below it) keeping the official folder names:\n"
-            + "\n".join(lines) + "\n")
+    lines = [
+        f"  {name}: {layout.images}/*.jpg with {layout.describe_labels()}/*{layout.label_ext}"
+        for name, layout in LAYOUTS[builder].items()
+    ]
+    return (
+        "For the official pre-cropped configs (links in OcclusionHPE's datasets/datasets), extract the "
+        "official zips into the manual directory (or a folder below it) keeping the official folder names:\n"
+        + "\n".join(lines)
+        + "\n"
+    )
 
 
 def generate_examples(manual_dir, config: OfficialConfig, builder: str) -> Iterator[tuple[str, dict]]:

@@ -85,7 +85,7 @@ def _occlude(crop: np.ndarray, level: int) -> np.ndarray:
     h, w = out.shape[:2]
     bh, bw = max(2, h * level // 14), max(2, w * (2 + level) // 10)
     top, left = h // 2, (w - bw) // 2
-    out[top:top + bh, left:left + bw] = (150, 150, 160)
+    out[top : top + bh, left : left + bw] = (150, 150, 160)
     return out
 
 
@@ -95,8 +95,9 @@ def _write_jpeg(path: Path, rgb: np.ndarray) -> Path:
     return path
 
 
-def _write_image_sets(builder_dir: Path, layouts: dict, crops: list[np.ndarray], labels: list[tuple[str, np.ndarray]],
-                      image_prefix: str) -> list[OfficialSample]:
+def _write_image_sets(
+    builder_dir: Path, layouts: dict, crops: list[np.ndarray], labels: list[tuple[str, np.ndarray]], image_prefix: str
+) -> list[OfficialSample]:
     """Every config's images: clean crops, occluded (bar at level 3) and spoon levels (bar at level k)."""
     samples = [OfficialSample(i, a, {}) for i, a in labels]
     for config, layout in layouts.items():
@@ -124,7 +125,7 @@ def fabricate_official_aflw(builder_dir, release_dir, n: int = 24, configs=None)
         rgb = np.asarray(Image.open(mat.with_suffix(".jpg")).convert("RGB"))
         crop = _face_crop(rgb, mat_labels.landmark_box(m["landmarks"]), k)
         if k > len(mats):  # a cycled copy: another crop of the same face
-            crop = np.ascontiguousarray(crop[k % 5:, : crop.shape[1] - k % 7])
+            crop = np.ascontiguousarray(crop[k % 5 :, : crop.shape[1] - k % 7])
         crops.append(crop)
         labels.append((f"image{k}", m["angles"]))
     return _write_image_sets(builder_dir, layouts, crops, labels, "crop")
@@ -144,7 +145,9 @@ def _random_angles(rng, n: int) -> np.ndarray:
     return a
 
 
-def fabricate_official_biwi(builder_dir, hpdb_dir, per_sequence: int = 4, seed: int = 0, configs=None) -> list[OfficialSample]:
+def fabricate_official_biwi(
+    builder_dir, hpdb_dir, per_sequence: int = 4, seed: int = 0, configs=None
+) -> list[OfficialSample]:
     """The official BIWI layout under ``builder_dir``: ``faces_biwi/01..05/frame_<k>_pose.txt`` with random
     poses, crops cut from the frames of a BIWI ``hpdb`` folder (real or dummy) at varying places."""
     builder_dir, rng = Path(builder_dir), np.random.default_rng(seed)
@@ -164,7 +167,9 @@ def fabricate_official_biwi(builder_dir, hpdb_dir, per_sequence: int = 4, seed: 
     return _write_image_sets(builder_dir, layouts, crops, labels, "frame")
 
 
-def fabricate_official_300wlp(builder_dir, release_dir, per_subset: int = 4, seed: int = 0, configs=None) -> list[OfficialSample]:
+def fabricate_official_300wlp(
+    builder_dir, release_dir, per_subset: int = 4, seed: int = 0, configs=None
+) -> list[OfficialSample]:
     """The official 300W-LP layout under ``builder_dir``: ``300W_LP/{AFW,HELEN,IBUG,LFPW}/<subset>_<k>_1_0.mat``
     (a 300W-LP .mat of ``release_dir``, its pose replaced by a random one) and crops of its images."""
     builder_dir, rng = Path(builder_dir), np.random.default_rng(seed)
@@ -182,7 +187,9 @@ def fabricate_official_300wlp(builder_dir, release_dir, per_subset: int = 4, see
             yaw, pitch, roll = angles[i]
             mat["Pose_Para"] = np.array([[np.radians(pitch), np.radians(yaw), np.radians(roll), 0, 0, 0, 1.0]])
             (builder_dir / rel).mkdir(parents=True, exist_ok=True)
-            scipy.io.savemat(builder_dir / rel / f"{subset}_{k}_1_0.mat", {k_: v for k_, v in mat.items() if not k_.startswith("__")})
+            scipy.io.savemat(
+                builder_dir / rel / f"{subset}_{k}_1_0.mat", {k_: v for k_, v in mat.items() if not k_.startswith("__")}
+            )
             rgb = np.asarray(Image.open(src.with_suffix(".jpg")).convert("RGB"))
             pt = mat["pt2d"]
             crops.append(_face_crop(rgb, (pt[0].min(), pt[1].min(), pt[0].max(), pt[1].max()), i))

@@ -1,6 +1,6 @@
 """The cell names of a sweep, one per line (``experiments/slurm_sweep.sbatch`` maps array tasks to them).
 
-    python -m experiments.cells beta_sweep
+python -m experiments.cells beta_sweep
 """
 
 import importlib

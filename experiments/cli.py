@@ -19,20 +19,34 @@ def build_parser(sweep: Sweep) -> argparse.ArgumentParser:
     p.add_argument("--workdir", default=None, help=f"results root (default {default_workdir()})")
     p.add_argument("--only", nargs="*", default=None, metavar="CELL", help="run only these cells (and 'teacher')")
     p.add_argument("--seed", type=int, default=0, help="seed of the (single-seed) run")
-    p.add_argument("--seeds", type=int, default=1, help="number of seeds per cell (seed, seed+1, ...); tables show mean ± std")
+    p.add_argument(
+        "--seeds", type=int, default=1, help="number of seeds per cell (seed, seed+1, ...); tables show mean ± std"
+    )
     p.add_argument("--dry-run", action="store_true", help="print the plan (cells, datasets, estimated time) and exit")
     p.add_argument("--peers", nargs="*", default=[], help="peer models to add as table rows (e.g. fsanet)")
     p.add_argument("--distributed", action="store_true", help="jax.distributed.initialize() first (multi-host)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (dataset builds included)")
     p.add_argument("--rerun", nargs="*", default=[], metavar="CELL", help="replace these finished cells (or 'teacher')")
-    p.add_argument("--keep-checkpoints", choices=KEEP_CHECKPOINTS, default="best",
-                   help="best (default): a finished stage keeps its export, logs and best checkpoint, its resume "
-                        "checkpoints are removed; all: keep everything")
-    p.add_argument("--stages", choices=STAGES, default="all",
-                   help="shared: the shared stages only; finish: peers and tables only (a launch's first and last jobs)")
+    p.add_argument(
+        "--keep-checkpoints",
+        choices=KEEP_CHECKPOINTS,
+        default="best",
+        help="best (default): a finished stage keeps its export, logs and best checkpoint, its resume "
+        "checkpoints are removed; all: keep everything",
+    )
+    p.add_argument(
+        "--stages",
+        choices=STAGES,
+        default="all",
+        help="shared: the shared stages only; finish: peers and tables only (a launch's first and last jobs)",
+    )
     g = p.add_argument_group("cluster launch (experiments.launch, submitit)")
-    g.add_argument("--launcher", choices=LAUNCHERS, default=None,
-                   help="submit the shared stages, one job per cell and a tables job: slurm, or local subprocesses")
+    g.add_argument(
+        "--launcher",
+        choices=LAUNCHERS,
+        default=None,
+        help="submit the shared stages, one job per cell and a tables job: slurm, or local subprocesses",
+    )
     g.add_argument("--slurm-partition", default=None, help="SLURM partition of the jobs")
     g.add_argument("--gpus-per-job", type=int, default=0, help="GPUs per job (SLURM)")
     g.add_argument("--cpus-per-job", type=int, default=None, help="CPUs per job (SLURM)")
@@ -45,8 +59,11 @@ REPRODUCE_DESCRIPTION = "The paper's rows from the official OcclusionHPE release
 
 
 def reproduce_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m experiments.reproduce", description=REPRODUCE_DESCRIPTION,
-                                epilog="See docs/official_release.md for the folder layout and the whole sequence.")
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.reproduce",
+        description=REPRODUCE_DESCRIPTION,
+        epilog="See docs/official_release.md for the folder layout and the whole sequence.",
+    )
     p.add_argument("--models", required=True, help="folder of the official models (*.pkl / *.pth)")
     p.add_argument("--data", required=True, help="the manual root holding <builder>/ folders ($HPE_MANUAL_DIR)")
     p.add_argument("--workdir", default=None, help="imports, results.json and tables.md (default WORKDIR/reproduce)")
@@ -54,8 +71,12 @@ def reproduce_parser() -> argparse.ArgumentParser:
     p.add_argument("--peers", default="", help="comma-separated peer models evaluated too (e.g. fsanet,whenet)")
     p.add_argument("--peer-dir", default=None, help="peer model dir (default $HPE_PEER_DIR or ../shared/models)")
     p.add_argument("--label", action="append", metavar="FILE=LABEL", help="the paper row of a model file")
-    p.add_argument("--sets", default="", help="comma-separated builder/config names to evaluate (default: every "
-                                                "official set found), e.g. aflw2000_3d/official_occluded")
+    p.add_argument(
+        "--sets",
+        default="",
+        help="comma-separated builder/config names to evaluate (default: every "
+        "official set found), e.g. aflw2000_3d/official_occluded",
+    )
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--max-examples", type=int, default=None, help="cap per set (a quick look; not the paper's rows)")
     p.add_argument("--num-threads", type=int, default=0, help="input-pipeline threads (0: all CPUs)")

@@ -7,8 +7,8 @@ else the documented constant :data:`THROUGHPUT`; the plan says which.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import jax
 
@@ -21,14 +21,17 @@ from hpe_jax.data.refs import DatasetRef
 from hpe_jax.lsr import pretrain_config
 from hpe_jax.paths import default_data_dir
 
-
 COMPILE_OVERHEAD_S = 15.0  # jit of the train and eval steps, per cell
 
 
 # Published sizes of the manually downloaded datasets, for a plan before they are built: 300W-LP
 # (per config), AFLW2000-3D, BIWI (all frames; sequences 01-05).
-PUBLISHED_SIZES = {("the300w_lp_occluded", "train"): 61225, ("aflw2000_3d", "test"): 2000,
-                   ("biwi_kinect", "test"): 15678, ("biwi_kinect", "test_01_05"): 3430}
+PUBLISHED_SIZES = {
+    ("the300w_lp_occluded", "train"): 61225,
+    ("aflw2000_3d", "test"): 2000,
+    ("biwi_kinect", "test"): 15678,
+    ("biwi_kinect", "test_01_05"): 3430,
+}
 
 
 def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, int | None]:
@@ -58,8 +61,10 @@ def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, int | None]:
 # Training throughput when no benchmark document is at hand: (reference input side, img/s), scaled by
 # the area. CPU: a whole cell's rate on the 2-core AMD EPYC, below the model-only step (data, eval,
 # bookkeeping); GPU: an assumption for one recent GPU in bfloat16 (`python -m benchmarks.gpu` measures it).
-THROUGHPUT = {"cpu": {18: (32, 140.0), 34: (32, 70.0), 50: (224, 2.0)},
-              "gpu": {18: (224, 3000.0), 34: (224, 2000.0), 50: (224, 1000.0)}}
+THROUGHPUT = {
+    "cpu": {18: (32, 140.0), 34: (32, 70.0), 50: (224, 2.0)},
+    "gpu": {18: (224, 3000.0), 34: (224, 2000.0), 50: (224, 1000.0)},
+}
 TRAIN_STEP_JSON = Path(__file__).resolve().parent.parent / "docs" / "benchmarks" / "train_step.json"
 
 
@@ -78,7 +83,9 @@ def measured_throughput(path: Path = TRAIN_STEP_JSON) -> tuple[dict, str] | None
                 rates[d] = (side, batch, float(row["images_per_s"]))
     if not rates:
         return None
-    return {d: (side, rate) for d, (side, _, rate) in rates.items()}, f"{path.name} ({doc.get('machine', {}).get('date', 'undated')})"
+    return {
+        d: (side, rate) for d, (side, _, rate) in rates.items()
+    }, f"{path.name} ({doc.get('machine', {}).get('date', 'undated')})"
 
 
 def throughput(backend: str, depth: int, image_size: int) -> tuple[float, str]:
@@ -94,15 +101,17 @@ def throughput(backend: str, depth: int, image_size: int) -> tuple[float, str]:
 # Where a missing weights file comes from, by the name the paper's pipeline gives it.
 WEIGHT_SOURCES = {
     "imagenet": "torchvision's resnet50-0676ba61.pth (https://download.pytorch.org/models/resnet50-0676ba61.pth), "
-                "then `python -m hpe_jax.pretrained import resnet50-0676ba61.pth --out DIR`",
+    "then `python -m hpe_jax.pretrained import resnet50-0676ba61.pth --out DIR`",
     "hopenet": "hopenet_robust_alpha1.pkl (the official OcclusionHPE models/models links, or Hopenet's release), "
-               "then `python -m hpe_jax.pretrained import hopenet_robust_alpha1.pkl --out DIR`",
+    "then `python -m hpe_jax.pretrained import hopenet_robust_alpha1.pkl --out DIR`",
 }
 
 
 def augmentation(cfg: Config) -> str:
-    return (f"crop {cfg.crop_geometry}, train_k {tuple(cfg.train_k)}, shift {cfg.shift:.3g}, flip {cfg.flip_prob}, "
-            f"blur {cfg.blur_prob}, {cfg.image_size} px")
+    return (
+        f"crop {cfg.crop_geometry}, train_k {tuple(cfg.train_k)}, shift {cfg.shift:.3g}, flip {cfg.flip_prob}, "
+        f"blur {cfg.blur_prob}, {cfg.image_size} px"
+    )
 
 
 def _weights(path: str | None, kind: str) -> str:
@@ -115,7 +124,9 @@ def _weights(path: str | None, kind: str) -> str:
 
 def starting_weights(cfg: Config) -> str:
     """What the stages start from, and how their angles are decoded."""
-    decoding = cfg.angle_mode or "as recorded by the export it starts from (a Hopenet import: left edges), else bin centres"
+    decoding = (
+        cfg.angle_mode or "as recorded by the export it starts from (a Hopenet import: left edges), else bin centres"
+    )
     if cfg.teacher_checkpoint:
         start = f"teacher {_weights(cfg.teacher_checkpoint, 'hopenet')}; students from the teacher"
     elif cfg.init_checkpoint:
@@ -142,29 +153,40 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
         ref = DatasetRef.parse(s)
         published = n is not None and n == PUBLISHED_SIZES.get((ref.builder, ref.split))
         where = f"; manual download into $HPE_MANUAL_DIR/{ref.builder}/" if n is None or published else ""
-        lines.append(f"    {s}: {n if n is not None else 'not available'} examples"
-                     + (" (published size, not built yet)" if published else "") + where
-                     + f"; occluders: {occluder_source.describe(s, base.occluder_library)}")
-    lines += [f"  augmentation (every cell alike): {augmentation(base)}",
-              f"  starting weights: {starting_weights(base)}"]
+        lines.append(
+            f"    {s}: {n if n is not None else 'not available'} examples"
+            + (" (published size, not built yet)" if published else "")
+            + where
+            + f"; occluders: {occluder_source.describe(s, base.occluder_library)}"
+        )
+    lines += [
+        f"  augmentation (every cell alike): {augmentation(base)}",
+        f"  starting weights: {starting_weights(base)}",
+    ]
     stages = []  # (training images, evaluated images) per stage; the seconds follow from a rate
     if base.pretrain_epochs is not None and not base.teacher_checkpoint:
         pcfg = pretrain_config(base)
         images = min((pcfg.max_steps or 10**12) * pcfg.batch_size, pcfg.epochs * n_clean)
         stages.append((images, n_eval + (n_clean if sweep.uses_teacher else 0)))
         role = "the teacher" if sweep.uses_teacher else "the cells fine-tune its backbone"
-        lines.append(f"  stage pretrained (shared, {role}; built once in {pretrained_dir(root.parent, base)}, "
-                     f"0 s if built): ResNet-{base.depth} on {base.clean_train_set}, {pcfg.epochs} epochs, "
-                     f"{images:,} training images")
+        lines.append(
+            f"  stage pretrained (shared, {role}; built once in {pretrained_dir(root.parent, base)}, "
+            f"0 s if built): ResNet-{base.depth} on {base.clean_train_set}, {pcfg.epochs} epochs, "
+            f"{images:,} training images"
+        )
     elif sweep.uses_teacher:
         if base.teacher_checkpoint:  # evaluation and the store only
             stages.append((0, n_eval + n_clean))
-            lines.append(f"  stage teacher: {base.teacher_checkpoint} evaluated as it is (no training), then the teacher store")
+            lines.append(
+                f"  stage teacher: {base.teacher_checkpoint} evaluated as it is (no training), then the teacher store"
+            )
         else:
             images = min((base.max_steps or 10**12) * base.batch_size, base.epochs * n_clean)
             stages.append((images, n_eval + n_clean))
-            lines.append(f"  stage teacher: ResNet-{base.depth} on {base.clean_train_set}, {base.epochs} epochs, "
-                         f"{images:,} training images, then the teacher store")
+            lines.append(
+                f"  stage teacher: ResNet-{base.depth} on {base.clean_train_set}, {base.epochs} epochs, "
+                f"{images:,} training images, then the teacher store"
+            )
 
     def seconds(images: int, evaluated: int, r: float) -> float:
         return COMPILE_OVERHEAD_S + images / r + evaluated / (4 * r)
@@ -175,16 +197,24 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
         images = min((pc.config.max_steps or 10**12) * pc.config.batch_size, epochs * n_train)
         stages.append((images, n_eval))
         diff = ", ".join(f"{k}={v}" for k, v in pc.cell.overrides.items())
-        lines.append(f"  cell {pc.cell.name} (seed {pc.seed}): {diff}{' [from teacher]' if pc.cell.student else ''}, "
-                     f"{epochs} epochs, {images:,} training images (~{seconds(images, n_eval, rate):.0f} s on {backend})")
+        lines.append(
+            f"  cell {pc.cell.name} (seed {pc.seed}): {diff}{' [from teacher]' if pc.cell.student else ''}, "
+            f"{epochs} epochs, {images:,} training images (~{seconds(images, n_eval, rate):.0f} s on {backend})"
+        )
     lines.append(f"  eval sets: {', '.join(base.eval_sets)}")
     if not n_train:
-        lines.append("  estimated time: unknown until the training set is built (the README gives the paper preset's GPU hours)")
+        lines.append(
+            "  estimated time: unknown until the training set is built (the README gives the paper preset's GPU hours)"
+        )
         return "\n".join(lines)
     total = {k: sum(seconds(i, e, r) for i, e in stages) for k, r in rates.items()}
-    lines.append(f"  estimated time: ~{total[backend] / 60:.1f} min on {backend} (rough: {rate:.1f} img/s, "
-                 f"from {sourced[backend][1]})")
+    lines.append(
+        f"  estimated time: ~{total[backend] / 60:.1f} min on {backend} (rough: {rate:.1f} img/s, "
+        f"from {sourced[backend][1]})"
+    )
     if backend == "cpu":  # a big sweep is planned on a CPU host and run on a GPU
-        lines.append(f"  on one GPU: ~{total['gpu'] / 3600:.1f} GPU hours (rough: {rates['gpu']:.0f} img/s, "
-                     f"from {sourced['gpu'][1]})")
+        lines.append(
+            f"  on one GPU: ~{total['gpu'] / 3600:.1f} GPU hours (rough: {rates['gpu']:.0f} img/s, "
+            f"from {sourced['gpu'][1]})"
+        )
     return "\n".join(lines)

@@ -40,26 +40,25 @@ import contextlib
 import dataclasses
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from experiments.estimate import describe_plan, WEIGHT_SOURCES
-from experiments.stages import _done, _prepare_dir, _read_json, _summary, pretrained_dir, run_stage, stage_key
-from experiments.sweep import KEEP_CHECKPOINTS, PRETRAINED, STAGES, TEACHER, PlannedCell, Sweep, seed_dir, sweep_root
-
+from experiments.estimate import WEIGHT_SOURCES, describe_plan
 from experiments.launch import JobSpec, launch
 from experiments.peer_rows import evaluate_peers
+from experiments.stages import _done, _prepare_dir, _read_json, _summary, pretrained_dir, run_stage, stage_key
+from experiments.sweep import KEEP_CHECKPOINTS, PRETRAINED, STAGES, TEACHER, PlannedCell, Sweep, seed_dir, sweep_root
 from experiments.tables import write_tables
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax import lsr as lsr_lib
 from hpe_jax.configs import PRESETS, Config, parse_overrides, require_init
 from hpe_jax.data.datasets import open_source, show_build_progress
-from hpe_jax.data.occluder_source import apply_occluder_library
 from hpe_jax.data.errors import DataError
+from hpe_jax.data.occluder_source import apply_occluder_library
 from hpe_jax.evaluate import check_export
 from hpe_jax.fsutil import check_writable_dir, write_json_atomic
 from hpe_jax.locks import lock_path, locked
@@ -98,8 +97,10 @@ def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
     if sweep.eval_sets is not None:
         cfg = cfg.replace(eval_sets=sweep.eval_sets(cfg))
     cfg = require_init(cfg.replace(**overrides).validate(), needs_teacher=sweep.uses_teacher).check_occluders()
-    for field, path, kind in (("init_checkpoint", cfg.init_checkpoint, "imagenet"),
-                              ("teacher_checkpoint", cfg.teacher_checkpoint, "hopenet")):
+    for field, path, kind in (
+        ("init_checkpoint", cfg.init_checkpoint, "imagenet"),
+        ("teacher_checkpoint", cfg.teacher_checkpoint, "hopenet"),
+    ):
         if path and not Path(path).exists():  # the dry-run says where the paper's weights come from
             raise ValueError(f"{field}={path}: no such model export; it comes from {WEIGHT_SOURCES[kind]}")
         if path:
@@ -111,8 +112,15 @@ def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
     return cfg
 
 
-def plan(sweep: Sweep, preset: str, workdir, *, seeds: Sequence[int] = (0,), only: Sequence[str] | None = None,
-         overrides: dict | None = None) -> tuple[Config, list[PlannedCell]]:
+def plan(
+    sweep: Sweep,
+    preset: str,
+    workdir,
+    *,
+    seeds: Sequence[int] = (0,),
+    only: Sequence[str] | None = None,
+    overrides: dict | None = None,
+) -> tuple[Config, list[PlannedCell]]:
     """The cells (x seeds) this job runs: all of them, or those named by ``only``."""
     if not seeds:
         raise ValueError("--seeds must be >= 1")
@@ -133,19 +141,43 @@ def plan(sweep: Sweep, preset: str, workdir, *, seeds: Sequence[int] = (0,), onl
     return base, cells
 
 
-def plan_record(sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequence[int], old: dict | None,
-                overrides: dict | None = None) -> dict:
+def plan_record(
+    sweep: Sweep,
+    preset: str,
+    base: Config,
+    root: Path,
+    seeds: Sequence[int],
+    old: dict | None,
+    overrides: dict | None = None,
+) -> dict:
     """``plan.json``: the whole sweep (every cell, whatever ``--only`` says) for every seed run so far, the
     config of the latest job (``base``, its ``--set`` overrides) and, once its shared stages are known,
     the keys its results must carry (``expected``, :func:`record_expected`; kept while the config is
     the same)."""
     old = old or {}
     seen = sorted({*seeds, *(old.get("seeds") or [])})
-    cells = [{"name": c.name, "label": c.label, "seed": s, "dir": str(seed_dir(root, c.name, s).relative_to(root)),
-              "value": c.overrides.get(sweep.param)} for c in sweep.cells for s in seen]
-    rec = {"sweep": sweep.name, "preset": preset, "seeds": seen, "param": sweep.param,
-           "teacher_row": sweep.teacher_row, "tables": list(sweep.tables), "cells": cells, "base": base.to_dict(),
-           "overrides": override_args(overrides or {})}
+    cells = [
+        {
+            "name": c.name,
+            "label": c.label,
+            "seed": s,
+            "dir": str(seed_dir(root, c.name, s).relative_to(root)),
+            "value": c.overrides.get(sweep.param),
+        }
+        for c in sweep.cells
+        for s in seen
+    ]
+    rec = {
+        "sweep": sweep.name,
+        "preset": preset,
+        "seeds": seen,
+        "param": sweep.param,
+        "teacher_row": sweep.teacher_row,
+        "tables": list(sweep.tables),
+        "cells": cells,
+        "base": base.to_dict(),
+        "overrides": override_args(overrides or {}),
+    }
     if old.get("base") == rec["base"] and old.get("seeds") == seen and "expected" in old:
         rec["expected"] = old["expected"]
     return rec
@@ -153,13 +185,16 @@ def plan_record(sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequ
 
 def override_args(overrides: dict) -> list[str]:
     """``--set`` arguments that give ``overrides`` again (tuples comma-separated)."""
+
     def text(v):
         return ",".join(map(str, v)) if isinstance(v, (tuple, list)) else ("none" if v is None else str(v))
+
     return [f"{k}={text(v)}" for k, v in sorted(overrides.items())]
 
 
-def update_plan(sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequence[int],
-                overrides: dict | None = None) -> dict:
+def update_plan(
+    sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequence[int], overrides: dict | None = None
+) -> dict:
     """Merge this job's seeds into ``root/plan.json`` (under a lock, written atomically)."""
     root.mkdir(parents=True, exist_ok=True)
     f = root / "plan.json"
@@ -174,8 +209,11 @@ def update_plan(sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequ
 
 def _migrate_single_seed(cell_dir: Path) -> None:
     """Older single-seed layout (``<cell>/metrics.json``): move its files into ``<cell>/seed_<n>/``."""
-    entries = [p for p in cell_dir.iterdir() if not p.name.startswith((".", "seed_")) and p.name != "superseded"] \
-        if cell_dir.is_dir() else []
+    entries = (
+        [p for p in cell_dir.iterdir() if not p.name.startswith((".", "seed_")) and p.name != "superseded"]
+        if cell_dir.is_dir()
+        else []
+    )
     if not entries:
         return
     rec = _read_json(cell_dir / "metrics.json") or {}
@@ -191,10 +229,22 @@ def _migrate_single_seed(cell_dir: Path) -> None:
 # Running.
 
 
-def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Sequence[int] = (0,),
-              only: Sequence[str] | None = None, overrides: dict | None = None, progress: bool = True,
-              dry_run: bool = False, peers: Sequence[str] = (), rerun: Sequence[str] = (),
-              stages: str = "all", checkpoints: str = "best", out=print) -> list[CellResult]:
+def run_sweep(
+    sweep: Sweep,
+    preset: str = "default",
+    workdir=None,
+    *,
+    seeds: Sequence[int] = (0,),
+    only: Sequence[str] | None = None,
+    overrides: dict | None = None,
+    progress: bool = True,
+    dry_run: bool = False,
+    peers: Sequence[str] = (),
+    rerun: Sequence[str] = (),
+    stages: str = "all",
+    checkpoints: str = "best",
+    out=print,
+) -> list[CellResult]:
     """Run the sweep's stages this job is asked for, sharing ``workdir`` safely with other jobs.
 
     Shared stages (datasets, teacher, teacher store) are built once: a second job waits for them. A
@@ -225,8 +275,19 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     update_plan(sweep, preset, base, root, seeds, overrides)
     # Several hosts of one job run the same stages together: no locks between them.
     locking = jax.process_count() == 1
-    results, shared = run_shared_stages(sweep, base, cells, workdir, root, only=only, rerun=rerun,
-                                        progress=progress, locking=locking, out=out, keep=keep)
+    results, shared = run_shared_stages(
+        sweep,
+        base,
+        cells,
+        workdir,
+        root,
+        only=only,
+        rerun=rerun,
+        progress=progress,
+        locking=locking,
+        out=out,
+        keep=keep,
+    )
     teacher_key = next((r.metrics["key"] for r in results if r.name == TEACHER), None)
     record_expected(sweep, base, root, shared, teacher_key)
     if stages == "shared":
@@ -237,9 +298,20 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
         cfg, key_extra, extra = cell_stage(pc, shared)
         bar.set_postfix(cell=pc.cell.name)
         say = bar.write if progress else out
-        rec, skipped = run_stage(pc.cell.name, sweep, cfg, pc.directory, key_extra=key_extra,
-                                 progress=progress, extra=extra, wait=False, rerun=pc.cell.name in rerun,
-                                 locking=locking, out=say, **keep)
+        rec, skipped = run_stage(
+            pc.cell.name,
+            sweep,
+            cfg,
+            pc.directory,
+            key_extra=key_extra,
+            progress=progress,
+            extra=extra,
+            wait=False,
+            rerun=pc.cell.name in rerun,
+            locking=locking,
+            out=say,
+            **keep,
+        )
         if rec is None:
             busy.append(pc.cell.name)
             continue
@@ -252,8 +324,20 @@ def run_sweep(sweep: Sweep, preset: str = "default", workdir=None, *, seeds: Seq
     return results
 
 
-def run_shared_stages(sweep: Sweep, base: Config, cells: Sequence[PlannedCell], workdir: Path, root: Path, *,
-                      only, rerun, progress: bool, locking: bool, out, keep: dict) -> tuple[list[CellResult], SharedStages]:
+def run_shared_stages(
+    sweep: Sweep,
+    base: Config,
+    cells: Sequence[PlannedCell],
+    workdir: Path,
+    root: Path,
+    *,
+    only,
+    rerun,
+    progress: bool,
+    locking: bool,
+    out,
+    keep: dict,
+) -> tuple[list[CellResult], SharedStages]:
     """The stages every cell starts from, each cached and locked: the pretrained model (the sweep's
     teacher when no ``teacher_checkpoint`` is given), else the given teacher evaluated as it is, and the
     teacher store of the students that read one. Which configs those stages train with is
@@ -262,10 +346,23 @@ def run_shared_stages(sweep: Sweep, base: Config, cells: Sequence[PlannedCell], 
     teacher_export = store_dir = pre_export = None
     teacher_fp = pre_fp = ""
     wants_teacher = sweep.uses_teacher and (not only or TEACHER in only or any(c.cell.student for c in cells))
-    if base.pretrain_epochs is not None and not base.teacher_checkpoint and (wants_teacher or any(not c.cell.student for c in cells)):
+    if (
+        base.pretrain_epochs is not None
+        and not base.teacher_checkpoint
+        and (wants_teacher or any(not c.cell.student for c in cells))
+    ):
         pdir = pretrained_dir(workdir, base)
-        rec, skipped = run_stage(PRETRAINED, sweep, pretrain_config(base), pdir, progress=progress,
-                                 rerun=bool({PRETRAINED, TEACHER} & set(rerun)), locking=locking, out=out, **keep)
+        rec, skipped = run_stage(
+            PRETRAINED,
+            sweep,
+            pretrain_config(base),
+            pdir,
+            progress=progress,
+            rerun=bool({PRETRAINED, TEACHER} & set(rerun)),
+            locking=locking,
+            out=out,
+            **keep,
+        )
         out(_summary(PRETRAINED, rec, skipped))
         pre_export, pre_fp = pdir / "model", ckpt_lib.fingerprint(pdir / "model")
         if wants_teacher:  # the pretrained model is the teacher: its row, its store
@@ -274,9 +371,20 @@ def run_shared_stages(sweep: Sweep, base: Config, cells: Sequence[PlannedCell], 
             else:  # other sets than the stage's own (the severity levels): its export evaluated on them
                 # As an imported teacher: the export evaluated as it is, keyed by its fingerprint.
                 tcfg = teacher_config(base.replace(teacher_checkpoint=str(pre_export)))
-                rec, skipped = run_stage(TEACHER, sweep, tcfg, root / TEACHER, pre_fp, progress=progress,
-                                         extra={"pretrained_dir": str(pdir)}, rerun=TEACHER in rerun,
-                                         locking=locking, out=out, train_fn=lsr_lib.evaluate_teacher, **keep)
+                rec, skipped = run_stage(
+                    TEACHER,
+                    sweep,
+                    tcfg,
+                    root / TEACHER,
+                    pre_fp,
+                    progress=progress,
+                    extra={"pretrained_dir": str(pdir)},
+                    rerun=TEACHER in rerun,
+                    locking=locking,
+                    out=out,
+                    train_fn=lsr_lib.evaluate_teacher,
+                    **keep,
+                )
                 out(_summary(TEACHER, rec, skipped))
             results.append(CellResult(TEACHER, base.seed, rec, skipped))
             teacher_export, teacher_fp, store_dir = pre_export, pre_fp, pdir / "teacher_store"
@@ -286,9 +394,20 @@ def run_shared_stages(sweep: Sweep, base: Config, cells: Sequence[PlannedCell], 
         tcfg = teacher_config(base)
         teacher_export = teacher_export_dir(base, root / TEACHER)
         init_fp = ckpt_lib.fingerprint(tcfg.init_checkpoint) if tcfg.init_checkpoint else ""
-        rec, skipped = run_stage(TEACHER, sweep, tcfg, root / TEACHER, init_fp, progress=progress,
-                                 rerun=TEACHER in rerun, locking=locking, normalize=teacher_config, out=out,
-                                 train_fn=teacher_runner(base), **keep)
+        rec, skipped = run_stage(
+            TEACHER,
+            sweep,
+            tcfg,
+            root / TEACHER,
+            init_fp,
+            progress=progress,
+            rerun=TEACHER in rerun,
+            locking=locking,
+            normalize=teacher_config,
+            out=out,
+            train_fn=teacher_runner(base),
+            **keep,
+        )
         out(_summary(TEACHER, rec, skipped))
         results.append(CellResult(TEACHER, base.seed, rec, skipped))
         teacher_fp = ckpt_lib.fingerprint(teacher_export)
@@ -328,8 +447,9 @@ class SharedStages:
 def cell_stage(pc: PlannedCell, shared: SharedStages) -> tuple[Config, str, dict]:
     """``(training config, key extra, record extra)`` of a cell: what it trains with, the identity of the
     weights it starts from (part of its key) and what its ``metrics.json`` records of them."""
-    cfg = cell_training_config(pc, teacher_export=shared.teacher_export, store_dir=shared.store_dir,
-                               pre_export=shared.pre_export)
+    cfg = cell_training_config(
+        pc, teacher_export=shared.teacher_export, store_dir=shared.store_dir, pre_export=shared.pre_export
+    )
     extra = {"label": pc.cell.label}
     key_extra = ""
     if pc.cell.student:
@@ -355,8 +475,12 @@ def record_expected(sweep: Sweep, base: Config, root: Path, shared: SharedStages
                 pc = PlannedCell(cell, seed, cell.config(base, seed), seed_dir(root, cell.name, seed))
                 cfg, key_extra, _ = cell_stage(pc, shared)
                 cells[str(pc.directory.relative_to(root))] = stage_key(cfg, key_extra)
-        rec["expected"] = {"cells": cells, "teacher": teacher_key, "teacher_fingerprint": shared.teacher_fp or None,
-                           "pretrained_fingerprint": shared.pre_fp or None}
+        rec["expected"] = {
+            "cells": cells,
+            "teacher": teacher_key,
+            "teacher_fingerprint": shared.teacher_fp or None,
+            "pretrained_fingerprint": shared.pre_fp or None,
+        }
         write_json_atomic(f, rec)
     return rec["expected"]
 
@@ -411,9 +535,20 @@ def run_cli(sweep: Sweep, args) -> int:
     try:
         if args.launcher and not args.dry_run:
             return launch_sweep(sweep, args, seeds)
-        run_sweep(sweep, args.preset, args.workdir, seeds=seeds, only=args.only, overrides=parse_overrides(args.set),
-                  progress=not args.no_progress, dry_run=args.dry_run, peers=args.peers, rerun=args.rerun,
-                  stages=args.stages, checkpoints=args.keep_checkpoints)
+        run_sweep(
+            sweep,
+            args.preset,
+            args.workdir,
+            seeds=seeds,
+            only=args.only,
+            overrides=parse_overrides(args.set),
+            progress=not args.no_progress,
+            dry_run=args.dry_run,
+            peers=args.peers,
+            rerun=args.rerun,
+            stages=args.stages,
+            checkpoints=args.keep_checkpoints,
+        )
     except Preempted as e:
         print(f"preempted: {e}", file=sys.stderr)
         return e.exit_code
@@ -430,16 +565,33 @@ def launch_sweep(sweep: Sweep, args, seeds: list[int]) -> int:
     _, cells = plan(sweep, args.preset, workdir, seeds=seeds, only=args.only, overrides=overrides)
     check_peers(args.peers)
     root = check_writable_dir(sweep_root(sweep, workdir))
-    base = ["--preset", args.preset, "--workdir", str(workdir), "--no-progress",
-            "--keep-checkpoints", args.keep_checkpoints,
-            *(["--set", *args.set] if args.set else []), *(["--rerun", *args.rerun] if args.rerun else [])]
-    spec = JobSpec(sweep.name, tuple(base), root / "jobs", partition=args.slurm_partition,
-                   gpus_per_job=args.gpus_per_job, cpus_per_job=args.cpus_per_job, mem_gb=args.mem_gb,
-                   timeout_min=args.timeout_min)
+    base = [
+        "--preset",
+        args.preset,
+        "--workdir",
+        str(workdir),
+        "--no-progress",
+        "--keep-checkpoints",
+        args.keep_checkpoints,
+        *(["--set", *args.set] if args.set else []),
+        *(["--rerun", *args.rerun] if args.rerun else []),
+    ]
+    spec = JobSpec(
+        sweep.name,
+        tuple(base),
+        root / "jobs",
+        partition=args.slurm_partition,
+        gpus_per_job=args.gpus_per_job,
+        cpus_per_job=args.cpus_per_job,
+        mem_gb=args.mem_gb,
+        timeout_min=args.timeout_min,
+    )
     finish = ["--peers", *args.peers] if args.peers else []
     failed = launch(spec, args.launcher, [(pc.cell.name, pc.seed) for pc in cells], finish_args=finish)
     if failed:
-        print(f"error: {failed} job(s) failed (logs in {spec.folder}); rerun the command to resume them", file=sys.stderr)
+        print(
+            f"error: {failed} job(s) failed (logs in {spec.folder}); rerun the command to resume them", file=sys.stderr
+        )
         return 2
     if args.launcher == "local":  # the tables job wrote them: show them here too
         for f in sorted((root / "tables").glob("*.md")):

@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 LAUNCHERS = ("slurm", "local")
 
@@ -72,8 +72,9 @@ def cell_args(cells: Sequence[tuple[str, int]]) -> list[list[str]]:
     return [["--only", name, "--seed", str(seed), "--seeds", "1"] for name, seed in cells]
 
 
-def launch(spec: JobSpec, kind: str, cells: Sequence[tuple[str, int]], *, finish_args: Sequence[str] = (),
-           out=print) -> int:
+def launch(
+    spec: JobSpec, kind: str, cells: Sequence[tuple[str, int]], *, finish_args: Sequence[str] = (), out=print
+) -> int:
     """Submit the shared stages, the cells and the tables job; for ``local``, wait for each and return the
     number of failed jobs (0: the tables are written)."""
     if kind not in LAUNCHERS:
@@ -85,11 +86,14 @@ def launch(spec: JobSpec, kind: str, cells: Sequence[tuple[str, int]], *, finish
     if kind == "slurm":
         ex.update_parameters(slurm_additional_parameters={"dependency": f"afterok:{shared.job_id}"})
         array = ex.map_array(run_job, [spec.sweep] * len(cells), [[*base, *a] for a in cell_args(cells)])
-        ex.update_parameters(slurm_additional_parameters={
-            "dependency": "afterany:" + ":".join(j.job_id for j in array)})
+        ex.update_parameters(
+            slurm_additional_parameters={"dependency": "afterany:" + ":".join(j.job_id for j in array)}
+        )
         tables = ex.submit(run_job, spec.sweep, [*base, "--stages", "finish", *finish_args])
-        out(f"[launch] {len(array)} cell jobs {array[0].job_id.split('_')[0] if array else '-'} after it, "
-            f"tables job {tables.job_id} after them; rerun this command to resubmit what did not finish")
+        out(
+            f"[launch] {len(array)} cell jobs {array[0].job_id.split('_')[0] if array else '-'} after it, "
+            f"tables job {tables.job_id} after them; rerun this command to resubmit what did not finish"
+        )
         return 0
     failed = _wait([shared], out)
     if failed:
@@ -110,6 +114,8 @@ def _wait(jobs, out) -> int:
         except Exception as e:  # submitit re-raises the job's own error (FailedJobError & co)
             failed += 1
             first = str(e).strip().splitlines()
-            out(f"[launch] job {job.job_id} failed: {first[-1] if first else type(e).__name__} "
-                f"(log: {job.paths.stderr})")
+            out(
+                f"[launch] job {job.job_id} failed: {first[-1] if first else type(e).__name__} "
+                f"(log: {job.paths.stderr})"
+            )
     return failed

@@ -7,8 +7,8 @@ from pathlib import Path
 
 from hpe_jax.configs import Config
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.metrics import mae_metrics
 from hpe_jax.fsutil import write_json_atomic
+from hpe_jax.metrics import mae_metrics
 from hpe_jax.peers import evaluate_records, iter_tfds_records, load_peer
 
 
@@ -25,6 +25,13 @@ def evaluate_peers(peers, cfg: Config, root: Path, out=print) -> None:
             ev[spec] = m
         d = root / "peers" / name
         d.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(d / "metrics.json", {"label": f"{name} (peer)", "peer": name, "eval": ev,
-                                               "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat()})
+        write_json_atomic(
+            d / "metrics.json",
+            {
+                "label": f"{name} (peer)",
+                "peer": name,
+                "eval": ev,
+                "finished_at": datetime.datetime.now(datetime.UTC).isoformat(),
+            },
+        )
         out(f"[peer] {name}: " + ", ".join(f"{s.split('/')[-1]} {m['mean']:.2f}" for s, m in ev.items()))

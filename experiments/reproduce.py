@@ -37,14 +37,14 @@ from experiments.paper_results import pairs_rows, severity_rows
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.data import official
 from hpe_jax.data.datasets import ensure_built, open_source, show_build_progress
-from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import Loader
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluate import evaluate_batches
-from hpe_jax.metrics import MAE_KEYS, mae_metrics, markdown_table
 from hpe_jax.fsutil import atomic_write_text, write_json_atomic
 from hpe_jax.inference import ExportRunner
+from hpe_jax.metrics import MAE_KEYS, mae_metrics, markdown_table
 from hpe_jax.paths import default_data_dir, default_workdir
 from hpe_jax.peers import PeerError, load_peer
 from hpe_jax.pretrained import WeightsImportError, import_weights, sha256_file
@@ -54,7 +54,9 @@ MODEL_PATTERNS = ("*.pkl", "*.pth", "*.pt")
 HOPENET_STEM = "hopenet_robust_alpha1"
 LSR_LABEL = "β = 0.999"  # the official occlusion-level notebook's model, the severity table's "LSR"
 ANGLES = MAE_KEYS
-PAIR_COLUMNS = tuple(f"{block} {a}" for block in ("occluded", "non-occluded") for a in ("yaw", "pitch", "roll", "avg")) + ("combined",)
+PAIR_COLUMNS = tuple(
+    f"{block} {a}" for block in ("occluded", "non-occluded") for a in ("yaw", "pitch", "roll", "avg")
+) + ("combined",)
 DIGITS = 3  # as in the paper
 SWEEPS = (("beta_sweep", "β"), ("alpha_sweep", "α"))
 
@@ -108,13 +110,17 @@ def import_models(files, export_root: Path, labels: dict[str, str], say=print) -
         meta = ckpt_lib.read_model_meta(export) if (export / ckpt_lib.MODEL_META).is_file() else {}
         if meta.get("source", {}).get("sha256") != digest:
             meta = import_weights(f, export)
-            say(f"imported {f.name}: ResNet-{meta['depth']} ({meta['source']['kind']}), angle_mode {meta['angle_mode']}")
+            say(
+                f"imported {f.name}: ResNet-{meta['depth']} ({meta['source']['kind']}), angle_mode {meta['angle_mode']}"
+            )
         out.append(Model(labels.get(f.name, labels.get(f.stem, paper_label(f.stem))), f, export))
     seen = {}
     for m in out:
         if m.label in seen:
-            raise DataError(f"{seen[m.label].name} and {m.file.name} both map to the paper's row {m.label!r}: "
-                            f"rename one or pass --label FILE=LABEL")
+            raise DataError(
+                f"{seen[m.label].name} and {m.file.name} both map to the paper's row {m.label!r}: "
+                f"rename one or pass --label FILE=LABEL"
+            )
         seen[m.label] = m.file
     return sorted(out, key=lambda m: row_order(m.label))
 
@@ -155,8 +161,10 @@ def find_sets(data_root, only=None, say=print) -> list[DatasetRef]:
                 continue
             refs.append(DatasetRef(builder, config, "test"))
     if not refs:
-        raise DataError(f"{data_root}: no official set found (expected e.g. {data_root}/aflw2000_3d/"
-                        "AFLW2000_3D_Full_Faces/ with AFLW2000-3D/AFLW2000/; see docs/official_release.md)")
+        raise DataError(
+            f"{data_root}: no official set found (expected e.g. {data_root}/aflw2000_3d/"
+            "AFLW2000_3D_Full_Faces/ with AFLW2000-3D/AFLW2000/; see docs/official_release.md)"
+        )
     return refs
 
 
@@ -179,21 +187,30 @@ class Timing:
         return self.images / self.seconds if self.seconds else float("nan")
 
 
-def evaluate_model(model: Model, refs, data_dir, *, batch_size: int, max_examples, num_threads: int, timing: Timing,
-                   say=print) -> dict:
+def evaluate_model(
+    model: Model, refs, data_dir, *, batch_size: int, max_examples, num_threads: int, timing: Timing, say=print
+) -> dict:
     """``{set: metrics}`` of one model on every set (the export's 224 px crop, each set's official rule)."""
     runner = ExportRunner(model.export)
     out = {}
     for ref in refs:
-        loader = Loader(open_source(ref, data_dir, build=False, max_examples=max_examples), batch_size, runner.crop,
-                        train=False, num_threads=num_threads)
+        loader = Loader(
+            open_source(ref, data_dir, build=False, max_examples=max_examples),
+            batch_size,
+            runner.crop,
+            train=False,
+            num_threads=num_threads,
+        )
         t0 = time.perf_counter()
-        out[str(ref)] = m = evaluate_batches(lambda images: runner.run_batched(images, batch_size)[1], loader.epoch(0),
-                                             label_filter=label_filter_of(ref))
+        out[str(ref)] = m = evaluate_batches(
+            lambda images: runner.run_batched(images, batch_size)[1], loader.epoch(0), label_filter=label_filter_of(ref)
+        )
         timing.seconds += time.perf_counter() - t0
         timing.images += len(loader.source)
-        say(f"{model.label} on {ref}: yaw {m['yaw']:.3f} pitch {m['pitch']:.3f} roll {m['roll']:.3f} "
-            f"(kept {m['count']}, dropped {m['dropped']})")
+        say(
+            f"{model.label} on {ref}: yaw {m['yaw']:.3f} pitch {m['pitch']:.3f} roll {m['roll']:.3f} "
+            f"(kept {m['count']}, dropped {m['dropped']})"
+        )
     return out
 
 
@@ -236,8 +253,10 @@ def pair_values(occ: dict | None, clean: dict | None) -> list[float | None]:
 
 def long_rows(label: str, columns, ours, paper) -> list[dict]:
     paper = list(paper) if paper is not None else [None] * len(columns)
-    return [{"model": label, "column": col, "this run": o, "paper": p, "diff": _signed(_diff(o, p))}
-            for col, o, p in zip(columns, ours, paper)]
+    return [
+        {"model": label, "column": col, "this run": o, "paper": p, "diff": _signed(_diff(o, p))}
+        for col, o, p in zip(columns, ours, paper)
+    ]
 
 
 def pairs_tables(results: dict, builder: str) -> list[tuple[str, list[dict]]]:
@@ -256,8 +275,13 @@ def pairs_tables(results: dict, builder: str) -> list[tuple[str, list[dict]]]:
             if mine and (occ in ev or clean in ev):
                 rows += long_rows(label, PAIR_COLUMNS, pair_values(ev.get(occ), ev.get(clean)), paper.get(label))
         if rows:
-            tables.append((f"{builder}: the paper's {symbol} table (occluded = official_occluded, non-occluded = "
-                           "official; combined = mean of the two averages)", rows))
+            tables.append(
+                (
+                    f"{builder}: the paper's {symbol} table (occluded = official_occluded, non-occluded = "
+                    "official; combined = mean of the two averages)",
+                    rows,
+                )
+            )
     return tables
 
 
@@ -271,8 +295,12 @@ def severity_table(results: dict, builder: str) -> tuple[str, list[dict]] | None
             continue
         name = "LSR" if label == LSR_LABEL else label
         ours = [ev[s]["mean"] if s in ev else None for s in levels]
-        rows += long_rows(label if name == label else f"{label} (LSR)",
-                          [f"level {k} avg" for k in range(1, len(levels) + 1)], ours, paper.get(name))
+        rows += long_rows(
+            label if name == label else f"{label} (LSR)",
+            [f"level {k} avg" for k in range(1, len(levels) + 1)],
+            ours,
+            paper.get(name),
+        )
     if not rows:
         return None
     return f"{builder}: the paper's severity table (average MAE per spoon level; LSR = {LSR_LABEL})", rows
@@ -284,8 +312,10 @@ def render_tables(results: dict) -> str:
         tables = pairs_tables(results, builder)
         sev = severity_table(results, builder)
         for title, rows in tables + ([sev] if sev else []):
-            parts.append(f"### {title}\n\n" + markdown_table(rows, ("model", "column", "this run", "paper", "diff"),
-                                                             digits=DIGITS))
+            parts.append(
+                f"### {title}\n\n"
+                + markdown_table(rows, ("model", "column", "this run", "paper", "diff"), digits=DIGITS)
+            )
     return "\n".join(parts)
 
 
@@ -303,8 +333,21 @@ def parse_labels(pairs) -> dict[str, str]:
     return out
 
 
-def reproduce(models_dir, data_root, *, workdir=None, data_dir=None, peers=(), peer_dir=None, batch_size: int = 32,
-              max_examples: int | None = None, num_threads: int = 0, labels=None, sets=None, say=print) -> dict:
+def reproduce(
+    models_dir,
+    data_root,
+    *,
+    workdir=None,
+    data_dir=None,
+    peers=(),
+    peer_dir=None,
+    batch_size: int = 32,
+    max_examples: int | None = None,
+    num_threads: int = 0,
+    labels=None,
+    sets=None,
+    say=print,
+) -> dict:
     """Import, build, evaluate and tabulate (module docstring); returns ``{"results", "tables", "timing"}``."""
     t_start = time.perf_counter()
     workdir = Path(workdir) if workdir else default_workdir() / "reproduce"
@@ -316,16 +359,33 @@ def reproduce(models_dir, data_root, *, workdir=None, data_dir=None, peers=(), p
     models = import_models(files, workdir / "models", labels or {}, say=say)
     results, timing = {}, Timing()
     for model in models:
-        results[model.label] = evaluate_model(model, refs, data_dir, batch_size=batch_size, max_examples=max_examples,
-                                              num_threads=num_threads, timing=timing, say=say)
+        results[model.label] = evaluate_model(
+            model,
+            refs,
+            data_dir,
+            batch_size=batch_size,
+            max_examples=max_examples,
+            num_threads=num_threads,
+            timing=timing,
+            say=say,
+        )
     for name in peers:
-        results[f"{name} (peer)"] = evaluate_peer(name, refs, data_dir, peer_dir=peer_dir, max_examples=max_examples,
-                                                  batch_size=batch_size, say=say)
+        results[f"{name} (peer)"] = evaluate_peer(
+            name, refs, data_dir, peer_dir=peer_dir, max_examples=max_examples, batch_size=batch_size, say=say
+        )
     tables = render_tables(results)
-    summary = {"models": len(models), "sets": len(refs), "images": timing.images, "inference_s": timing.seconds,
-               "images_per_s": timing.images_per_s, "total_s": time.perf_counter() - t_start}
-    write_json_atomic(workdir / "results.json", {"results": results, "timing": summary,
-                                                 "models": {m.label: str(m.file) for m in models}})
+    summary = {
+        "models": len(models),
+        "sets": len(refs),
+        "images": timing.images,
+        "inference_s": timing.seconds,
+        "images_per_s": timing.images_per_s,
+        "total_s": time.perf_counter() - t_start,
+    }
+    write_json_atomic(
+        workdir / "results.json",
+        {"results": results, "timing": summary, "models": {m.label: str(m.file) for m in models}},
+    )
     atomic_write_text(workdir / "tables.md", tables)
     return {"results": results, "tables": tables, "timing": summary}
 
@@ -342,18 +402,29 @@ def run_cli(args) -> int:
         print(f"error: --batch-size must be positive, got {args.batch_size}", file=sys.stderr)
         return 2
     try:
-        out = reproduce(args.models, args.data, workdir=args.workdir, data_dir=args.data_dir,
-                        peers=[s for s in args.peers.split(",") if s], peer_dir=args.peer_dir,
-                        batch_size=args.batch_size, max_examples=args.max_examples, num_threads=args.num_threads,
-                        labels=parse_labels(args.label), sets=[s for s in args.sets.split(",") if s],
-                        say=lambda m: print(m, file=sys.stderr, flush=True))
+        out = reproduce(
+            args.models,
+            args.data,
+            workdir=args.workdir,
+            data_dir=args.data_dir,
+            peers=[s for s in args.peers.split(",") if s],
+            peer_dir=args.peer_dir,
+            batch_size=args.batch_size,
+            max_examples=args.max_examples,
+            num_threads=args.num_threads,
+            labels=parse_labels(args.label),
+            sets=[s for s in args.sets.split(",") if s],
+            say=lambda m: print(m, file=sys.stderr, flush=True),
+        )
     except (DataError, WeightsImportError, ckpt_lib.CheckpointError, PeerError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     t = out["timing"]
     print(out["tables"], end="")
-    print(f"\n{t['models']} models x {t['sets']} sets: {t['images']} images in {t['inference_s']:.1f} s of evaluation "
-          f"({t['images_per_s']:.1f} img/s), {t['total_s']:.1f} s in all")
+    print(
+        f"\n{t['models']} models x {t['sets']} sets: {t['images']} images in {t['inference_s']:.1f} s of evaluation "
+        f"({t['images_per_s']:.1f} img/s), {t['total_s']:.1f} s in all"
+    )
     return 0
 
 

@@ -1,7 +1,8 @@
 """Every model on every occlusion level: our exports and the peers on clean, occluded and spoon levels 1-6.
 
     python -m experiments.robustness --checkpoint teacher=W/teacher/model --checkpoint lsr=W/student/model \
-        --peers fsanet,whenet,lightweight [--peer-spec my_model.toml] [--dataset synthetic_heads] [--suffix _smoke] [--split test] \
+        --peers fsanet,whenet,lightweight [--peer-spec my_model.toml] [--dataset synthetic_heads] \
+        [--suffix _smoke] [--split test] \
         [--max-examples N] [--data-dir D] [--out workdir/robustness]
 
 Each model uses its own crop (our exports: their export's evaluation crop; peers: their crop rule) on the
@@ -29,15 +30,30 @@ from hpe_jax.paths import default_workdir
 
 def _parse_args(argv):
     p = argparse.ArgumentParser(prog="python -m experiments.robustness", description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]PATH",
-                   help="one of our model exports (repeatable); NAME labels its row")
-    p.add_argument("--peers", default="", help="comma-separated peers: shipped names (fsanet,whenet,lightweight) or "
-                                               "spec files")
-    p.add_argument("--peer-spec", action="append", default=[], metavar="FILE",
-                   help="a peer spec file (.json / .toml) for your own ONNX model (repeatable)")
-    p.add_argument("--dataset", action="append", default=None,
-                   help="builder name (repeatable): synthetic_heads (default, built on first use), aflw2000_3d, "
-                        "biwi_kinect (built from $HPE_MANUAL_DIR/<builder>)")
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="[NAME=]PATH",
+        help="one of our model exports (repeatable); NAME labels its row",
+    )
+    p.add_argument(
+        "--peers", default="", help="comma-separated peers: shipped names (fsanet,whenet,lightweight) or spec files"
+    )
+    p.add_argument(
+        "--peer-spec",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a peer spec file (.json / .toml) for your own ONNX model (repeatable)",
+    )
+    p.add_argument(
+        "--dataset",
+        action="append",
+        default=None,
+        help="builder name (repeatable): synthetic_heads (default, built on first use), aflw2000_3d, "
+        "biwi_kinect (built from $HPE_MANUAL_DIR/<builder>)",
+    )
     p.add_argument("--suffix", default="", help="config suffix, e.g. _smoke for synthetic_heads/clean_smoke")
     p.add_argument("--split", default="test")
     p.add_argument("--max-examples", type=int, default=None, help="first N examples of each set")
@@ -93,20 +109,34 @@ def main(argv=None) -> int:
     args = _parse_args(sys.argv[1:] if argv is None else argv)
     out = Path(args.out) if args.out else default_workdir() / "robustness"
     try:
-        models = ([rb.parse_checkpoint(c) for c in args.checkpoint] + rb.parse_peers(args.peers)
-                  + rb.parse_peers(",".join(args.peer_spec)))
+        models = (
+            [rb.parse_checkpoint(c) for c in args.checkpoint]
+            + rb.parse_peers(args.peers)
+            + rb.parse_peers(",".join(args.peer_spec))
+        )
         if args.max_examples is not None and args.max_examples < 1:
             raise rb.RobustnessError(f"--max-examples must be >= 1, got {args.max_examples}")
-        evaluator = rb.Evaluator(args.data_dir, batch_size=args.batch_size, peer_dir=args.model_dir,
-                                 threads=args.threads)
+        evaluator = rb.Evaluator(
+            args.data_dir, batch_size=args.batch_size, peer_dir=args.model_dir, threads=args.threads
+        )
         for dataset in args.dataset or ["synthetic_heads"]:
-            study = rb.run_study(models, dataset, split=args.split, suffix=args.suffix,
-                                 max_examples=args.max_examples, data_dir=args.data_dir, out=out,
-                                 evaluator=evaluator, log=lambda s: print(s, file=sys.stderr, flush=True))
+            study = rb.run_study(
+                models,
+                dataset,
+                split=args.split,
+                suffix=args.suffix,
+                max_examples=args.max_examples,
+                data_dir=args.data_dir,
+                out=out,
+                evaluator=evaluator,
+                log=lambda s: print(s, file=sys.stderr, flush=True),
+            )
             print(rb.report_markdown(study))
             written = write_outputs(study, out)
-            print(f"{study.evaluated} evaluated, {study.cache_hits} from the cache; wrote "
-                  + ", ".join(str(p) for p in written))
+            print(
+                f"{study.evaluated} evaluated, {study.cache_hits} from the cache; wrote "
+                + ", ".join(str(p) for p in written)
+            )
     except (ValueError, FileNotFoundError) as e:  # RobustnessError, CheckpointError, DataError
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -16,19 +16,19 @@ import platform
 import shutil
 import subprocess
 import time
+from collections.abc import Callable
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Callable
 
 import jax
 
 from experiments.sweep import PRETRAINED, Sweep
 from hpe_jax import train as train_lib
 from hpe_jax.configs import Config
-from hpe_jax.lsr import pretrain_config
 from hpe_jax.fsutil import write_json_atomic
 from hpe_jax.keys import result_key
 from hpe_jax.locks import holder, lock_path, locked, try_locked
+from hpe_jax.lsr import pretrain_config
 from hpe_jax.paths import source_checkout
 from hpe_jax.results import combined_rows
 from hpe_jax.train import resolve_angle_mode
@@ -36,8 +36,16 @@ from hpe_jax.train import resolve_angle_mode
 
 def package_versions() -> dict:
     out = {"python": platform.python_version()}
-    for pkg in ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "tensorflow-datasets", "numpy",
-                "opencv-python-headless"):
+    for pkg in (
+        "jax",
+        "jaxlib",
+        "flax",
+        "optax",
+        "orbax-checkpoint",
+        "tensorflow-datasets",
+        "numpy",
+        "opencv-python-headless",
+    ):
         try:
             out[pkg] = version(pkg)
         except PackageNotFoundError:
@@ -52,8 +60,13 @@ def git_commit() -> str | None:
         return None
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         if sha.returncode != 0:
             return None
         return sha.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
@@ -63,8 +76,14 @@ def git_commit() -> str | None:
 
 def device_info() -> dict:
     d = jax.devices()
-    return {"backend": jax.default_backend(), "count": len(d), "kind": d[0].device_kind,
-            "processes": jax.process_count(), "host": platform.node(), "cpu_count": os.cpu_count()}
+    return {
+        "backend": jax.default_backend(),
+        "count": len(d),
+        "kind": d[0].device_kind,
+        "processes": jax.process_count(),
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+    }
 
 
 KEY_VERSION = 2  # cell.json of result keys (keys.result_key); older ones hashed the whole config
@@ -135,11 +154,21 @@ def _done(directory: Path, key: str, key_extra: str, normalize=lambda c: c) -> d
 
 def _result_record(name: str, sweep: Sweep, cfg: Config, key: str, res, wall: float, extra: dict | None = None) -> dict:
     return {
-        "cell": name, "sweep": sweep.name, "key": key, "seed": cfg.seed, "config": cfg.to_dict(),
-        "eval": res.metrics, "combined": combined_rows(res.metrics), "wall_s": wall, "train_steps": res.steps,
+        "cell": name,
+        "sweep": sweep.name,
+        "key": key,
+        "seed": cfg.seed,
+        "config": cfg.to_dict(),
+        "eval": res.metrics,
+        "combined": combined_rows(res.metrics),
+        "wall_s": wall,
+        "train_steps": res.steps,
         "angle_mode": cfg.angle_mode,
-        "resumed_from": res.resumed_from, "versions": package_versions(), "git_commit": git_commit(),
-        "device": device_info(), "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+        "resumed_from": res.resumed_from,
+        "versions": package_versions(),
+        "git_commit": git_commit(),
+        "device": device_info(),
+        "finished_at": datetime.datetime.now(datetime.UTC).isoformat(),
         **(extra or {}),
     }
 
@@ -149,10 +178,23 @@ def stage_key(cfg: Config, key_extra: str = "") -> str:
     return result_key(resolve_angle_mode(cfg), key_extra)
 
 
-def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: str = "", *, progress: bool = True,
-              extra: dict | None = None, wait: bool = True, rerun: bool = False, locking: bool = True,
-              normalize: Callable[[Config], Config] = lambda c: c, out=print,
-              train_fn=None, checkpoints: str = "best") -> tuple[dict | None, bool]:
+def run_stage(
+    name: str,
+    sweep: Sweep,
+    cfg: Config,
+    directory: Path,
+    key_extra: str = "",
+    *,
+    progress: bool = True,
+    extra: dict | None = None,
+    wait: bool = True,
+    rerun: bool = False,
+    locking: bool = True,
+    normalize: Callable[[Config], Config] = lambda c: c,
+    out=print,
+    train_fn=None,
+    checkpoints: str = "best",
+) -> tuple[dict | None, bool]:
     """Train + evaluate one config in ``directory`` unless already done; returns (metrics record, skipped).
 
     The stage holds ``.<dir>.lock`` beside its directory. ``wait``: a shared stage (the teacher) waits
@@ -164,8 +206,11 @@ def run_stage(name: str, sweep: Sweep, cfg: Config, directory: Path, key_extra: 
     cfg = resolve_angle_mode(cfg)  # the mode used is part of the key and of metrics.json
     key = stage_key(cfg, key_extra)
     lock = lock_path(directory)
-    ctx = (locked(lock, f"stage {name} ({directory})") if wait else try_locked(lock, f"stage {name}")) \
-        if locking else contextlib.nullcontext(True)
+    ctx = (
+        (locked(lock, f"stage {name} ({directory})") if wait else try_locked(lock, f"stage {name}"))
+        if locking
+        else contextlib.nullcontext(True)
+    )
     with ctx as held:
         if not held:
             out(f"[busy] {name}: running in another job ({holder(lock)}); skipped here")

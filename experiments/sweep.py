@@ -6,8 +6,8 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from hpe_jax.configs import Config
 
@@ -54,8 +54,10 @@ class Sweep:
         for key in {k for c in self.cells for k in c.overrides} - {self.param}:
             values = {repr(c.overrides.get(key, "<unset>")) for c in self.cells}
             if len(values) > 1:
-                raise ValueError(f"sweep {self.name}: cells differ in {key!r} ({', '.join(sorted(values))}), "
-                                 f"not only in the swept {self.param!r}")
+                raise ValueError(
+                    f"sweep {self.name}: cells differ in {key!r} ({', '.join(sorted(values))}), "
+                    f"not only in the swept {self.param!r}"
+                )
 
 
 @dataclasses.dataclass

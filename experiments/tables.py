@@ -1,7 +1,8 @@
 """Tables in the paper's layout, regenerated from saved metrics only.
 
 ``python -m experiments.tables WORKDIR/SWEEP [--layout blocks|paper]`` writes ``tables/<name>.md``,
-``.tex`` and ``.csv``, and prints each table's summary columns in at most 100 columns. Errors in degrees with three decimals, as in the paper.
+``.tex`` and ``.csv``, and prints each table's summary columns in at most 100 columns. Errors in degrees with
+three decimals, as in the paper.
 Tables:
 
 * **pairs** (Tables 1-4): one table per dataset with an occluded and a clean evaluation set: rows are
@@ -68,8 +69,9 @@ class Table:
 
     def all_rows(self) -> list[tuple[str, list[float | None], list[float | None], bool]]:
         """This run's rows, then the reference rows: ``(label, means, stds, is_reference)``."""
-        return [(*r, False) for r in self.rows] + [(label, means, [None] * len(means), True)
-                                                  for label, means in self.reference]
+        return [(*r, False) for r in self.rows] + [
+            (label, means, [None] * len(means), True) for label, means in self.reference
+        ]
 
     def best(self) -> list[float | None]:
         """Per column, the lowest mean to bold; None (no winner) when seeds' stds exist and it does not
@@ -136,8 +138,10 @@ def to_text(t: Table, width: int = TERMINAL_WIDTH) -> str:
                 cells.append(cell + ("*" if _is_best(means[i], best[i], t, ref) else ""))
             grid.append([label, *cells])
         widths = [max(len(r[j]) for r in grid) for j in range(len(grid[0]))]
-        lines = ["  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths))).rstrip()
-                 for r in grid]
+        lines = [
+            "  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths))).rstrip()
+            for r in grid
+        ]
         return [lines[0], "-" * max(map(len, lines)), *lines[1:]]
 
     lines, dropped = render(with_std=True), False
@@ -146,9 +150,16 @@ def to_text(t: Table, width: int = TERMINAL_WIDTH) -> str:
     wrap = lambda text: textwrap.wrap(text, width) or [""]  # noqa: E731
     out = [*wrap(t.title), "", *lines]
     if t.rows and len(t.rows) > 1:
-        out.append("* lowest in its column" + ("; means over the seeds (their stds are in the files)" if dropped else ""))
+        out.append(
+            "* lowest in its column" + ("; means over the seeds (their stds are in the files)" if dropped else "")
+        )
     if t.notes:
-        notes = t.notes.replace("**", "").replace("`", "").replace("bold marks", "* marks").replace("bolds only", "stars only")
+        notes = (
+            t.notes.replace("**", "")
+            .replace("`", "")
+            .replace("bold marks", "* marks")
+            .replace("bolds only", "stars only")
+        )
         out += ["", *wrap(notes)]
     return "\n".join(out) + "\n"
 
@@ -156,9 +167,18 @@ def to_text(t: Table, width: int = TERMINAL_WIDTH) -> str:
 def to_latex(t: Table) -> str:
     ncols = sum(len(cs) for _, cs in t.groups)
     best = t.best()
-    head1 = " & ".join(f"\\multicolumn{{{len(cs)}}}{{c}}{{{g}}}" if g else " & ".join([""] * len(cs)) for g, cs in t.groups)
+    head1 = " & ".join(
+        f"\\multicolumn{{{len(cs)}}}{{c}}{{{g}}}" if g else " & ".join([""] * len(cs)) for g, cs in t.groups
+    )
     head2 = " & ".join(c for _, cs in t.groups for c in cs)
-    lines = [f"% {t.title}", "\\begin{tabular}{l" + "c" * ncols + "}", "\\toprule", f" & {head1} \\\\", f"Method & {head2} \\\\", "\\midrule"]
+    lines = [
+        f"% {t.title}",
+        "\\begin{tabular}{l" + "c" * ncols + "}",
+        "\\toprule",
+        f" & {head1} \\\\",
+        f"Method & {head2} \\\\",
+        "\\midrule",
+    ]
     for label, means, stds, ref in t.all_rows():
         cells = [_fmt(m, s, bold=_is_best(m, b, t, ref), tex=True) for m, s, b in zip(means, stds, best)]
         lines.append(label.replace("β", "$\\beta$").replace("α", "$\\alpha$") + " & " + " & ".join(cells) + " \\\\")
@@ -172,7 +192,14 @@ def to_csv(t: Table) -> str:
     cols = [f"{g} {c}".strip() for g, cs in t.groups for c in cs]
     w.writerow(["method"] + [x for c in cols for x in (c, c + " std")])
     for label, means, stds, _ in t.all_rows():
-        w.writerow([label] + [x for m, s in zip(means, stds) for x in ("" if m is None else f"{m:.4f}", "" if s is None else f"{s:.4f}")])
+        w.writerow(
+            [label]
+            + [
+                x
+                for m, s in zip(means, stds)
+                for x in ("" if m is None else f"{m:.4f}", "" if s is None else f"{s:.4f}")
+            ]
+        )
     return buf.getvalue()
 
 
@@ -180,14 +207,25 @@ def to_csv(t: Table) -> str:
 # Table builders.
 
 
-def pairs_columns(occ: str, clean: str, layout: str) -> tuple[list[tuple[str, list[str]]], list[tuple[str, str] | None]]:
+def pairs_columns(
+    occ: str, clean: str, layout: str
+) -> tuple[list[tuple[str, list[str]]], list[tuple[str, str] | None]]:
     """``(groups, columns)`` of a pairs table: each column a ``(set, metric key)``, None = the combined avg."""
     if layout not in LAYOUTS:
         raise ValueError(f"unknown table layout {layout!r}; choose from {LAYOUTS}")
     if layout == "paper":
-        groups = [("Occluded", list(ANGLE_HEAD)), ("Non-occluded", list(ANGLE_HEAD)), ("", ["Combined avg"]),
-                  ("Geodesic", ["Occ. mean", "Occ. median", "Non-occ. mean", "Non-occ. median"])]
-        cols = [(occ, k) for k in ANGLES] + [(clean, k) for k in ANGLES] + [None] + [(s, k) for s in (occ, clean) for k in GEODESIC]
+        groups = [
+            ("Occluded", list(ANGLE_HEAD)),
+            ("Non-occluded", list(ANGLE_HEAD)),
+            ("", ["Combined avg"]),
+            ("Geodesic", ["Occ. mean", "Occ. median", "Non-occ. mean", "Non-occ. median"]),
+        ]
+        cols = (
+            [(occ, k) for k in ANGLES]
+            + [(clean, k) for k in ANGLES]
+            + [None]
+            + [(s, k) for s in (occ, clean) for k in GEODESIC]
+        )
         return groups, cols
     block = [*ANGLE_HEAD, *GEODESIC_HEAD]
     groups = [("Occluded", block), ("Non-occluded", list(block)), ("", ["Combined avg"])]
@@ -197,8 +235,13 @@ def pairs_columns(occ: str, clean: str, layout: str) -> tuple[list[tuple[str, li
 def summary_columns(cols) -> list[tuple[int, str]]:
     """Of a pairs table's columns, per set the average MAE and the geodesic mean, then the combined."""
     occ, clean = dict.fromkeys(c[0] for c in cols if c)
-    want = [((occ, "mean"), "Occ avg"), ((occ, "geodesic_mean"), "Occ geo"), ((clean, "mean"), "Clean avg"),
-            ((clean, "geodesic_mean"), "Clean geo"), (None, "Combined")]
+    want = [
+        ((occ, "mean"), "Occ avg"),
+        ((occ, "geodesic_mean"), "Occ geo"),
+        ((clean, "mean"), "Clean avg"),
+        ((clean, "geodesic_mean"), "Clean geo"),
+        (None, "Combined"),
+    ]
     return [(cols.index(c), title) for c, title in want if c in cols]
 
 
@@ -209,8 +252,12 @@ def paper_reference(sweep: str, occ: str, cols) -> list[tuple[str, list[float | 
     out = []
     for label, values in published.items():
         by_col = dict(zip([(s, k) for s in ("occ", "clean") for k in ANGLES] + [None], values))
-        out.append((label + PAPER, [by_col.get(None if c is None else ("occ" if c[0] == occ else "clean", c[1]))
-                                    for c in cols]))
+        out.append(
+            (
+                label + PAPER,
+                [by_col.get(None if c is None else ("occ" if c[0] == occ else "clean", c[1])) for c in cols],
+            )
+        )
     return out
 
 
@@ -218,8 +265,10 @@ def one_seed_note(rows: list[Row]) -> str:
     """What the bold means when no row has several seeds: no spread is known to test it against."""
     if len(rows) < 2 or any(len(r.runs) > 1 for r in rows):
         return ""
-    return (" One seed per row: bold marks the lowest value, not a difference beyond the seeds' spread"
-            " (`--seeds 3` prints mean ± std and bolds only a winner beyond it).")
+    return (
+        " One seed per row: bold marks the lowest value, not a difference beyond the seeds' spread"
+        " (`--seeds 3` prints mean ± std and bolds only a winner beyond it)."
+    )
 
 
 # Config fields that may differ between the cells of a controlled sweep besides the swept one: the seed,
@@ -248,8 +297,10 @@ def treatment_note(plan: dict, rows: list[Row]) -> str:
     diffs = cell_differences(plan, rows)
     if not diffs:
         return f" Controlled: the cells' training configs differ only in {plan.get('param')}."
-    parts = ["{} ({})".format(f, "; ".join(f"{label}: {v}" for label, v in sorted(vals.items())))
-             for f, vals in diffs.items()]
+    parts = [
+        "{} ({})".format(f, "; ".join(f"{label}: {v}" for label, v in sorted(vals.items())))
+        for f, vals in diffs.items()
+    ]
     return f" **Not controlled**: besides {plan.get('param')}, the cells differ in " + ", ".join(parts) + "."
 
 
@@ -257,25 +308,37 @@ def stale_note(plan: dict) -> str:
     """The results the rows leave out (:func:`hpe_jax.results.load_rows`), with the command that reruns them
     under the plan's config; or that nothing could be checked."""
     if plan.get("unverified"):
-        return (" Unverified: the plan records no expected keys (a sweep of an older version, or one stopped "
-                "before its shared stages), so the rows are not checked against one config.")
+        return (
+            " Unverified: the plan records no expected keys (a sweep of an older version, or one stopped "
+            "before its shared stages), so the rows are not checked against one config."
+        )
     stale = plan.get("stale") or []
     if not stale:
         return ""
-    items = "; ".join(f"{s.label}" + (f" seed {s.seed}" if s.seed is not None else "") + f" ({s.reason})"
-                      for s in stale)
+    items = "; ".join(
+        f"{s.label}" + (f" seed {s.seed}" if s.seed is not None else "") + f" ({s.reason})" for s in stale
+    )
     cells = sorted({s.directory.split("/")[0] for s in stale if s.directory != "teacher" and s.seed is not None})
     seeds = sorted({s.seed for s in stale if s.seed is not None})
-    cmd = " ".join(["python -m experiments." + plan["sweep"], "--preset", plan.get("preset", "default"),
-                    *(["--set", *plan["overrides"]] if plan.get("overrides") else []),
-                    *(["--only", *cells] if cells else []), *_seed_args(seeds)])
+    cmd = " ".join(
+        [
+            "python -m experiments." + plan["sweep"],
+            "--preset",
+            plan.get("preset", "default"),
+            *(["--set", *plan["overrides"]] if plan.get("overrides") else []),
+            *(["--only", *cells] if cells else []),
+            *_seed_args(seeds),
+        ]
+    )
     return f" Left out, not results of this plan's config: {items}. Rerun them with `{cmd}`."
 
 
 def _seed_args(seeds: list[int]) -> list[str]:
     if not seeds or seeds == [0]:
         return []
-    return ([f"--seed {seeds[0]}"] if seeds[0] else []) + ([f"--seeds {seeds[-1] - seeds[0] + 1}"] if len(seeds) > 1 else [])
+    return ([f"--seed {seeds[0]}"] if seeds[0] else []) + (
+        [f"--seeds {seeds[-1] - seeds[0] + 1}"] if len(seeds) > 1 else []
+    )
 
 
 def pairs_tables(plan: dict, rows: list[Row], layout: str = "blocks") -> list[Table]:
@@ -289,8 +352,11 @@ def pairs_tables(plan: dict, rows: list[Row], layout: str = "blocks") -> list[Ta
             means, stds = [], []
             for c in cols:
                 if c is None:
-                    comb = [np.mean([run["eval"][occ]["mean"], run["eval"][clean]["mean"]]) for run in r.runs
-                            if occ in run["eval"] and clean in run["eval"]]
+                    comb = [
+                        np.mean([run["eval"][occ]["mean"], run["eval"][clean]["mean"]])
+                        for run in r.runs
+                        if occ in run["eval"] and clean in run["eval"]
+                    ]
                     m, sd = (float(np.mean(comb)) if comb else None), (float(np.std(comb)) if len(comb) > 1 else None)
                 else:
                     m, sd = r.stat(*c)
@@ -299,14 +365,22 @@ def pairs_tables(plan: dict, rows: list[Row], layout: str = "blocks") -> list[Ta
             trows.append((r.label, means, stds))
         n = rows[0].runs[0]["eval"].get(occ, {}).get("count") if rows and rows[0].runs else None
         reference = paper_reference(plan["sweep"], occ, cols)
-        tables.append(Table(
-            name=f"{plan['sweep']}_{label.replace(':', '_')}",
-            title=f"{plan['sweep']}: MAE (deg) on {label} — occluded, non-occluded and combined average",
-            groups=groups, rows=trows, reference=reference, summary=summary_columns(cols),
-            notes=f"Sets: occluded = `{occ}`, non-occluded = `{clean}`" + (f"; n = {n} in-range samples." if n else ".")
-            + (" Rows marked (paper): the paper's published numbers; the others: this run." if reference else "")
-            + treatment_note(plan, rows) + one_seed_note(rows) + stale_note(plan),
-        ))
+        tables.append(
+            Table(
+                name=f"{plan['sweep']}_{label.replace(':', '_')}",
+                title=f"{plan['sweep']}: MAE (deg) on {label} — occluded, non-occluded and combined average",
+                groups=groups,
+                rows=trows,
+                reference=reference,
+                summary=summary_columns(cols),
+                notes=f"Sets: occluded = `{occ}`, non-occluded = `{clean}`"
+                + (f"; n = {n} in-range samples." if n else ".")
+                + (" Rows marked (paper): the paper's published numbers; the others: this run." if reference else "")
+                + treatment_note(plan, rows)
+                + one_seed_note(rows)
+                + stale_note(plan),
+            )
+        )
     return tables
 
 
@@ -318,10 +392,16 @@ def single_tables(plan: dict, rows: list[Row]) -> list[Table]:
         trows = [(r.label, *map(list, zip(*[r.stat(s, k) for k in (*ANGLES, *GEODESIC)]))) for r in rows]
         ref = DatasetRef.try_parse(s)
         builder, config = (ref.builder, ref.config) if ref else (s, "")
-        tables.append(Table(name=f"{plan['sweep']}_{builder}_{config}", title=f"{plan['sweep']}: MAE (deg) on {s}",
-                            groups=[("", [*ANGLE_HEAD, *GEODESIC_HEAD])], rows=trows,
-                            summary=[(len(ANGLES) - 1, "Avg"), (len(ANGLES), "Geo mean")],
-                            notes=(treatment_note(plan, rows) + one_seed_note(rows) + stale_note(plan)).strip()))
+        tables.append(
+            Table(
+                name=f"{plan['sweep']}_{builder}_{config}",
+                title=f"{plan['sweep']}: MAE (deg) on {s}",
+                groups=[("", [*ANGLE_HEAD, *GEODESIC_HEAD])],
+                rows=trows,
+                summary=[(len(ANGLES) - 1, "Avg"), (len(ANGLES), "Geo mean")],
+                notes=(treatment_note(plan, rows) + one_seed_note(rows) + stale_note(plan)).strip(),
+            )
+        )
     return tables
 
 
@@ -340,14 +420,28 @@ def severity_tables(plan: dict, rows: list[Row], root: Path) -> list[Table]:
         published = severity_rows(builder)
         for key, what, suffix in (("mean", "average MAE", ""), ("geodesic_mean", "geodesic mean error", "_geodesic")):
             trows = [(r.label, *map(list, zip(*[r.stat(s, key) for _, s in levels]))) for r in rows]
-            reference = [(label + PAPER, [v[lvl - 1] if 1 <= lvl <= len(v) else None for lvl, _ in levels])
-                         for label, v in published.items()] if key == "mean" else []
-            tables.append(Table(name=f"{plan['sweep']}_{builder}{suffix}",
-                                title=f"{plan['sweep']}: {what} (deg) per spoon level (face pixels covered) on {builder}",
-                                groups=[("", cols)], rows=trows, reference=reference,
-                                notes="Columns: severity level and the mean percentage of face pixels the spoon covers."
-                                + (" Rows marked (paper): the paper's Table 6." if reference else "")
-                                + treatment_note(plan, rows) + one_seed_note(rows) + stale_note(plan)))
+            reference = (
+                [
+                    (label + PAPER, [v[lvl - 1] if 1 <= lvl <= len(v) else None for lvl, _ in levels])
+                    for label, v in published.items()
+                ]
+                if key == "mean"
+                else []
+            )
+            tables.append(
+                Table(
+                    name=f"{plan['sweep']}_{builder}{suffix}",
+                    title=f"{plan['sweep']}: {what} (deg) per spoon level (face pixels covered) on {builder}",
+                    groups=[("", cols)],
+                    rows=trows,
+                    reference=reference,
+                    notes="Columns: severity level and the mean percentage of face pixels the spoon covers."
+                    + (" Rows marked (paper): the paper's Table 6." if reference else "")
+                    + treatment_note(plan, rows)
+                    + one_seed_note(rows)
+                    + stale_note(plan),
+                )
+            )
         _plot_severity(root, builder, levels, rows, cover)
     return tables
 
@@ -376,8 +470,11 @@ def build_tables(root, layout: str = "blocks") -> list[Table]:
     plan, rows = load_rows(root)
     if not rows:
         stale = plan.get("stale")
-        raise FileNotFoundError(f"{root}: no finished cell yet (no metrics.json)" if not stale else
-                                f"{root}: no result of this plan's config yet ({len(stale)} of other configs left out)")
+        raise FileNotFoundError(
+            f"{root}: no finished cell yet (no metrics.json)"
+            if not stale
+            else f"{root}: no result of this plan's config yet ({len(stale)} of other configs left out)"
+        )
     kinds = plan.get("tables", ["pairs"])
     tables = []
     if "pairs" in kinds:
@@ -411,20 +508,29 @@ def sweep_dirs(path) -> list[Path]:
         return [path]
     found = sorted(p.parent for p in path.glob("*/plan.json"))
     if not found:
-        raise FileNotFoundError(f"{path}: no plan.json here or in its folders — run a sweep first, e.g. "
-                                "python -m experiments.alpha_sweep")
+        raise FileNotFoundError(
+            f"{path}: no plan.json here or in its folders — run a sweep first, e.g. python -m experiments.alpha_sweep"
+        )
     return found
 
 
 def main(argv=None) -> int:
     """``hpe-tables`` / ``python -m experiments.tables WORKDIR[/SWEEP]``."""
-    p = argparse.ArgumentParser(prog="python -m experiments.tables",
-                                description="Regenerate every table of a sweep (or of every sweep in a work "
-                                            "directory) from its saved metrics.")
-    p.add_argument("sweep_dir", metavar="WORKDIR/SWEEP",
-                   help="a sweep's results folder (workdir/beta_sweep), or a work directory (workdir): every sweep in it")
-    p.add_argument("--layout", choices=LAYOUTS, default="blocks",
-                   help="blocks: geodesic columns inside each block; paper: the paper's columns, geodesic at the end")
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.tables",
+        description="Regenerate every table of a sweep (or of every sweep in a work directory) from its saved metrics.",
+    )
+    p.add_argument(
+        "sweep_dir",
+        metavar="WORKDIR/SWEEP",
+        help="a sweep's results folder (workdir/beta_sweep), or a work directory (workdir): every sweep in it",
+    )
+    p.add_argument(
+        "--layout",
+        choices=LAYOUTS,
+        default="blocks",
+        help="blocks: geodesic columns inside each block; paper: the paper's columns, geodesic at the end",
+    )
     args = p.parse_args(argv)
     try:
         roots = sweep_dirs(args.sweep_dir)

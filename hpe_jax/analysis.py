@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 from sklearn.decomposition import PCA
@@ -28,17 +28,16 @@ from sklearn.neighbors import KNeighborsRegressor, NearestNeighbors
 from threadpoolctl import threadpool_limits
 
 from hpe_jax import uncertainty as unc_lib
-from hpe_jax.metrics import in_range_mask
 from hpe_jax.data.crops import EVAL_MARGINS, crop_resize, loosen_box
 from hpe_jax.data.datasets import open_source
-from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import Loader, SubsetSource, as_str
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.inference import ExportRunner  # also called from here by the notebooks
-from hpe_jax.paths import default_data_dir
-from hpe_jax.metrics import MAE_KEYS, combined_average, markdown_table  # noqa: F401  (markdown_table: the notebooks call it from here)
-from hpe_jax.results import TEACHER_LABEL, load_rows, pair_sets, set_kind, severity_levels
+from hpe_jax.metrics import MAE_KEYS, combined_average, in_range_mask, markdown_table  # noqa: F401  (markdown_table: the notebooks call it from here)
 from hpe_jax.metrics_log import read_jsonl
+from hpe_jax.paths import default_data_dir
+from hpe_jax.results import TEACHER_LABEL, load_rows, pair_sets, set_kind, severity_levels
 from hpe_jax.uncertainty import BinUncertainty
 
 ANGLES = MAE_KEYS
@@ -124,7 +123,8 @@ def model_dir(root, cell: str) -> Path:
         if (d / "model.json").is_file():
             return d
     raise FileNotFoundError(
-        f"{root / cell}: no finished model export: run `{sweep_command(root.name, [cell])} --workdir {root.parent}` first"
+        f"{root / cell}: no finished model export: run `{sweep_command(root.name, [cell])}"
+        f" --workdir {root.parent}` first"
     )
 
 
@@ -209,11 +209,21 @@ def load_sweep(root) -> list[dict]:
         for run in row.runs:
             for spec, m in run["eval"].items():
                 kind, level = set_kind(spec)
-                out.append({
-                    "sweep": plan["sweep"], "method": row.label, "kind": row.kind, "param": plan.get("param"),
-                    "value": row.value, "seed": run.get("seed"), "set": spec, "set_kind": kind, "level": level,
-                    **{a: float(m[a]) for a in ANGLES}, "count": int(m.get("count", 0)),
-                })
+                out.append(
+                    {
+                        "sweep": plan["sweep"],
+                        "method": row.label,
+                        "kind": row.kind,
+                        "param": plan.get("param"),
+                        "value": row.value,
+                        "seed": run.get("seed"),
+                        "set": spec,
+                        "set_kind": kind,
+                        "level": level,
+                        **{a: float(m[a]) for a in ANGLES},
+                        "count": int(m.get("count", 0)),
+                    }
+                )
     return out
 
 
@@ -251,9 +261,12 @@ def param_curve(root, set_name: str) -> dict:
         raise ValueError(f"{root}: no finished cell evaluated on {set_name!r}")
     rows.sort(key=lambda r: (r["value"] is None, r["value"]))
     return {
-        "param": rows[0]["param"], "set": set_name,
-        "values": [r["value"] for r in rows], "labels": [r["method"] for r in rows],
-        "mean": [r["mean"] for r in rows], "std": [r["mean_std"] or 0.0 for r in rows],
+        "param": rows[0]["param"],
+        "set": set_name,
+        "values": [r["value"] for r in rows],
+        "labels": [r["method"] for r in rows],
+        "mean": [r["mean"] for r in rows],
+        "std": [r["mean_std"] or 0.0 for r in rows],
         **{a: [r[a] for r in rows] for a in ("yaw", "pitch", "roll")},
     }
 
@@ -261,8 +274,10 @@ def param_curve(root, set_name: str) -> dict:
 def curve_table(curves: Sequence[dict]) -> list[dict]:
     """Rows ``{param: value, <curve name>: mean MAE, ...}`` of curves over the same parameter values."""
     param = curves[0]["param"]
-    return [{param: f"{v:g}", **{c.get("name", c["set"]): c["mean"][i] for c in curves}}
-            for i, v in enumerate(curves[0]["values"])]
+    return [
+        {param: f"{v:g}", **{c.get("name", c["set"]): c["mean"][i] for c in curves}}
+        for i, v in enumerate(curves[0]["values"])
+    ]
 
 
 def compare_runs(root_a, root_b, names: tuple[str, str] = ("A", "B")) -> list[dict]:
@@ -329,8 +344,16 @@ def open_set(spec, data_dir=None):
     return open_source(spec, data_dir) if isinstance(spec, str) else spec
 
 
-def compute_latents(export, source, n: int = 96, *, data_dir=None, name: str | None = None, batch_size: int = 32,
-                    keep_crops: bool = False) -> Latents:
+def compute_latents(
+    export,
+    source,
+    n: int = 96,
+    *,
+    data_dir=None,
+    name: str | None = None,
+    batch_size: int = 32,
+    keep_crops: bool = False,
+) -> Latents:
     """Latents and predictions of a model export (path or :class:`ExportRunner`) on the first ``n``
     examples of ``source`` (a set name or a source), on the model's own evaluation crop."""
     runner = export if isinstance(export, ExportRunner) else ExportRunner(export)
@@ -351,12 +374,22 @@ def compute_latents(export, source, n: int = 96, *, data_dir=None, name: str | N
             crops.append(batch["image"][v])
     frac = np.array([float(sub[i]["occluded_fraction"]) for i in range(len(sub))], np.float32)
     pred = np.concatenate(pred)
-    return Latents(name or f"{runner.export_dir.parent.name} on {getattr(src, 'name', source)}", str(getattr(src, "name", source)),
-                   np.concatenate(lat), np.concatenate(true), pred, [str(i) for i in ids], frac,
-                   np.concatenate(crops) if keep_crops else None, runner.uncertainty(np.concatenate(logits), pred))
+    return Latents(
+        name or f"{runner.export_dir.parent.name} on {getattr(src, 'name', source)}",
+        str(getattr(src, "name", source)),
+        np.concatenate(lat),
+        np.concatenate(true),
+        pred,
+        [str(i) for i in ids],
+        frac,
+        np.concatenate(crops) if keep_crops else None,
+        runner.uncertainty(np.concatenate(logits), pred),
+    )
 
 
-def latent_study(teacher, student, occluded_set: str, clean_set: str, n: int = 96, *, data_dir=None) -> dict[str, Latents]:
+def latent_study(
+    teacher, student, occluded_set: str, clean_set: str, n: int = 96, *, data_dir=None
+) -> dict[str, Latents]:
     """Teacher and student (exports or runners) on the first ``n`` clean and occluded twins:
     ``{"teacher, clean", "teacher, occluded", "student, clean", "student, occluded"}``."""
     sets = {"clean": open_source(clean_set, data_dir), "occluded": open_source(occluded_set, data_dir)}
@@ -461,7 +494,9 @@ def mean_latent_distance(a: np.ndarray, b: np.ndarray) -> float:
 
 def aligned(a: Latents, b: Latents) -> None:
     if a.ids != b.ids:
-        raise ValueError(f"{a.name!r} and {b.name!r} hold different examples (ids differ); use twin sets in the same order")
+        raise ValueError(
+            f"{a.name!r} and {b.name!r} hold different examples (ids differ); use twin sets in the same order"
+        )
 
 
 def latent_distances(student_occ: Latents, teacher_occ: Latents, teacher_clean: Latents) -> dict:
@@ -484,7 +519,8 @@ def map_summary(lat: Latents, xy: np.ndarray, *, k: int = 10, seed: int = 0) -> 
     neighbourhood preservation."""
     keep = in_range_mask(lat.angles)  # the evaluation protocol's filter (|angle| < 99)
     return {
-        "map": lat.name, "n": len(xy),
+        "map": lat.name,
+        "n": len(xy),
         "knn_yaw_mae_map": knn_yaw_error(xy, lat.angles[:, 0], seed=seed),
         "knn_yaw_mae_latent": knn_yaw_error(lat.latents, lat.angles[:, 0], seed=seed),
         "neighbourhood_preservation": neighbourhood_preservation(lat.latents, xy, k=min(k, len(xy) - 1)),
@@ -504,8 +540,9 @@ def severity_sets(root) -> list[tuple[int, str]]:
     return levels
 
 
-def severity_examples(root, indices: Sequence[int] = (0, 1, 2), *, data_dir=None, size: int = 96,
-                      with_clean: bool = True) -> list[dict]:
+def severity_examples(
+    root, indices: Sequence[int] = (0, 1, 2), *, data_dir=None, size: int = 96, with_clean: bool = True
+) -> list[dict]:
     """The same faces at every spoon level (level 0: the clean twin, when ``with_clean``):
     ``{"level", "set", "index", "id", "image" (display crop), "occluded_fraction"}``, level order then
     index order. Raises if the sets do not hold the same face at an index."""
@@ -520,9 +557,19 @@ def severity_examples(root, indices: Sequence[int] = (0, 1, 2), *, data_dir=None
         for i in indices:
             rec = src[int(i)]
             if ids.setdefault(int(i), as_str(rec["id"])) != as_str(rec["id"]):
-                raise ValueError(f"{spec} example {i} is {as_str(rec['id'])!r}, not {ids[int(i)]!r} as in the other levels")
-            out.append({"level": level, "set": spec, "index": int(i), "id": as_str(rec["id"]),
-                        "image": display_crop(rec, size), "occluded_fraction": float(rec["occluded_fraction"])})
+                raise ValueError(
+                    f"{spec} example {i} is {as_str(rec['id'])!r}, not {ids[int(i)]!r} as in the other levels"
+                )
+            out.append(
+                {
+                    "level": level,
+                    "set": spec,
+                    "index": int(i),
+                    "id": as_str(rec["id"]),
+                    "image": display_crop(rec, size),
+                    "occluded_fraction": float(rec["occluded_fraction"]),
+                }
+            )
     return out
 
 
@@ -556,8 +603,9 @@ def worst_first(errors: np.ndarray) -> np.ndarray:
     return np.argsort(-e, kind="stable")
 
 
-def prediction_pairs(export, occluded_set: str, clean_set: str, n: int = 32, *, data_dir=None,
-                     size: int = 96) -> list[dict]:
+def prediction_pairs(
+    export, occluded_set: str, clean_set: str, n: int = 32, *, data_dir=None, size: int = 96
+) -> list[dict]:
     """One model on the clean and the occluded twin of each of the first ``n`` faces, worst occluded
     error first: ``{"id", "true", "pred_clean", "pred_occ", "err_clean", "err_occ", "occluded_fraction",
     "image_clean", "image_occ"}`` (errors: mean absolute over the angles; images: display crops)."""
@@ -569,13 +617,19 @@ def prediction_pairs(export, occluded_set: str, clean_set: str, n: int = 32, *, 
     out = []
     for i in worst_first(occ.errors):
         i = int(i)
-        out.append({
-            "id": occ.ids[i], "true": occ.angles[i], "pred_clean": clean.predictions[i], "pred_occ": occ.predictions[i],
-            "err_clean": float(clean.errors[i].mean()), "err_occ": float(occ.errors[i].mean()),
-            "occluded_fraction": float(occ.occluded_fraction[i]),
-            "image_clean": display_crop(clean_src[i], size, runner.crop.eval_k),
-            "image_occ": display_crop(occ_src[i], size, runner.crop.eval_k),
-        })
+        out.append(
+            {
+                "id": occ.ids[i],
+                "true": occ.angles[i],
+                "pred_clean": clean.predictions[i],
+                "pred_occ": occ.predictions[i],
+                "err_clean": float(clean.errors[i].mean()),
+                "err_occ": float(occ.errors[i].mean()),
+                "occluded_fraction": float(occ.occluded_fraction[i]),
+                "image_clean": display_crop(clean_src[i], size, runner.crop.eval_k),
+                "image_occ": display_crop(occ_src[i], size, runner.crop.eval_k),
+            }
+        )
     return out
 
 
@@ -586,9 +640,18 @@ def format_angles(angles) -> str:
 
 def prediction_rows(pairs: Sequence[dict]) -> list[dict]:
     """Table rows of :func:`prediction_pairs` output, angles as ``y.. p.. r..`` text, images left out."""
-    return [{"id": p["id"], "true": format_angles(p["true"]), "pred_occ": format_angles(p["pred_occ"]),
-             "pred_clean": format_angles(p["pred_clean"]), "err_occ": p["err_occ"], "err_clean": p["err_clean"],
-             "occluded_fraction": p["occluded_fraction"]} for p in pairs]
+    return [
+        {
+            "id": p["id"],
+            "true": format_angles(p["true"]),
+            "pred_occ": format_angles(p["pred_occ"]),
+            "pred_clean": format_angles(p["pred_clean"]),
+            "err_occ": p["err_occ"],
+            "err_clean": p["err_clean"],
+            "occluded_fraction": p["occluded_fraction"],
+        }
+        for p in pairs
+    ]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -606,7 +669,9 @@ def sweep_models(root) -> dict[str, Path]:
         if c["label"] not in out and (d / "model.json").is_file():
             out[c["label"]] = d
     if not out:
-        raise FileNotFoundError(f"{root}: no finished model export: run `{sweep_command(root.name)} --workdir {root.parent}` first")
+        raise FileNotFoundError(
+            f"{root}: no finished model export: run `{sweep_command(root.name)} --workdir {root.parent}` first"
+        )
     return out
 
 
@@ -620,8 +685,9 @@ def _kept(unc: BinUncertainty, mask: np.ndarray) -> BinUncertainty:
     return BinUncertainty(angles=unc.angles[mask], std=unc.std[mask], entropy=unc.entropy[mask])
 
 
-def uncertainty_study(export, sets, n: int = 96, *, data_dir=None, bins: int = 10, kind: unc_lib.Kind = "std",
-                      name: str | None = None) -> dict:
+def uncertainty_study(
+    export, sets, n: int = 96, *, data_dir=None, bins: int = 10, kind: unc_lib.Kind = "std", name: str | None = None
+) -> dict:
     """One model export's bin uncertainty on the first ``n`` examples of each set (``{label: set name or
     source}``, or a sequence of set names labelled by themselves), labels outside [-99, 99) dropped:
 
@@ -644,15 +710,29 @@ def uncertainty_study(export, sets, n: int = 96, *, data_dir=None, bins: int = 1
         unc, true = _kept(lat.uncertainty, keep), lat.angles[keep]
         err = np.abs(unc.angles - true).mean(axis=1)
         rho = unc_lib.spearman(unc.score(kind), err)
-        rows.append({"model": name, "set": label, "count": int(keep.sum()),
-                     "covered_pct": 100.0 * float(lat.occluded_fraction[keep].mean()), "mae": float(err.mean()),
-                     "std_mean": float(unc.std.mean()), "entropy_mean": float(unc.entropy.mean()),
-                     "rho": rho["rho"], "pvalue": rho["pvalue"],
-                     "rho_entropy": unc_lib.spearman(unc.score("entropy"), err)["rho"]})
+        rows.append(
+            {
+                "model": name,
+                "set": label,
+                "count": int(keep.sum()),
+                "covered_pct": 100.0 * float(lat.occluded_fraction[keep].mean()),
+                "mae": float(err.mean()),
+                "std_mean": float(unc.std.mean()),
+                "entropy_mean": float(unc.entropy.mean()),
+                "rho": rho["rho"],
+                "pvalue": rho["pvalue"],
+                "rho_entropy": unc_lib.spearman(unc.score("entropy"), err)["rho"],
+            }
+        )
         tables[f"{name}, {label}"] = unc_lib.reliability_table(unc.score(kind), err, bins)
         scores.append(unc.score(kind))
         groups += [label] * int(keep.sum())
     by_set = unc_lib.uncertainty_by_group(np.concatenate(scores), np.array(groups))
     order = {label: i for i, label in enumerate(named)}
-    return {"model": name, "kind": kind, "sets": rows, "reliability": tables,
-            "by_set": sorted(by_set, key=lambda r: order[r["group"]])}
+    return {
+        "model": name,
+        "kind": kind,
+        "sets": rows,
+        "reliability": tables,
+        "by_set": sorted(by_set, key=lambda r: order[r["group"]]),
+    }

@@ -42,8 +42,13 @@ class DiskFullError(CheckpointError):
 
 def tree_nbytes(tree) -> int:
     """Bytes of the arrays in ``tree`` (what a checkpoint of it writes, before its few KB of metadata)."""
-    return int(sum(np.dtype(x.dtype).itemsize * int(np.prod(x.shape)) for x in jax.tree.leaves(tree)
-                   if hasattr(x, "shape") and hasattr(x, "dtype")))
+    return int(
+        sum(
+            np.dtype(x.dtype).itemsize * int(np.prod(x.shape))
+            for x in jax.tree.leaves(tree)
+            if hasattr(x, "shape") and hasattr(x, "dtype")
+        )
+    )
 
 
 def check_free_space(directory, needed: int, what: str) -> None:
@@ -55,17 +60,25 @@ def check_free_space(directory, needed: int, what: str) -> None:
     free = shutil.disk_usage(d).free
     want = int(needed * 1.05) + (16 << 20)
     if free < want:
-        raise DiskFullError(f"{directory}: disk full: {what} needs {want / 1e6:.0f} MB, {free / 1e6:.0f} MB free "
-                            f"on {d}; free some space (or move the work directory) and rerun to resume")
+        raise DiskFullError(
+            f"{directory}: disk full: {what} needs {want / 1e6:.0f} MB, {free / 1e6:.0f} MB free "
+            f"on {d}; free some space (or move the work directory) and rerun to resume"
+        )
 
 
 def _is_disk_full(e: BaseException) -> bool:
-    return isinstance(e, OSError) and e.errno == errno.ENOSPC or "No space left on device" in str(e) \
+    return (
+        isinstance(e, OSError)
+        and e.errno == errno.ENOSPC
+        or "No space left on device" in str(e)
         or "RESOURCE_EXHAUSTED" in str(e)
+    )
 
 
 def _abstract(tree):
-    return jax.tree.map(lambda x: x if isinstance(x, jax.ShapeDtypeStruct) else ocp.utils.to_shape_dtype_struct(x), tree)
+    return jax.tree.map(
+        lambda x: x if isinstance(x, jax.ShapeDtypeStruct) else ocp.utils.to_shape_dtype_struct(x), tree
+    )
 
 
 class TrainCheckpoints:
@@ -75,14 +88,19 @@ class TrainCheckpoints:
         self.directory = Path(directory).absolute()
         self.best_metric = best_metric
         # cleanup_tmp_directories: a save interrupted by a kill leaves a tmp dir; remove it on restart.
-        opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False,
-                                            cleanup_tmp_directories=True)
+        opts = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, enable_async_checkpointing=False, cleanup_tmp_directories=True
+        )
         self._latest = ocp.CheckpointManager(self.directory / "latest", options=opts, item_names=("state", "meta"))
         self._best = None
         if best_metric:
             best_opts = ocp.CheckpointManagerOptions(
-                max_to_keep=1, create=True, best_fn=lambda m: m[best_metric], best_mode=best_mode,
-                enable_async_checkpointing=False, cleanup_tmp_directories=True,
+                max_to_keep=1,
+                create=True,
+                best_fn=lambda m: m[best_metric],
+                best_mode=best_mode,
+                enable_async_checkpointing=False,
+                cleanup_tmp_directories=True,
             )
             self._best = ocp.CheckpointManager(self.directory / "best", options=best_opts, item_names=("state", "meta"))
 
@@ -102,15 +120,19 @@ class TrainCheckpoints:
                 raise
             for tmp in (self.directory / "latest").glob(f"{step}.orbax-checkpoint-tmp*"):
                 shutil.rmtree(tmp, ignore_errors=True)
-            raise DiskFullError(f"{self.directory}: disk full while writing the checkpoint of step {step} "
-                                f"({shutil.disk_usage(self.directory).free / 1e6:.0f} MB free); free some space "
-                                "and rerun to resume from the previous checkpoint") from None
+            raise DiskFullError(
+                f"{self.directory}: disk full while writing the checkpoint of step {step} "
+                f"({shutil.disk_usage(self.directory).free / 1e6:.0f} MB free); free some space "
+                "and rerun to resume from the previous checkpoint"
+            ) from None
 
     def save_best(self, step: int, state, meta: dict, metrics: dict) -> None:
         if self._best is None or step in self._best.all_steps():
             return
         check_free_space(self.directory, tree_nbytes(state), f"the best checkpoint (step {step})")
-        self._best.save(step, args=self._args(state, meta), metrics={k: float(v) for k, v in metrics.items()}, force=True)
+        self._best.save(
+            step, args=self._args(state, meta), metrics={k: float(v) for k, v in metrics.items()}, force=True
+        )
         self._best.wait_until_finished()
 
     def latest_step(self) -> int | None:
@@ -130,7 +152,9 @@ class TrainCheckpoints:
         try:
             out = mngr.restore(
                 step,
-                args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(abstract_state)), meta=ocp.args.JsonRestore()),
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(_abstract(abstract_state)), meta=ocp.args.JsonRestore()
+                ),
             )
         except ValueError as e:
             if "tree structures do not match" not in str(e):
@@ -138,7 +162,8 @@ class TrainCheckpoints:
             raise CheckpointError(
                 f"{self.directory}: checkpoint {step} holds a train state of another structure (saved by another "
                 f"version of hpe_jax, e.g. before the lr schedule's length moved into the optimizer state); "
-                f"move {self.directory} aside to train this run from the start") from None
+                f"move {self.directory} aside to train this run from the start"
+            ) from None
         return out["state"], out["meta"]
 
     def close(self):
@@ -177,13 +202,31 @@ def _json_default(x):
 EXPORT_FORMAT, EXPORT_VERSION = "hpe_jax.model", 1
 
 
-def model_record(depth: int, image_size: int, *, angle_mode: str = "centre", eval_k: float = 0.2,
-                 dtype: str = "float32", config: dict | None = None, **extra) -> dict:
+def model_record(
+    depth: int,
+    image_size: int,
+    *,
+    angle_mode: str = "centre",
+    eval_k: float = 0.2,
+    dtype: str = "float32",
+    config: dict | None = None,
+    **extra,
+) -> dict:
     """A complete ``model.json`` for a ResNet-``depth`` export (what :func:`validate_model_meta` checks),
     plus ``extra`` keys (provenance)."""
-    return {"format": EXPORT_FORMAT, "version": EXPORT_VERSION, "depth": depth, "dtype": dtype,
-            "image_size": int(image_size), "latent_dim": latent_dim_of(depth), "angle_mode": angle_mode,
-            "normalisation": "imagenet", "eval_k": eval_k, "config": config, **extra}
+    return {
+        "format": EXPORT_FORMAT,
+        "version": EXPORT_VERSION,
+        "depth": depth,
+        "dtype": dtype,
+        "image_size": int(image_size),
+        "latent_dim": latent_dim_of(depth),
+        "angle_mode": angle_mode,
+        "normalisation": "imagenet",
+        "eval_k": eval_k,
+        "config": config,
+        **extra,
+    }
 
 
 def read_model_meta(path) -> dict:
@@ -207,11 +250,14 @@ def _is_int(v) -> bool:
 
 def validate_model_meta(meta, where) -> None:
     """Schema, types and ranges of an export's metadata, and its agreement with the config it records."""
+
     def bad(field, why):
         raise CheckpointError(f"{where}: field {field!r} {why}")
 
     if not isinstance(meta, dict):
-        raise CheckpointError(f"{where}: not a JSON object (a {type(meta).__name__}); not a model export's {MODEL_META}")
+        raise CheckpointError(
+            f"{where}: not a JSON object (a {type(meta).__name__}); not a model export's {MODEL_META}"
+        )
     if meta.get("format") != EXPORT_FORMAT:
         bad("format", f"is {meta.get('format')!r}, not {EXPORT_FORMAT!r}")
     if meta.get("version") != EXPORT_VERSION:
@@ -230,8 +276,9 @@ def validate_model_meta(meta, where) -> None:
         bad("angle_mode", f"must be one of {EXPECTATION_MODES}, got {meta.get('angle_mode')!r}")
     norm = meta.get("normalisation", "imagenet")
     if norm not in NORMALISATIONS:
-        raise CheckpointError(f"{where}: field 'normalisation': normalisation {norm!r} is not supported "
-                              f"(only {NORMALISATIONS})")
+        raise CheckpointError(
+            f"{where}: field 'normalisation': normalisation {norm!r} is not supported (only {NORMALISATIONS})"
+        )
     k = meta.get("eval_k", 0.2)
     if not isinstance(k, (int, float)) or isinstance(k, bool) or not 0 < k <= 1:
         bad("eval_k", f"must be a number in (0, 1], got {k!r}")
@@ -251,7 +298,9 @@ def weights_summary(path) -> dict:
     try:
         tree = ocp.StandardCheckpointer().metadata(path / "weights").item_metadata.tree
     except Exception as e:  # orbax raises several types for a missing or damaged checkpoint
-        raise CheckpointError(f"{path / 'weights'}: unreadable weights ({type(e).__name__}: {_first_line(e)})") from None
+        raise CheckpointError(
+            f"{path / 'weights'}: unreadable weights ({type(e).__name__}: {_first_line(e)})"
+        ) from None
     params = tree.get("params", {})
     try:
         blocks = tuple(len(params[f"layer{i}"]) for i in range(1, 5))
@@ -268,11 +317,15 @@ def check_weights_agree(path, meta: dict) -> None:
     w = weights_summary(path)
     where = Path(path) / MODEL_META
     if w["depth"] != meta["depth"]:
-        raise CheckpointError(f"{where}: field 'depth' is {meta['depth']}, but the weights are "
-                              + (f"a ResNet-{w['depth']}" if w["depth"] else f"{w['block']} blocks {w['blocks']}"))
+        raise CheckpointError(
+            f"{where}: field 'depth' is {meta['depth']}, but the weights are "
+            + (f"a ResNet-{w['depth']}" if w["depth"] else f"{w['block']} blocks {w['blocks']}")
+        )
     if w["latent_dim"] != meta["latent_dim"] or w["bins"] != NUM_BINS:
-        raise CheckpointError(f"{where}: the heads' kernels are {w['latent_dim']} x {w['bins']}, expected "
-                              f"{meta['latent_dim']} x {NUM_BINS} (field 'latent_dim', {NUM_BINS} bins)")
+        raise CheckpointError(
+            f"{where}: the heads' kernels are {w['latent_dim']} x {w['bins']}, expected "
+            f"{meta['latent_dim']} x {NUM_BINS} (field 'latent_dim', {NUM_BINS} bins)"
+        )
 
 
 def _first_line(e: Exception, limit: int = 200) -> str:
@@ -287,10 +340,13 @@ def load_weights(path, abstract_params, abstract_batch_stats):
     check_weights_agree(path, meta)
     ckpt = ocp.StandardCheckpointer()
     try:
-        out = ckpt.restore(path / "weights", {"params": _abstract(abstract_params), "batch_stats": _abstract(abstract_batch_stats)})
+        out = ckpt.restore(
+            path / "weights", {"params": _abstract(abstract_params), "batch_stats": _abstract(abstract_batch_stats)}
+        )
     except Exception as e:  # orbax raises several types for structure/shape mismatches
-        raise CheckpointError(f"{path}: weights do not match the expected model ({type(e).__name__}: "
-                              f"{_first_line(e)})") from None
+        raise CheckpointError(
+            f"{path}: weights do not match the expected model ({type(e).__name__}: {_first_line(e)})"
+        ) from None
     finally:
         ckpt.close()
     return out["params"], out["batch_stats"]
@@ -300,7 +356,9 @@ def load_model(path, *, conv_path: str = "auto"):
     """Restore an export as an NNX model: ``(model, meta)``; ``meta['angle_mode']`` says how to decode."""
     meta = read_model_meta(path)
     # Abstract model: shapes only, no (slow on CPU) initialiser computation before the restore.
-    model = nnx.eval_shape(lambda: create_model(int(meta["depth"]), conv_path=conv_path, dtype=meta.get("dtype", "float32")))
+    model = nnx.eval_shape(
+        lambda: create_model(int(meta["depth"]), conv_path=conv_path, dtype=meta.get("dtype", "float32"))
+    )
     graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
     p, bs = load_weights(path, params.to_pure_dict(), batch_stats.to_pure_dict())
     return nnx.merge(graphdef, nnx.State(p), nnx.State(bs)), meta

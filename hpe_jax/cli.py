@@ -36,11 +36,18 @@ def lsr_parser() -> argparse.ArgumentParser:
 
 
 def evaluate_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.evaluate",
-                                description="MAE (yaw, pitch, roll, average, geodesic) of a model export on datasets")
+    p = argparse.ArgumentParser(
+        prog="python -m hpe_jax.evaluate",
+        description="MAE (yaw, pitch, roll, average, geodesic) of a model export on datasets",
+    )
     p.add_argument("--checkpoint", required=True, help="model export directory (train/lsr output, or an import)")
-    p.add_argument("--dataset", action="append", required=True, metavar="SPEC",
-                   help="builder/config:split, e.g. aflw2000_3d/clean:test (repeatable; built on first use)")
+    p.add_argument(
+        "--dataset",
+        action="append",
+        required=True,
+        metavar="SPEC",
+        help="builder/config:split, e.g. aflw2000_3d/clean:test (repeatable; built on first use)",
+    )
     p.add_argument("--data-dir", default=None, help="TFDS data dir (default $HPE_DATA_DIR or workdir/tfds)")
     p.add_argument("--max-examples", type=int, default=None, help="cap per dataset")
     p.add_argument("--batch-size", type=int, default=64)
@@ -60,11 +67,16 @@ def teacher_parser() -> argparse.ArgumentParser:
     b.add_argument("--batch-size", type=int, default=64)
     b.add_argument("--max-examples", type=int, default=None)
     b.add_argument("--overwrite", action="store_true")
-    b.add_argument("--mirrored", action="store_true",
-                   help="also store the latents of the mirrored crops (students trained with flips need them)")
+    b.add_argument(
+        "--mirrored",
+        action="store_true",
+        help="also store the latents of the mirrored crops (students trained with flips need them)",
+    )
     o = sub.add_parser("import-official", help="import OcclusionHPE's official teacher latents (Xi/*.mat) as a store")
     o.add_argument("xi_dir", help="the official Xi/ folder (one Xi_values 1 x 2048 .mat per training image)")
-    o.add_argument("--dataset", required=True, help="the official clean training set, the300w_lp_occluded/official:train")
+    o.add_argument(
+        "--dataset", required=True, help="the official clean training set, the300w_lp_occluded/official:train"
+    )
     o.add_argument("--out", required=True)
     o.add_argument("--manual-dir", default=None, help="the builder's manual dir (default $HPE_MANUAL_DIR/<builder>)")
     o.add_argument("--dtype", default="float32", choices=STORE_DTYPES)
@@ -76,28 +88,42 @@ def teacher_parser() -> argparse.ArgumentParser:
 
 
 def pretrained_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.pretrained",
-                                description="Import pretrained weights (torchvision ResNets, Hopenet) as model exports.")
+    p = argparse.ArgumentParser(
+        prog="python -m hpe_jax.pretrained",
+        description="Import pretrained weights (torchvision ResNets, Hopenet) as model exports.",
+    )
     sub = p.add_subparsers(dest="command", required=True)
     imp = sub.add_parser("import", help="import a torchvision ResNet or Hopenet .pth/.pkl as a model export")
     imp.add_argument("weights_file")
     imp.add_argument("--out", required=True, help="export directory to write")
-    imp.add_argument("--kind", choices=IMPORT_KINDS, default="auto",
-                     help="torchvision (ImageNet backbone, fresh heads) or hopenet (heads too); auto: by the keys")
+    imp.add_argument(
+        "--kind",
+        choices=IMPORT_KINDS,
+        default="auto",
+        help="torchvision (ImageNet backbone, fresh heads) or hopenet (heads too); auto: by the keys",
+    )
     imp.add_argument("--seed", type=int, default=0, help="initialisation of fresh heads (torchvision imports)")
     imp.add_argument("--reader", choices=IMPORT_READERS, default="auto", help="restricted (torch-free), torch, or auto")
-    imp.add_argument("--image-size", type=int, default=IMPORTED_IMAGE_SIZE,
-                     help=f"input side the export records (default {IMPORTED_IMAGE_SIZE}; smaller for quick tests)")
+    imp.add_argument(
+        "--image-size",
+        type=int,
+        default=IMPORTED_IMAGE_SIZE,
+        help=f"input side the export records (default {IMPORTED_IMAGE_SIZE}; smaller for quick tests)",
+    )
     return p
 
 
 def extract_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.occlusion.extract",
-                                description="Cut occluders out of RGB-D recordings into an occluder library.")
+    p = argparse.ArgumentParser(
+        prog="python -m hpe_jax.occlusion.extract",
+        description="Cut occluders out of RGB-D recordings into an occluder library.",
+    )
     p.add_argument("recordings", nargs="+", metavar="RECORDING_DIR", help="recording directories or .npz files")
     p.add_argument("--out", required=True, metavar="LIBRARY_DIR", help="occluder library directory to write")
     p.add_argument("--kind", help="occluder kind (default: each recording's directory name)")
-    p.add_argument("--face-box", metavar="x0,y0,x1,y1", help="face box in the first frame (default: face_boxes.json or detector)")
+    p.add_argument(
+        "--face-box", metavar="x0,y0,x1,y1", help="face box in the first frame (default: face_boxes.json or detector)"
+    )
     p.add_argument("--margin-mm", type=float, default=10.0, help="occluder must be this much nearer than the face (mm)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing library")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -105,10 +131,12 @@ def extract_parser() -> argparse.ArgumentParser:
 
 
 def export_onnx_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.export_onnx",
-                                description="Export a model export to ONNX (inference mode, dynamic batch).",
-                                epilog="Writes OUT.onnx and OUT.peer.json. Exit status: 0 written (and checked), "
-                                       "1 written but the check failed, 2 nothing written.")
+    p = argparse.ArgumentParser(
+        prog="python -m hpe_jax.export_onnx",
+        description="Export a model export to ONNX (inference mode, dynamic batch).",
+        epilog="Writes OUT.onnx and OUT.peer.json. Exit status: 0 written (and checked), "
+        "1 written but the check failed, 2 nothing written.",
+    )
     p.add_argument("export", metavar="EXPORT", help="model export directory (model.json + weights)")
     p.add_argument("out", metavar="OUT.onnx", help="ONNX file to write (its peer spec goes next to it)")
     p.add_argument("--layout", choices=ONNX_LAYOUTS, default="NHWC", help="input layout (default NHWC)")
@@ -124,16 +152,21 @@ def shipped_peers() -> list[str]:
 def add_peer_arguments(parser, default: str | None = "fsanet") -> None:
     """``--peer NAME_OR_FILE`` / ``--peer-spec FILE`` (mutually exclusive), for every command that runs a peer."""
     group = parser.add_mutually_exclusive_group()
-    group.add_argument("--peer", default=None, metavar="NAME_OR_FILE",
-                       help=f"shipped peer ({', '.join(shipped_peers())}) or a peer spec file (.json / .toml)"
-                            + (f"; default {default}" if default else ""))
+    group.add_argument(
+        "--peer",
+        default=None,
+        metavar="NAME_OR_FILE",
+        help=f"shipped peer ({', '.join(shipped_peers())}) or a peer spec file (.json / .toml)"
+        + (f"; default {default}" if default else ""),
+    )
     group.add_argument("--peer-spec", metavar="FILE", help="a peer spec file (.json / .toml) for your own ONNX model")
     parser.set_defaults(default_peer=default)
 
 
 def peers_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.peers",
-                                description="Peer head-pose models (ONNX) on the same evaluation protocol.")
+    p = argparse.ArgumentParser(
+        prog="python -m hpe_jax.peers", description="Peer head-pose models (ONNX) on the same evaluation protocol."
+    )
     sub = p.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="list shipped peers")
     ck = sub.add_parser("check", help="check a peer's files and that its models match its spec")
@@ -156,38 +189,65 @@ def peers_parser() -> argparse.ArgumentParser:
 
 
 def predict_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m hpe_jax.predict",
-                                description="Head pose of every face in images, folders and videos.",
-                                epilog="Exit status: 0 all inputs ok, 1 some input failed, 2 nothing processed.")
+    p = argparse.ArgumentParser(
+        prog="python -m hpe_jax.predict",
+        description="Head pose of every face in images, folders and videos.",
+        epilog="Exit status: 0 all inputs ok, 1 some input failed, 2 nothing processed.",
+    )
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="image, video or folder")
     p.add_argument("--out", required=True, help="output folder")
     model = p.add_mutually_exclusive_group()
-    model.add_argument("--peer", metavar="NAME_OR_FILE",
-                       help="ONNX peer: shipped (fsanet, the default; whenet; lightweight) or a spec file (.json / .toml)")
+    model.add_argument(
+        "--peer",
+        metavar="NAME_OR_FILE",
+        help="ONNX peer: shipped (fsanet, the default; whenet; lightweight) or a spec file (.json / .toml)",
+    )
     model.add_argument("--peer-spec", metavar="FILE", help="a peer spec file (.json / .toml) for your own ONNX model")
     model.add_argument("--checkpoint", help="one of our checkpoints (directory)")
     p.add_argument("--model-dir", help=MODEL_DIR_HELP)
     p.add_argument("--box-file", help="JSON lines of face boxes instead of detection")
-    p.add_argument("--detector", choices=DETECTORS, default="auto",
-                   help=f"face detector: mtcnn (weights in the {MTCNN_PACKAGE} wheel: finds profile faces), haar "
-                        "(OpenCV's frontal + profile cascades, no extra package), yunet (needs --detector-model); "
-                        f"auto (default): mtcnn when {MTCNN_PACKAGE} is installed, else haar")
-    p.add_argument("--detector-model", metavar="PATH",
-                   help="YuNet ONNX file, face_detection_yunet_2023mar.onnx from opencv_zoo (MIT)")
+    p.add_argument(
+        "--detector",
+        choices=DETECTORS,
+        default="auto",
+        help=f"face detector: mtcnn (weights in the {MTCNN_PACKAGE} wheel: finds profile faces), haar "
+        "(OpenCV's frontal + profile cascades, no extra package), yunet (needs --detector-model); "
+        f"auto (default): mtcnn when {MTCNN_PACKAGE} is installed, else haar",
+    )
+    p.add_argument(
+        "--detector-model",
+        metavar="PATH",
+        help="YuNet ONNX file, face_detection_yunet_2023mar.onnx from opencv_zoo (MIT)",
+    )
     p.add_argument("--smooth", type=int, default=1, help="video: moving average over N frames per face track")
     p.add_argument("--batch-frames", type=int, default=16, help="video frames per model call")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
-    p.add_argument("--draw-uncertainty", action="store_true",
-                   help="checkpoints: draw each angle's predicted std (deg) as a label under the box")
-    p.add_argument("--max-pixels", type=int, default=None,
-                   help="refuse images (and video frames) larger than this many pixels, read from the header "
-                        "before decoding (default $HPE_MAX_IMAGE_PIXELS or 50000000)")
+    p.add_argument(
+        "--draw-uncertainty",
+        action="store_true",
+        help="checkpoints: draw each angle's predicted std (deg) as a label under the box",
+    )
+    p.add_argument(
+        "--max-pixels",
+        type=int,
+        default=None,
+        help="refuse images (and video frames) larger than this many pixels, read from the header "
+        "before decoding (default $HPE_MAX_IMAGE_PIXELS or 50000000)",
+    )
     return p
 
 
-PARSERS = {"train": train_parser, "lsr": lsr_parser, "evaluate": evaluate_parser, "teacher": teacher_parser,
-           "pretrained": pretrained_parser, "occlusion.extract": extract_parser, "export_onnx": export_onnx_parser,
-           "peers": peers_parser, "predict": predict_parser}
+PARSERS = {
+    "train": train_parser,
+    "lsr": lsr_parser,
+    "evaluate": evaluate_parser,
+    "teacher": teacher_parser,
+    "pretrained": pretrained_parser,
+    "occlusion.extract": extract_parser,
+    "export_onnx": export_onnx_parser,
+    "peers": peers_parser,
+    "predict": predict_parser,
+}
 
 
 def run(tool: str, argv=None) -> int:

@@ -17,7 +17,16 @@ from typing import Any
 
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.occluder_source import check_paper_occluders
-from hpe_jax.spec import BN_MODES, CONV_PATHS, DEPTHS, DTYPE_NAMES, EXPECTATION_MODES, MAX_IMAGE_SIZE, check_alpha, check_beta
+from hpe_jax.spec import (
+    BN_MODES,
+    CONV_PATHS,
+    DEPTHS,
+    DTYPE_NAMES,
+    EXPECTATION_MODES,
+    MAX_IMAGE_SIZE,
+    check_alpha,
+    check_beta,
+)
 
 
 def doc(default, text: str):
@@ -28,95 +37,116 @@ def doc(default, text: str):
 @dataclasses.dataclass(frozen=True)
 class Config:
     # --- identity -------------------------------------------------------------------------------
-    preset: str = doc("default", 'name of the preset this config was derived from')
-    seed: int = doc(0, 'model init, data order and augmentation')
+    preset: str = doc("default", "name of the preset this config was derived from")
+    seed: int = doc(0, "model init, data order and augmentation")
 
     # --- model ----------------------------------------------------------------------------------
-    depth: int = doc(18, 'ResNet depth: 18, 34 or 50 (paper: 50)')
+    depth: int = doc(18, "ResNet depth: 18, 34 or 50 (paper: 50)")
     conv_path: str = doc("auto", '"auto" (hybrid on CPU, lax elsewhere), "hybrid", "lax" or "im2col"')
     dtype: str = doc("float32", 'compute dtype: "float32" or "bfloat16" (params stay float32)')
-    angle_mode: str | None = doc(None,
+    angle_mode: str | None = doc(
+        None,
         'expected-angle formula: "centre" (paper) or "hopenet" (left edges); None: the init_checkpoint\'s (else '
-        'teacher_checkpoint\'s) recorded mode, "centre" without either (hpe_jax.train.resolve_angle_mode)')
-    bn_mode: str = doc("train",
+        'teacher_checkpoint\'s) recorded mode, "centre" without either (hpe_jax.train.resolve_angle_mode)',
+    )
+    bn_mode: str = doc(
+        "train",
         'BatchNorm in training: "train" (batch stats, running stats updated), "frozen" (running stats used and kept, '
         'as a BN left in eval mode) or "hopenet" (the official fine-tuning: the blocks\' bn1/bn2/bn3 frozen, the stem '
-        'bn1 and the downsample BNs in train mode; hpe_jax.model.bn_use_for)')
+        "bn1 and the downsample BNs in train mode; hpe_jax.model.bn_use_for)",
+    )
 
     # --- data -----------------------------------------------------------------------------------
-    data_dir: str | None = doc(None, 'TFDS data dir (default: $HPE_DATA_DIR, $TFDS_DATA_DIR or ./workdir/tfds)')
-    train_sets: tuple[str, ...] = doc(("synthetic_heads/occluded:train",), 'concatenated training sets')
-    clean_train_set: str = doc("synthetic_heads/clean:train", 'clean twins (teacher stage, teacher store)')
-    eval_sets: tuple[str, ...] = doc(("synthetic_heads/occluded:test", "synthetic_heads/clean:test"), 'MAE per set')
-    max_train_examples: int | None = doc(None, 'cap per training set (smoke runs)')
-    max_eval_examples: int | None = doc(None, 'cap per evaluation set')
-    image_size: int = doc(48, 'model input side in pixels (paper: 224)')
+    data_dir: str | None = doc(None, "TFDS data dir (default: $HPE_DATA_DIR, $TFDS_DATA_DIR or ./workdir/tfds)")
+    train_sets: tuple[str, ...] = doc(("synthetic_heads/occluded:train",), "concatenated training sets")
+    clean_train_set: str = doc("synthetic_heads/clean:train", "clean twins (teacher stage, teacher store)")
+    eval_sets: tuple[str, ...] = doc(("synthetic_heads/occluded:test", "synthetic_heads/clean:test"), "MAE per set")
+    max_train_examples: int | None = doc(None, "cap per training set (smoke runs)")
+    max_eval_examples: int | None = doc(None, "cap per evaluation set")
+    image_size: int = doc(48, "model input side in pixels (paper: 224)")
     train_k: tuple[float, float] = doc((0.2, 0.4), "Hopenet's loosening factor range in training")
-    eval_k: float = doc(0.2, 'fixed loosening factor at evaluation')
-    flip_prob: float = doc(0.5, 'horizontal flip probability in training')
-    blur_prob: float = doc(0.05, 'blur probability in training')
-    shift: float = doc(16.0 / 240.0, 'max random shift in training, fraction of crop size (squash only)')
-    crop_geometry: str = doc("squash",
+    eval_k: float = doc(0.2, "fixed loosening factor at evaluation")
+    flip_prob: float = doc(0.5, "horizontal flip probability in training")
+    blur_prob: float = doc(0.05, "blur probability in training")
+    shift: float = doc(16.0 / 240.0, "max random shift in training, fraction of crop size (squash only)")
+    crop_geometry: str = doc(
+        "squash",
         '"squash" (the loosened box warped to a square) or "keep_aspect" (Hopenet\'s box, then Scale(240) + '
         "RandomCrop(224) in training, Scale(224) + CenterCrop(224) at evaluation, as torchvision's PIL transforms); "
-        'the official pre-cropped sets always use the whole image (hpe_jax.data.crops)')
-    num_threads: int = doc(0, 'input-pipeline threads (0: the CPUs this process may use, os.sched_getaffinity)')
+        "the official pre-cropped sets always use the whole image (hpe_jax.data.crops)",
+    )
+    num_threads: int = doc(0, "input-pipeline threads (0: the CPUs this process may use, os.sched_getaffinity)")
 
     # --- optimisation ---------------------------------------------------------------------------
-    batch_size: int = doc(32, 'global batch (split over devices)')
-    epochs: int = doc(4, 'passes over the training data')
-    student_epochs: int | None = doc(2, 'epochs of the LSR student (stage 2); None: same as epochs')
-    student_lr: float | None = doc(1e-4, 'lr of the LSR student (fine-tuning the teacher); None: same as lr')
-    student_bn_mode: str = doc("frozen",
-        'BatchNorm of the student: the store\'s latents are the teacher\'s in eval mode, so a "frozen" student '
+    batch_size: int = doc(32, "global batch (split over devices)")
+    epochs: int = doc(4, "passes over the training data")
+    student_epochs: int | None = doc(2, "epochs of the LSR student (stage 2); None: same as epochs")
+    student_lr: float | None = doc(1e-4, "lr of the LSR student (fine-tuning the teacher); None: same as lr")
+    student_bn_mode: str = doc(
+        "frozen",
+        "BatchNorm of the student: the store's latents are the teacher's in eval mode, so a \"frozen\" student "
         'regresses the very latent it produces at test time; "train" matches batch-stat latents instead; "hopenet" as '
-        'bn_mode')
-    max_steps: int | None = doc(None, 'stop early after this many steps (tests; 0: evaluate the initial weights)')
-    lr: float = doc(3e-4, 'Adam learning rate of the residual stages (paper: 1e-5 from pretrained)')
-    lr_mult_stem: float = doc(1.0,
-        'multiplier for conv1/bn1 (Hopenet, from ImageNet weights: 0 = frozen; 1 here because the synthetic presets '
-        'train from scratch)')
-    lr_mult_stages: float = doc(1.0, 'multiplier for layer1..layer4')
-    lr_mult_heads: float = doc(5.0, 'multiplier for fc_yaw/fc_pitch/fc_roll (Hopenet: 5)')
-    lr_schedule: str = doc("constant",
+        "bn_mode",
+    )
+    max_steps: int | None = doc(None, "stop early after this many steps (tests; 0: evaluate the initial weights)")
+    lr: float = doc(3e-4, "Adam learning rate of the residual stages (paper: 1e-5 from pretrained)")
+    lr_mult_stem: float = doc(
+        1.0,
+        "multiplier for conv1/bn1 (Hopenet, from ImageNet weights: 0 = frozen; 1 here because the synthetic presets "
+        "train from scratch)",
+    )
+    lr_mult_stages: float = doc(1.0, "multiplier for layer1..layer4")
+    lr_mult_heads: float = doc(5.0, "multiplier for fc_yaw/fc_pitch/fc_roll (Hopenet: 5)")
+    lr_schedule: str = doc(
+        "constant",
         '"constant", or "cosine": linear warm-up to lr, cosine decay to 0 at the run\'s last step (every group keeps '
-        'its multiplier)')
+        "its multiplier)",
+    )
     warmup_frac: float = doc(0.05, "cosine: fraction of the run's steps spent warming up from 0")
     alpha: float = doc(2.0, "regression weight in the multi-loss (paper's best: 2)")
-    beta: float = doc(0.0, 'latent-loss weight: (1 - beta) * pose + beta * latent (0: no latent loss)')
+    beta: float = doc(0.0, "latent-loss weight: (1 - beta) * pose + beta * latent (0: no latent loss)")
 
     # --- teacher / student ----------------------------------------------------------------------
-    init_checkpoint: str | None = doc(None, 'initialise from this model export (student from teacher)')
-    init_parts: str = doc("all",
+    init_checkpoint: str | None = doc(None, "initialise from this model export (student from teacher)")
+    init_parts: str = doc(
+        "all",
         'what init_checkpoint initialises: "all", or "backbone" (everything but fc_yaw/fc_pitch/fc_roll: the heads '
-        'start fresh, as from ImageNet weights)')
-    pretrain_epochs: int | None = doc(None,
-        'epochs of the shared pretraining stage (clean set, pose loss at alpha 1, built once per config under '
+        "start fresh, as from ImageNet weights)",
+    )
+    pretrain_epochs: int | None = doc(
+        None,
+        "epochs of the shared pretraining stage (clean set, pose loss at alpha 1, built once per config under "
         "<workdir>/pretrained/): alpha cells fine-tune its backbone, it is the beta sweeps' teacher; None: no "
-        'pretraining stage (paper: imported weights)')
-    teacher_checkpoint: str | None = doc(None, 'pretrained teacher model export; with it the sweeps train no teacher')
-    teacher_store: str | None = doc(None, 'teacher-latent store dir (latent loss, store mode)')
+        "pretraining stage (paper: imported weights)",
+    )
+    teacher_checkpoint: str | None = doc(None, "pretrained teacher model export; with it the sweeps train no teacher")
+    teacher_store: str | None = doc(None, "teacher-latent store dir (latent loss, store mode)")
     teacher_mode: str = doc("store", '"store" (precomputed latents) or "online" (frozen teacher in step)')
-    occluder_library: str | None = doc(None,
-        'where occluders pasted on real faces come from while this run builds its datasets: a library dir '
+    occluder_library: str | None = doc(
+        None,
+        "where occluders pasted on real faces come from while this run builds its datasets: a library dir "
         '(hpe-extract-occluders) or "synthetic" (the embedded default library); None: $HPE_OCCLUDER_LIBRARY, '
-        'else the synthetic library (refused by the paper preset)')
+        "else the synthetic library (refused by the paper preset)",
+    )
 
     # --- bookkeeping ----------------------------------------------------------------------------
-    log_every_steps: int = doc(20, 'metrics.jsonl / progress-bar refresh interval')
-    checkpoint_every_steps: int = doc(200, 'periodic checkpoint interval (plus end of every epoch)')
-    keep_checkpoints: int = doc(2, 'periodic checkpoints kept for resume')
+    log_every_steps: int = doc(20, "metrics.jsonl / progress-bar refresh interval")
+    checkpoint_every_steps: int = doc(200, "periodic checkpoint interval (plus end of every epoch)")
+    keep_checkpoints: int = doc(2, "periodic checkpoints kept for resume")
     best_metric: str | None = doc(None, 'keep the best checkpoint by this eval metric, e.g. "mean"')
-    eval_every_epochs: int = doc(0, 'evaluate on eval_sets every N epochs during training (0: end only)')
-    tensorboard: bool = doc(False,
-        'also write the logged scalars as TensorBoard events (<run>/tensorboard/; needs the tensorboard extra: '
-        'tensorboardX)')
+    eval_every_epochs: int = doc(0, "evaluate on eval_sets every N epochs during training (0: end only)")
+    tensorboard: bool = doc(
+        False,
+        "also write the logged scalars as TensorBoard events (<run>/tensorboard/; needs the tensorboard extra: "
+        "tensorboardX)",
+    )
 
-    def check_occluders(self) -> "Config":
+    def check_occluders(self) -> Config:
         """What a run checks before it builds data (not part of :meth:`validate`, which describes a
         config, not a run): the paper preset pastes occluders on real faces only from a named library."""
-        check_paper_occluders(self.preset, (*self.train_sets, self.clean_train_set, *self.eval_sets),
-                              self.occluder_library)
+        check_paper_occluders(
+            self.preset, (*self.train_sets, self.clean_train_set, *self.eval_sets), self.occluder_library
+        )
         return self
 
     @property
@@ -127,11 +157,16 @@ class Config:
 
     def crop_spec(self) -> CropSpec:
         return CropSpec(
-            image_size=self.image_size, train_k=tuple(self.train_k), eval_k=self.eval_k,
-            flip_prob=self.flip_prob, blur_prob=self.blur_prob, shift=self.shift, geometry=self.crop_geometry,
+            image_size=self.image_size,
+            train_k=tuple(self.train_k),
+            eval_k=self.eval_k,
+            flip_prob=self.flip_prob,
+            blur_prob=self.blur_prob,
+            shift=self.shift,
+            geometry=self.crop_geometry,
         )
 
-    def validate(self) -> "Config":
+    def validate(self) -> Config:
         is_int = _is_int
         check_alpha(self.alpha)
         check_beta(self.beta)
@@ -140,37 +175,65 @@ class Config:
             (self.depth in DEPTHS, f"depth must be one of {sorted(DEPTHS)}, got {self.depth!r}"),
             (self.conv_path in CONV_PATHS, f"conv_path must be one of {CONV_PATHS}, got {self.conv_path!r}"),
             (self.dtype in DTYPE_NAMES, f"dtype must be one of {sorted(DTYPE_NAMES)}, got {self.dtype!r}"),
-            (self.angle_mode is None or self.angle_mode in EXPECTATION_MODES, f"angle_mode must be None or one of {EXPECTATION_MODES}, got {self.angle_mode!r}"),
+            (
+                self.angle_mode is None or self.angle_mode in EXPECTATION_MODES,
+                f"angle_mode must be None or one of {EXPECTATION_MODES}, got {self.angle_mode!r}",
+            ),
             (self.bn_mode in BN_MODES, f"bn_mode must be one of {BN_MODES}, got {self.bn_mode!r}"),
-            (self.crop_geometry in CROP_GEOMETRIES, f"crop_geometry must be one of {CROP_GEOMETRIES}, got {self.crop_geometry!r}"),
-            (self.student_bn_mode in BN_MODES, f"student_bn_mode must be one of {BN_MODES}, got {self.student_bn_mode!r}"),
+            (
+                self.crop_geometry in CROP_GEOMETRIES,
+                f"crop_geometry must be one of {CROP_GEOMETRIES}, got {self.crop_geometry!r}",
+            ),
+            (
+                self.student_bn_mode in BN_MODES,
+                f"student_bn_mode must be one of {BN_MODES}, got {self.student_bn_mode!r}",
+            ),
             (self.init_parts in INIT_PARTS, f"init_parts must be one of {INIT_PARTS}, got {self.init_parts!r}"),
-            (self.teacher_mode in ("store", "online"), f"teacher_mode must be 'store' or 'online', got {self.teacher_mode!r}"),
+            (
+                self.teacher_mode in ("store", "online"),
+                f"teacher_mode must be 'store' or 'online', got {self.teacher_mode!r}",
+            ),
             (self.batch_size > 0, f"batch_size must be positive, got {self.batch_size}"),
             (self.epochs > 0, f"epochs must be positive, got {self.epochs}"),
             (self.lr > 0, f"lr must be positive, got {self.lr}"),
-            (is_int(self.image_size) and 32 <= self.image_size <= MAX_IMAGE_SIZE,
-             f"image_size must be an integer in [32, {MAX_IMAGE_SIZE}], got {self.image_size!r}"),
-            (is_int(self.batch_size) and self.batch_size <= MAX_BATCH_SIZE,
-             f"batch_size must be an integer <= {MAX_BATCH_SIZE}, got {self.batch_size!r}"),
-            (isinstance(self.eval_k, (int, float)) and 0 < self.eval_k <= 1, f"eval_k must be in (0, 1], got {self.eval_k!r}"),
-            (len(self.train_k) == 2 and 0 < self.train_k[0] <= self.train_k[1] <= 1,
-             f"train_k must be (lo, hi) with 0 < lo <= hi <= 1, got {self.train_k!r}"),
-            (isinstance(self.shift, (int, float)) and 0 <= self.shift <= 0.5, f"shift must be in [0, 0.5], got {self.shift!r}"),
-            (isinstance(self.warmup_frac, (int, float)) and 0 <= self.warmup_frac < 1,
-             f"warmup_frac must be in [0, 1), got {self.warmup_frac!r}"),
+            (
+                is_int(self.image_size) and 32 <= self.image_size <= MAX_IMAGE_SIZE,
+                f"image_size must be an integer in [32, {MAX_IMAGE_SIZE}], got {self.image_size!r}",
+            ),
+            (
+                is_int(self.batch_size) and self.batch_size <= MAX_BATCH_SIZE,
+                f"batch_size must be an integer <= {MAX_BATCH_SIZE}, got {self.batch_size!r}",
+            ),
+            (
+                isinstance(self.eval_k, (int, float)) and 0 < self.eval_k <= 1,
+                f"eval_k must be in (0, 1], got {self.eval_k!r}",
+            ),
+            (
+                len(self.train_k) == 2 and 0 < self.train_k[0] <= self.train_k[1] <= 1,
+                f"train_k must be (lo, hi) with 0 < lo <= hi <= 1, got {self.train_k!r}",
+            ),
+            (
+                isinstance(self.shift, (int, float)) and 0 <= self.shift <= 0.5,
+                f"shift must be in [0, 0.5], got {self.shift!r}",
+            ),
+            (
+                isinstance(self.warmup_frac, (int, float)) and 0 <= self.warmup_frac < 1,
+                f"warmup_frac must be in [0, 1), got {self.warmup_frac!r}",
+            ),
             (len(self.train_sets) > 0, "train_sets is empty"),
         ]
         for ok, msg in checks:
             if not ok:
                 raise ValueError(f"invalid config: {msg}")
         if self.lr_mult_stem == 0 and not (self.init_checkpoint or self.teacher_checkpoint):
-            raise ValueError(f"invalid config: lr_mult_stem=0 freezes the stem, but neither init_checkpoint nor "
-                             f"teacher_checkpoint is set (the stem would stay random): set {INIT_HINT}, or "
-                             f"{TEACHER_HINT} (students of a pretrained teacher), or lr_mult_stem=1 to train from scratch")
+            raise ValueError(
+                f"invalid config: lr_mult_stem=0 freezes the stem, but neither init_checkpoint nor "
+                f"teacher_checkpoint is set (the stem would stay random): set {INIT_HINT}, or "
+                f"{TEACHER_HINT} (students of a pretrained teacher), or lr_mult_stem=1 to train from scratch"
+            )
         return self
 
-    def replace(self, **overrides) -> "Config":
+    def replace(self, **overrides) -> Config:
         names = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(overrides) - names)
         if unknown:
@@ -184,7 +247,7 @@ class Config:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Config":
+    def from_dict(cls, d: dict) -> Config:
         names = {f.name: f for f in dataclasses.fields(cls)}
         kw = {}
         for k, v in d.items():
@@ -197,10 +260,14 @@ class Config:
 INIT_PARTS = ("all", "backbone")
 CROP_GEOMETRIES = ("squash", "keep_aspect")  # "whole_image" is the official sets' own rule, not a choice
 
-INIT_HINT = ("init_checkpoint=workdir/imagenet_r50 after `python -m hpe_jax.pretrained import resnet50-0676ba61.pth "
-             "--out workdir/imagenet_r50`")
-TEACHER_HINT = ("teacher_checkpoint=workdir/hopenet after `python -m hpe_jax.pretrained import hopenet_robust_alpha1.pkl "
-                "--out workdir/hopenet`")
+INIT_HINT = (
+    "init_checkpoint=workdir/imagenet_r50 after `python -m hpe_jax.pretrained import resnet50-0676ba61.pth "
+    "--out workdir/imagenet_r50`"
+)
+TEACHER_HINT = (
+    "teacher_checkpoint=workdir/hopenet after `python -m hpe_jax.pretrained import hopenet_robust_alpha1.pkl "
+    "--out workdir/hopenet`"
+)
 
 
 def require_init(cfg: Config, needs_teacher: bool) -> Config:
@@ -211,11 +278,14 @@ def require_init(cfg: Config, needs_teacher: bool) -> Config:
     if cfg.lr_mult_stem != 0:
         return cfg
     if needs_teacher and not (cfg.teacher_checkpoint or cfg.init_checkpoint):
-        raise ValueError(f"invalid config: this sweep needs a teacher (lr_mult_stem=0 freezes the stem): set "
-                         f"{TEACHER_HINT} (the pretrained teacher), or {INIT_HINT} to train one")
+        raise ValueError(
+            f"invalid config: this sweep needs a teacher (lr_mult_stem=0 freezes the stem): set "
+            f"{TEACHER_HINT} (the pretrained teacher), or {INIT_HINT} to train one"
+        )
     if not needs_teacher and not cfg.init_checkpoint:
-        raise ValueError(f"invalid config: this sweep trains from init_checkpoint (lr_mult_stem=0 freezes the stem): "
-                         f"set {INIT_HINT}")
+        raise ValueError(
+            f"invalid config: this sweep trains from init_checkpoint (lr_mult_stem=0 freezes the stem): set {INIT_HINT}"
+        )
     return cfg
 
 
@@ -238,32 +308,57 @@ def _check_values(cfg: Config) -> None:
     is_int = _is_int
 
     checks = [
-        (is_int(cfg.checkpoint_every_steps) and cfg.checkpoint_every_steps > 0,
-         f"checkpoint_every_steps must be a positive integer, got {cfg.checkpoint_every_steps!r}"),
-        (is_int(cfg.log_every_steps) and cfg.log_every_steps > 0,
-         f"log_every_steps must be a positive integer, got {cfg.log_every_steps!r}"),
-        (is_int(cfg.keep_checkpoints) and cfg.keep_checkpoints > 0,
-         f"keep_checkpoints must be a positive integer, got {cfg.keep_checkpoints!r}"),
+        (
+            is_int(cfg.checkpoint_every_steps) and cfg.checkpoint_every_steps > 0,
+            f"checkpoint_every_steps must be a positive integer, got {cfg.checkpoint_every_steps!r}",
+        ),
+        (
+            is_int(cfg.log_every_steps) and cfg.log_every_steps > 0,
+            f"log_every_steps must be a positive integer, got {cfg.log_every_steps!r}",
+        ),
+        (
+            is_int(cfg.keep_checkpoints) and cfg.keep_checkpoints > 0,
+            f"keep_checkpoints must be a positive integer, got {cfg.keep_checkpoints!r}",
+        ),
         (is_int(cfg.epochs), f"epochs must be an integer, got {cfg.epochs!r}"),
-        (cfg.student_epochs is None or (is_int(cfg.student_epochs) and cfg.student_epochs > 0),
-         f"student_epochs must be a positive integer or None, got {cfg.student_epochs!r}"),
-        (cfg.pretrain_epochs is None or (is_int(cfg.pretrain_epochs) and cfg.pretrain_epochs > 0),
-         f"pretrain_epochs must be a positive integer or None, got {cfg.pretrain_epochs!r}"),
-        (cfg.max_steps is None or (is_int(cfg.max_steps) and cfg.max_steps >= 0),
-         f"max_steps must be an integer >= 0 (0: evaluate the initial weights) or None, got {cfg.max_steps!r}"),
-        (cfg.max_train_examples is None or (is_int(cfg.max_train_examples) and cfg.max_train_examples > 0),
-         f"max_train_examples must be a positive integer or None, got {cfg.max_train_examples!r}"),
-        (cfg.max_eval_examples is None or (is_int(cfg.max_eval_examples) and cfg.max_eval_examples > 0),
-         f"max_eval_examples must be a positive integer or None, got {cfg.max_eval_examples!r}"),
-        (isinstance(cfg.flip_prob, (int, float)) and 0.0 <= cfg.flip_prob <= 1.0,
-         f"flip_prob must be in [0, 1], got {cfg.flip_prob!r}"),
-        (isinstance(cfg.blur_prob, (int, float)) and 0.0 <= cfg.blur_prob <= 1.0,
-         f"blur_prob must be in [0, 1], got {cfg.blur_prob!r}"),
+        (
+            cfg.student_epochs is None or (is_int(cfg.student_epochs) and cfg.student_epochs > 0),
+            f"student_epochs must be a positive integer or None, got {cfg.student_epochs!r}",
+        ),
+        (
+            cfg.pretrain_epochs is None or (is_int(cfg.pretrain_epochs) and cfg.pretrain_epochs > 0),
+            f"pretrain_epochs must be a positive integer or None, got {cfg.pretrain_epochs!r}",
+        ),
+        (
+            cfg.max_steps is None or (is_int(cfg.max_steps) and cfg.max_steps >= 0),
+            f"max_steps must be an integer >= 0 (0: evaluate the initial weights) or None, got {cfg.max_steps!r}",
+        ),
+        (
+            cfg.max_train_examples is None or (is_int(cfg.max_train_examples) and cfg.max_train_examples > 0),
+            f"max_train_examples must be a positive integer or None, got {cfg.max_train_examples!r}",
+        ),
+        (
+            cfg.max_eval_examples is None or (is_int(cfg.max_eval_examples) and cfg.max_eval_examples > 0),
+            f"max_eval_examples must be a positive integer or None, got {cfg.max_eval_examples!r}",
+        ),
+        (
+            isinstance(cfg.flip_prob, (int, float)) and 0.0 <= cfg.flip_prob <= 1.0,
+            f"flip_prob must be in [0, 1], got {cfg.flip_prob!r}",
+        ),
+        (
+            isinstance(cfg.blur_prob, (int, float)) and 0.0 <= cfg.blur_prob <= 1.0,
+            f"blur_prob must be in [0, 1], got {cfg.blur_prob!r}",
+        ),
         (isinstance(cfg.lr, (int, float)) and math.isfinite(cfg.lr), f"lr must be finite, got {cfg.lr!r}"),
-        (cfg.student_lr is None or (isinstance(cfg.student_lr, (int, float)) and math.isfinite(cfg.student_lr)
-                                    and cfg.student_lr > 0),
-         f"student_lr must be a positive finite number or None, got {cfg.student_lr!r}"),
-        (is_int(cfg.num_threads) and cfg.num_threads >= 0, f"num_threads must be an integer >= 0, got {cfg.num_threads!r}"),
+        (
+            cfg.student_lr is None
+            or (isinstance(cfg.student_lr, (int, float)) and math.isfinite(cfg.student_lr) and cfg.student_lr > 0),
+            f"student_lr must be a positive finite number or None, got {cfg.student_lr!r}",
+        ),
+        (
+            is_int(cfg.num_threads) and cfg.num_threads >= 0,
+            f"num_threads must be an integer >= 0, got {cfg.num_threads!r}",
+        ),
     ]
     for ok, msg in checks:
         if not ok:
@@ -282,16 +377,30 @@ PRESETS: dict[str, Config] = {
     # (30%) no beta differs measurably from beta = 0 (docs/results.md). The latent target is the frozen
     # teacher on the clean twin under the student's own augmented crop (teacher_mode="online"): measured
     # better than the store's fixed evaluation crop in every beta > 0 cell (docs/results.md).
-    "default": Config(image_size=32, lr_schedule="cosine", pretrain_epochs=4, epochs=1, student_epochs=2,
-                      teacher_mode="online", eval_every_epochs=1,
-                      train_sets=("synthetic_heads/occluded_heavy:train",),
-                      eval_sets=("synthetic_heads/occluded_heavy:test", "synthetic_heads/clean:test")),
+    "default": Config(
+        image_size=32,
+        lr_schedule="cosine",
+        pretrain_epochs=4,
+        epochs=1,
+        student_epochs=2,
+        teacher_mode="online",
+        eval_every_epochs=1,
+        train_sets=("synthetic_heads/occluded_heavy:train",),
+        eval_sets=("synthetic_heads/occluded_heavy:test", "synthetic_heads/clean:test"),
+    ),
     # Seconds-scale runs for tests and CI (evaluated after every epoch, as the default: at 1 epoch that
     # evaluation is the final one, so it costs nothing).
     "smoke": Config(
-        preset="smoke", image_size=32, batch_size=16, epochs=1, student_epochs=1, log_every_steps=4,
-        checkpoint_every_steps=4, eval_every_epochs=1,
-        train_sets=("synthetic_heads/occluded_smoke:train",), clean_train_set="synthetic_heads/clean_smoke:train",
+        preset="smoke",
+        image_size=32,
+        batch_size=16,
+        epochs=1,
+        student_epochs=1,
+        log_every_steps=4,
+        checkpoint_every_steps=4,
+        eval_every_epochs=1,
+        train_sets=("synthetic_heads/occluded_smoke:train",),
+        clean_train_set="synthetic_heads/clean_smoke:train",
         eval_sets=("synthetic_heads/occluded_smoke:test", "synthetic_heads/clean_smoke:test"),
     ),
     # The paper: ResNet-50, 224 px, 300W-LP (occluded) -> AFLW2000-3D and BIWI sequences 01-05, Adam 1e-5
@@ -302,13 +411,28 @@ PRESETS: dict[str, Config] = {
     # Needs the manually downloaded datasets, an imported init_checkpoint or teacher_checkpoint (the frozen
     # stem needs weights) and a GPU.
     "paper": Config(
-        preset="paper", depth=50, image_size=224, batch_size=128, epochs=25, lr=1e-5, lr_mult_stem=0.0,
-        bn_mode="hopenet", student_bn_mode="hopenet", student_epochs=None, student_lr=None,
+        preset="paper",
+        depth=50,
+        image_size=224,
+        batch_size=128,
+        epochs=25,
+        lr=1e-5,
+        lr_mult_stem=0.0,
+        bn_mode="hopenet",
+        student_bn_mode="hopenet",
+        student_epochs=None,
+        student_lr=None,
         crop_geometry="keep_aspect",
-        train_sets=("the300w_lp_occluded/occluded_recorded:train",), clean_train_set="the300w_lp_occluded/clean:train",
-        eval_sets=("aflw2000_3d/occluded_recorded_hopenet_box:test", "aflw2000_3d/clean_hopenet_box:test",
-                   "biwi_kinect/occluded_recorded:test_01_05", "biwi_kinect/clean:test_01_05"),
-        log_every_steps=50, checkpoint_every_steps=1000,
+        train_sets=("the300w_lp_occluded/occluded_recorded:train",),
+        clean_train_set="the300w_lp_occluded/clean:train",
+        eval_sets=(
+            "aflw2000_3d/occluded_recorded_hopenet_box:test",
+            "aflw2000_3d/clean_hopenet_box:test",
+            "biwi_kinect/occluded_recorded:test_01_05",
+            "biwi_kinect/clean:test_01_05",
+        ),
+        log_every_steps=50,
+        checkpoint_every_steps=1000,
     ),
 }
 
@@ -393,8 +517,13 @@ def config_help() -> str:
 def add_config_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """``--preset`` (choices from PRESETS) and ``--set KEY=VALUE``, and the fields' docs in ``--help``."""
     p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="config preset (default: default)")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="config overrides, e.g. alpha=2 epochs=5 (fields listed below)")
+    p.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config overrides, e.g. alpha=2 epochs=5 (fields listed below)",
+    )
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = "\n\n".join(x for x in (p.epilog, config_help()) if x)
     return p

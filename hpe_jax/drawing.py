@@ -42,8 +42,16 @@ def axis_endpoints(yaw: float, pitch: float, roll: float, size: float = 1.0) -> 
     return size * np.array([x_axis, y_axis, z_axis], np.float64)
 
 
-def draw_axis(image: np.ndarray, yaw: float, pitch: float, roll: float, centre=None, size: float | None = None,
-              thickness: int | None = None, copy: bool = True) -> np.ndarray:
+def draw_axis(
+    image: np.ndarray,
+    yaw: float,
+    pitch: float,
+    roll: float,
+    centre=None,
+    size: float | None = None,
+    thickness: int | None = None,
+    copy: bool = True,
+) -> np.ndarray:
     """Draw the pose axes on an RGB (or BGR: colours then read as BGR) uint8 image.
 
     ``centre`` defaults to the image centre and ``size`` to a quarter of the shorter side.
@@ -61,8 +69,9 @@ def draw_axis(image: np.ndarray, yaw: float, pitch: float, roll: float, centre=N
     return out
 
 
-def draw_pose(image: np.ndarray, box, yaw: float, pitch: float, roll: float, label: bool = True,
-              copy: bool = True, std=None) -> np.ndarray:
+def draw_pose(
+    image: np.ndarray, box, yaw: float, pitch: float, roll: float, label: bool = True, copy: bool = True, std=None
+) -> np.ndarray:
     """Face box, pose axes at the box centre (length half the box height, as Hopenet's test script)
     and an optional ``y/p/r`` text label above the box. ``std`` (yaw, pitch, roll) in degrees, the
     predicted uncertainty, is written as a ``sd y/p/r`` label under the box."""
@@ -80,6 +89,14 @@ def draw_pose(image: np.ndarray, box, yaw: float, pitch: float, roll: float, lab
         sy, sp, sr = (float(v) for v in std)
         scale = max(0.4, (y1 - y0) / 300)
         org = (int(x0), min(int(y1) + int(22 * scale) + 2, out.shape[0] - 3))
-        cv2.putText(out, f"sd y{sy:.1f} p{sp:.1f} r{sr:.1f}", org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 0, 255),
-                    max(1, thick), cv2.LINE_AA)
+        cv2.putText(
+            out,
+            f"sd y{sy:.1f} p{sp:.1f} r{sr:.1f}",
+            org,
+            cv2.FONT_HERSHEY_SIMPLEX,
+            scale,
+            (255, 0, 255),
+            max(1, thick),
+            cv2.LINE_AA,
+        )
     return out

@@ -27,24 +27,27 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from hpe_jax import cli
 from hpe_jax import checkpoint as ckpt_lib
+from hpe_jax import cli
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.datasets import builder_module, open_source
-from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.pipeline import Loader
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.inference import ExportRunner
 from hpe_jax.metrics import MAE_COLUMNS, MAE_HEADER, label_mask, mae_metrics, markdown_table
 
 
 def format_row(name: str, m: dict) -> str:
-    return f"{name}: yaw {m['yaw']:.2f}  pitch {m['pitch']:.2f}  roll {m['roll']:.2f}  mean {m['mean']:.2f}  (count {m['count']}, dropped {m['dropped']})"
+    return (
+        f"{name}: yaw {m['yaw']:.2f}  pitch {m['pitch']:.2f}  roll {m['roll']:.2f}  mean {m['mean']:.2f}"
+        f"  (count {m['count']}, dropped {m['dropped']})"
+    )
 
 
 @dataclasses.dataclass
@@ -64,8 +67,14 @@ def _field(sample, key):
     return sample[key] if isinstance(sample, dict) else getattr(sample, key)
 
 
-def predict_samples(predict: Callable[[list], object], samples: Iterable, batch_size: int, *,
-                    extra: str | None = None, label_filter: str = "standard") -> SamplePredictions:
+def predict_samples(
+    predict: Callable[[list], object],
+    samples: Iterable,
+    batch_size: int,
+    *,
+    extra: str | None = None,
+    label_filter: str = "standard",
+) -> SamplePredictions:
     """The evaluation loop over decoded samples (dicts or objects with ``id``, ``angles``, ``image``,
     ``face_box``, ``landmarks``), each model cropping them its own way: samples whose labels the filter
     rejects are dropped (and counted) before any prediction, the rest predicted ``batch_size`` at a time
@@ -93,12 +102,18 @@ def predict_samples(predict: Callable[[list], object], samples: Iterable, batch_
         if len(batch) >= batch_size:
             flush()
     flush()
-    return SamplePredictions(ids, np.asarray(labels, np.float64).reshape(-1, 3), extras, outputs, dropped,
-                             time.perf_counter() - t0)
+    return SamplePredictions(
+        ids, np.asarray(labels, np.float64).reshape(-1, 3), extras, outputs, dropped, time.perf_counter() - t0
+    )
 
 
-def evaluate_batches(predict: Callable[[np.ndarray], np.ndarray], batches: Iterable[dict], *,
-                     gather: Callable[[np.ndarray], np.ndarray] | None = None, label_filter: str = "standard") -> dict:
+def evaluate_batches(
+    predict: Callable[[np.ndarray], np.ndarray],
+    batches: Iterable[dict],
+    *,
+    gather: Callable[[np.ndarray], np.ndarray] | None = None,
+    label_filter: str = "standard",
+) -> dict:
     """:func:`mae_metrics` of ``predict(batch["image"]) -> [B, 3]`` degrees over evaluation batches
     (``image``, ``angles``, ``valid``: the padding of a last partial batch is not valid). ``gather``
     maps each concatenated array before scoring (several hosts: all hosts' rows)."""
@@ -113,19 +128,34 @@ def evaluate_batches(predict: Callable[[np.ndarray], np.ndarray], batches: Itera
     return mae_metrics(*arrays, label_filter=label_filter)
 
 
-def evaluate_export(export, specs: Sequence[str], *, data_dir=None, max_examples: int | None = None,
-                    batch_size: int = 64, num_threads: int = 0, crop: CropSpec | None = None,
-                    angle_mode: str | None = None, label_filter: str = "standard") -> dict:
+def evaluate_export(
+    export,
+    specs: Sequence[str],
+    *,
+    data_dir=None,
+    max_examples: int | None = None,
+    batch_size: int = 64,
+    num_threads: int = 0,
+    crop: CropSpec | None = None,
+    angle_mode: str | None = None,
+    label_filter: str = "standard",
+) -> dict:
     """``{spec: metrics}`` of a model export on evaluation sets (built on first use), with the export's
     crop and decoding unless ``crop`` / ``angle_mode`` are given (each set's own rule applies on top:
     :func:`hpe_jax.data.crops.eval_spec_for`)."""
     runner = ExportRunner(export, angle_mode=angle_mode)
     out = {}
     for spec in specs:
-        loader = Loader(open_source(spec, data_dir, max_examples=max_examples), batch_size, crop or runner.crop,
-                        train=False, num_threads=num_threads)
-        out[spec] = evaluate_batches(lambda images: runner.run_batched(images, batch_size)[1], loader.epoch(0),
-                                     label_filter=label_filter)
+        loader = Loader(
+            open_source(spec, data_dir, max_examples=max_examples),
+            batch_size,
+            crop or runner.crop,
+            train=False,
+            num_threads=num_threads,
+        )
+        out[spec] = evaluate_batches(
+            lambda images: runner.run_batched(images, batch_size)[1], loader.epoch(0), label_filter=label_filter
+        )
     return out
 
 
@@ -134,8 +164,10 @@ def check_export(path) -> Path:
     else ``FileNotFoundError`` / :class:`~hpe_jax.checkpoint.CheckpointError` naming the file and field."""
     path = Path(path)
     if not (path / ckpt_lib.MODEL_META).is_file():
-        raise FileNotFoundError(f"{path}: not a model export (no {ckpt_lib.MODEL_META}); train one with "
-                                f"python -m hpe_jax.train or import one with python -m hpe_jax.pretrained import")
+        raise FileNotFoundError(
+            f"{path}: not a model export (no {ckpt_lib.MODEL_META}); train one with "
+            f"python -m hpe_jax.train or import one with python -m hpe_jax.pretrained import"
+        )
     ckpt_lib.check_weights_agree(path, ckpt_lib.read_model_meta(path))
     return path
 
@@ -156,15 +188,19 @@ def run_cli(args) -> int:
     try:
         specs = [check_dataset(s) for s in args.dataset]  # names first: they cost nothing to check
         export = check_export(args.checkpoint)
-        metrics = evaluate_export(export, specs, data_dir=args.data_dir, max_examples=args.max_examples,
-                                  batch_size=args.batch_size)
+        metrics = evaluate_export(
+            export, specs, data_dir=args.data_dir, max_examples=args.max_examples, batch_size=args.batch_size
+        )
     except (ckpt_lib.CheckpointError, DataError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     rows = [{"model": export.name, "set": spec, **m} for spec, m in metrics.items()]
     print(markdown_table(rows, MAE_COLUMNS, digits=3, header=MAE_HEADER), end="")
     for spec, m in metrics.items():
-        print(f"{spec}: kept {m['count']}, dropped {m['dropped']} (a label outside [-99, 99); predictions are not filtered)")
+        print(
+            f"{spec}: kept {m['count']}, dropped {m['dropped']}"
+            f" (a label outside [-99, 99); predictions are not filtered)"
+        )
     return 0
 
 

@@ -36,13 +36,13 @@ from pathlib import Path
 
 import numpy as np
 
-from hpe_jax.spec import ONNX_LAYOUTS, ONNX_OPSET
-from hpe_jax import cli
 from hpe_jax import checkpoint as ckpt_lib
+from hpe_jax import cli
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import check_normalisation, crop_spec
 from hpe_jax.metrics import ANGLE_NAMES
 from hpe_jax.peer_spec import CropRule, PeerSpec, spec_to_dict
+from hpe_jax.spec import ONNX_LAYOUTS, ONNX_OPSET
 
 INPUT_NAME = "input"
 OUTPUT_NAMES = (*ANGLE_NAMES, "logits", "latent")
@@ -57,7 +57,9 @@ def _import_jax2onnx():
     try:
         import jax2onnx
     except ImportError as e:
-        raise ExportOnnxError("ONNX export needs jax2onnx and onnx, an optional extra: pip install 'hpe_jax[onnx]'") from e
+        raise ExportOnnxError(
+            "ONNX export needs jax2onnx and onnx, an optional extra: pip install 'hpe_jax[onnx]'"
+        ) from e
     return jax2onnx
 
 
@@ -96,9 +98,14 @@ def convert(export_dir, layout: str = "NHWC", opset: int = ONNX_OPSET):
     try:
         with contextlib.redirect_stdout(quiet):
             proto = jax2onnx.to_onnx(
-                forward, [("N", size, size, 3)], model_name=f"hpe_jax_{Path(export_dir).absolute().name}",
-                opset=opset, inputs_as_nchw=[0] if layout == "NCHW" else None,
-                input_names=[INPUT_NAME], output_names=list(OUTPUT_NAMES))
+                forward,
+                [("N", size, size, 3)],
+                model_name=f"hpe_jax_{Path(export_dir).absolute().name}",
+                opset=opset,
+                inputs_as_nchw=[0] if layout == "NCHW" else None,
+                input_names=[INPUT_NAME],
+                output_names=list(OUTPUT_NAMES),
+            )
     finally:
         logger.setLevel(level)
     _add_metadata(proto, export_dir, meta, layout)
@@ -106,11 +113,16 @@ def convert(export_dir, layout: str = "NHWC", opset: int = ONNX_OPSET):
 
 
 def _add_metadata(proto, export_dir, meta: dict, layout: str) -> None:
-    props = {"hpe_jax.export": str(Path(export_dir).absolute()), "hpe_jax.fingerprint": ckpt_lib.fingerprint(export_dir),
-             "hpe_jax.depth": str(meta.get("depth")), "hpe_jax.image_size": str(meta.get("image_size")),
-             "hpe_jax.angle_mode": str(meta.get("angle_mode", "centre")), "hpe_jax.layout": layout,
-             "hpe_jax.input": "float32 RGB pixels 0..255, ImageNet normalisation inside the graph",
-             "hpe_jax.outputs": "yaw, pitch, roll [N] degrees; logits [N, 3, 66]; latent [N, D]"}
+    props = {
+        "hpe_jax.export": str(Path(export_dir).absolute()),
+        "hpe_jax.fingerprint": ckpt_lib.fingerprint(export_dir),
+        "hpe_jax.depth": str(meta.get("depth")),
+        "hpe_jax.image_size": str(meta.get("image_size")),
+        "hpe_jax.angle_mode": str(meta.get("angle_mode", "centre")),
+        "hpe_jax.layout": layout,
+        "hpe_jax.input": "float32 RGB pixels 0..255, ImageNet normalisation inside the graph",
+        "hpe_jax.outputs": "yaw, pitch, roll [N] degrees; logits [N, 3, 66]; latent [N, D]",
+    }
     for key, value in props.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
@@ -120,10 +132,19 @@ def peer_spec_for(onnx_path, meta: dict, layout: str, name: str) -> PeerSpec:
     """The spec that evaluates the ONNX file as :mod:`hpe_jax.evaluate` evaluates the export."""
     crop = crop_spec(meta)
     return PeerSpec(
-        name=name, files=(Path(onnx_path).name,), input_size=(crop.image_size, crop.image_size),
-        channel_order="RGB", pixel_scale=1.0, mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0), layout=layout,
+        name=name,
+        files=(Path(onnx_path).name,),
+        input_size=(crop.image_size, crop.image_size),
+        channel_order="RGB",
+        pixel_scale=1.0,
+        mean=(0.0, 0.0, 0.0),
+        std=(1.0, 1.0, 1.0),
+        layout=layout,
         crop=CropRule(rule="hopenet", source="box", k=crop.eval_k, margins=crop.eval_margins, square=crop.eval_square),
-        input_name=INPUT_NAME, output_names=ANGLE_NAMES, decoding="degrees", max_batch=64,
+        input_name=INPUT_NAME,
+        output_names=ANGLE_NAMES,
+        decoding="degrees",
+        max_batch=64,
         how_to_get=f"python -m hpe_jax.export_onnx {meta.get('source_export', '<EXPORT>')} {Path(onnx_path).name}",
     )
 
@@ -175,8 +196,12 @@ def parity(export_dir, onnx_path, crops_uint8: np.ndarray, layout: str = "NHWC")
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     yaw, pitch, roll, o_logits, o_latent = session.run(list(OUTPUT_NAMES), {INPUT_NAME: np.ascontiguousarray(x)})
     o_angles = np.stack([yaw, pitch, roll], axis=1)
-    return {"angles": float(np.abs(o_angles - angles).max()), "logits": float(np.abs(o_logits - logits).max()),
-            "latent": float(np.abs(o_latent - latent).max()), "count": int(len(crops_uint8))}
+    return {
+        "angles": float(np.abs(o_angles - angles).max()),
+        "logits": float(np.abs(o_logits - logits).max()),
+        "latent": float(np.abs(o_latent - latent).max()),
+        "count": int(len(crops_uint8)),
+    }
 
 
 def _check(export_dir, onnx_path, layout: str, size: int) -> int:
@@ -188,8 +213,10 @@ def _check(export_dir, onnx_path, layout: str, size: int) -> int:
     crops = np.random.default_rng(0).integers(0, 256, (4, size, size, 3), dtype=np.uint8)
     diff = parity(export_dir, onnx_path, crops, layout)
     ok = diff["angles"] <= CHECK_TOLERANCE_DEG
-    print(f"check ({diff['count']} random images, onnxruntime vs JAX): max |angle| diff {diff['angles']:.2e} deg, "
-          f"logits {diff['logits']:.2e}, latent {diff['latent']:.2e}" + ("" if ok else " -- OVER THE TOLERANCE"))
+    print(
+        f"check ({diff['count']} random images, onnxruntime vs JAX): max |angle| diff {diff['angles']:.2e} deg, "
+        f"logits {diff['logits']:.2e}, latent {diff['latent']:.2e}" + ("" if ok else " -- OVER THE TOLERANCE")
+    )
     return 0 if ok else 1
 
 
@@ -206,8 +233,10 @@ def run_cli(args) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     size = int(ckpt_lib.read_model_meta(args.export).get("image_size", 64))
-    print(f"wrote {onnx_path} ({onnx_path.stat().st_size / 1e6:.1f} MB, input {INPUT_NAME} {args.layout} "
-          f"float32 RGB 0..255 at {size} px, outputs {', '.join(OUTPUT_NAMES)}) and {spec_path}")
+    print(
+        f"wrote {onnx_path} ({onnx_path.stat().st_size / 1e6:.1f} MB, input {INPUT_NAME} {args.layout} "
+        f"float32 RGB 0..255 at {size} px, outputs {', '.join(OUTPUT_NAMES)}) and {spec_path}"
+    )
     return 0 if args.no_check else _check(args.export, onnx_path, args.layout, size)
 
 

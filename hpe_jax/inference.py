@@ -14,26 +14,27 @@ of crops in batches of one fixed shape (the last one zero-padded), so nothing re
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import jax
 import numpy as np
 from flax import nnx
 
 from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.spec import NORMALISATIONS  # what normalize_images does; an export records which one it expects
 from hpe_jax.bins import expected_angle
 from hpe_jax.data.crops import CropSpec, eval_crop
 from hpe_jax.data.pipeline import normalize_images
+from hpe_jax.spec import NORMALISATIONS  # what normalize_images does; an export records which one it expects
 from hpe_jax.uncertainty import BinUncertainty, bin_uncertainty
-
 
 
 def crop_spec(meta: dict) -> CropSpec:
     """The evaluation crop an export expects (``image_size``, ``eval_k`` of its ``model.json``)."""
-    return CropSpec(image_size=int(meta.get("image_size", CropSpec.image_size)),
-                    eval_k=float(meta.get("eval_k", CropSpec.eval_k)))
+    return CropSpec(
+        image_size=int(meta.get("image_size", CropSpec.image_size)), eval_k=float(meta.get("eval_k", CropSpec.eval_k))
+    )
 
 
 def check_normalisation(meta: dict, where) -> None:
@@ -87,7 +88,7 @@ def run_in_batches(fn, crops: np.ndarray, batch_size: int) -> tuple[np.ndarray, 
     n = len(crops)
     outs = []
     for start in range(0, max(n, 1), batch_size):
-        chunk = crops[start:start + batch_size]
+        chunk = crops[start : start + batch_size]
         pad = batch_size - len(chunk)
         if pad:
             chunk = np.concatenate([chunk, np.zeros((pad, *chunk.shape[1:]), chunk.dtype)])
@@ -191,6 +192,7 @@ class ExportPredictor:
     def predict_with_uncertainty(self, images_rgb, boxes, landmarks=None) -> BinUncertainty:
         """The same angles as :meth:`predict` and the bin uncertainty of each face (N >= 1)."""
         n = len(images_rgb)
-        _, unc = self.runner.predict_with_uncertainty(self._crops(images_rgb, boxes),
-                                                      batch_size=1 << (n - 1).bit_length())
+        _, unc = self.runner.predict_with_uncertainty(
+            self._crops(images_rgb, boxes), batch_size=1 << (n - 1).bit_length()
+        )
         return unc

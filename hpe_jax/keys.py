@@ -15,8 +15,15 @@ from hpe_jax.configs import Config
 # Fields that cannot change a stage's result: how it runs (threads, convolution kernel: same parameters
 # and the same math within float tolerance), what it logs or keeps on the way, and where the datasets
 # live (their specs and versions are what counts). Never in a cache key.
-BOOKKEEPING_FIELDS = ("conv_path", "num_threads", "log_every_steps", "checkpoint_every_steps", "keep_checkpoints",
-                      "data_dir", "tensorboard")
+BOOKKEEPING_FIELDS = (
+    "conv_path",
+    "num_threads",
+    "log_every_steps",
+    "checkpoint_every_steps",
+    "keep_checkpoints",
+    "data_dir",
+    "tensorboard",
+)
 # Paths of inputs: a key holds whether they are set; the caller adds the identity of their content
 # (the teacher export's fingerprint, see experiments.grid), so a moved work directory keeps its keys.
 PATH_FIELDS = ("init_checkpoint", "teacher_store")

@@ -14,8 +14,8 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 
 def _stderr(msg: str) -> None:
@@ -54,11 +54,17 @@ class FileLock:
             os.close(fd)
             return False
         os.ftruncate(fd, 0)
-        os.write(fd, f"pid {os.getpid()} on {platform.node()} since {time.strftime('%Y-%m-%d %H:%M:%S')} ({self.what})\n".encode())
+        os.write(
+            fd,
+            f"pid {os.getpid()} on {platform.node()}"
+            f" since {time.strftime('%Y-%m-%d %H:%M:%S')} ({self.what})\n".encode(),
+        )
         self._fd = fd
         return True
 
-    def acquire(self, *, out: Callable[[str], None] = _stderr, poll_s: float = 0.5, report_every_s: float = 60.0) -> None:
+    def acquire(
+        self, *, out: Callable[[str], None] = _stderr, poll_s: float = 0.5, report_every_s: float = 60.0
+    ) -> None:
         """Wait until the lock is ours, printing who holds it (once, then every ``report_every_s``)."""
         t0 = last = None
         while not self.try_acquire():
@@ -75,7 +81,7 @@ class FileLock:
             os.close(self._fd)
             self._fd = None
 
-    def __enter__(self) -> "FileLock":
+    def __enter__(self) -> FileLock:
         self.acquire()
         return self
 

@@ -10,7 +10,6 @@ Samples can be weighted by a ``valid`` mask (padding, out-of-range labels): mean
 
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 

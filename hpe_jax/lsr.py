@@ -21,14 +21,15 @@ import sys
 import time
 from pathlib import Path
 
+from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax import cli
-from hpe_jax import checkpoint as ckpt_lib, train as train_lib
+from hpe_jax import train as train_lib
 from hpe_jax.configs import PRESETS, STUDENT_FIELDS, Config, get_config, parse_overrides
+from hpe_jax.data.crops import eval_spec_for
 from hpe_jax.data.datasets import show_build_progress
 from hpe_jax.evaluate import evaluate_export, format_row
 from hpe_jax.fsutil import check_writable_dir, remove_orphan_temps
 from hpe_jax.locks import lock_path, locked
-from hpe_jax.data.crops import eval_spec_for
 from hpe_jax.teacher import StoreError, TeacherStore, build_store_for_dataset, preprocessing_of_spec
 from hpe_jax.train import FitResult, NonFiniteLossError, Preempted, eval_batch_size, resolve_angle_mode, run
 
@@ -47,8 +48,9 @@ def teacher_config(cfg: Config) -> Config:
     if cfg.pretrain_epochs is not None and not cfg.teacher_checkpoint:
         return pretrain_config(cfg)
     student_defaults = {k: getattr(Config(), k) for k in STUDENT_FIELDS}
-    cfg = cfg.replace(train_sets=(cfg.clean_train_set,), beta=0.0, teacher_store=None, teacher_mode="store",
-                      **student_defaults)
+    cfg = cfg.replace(
+        train_sets=(cfg.clean_train_set,), beta=0.0, teacher_store=None, teacher_mode="store", **student_defaults
+    )
     if cfg.teacher_checkpoint:
         cfg = cfg.replace(init_checkpoint=cfg.teacher_checkpoint, max_steps=0)
     return resolve_angle_mode(cfg)
@@ -65,9 +67,12 @@ def check_teacher_export(cfg: Config) -> None:
     meta = ckpt_lib.read_model_meta(cfg.teacher_checkpoint)
     diffs = [(f, meta[f], getattr(cfg, f)) for f in ("depth", "image_size") if int(meta[f]) != getattr(cfg, f)]
     if diffs:
-        raise ValueError(f"teacher_checkpoint {cfg.teacher_checkpoint}: " + ", ".join(
-            f"{f} {have} but the config has {f}={want}" for f, have, want in diffs)
-            + "; use a teacher of this config, or set " + " ".join(f"{f}={have}" for f, have, _ in diffs))
+        raise ValueError(
+            f"teacher_checkpoint {cfg.teacher_checkpoint}: "
+            + ", ".join(f"{f} {have} but the config has {f}={want}" for f, have, want in diffs)
+            + "; use a teacher of this config, or set "
+            + " ".join(f"{f}={have}" for f, have, _ in diffs)
+        )
 
 
 def evaluate_teacher(tcfg: Config, workdir=None, *, progress: bool = True) -> FitResult:
@@ -75,9 +80,16 @@ def evaluate_teacher(tcfg: Config, workdir=None, *, progress: bool = True) -> Fi
     is on ``tcfg.eval_sets``, with the crop and decoding every cell of the sweep is evaluated with."""
     t0 = time.time()
     check_teacher_export(tcfg)
-    metrics = evaluate_export(tcfg.init_checkpoint, tcfg.eval_sets, data_dir=tcfg.data_dir,
-                              max_examples=tcfg.max_eval_examples, batch_size=eval_batch_size(tcfg),
-                              num_threads=tcfg.num_threads, crop=tcfg.crop_spec(), angle_mode=tcfg.angle_mode)
+    metrics = evaluate_export(
+        tcfg.init_checkpoint,
+        tcfg.eval_sets,
+        data_dir=tcfg.data_dir,
+        max_examples=tcfg.max_eval_examples,
+        batch_size=eval_batch_size(tcfg),
+        num_threads=tcfg.num_threads,
+        crop=tcfg.crop_spec(),
+        angle_mode=tcfg.angle_mode,
+    )
     return FitResult(None, metrics, Path(tcfg.init_checkpoint), 0, time.time() - t0, None)
 
 
@@ -97,8 +109,12 @@ def pretrain_config(cfg: Config) -> Config:
         raise ValueError("pretrain_config: pretrain_epochs is None (no pretraining stage)")
     eval_sets = PRESETS[cfg.preset].eval_sets if cfg.preset in PRESETS else cfg.eval_sets
     return teacher_config(cfg.replace(pretrain_epochs=None)).replace(
-        epochs=cfg.pretrain_epochs, alpha=PRETRAIN_ALPHA, init_checkpoint=None, init_parts="all",
-        eval_sets=tuple(eval_sets))
+        epochs=cfg.pretrain_epochs,
+        alpha=PRETRAIN_ALPHA,
+        init_checkpoint=None,
+        init_parts="all",
+        eval_sets=tuple(eval_sets),
+    )
 
 
 def student_config(cfg: Config, teacher_export, store_dir=None) -> Config:
@@ -106,11 +122,16 @@ def student_config(cfg: Config, teacher_export, store_dir=None) -> Config:
     epochs = cfg.student_epochs or cfg.epochs
     # Fine-tuning: Adam's first steps move every weight by ~lr, so a from-scratch lr would throw the
     # student far from the teacher it should start from.
-    return resolve_angle_mode(cfg.replace(
-        init_checkpoint=str(teacher_export), init_parts="all", epochs=epochs, lr=cfg.student_lr or cfg.lr,
-        bn_mode=cfg.student_bn_mode,
-        teacher_store=str(store_dir) if cfg.latent_loss == "store" else None,
-    ))
+    return resolve_angle_mode(
+        cfg.replace(
+            init_checkpoint=str(teacher_export),
+            init_parts="all",
+            epochs=epochs,
+            lr=cfg.student_lr or cfg.lr,
+            bn_mode=cfg.student_bn_mode,
+            teacher_store=str(store_dir) if cfg.latent_loss == "store" else None,
+        )
+    )
 
 
 def teacher_stage(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
@@ -133,17 +154,32 @@ def ensure_store(cfg: Config, teacher_export, store_dir, *, progress: bool = Tru
         if (store_dir / "manifest.json").exists():
             try:
                 store = TeacherStore.open(store_dir)
-                store.check_compatible(dataset_spec=cfg.clean_train_set, teacher_fingerprint=fp,
-                                       mirrored=cfg.flip_prob > 0, preprocessing=store_preprocessing(cfg))
+                store.check_compatible(
+                    dataset_spec=cfg.clean_train_set,
+                    teacher_fingerprint=fp,
+                    mirrored=cfg.flip_prob > 0,
+                    preprocessing=store_preprocessing(cfg),
+                )
                 if store.manifest["dataset"].get("max_examples") != cfg.max_train_examples:
-                    raise StoreError(f"{store_dir}: built from {store.manifest['dataset'].get('max_examples')} "
-                                     f"examples at most, not {cfg.max_train_examples}")
+                    raise StoreError(
+                        f"{store_dir}: built from {store.manifest['dataset'].get('max_examples')} "
+                        f"examples at most, not {cfg.max_train_examples}"
+                    )
                 return store
             except StoreError as e:
                 say(f"rebuilding the teacher store: {e}")
-        return build_store_for_dataset(teacher_export, cfg.clean_train_set, store_dir, data_dir=cfg.data_dir,
-                                       max_examples=cfg.max_train_examples, overwrite=True, progress=progress,
-                                       num_threads=cfg.num_threads, mirrored=cfg.flip_prob > 0, crop=cfg.crop_spec())
+        return build_store_for_dataset(
+            teacher_export,
+            cfg.clean_train_set,
+            store_dir,
+            data_dir=cfg.data_dir,
+            max_examples=cfg.max_train_examples,
+            overwrite=True,
+            progress=progress,
+            num_threads=cfg.num_threads,
+            mirrored=cfg.flip_prob > 0,
+            crop=cfg.crop_spec(),
+        )
 
 
 def store_preprocessing(cfg: Config) -> dict:

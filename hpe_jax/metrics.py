@@ -12,7 +12,7 @@ wrap at +-180 and no gimbal-lock artefacts.
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -23,8 +23,16 @@ ANGLE_NAMES = ("yaw", "pitch", "roll")
 MAE_KEYS = (*ANGLE_NAMES, "mean")  # the per-angle MAE and their average
 GEODESIC_KEYS = ("geodesic_mean", "geodesic_median")
 METRIC_KEYS = (*MAE_KEYS, *GEODESIC_KEYS, "count", "dropped")  # what mae_metrics returns
-METRIC_TITLES = {"yaw": "yaw", "pitch": "pitch", "roll": "roll", "mean": "mean", "geodesic_mean": "geodesic mean",
-                 "geodesic_median": "geodesic median", "count": "count", "dropped": "dropped"}
+METRIC_TITLES = {
+    "yaw": "yaw",
+    "pitch": "pitch",
+    "roll": "roll",
+    "mean": "mean",
+    "geodesic_mean": "geodesic mean",
+    "geodesic_median": "geodesic median",
+    "count": "count",
+    "dropped": "dropped",
+}
 MAE_COLUMNS = ("model", "set", *METRIC_KEYS)  # the per-model, per-set table (markdown_table)
 MAE_HEADER = ("model", "set", *(METRIC_TITLES[k] for k in METRIC_KEYS))
 
@@ -130,8 +138,9 @@ def format_cell(value, digits: int = 2) -> str:
     return str(value)
 
 
-def markdown_table(rows: Sequence[Mapping], columns: Sequence, digits: int = 2, *,
-                   header: Sequence[str] | None = None) -> str:
+def markdown_table(
+    rows: Sequence[Mapping], columns: Sequence, digits: int = 2, *, header: Sequence[str] | None = None
+) -> str:
     """A Markdown table of ``columns`` (keys) of ``rows`` (see :func:`format_cell`; text cells as given),
     headed by ``header`` (default: the keys)."""
     header = [str(c) for c in columns] if header is None else list(header)

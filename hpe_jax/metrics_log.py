@@ -63,6 +63,7 @@ def _tensorboard_writer(directory: Path, purge_step: int):
 
 def scalars(row: dict) -> dict[str, float]:
     """The TensorBoard tags and values of one log row (see the module docstring)."""
+
     def numeric(d):
         return {k: float(v) for k, v in d.items() if isinstance(v, numbers.Real) and not isinstance(v, bool)}
 

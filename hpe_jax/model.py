@@ -41,7 +41,8 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 from flax import nnx
-from jax.sharding import NamedSharding, PartitionSpec as P
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from hpe_jax.spec import BN_MODES, CONV_PATHS, DEPTHS, NUM_BINS
 from hpe_jax.xla_cpu import eigen_convolutions
@@ -59,7 +60,7 @@ class BNUse:
     downsample: bool  # downsample.bn of the projection shortcuts
 
     @classmethod
-    def of(cls, use_running_average: "bool | BNUse") -> "BNUse":
+    def of(cls, use_running_average: bool | BNUse) -> BNUse:
         if isinstance(use_running_average, BNUse):
             return use_running_average
         ura = bool(use_running_average)
@@ -141,7 +142,8 @@ def conv_patch_grad(x, kernel, stride: int, padding: int):
 
     Weight gradient: one 2-D matmul per kernel tap, ``tap(i, j)^T @ dy`` over the strided slice of
     the input that tap sees (:func:`tap_slices`); XLA:CPU's YNNPACK weight-gradient convolution is
-    what is slow there (up to 3x: ``docs/performance.md``). Slices, not the concatenated 9x patches: no 9x copy is written at once.
+    what is slow there (up to 3x: ``docs/performance.md``). Slices, not the concatenated 9x patches: no 9x
+    copy is written at once.
     Input gradient: XLA's transposed convolution (the lhs transpose of :func:`conv_lax`), which
     XLA:CPU runs about as fast as the forward. The slices are rebuilt in the backward pass from the
     saved input, so the forward keeps nothing extra alive.
@@ -172,8 +174,9 @@ def _conv_patch_grad_bwd(stride, padding, res, dy):
     kh, kw, cin, cout = kernel.shape
     dy2 = dy.reshape(-1, cout)
     out = _replicated(kernel)
-    dw = jnp.stack([jnp.matmul(tap.reshape(-1, cin).T, dy2, out_sharding=out)
-                    for tap in tap_slices(x, kh, kw, stride, padding)]).reshape(kernel.shape)
+    dw = jnp.stack(
+        [jnp.matmul(tap.reshape(-1, cin).T, dy2, out_sharding=out) for tap in tap_slices(x, kh, kw, stride, padding)]
+    ).reshape(kernel.shape)
     _, input_vjp = jax.vjp(lambda x_: conv_lax(x_, kernel, stride, padding), x)
     (dx,) = input_vjp(dy)
     return dx, dw.astype(kernel.dtype)
@@ -269,15 +272,30 @@ def conv_hybrid(x, kernel, stride: int, padding: int):
     return CONV_FNS[hybrid_path(kernel.shape, stride, x.shape[1])](x, kernel, stride, padding)
 
 
-CONV_FNS = {"lax": conv_lax, "im2col": conv_im2col, "patch_grad": conv_patch_grad, "phase_dx": conv_lax_phase_dx,
-            "hybrid": conv_hybrid}
+CONV_FNS = {
+    "lax": conv_lax,
+    "im2col": conv_im2col,
+    "patch_grad": conv_patch_grad,
+    "phase_dx": conv_lax_phase_dx,
+    "hybrid": conv_hybrid,
+}
 
 
 class Conv(nnx.Module):
     """Bias-free 2-D convolution with an HWIO kernel and a selectable computation path."""
 
-    def __init__(self, in_ch: int, out_ch: int, kernel_size: int, *, stride: int = 1, padding: int = 0,
-                 conv_path: str = "auto", dtype=jnp.float32, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        in_ch: int,
+        out_ch: int,
+        kernel_size: int,
+        *,
+        stride: int = 1,
+        padding: int = 0,
+        conv_path: str = "auto",
+        dtype=jnp.float32,
+        rngs: nnx.Rngs,
+    ):
         # torchvision's init: kaiming normal, fan_out, relu.
         init = jax.nn.initializers.variance_scaling(2.0, "fan_out", "normal")
         self.kernel = nnx.Param(init(rngs.params(), (kernel_size, kernel_size, in_ch, out_ch), jnp.float32))
@@ -342,8 +360,13 @@ class BatchNorm(nnx.BatchNorm):
     def __call__(self, x, use_running_average: bool | None = None, *, mask=None):
         if use_running_average is None:
             use_running_average = self.use_running_average
-        if (use_running_average is not False or mask is not None or self.axis_name is not None
-                or self.scale is None or self.bias is None):  # Flax's own (and its error for None)
+        if (
+            use_running_average is not False
+            or mask is not None
+            or self.axis_name is not None
+            or self.scale is None
+            or self.bias is None
+        ):  # Flax's own (and its error for None)
             return super().__call__(x, use_running_average=use_running_average, mask=mask)
         mean, var = jax.lax.stop_gradient(batch_moments(x))  # the same reductions: XLA computes them once
         self.mean[...] = self.momentum * self.mean[...] + (1 - self.momentum) * mean
@@ -458,8 +481,15 @@ def max_pool_3x3_s2(x):
 class HeadPoseResNet(nnx.Module):
     """ResNet-{18,34,50} -> global average pool (the latent) -> three Dense(66) bin heads."""
 
-    def __init__(self, depth: int = 50, *, num_bins: int = NUM_BINS, conv_path: str = "auto",
-                 dtype: str = "float32", rngs: nnx.Rngs):
+    def __init__(
+        self,
+        depth: int = 50,
+        *,
+        num_bins: int = NUM_BINS,
+        conv_path: str = "auto",
+        dtype: str = "float32",
+        rngs: nnx.Rngs,
+    ):
         if depth not in DEPTHS:
             raise ValueError(f"depth must be one of {sorted(DEPTHS)}, got {depth!r}")
         if dtype not in DTYPES:

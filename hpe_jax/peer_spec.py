@@ -147,7 +147,8 @@ class PeerSpec:
     max_batch: int | None = None
     how_to_get: str = ""
     base_dir: str = ""
-    # Reference figures {"set": ..., "yaw": ..., "pitch": ..., "roll": ...}; not hashed (a dict), so specs stay hashable.
+    # Reference figures {"set": ..., "yaw": ..., "pitch": ..., "roll": ...}; not hashed (a dict), so specs
+    # stay hashable.
     published_mae: dict | None = dataclasses.field(default=None, hash=False)
 
     def __post_init__(self):
@@ -165,8 +166,11 @@ class PeerSpec:
         if len(self.input_size) != 2 or min(self.input_size) < 1:
             raise bad("input.size", f"expected [height, width] > 0, got {self.input_size}")
         if len(self.mean) != 3 or len(self.std) != 3 or 0 in self.std or not self.pixel_scale > 0:
-            raise bad("input", f"mean and std need 3 values each, std and scale nonzero (got mean {self.mean}, "
-                               f"std {self.std}, scale {self.pixel_scale})")
+            raise bad(
+                "input",
+                f"mean and std need 3 values each, std and scale nonzero (got mean {self.mean}, "
+                f"std {self.std}, scale {self.pixel_scale})",
+            )
         if len(self.output_names) not in (1, 3):
             raise bad("output.names", f"one output or three (one per angle), got {list(self.output_names)}")
         if self.decoding not in DECODINGS:
@@ -217,9 +221,16 @@ class _Fields:
             "ints": lambda v: isinstance(v, list) and v and all(checks["int"](x) for x in v),
             "table": lambda v: isinstance(v, dict),
         }
-        names = {"str": "a non-empty string", "number": "a number", "int": "an integer", "bool": "true or false",
-                 "strs": "a list of strings", "numbers": "a list of numbers", "ints": "a list of integers",
-                 "table": "a table"}
+        names = {
+            "str": "a non-empty string",
+            "number": "a number",
+            "int": "an integer",
+            "bool": "true or false",
+            "strs": "a list of strings",
+            "numbers": "a list of numbers",
+            "ints": "a list of integers",
+            "table": "a table",
+        }
         if not checks[kind](value):
             raise self.error(key, f"expected {names[kind]}, got {value!r}")
         return value
@@ -263,7 +274,8 @@ def _input_fields(table, where: str) -> dict:
 
 def _crop_rule(table, where: str) -> CropRule:
     rule = _Fields(table, where, "crop", ("rule", *{k for p in CROP_RULES.values() for k in p})).choice(
-        "rule", tuple(CROP_RULES), required=True)
+        "rule", tuple(CROP_RULES), required=True
+    )
     f = _Fields(table, where, "crop", ("rule", *CROP_RULES[rule]))
     params = {"rule": rule, "source": f.choice("source", SOURCES, CROP_RULES[rule]["source"])}
     if "margins" in CROP_RULES[rule]:
@@ -288,7 +300,9 @@ def _bins(table, where: str, order) -> tuple[Bins, Bins, Bins]:
         count = f.get("count", "int", required=True)
         if count < 2:
             raise f.error("count", f"must be >= 2, got {count}")
-        return Bins(count, float(f.get("first", "number", required=True)), float(f.get("step", "number", required=True)))
+        return Bins(
+            count, float(f.get("first", "number", required=True)), float(f.get("step", "number", required=True))
+        )
 
     if not isinstance(table, dict):
         raise PeerSpecError(f"{where}: output.bins: expected a table, got {table!r}")
@@ -328,7 +342,10 @@ def spec_from_dict(doc: dict, where: str, base_dir: str = "") -> PeerSpec:
     published = f.get("published_mae", "table")
     if published is not None:
         pf = _Fields(published, where, "published_mae", ("set", *ANGLE_NAMES))
-        published = {"set": pf.get("set", "str", ""), **{a: float(pf.get(a, "number", required=True)) for a in ANGLE_NAMES}}
+        published = {
+            "set": pf.get("set", "str", ""),
+            **{a: float(pf.get(a, "number", required=True)) for a in ANGLE_NAMES},
+        }
     fields = {
         "name": f.get("name", "str", required=True),
         "files": tuple(files),
@@ -378,11 +395,19 @@ def spec_to_dict(spec: PeerSpec) -> dict:
     if spec.bins is not None:
         out["bins"] = {a: dataclasses.asdict(b) for a, b in zip(ANGLE_NAMES, spec.bins)}
     doc = {
-        "name": spec.name, "files": list(spec.files),
-        "input": {"name": spec.input_name, "layout": spec.layout, "channels": spec.channel_order,
-                  "size": list(spec.input_size), "scale": spec.pixel_scale, "mean": list(spec.mean),
-                  "std": list(spec.std)},
-        "crop": crop, "output": out,
+        "name": spec.name,
+        "files": list(spec.files),
+        "input": {
+            "name": spec.input_name,
+            "layout": spec.layout,
+            "channels": spec.channel_order,
+            "size": list(spec.input_size),
+            "scale": spec.pixel_scale,
+            "mean": list(spec.mean),
+            "std": list(spec.std),
+        },
+        "crop": crop,
+        "output": out,
     }
     for key in ("subdir", "how_to_get", "max_batch", "published_mae"):
         if getattr(spec, key):

@@ -32,24 +32,31 @@ import dataclasses
 import json
 import os
 import sys
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import Iterable, Iterator, Sequence
 
 import cv2
 import numpy as np
 
-from hpe_jax import cli
+from hpe_jax import cli, metrics
 from hpe_jax.data.crops import CropSpec, eval_crop
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.images import decode_image, read_image
 from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
-from hpe_jax import metrics
 from hpe_jax.evaluate import predict_samples
-from hpe_jax.metrics import ANGLE_NAMES, GEODESIC_KEYS, MAE_KEYS, METRIC_TITLES, mae_metrics
 from hpe_jax.fsutil import atomic_write_text
+from hpe_jax.metrics import ANGLE_NAMES, GEODESIC_KEYS, MAE_KEYS, METRIC_TITLES, mae_metrics
 from hpe_jax.paths import shared_dir
-from hpe_jax.peer_spec import (Bins, CropRule, PeerError, PeerSpec, PeerSpecError, load_spec_file,
-                               looks_like_spec_path, shipped_specs)
+from hpe_jax.peer_spec import (
+    Bins,
+    CropRule,
+    PeerError,
+    PeerSpec,
+    PeerSpecError,
+    load_spec_file,
+    looks_like_spec_path,
+    shipped_specs,
+)
 
 # --------------------------------------------------------------------------------------------- registry
 
@@ -74,8 +81,10 @@ def resolve_peer(name_or_path: str | os.PathLike | PeerSpec) -> PeerSpec:
         if not Path(text).is_file():
             raise PeerSpecError(f"{text}: peer spec file not found")
         return load_spec_file(text)
-    raise PeerError(f"unknown peer {text!r}; known peers: {', '.join(sorted(PEERS))} (or give a spec file, "
-                    f"NAME.json / NAME.toml: see hpe_jax/peer_spec.py)")
+    raise PeerError(
+        f"unknown peer {text!r}; known peers: {', '.join(sorted(PEERS))} (or give a spec file, "
+        f"NAME.json / NAME.toml: see hpe_jax/peer_spec.py)"
+    )
 
 
 get_spec = resolve_peer  # the older name
@@ -107,7 +116,11 @@ def present_landmarks(landmarks, strict: bool = True) -> np.ndarray:
 def base_box(face_box, landmarks, rule: CropRule) -> tuple[float, float, float, float]:
     """The box a rule starts from: the present landmarks' min / max (``source="landmarks"``, falling back
     to the face box when a sample has none) or the face box, as floats (x0, y0, x1, y1)."""
-    lm = present_landmarks(landmarks, strict=rule.rule != "scale_bbox") if rule.source == "landmarks" else np.zeros((0, 2))
+    lm = (
+        present_landmarks(landmarks, strict=rule.rule != "scale_bbox")
+        if rule.source == "landmarks"
+        else np.zeros((0, 2))
+    )
     if len(lm):
         (x0, y0), (x1, y1) = lm.min(axis=0), lm.max(axis=0)
         return float(x0), float(y0), float(x1), float(y1)
@@ -152,7 +165,9 @@ def crop_for_peer(image: np.ndarray, face_box, landmarks, spec: PeerSpec) -> np.
     """The model's view of one face: crop by ``spec.crop``, resized to ``spec.input_size``, uint8 RGB."""
     rule = spec.crop
     if rule.rule == "hopenet":
-        crop = CropSpec(image_size=spec.input_size[0], eval_k=rule.k, eval_margins=rule.margins, eval_square=rule.square)
+        crop = CropSpec(
+            image_size=spec.input_size[0], eval_k=rule.k, eval_margins=rule.margins, eval_square=rule.square
+        )
         return eval_crop(image, base_box(face_box, landmarks, rule), crop)
     x0, y0, x1, y1 = crop_box(image.shape, face_box, landmarks, rule)
     out_h, out_w = spec.input_size
@@ -253,7 +268,9 @@ def check_session(session, spec: PeerSpec, path) -> int | None:
     where = f"peer {spec.name!r}: {path}"
     inputs = {i.name: i for i in session.get_inputs()}
     if spec.input_name not in inputs:
-        raise PeerError(f"{where}: input.name {spec.input_name!r} is not an input of the model (it has {sorted(inputs)})")
+        raise PeerError(
+            f"{where}: input.name {spec.input_name!r} is not an input of the model (it has {sorted(inputs)})"
+        )
     if len(inputs) > 1:
         raise PeerError(f"{where}: the model has {len(inputs)} inputs {sorted(inputs)}; a peer has one image input")
     info = inputs[spec.input_name]
@@ -264,12 +281,15 @@ def check_session(session, spec: PeerSpec, path) -> int | None:
         raise PeerError(f"{where}: input {spec.input_name!r} has shape {shape}; expected 4-d ({spec.layout})")
     channels, hw = (shape[1], shape[2:4]) if spec.layout == "NCHW" else (shape[3], shape[1:3])
     if isinstance(channels, int) and channels != 3:
-        raise PeerError(f"{where}: input.layout {spec.layout} puts channels on a dim of size {channels} "
-                        f"(input shape {shape})")
+        raise PeerError(
+            f"{where}: input.layout {spec.layout} puts channels on a dim of size {channels} (input shape {shape})"
+        )
     for want, got in zip(spec.input_size, hw):
         if isinstance(got, int) and got != want:
-            raise PeerError(f"{where}: input.size {list(spec.input_size)} does not match the model's input "
-                            f"shape {shape} ({spec.layout})")
+            raise PeerError(
+                f"{where}: input.size {list(spec.input_size)} does not match the model's input "
+                f"shape {shape} ({spec.layout})"
+            )
     outputs = {o.name: _dims(o.shape) for o in session.get_outputs()}
     for name in spec.output_names:
         if name not in outputs:
@@ -286,8 +306,10 @@ def _check_output_widths(where: str, spec: PeerSpec, outputs: dict) -> None:
             tail = outputs[name][1:]
             width = int(np.prod(tail)) if tail and all(isinstance(d, int) for d in tail) else (1 if not tail else None)
             if width is not None and width != w:
-                raise PeerError(f"{where}: output {name!r} has shape {outputs[name]}: with output.names {list(names)} "
-                                f"it should hold {w} angle(s) per image")
+                raise PeerError(
+                    f"{where}: output {name!r} has shape {outputs[name]}: with output.names {list(names)} "
+                    f"it should hold {w} angle(s) per image"
+                )
         return
     counts = dict(zip(ANGLE_NAMES, (b.count for b in spec.bins)))
     for k, name in enumerate(names):
@@ -314,7 +336,9 @@ class Peer:
         self.sessions = []
         for p in self.paths:
             try:
-                self.sessions.append(ort.InferenceSession(str(p), sess_options=opts, providers=["CPUExecutionProvider"]))
+                self.sessions.append(
+                    ort.InferenceSession(str(p), sess_options=opts, providers=["CPUExecutionProvider"])
+                )
             except Exception as e:  # onnxruntime raises its own Fail/InvalidGraph types
                 raise PeerError(f"{p}: not a loadable ONNX model ({type(e).__name__}: {e})") from e
         # The FSA-Net exports fix the batch dim at 1; a fixed dim means we loop (the API stays batched).
@@ -328,7 +352,7 @@ class Peer:
         """Model ``k`` on ``x`` in chunks, decoded to ``[N, 3]`` degrees."""
         session, step = self.sessions[k], self.chunk[k] or len(x)
         names, feed = list(self.spec.output_names), self.spec.input_name
-        chunks = [session.run(names, {feed: x[i:i + step]}) for i in range(0, len(x), step)]
+        chunks = [session.run(names, {feed: x[i : i + step]}) for i in range(0, len(x), step)]
         outputs = [np.concatenate([c[j] for c in chunks], axis=0) for j in range(len(names))]
         return decode_outputs(outputs, self.spec)
 
@@ -356,7 +380,9 @@ class Peer:
             for i in range(n)
         ]
 
-    def predict(self, images_rgb: Sequence[np.ndarray], boxes=None, landmarks=None, *, each: bool = False) -> np.ndarray:
+    def predict(
+        self, images_rgb: Sequence[np.ndarray], boxes=None, landmarks=None, *, each: bool = False
+    ) -> np.ndarray:
         """(yaw, pitch, roll) degrees ``[N, 3]`` of one face per full RGB image, cropped by the spec."""
         return self.predict_crops(self.crops(images_rgb, boxes, landmarks), each=each)
 
@@ -467,9 +493,13 @@ def mae_row(predictions, labels) -> dict:
 def evaluate_records(peer: Peer, records: Iterable[dict], batch_size: int = 64) -> EvalResult:
     """Predict the in-range records (standard filter: every |angle| < 99) in batches
     (:func:`hpe_jax.evaluate.predict_samples`, the loop every model is scored by)."""
-    got = predict_samples(lambda batch: peer.predict([r["image"] for r in batch], [r["face_box"] for r in batch],
-                                                     [r["landmarks"] for r in batch], each=True),
-                          records, batch_size)
+    got = predict_samples(
+        lambda batch: peer.predict(
+            [r["image"] for r in batch], [r["face_box"] for r in batch], [r["landmarks"] for r in batch], each=True
+        ),
+        records,
+        batch_size,
+    )
     per_model = np.concatenate(got.outputs, axis=1) if got.outputs else np.zeros((len(peer.sessions), 0, 3))
     return EvalResult(ids=got.ids, per_model=per_model, labels=got.labels, dropped=got.dropped, seconds=got.seconds)
 
@@ -517,8 +547,10 @@ def _evaluate_cli(args) -> int:
         records, set_name = iter_folder_records(args.dataset_dir), Path(args.dataset_dir).name
         unlabelled = images_without_labels(args.dataset_dir)
         if unlabelled:
-            print(f"skipped {len(unlabelled)} image(s) without a .mat label file, e.g. {unlabelled[0].name}",
-                  file=sys.stderr)
+            print(
+                f"skipped {len(unlabelled)} image(s) without a .mat label file, e.g. {unlabelled[0].name}",
+                file=sys.stderr,
+            )
     else:
         records, set_name = iter_tfds_records(args.dataset, args.data_dir, args.split), f"{args.dataset}:{args.split}"
     peer = load_peer(spec, args.model_dir, threads=args.threads)
@@ -531,12 +563,16 @@ def _evaluate_cli(args) -> int:
         for path, member in zip(peer.paths, result.per_model):
             rows.append({"model": f"{peer.spec.name}:{path.stem}", "set": set_name, **mae_row(member, result.labels)})
     print(markdown_table(rows, args.digits))
-    print(f"\nkept {result.kept}, dropped {result.dropped} (a label outside [-99, 99); predictions are not filtered); "
-          f"{result.kept / max(result.seconds, 1e-9):.1f} samples/s")
+    print(
+        f"\nkept {result.kept}, dropped {result.dropped} (a label outside [-99, 99); predictions are not filtered); "
+        f"{result.kept / max(result.seconds, 1e-9):.1f} samples/s"
+    )
     if peer.spec.published_mae:
         pm = peer.spec.published_mae
         mean = np.mean([pm[a] for a in ANGLE_NAMES])
-        print(f"published ({pm['set']}): yaw {pm['yaw']:g}, pitch {pm['pitch']:g}, roll {pm['roll']:g}, mean {mean:.3f}")
+        print(
+            f"published ({pm['set']}): yaw {pm['yaw']:g}, pitch {pm['pitch']:g}, roll {pm['roll']:g}, mean {mean:.3f}"
+        )
     if args.predictions:
         _write_predictions(args.predictions, result)
     return 0
@@ -552,14 +588,18 @@ def run_cli(args) -> int:
     try:
         if args.command == "list":
             for name, spec in sorted(PEERS.items()):
-                print(f"{name}: {len(spec.files)} file(s) in <model dir>/{spec.subdir}/, input {spec.layout} "
-                      f"{spec.input_size} {spec.channel_order}, crop {spec.crop.rule}, output {spec.decoding}")
+                print(
+                    f"{name}: {len(spec.files)} file(s) in <model dir>/{spec.subdir}/, input {spec.layout} "
+                    f"{spec.input_size} {spec.channel_order}, crop {spec.crop.rule}, output {spec.decoding}"
+                )
             return 0
         if args.command == "check":
             spec = resolve_peer(peer_argument(args))
             paths = check_peer(spec, args.model_dir)
-            print(f"ok: peer {spec.name!r}: {', '.join(map(str, paths))} match the spec "
-                  f"(input {spec.input_name!r} {spec.layout} {list(spec.input_size)}, outputs {list(spec.output_names)})")
+            print(
+                f"ok: peer {spec.name!r}: {', '.join(map(str, paths))} match the spec "
+                f"(input {spec.input_name!r} {spec.layout} {list(spec.input_size)}, outputs {list(spec.output_names)})"
+            )
             return 0
         return _evaluate_cli(args)
     except (PeerError, FileNotFoundError, ValueError) as e:

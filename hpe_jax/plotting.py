@@ -6,8 +6,8 @@ scripts can ``fig.savefig(...)``. Nothing here computes results; see :mod:`hpe_j
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -112,7 +112,7 @@ def tsne_grid(maps: Sequence[tuple[str, np.ndarray, np.ndarray]], ncols: int = 2
     fig, axes = plt.subplots(nrows, ncols, figsize=(4 * ncols, 4 * nrows), squeeze=False)
     for ax, (title, xy, yaw) in zip(axes.flat, maps):
         tsne_scatter(xy, yaw, ax=ax, title=title)
-    for ax in list(axes.flat)[len(maps):]:
+    for ax in list(axes.flat)[len(maps) :]:
         ax.axis("off")
     fig.tight_layout()
     return fig
@@ -171,13 +171,20 @@ def prediction_pairs_grid(pairs: Sequence[dict], n: int = 8):
     for p in pairs[:n]:
         t = p["true"]
         images += [with_axes(p["image_clean"], p["pred_clean"]), with_axes(p["image_occ"], p["pred_occ"])]
-        titles += [f"clean: err {p['err_clean']:.1f}°\ntrue y{t[0]:+.0f} p{t[1]:+.0f} r{t[2]:+.0f}",
-                   f"occluded {100 * p['occluded_fraction']:.0f}%: err {p['err_occ']:.1f}°"]
+        titles += [
+            f"clean: err {p['err_clean']:.1f}°\ntrue y{t[0]:+.0f} p{t[1]:+.0f} r{t[2]:+.0f}",
+            f"occluded {100 * p['occluded_fraction']:.0f}%: err {p['err_occ']:.1f}°",
+        ]
     return image_grid(images, titles, ncols=4, size=2.2)
 
 
-def reliability_curve(tables: dict[str, Sequence[dict]], ax=None, title: str = "Error versus uncertainty",
-                      uncertainty_label: str = "predicted std (deg)", path=None):
+def reliability_curve(
+    tables: dict[str, Sequence[dict]],
+    ax=None,
+    title: str = "Error versus uncertainty",
+    uncertainty_label: str = "predicted std (deg)",
+    path=None,
+):
     """Mean absolute error per uncertainty decile, one line per model (:func:`hpe_jax.uncertainty.reliability_tables`).
 
     x is each decile's mean uncertainty; a calibrated model's line rises. With ``path`` the figure is also
@@ -204,9 +211,15 @@ def _finish(fig, ax, path):
     return fig
 
 
-def robustness_curve(lines: dict[str, Sequence[tuple[float, float]]], points: dict[str, tuple[float, float]] | None = None,
-                     ax=None, title: str = "Robustness to occlusion", ylabel: str = "mean MAE (deg)",
-                     points_label: str = "mixed occluders", path=None):
+def robustness_curve(
+    lines: dict[str, Sequence[tuple[float, float]]],
+    points: dict[str, tuple[float, float]] | None = None,
+    ax=None,
+    title: str = "Robustness to occlusion",
+    ylabel: str = "mean MAE (deg)",
+    points_label: str = "mixed occluders",
+    path=None,
+):
     """Error against the % of face covered, one line per model (:func:`hpe_jax.robustness.curve_lines`).
 
     ``lines``: per model the (coverage %, error) points of the clean set and the spoon levels, joined;
@@ -218,8 +231,14 @@ def robustness_curve(lines: dict[str, Sequence[tuple[float, float]]], points: di
         xy = sorted(xy)
         (line,) = ax.plot([p[0] for p in xy], [p[1] for p in xy], marker="o", label=name)
         if points and name in points:
-            ax.plot(*points[name], marker="D", markersize=7, markerfacecolor="none", color=line.get_color(),
-                    linestyle="none")
+            ax.plot(
+                *points[name],
+                marker="D",
+                markersize=7,
+                markerfacecolor="none",
+                color=line.get_color(),
+                linestyle="none",
+            )
     if points:
         ax.plot([], [], marker="D", markerfacecolor="none", color="k", linestyle="none", label=points_label)
     ax.set_xlabel("face pixels covered (%)")

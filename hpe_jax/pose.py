@@ -72,7 +72,7 @@ class Camera:
         z = np.asarray(z, np.float64)
         return np.stack([(u - self.cx) * z / self.fx, (v - self.cy) * z / self.fy, z], axis=-1)
 
-    def scaled_to(self, width: int, height: int) -> "Camera":
+    def scaled_to(self, width: int, height: int) -> Camera:
         """The same camera for images resized to ``width`` x ``height``."""
         sx, sy = width / self.width, height / self.height
         return Camera(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)

@@ -51,11 +51,10 @@ import ml_dtypes  # numpy has no bfloat16
 import numpy as np
 from flax import nnx
 
-from hpe_jax.spec import IMPORT_KINDS, IMPORT_READERS, IMPORTED_IMAGE_SIZE
 from hpe_jax import cli
 from hpe_jax.checkpoint import MODEL_META, CheckpointError, export_model, model_record
 from hpe_jax.model import create_model
-from hpe_jax.spec import DEPTHS
+from hpe_jax.spec import DEPTHS, IMPORT_KINDS, IMPORT_READERS, IMPORTED_IMAGE_SIZE
 
 HEAD_NAMES = ("fc_yaw", "fc_pitch", "fc_roll")
 IMPORTED_EVAL_K = 0.2  # Hopenet's test-time box loosening
@@ -91,9 +90,16 @@ def _bfloat16():
 
 
 STORAGE_DTYPES = {
-    "FloatStorage": np.float32, "DoubleStorage": np.float64, "HalfStorage": np.float16,
-    "BFloat16Storage": "bfloat16", "LongStorage": np.int64, "IntStorage": np.int32,
-    "ShortStorage": np.int16, "CharStorage": np.int8, "ByteStorage": np.uint8, "BoolStorage": np.bool_,
+    "FloatStorage": np.float32,
+    "DoubleStorage": np.float64,
+    "HalfStorage": np.float16,
+    "BFloat16Storage": "bfloat16",
+    "LongStorage": np.int64,
+    "IntStorage": np.int32,
+    "ShortStorage": np.int16,
+    "CharStorage": np.int8,
+    "ByteStorage": np.uint8,
+    "BoolStorage": np.bool_,
 }
 
 
@@ -116,7 +122,7 @@ class _Storage:
     dtype: np.dtype
     numel: int
     data: np.ndarray | None = None
-    base: "_Storage | None" = None
+    base: _Storage | None = None
     base_offset: int = 0
 
     def array(self) -> np.ndarray | None:
@@ -142,8 +148,13 @@ def _is_int_tuple(x) -> bool:
 
 def _rebuild_tensor(storage, storage_offset, size, stride, *_ignored):
     # _ignored: requires_grad, backward_hooks (an empty OrderedDict), metadata — irrelevant for weights.
-    if not (isinstance(storage, _Storage) and isinstance(storage_offset, int) and _is_int_tuple(size)
-            and _is_int_tuple(stride) and len(size) == len(stride)):
+    if not (
+        isinstance(storage, _Storage)
+        and isinstance(storage_offset, int)
+        and _is_int_tuple(size)
+        and _is_int_tuple(stride)
+        and len(size) == len(stride)
+    ):
         raise pickle.UnpicklingError("malformed tensor record")
     return _TensorRef(storage, storage_offset, size, stride)
 
@@ -180,7 +191,8 @@ class _RestrictedUnpickler(pickle.Unpickler):
             return _StorageType(name)
         raise UnsafeWeightsError(
             f"{self._source}: refused: the pickle references the global {module}.{name}, which is not a "
-            "tensor-rebuild function; a weight file should contain tensors only (this one may carry code)")
+            "tensor-rebuild function; a weight file should contain tensors only (this one may carry code)"
+        )
 
     def persistent_load(self, pid):
         if self._storage_for is None:
@@ -235,7 +247,8 @@ def _read_legacy_format(f, source: str):
         raise
     except (pickle.UnpicklingError, EOFError, ValueError, TypeError, KeyError, IndexError, AttributeError) as e:
         raise WeightsImportError(
-            f"{source}: not a torch.save file (neither a zip archive nor a torch pickle stream)") from e
+            f"{source}: not a torch.save file (neither a zip archive nor a torch pickle stream)"
+        ) from e
     if magic != TORCH_MAGIC_NUMBER:
         raise WeightsImportError(f"{source}: not a torch.save file (no torch magic number)")
     if _restricted_load(f, source) != TORCH_PROTOCOL_VERSION:
@@ -286,7 +299,8 @@ def _materialise(obj, source: str):
         if last >= len(arr):
             raise WeightsImportError(f"{source}: a tensor of shape {obj.size} reaches past its storage")
         view = np.lib.stride_tricks.as_strided(
-            arr[obj.offset :], shape=obj.size, strides=[s * arr.dtype.itemsize for s in obj.stride], writeable=False)
+            arr[obj.offset :], shape=obj.size, strides=[s * arr.dtype.itemsize for s in obj.stride], writeable=False
+        )
         return np.array(view, copy=True)
     if isinstance(obj, dict):
         return {k: _materialise(v, source) for k, v in obj.items()}
@@ -311,10 +325,23 @@ def read_restricted(path) -> Any:
         return _materialise(obj, source)
     except WeightsImportError:
         raise
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, KeyError, IndexError, AttributeError,
-            struct.error, zipfile.BadZipFile, UnicodeDecodeError, MemoryError, RecursionError) as e:
+    except (
+        pickle.UnpicklingError,
+        EOFError,
+        ValueError,
+        TypeError,
+        KeyError,
+        IndexError,
+        AttributeError,
+        struct.error,
+        zipfile.BadZipFile,
+        UnicodeDecodeError,
+        MemoryError,
+        RecursionError,
+    ) as e:
         raise WeightsImportError(
-            f"{source}: corrupt or truncated weight file ({type(e).__name__}: {str(e)[:120]})") from e
+            f"{source}: corrupt or truncated weight file ({type(e).__name__}: {str(e)[:120]})"
+        ) from e
 
 
 def read_with_torch(path) -> Any:
@@ -324,15 +351,18 @@ def read_with_torch(path) -> Any:
         import torch
     except ImportError as e:
         raise WeightsImportError(
-            f"{path.name}: reading with torch needs the torch extra (pip install 'hpe_jax[torch]')") from e
+            f"{path.name}: reading with torch needs the torch extra (pip install 'hpe_jax[torch]')"
+        ) from e
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
         # torch words it "Unsupported global: GLOBAL x" or "unsupported GLOBAL x ..." (versions differ).
         forbidden = re.search(r"GLOBAL ([\w.]+)", str(e))
         if forbidden:
-            raise UnsafeWeightsError(f"{path.name}: refused by torch.load(weights_only=True): the pickle references "
-                                     f"the global {forbidden.group(1)} (it may carry code)") from e
+            raise UnsafeWeightsError(
+                f"{path.name}: refused by torch.load(weights_only=True): the pickle references "
+                f"the global {forbidden.group(1)} (it may carry code)"
+            ) from e
         raise WeightsImportError(f"{path.name}: torch.load(weights_only=True) failed: {_first_line(e)}") from e
     except Exception as e:  # torch raises RuntimeError/EOFError/... for corrupt files
         raise WeightsImportError(f"{path.name}: torch.load(weights_only=True) failed: {_first_line(e)}") from e
@@ -387,7 +417,7 @@ def extract_state_dict(obj, source: str) -> tuple[dict[str, np.ndarray], str | N
         raise WeightsImportError(f"{source}: not a state dict of tensors (found {what})")
     prefix = "module." if all(k.startswith("module.") for k in obj) else None  # nn.DataParallel
     if prefix:
-        obj = {k[len(prefix):]: v for k, v in obj.items()}
+        obj = {k[len(prefix) :]: v for k, v in obj.items()}
     return dict(obj), prefix
 
 
@@ -410,8 +440,9 @@ def detect_depth(keys, source: str = "state dict") -> int:
     """ResNet depth from torchvision-style keys: Bottleneck ``conv3`` -> 50, block counts -> 18 / 34."""
     keys = list(keys)
     if "conv1.weight" not in keys or not any(k.startswith("layer4.") for k in keys):
-        raise WeightsImportError(f"{source}: not a torchvision-style ResNet state dict (no conv1.weight / layer4.*; "
-                                 f"first keys: {keys[:4]})")
+        raise WeightsImportError(
+            f"{source}: not a torchvision-style ResNet state dict (no conv1.weight / layer4.*; first keys: {keys[:4]})"
+        )
     block = "bottleneck" if any(re.match(r"layer1\.\d+\.conv3\.", k) for k in keys) else "basic"
     counts = _block_counts(keys)
     for depth, spec in DEPTHS.items():
@@ -426,7 +457,9 @@ def _torch_name(path: tuple) -> str:
     ``layer1.0.downsample.1.running_var``."""
     parts = [str(p) for p in path[:-1]]
     parts = [{"conv": "0", "bn": "1"}[p] if i and parts[i - 1] == "downsample" else p for i, p in enumerate(parts)]
-    leaf = {"kernel": "weight", "scale": "weight", "bias": "bias", "mean": "running_mean", "var": "running_var"}[path[-1]]
+    leaf = {"kernel": "weight", "scale": "weight", "bias": "bias", "mean": "running_mean", "var": "running_var"}[
+        path[-1]
+    ]
     return ".".join(parts + [leaf])
 
 
@@ -478,7 +511,7 @@ class ImportedWeights:
         return "hopenet" if self.kind == "hopenet" else "centre"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _abstract_model(depth: int):
     # Shapes only: a concrete ResNet-50 init costs ~10 s of CPU here.
     model = nnx.eval_shape(lambda: create_model(depth, conv_path="lax"))
@@ -488,6 +521,7 @@ def _abstract_model(depth: int):
 
 def fresh_heads(depth: int, seed: int) -> dict:
     """The heads exactly as ``create_model(depth, seed=seed)`` initialises them (jit drops the backbone)."""
+
     def heads():
         model = create_model(depth, conv_path="lax", seed=seed)
         return {name: nnx.state(getattr(model, name), nnx.Param).to_pure_dict() for name in HEAD_NAMES}
@@ -503,7 +537,8 @@ def resolve_kind(keys, kind: str, source: str) -> str:
         return "hopenet" if has_heads else "torchvision"
     if kind == "torchvision" and has_heads:
         raise WeightsImportError(
-            f"{source}: has Hopenet heads ({', '.join(HEAD_NAMES)}); import it with --kind hopenet or auto")
+            f"{source}: has Hopenet heads ({', '.join(HEAD_NAMES)}); import it with --kind hopenet or auto"
+        )
     return kind
 
 
@@ -528,8 +563,9 @@ def _take(state_dict, abstract: dict, skip: tuple, source: str):
     return out, used, missing, mismatched
 
 
-def convert_state_dict(state_dict: dict[str, np.ndarray], *, kind: str = "auto", seed: int = 0,
-                       source: str = "state dict") -> ImportedWeights:
+def convert_state_dict(
+    state_dict: dict[str, np.ndarray], *, kind: str = "auto", seed: int = 0, source: str = "state dict"
+) -> ImportedWeights:
     """Map a torchvision / Hopenet state dict (prefix already stripped) onto the model, strictly."""
     depth = detect_depth(state_dict, source)
     kind = resolve_kind(state_dict, kind, source)
@@ -540,7 +576,9 @@ def convert_state_dict(state_dict: dict[str, np.ndarray], *, kind: str = "auto",
     what = f"a ResNet-{depth} ({kind})"
     if missing_p + missing_s:
         missing = missing_p + missing_s
-        raise WeightsImportError(f"{source}: {len(missing)} model parameter(s) missing for {what}: {_short_list(missing)}")
+        raise WeightsImportError(
+            f"{source}: {len(missing)} model parameter(s) missing for {what}: {_short_list(missing)}"
+        )
     if bad_p + bad_s:
         bad = bad_p + bad_s
         raise WeightsImportError(f"{source}: {len(bad)} shape mismatch(es) for {what}: {_short_list(bad)}")
@@ -570,15 +608,33 @@ def sha256_file(path) -> str:
     return h.hexdigest()
 
 
-def export_meta(w: ImportedWeights, *, source_file: Path, sha256: str, reader: str, prefix: str | None,
-                seed: int, image_size: int = IMPORTED_IMAGE_SIZE) -> dict:
+def export_meta(
+    w: ImportedWeights,
+    *,
+    source_file: Path,
+    sha256: str,
+    reader: str,
+    prefix: str | None,
+    seed: int,
+    image_size: int = IMPORTED_IMAGE_SIZE,
+) -> dict:
     """``model.json`` of an import: the keys of :func:`hpe_jax.train.model_meta` plus provenance."""
     return model_record(
-        w.depth, image_size, angle_mode=w.angle_mode, eval_k=IMPORTED_EVAL_K, name=source_file.stem,
+        w.depth,
+        image_size,
+        angle_mode=w.angle_mode,
+        eval_k=IMPORTED_EVAL_K,
+        name=source_file.stem,
         source={
-            "file": source_file.name, "sha256": sha256, "kind": w.kind, "reader": reader,
-            "stripped_prefix": prefix, "imported_tensors": len(w.imported_keys), "ignored_keys": w.ignored_keys,
-            "initialised": w.initialised, "seed": seed if w.initialised else None,
+            "file": source_file.name,
+            "sha256": sha256,
+            "kind": w.kind,
+            "reader": reader,
+            "stripped_prefix": prefix,
+            "imported_tensors": len(w.imported_keys),
+            "ignored_keys": w.ignored_keys,
+            "initialised": w.initialised,
+            "seed": seed if w.initialised else None,
         },
     )
 
@@ -589,8 +645,15 @@ def _check_out_dir(out: Path):
         raise WeightsImportError(f"{out}: exists and is not a model export; refusing to overwrite it")
 
 
-def import_weights(weights_file, out_dir, *, kind: str = "auto", seed: int = 0, reader: str = "auto",
-                   image_size: int = IMPORTED_IMAGE_SIZE) -> dict:
+def import_weights(
+    weights_file,
+    out_dir,
+    *,
+    kind: str = "auto",
+    seed: int = 0,
+    reader: str = "auto",
+    image_size: int = IMPORTED_IMAGE_SIZE,
+) -> dict:
     """Read, convert and export ``weights_file`` to ``out_dir``; returns the export's metadata.
     ``image_size`` is the input side the export records (a ResNet pools globally: any side >= 32 runs)."""
     weights_file, out_dir = Path(weights_file), Path(out_dir)
@@ -598,8 +661,15 @@ def import_weights(weights_file, out_dir, *, kind: str = "auto", seed: int = 0, 
     obj, used_reader = read_torch_file(weights_file, reader=reader)
     state_dict, prefix = extract_state_dict(obj, weights_file.name)
     weights = convert_state_dict(state_dict, kind=kind, seed=seed, source=weights_file.name)
-    meta = export_meta(weights, source_file=weights_file, sha256=sha256_file(weights_file), reader=used_reader,
-                       prefix=prefix, seed=seed, image_size=image_size)
+    meta = export_meta(
+        weights,
+        source_file=weights_file,
+        sha256=sha256_file(weights_file),
+        reader=used_reader,
+        prefix=prefix,
+        seed=seed,
+        image_size=image_size,
+    )
     export_model(out_dir, weights.params, weights.batch_stats, meta)
     return meta
 
@@ -608,17 +678,22 @@ def summary(meta: dict, out_dir) -> str:
     src = meta["source"]
     ignored = src["ignored_keys"]
     counters = [k for k in ignored if k.endswith("num_batches_tracked")]
-    shown = [k for k in ignored if k not in counters] + ([f"{len(counters)} x *.num_batches_tracked"] if counters else [])
-    return "\n".join([
-        f"imported ResNet-{meta['depth']} ({src['kind']}) from {src['file']} [sha256 {src['sha256'][:12]}, "
-        f"reader {src['reader']}{', stripped ' + repr(src['stripped_prefix']) if src['stripped_prefix'] else ''}]",
-        f"  tensors imported: {src['imported_tensors']}",
-        f"  ignored keys ({len(ignored)}): {', '.join(shown) or 'none'}",
-        f"  freshly initialised (seed {src['seed']}): {', '.join(src['initialised'])}" if src["initialised"]
-        else "  freshly initialised: none",
-        f"  angle_mode: {meta['angle_mode']}, image_size {meta['image_size']}, latent_dim {meta['latent_dim']}",
-        f"  export: {out_dir}",
-    ])
+    shown = [k for k in ignored if k not in counters] + (
+        [f"{len(counters)} x *.num_batches_tracked"] if counters else []
+    )
+    return "\n".join(
+        [
+            f"imported ResNet-{meta['depth']} ({src['kind']}) from {src['file']} [sha256 {src['sha256'][:12]}, "
+            f"reader {src['reader']}{', stripped ' + repr(src['stripped_prefix']) if src['stripped_prefix'] else ''}]",
+            f"  tensors imported: {src['imported_tensors']}",
+            f"  ignored keys ({len(ignored)}): {', '.join(shown) or 'none'}",
+            f"  freshly initialised (seed {src['seed']}): {', '.join(src['initialised'])}"
+            if src["initialised"]
+            else "  freshly initialised: none",
+            f"  angle_mode: {meta['angle_mode']}, image_size {meta['image_size']}, latent_dim {meta['latent_dim']}",
+            f"  export: {out_dir}",
+        ]
+    )
 
 
 def main(argv=None) -> int:
@@ -629,8 +704,9 @@ def main(argv=None) -> int:
 def run_cli(args) -> int:
     """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     try:
-        meta = import_weights(args.weights_file, args.out, kind=args.kind, seed=args.seed, reader=args.reader,
-                              image_size=args.image_size)
+        meta = import_weights(
+            args.weights_file, args.out, kind=args.kind, seed=args.seed, reader=args.reader, image_size=args.image_size
+        )
     except (WeightsImportError, CheckpointError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

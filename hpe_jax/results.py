@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 
@@ -94,11 +94,14 @@ def read_record(path: Path) -> dict:
     try:
         rec = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: damaged ({type(e).__name__}: {e}); rerun the stage that wrote it or move "
-                         "the file aside") from None
+        raise ValueError(
+            f"{path}: damaged ({type(e).__name__}: {e}); rerun the stage that wrote it or move the file aside"
+        ) from None
     if not isinstance(rec, dict):
-        raise ValueError(f"{path}: damaged (a JSON {type(rec).__name__}, not an object); rerun the stage that "
-                         "wrote it or move the file aside")
+        raise ValueError(
+            f"{path}: damaged (a JSON {type(rec).__name__}, not an object); rerun the stage that "
+            "wrote it or move the file aside"
+        )
     return rec
 
 

@@ -2,7 +2,8 @@
 
 A *model* is one of our exports (evaluated on its own evaluation crop, :func:`hpe_jax.data.crops.eval_crop`
 with the export's ``image_size`` / ``eval_k``) or a peer (:mod:`hpe_jax.peers`: a shipped one by name or
-any ONNX model by its spec file, with its own crop rule from the landmarks or the face box). Every model sees the very same occluded images: the builders
+any ONNX model by its spec file, with its own crop rule from the landmarks or the face box). Every model sees
+the very same occluded images: the builders
 paste the occluder on the FULL image at build time (``data_builders/synthetic_heads`` and
 :func:`data_builders.common.finish_example` -> :func:`data_builders.common.occlude`), with the occluder,
 scale, centre and angle drawn from ``(example id, seed)`` relative to the face box, before any crop. So
@@ -22,8 +23,8 @@ import hashlib
 import json
 import re
 import time
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -31,20 +32,21 @@ from hpe_jax import uncertainty as unc_lib
 from hpe_jax.checkpoint import fingerprint, read_model_meta
 from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.datasets import open_source
-from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import as_str
+from hpe_jax.data.refs import DatasetRef
+from hpe_jax.evaluate import predict_samples
 from hpe_jax.fsutil import atomic_write_text
 from hpe_jax.inference import ExportRunner, run_in_batches
-from hpe_jax.peers import PeerError, load_peer, model_paths, resolve_peer
-from hpe_jax.evaluate import predict_samples
 from hpe_jax.metrics import ANGLE_NAMES, METRIC_KEYS, mae_metrics, markdown_table
+from hpe_jax.peers import PeerError, load_peer, model_paths, resolve_peer
 
 CACHE_VERSION = 1
 NUM_LEVELS = 6
 # Columns of a robustness table: (config name without suffix, column label).
 COLUMNS = (("clean", "clean"), ("occluded", "occluded")) + tuple(
-    (f"spoon_level_{k}", f"L{k}") for k in range(1, NUM_LEVELS + 1))
+    (f"spoon_level_{k}", f"L{k}") for k in range(1, NUM_LEVELS + 1)
+)
 
 
 class RobustnessError(ValueError):
@@ -193,9 +195,13 @@ def _result(model: ModelRef, set_spec: str, ids, pred, true, frac, dropped: int,
     if not ids:
         raise RobustnessError(f"{set_spec}: no example with all labels in range for {model.name}")
     out = {
-        "model": model.name, "kind": model.kind, "set": set_spec, "ids": list(ids),
+        "model": model.name,
+        "kind": model.kind,
+        "set": set_spec,
+        "ids": list(ids),
         "metrics": {k: v for k, v in mae_metrics(pred, true).items() if k in METRIC_KEYS},
-        "occluded_fraction": float(np.mean(frac)), "seconds": float(seconds),
+        "occluded_fraction": float(np.mean(frac)),
+        "seconds": float(seconds),
     }
     out["metrics"]["dropped"] = int(dropped)
     if unc is not None:
@@ -241,17 +247,22 @@ class Evaluator:
         """The result dict of ``model`` on ``source`` (labels outside [-99, 99) dropped, as everywhere)."""
         runner = self._load(model)
         if model.is_export:
+
             def predict(kept):
                 crops = np.stack([eval_crop(s.image, s.face_box, runner.crop) for s in kept])
                 _, lg, ang = run_in_batches(runner.outputs, crops, self.batch_size)  # one batch shape
                 return lg, ang
         else:
+
             def predict(kept):
                 return runner.predict([s.image for s in kept], [s.face_box for s in kept], [s.landmarks for s in kept])
+
         got = predict_samples(predict, iter_samples(source, max_examples), self.batch_size, extra="occluded_fraction")
         unc = None
         if model.is_export and got.outputs:
-            unc = runner.uncertainty(np.concatenate([o[0] for o in got.outputs]), np.concatenate([o[1] for o in got.outputs]))
+            unc = runner.uncertainty(
+                np.concatenate([o[0] for o in got.outputs]), np.concatenate([o[1] for o in got.outputs])
+            )
             pred_arr = unc.angles
         else:
             pred_arr = np.concatenate(got.outputs) if got.outputs else np.zeros((0, 3))
@@ -264,8 +275,9 @@ class Evaluator:
 
 
 def cache_key(model_id: str, set_spec: str, max_examples: int | None) -> str:
-    text = json.dumps({"v": CACHE_VERSION, "model": model_id, "set": set_spec, "max_examples": max_examples},
-                      sort_keys=True)
+    text = json.dumps(
+        {"v": CACHE_VERSION, "model": model_id, "set": set_spec, "max_examples": max_examples}, sort_keys=True
+    )
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
@@ -317,9 +329,18 @@ def open_set(set_spec: str, data_dir=None):
         raise RobustnessError(str(e).strip().splitlines()[0]) from None  # one line: the instructions follow it
 
 
-def run_study(models: Sequence[ModelRef], dataset: str, *, split: str = "test", suffix: str = "",
-              max_examples: int | None = None, data_dir=None, out=None, evaluator: Evaluator | None = None,
-              log: Callable[[str], None] = lambda s: None) -> Study:
+def run_study(
+    models: Sequence[ModelRef],
+    dataset: str,
+    *,
+    split: str = "test",
+    suffix: str = "",
+    max_examples: int | None = None,
+    data_dir=None,
+    out=None,
+    evaluator: Evaluator | None = None,
+    log: Callable[[str], None] = lambda s: None,
+) -> Study:
     """Evaluate ``models`` on the clean / occluded / L1..L6 sets of ``dataset``, reusing cached results
     under ``<out>/cache`` (no cache when ``out`` is None). Sets are opened (and built) only when a model
     needs them."""
@@ -368,8 +389,9 @@ def column_headers(study: Study) -> list[str]:
 
 def metric_rows(study: Study, metric: str = "mean") -> list[list]:
     """``[[model, value per column...]]`` of one metric (``mean`` MAE, ``geodesic_mean``...)."""
-    return [[m.name] + [study.results[m.name][label]["metrics"][metric] for label, _ in study.sets]
-            for m in study.models]
+    return [
+        [m.name] + [study.results[m.name][label]["metrics"][metric] for label, _ in study.sets] for m in study.models
+    ]
 
 
 def uncertainty_rows(study: Study) -> list[list]:
@@ -403,8 +425,11 @@ def report_markdown(study: Study) -> str:
     ]
     unc = uncertainty_rows(study)
     if unc:
-        parts += [f"\n## {study.dataset}: uncertainty of our exports, mean predicted std (deg) / Spearman rho "
-                  "(std vs absolute error)", markdown(header, unc)]
+        parts += [
+            f"\n## {study.dataset}: uncertainty of our exports, mean predicted std (deg) / Spearman rho "
+            "(std vs absolute error)",
+            markdown(header, unc),
+        ]
     return "\n".join(parts) + "\n"
 
 
@@ -414,8 +439,14 @@ def csv_rows(study: Study) -> list[dict]:
     for m in study.models:
         for label, spec in study.sets:
             r = study.results[m.name][label]
-            row = {"model": m.name, "kind": m.kind, "column": label, "set": spec,
-                   "covered_pct": 100.0 * r["occluded_fraction"], **r["metrics"]}
+            row = {
+                "model": m.name,
+                "kind": m.kind,
+                "column": label,
+                "set": spec,
+                "covered_pct": 100.0 * r["occluded_fraction"],
+                **r["metrics"],
+            }
             u = r.get("uncertainty")
             row["std_mean"] = u["std_mean"] if u else ""
             row["entropy_mean"] = u["entropy_mean"] if u else ""
@@ -426,11 +457,17 @@ def csv_rows(study: Study) -> list[dict]:
 
 def study_json(study: Study) -> dict:
     """Everything of a study (per-sample ids left out) for ``robustness_<dataset>.json``."""
-    results = {name: {label: {k: v for k, v in r.items() if k != "ids"} for label, r in per_set.items()}
-               for name, per_set in study.results.items()}
-    return {"dataset": study.dataset, "sets": [{"column": c, "set": s} for c, s in study.sets],
-            "models": [dataclasses.asdict(m) for m in study.models], "coverage_pct": coverage(study),
-            "results": results}
+    results = {
+        name: {label: {k: v for k, v in r.items() if k != "ids"} for label, r in per_set.items()}
+        for name, per_set in study.results.items()
+    }
+    return {
+        "dataset": study.dataset,
+        "sets": [{"column": c, "set": s} for c, s in study.sets],
+        "models": [dataclasses.asdict(m) for m in study.models],
+        "coverage_pct": coverage(study),
+        "results": results,
+    }
 
 
 def curve_lines(study: Study, metric: str = "mean") -> tuple[dict, dict]:
@@ -448,5 +485,8 @@ def curve_lines(study: Study, metric: str = "mean") -> tuple[dict, dict]:
 
 def reliability_by_set(study: Study, model: str, columns: Sequence[str] = ("clean", "occluded")) -> dict:
     """``{"<model>, <column>": reliability table}`` for :func:`hpe_jax.plotting.reliability_curve`."""
-    return {f"{model}, {c}": study.results[model][c]["uncertainty"]["reliability"] for c in columns
-            if "uncertainty" in study.results[model].get(c, {})}
+    return {
+        f"{model}, {c}": study.results[model][c]["uncertainty"]["reliability"]
+        for c in columns
+        if "uncertainty" in study.results[model].get(c, {})
+    }

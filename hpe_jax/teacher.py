@@ -40,22 +40,22 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from hpe_jax.spec import STORE_DTYPES
-from hpe_jax import cli
 from hpe_jax import checkpoint as ckpt_lib
+from hpe_jax import cli
 from hpe_jax.data import mat_labels, official
-from hpe_jax.data.crops import CropSpec, OFFICIAL_FAMILY
+from hpe_jax.data.crops import OFFICIAL_FAMILY, CropSpec
 from hpe_jax.data.datasets import builder_module, manual_dir_for, open_source
-from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.pipeline import Loader
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.fsutil import atomic_directory
 from hpe_jax.inference import ExportRunner
+from hpe_jax.spec import STORE_DTYPES
 
 FORMAT = "hpe_jax.teacher_store"
 VERSION = 1
@@ -98,8 +98,10 @@ def _verify_files(path: Path, manifest: dict) -> None:
     if files:
         for name, digest in sorted(files.items()):
             if _sha256_files(path / name) != digest:
-                raise StoreError(f"{path / name}: checksum mismatch (changed or damaged since the store was "
-                                 "built); rebuild the store")
+                raise StoreError(
+                    f"{path / name}: checksum mismatch (changed or damaged since the store was "
+                    "built); rebuild the store"
+                )
     elif _sha256_files(path / "latents.npy", path / "ids.json") != manifest["checksum"]:
         raise StoreError(f"{path}: checksum mismatch (latents.npy or ids.json changed or corrupt)")
 
@@ -109,12 +111,18 @@ def dataset_spec_of(info: dict) -> str:
     return info.get("spec") or f"{info.get('name')}/{info.get('config')}:{info.get('split')}"
 
 
-def preprocessing_of(image_size: int, eval_k: float, eval_margins, *, geometry: str = "squash",
-                     eval_resize: float = 1.0) -> dict:
+def preprocessing_of(
+    image_size: int, eval_k: float, eval_margins, *, geometry: str = "squash", eval_resize: float = 1.0
+) -> dict:
     """The crop a store's latents were made with (squash: the fields of every store so far; other
     geometries add theirs, so a store of another geometry never matches)."""
-    out = {"crop": "eval", "image_size": int(image_size), "eval_k": float(eval_k),
-           "eval_margins": [float(m) for m in eval_margins], "normalisation": "imagenet"}
+    out = {
+        "crop": "eval",
+        "image_size": int(image_size),
+        "eval_k": float(eval_k),
+        "eval_margins": [float(m) for m in eval_margins],
+        "normalisation": "imagenet",
+    }
     if geometry != "squash":
         out.update(geometry=geometry, eval_resize=float(eval_resize))
     return out
@@ -122,15 +130,17 @@ def preprocessing_of(image_size: int, eval_k: float, eval_margins, *, geometry: 
 
 def preprocessing_of_spec(spec: CropSpec) -> dict:
     """:func:`preprocessing_of` a resolved evaluation crop (``Loader.eval_spec``, ``crops.eval_spec_for``)."""
-    return preprocessing_of(spec.image_size, spec.eval_k, spec.eval_margins, geometry=spec.geometry,
-                            eval_resize=spec.eval_resize)
+    return preprocessing_of(
+        spec.image_size, spec.eval_k, spec.eval_margins, geometry=spec.geometry, eval_resize=spec.eval_resize
+    )
 
 
 class TeacherStore:
     """An opened store: ``lookup(ids)`` gives float32 latents ``[len(ids), dim]``."""
 
-    def __init__(self, path: Path, manifest: dict, latents: np.ndarray, ids: list[str],
-                 mirrored: np.ndarray | None = None):
+    def __init__(
+        self, path: Path, manifest: dict, latents: np.ndarray, ids: list[str], mirrored: np.ndarray | None = None
+    ):
         self.path = path
         self.manifest = manifest
         self.latents = latents
@@ -141,7 +151,7 @@ class TeacherStore:
             raise StoreError(f"{path}: duplicate ids in ids.json")
 
     @classmethod
-    def open(cls, path, *, verify: bool = True) -> "TeacherStore":
+    def open(cls, path, *, verify: bool = True) -> TeacherStore:
         """Open and check a store; ``verify`` (default) also hashes its files against the manifest.
 
         Every problem is one :class:`StoreError` naming the file: missing, truncated, not JSON, other
@@ -150,8 +160,9 @@ class TeacherStore:
         path = Path(path)
         mfile = path / "manifest.json"
         if not mfile.is_file():
-            raise StoreError(f"{path}: no teacher store here (no manifest.json); build one with "
-                             "python -m hpe_jax.teacher build")
+            raise StoreError(
+                f"{path}: no teacher store here (no manifest.json); build one with python -m hpe_jax.teacher build"
+            )
         manifest = _read_json(mfile)
         if not isinstance(manifest, dict) or manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
             raise StoreError(f"{mfile}: not a {FORMAT} v{VERSION} manifest")
@@ -173,8 +184,10 @@ class TeacherStore:
             raise StoreError(f"{ifile}: damaged (not a JSON list of example ids)")
         for arr, f in ((latents, lfile), (mirrored, path / "latents_mirrored.npy")):
             if arr is not None and (arr.shape != (manifest["count"], manifest["dim"]) or len(ids) != manifest["count"]):
-                raise StoreError(f"{f}: latents {arr.shape} / {len(ids)} ids do not match the manifest "
-                                 f"({manifest['count']} x {manifest['dim']})")
+                raise StoreError(
+                    f"{f}: latents {arr.shape} / {len(ids)} ids do not match the manifest "
+                    f"({manifest['count']} x {manifest['dim']})"
+                )
         return cls(path, manifest, latents, ids, mirrored)
 
     @property
@@ -189,8 +202,10 @@ class TeacherStore:
             return np.fromiter((self._row[i] for i in ids), np.int64, count=len(ids))
         except KeyError:
             missing = [i for i in ids if i not in self._row]
-            raise StoreError(f"{self.path}: {len(missing)} of {len(ids)} ids are not in the store, e.g. "
-                             f"{missing[:3]} (store built from {self.dataset_str()})") from None
+            raise StoreError(
+                f"{self.path}: {len(missing)} of {len(ids)} ids are not in the store, e.g. "
+                f"{missing[:3]} (store built from {self.dataset_str()})"
+            ) from None
 
     def lookup(self, ids: Sequence[str], flipped: Sequence[bool] | None = None) -> np.ndarray:
         """Latents of ``ids`` (any order) as float32, of the mirrored crop where ``flipped``; a clear error
@@ -198,8 +213,10 @@ class TeacherStore:
         rows = self.rows(ids)
         flipped = np.zeros(len(rows), bool) if flipped is None else np.asarray(flipped, bool)
         if flipped.any() and self.mirrored is None:
-            raise StoreError(f"{self.path}: built without mirrored latents, but the student's crops are flipped "
-                             "(flip_prob > 0): rebuild the store (the sweeps do) or set flip_prob=0")
+            raise StoreError(
+                f"{self.path}: built without mirrored latents, but the student's crops are flipped "
+                "(flip_prob > 0): rebuild the store (the sweeps do) or set flip_prob=0"
+            )
         out = np.empty((len(rows), self.dim), np.float32)
         for table, take in ((self.latents, ~flipped), (self.mirrored, flipped)):
             if take.any():
@@ -213,10 +230,18 @@ class TeacherStore:
         d = self.manifest["dataset"]
         return f"{d['name']}/{d['config']}:{d['split']} v{d['version']}"
 
-    def check_compatible(self, *, latent_dim: int | None = None, preprocessing: dict | None = None,
-                         dataset_name: str | None = None, dataset_version: str | None = None,
-                         dataset_spec: str | None = None, count: int | None = None,
-                         teacher_fingerprint: str | None = None, mirrored: bool = False) -> None:
+    def check_compatible(
+        self,
+        *,
+        latent_dim: int | None = None,
+        preprocessing: dict | None = None,
+        dataset_name: str | None = None,
+        dataset_version: str | None = None,
+        dataset_spec: str | None = None,
+        count: int | None = None,
+        teacher_fingerprint: str | None = None,
+        mirrored: bool = False,
+    ) -> None:
         """Raise :class:`StoreError` when the store cannot serve this student / dataset.
 
         ``dataset_spec``: the clean set (``builder/config:split``) the latents must come from; ``count``:
@@ -225,44 +250,61 @@ class TeacherStore:
         """
         m = self.manifest
         if mirrored and self.mirrored is None:
-            raise StoreError(f"{self.path}: built without mirrored latents, but the student trains with flips "
-                             "(flip_prob > 0): rebuild the store with mirrored latents")
+            raise StoreError(
+                f"{self.path}: built without mirrored latents, but the student trains with flips "
+                "(flip_prob > 0): rebuild the store with mirrored latents"
+            )
         built_from = dataset_spec_of(m["dataset"])
         if dataset_spec is not None and built_from != dataset_spec:
-            raise StoreError(f"{self.path}: built from {built_from}, but this student needs the latents of "
-                             f"{dataset_spec} (the clean twin of its training set): rebuild the store")
+            raise StoreError(
+                f"{self.path}: built from {built_from}, but this student needs the latents of "
+                f"{dataset_spec} (the clean twin of its training set): rebuild the store"
+            )
         if count is not None and int(count) != len(self):
-            raise StoreError(f"{self.path}: holds {len(self)} examples of {built_from}, but the training set has "
-                             f"{count}: rebuild the store (max_train_examples changed?)")
+            raise StoreError(
+                f"{self.path}: holds {len(self)} examples of {built_from}, but the training set has "
+                f"{count}: rebuild the store (max_train_examples changed?)"
+            )
         fp = m["teacher"].get("fingerprint")
         if teacher_fingerprint is not None and fp != teacher_fingerprint:
-            raise StoreError(f"{self.path}: built by another teacher (fingerprint {str(fp)[:12]}, the student's teacher "
-                             f"is {teacher_fingerprint[:12]}): rebuild the store")
+            raise StoreError(
+                f"{self.path}: built by another teacher (fingerprint {str(fp)[:12]}, the student's teacher "
+                f"is {teacher_fingerprint[:12]}): rebuild the store"
+            )
         if latent_dim is not None and int(latent_dim) != self.dim:
-            raise StoreError(f"{self.path}: store latents are {self.dim}-d but the student's latent is "
-                             f"{latent_dim}-d (teacher and student must have the same backbone width)")
+            raise StoreError(
+                f"{self.path}: store latents are {self.dim}-d but the student's latent is "
+                f"{latent_dim}-d (teacher and student must have the same backbone width)"
+            )
         if preprocessing is not None:
             keys = sorted(set(preprocessing) | set(m["preprocessing"]))  # a field only one side has differs too
-            diffs = {k: (m["preprocessing"].get(k), preprocessing.get(k)) for k in keys
-                     if m["preprocessing"].get(k) != preprocessing.get(k)}
+            diffs = {
+                k: (m["preprocessing"].get(k), preprocessing.get(k))
+                for k in keys
+                if m["preprocessing"].get(k) != preprocessing.get(k)
+            }
             if diffs:
-                raise StoreError(f"{self.path}: built with other preprocessing: " +
-                                 ", ".join(f"{k} store={a!r} student={b!r}" for k, (a, b) in diffs.items()))
+                raise StoreError(
+                    f"{self.path}: built with other preprocessing: "
+                    + ", ".join(f"{k} store={a!r} student={b!r}" for k, (a, b) in diffs.items())
+                )
         d = m["dataset"]
         if dataset_name is not None and dataset_name != d["name"]:
             raise StoreError(f"{self.path}: built from dataset {d['name']!r}, not {dataset_name!r}")
         if dataset_version is not None and dataset_version != d["version"]:
-            raise StoreError(f"{self.path}: built from {d['name']} version {d['version']}, but the training data "
-                             f"is version {dataset_version}: rebuild the store")
-
+            raise StoreError(
+                f"{self.path}: built from {d['name']} version {d['version']}, but the training data "
+                f"is version {dataset_version}: rebuild the store"
+            )
 
     @property
     def is_official(self) -> bool:
         """Whether this store holds the imported official teacher latents (:func:`import_official`)."""
         return self.manifest["preprocessing"].get("crop") == OFFICIAL_XI_CROP
 
-    def check_official_student(self, *, train_sets, image_size: int, flip_prob: float, blur_prob: float,
-                               geometry: str) -> None:
+    def check_official_student(
+        self, *, train_sets, image_size: int, flip_prob: float, blur_prob: float, geometry: str
+    ) -> None:
         """Raise :class:`StoreError` unless the student trains as ``Train_Latent.py`` does: on the official
         pre-cropped images of the store's builder (``geometry`` "whole_image": Resize(240) +
         RandomCrop(224)), at 224 px, without flips or blur; the error lists every difference."""
@@ -270,8 +312,10 @@ class TeacherStore:
         refs = [DatasetRef.try_parse(str(t)) for t in train_sets]
         problems = []
         if not refs or any(r is None or r.builder != builder or r.family != OFFICIAL_FAMILY for r in refs):
-            problems.append(f"train_sets={','.join(map(str, train_sets))} (must be {builder}/{OFFICIAL_FAMILY}_occluded:"
-                            f"{self.manifest['dataset'].get('split')}, whose images the latents pair with by id)")
+            problems.append(
+                f"train_sets={','.join(map(str, train_sets))} (must be {builder}/{OFFICIAL_FAMILY}_occluded:"
+                f"{self.manifest['dataset'].get('split')}, whose images the latents pair with by id)"
+            )
         if geometry != "whole_image":
             problems.append(f"crop {geometry!r} (must be the official sets' whole-image Resize + RandomCrop)")
         if int(image_size) != OFFICIAL_IMAGE_SIZE:
@@ -281,8 +325,10 @@ class TeacherStore:
         if blur_prob:
             problems.append(f"blur_prob={blur_prob} (must be 0: the official training has no blur)")
         if problems:
-            raise StoreError(f"{self.path}: holds the official OcclusionHPE teacher latents, which serve only a "
-                             f"student trained as Train_Latent.py; this student has " + "; ".join(problems))
+            raise StoreError(
+                f"{self.path}: holds the official OcclusionHPE teacher latents, which serve only a "
+                f"student trained as Train_Latent.py; this student has " + "; ".join(problems)
+            )
 
 
 def _load_latents(f: Path) -> np.ndarray:
@@ -301,20 +347,40 @@ def _check_out(out_dir, dtype: str, overwrite: bool) -> Path:
     return out_dir
 
 
-def _write_manifest(tmp: Path, *, teacher: dict, dataset: dict, preprocessing: dict, dim: int, dtype: str, count: int,
-                    mirrored: bool) -> None:
+def _write_manifest(
+    tmp: Path, *, teacher: dict, dataset: dict, preprocessing: dict, dim: int, dtype: str, count: int, mirrored: bool
+) -> None:
     """``manifest.json`` of the store files already in ``tmp`` (their checksums included)."""
     manifest = {
-        "format": FORMAT, "version": VERSION, "teacher": teacher, "dataset": dataset, "preprocessing": preprocessing,
-        "dim": int(dim), "dtype": dtype, "count": int(count), "mirrored": bool(mirrored),
-        "checksum": _sha256_files(tmp / "latents.npy", tmp / "ids.json"), "files": _file_checksums(tmp),
+        "format": FORMAT,
+        "version": VERSION,
+        "teacher": teacher,
+        "dataset": dataset,
+        "preprocessing": preprocessing,
+        "dim": int(dim),
+        "dtype": dtype,
+        "count": int(count),
+        "mirrored": bool(mirrored),
+        "checksum": _sha256_files(tmp / "latents.npy", tmp / "ids.json"),
+        "files": _file_checksums(tmp),
     }
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
 
 
-def build_store(checkpoint, source, out_dir, *, batch_size: int = 64, dtype: str = "float32",
-                dataset_info: dict | None = None, overwrite: bool = False, progress: bool = True,
-                num_threads: int = 0, mirrored: bool = False, crop: CropSpec | None = None) -> TeacherStore:
+def build_store(
+    checkpoint,
+    source,
+    out_dir,
+    *,
+    batch_size: int = 64,
+    dtype: str = "float32",
+    dataset_info: dict | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+    num_threads: int = 0,
+    mirrored: bool = False,
+    crop: CropSpec | None = None,
+) -> TeacherStore:
     """Run the teacher export ``checkpoint`` over ``source`` (a clean split) and write a store
     (``mirrored``: also the latents of the mirrored crops). ``crop``: the students' crop (its evaluation
     crop, with the dataset's rule, makes the latents); default the export's."""
@@ -328,8 +394,9 @@ def build_store(checkpoint, source, out_dir, *, batch_size: int = 64, dtype: str
         views = {"latents.npy": lambda im: im}
         if mirrored:
             views["latents_mirrored.npy"] = lambda im: np.ascontiguousarray(im[:, :, ::-1])  # NHWC: mirror w
-        tables = {f: np.lib.format.open_memmap(tmp / f, mode="w+", dtype=np.dtype(dtype), shape=(n, dim))
-                  for f in views}
+        tables = {
+            f: np.lib.format.open_memmap(tmp / f, mode="w+", dtype=np.dtype(dtype), shape=(n, dim)) for f in views
+        }
         ids: list[str] = [""] * n
         seen = 0
         for batch in tqdm(loader.epoch(0), total=loader.steps_per_epoch, desc="teacher store", disable=not progress):
@@ -347,14 +414,28 @@ def build_store(checkpoint, source, out_dir, *, batch_size: int = 64, dtype: str
             raise StoreError(f"teacher store: wrote {seen} of {n} rows")
         (tmp / "ids.json").write_text(json.dumps(ids))
         info = dataset_info or {"name": getattr(source, "name", "unknown"), "config": "", "version": "", "split": ""}
-        teacher = {"path": str(Path(checkpoint).absolute()), "fingerprint": ckpt_lib.fingerprint(checkpoint),
-                   "depth": meta["depth"], "angle_mode": meta.get("angle_mode")}
-        _write_manifest(tmp, teacher=teacher, dataset=info, preprocessing=preprocessing_of_spec(loader.eval_spec),
-                        dim=dim, dtype=dtype, count=n, mirrored=mirrored)
+        teacher = {
+            "path": str(Path(checkpoint).absolute()),
+            "fingerprint": ckpt_lib.fingerprint(checkpoint),
+            "depth": meta["depth"],
+            "angle_mode": meta.get("angle_mode"),
+        }
+        _write_manifest(
+            tmp,
+            teacher=teacher,
+            dataset=info,
+            preprocessing=preprocessing_of_spec(loader.eval_spec),
+            dim=dim,
+            dtype=dtype,
+            count=n,
+            mirrored=mirrored,
+        )
     return TeacherStore.open(out_dir)
 
 
-def build_store_for_dataset(checkpoint, dataset: str, out_dir, *, data_dir=None, max_examples=None, **kw) -> TeacherStore:
+def build_store_for_dataset(
+    checkpoint, dataset: str, out_dir, *, data_dir=None, max_examples=None, **kw
+) -> TeacherStore:
     """:func:`build_store` over ``NAME/CONFIG:SPLIT`` (built on first use for the synthetic world)."""
     src = open_source(dataset, data_dir, max_examples=max_examples)
     info = dict(src.base.builder_info) if hasattr(src, "base") else dict(src.builder_info)
@@ -368,18 +449,30 @@ def read_official_xi(path: Path) -> np.ndarray:
     """The latent of one official ``Xi/*.mat`` (``mat["Xi_values"][0]``, as utils.get_xi_from_mat), float32."""
     mat = mat_labels.load_mat(path)
     if OFFICIAL_XI_KEY not in mat:
-        raise StoreError(f"{path}: no {OFFICIAL_XI_KEY!r} field (keys: {sorted(k for k in mat if not k.startswith('__'))})")
+        raise StoreError(
+            f"{path}: no {OFFICIAL_XI_KEY!r} field (keys: {sorted(k for k in mat if not k.startswith('__'))})"
+        )
     xi = np.asarray(mat[OFFICIAL_XI_KEY], np.float64)
     if xi.ndim != 2 or xi.shape[0] != 1 or xi.shape[1] != OFFICIAL_XI_DIM:
-        raise StoreError(f"{path}: {OFFICIAL_XI_KEY!r} has shape {xi.shape}, expected (1, {OFFICIAL_XI_DIM}) "
-                         f"(the official latent size)")
+        raise StoreError(
+            f"{path}: {OFFICIAL_XI_KEY!r} has shape {xi.shape}, expected (1, {OFFICIAL_XI_DIM}) "
+            f"(the official latent size)"
+        )
     if not np.all(np.isfinite(xi)):
         raise StoreError(f"{path}: {OFFICIAL_XI_KEY!r} has non-finite values")
     return xi[0].astype(np.float32)
 
 
-def import_official(xi_dir, dataset: str, out_dir, *, manual_dir=None, dtype: str = "float32", overwrite: bool = False,
-                    progress: bool = True) -> TeacherStore:
+def import_official(
+    xi_dir,
+    dataset: str,
+    out_dir,
+    *,
+    manual_dir=None,
+    dtype: str = "float32",
+    overwrite: bool = False,
+    progress: bool = True,
+) -> TeacherStore:
     """The official teacher latents (``xi_dir/*.mat``) as a verified store for ``dataset`` (an official clean
     training set, e.g. ``the300w_lp_occluded/official:train``): the latent files natsorted and paired by
     position with the set's natsorted labels (``Train_Latent.py``), so row ``i`` gets the id of label ``i``.
@@ -388,16 +481,20 @@ def import_official(xi_dir, dataset: str, out_dir, *, manual_dir=None, dtype: st
     out_dir = _check_out(out_dir, dtype, overwrite)
     ref = DatasetRef.parse(dataset)
     if ref.family != OFFICIAL_FAMILY or ref.kind != "clean" or ref.builder not in official.LAYOUTS:
-        raise StoreError(f"{ref}: the official latents are the teacher's of the clean official training images: "
-                         f"pass --dataset the300w_lp_occluded/{OFFICIAL_FAMILY}:train")
+        raise StoreError(
+            f"{ref}: the official latents are the teacher's of the clean official training images: "
+            f"pass --dataset the300w_lp_occluded/{OFFICIAL_FAMILY}:train"
+        )
     builder = builder_module(ref.builder).Builder
     split = next(c.official_split for c in builder.BUILDER_CONFIGS if c.name == ref.config)
     if ref.split != split:
         raise StoreError(f"{ref}: the official set {ref.tfds_name} has the split {split!r}, not {ref.split!r}")
     manual = Path(manual_dir) if manual_dir else manual_dir_for(ref.builder)
     if manual is None:
-        raise StoreError(f"{ref}: no manual directory: pass --manual-dir or put the official folders in "
-                         f"$HPE_MANUAL_DIR/{ref.builder}/")
+        raise StoreError(
+            f"{ref}: no manual directory: pass --manual-dir or put the official folders in "
+            f"$HPE_MANUAL_DIR/{ref.builder}/"
+        )
     ids = official.example_ids(manual, ref.builder, ref.config)
     xi_dir = Path(xi_dir)
     if not xi_dir.is_dir():
@@ -405,26 +502,51 @@ def import_official(xi_dir, dataset: str, out_dir, *, manual_dir=None, dtype: st
     files = official.natural_files(xi_dir, ".mat")
     if len(files) != len(ids):
         layout = official.layout_of(ref.builder, ref.config)
-        raise StoreError(f"{xi_dir} holds {len(files)} .mat latents but {manual}/{layout.describe_labels()} holds "
-                         f"{len(ids)} labels of {ref.tfds_name}; the official code pairs them by position, so the "
-                         "counts must match")
+        raise StoreError(
+            f"{xi_dir} holds {len(files)} .mat latents but {manual}/{layout.describe_labels()} holds "
+            f"{len(ids)} labels of {ref.tfds_name}; the official code pairs them by position, so the "
+            "counts must match"
+        )
     with atomic_directory(out_dir) as tmp:
-        table = np.lib.format.open_memmap(tmp / "latents.npy", mode="w+", dtype=np.dtype(dtype),
-                                          shape=(len(files), OFFICIAL_XI_DIM))
+        table = np.lib.format.open_memmap(
+            tmp / "latents.npy", mode="w+", dtype=np.dtype(dtype), shape=(len(files), OFFICIAL_XI_DIM)
+        )
         for row, name in enumerate(tqdm(files, desc="official latents", disable=not progress)):
             table[row] = read_official_xi(xi_dir / name)
         table.flush()
         del table
         (tmp / "ids.json").write_text(json.dumps(ids))
-        teacher = {"origin": "OcclusionHPE official Xi (the authors' teacher latents)", "path": str(xi_dir.absolute()),
-                   "fingerprint": None, "depth": 50, "angle_mode": None}
-        info = {"name": ref.builder, "config": ref.config, "version": str(builder.VERSION), "split": ref.split,
-                "spec": str(ref)}
-        preprocessing = {"crop": OFFICIAL_XI_CROP, "image_size": OFFICIAL_IMAGE_SIZE, "normalisation": "imagenet",
-                         "pairing": f"natsorted {xi_dir.name}/*.mat by position with the natsorted labels of "
-                                    f"{ref.tfds_name} (Train_Latent.py)"}
-        _write_manifest(tmp, teacher=teacher, dataset=info, preprocessing=preprocessing, dim=OFFICIAL_XI_DIM,
-                        dtype=dtype, count=len(ids), mirrored=False)
+        teacher = {
+            "origin": "OcclusionHPE official Xi (the authors' teacher latents)",
+            "path": str(xi_dir.absolute()),
+            "fingerprint": None,
+            "depth": 50,
+            "angle_mode": None,
+        }
+        info = {
+            "name": ref.builder,
+            "config": ref.config,
+            "version": str(builder.VERSION),
+            "split": ref.split,
+            "spec": str(ref),
+        }
+        preprocessing = {
+            "crop": OFFICIAL_XI_CROP,
+            "image_size": OFFICIAL_IMAGE_SIZE,
+            "normalisation": "imagenet",
+            "pairing": f"natsorted {xi_dir.name}/*.mat by position with the natsorted labels of "
+            f"{ref.tfds_name} (Train_Latent.py)",
+        }
+        _write_manifest(
+            tmp,
+            teacher=teacher,
+            dataset=info,
+            preprocessing=preprocessing,
+            dim=OFFICIAL_XI_DIM,
+            dtype=dtype,
+            count=len(ids),
+            mirrored=False,
+        )
     return TeacherStore.open(out_dir)
 
 
@@ -438,16 +560,35 @@ def run_cli(args) -> int:
     try:
         if args.cmd == "build":
             spec = args.dataset if ":" in args.dataset else f"{args.dataset}:{args.split}"
-            store = build_store_for_dataset(args.checkpoint, spec, args.out, data_dir=args.data_dir,
-                                            max_examples=args.max_examples, dtype=args.dtype,
-                                            batch_size=args.batch_size, overwrite=args.overwrite,
-                                            mirrored=args.mirrored)
-            print(f"wrote {len(store)} x {store.dim} {store.manifest['dtype']} latents of {store.dataset_str()} to {store.path}")
+            store = build_store_for_dataset(
+                args.checkpoint,
+                spec,
+                args.out,
+                data_dir=args.data_dir,
+                max_examples=args.max_examples,
+                dtype=args.dtype,
+                batch_size=args.batch_size,
+                overwrite=args.overwrite,
+                mirrored=args.mirrored,
+            )
+            print(
+                f"wrote {len(store)} x {store.dim} {store.manifest['dtype']} latents"
+                f" of {store.dataset_str()} to {store.path}"
+            )
         elif args.cmd == "import-official":
-            store = import_official(args.xi_dir, args.dataset, args.out, manual_dir=args.manual_dir, dtype=args.dtype,
-                                    overwrite=args.overwrite, progress=not args.no_progress)
-            print(f"imported {len(store)} x {store.dim} official latents of {store.dataset_str()} to {store.path} "
-                  "(verified)")
+            store = import_official(
+                args.xi_dir,
+                args.dataset,
+                args.out,
+                manual_dir=args.manual_dir,
+                dtype=args.dtype,
+                overwrite=args.overwrite,
+                progress=not args.no_progress,
+            )
+            print(
+                f"imported {len(store)} x {store.dim} official latents of {store.dataset_str()} to {store.path} "
+                "(verified)"
+            )
         else:
             store = TeacherStore.open(args.store, verify=True)
             print(json.dumps(store.manifest, indent=1, sort_keys=True))

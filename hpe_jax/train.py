@@ -30,21 +30,22 @@ import numpy as np
 import optax
 from flax import nnx, struct
 from jax.experimental import multihost_utils
-from jax.sharding import NamedSharding, PartitionSpec as P
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 from tqdm.auto import tqdm
 
-from hpe_jax import cli
 from hpe_jax import checkpoint as ckpt_lib
+from hpe_jax import cli
 from hpe_jax.configs import Config, get_config, parse_overrides
-from hpe_jax.keys import result_key
 from hpe_jax.data.crops import eval_spec_for, train_spec_for
 from hpe_jax.data.datasets import open_source, show_build_progress
 from hpe_jax.data.occluder_source import occluder_library_env
-from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.pipeline import ConcatSource, Loader, host_shard, normalize_images
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluate import evaluate_batches, format_row
 from hpe_jax.fsutil import check_writable_dir, remove_orphan_temps
 from hpe_jax.inference import latents_and_angles
+from hpe_jax.keys import result_key
 from hpe_jax.losses import latent_loss, lsr_loss, pose_loss
 from hpe_jax.metrics_log import MetricsLog
 from hpe_jax.model import DTYPES, HeadPoseResNet, bn_use_for, create_model
@@ -62,8 +63,10 @@ class Preempted(RuntimeError):
 
     def __init__(self, signum: int, step: int, directory):
         self.signum, self.step, self.exit_code = signum, step, 128 + signum
-        super().__init__(f"stopped by {signal.Signals(signum).name} after step {step}; checkpoint saved in "
-                         f"{directory} (step {step}): rerun the same command to resume from it")
+        super().__init__(
+            f"stopped by {signal.Signals(signum).name} after step {step}; checkpoint saved in "
+            f"{directory} (step {step}): rerun the same command to resume from it"
+        )
 
 
 class StopSignals:
@@ -160,8 +163,11 @@ def scale_by_run_schedule(cfg: Config, base_lr: float, total_steps: int | None) 
 
     def init(params):
         del params
-        return RunScheduleState(jnp.zeros([], jnp.int32), jnp.asarray(warmup, jnp.int32),
-                                jnp.asarray(max(total_steps, warmup + 1), jnp.int32))
+        return RunScheduleState(
+            jnp.zeros([], jnp.int32),
+            jnp.asarray(warmup, jnp.int32),
+            jnp.asarray(max(total_steps, warmup + 1), jnp.int32),
+        )
 
     def update(updates, state, params=None):
         del params
@@ -178,9 +184,12 @@ def make_optimizer(cfg: Config, params, total_steps: int | None = None) -> optax
     ``total_steps`` (the run's length) is needed by ``lr_schedule="cosine"`` only.
     """
     mults = {"stem": cfg.lr_mult_stem, "stages": cfg.lr_mult_stages, "heads": cfg.lr_mult_heads}
-    transforms = {g: optax.set_to_zero() if m == 0 else
-                  optax.chain(optax.scale_by_adam(), scale_by_run_schedule(cfg, cfg.lr * m, total_steps))
-                  for g, m in mults.items()}
+    transforms = {
+        g: optax.set_to_zero()
+        if m == 0
+        else optax.chain(optax.scale_by_adam(), scale_by_run_schedule(cfg, cfg.lr * m, total_steps))
+        for g, m in mults.items()
+    }
     return optax.multi_transform(transforms, param_labels(params))
 
 
@@ -200,8 +209,15 @@ def merge_model(graphdef, params, batch_stats) -> HeadPoseResNet:
 def model_meta(cfg: Config, model: HeadPoseResNet, **extra) -> dict:
     """What an export needs to be used correctly: architecture, input, decoding, provenance."""
     del model  # its latent size follows from the depth (checked against the weights when opened)
-    return ckpt_lib.model_record(cfg.depth, cfg.image_size, angle_mode=resolve_angle_mode(cfg).angle_mode,
-                                 eval_k=cfg.eval_k, dtype=cfg.dtype, config=cfg.to_dict(), **extra)
+    return ckpt_lib.model_record(
+        cfg.depth,
+        cfg.image_size,
+        angle_mode=resolve_angle_mode(cfg).angle_mode,
+        eval_k=cfg.eval_k,
+        dtype=cfg.dtype,
+        config=cfg.to_dict(),
+        **extra,
+    )
 
 
 def host_rows(x: jax.Array) -> np.ndarray:
@@ -226,8 +242,14 @@ def resolve_angle_mode(cfg: Config) -> Config:
 class Trainer:
     """Holds the model definition, optimizer, mesh and jitted functions for one config."""
 
-    def __init__(self, cfg: Config, *, init_export: str | None = None, teacher_export: str | None = None,
-                 total_steps: int | None = None):
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        init_export: str | None = None,
+        teacher_export: str | None = None,
+        total_steps: int | None = None,
+    ):
         self.cfg = cfg = resolve_angle_mode(cfg.validate())
         self.total_steps = total_steps  # the run's length, for a learning-rate schedule
         init_export = init_export or cfg.init_checkpoint
@@ -242,7 +264,8 @@ class Trainer:
             ckpt_lib.check_weights_agree(init_export, self.init_meta)
             if int(self.init_meta["depth"]) != cfg.depth:
                 raise ckpt_lib.CheckpointError(
-                    f"{init_export}: a ResNet-{self.init_meta['depth']} export cannot initialise a ResNet-{cfg.depth}")
+                    f"{init_export}: a ResNet-{self.init_meta['depth']} export cannot initialise a ResNet-{cfg.depth}"
+                )
             loaded, batch_stats = ckpt_lib.load_weights(init_export, params, batch_stats)
             params = with_fresh_heads(loaded, params) if cfg.init_parts == "backbone" else loaded
         self.tx = make_optimizer(cfg, params, total_steps)
@@ -270,8 +293,11 @@ class Trainer:
             # Fresh copies: the train step donates (invalidates) the state's buffers.
             params, batch_stats = jax.tree.map(lambda x: jnp.array(x, copy=True), self._init_weights)
         state = TrainState(
-            step=jnp.zeros((), jnp.int32), params=params, batch_stats=batch_stats,
-            opt_state=self.tx.init(params), rng=jax.random.key_data(jax.random.key(self.cfg.seed)),
+            step=jnp.zeros((), jnp.int32),
+            params=params,
+            batch_stats=batch_stats,
+            opt_state=self.tx.init(params),
+            rng=jax.random.key_data(jax.random.key(self.cfg.seed)),
         )
         return jax.device_put(state, self.replicated)
 
@@ -301,7 +327,8 @@ class Trainer:
             t_params, t_stats = self.teacher
             tmodel = merge_model(self.graphdef, t_params, t_stats)
             teacher_latent = jax.lax.stop_gradient(
-                tmodel.embed(normalize_images(batch["clean_image"], dtype), train=False))
+                tmodel.embed(normalize_images(batch["clean_image"], dtype), train=False)
+            )
         elif cfg.latent_loss == "store":
             teacher_latent = batch["teacher_latent"]
 
@@ -358,8 +385,11 @@ class Trainer:
 
     def evaluate(self, state: TrainState, loader: Loader) -> dict:
         # Every host scores the whole set: gather the hosts' rows first.
-        gather = None if jax.process_count() == 1 else (
-            lambda a: np.asarray(multihost_utils.process_allgather(a, tiled=True)))
+        gather = (
+            None
+            if jax.process_count() == 1
+            else (lambda a: np.asarray(multihost_utils.process_allgather(a, tiled=True)))
+        )
         return evaluate_batches(lambda images: self.predict(state, images)[0], loader.epoch(0), gather=gather)
 
 
@@ -421,8 +451,10 @@ def fit(
     total = run_steps(cfg, spe)
     trainer = trainer or Trainer(cfg, total_steps=total)
     if cfg.lr_schedule != "constant" and trainer.total_steps != total:
-        raise ValueError(f"the trainer's lr schedule spans {trainer.total_steps} steps, this run has {total}: "
-                         f"build it with Trainer(cfg, total_steps={total})")
+        raise ValueError(
+            f"the trainer's lr schedule spans {trainer.total_steps} steps, this run has {total}: "
+            f"build it with Trainer(cfg, total_steps={total})"
+        )
     state = trainer.init_state()
     key = resume_key(cfg)
     resumed_from = ckpts.latest_step()
@@ -431,7 +463,8 @@ def fit(
         state = jax.device_put(state, trainer.replicated)
         if _checkpoint_key(meta, cfg) != key:
             raise ckpt_lib.CheckpointError(
-                f"{workdir}: its checkpoints were made with a different config; use a new workdir or delete it")
+                f"{workdir}: its checkpoints were made with a different config; use a new workdir or delete it"
+            )
     log = MetricsLog(workdir, resume_step=resumed_from or 0, tensorboard=cfg.tensorboard)
     remove_orphan_temps(workdir / "model")
     step = int(state.step)
@@ -453,11 +486,17 @@ def fit(
             bad_step = step - len(rows) + bad + 1
             raise NonFiniteLossError(
                 f"loss became non-finite at step {bad_step} (lr={cfg.lr}, alpha={cfg.alpha}, beta={cfg.beta}); "
-                f"training stopped, last good checkpoint kept in {ckpts.directory} (step {ckpts.latest_step()})")
+                f"training stopped, last good checkpoint kept in {ckpts.directory} (step {ckpts.latest_step()})"
+            )
         mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "nonfinite"}
         dt = max(time.time() - window_t, 1e-9)
-        row = {"step": step, "epoch": (step - 1) // spe, "images_per_s": window_imgs / dt,
-               "lr": trainer.learning_rate(step - 1), **mean}
+        row = {
+            "step": step,
+            "epoch": (step - 1) // spe,
+            "images_per_s": window_imgs / dt,
+            "lr": trainer.learning_rate(step - 1),
+            **mean,
+        }
         log.append(row)
         bar.set_postfix(loss=f"{mean['loss']:.3f}", img_s=f"{row['images_per_s']:.0f}")
         window, window_t, window_imgs = [], time.time(), 0
@@ -481,13 +520,23 @@ def fit(
                     if step % cfg.checkpoint_every_steps == 0 or end_of_epoch or step == total:
                         check_and_log(True)  # never checkpoint a state whose window had a NaN
                         save(step)
-                    if end_of_epoch and cfg.eval_every_epochs and (step // spe) % cfg.eval_every_epochs == 0 and eval_loaders:
+                    if (
+                        end_of_epoch
+                        and cfg.eval_every_epochs
+                        and (step // spe) % cfg.eval_every_epochs == 0
+                        and eval_loaders
+                    ):
                         ev = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
                         last_eval = (step, ev)
                         log.append({"step": step, "eval": ev})
                         if cfg.best_metric:
                             first = next(iter(ev.values()))
-                            ckpts.save_best(step, state, {"step": step, "config_json": cfg.to_json(), "result_key": key}, {cfg.best_metric: first[cfg.best_metric]})
+                            ckpts.save_best(
+                                step,
+                                state,
+                                {"step": step, "config_json": cfg.to_json(), "result_key": key},
+                                {cfg.best_metric: first[cfg.best_metric]},
+                            )
                     if stop.received:  # preempted: checkpoint this step, so that nothing finished is lost
                         check_and_log(True)
                         save(step)
@@ -511,7 +560,9 @@ def fit(
         log.append({"step": step, "eval_set": name, **m})
     model = trainer.model(state)
     export = ckpt_lib.export_model(
-        workdir / "model", state.params, state.batch_stats,
+        workdir / "model",
+        state.params,
+        state.batch_stats,
         model_meta(cfg, model, steps=step, eval=metrics, init_checkpoint=cfg.init_checkpoint),
     )
     ckpts.close()
@@ -543,8 +594,17 @@ def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
     # The crops come from the config alone, never from the latent loss: every cell of a sweep, whatever
     # its beta or teacher mode, sees the same images under the same crops (tests/test_train.py checks it).
     clean_twin = open_source(cfg.clean_train_set, cfg.data_dir) if cfg.latent_loss == "online" else None
-    return Loader(source, cfg.batch_size, cfg.crop_spec(), train=True, seed=cfg.seed, num_threads=cfg.num_threads,
-                  teacher=teacher, clean_twin=clean_twin, shard=host_shard())
+    return Loader(
+        source,
+        cfg.batch_size,
+        cfg.crop_spec(),
+        train=True,
+        seed=cfg.seed,
+        num_threads=cfg.num_threads,
+        teacher=teacher,
+        clean_twin=clean_twin,
+        shard=host_shard(),
+    )
 
 
 def eval_batch_size(cfg: Config) -> int:
@@ -556,8 +616,14 @@ def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, L
     bs = batch_size or eval_batch_size(cfg)
     with occluder_library_env(cfg.occluder_library):
         return {
-            spec: Loader(open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples), bs, cfg.crop_spec(),
-                         train=False, num_threads=cfg.num_threads, shard=host_shard())
+            spec: Loader(
+                open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples),
+                bs,
+                cfg.crop_spec(),
+                train=False,
+                num_threads=cfg.num_threads,
+                shard=host_shard(),
+            )
             for spec in cfg.eval_sets
         }
 
@@ -574,8 +640,10 @@ def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
     ref = DatasetRef.try_parse(cfg.train_sets[0])
     twin = str(ref.clean_twin()) if ref is not None and ref.kind == "occluded" else None
     if twin is not None and twin != cfg.clean_train_set:
-        raise StoreError(f"clean_train_set {cfg.clean_train_set} is not the clean twin of the training set "
-                         f"{cfg.train_sets[0]} (expected {twin})")
+        raise StoreError(
+            f"clean_train_set {cfg.clean_train_set} is not the clean twin of the training set "
+            f"{cfg.train_sets[0]} (expected {twin})"
+        )
     store = TeacherStore.open(cfg.teacher_store)
     first = train_loader_source
     if isinstance(first, ConcatSource):
@@ -583,12 +651,18 @@ def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
     info = getattr(getattr(first, "base", first), "builder_info", None) or {}
     teacher = getattr(cfg, "teacher_checkpoint", None) or cfg.init_checkpoint
     if store.is_official:  # the authors' latents: no teacher export to match, the official crop
-        store.check_official_student(train_sets=cfg.train_sets, image_size=cfg.image_size, flip_prob=cfg.flip_prob,
-                                     blur_prob=cfg.blur_prob,
-                                     geometry=train_spec_for("+".join(cfg.train_sets), cfg.crop_spec()).geometry)
+        store.check_official_student(
+            train_sets=cfg.train_sets,
+            image_size=cfg.image_size,
+            flip_prob=cfg.flip_prob,
+            blur_prob=cfg.blur_prob,
+            geometry=train_spec_for("+".join(cfg.train_sets), cfg.crop_spec()).geometry,
+        )
     store.check_compatible(
         latent_dim=latent_dim,
-        preprocessing=None if store.is_official else preprocessing_of_spec(eval_spec_for(cfg.clean_train_set, cfg.crop_spec())),
+        preprocessing=None
+        if store.is_official
+        else preprocessing_of_spec(eval_spec_for(cfg.clean_train_set, cfg.crop_spec())),
         dataset_name=DatasetRef.parse(cfg.train_sets[0]).builder,
         dataset_version=info.get("version"),
         dataset_spec=cfg.clean_train_set,

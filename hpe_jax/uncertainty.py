@@ -23,8 +23,8 @@ import numpy as np
 from scipy import stats
 
 from hpe_jax.bins import ExpectationMode, expectation_points
-from hpe_jax.spec import NUM_BINS
 from hpe_jax.metrics import ANGLE_NAMES
+from hpe_jax.spec import NUM_BINS
 
 Kind = Literal["std", "entropy"]
 KINDS = ("std", "entropy")
@@ -155,20 +155,23 @@ def reliability_table(uncertainty, error, bins: int = 10) -> list[dict]:
     order = np.argsort(u, kind="stable")
     rows = []
     for i, idx in enumerate(np.array_split(order, min(bins, u.size))):
-        rows.append({
-            "bin": i + 1,
-            "count": int(idx.size),
-            "uncertainty_min": float(u[idx].min()),
-            "uncertainty_max": float(u[idx].max()),
-            "uncertainty_mean": float(u[idx].mean()),
-            "error_mean": float(e[idx].mean()),
-            "error_median": float(np.median(e[idx])),
-        })
+        rows.append(
+            {
+                "bin": i + 1,
+                "count": int(idx.size),
+                "uncertainty_min": float(u[idx].min()),
+                "uncertainty_max": float(u[idx].max()),
+                "uncertainty_mean": float(u[idx].mean()),
+                "error_mean": float(e[idx].mean()),
+                "error_median": float(np.median(e[idx])),
+            }
+        )
     return rows
 
 
-def reliability_tables(models: dict[str, tuple[BinUncertainty, np.ndarray]], kind: Kind = "std",
-                       bins: int = 10) -> dict[str, list[dict]]:
+def reliability_tables(
+    models: dict[str, tuple[BinUncertainty, np.ndarray]], kind: Kind = "std", bins: int = 10
+) -> dict[str, list[dict]]:
     """:func:`reliability_table` of the mean uncertainty against the mean absolute error, per model
     (``{name: (uncertainty, true [N, 3])}``), ready for :func:`hpe_jax.plotting.reliability_curve`."""
     out = {}
@@ -176,4 +179,3 @@ def reliability_tables(models: dict[str, tuple[BinUncertainty, np.ndarray]], kin
         err = np.abs(unc.angles - np.asarray(true, np.float64).reshape(-1, 3)).mean(axis=1)
         out[name] = reliability_table(unc.score(kind), err, bins)
     return out
-

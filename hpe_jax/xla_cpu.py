@@ -9,7 +9,8 @@ Two flags, each chosen by measurement on XLA:CPU (figures: ``docs/performance.md
 
 Both go through ``XLA_FLAGS``, which XLA reads when its first backend starts.
 Each flag is left alone when ``XLA_FLAGS`` already names its option (the user's choice). Both are left
-alone when JAX will run on a GPU (``JAX_PLATFORMS``, or a GPU plugin installed), when ``HPE_XLA_DEFAULTS=0``, on a jaxlib other than 0.10.2 or a newer 0.10.x (an unknown flag
+alone when JAX will run on a GPU (``JAX_PLATFORMS``, or a GPU plugin installed), when ``HPE_XLA_DEFAULTS=0``,
+on a jaxlib other than 0.10.2 or a newer 0.10.x (an unknown flag
 aborts XLA), or when a JAX backend already started before hpe_jax was imported (too late to take effect).
 :func:`eigen_convolutions` tells :func:`hpe_jax.model.hybrid_path` which of the two it is tuning for.
 """
@@ -72,8 +73,12 @@ def apply_defaults(environ=os.environ) -> bool:
 
     True if any was added."""
     flags = environ.get("XLA_FLAGS", "")
-    if environ.get("HPE_XLA_DEFAULTS", "1") == "0" or not _jaxlib_has_flags() or _backend_started() \
-            or _gpu_expected(environ):
+    if (
+        environ.get("HPE_XLA_DEFAULTS", "1") == "0"
+        or not _jaxlib_has_flags()
+        or _backend_started()
+        or _gpu_expected(environ)
+    ):
         return False
     added = [flag for flag in DEFAULT_FLAGS if _option(flag) not in flags]
     if added:

@@ -25,6 +25,7 @@ def agg():
 
 def brute_force_preservation(high, low, k):
     """Independent re-derivation: full distance matrices, the diagonal excluded by +inf."""
+
     def knn(x):
         d = ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1)
         np.fill_diagonal(d, np.inf)
@@ -174,8 +175,14 @@ def write_fake_sweep(root, name="beta_sweep", values=(0.0, 0.999), seeds=(0,), t
     if teacher:
         (sweep / "teacher").mkdir(parents=True)
         (sweep / "teacher" / "metrics.json").write_text(json.dumps(metrics(30, 4)))
-    plan = {"sweep": name, "param": "beta", "teacher_row": teacher, "tables": ["pairs"], "cells": cells,
-            "base": {"eval_sets": [OCC, CLEAN], "data_dir": None}}
+    plan = {
+        "sweep": name,
+        "param": "beta",
+        "teacher_row": teacher,
+        "tables": ["pairs"],
+        "cells": cells,
+        "base": {"eval_sets": [OCC, CLEAN], "data_dir": None},
+    }
     (sweep / "plan.json").write_text(json.dumps(plan))
     return sweep
 
@@ -276,17 +283,27 @@ def test_severity_mae_reads_levels_and_coverage(tmp_path, agg):
     sweep = tmp_path / "severity_sweep"
     for cell, base in (("teacher", 20.0), ("lsr", 10.0)):
         (sweep / cell).mkdir(parents=True)
-        ev = {s: {"yaw": base + k, "pitch": 0.0, "roll": 0.0, "mean": base + k, "count": 9} for s, k in zip(sets, (2, 1))}
+        ev = {
+            s: {"yaw": base + k, "pitch": 0.0, "roll": 0.0, "mean": base + k, "count": 9} for s, k in zip(sets, (2, 1))
+        }
         (sweep / cell / "metrics.json").write_text(json.dumps({"seed": 0, "eval": ev}))
-    plan = {"sweep": "severity_sweep", "param": "beta", "teacher_row": True, "tables": ["severity"],
-            "cells": [{"name": "lsr", "label": "LSR", "seed": 0, "dir": "lsr", "value": 0.999}],
-            "base": {"eval_sets": sets}}
+    plan = {
+        "sweep": "severity_sweep",
+        "param": "beta",
+        "teacher_row": True,
+        "tables": ["severity"],
+        "cells": [{"name": "lsr", "label": "LSR", "seed": 0, "dir": "lsr", "value": 0.999}],
+        "base": {"eval_sets": sets},
+    }
     (sweep / "plan.json").write_text(json.dumps(plan))
     (sweep / "severity_levels.json").write_text(json.dumps({sets[0]: 0.2, sets[1]: 0.1}))
     rows = analysis.severity_mae(sweep)
     assert [(r["method"], r["level"], r["mean"], r["coverage"]) for r in rows] == [
-        ("LSR", 1, 11.0, 0.1), ("LSR", 2, 12.0, 0.2),
-        ("Teacher (Hopenet, clean-trained)", 1, 21.0, 0.1), ("Teacher (Hopenet, clean-trained)", 2, 22.0, 0.2)]
+        ("LSR", 1, 11.0, 0.1),
+        ("LSR", 2, 12.0, 0.2),
+        ("Teacher (Hopenet, clean-trained)", 1, 21.0, 0.1),
+        ("Teacher (Hopenet, clean-trained)", 2, 22.0, 0.2),
+    ]
     fig = plotting.severity_curve(rows)
     xs = [tuple(line.get_xdata()) for line in fig.axes[0].get_lines()]
     assert xs[0] == pytest.approx((10.0, 20.0))  # coverage in percent on x
@@ -336,8 +353,17 @@ def test_uncertainty_study_rows_groups_and_reliability(tmp_path):
         exs = []
         for i, yaw in enumerate(yaws):
             img = np.clip(rng.normal(128, noise, (48, 48, 3)), 0, 255).astype(np.uint8)
-            exs.append(make_example(id=f"ex{i}", image=cv2.imencode(".png", img)[1].tobytes(), yaw=yaw, pitch=-5.0,
-                                    roll=3.0 * i, face_box=np.array([8, 8, 40, 40], np.float32), occluded_fraction=noise / 100))
+            exs.append(
+                make_example(
+                    id=f"ex{i}",
+                    image=cv2.imencode(".png", img)[1].tobytes(),
+                    yaw=yaw,
+                    pitch=-5.0,
+                    roll=3.0 * i,
+                    face_box=np.array([8, 8, 40, 40], np.float32),
+                    occluded_fraction=noise / 100,
+                )
+            )
         return ArraySource(exs)
 
     sets = {"clean": source(10, [0, 20, -40, 60, 10, 30]), "L1": source(60, [5, 120, -10, 45, 80, -70])}

@@ -50,8 +50,27 @@ def test_train_step_jax_and_torch(tmp_path, isolation, stem):
     from benchmarks import train_step
 
     out = tmp_path / "ts.json"
-    assert train_step.main(["--pairs", "18x32", "--batches", "2", "--steps", "1", "--windows", "1",
-                            "--isolation", isolation, "--stem", stem, "--json", str(out)]) == 0
+    assert (
+        train_step.main(
+            [
+                "--pairs",
+                "18x32",
+                "--batches",
+                "2",
+                "--steps",
+                "1",
+                "--windows",
+                "1",
+                "--isolation",
+                isolation,
+                "--stem",
+                stem,
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     rows = read_doc(out, "train_step")["rows"]
     torch_row, jax_row = rows
     assert torch_row["backend"] == "torch-cpu" and jax_row["backend"] == "jax-cpu"
@@ -115,8 +134,25 @@ def test_conv_layers_reads_the_distinct_convs_and_times_every_path(tmp_path):
     assert shapes[(1, (3, 3, 512, 512), 1)] == 3
     assert sum(shapes.values()) == 20  # 17 convs + 3 projection shortcuts
     out = tmp_path / "cl.json"
-    assert conv_layers.main(["--pairs", "18x32", "--batch", "2", "--calls", "1", "--repeats", "1",
-                             "--paths", "lax,patch_grad", "--json", str(out)]) == 0
+    assert (
+        conv_layers.main(
+            [
+                "--pairs",
+                "18x32",
+                "--batch",
+                "2",
+                "--calls",
+                "1",
+                "--repeats",
+                "1",
+                "--paths",
+                "lax,patch_grad",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     rows = read_doc(out, "conv_layers")["rows"]
     assert len(rows) == len([l for l in layers if l["w_shape"][0] > 1])
     for r in rows:
@@ -141,8 +177,25 @@ def test_input_pipeline_memory_source(tmp_path):
     from benchmarks import input_pipeline
 
     out = tmp_path / "ip.json"
-    assert input_pipeline.main(["--source", "memory", "--sizes", "32,48", "--threads", "1", "--batch", "4",
-                                "--batches", "2", "--json", str(out)]) == 0
+    assert (
+        input_pipeline.main(
+            [
+                "--source",
+                "memory",
+                "--sizes",
+                "32,48",
+                "--threads",
+                "1",
+                "--batch",
+                "4",
+                "--batches",
+                "2",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     rows = read_doc(out, "input_pipeline")["rows"]
     assert [r["size"] for r in rows] == [32, 48]
     for r in rows:
@@ -156,8 +209,25 @@ def test_end_to_end_on_a_tiny_built_dataset(tmp_path, monkeypatch):
 
     monkeypatch.setattr(shb.Builder, "SPLIT_SIZES", {"train": 12, "test": 4})
     out = tmp_path / "e2e.json"
-    assert end_to_end.main(["--size", "32", "--batch", "4", "--steps", "2", "--threads", "1",
-                            "--data-dir", str(tmp_path / "tfds"), "--json", str(out)]) == 0
+    assert (
+        end_to_end.main(
+            [
+                "--size",
+                "32",
+                "--batch",
+                "4",
+                "--steps",
+                "2",
+                "--threads",
+                "1",
+                "--data-dir",
+                str(tmp_path / "tfds"),
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     (row,) = read_doc(out, "end_to_end")["rows"]
     positive(row, "e2e_images_per_s", "model_images_per_s", "peak_rss_mib")
     assert row["e2e_over_model"] == pytest.approx(row["e2e_images_per_s"] / row["model_images_per_s"], rel=0.02)
@@ -177,8 +247,10 @@ def test_evaluate_memory_source(tmp_path):
     from benchmarks import evaluate
 
     out = tmp_path / "ev.json"
-    assert evaluate.main(["--source", "memory", "--sizes", "32", "--batch", "4", "--batches", "2",
-                          "--json", str(out)]) == 0
+    assert (
+        evaluate.main(["--source", "memory", "--sizes", "32", "--batch", "4", "--batches", "2", "--json", str(out)])
+        == 0
+    )
     (row,) = read_doc(out, "evaluate")["rows"]
     positive(row, "predict_images_per_s", "evaluate_images_per_s")
     assert row["conv_path"] == "hybrid"
@@ -214,8 +286,12 @@ def test_teacher_lookup(tmp_path):
     from benchmarks import teacher_lookup
 
     out = tmp_path / "tl.json"
-    assert teacher_lookup.main(["--count", "100", "--dim", "16", "--batch", "8", "--lookups", "5",
-                                "--step-ms", "250", "--json", str(out)]) == 0
+    assert (
+        teacher_lookup.main(
+            ["--count", "100", "--dim", "16", "--batch", "8", "--lookups", "5", "--step-ms", "250", "--json", str(out)]
+        )
+        == 0
+    )
     (row,) = read_doc(out, "teacher_lookup")["rows"]
     positive(row, "lookup_ms")
     assert row["step_ms"] == 250 and row["lookup_over_step"] == pytest.approx(row["lookup_ms"] / 250, rel=0.01)
@@ -224,7 +300,12 @@ def test_teacher_lookup(tmp_path):
 def test_teacher_modes(tmp_path):
     from benchmarks import teacher_modes
 
-    assert teacher_modes.main(["--size", "32", "--batch", "4", "--steps", "1", "--windows", "1", "--json", str(tmp_path / "t.json")]) == 0
+    assert (
+        teacher_modes.main(
+            ["--size", "32", "--batch", "4", "--steps", "1", "--windows", "1", "--json", str(tmp_path / "t.json")]
+        )
+        == 0
+    )
     doc = read_doc(tmp_path / "t.json", "teacher_modes")
     assert [r["mode"] for r in doc["rows"]] == ["pose_only", "store", "online"]
     for r in doc["rows"]:
@@ -262,9 +343,29 @@ def test_input_pipeline_backends_interleaved(tmp_path):
     from benchmarks import input_pipeline
 
     out = tmp_path / "ip.json"
-    assert input_pipeline.main(["--source", "memory", "--sizes", "32", "--threads", "1", "--batch", "4",
-                                "--batches", "2", "--backends", "threads,grain,grain-processes", "--repeats", "2",
-                                "--json", str(out)]) == 0
+    assert (
+        input_pipeline.main(
+            [
+                "--source",
+                "memory",
+                "--sizes",
+                "32",
+                "--threads",
+                "1",
+                "--batch",
+                "4",
+                "--batches",
+                "2",
+                "--backends",
+                "threads,grain,grain-processes",
+                "--repeats",
+                "2",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     rows = read_doc(out, "input_pipeline")["rows"]
     assert [r["backend"] for r in rows] == ["threads", "grain", "grain-processes"]
     for r in rows:
@@ -279,8 +380,23 @@ def test_face_detectors(tmp_path, aflw_sample):
     from benchmarks import face_detectors
 
     out = tmp_path / "fd.json"
-    assert face_detectors.main(["--dataset-dir", str(aflw_sample), "--limit", "6", "--detectors", "haar_frontal,mtcnn",
-                                "--peers", "", "--json", str(out)]) == 0
+    assert (
+        face_detectors.main(
+            [
+                "--dataset-dir",
+                str(aflw_sample),
+                "--limit",
+                "6",
+                "--detectors",
+                "haar_frontal,mtcnn",
+                "--peers",
+                "",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     doc = read_doc(out, "face_detectors")
     assert [r["detector"] for r in doc["rows"]] == ["haar_frontal", "mtcnn"] and doc["samples"] == 6
     for r in doc["rows"]:
@@ -295,8 +411,25 @@ def test_onnx_export(tmp_path):
     from benchmarks import onnx_export
 
     out = tmp_path / "onnx.json"
-    assert onnx_export.main(["--pairs", "18x32", "--crops", "4", "--batch", "2", "--windows", "1",
-                             "--dataset-dir", str(tmp_path / "absent"), "--json", str(out)]) == 0
+    assert (
+        onnx_export.main(
+            [
+                "--pairs",
+                "18x32",
+                "--crops",
+                "4",
+                "--batch",
+                "2",
+                "--windows",
+                "1",
+                "--dataset-dir",
+                str(tmp_path / "absent"),
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     (row,) = read_doc(out, "onnx_export")["rows"]
     positive(row, "jax_images_per_s", "onnxruntime_images_per_s")
     assert float(row["max_angle_diff_deg"]) < 1e-3 and row["crops"] == 4

@@ -9,7 +9,8 @@ import pytest
 
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import get_config
-from hpe_jax.evaluate import check_export, main as evaluate_main
+from hpe_jax.evaluate import check_export
+from hpe_jax.evaluate import main as evaluate_main
 from hpe_jax.inference import ExportRunner
 from hpe_jax.train import Trainer, model_meta
 
@@ -20,7 +21,9 @@ def export(tmp_path_factory):
     tr = Trainer(cfg)
     st = tr.init_state()
     path = tmp_path_factory.mktemp("export") / "model"
-    ckpt_lib.export_model(path, jax.device_get(st.params), jax.device_get(st.batch_stats), model_meta(cfg, tr.model(st)))
+    ckpt_lib.export_model(
+        path, jax.device_get(st.params), jax.device_get(st.batch_stats), model_meta(cfg, tr.model(st))
+    )
     return path
 
 
@@ -42,23 +45,27 @@ def _set(**kw):
                 meta[a][b] = v
             else:
                 meta[k] = v
+
     return edit
 
 
-@pytest.mark.parametrize("edit, field", [
-    (_set(eval_k=-5), "eval_k"),  # issue 33: the same MAE on every set
-    (_set(image_size=64), "image_size"),  # a 32 px model silently evaluated at 64 px
-    (_set(image_size=100000, **{"config.image_size": 100000}), "image_size"),
-    (_set(format="something.else"), "format"),
-    (_set(version=7), "version"),
-    (_set(latent_dim=2048), "latent_dim"),
-    (_set(depth="18"), "depth"),
-    (_set(angle_mode="middle"), "angle_mode"),
-    (_set(config=[1, 2]), "config"),
-    (lambda meta: [meta], None),  # a JSON list instead of an object
-    (lambda meta: json.dumps(meta)[:-20], None),  # truncated: not JSON
-    (_set(depth=34, **{"config.depth": 34}), "depth"),  # agrees with itself, not with the ResNet-18 weights
-])
+@pytest.mark.parametrize(
+    "edit, field",
+    [
+        (_set(eval_k=-5), "eval_k"),  # issue 33: the same MAE on every set
+        (_set(image_size=64), "image_size"),  # a 32 px model silently evaluated at 64 px
+        (_set(image_size=100000, **{"config.image_size": 100000}), "image_size"),
+        (_set(format="something.else"), "format"),
+        (_set(version=7), "version"),
+        (_set(latent_dim=2048), "latent_dim"),
+        (_set(depth="18"), "depth"),
+        (_set(angle_mode="middle"), "angle_mode"),
+        (_set(config=[1, 2]), "config"),
+        (lambda meta: [meta], None),  # a JSON list instead of an object
+        (lambda meta: json.dumps(meta)[:-20], None),  # truncated: not JSON
+        (_set(depth=34, **{"config.depth": 34}), "depth"),  # agrees with itself, not with the ResNet-18 weights
+    ],
+)
 def test_a_bad_export_is_one_error_naming_the_file_and_field(export, tmp_path, edit, field):
     bad = edited(export, tmp_path, edit)
     for open_it in (check_export, ExportRunner, lambda p: Trainer(get_config("smoke", init_checkpoint=str(p)))):
@@ -74,8 +81,13 @@ def test_the_depth_mismatch_names_what_the_weights_are(export, tmp_path):
     bad = edited(export, tmp_path, _set(depth=50, latent_dim=2048, **{"config.depth": 50}))
     with pytest.raises(ckpt_lib.CheckpointError, match=r"'depth' is 50, but the weights are a ResNet-18"):
         check_export(bad)
-    assert ckpt_lib.weights_summary(export) == {"depth": 18, "blocks": (2, 2, 2, 2), "block": "basic",
-                                                "latent_dim": 512, "bins": 66}
+    assert ckpt_lib.weights_summary(export) == {
+        "depth": 18,
+        "blocks": (2, 2, 2, 2),
+        "block": "basic",
+        "latent_dim": 512,
+        "bins": 66,
+    }
 
 
 def test_the_evaluate_command_prints_one_error_line(export, tmp_path, capsys):
@@ -110,8 +122,9 @@ def test_a_checkpoint_that_does_not_fit_is_refused_before_writing(tmp_path, monk
     assert msg.startswith(f"{tmp_path / 'checkpoints'}: disk full") and "5 MB free" in msg and "\n" not in msg, msg
     assert not list((tmp_path / "checkpoints").rglob("*orbax*")) and ckpts.latest_step() is None
     with pytest.raises(ckpt_lib.DiskFullError, match="the model export needs"):
-        ckpt_lib.export_model(tmp_path / "model", jax.device_get(st.params), jax.device_get(st.batch_stats),
-                              ckpt_lib.model_record(18, 32))
+        ckpt_lib.export_model(
+            tmp_path / "model", jax.device_get(st.params), jax.device_get(st.batch_stats), ckpt_lib.model_record(18, 32)
+        )
     assert not (tmp_path / "model").exists()
 
 
@@ -137,11 +150,29 @@ def test_training_on_a_full_disk_is_one_error_line(small_disk, tmp_path):
 
     repo = Path(__file__).resolve().parent.parent
     env = {**os.environ, "HPE_DATA_DIR": str(tmp_path / "tfds"), "HPE_WORKDIR": str(tmp_path / "work")}
-    r = subprocess.run([sys.executable, "-m", "hpe_jax.train", "--preset", "smoke", "--workdir", str(small_disk / "w"),
-                        "--no-progress", "--set", "max_steps=4"], cwd=repo, env=env, capture_output=True, text=True,
-                       timeout=600)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hpe_jax.train",
+            "--preset",
+            "smoke",
+            "--workdir",
+            str(small_disk / "w"),
+            "--no-progress",
+            "--set",
+            "max_steps=4",
+        ],
+        cwd=repo,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr and "RESOURCE_EXHAUSTED" not in r.stderr, r.stderr[-3000:]
     lines = [x for x in r.stderr.strip().splitlines() if not x.startswith("built ")]  # the data builds' notes
-    assert len(lines) == 1 and lines[0].startswith(f"error: {small_disk / 'w' / 'checkpoints'}: disk full"), r.stderr[-3000:]
+    assert len(lines) == 1 and lines[0].startswith(f"error: {small_disk / 'w' / 'checkpoints'}: disk full"), r.stderr[
+        -3000:
+    ]
     assert "MB free" in lines[0]
     assert not list((small_disk / "w").rglob("*orbax-checkpoint-tmp*"))

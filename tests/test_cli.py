@@ -29,8 +29,19 @@ def _entry_point(target: str):
 
 
 def test_console_scripts_cover_the_tools():
-    expected = {"hpe-alpha-sweep", "hpe-beta-sweep", "hpe-severity-sweep", "hpe-tables", "hpe-train", "hpe-predict",
-                "hpe-peers", "hpe-import-weights", "hpe-extract-occluders", "hpe-teacher", "hpe-reproduce"}
+    expected = {
+        "hpe-alpha-sweep",
+        "hpe-beta-sweep",
+        "hpe-severity-sweep",
+        "hpe-tables",
+        "hpe-train",
+        "hpe-predict",
+        "hpe-peers",
+        "hpe-import-weights",
+        "hpe-extract-occluders",
+        "hpe-teacher",
+        "hpe-reproduce",
+    }
     assert expected <= set(SCRIPTS)
     assert SCRIPTS.get("hpe-evaluate") == "hpe_jax.cli:evaluate"  # parses, then loads hpe_jax.evaluate
 
@@ -39,9 +50,11 @@ def test_console_scripts_cover_the_tools():
 def test_console_script_help_answers_without_loading_jax(name):
     """Issue 30: ``hpe-* --help`` parsed before any tool (or JAX) is imported, so it answers at once."""
     module, func = SCRIPTS[name].split(":")
-    code = (f"import sys; sys.argv = [{name!r}, '--help']; import {module}\n"
-            f"try:\n    {module}.{func}()\nexcept SystemExit as e:\n    assert e.code == 0, e.code\n"
-            "assert 'jax' not in sys.modules, sorted(m for m in sys.modules if m.startswith('jax'))[:3]")
+    code = (
+        f"import sys; sys.argv = [{name!r}, '--help']; import {module}\n"
+        f"try:\n    {module}.{func}()\nexcept SystemExit as e:\n    assert e.code == 0, e.code\n"
+        "assert 'jax' not in sys.modules, sorted(m for m in sys.modules if m.startswith('jax'))[:3]"
+    )
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "usage:" in r.stdout, r.stderr[-2000:]
 
@@ -62,8 +75,9 @@ def test_sweep_entry_points_run_without_arguments_from_argv(monkeypatch, tmp_pat
 
 
 def test_tables_help_exits_0_and_missing_argument_exits_2():
-    run = lambda *a: subprocess.run([sys.executable, "-m", "experiments.tables", *a], cwd=REPO, capture_output=True,
-                                    text=True, timeout=120)
+    run = lambda *a: subprocess.run(
+        [sys.executable, "-m", "experiments.tables", *a], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
     ok = run("--help")
     assert ok.returncode == 0 and "WORKDIR/SWEEP" in ok.stdout
     bad = run()
@@ -84,34 +98,48 @@ def test_preset_has_choices(capsys):
 
 
 def test_set_coerces_by_annotation_not_default():
-    got = parse_overrides([
-        "student_epochs=3",       # int | None with default 2
-        "max_steps=7",            # int | None with default None: an int, not "7"
-        "student_lr=none",        # float | None
-        "best_metric=mean",       # str | None
-        "init_checkpoint=12",     # str | None: stays a string even if it looks like an int
-        "train_sets=a/b:train,c/d:train",
-        "train_k=0.1,0.3",        # tuple[float, float]
-        "eval_k=1",               # float given as an int
-        "blur_prob=0",
-        "alpha=2",
-    ])
-    assert got == {"student_epochs": 3, "max_steps": 7, "student_lr": None, "best_metric": "mean",
-                   "init_checkpoint": "12", "train_sets": ("a/b:train", "c/d:train"), "train_k": (0.1, 0.3),
-                   "eval_k": 1.0, "blur_prob": 0.0, "alpha": 2.0}
+    got = parse_overrides(
+        [
+            "student_epochs=3",  # int | None with default 2
+            "max_steps=7",  # int | None with default None: an int, not "7"
+            "student_lr=none",  # float | None
+            "best_metric=mean",  # str | None
+            "init_checkpoint=12",  # str | None: stays a string even if it looks like an int
+            "train_sets=a/b:train,c/d:train",
+            "train_k=0.1,0.3",  # tuple[float, float]
+            "eval_k=1",  # float given as an int
+            "blur_prob=0",
+            "alpha=2",
+        ]
+    )
+    assert got == {
+        "student_epochs": 3,
+        "max_steps": 7,
+        "student_lr": None,
+        "best_metric": "mean",
+        "init_checkpoint": "12",
+        "train_sets": ("a/b:train", "c/d:train"),
+        "train_k": (0.1, 0.3),
+        "eval_k": 1.0,
+        "blur_prob": 0.0,
+        "alpha": 2.0,
+    }
     assert type(got["eval_k"]) is float and type(got["max_steps"]) is int
     PRESETS["default"].replace(**got)  # all valid field values
 
 
-@pytest.mark.parametrize("pair, message", [
-    ("epochs=abc", "epochs: expected an integer, got 'abc'"),
-    ("max_steps=1.5", "max_steps: expected an integer, got '1.5'"),
-    ("lr=fast", "lr: expected a number, got 'fast'"),
-    ("train_k=0.1", "train_k: expected 2 comma-separated values, got '0.1'"),
-    ("train_k=0.1,x", "train_k: expected a number, got 'x'"),
-    ("nope=1", "unknown config field 'nope'"),
-    ("alpha", "override 'alpha' must be key=value"),
-])
+@pytest.mark.parametrize(
+    "pair, message",
+    [
+        ("epochs=abc", "epochs: expected an integer, got 'abc'"),
+        ("max_steps=1.5", "max_steps: expected an integer, got '1.5'"),
+        ("lr=fast", "lr: expected a number, got 'fast'"),
+        ("train_k=0.1", "train_k: expected 2 comma-separated values, got '0.1'"),
+        ("train_k=0.1,x", "train_k: expected a number, got 'x'"),
+        ("nope=1", "unknown config field 'nope'"),
+        ("alpha", "override 'alpha' must be key=value"),
+    ],
+)
 def test_set_errors_name_the_field(pair, message):
     with pytest.raises(ValueError, match="^" + re.escape(message)):
         parse_overrides([pair])
@@ -157,11 +185,20 @@ _PROBE = textwrap.dedent("""
 
 
 def _probe(site: Path, cwd: Path, **env) -> dict:
-    clean = {k: v for k, v in os.environ.items()
-             if k not in ("HPE_WORKDIR", "HPE_DATA_DIR", "TFDS_DATA_DIR", "HPE_SHARED_DIR", "PYTHONPATH")}
+    clean = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("HPE_WORKDIR", "HPE_DATA_DIR", "TFDS_DATA_DIR", "HPE_SHARED_DIR", "PYTHONPATH")
+    }
     # -I style isolation from the checkout: no cwd on sys.path, only the simulated site-packages.
-    done = subprocess.run([sys.executable, "-c", _PROBE], cwd=cwd, env={**clean, "PYTHONPATH": str(site), **env},
-                          capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-c", _PROBE],
+        cwd=cwd,
+        env={**clean, "PYTHONPATH": str(site), **env},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout)
 
@@ -195,4 +232,3 @@ def test_pytest_ignores_only_named_third_party_deprecations():
         if action == "ignore":
             assert message or module, f"{f!r} ignores a whole warning category"
             assert not module.startswith(("hpe_jax", "experiments", "data_builders")), f
-

@@ -18,13 +18,22 @@ FAST = ["--set", "max_steps=2", "max_eval_examples=16"]
 
 def test_a_waiting_job_names_the_holder_and_a_killed_holder_frees_the_lock(tmp_path):
     lock = tmp_path / ".stage.lock"
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from hpe_jax.locks import FileLock; "
-                               f"assert FileLock({str(lock)!r}, 'test').try_acquire(); print('held', flush=True); time.sleep(600)"],
-                              cwd=REPO, stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from hpe_jax.locks import FileLock; "
+            f"assert FileLock({str(lock)!r}, 'test').try_acquire(); print('held', flush=True); time.sleep(600)",
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert holder.stdout.readline().strip() == "held"
     assert not FileLock(lock, "me").try_acquire()
     lines = []
     try:
+
         def out(msg):
             lines.append(msg)
             holder.send_signal(signal.SIGKILL)  # flock is released by the kernel when its holder dies
@@ -37,18 +46,32 @@ def test_a_waiting_job_names_the_holder_and_a_killed_holder_frees_the_lock(tmp_p
 
 
 def _env(root):
-    return {**os.environ, "HPE_DATA_DIR": str(root / "tfds"), "HPE_WORKDIR": str(root / "work"), "PYTHONUNBUFFERED": "1"}
+    return {
+        **os.environ,
+        "HPE_DATA_DIR": str(root / "tfds"),
+        "HPE_WORKDIR": str(root / "work"),
+        "PYTHONUNBUFFERED": "1",
+    }
 
 
 def _start(module, workdir, env, *extra):
-    cmd = [sys.executable, "-m", f"experiments.{module}", "--preset", "smoke", "--workdir", str(workdir),
-           "--no-progress", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        f"experiments.{module}",
+        "--preset",
+        "smoke",
+        "--workdir",
+        str(workdir),
+        "--no-progress",
+        *extra,
+    ]
     return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _finish(*procs, timeout=900):
     outs = [p.communicate(timeout=timeout) for p in procs]
-    for p, (o, e) in zip(procs, outs):
+    for p, (_o, e) in zip(procs, outs):
         assert p.returncode == 0, e[-3000:]
     return "\n".join(o + e for o, e in outs)
 
@@ -73,8 +96,10 @@ def test_readme_cluster_recipe_as_two_concurrent_jobs(root):
     e = _env(root)
     orphan = root / "tfds" / "synthetic_heads" / "clean_smoke" / "incomplete.KILLED_1.0.0"
     orphan.mkdir(parents=True)
-    text = _finish(_start("beta_sweep", root / "w", e, "--only", "beta_0", *FAST),
-                   _start("beta_sweep", root / "w", e, "--only", "beta_1", *FAST))
+    text = _finish(
+        _start("beta_sweep", root / "w", e, "--only", "beta_0", *FAST),
+        _start("beta_sweep", root / "w", e, "--only", "beta_1", *FAST),
+    )
     assert _computed(text, "teacher") == 1 and _computed(text, "beta_0") == 1 and _computed(text, "beta_1") == 1, text
     for config in ("clean_smoke", "occluded_smoke"):
         assert text.count(f"built synthetic_heads/{config} in ") == 1, text

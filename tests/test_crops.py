@@ -53,7 +53,12 @@ def samples(aflw_sample):
         ok = (pt[:, 0] > 0) & (pt[:, 1] > 0)
         x0, y0 = pt[ok].min(0)
         x1, y1 = pt[ok].max(0)
-        box = (max(int(x0 - 40 - 3 * i), 0), max(int(y0 - 70), 0), min(int(x1 + 30 + 2 * i), 450), min(int(y1 + 25), 450))
+        box = (
+            max(int(x0 - 40 - 3 * i), 0),
+            max(int(y0 - 70), 0),
+            min(int(x1 + 30 + 2 * i), 450),
+            min(int(y1 + 25), 450),
+        )
         out.append({"full": full, "crop": full.crop(box), "pt2d": pt})
     return out
 
@@ -173,8 +178,10 @@ def test_squash_draws_and_crops_are_unchanged():
     want = crops.crop_resize(img, box + np.array([dx * w, dy * h, dx * w, dy * h]), 32, flip=flip)
     got, _ = crops.apply_train_crop(img, (20, 20, 60, 70), [0, 0, 0], draw._replace(blur=False), spec)
     np.testing.assert_array_equal(got, want)
-    np.testing.assert_array_equal(crops.eval_crop(img, (20, 20, 60, 70), spec),
-                                  crops.crop_resize(img, crops.loosen_box((20, 20, 60, 70), 0.2, crops.EVAL_MARGINS), 32))
+    np.testing.assert_array_equal(
+        crops.eval_crop(img, (20, 20, 60, 70), spec),
+        crops.crop_resize(img, crops.loosen_box((20, 20, 60, 70), 0.2, crops.EVAL_MARGINS), 32),
+    )
 
 
 def test_dataset_rules_pick_the_official_transforms_whatever_the_preset():
@@ -200,15 +207,29 @@ def test_loader_on_an_official_set_gives_the_official_crops(samples):
     for i, s in enumerate(samples[:6]):
         data = cv2.imencode(".png", np.asarray(s["crop"])[:, :, ::-1])[1].tobytes()
         w, h = s["crop"].size
-        examples.append({"id": f"image{i}", "image": data, "yaw": 1.0, "pitch": 2.0, "roll": 3.0,
-                         "face_box": np.array([0, 0, w, h], np.float32)})
+        examples.append(
+            {
+                "id": f"image{i}",
+                "image": data,
+                "yaw": 1.0,
+                "pitch": 2.0,
+                "roll": 3.0,
+                "face_box": np.array([0, 0, w, h], np.float32),
+            }
+        )
     spec = CropSpec(image_size=224)
     ev = Loader(ArraySource(examples, "aflw2000_3d/official:test"), 4, spec, train=False, num_threads=1)
     batch = next(ev.epoch(0))
     for j in range(4):
         assert_within_one_level(batch["image"][j], pil_center_crop(pil_resize_shorter(samples[j]["crop"], 260), 224))
-    tr = Loader(ArraySource(examples, "the300w_lp_occluded/official_occluded:train"), 3, spec, train=True,
-                num_threads=1, clean_twin=ArraySource(examples, "the300w_lp_occluded/official:train"))
+    tr = Loader(
+        ArraySource(examples, "the300w_lp_occluded/official_occluded:train"),
+        3,
+        spec,
+        train=True,
+        num_threads=1,
+        clean_twin=ArraySource(examples, "the300w_lp_occluded/official:train"),
+    )
     assert tr.train_spec.geometry == "whole_image" and not math.isclose(tr.train_spec.train_resize, 1.0)
     batch = next(tr.epoch(0))
     np.testing.assert_array_equal(batch["image"], batch["clean_image"])

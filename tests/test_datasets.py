@@ -1,37 +1,45 @@
-"""hpe_jax.data.datasets: the dataset-name type, the naming scheme of the evaluation sets, and the builds' progress bars."""
+"""hpe_jax.data.datasets: the dataset-name type, the naming scheme of the evaluation sets, and the builds'
+progress bars."""
 
 import pytest
 
 from hpe_jax.data import datasets
-from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.errors import DataError
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.results import pair_sets, severity_levels
 
 
 def test_parse_and_print_round_trip():
     ref = DatasetRef.parse("synthetic_heads/occluded_smoke:train")
-    assert (ref.builder, ref.config, ref.split, ref.tfds_name) == ("synthetic_heads", "occluded_smoke", "train",
-                                                                   "synthetic_heads/occluded_smoke")
+    assert (ref.builder, ref.config, ref.split, ref.tfds_name) == (
+        "synthetic_heads",
+        "occluded_smoke",
+        "train",
+        "synthetic_heads/occluded_smoke",
+    )
     assert str(ref) == "synthetic_heads/occluded_smoke:train"
     assert str(DatasetRef.parse("aflw2000_3d/clean")) == "aflw2000_3d/clean:test"  # the split defaults to test
     assert DatasetRef.try_parse("aflw2000_3d/clean") is None  # a result name must be complete
     assert DatasetRef.try_parse("a/b/c:test") is None and DatasetRef.try_parse("x/y:z") == DatasetRef("x", "y", "z")
 
 
-@pytest.mark.parametrize("spec, kind, level, suffix, twin", [
-    ("b/occluded_smoke:test", "occluded", None, "_smoke", "b/clean_smoke:test"),
-    ("b/occluded:train", "occluded", None, "", "b/clean:train"),
-    ("b/clean_smoke:test", "clean", None, "_smoke", "b/clean_smoke:test"),
-    ("b/spoon_level_3_smoke:test", "spoon", 3, "_smoke", "b/clean_smoke:test"),
-    ("b/spoon_level_12:test", "spoon", 12, "", "b/clean:test"),
-    ("pandora/real:test", "other", None, "real", None),
-    # The official family: official (clean), official_occluded, official_spoon_level_<k>; no suffix.
-    ("b/official:test", "clean", None, "", "b/official:test"),
-    ("b/official_occluded:train", "occluded", None, "", "b/official:train"),
-    ("b/official_spoon_level_4:test", "spoon", 4, "", "b/official:test"),
-    ("b/official_other:test", "other", None, "official_other", None),
-    ("b/occluded_recorded_hopenet_box:test", "occluded", None, "_hopenet_box", "b/clean_hopenet_box:test"),
-])
+@pytest.mark.parametrize(
+    "spec, kind, level, suffix, twin",
+    [
+        ("b/occluded_smoke:test", "occluded", None, "_smoke", "b/clean_smoke:test"),
+        ("b/occluded:train", "occluded", None, "", "b/clean:train"),
+        ("b/clean_smoke:test", "clean", None, "_smoke", "b/clean_smoke:test"),
+        ("b/spoon_level_3_smoke:test", "spoon", 3, "_smoke", "b/clean_smoke:test"),
+        ("b/spoon_level_12:test", "spoon", 12, "", "b/clean:test"),
+        ("pandora/real:test", "other", None, "real", None),
+        # The official family: official (clean), official_occluded, official_spoon_level_<k>; no suffix.
+        ("b/official:test", "clean", None, "", "b/official:test"),
+        ("b/official_occluded:train", "occluded", None, "", "b/official:train"),
+        ("b/official_spoon_level_4:test", "spoon", 4, "", "b/official:test"),
+        ("b/official_other:test", "other", None, "official_other", None),
+        ("b/occluded_recorded_hopenet_box:test", "occluded", None, "_hopenet_box", "b/clean_hopenet_box:test"),
+    ],
+)
 def test_kind_level_and_clean_twin(spec, kind, level, suffix, twin):
     ref = DatasetRef.parse(spec)
     assert (ref.kind, ref.level, ref.suffix) == (kind, level, suffix)
@@ -44,7 +52,9 @@ def test_kind_level_and_clean_twin(spec, kind, level, suffix, twin):
 
 def test_severity_levels_keep_builder_suffix_and_split():
     ref = DatasetRef.parse("synthetic_heads/clean_smoke:val")
-    assert [str(r) for r in ref.severity_levels()] == [f"synthetic_heads/spoon_level_{k}_smoke:val" for k in range(1, 7)]
+    assert [str(r) for r in ref.severity_levels()] == [
+        f"synthetic_heads/spoon_level_{k}_smoke:val" for k in range(1, 7)
+    ]
     assert ref.severity_level(4) == DatasetRef.parse("synthetic_heads/occluded_smoke:val").severity_level(4)
     assert all(r.clean_twin() == ref for r in ref.severity_levels())
     assert [r.level for r in ref.severity_levels()] == [1, 2, 3, 4, 5, 6]
@@ -61,7 +71,9 @@ def test_recorded_placement_pairs_with_the_plain_clean_set():
     ref = DatasetRef.parse("aflw2000_3d/occluded_recorded:test")
     assert ref.kind == "occluded"
     assert str(ref.clean_twin()) == "aflw2000_3d/clean:test"
-    assert str(DatasetRef.parse("synthetic_heads/occluded_smoke:test").clean_twin()) == "synthetic_heads/clean_smoke:test"
+    assert (
+        str(DatasetRef.parse("synthetic_heads/occluded_smoke:test").clean_twin()) == "synthetic_heads/clean_smoke:test"
+    )
 
 
 def test_build_progress_bars_follow_the_switch(tmp_path, capfd):
@@ -110,9 +122,9 @@ def test_a_damaged_shard_is_one_error_naming_its_file(tmp_path):
     from pathlib import Path
 
     src = datasets.open_source("synthetic_heads/clean_smoke:train", tmp_path / "tfds")
-    (shard, _), = src.shards
+    ((shard, _),) = src.shards
     data = bytearray(Path(shard).read_bytes())
-    data[len(data) // 3: len(data) // 3 + 2000] = b"\xab" * 2000
+    data[len(data) // 3 : len(data) // 3 + 2000] = b"\xab" * 2000
     Path(shard).write_bytes(bytes(data))
     damaged = datasets.open_source("synthetic_heads/clean_smoke:train", tmp_path / "tfds")
     with pytest.raises(DataError) as e:
@@ -120,10 +132,26 @@ def test_a_damaged_shard_is_one_error_naming_its_file(tmp_path):
             damaged[i]
     assert str(e.value).startswith(f"{shard}: damaged record of synthetic_heads/clean_smoke:train example ")
     repo = Path(__file__).resolve().parent.parent
-    r = subprocess.run([sys.executable, "-m", "hpe_jax.train", "--preset", "smoke", "--workdir", str(tmp_path / "w"),
-                        "--no-progress", "--set", "train_sets=synthetic_heads/clean_smoke:train", "max_steps=16"],
-                       cwd=repo, env={**os.environ, "HPE_DATA_DIR": str(tmp_path / "tfds")}, capture_output=True,
-                       text=True, timeout=600)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hpe_jax.train",
+            "--preset",
+            "smoke",
+            "--workdir",
+            str(tmp_path / "w"),
+            "--no-progress",
+            "--set",
+            "train_sets=synthetic_heads/clean_smoke:train",
+            "max_steps=16",
+        ],
+        cwd=repo,
+        env={**os.environ, "HPE_DATA_DIR": str(tmp_path / "tfds")},
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     errors = [x for x in r.stderr.splitlines() if x.startswith("error:")]
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-3000:]
     assert len(errors) == 1 and errors[0].startswith(f"error: {shard}: damaged record"), r.stderr[-3000:]
@@ -131,7 +159,13 @@ def test_a_damaged_shard_is_one_error_naming_its_file(tmp_path):
 
 def test_the_official_family_pairs_within_itself():
     ref = DatasetRef.parse("aflw2000_3d/official_occluded:test")
-    assert [str(r) for r in ref.severity_levels()] == [f"aflw2000_3d/official_spoon_level_{k}:test" for k in range(1, 7)]
-    names = ["aflw2000_3d/official_occluded:test", "aflw2000_3d/official:test", "aflw2000_3d/official_spoon_level_2:test"]
+    assert [str(r) for r in ref.severity_levels()] == [
+        f"aflw2000_3d/official_spoon_level_{k}:test" for k in range(1, 7)
+    ]
+    names = [
+        "aflw2000_3d/official_occluded:test",
+        "aflw2000_3d/official:test",
+        "aflw2000_3d/official_spoon_level_2:test",
+    ]
     assert pair_sets(names) == ([("aflw2000_3d", names[0], names[1])], [])
     assert severity_levels(names) == [(2, names[2])]

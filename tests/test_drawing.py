@@ -75,7 +75,7 @@ def test_draw_pose_draws_inside_a_copy():
 def test_yaw_sign_matches_aflw2000_landmarks(aflw_sample):
     # Real-data check of the convention: in AFLW2000-3D the nose tip (pt3d_68 index 30) lies left of the
     # jaw midpoint (indices 0 and 16) for positive yaw; the z axis must point the same way.
-    from hpe_jax.data.mat_labels import landmarks_from_mat, load_mat, angles_from_mat
+    from hpe_jax.data.mat_labels import angles_from_mat, landmarks_from_mat, load_mat
 
     checked = 0
     for mat_path in sorted(aflw_sample.glob("*.mat")):

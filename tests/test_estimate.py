@@ -15,9 +15,14 @@ def _doc(tmp_path, rows, date="2026-12-19T12:00+00:00"):
 
 
 def test_the_measured_rate_per_depth_is_the_largest_batch_scaled_by_area(tmp_path, monkeypatch):
-    f = _doc(tmp_path, [{"backend": "cpu", "depth": 18, "size": 64, "batch": 16, "images_per_s": 50.0},
-                        {"backend": "cpu", "depth": 18, "size": 64, "batch": 32, "images_per_s": 80.0},
-                        {"backend": "gpu", "depth": 50, "size": 224, "batch": 128, "images_per_s": 900.0}])
+    f = _doc(
+        tmp_path,
+        [
+            {"backend": "cpu", "depth": 18, "size": 64, "batch": 16, "images_per_s": 50.0},
+            {"backend": "cpu", "depth": 18, "size": 64, "batch": 32, "images_per_s": 80.0},
+            {"backend": "gpu", "depth": 50, "size": 224, "batch": 128, "images_per_s": 900.0},
+        ],
+    )
     monkeypatch.setattr(estimate, "TRAIN_STEP_JSON", f)
     table, source = estimate.measured_throughput(f)
     assert table == {18: (64, 80.0)} and "train_step.json (2026-12-19" in source

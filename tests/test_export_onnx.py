@@ -21,8 +21,6 @@ def _make_export(path, depth: int, size: int, seed: int, angle_mode: str = "cent
     return random_export(path, depth, size, seed=seed, angle_mode=angle_mode)
 
 
-
-
 @pytest.fixture(scope="module")
 def r18(module_tmp):
     export = _make_export(module_tmp / "r18" / "model", 18, 64, seed=7)
@@ -53,7 +51,8 @@ def test_r18_64px_parity_on_64_real_crops(r18, aflw_sample):
     # Independently of hpe_jax.inference: the angles are the softmax expectation of the ONNX logits over the
     # bin centres, and the yaw really varies across the faces (not a constant that would match anyway).
     yaw, _, _, logits, _ = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"]).run(
-        None, {"input": crops.astype(np.float32)})
+        None, {"input": crops.astype(np.float32)}
+    )
     p = np.exp(logits[:, 0] - logits[:, 0].max(axis=1, keepdims=True))
     np.testing.assert_allclose(yaw, (p / p.sum(axis=1, keepdims=True)) @ (-97.5 + 3 * np.arange(66)), atol=1e-3)
     assert np.ptp(yaw) > 1.0
@@ -75,9 +74,22 @@ def test_generated_spec_is_the_exports_crop_without_normalisation(r18):
     assert spec_path.name == "r18.peer.json"
     doc = json.loads(spec_path.read_text())
     assert doc["files"] == ["r18.onnx"] and doc["name"] == "r18_64"
-    assert doc["input"] == {"name": "input", "layout": "NHWC", "channels": "RGB", "size": [64, 64], "scale": 1.0,
-                            "mean": [0.0, 0.0, 0.0], "std": [1.0, 1.0, 1.0]}
-    assert doc["crop"] == {"rule": "hopenet", "source": "box", "k": 0.2, "margins": [2.0, 2.0, 2.0, 0.6], "square": False}
+    assert doc["input"] == {
+        "name": "input",
+        "layout": "NHWC",
+        "channels": "RGB",
+        "size": [64, 64],
+        "scale": 1.0,
+        "mean": [0.0, 0.0, 0.0],
+        "std": [1.0, 1.0, 1.0],
+    }
+    assert doc["crop"] == {
+        "rule": "hopenet",
+        "source": "box",
+        "k": 0.2,
+        "margins": [2.0, 2.0, 2.0, 0.6],
+        "square": False,
+    }
     assert doc["output"]["names"] == ["yaw", "pitch", "roll"] and doc["output"]["decoding"] == "degrees"
     assert peers.check_peer(str(spec_path)) == [onnx_path]
 
@@ -98,25 +110,52 @@ def built_sample(aflw_sample, module_tmp):
 
 def _maes(text: str, set_name: str) -> list[str]:
     """yaw, pitch, roll, mean of the table row on ``set_name``."""
-    cells = next(c for c in ([c.strip() for c in ln.strip("|").split("|")] for ln in text.splitlines() if ln.startswith("|"))
-                 if len(c) > 6 and c[1] == set_name)
+    cells = next(
+        c
+        for c in ([c.strip() for c in ln.strip("|").split("|")] for ln in text.splitlines() if ln.startswith("|"))
+        if len(c) > 6 and c[1] == set_name
+    )
     return cells[2:6]
 
 
 def test_the_onnx_file_scores_what_hpe_jax_evaluate_scores(r18, built_sample, capsys):
     export, _, spec_path = r18
-    assert evaluate.main(["--checkpoint", str(export), "--dataset", "aflw2000_3d/clean:test",
-                          "--data-dir", str(built_sample)]) == 0
+    assert (
+        evaluate.main(
+            ["--checkpoint", str(export), "--dataset", "aflw2000_3d/clean:test", "--data-dir", str(built_sample)]
+        )
+        == 0
+    )
     jax_row = _maes(capsys.readouterr().out, "aflw2000_3d/clean:test")
-    assert peers.main(["evaluate", "--peer-spec", str(spec_path), "--dataset", "aflw2000_3d/clean",
-                       "--data-dir", str(built_sample), "--digits", "3", "--threads", "1"]) == 0
+    assert (
+        peers.main(
+            [
+                "evaluate",
+                "--peer-spec",
+                str(spec_path),
+                "--dataset",
+                "aflw2000_3d/clean",
+                "--data-dir",
+                str(built_sample),
+                "--digits",
+                "3",
+                "--threads",
+                "1",
+            ]
+        )
+        == 0
+    )
     onnx_row = _maes(capsys.readouterr().out, "aflw2000_3d/clean:test")
     assert all(re.fullmatch(r"\d+\.\d{3}", v) for v in onnx_row + jax_row), (onnx_row, jax_row)
-    assert np.allclose([float(v) for v in onnx_row], [float(v) for v in jax_row], atol=1e-3, rtol=0), (onnx_row, jax_row)
+    assert np.allclose([float(v) for v in onnx_row], [float(v) for v in jax_row], atol=1e-3, rtol=0), (
+        onnx_row,
+        jax_row,
+    )
     # Unrounded: the same samples, the same crops; the MAEs differ by float32 noise only.
     want = evaluate.evaluate_export(export, ["aflw2000_3d/clean:test"], data_dir=built_sample)["aflw2000_3d/clean:test"]
-    got = peers.evaluate_records(peers.load_peer(str(spec_path), threads=1),
-                                 peers.iter_tfds_records("aflw2000_3d/clean", built_sample, "test"))
+    got = peers.evaluate_records(
+        peers.load_peer(str(spec_path), threads=1), peers.iter_tfds_records("aflw2000_3d/clean", built_sample, "test")
+    )
     row = peers.mae_row(got.predictions, got.labels)
     assert row["count"] == want["count"] == 110
     for key in ("yaw", "pitch", "roll", "mean", "geodesic_mean"):
@@ -132,10 +171,13 @@ def test_cli_writes_both_files_and_checks_them(module_tmp, capsys):
     assert out.is_file() and (out.parent / "m.peer.json").is_file() and not list(out.parent.glob(".*tmp*"))
 
 
-@pytest.mark.parametrize("args, message", [
-    (["{tmp}/nope", "{tmp}/x.onnx"], "not a model export"),
-    (["{export}", "{tmp}/x.txt"], "must end in .onnx"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["{tmp}/nope", "{tmp}/x.onnx"], "not a model export"),
+        (["{export}", "{tmp}/x.txt"], "must end in .onnx"),
+    ],
+)
 def test_cli_errors_are_one_line_and_write_nothing(r18, tmp_path, capsys, args, message):
     argv = [a.format(tmp=tmp_path, export=r18[0]) for a in args]
     assert export_onnx.main(argv) == 2

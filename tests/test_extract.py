@@ -143,7 +143,9 @@ def render_scene(rng, kind, noise, outliers):
     return rgb, depth, gt
 
 
-def write_recording(d: Path, *, kind="box", num_frames=5, seed=0, noise=True, outliers=True, empty_frames=(), face_boxes=True):
+def write_recording(
+    d: Path, *, kind="box", num_frames=5, seed=0, noise=True, outliers=True, empty_frames=(), face_boxes=True
+):
     """Format (a) recording + ground truth masks: frame 0 has no object."""
     rng = np.random.default_rng(seed)
     d.mkdir(parents=True)
@@ -273,8 +275,12 @@ def test_npz_recording_in_metres_matches_png(tmp_path):
     gts = write_recording(tmp_path / "rec", num_frames=2, seed=8, noise=False, outliers=False)
     rec = open_recording(tmp_path / "rec")
     rgb, depth = zip(*[(r, d) for _, r, d in rec.frames()])
-    np.savez(tmp_path / "rec_m.npz", rgb=np.stack(rgb), depth=np.stack(depth).astype(np.float32) / 1000,
-             intrinsics=np.array([K.fx, K.fy, K.cx, K.cy]))
+    np.savez(
+        tmp_path / "rec_m.npz",
+        rgb=np.stack(rgb),
+        depth=np.stack(depth).astype(np.float32) / 1000,
+        intrinsics=np.array([K.fx, K.fy, K.cx, K.cy]),
+    )
     res = ex.extract_recording(tmp_path / "rec_m.npz", face_box=head_box())
     assert iou(res.masks["0001"], gts["0001"]) >= 0.9
 
@@ -337,7 +343,9 @@ def test_cli_module_entry_point(tmp_path):
     assert done.returncode == 0, done.stderr
     assert "wrote 1 occluders" in done.stdout and len(load_library(tmp_path / "lib")) == 1
     (tmp_path / "rec" / "0001_depth.png").unlink()
-    done = subprocess.run(cmd + ["--overwrite"], capture_output=True, text=True, cwd=Path(__file__).resolve().parent.parent)
+    done = subprocess.run(
+        cmd + ["--overwrite"], capture_output=True, text=True, cwd=Path(__file__).resolve().parent.parent
+    )
     assert done.returncode == 2 and "missing depth file" in done.stderr and "Traceback" not in done.stderr
     assert len(load_library(tmp_path / "lib")) == 1  # the old library is untouched
 

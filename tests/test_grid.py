@@ -23,7 +23,17 @@ def env(module_tmp):
 
 
 def sweep(module, workdir, env, *extra, timeout=600):
-    cmd = [sys.executable, "-m", f"experiments.{module}", "--preset", "smoke", "--workdir", str(workdir), "--no-progress", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        f"experiments.{module}",
+        "--preset",
+        "smoke",
+        "--workdir",
+        str(workdir),
+        "--no-progress",
+        *extra,
+    ]
     return subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout)
 
 
@@ -52,8 +62,18 @@ def test_sweep_tables_resume_after_sigkill_and_rerun_on_config_change(env):
     # Kill a second run at a random moment, then finish it: the same table.
     delay = random.Random().uniform(4.0, 25.0)
     print(f"SIGKILL after {delay:.1f} s")
-    cmd = [sys.executable, "-m", "experiments.alpha_sweep", "--preset", "smoke", "--workdir", str(root / "run"),
-           "--no-progress", "--only", *CELLS]
+    cmd = [
+        sys.executable,
+        "-m",
+        "experiments.alpha_sweep",
+        "--preset",
+        "smoke",
+        "--workdir",
+        str(root / "run"),
+        "--no-progress",
+        "--only",
+        *CELLS,
+    ]
     p = subprocess.Popen(cmd, cwd=REPO, env=e, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(delay)
     p.send_signal(signal.SIGKILL)
@@ -80,8 +100,19 @@ def test_sigterm_mid_epoch_checkpoints_the_finished_step_and_the_rerun_gives_the
     if not ref_tables.is_dir():  # the reference sweep of the test above (run it if this one runs alone)
         assert sweep("alpha_sweep", root / "ref", e, "--only", *CELLS).returncode == 0
     bookkeeping = ["--set", "checkpoint_every_steps=1000", "log_every_steps=1"]  # no key change: same table
-    cmd = [sys.executable, "-m", "experiments.alpha_sweep", "--preset", "smoke", "--workdir", str(root / "term"),
-           "--no-progress", "--only", CELLS[0], *bookkeeping]
+    cmd = [
+        sys.executable,
+        "-m",
+        "experiments.alpha_sweep",
+        "--preset",
+        "smoke",
+        "--workdir",
+        str(root / "term"),
+        "--no-progress",
+        "--only",
+        CELLS[0],
+        *bookkeeping,
+    ]
     p = subprocess.Popen(cmd, cwd=REPO, env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     log = root / "term" / "alpha_sweep" / CELLS[0] / "seed_0" / "metrics.jsonl"
     deadline = time.time() + 300
@@ -112,8 +143,14 @@ def test_beta_sweep_teacher_row_and_store(env):
     store = json.loads((root / "beta" / "beta_sweep" / "teacher_store" / "manifest.json").read_text())
     assert store["count"] == 256 and store["dataset"]["config"] == "clean_smoke"
     # the tables command regenerates the same Markdown from the saved metrics alone
-    t = subprocess.run([sys.executable, "-m", "experiments.tables", str(root / "beta" / "beta_sweep")], cwd=REPO,
-                       env=e, capture_output=True, text=True, timeout=120)
+    t = subprocess.run(
+        [sys.executable, "-m", "experiments.tables", str(root / "beta" / "beta_sweep")],
+        cwd=REPO,
+        env=e,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert t.returncode == 0 and "Combined" in t.stdout and "Occ geo" in t.stdout
 
 
@@ -134,8 +171,14 @@ def test_unknown_cell_and_missing_sweep_are_clear_errors(env, tmp_path):
     _, e = env
     r = sweep("alpha_sweep", tmp_path / "w", e, "--only", "alpha_3")
     assert r.returncode == 2 and "unknown cell" in r.stderr
-    t = subprocess.run([sys.executable, "-m", "experiments.tables", str(tmp_path / "nothing")], cwd=REPO, env=e,
-                       capture_output=True, text=True, timeout=60)
+    t = subprocess.run(
+        [sys.executable, "-m", "experiments.tables", str(tmp_path / "nothing")],
+        cwd=REPO,
+        env=e,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert t.returncode == 2 and "run a sweep first" in t.stderr
 
 

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from hpe_jax.data import images
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.errors import DataError
-from hpe_jax.data import images
 from hpe_jax.data.images import decode_image, encode_jpeg, encode_png, read_image
 from hpe_jax.data.pipeline import ArraySource, Loader
 from tests.helpers.bombs import jpeg_declaring
@@ -55,7 +55,7 @@ def test_a_jpeg_corrupt_in_the_middle_decodes_with_the_libjpeg_warning_noted():
     rgb = (np.arange(64 * 64 * 3) % 251).astype(np.uint8).reshape(64, 64, 3)
     good = images.encode_jpeg(rgb, 90)
     m = len(good) // 2
-    bad = good[:m] + bytes(200) + good[m + 200:]
+    bad = good[:m] + bytes(200) + good[m + 200 :]
     _, warning = images.decode_image_noting_corruption(good, "good.jpg")
     assert warning is None
     img, warning = images.decode_image_noting_corruption(bad, "bad.jpg")
@@ -78,8 +78,11 @@ def test_declared_size_is_read_from_the_header_of_every_format():
 def test_a_decompression_bomb_is_refused_naming_the_file_size_and_cap(tmp_path, monkeypatch):
     bomb = jpeg_declaring(30000, 30000)
     assert len(bomb) < 1000
-    with pytest.raises(images.ImageTooLargeError, match=r"bomb\.jpg: image declares 30000 x 30000 pixels "
-                                                        r"\(900\.0 MP\), over the cap of 50000000 pixels \(50 MP\)"):
+    with pytest.raises(
+        images.ImageTooLargeError,
+        match=r"bomb\.jpg: image declares 30000 x 30000 pixels "
+        r"\(900\.0 MP\), over the cap of 50000000 pixels \(50 MP\)",
+    ):
         decode_image(bomb, "bomb.jpg")
     assert issubclass(images.ImageTooLargeError, DataError)
     # The cap is an argument or an environment variable; an image under it decodes as before.

@@ -10,13 +10,13 @@ from flax import nnx
 
 from hpe_jax import analysis, inference
 from hpe_jax.bins import bin_centres, expected_angle
-from hpe_jax.spec import NUM_BINS
 from hpe_jax.checkpoint import CheckpointError, export_model, load_model, model_record
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.features import make_example
 from hpe_jax.data.pipeline import ArraySource
-from hpe_jax.model import create_model
 from hpe_jax.inference import ExportPredictor
+from hpe_jax.model import create_model
+from hpe_jax.spec import NUM_BINS
 
 META = model_record(18, 32)
 
@@ -25,7 +25,9 @@ META = model_record(18, 32)
 def export(tmp_path_factory):
     model = create_model(18, seed=3)
     _, params, stats = nnx.split(model, nnx.Param, nnx.BatchStat)
-    return export_model(tmp_path_factory.mktemp("inference") / "model", params.to_pure_dict(), stats.to_pure_dict(), META)
+    return export_model(
+        tmp_path_factory.mktemp("inference") / "model", params.to_pure_dict(), stats.to_pure_dict(), META
+    )
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +95,9 @@ def test_crop_and_normalisation_come_from_the_export_metadata(export, runner, tm
     assert runner.crop == CropSpec(image_size=32, eval_k=0.2) and runner.latent_dim == 512
     model = create_model(18, seed=0)
     _, params, stats = nnx.split(model, nnx.Param, nnx.BatchStat)
-    other = export_model(tmp_path / "other", params.to_pure_dict(), stats.to_pure_dict(), dict(META, normalisation="zero_one"))
+    other = export_model(
+        tmp_path / "other", params.to_pure_dict(), stats.to_pure_dict(), dict(META, normalisation="zero_one")
+    )
     with pytest.raises(CheckpointError, match="normalisation 'zero_one'"):
         inference.ExportRunner(other)
 
@@ -105,9 +109,20 @@ def test_compute_latents_matches_the_predict_path_and_its_own_heads(export):
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 255, (60, 60, 3), dtype=np.uint8) for _ in range(5)]
     boxes = [np.array([15 + i, 18, 45, 50 - i], np.float32) for i in range(5)]
-    src = ArraySource([make_example(id=f"ex{i}", image=cv2.imencode(".png", img[..., ::-1])[1].tobytes(), yaw=10.0 * i,
-                                    pitch=-5.0, roll=2.0, face_box=b, occluded_fraction=0.1 * i)
-                       for i, (img, b) in enumerate(zip(images, boxes))])
+    src = ArraySource(
+        [
+            make_example(
+                id=f"ex{i}",
+                image=cv2.imencode(".png", img[..., ::-1])[1].tobytes(),
+                yaw=10.0 * i,
+                pitch=-5.0,
+                roll=2.0,
+                face_box=b,
+                occluded_fraction=0.1 * i,
+            )
+            for i, (img, b) in enumerate(zip(images, boxes))
+        ]
+    )
     lat = analysis.compute_latents(export, src, n=4, batch_size=3)  # 4 of 5 examples, a padded last batch
 
     assert lat.ids == ["ex0", "ex1", "ex2", "ex3"] and lat.latents.shape == (4, 512)

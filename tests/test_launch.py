@@ -20,8 +20,20 @@ FAST = ["--set", "max_steps=6", "max_eval_examples=16", "log_every_steps=1", "ch
 
 
 def sweep_cmd(workdir, *extra):
-    return [sys.executable, "-m", "experiments.beta_sweep", "--preset", "smoke", "--workdir", str(workdir),
-            "--no-progress", "--only", *CELLS, *FAST, *extra]
+    return [
+        sys.executable,
+        "-m",
+        "experiments.beta_sweep",
+        "--preset",
+        "smoke",
+        "--workdir",
+        str(workdir),
+        "--no-progress",
+        "--only",
+        *CELLS,
+        *FAST,
+        *extra,
+    ]
 
 
 def table(workdir) -> str:
@@ -47,8 +59,12 @@ def descendants(pid: int) -> list[int]:
 
 @pytest.fixture(scope="module")
 def env(module_tmp):
-    return module_tmp, {**os.environ, "HPE_DATA_DIR": str(module_tmp / "tfds"), "HPE_WORKDIR": str(module_tmp / "w"),
-                        "PYTHONUNBUFFERED": "1"}
+    return module_tmp, {
+        **os.environ,
+        "HPE_DATA_DIR": str(module_tmp / "tfds"),
+        "HPE_WORKDIR": str(module_tmp / "w"),
+        "PYTHONUNBUFFERED": "1",
+    }
 
 
 @pytest.mark.slow
@@ -57,15 +73,22 @@ def test_a_local_launch_gives_the_in_process_table_and_a_killed_job_resumes_on_r
     ref = subprocess.run(sweep_cmd(root / "ref"), cwd=REPO, env=e, capture_output=True, text=True, timeout=900)
     assert ref.returncode == 0, ref.stderr[-3000:]
 
-    launched = subprocess.run(sweep_cmd(root / "jobs", "--launcher", "local"), cwd=REPO, env=e, capture_output=True,
-                              text=True, timeout=1800)
+    launched = subprocess.run(
+        sweep_cmd(root / "jobs", "--launcher", "local"), cwd=REPO, env=e, capture_output=True, text=True, timeout=1800
+    )
     assert launched.returncode == 0, launched.stdout[-2000:] + launched.stderr[-3000:]
     assert "[launch] shared stages: job" in launched.stdout and "[launch] 2 cell jobs" in launched.stdout
     assert table(root / "jobs") == table(root / "ref") and table(root / "ref") in launched.stdout
 
     # Kill the first cell's job mid-training (SIGKILL, no checkpoint after its start), then rerun.
-    p = subprocess.Popen(sweep_cmd(root / "killed", "--launcher", "local"), cwd=REPO, env=e, stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, text=True)
+    p = subprocess.Popen(
+        sweep_cmd(root / "killed", "--launcher", "local"),
+        cwd=REPO,
+        env=e,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     job = None
     for line in p.stdout:
         if line.startswith("[launch] 2 cell jobs: "):
@@ -79,8 +102,9 @@ def test_a_local_launch_gives_the_in_process_table_and_a_killed_job_resumes_on_r
         os.kill(pid, signal.SIGKILL)
     p.communicate(timeout=900)
     assert p.returncode != 0 and not (log.parent / "metrics.json").exists()
-    again = subprocess.run(sweep_cmd(root / "killed", "--launcher", "local"), cwd=REPO, env=e, capture_output=True,
-                           text=True, timeout=1800)
+    again = subprocess.run(
+        sweep_cmd(root / "killed", "--launcher", "local"), cwd=REPO, env=e, capture_output=True, text=True, timeout=1800
+    )
     assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-3000:]
     assert table(root / "killed") == table(root / "ref")
     other = json.loads((root / "killed" / "beta_sweep" / CELLS[1] / "seed_0" / "metrics.json").read_text())

@@ -46,7 +46,9 @@ def test_geodesic_known_pairs():
     d = np.array([0.5, 3.0, 10.0, 45.0, 90.0, 179.0])
     start = rng.uniform(-80, 0, len(d))
     zeros = np.zeros_like(d)
-    np.testing.assert_allclose(geodesic_deg(np.stack([start, zeros, zeros], 1), np.stack([start + d, zeros, zeros], 1)), d, atol=1e-9)
+    np.testing.assert_allclose(
+        geodesic_deg(np.stack([start, zeros, zeros], 1), np.stack([start + d, zeros, zeros], 1)), d, atol=1e-9
+    )
     # Wrap: yaw 170 vs -170 is 20 degrees apart on the sphere, though the Euler error is 340.
     assert geodesic_deg([[170.0, 0, 0]], [[-170.0, 0, 0]])[0] == pytest.approx(20.0)
     # Never more than the sum of the three Euler errors (triangle inequality on the three factors).

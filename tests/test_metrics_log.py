@@ -22,8 +22,8 @@ def read_events(directory) -> dict[str, list[tuple[int, float]]]:
     for f in sorted(directory.rglob("events.out.tfevents.*")):
         data, pos = f.read_bytes(), 0
         while pos < len(data):
-            (n,) = struct.unpack("<Q", data[pos:pos + 8])
-            event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
+            (n,) = struct.unpack("<Q", data[pos : pos + 8])
+            event = event_pb2.Event.FromString(data[pos + 12 : pos + 12 + n])
             pos += 12 + n + 4
             for v in event.summary.value:
                 out.setdefault(v.tag, []).append((event.step, v.simple_value))
@@ -32,11 +32,22 @@ def read_events(directory) -> dict[str, list[tuple[int, float]]]:
 
 def test_tensorboard_events_hold_the_scalars_of_metrics_jsonl(tmp_path):
     pytest.importorskip("tensorboardX")
-    cfg = get_config("smoke", epochs=2, batch_size=8, log_every_steps=2, eval_every_epochs=1, num_threads=1,
-                     tensorboard=True, lr_schedule="cosine")
+    cfg = get_config(
+        "smoke",
+        epochs=2,
+        batch_size=8,
+        log_every_steps=2,
+        eval_every_epochs=1,
+        num_threads=1,
+        tensorboard=True,
+        lr_schedule="cosine",
+    )
     train = Loader(ArraySource(toy_examples(32)), 8, cfg.crop_spec(), train=True, num_threads=1)
-    evals = {"toy/clean:test": Loader(ArraySource(toy_examples(16), name="toy/clean:test"), 8, cfg.crop_spec(),
-                                      train=False, num_threads=1)}
+    evals = {
+        "toy/clean:test": Loader(
+            ArraySource(toy_examples(16), name="toy/clean:test"), 8, cfg.crop_spec(), train=False, num_threads=1
+        )
+    }
     fit(cfg, tmp_path, train, evals, trainer=Trainer(cfg, total_steps=8), progress=False)
     rows = read_jsonl(tmp_path / "metrics.jsonl")
     events = read_events(tmp_path / "tensorboard")
@@ -49,15 +60,24 @@ def test_tensorboard_events_hold_the_scalars_of_metrics_jsonl(tmp_path):
     assert lrs[0] > lrs[-1] > 0  # the cosine schedule decays
     evals_logged = [r for r in rows if "eval" in r]
     assert [s for s, _ in events["eval/toy/clean_test/mean"]] == [r["step"] for r in evals_logged] == [4, 8]
-    np.testing.assert_allclose([v for _, v in events["eval/toy/clean_test/mean"]],
-                               [r["eval"]["toy/clean:test"]["mean"] for r in evals_logged], rtol=1e-6)
+    np.testing.assert_allclose(
+        [v for _, v in events["eval/toy/clean_test/mean"]],
+        [r["eval"]["toy/clean:test"]["mean"] for r in evals_logged],
+        rtol=1e-6,
+    )
     assert "eval/toy/clean_test/geodesic_mean" in events and "eval/toy/clean_test/count" in events
 
 
 def test_without_the_option_no_event_file_is_written_and_rows_map_to_tags(tmp_path):
     cfg = get_config("smoke", epochs=1, batch_size=8, num_threads=1)
-    fit(cfg, tmp_path, Loader(ArraySource(toy_examples(16)), 8, cfg.crop_spec(), train=True, num_threads=1), {},
-        trainer=Trainer(cfg), progress=False)
+    fit(
+        cfg,
+        tmp_path,
+        Loader(ArraySource(toy_examples(16)), 8, cfg.crop_spec(), train=True, num_threads=1),
+        {},
+        trainer=Trainer(cfg),
+        progress=False,
+    )
     assert not (tmp_path / "tensorboard").exists() and read_jsonl(tmp_path / "metrics.jsonl")
     assert scalars({"step": 3, "epoch": 0, "loss": 1.5, "lr": 0.1}) == {"train/loss": 1.5, "train/lr": 0.1}
     assert scalars({"step": 3, "eval": {"a": {"mean": 2.0, "count": 5}}}) == {"eval/a/mean": 2.0, "eval/a/count": 5.0}

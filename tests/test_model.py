@@ -27,14 +27,17 @@ from hpe_jax.model import (
 from hpe_jax.xla_cpu import EIGEN_CONV_FLAG
 
 
-@pytest.mark.parametrize("k,stride,pad,hw,cin,cout", [
-    (7, 2, 3, 33, 3, 8),  # stem
-    (3, 1, 1, 5, 16, 8),
-    (3, 2, 1, 8, 8, 8),
-    (3, 1, 1, 2, 32, 16),  # the tiny maps where XLA:CPU conv is slow
-    (1, 1, 0, 6, 8, 16),
-    (1, 2, 0, 7, 8, 16),  # strided projection shortcut
-])
+@pytest.mark.parametrize(
+    "k,stride,pad,hw,cin,cout",
+    [
+        (7, 2, 3, 33, 3, 8),  # stem
+        (3, 1, 1, 5, 16, 8),
+        (3, 2, 1, 8, 8, 8),
+        (3, 1, 1, 2, 32, 16),  # the tiny maps where XLA:CPU conv is slow
+        (1, 1, 0, 6, 8, 16),
+        (1, 2, 0, 7, 8, 16),  # strided projection shortcut
+    ],
+)
 def test_im2col_equals_lax_forward_and_gradient(k, stride, pad, hw, cin, cout):
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=(2, hw, hw, cin)), jnp.float32)
@@ -54,14 +57,17 @@ def max_rel_err(a, b):
     return float(np.abs(np.asarray(a) - np.asarray(b)).max() / np.abs(np.asarray(b)).max())
 
 
-@pytest.mark.parametrize("k,stride,pad,hw,cin,cout", [
-    (7, 2, 3, 21, 3, 8),  # stem
-    (3, 1, 1, 9, 16, 8),
-    (3, 2, 1, 9, 8, 16),  # odd map: the last row/column of the padded input is never read
-    (3, 2, 1, 8, 8, 16),
-    (1, 1, 0, 6, 8, 16),
-    (1, 2, 0, 7, 8, 16),
-])
+@pytest.mark.parametrize(
+    "k,stride,pad,hw,cin,cout",
+    [
+        (7, 2, 3, 21, 3, 8),  # stem
+        (3, 1, 1, 9, 16, 8),
+        (3, 2, 1, 9, 8, 16),  # odd map: the last row/column of the padded input is never read
+        (3, 2, 1, 8, 8, 16),
+        (1, 1, 0, 6, 8, 16),
+        (1, 2, 0, 7, 8, 16),
+    ],
+)
 def test_patch_grad_equals_lax_forward_and_gradients(k, stride, pad, hw, cin, cout):
     rng = np.random.default_rng(1)
     x = jnp.asarray(rng.normal(size=(3, hw, hw, cin)), jnp.float32)
@@ -96,8 +102,10 @@ def test_phase_dx_gradient_under_the_trainers_explicit_mesh():
 
     mesh = jax.make_mesh((jax.device_count(),), ("data",))
     rng = np.random.default_rng(7)
-    x = jax.device_put(jnp.asarray(rng.normal(size=(jax.device_count() * 2, 14, 14, 4)), jnp.float32),
-                       NamedSharding(mesh, PartitionSpec("data")))
+    x = jax.device_put(
+        jnp.asarray(rng.normal(size=(jax.device_count() * 2, 14, 14, 4)), jnp.float32),
+        NamedSharding(mesh, PartitionSpec("data")),
+    )
     w = jax.device_put(jnp.asarray(rng.normal(size=(3, 3, 4, 8)), jnp.float32), NamedSharding(mesh, PartitionSpec()))
     g = jax.jit(jax.grad(lambda x, w: jnp.sum(conv_lax_phase_dx(x, w, 2, 1) ** 2), argnums=(0, 1)))(x, w)
     ref = jax.grad(lambda x, w: jnp.sum(conv_lax(x, w, 2, 1) ** 2), argnums=(0, 1))(np.asarray(x), np.asarray(w))
@@ -179,7 +187,8 @@ def test_batch_norm_gradient_against_numpy():
 
     num = np.zeros_like(x)
     for idx in np.ndindex(x.shape):
-        d = np.zeros_like(x); d[idx] = 1e-6
+        d = np.zeros_like(x)
+        d[idx] = 1e-6
         num[idx] = (f(x + d) - f(x - d)) / 2e-6
     to32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     g = jax.grad(lambda x: jnp.sum(batch_norm_train(x, to32(scale), to32(bias), 1e-5) * to32(ct)))(to32(x))
@@ -235,7 +244,7 @@ def _largest_loop_fusion(depth: int) -> int:
         return jnp.sum(latent)
 
     hlo = jax.jit(jax.grad(loss)).lower(params, rest, jnp.zeros((8, 32, 32, 3))).compile().as_text()
-    entry = hlo[hlo.index("\nENTRY"):]
+    entry = hlo[hlo.index("\nENTRY") :]
     return max(m.group(1).count("%") for m in re.finditer(r" fusion\(([^)]*)\), kind=kLoop", entry))
 
 
@@ -291,7 +300,9 @@ def test_shapes(depth, size, latent):
     # abstract evaluation: shapes without paying for a ResNet-50 forward on CPU
     out = jax.eval_shape(lambda x: model(x, train=False), jax.ShapeDtypeStruct((2, size, size, 3), jnp.float32))
     assert out[0].shape == (2, latent) and out[1].shape == (2, 3, 66)
-    n_backbone = sum(v.size for k, v in params.to_pure_dict().items() for v in jax.tree.leaves(v) if not k.startswith("fc_"))
+    n_backbone = sum(
+        v.size for k, v in params.to_pure_dict().items() for v in jax.tree.leaves(v) if not k.startswith("fc_")
+    )
     # torchvision's parameter counts without the 1000-class fc (BN scale/bias included)
     expected = {18: 11_176_512, 34: 21_284_672, 50: 23_508_032}[depth]
     assert n_backbone == expected
@@ -329,8 +340,13 @@ def test_bn_modes_on_resnet50(mode, changed_train, changed_eval):
     x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 32, 32, 3)), jnp.float32)
     model(x, train=True, use_running_average=bn_use_for(mode))
     after = nnx.state(model, nnx.BatchStat).to_pure_dict()
-    means = lambda t: {jax.tree_util.keystr(p[:-1]): v for p, v in jax.tree_util.tree_flatten_with_path(t)[0]  # noqa: E731
-                       if jax.tree_util.keystr(p[-1:]) == "['mean']"}
+    means = (
+        lambda t: {
+            jax.tree_util.keystr(p[:-1]): v
+            for p, v in jax.tree_util.tree_flatten_with_path(t)[0]  # noqa: E731
+            if jax.tree_util.keystr(p[-1:]) == "['mean']"
+        }
+    )
     b, a = means(before), means(after)
     assert len(b) == 53
     stem_or_ds = {k for k in b if k == "['bn1']" or "downsample" in k}

@@ -19,11 +19,27 @@ SWEEPS = (  # the cells the notebooks read (beta_sweep and severity_sweep also t
 )
 # What each executed notebook must show: text in its outputs and at least this many figures.
 EXPECTED = {
-    "01_results": (["| α = 1 |", "| β = 0.999 |", "Teacher (Hopenet, clean-trained)", "delta_mean",
-                    "| run | epoch 1 | last epoch change % |"], 8),
+    "01_results": (
+        [
+            "| α = 1 |",
+            "| β = 0.999 |",
+            "Teacher (Hopenet, clean-trained)",
+            "delta_mean",
+            "| run | epoch 1 | last epoch change % |",
+        ],
+        8,
+    ),
     "02_latent_space": (["student_occ_vs_teacher_clean", "| student, occluded | 96 |"], 1),
-    "03_occlusion_severity": (["L6 (", "LSR (β = 0.999)", "| Teacher (Hopenet, clean-trained) | 6 |", "rho_entropy",
-                              "| LSR (β = 0.999) | L6 |"], 3),
+    "03_occlusion_severity": (
+        [
+            "L6 (",
+            "LSR (β = 0.999)",
+            "| Teacher (Hopenet, clean-trained) | 6 |",
+            "rho_entropy",
+            "| LSR (β = 0.999) | L6 |",
+        ],
+        3,
+    ),
     "04_predictions": (["worst 8 occluded errors", "| beta_0.999 | 32 |"], 2),
 }
 N_IMAGES = {"02_latent_space": "96", "04_predictions": "32"}
@@ -75,8 +91,17 @@ def smoke_workdir(module_tmp):
     env = {**os.environ, "HPE_WORKDIR": str(root / "work"), "HPE_DATA_DIR": str(root / "tfds"), "PYTHONUNBUFFERED": "1"}
     for module, extra in SWEEPS:
         t0 = time.time()
-        cmd = [sys.executable, "-m", f"experiments.{module}", "--preset", "smoke", "--workdir", str(root / "work"),
-               "--no-progress", *extra]
+        cmd = [
+            sys.executable,
+            "-m",
+            f"experiments.{module}",
+            "--preset",
+            "smoke",
+            "--workdir",
+            str(root / "work"),
+            "--no-progress",
+            *extra,
+        ]
         r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
         assert r.returncode == 0, f"{' '.join(cmd)} failed:\n{r.stderr[-3000:]}"
         print(f"{module}: {time.time() - t0:.0f} s")
@@ -133,5 +158,9 @@ def test_every_notebook_runs_on_smoke_results(smoke_workdir, kernel_name):
 def test_a_missing_workdir_names_the_command_that_creates_it(tmp_path, kernel_name):
     from nbclient.exceptions import CellExecutionError
 
-    with pytest.raises(CellExecutionError, match=r"(?s)FileNotFoundError.*no beta_sweep results.*python -m experiments\.beta_sweep"):
-        execute("02_latent_space", kernel_name, {"HPE_WORKDIR": str(tmp_path / "nothing"), "HPE_DATA_DIR": str(tmp_path)})
+    with pytest.raises(
+        CellExecutionError, match=r"(?s)FileNotFoundError.*no beta_sweep results.*python -m experiments\.beta_sweep"
+    ):
+        execute(
+            "02_latent_space", kernel_name, {"HPE_WORKDIR": str(tmp_path / "nothing"), "HPE_DATA_DIR": str(tmp_path)}
+        )

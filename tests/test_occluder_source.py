@@ -22,12 +22,20 @@ def no_library_env(monkeypatch):
 
 
 def test_the_paper_preset_refuses_to_paste_the_synthetic_library_on_real_faces_unasked():
-    with pytest.raises(ValueError, match=r"paper preset pastes occluders on real faces \(the300w_lp_occluded/"
-                                         r"occluded_recorded:train.*occluder_library=synthetic"):
+    with pytest.raises(
+        ValueError,
+        match=r"paper preset pastes occluders on real faces \(the300w_lp_occluded/"
+        r"occluded_recorded:train.*occluder_library=synthetic",
+    ):
         get_config("paper", **PAPER_TEACHER).check_occluders()
-    assert get_config("paper", occluder_library="synthetic", **PAPER_TEACHER).check_occluders().occluder_library == "synthetic"
-    official = dict(train_sets=("the300w_lp_occluded/official_occluded:train",),
-                    eval_sets=("aflw2000_3d/official_occluded:test", "aflw2000_3d/official:test"))
+    assert (
+        get_config("paper", occluder_library="synthetic", **PAPER_TEACHER).check_occluders().occluder_library
+        == "synthetic"
+    )
+    official = dict(
+        train_sets=("the300w_lp_occluded/official_occluded:train",),
+        eval_sets=("aflw2000_3d/official_occluded:test", "aflw2000_3d/official:test"),
+    )
     get_config("paper", **official, **PAPER_TEACHER).check_occluders()  # the official folders paste nothing
     get_config("default").check_occluders()  # the synthetic world's own occluders
 
@@ -82,8 +90,20 @@ def test_a_set_built_with_another_occluder_library_is_stale(tmp_path, monkeypatc
 def test_a_paper_sweep_without_a_library_fails_before_anything_is_built(tmp_path, capsys):
     from experiments.beta_sweep import main
 
-    assert main(["--preset", "paper", "--workdir", str(tmp_path), "--dry-run", "--set",
-                 f"teacher_checkpoint={tmp_path / 'hopenet'}"]) == 2
+    assert (
+        main(
+            [
+                "--preset",
+                "paper",
+                "--workdir",
+                str(tmp_path),
+                "--dry-run",
+                "--set",
+                f"teacher_checkpoint={tmp_path / 'hopenet'}",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: invalid config: the paper preset pastes occluders"), err
 

@@ -11,11 +11,11 @@ import natsort
 import numpy as np
 import pytest
 
-from data_builders.testing import fabricate_official_300wlp, fabricate_official_aflw, fabricate_official_biwi
 from data_builders import official_configs
+from data_builders.testing import fabricate_official_300wlp, fabricate_official_aflw, fabricate_official_biwi
 from hpe_jax.data import official
-from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.errors import DataError
+from hpe_jax.data.refs import DatasetRef
 
 DUMMY = Path(__file__).resolve().parent.parent / "data_builders"
 AFLW_DUMMY = DUMMY / "aflw2000_3d" / "dummy_data" / "AFLW2000"
@@ -30,8 +30,18 @@ def natural_key(name: str):
 
 
 def test_natural_files_sort_as_natsort_does(tmp_path):
-    names = ["image10.jpg", "image2.jpg", "image1.jpg", "image100.jpg", "IMAGE3.JPG", "image21.jpg", ".image0.jpg",
-             "notes.txt", "img_2_10.jpg", "img_2_9.jpg"]
+    names = [
+        "image10.jpg",
+        "image2.jpg",
+        "image1.jpg",
+        "image100.jpg",
+        "IMAGE3.JPG",
+        "image21.jpg",
+        ".image0.jpg",
+        "notes.txt",
+        "img_2_10.jpg",
+        "img_2_9.jpg",
+    ]
     for n in names:
         (tmp_path / n).write_bytes(b"x")
     (tmp_path / "sub.jpg").mkdir()
@@ -59,7 +69,9 @@ def test_biwi_and_300wlp_concatenate_their_label_folders_in_the_official_order(t
     assert ids == [s.id for s in biwi] and ids[:4] == ["01/frame_3", "01/frame_7", "01/frame_11", "02/frame_3"]
     for p in official.official_pairs(tmp_path / "b", official.layout_of("biwi_kinect", "official"), "t"):
         want = next(s for s in biwi if s.id == p.id)
-        np.testing.assert_allclose(official.read_angles(p.label), want.angles, atol=1e-5)  # the notebook's Euler formula
+        np.testing.assert_allclose(
+            official.read_angles(p.label), want.angles, atol=1e-5
+        )  # the notebook's Euler formula
     w300 = fabricate_official_300wlp(tmp_path / "w", W300_DUMMY, per_subset=3, configs=["official"])
     ids = official.example_ids(tmp_path / "w", "the300w_lp_occluded", "official")
     assert ids == [s.id for s in w300] and [i.split("/")[0] for i in ids[::3]] == ["AFW", "HELEN", "IBUG", "LFPW"]
@@ -78,8 +90,11 @@ def test_mismatched_counts_are_one_error_naming_both_folders_and_counts(tmp_path
 def test_biwi_count_error_names_the_sequence_folders(tmp_path):
     fabricate_official_biwi(tmp_path, BIWI_DUMMY, per_sequence=2, configs=["official"])
     next((tmp_path / "faces_biwi" / "03").iterdir()).unlink()
-    with pytest.raises(DataError, match=r"faces_biwi_wide holds 10 \.jpg images but .*faces_biwi/\{01,02,03,04,05\} "
-                                        r"holds 9 \.txt labels"):
+    with pytest.raises(
+        DataError,
+        match=r"faces_biwi_wide holds 10 \.jpg images but .*faces_biwi/\{01,02,03,04,05\} "
+        r"holds 9 \.txt labels",
+    ):
         official.example_ids(tmp_path, "biwi_kinect", "official")
 
 
@@ -96,7 +111,10 @@ def test_configs_cover_the_official_sets_and_name_the_kinds():
     spoons = [f"official_spoon_level_{k}" for k in range(1, 7)]
     assert names["aflw2000_3d"] == names["biwi_kinect"] == ["official", "official_occluded"] + spoons
     assert names["the300w_lp_occluded"] == ["official", "official_occluded"]
-    assert official.layout_of("aflw2000_3d", "official_spoon_level_3").images == "Occlusion Level Datasets/AFLW_Spoon_Level3"
+    assert (
+        official.layout_of("aflw2000_3d", "official_spoon_level_3").images
+        == "Occlusion Level Datasets/AFLW_Spoon_Level3"
+    )
     assert official.layout_of("biwi_kinect", "official_occluded").images == "faces_biwi_wide_oclusion"
     assert official.layout_of("the300w_lp_occluded", "official_occluded").images == "Data_Ocluded_300WLP_FULL_25_2"
     with pytest.raises(DataError, match="not an official OcclusionHPE set"):

@@ -42,9 +42,26 @@ def hopenet_sweep(module_tmp):
     env = {**os.environ, "HPE_DATA_DIR": str(root / "tfds"), "HPE_WORKDIR": str(root / "work"), "PYTHONUNBUFFERED": "1"}
     imp = _run(["-m", "hpe_jax.pretrained", "import", str(snapshot), "--out", str(export), "--image-size", "32"], env)
     assert imp.returncode == 0, imp.stderr[-2000:]
-    sweep = _run(["-m", "experiments.beta_sweep", "--preset", "smoke", "--workdir", str(root / "sweeps"), "--no-progress",
-                  "--only", "beta_1", "--set", f"teacher_checkpoint={export}", "depth=50", "max_steps=0",
-                  "max_train_examples=32", f"max_eval_examples={N_EVAL}"], env)
+    sweep = _run(
+        [
+            "-m",
+            "experiments.beta_sweep",
+            "--preset",
+            "smoke",
+            "--workdir",
+            str(root / "sweeps"),
+            "--no-progress",
+            "--only",
+            "beta_1",
+            "--set",
+            f"teacher_checkpoint={export}",
+            "depth=50",
+            "max_steps=0",
+            "max_train_examples=32",
+            f"max_eval_examples={N_EVAL}",
+        ],
+        env,
+    )
     assert sweep.returncode == 0, sweep.stderr[-3000:]
     return root, export, env, sweep.stdout
 
@@ -65,7 +82,9 @@ def test_pretrained_teacher_row_is_the_export_evaluated_and_nothing_trains_it(ho
     for line in lines:
         cells = [c.strip() for c in line.strip("|").split("|")]
         m = teacher["eval"][cells[1]]
-        assert cells[2:8] == [f"{m[k]:.3f}" for k in ("yaw", "pitch", "roll", "mean", "geodesic_mean", "geodesic_median")]
+        assert cells[2:8] == [
+            f"{m[k]:.3f}" for k in ("yaw", "pitch", "roll", "mean", "geodesic_mean", "geodesic_median")
+        ]
         assert cells[8:] == [str(m["count"]), str(m["dropped"])]
 
 
@@ -94,8 +113,14 @@ def test_students_start_from_the_export_in_hopenet_mode(hopenet_sweep):
 # The paper preset, misconfigured: errors at validation, before data.
 
 
-@pytest.mark.parametrize("sweep, field", [(alpha_sweep.SWEEP, "init_checkpoint"), (beta_sweep.SWEEP, "teacher_checkpoint"),
-                                          (severity_sweep.SWEEP, "teacher_checkpoint")])
+@pytest.mark.parametrize(
+    "sweep, field",
+    [
+        (alpha_sweep.SWEEP, "init_checkpoint"),
+        (beta_sweep.SWEEP, "teacher_checkpoint"),
+        (severity_sweep.SWEEP, "teacher_checkpoint"),
+    ],
+)
 def test_paper_sweeps_without_weights_fail_at_validation(sweep, field, tmp_path):
     with pytest.raises(ValueError, match=field) as e:
         plan(sweep, "paper", tmp_path, overrides={"data_dir": str(tmp_path / "tfds")})
@@ -108,14 +133,25 @@ def test_paper_sweeps_without_weights_fail_at_validation(sweep, field, tmp_path)
 def test_frozen_stem_without_init_fails_and_a_missing_export_is_named(tmp_path):
     with pytest.raises(ValueError, match="lr_mult_stem=0 freezes the stem"):
         get_config("smoke", lr_mult_stem=0.0)
-    with pytest.raises(ValueError, match=r"teacher_checkpoint=.*nope: no such model export; it comes from "
-                                         r"hopenet_robust_alpha1.pkl"):
-        plan(beta_sweep.SWEEP, "paper", tmp_path, overrides={"teacher_checkpoint": str(tmp_path / "nope"),
-                                                             "occluder_library": "synthetic"})
+    with pytest.raises(
+        ValueError,
+        match=r"teacher_checkpoint=.*nope: no such model export; it comes from "
+        r"hopenet_robust_alpha1.pkl",
+    ):
+        plan(
+            beta_sweep.SWEEP,
+            "paper",
+            tmp_path,
+            overrides={"teacher_checkpoint": str(tmp_path / "nope"), "occluder_library": "synthetic"},
+        )
     (tmp_path / "damaged").mkdir()
     with pytest.raises(FileNotFoundError, match="not a model export"):
-        plan(beta_sweep.SWEEP, "paper", tmp_path, overrides={"teacher_checkpoint": str(tmp_path / "damaged"),
-                                                             "occluder_library": "synthetic"})
+        plan(
+            beta_sweep.SWEEP,
+            "paper",
+            tmp_path,
+            overrides={"teacher_checkpoint": str(tmp_path / "damaged"), "occluder_library": "synthetic"},
+        )
 
 
 def test_dry_run_reports_the_misconfiguration(tmp_path):
@@ -145,14 +181,39 @@ def test_the_dry_run_refuses_a_teacher_of_another_depth_and_size(tmp_path):
     cfg = get_config("smoke")
     tr = Trainer(cfg)
     st = tr.init_state()
-    small = ckpt_lib.export_model(tmp_path / "r18_32", jax.device_get(st.params), jax.device_get(st.batch_stats),
-                                  model_meta(cfg, tr.model(st)))
+    small = ckpt_lib.export_model(
+        tmp_path / "r18_32", jax.device_get(st.params), jax.device_get(st.batch_stats), model_meta(cfg, tr.model(st))
+    )
     env = {**os.environ, "HPE_DATA_DIR": str(tmp_path / "tfds"), "HPE_WORKDIR": str(tmp_path / "work")}
-    r = _run(["-m", "experiments.beta_sweep", "--preset", "paper", "--dry-run", "--set", f"teacher_checkpoint={small}",
-              "occluder_library=synthetic"], env)
+    r = _run(
+        [
+            "-m",
+            "experiments.beta_sweep",
+            "--preset",
+            "paper",
+            "--dry-run",
+            "--set",
+            f"teacher_checkpoint={small}",
+            "occluder_library=synthetic",
+        ],
+        env,
+    )
     err = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(err) == 1, r.stderr[-2000:]
-    assert "depth 18 but the config has depth=50" in err[0] and "image_size 32 but the config has image_size=224" in err[0]
-    r = _run(["-m", "experiments.alpha_sweep", "--preset", "paper", "--dry-run", "--set", f"init_checkpoint={small}",
-              "occluder_library=synthetic"], env)
+    assert (
+        "depth 18 but the config has depth=50" in err[0] and "image_size 32 but the config has image_size=224" in err[0]
+    )
+    r = _run(
+        [
+            "-m",
+            "experiments.alpha_sweep",
+            "--preset",
+            "paper",
+            "--dry-run",
+            "--set",
+            f"init_checkpoint={small}",
+            "occluder_library=synthetic",
+        ],
+        env,
+    )
     assert r.returncode == 2 and "init_checkpoint" in r.stderr and "depth 18 but the config has depth=50" in r.stderr

@@ -16,8 +16,17 @@ import pytest
 
 from hpe_jax import peers
 from hpe_jax.peer_spec import Bins, PeerSpecError, spec_from_dict, spec_to_dict
-from hpe_jax.peers import (FSANET, LIGHTWEIGHT, WHENET, CropRule, PeerError, crop_box, crop_for_peer, to_input_tensor,
-                           to_yaw_pitch_roll)
+from hpe_jax.peers import (
+    FSANET,
+    LIGHTWEIGHT,
+    WHENET,
+    CropRule,
+    PeerError,
+    crop_box,
+    crop_for_peer,
+    to_input_tensor,
+    to_yaw_pitch_roll,
+)
 
 # --------------------------------------------------------------------------------------------- no model needed
 
@@ -59,7 +68,9 @@ def test_input_tensor_is_bgr_nchw_scaled():
     # BGR order: red is channel 2; (255 - 127.5) / 128 and (0 - 127.5) / 128.
     np.testing.assert_allclose(x[:, 2], (255 - 127.5) / 128, rtol=1e-6)
     np.testing.assert_allclose(x[:, :2], -127.5 / 128, rtol=1e-6)
-    rgb_spec = dataclasses.replace(FSANET, channel_order="RGB", layout="NHWC", pixel_scale=255.0, mean=(0.5,) * 3, std=(0.25,) * 3)
+    rgb_spec = dataclasses.replace(
+        FSANET, channel_order="RGB", layout="NHWC", pixel_scale=255.0, mean=(0.5,) * 3, std=(0.25,) * 3
+    )
     y = to_input_tensor([red], rgb_spec)
     np.testing.assert_allclose(y[0, 0, 0], [(1 - 0.5) / 0.25, -0.5 / 0.25, -0.5 / 0.25], rtol=1e-6)
 
@@ -67,7 +78,9 @@ def test_input_tensor_is_bgr_nchw_scaled():
 def test_output_convention_reordered_to_yaw_pitch_roll_degrees():
     spec = dataclasses.replace(FSANET, angle_order=("pitch", "yaw", "roll"), decoding="radians")
     raw = np.array([[0.1, 0.2, 0.3]])  # pitch, yaw, roll in radians
-    np.testing.assert_allclose(to_yaw_pitch_roll(raw, spec), [[math.degrees(0.2), math.degrees(0.1), math.degrees(0.3)]])
+    np.testing.assert_allclose(
+        to_yaw_pitch_roll(raw, spec), [[math.degrees(0.2), math.degrees(0.1), math.degrees(0.3)]]
+    )
     with pytest.raises(PeerError, match="permutation"):
         dataclasses.replace(FSANET, angle_order=("yaw", "yaw", "roll"))
 
@@ -107,8 +120,21 @@ def test_corrupt_model_file_is_a_clear_error(tmp_path):
 
 
 def test_markdown_table_layout():
-    t = peers.markdown_table([{"model": "m", "set": "s", "yaw": 1, "pitch": 2.345, "roll": 3, "mean": 2.115,
-                               "geodesic_mean": 4.5, "geodesic_median": 4.0, "count": 7}])
+    t = peers.markdown_table(
+        [
+            {
+                "model": "m",
+                "set": "s",
+                "yaw": 1,
+                "pitch": 2.345,
+                "roll": 3,
+                "mean": 2.115,
+                "geodesic_mean": 4.5,
+                "geodesic_median": 4.0,
+                "count": 7,
+            }
+        ]
+    )
     assert t.splitlines()[0] == "| model | set | yaw | pitch | roll | mean | geodesic mean | geodesic median | count |"
     assert t.splitlines()[2] == "| m | s | 1.00 | 2.35 | 3.00 | 2.12 | 4.50 | 4.00 | 7 |"
 
@@ -217,8 +243,21 @@ def test_fsanet_mae_in_published_band(sample_eval):
 def test_evaluate_cli_on_folder(fsanet_dir, aflw_sample, tmp_path, capsys):
     pytest.importorskip("onnxruntime")
     out = tmp_path / "pred.jsonl"
-    rc = peers.main(["evaluate", "--peer", "fsanet", "--dataset-dir", str(aflw_sample), "--model-dir", str(fsanet_dir),
-                     "--threads", "1", "--predictions", str(out)])
+    rc = peers.main(
+        [
+            "evaluate",
+            "--peer",
+            "fsanet",
+            "--dataset-dir",
+            str(aflw_sample),
+            "--model-dir",
+            str(fsanet_dir),
+            "--threads",
+            "1",
+            "--predictions",
+            str(out),
+        ]
+    )
     text = capsys.readouterr().out
     assert rc == 0
     assert peers.TABLE_HEADER in text and "| 110 |" in text and "dropped 10" in text
@@ -330,7 +369,9 @@ def test_folder_images_without_a_mat_are_counted_as_skipped(fsanet_dir, aflw_sam
         shutil.copy(aflw_sample / f"{stem}.jpg", d)
         if stem != stems[-1]:
             shutil.copy(aflw_sample / f"{stem}.mat", d)
-    rc = peers.main(["evaluate", "--peer", "fsanet", "--dataset-dir", str(d), "--model-dir", str(fsanet_dir), "--threads", "1"])
+    rc = peers.main(
+        ["evaluate", "--peer", "fsanet", "--dataset-dir", str(d), "--model-dir", str(fsanet_dir), "--threads", "1"]
+    )
     err = capsys.readouterr().err
     assert rc in (0, 1) and "skipped 1 image(s) without a .mat" in err and f"{stems[-1]}.jpg" in err
 
@@ -366,7 +407,12 @@ def test_scale_bbox_crop_hand_computed():
     # Near the top-left corner the corner is clipped at 0 and the side kept: not re-centred.
     assert crop_box((450, 450, 3), None, np.array([[10.0, 5.0], [110.0, 105.0]]), LIGHTWEIGHT.crop) == (0, 0, 120, 120)
     # Near the far edges the slice is cut short (not padded): a non-square crop.
-    assert crop_box((300, 400, 3), None, np.array([[340.0, 250.0], [390.0, 295.0]]), LIGHTWEIGHT.crop) == (335, 242, 395, 300)
+    assert crop_box((300, 400, 3), None, np.array([[340.0, 250.0], [390.0, 295.0]]), LIGHTWEIGHT.crop) == (
+        335,
+        242,
+        395,
+        300,
+    )
     # A coordinate of exactly 0 counts as present for this rule (only negative ones are missing), not for FSA-Net's.
     lm0 = np.array([[0.0, 100.0], [100.0, 200.0]])
     assert crop_box((450, 450, 3), None, lm0, LIGHTWEIGHT.crop) == (0, 90, 120, 210)
@@ -392,8 +438,13 @@ def test_hopenet_rule_is_our_evaluation_crop():
 
 
 def test_bins_decoding_is_the_softmax_expectation():
-    spec = dataclasses.replace(FSANET, output_names=("p", "y", "r"), angle_order=("pitch", "yaw", "roll"), decoding="bins",
-                               bins=(Bins(4, -6.0, 4.0), Bins(3, -3.0, 3.0), Bins(3, -3.0, 3.0)))  # yaw, pitch, roll
+    spec = dataclasses.replace(
+        FSANET,
+        output_names=("p", "y", "r"),
+        angle_order=("pitch", "yaw", "roll"),
+        decoding="bins",
+        bins=(Bins(4, -6.0, 4.0), Bins(3, -3.0, 3.0), Bins(3, -3.0, 3.0)),
+    )  # yaw, pitch, roll
     yaw_logits = np.log([[0.1, 0.2, 0.3, 0.4]])  # expectation -6 * .1 - 2 * .2 + 2 * .3 + 6 * .4 = 2.0
     pitch_logits = np.array([[0.0, 0.0, 50.0]])  # all mass on the last point: 3.0
     roll_logits = np.zeros((1, 3))  # uniform: 0.0
@@ -415,7 +466,12 @@ def test_shipped_peers_are_spec_files_in_the_package():
         assert load_spec_file(SHIPPED_DIR / f"{spec.name}.toml", shipped=True) == spec
         # The spec-file form reads back to the same spec (what export_onnx writes for our models).
         assert spec_from_dict(json.loads(json.dumps(spec_to_dict(spec))), "x") == spec
-    assert (FSANET.layout, FSANET.channel_order, FSANET.input_size, FSANET.output_names) == ("NCHW", "BGR", (64, 64), ("output",))
+    assert (FSANET.layout, FSANET.channel_order, FSANET.input_size, FSANET.output_names) == (
+        "NCHW",
+        "BGR",
+        (64, 64),
+        ("output",),
+    )
     assert LIGHTWEIGHT.crop == CropRule(rule="scale_bbox", source="landmarks", scale=1.2)
     assert LIGHTWEIGHT.output_names == ("yaw", "pitch", "roll") and LIGHTWEIGHT.pixel_scale == 255.0
 
@@ -436,21 +492,24 @@ def _user_spec_doc(**changes) -> dict:
     return doc
 
 
-@pytest.mark.parametrize("change, message", [
-    ({"input.nmae": "x"}, r"input\.nmae: unknown field"),
-    ({"input.size": [224]}, r"input\.size: expected 2 values"),
-    ({"input.layout": "HWC"}, r"input\.layout: 'HWC'; choose from NCHW, NHWC"),
-    ({"input.std": [0.2, 0.0, 0.2]}, r"input\.std: must be nonzero"),
-    ({"input.name": None}, r"input\.name: missing \(required\)"),
-    ({"crop.rule": "mtcnn"}, r"crop\.rule: 'mtcnn'; choose from margin, scale_bbox, hopenet"),
-    ({"crop.margins": [0.1] * 4}, r"crop\.margins: unknown field; expected one of rule, source, scale"),
-    ({"crop.scale": "big"}, r"crop\.scale: expected a number, got 'big'"),
-    ({"output.decoding": "bins"}, r"output\.bins: missing \(required\)"),
-    ({"output.order": ["yaw", "yaw", "roll"]}, r"output\.order: must be a permutation"),
-    ({"output.names": ["a", "b"]}, r"output\.names: one output or three"),
-    ({"files": []}, r"files: expected a list of strings"),
-    ({"max_batch": 0}, r"max_batch: must be >= 1"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"input.nmae": "x"}, r"input\.nmae: unknown field"),
+        ({"input.size": [224]}, r"input\.size: expected 2 values"),
+        ({"input.layout": "HWC"}, r"input\.layout: 'HWC'; choose from NCHW, NHWC"),
+        ({"input.std": [0.2, 0.0, 0.2]}, r"input\.std: must be nonzero"),
+        ({"input.name": None}, r"input\.name: missing \(required\)"),
+        ({"crop.rule": "mtcnn"}, r"crop\.rule: 'mtcnn'; choose from margin, scale_bbox, hopenet"),
+        ({"crop.margins": [0.1] * 4}, r"crop\.margins: unknown field; expected one of rule, source, scale"),
+        ({"crop.scale": "big"}, r"crop\.scale: expected a number, got 'big'"),
+        ({"output.decoding": "bins"}, r"output\.bins: missing \(required\)"),
+        ({"output.order": ["yaw", "yaw", "roll"]}, r"output\.order: must be a permutation"),
+        ({"output.names": ["a", "b"]}, r"output\.names: one output or three"),
+        ({"files": []}, r"files: expected a list of strings"),
+        ({"max_batch": 0}, r"max_batch: must be >= 1"),
+    ],
+)
 def test_a_malformed_spec_file_names_the_field(tmp_path, change, message):
     path = tmp_path / "mine.json"
     path.write_text(json.dumps(_user_spec_doc(**change)))
@@ -474,15 +533,21 @@ def test_spec_file_syntax_errors_and_missing_files_are_one_line(tmp_path, capsys
 
 def test_model_files_of_a_spec_file_are_next_to_it(tmp_path):
     path = tmp_path / "mine.toml"
-    path.write_text('name = "mine"\nfiles = ["sub/m.onnx"]\n[input]\nname = "x"\nlayout = "NHWC"\nchannels = "RGB"\n'
-                    'size = [8, 8]\n[crop]\nrule = "margin"\nmargins = 0.25\n[output]\ndecoding = "degrees"\nnames = ["y"]\n')
+    path.write_text(
+        'name = "mine"\nfiles = ["sub/m.onnx"]\n[input]\nname = "x"\nlayout = "NHWC"\nchannels = "RGB"\n'
+        'size = [8, 8]\n[crop]\nrule = "margin"\nmargins = 0.25\n[output]\ndecoding = "degrees"\nnames = ["y"]\n'
+    )
     spec = peers.resolve_peer(path)
     assert spec.crop.margins == (0.25,) * 4 and spec.base_dir == str(tmp_path)
-    with pytest.raises(PeerError, match=re.escape(f"model file 'sub/m.onnx' not found (looked for {tmp_path / 'sub' / 'm.onnx'})")):
+    with pytest.raises(
+        PeerError, match=re.escape(f"model file 'sub/m.onnx' not found (looked for {tmp_path / 'sub' / 'm.onnx'})")
+    ):
         peers.check_peer(spec)
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub" / "m.onnx").write_bytes(b"x")
-    assert peers.model_paths(spec, model_dir="/elsewhere") == [tmp_path / "sub" / "m.onnx"]  # the model dir is for shipped peers
+    assert peers.model_paths(spec, model_dir="/elsewhere") == [
+        tmp_path / "sub" / "m.onnx"
+    ]  # the model dir is for shipped peers
 
 
 # --------------------------------------------------------------------------------------------- Lightweight, real data
@@ -525,7 +590,7 @@ def independent_lightweight(model_path, folder):
         x0, y0, x1, y1 = pt[0].min(), pt[1].min(), pt[0].max(), pt[1].max()
         x, y, w, h = scale_bbox((x0, y0, x1 - x0, y1 - y0), 1.2)
         img = cv2.imread(str(mat_path.with_suffix(".jpg")))
-        rgb = cv2.cvtColor(cv2.resize(img[y:y + h, x:x + w], (224, 224)), cv2.COLOR_BGR2RGB)
+        rgb = cv2.cvtColor(cv2.resize(img[y : y + h, x : x + w], (224, 224)), cv2.COLOR_BGR2RGB)
         tensor = ((rgb.astype(np.float32) / 255 - mean) / std).transpose(2, 0, 1)[None]
         out = session.run(["yaw", "pitch", "roll"], {"input": np.ascontiguousarray(tensor)})
         preds.append([float(np.ravel(o)[0]) for o in out])
@@ -552,39 +617,79 @@ def test_lightweight_reproduces_the_readme_sample_figures(lightweight_eval, ligh
 
 
 def test_lightweight_cli_prints_the_readme_figures(lightweight_dir, aflw_sample, capsys):
-    rc = peers.main(["evaluate", "--peer", "lightweight", "--dataset-dir", str(aflw_sample),
-                     "--model-dir", str(lightweight_dir.parent), "--threads", "1", "--digits", "3"])
+    rc = peers.main(
+        [
+            "evaluate",
+            "--peer",
+            "lightweight",
+            "--dataset-dir",
+            str(aflw_sample),
+            "--model-dir",
+            str(lightweight_dir.parent),
+            "--threads",
+            "1",
+            "--digits",
+            "3",
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 0 and "| lightweight | aflw2000_sample | 4.135 | 5.760 | 4.842 | 4.912 |" in out and "| 110 |" in out
 
 
-def test_a_user_spec_file_evaluates_a_model_without_code(lightweight_eval, lightweight_dir, aflw_sample, tmp_path, capsys):
+def test_a_user_spec_file_evaluates_a_model_without_code(
+    lightweight_eval, lightweight_dir, aflw_sample, tmp_path, capsys
+):
     pytest.importorskip("onnxruntime")
     shutil.copy(lightweight_dir / "lightweight.onnx", tmp_path / "my_model.onnx")
     doc = _user_spec_doc(files=["my_model.onnx"])
     (tmp_path / "my_model.json").write_text(json.dumps(doc))
-    rc = peers.main(["evaluate", "--peer-spec", str(tmp_path / "my_model.json"), "--dataset-dir", str(aflw_sample),
-                     "--threads", "1", "--digits", "3", "--predictions", str(tmp_path / "pred.jsonl")])
+    rc = peers.main(
+        [
+            "evaluate",
+            "--peer-spec",
+            str(tmp_path / "my_model.json"),
+            "--dataset-dir",
+            str(aflw_sample),
+            "--threads",
+            "1",
+            "--digits",
+            "3",
+            "--predictions",
+            str(tmp_path / "pred.jsonl"),
+        ]
+    )
     assert rc == 0 and "| mine | aflw2000_sample | 4.135 | 5.760 | 4.842 | 4.912 |" in capsys.readouterr().out
-    got = np.array([[json.loads(line)[a] for a in ("yaw", "pitch", "roll")]
-                    for line in (tmp_path / "pred.jsonl").read_text().splitlines()])
+    got = np.array(
+        [
+            [json.loads(line)[a] for a in ("yaw", "pitch", "roll")]
+            for line in (tmp_path / "pred.jsonl").read_text().splitlines()
+        ]
+    )
     np.testing.assert_allclose(got, lightweight_eval.predictions, atol=1e-9)
     assert peers.main(["check", "--peer", str(tmp_path / "my_model.json")]) == 0
     assert "ok: peer 'mine'" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("change, message", [
-    ({"input.size": [112, 112]}, r"input\.size \[112, 112\] does not match the model's input shape \['N', 3, 224, 224\]"),
-    ({"input.layout": "NHWC"}, r"input\.layout NHWC puts channels on a dim of size 224"),
-    ({"input.name": "image"}, r"input\.name 'image' is not an input of the model \(it has \['input'\]\)"),
-    ({"output.names": ["yaw", "pitch", "rol"]}, r"output\.names: 'rol' is not an output of the model"),
-    ({"output.names": ["yaw"]}, r"output 'yaw' has shape \['N'\]: with output\.names \['yaw'\] it should hold 3"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (
+            {"input.size": [112, 112]},
+            r"input\.size \[112, 112\] does not match the model's input shape \['N', 3, 224, 224\]",
+        ),
+        ({"input.layout": "NHWC"}, r"input\.layout NHWC puts channels on a dim of size 224"),
+        ({"input.name": "image"}, r"input\.name 'image' is not an input of the model \(it has \['input'\]\)"),
+        ({"output.names": ["yaw", "pitch", "rol"]}, r"output\.names: 'rol' is not an output of the model"),
+        ({"output.names": ["yaw"]}, r"output 'yaw' has shape \['N'\]: with output\.names \['yaw'\] it should hold 3"),
+    ],
+)
 def test_check_peer_names_the_field_the_model_disagrees_with(lightweight_dir, tmp_path, change, message):
     pytest.importorskip("onnxruntime")
     path = tmp_path / "mine.json"  # an absolute path in files is used as it is
     path.write_text(json.dumps(_user_spec_doc(files=[str(lightweight_dir / "lightweight.onnx")], **change)))
-    with pytest.raises(PeerError, match=rf"peer 'mine': {re.escape(str(lightweight_dir / 'lightweight.onnx'))}: {message}"):
+    with pytest.raises(
+        PeerError, match=rf"peer 'mine': {re.escape(str(lightweight_dir / 'lightweight.onnx'))}: {message}"
+    ):
         peers.check_peer(str(path))
 
 
@@ -592,13 +697,22 @@ def test_whenet_logits_decoded_by_a_bins_spec_equal_its_degrees(whenet, aflw_sam
     recs = [r for _, r in zip(range(6), peers.iter_folder_records(aflw_sample))]
     args = [r["image"] for r in recs], [r["face_box"] for r in recs], [r["landmarks"] for r in recs]
     # WHENet's get_angle: yaw = sum(softmax * arange(120)) * 3 - 180, pitch / roll the same over 66 bins from -99.
-    bins = spec_to_dict(WHENET) | {"output": {"decoding": "bins", "names": ["yaw_logits", "pitch_logits", "roll_logits"],
-                                              "bins": {"yaw": {"count": 120, "first": -180.0, "step": 3.0},
-                                                       "pitch": {"count": 66, "first": -99.0, "step": 3.0},
-                                                       "roll": {"count": 66, "first": -99.0, "step": 3.0}}}}
+    bins = spec_to_dict(WHENET) | {
+        "output": {
+            "decoding": "bins",
+            "names": ["yaw_logits", "pitch_logits", "roll_logits"],
+            "bins": {
+                "yaw": {"count": 120, "first": -180.0, "step": 3.0},
+                "pitch": {"count": 66, "first": -99.0, "step": 3.0},
+                "roll": {"count": 66, "first": -99.0, "step": 3.0},
+            },
+        }
+    }
     spec = spec_from_dict(bins, "whenet-bins")
     from_logits = peers.Peer(spec, whenet.paths, threads=1).predict(*args)
     np.testing.assert_allclose(from_logits, whenet.predict(*args), atol=1e-3)
-    wrong = spec_from_dict(bins | {"output": bins["output"] | {"bins": {"count": 66, "first": -99.0, "step": 3.0}}}, "w")
+    wrong = spec_from_dict(
+        bins | {"output": bins["output"] | {"bins": {"count": 66, "first": -99.0, "step": 3.0}}}, "w"
+    )
     with pytest.raises(PeerError, match=r"output\.bins\.yaw\.count is 66 but output 'yaw_logits' has shape"):
         peers.Peer(wrong, whenet.paths, threads=1)

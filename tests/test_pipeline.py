@@ -5,10 +5,10 @@ import pytest
 
 from hpe_jax.data.crops import CropSpec, crop_resize, loosen_box, project_points, train_crop
 from hpe_jax.data.datasets import open_source
-from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import ArraySource, ConcatSource, Loader, SubsetSource, normalize_images
+from hpe_jax.data.refs import DatasetRef
 from tests.helpers.examples import make_in_memory_examples
 
 
@@ -92,8 +92,15 @@ def test_eval_pads_the_last_batch():
 def test_clean_twin_gets_the_same_crop():
     ex = examples(8)
     twin = [dict(e) for e in ex][::-1]  # same ids, other order
-    ld = Loader(ArraySource(ex), 4, CropSpec(image_size=32, blur_prob=0.0), train=True, seed=0, num_threads=1,
-                clean_twin=ArraySource(twin))
+    ld = Loader(
+        ArraySource(ex),
+        4,
+        CropSpec(image_size=32, blur_prob=0.0),
+        train=True,
+        seed=0,
+        num_threads=1,
+        clean_twin=ArraySource(twin),
+    )
     b = next(ld.epoch(0))
     np.testing.assert_array_equal(b["image"], b["clean_image"])  # identical pixels -> identical crops
 
@@ -122,7 +129,9 @@ def test_concat_subset_and_normalisation():
     c = ConcatSource([a, b])
     assert len(c) == 5 and c[3] is b[0] and len(SubsetSource(c, 4)) == 4
     x = np.asarray(normalize_images(np.full((1, 2, 2, 3), 255, np.uint8)))
-    np.testing.assert_allclose(x[0, 0, 0], (1 - np.array([0.485, 0.456, 0.406])) / np.array([0.229, 0.224, 0.225]), rtol=1e-6)
+    np.testing.assert_allclose(
+        x[0, 0, 0], (1 - np.array([0.485, 0.456, 0.406])) / np.array([0.229, 0.224, 0.225]), rtol=1e-6
+    )
     assert decode_image(a[0]["image"], "x").shape == (40, 40, 3)
 
 

@@ -13,9 +13,9 @@ import itertools
 import numpy as np
 import pytest
 
-from hpe_jax.data.mat_labels import load_mat, angles_from_mat
-from hpe_jax.synthetic import head as head_model
+from hpe_jax.data.mat_labels import angles_from_mat, load_mat
 from hpe_jax.pose import rot_x, rot_y, rot_z, rotation_matrix
+from hpe_jax.synthetic import head as head_model
 from hpe_jax.synthetic.render import Scene, dataset_camera, render
 
 RIGHT_EYE, LEFT_EYE, NOSE_TIP, MOUTH = slice(36, 42), slice(42, 48), 30, slice(48, 68)  # 68-point scheme
@@ -63,9 +63,15 @@ def test_rotation_matrix_explains_real_pt3d_best(aflw_sample):
     orders = ["xyz", "xzy", "yxz", "yzx", "zxy", "zyx"]
     alternatives = []
     for order, signs in itertools.product(orders, itertools.product((1, -1), repeat=3)):
+
         def make(y, p, r, order=order, signs=signs):
-            mats = {"x": rot_x(signs[1] * np.radians(p)), "y": rot_y(signs[0] * np.radians(y)), "z": rot_z(signs[2] * np.radians(r))}
+            mats = {
+                "x": rot_x(signs[1] * np.radians(p)),
+                "y": rot_y(signs[0] * np.radians(y)),
+                "z": rot_z(signs[2] * np.radians(r)),
+            }
             return mats[order[0]] @ mats[order[1]] @ mats[order[2]]
+
         if order == "xyz" and signs == (1, -1, 1):
             assert abs(_shape_dispersion(samples, make) - ours) < 1e-9  # the same convention, re-derived
             continue

@@ -54,7 +54,9 @@ def test_folder_with_bad_items_reports_them_and_processes_the_rest(inputs, model
     from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
 
     out = tmp_path / "out"
-    rc = predict.main([str(inputs), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1", "--smooth", "3"])
+    rc = predict.main(
+        [str(inputs), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1", "--smooth", "3"]
+    )
     log = capsys.readouterr().out
     assert rc == predict.EXIT_SOME_FAILED
     summary = {r["path"].rsplit("/", 1)[-1]: r for r in json.loads((out / "summary.json").read_text())}
@@ -86,7 +88,7 @@ def test_folder_with_bad_items_reports_them_and_processes_the_rest(inputs, model
     raw = np.array([[r["raw"][a] for a in ("yaw", "pitch", "roll")] for r in main_track])
     smoothed = np.array([[r[a] for a in ("yaw", "pitch", "roll")] for r in main_track])
     for k in range(N_FRAMES):
-        np.testing.assert_allclose(smoothed[k], raw[max(0, k - 2): k + 1].mean(axis=0), atol=1e-9)
+        np.testing.assert_allclose(smoothed[k], raw[max(0, k - 2) : k + 1].mean(axis=0), atol=1e-9)
 
     cap = cv2.VideoCapture(str(out / "clip_pose.mp4"))
     n, ok = 0, True
@@ -102,14 +104,29 @@ def test_folder_with_bad_items_reports_them_and_processes_the_rest(inputs, model
 
 def test_box_file_replaces_detection_and_all_ok_exits_0(inputs, model_dir, tmp_path):
     boxes = tmp_path / "boxes.jsonl"
-    lines = [{"file": "blank.png", "box": [100, 60, 220, 180]},  # a given box is used even without a face
-             {"file": str(inputs / "image00014.jpg"), "box": [110, 120, 350, 360]},
-             {"file": "image00014.jpg", "box": [10, 10, 60, 60]},  # second face in the same image
-             {"file": "clip.mp4", "frame": 1, "box": [110, 120, 350, 360]}]
+    lines = [
+        {"file": "blank.png", "box": [100, 60, 220, 180]},  # a given box is used even without a face
+        {"file": str(inputs / "image00014.jpg"), "box": [110, 120, 350, 360]},
+        {"file": "image00014.jpg", "box": [10, 10, 60, 60]},  # second face in the same image
+        {"file": "clip.mp4", "frame": 1, "box": [110, 120, 350, 360]},
+    ]
     boxes.write_text("".join(json.dumps(x) + "\n" for x in lines))
     out = tmp_path / "out"
-    rc = predict.main([str(inputs / "blank.png"), str(inputs / "image00014.jpg"), str(inputs / "clip.mp4"),
-                       "--out", str(out), "--box-file", str(boxes), "--model-dir", str(model_dir), "--threads", "1"])
+    rc = predict.main(
+        [
+            str(inputs / "blank.png"),
+            str(inputs / "image00014.jpg"),
+            str(inputs / "clip.mp4"),
+            "--out",
+            str(out),
+            "--box-file",
+            str(boxes),
+            "--model-dir",
+            str(model_dir),
+            "--threads",
+            "1",
+        ]
+    )
     assert rc == predict.EXIT_OK
     recs = _records(out)
     assert [r["box"] for r in recs if r["file"].endswith("blank.png")] == [[100, 60, 220, 180]]
@@ -200,7 +217,9 @@ def test_checkpoint_predictions_carry_the_bin_uncertainty_and_can_draw_it(tiny_e
     image, boxes = _uncertainty_inputs(tmp_path)
     plain, drawn = tmp_path / "plain", tmp_path / "drawn"
     for out, extra in ((plain, []), (drawn, ["--draw-uncertainty"])):
-        rc = predict.main([str(image), "--out", str(out), "--checkpoint", str(tiny_export), "--box-file", str(boxes), *extra])
+        rc = predict.main(
+            [str(image), "--out", str(out), "--checkpoint", str(tiny_export), "--box-file", str(boxes), *extra]
+        )
         assert rc == predict.EXIT_OK
     recs = _records(plain)
     assert len(recs) == 2 and _records(drawn) == recs  # drawing changes the picture, not the numbers
@@ -231,13 +250,36 @@ def test_peer_predictions_have_null_uncertainty_and_cannot_draw_it(inputs, model
     boxes = tmp_path / "boxes.jsonl"
     boxes.write_text(json.dumps({"file": "image00014.jpg", "box": [110, 120, 350, 360]}) + "\n")
     out = tmp_path / "out"
-    rc = predict.main([str(inputs / "image00014.jpg"), "--out", str(out), "--box-file", str(boxes),
-                       "--model-dir", str(model_dir), "--threads", "1"])
+    rc = predict.main(
+        [
+            str(inputs / "image00014.jpg"),
+            "--out",
+            str(out),
+            "--box-file",
+            str(boxes),
+            "--model-dir",
+            str(model_dir),
+            "--threads",
+            "1",
+        ]
+    )
     assert rc == predict.EXIT_OK
     (rec,) = _records(out)
     assert "uncertainty" in rec and rec["uncertainty"] is None
-    rc = predict.main([str(inputs / "image00014.jpg"), "--out", str(tmp_path / "out2"), "--box-file", str(boxes),
-                       "--model-dir", str(model_dir), "--threads", "1", "--draw-uncertainty"])
+    rc = predict.main(
+        [
+            str(inputs / "image00014.jpg"),
+            "--out",
+            str(tmp_path / "out2"),
+            "--box-file",
+            str(boxes),
+            "--model-dir",
+            str(model_dir),
+            "--threads",
+            "1",
+            "--draw-uncertainty",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == predict.EXIT_USAGE and err.startswith("error: --draw-uncertainty") and "--checkpoint" in err
     assert not (tmp_path / "out2").exists()
@@ -265,7 +307,9 @@ def test_tracks_break_on_a_box_jump_a_size_change_or_a_hard_cut():
     assert ids4 != ids3 and out4[0, 0] == 50.0 and sm.cuts == [4]
     ids5, _ = sm.update(5, [[70, 10, 110, 50]], raw(0.0), other)  # IoU 0 with every track
     assert ids5[0] not in (ids0[0], ids3[0], ids4[0])
-    assert TrackGate().continues([0, 0, 10, 10], [0, 0, 10, 11]) and not TrackGate().continues([0, 0, 10, 10], [20, 0, 30, 10])
+    assert TrackGate().continues([0, 0, 10, 10], [0, 0, 10, 11]) and not TrackGate().continues(
+        [0, 0, 10, 10], [20, 0, 30, 10]
+    )
 
 
 # Four people of the sample, yaw 57, 6, -56, 62: the clip chained such cuts into one track.
@@ -278,7 +322,9 @@ def _write_cut_clip(path, frames_bgr):
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (w, h))
     for bgr in frames_bgr:
         for i in range(SEGMENT):  # each person drifts 2 px a frame, then a hard cut to the next
-            writer.write(cv2.warpAffine(bgr, np.float32([[1, 0, 2 * i], [0, 1, 0]]), (w, h), borderMode=cv2.BORDER_REPLICATE))
+            writer.write(
+                cv2.warpAffine(bgr, np.float32([[1, 0, 2 * i], [0, 1, 0]]), (w, h), borderMode=cv2.BORDER_REPLICATE)
+            )
     writer.release()
 
 
@@ -293,19 +339,21 @@ def test_a_clip_with_hard_cuts_yields_one_track_per_person(aflw_sample, model_di
         (tmp_path / "boxes.jsonl").write_text(json.dumps({"file": "cuts.mp4", "box": [110, 110, 340, 380]}) + "\n")
         extra = ["--box-file", str(tmp_path / "boxes.jsonl")]
     out = tmp_path / "out"
-    rc = predict.main([str(clip), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1", "--smooth", "3", *extra])
+    rc = predict.main(
+        [str(clip), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1", "--smooth", "3", *extra]
+    )
     assert rc == predict.EXIT_OK
     recs = sorted((r for r in _records(out) if r["face"] == 0), key=lambda r: r["frame"])
     assert [r["frame"] for r in recs] == list(range(len(CUT_CLIP) * SEGMENT))
     tracks = [r["track"] for r in recs]
     for k in range(len(CUT_CLIP)):  # one track per person, a new one at each cut
-        seg = tracks[k * SEGMENT:(k + 1) * SEGMENT]
-        assert len(set(seg)) == 1 and seg[0] not in tracks[:k * SEGMENT], tracks
+        seg = tracks[k * SEGMENT : (k + 1) * SEGMENT]
+        assert len(set(seg)) == 1 and seg[0] not in tracks[: k * SEGMENT], tracks
     raw = np.array([[r["raw"][a] for a in ("yaw", "pitch", "roll")] for r in recs])
     smoothed = np.array([[r[a] for a in ("yaw", "pitch", "roll")] for r in recs])
     for f in range(len(recs)):  # the average of the last 3 frames of the same person only
         start = max(f - 2, f - f % SEGMENT)
-        np.testing.assert_allclose(smoothed[f], raw[start:f + 1].mean(axis=0), atol=1e-9)
+        np.testing.assert_allclose(smoothed[f], raw[start : f + 1].mean(axis=0), atol=1e-9)
     assert np.ptp(raw[::SEGMENT, 0]) > 40  # the people really differ in yaw, so smoothing across would show
 
 
@@ -318,15 +366,23 @@ def test_a_decompression_bomb_is_one_failed_item(inputs, model_dir, tmp_path):
     shutil.copy(inputs / f"{FRONTAL[0]}.jpg", d / "face.jpg")
     cv2.imwrite(str(d / "big.bmp"), np.zeros((60, 50, 3), np.uint8))  # other formats: the header's size too
     out = tmp_path / "out"
-    rc = predict.main([str(d), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1", "--max-pixels", "2999"])
+    rc = predict.main(
+        [str(d), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1", "--max-pixels", "2999"]
+    )
     assert rc == predict.EXIT_USAGE  # every input refused
     summary = {r["path"].rsplit("/", 1)[-1]: r for r in json.loads((out / "summary.json").read_text())}
-    assert summary["bomb.jpg"]["error"].startswith("image declares 30000 x 30000 pixels (900.0 MP), over the cap of 2999")
+    assert summary["bomb.jpg"]["error"].startswith(
+        "image declares 30000 x 30000 pixels (900.0 MP), over the cap of 2999"
+    )
     assert summary["big.bmp"]["error"].startswith("image declares 50 x 60 pixels")
     assert not summary["face.jpg"]["ok"]  # 450 x 450 is over 2999 pixels too
     rc = predict.main([str(d), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1"])  # the 50 MP default
     summary = {r["path"].rsplit("/", 1)[-1]: r for r in json.loads((out / "summary.json").read_text())}
-    assert rc == predict.EXIT_SOME_FAILED and summary["face.jpg"]["ok"] and "50000000 pixels" in summary["bomb.jpg"]["error"]
+    assert (
+        rc == predict.EXIT_SOME_FAILED
+        and summary["face.jpg"]["ok"]
+        and "50000000 pixels" in summary["bomb.jpg"]["error"]
+    )
     assert [r["file"].rsplit("/", 1)[-1] for r in _records(out)] == ["face.jpg"]
 
 
@@ -368,12 +424,18 @@ def test_a_peer_spec_file_predicts_like_the_shipped_peer(inputs, lightweight_dir
     from hpe_jax.peers import LIGHTWEIGHT
 
     spec = tmp_path / "mine.json"
-    spec.write_text(json.dumps(spec_to_dict(LIGHTWEIGHT) | {"name": "mine", "files": [str(lightweight_dir / "lightweight.onnx")]}))
+    spec.write_text(
+        json.dumps(spec_to_dict(LIGHTWEIGHT) | {"name": "mine", "files": [str(lightweight_dir / "lightweight.onnx")]})
+    )
     boxes = tmp_path / "boxes.jsonl"
     boxes.write_text(json.dumps({"file": "image00014.jpg", "box": [110, 120, 350, 360]}) + "\n")
     common = [str(inputs / "image00014.jpg"), "--box-file", str(boxes), "--threads", "1"]
     assert predict.main([*common, "--out", str(tmp_path / "a"), "--peer-spec", str(spec)]) == predict.EXIT_OK
-    assert predict.main([*common, "--out", str(tmp_path / "b"), "--peer", "lightweight",
-                         "--model-dir", str(lightweight_dir.parent)]) == predict.EXIT_OK
+    assert (
+        predict.main(
+            [*common, "--out", str(tmp_path / "b"), "--peer", "lightweight", "--model-dir", str(lightweight_dir.parent)]
+        )
+        == predict.EXIT_OK
+    )
     (a,), (b,) = _records(tmp_path / "a"), _records(tmp_path / "b")
     assert all(a[k] == b[k] for k in ("yaw", "pitch", "roll", "box"))

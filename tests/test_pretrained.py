@@ -24,10 +24,10 @@ import pytest
 torch = pytest.importorskip("torch")
 nn = torch.nn
 
+from benchmarks.torch_resnet import TorchBasicBlock, TorchResNet, hopenet_angles, make_torch_resnet  # noqa: E402
 from hpe_jax import pretrained  # noqa: E402
 from hpe_jax.bins import expected_angle  # noqa: E402
 from hpe_jax.checkpoint import load_model, load_weights, read_model_meta  # noqa: E402
-from benchmarks.torch_resnet import TorchBasicBlock, TorchResNet, hopenet_angles, make_torch_resnet  # noqa: E402
 
 torch.set_num_threads(2)
 
@@ -69,9 +69,19 @@ def hopenet50(module_tmp):
         latent, logits = net(x)
     export = d / "export"
     meta = pretrained.import_weights(zip_file, export)
-    return types.SimpleNamespace(dir=d, net=net, sd=sd, zip_file=zip_file, legacy_file=legacy_file, x=x,
-                                 latent=latent.numpy(), logits=torch.stack(logits, 1).numpy(),
-                                 angles=hopenet_angles(logits).numpy(), export=export, meta=meta)
+    return types.SimpleNamespace(
+        dir=d,
+        net=net,
+        sd=sd,
+        zip_file=zip_file,
+        legacy_file=legacy_file,
+        x=x,
+        latent=latent.numpy(),
+        logits=torch.stack(logits, 1).numpy(),
+        angles=hopenet_angles(logits).numpy(),
+        export=export,
+        meta=meta,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -102,8 +112,9 @@ def export_forward(export, conv_path):
     from hpe_jax.model import create_model
 
     depth = read_model_meta(export)["depth"]
-    graphdef, params, stats = nnx.split(nnx.eval_shape(lambda: create_model(depth, conv_path=conv_path)),
-                                        nnx.Param, nnx.BatchStat)
+    graphdef, params, stats = nnx.split(
+        nnx.eval_shape(lambda: create_model(depth, conv_path=conv_path)), nnx.Param, nnx.BatchStat
+    )
     p, bs = load_weights(export, params.to_pure_dict(), stats.to_pure_dict())
     fn = jax.jit(lambda p, bs, x: nnx.merge(graphdef, nnx.State(p), nnx.State(bs))(x, train=False))
     return lambda x: fn(p, bs, x)
@@ -135,7 +146,8 @@ def test_hopenet_export_metadata(hopenet50):
     assert src["sha256"] == hashlib.sha256(hopenet50.zip_file.read_bytes()).hexdigest()
     n_bn = sum(isinstance(m, nn.BatchNorm2d) for m in hopenet50.net.modules())
     assert sorted(src["ignored_keys"]) == sorted(
-        ["fc_finetune.weight", "fc_finetune.bias"] + [k for k in hopenet50.sd if k.endswith("num_batches_tracked")])
+        ["fc_finetune.weight", "fc_finetune.bias"] + [k for k in hopenet50.sd if k.endswith("num_batches_tracked")]
+    )
     assert len(src["ignored_keys"]) == 2 + n_bn
     assert src["imported_tensors"] == len(hopenet50.sd) - len(src["ignored_keys"])
     assert src["initialised"] == [] and src["stripped_prefix"] is None
@@ -153,8 +165,10 @@ def test_legacy_dataparallel_file_imports_the_same_weights(hopenet50):
         np.testing.assert_array_equal(np.asarray(a), b)
     # Spot checks of the layout conversion, re-derived from the torch tensors.
     t = hopenet50.sd
-    np.testing.assert_array_equal(w.params["layer2"][0]["downsample"]["conv"]["kernel"],
-                                  t["layer2.0.downsample.0.weight"].permute(2, 3, 1, 0).numpy())
+    np.testing.assert_array_equal(
+        w.params["layer2"][0]["downsample"]["conv"]["kernel"],
+        t["layer2.0.downsample.0.weight"].permute(2, 3, 1, 0).numpy(),
+    )
     np.testing.assert_array_equal(w.batch_stats["layer3"][5]["bn3"]["var"], t["layer3.5.bn3.running_var"].numpy())
     np.testing.assert_array_equal(w.params["layer4"][2]["bn2"]["scale"], t["layer4.2.bn2.weight"].numpy())
     np.testing.assert_array_equal(w.params["fc_roll"]["kernel"], t["fc_roll.weight"].numpy().T)
@@ -169,10 +183,17 @@ def test_restricted_reader_equals_torch_load(tmp_path, zip_format):
     g = torch.Generator().manual_seed(0)
     base = torch.randn(4, 6, generator=g)
     obj = {
-        "w": base, "col": base[:, 1], "t": base.t(), "slice": base[1:3, 2:],  # shared storage, strides, offsets
-        "half": torch.randn(3, generator=g).half(), "bf16": torch.randn(5, generator=g).bfloat16(),
-        "long": torch.tensor([3, -1], dtype=torch.int64), "bool": torch.tensor([True, False]),
-        "scalar": torch.tensor(2.5), "empty": torch.zeros(0, 3), "param": nn.Parameter(torch.ones(2, 2)),
+        "w": base,
+        "col": base[:, 1],
+        "t": base.t(),
+        "slice": base[1:3, 2:],  # shared storage, strides, offsets
+        "half": torch.randn(3, generator=g).half(),
+        "bf16": torch.randn(5, generator=g).bfloat16(),
+        "long": torch.tensor([3, -1], dtype=torch.int64),
+        "bool": torch.tensor([True, False]),
+        "scalar": torch.tensor(2.5),
+        "empty": torch.zeros(0, 3),
+        "param": nn.Parameter(torch.ones(2, 2)),
     }
     path = tmp_path / "mixed.pt"
     torch.save(obj, path, _use_new_zipfile_serialization=zip_format)
@@ -190,14 +211,17 @@ def test_restricted_reader_equals_torch_load(tmp_path, zip_format):
 def test_restricted_reader_works_without_torch(tmp_path, resnet18):
     legacy = tmp_path / "resnet18_legacy.pth"
     torch.save(resnet18.sd, legacy, _use_new_zipfile_serialization=False)
-    code = ("import sys; sys.modules['torch'] = None  # any 'import torch' now fails\n"
-            "import hashlib\n"
-            "from hpe_jax.pretrained import read_torch_file\n"
-            "for path in sys.argv[1:]:\n"
-            "    obj, reader = read_torch_file(path)\n"
-            "    print(reader, len(obj), hashlib.sha256(obj['layer4.1.conv2.weight'].tobytes()).hexdigest())\n")
-    r = subprocess.run([sys.executable, "-c", code, str(resnet18.path), str(legacy)],
-                       capture_output=True, text=True, timeout=120)
+    code = (
+        "import sys; sys.modules['torch'] = None  # any 'import torch' now fails\n"
+        "import hashlib\n"
+        "from hpe_jax.pretrained import read_torch_file\n"
+        "for path in sys.argv[1:]:\n"
+        "    obj, reader = read_torch_file(path)\n"
+        "    print(reader, len(obj), hashlib.sha256(obj['layer4.1.conv2.weight'].tobytes()).hexdigest())\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(resnet18.path), str(legacy)], capture_output=True, text=True, timeout=120
+    )
     assert r.returncode == 0, r.stderr
     digest = hashlib.sha256(resnet18.sd["layer4.1.conv2.weight"].numpy().tobytes()).hexdigest()
     expected = f"restricted {len(resnet18.sd)} {digest}"
@@ -230,8 +254,11 @@ def write_torch03_legacy(path, storages: dict, tensors: dict):
             return None
 
     with open(path, "wb") as f:
-        for header in (pretrained.TORCH_MAGIC_NUMBER, pretrained.TORCH_PROTOCOL_VERSION,
-                       {"protocol_version": 1001, "little_endian": True, "type_sizes": {"short": 2, "int": 4, "long": 8}}):
+        for header in (
+            pretrained.TORCH_MAGIC_NUMBER,
+            pretrained.TORCH_PROTOCOL_VERSION,
+            {"protocol_version": 1001, "little_endian": True, "type_sizes": {"short": 2, "int": 4, "long": 8}},
+        ):
             pickle.dump(header, f, protocol=2)
         Pickler(f, protocol=2).dump(tensors)
         pickle.dump(list(storages), f, protocol=2)
@@ -244,8 +271,11 @@ def test_torch03_style_legacy_file_with_cuda_storages_and_views(tmp_path):
     whole = _StorageRef("140001", 24)
     view = _StorageRef("140001", 24, ("140002", 10, 12))  # elements 10..21 of the root
     tensors = collections.OrderedDict(
-        w=_OldTensor(whole, 0, (4, 6), (6, 1)), wt=_OldTensor(whole, 0, (6, 4), (1, 6)),
-        tail=_OldTensor(whole, 20, (4,), (1,)), v=_OldTensor(view, 2, (2, 3), (3, 1)))
+        w=_OldTensor(whole, 0, (4, 6), (6, 1)),
+        wt=_OldTensor(whole, 0, (6, 4), (1, 6)),
+        tail=_OldTensor(whole, 20, (4,), (1,)),
+        v=_OldTensor(view, 2, (2, 3), (3, 1)),
+    )
     path = tmp_path / "hopenet_torch03.pkl"
     write_torch03_legacy(path, {"140001": root}, tensors)
     got = pretrained.read_restricted(path)
@@ -309,8 +339,12 @@ def test_cli_refuses_code_carrying_file_in_one_line(tmp_path):
     marker = tmp_path / "PWNED"
     evil = code_carrying_files(tmp_path, marker)[1]
     out = tmp_path / "export"
-    r = subprocess.run([sys.executable, "-m", "hpe_jax.pretrained", "import", str(evil), "--out", str(out)],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "hpe_jax.pretrained", "import", str(evil), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "posix.system" in lines[0], r.stderr
@@ -353,13 +387,19 @@ def test_cli_errors_for_missing_corrupt_and_non_resnet_files(tmp_path, capsys, r
 def test_strict_mapping_errors(resnet18):
     sd = numpy_sd(resnet18.sd)
     extra = dict(sd, **{"layer1.0.extra.weight": np.zeros(3, np.float32), "head.bias": np.zeros(2, np.float32)})
-    with pytest.raises(pretrained.WeightsImportError, match=r"2 unexpected key\(s\).*head\.bias, layer1\.0\.extra\.weight"):
+    with pytest.raises(
+        pretrained.WeightsImportError, match=r"2 unexpected key\(s\).*head\.bias, layer1\.0\.extra\.weight"
+    ):
         pretrained.convert_state_dict(extra, source="r18")
     missing = {k: v for k, v in sd.items() if k != "layer3.1.bn2.running_var"}
-    with pytest.raises(pretrained.WeightsImportError, match=r"1 model parameter\(s\) missing.*layer3\.1\.bn2\.running_var"):
+    with pytest.raises(
+        pretrained.WeightsImportError, match=r"1 model parameter\(s\) missing.*layer3\.1\.bn2\.running_var"
+    ):
         pretrained.convert_state_dict(missing, source="r18")
     wrong = dict(sd, **{"conv1.weight": np.zeros((32, 3, 7, 7), np.float32)})
-    with pytest.raises(pretrained.WeightsImportError, match=r"conv1\.weight: file \(32, 3, 7, 7\) vs model \(64, 3, 7, 7\)"):
+    with pytest.raises(
+        pretrained.WeightsImportError, match=r"conv1\.weight: file \(32, 3, 7, 7\) vs model \(64, 3, 7, 7\)"
+    ):
         pretrained.convert_state_dict(wrong, source="r18")
     with pytest.raises(pretrained.WeightsImportError, match="missing.*fc_yaw.weight"):
         pretrained.convert_state_dict(sd, kind="hopenet", source="r18")
@@ -371,7 +411,9 @@ def test_strict_mapping_errors(resnet18):
 def test_depth_detection():
     r34 = TorchResNet(TorchBasicBlock, (3, 4, 6, 3)).state_dict()
     assert pretrained.detect_depth(r34) == 34
-    keys101 = ["conv1.weight"] + [f"layer{s}.{i}.conv3.weight" for s, n in zip(range(1, 5), (3, 4, 23, 3)) for i in range(n)]
+    keys101 = ["conv1.weight"] + [
+        f"layer{s}.{i}.conv3.weight" for s, n in zip(range(1, 5), (3, 4, 23, 3)) for i in range(n)
+    ]
     with pytest.raises(pretrained.WeightsImportError, match="ResNet-101 is not supported"):
         pretrained.detect_depth(keys101)
 
@@ -402,8 +444,13 @@ def test_resnet18_torchvision_import_and_training_init(tmp_path, capsys, resnet1
     export = tmp_path / "r18"
     assert pretrained.main(["import", str(resnet18.path), "--out", str(export), "--seed", "3"]) == 0
     printed = capsys.readouterr().out
-    for text in ("ResNet-18 (torchvision)", "fc.bias, fc.weight", "20 x *.num_batches_tracked", "angle_mode: centre",
-                 "fc_yaw, fc_pitch, fc_roll"):
+    for text in (
+        "ResNet-18 (torchvision)",
+        "fc.bias, fc.weight",
+        "20 x *.num_batches_tracked",
+        "angle_mode: centre",
+        "fc_yaw, fc_pitch, fc_roll",
+    ):
         assert text in printed, printed
     # The export initialises training with exactly its weights.
     trainer = Trainer(get_config("smoke", depth=18, init_checkpoint=str(export)))

@@ -17,7 +17,7 @@ def test_ci_runs_the_readme_test_command_verbatim():
     (cmd,) = [b.strip() for b in readme_blocks("Set up and test")]
     ci = (REPO / ".ci" / "run").read_text()
     assert cmd in ci.splitlines(), f"{cmd!r} not a line of .ci/run"
-    assert "\"$rc\" -eq 5" in ci  # pytest's 'no tests collected' fails CI
+    assert '"$rc" -eq 5' in ci  # pytest's 'no tests collected' fails CI
 
 
 def test_run_command_names_an_importable_entry_point():

@@ -98,7 +98,11 @@ def test_biwi_calibration_parse(tmp_path):
     R = np.array([[0.99, 0.01, 0], [-0.01, 0.99, 0], [0, 0, 1]])
     write_biwi_cal(tmp_path / "rgb.cal", K, R, np.array([-24.5, 0.3, 1.0]), (640, 480))
     cal = read_biwi_calibration(tmp_path / "rgb.cal")
-    assert np.allclose(cal.intrinsics, K) and np.allclose(cal.rotation, R) and np.allclose(cal.translation, [-24.5, 0.3, 1.0])
+    assert (
+        np.allclose(cal.intrinsics, K)
+        and np.allclose(cal.rotation, R)
+        and np.allclose(cal.translation, [-24.5, 0.3, 1.0])
+    )
     assert cal.size == (640, 480)
     (tmp_path / "junk.cal").write_text("1 2 3\nfoo\n")
     with pytest.raises(RecordingError, match=r"junk\.cal: not a BIWI calibration"):
@@ -133,7 +137,7 @@ def test_biwi_directory(tmp_path):
     rec = open_recording(d)
     assert rec.name == "07" and rec.frame_ids == ["00003", "00004", "00010"]
     assert rec.intrinsics == Camera(60.0, 60.0, 32.0, 24.0, 64, 48)
-    for (fid, rgb, depth), want in zip(rec.frames(), depths):
+    for (_fid, rgb, depth), want in zip(rec.frames(), depths):
         assert rgb.shape == (48, 64, 3) and np.array_equal(depth, want)
     (d / "frame_00004_depth.bin").unlink()
     with pytest.raises(RecordingError, match=r"frame_00004_depth\.bin: missing depth file"):
@@ -151,7 +155,7 @@ def test_frame_dir_reads_frames_intrinsics_and_boxes(tmp_path):
     (tmp_path / "rec" / "face_boxes.json").write_text(json.dumps({"0000": [5, 6, 30, 40]}))
     rec = open_recording(tmp_path / "rec")
     assert rec.frame_ids == ["0000", "0001", "0002"] and rec.face_boxes == {"0000": (5, 6, 30, 40)}
-    for (fid, rgb, depth), (want_rgb, want_depth) in zip(rec.frames(), frames):
+    for (_fid, rgb, depth), (want_rgb, want_depth) in zip(rec.frames(), frames):
         assert np.array_equal(rgb, want_rgb) and np.array_equal(depth, want_depth)
     # calibrated at 128x96, images are 64x48: everything halves
     assert rec.intrinsics_for(64, 48) == Camera(500, 450, 32, 24, 64, 48)

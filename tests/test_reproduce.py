@@ -94,7 +94,7 @@ def notebook_eval(net, image_glob: str, pose_paths: list[str], resize: int, read
     idx = torch.arange(66, dtype=torch.float32)
     preds, errors = {}, []
     for start in range(0, len(image_paths), 8):
-        chunk = list(zip(image_paths, pose_paths))[start:start + 8]
+        chunk = list(zip(image_paths, pose_paths))[start : start + 8]
         x = torch.from_numpy(np.stack([notebook_transform(i, resize) for i, _ in chunk]))
         with torch.no_grad():
             _, logits = net(x)
@@ -106,8 +106,13 @@ def notebook_eval(net, image_glob: str, pose_paths: list[str], resize: int, read
             preds[id_of(pose)] = a
             errors.append(np.abs(a - label))
     err = np.array(errors)
-    return {"preds": preds, "yaw": err[:, 0].mean(), "pitch": err[:, 1].mean(), "roll": err[:, 2].mean(),
-            "count": len(errors)}
+    return {
+        "preds": preds,
+        "yaw": err[:, 0].mean(),
+        "pitch": err[:, 1].mean(),
+        "roll": err[:, 2].mean(),
+        "count": len(errors),
+    }
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -122,18 +127,39 @@ def release(module_tmp, aflw_sample):
     models.mkdir()
     aflw = fabricate_official_aflw(manual / "aflw2000_3d", aflw_sample, n=N_AFLW)
     biwi = fabricate_official_biwi(manual / "biwi_kinect", BIWI_DUMMY, per_sequence=BIWI_PER_SEQUENCE)
-    nets = {"β = 0.999": lantentnet_snapshot(models / "Latent_model_0,999.pkl", seed=5),
-            "Hopenet": lantentnet_snapshot(models / "hopenet_robust_alpha1.pkl", seed=6)}
+    nets = {
+        "β = 0.999": lantentnet_snapshot(models / "Latent_model_0,999.pkl", seed=5),
+        "Hopenet": lantentnet_snapshot(models / "hopenet_robust_alpha1.pkl", seed=6),
+    }
     out = io.StringIO()
-    argv = ["--models", str(models), "--data", str(manual), "--workdir", str(root / "work"),
-            "--data-dir", str(root / "tfds"), "--batch-size", "8", "--no-progress"]
+    argv = [
+        "--models",
+        str(models),
+        "--data",
+        str(manual),
+        "--workdir",
+        str(root / "work"),
+        "--data-dir",
+        str(root / "tfds"),
+        "--batch-size",
+        "8",
+        "--no-progress",
+    ]
     with contextlib.redirect_stdout(out):
         rc = reproduce.main(argv)
     assert rc == 0
-    return types.SimpleNamespace(root=root, manual=manual, models=models, nets=nets, aflw=aflw, biwi=biwi,
-                                 stdout=out.getvalue(), data_dir=root / "tfds",
-                                 results=json.loads((root / "work" / "results.json").read_text()),
-                                 tables_md=(root / "work" / "tables.md").read_text())
+    return types.SimpleNamespace(
+        root=root,
+        manual=manual,
+        models=models,
+        nets=nets,
+        aflw=aflw,
+        biwi=biwi,
+        stdout=out.getvalue(),
+        data_dir=root / "tfds",
+        results=json.loads((root / "work" / "results.json").read_text()),
+        tables_md=(root / "work" / "tables.md").read_text(),
+    )
 
 
 SETS = {
@@ -152,8 +178,11 @@ def reference(release, spec: str, label: str) -> dict:
         poses = natsort.natsorted(glob.glob(str(m / "aflw2000_3d" / "AFLW2000-3D" / "AFLW2000" / "*.mat")))
         read, id_of = notebook_aflw_pose, lambda p: Path(p).stem
     else:
-        poses = [p for s in ("01", "02", "03", "04", "05")
-                 for p in natsort.natsorted(glob.glob(str(m / "biwi_kinect" / "faces_biwi" / s / "*.txt")))]
+        poses = [
+            p
+            for s in ("01", "02", "03", "04", "05")
+            for p in natsort.natsorted(glob.glob(str(m / "biwi_kinect" / "faces_biwi" / s / "*.txt")))
+        ]
         read, id_of = notebook_biwi_pose, lambda p: f"{Path(p).parent.name}/{Path(p).stem.removesuffix('_pose')}"
     return notebook_eval(release.nets[label], str(m / folder / "*.jpg"), poses, resize, read, id_of)
 
@@ -204,8 +233,13 @@ def test_reproduce_prints_this_run_the_paper_and_the_difference(release):
     by = {(r[0], r[1]): r[2:] for r in rows}
     paper = PAIRS["beta_sweep"]["aflw2000_3d"]
     for label in ("Hopenet", "β = 0.999"):
-        for col, ours, want in zip(reproduce.PAIR_COLUMNS, reproduce.pair_values(
-                res[label]["aflw2000_3d/official_occluded:test"], res[label]["aflw2000_3d/official:test"]), paper[label]):
+        for col, ours, want in zip(
+            reproduce.PAIR_COLUMNS,
+            reproduce.pair_values(
+                res[label]["aflw2000_3d/official_occluded:test"], res[label]["aflw2000_3d/official:test"]
+            ),
+            paper[label],
+        ):
             this_run, p, diff = by[(label, col)]
             assert this_run == f"{ours:.3f}" and p == f"{want:.3f}" and diff == f"{ours - want:+.3f}"
     assert by[("β = 0.999", "occluded yaw")][1] == "4.741"  # the issue's example cell
@@ -245,15 +279,31 @@ def test_bad_input_is_one_error_line(tmp_path, capsys):
     (tmp_path / "models" / "Latent_model_0,5.pkl").write_bytes(b"not a torch file")
     assert reproduce.main(["--models", str(tmp_path / "models"), "--data", str(tmp_path / "nothing")]) == 2
     assert "no official set found" in capsys.readouterr().err
-    assert reproduce.main(["--models", str(tmp_path / "models"), "--data", str(tmp_path), "--sets", "aflw2000_3d/clean"]) == 2
+    assert (
+        reproduce.main(["--models", str(tmp_path / "models"), "--data", str(tmp_path), "--sets", "aflw2000_3d/clean"])
+        == 2
+    )
     assert "--sets aflw2000_3d/clean: not official sets" in capsys.readouterr().err
 
 
 def test_sets_selects_what_is_evaluated(release, tmp_path, capsys):
     """Only the occluded AFLW2000 folder, with the model already imported: one set, one cell block."""
-    argv = ["--models", str(release.models), "--data", str(release.manual), "--workdir", str(release.root / "work"),
-            "--data-dir", str(release.data_dir), "--batch-size", "8", "--sets", "aflw2000_3d/official_occluded",
-            "--label", "hopenet_robust_alpha1.pkl=my Hopenet"]
+    argv = [
+        "--models",
+        str(release.models),
+        "--data",
+        str(release.manual),
+        "--workdir",
+        str(release.root / "work"),
+        "--data-dir",
+        str(release.data_dir),
+        "--batch-size",
+        "8",
+        "--sets",
+        "aflw2000_3d/official_occluded",
+        "--label",
+        "hopenet_robust_alpha1.pkl=my Hopenet",
+    ]
     assert reproduce.main(argv) == 0
     out = capsys.readouterr()
     assert "imported" not in out.err  # the exports of the first run are reused (same sha256)
@@ -265,9 +315,24 @@ def test_peers_get_rows_beside_the_models(release, fsanet_dir, tmp_path, capsys)
     """--peers: FSA-Net on the same pre-cropped images (the whole crop: no landmarks), scored by the same
     filters; its rows carry no paper value."""
     pytest.importorskip("onnxruntime")
-    argv = ["--models", str(release.models), "--data", str(release.manual), "--workdir", str(release.root / "work"),
-            "--data-dir", str(release.data_dir), "--batch-size", "8", "--sets",
-            "aflw2000_3d/official_occluded,aflw2000_3d/official", "--peers", "fsanet", "--peer-dir", str(fsanet_dir.parent)]
+    argv = [
+        "--models",
+        str(release.models),
+        "--data",
+        str(release.manual),
+        "--workdir",
+        str(release.root / "work"),
+        "--data-dir",
+        str(release.data_dir),
+        "--batch-size",
+        "8",
+        "--sets",
+        "aflw2000_3d/official_occluded,aflw2000_3d/official",
+        "--peers",
+        "fsanet",
+        "--peer-dir",
+        str(fsanet_dir.parent),
+    ]
     assert reproduce.main(argv) == 0
     out = capsys.readouterr().out
     rows = table_rows(out, "aflw2000_3d: the paper's β table")

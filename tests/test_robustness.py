@@ -38,8 +38,7 @@ def _export(path, seed: int):
     from hpe_jax.model import create_model
 
     _, params, stats = nnx.split(create_model(18, seed=seed), nnx.Param, nnx.BatchStat)
-    return export_model(path, params.to_pure_dict(), stats.to_pure_dict(),
-                        model_record(18, 32))
+    return export_model(path, params.to_pure_dict(), stats.to_pure_dict(), model_record(18, 32))
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +119,11 @@ def test_uncertainty_of_our_exports(world, rerun):
 
 def test_plots_are_written(world, rerun):
     out = world["out"]
-    for stem in ("robustness_synthetic_heads", "reliability_synthetic_heads_teacher", "reliability_synthetic_heads_lsr"):
+    for stem in (
+        "robustness_synthetic_heads",
+        "reliability_synthetic_heads_teacher",
+        "reliability_synthetic_heads_lsr",
+    ):
         for suffix in (".png", ".pdf"):
             assert (out / f"{stem}{suffix}").stat().st_size > 1000, stem + suffix
 
@@ -158,8 +161,19 @@ def test_errors_are_one_line(world, capsys, tmp_path, monkeypatch):
     assert "no model" in _error_line(capsys, base)
     monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "empty"))
     monkeypatch.setenv("HOME", str(tmp_path))
-    line = _error_line(capsys, ["--dataset", "aflw2000_3d", "--data-dir", str(tmp_path / "tfds"),
-                                "--out", str(tmp_path / "out"), "--checkpoint", str(world["exports"]["teacher"])])
+    line = _error_line(
+        capsys,
+        [
+            "--dataset",
+            "aflw2000_3d",
+            "--data-dir",
+            str(tmp_path / "tfds"),
+            "--out",
+            str(tmp_path / "out"),
+            "--checkpoint",
+            str(world["exports"]["teacher"]),
+        ],
+    )
     assert "aflw2000_3d" in line and "downloaded by hand" in line
     assert not (tmp_path / "out" / "robustness_aflw2000_3d.md").exists()
 
@@ -182,8 +196,18 @@ def test_peers_on_the_real_aflw2000_sample(aflw_sample, tmp_path, monkeypatch):
     os.symlink(shared_dir() / "models" / "lightweight" / "lightweight.onnx", mine / "m.onnx")
     (mine / "mine.json").write_text(json.dumps(spec_to_dict(LIGHTWEIGHT) | {"name": "mine", "files": ["m.onnx"]}))
     out = tmp_path / "out"
-    argv = ["--dataset", "aflw2000_3d", "--peers", _peers(), "--peer-spec", str(mine / "mine.json"),
-            "--data-dir", str(tmp_path / "tfds"), "--out", str(out)]
+    argv = [
+        "--dataset",
+        "aflw2000_3d",
+        "--peers",
+        _peers(),
+        "--peer-spec",
+        str(mine / "mine.json"),
+        "--data-dir",
+        str(tmp_path / "tfds"),
+        "--out",
+        str(out),
+    ]
     assert cli.main(argv) == 0
     doc = json.loads((out / "robustness_aflw2000_3d.json").read_text())
     cov = doc["coverage_pct"]

@@ -71,8 +71,11 @@ def test_bad_inputs_raise_clear_errors():
 
 
 def _lib():
-    occs = [_square((255, 0, 0), name="a", kind="spoon"), _square((0, 255, 0), 30, name="b", kind="hand"),
-            _square((0, 0, 255), 20, name="c", kind="cup")]
+    occs = [
+        _square((255, 0, 0), name="a", kind="spoon"),
+        _square((0, 255, 0), 30, name="b", kind="hand"),
+        _square((0, 0, 255), 20, name="c", kind="cup"),
+    ]
     return OccluderLibrary(None, occs, {}, "x")
 
 
@@ -102,7 +105,9 @@ def test_spoon_levels_increase_strictly_on_synthetic_faces(tmp_path, monkeypatch
     for i in range(n):
         r = render_example(0, "test", i).rendering
         for k, s in enumerate(SPOON_LEVEL_SCALES):
-            res = occlude_example(r.image, r.face_box, lib, f"e{i}", 1, kinds=["spoon"], rel_scale=s, face_mask=r.face_mask)
+            res = occlude_example(
+                r.image, r.face_box, lib, f"e{i}", 1, kinds=["spoon"], rel_scale=s, face_mask=r.face_mask
+            )
             assert res.occluder_name.startswith("spoon")
             means[k] += res.occluded_fraction / n
     assert np.all(np.diff(means) > 0.01), means
@@ -154,7 +159,9 @@ def test_recorded_placement_keeps_the_occluder_where_it_was_recorded(tmp_path):
 def test_recorded_placement_draws_one_frame_per_example_deterministically(tmp_path):
     from hpe_jax.occlusion.extract import extract_recording
 
-    lib = OccluderLibrary(None, extract_recording(_recording(tmp_path), kind="box", keep_masks=False).occluders, {}, "x")
+    lib = OccluderLibrary(
+        None, extract_recording(_recording(tmp_path), kind="box", keep_masks=False).occluders, {}, "x"
+    )
     img, box = _grey(200, 200), (20, 40, 180, 160)
     names = set()
     for i in range(12):

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import cli, grid, stages, sweep as sweep_schema
+from experiments import cli, grid, stages
+from experiments import sweep as sweep_schema
 from experiments.beta_sweep import SWEEP as BETA
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import get_config
@@ -45,8 +46,18 @@ def fake(monkeypatch):
 
 def sweep(workdir, *, seeds=(0,), only=None, rerun=(), checkpoints="best", **overrides):
     lines = []
-    grid.run_sweep(BETA, "smoke", workdir, seeds=seeds, only=only, overrides=overrides, progress=False,
-                   rerun=rerun, checkpoints=checkpoints, out=lines.append)
+    grid.run_sweep(
+        BETA,
+        "smoke",
+        workdir,
+        seeds=seeds,
+        only=only,
+        overrides=overrides,
+        progress=False,
+        rerun=rerun,
+        checkpoints=checkpoints,
+        out=lines.append,
+    )
     return "\n".join(lines)
 
 
@@ -59,8 +70,16 @@ def test_bookkeeping_settings_and_a_moved_workdir_keep_every_finished_result(fak
     assert trained(fake) == ["beta_0/seed_0", "teacher"]
     shutil.copytree(tmp_path / "a", tmp_path / "b")
     fake.clear()
-    out = sweep(tmp_path / "b", only=["beta_0"], num_threads=1, log_every_steps=3, checkpoint_every_steps=7,
-                keep_checkpoints=1, conv_path="lax", data_dir=str(tmp_path / "elsewhere"))
+    out = sweep(
+        tmp_path / "b",
+        only=["beta_0"],
+        num_threads=1,
+        log_every_steps=3,
+        checkpoint_every_steps=7,
+        keep_checkpoints=1,
+        conv_path="lax",
+        data_dir=str(tmp_path / "elsewhere"),
+    )
     assert fake == [] and out.count("[cached]") == 2, out
     assert not (tmp_path / "b" / "beta_sweep" / "superseded").exists()
 
@@ -70,8 +89,9 @@ def test_student_settings_rerun_the_student_only_and_move_its_old_result_aside(f
     cell = tmp_path / "beta_sweep" / "beta_0"
     old = json.loads((cell / "seed_0" / "metrics.json").read_text())
     fake.clear()
-    out = sweep(tmp_path, only=["beta_0"], student_lr=1e-3, teacher_mode="online", student_bn_mode="train",
-                student_epochs=3)
+    out = sweep(
+        tmp_path, only=["beta_0"], student_lr=1e-3, teacher_mode="online", student_bn_mode="train", student_epochs=3
+    )
     assert trained(fake) == ["beta_0/seed_0"], out
     (aside,) = (cell / "superseded").iterdir()
     assert json.loads((aside / "metrics.json").read_text()) == old
@@ -145,14 +165,26 @@ def test_results_of_the_older_single_seed_layout_are_adopted(fake, tmp_path):
 # Values and CLI errors.
 
 
-@pytest.mark.parametrize("override, field", [
-    ({"checkpoint_every_steps": 0}, "checkpoint_every_steps"), ({"log_every_steps": 0}, "log_every_steps"),
-    ({"student_epochs": 0}, "student_epochs"), ({"flip_prob": 1.5}, "flip_prob"), ({"blur_prob": -0.1}, "blur_prob"),
-    ({"lr": float("nan")}, "lr"), ({"lr": float("inf")}, "lr"), ({"max_train_examples": "abc"}, "max_train_examples"),
-    ({"max_eval_examples": 2.5}, "max_eval_examples"),
-    ({"image_size": 100000}, "image_size"), ({"batch_size": 10**6}, "batch_size"), ({"eval_k": -5.0}, "eval_k"),
-    ({"train_k": (0.5, 0.2)}, "train_k"), ({"shift": 2.0}, "shift"), ({"warmup_frac": 1.0}, "warmup_frac"),
-])
+@pytest.mark.parametrize(
+    "override, field",
+    [
+        ({"checkpoint_every_steps": 0}, "checkpoint_every_steps"),
+        ({"log_every_steps": 0}, "log_every_steps"),
+        ({"student_epochs": 0}, "student_epochs"),
+        ({"flip_prob": 1.5}, "flip_prob"),
+        ({"blur_prob": -0.1}, "blur_prob"),
+        ({"lr": float("nan")}, "lr"),
+        ({"lr": float("inf")}, "lr"),
+        ({"max_train_examples": "abc"}, "max_train_examples"),
+        ({"max_eval_examples": 2.5}, "max_eval_examples"),
+        ({"image_size": 100000}, "image_size"),
+        ({"batch_size": 10**6}, "batch_size"),
+        ({"eval_k": -5.0}, "eval_k"),
+        ({"train_k": (0.5, 0.2)}, "train_k"),
+        ({"shift": 2.0}, "shift"),
+        ({"warmup_frac": 1.0}, "warmup_frac"),
+    ],
+)
 def test_out_of_range_values_name_the_field(override, field):
     with pytest.raises(ValueError, match=f"invalid config: {field} "):
         get_config("smoke", **override)
@@ -164,14 +196,17 @@ def _one_error_line(capsys, rc):
     return err[0]
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--set", "log_every_steps=0"], "log_every_steps"),
-    (["--set", "max_train_examples=abc"], "max_train_examples"),
-    (["--set", "epochs=abc"], "error:"),  # the field's name: parse_overrides (another change)
-    (["--seeds", "0"], "--seeds"),
-    (["--set", "batchsize=64"], "unknown config field 'batchsize'; did you mean 'batch_size'?"),
-    (["--set", "image_size=100000"], "image_size must be an integer in [32, 1024]"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--set", "log_every_steps=0"], "log_every_steps"),
+        (["--set", "max_train_examples=abc"], "max_train_examples"),
+        (["--set", "epochs=abc"], "error:"),  # the field's name: parse_overrides (another change)
+        (["--seeds", "0"], "--seeds"),
+        (["--set", "batchsize=64"], "unknown config field 'batchsize'; did you mean 'batch_size'?"),
+        (["--set", "image_size=100000"], "image_size must be an integer in [32, 1024]"),
+    ],
+)
 def test_sweep_cli_bad_values_are_one_error_line(args, needle, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("HPE_WORKDIR", str(tmp_path))
     rc = cli.main(BETA, ["--preset", "smoke", "--workdir", str(tmp_path / "w"), "--no-progress", *args])
@@ -196,7 +231,9 @@ def test_unwritable_output_dir_is_one_error_line(fake, tmp_path, capsys, monkeyp
     rc = cli.main(BETA, ["--preset", "smoke", "--workdir", str(out), "--no-progress"])
     assert str(out.parent) in _one_error_line(capsys, rc)
     monkeypatch.setattr(train, "run", lambda cfg, workdir, progress=True: Path(workdir).mkdir(parents=True))
-    assert "error:" in _one_error_line(capsys, train.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
+    assert "error:" in _one_error_line(
+        capsys, train.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"])
+    )
     monkeypatch.setattr(lsr, "teacher_stage", lambda cfg, workdir, progress=True: Path(workdir).mkdir(parents=True))
     assert "error:" in _one_error_line(capsys, lsr.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
 
@@ -222,12 +259,21 @@ def test_train_and_lsr_cli_bad_values_are_one_error_line(capsys, tmp_path):
         assert "checkpoint_every_steps" in _one_error_line(capsys, rc)
 
 
-def test_pretrained_stage_is_built_once_alpha_cells_fine_tune_its_backbone_and_it_teaches_the_beta_sweep(fake, tmp_path):
+def test_pretrained_stage_is_built_once_alpha_cells_fine_tune_its_backbone_and_it_teaches_the_beta_sweep(
+    fake, tmp_path
+):
     from experiments.alpha_sweep import SWEEP as ALPHA
 
     lines = []
-    grid.run_sweep(ALPHA, "smoke", tmp_path, only=["alpha_1", "alpha_2"], overrides={"pretrain_epochs": 2},
-                   progress=False, out=lines.append)
+    grid.run_sweep(
+        ALPHA,
+        "smoke",
+        tmp_path,
+        only=["alpha_1", "alpha_2"],
+        overrides={"pretrain_epochs": 2},
+        progress=False,
+        out=lines.append,
+    )
     (pre,) = [(d, c) for d, c in fake if d.parent.name == "pretrained"]
     pdir, pcfg = pre
     assert pcfg.train_sets == (pcfg.clean_train_set,) and pcfg.alpha == 1.0 and pcfg.epochs == 2
@@ -248,7 +294,9 @@ def test_pretrained_stage_is_built_once_alpha_cells_fine_tune_its_backbone_and_i
     assert "[cached] pretrained" in out
 
 
-def test_a_sweep_on_other_sets_reuses_the_pretrained_stage_and_evaluates_its_export_for_the_teacher_row(fake, tmp_path, monkeypatch):
+def test_a_sweep_on_other_sets_reuses_the_pretrained_stage_and_evaluates_its_export_for_the_teacher_row(
+    fake, tmp_path, monkeypatch
+):
     from experiments.severity_sweep import SWEEP as SEVERITY
     from hpe_jax import lsr
 
@@ -287,9 +335,11 @@ def test_every_student_of_a_sweep_trains_for_the_one_budget_and_only_the_swept_v
     students = [c for d, c in fake if d.name == "seed_0"]
     assert {c.beta for c in students} == {0.0, 0.5, 0.99, 0.999, 1.0}
     assert {c.epochs for c in students} == {get_config("default").student_epochs}
+
     # Apart from beta (and the store that only beta > 0 needs), the students' configs are identical.
     def rest(c):
         return {k: v for k, v in c.to_dict().items() if k not in ("beta", "teacher_store")}
+
     assert all(rest(c) == rest(students[0]) for c in students)
     (pre,) = [c for d, c in fake if d.parent.name == "pretrained"]
     assert pre.epochs == get_config("default").pretrain_epochs  # the teacher is no cell: untouched
@@ -298,7 +348,9 @@ def test_every_student_of_a_sweep_trains_for_the_one_budget_and_only_the_swept_v
 
     # --set applies to every cell alike; the swept value stays each cell's own.
     _, cells = grid.plan(BETA, "default", tmp_path / "b", overrides={"student_epochs": 3, "beta": 0.7})
-    assert {(pc.config.student_epochs, pc.config.beta) for pc in cells} == {(3, b) for b in (0.0, 0.5, 0.99, 0.999, 1.0)}
+    assert {(pc.config.student_epochs, pc.config.beta) for pc in cells} == {
+        (3, b) for b in (0.0, 0.5, 0.99, 0.999, 1.0)
+    }
     _, cells = grid.plan(SEVERITY, "default", tmp_path / "d")
     assert [pc.cell.name for pc in cells] == ["beta_0", "lsr_beta_0.999"]  # the control and the LSR student
     assert {pc.config.student_epochs for pc in cells} == {get_config("default").student_epochs}
@@ -306,10 +358,24 @@ def test_every_student_of_a_sweep_trains_for_the_one_budget_and_only_the_swept_v
 
 def test_a_sweep_whose_cells_differ_in_more_than_the_swept_field_is_refused():
     with pytest.raises(ValueError, match="cells differ in 'student_epochs'.*not only in the swept 'beta'"):
-        sweep_schema.Sweep("s", "d", (sweep_schema.Cell("a", "a", {"beta": 0.0, "student_epochs": 1}, student=True),
-                              sweep_schema.Cell("b", "b", {"beta": 0.5, "student_epochs": 4}, student=True)), param="beta")
-    sweep_schema.Sweep("s", "d", (sweep_schema.Cell("a", "a", {"alpha": 1.0, "beta": 0.0}), sweep_schema.Cell("b", "b", {"alpha": 2.0, "beta": 0.0})),
-               param="alpha")
+        sweep_schema.Sweep(
+            "s",
+            "d",
+            (
+                sweep_schema.Cell("a", "a", {"beta": 0.0, "student_epochs": 1}, student=True),
+                sweep_schema.Cell("b", "b", {"beta": 0.5, "student_epochs": 4}, student=True),
+            ),
+            param="beta",
+        )
+    sweep_schema.Sweep(
+        "s",
+        "d",
+        (
+            sweep_schema.Cell("a", "a", {"alpha": 1.0, "beta": 0.0}),
+            sweep_schema.Cell("b", "b", {"alpha": 2.0, "beta": 0.0}),
+        ),
+        param="alpha",
+    )
 
 
 def test_a_table_of_results_whose_configs_differ_says_it_is_not_controlled(fake, tmp_path):
@@ -343,15 +409,18 @@ def test_a_table_never_mixes_results_of_another_config_or_teacher(fake, tmp_path
     for label in ("β = 0 seed 0", "β = 0.5 seed 0", "β = 0.99 seed 0", "β = 0.999 seed 0"):
         assert f"{label} (trained from another teacher)" in md, md
     assert "β = 1 seed 1 (trained from another teacher)" in md
-    assert ("Rerun them with `python -m experiments.beta_sweep --preset smoke --set lr=0.0005 --only beta_0 "
-            "beta_0.5 beta_0.99 beta_0.999 beta_1 --seeds 2`") in md, md
+    assert (
+        "Rerun them with `python -m experiments.beta_sweep --preset smoke --set lr=0.0005 --only beta_0 "
+        "beta_0.5 beta_0.99 beta_0.999 beta_1 --seeds 2`"
+    ) in md, md
     from experiments.tables import build_tables, to_text
+
     assert to_text(build_tables(tmp_path / "beta_sweep")[0]) in out  # the run printed that same table
     # The old runs are still there: nothing was deleted.
     assert (tmp_path / "beta_sweep" / "beta_1" / "seed_1" / "metrics.json").exists()
 
 
-@pytest.mark.parametrize("damage", ["", "{\"eval\": ", "\x00\xff garbage", "[1, 2]"])
+@pytest.mark.parametrize("damage", ["", '{"eval": ', "\x00\xff garbage", "[1, 2]"])
 def test_tables_of_a_damaged_metrics_file_are_one_error_naming_it(fake, tmp_path, capsys, damage):
     from experiments.tables import main as tables_main
 
@@ -366,7 +435,9 @@ def test_tables_of_a_damaged_metrics_file_are_one_error_naming_it(fake, tmp_path
 def test_peers_are_checked_before_anything_trains(fake, tmp_path, monkeypatch):
     for dry_run in (True, False):
         with pytest.raises(ValueError, match="--peers nosuch: unknown peer 'nosuch'"):
-            grid.run_sweep(BETA, "smoke", tmp_path, peers=["nosuch"], dry_run=dry_run, progress=False, out=lambda _: None)
+            grid.run_sweep(
+                BETA, "smoke", tmp_path, peers=["nosuch"], dry_run=dry_run, progress=False, out=lambda _: None
+            )
     assert fake == [] and not (tmp_path / "beta_sweep").exists()
     broken = tmp_path / "peers" / "whenet"
     broken.mkdir(parents=True)

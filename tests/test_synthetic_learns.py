@@ -13,9 +13,19 @@ def test_training_on_synthetic_heads_beats_the_mean_predictor(tmp_path, jax_cach
     enable_compilation_cache(jax_cache_dir)
     # The standard clean set (3000 / 600), not the 256-example smoke set: on that one, 12 epochs landed
     # anywhere between 17.7 and 24.6 deg yaw depending on the (exact-to-tolerance) convolution path.
-    cfg = get_config("smoke", data_dir=str(tmp_path / "tfds"), image_size=32, epochs=3, lr=1e-3, batch_size=32,
-                     lr_schedule="cosine", train_sets=("synthetic_heads/clean:train",),
-                     eval_sets=("synthetic_heads/clean:test",), checkpoint_every_steps=1000, log_every_steps=50)
+    cfg = get_config(
+        "smoke",
+        data_dir=str(tmp_path / "tfds"),
+        image_size=32,
+        epochs=3,
+        lr=1e-3,
+        batch_size=32,
+        lr_schedule="cosine",
+        train_sets=("synthetic_heads/clean:train",),
+        eval_sets=("synthetic_heads/clean:test",),
+        checkpoint_every_steps=1000,
+        log_every_steps=50,
+    )
     res = run(cfg, tmp_path / "w", progress=False)
     train = open_source("synthetic_heads/clean:train", cfg.data_dir)
     test = open_source("synthetic_heads/clean:test", cfg.data_dir)

@@ -100,7 +100,9 @@ def test_kinect_noise_adds_holes_quantisation_and_flying_pixels(tmp_path):
     from hpe_jax.synthetic.recordings import write_synthetic_recording
 
     clean = write_synthetic_recording(tmp_path / "a", occluder_kind="hand", num_frames=2, seed=1, size=(160, 120))
-    noisy = write_synthetic_recording(tmp_path / "b", occluder_kind="hand", num_frames=2, seed=1, size=(160, 120), noise="kinect")
+    noisy = write_synthetic_recording(
+        tmp_path / "b", occluder_kind="hand", num_frames=2, seed=1, size=(160, 120), noise="kinect"
+    )
     dc = cv2.imread(str(clean / "0001_depth.png"), cv2.IMREAD_UNCHANGED).astype(int)
     dn = cv2.imread(str(noisy / "0001_depth.png"), cv2.IMREAD_UNCHANGED).astype(int)
     assert (dn == 0).sum() > 20 and (dc == 0).sum() == 0

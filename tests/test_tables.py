@@ -12,7 +12,14 @@ from experiments.paper_results import PAIRS, SEVERITY
 
 
 def _metrics(offset: float, geodesic: bool = True) -> dict:
-    m = {"yaw": 1.0 + offset, "pitch": 2.0 + offset, "roll": 3.0 + offset, "mean": 2.0 + offset, "count": 10, "dropped": 0}
+    m = {
+        "yaw": 1.0 + offset,
+        "pitch": 2.0 + offset,
+        "roll": 3.0 + offset,
+        "mean": 2.0 + offset,
+        "count": 10,
+        "dropped": 0,
+    }
     if geodesic:
         m.update(geodesic_mean=4.0 + offset, geodesic_median=3.5 + offset)
     return m
@@ -23,9 +30,16 @@ def write_sweep(root, sweep: str, builder: str, split: str = "test", *, geodesic
     sets = (f"{builder}/occluded:{split}", f"{builder}/clean:{split}")
     cells = [("beta_0", "β = 0", 0.0), ("beta_0.999", "β = 0.999", 0.999)]
     root.mkdir(parents=True)
-    (root / "plan.json").write_text(json.dumps({
-        "sweep": sweep, "teacher_row": True, "tables": ["pairs"],
-        "cells": [{"name": n, "label": l, "dir": n, "value": v} for n, l, v in cells]}))
+    (root / "plan.json").write_text(
+        json.dumps(
+            {
+                "sweep": sweep,
+                "teacher_row": True,
+                "tables": ["pairs"],
+                "cells": [{"name": n, "label": l, "dir": n, "value": v} for n, l, v in cells],
+            }
+        )
+    )
     for i, d in enumerate(["teacher"] + [c[0] for c in cells]):
         (root / d).mkdir()
         ev = {s: _metrics(0.1234 * i + j, geodesic[i % 2]) for j, s in enumerate(sets)}
@@ -76,8 +90,16 @@ def test_severity_tables_carry_the_papers_table_6(tmp_path):
     root = tmp_path / "severity_sweep"
     root.mkdir()
     levels = [f"aflw2000_3d/spoon_level_{k}:test" for k in range(1, 7)]
-    (root / "plan.json").write_text(json.dumps({"sweep": "severity_sweep", "teacher_row": False, "tables": ["severity"],
-                                                "cells": [{"name": "lsr", "label": "LSR", "dir": "lsr"}]}))
+    (root / "plan.json").write_text(
+        json.dumps(
+            {
+                "sweep": "severity_sweep",
+                "teacher_row": False,
+                "tables": ["severity"],
+                "cells": [{"name": "lsr", "label": "LSR", "dir": "lsr"}],
+            }
+        )
+    )
     (root / "lsr").mkdir()
     (root / "lsr" / "metrics.json").write_text(json.dumps({"eval": {s: _metrics(k) for k, s in enumerate(levels)}}))
     mae, geo = tables.build_tables(root)

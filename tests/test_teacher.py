@@ -13,7 +13,8 @@ from data_builders.testing import fabricate_official_300wlp, write_official_xi
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import get_config
 from hpe_jax.data.pipeline import ArraySource
-from hpe_jax.teacher import StoreError, TeacherStore, build_store, main as teacher_main, preprocessing_of
+from hpe_jax.teacher import StoreError, TeacherStore, build_store, preprocessing_of
+from hpe_jax.teacher import main as teacher_main
 from hpe_jax.train import Trainer, model_meta
 from tests.helpers.toy_data import toy_examples
 
@@ -26,7 +27,9 @@ def export(tmp_path_factory):
     tr = Trainer(cfg)
     st = tr.init_state()
     path = tmp_path_factory.mktemp("teacher") / "model"
-    ckpt_lib.export_model(path, jax.device_get(st.params), jax.device_get(st.batch_stats), model_meta(cfg, tr.model(st)))
+    ckpt_lib.export_model(
+        path, jax.device_get(st.params), jax.device_get(st.batch_stats), model_meta(cfg, tr.model(st))
+    )
     return path, tr, st
 
 
@@ -35,8 +38,15 @@ def store(export, tmp_path_factory):
     path, _, _ = export
     src = ArraySource(toy_examples(21), name="toy")
     info = {"name": "toy", "config": "clean", "version": "1.0.0", "split": "train", "spec": "toy/clean:train"}
-    return build_store(path, src, tmp_path_factory.mktemp("s") / "store", batch_size=8, dataset_info=info, progress=False,
-                       mirrored=True)
+    return build_store(
+        path,
+        src,
+        tmp_path_factory.mktemp("s") / "store",
+        batch_size=8,
+        dataset_info=info,
+        progress=False,
+        mirrored=True,
+    )
 
 
 def test_round_trip_matches_the_model_and_lookup_is_order_independent(export, store):
@@ -55,8 +65,12 @@ def test_round_trip_matches_the_model_and_lookup_is_order_independent(export, st
     _, mirrored = tr.predict(st, np.ascontiguousarray(batch["image"][:, :, ::-1]))
     flipped = np.arange(21) % 3 == 0
     np.testing.assert_allclose(store.lookup(ids, flipped=np.ones(21, bool)), mirrored, atol=1e-4, rtol=1e-4)
-    np.testing.assert_allclose(store.lookup([ids[i] for i in perm], flipped=flipped[perm]),
-                               np.where(flipped[:, None], mirrored, latents)[perm], atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(
+        store.lookup([ids[i] for i in perm], flipped=flipped[perm]),
+        np.where(flipped[:, None], mirrored, latents)[perm],
+        atol=1e-4,
+        rtol=1e-4,
+    )
     assert np.abs(mirrored - latents).max() > 1e-3  # a mirrored face is another latent
     assert isinstance(store.latents, np.memmap) and store.latents.shape == (21, 512)
     reopened = TeacherStore.open(store.path, verify=True)
@@ -72,8 +86,12 @@ def test_validation_errors(store):
         store.check_compatible(preprocessing=preprocessing_of(64, 0.2, (2.0, 2.0, 2.0, 0.6)))
     with pytest.raises(StoreError, match="version 1.0.0.*version 2.0.0"):
         store.check_compatible(dataset_version="2.0.0")
-    store.check_compatible(latent_dim=512, preprocessing=preprocessing_of(32, 0.2, (2.0, 2.0, 2.0, 0.6)),
-                           dataset_name="toy", dataset_version="1.0.0")
+    store.check_compatible(
+        latent_dim=512,
+        preprocessing=preprocessing_of(32, 0.2, (2.0, 2.0, 2.0, 0.6)),
+        dataset_name="toy",
+        dataset_version="1.0.0",
+    )
 
 
 def test_corruption_and_missing_store_are_detected(store, tmp_path):
@@ -115,8 +133,10 @@ def two_stage(module_tmp, jax_cache_dir):
     teacher = teacher_stage(base, root / "teacher", progress=False)
     store_dir = root / "store"
     ensure_store(base, teacher.export, store_dir, progress=False)
-    students = {b: run(student_config(base.replace(beta=b), teacher.export, store_dir), root / f"beta_{b}", progress=False)
-                for b in (0.0, 0.999)}
+    students = {
+        b: run(student_config(base.replace(beta=b), teacher.export, store_dir), root / f"beta_{b}", progress=False)
+        for b in (0.0, 0.999)
+    }
     return base, teacher, students, store_dir
 
 
@@ -157,7 +177,9 @@ def test_beta_one_leaves_the_heads_as_the_teachers(two_stage, tmp_path):
     t_model, _ = ckpt_lib.load_model(teacher.export)
     s_model, _ = ckpt_lib.load_model(res.export)
     np.testing.assert_array_equal(np.asarray(s_model.fc_yaw.kernel.value), np.asarray(t_model.fc_yaw.kernel.value))
-    assert not np.array_equal(np.asarray(s_model.layer4[0].conv1.kernel.value), np.asarray(t_model.layer4[0].conv1.kernel.value))
+    assert not np.array_equal(
+        np.asarray(s_model.layer4[0].conv1.kernel.value), np.asarray(t_model.layer4[0].conv1.kernel.value)
+    )
 
 
 def test_online_teacher_mode_regresses_onto_the_frozen_teacher_of_the_clean_twin(export):
@@ -167,8 +189,14 @@ def test_online_teacher_mode_regresses_onto_the_frozen_teacher_of_the_clean_twin
     tr = Trainer(cfg)
     from hpe_jax.data.pipeline import Loader
 
-    loader = Loader(ArraySource(toy_examples(16)), 16, cfg.crop_spec(), train=True, num_threads=1,
-                    clean_twin=ArraySource(toy_examples(16)))
+    loader = Loader(
+        ArraySource(toy_examples(16)),
+        16,
+        cfg.crop_spec(),
+        train=True,
+        num_threads=1,
+        clean_twin=ArraySource(toy_examples(16)),
+    )
     batch = next(loader.epoch(0))
     # Student == teacher and frozen BN: the latent loss on identical clean/occluded images is 0.
     _, m = tr.train_step(tr.init_state(), batch)
@@ -191,14 +219,17 @@ def _damaged(store, tmp_path, name, damage):
     return copy
 
 
-@pytest.mark.parametrize("name, damage, without_hash", [
-    ("latents.npy", lambda f: f.write_bytes(f.read_bytes()[: f.stat().st_size * 3 // 4]), True),  # truncated
-    ("latents.npy", lambda f: f.write_bytes(np.random.default_rng(0).bytes(f.stat().st_size)), False),  # random
-    ("latents.npy", lambda f: f.write_bytes(f.read_bytes()[:128] + bytes(f.stat().st_size - 128)), False),  # zeroed
-    ("latents_mirrored.npy", lambda f: f.write_bytes(f.read_bytes()[: f.stat().st_size // 2]), True),
-    ("ids.json", lambda f: f.write_text(f.read_text()[:-7]), True),
-    ("manifest.json", lambda f: f.write_text(f.read_text()[:-9]), True),
-])
+@pytest.mark.parametrize(
+    "name, damage, without_hash",
+    [
+        ("latents.npy", lambda f: f.write_bytes(f.read_bytes()[: f.stat().st_size * 3 // 4]), True),  # truncated
+        ("latents.npy", lambda f: f.write_bytes(np.random.default_rng(0).bytes(f.stat().st_size)), False),  # random
+        ("latents.npy", lambda f: f.write_bytes(f.read_bytes()[:128] + bytes(f.stat().st_size - 128)), False),  # zeroed
+        ("latents_mirrored.npy", lambda f: f.write_bytes(f.read_bytes()[: f.stat().st_size // 2]), True),
+        ("ids.json", lambda f: f.write_text(f.read_text()[:-7]), True),
+        ("manifest.json", lambda f: f.write_text(f.read_text()[:-9]), True),
+    ],
+)
 def test_damaged_store_files_are_one_error_naming_the_file(store, tmp_path, name, damage, without_hash):
     copy = _damaged(store, tmp_path, name, damage)
     for verify in (True, False) if without_hash else (True,):
@@ -234,14 +265,22 @@ def test_store_records_and_checks_its_dataset_spec_count_and_teacher(store, expo
 def test_student_refuses_a_store_of_the_occluded_set_or_of_another_level(store, export):
     from hpe_jax.train import open_teacher_store
 
-    cfg = get_config("smoke", beta=0.5, teacher_store=str(store.path), init_checkpoint=str(export[0]),
-                     train_sets=("toy/occluded:train",), clean_train_set="toy/clean:train")
+    cfg = get_config(
+        "smoke",
+        beta=0.5,
+        teacher_store=str(store.path),
+        init_checkpoint=str(export[0]),
+        train_sets=("toy/occluded:train",),
+        clean_train_set="toy/clean:train",
+    )
     src = ArraySource(toy_examples(21), name="toy")
     assert len(open_teacher_store(cfg, 512, src)) == 21
     with pytest.raises(StoreError, match="not the clean twin"):
         open_teacher_store(cfg.replace(clean_train_set="toy/spoon_level_6:train"), 512, src)
     with pytest.raises(StoreError, match="needs the latents of toy/clean_smoke:train"):
-        open_teacher_store(cfg.replace(train_sets=("toy/occluded_smoke:train",), clean_train_set="toy/clean_smoke:train"), 512, src)
+        open_teacher_store(
+            cfg.replace(train_sets=("toy/occluded_smoke:train",), clean_train_set="toy/clean_smoke:train"), 512, src
+        )
     with pytest.raises(StoreError, match="training set has 20"):
         open_teacher_store(cfg, 512, ArraySource(toy_examples(20), name="toy"))
 
@@ -279,8 +318,19 @@ def official_tree(tmp_path_factory):
 
 
 def import_official_cli(xi_dir, manual, out, dataset="the300w_lp_occluded/official:train"):
-    return teacher_main(["import-official", str(xi_dir), "--dataset", dataset, "--out", str(out),
-                         "--manual-dir", str(manual), "--no-progress"])
+    return teacher_main(
+        [
+            "import-official",
+            str(xi_dir),
+            "--dataset",
+            dataset,
+            "--out",
+            str(out),
+            "--manual-dir",
+            str(manual),
+            "--no-progress",
+        ]
+    )
 
 
 def test_import_official_pairs_the_natsorted_latents_with_the_natsorted_labels(official_tree, tmp_path, capsys):

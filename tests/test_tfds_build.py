@@ -17,24 +17,42 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 DUMMY = REPO / "data_builders" / "aflw2000_3d" / "dummy_data"
 # Verbatim in docs/datasets.md (checked below).
-TFDS_BUILD = ("import sys, simple_parsing; from tensorflow_datasets.scripts.cli import build; "
-              "simple_parsing.parse(build.Args, args=sys.argv[1:]).execute()")
+TFDS_BUILD = (
+    "import sys, simple_parsing; from tensorflow_datasets.scripts.cli import build; "
+    "simple_parsing.parse(build.Args, args=sys.argv[1:]).execute()"
+)
 
 
 def _build(tmp_path: Path, *target: str) -> Path:
     data_dir = tmp_path / "tfds"
-    cmd = [sys.executable, "-c", TFDS_BUILD, *target, "--config", "clean", "--manual_dir", str(DUMMY),
-           "--data_dir", str(data_dir), "--file_format", "array_record"]
+    cmd = [
+        sys.executable,
+        "-c",
+        TFDS_BUILD,
+        *target,
+        "--config",
+        "clean",
+        "--manual_dir",
+        str(DUMMY),
+        "--data_dir",
+        str(data_dir),
+        "--file_format",
+        "array_record",
+    ]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     return data_dir
 
 
-@pytest.mark.parametrize("target", [
-    ("data_builders/aflw2000_3d",),
-    ("aflw2000_3d", "--imports", "data_builders.aflw2000_3d.aflw2000_3d_dataset_builder"),
-], ids=["path", "imports"])
+@pytest.mark.parametrize(
+    "target",
+    [
+        ("data_builders/aflw2000_3d",),
+        ("aflw2000_3d", "--imports", "data_builders.aflw2000_3d.aflw2000_3d_dataset_builder"),
+    ],
+    ids=["path", "imports"],
+)
 def test_tfds_build_command_builds_our_builder_and_the_pipeline_reads_it(tmp_path, target):
     from hpe_jax.data.datasets import open_source
 

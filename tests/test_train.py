@@ -17,18 +17,29 @@ from data_builders.testing import fabricate_official_300wlp, write_official_xi
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.configs import get_config
 from hpe_jax.data.datasets import ensure_built
-from hpe_jax.data.refs import DatasetRef
 from hpe_jax.data.pipeline import ArraySource, Loader
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.teacher import StoreError, import_official
-from hpe_jax.train import (NonFiniteLossError, Trainer, fit, make_optimizer, make_train_loader, model_meta,
-                           open_teacher_store, param_group, run)
+from hpe_jax.train import (
+    NonFiniteLossError,
+    Trainer,
+    fit,
+    make_optimizer,
+    make_train_loader,
+    model_meta,
+    open_teacher_store,
+    param_group,
+    run,
+)
 from tests.helpers.toy_data import toy_examples
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 def fixed_batch(cfg, n=None):
-    loader = Loader(ArraySource(toy_examples(cfg.batch_size)), cfg.batch_size, cfg.crop_spec(), train=True, num_threads=1)
+    loader = Loader(
+        ArraySource(toy_examples(cfg.batch_size)), cfg.batch_size, cfg.crop_spec(), train=True, num_threads=1
+    )
     return next(loader.epoch(0))
 
 
@@ -47,9 +58,15 @@ def test_few_steps_reduce_loss_on_a_fixed_batch():
 def test_parameter_groups_stem_frozen_heads_at_5x(tmp_path):
     init = get_config("smoke")  # a frozen stem needs an init: an export of the initial weights
     st = Trainer(init).init_state()
-    ckpt_lib.export_model(tmp_path / "init", jax.device_get(st.params), jax.device_get(st.batch_stats),
-                          model_meta(init, Trainer(init).model(st)))
-    cfg = get_config("smoke", lr=1e-4, lr_mult_stem=0.0, init_checkpoint=str(tmp_path / "init"))  # stem x0, stages x1, heads x5
+    ckpt_lib.export_model(
+        tmp_path / "init",
+        jax.device_get(st.params),
+        jax.device_get(st.batch_stats),
+        model_meta(init, Trainer(init).model(st)),
+    )
+    cfg = get_config(
+        "smoke", lr=1e-4, lr_mult_stem=0.0, init_checkpoint=str(tmp_path / "init")
+    )  # stem x0, stages x1, heads x5
     tr = Trainer(cfg)
     state = tr.init_state()
     before = jax.device_get(state.params)
@@ -83,8 +100,10 @@ def test_hopenet_bn_updates_only_stem_and_downsample_statistics():
     before = jax.device_get(state.batch_stats)
     state, _ = tr.train_step(state, fixed_batch(cfg))
     after = jax.device_get(state.batch_stats)
-    changed = {jax.tree_util.keystr(path): not np.array_equal(b, a) for (path, b), a in
-               zip(jax.tree_util.tree_flatten_with_path(before)[0], jax.tree_util.tree_leaves(after))}
+    changed = {
+        jax.tree_util.keystr(path): not np.array_equal(b, a)
+        for (path, b), a in zip(jax.tree_util.tree_flatten_with_path(before)[0], jax.tree_util.tree_leaves(after))
+    }
     assert changed, "no BatchNorm statistics"
     for name, did_change in changed.items():
         is_train_mode = name.startswith("['bn1']") or "['downsample']" in name
@@ -124,7 +143,9 @@ def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
 
 def _worker(workdir, out, env=None, epochs=2, batch=8):
     cmd = [sys.executable, "-m", "tests.helpers.train_worker", str(workdir), str(out), str(epochs), str(batch)]
-    return subprocess.Popen(cmd, cwd=REPO, env={**os.environ, **(env or {})}, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    return subprocess.Popen(
+        cmd, cwd=REPO, env={**os.environ, **(env or {})}, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
 
 
 def _load(npz):
@@ -159,8 +180,14 @@ def test_two_devices_shard_the_batch_and_match_one_device():
     # Several steps diverge chaotically at float32 rounding (Adam divides by tiny second moments),
     # so the check is one step: the sharded step must compute the same global-batch update.
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    out = subprocess.run([sys.executable, "-m", "tests.helpers.shard_worker"], cwd=REPO, env=env,
-                         capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-m", "tests.helpers.shard_worker"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
     assert r["devices"] == 2 and r["shard_devices"] == 2
@@ -182,14 +209,35 @@ def test_two_processes_on_localhost_train_as_one_process_on_the_whole_batch(tmp_
     its half of every global batch (the loader's host shard), take the step one process takes on the
     whole batch. One step, for the reason above."""
     port = _free_port()
-    procs = [subprocess.Popen([sys.executable, "-m", "tests.helpers.distributed_worker", str(i), "2", str(port),
-                               str(tmp_path / f"p{i}.npz"), "1"], cwd=REPO, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "tests.helpers.distributed_worker",
+                str(i),
+                "2",
+                str(port),
+                str(tmp_path / f"p{i}.npz"),
+                "1",
+            ],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
     for p in procs:
         _, err = p.communicate(timeout=600)
         assert p.returncode == 0, err[-3000:]
-    one = subprocess.run([sys.executable, "-m", "tests.helpers.distributed_worker", "0", "1", "0",
-                          str(tmp_path / "one.npz"), "1"], cwd=REPO, capture_output=True, text=True, timeout=600)
+    one = subprocess.run(
+        [sys.executable, "-m", "tests.helpers.distributed_worker", "0", "1", "0", str(tmp_path / "one.npz"), "1"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert one.returncode == 0, one.stderr[-3000:]
     p0, p1, ref = (np.load(tmp_path / f) for f in ("p0.npz", "p1.npz", "one.npz"))
     assert int(p0["__processes__"]) == 2 and list(p0["__rows__"]) == [4] and list(ref["__rows__"]) == [8]
@@ -231,7 +279,9 @@ def test_resume_after_a_bookkeeping_change_and_no_duplicate_log_lines(tmp_path):
     steps = [json.loads(l)["step"] for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert steps == [1, 2, 3, 4]
     # Checkpoint at step 3; log lines up to 4. A bookkeeping change resumes from step 3.
-    changed = cfg.replace(num_threads=2, log_every_steps=2, checkpoint_every_steps=5, keep_checkpoints=3, conv_path="lax")
+    changed = cfg.replace(
+        num_threads=2, log_every_steps=2, checkpoint_every_steps=5, keep_checkpoints=3, conv_path="lax"
+    )
     (tmp_path / ".model.tmp-killed").mkdir()  # an export interrupted by a kill
     res = fit(changed, tmp_path, loader, {}, trainer=tr, progress=False)
     assert res.resumed_from == 3 and res.steps == 6
@@ -244,8 +294,11 @@ def test_resume_after_a_bookkeeping_change_and_no_duplicate_log_lines(tmp_path):
 
 def test_cosine_schedule_warms_up_decays_to_zero_and_keeps_group_multipliers():
     cfg = get_config("smoke", lr=1e-3, lr_mult_stem=1.0, lr_schedule="cosine", warmup_frac=0.2)
-    params = {"conv1": {"kernel": np.zeros(3, np.float32)}, "layer1": {"kernel": np.zeros(3, np.float32)},
-              "fc_yaw": {"kernel": np.zeros(3, np.float32)}}
+    params = {
+        "conv1": {"kernel": np.zeros(3, np.float32)},
+        "layer1": {"kernel": np.zeros(3, np.float32)},
+        "fc_yaw": {"kernel": np.zeros(3, np.float32)},
+    }
     tx = make_optimizer(cfg, params, total_steps=10)
     state, ones = tx.init(params), jax.tree.map(np.ones_like, params)
     sizes = []  # Adam's update for a constant gradient has magnitude lr(step) x multiplier
@@ -272,12 +325,16 @@ def test_a_checkpoint_of_another_state_structure_is_one_clear_error(tmp_path):
     tr = Trainer(cfg, total_steps=10)
     state = tr.init_state()
     # The previous version's optimizer: optax.adam with the schedule's length as a constant.
-    old_tx = optax.multi_transform({g: optax.adam(optax.warmup_cosine_decay_schedule(0.0, 1e-3, 1, 10))
-                                    for g in ("stem", "stages", "heads")}, param_labels(state.params))
+    old_tx = optax.multi_transform(
+        {g: optax.adam(optax.warmup_cosine_decay_schedule(0.0, 1e-3, 1, 10)) for g in ("stem", "stages", "heads")},
+        param_labels(state.params),
+    )
     ck = ckpt_lib.TrainCheckpoints(tmp_path / "checkpoints")
     ck.save(1, state.replace(opt_state=old_tx.init(state.params)), {"step": 1})
     ck.close()
-    with pytest.raises(ckpt_lib.CheckpointError, match=r"checkpoint 1 holds a train state of another structure.*move .* aside") as e:
+    with pytest.raises(
+        ckpt_lib.CheckpointError, match=r"checkpoint 1 holds a train state of another structure.*move .* aside"
+    ) as e:
         ckpt_lib.TrainCheckpoints(tmp_path / "checkpoints").restore(tr.init_state())
     assert "\n" not in str(e.value)
 
@@ -292,7 +349,8 @@ def test_the_traced_schedule_is_optaxs_warmup_cosine(total, warmup_frac):
     ref = optax.warmup_cosine_decay_schedule(0.0, 3e-4, warmup, max(total, warmup + 1), end_value=0.0)
     counts = np.arange(total + 3, dtype=np.int32)
     got = jax.jit(jax.vmap(warmup_cosine_lr, in_axes=(None, 0, None, None)), static_argnums=0)(
-        3e-4, counts, np.int32(warmup), np.int32(max(total, warmup + 1)))
+        3e-4, counts, np.int32(warmup), np.int32(max(total, warmup + 1))
+    )
     np.testing.assert_allclose(got, [float(ref(c)) for c in counts], rtol=1e-6, atol=1e-6 * 3e-4)  # float32 rounding
 
 
@@ -332,8 +390,11 @@ def test_multi_process_path_assembles_local_rows_and_reads_back_local_rows(monke
     one = tr.predict(state, batch["image"])
     calls = []
     make = jax.make_array_from_process_local_data
-    monkeypatch.setattr(train_mod.jax, "make_array_from_process_local_data",
-                        lambda sharding, rows: calls.append(rows.shape) or make(sharding, rows))
+    monkeypatch.setattr(
+        train_mod.jax,
+        "make_array_from_process_local_data",
+        lambda sharding, rows: calls.append(rows.shape) or make(sharding, rows),
+    )
     monkeypatch.setattr(train_mod.jax, "process_count", lambda: 2)
     many = tr.predict(state, batch["image"])
     assert calls == [batch["image"].shape]
@@ -345,13 +406,22 @@ def test_multi_process_path_assembles_local_rows_and_reads_back_local_rows(monke
 def test_init_parts_backbone_loads_all_but_the_heads(tmp_path):
     src = get_config("smoke", seed=1)
     st = Trainer(src).init_state()
-    ckpt_lib.export_model(tmp_path / "init", jax.device_get(st.params), jax.device_get(st.batch_stats),
-                          model_meta(src, Trainer(src).model(st)))
+    ckpt_lib.export_model(
+        tmp_path / "init",
+        jax.device_get(st.params),
+        jax.device_get(st.batch_stats),
+        model_meta(src, Trainer(src).model(st)),
+    )
     saved = jax.device_get(st.params)
     fresh = jax.device_get(Trainer(get_config("smoke", seed=2)).init_state().params)
-    full = jax.device_get(Trainer(get_config("smoke", seed=2, init_checkpoint=str(tmp_path / "init"))).init_state().params)
-    part = jax.device_get(Trainer(get_config("smoke", seed=2, init_checkpoint=str(tmp_path / "init"),
-                                             init_parts="backbone")).init_state().params)
+    full = jax.device_get(
+        Trainer(get_config("smoke", seed=2, init_checkpoint=str(tmp_path / "init"))).init_state().params
+    )
+    part = jax.device_get(
+        Trainer(get_config("smoke", seed=2, init_checkpoint=str(tmp_path / "init"), init_parts="backbone"))
+        .init_state()
+        .params
+    )
     jax.tree.map(np.testing.assert_array_equal, full, saved)  # built from shapes only, every weight loaded
     for name in ("conv1", "layer1", "layer4"):
         jax.tree.map(np.testing.assert_array_equal, part[name], saved[name])
@@ -392,7 +462,9 @@ def smoke_teacher(module_tmp):
     tr = Trainer(cfg)
     st = tr.init_state()
     export = module_tmp / "teacher" / "model"
-    ckpt_lib.export_model(export, jax.device_get(st.params), jax.device_get(st.batch_stats), model_meta(cfg, tr.model(st)))
+    ckpt_lib.export_model(
+        export, jax.device_get(st.params), jax.device_get(st.batch_stats), model_meta(cfg, tr.model(st))
+    )
     store_dir = module_tmp / "teacher_store"
     ensure_store(cfg, export, store_dir, progress=False)
     return cfg, export, store_dir
@@ -404,9 +476,15 @@ def _sweep(name):
     return importlib.import_module(f"experiments.{name}").SWEEP
 
 
-@pytest.mark.parametrize("sweep_name, overrides", [
-    ("beta_sweep", {}), ("beta_sweep", {"teacher_mode": "online"}), ("severity_sweep", {}), ("alpha_sweep", {}),
-])
+@pytest.mark.parametrize(
+    "sweep_name, overrides",
+    [
+        ("beta_sweep", {}),
+        ("beta_sweep", {"teacher_mode": "online"}),
+        ("severity_sweep", {}),
+        ("alpha_sweep", {}),
+    ],
+)
 def test_every_cell_of_a_sweep_trains_on_bit_identical_batches(smoke_teacher, tmp_path, sweep_name, overrides):
     import itertools
 
@@ -445,18 +523,30 @@ def official_training(module_tmp):
     official sets built, and the config of a ResNet-50 / 224 px student trained as Train_Latent.py."""
     root = module_tmp / "official"
     manual = root / "manual" / "the300w_lp_occluded"
-    samples = fabricate_official_300wlp(manual, REPO / "data_builders" / "the300w_lp_occluded" / "dummy_data" / "300W_LP",
-                                        per_subset=2)
+    samples = fabricate_official_300wlp(
+        manual, REPO / "data_builders" / "the300w_lp_occluded" / "dummy_data" / "300W_LP", per_subset=2
+    )
     xi = write_official_xi(root / "Xi", len(samples), seed=1)
-    store = import_official(root / "Xi", "the300w_lp_occluded/official:train", root / "store", manual_dir=manual,
-                            progress=False)
+    store = import_official(
+        root / "Xi", "the300w_lp_occluded/official:train", root / "store", manual_dir=manual, progress=False
+    )
     for config in ("official", "official_occluded"):
         ensure_built(DatasetRef("the300w_lp_occluded", config, "train"), root / "tfds", manual_dir=manual)
-    cfg = get_config("smoke", depth=50, image_size=224, batch_size=4, beta=0.999, teacher_store=str(store.path),
-                     flip_prob=0.0, blur_prob=0.0, data_dir=str(root / "tfds"),
-                     train_sets=("the300w_lp_occluded/official_occluded:train",),
-                     clean_train_set="the300w_lp_occluded/official:train",
-                     eval_sets=("the300w_lp_occluded/official_occluded:train",), max_eval_examples=4)
+    cfg = get_config(
+        "smoke",
+        depth=50,
+        image_size=224,
+        batch_size=4,
+        beta=0.999,
+        teacher_store=str(store.path),
+        flip_prob=0.0,
+        blur_prob=0.0,
+        data_dir=str(root / "tfds"),
+        train_sets=("the300w_lp_occluded/official_occluded:train",),
+        clean_train_set="the300w_lp_occluded/official:train",
+        eval_sets=("the300w_lp_occluded/official_occluded:train",),
+        max_eval_examples=4,
+    )
     return root, samples, xi, cfg
 
 
@@ -471,11 +561,14 @@ def test_the_official_store_feeds_each_training_crop_its_own_latent(official_tra
     np.testing.assert_array_equal(batch["teacher_latent"], xi[[row[i] for i in batch["id"]]])
 
 
-@pytest.mark.parametrize("overrides, needle", [
-    ({"flip_prob": 0.5}, "flip_prob=0.5 (must be 0"),
-    ({"blur_prob": 0.05}, "blur_prob=0.05 (must be 0"),
-    ({"image_size": 32}, "image_size=32 (must be 224)"),
-])
+@pytest.mark.parametrize(
+    "overrides, needle",
+    [
+        ({"flip_prob": 0.5}, "flip_prob=0.5 (must be 0"),
+        ({"blur_prob": 0.05}, "blur_prob=0.05 (must be 0"),
+        ({"image_size": 32}, "image_size=32 (must be 224)"),
+    ],
+)
 def test_the_official_store_refuses_a_student_not_trained_as_train_latent(official_training, overrides, needle):
     _, _, _, cfg = official_training
     with pytest.raises(StoreError, match=re.escape(needle)) as e:

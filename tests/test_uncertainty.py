@@ -29,7 +29,9 @@ def test_std_is_the_numpy_std_of_the_bin_distribution_in_both_modes():
             # numpy's own weighted moments of the angle distribution
             c = bin_centres()
             mean = np.average(c, weights=p[n, k])
-            np.testing.assert_allclose(unc.std[n, k], math.sqrt(np.average((c - mean) ** 2, weights=p[n, k])), rtol=1e-10)
+            np.testing.assert_allclose(
+                unc.std[n, k], math.sqrt(np.average((c - mean) ** 2, weights=p[n, k])), rtol=1e-10
+            )
             np.testing.assert_allclose(unc.entropy[n, k], -(p[n, k] * np.log(p[n, k])).sum(), rtol=1e-10)
     np.testing.assert_allclose(unc.angles, np.asarray(expected_angle(jnp.asarray(logits))), atol=1e-3)
     hop = U.bin_uncertainty(logits, mode="hopenet")
@@ -109,8 +111,10 @@ def test_spearman_per_angle_on_logits_whose_spread_tracks_the_error():
 
 def test_uncertainty_by_group():
     rows = U.uncertainty_by_group([1.0, 2.0, 3.0, 10.0, 20.0], [2, 2, 2, 1, 1])
-    assert rows == [{"group": 1, "count": 2, "mean": 15.0, "median": 15.0},
-                    {"group": 2, "count": 3, "mean": 2.0, "median": 2.0}]
+    assert rows == [
+        {"group": 1, "count": 2, "mean": 15.0, "median": 15.0},
+        {"group": 2, "count": 3, "mean": 2.0, "median": 2.0},
+    ]
     with pytest.raises(ValueError, match="group labels"):
         U.uncertainty_by_group([1.0], [1, 2])
 

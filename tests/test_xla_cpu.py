@@ -14,8 +14,9 @@ def test_adds_the_flags_once_after_the_users_flags(monkeypatch):
     monkeypatch.setattr(xla_cpu, "_backend_started", lambda: False)  # this test process may have one
     env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     assert xla_cpu.apply_defaults(env) is True
-    assert env["XLA_FLAGS"] == ("--xla_force_host_platform_device_count=2 "
-                                f"{xla_cpu.EIGEN_CONV_FLAG} {xla_cpu.SEQUENTIAL_SCHEDULER_FLAG}")
+    assert env["XLA_FLAGS"] == (
+        f"--xla_force_host_platform_device_count=2 {xla_cpu.EIGEN_CONV_FLAG} {xla_cpu.SEQUENTIAL_SCHEDULER_FLAG}"
+    )
     assert xla_cpu.eigen_convolutions(env)
     assert xla_cpu.apply_defaults(env) is False
     assert env["XLA_FLAGS"].count("ynn") == 1 and env["XLA_FLAGS"].count("scheduler") == 1
@@ -25,10 +26,13 @@ USERS_YNN = "--xla_cpu_experimental_ynn_fusion_type=+individual_convolution"
 USERS_SCHEDULER = "--xla_cpu_enable_concurrency_optimized_scheduler=true"
 
 
-@pytest.mark.parametrize("users, added", [
-    (USERS_YNN, xla_cpu.SEQUENTIAL_SCHEDULER_FLAG),
-    (USERS_SCHEDULER, xla_cpu.EIGEN_CONV_FLAG),
-])
+@pytest.mark.parametrize(
+    "users, added",
+    [
+        (USERS_YNN, xla_cpu.SEQUENTIAL_SCHEDULER_FLAG),
+        (USERS_SCHEDULER, xla_cpu.EIGEN_CONV_FLAG),
+    ],
+)
 def test_each_flag_yields_to_the_users_own_setting_of_its_option(users, added, monkeypatch):
     monkeypatch.setattr(xla_cpu, "_backend_started", lambda: False)
     env = {"XLA_FLAGS": users}
@@ -36,10 +40,13 @@ def test_each_flag_yields_to_the_users_own_setting_of_its_option(users, added, m
     assert xla_cpu.eigen_convolutions(env) == (added == xla_cpu.EIGEN_CONV_FLAG)
 
 
-@pytest.mark.parametrize("env", [
-    {"XLA_FLAGS": f"{USERS_YNN} {USERS_SCHEDULER}"},  # the user's choice, both options
-    {"HPE_XLA_DEFAULTS": "0"},
-])
+@pytest.mark.parametrize(
+    "env",
+    [
+        {"XLA_FLAGS": f"{USERS_YNN} {USERS_SCHEDULER}"},  # the user's choice, both options
+        {"HPE_XLA_DEFAULTS": "0"},
+    ],
+)
 def test_leaves_the_users_choice_alone(env, monkeypatch):
     monkeypatch.setattr(xla_cpu, "_backend_started", lambda: False)
     before = dict(env)
@@ -69,8 +76,14 @@ print(json.dumps({{"ynn": compiled.as_text().count("__ynn_fusion"),
 
 def probe(before: str = "", **env) -> dict:
     full = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "HPE_XLA_DEFAULTS")}
-    out = subprocess.run([sys.executable, "-c", CONV_PROBE.format(before=before)], env={**full, **env},
-                         capture_output=True, text=True, timeout=300, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", CONV_PROBE.format(before=before)],
+        env={**full, **env},
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -93,13 +106,16 @@ def test_too_late_after_a_backend_started_so_not_claimed():
     assert late["ynn"] > 0 and not late["eigen"]
 
 
-@pytest.mark.parametrize("env, plugin, applies", [
-    ({}, False, True),  # a CPU machine: the CPU settings
-    ({}, True, False),  # the cuda12 extra installed: JAX starts on the GPU, no CPU flag is set
-    ({"JAX_PLATFORMS": "cuda"}, False, False),
-    ({"JAX_PLATFORMS": "cuda,cpu"}, True, False),
-    ({"JAX_PLATFORMS": "cpu"}, True, True),  # the user asks for the CPU despite the plugin
-])
+@pytest.mark.parametrize(
+    "env, plugin, applies",
+    [
+        ({}, False, True),  # a CPU machine: the CPU settings
+        ({}, True, False),  # the cuda12 extra installed: JAX starts on the GPU, no CPU flag is set
+        ({"JAX_PLATFORMS": "cuda"}, False, False),
+        ({"JAX_PLATFORMS": "cuda,cpu"}, True, False),
+        ({"JAX_PLATFORMS": "cpu"}, True, True),  # the user asks for the CPU despite the plugin
+    ],
+)
 def test_the_cpu_flags_are_not_set_when_jax_will_run_on_a_gpu(env, plugin, applies, monkeypatch):
     from importlib import metadata
 

@@ -33,8 +33,8 @@ import logging
 import numpy as np
 import tensorflow_datasets as tfds
 
-from hpe_jax.data import mat_labels
 from data_builders import common, official_configs
+from hpe_jax.data import mat_labels
 from hpe_jax.data.errors import DataError
 
 _VERSION = "1.0.0"
@@ -91,14 +91,21 @@ class AflwConfig(common.PoseConfig):
 def hopenet_box_twin(config: common.PoseConfig) -> AflwConfig:
     """``config`` storing Hopenet's AFLW2000 box, named ``<config>_hopenet_box``."""
     kw = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
-    kw.update(name=config.name + HOPENET_BOX_SUFFIX, box_rule="hopenet",
-              description=f"{config.description}; face_box: Hopenet's AFLW2000 box (every pt2d entry)")
+    kw.update(
+        name=config.name + HOPENET_BOX_SUFFIX,
+        box_rule="hopenet",
+        description=f"{config.description}; face_box: Hopenet's AFLW2000 box (every pt2d entry)",
+    )
     return AflwConfig(**kw)
 
 
 def builder_configs() -> list[common.PoseConfig]:
     standard = common.standard_configs(_VERSION)
-    return standard + [hopenet_box_twin(c) for c in standard] + official_configs.official_configs("aflw2000_3d", _VERSION, "test")
+    return (
+        standard
+        + [hopenet_box_twin(c) for c in standard]
+        + official_configs.official_configs("aflw2000_3d", _VERSION, "test")
+    )
 
 
 class Builder(official_configs.OfficialSplits, common.ReleaseBuilder):
@@ -128,6 +135,16 @@ class Builder(official_configs.OfficialSplits, common.ReleaseBuilder):
             image_rgb = self.decode(image_bytes, tree.describe(stem + ".jpg"))
             if image_rgb is None:  # over the pixel cap: skipped, named in the build's summary
                 continue
-            yield stem, common.finish_example(config=self.builder_config, id=stem, image_bytes=image_bytes,
-                                               image_rgb=image_rgb, angles=angles, face_box=boxes[rule], landmarks=landmarks,
-                                               occluder_box=boxes["present"])
+            yield (
+                stem,
+                common.finish_example(
+                    config=self.builder_config,
+                    id=stem,
+                    image_bytes=image_bytes,
+                    image_rgb=image_rgb,
+                    angles=angles,
+                    face_box=boxes[rule],
+                    landmarks=landmarks,
+                    occluder_box=boxes["present"],
+                ),
+            )

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from data_builders import common
 from data_builders.aflw2000_3d import aflw2000_3d_dataset_builder as mod
-from hpe_jax.metrics import in_range_mask
 from data_builders.testing import build_and_read, fabricate_official_aflw, load_dummy_generator, tiny_library
 from hpe_jax.data import mat_labels
-from data_builders import common
 from hpe_jax.data.errors import DataError
+from hpe_jax.metrics import in_range_mask
 
 DUMMY = Path(__file__).parent / "dummy_data"
 
@@ -106,7 +106,7 @@ def test_corrupt_jpeg_names_the_file(tmp_path):
 def test_jpeg_corrupt_in_the_middle_is_kept_and_counted_in_the_summary(tmp_path, caplog):
     def zero_middle(b):  # end marker intact: OpenCV decodes it with only a libjpeg warning
         m = len(b) // 2
-        return b[:m] + bytes(300) + b[m + 300:]
+        return b[:m] + bytes(300) + b[m + 300 :]
 
     manual = _broken_copy(tmp_path, "image_fake3.jpg", zero_middle)
     with caplog.at_level("WARNING"):
@@ -174,8 +174,12 @@ def test_hopenet_box_twin_keeps_its_twins_occluded_pixels(tmp_path, monkeypatch)
 
 
 def test_official_configs_read_the_pre_cropped_layout(tmp_path):
-    samples = fabricate_official_aflw(tmp_path / "manual", DUMMY / "AFLW2000", n=12,
-                                      configs=["official", "official_occluded", "official_spoon_level_5"])
+    samples = fabricate_official_aflw(
+        tmp_path / "manual",
+        DUMMY / "AFLW2000",
+        n=12,
+        configs=["official", "official_occluded", "official_spoon_level_5"],
+    )
     by_id = {s.id: s for s in samples}
     for config in ("official", "official_occluded", "official_spoon_level_5"):
         got = build_and_read(mod.Builder, tmp_path / "tfds", config, tmp_path / "manual")["test"]
@@ -192,6 +196,8 @@ def test_official_configs_read_the_pre_cropped_layout(tmp_path):
 def test_official_count_mismatch_fails_the_build_naming_both_folders(tmp_path):
     fabricate_official_aflw(tmp_path / "manual", DUMMY / "AFLW2000", n=5, configs=["official"])
     (tmp_path / "manual" / "AFLW2000-3D" / "AFLW2000" / "image5.mat").unlink()
-    with pytest.raises(DataError, match=r"AFLW2000_3D_Full_Faces holds 5 \.jpg images but .*AFLW2000 holds 4 \.mat labels"):
+    with pytest.raises(
+        DataError, match=r"AFLW2000_3D_Full_Faces holds 5 \.jpg images but .*AFLW2000 holds 4 \.mat labels"
+    ):
         build_and_read(mod.Builder, tmp_path / "tfds", "official", tmp_path / "manual")
     assert not list((tmp_path / "tfds").rglob("dataset_info.json"))

@@ -43,11 +43,11 @@ from pathlib import Path
 import numpy as np
 import tensorflow_datasets as tfds
 
-from hpe_jax.data import biwi
 from data_builders import common, official_configs
+from hpe_jax.data import biwi
 from hpe_jax.data.errors import DataError
-from hpe_jax.data.images import ImageTooLargeError, decode_image
 from hpe_jax.data.features import tfds_features
+from hpe_jax.data.images import ImageTooLargeError, decode_image
 
 _VERSION = "1.1.0"
 FOLDER = "hpdb"
@@ -56,16 +56,54 @@ NUM_FRAMES = 15678
 
 # Sequence -> person, from the release README (6 women F01..F06, 14 men M01..M14; 4 recorded twice).
 SEQUENCE_SUBJECT = {
-    "01": "F01", "02": "F02", "03": "F03", "04": "F04", "05": "F05", "06": "F06", "07": "M01", "08": "M02",
-    "09": "M03", "10": "M04", "11": "M05", "12": "M06", "13": "M07", "14": "M08", "15": "F03", "16": "M09",
-    "17": "M10", "18": "F05", "19": "M11", "20": "M12", "21": "F02", "22": "M01", "23": "M13", "24": "M14",
+    "01": "F01",
+    "02": "F02",
+    "03": "F03",
+    "04": "F04",
+    "05": "F05",
+    "06": "F06",
+    "07": "M01",
+    "08": "M02",
+    "09": "M03",
+    "10": "M04",
+    "11": "M05",
+    "12": "M06",
+    "13": "M07",
+    "14": "M08",
+    "15": "F03",
+    "16": "M09",
+    "17": "M10",
+    "18": "F05",
+    "19": "M11",
+    "20": "M12",
+    "21": "F02",
+    "22": "M01",
+    "23": "M13",
+    "24": "M14",
 }
 SPLIT_SEED = 0
 NUM_TRAIN_SEQUENCES = 17  # round(0.7 * 24)
 
 # The published split (== sequence_split(), checked by the builder test).
-TRAIN70_SEQUENCES = ("01", "03", "04", "05", "06", "07", "08", "09", "11", "12", "13", "14", "15", "18", "19",
-                     "22", "24")
+TRAIN70_SEQUENCES = (
+    "01",
+    "03",
+    "04",
+    "05",
+    "06",
+    "07",
+    "08",
+    "09",
+    "11",
+    "12",
+    "13",
+    "14",
+    "15",
+    "18",
+    "19",
+    "22",
+    "24",
+)
 TEST30_SEQUENCES = ("02", "10", "16", "17", "20", "21", "23")
 TEST_01_05_SEQUENCES = ("01", "02", "03", "04", "05")  # the LSR paper's BIWI test set (3,430 frames)
 FACE_BOX_FILE = "Biwi_Dockerface.npz"
@@ -88,7 +126,6 @@ _CITATION = """\
 """
 
 
-
 def sequence_split(seed: int = SPLIT_SEED, num_train: int = NUM_TRAIN_SEQUENCES) -> tuple[tuple, tuple]:
     """(train sequences, test sequences): persons in a seeded random order go to train while their
     sequences still fit in ``num_train``, otherwise to test."""
@@ -109,19 +146,27 @@ class Builder(official_configs.OfficialSplits, tfds.core.GeneratorBasedBuilder):
         "1.1.0": "Face-sized box (or Biwi_Dockerface.npz boxes), split test_01_05, config occluded_recorded.",
     }
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
-    BUILDER_CONFIGS = common.standard_configs(_VERSION) + official_configs.official_configs("biwi_kinect", _VERSION, "test")
+    BUILDER_CONFIGS = common.standard_configs(_VERSION) + official_configs.official_configs(
+        "biwi_kinect", _VERSION, "test"
+    )
 
     def _info(self) -> tfds.core.DatasetInfo:
         return self.dataset_info_from_configs(
-            features=tfds_features(), homepage="https://icu.ee.ethz.ch/research/datsets.html", citation=_CITATION)
+            features=tfds_features(), homepage="https://icu.ee.ethz.ch/research/datsets.html", citation=_CITATION
+        )
 
     def _split_generators(self, dl_manager):
         if isinstance(self.builder_config, official_configs.OfficialConfig):
             return self.official_splits(dl_manager)
         manual = common.manual_dir_of(dl_manager, self.name, MANUAL_DOWNLOAD_INSTRUCTIONS)
-        tree = common.open_release(manual, folder_name=FOLDER, archive_names=ARCHIVES, builder_name=self.name,
-                                    instructions=MANUAL_DOWNLOAD_INSTRUCTIONS,
-                                    extract_dir=f"{dl_manager.download_dir}/extracted")
+        tree = common.open_release(
+            manual,
+            folder_name=FOLDER,
+            archive_names=ARCHIVES,
+            builder_name=self.name,
+            instructions=MANUAL_DOWNLOAD_INSTRUCTIONS,
+            extract_dir=f"{dl_manager.download_dir}/extracted",
+        )
         frames = list_frames(tree)
         boxes = face_box_file_boxes(manual)
         return {
@@ -152,9 +197,17 @@ class Builder(official_configs.OfficialSplits, tfds.core.GeneratorBasedBuilder):
             except ImageTooLargeError as e:  # over the pixel cap: skipped and named, the build goes on
                 logging.warning("biwi_kinect: skipped an image over the pixel cap (not decoded): %s", e)
                 continue
-            yield frame_id, common.finish_example(config=self.builder_config, id=frame_id, image_bytes=image_bytes,
-                                                   image_rgb=image_rgb, angles=biwi.hopenet_euler(pose.rotation),
-                                                   face_box=box)
+            yield (
+                frame_id,
+                common.finish_example(
+                    config=self.builder_config,
+                    id=frame_id,
+                    image_bytes=image_bytes,
+                    image_rgb=image_rgb,
+                    angles=biwi.hopenet_euler(pose.rotation),
+                    face_box=box,
+                ),
+            )
 
 
 def face_box_file_boxes(manual_dir) -> dict:
@@ -182,8 +235,11 @@ def list_frames(tree: common.FileTree) -> list[str]:
     """``NN/frame_XXXXX`` of every frame; an rgb.png without pose.txt (or the reverse) raises."""
     files = [f for f in tree.files() if re.match(r"^\d\d/frame_\d+_(rgb\.png|pose\.txt)$", f)]
     frames = common.paired_stems(
-        [f.replace("_rgb.png", ".png").replace("_pose.txt", ".txt") for f in files], ".png", ".txt",
-        lambda f: tree.describe(f.replace(".png", "_rgb.png").replace(".txt", "_pose.txt")))
+        [f.replace("_rgb.png", ".png").replace("_pose.txt", ".txt") for f in files],
+        ".png",
+        ".txt",
+        lambda f: tree.describe(f.replace(".png", "_rgb.png").replace(".txt", "_pose.txt")),
+    )
     if not frames:
         raise DataError(f"{tree.describe('')}: no NN/frame_XXXXX_rgb.png + _pose.txt frames")
     unknown = sorted({f.split("/")[0] for f in frames} - set(SEQUENCE_SUBJECT))

@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
+from data_builders import common
 from data_builders.biwi_kinect import biwi_kinect_dataset_builder as mod
 from data_builders.testing import build_and_read, fabricate_official_biwi, load_dummy_generator, tiny_library
 from hpe_jax.data import biwi, crops
-from data_builders import common
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 
@@ -124,8 +124,11 @@ def test_face_box_file_overrides_the_derived_box(tmp_path, monkeypatch):
     manual = tmp_path / "manual"
     shutil.copytree(DUMMY / "hpdb", manual / "hpdb")
     listed = {"01/frame_00004": (250.0, 180.0, 90.0, 110.0), "05/frame_00012": (300.5, 200.0, 80.0, 96.0)}
-    np.savez(manual / mod.FACE_BOX_FILE, images=np.array([f"{k}_rgb.png" for k in listed]),
-             bbox=np.array(list(listed.values())))
+    np.savez(
+        manual / mod.FACE_BOX_FILE,
+        images=np.array([f"{k}_rgb.png" for k in listed]),
+        bbox=np.array(list(listed.values())),
+    )
     monkeypatch.delenv(mod.FACE_BOX_FILE_ENV, raising=False)
     got = {e["id"]: e for e in build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)["test"]}
     want = {s["id"]: s for s in GEN.expected()}
@@ -185,10 +188,15 @@ def test_occluded_recorded_pastes_recorded_occluders(clean, tmp_path, monkeypatc
 def test_official_configs_read_faces_biwi_wide_with_the_notebooks_euler_angles(tmp_path):
     """Sequences 01-05, each natsorted, concatenated; pose through the notebook's formula on the
     transposed matrix (the fabricator writes the rotations with scipy, independently)."""
-    samples = fabricate_official_biwi(tmp_path / "manual", DUMMY / "hpdb", per_sequence=3,
-                                      configs=["official", "official_occluded", "official_spoon_level_1"])
+    samples = fabricate_official_biwi(
+        tmp_path / "manual",
+        DUMMY / "hpdb",
+        per_sequence=3,
+        configs=["official", "official_occluded", "official_spoon_level_1"],
+    )
     assert [c.name for c in mod.Builder.BUILDER_CONFIGS][-8:] == (
-        ["official", "official_occluded"] + [f"official_spoon_level_{k}" for k in range(1, 7)])
+        ["official", "official_occluded"] + [f"official_spoon_level_{k}" for k in range(1, 7)]
+    )
     by_id = {s.id: s for s in samples}
     for config in ("official", "official_occluded", "official_spoon_level_1"):
         splits = build_and_read(mod.Builder, tmp_path / "tfds", config, tmp_path / "manual")

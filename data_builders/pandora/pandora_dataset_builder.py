@@ -97,6 +97,14 @@ class Builder(common.ReleaseBuilder):
             image_rgb = self.decode(image_bytes, tree.describe(row["file"]))
             if image_rgb is None:  # over the pixel cap: skipped, named in the build's summary
                 continue
-            yield row["id"], common.finish_example(config=self.builder_config, id=row["id"],
-                                                    image_bytes=image_bytes, image_rgb=image_rgb,
-                                                    angles=row["angles"], face_box=row["box"])
+            yield (
+                row["id"],
+                common.finish_example(
+                    config=self.builder_config,
+                    id=row["id"],
+                    image_bytes=image_bytes,
+                    image_rgb=image_rgb,
+                    angles=row["angles"],
+                    face_box=row["box"],
+                ),
+            )

@@ -27,11 +27,11 @@ from pathlib import Path
 import numpy as np
 import tensorflow_datasets as tfds
 
+from data_builders.common import PoseConfig, paste_occluder
 from hpe_jax.data.features import make_example, tfds_features
 from hpe_jax.data.images import decode_image, encode_png
-from data_builders.common import PoseConfig, paste_occluder
-from hpe_jax.occlusion.superimpose import SPOON_LEVEL_SCALES
 from hpe_jax.occlusion.default_library import LIBRARY_NAME, default_library
+from hpe_jax.occlusion.superimpose import SPOON_LEVEL_SCALES
 from hpe_jax.synthetic.world import render_example
 
 WORLD_SEED = 0
@@ -67,8 +67,15 @@ def base_rendering(split: str, index: int, size: int) -> BaseRendering:
     sweep) paste onto the same base images, and rendering is most of a build's time."""
     r = render_example(WORLD_SEED, split, index, size)
     ren = r.rendering
-    return BaseRendering(r.id, encode_png(ren.image), np.packbits(ren.face_mask), ren.face_mask.shape,
-                         ren.face_box, ren.landmarks, ren.pose)
+    return BaseRendering(
+        r.id,
+        encode_png(ren.image),
+        np.packbits(ren.face_mask),
+        ren.face_mask.shape,
+        ren.face_box,
+        ren.landmarks,
+        ren.pose,
+    )
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -85,19 +92,34 @@ def _configs():
     cfgs = [
         SyntheticHeadsConfig(name="clean", description="No occluder."),
         SyntheticHeadsConfig(name="occluded", occlusion="mixed", description="One occluder of any kind per image."),
-        SyntheticHeadsConfig(name="occluded_heavy", occlusion="mixed", scale_range=HEAVY_SCALE_RANGE,
-                             description="One occluder of any kind per image, larger: "
-                                         f"{HEAVY_SCALE_RANGE[0]}-{HEAVY_SCALE_RANGE[1]} of the face box."),
+        SyntheticHeadsConfig(
+            name="occluded_heavy",
+            occlusion="mixed",
+            scale_range=HEAVY_SCALE_RANGE,
+            description="One occluder of any kind per image, larger: "
+            f"{HEAVY_SCALE_RANGE[0]}-{HEAVY_SCALE_RANGE[1]} of the face box.",
+        ),
     ]
     for k, s in enumerate(SPOON_LEVEL_SCALES, start=1):
-        cfgs.append(SyntheticHeadsConfig(name=f"spoon_level_{k}", occlusion="spoon", spoon_level=k,
-                                         description=f"Spoon at {s} x the face box's longer side."))
+        cfgs.append(
+            SyntheticHeadsConfig(
+                name=f"spoon_level_{k}",
+                occlusion="spoon",
+                spoon_level=k,
+                description=f"Spoon at {s} x the face box's longer side.",
+            )
+        )
     # Seconds to build: the `smoke` preset (tests, CI) uses these.
-    cfgs += [dataclasses.replace(c, name=f"{c.name}_smoke", sizes=SMOKE_SIZES, description=f"{c.description} (smoke size)")
-             for c in list(cfgs)]
+    cfgs += [
+        dataclasses.replace(c, name=f"{c.name}_smoke", sizes=SMOKE_SIZES, description=f"{c.description} (smoke size)")
+        for c in list(cfgs)
+    ]
     cfgs.append(SyntheticHeadsConfig(name="clean_large", sizes=LARGE_SIZES, description="clean, larger (GPU)."))
-    cfgs.append(SyntheticHeadsConfig(name="occluded_large", occlusion="mixed", sizes=LARGE_SIZES,
-                                     description="occluded, larger (GPU)."))
+    cfgs.append(
+        SyntheticHeadsConfig(
+            name="occluded_large", occlusion="mixed", sizes=LARGE_SIZES, description="occluded, larger (GPU)."
+        )
+    )
     return cfgs
 
 
@@ -147,7 +169,17 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                 res = paste_occluder(base.image(), base.face_box, base.id, cfg, library, face_mask=base.face_mask())
                 png, frac, name = encode_png(res.image), res.occluded_fraction, res.occluder_name
             yaw, pitch, roll = base.pose
-            yield index, make_example(
-                id=base.id, image=png, yaw=yaw, pitch=pitch, roll=roll, face_box=base.face_box,
-                landmarks=base.landmarks, occluded_fraction=frac, occluder=name,
+            yield (
+                index,
+                make_example(
+                    id=base.id,
+                    image=png,
+                    yaw=yaw,
+                    pitch=pitch,
+                    roll=roll,
+                    face_box=base.face_box,
+                    landmarks=base.landmarks,
+                    occluded_fraction=frac,
+                    occluder=name,
+                ),
             )

@@ -29,8 +29,8 @@ import logging
 import numpy as np
 import tensorflow_datasets as tfds
 
-from hpe_jax.data import mat_labels
 from data_builders import common, official_configs
+from hpe_jax.data import mat_labels
 from hpe_jax.data.errors import DataError
 
 _VERSION = "1.0.0"
@@ -72,8 +72,9 @@ class Builder(official_configs.OfficialSplits, common.ReleaseBuilder):
     VERSION = tfds.core.Version(_VERSION)
     RELEASE_NOTES = {_VERSION: "First release: AFW, HELEN, IBUG, LFPW; full images, pose, 68 pt2d, box."}
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
-    BUILDER_CONFIGS = (common.standard_configs(_VERSION, spoon=False)
-                       + official_configs.official_configs("the300w_lp_occluded", _VERSION, "train"))
+    BUILDER_CONFIGS = common.standard_configs(_VERSION, spoon=False) + official_configs.official_configs(
+        "the300w_lp_occluded", _VERSION, "train"
+    )
     FOLDER, ARCHIVES, SPLIT = FOLDER, ARCHIVES, "train"
     HOMEPAGE = "http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DDFA/main.htm"
     CITATION = _CITATION
@@ -93,8 +94,17 @@ class Builder(official_configs.OfficialSplits, common.ReleaseBuilder):
                 image_rgb = self.decode(image_bytes, tree.describe(stem + ".jpg"))
                 if image_rgb is None:  # over the pixel cap: skipped, named in the build's summary
                     continue
-                yield stem, common.finish_example(config=self.builder_config, id=stem, image_bytes=image_bytes,
-                                                   image_rgb=image_rgb, angles=angles, face_box=box,
-                                                   landmarks=landmarks)
+                yield (
+                    stem,
+                    common.finish_example(
+                        config=self.builder_config,
+                        id=stem,
+                        image_bytes=image_bytes,
+                        image_rgb=image_rgb,
+                        angles=angles,
+                        face_box=box,
+                        landmarks=landmarks,
+                    ),
+                )
         if total != NUM_EXAMPLES:
             logging.warning("%s: %d faces in %s, the release has %d", tree.describe(""), total, SUBSETS, NUM_EXAMPLES)

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from data_builders.the300w_lp_occluded import the300w_lp_occluded_dataset_builder as mod
-from data_builders.testing import build_and_read, fabricate_official_300wlp, load_dummy_generator, tiny_library
-from hpe_jax.data import mat_labels
 from data_builders import common
+from data_builders.testing import build_and_read, fabricate_official_300wlp, load_dummy_generator, tiny_library
+from data_builders.the300w_lp_occluded import the300w_lp_occluded_dataset_builder as mod
+from hpe_jax.data import mat_labels
 from hpe_jax.data.errors import DataError
 
 DUMMY = Path(__file__).parent / "dummy_data"
@@ -29,8 +29,13 @@ def clean(tmp_path_factory):
 
 
 def test_configs():
-    assert [c.name for c in mod.Builder.BUILDER_CONFIGS] == ["clean", "occluded", "occluded_recorded", "official",
-                                                             "official_occluded"]
+    assert [c.name for c in mod.Builder.BUILDER_CONFIGS] == [
+        "clean",
+        "occluded",
+        "occluded_recorded",
+        "official",
+        "official_occluded",
+    ]
 
 
 def test_official_configs_pair_the_natsorted_subsets_in_the_official_order(tmp_path):
@@ -95,8 +100,9 @@ def test_mat_without_pose_para_is_named(tmp_path):
 
 
 def test_occluded_twins_share_ids_and_labels(clean, tmp_path):
-    config = common.with_occluder_library(mod.Builder.builder_configs["occluded"], tiny_library(tmp_path / "lib"),
-                                           name="occluded_tiny")
+    config = common.with_occluder_library(
+        mod.Builder.builder_configs["occluded"], tiny_library(tmp_path / "lib"), name="occluded_tiny"
+    )
     occ = build_and_read(mod.Builder, tmp_path / "tfds", config, DUMMY)["train"]
     assert [e["id"] for e in occ] == [e["id"] for e in clean]
     for o, c in zip(occ, clean):

@@ -91,14 +91,16 @@ def parse_calibration(text: str, where: str = "<cal>") -> Calibration:
     # 3 intrinsic rows, 1 distortion row, 3 rotation rows, 1 translation row, optional "width height".
     ok = len(rows) in (8, 9) and all(len(rows[i]) == 3 for i in (0, 1, 2, 4, 5, 6, 7))
     if not ok or (len(rows) == 9 and len(rows[8]) != 2):
-        raise DataError(f"{where}: expected 3x3 intrinsics, distortion, 3x3 rotation, translation "
-                          f"[, width height]; got {rows}")
+        raise DataError(
+            f"{where}: expected 3x3 intrinsics, distortion, 3x3 rotation, translation [, width height]; got {rows}"
+        )
     k = np.asarray(rows[0:3], np.float64)
     if k[0, 0] <= 0 or k[1, 1] <= 0:
         raise DataError(f"{where}: focal lengths must be positive, got {k[0, 0]}, {k[1, 1]}")
     size = (int(rows[8][0]), int(rows[8][1])) if len(rows) == 9 else None
-    return Calibration(k, np.asarray(rows[3], np.float64), np.asarray(rows[4:7], np.float64),
-                       np.asarray(rows[7], np.float64), size)
+    return Calibration(
+        k, np.asarray(rows[3], np.float64), np.asarray(rows[4:7], np.float64), np.asarray(rows[7], np.float64), size
+    )
 
 
 def project_to_rgb(point_depth_mm, rgb_cal: Calibration) -> tuple[np.ndarray, float]:
@@ -130,8 +132,9 @@ def read_face_box_file(path) -> dict[str, np.ndarray]:
     except (OSError, ValueError, KeyError) as e:
         raise DataError(f"{path}: not a face-box file with 'images' and 'bbox' arrays ({e})") from e
     if bbox.ndim != 2 or bbox.shape[1] != 4 or len(bbox) != len(images):
-        raise DataError(f"{path}: 'bbox' must be [N, 4] (x, y, w, h) for N images, got {bbox.shape} "
-                          f"for {len(images)} images")
+        raise DataError(
+            f"{path}: 'bbox' must be [N, 4] (x, y, w, h) for N images, got {bbox.shape} for {len(images)} images"
+        )
     if not np.all(np.isfinite(bbox)) or np.any(bbox[:, 2:] <= 0):
         raise DataError(f"{path}: 'bbox' has non-finite values or non-positive sizes")
     ids = [str(name).replace("\\", "/").removesuffix("_rgb.png") for name in images]
@@ -161,7 +164,7 @@ def read_depth_bin(data: bytes, where: str = "<depth.bin>") -> np.ndarray:
         if off + 2 * n_full > len(data):
             raise DataError(f"{where}: truncated depth file at pixel {p} of {n}")
         p += n_empty
-        out[p:p + n_full] = np.frombuffer(data, "<i2", n_full, off)
+        out[p : p + n_full] = np.frombuffer(data, "<i2", n_full, off)
         off += 2 * n_full
         p += n_full
     return np.where(out > 0, out, 0).astype(np.uint16).reshape(h, w)

@@ -94,8 +94,9 @@ class CropSpec:
             raise ValueError(f"crop geometry must be one of {GEOMETRIES}, got {self.geometry!r}")
         for name in ("train_resize", "eval_resize"):
             if not getattr(self, name) >= 1.0:
-                raise ValueError(f"{name} must be >= 1 (the crop is cut from the resized image), "
-                                 f"got {getattr(self, name)!r}")
+                raise ValueError(
+                    f"{name} must be >= 1 (the crop is cut from the resized image), got {getattr(self, name)!r}"
+                )
 
     def resize_side(self, scale: float) -> int:
         """The shorter side ``Resize`` gives, ``scale`` times ``image_size`` (260 for 260 / 224 at 224 px)."""
@@ -136,7 +137,7 @@ def pil_crop(image: np.ndarray, box) -> np.ndarray:
     out = np.zeros((max(y1 - y0, 0), max(x1 - x0, 0), image.shape[2]), image.dtype)
     sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
     if sx1 > sx0 and sy1 > sy0:
-        out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = image[sy0:sy1, sx0:sx1]
+        out[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = image[sy0:sy1, sx0:sx1]
     return out
 
 
@@ -178,7 +179,7 @@ def random_crop_offset(height: int, width: int, size: int, offset: tuple[float, 
 def cut(image: np.ndarray, top: int, left: int, size: int) -> np.ndarray:
     if top < 0 or left < 0 or top + size > image.shape[0] or left + size > image.shape[1]:
         raise ValueError(f"a {size}x{size} crop at ({top}, {left}) leaves the {image.shape[1]}x{image.shape[0]} image")
-    return np.ascontiguousarray(image[top:top + size, left:left + size])
+    return np.ascontiguousarray(image[top : top + size, left : left + size])
 
 
 def pil_blur(image: np.ndarray) -> np.ndarray:
@@ -210,8 +211,11 @@ OFFICIAL_RULES = {
     "biwi_kinect": {"geometry": "whole_image", "eval_resize": 1.0},
     # Train_Latent.py: Resize(240) + RandomCrop(224); no official evaluation transform (a teacher store
     # of our own is made with Resize(240) + CenterCrop(224), the deterministic version of it).
-    "the300w_lp_occluded": {"geometry": "whole_image", "train_resize": HOPENET_TRAIN_RESIZE,
-                            "eval_resize": HOPENET_TRAIN_RESIZE},
+    "the300w_lp_occluded": {
+        "geometry": "whole_image",
+        "train_resize": HOPENET_TRAIN_RESIZE,
+        "eval_resize": HOPENET_TRAIN_RESIZE,
+    },
 }
 _NAME = re.compile(r"^([^/+]+)/([^:+\[]+)")
 
@@ -322,7 +326,11 @@ def apply_train_crop(image: np.ndarray, face_box, angles, draw: TrainDraw, spec:
             crop = cv2.GaussianBlur(crop, (3, 3), 0)
     else:
         # Hopenet's order: crop, flip, blur, then the transform (Scale + RandomCrop).
-        region = image if spec.geometry == "whole_image" else pil_crop(image, loosen_box(face_box, draw.k, spec.train_margins))
+        region = (
+            image
+            if spec.geometry == "whole_image"
+            else pil_crop(image, loosen_box(face_box, draw.k, spec.train_margins))
+        )
         if draw.flip:
             region = region[:, ::-1]
         if draw.blur:

@@ -19,10 +19,10 @@ import tensorflow_datasets as tfds
 
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.occluder_source import library_identity, pastes_on_real_faces
-from hpe_jax.fsutil import remove_matching
-from hpe_jax.locks import locked
 from hpe_jax.data.pipeline import Source, SubsetSource
 from hpe_jax.data.refs import DatasetRef, as_ref
+from hpe_jax.fsutil import remove_matching
+from hpe_jax.locks import locked
 from hpe_jax.paths import default_data_dir
 
 SYNTHETIC_BUILDERS = ("synthetic_heads",)  # built on first use: no download needed
@@ -34,8 +34,9 @@ class _QuietTfdsChecks(logging.Filter):
     build; everything else TFDS logs passes."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return not (record.msg == "Variant folder %s has no %s" and record.args and
-                    str(record.args[-1]) == "dataset_info.json")
+        return not (
+            record.msg == "Variant folder %s has no %s" and record.args and str(record.args[-1]) == "dataset_info.json"
+        )
 
 
 logging.getLogger("absl").addFilter(_QuietTfdsChecks())
@@ -62,9 +63,11 @@ class TfdsSource:
         try:
             return self.data_source[int(index)]
         except (RuntimeError, OSError, ValueError) as e:  # array_record's damaged-file errors
-            raise DataError(f"{self.shard_of(int(index))}: damaged record of {self.name} example {int(index)} "
-                            f"({str(e).splitlines()[0][:200]}); delete {Path(self.shard_of(int(index))).parent} "
-                            "to rebuild the dataset") from None
+            raise DataError(
+                f"{self.shard_of(int(index))}: damaged record of {self.name} example {int(index)} "
+                f"({str(e).splitlines()[0][:200]}); delete {Path(self.shard_of(int(index))).parent} "
+                "to rebuild the dataset"
+            ) from None
 
     def shard_of(self, index: int) -> str:
         """The file that holds example ``index`` (the split's folder if the shards are unknown)."""
@@ -135,12 +138,16 @@ def source_changed(builder, manual_dir, pasted: bool = False) -> str | None:
         return f"{record} is damaged"
     now = build_record(manual_dir, pasted)
     if pasted and "occluder_library" in built and built["occluder_library"] != now["occluder_library"]:
-        return (f"its occluders were pasted from {built['occluder_library']}; this run pastes from "
-                f"{now['occluder_library']}")
+        return (
+            f"its occluders were pasted from {built['occluder_library']}; this run pastes from "
+            f"{now['occluder_library']}"
+        )
     if built.get("sha256") == now["sha256"]:
         return None
-    return (f"its manual directory changed since it was built ({_describe_source(built)} in "
-            f"{built.get('manual_dir')} then; {_describe_source(now)} in {now['manual_dir']} now)")
+    return (
+        f"its manual directory changed since it was built ({_describe_source(built)} in "
+        f"{built.get('manual_dir')} then; {_describe_source(now)} in {now['manual_dir']} now)"
+    )
 
 
 def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=None, out=None):
@@ -158,7 +165,11 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
     real = ref.builder not in SYNTHETIC_BUILDERS
     if real:
         manual_dir = Path(manual_dir) if manual_dir else manual_dir_for(ref.builder)
-    prepared = builder.is_prepared() if hasattr(builder, "is_prepared") else Path(builder.data_dir).joinpath("dataset_info.json").exists()
+    prepared = (
+        builder.is_prepared()
+        if hasattr(builder, "is_prepared")
+        else Path(builder.data_dir).joinpath("dataset_info.json").exists()
+    )
     pasted = pastes_on_real_faces(ref)
     stale = source_changed(builder, manual_dir, pasted) if prepared and real else None
     if prepared and stale is None:
@@ -209,11 +220,14 @@ def check_file_format(builder_cls, ref: DatasetRef, data_dir) -> None:
     info = folder / "dataset_info.json"
     fmt = json.loads(info.read_text()).get("fileFormat", "array_record") if info.exists() else "array_record"
     if fmt.lower().replace("_", "") != "arrayrecord":
-        raise DataError(f"{ref}: {folder} was built as {fmt}; rebuild with --file_format array_record "
-                        "(after deleting that folder)")
+        raise DataError(
+            f"{ref}: {folder} was built as {fmt}; rebuild with --file_format array_record (after deleting that folder)"
+        )
 
 
-def open_source(spec: str | DatasetRef, data_dir=None, *, build: bool = True, max_examples: int | None = None) -> Source:
+def open_source(
+    spec: str | DatasetRef, data_dir=None, *, build: bool = True, max_examples: int | None = None
+) -> Source:
     """Open ``builder/config:split`` as a random-access source (building it first if needed)."""
     ref = as_ref(spec)
     data_dir = Path(data_dir) if data_dir else default_data_dir()

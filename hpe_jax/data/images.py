@@ -73,11 +73,11 @@ def _jpeg_size(data: bytes) -> tuple[int, int] | None:
             continue
         if marker in (0xD9, 0xDA):  # end of image / start of scan before any frame header
             return None
-        (length,) = struct.unpack(">H", data[i + 2:i + 4])
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
         if marker in JPEG_SOF:
             if i + 9 > n:
                 return None
-            height, width = struct.unpack(">HH", data[i + 5:i + 9])
+            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
             return width, height
         i += 2 + length
     return None
@@ -88,12 +88,12 @@ def _tiff_size(data: bytes) -> tuple[int, int] | None:
     order = "<" if data[:2] == b"II" else ">"
     try:
         (ifd,) = struct.unpack(order + "I", data[4:8])
-        (count,) = struct.unpack(order + "H", data[ifd:ifd + 2])
+        (count,) = struct.unpack(order + "H", data[ifd : ifd + 2])
         dims = {}
         for k in range(count):
-            tag, kind, _, value = struct.unpack(order + "HHI4s", data[ifd + 2 + 12 * k: ifd + 14 + 12 * k])
+            tag, kind, _, value = struct.unpack(order + "HHI4s", data[ifd + 2 + 12 * k : ifd + 14 + 12 * k])
             if tag in (256, 257):
-                dims[tag] = struct.unpack(order + ("H" if kind == 3 else "I"), value[:2 if kind == 3 else 4])[0]
+                dims[tag] = struct.unpack(order + ("H" if kind == 3 else "I"), value[: 2 if kind == 3 else 4])[0]
     except struct.error:
         return None
     return (dims[256], dims[257]) if len(dims) == 2 else None
@@ -115,7 +115,7 @@ def _webp_size(data: bytes) -> tuple[int, int] | None:
 def declared_size(data: bytes) -> tuple[int, int] | None:
     """(width, height) an encoded image declares in its header, without decoding it; None when the
     format is not one of JPEG, PNG, BMP, WebP, TIFF or its header cannot be read."""
-    data = bytes(data[:1 << 16]) if len(data) > 1 << 16 else bytes(data)  # headers live at the front
+    data = bytes(data[: 1 << 16]) if len(data) > 1 << 16 else bytes(data)  # headers live at the front
     if data.startswith(JPEG_SOI):
         return _jpeg_size(data)
     if data.startswith(PNG_SIGNATURE) and data[12:16] == b"IHDR":
@@ -141,8 +141,10 @@ def check_pixel_cap(data: bytes, where: str, max_pixels: int | None = None) -> t
     w, h = size
     if w * h > cap:
         raise ImageTooLargeError(
-            f"{where}: image declares {w} x {h} pixels ({w * h / 1e6:.1f} MP), over the cap of {cap} pixels ({cap / 1e6:g} MP) "
-            f"(raise the cap with ${MAX_PIXELS_ENV}, --max-pixels or max_pixels)")
+            f"{where}: image declares {w} x {h} pixels ({w * h / 1e6:.1f} MP)"
+            f", over the cap of {cap} pixels ({cap / 1e6:g} MP) "
+            f"(raise the cap with ${MAX_PIXELS_ENV}, --max-pixels or max_pixels)"
+        )
     return w, h
 
 
@@ -155,8 +157,7 @@ def check_complete(data: bytes, where: str) -> None:
         if PNG_IEND not in data[-64:]:
             raise DataError(f"{where}: truncated PNG (no IEND chunk)")
     else:
-        raise DataError(f"{where}: image bytes could not be decoded: not a JPEG or PNG file "
-                        f"(starts with {data[:8]!r})")
+        raise DataError(f"{where}: image bytes could not be decoded: not a JPEG or PNG file (starts with {data[:8]!r})")
 
 
 def decode_image(data, where: str, max_pixels: int | None = None) -> np.ndarray:
@@ -201,8 +202,11 @@ def encode_png(image_rgb: np.ndarray) -> bytes:
 
 def encode_jpeg(image_rgb: np.ndarray, quality: int) -> bytes:
     """HxWx3 uint8 RGB -> JPEG bytes at ``quality`` (0-100)."""
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(np.ascontiguousarray(image_rgb), cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    ok, buf = cv2.imencode(
+        ".jpg",
+        cv2.cvtColor(np.ascontiguousarray(image_rgb), cv2.COLOR_RGB2BGR),
+        [cv2.IMWRITE_JPEG_QUALITY, int(quality)],
+    )
     if not ok:
         raise DataError("JPEG encoding failed")
     return buf.tobytes()

@@ -26,8 +26,11 @@ def pastes_on_real_faces(spec: str | DatasetRef) -> bool:
     at build time (not an official pre-occluded folder, not the synthetic world)."""
     ref = spec if isinstance(spec, DatasetRef) else DatasetRef.parse(spec)
     config = ref.config or ""
-    return (ref.builder not in SYNTHETIC_BUILDERS and not config.startswith("official")
-            and ("occluded" in config or "spoon_level" in config))
+    return (
+        ref.builder not in SYNTHETIC_BUILDERS
+        and not config.startswith("official")
+        and ("occluded" in config or "spoon_level" in config)
+    )
 
 
 def library_choice(occluder_library: str | None) -> str | None:
@@ -40,7 +43,11 @@ def describe(spec: str, occluder_library: str | None) -> str:
     """The occluder source of ``spec`` in words, for a plan."""
     ref = DatasetRef.parse(spec)
     if ref.builder in SYNTHETIC_BUILDERS:
-        return "the synthetic world's own occluders" if "occluded" in (ref.config or "") or "spoon" in (ref.config or "") else "no occluders"
+        return (
+            "the synthetic world's own occluders"
+            if "occluded" in (ref.config or "") or "spoon" in (ref.config or "")
+            else "no occluders"
+        )
     if (ref.config or "").startswith("official"):
         return "the official release's images as they are"
     if not pastes_on_real_faces(spec):
@@ -56,15 +63,18 @@ def check_paper_occluders(preset: str, sets, occluder_library: str | None) -> No
     (``occluder_library=DIR`` or ``$HPE_OCCLUDER_LIBRARY``) or ``occluder_library=synthetic``."""
     choice = library_choice(occluder_library)
     if choice not in (None, SYNTHETIC) and not Path(choice).is_dir():
-        raise ValueError(f"invalid config: occluder_library={choice}: no such directory (a library cut by "
-                         "hpe-extract-occluders, or 'synthetic')")
+        raise ValueError(
+            f"invalid config: occluder_library={choice}: no such directory (a library cut by "
+            "hpe-extract-occluders, or 'synthetic')"
+        )
     pasted = [s for s in sets if pastes_on_real_faces(s)]
     if preset == "paper" and pasted and choice is None:
         raise ValueError(
             f"invalid config: the paper preset pastes occluders on real faces ({', '.join(pasted)}) but no occluder "
             "library is named: set occluder_library=DIR (cut from real RGB-D recordings by hpe-extract-occluders), or "
             "occluder_library=synthetic to paste the synthetic default library, or use the official occluded sets "
-            "(e.g. aflw2000_3d/official_occluded:test)")
+            "(e.g. aflw2000_3d/official_occluded:test)"
+        )
 
 
 def apply_occluder_library(occluder_library: str | None) -> None:
@@ -101,5 +111,7 @@ def library_identity() -> dict:
         return {"occluder_library": SYNTHETIC}
     manifest = Path(choice) / "manifest.json"
     stat = manifest.stat() if manifest.is_file() else None
-    return {"occluder_library": str(Path(choice).absolute()),
-            "occluder_manifest": [stat.st_size, int(stat.st_mtime)] if stat else None}
+    return {
+        "occluder_library": str(Path(choice).absolute()),
+        "occluder_manifest": [stat.st_size, int(stat.st_mtime)] if stat else None,
+    }

@@ -70,11 +70,14 @@ def _family(images: str, occluded: str, spoon: str, labels: tuple[str, ...], ext
 
 
 LAYOUTS: dict[str, dict[str, Layout]] = {
-    "aflw2000_3d": _family("AFLW2000_3D_Full_Faces", "Data_Ocluded_AFLW2000_Full_Faces", "AFLW_Spoon_Level",
-                           AFLW_LABELS, ".mat"),
+    "aflw2000_3d": _family(
+        "AFLW2000_3D_Full_Faces", "Data_Ocluded_AFLW2000_Full_Faces", "AFLW_Spoon_Level", AFLW_LABELS, ".mat"
+    ),
     "biwi_kinect": _family("faces_biwi_wide", "faces_biwi_wide_oclusion", "BIWI_Spoon_Level", BIWI_LABELS, ".txt"),
-    "the300w_lp_occluded": {"official": Layout("300W-LP_Full", W300LP_LABELS, ".mat"),
-                            "official_occluded": Layout("Data_Ocluded_300WLP_FULL_25_2", W300LP_LABELS, ".mat")},
+    "the300w_lp_occluded": {
+        "official": Layout("300W-LP_Full", W300LP_LABELS, ".mat"),
+        "official_occluded": Layout("Data_Ocluded_300WLP_FULL_25_2", W300LP_LABELS, ".mat"),
+    },
 }
 
 
@@ -97,8 +100,9 @@ def layout_of(builder: str, config: str) -> Layout:
 def natural_files(folder: Path, ext: str) -> list[str]:
     """Names of the ``*<ext>`` files of ``folder`` (extension case-insensitive, as the official code's
     Windows glob; dot files skipped, as glob skips them), sorted by ``natsort.natsorted``."""
-    names = [p.name for p in folder.iterdir() if p.name.lower().endswith(ext) and not p.name.startswith(".")
-             and p.is_file()]
+    names = [
+        p.name for p in folder.iterdir() if p.name.lower().endswith(ext) and not p.name.startswith(".") and p.is_file()
+    ]
     return natsort.natsorted(names)
 
 
@@ -109,8 +113,10 @@ def find_folder(manual_dir: Path, rel: str, where: str) -> Path:
         hits = sorted(p for p in manual_dir.glob("/".join(["*"] * depth + [rel])) if p.is_dir())
         if hits:
             return hits[0]
-    raise DataError(f"{where}: no folder {rel!r} in the manual directory {manual_dir} (nor up to {SEARCH_DEPTH} "
-                    "folders below it); extract the official zip there with its folder names")
+    raise DataError(
+        f"{where}: no folder {rel!r} in the manual directory {manual_dir} (nor up to {SEARCH_DEPTH} "
+        "folders below it); extract the official zip there with its folder names"
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,15 +143,22 @@ def official_pairs(manual_dir, layout: Layout, where: str) -> list[OfficialExamp
         d = find_folder(manual_dir, rel, where)
         label_dirs.append(d)
         labels += [(rel, d / name, name) for name in natural_files(d, layout.label_ext)]
-    label_where = label_dirs[0] if len(label_dirs) == 1 else \
-        Path(label_dirs[0]).parent / layout.describe_labels().rsplit("/", 1)[-1]
+    label_where = (
+        label_dirs[0]
+        if len(label_dirs) == 1
+        else Path(label_dirs[0]).parent / layout.describe_labels().rsplit("/", 1)[-1]
+    )
     if len(images) != len(labels) or not images:
-        raise DataError(f"{where}: {image_dir} holds {len(images)} {IMAGE_EXT} images but {label_where} holds "
-                        f"{len(labels)} {layout.label_ext} labels; the official code pairs them by position "
-                        "(each list natsorted), so the counts must match (and not be 0)")
+        raise DataError(
+            f"{where}: {image_dir} holds {len(images)} {IMAGE_EXT} images but {label_where} holds "
+            f"{len(labels)} {layout.label_ext} labels; the official code pairs them by position "
+            "(each list natsorted), so the counts must match (and not be 0)"
+        )
     several = len(layout.labels) > 1
-    pairs = [OfficialExample(example_id(rel, name, several), image_dir / img, path)
-             for img, (rel, path, name) in zip(images, labels)]
+    pairs = [
+        OfficialExample(example_id(rel, name, several), image_dir / img, path)
+        for img, (rel, path, name) in zip(images, labels)
+    ]
     ids = [p.id for p in pairs]
     if len(set(ids)) != len(ids):
         raise DataError(f"{where}: duplicate label names in {label_where}")

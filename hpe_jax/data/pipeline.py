@@ -33,7 +33,8 @@ import concurrent.futures as futures
 import dataclasses
 import functools
 import os
-from typing import Iterator, Protocol, Sequence
+from collections.abc import Iterator, Sequence
+from typing import Protocol
 
 import cv2
 import grain
@@ -137,8 +138,9 @@ def epoch_order(n: int, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
     return np.random.default_rng([seed, epoch, 0x5EED]).permutation(n)
 
 
-def epoch_plan(n: int, batch_size: int, seed: int, epoch: int, *, train: bool, start_step: int = 0,
-               shard: tuple[int, int] = (0, 1)) -> np.ndarray:
+def epoch_plan(
+    n: int, batch_size: int, seed: int, epoch: int, *, train: bool, start_step: int = 0, shard: tuple[int, int] = (0, 1)
+) -> np.ndarray:
     """Example indices of one host's batches of one epoch: int64 ``[steps - start_step, batch_size // count]``.
 
     Global batch ``k`` is ``epoch_order(...)[k * batch_size : (k + 1) * batch_size]`` whatever the number of
@@ -266,7 +268,9 @@ class Loader:
             out["image"], out["angles"] = eval_crop(image, box, self._eval_crop), angles
             out["flipped"] = False
             if self._twin_index is not None:
-                out["clean_image"] = eval_crop(decode_image(self._twin(ex_id, where)["image"], where), box, self._eval_crop)
+                out["clean_image"] = eval_crop(
+                    decode_image(self._twin(ex_id, where)["image"], where), box, self._eval_crop
+                )
         return out
 
     def _twin(self, ex_id, where):
@@ -306,8 +310,15 @@ class Loader:
 
     def plan(self, epoch: int = 0, start_step: int = 0) -> np.ndarray:
         """This host's example indices of the batches of ``epoch`` from ``start_step`` (:func:`epoch_plan`)."""
-        return epoch_plan(len(self.source), self.batch_size, self.seed, epoch, train=self.train,
-                          start_step=start_step, shard=self.shard)
+        return epoch_plan(
+            len(self.source),
+            self.batch_size,
+            self.seed,
+            epoch,
+            train=self.train,
+            start_step=start_step,
+            shard=self.shard,
+        )
 
     def epoch(self, epoch: int = 0, start_step: int = 0) -> Iterator[dict]:
         """Batches of one epoch, starting at batch ``start_step`` (for exact resume)."""
@@ -349,9 +360,12 @@ class Loader:
         if self.num_processes:
             read = grain.ReadOptions(num_threads=1, prefetch_buffer_size=self.prefetch)
             it = ds.to_iter_dataset(read).mp_prefetch(
-                grain.MultiprocessingOptions(num_workers=self.num_processes, per_worker_buffer_size=self.prefetch))
+                grain.MultiprocessingOptions(num_workers=self.num_processes, per_worker_buffer_size=self.prefetch)
+            )
         else:
-            it = ds.to_iter_dataset(grain.ReadOptions(num_threads=workers, prefetch_buffer_size=workers + self.prefetch))
+            it = ds.to_iter_dataset(
+                grain.ReadOptions(num_threads=workers, prefetch_buffer_size=workers + self.prefetch)
+            )
         iterator = iter(it)
         try:
             yield from iterator
@@ -374,6 +388,16 @@ def normalize_images(images_uint8, dtype=None):
 
 
 __all__ = [
-    "ArraySource", "SubsetSource", "ConcatSource", "Loader", "CropSpec", "DataError",
-    "normalize_images", "epoch_plan", "default_workers", "host_shard", "IMAGENET_MEAN", "IMAGENET_STD",
+    "ArraySource",
+    "SubsetSource",
+    "ConcatSource",
+    "Loader",
+    "CropSpec",
+    "DataError",
+    "normalize_images",
+    "epoch_plan",
+    "default_workers",
+    "host_shard",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
 ]

@@ -32,16 +32,18 @@ class DatasetRef:
     split: str
 
     @classmethod
-    def parse(cls, spec: str) -> "DatasetRef":
+    def parse(cls, spec: str) -> DatasetRef:
         try:
             name, split = spec.split(":") if ":" in spec else (spec, "test")
             builder, config = name.split("/")
         except ValueError:
-            raise DataError(f"dataset spec {spec!r} must look like 'builder/config:split', e.g. 'synthetic_heads/clean:test'") from None
+            raise DataError(
+                f"dataset spec {spec!r} must look like 'builder/config:split', e.g. 'synthetic_heads/clean:test'"
+            ) from None
         return cls(builder, config, split)
 
     @classmethod
-    def try_parse(cls, name: str) -> "DatasetRef | None":
+    def try_parse(cls, name: str) -> DatasetRef | None:
         """The ref of a full ``builder/config:split`` name, or None for a name of another shape (result
         tables pass such names through as they are)."""
         if ":" not in name:
@@ -67,7 +69,7 @@ class DatasetRef:
     def _kind_prefix(self) -> tuple[str, int | None, str]:
         """``(kind, spoon level or None, the config's prefix of that kind)``."""
         if self.family:  # exactly <family>, <family>_occluded, <family>_spoon_level_<k>: no suffix
-            rest = self.config[len(self.family) + 1:]
+            rest = self.config[len(self.family) + 1 :]
             m = _SPOON.fullmatch(rest)
             if m:
                 return "spoon", int(m.group(1)), self.config
@@ -97,19 +99,19 @@ class DatasetRef:
     def suffix(self) -> str:
         """What follows the kind in the config (``"_smoke"`` of ``occluded_smoke``); the whole config for
         an ``other`` set."""
-        return self.config[len(self._kind_prefix()[2]):]
+        return self.config[len(self._kind_prefix()[2]) :]
 
-    def with_config(self, config: str) -> "DatasetRef":
+    def with_config(self, config: str) -> DatasetRef:
         return dataclasses.replace(self, config=config)
 
-    def clean_twin(self) -> "DatasetRef":
+    def clean_twin(self) -> DatasetRef:
         """The same faces without the occluder: ``occluded<s>`` / ``spoon_level_<k><s>`` -> ``clean<s>``
         (``official_occluded`` -> ``official``)."""
         if self.kind == "other":
             raise DataError(f"{self}: not an occluded, clean or spoon-level set, so it has no clean twin")
         return self.with_config(self.family or f"clean{self.suffix}")
 
-    def severity_level(self, k: int) -> "DatasetRef":
+    def severity_level(self, k: int) -> DatasetRef:
         """The spoon-level-``k`` twin: ``<kind><s>`` -> ``spoon_level_<k><s>`` (``official*`` ->
         ``official_spoon_level_<k>``)."""
         if self.kind == "other":
@@ -118,7 +120,7 @@ class DatasetRef:
             return self.with_config(f"{self.family}_spoon_level_{int(k)}")
         return self.with_config(f"spoon_level_{int(k)}{self.suffix}")
 
-    def severity_levels(self) -> tuple["DatasetRef", ...]:
+    def severity_levels(self) -> tuple[DatasetRef, ...]:
         """The spoon-level twins of every level (1..6)."""
         return tuple(self.severity_level(k) for k in SEVERITY_LEVELS)
 

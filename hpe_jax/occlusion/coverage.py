@@ -19,9 +19,9 @@ import cv2
 import numpy as np
 
 from hpe_jax.data import mat_labels
+from hpe_jax.occlusion.default_library import default_library
 from hpe_jax.occlusion.library import load_library
 from hpe_jax.occlusion.superimpose import PLACEMENTS, occlude_example
-from hpe_jax.occlusion.default_library import default_library
 
 
 def face_hull(shape, points) -> np.ndarray:
@@ -50,8 +50,16 @@ def load_faces(directory) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]
 
 def coverage(faces, library, seeds: int = 10) -> dict[str, np.ndarray]:
     """``{placement: covered fractions}`` over every face and seed."""
-    return {p: np.array([occlude_example(img, box, library, stem, seed, face_mask=region, placement=p).occluded_fraction
-                         for stem, img, box, region in faces for seed in range(seeds)]) for p in PLACEMENTS}
+    return {
+        p: np.array(
+            [
+                occlude_example(img, box, library, stem, seed, face_mask=region, placement=p).occluded_fraction
+                for stem, img, box, region in faces
+                for seed in range(seeds)
+            ]
+        )
+        for p in PLACEMENTS
+    }
 
 
 def main(argv=None) -> int:
@@ -69,8 +77,10 @@ def main(argv=None) -> int:
         return 2
     print(f"{len(faces)} faces x {args.seeds} seeds, library {library.path} ({len(library)} occluders)")
     for placement, f in fracs.items():
-        print(f"{placement:>9}: covered face {100 * f.mean():.1f} % mean, {100 * np.median(f):.1f} % median "
-              f"(10th-90th percentile {100 * np.percentile(f, 10):.1f}-{100 * np.percentile(f, 90):.1f} %)")
+        print(
+            f"{placement:>9}: covered face {100 * f.mean():.1f} % mean, {100 * np.median(f):.1f} % median "
+            f"(10th-90th percentile {100 * np.percentile(f, 10):.1f}-{100 * np.percentile(f, 90):.1f} %)"
+        )
     return 0
 
 

@@ -37,8 +37,12 @@ def build_occluders(work_dir: Path) -> list:
         found = 0
         for r in range(RECORDINGS_PER_KIND):
             rec = write_synthetic_recording(
-                work_dir / f"{kind}_{r:02d}", occluder_kind=kind, num_frames=FRAMES_PER_RECORDING,
-                seed=LIBRARY_SEED + r, size=RECORDING_SIZE, noise="kinect",
+                work_dir / f"{kind}_{r:02d}",
+                occluder_kind=kind,
+                num_frames=FRAMES_PER_RECORDING,
+                seed=LIBRARY_SEED + r,
+                size=RECORDING_SIZE,
+                noise="kinect",
             )
             result = extract_recording(rec, kind=kind, keep_masks=False)
             for occ in result.occluders:
@@ -46,7 +50,9 @@ def build_occluders(work_dir: Path) -> list:
             occluders += result.occluders
             found += len(result.occluders)
         if found == 0:
-            raise LibraryError(f"the extractor cut no {kind!r} occluder from {RECORDINGS_PER_KIND} synthetic recordings")
+            raise LibraryError(
+                f"the extractor cut no {kind!r} occluder from {RECORDINGS_PER_KIND} synthetic recordings"
+            )
     return occluders
 
 
@@ -58,10 +64,15 @@ def default_library(cache_dir=None) -> OccluderLibrary:
         with tempfile.TemporaryDirectory(prefix=".recordings-", dir=path.parent) as work:
             occluders = build_occluders(Path(work))
         source = {
-            "generator": "hpe_jax.occlusion.default_library", "name": LIBRARY_NAME, "seed": LIBRARY_SEED,
-            "kinds": list(OCCLUDER_KINDS), "recordings_per_kind": RECORDINGS_PER_KIND,
-            "frames_per_recording": FRAMES_PER_RECORDING, "recording_size": list(RECORDING_SIZE),
-            "noise": "kinect", "cutter": "hpe_jax.occlusion.extract.extract_recording",
+            "generator": "hpe_jax.occlusion.default_library",
+            "name": LIBRARY_NAME,
+            "seed": LIBRARY_SEED,
+            "kinds": list(OCCLUDER_KINDS),
+            "recordings_per_kind": RECORDINGS_PER_KIND,
+            "frames_per_recording": FRAMES_PER_RECORDING,
+            "recording_size": list(RECORDING_SIZE),
+            "noise": "kinect",
+            "cutter": "hpe_jax.occlusion.extract.extract_recording",
         }
         try:
             write_library(path, occluders, source)

@@ -21,7 +21,8 @@ front of it. Procedure:
 Sensor problems handled: depth 0 is invalid everywhere; "flying pixels" (depth interpolated between
 a foreground edge and the background) and isolated outliers are dropped: a pixel needs at least
 ``min_support`` of its 8 neighbours within ``flying_mm`` of its own depth (a neighbourhood-median test
-would also erase thin real structures). Bad input raises :class:`ExtractionError` / :class:`RecordingError` naming the file;
+would also erase thin real structures). Bad input raises :class:`ExtractionError` / :class:`RecordingError`
+naming the file;
 the library is written (atomically) only after every recording has been processed.
 
 CLI::
@@ -208,7 +209,10 @@ def clean_mask(near: np.ndarray, unknown: np.ndarray, core: np.ndarray, min_comp
     depth is behind the threshold is seen past the object and stays background. Then keep the
     components of at least ``min_component_px`` that touch ``core`` (the face region).
     """
-    closed = cv2.morphologyEx(near.astype(np.uint8), cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))) > 0
+    closed = (
+        cv2.morphologyEx(near.astype(np.uint8), cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+        > 0
+    )
     m = near | (closed & unknown)
     m |= _enclosed(m) & unknown
     n, labels, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
@@ -219,7 +223,9 @@ def clean_mask(near: np.ndarray, unknown: np.ndarray, core: np.ndarray, min_comp
     return keep[labels]
 
 
-def occluder_mask(depth_mm: np.ndarray, core: Box, search: Box, threshold_mm: float, params: ExtractParams) -> np.ndarray:
+def occluder_mask(
+    depth_mm: np.ndarray, core: Box, search: Box, threshold_mm: float, params: ExtractParams
+) -> np.ndarray:
     """Full-frame bool occluder mask: reliable depth nearer than ``threshold_mm`` in ``search``, cleaned,
     kept where connected to the face region ``core``."""
     x0, y0, x1, y1 = search
@@ -289,13 +295,18 @@ def extract_recording(
             bar.update()
             result.frames_read += 1
             if depth.shape != (h, w):
-                raise RecordingError(f"{rec.describe(fid)}: frame is {depth.shape[1]}x{depth.shape[0]}, first frame {w}x{h}")
+                raise RecordingError(
+                    f"{rec.describe(fid)}: frame is {depth.shape[1]}x{depth.shape[0]}, first frame {w}x{h}"
+                )
             mask = occluder_mask(depth, region, search, face.threshold_mm, params)
             n = int(mask.sum())
             if n < params.min_occluder_frac * region_area:
                 result.skipped.append(
-                    (fid, f"no occluder: {n} px nearer than {face.threshold_mm:.0f} mm in the face region (need >= "
-                     f"{math.ceil(params.min_occluder_frac * region_area)})")
+                    (
+                        fid,
+                        f"no occluder: {n} px nearer than {face.threshold_mm:.0f} mm in the face region (need >= "
+                        f"{math.ceil(params.min_occluder_frac * region_area)})",
+                    )
                 )
                 continue
             result.occluders.append(_make_occluder(rec, kind, fid, rgb, depth, mask, face, region, params))
@@ -353,7 +364,9 @@ def extract_to_library(
     occluders = [o for r in results for o in r.occluders]
     if not occluders:
         reasons = "; ".join(f"{r.recording}: {len(r.skipped)} frames skipped" for r in results)
-        raise ExtractionError(f"no occluder extracted from {len(recordings)} recording(s) ({reasons}); {out_dir} not written")
+        raise ExtractionError(
+            f"no occluder extracted from {len(recordings)} recording(s) ({reasons}); {out_dir} not written"
+        )
     seen: dict[str, str] = {}
     for r, rec in zip(results, recordings):
         for o in r.occluders:
@@ -366,7 +379,9 @@ def extract_to_library(
     source = {
         "tool": "hpe_jax.occlusion.extract",
         "recordings": [str(r.source) for r in recordings],
-        "params": dataclasses.asdict(ExtractParams(**{k: v for k, v in kw.items() if k in ExtractParams.__dataclass_fields__})),
+        "params": dataclasses.asdict(
+            ExtractParams(**{k: v for k, v in kw.items() if k in ExtractParams.__dataclass_fields__})
+        ),
     }
     return write_library(out_dir, occluders, source=source, overwrite=overwrite), results
 
@@ -384,15 +399,22 @@ def run_cli(args) -> int:
     try:
         face_box = parse_box(args.face_box, "--face-box") if args.face_box else None
         out, results = extract_to_library(
-            args.recordings, args.out, kind=args.kind, overwrite=args.overwrite, progress=not args.quiet,
-            face_box=face_box, margin_mm=args.margin_mm,
+            args.recordings,
+            args.out,
+            kind=args.kind,
+            overwrite=args.overwrite,
+            progress=not args.quiet,
+            face_box=face_box,
+            margin_mm=args.margin_mm,
         )
     except (RecordingError, ExtractionError, LibraryError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     for r in results:
-        print(f"{r.recording}: {r.frames_read} frames read, {len(r.occluders)} occluders, "
-              f"{len(r.skipped)} skipped (threshold {r.threshold_mm:.0f} mm)")
+        print(
+            f"{r.recording}: {r.frames_read} frames read, {len(r.occluders)} occluders, "
+            f"{len(r.skipped)} skipped (threshold {r.threshold_mm:.0f} mm)"
+        )
         for fid, reason in r.skipped:
             print(f"  skipped frame {fid}: {reason}")
     total = sum(len(r.occluders) for r in results)

@@ -24,8 +24,8 @@ import importlib
 import sys
 import types
 import warnings
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -94,8 +94,15 @@ def _by_area(boxes) -> list[Box]:
     return sorted(boxes, key=box_area, reverse=True)
 
 
-def detect_faces(rgb: np.ndarray, *, profile: bool = True, scale_factor: float = 1.1, min_neighbors: int = 5,
-                 min_size: int = 30, iou_threshold: float = 0.3) -> list[Box]:
+def detect_faces(
+    rgb: np.ndarray,
+    *,
+    profile: bool = True,
+    scale_factor: float = 1.1,
+    min_neighbors: int = 5,
+    min_size: int = 30,
+    iou_threshold: float = 0.3,
+) -> list[Box]:
     """All faces in an RGB (or grey) uint8 image with the Haar cascades, largest first.
 
     ``profile=False`` is the frontal cascade alone.
@@ -141,8 +148,13 @@ class YuNet:
         self._net.setInputSize((w, h))
         _, faces = self._net.detect(bgr)
         boxes = []
-        for x, y, bw, bh in (np.zeros((0, 4)) if faces is None else faces[:, :4]):
-            x0, y0, x1, y1 = max(0, int(round(x))), max(0, int(round(y))), min(w, int(round(x + bw))), min(h, int(round(y + bh)))
+        for x, y, bw, bh in np.zeros((0, 4)) if faces is None else faces[:, :4]:
+            x0, y0, x1, y1 = (
+                max(0, int(round(x))),
+                max(0, int(round(y))),
+                min(w, int(round(x + bw))),
+                min(h, int(round(y + bh))),
+            )
             if x1 > x0 and y1 > y0:
                 boxes.append((x0, y0, x1, y1))
         return _by_area(boxes)
@@ -158,8 +170,10 @@ class MTCNN:
         try:
             module = _import_mtcnn()
         except ImportError as e:
-            raise ValueError(f"the mtcnn detector needs the {MTCNN_PACKAGE} package: pip install 'hpe_jax[detect]' "
-                             f"(or pip install {MTCNN_PACKAGE}); --detector haar needs nothing") from e
+            raise ValueError(
+                f"the mtcnn detector needs the {MTCNN_PACKAGE} package: pip install 'hpe_jax[detect]' "
+                f"(or pip install {MTCNN_PACKAGE}); --detector haar needs nothing"
+            ) from e
         self._net = module.MTCNN(min_face_size=min_face_size)
         self.min_confidence = float(min_confidence)
 

@@ -145,7 +145,9 @@ def load_library(path, verify: bool = True) -> OccluderLibrary:
     except json.JSONDecodeError as e:
         raise LibraryError(f"{mpath}: invalid JSON ({e})") from e
     if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
-        raise LibraryError(f"{mpath}: format {manifest.get('format')!r} v{manifest.get('version')!r}, expected {FORMAT!r} v{VERSION}")
+        raise LibraryError(
+            f"{mpath}: format {manifest.get('format')!r} v{manifest.get('version')!r}, expected {FORMAT!r} v{VERSION}"
+        )
     occluders = []
     for e in manifest["occluders"]:
         f = path / e["file"]

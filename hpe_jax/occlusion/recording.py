@@ -9,7 +9,8 @@ Formats (:func:`open_recording` tells them apart):
     The depth unit is told by dtype: integer dtypes are millimetres, floating dtypes are metres
     (converted to mm; NaN/inf/<=0 become 0 = invalid). Frame ids are ``0000``, ``0001``, ...
 (c) **BIWI Kinect** -- ``frame_XXXXX_rgb.png`` + ``frame_XXXXX_depth.bin`` (BIWI's run-length depth),
-    with ``depth.cal`` / ``rgb.cal`` when present, read by :mod:`hpe_jax.data.biwi` (the one BIWI reader). BIWI depth is not
+    with ``depth.cal`` / ``rgb.cal`` when present, read by :mod:`hpe_jax.data.biwi` (the one BIWI reader).
+    BIWI depth is not
     registered to the RGB camera: with ``rgb.cal`` present the depth is re-projected into the RGB image
     (:func:`register_depth`), taking ``rgb.cal``'s rotation R / translation T (mm) as the RGB camera's
     pose relative to the depth camera (``X_rgb = R @ X_depth + T``), as the BIWI readme describes.
@@ -32,9 +33,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hpe_jax.pose import Camera
 from hpe_jax.data import biwi
 from hpe_jax.data.errors import DataError
+from hpe_jax.pose import Camera
 
 KINECT_V1_FOCAL_PX = 575.8  # at 640x480 (BIWI depth.cal: 575.816)
 KINECT_V1_WIDTH = 640
@@ -218,7 +219,9 @@ def _open_frame_dir(d: Path) -> Recording:
     def load(fid: str):
         return read_rgb_png(d / f"{fid}_rgb.png"), read_depth_png(d / f"{fid}_depth.png")
 
-    return Recording(d, d.name, ids, intr, _read_face_boxes(d / "face_boxes.json"), load, lambda f: str(d / f"{f}_rgb.png"))
+    return Recording(
+        d, d.name, ids, intr, _read_face_boxes(d / "face_boxes.json"), load, lambda f: str(d / f"{f}_rgb.png")
+    )
 
 
 def _open_biwi_dir(d: Path, register: bool = True) -> Recording:
@@ -251,7 +254,9 @@ def _open_biwi_dir(d: Path, register: bool = True) -> Recording:
             depth = register_depth(depth, *transform)
         return rgb, depth
 
-    return Recording(d, d.name, ids, intr, _read_face_boxes(d / "face_boxes.json"), load, lambda f: str(d / f"frame_{f}_rgb.png"))
+    return Recording(
+        d, d.name, ids, intr, _read_face_boxes(d / "face_boxes.json"), load, lambda f: str(d / f"frame_{f}_rgb.png")
+    )
 
 
 def _depth_to_mm(depth: np.ndarray, path: Path) -> np.ndarray:

@@ -94,7 +94,14 @@ def _transformed_rgba(occ: Occluder, target_long_side: float, angle_deg: float) 
 
 
 def paste_occluder(
-    image, face_box, occluder: Occluder, *, rel_scale: float, centre_rel=(0.5, 0.5), angle_deg: float = 0.0, face_mask=None
+    image,
+    face_box,
+    occluder: Occluder,
+    *,
+    rel_scale: float,
+    centre_rel=(0.5, 0.5),
+    angle_deg: float = 0.0,
+    face_mask=None,
 ) -> PasteResult:
     """Paste ``occluder`` onto ``image`` (HxWx3 uint8 RGB) over ``face_box`` (see the module doc)."""
     img = np.asarray(image)
@@ -139,12 +146,16 @@ def recorded_boxes(occ: Occluder) -> tuple[np.ndarray, np.ndarray]:
         face = np.asarray(occ.meta["face_box"], np.float64).reshape(4)
         crop = np.asarray(occ.meta["crop_box"], np.float64).reshape(4)
     except (KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"occluder {occ.name!r} has no recorded face_box / crop_box (placement 'recorded' needs a "
-                         "library cut by hpe_jax.occlusion.extract)") from e
+        raise ValueError(
+            f"occluder {occ.name!r} has no recorded face_box / crop_box (placement 'recorded' needs a "
+            "library cut by hpe_jax.occlusion.extract)"
+        ) from e
     rgba = np.asarray(occ.rgba)
     if face[2] <= face[0] or face[3] <= face[1] or tuple(crop[2:] - crop[:2]) != (rgba.shape[1], rgba.shape[0]):
-        raise ValueError(f"occluder {occ.name!r}: face_box {face.tolist()} / crop_box {crop.tolist()} do not fit "
-                         f"its {rgba.shape[1]}x{rgba.shape[0]} cut-out")
+        raise ValueError(
+            f"occluder {occ.name!r}: face_box {face.tolist()} / crop_box {crop.tolist()} do not fit "
+            f"its {rgba.shape[1]}x{rgba.shape[0]} cut-out"
+        )
     return face, crop
 
 
@@ -173,7 +184,9 @@ def paste_recorded(image, face_box, occluder: Occluder, *, face_mask=None) -> Pa
     lw, lh = int(np.ceil(dx + part.shape[1] * sx)) - ox, int(np.ceil(dy + part.shape[0] * sy)) - oy
     m = np.array([[sx, 0.0, dx - ox], [0.0, sy, dy - oy]], np.float64)
     interp = cv2.INTER_AREA if min(sx, sy) < 1.0 else cv2.INTER_LINEAR
-    layer = cv2.warpAffine(prem, m, (max(lw, 1), max(lh, 1)), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    layer = cv2.warpAffine(
+        prem, m, (max(lw, 1), max(lh, 1)), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
     return _composite(img, layer, ox, oy, face, occluder.name)
 
 
@@ -218,6 +231,11 @@ def occlude_example(
     centre = (float(rng.uniform(*CENTRE_RANGE_X)), float(rng.uniform(*CENTRE_RANGE_Y)))
     angle = float(rng.uniform(*ANGLE_RANGE))
     return paste_occluder(
-        image, face_box, occ, rel_scale=drawn_scale if rel_scale is None else rel_scale,
-        centre_rel=centre, angle_deg=angle, face_mask=face_mask,
+        image,
+        face_box,
+        occ,
+        rel_scale=drawn_scale if rel_scale is None else rel_scale,
+        centre_rel=centre,
+        angle_deg=angle,
+        face_mask=face_mask,
     )

@@ -32,7 +32,14 @@ MIRROR_LANDMARKS = (1, 0, 2, 3, 5, 4, 6)  # index permutation that swaps subject
 _SKIN_LIGHT = np.array([0.96, 0.80, 0.69])
 _SKIN_DARK = np.array([0.33, 0.22, 0.15])
 _HAIR_COLOURS = np.array(
-    [[0.06, 0.05, 0.05], [0.22, 0.13, 0.07], [0.45, 0.30, 0.16], [0.80, 0.66, 0.40], [0.55, 0.22, 0.08], [0.62, 0.62, 0.62]]
+    [
+        [0.06, 0.05, 0.05],
+        [0.22, 0.13, 0.07],
+        [0.45, 0.30, 0.16],
+        [0.80, 0.66, 0.40],
+        [0.55, 0.22, 0.08],
+        [0.62, 0.62, 0.62],
+    ]
 )
 _IRIS_COLOURS = np.array([[0.25, 0.14, 0.07], [0.20, 0.35, 0.55], [0.25, 0.40, 0.25], [0.08, 0.06, 0.05]])
 
@@ -155,16 +162,35 @@ def _hair_parts(ident: Identity) -> list[Part]:
     grow = 1.06 if ident.hair_style == "curly" else 1.0
     tex = ("checker", freq / 6, amp, 0.0) if ident.hair_style == "curly" else ("rings", freq, amp, 0.0)
     parts = [
-        Part((0.0, -0.036, 0.02), (0.081 * sw * grow, 0.092 * sh * grow, 0.102 * sd * grow), col, HAIR, clip=cap_clip, texture=tex, specular=0.15)
+        Part(
+            (0.0, -0.036, 0.02),
+            (0.081 * sw * grow, 0.092 * sh * grow, 0.102 * sd * grow),
+            col,
+            HAIR,
+            clip=cap_clip,
+            texture=tex,
+            specular=0.15,
+        )
     ]
     if ident.hair_style == "long":
-        parts.append(Part((0.0, 0.045, 0.055), (0.086 * sw, 0.1, 0.07), col, HAIR, clip=(((0.0, 0.0, -1.0), 0.1),), texture=tex))
+        parts.append(
+            Part((0.0, 0.045, 0.055), (0.086 * sw, 0.1, 0.07), col, HAIR, clip=(((0.0, 0.0, -1.0), 0.1),), texture=tex)
+        )
     elif ident.hair_style == "bun":
-        parts.append(Part((0.0, -0.08, 0.085), (0.035, 0.035, 0.035), col, HAIR, texture=("stripes_y", freq / 3, amp, 0.0)))
+        parts.append(
+            Part((0.0, -0.08, 0.085), (0.035, 0.035, 0.035), col, HAIR, texture=("stripes_y", freq / 3, amp, 0.0))
+        )
     elif ident.hair_style == "side":
         s = ident.parting
         parts.append(
-            Part((s * 0.03, -0.068, -0.058), (0.05, 0.024, 0.035), col, HAIR, rotation=euler_rotation(rz=s * 20.0), texture=tex)
+            Part(
+                (s * 0.03, -0.068, -0.058),
+                (0.05, 0.024, 0.035),
+                col,
+                HAIR,
+                rotation=euler_rotation(rz=s * 20.0),
+                texture=tex,
+            )
         )
     return parts
 
@@ -178,14 +204,31 @@ def head_parts(ident: Identity, expr: Expression) -> list[Part]:
     parts = [
         Part((0.0, -0.03, 0.015), (0.076 * sw, 0.088 * sh, 0.098 * sd), skin, SCALP),
         Part((0.0, -0.035, -0.028), (0.064 * sw, 0.05, 0.062), skin, FACE),  # forehead
-        Part((0.0, 0.028, -0.02), (0.066 * ident.jaw_width, 0.072 * ident.chin_length, 0.07), skin, FACE),  # mid/lower face
-        Part((0.0, 0.082 * ident.chin_length + 0.006 * mo, -0.045), (0.028 * ident.jaw_width, 0.02, 0.03), skin, FACE),  # chin
+        Part(
+            (0.0, 0.028, -0.02), (0.066 * ident.jaw_width, 0.072 * ident.chin_length, 0.07), skin, FACE
+        ),  # mid/lower face
+        Part(
+            (0.0, 0.082 * ident.chin_length + 0.006 * mo, -0.045), (0.028 * ident.jaw_width, 0.02, 0.03), skin, FACE
+        ),  # chin
         Part((0.0, -0.02, -0.072), (0.055, 0.012, 0.022), skin, FACE),  # brow ridge
-        Part((0.0, 0.0, -0.085), (0.009 * nw, 0.024 * nl, 0.012), skin, NOSE, rotation=euler_rotation(rx=-12.0)),  # bridge
+        Part(
+            (0.0, 0.0, -0.085), (0.009 * nw, 0.024 * nl, 0.012), skin, NOSE, rotation=euler_rotation(rx=-12.0)
+        ),  # bridge
         Part((0.0, 0.026 * nl, -0.096 * npro), (0.013 * nw, 0.012, 0.014), skin, NOSE, specular=0.12),  # tip
         Part((0.0, 0.05, -0.086), (0.021 * (1 + 0.15 * sm), 0.0045, 0.008), ident.lip_colour, LIPS, specular=0.15),
-        Part((0.0, 0.057 + 0.01 * mo, -0.084), (0.019 * (1 + 0.1 * sm), 0.005, 0.008), ident.lip_colour, LIPS, specular=0.15),
-        Part((0.0, 0.054 + 0.005 * mo, -0.085), (0.018 * (1 + 0.12 * sm), 0.001 + 0.006 * mo, 0.007), (0.25, 0.07, 0.07), MOUTH),
+        Part(
+            (0.0, 0.057 + 0.01 * mo, -0.084),
+            (0.019 * (1 + 0.1 * sm), 0.005, 0.008),
+            ident.lip_colour,
+            LIPS,
+            specular=0.15,
+        ),
+        Part(
+            (0.0, 0.054 + 0.005 * mo, -0.085),
+            (0.018 * (1 + 0.12 * sm), 0.001 + 0.006 * mo, 0.007),
+            (0.25, 0.07, 0.07),
+            MOUTH,
+        ),
         Part((0.0, 0.11, 0.025), (0.048, 0.075, 0.05), tuple(np.asarray(skin) * 0.85), NECK),
     ]
     parts += _eye_parts(ident, expr, -1.0) + _eye_parts(ident, expr, 1.0)

@@ -48,25 +48,45 @@ def _hand(rng):
     for i, x in enumerate((-0.027, -0.009, 0.009, 0.027)):
         length = (0.026, 0.031, 0.030, 0.024)[i] * s
         parts.append(
-            Part((x * s, -0.048 * s - length * 0.8, 0.0), (0.0085 * s, length, 0.0075 * s), col, 0,
-                 rotation=euler_rotation(rz=(i - 1.5) * spread))
+            Part(
+                (x * s, -0.048 * s - length * 0.8, 0.0),
+                (0.0085 * s, length, 0.0075 * s),
+                col,
+                0,
+                rotation=euler_rotation(rz=(i - 1.5) * spread),
+            )
         )
-    parts.append(Part((0.05 * s, -0.005 * s, -0.004), (0.009 * s, 0.027 * s, 0.009 * s), col, 0, rotation=euler_rotation(rz=-45.0)))
+    parts.append(
+        Part(
+            (0.05 * s, -0.005 * s, -0.004), (0.009 * s, 0.027 * s, 0.009 * s), col, 0, rotation=euler_rotation(rz=-45.0)
+        )
+    )
     return parts
 
 
 def _cup(rng):
     col = _colour(rng)
     r, h = rng.uniform(0.035, 0.045), rng.uniform(0.08, 0.11)
-    body = Part((0.0, 0.0, 0.0), (r, h, r), col, 0, clip=(((0.0, 1.0, 0.0), 0.5), ((0.0, -1.0, 0.0), 0.5)),
-                texture=_texture(rng), specular=0.25)
+    body = Part(
+        (0.0, 0.0, 0.0),
+        (r, h, r),
+        col,
+        0,
+        clip=(((0.0, 1.0, 0.0), 0.5), ((0.0, -1.0, 0.0), 0.5)),
+        texture=_texture(rng),
+        specular=0.25,
+    )
     handle = Part((r + 0.006, 0.0, 0.0), (0.007, 0.024, 0.016), col, 0, specular=0.25)
     return [body, handle]
 
 
 def _scarf(rng):
     if rng.uniform() < 0.5:  # striped scarf wrapped high
-        return [Part((0.0, 0.0, 0.0), (0.09, 0.045, 0.03), _colour(rng), 0, texture=_texture(rng, (0.2, 0.45)), specular=0.0)]
+        return [
+            Part(
+                (0.0, 0.0, 0.0), (0.09, 0.045, 0.03), _colour(rng), 0, texture=_texture(rng, (0.2, 0.45)), specular=0.0
+            )
+        ]
     col = tuple(np.array([0.55, 0.75, 0.85]) * rng.uniform(0.8, 1.15)) if rng.uniform() < 0.6 else _colour(rng)
     return [Part((0.0, 0.0, 0.0), (0.065, 0.042, 0.02), col, 0, texture=("stripes_y", 40.0, 0.06, 0.0), specular=0.05)]
 
@@ -84,7 +104,9 @@ def _sunglasses(rng):
 
 
 def _gripper(rng):
-    col = tuple(np.array([[0.55, 0.56, 0.6], [0.9, 0.45, 0.1], [0.15, 0.3, 0.7]])[rng.integers(3)] * rng.uniform(0.85, 1.1))
+    col = tuple(
+        np.array([[0.55, 0.56, 0.6], [0.9, 0.45, 0.1], [0.15, 0.3, 0.7]])[rng.integers(3)] * rng.uniform(0.85, 1.1)
+    )
     gap = rng.uniform(0.012, 0.03)
     dark = (0.12, 0.12, 0.13)
     return [
@@ -98,7 +120,14 @@ def _gripper(rng):
     ]
 
 
-_BUILDERS = {"spoon": _spoon, "hand": _hand, "cup": _cup, "scarf": _scarf, "sunglasses": _sunglasses, "gripper": _gripper}
+_BUILDERS = {
+    "spoon": _spoon,
+    "hand": _hand,
+    "cup": _cup,
+    "scarf": _scarf,
+    "sunglasses": _sunglasses,
+    "gripper": _gripper,
+}
 # Where on the face each kind is held (head-frame point, metres): eyes for glasses, mouth/nose for the
 # scarf, the face centre otherwise.
 _TARGET = {"sunglasses": (0.0, -0.004, -0.09), "scarf": (0.0, 0.045, -0.09)}

@@ -75,9 +75,7 @@ def _pixel_boxes(C: np.ndarray, Q: np.ndarray, radii: np.ndarray, cam: Camera) -
     zc = np.maximum(z, NEAR)
     u = cam.fx * corners[..., 0] / zc + cam.cx
     v = cam.fy * corners[..., 1] / zc + cam.cy
-    boxes = np.stack(
-        [np.floor(u.min(1)), np.floor(v.min(1)), np.ceil(u.max(1)) + 1, np.ceil(v.max(1)) + 1], axis=1
-    )
+    boxes = np.stack([np.floor(u.min(1)), np.floor(v.min(1)), np.ceil(u.max(1)) + 1, np.ceil(v.max(1)) + 1], axis=1)
     boxes = np.clip(boxes, 0, [cam.width, cam.height, cam.width, cam.height]).astype(np.int64)
     straddle = (z <= NEAR).any(1)  # crosses the near plane: projection unbounded, scan everything
     boxes[straddle] = [0, 0, cam.width, cam.height]

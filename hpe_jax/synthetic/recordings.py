@@ -28,8 +28,8 @@ import cv2
 import numpy as np
 
 from hpe_jax.fsutil import atomic_directory
-from hpe_jax.synthetic import head as head_model
 from hpe_jax.pose import Camera, rotation_matrix
+from hpe_jax.synthetic import head as head_model
 from hpe_jax.synthetic.occluders import OCCLUDER_KINDS, occluder_parts, place_in_front
 from hpe_jax.synthetic.render import Scene, render
 
@@ -81,7 +81,14 @@ def apply_kinect_noise(depth_m: np.ndarray, noise: KinectNoise, rng: np.random.G
     # Shadow band: pixels just right of a near->far step see no IR pattern.
     step_right = np.zeros_like(valid)
     step_right[:, 1:] = (depth_m[:, 1:] - depth_m[:, :-1]) > noise.edge_m
-    shadow = cv2.dilate(step_right.astype(np.uint8), np.ones((1, 2 * noise.shadow_px + 1), np.uint8), anchor=(2 * noise.shadow_px, 0)) > 0
+    shadow = (
+        cv2.dilate(
+            step_right.astype(np.uint8),
+            np.ones((1, 2 * noise.shadow_px + 1), np.uint8),
+            anchor=(2 * noise.shadow_px, 0),
+        )
+        > 0
+    )
     z[shadow] = 0.0
     for _ in range(rng.poisson(noise.hole_blobs_per_mpx * h * w / 1e6)):
         cx, cy, r = int(rng.integers(w)), int(rng.integers(h)), int(rng.integers(1, 4))
@@ -136,8 +143,11 @@ def write_synthetic_recording(
     # Head 0.55-0.75 m away: the face spans ~70-100 px at 320 px width, as in close Kinect recordings.
     head_t = np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.02, 0.02), rng.uniform(0.55, 0.75)])
     wall = float(rng.uniform(1.4, 2.5))
-    scene = Scene(head_position=tuple(head_t), light_dir=(rng.uniform(-0.6, 0.6), -0.5, -1.0),
-                  background_seed=int(rng.integers(2**31)))
+    scene = Scene(
+        head_position=tuple(head_t),
+        light_dir=(rng.uniform(-0.6, 0.6), -0.5, -1.0),
+        background_seed=int(rng.integers(2**31)),
+    )
 
     with atomic_directory(out_dir) as tmp:
         boxes, frames = {}, []
@@ -158,8 +168,14 @@ def write_synthetic_recording(
             frames.append({"frame": fid, "pose": list(pose), "occluder_px": int(r.occluder_mask.sum())})
         (tmp / "intrinsics.json").write_text(json.dumps(cam.as_json()))
         (tmp / "face_boxes.json").write_text(json.dumps(boxes, indent=1))
-        meta = {"generator": "hpe_jax.synthetic.recordings", "kind": occluder_kind, "seed": seed,
-                "size": [width, height], "wall_depth_m": wall, "frames": frames,
-                "noise": dataclasses.asdict(noise_cfg) if noise_cfg else None}
+        meta = {
+            "generator": "hpe_jax.synthetic.recordings",
+            "kind": occluder_kind,
+            "seed": seed,
+            "size": [width, height],
+            "wall_depth_m": wall,
+            "frames": frames,
+            "noise": dataclasses.asdict(noise_cfg) if noise_cfg else None,
+        }
         (tmp / "recording.json").write_text(json.dumps(meta, indent=1))
     return out_dir

@@ -17,6 +17,6 @@ def jpeg_declaring(width: int, height: int) -> bytes:
     data = bytearray(encode_jpeg(np.full((8, 8, 3), 128, np.uint8), 90))
     i = 2
     while data[i + 1] not in SOF_MARKERS:
-        i += 2 + struct.unpack(">H", data[i + 2:i + 4])[0]
-    data[i + 5:i + 9] = struct.pack(">HH", height, width)
+        i += 2 + struct.unpack(">H", data[i + 2 : i + 4])[0]
+    data[i + 5 : i + 9] = struct.pack(">HH", height, width)
     return bytes(data)

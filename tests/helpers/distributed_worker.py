@@ -24,8 +24,15 @@ def main():
     if count > 1:
         jax.distributed.initialize(f"127.0.0.1:{port}", num_processes=count, process_id=pid)
     cfg = get_config("smoke", batch_size=8, num_threads=1, lr_mult_stem=1.0, lr=1e-3)
-    loader = Loader(ArraySource(toy_examples(48)), cfg.batch_size, cfg.crop_spec(), train=True, seed=cfg.seed,
-                    num_threads=1, shard=host_shard())
+    loader = Loader(
+        ArraySource(toy_examples(48)),
+        cfg.batch_size,
+        cfg.crop_spec(),
+        train=True,
+        seed=cfg.seed,
+        num_threads=1,
+        shard=host_shard(),
+    )
     trainer = Trainer(cfg)
     state = trainer.init_state()
     rows, losses = [], []
@@ -35,8 +42,13 @@ def main():
         losses.append(float(m["loss"].addressable_data(0)))
     # The state is replicated: each process holds a full copy on its own device.
     leaves = jax.tree_util.tree_flatten_with_path((state.params, state.batch_stats))[0]
-    np.savez(out, **{jax.tree_util.keystr(k): np.asarray(v.addressable_data(0)) for k, v in leaves},
-             __rows__=np.array(rows), __losses__=np.array(losses), __processes__=jax.process_count())
+    np.savez(
+        out,
+        **{jax.tree_util.keystr(k): np.asarray(v.addressable_data(0)) for k, v in leaves},
+        __rows__=np.array(rows),
+        __losses__=np.array(losses),
+        __processes__=jax.process_count(),
+    )
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -20,7 +20,9 @@ def make_in_memory_examples(images: Sequence[np.ndarray], angles: np.ndarray, bo
             make_example(
                 id=ids[i] if ids is not None else f"ex{i:06d}",
                 image=encode_png(img),
-                yaw=float(angles[i][0]), pitch=float(angles[i][1]), roll=float(angles[i][2]),
+                yaw=float(angles[i][0]),
+                pitch=float(angles[i][1]),
+                roll=float(angles[i][2]),
                 face_box=box,
             )
         )

@@ -7,7 +7,8 @@ import json
 
 import jax
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec as P
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from hpe_jax.configs import get_config
 from hpe_jax.data.pipeline import ArraySource, Loader
@@ -33,8 +34,17 @@ def main():
     # Adam's first step is lr * sign(g) where |g| >> eps: elements whose gradient is ~0 may flip sign
     # on rounding; count how many elements differ at all.
     frac = float((d > 1e-6).mean())
-    print(json.dumps({"devices": jax.device_count(), "shard_devices": shard_devices,
-                      "loss_multi": float(m_multi["loss"]), "loss_one": float(m_one["loss"]), "frac_params_differing": frac}))
+    print(
+        json.dumps(
+            {
+                "devices": jax.device_count(),
+                "shard_devices": shard_devices,
+                "loss_multi": float(m_multi["loss"]),
+                "loss_one": float(m_one["loss"]),
+                "frac_params_differing": frac,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

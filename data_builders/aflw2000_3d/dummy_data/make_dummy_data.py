@@ -52,8 +52,7 @@ def expected() -> list[dict]:
         lm = landmarks_for(i)
         present = np.ones(21, bool)
         present[list(MISSING.get(stem, ()))] = False
-        out.append({"id": stem, "yaw": yaw, "pitch": pitch, "roll": roll, "landmarks": lm,
-                    "present": present})
+        out.append({"id": stem, "yaw": yaw, "pitch": pitch, "roll": roll, "landmarks": lm, "present": present})
     return out
 
 
@@ -65,15 +64,19 @@ def write(root: Path = HERE) -> None:
         pt2d = lm.T.copy()
         pt2d[0, ~s["present"]] = -1.0
         pt2d[1, ~s["present"]] = SIZE + 2.0
-        pose_para = np.array([[np.radians(s["pitch"]), np.radians(s["yaw"]), np.radians(s["roll"]),
-                               60.0, 60.0, -80.0, 0.0013]])
+        pose_para = np.array(
+            [[np.radians(s["pitch"]), np.radians(s["yaw"]), np.radians(s["roll"]), 60.0, 60.0, -80.0, 0.0013]]
+        )
         mat = {
             "pt2d": pt2d,
             "Pose_Para": pose_para,
             "pt3d_68": np.vstack([np.linspace(30, 90, 68), np.linspace(30, 95, 68), np.zeros(68)]),
             "roi": np.array([[20.0, 20.0, 100.0, 100.0]]),
-            "Shape_Para": np.zeros((199, 1)), "Exp_Para": np.zeros((29, 1)), "Tex_Para": np.zeros((199, 1)),
-            "Color_Para": np.zeros((1, 7)), "Illum_Para": np.zeros((1, 10)),
+            "Shape_Para": np.zeros((199, 1)),
+            "Exp_Para": np.zeros((29, 1)),
+            "Tex_Para": np.zeros((199, 1)),
+            "Color_Para": np.zeros((1, 7)),
+            "Illum_Para": np.zeros((1, 10)),
         }
         scipy.io.savemat(folder / f"{s['id']}.mat", mat)
         bgr = cv2.cvtColor(image_for(i, lm), cv2.COLOR_RGB2BGR)

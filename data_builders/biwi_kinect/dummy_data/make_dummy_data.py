@@ -25,8 +25,9 @@ HERE = Path(__file__).resolve().parent
 W, H = 640, 480
 
 RGB_K = np.array([[517.679, 0, 320], [0, 517.679, 240.5], [0, 0, 1]])
-RGB_R = np.array([[0.999947, 0.00432361, 0.00929419], [-0.00446314, 0.999877, 0.0150443],
-                  [-0.009228, -0.015085, 0.999844]])
+RGB_R = np.array(
+    [[0.999947, 0.00432361, 0.00929419], [-0.00446314, 0.999877, 0.0150443], [-0.009228, -0.015085, 0.999844]]
+)
 RGB_T = np.array([-24.0198, 5.8896, -13.2308])
 DEPTH_K = np.array([[575.816, 0, 320], [0, 575.816, 240], [0, 0, 1]])
 
@@ -43,8 +44,18 @@ SAMPLES = (
 
 
 def expected() -> list[dict]:
-    return [{"id": f"{seq}/frame_{n:05d}", "seq": seq, "frame": f"frame_{n:05d}", "yaw": yaw, "pitch": pitch,
-             "roll": roll, "centre": np.array(c)} for seq, n, yaw, pitch, roll, c in SAMPLES]
+    return [
+        {
+            "id": f"{seq}/frame_{n:05d}",
+            "seq": seq,
+            "frame": f"frame_{n:05d}",
+            "yaw": yaw,
+            "pitch": pitch,
+            "roll": roll,
+            "centre": np.array(c),
+        }
+        for seq, n, yaw, pitch, roll, c in SAMPLES
+    ]
 
 
 def file_rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
@@ -112,7 +123,8 @@ def write(root: Path = HERE) -> None:
         (seq_dir / "rgb.cal").write_text(cal_text(RGB_K, [0, 0, 0, 0], RGB_R, RGB_T))
         (seq_dir / "depth.cal").write_text(cal_text(DEPTH_K, [0, 0, 0, 0], np.eye(3), [0, 0, 0]))
         (seq_dir / f"{s['frame']}_pose.txt").write_text(
-            pose_text(file_rotation(s["yaw"], s["pitch"], s["roll"]), s["centre"]))
+            pose_text(file_rotation(s["yaw"], s["pitch"], s["roll"]), s["centre"])
+        )
         (seq_dir / f"{s['frame']}_depth.bin").write_bytes(depth_bin(frame_depth(s)))
         cv2.imwrite(str(seq_dir / f"{s['frame']}_rgb.png"), cv2.cvtColor(frame_image(s, i), cv2.COLOR_RGB2BGR))
 

@@ -48,18 +48,32 @@ def image_for(i: int) -> np.ndarray:
 
 
 def expected() -> list[dict]:
-    return [{"id": f"{subset}/{stem}", "subset": subset, "stem": stem, "yaw": yaw, "pitch": pitch, "roll": roll,
-             "landmarks": landmarks_for(i)} for i, (subset, stem, yaw, pitch, roll) in enumerate(SAMPLES)]
+    return [
+        {
+            "id": f"{subset}/{stem}",
+            "subset": subset,
+            "stem": stem,
+            "yaw": yaw,
+            "pitch": pitch,
+            "roll": roll,
+            "landmarks": landmarks_for(i),
+        }
+        for i, (subset, stem, yaw, pitch, roll) in enumerate(SAMPLES)
+    ]
 
 
 def _mat(s: dict) -> dict:
     return {
         "pt2d": s["landmarks"].T.copy(),
-        "Pose_Para": np.array([[np.radians(s["pitch"]), np.radians(s["yaw"]), np.radians(s["roll"]),
-                                60.0, 60.0, -70.0, 0.0013]]),
+        "Pose_Para": np.array(
+            [[np.radians(s["pitch"]), np.radians(s["yaw"]), np.radians(s["roll"]), 60.0, 60.0, -70.0, 0.0013]]
+        ),
         "roi": np.array([[20.0, 20.0, 100.0, 100.0]]),
-        "Shape_Para": np.zeros((199, 1)), "Exp_Para": np.zeros((29, 1)), "Tex_Para": np.zeros((199, 1)),
-        "Color_Para": np.zeros((1, 7)), "Illum_Para": np.zeros((1, 10)),
+        "Shape_Para": np.zeros((199, 1)),
+        "Exp_Para": np.zeros((29, 1)),
+        "Tex_Para": np.zeros((199, 1)),
+        "Color_Para": np.zeros((1, 7)),
+        "Illum_Para": np.zeros((1, 10)),
     }
 
 
@@ -69,16 +83,23 @@ def write(root: Path = HERE) -> None:
         folder = base / s["subset"]
         folder.mkdir(parents=True, exist_ok=True)
         scipy.io.savemat(folder / f"{s['stem']}.mat", _mat(s))
-        cv2.imwrite(str(folder / f"{s['stem']}.jpg"), cv2.cvtColor(image_for(i), cv2.COLOR_RGB2BGR),
-                    [cv2.IMWRITE_JPEG_QUALITY, 90])
+        cv2.imwrite(
+            str(folder / f"{s['stem']}.jpg"),
+            cv2.cvtColor(image_for(i), cv2.COLOR_RGB2BGR),
+            [cv2.IMWRITE_JPEG_QUALITY, 90],
+        )
         lm_dir = base / "landmarks" / s["subset"]
         lm_dir.mkdir(parents=True, exist_ok=True)
         scipy.io.savemat(lm_dir / f"{s['stem']}_pts.mat", {"pts_2d": s["landmarks"], "pts_3d": s["landmarks"]})
     flip_dir = base / FLIPPED[0]
     flip_dir.mkdir(parents=True, exist_ok=True)
     s = expected()[0]
-    mirrored = dict(s, yaw=-s["yaw"], roll=-s["roll"], landmarks=np.stack(
-        [SIZE - 1 - s["landmarks"][:, 0], s["landmarks"][:, 1]], axis=1))
+    mirrored = dict(
+        s,
+        yaw=-s["yaw"],
+        roll=-s["roll"],
+        landmarks=np.stack([SIZE - 1 - s["landmarks"][:, 0], s["landmarks"][:, 1]], axis=1),
+    )
     scipy.io.savemat(flip_dir / f"{FLIPPED[1]}.mat", _mat(mirrored))
     cv2.imwrite(str(flip_dir / f"{FLIPPED[1]}.jpg"), cv2.cvtColor(image_for(0)[:, ::-1], cv2.COLOR_RGB2BGR))
 
