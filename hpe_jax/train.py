@@ -498,7 +498,11 @@ def fit(
             **mean,
         }
         log.append(row)
-        bar.set_postfix(loss=f"{mean['loss']:.3f}", img_s=f"{row['images_per_s']:.0f}")
+        # The parts, not the total: the pose loss's scale grows with alpha (CE + alpha * MSE in deg^2,
+        # summed over the angles) and the total's with beta, so a total alone is not comparable across
+        # cells. metrics.jsonl keeps the total and every part.
+        parts = {k: f"{mean[k]:.3f}" for k in ("pose", "latent") if k in mean}
+        bar.set_postfix(**parts, img_s=f"{row['images_per_s']:.0f}")
         window, window_t, window_imgs = [], time.time(), 0
 
     def save(at: int):
