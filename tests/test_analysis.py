@@ -331,6 +331,7 @@ def test_figures_draw_what_they_are_given(tmp_path, agg):
 # ------------------------------------------------------------------ uncertainty
 
 
+@pytest.mark.slow
 def test_uncertainty_study_rows_groups_and_reliability(tmp_path):
     import cv2
     from flax import nnx

@@ -13,6 +13,8 @@ import pytest
 
 from benchmarks import common
 
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
+
 
 def read_doc(path, name):
     doc = json.loads(path.read_text())

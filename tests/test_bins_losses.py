@@ -84,6 +84,7 @@ def np_pose_loss(z, a, alpha):
 
 
 @pytest.mark.parametrize("alpha", [0.0, 0.5, 2.0, 10.0])
+@pytest.mark.slow
 def test_pose_loss_value_and_gradient(alpha):
     rng = np.random.default_rng(3)
     z = rng.normal(size=(8, 3, 66)).astype(np.float32)

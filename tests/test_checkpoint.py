@@ -142,6 +142,7 @@ def small_disk(tmp_path):
     subprocess.run(["umount", str(mnt)], check=False)
 
 
+@pytest.mark.slow
 def test_training_on_a_full_disk_is_one_error_line(small_disk, tmp_path):
     import os
     import subprocess

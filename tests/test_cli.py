@@ -47,6 +47,7 @@ def test_console_scripts_cover_the_tools():
 
 
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
+@pytest.mark.slow
 def test_console_script_help_answers_without_loading_jax(name):
     """Issue 30: ``hpe-* --help`` parsed before any tool (or JAX) is imported, so it answers at once."""
     module, func = SCRIPTS[name].split(":")
@@ -203,6 +204,7 @@ def _probe(site: Path, cwd: Path, **env) -> dict:
     return json.loads(done.stdout)
 
 
+@pytest.mark.slow
 def test_installed_package_defaults_follow_cwd_and_env_not_site_packages(tmp_path):
     site = tmp_path / "site-packages"  # what `pip install .` lays out: the packages, no pyproject.toml
     for pkg in ("hpe_jax", "experiments"):

@@ -12,6 +12,8 @@ import pytest
 
 from hpe_jax.locks import FileLock, locked
 
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
+
 REPO = Path(__file__).resolve().parent.parent
 FAST = ["--set", "max_steps=2", "max_eval_examples=16"]
 

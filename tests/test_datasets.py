@@ -114,6 +114,7 @@ def test_a_real_dataset_is_rebuilt_when_its_manual_directory_changes(tmp_path, m
     assert f"{2 * n} files" in lines[0] and f"{2 * n + 2} files" in lines[0], lines
 
 
+@pytest.mark.slow
 def test_a_damaged_shard_is_one_error_naming_its_file(tmp_path):
     """Issue 33: array_record said only "Corrupted Riegeli/records file ... at byte 934504"."""
     import os

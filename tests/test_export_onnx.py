@@ -28,6 +28,7 @@ def r18(module_tmp):
     return export, onnx_path, spec_path
 
 
+@pytest.mark.slow
 def test_graph_has_a_dynamic_batch_and_the_documented_outputs(r18):
     _, onnx_path, _ = r18
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])

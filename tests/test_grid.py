@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
+
 REPO = Path(__file__).resolve().parent.parent
 CELLS = ["alpha_1", "alpha_10"]
 

@@ -39,6 +39,7 @@ def crops(n, seed=0, size=32):
     return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
 
 
+@pytest.mark.slow
 def test_runner_equals_the_model_called_directly(export, runner):
     x = crops(4)
     latents, angles = runner.latents_and_angles(x)
@@ -105,6 +106,7 @@ def test_crop_and_normalisation_come_from_the_export_metadata(export, runner, tm
 # ------------------------------------------------------------------ the users of the runner
 
 
+@pytest.mark.slow
 def test_compute_latents_matches_the_predict_path_and_its_own_heads(export):
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 255, (60, 60, 3), dtype=np.uint8) for _ in range(5)]

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
+
 pytest.importorskip("submitit")
 
 REPO = Path(__file__).resolve().parent.parent

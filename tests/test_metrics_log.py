@@ -30,6 +30,7 @@ def read_events(directory) -> dict[str, list[tuple[int, float]]]:
     return out
 
 
+@pytest.mark.slow
 def test_tensorboard_events_hold_the_scalars_of_metrics_jsonl(tmp_path):
     pytest.importorskip("tensorboardX")
     cfg = get_config(
@@ -68,6 +69,7 @@ def test_tensorboard_events_hold_the_scalars_of_metrics_jsonl(tmp_path):
     assert "eval/toy/clean_test/geodesic_mean" in events and "eval/toy/clean_test/count" in events
 
 
+@pytest.mark.slow
 def test_without_the_option_no_event_file_is_written_and_rows_map_to_tags(tmp_path):
     cfg = get_config("smoke", epochs=1, batch_size=8, num_threads=1)
     fit(

@@ -38,6 +38,7 @@ from hpe_jax.xla_cpu import EIGEN_CONV_FLAG
         (1, 2, 0, 7, 8, 16),  # strided projection shortcut
     ],
 )
+@pytest.mark.slow
 def test_im2col_equals_lax_forward_and_gradient(k, stride, pad, hw, cin, cout):
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=(2, hw, hw, cin)), jnp.float32)
@@ -68,6 +69,7 @@ def max_rel_err(a, b):
         (1, 2, 0, 7, 8, 16),
     ],
 )
+@pytest.mark.slow
 def test_patch_grad_equals_lax_forward_and_gradients(k, stride, pad, hw, cin, cout):
     rng = np.random.default_rng(1)
     x = jnp.asarray(rng.normal(size=(3, hw, hw, cin)), jnp.float32)
@@ -218,6 +220,7 @@ def test_residual_relu_is_relu_of_the_sum_nan_and_infinities_included():
     assert residual_relu(y.astype(jnp.bfloat16), shortcut.astype(jnp.bfloat16)).dtype == jnp.bfloat16
 
 
+@pytest.mark.slow
 def test_relu_gradients_are_relus_away_from_zero():
     y, shortcut = jax.random.normal(jax.random.key(0), (2, 4, 6, 6, 8))
     grads = jax.grad(lambda a, b: jnp.sum(residual_relu(a, b) * a + relu(a) * b), argnums=(0, 1))(y, shortcut)
@@ -249,6 +252,7 @@ def _largest_loop_fusion(depth: int) -> int:
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="an XLA:CPU fusion property")
+@pytest.mark.slow
 def test_residual_relu_keeps_xla_from_recomputing_the_stage_in_each_block(monkeypatch):
     ours = _largest_loop_fusion(34)
     monkeypatch.setattr(model_module, "relu", jax.nn.relu)  # residual_relu calls it too
@@ -283,6 +287,7 @@ def test_hybrid_follows_the_conv_implementation_in_effect(monkeypatch):
     assert hybrid_path((3, 3, 64, 64), 1, 56) == "patch_grad"
 
 
+@pytest.mark.slow
 def test_whole_model_paths_agree():
     x = jnp.asarray(np.random.default_rng(1).normal(size=(2, 32, 32, 3)), jnp.float32)
     m_lax = create_model(18, conv_path="lax", seed=3)
@@ -294,6 +299,7 @@ def test_whole_model_paths_agree():
 
 
 @pytest.mark.parametrize("depth,size,latent", [(18, 64, 512), (34, 64, 512), (50, 224, 2048)])
+@pytest.mark.slow
 def test_shapes(depth, size, latent):
     model = create_model(depth, conv_path="lax")
     _, params, _ = nnx.split(model, nnx.Param, nnx.BatchStat)
@@ -325,6 +331,7 @@ def test_bad_arguments():
         create_model(18, dtype="float16")
 
 
+@pytest.mark.slow
 def test_bfloat16_compute_keeps_float32_params_and_outputs():
     m = create_model(18, conv_path="lax", dtype="bfloat16")
     lat, lo = m(jnp.ones((1, 32, 32, 3)), train=False)
@@ -333,6 +340,7 @@ def test_bfloat16_compute_keeps_float32_params_and_outputs():
 
 
 @pytest.mark.parametrize("mode,changed_train,changed_eval", [("hopenet", 5, 0), ("train", 5, 48), ("frozen", 0, 0)])
+@pytest.mark.slow
 def test_bn_modes_on_resnet50(mode, changed_train, changed_eval):
     """ResNet-50: "hopenet" updates the stem bn1 and the 4 downsample BNs, never the 48 block BNs."""
     model = create_model(50, conv_path="lax")

@@ -10,6 +10,8 @@ from pathlib import Path
 import nbformat
 import pytest
 
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
+
 REPO = Path(__file__).resolve().parent.parent
 NOTEBOOKS = ("01_results", "02_latent_space", "03_occlusion_severity", "04_predictions")
 SWEEPS = (  # the cells the notebooks read (beta_sweep and severity_sweep also train their teacher)

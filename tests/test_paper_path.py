@@ -19,6 +19,8 @@ from hpe_jax import evaluate
 from hpe_jax.checkpoint import load_model
 from hpe_jax.configs import get_config
 
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
+
 REPO = Path(__file__).resolve().parent.parent
 SETS = ("synthetic_heads/occluded_smoke:test", "synthetic_heads/clean_smoke:test")
 N_EVAL = 24

@@ -327,6 +327,7 @@ def independent_whenet(model_path, folder):
 WHENET_PRED_ATOL, WHENET_MAE_TOL = 1e-3, 0.01
 
 
+@pytest.mark.slow
 def test_whenet_matches_an_independent_script(whenet_eval, whenet_dir, aflw_sample):
     ids, preds, labels = independent_whenet(whenet_dir / "whenet.onnx", aflw_sample)
     assert whenet_eval.ids == ids and whenet_eval.kept == 110 and whenet_eval.dropped == 10
@@ -347,6 +348,7 @@ def test_whenet_chunked_batches_equal_one_run(whenet, aflw_sample):
     np.testing.assert_allclose(chunked.predict(imgs, boxes, lms), whenet.predict(imgs, boxes, lms), atol=1e-4)
 
 
+@pytest.mark.slow
 def test_whenet_cli_on_folder_and_built_dataset(whenet_dir, aflw_sample, built_tfds, whenet_eval, capsys):
     pytest.importorskip("onnxruntime")
     common = ["--peer", "whenet", "--model-dir", str(whenet_dir.parent), "--threads", "1"]

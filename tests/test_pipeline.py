@@ -164,6 +164,7 @@ def assert_same_batches(xs, ys):
 
 
 @pytest.mark.parametrize("processes", [0, 2])
+@pytest.mark.slow
 def test_grain_backend_gives_the_threads_batches(processes):
     src = ArraySource(examples(22))
     spec = CropSpec(image_size=32)

@@ -209,6 +209,7 @@ def _uncertainty_inputs(tmp_path):
     return tmp_path / "faces.png", boxes
 
 
+@pytest.mark.slow
 def test_checkpoint_predictions_carry_the_bin_uncertainty_and_can_draw_it(tiny_export, tmp_path):
     from hpe_jax.data.crops import eval_crop
     from hpe_jax.inference import ExportRunner

@@ -121,6 +121,7 @@ def export_forward(export, conv_path):
 
 
 @pytest.mark.parametrize("conv_path", ["lax", "im2col"])
+@pytest.mark.slow
 def test_hopenet50_forward_matches_torch(hopenet50, conv_path):
     latent, logits = export_forward(hopenet50.export, conv_path)(nhwc(hopenet50.x))
     assert_close(latent, hopenet50.latent, f"{conv_path} latent")
@@ -436,6 +437,7 @@ def test_state_dict_containers_and_refusal_to_clobber(tmp_path, resnet18):
 # torchvision ResNet-18: backbone equivalence, seeded heads, training initialisation.
 
 
+@pytest.mark.slow
 def test_resnet18_torchvision_import_and_training_init(tmp_path, capsys, resnet18):
     from hpe_jax.configs import get_config
     from hpe_jax.model import create_model

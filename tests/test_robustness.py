@@ -67,6 +67,7 @@ def rerun(world):
     return buf.getvalue()
 
 
+@pytest.mark.slow
 def test_table_has_every_model_on_every_set(world, rerun):
     doc = json.loads((world["out"] / "robustness_synthetic_heads.json").read_text())
     models = ["teacher", "lsr", *filter(None, _peers().split(","))]
@@ -178,6 +179,7 @@ def test_errors_are_one_line(world, capsys, tmp_path, monkeypatch):
     assert not (tmp_path / "out" / "robustness_aflw2000_3d.md").exists()
 
 
+@pytest.mark.slow
 def test_peers_on_the_real_aflw2000_sample(aflw_sample, tmp_path, monkeypatch):
     if not _peers():
         pytest.skip("peer models absent from ../shared/models")

@@ -1,12 +1,15 @@
 """A small training run on the built synthetic dataset learns: far better than predicting the mean."""
 
 import numpy as np
+import pytest
 
 from hpe_jax.configs import get_config
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.pipeline import example_angles
 from hpe_jax.metrics import mae_metrics
 from hpe_jax.train import enable_compilation_cache, run
+
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
 
 
 def test_training_on_synthetic_heads_beats_the_mean_predictor(tmp_path, jax_cache_dir):

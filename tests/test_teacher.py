@@ -18,6 +18,8 @@ from hpe_jax.teacher import main as teacher_main
 from hpe_jax.train import Trainer, model_meta
 from tests.helpers.toy_data import toy_examples
 
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
+
 REPO = Path(__file__).resolve().parent.parent
 
 

@@ -53,6 +53,7 @@ def _build(tmp_path: Path, *target: str) -> Path:
     ],
     ids=["path", "imports"],
 )
+@pytest.mark.slow
 def test_tfds_build_command_builds_our_builder_and_the_pipeline_reads_it(tmp_path, target):
     from hpe_jax.data.datasets import open_source
 

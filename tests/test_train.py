@@ -33,6 +33,8 @@ from hpe_jax.train import (
 )
 from tests.helpers.toy_data import toy_examples
 
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
+
 REPO = Path(__file__).resolve().parent.parent
 
 

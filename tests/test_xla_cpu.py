@@ -91,6 +91,7 @@ needs_flags = pytest.mark.skipif(not xla_cpu._jaxlib_has_flags(), reason="this j
 
 
 @needs_flags
+@pytest.mark.slow
 def test_the_flags_take_convolutions_off_ynnpack_and_schedule_for_memory():
     ours, jaxlibs = probe(), probe(HPE_XLA_DEFAULTS="0")
     assert (ours["ynn"], ours["eigen"]) == (0, True)
