@@ -31,7 +31,8 @@ import tensorflow_datasets as tfds
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.features import make_example, tfds_features
 from hpe_jax.data.images import ImageTooLargeError, decode_image_noting_corruption, encode_jpeg
-from hpe_jax.data.occluder_source import OCCLUDER_LIBRARY_ENV
+from hpe_jax.data.occluder_source import OCCLUDER_LIBRARY_ENV as OCCLUDER_LIBRARY_ENV  # the builders name it here
+from hpe_jax.data.occluder_source import library_choice
 from hpe_jax.fsutil import atomic_directory
 from hpe_jax.occlusion import superimpose
 from hpe_jax.occlusion.default_library import default_library
@@ -288,7 +289,7 @@ def with_occluder_library(config: PoseConfig, library_dir, name: str) -> PoseCon
 
 def library_dir_for(config: PoseConfig) -> str | None:
     """The library dir a config uses: its own, else ``$HPE_OCCLUDER_LIBRARY``, else None (default)."""
-    return config.occluder_library or os.environ.get(OCCLUDER_LIBRARY_ENV) or None
+    return library_choice(config.occluder_library)
 
 
 @functools.lru_cache(maxsize=4)

@@ -98,28 +98,11 @@ def throughput(backend: str, depth: int, image_size: int) -> tuple[float, str]:
     return rate * (side / image_size) ** 2, source
 
 
-# Where a missing weights file comes from, by the name the paper's pipeline gives it.
-WEIGHT_SOURCES = {
-    "imagenet": "torchvision's resnet50-0676ba61.pth (https://download.pytorch.org/models/resnet50-0676ba61.pth), "
-    "then `python -m hpe_jax.pretrained import resnet50-0676ba61.pth --out DIR`",
-    "hopenet": "hopenet_robust_alpha1.pkl (the official OcclusionHPE models/models links, or Hopenet's release), "
-    "then `python -m hpe_jax.pretrained import hopenet_robust_alpha1.pkl --out DIR`",
-}
-
-
 def augmentation(cfg: Config) -> str:
     return (
         f"crop {cfg.crop_geometry}, train_k {tuple(cfg.train_k)}, shift {cfg.shift:.3g}, flip {cfg.flip_prob}, "
         f"blur {cfg.blur_prob}, {cfg.image_size} px"
     )
-
-
-def _weights(path: str | None, kind: str) -> str:
-    if not path:
-        return "random"
-    if Path(path).exists():
-        return str(path)
-    return f"{path} (MISSING: {WEIGHT_SOURCES[kind]})"
 
 
 def starting_weights(cfg: Config) -> str:
@@ -128,9 +111,9 @@ def starting_weights(cfg: Config) -> str:
         cfg.angle_mode or "as recorded by the export it starts from (a Hopenet import: left edges), else bin centres"
     )
     if cfg.teacher_checkpoint:
-        start = f"teacher {_weights(cfg.teacher_checkpoint, 'hopenet')}; students from the teacher"
+        start = f"teacher {cfg.teacher_checkpoint}; students from the teacher"
     elif cfg.init_checkpoint:
-        start = f"{_weights(cfg.init_checkpoint, 'imagenet')} ({cfg.init_parts})"
+        start = f"{cfg.init_checkpoint} ({cfg.init_parts})"
     elif cfg.pretrain_epochs is not None:
         start = "the shared pretrained model (trained here from random weights)"
     else:

@@ -47,7 +47,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from experiments.estimate import WEIGHT_SOURCES, describe_plan
+from experiments.estimate import describe_plan
 from experiments.launch import JobSpec, launch
 from experiments.peer_rows import evaluate_peers
 from experiments.stages import _done, _prepare_dir, _read_json, _summary, pretrained_dir, run_stage, stage_key
@@ -55,10 +55,10 @@ from experiments.sweep import KEEP_CHECKPOINTS, PRETRAINED, STAGES, TEACHER, Pla
 from experiments.tables import write_tables
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax import lsr as lsr_lib
-from hpe_jax.configs import PRESETS, Config, parse_overrides, require_init
+from hpe_jax.configs import PRESETS, WEIGHT_FILES, WEIGHT_HINTS, Config, parse_overrides, require_init
 from hpe_jax.data.datasets import open_source, show_build_progress
 from hpe_jax.data.errors import DataError
-from hpe_jax.data.occluder_source import apply_occluder_library
+from hpe_jax.data.occluder_source import occluder_library_env
 from hpe_jax.evaluate import check_export
 from hpe_jax.fsutil import check_writable_dir, write_json_atomic
 from hpe_jax.locks import lock_path, locked
@@ -97,12 +97,12 @@ def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
     if sweep.eval_sets is not None:
         cfg = cfg.replace(eval_sets=sweep.eval_sets(cfg))
     cfg = require_init(cfg.replace(**overrides).validate(), needs_teacher=sweep.uses_teacher).check_occluders()
-    for field, path, kind in (
-        ("init_checkpoint", cfg.init_checkpoint, "imagenet"),
-        ("teacher_checkpoint", cfg.teacher_checkpoint, "hopenet"),
-    ):
-        if path and not Path(path).exists():  # the dry-run says where the paper's weights come from
-            raise ValueError(f"{field}={path}: no such model export; it comes from {WEIGHT_SOURCES[kind]}")
+    for field in WEIGHT_FILES:
+        path = getattr(cfg, field)
+        if path and not Path(path).exists():  # the dry-run too says where the paper's weights come from
+            raise ValueError(
+                f"{field}={path}: no such model export; it comes from {WEIGHT_FILES[field]}: set {WEIGHT_HINTS[field]}"
+            )
         if path:
             check_export(path)  # a typo or a damaged export fails here, before any data is touched
     if cfg.teacher_checkpoint:
@@ -269,7 +269,30 @@ def run_sweep(
         out(describe_plan(sweep, preset, base, cells, root))
         return []
     check_writable_dir(root)
-    apply_occluder_library(base.occluder_library)  # every stage of this process builds with it
+    with occluder_library_env(base.occluder_library):  # what every stage's first builds paste
+        return _run_job(
+            sweep,
+            preset,
+            base,
+            cells,
+            workdir,
+            root,
+            seeds,
+            overrides,
+            only=only,
+            progress=progress,
+            peers=peers,
+            rerun=rerun,
+            stages=stages,
+            keep=keep,
+            out=out,
+        )
+
+
+def _run_job(
+    sweep, preset, base, cells, workdir, root, seeds, overrides, *, only, progress, peers, rerun, stages, keep, out
+) -> list[CellResult]:
+    """:func:`run_sweep` once its plan is checked: the stages this job runs."""
     if stages == "finish":
         return finish_sweep(sweep, base, root, peers, locking=jax.process_count() == 1, out=out)
     update_plan(sweep, preset, base, root, seeds, overrides)

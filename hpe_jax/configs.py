@@ -268,6 +268,12 @@ TEACHER_HINT = (
     "teacher_checkpoint=workdir/hopenet after `python -m hpe_jax.pretrained import hopenet_robust_alpha1.pkl "
     "--out workdir/hopenet`"
 )
+# Where the paper's weights come from, and how to set them (the errors of a missing export say both).
+WEIGHT_FILES = {
+    "init_checkpoint": "torchvision's resnet50-0676ba61.pth (https://download.pytorch.org/models/resnet50-0676ba61.pth)",
+    "teacher_checkpoint": "hopenet_robust_alpha1.pkl (the official OcclusionHPE models/models links, or Hopenet's)",
+}
+WEIGHT_HINTS = {"init_checkpoint": INIT_HINT, "teacher_checkpoint": TEACHER_HINT}
 
 
 def require_init(cfg: Config, needs_teacher: bool) -> Config:

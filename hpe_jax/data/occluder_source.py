@@ -77,15 +77,6 @@ def check_paper_occluders(preset: str, sets, occluder_library: str | None) -> No
         )
 
 
-def apply_occluder_library(occluder_library: str | None) -> None:
-    """Set ``$HPE_OCCLUDER_LIBRARY`` for the rest of this process as the config says (a sweep's process
-    builds every stage's datasets with it): a dir sets it, ``"synthetic"`` unsets it, None leaves it."""
-    if occluder_library == SYNTHETIC:
-        os.environ.pop(OCCLUDER_LIBRARY_ENV, None)
-    elif occluder_library is not None:
-        os.environ[OCCLUDER_LIBRARY_ENV] = str(Path(occluder_library).absolute())
-
-
 @contextlib.contextmanager
 def occluder_library_env(occluder_library: str | None):
     """``$HPE_OCCLUDER_LIBRARY`` as the config says while datasets are built: a dir sets it,
@@ -94,7 +85,10 @@ def occluder_library_env(occluder_library: str | None):
         yield
         return
     old = os.environ.get(OCCLUDER_LIBRARY_ENV)
-    apply_occluder_library(occluder_library)
+    if occluder_library == SYNTHETIC:
+        os.environ.pop(OCCLUDER_LIBRARY_ENV, None)
+    else:
+        os.environ[OCCLUDER_LIBRARY_ENV] = str(Path(occluder_library).absolute())
     try:
         yield
     finally:
