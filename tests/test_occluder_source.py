@@ -43,6 +43,9 @@ def test_the_paper_preset_refuses_to_paste_the_synthetic_library_on_real_faces_u
 def test_a_named_library_must_exist_and_the_variable_counts_as_named(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match=f"occluder_library={tmp_path / 'none'}: no such directory"):
         get_config("paper", occluder_library=str(tmp_path / "none"), **PAPER_TEACHER).check_occluders()
+    with pytest.raises(ValueError, match=f"occluder_library={tmp_path}: no manifest.json: not an occluder library"):
+        get_config("paper", occluder_library=str(tmp_path), **PAPER_TEACHER).check_occluders()
+    (tmp_path / "manifest.json").write_text("{}")
     monkeypatch.setenv(OCCLUDER_LIBRARY_ENV, str(tmp_path))
     get_config("paper", **PAPER_TEACHER).check_occluders()
 

@@ -62,10 +62,10 @@ def check_paper_occluders(preset: str, sets, occluder_library: str | None) -> No
     """The ``paper`` preset pastes occluders on real faces only from a library the user named: a dir
     (``occluder_library=DIR`` or ``$HPE_OCCLUDER_LIBRARY``) or ``occluder_library=synthetic``."""
     choice = library_choice(occluder_library)
-    if choice not in (None, SYNTHETIC) and not Path(choice).is_dir():
+    if choice not in (None, SYNTHETIC) and not (Path(choice) / "manifest.json").is_file():
+        what = "no manifest.json: not an occluder library" if Path(choice).is_dir() else "no such directory"
         raise ValueError(
-            f"invalid config: occluder_library={choice}: no such directory (a library cut by "
-            "hpe-extract-occluders, or 'synthetic')"
+            f"invalid config: occluder_library={choice}: {what} (cut one with hpe-extract-occluders, or 'synthetic')"
         )
     pasted = [s for s in sets if pastes_on_real_faces(s)]
     if preset == "paper" and pasted and choice is None:
