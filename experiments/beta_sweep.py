@@ -5,18 +5,28 @@ the teacher-latent store, and every cell is a student initialised from the teach
 occluded images with ``(1 - beta) * pose + beta * latent`` (alpha fixed, 2 by default:
 ``--set alpha=1`` changes it). ``--peers fsanet`` adds a row per peer model on the same sets.
 
-    python -m experiments.beta_sweep [--preset default|smoke|paper] [--dry-run] [--only beta_0.999]
+    python -m experiments.beta_sweep [--preset default|smoke|paper|paper_raw] [--dry-run] [--only beta_0.999]
 """
 
 import sys
 
 from experiments.cli import main as sweep_main
-from experiments.sweep import Cell, Sweep
+from experiments.sweep import Cell, Inferred, Sweep
 
 BETAS = (0.0, 0.5, 0.99, 0.999, 1.0)
-# The paper's students train as the official Train_Latent.py: Resize(240) + RandomCrop(224), no flip, no
-# blur (the paper preset's alpha cells keep Hopenet's flips and blur, as train_hopenet.py).
+# The paper's students train as the official Train_Latent.py: no flip, no blur (the paper preset has
+# them; paper_raw keeps Hopenet's flips and blur for its alpha cells, as train_hopenet.py, not for these).
 PAPER_STUDENTS = {"flip_prob": 0.0, "blur_prob": 0.0}
+# Where the paper is silent: the transform of the official Xi is not published, so a store built here
+# (no teacher_store= given) uses the deterministic twin of the training transform.
+PAPER_INFERRED = {
+    "teacher_store": Inferred(
+        "none given: the teacher's latents of the clean folder under Resize(240) + CenterCrop(224) "
+        "(the transform the official Xi were computed with is not published; teacher_store= the imported Xi is the "
+        "paper's)",
+        if_unset=True,
+    ),
+}
 
 
 def beta_cell(beta: float, name: str | None = None, label: str | None = None) -> Cell:
@@ -32,7 +42,8 @@ SWEEP = Sweep(
     cells=tuple(beta_cell(b) for b in BETAS),
     uses_teacher=True,
     teacher_row=True,
-    base_overrides={"paper": PAPER_STUDENTS},
+    base_overrides={"paper_raw": PAPER_STUDENTS},
+    inferred={"paper": PAPER_INFERRED, "paper_raw": PAPER_INFERRED},
 )
 
 

@@ -14,47 +14,61 @@ import jax
 
 from experiments.stages import pretrained_dir
 from experiments.sweep import PlannedCell, Sweep
-from hpe_jax.configs import Config
-from hpe_jax.data import occluder_source
+from hpe_jax.configs import PAPER_RAW, RAW_DEPARTURE, Config
+from hpe_jax.data import crops, occluder_source, official
 from hpe_jax.data.datasets import builder_module
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.lsr import pretrain_config
-from hpe_jax.paths import default_data_dir
+from hpe_jax.paths import default_data_dir, manual_dir_for
 
 COMPILE_OVERHEAD_S = 15.0  # jit of the train and eval steps, per cell
 
 
-# Published sizes of the manually downloaded datasets, for a plan before they are built: 300W-LP
-# (per config), AFLW2000-3D, BIWI (all frames; sequences 01-05).
+# Published sizes of the manually downloaded datasets, for a plan before they are there: the raw releases
+# (300W-LP per config, AFLW2000-3D, BIWI: all frames, sequences 01-05) and the official pre-cropped folders
+# (family "official": 300W-LP_Full 61,225, AFLW2000 2,000 before the +-99 filter, BIWI 01-05 3,430).
 PUBLISHED_SIZES = {
-    ("the300w_lp_occluded", "train"): 61225,
-    ("aflw2000_3d", "test"): 2000,
-    ("biwi_kinect", "test"): 15678,
-    ("biwi_kinect", "test_01_05"): 3430,
+    ("", "the300w_lp_occluded", "train"): 61225,
+    ("", "aflw2000_3d", "test"): 2000,
+    ("", "biwi_kinect", "test"): 15678,
+    ("", "biwi_kinect", "test_01_05"): 3430,
+    ("official", "the300w_lp_occluded", "train"): 61225,
+    ("official", "aflw2000_3d", "test"): 2000,
+    ("official", "biwi_kinect", "test"): 3430,
 }
 
 
-def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, int | None]:
-    """Example counts from built datasets' metadata, the builder's declared sizes or the published
-    sizes (:data:`PUBLISHED_SIZES`), without building anything."""
+def published_size(ref: DatasetRef) -> int | None:
+    return PUBLISHED_SIZES.get((ref.family, ref.builder, ref.split))
+
+
+def dataset_size(ref: DatasetRef, cfg: Config) -> tuple[int | None, str]:
+    """``(examples, where the count comes from)``: a built dataset's metadata, an official set's folders
+    (paired and counted, not built), the builder's declared sizes, else the published size."""
+    if official.is_official_ref(ref) and (n := official.count(ref)) is not None:
+        return n, "counted in its folders"
+    try:
+        mod = builder_module(ref.builder)
+        b = mod.Builder(data_dir=str(cfg.data_dir or default_data_dir()), config=ref.config)
+        split = b.info.splits.get(ref.split) if b.info.splits else None
+        if split is not None and split.num_examples:
+            return int(split.num_examples), "built"
+        sizes = getattr(b.builder_config, "sizes", None) or getattr(mod.Builder, "SPLIT_SIZES", {})
+        if sizes.get(ref.split) is not None:
+            return sizes[ref.split], "declared"
+    except Exception:  # a real dataset that is not there: its published size, if any
+        pass
+    return published_size(ref), "published size, not built yet"
+
+
+def dataset_sizes(specs: Sequence[str], cfg: Config) -> dict[str, tuple[int | None, str]]:
+    """``{spec: (examples, source)}`` (:func:`dataset_size`) with the config's caps applied, without
+    building anything."""
     out = {}
     for spec in specs:
-        ref = DatasetRef.parse(spec)
-        n = None
-        try:
-            mod = builder_module(ref.builder)
-            b = mod.Builder(data_dir=str(cfg.data_dir or default_data_dir()), config=ref.config)
-            split = b.info.splits.get(ref.split) if b.info.splits else None
-            if split is not None and split.num_examples:
-                n = int(split.num_examples)
-            else:
-                sizes = getattr(b.builder_config, "sizes", None) or getattr(mod.Builder, "SPLIT_SIZES", {})
-                n = sizes.get(ref.split)
-        except Exception:  # a real dataset that is not there: its published size, if any
-            n = None
-        n = n if n is not None else PUBLISHED_SIZES.get((ref.builder, ref.split))
+        n, source = dataset_size(DatasetRef.parse(spec), cfg)
         cap = cfg.max_eval_examples if spec in cfg.eval_sets else cfg.max_train_examples
-        out[spec] = min(n, cap) if (n is not None and cap) else n
+        out[spec] = (min(n, cap) if (n is not None and cap) else n, source)
     return out
 
 
@@ -99,10 +113,48 @@ def throughput(backend: str, depth: int, image_size: int) -> tuple[float, str]:
 
 
 def augmentation(cfg: Config) -> str:
-    return (
-        f"crop {cfg.crop_geometry}, train_k {tuple(cfg.train_k)}, shift {cfg.shift:.3g}, flip {cfg.flip_prob}, "
-        f"blur {cfg.blur_prob}, {cfg.image_size} px"
-    )
+    """The training crop of every training set (the official sets: the whole image, whatever the preset)."""
+    rules = {crops.describe(crops.train_spec_for(s, cfg.crop_spec()), train=True) for s in cfg.train_sets}
+    return "; ".join(sorted(rules))
+
+
+def eval_transform(spec: str, cfg: Config) -> str:
+    return crops.describe(crops.eval_spec_for(spec, cfg.crop_spec()), train=False)
+
+
+PROTOCOL_DOC = "docs/paper_protocol.md"
+
+
+def _value(v) -> str:
+    return ",".join(map(str, v)) if isinstance(v, tuple) else str(v)
+
+
+def dataset_line(spec: str, n: int | None, source: str, cfg: Config) -> str:
+    """One set of the plan: its count and where it comes from, its occluders and, for an evaluation set,
+    its transform; an official set that is not there says which folders and where to look."""
+    ref = DatasetRef.parse(spec)
+    text = f"{n if n is not None else 'not available'} examples"
+    missing = official.missing_folders(ref, manual_dir_for(ref.builder)) if official.is_official_ref(ref) else []
+    if missing:
+        where = manual_dir_for(ref.builder) or f"$HPE_MANUAL_DIR/{ref.builder}/"
+        text += f" (published size; not found: {', '.join(repr(m) for m in missing)} under {where}, {official.DOCS})"
+    elif source == "published size, not built yet" or n is None:
+        text += f" ({source}); manual download into $HPE_MANUAL_DIR/{ref.builder}/"
+    else:
+        text += f" ({source})"
+    text += f"; occluders: {occluder_source.describe(spec, cfg.occluder_library)}"
+    if spec in cfg.eval_sets:
+        text += f"; evaluated on {eval_transform(spec, cfg)}"
+    return text
+
+
+def latent_targets(cfg: Config) -> str:
+    """Where the students' latent targets come from, in words."""
+    if cfg.teacher_store:
+        return f"the students' latent targets: the store {cfg.teacher_store}, as it is"
+    if cfg.teacher_mode == "online":
+        return "the students' latent targets: the frozen teacher on the clean twin of each batch"
+    return f"then the teacher store: its latents of {cfg.clean_train_set} on {eval_transform(cfg.clean_train_set, cfg)}"
 
 
 def starting_weights(cfg: Config) -> str:
@@ -122,7 +174,8 @@ def starting_weights(cfg: Config) -> str:
 
 
 def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCell], root: Path) -> str:
-    sizes = dataset_sizes([*base.train_sets, base.clean_train_set, *base.eval_sets], base)
+    sized = dataset_sizes([*base.train_sets, base.clean_train_set, *base.eval_sets], base)
+    sizes = {s: n for s, (n, _) in sized.items()}
     backend = "cpu" if jax.default_backend() == "cpu" else "gpu"
     sourced = {k: throughput(k, base.depth, base.image_size) for k in THROUGHPUT}
     rates = {k: r for k, (r, _) in sourced.items()}
@@ -131,21 +184,19 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
     n_clean = sizes.get(base.clean_train_set) or 0
     n_eval = sum(sizes.get(s) or 0 for s in base.eval_sets)
     lines = [f"sweep {sweep.name} (preset {preset}): {sweep.description}", f"  results: {root}"]
+    if preset == PAPER_RAW:
+        lines.append(f"  note: {RAW_DEPARTURE}")
     lines.append("  datasets:")
-    for s, n in sizes.items():
-        ref = DatasetRef.parse(s)
-        published = n is not None and n == PUBLISHED_SIZES.get((ref.builder, ref.split))
-        where = f"; manual download into $HPE_MANUAL_DIR/{ref.builder}/" if n is None or published else ""
-        lines.append(
-            f"    {s}: {n if n is not None else 'not available'} examples"
-            + (" (published size, not built yet)" if published else "")
-            + where
-            + f"; occluders: {occluder_source.describe(s, base.occluder_library)}"
-        )
+    for s, (n, source) in sized.items():
+        lines.append(f"    {s}: {dataset_line(s, n, source, base)}")
     lines += [
         f"  augmentation (every cell alike): {augmentation(base)}",
         f"  starting weights: {starting_weights(base)}",
     ]
+    inferred = sweep.inferred_choices(preset, base)
+    if inferred:
+        lines.append(f"  inferred (the paper does not say; {PROTOCOL_DOC}):")
+        lines += [f"    {f} = {_value(v)}: inferred, {why}" for f, v, why in inferred]
     stages = []  # (training images, evaluated images) per stage; the seconds follow from a rate
     if base.pretrain_epochs is not None and not base.teacher_checkpoint:
         pcfg = pretrain_config(base)
@@ -159,16 +210,16 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
         )
     elif sweep.uses_teacher:
         if base.teacher_checkpoint:  # evaluation and the store only
-            stages.append((0, n_eval + n_clean))
+            stages.append((0, n_eval + (0 if base.teacher_store else n_clean)))
             lines.append(
-                f"  stage teacher: {base.teacher_checkpoint} evaluated as it is (no training), then the teacher store"
+                f"  stage teacher: {base.teacher_checkpoint} evaluated as it is (no training); {latent_targets(base)}"
             )
         else:
             images = min((base.max_steps or 10**12) * base.batch_size, base.epochs * n_clean)
             stages.append((images, n_eval + n_clean))
             lines.append(
                 f"  stage teacher: ResNet-{base.depth} on {base.clean_train_set}, {base.epochs} epochs, "
-                f"{images:,} training images, then the teacher store"
+                f"{images:,} training images; {latent_targets(base)}"
             )
 
     def seconds(images: int, evaluated: int, r: float) -> float:

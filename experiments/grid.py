@@ -56,9 +56,11 @@ from experiments.tables import write_tables
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax import lsr as lsr_lib
 from hpe_jax.configs import PRESETS, WEIGHT_FILES, WEIGHT_HINTS, Config, parse_overrides, require_init
+from hpe_jax.data import official
 from hpe_jax.data.datasets import open_source, show_build_progress
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.occluder_source import occluder_library_env
+from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluate import check_export
 from hpe_jax.fsutil import check_writable_dir, write_json_atomic
 from hpe_jax.locks import lock_path, locked
@@ -73,7 +75,7 @@ from hpe_jax.paths import default_workdir
 from hpe_jax.peers import PeerError, check_peer
 from hpe_jax.results import severity_levels
 from hpe_jax.teacher import TeacherStore
-from hpe_jax.train import NonFiniteLossError, Preempted, enable_compilation_cache
+from hpe_jax.train import NonFiniteLossError, Preempted, enable_compilation_cache, sets_used
 
 
 @dataclasses.dataclass
@@ -268,6 +270,8 @@ def run_sweep(
     if dry_run:
         out(describe_plan(sweep, preset, base, cells, root))
         return []
+    # The official folders, before anything is built: a missing one is an error, never another set.
+    official.check_present(sets_used(base, clean=sweep.uses_teacher and not base.teacher_store))
     check_writable_dir(root)
     with occluder_library_env(base.occluder_library):  # what every stage's first builds paste
         return _run_job(
@@ -543,6 +547,8 @@ def write_severity_levels(root: Path, cfg: Config) -> None:
     """Mean fraction of face pixels covered per spoon-level evaluation set (the paper's Fig. 7 figures)."""
     cover = {}
     for _, spec in severity_levels(cfg.eval_sets):
+        if official.is_official_ref(DatasetRef.parse(spec)):  # pre-occluded images: no occluder mask, no cover
+            continue
         src = open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples)
         cover[spec] = float(np.mean([float(src[i]["occluded_fraction"]) for i in range(len(src))]))
     write_json_atomic(root / "severity_levels.json", cover)

@@ -1,5 +1,6 @@
 """The paper's own numbers (Celestino et al.), as data: printed as "(paper)" rows beside this run's rows
-when a sweep ran on the real evaluation sets (:mod:`experiments.tables`).
+when a sweep ran on the real evaluation sets (:mod:`experiments.tables`); and the official notebooks'
+printed outputs (:data:`NOTEBOOK`), the second target of :mod:`experiments.reproduce`.
 
 Pairs tables: ``(occluded yaw, pitch, roll, avg, non-occluded yaw, pitch, roll, avg, combined)``;
 severity: average MAE for spoon levels 1-6. The paper prints 5.441 and 5.768 as the BIWI non-occluded
@@ -56,6 +57,61 @@ SEVERITY = {
         "LSR": (5.783, 6.113, 6.686, 7.341, 8.545, 9.377),
     },
 }
+
+
+# The official notebooks' own printed outputs (Jose-Celestino/OcclusionHPE at 616a32b), for the model both
+# load, Latent_model_0,999.pkl (the paper's beta = 0.999 row): (yaw, pitch, roll) MAE and the cell that
+# prints them (cells numbered from 1 in file order; In[n] its execution count). They differ from the
+# paper's table: a faithful evaluation matches the notebook, and the difference to the paper is the paper's.
+NOTEBOOK_MODEL = "β = 0.999"
+_DATASETS_NB = "Test_Latent_Datasets.ipynb"
+_LEVELS_NB = "Test_Occlusion_Dimension_Inference.ipynb"
+NOTEBOOK = {
+    "aflw2000_3d": {
+        "occluded": ((4.644780082663132, 6.165434748736537, 4.746627412617221), f"{_DATASETS_NB} cell 6, In[13]"),
+        "clean": ((3.7374907772687256, 5.415608577725395, 3.9669136630022144), f"{_DATASETS_NB} cell 15, In[17]"),
+        "levels": (
+            ((4.863469179249797, 6.940394961674567, 5.547010047175178), f"{_LEVELS_NB} cell 14, In[36]"),
+            ((5.211585467495212, 7.171390464572625, 5.956587706118311), f"{_LEVELS_NB} cell 15, In[39]"),
+            ((5.807954892365771, 7.719538973108701, 6.529486330408381), f"{_LEVELS_NB} cell 16, In[42]"),
+            ((7.019486891476045, 8.126710024749716, 6.876676047448253), f"{_LEVELS_NB} cell 17, In[45]"),
+            ((10.208621864572663, 8.416134992849333, 7.624506690638096), f"{_LEVELS_NB} cell 18, In[48]"),
+            ((12.908898147313614, 8.843814961255108, 7.775184347541433), f"{_LEVELS_NB} cell 19, In[57]"),
+        ),
+    },
+    "biwi_kinect": {
+        "occluded": ((5.174480246811149, 6.622005143735569, 4.116956870948608), f"{_DATASETS_NB} cell 11, In[9]"),
+        "clean": ((4.296622778452477, 4.586208105234989, 3.617039893832568), f"{_DATASETS_NB} cell 19, In[20]"),
+        "levels": (
+            ((4.622457237519954, 5.413507101139591, 4.228339979873628), f"{_LEVELS_NB} cell 8, In[8]"),
+            ((5.13736028301125, 6.154801578493925, 4.3114318212163), f"{_LEVELS_NB} cell 9, In[11]"),
+            ((5.49607838513031, 6.837962038437062, 4.601720367723929), f"{_LEVELS_NB} cell 10, In[14]"),
+            ((6.250750110871851, 7.931898722695539, 5.325339020123982), f"{_LEVELS_NB} cell 11, In[17]"),
+            ((8.914893236339266, 9.330160919761518, 6.143780357444947), f"{_LEVELS_NB} cell 12, In[21]"),
+            ((12.585493751439339, 10.87914090610541, 6.860486295691124), f"{_LEVELS_NB} cell 13, In[24]"),
+        ),
+    },
+}
+
+
+def _avg(angles) -> float:
+    return sum(angles) / 3
+
+
+def notebook_pairs_row(builder: str) -> tuple[float, ...] | None:
+    """The notebook's nine columns of the pairs tables for :data:`NOTEBOOK_MODEL` (averages and the
+    combined value computed from its printed angles), or None."""
+    nb = NOTEBOOK.get(builder)
+    if nb is None:
+        return None
+    occ, clean = nb["occluded"][0], nb["clean"][0]
+    return (*occ, _avg(occ), *clean, _avg(clean), (_avg(occ) + _avg(clean)) / 2)
+
+
+def notebook_severity_row(builder: str) -> tuple[float, ...] | None:
+    """The occlusion-level notebook's average MAE per spoon level 1-6 for :data:`NOTEBOOK_MODEL`, or None."""
+    nb = NOTEBOOK.get(builder)
+    return tuple(_avg(a) for a, _ in nb["levels"]) if nb else None
 
 
 def pairs_rows(sweep: str, builder: str) -> dict[str, tuple[float, ...]]:

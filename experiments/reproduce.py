@@ -12,9 +12,11 @@
    :mod:`hpe_jax.data.official`) and evaluates each model on each set with the official transforms and
    the notebooks' label filters (``|angle| <= 99``; the occlusion-level sets with that notebook's
    one-sided ``label > 99``, :data:`hpe_jax.metrics.LABEL_FILTERS`), plus the peers of ``--peers``;
-3. prints the paper's tables in long form, one line per (model, column): "this run", "paper"
-   (:mod:`experiments.paper_results`) and their difference, and writes them to ``WORKDIR/tables.md``
-   with every metric in ``WORKDIR/results.json``.
+3. prints the paper's tables in long form, one line per (model, column): "this run", the "official
+   notebook"'s printed output (for the β = 0.999 model the notebooks load) and the "paper"'s table
+   (:mod:`experiments.paper_results`), each with its difference to this run, and writes them to
+   ``WORKDIR/tables.md`` with every metric in ``WORKDIR/results.json``. A faithful run matches the
+   notebook; where the notebook and the paper disagree, the difference is the paper's own.
 
 A model's paper row comes from its file name (:func:`paper_label`): ``hopenet_robust_alpha1`` is
 "Hopenet", ``Latent_model_<b>`` (decimal comma or point) is "β = <b>", a name with ``alpha<a>`` is
@@ -33,7 +35,14 @@ from pathlib import Path
 import numpy as np
 
 from experiments import cli
-from experiments.paper_results import pairs_rows, severity_rows
+from experiments.paper_results import (
+    NOTEBOOK,
+    NOTEBOOK_MODEL,
+    notebook_pairs_row,
+    notebook_severity_row,
+    pairs_rows,
+    severity_rows,
+)
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax.data import official
 from hpe_jax.data.datasets import ensure_built, open_source, show_build_progress
@@ -251,11 +260,25 @@ def pair_values(occ: dict | None, clean: dict | None) -> list[float | None]:
     return o + c + [combined]
 
 
-def long_rows(label: str, columns, ours, paper) -> list[dict]:
+COLUMNS = ("model", "column", "this run", "official notebook", "Δ notebook", "paper", "Δ paper")
+
+
+def long_rows(label: str, columns, ours, paper, notebook=None) -> list[dict]:
+    """One row per column: this run, the official notebook's printed value (the model the notebooks
+    load only) and the paper's, each with this run's difference to it."""
     paper = list(paper) if paper is not None else [None] * len(columns)
+    notebook = list(notebook) if notebook is not None else [None] * len(columns)
     return [
-        {"model": label, "column": col, "this run": o, "paper": p, "diff": _signed(_diff(o, p))}
-        for col, o, p in zip(columns, ours, paper)
+        {
+            "model": label,
+            "column": col,
+            "this run": o,
+            "official notebook": n,
+            "Δ notebook": _signed(_diff(o, n)),
+            "paper": p,
+            "Δ paper": _signed(_diff(o, p)),
+        }
+        for col, o, n, p in zip(columns, ours, notebook, paper)
     ]
 
 
@@ -273,7 +296,10 @@ def pairs_tables(results: dict, builder: str) -> list[tuple[str, list[dict]]]:
         for label, ev in results.items():
             mine = label in paper or (sweep == "beta_sweep" and label not in every)
             if mine and (occ in ev or clean in ev):
-                rows += long_rows(label, PAIR_COLUMNS, pair_values(ev.get(occ), ev.get(clean)), paper.get(label))
+                notebook = notebook_pairs_row(builder) if label == NOTEBOOK_MODEL else None
+                rows += long_rows(
+                    label, PAIR_COLUMNS, pair_values(ev.get(occ), ev.get(clean)), paper.get(label), notebook
+                )
         if rows:
             tables.append(
                 (
@@ -300,6 +326,7 @@ def severity_table(results: dict, builder: str) -> tuple[str, list[dict]] | None
             [f"level {k} avg" for k in range(1, len(levels) + 1)],
             ours,
             paper.get(name),
+            notebook_severity_row(builder) if label == NOTEBOOK_MODEL else None,
         )
     if not rows:
         return None
@@ -313,10 +340,19 @@ def render_tables(results: dict) -> str:
         sev = severity_table(results, builder)
         for title, rows in tables + ([sev] if sev else []):
             parts.append(
-                f"### {title}\n\n"
-                + markdown_table(rows, ("model", "column", "this run", "paper", "diff"), digits=DIGITS)
+                f"### {title}\n\n" + markdown_table(rows, COLUMNS, digits=DIGITS) + notebook_note(rows, builder)
             )
     return "\n".join(parts)
+
+
+def notebook_note(rows, builder: str) -> str:
+    """Which notebook cells the "official notebook" values of a table were printed by."""
+    nb = NOTEBOOK.get(builder)
+    if nb is None or all(r["official notebook"] is None for r in rows):
+        return ""
+    levels = any(r["column"].startswith("level") for r in rows)
+    cells = [c for _, c in nb["levels"]] if levels else [nb["occluded"][1], nb["clean"][1]]
+    return f"\nOfficial notebook: Latent_model_0,999.pkl as printed by {'; '.join(cells)}.\n"
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -3,12 +3,12 @@ beta = 0 student as the control, on the spoon occluder at six increasing sizes, 
 mean % of face pixels covered per level, plus a plot of average MAE per level
 (``tables/severity_<dataset>.png``).
 
-    python -m experiments.severity_sweep [--preset default|smoke|paper] [--set student_epochs=4]
+    python -m experiments.severity_sweep [--preset default|smoke|paper|paper_raw] [--set student_epochs=4]
 """
 
 import sys
 
-from experiments.beta_sweep import PAPER_STUDENTS, beta_cell
+from experiments.beta_sweep import PAPER_INFERRED, PAPER_STUDENTS, beta_cell
 from experiments.cli import main as sweep_main
 from experiments.sweep import Sweep
 from hpe_jax.data.refs import DatasetRef
@@ -32,7 +32,8 @@ SWEEP = Sweep(
     eval_sets=spoon_sets,
     tables=("severity",),
     coverage=True,
-    base_overrides={"paper": PAPER_STUDENTS},
+    base_overrides={"paper_raw": PAPER_STUDENTS},
+    inferred={"paper": PAPER_INFERRED, "paper_raw": PAPER_INFERRED},
 )
 
 

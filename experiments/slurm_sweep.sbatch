@@ -2,7 +2,7 @@
 # One cell of a sweep per SLURM array task, for clusters without submitit (with it, prefer
 # `python -m experiments.beta_sweep --launcher slurm ...`). Submit from the checkout:
 #
-#   sbatch --array=0-4 --partition=gpu experiments/slurm_sweep.sbatch beta_sweep paper teacher_checkpoint=workdir/hopenet occluder_library=LIB
+#   sbatch --array=0-4 --partition=gpu experiments/slurm_sweep.sbatch beta_sweep paper teacher_checkpoint=workdir/hopenet teacher_store=workdir/xi_store
 #
 # Arguments: the sweep (alpha_sweep, beta_sweep, severity_sweep), the preset, then any --set overrides.
 # Task i runs the i-th cell; the shared stages (datasets, teacher, store) are built once under locks

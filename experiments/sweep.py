@@ -22,6 +22,15 @@ PRETRAINED = "pretrained"  # <workdir>/pretrained/<key>/: the shared pretraining
 
 
 @dataclasses.dataclass(frozen=True)
+class Inferred:
+    """A choice the paper does not state, and the source its value is inferred from; ``if_unset``: it
+    holds only while the field is None (a value the user gives, e.g. the official Xi store, replaces it)."""
+
+    source: str
+    if_unset: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
 class Cell:
     """One row of a sweep: ``overrides`` on the base config; ``student`` cells start from the teacher."""
 
@@ -47,6 +56,17 @@ class Sweep:
     eval_sets: Callable[[Config], tuple[str, ...]] | None = None  # evaluation sets other than the preset's
     tables: tuple[str, ...] = ("pairs",)  # which table builders apply (see experiments.tables)
     coverage: bool = False  # measure each spoon level's face coverage (severity_levels.json) for the tables
+    # preset -> {config field: Inferred}: the choices of this sweep the paper does not state (the dry-run
+    # marks them "inferred"; docs/paper_protocol.md lists them).
+    inferred: dict = dataclasses.field(default_factory=dict)
+
+    def inferred_choices(self, preset: str, cfg: Config) -> list[tuple[str, object, str]]:
+        """``(field, value, source)`` of every inferred choice that holds for ``cfg``."""
+        return [
+            (f, getattr(cfg, f), i.source)
+            for f, i in self.inferred.get(preset, {}).items()
+            if not (i.if_unset and getattr(cfg, f) is not None)
+        ]
 
     def __post_init__(self):
         # A controlled experiment: the cells differ in the swept field only. Any other override must be

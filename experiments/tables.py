@@ -41,7 +41,7 @@ import numpy as np
 from experiments.paper_results import pairs_rows, severity_rows
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.metrics import GEODESIC_KEYS, MAE_KEYS, markdown_table
-from hpe_jax.results import Row, load_rows, pair_sets, severity_levels
+from hpe_jax.results import TEACHER_LABEL, Row, load_rows, pair_sets, severity_levels
 
 ANGLES = MAE_KEYS
 ANGLE_HEAD = ("Yaw", "Pitch", "Roll", "Avg")
@@ -50,6 +50,9 @@ GEODESIC_HEAD = ("Geo mean", "Geo median")
 LAYOUTS = ("blocks", "paper")
 DIGITS = 3  # as in the paper
 PAPER = " (paper)"
+PAPER_TEACHER = "Hopenet"  # the paper's name of the teacher row
+PAPER_ROWS_NOTE = " Rows marked (paper): the paper's published numbers; the others: this run."
+PAPER_COLUMN_NOTE = " Paper: the paper's combined average for the row (its every column is in the files)."
 TERMINAL_WIDTH = 100  # what a sweep prints fits a terminal; the files keep every column
 
 
@@ -129,14 +132,17 @@ def to_text(t: Table, width: int = TERMINAL_WIDTH) -> str:
     cols = [i for i, _ in summary]
     best = t.best()
 
+    # On a terminal the paper's rows become one column (its combined average) beside this run's.
+    paper = paper_column(t, cols) if summary and summary[-1][1] == "Combined" else {}
+
     def render(with_std: bool) -> list[str]:
-        grid = [["Method", *(title for _, title in summary)]]
-        for label, means, stds, ref in t.all_rows():
+        grid = [["Method", *(title for _, title in summary), *(["Paper"] if paper else [])]]
+        for label, means, stds, ref in t.all_rows() if not paper else [(*r, False) for r in t.rows]:
             cells = []
             for i in cols:
                 cell = _fmt(means[i], stds[i] if with_std else None)
                 cells.append(cell + ("*" if _is_best(means[i], best[i], t, ref) else ""))
-            grid.append([label, *cells])
+            grid.append([label, *cells, *([_fmt(paper.get(label), None)] if paper else [])])
         widths = [max(len(r[j]) for r in grid) for j in range(len(grid[0]))]
         lines = [
             "  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths))).rstrip()
@@ -155,13 +161,23 @@ def to_text(t: Table, width: int = TERMINAL_WIDTH) -> str:
         )
     if t.notes:
         notes = (
-            t.notes.replace("**", "")
+            t.notes.replace(PAPER_ROWS_NOTE, PAPER_COLUMN_NOTE if paper else PAPER_ROWS_NOTE)
+            .replace("**", "")
             .replace("`", "")
             .replace("bold marks", "* marks")
             .replace("bolds only", "stars only")
         )
         out += ["", *wrap(notes)]
     return "\n".join(out) + "\n"
+
+
+def paper_column(t: Table, cols: list[int]) -> dict[str, float | None]:
+    """``{row label: the paper's value of the table's last summary column (the combined average)}`` for the
+    rows the paper has (the teacher row: the paper's "Hopenet"); empty when the table has no paper rows."""
+    if not t.reference or not cols:
+        return {}
+    published = {label.removesuffix(PAPER): means[cols[-1]] for label, means in t.reference}
+    return {label: published.get(PAPER_TEACHER if label == TEACHER_LABEL else label) for label, _, _ in t.rows}
 
 
 def to_latex(t: Table) -> str:
@@ -375,7 +391,7 @@ def pairs_tables(plan: dict, rows: list[Row], layout: str = "blocks") -> list[Ta
                 summary=summary_columns(cols),
                 notes=f"Sets: occluded = `{occ}`, non-occluded = `{clean}`"
                 + (f"; n = {n} in-range samples." if n else ".")
-                + (" Rows marked (paper): the paper's published numbers; the others: this run." if reference else "")
+                + (PAPER_ROWS_NOTE if reference else "")
                 + treatment_note(plan, rows)
                 + one_seed_note(rows)
                 + stale_note(plan),
@@ -435,7 +451,11 @@ def severity_tables(plan: dict, rows: list[Row], root: Path) -> list[Table]:
                     groups=[("", cols)],
                     rows=trows,
                     reference=reference,
-                    notes="Columns: severity level and the mean percentage of face pixels the spoon covers."
+                    notes=(
+                        "Columns: severity level and the mean percentage of face pixels the spoon covers."
+                        if any(s in cover for _, s in levels)
+                        else "Columns: severity level (these sets record no occluder mask, so no cover is shown)."
+                    )
                     + (" Rows marked (paper): the paper's Table 6." if reference else "")
                     + treatment_note(plan, rows)
                     + one_seed_note(rows)

@@ -145,7 +145,10 @@ class Config:
         """What a run checks before it builds data (not part of :meth:`validate`, which describes a
         config, not a run): the paper preset pastes occluders on real faces only from a named library."""
         check_paper_occluders(
-            self.preset, (*self.train_sets, self.clean_train_set, *self.eval_sets), self.occluder_library
+            self.preset,
+            (*self.train_sets, self.clean_train_set, *self.eval_sets),
+            self.occluder_library,
+            strict=self.preset in PAPER_PRESETS,
         )
         return self
 
@@ -375,6 +378,46 @@ def _check_values(cfg: Config) -> None:
 STUDENT_FIELDS = ("student_epochs", "student_lr", "student_bn_mode")
 
 
+PAPER, PAPER_RAW = "paper", "paper_raw"
+PAPER_PRESETS = (PAPER, PAPER_RAW)  # ResNet-50 / 224 px on real faces: the frozen stem needs imported weights
+# How paper_raw departs from the paper, in one line (its dry-run prints it).
+RAW_DEPARTURE = (
+    "paper_raw departs from the paper: it trains and evaluates on the raw datasets with occluders pasted here "
+    "(not the official occluded folders) and Hopenet's face boxes (not the official pre-cropped faces); "
+    "--preset paper reads the official release"
+)
+
+
+def _paper_official() -> Config:
+    """The ``paper`` preset (see PRESETS)."""
+    return Config(
+        preset=PAPER,
+        depth=50,
+        image_size=224,
+        batch_size=128,
+        epochs=25,
+        lr=1e-5,
+        lr_mult_stem=0.0,
+        bn_mode="hopenet",
+        student_bn_mode="hopenet",
+        student_epochs=None,
+        student_lr=None,
+        flip_prob=0.0,
+        blur_prob=0.0,
+        crop_geometry="keep_aspect",  # unused by the official sets (always the whole image)
+        train_sets=("the300w_lp_occluded/official_occluded:train",),
+        clean_train_set="the300w_lp_occluded/official:train",
+        eval_sets=(
+            "aflw2000_3d/official_occluded:test",
+            "aflw2000_3d/official:test",
+            "biwi_kinect/official_occluded:test",
+            "biwi_kinect/official:test",
+        ),
+        log_every_steps=50,
+        checkpoint_every_steps=1000,
+    )
+
+
 PRESETS: dict[str, Config] = {
     # What runs with no flags: the embedded synthetic world, ResNet-18 at 32 px, on a 2-core CPU: one
     # shared pretraining stage (4 epochs on the clean set), then 1 epoch per alpha cell and 2 per beta
@@ -409,25 +452,25 @@ PRESETS: dict[str, Config] = {
         clean_train_set="synthetic_heads/clean_smoke:train",
         eval_sets=("synthetic_heads/occluded_smoke:test", "synthetic_heads/clean_smoke:test"),
     ),
-    # The paper: ResNet-50, 224 px, 300W-LP (occluded) -> AFLW2000-3D and BIWI sequences 01-05, Adam 1e-5
-    # with Hopenet's parameter groups and BatchNorm modes, 25 epochs of batch 128, occluders kept where
-    # they were recorded (the ``occluded_recorded`` configs), Hopenet's crops with their aspect ratio kept
-    # (``keep_aspect``: Scale(240) + RandomCrop(224) / Scale(224) + CenterCrop(224)) and, on AFLW2000,
-    # Hopenet's own box (``*_hopenet_box``: min / max of every pt2d entry, the -1 placeholders included).
-    # Needs the manually downloaded datasets, an imported init_checkpoint or teacher_checkpoint (the frozen
-    # stem needs weights) and a GPU.
-    "paper": Config(
-        preset="paper",
-        depth=50,
-        image_size=224,
-        batch_size=128,
-        epochs=25,
-        lr=1e-5,
-        lr_mult_stem=0.0,
-        bn_mode="hopenet",
-        student_bn_mode="hopenet",
-        student_epochs=None,
-        student_lr=None,
+    # The paper, on the paper's data: the official OcclusionHPE release (its pre-cropped 300W-LP, AFLW2000
+    # and BIWI folders, docs/official_release.md). ResNet-50, 224 px, Adam 1e-5 with Hopenet's parameter
+    # groups and BatchNorm modes, 25 epochs of batch 128, alpha 2, trained on the occluded 300W-LP folder
+    # as Train_Latent.py trains: Resize(240) + RandomCrop(224) of the whole image, no flip, no blur (the
+    # official sets always use the whole image: hpe_jax.data.crops.OFFICIAL_RULES). Evaluated as the
+    # notebooks evaluate: AFLW2000 Resize(260) + CenterCrop(224), BIWI 01-05 Resize(224) + CenterCrop(224).
+    # The students' latent targets: teacher_store= the official Xi (hpe_jax.teacher import-official), else
+    # the teacher's latents of the clean folder. Needs the official folders, an imported teacher_checkpoint
+    # (or init_checkpoint: the frozen stem needs weights) and a GPU.
+    PAPER: _paper_official(),
+    # The paper's protocol on the raw datasets, for users who have only those: occluders pasted here from
+    # an occluder library where they were recorded (``occluded_recorded``), Hopenet's crops with their
+    # aspect kept (``keep_aspect``: Scale(240) + RandomCrop(224) / Scale(224) + CenterCrop(224)) and, on
+    # AFLW2000, Hopenet's own box (``*_hopenet_box``); flips and blur as Hopenet's train_hopenet.py (the
+    # beta and severity sweeps turn them off, as Train_Latent.py). Not the paper's data: RAW_DEPARTURE.
+    PAPER_RAW: _paper_official().replace(
+        preset=PAPER_RAW,
+        flip_prob=0.5,
+        blur_prob=0.05,
         crop_geometry="keep_aspect",
         train_sets=("the300w_lp_occluded/occluded_recorded:train",),
         clean_train_set="the300w_lp_occluded/clean:train",
@@ -437,8 +480,6 @@ PRESETS: dict[str, Config] = {
             "biwi_kinect/occluded_recorded:test_01_05",
             "biwi_kinect/clean:test_01_05",
         ),
-        log_every_steps=50,
-        checkpoint_every_steps=1000,
     ),
 }
 

@@ -37,7 +37,7 @@ from hpe_jax import cli
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.datasets import builder_module, open_source
 from hpe_jax.data.errors import DataError
-from hpe_jax.data.pipeline import Loader
+from hpe_jax.data.pipeline import Loader, batch_for
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.inference import ExportRunner
 from hpe_jax.metrics import MAE_COLUMNS, MAE_HEADER, label_mask, mae_metrics, markdown_table
@@ -146,15 +146,11 @@ def evaluate_export(
     runner = ExportRunner(export, angle_mode=angle_mode)
     out = {}
     for spec in specs:
-        loader = Loader(
-            open_source(spec, data_dir, max_examples=max_examples),
-            batch_size,
-            crop or runner.crop,
-            train=False,
-            num_threads=num_threads,
-        )
+        source = open_source(spec, data_dir, max_examples=max_examples)
+        bs = batch_for(batch_size, len(source))
+        loader = Loader(source, bs, crop or runner.crop, train=False, num_threads=num_threads)
         out[spec] = evaluate_batches(
-            lambda images: runner.run_batched(images, batch_size)[1], loader.epoch(0), label_filter=label_filter
+            lambda images, bs=bs: runner.run_batched(images, bs)[1], loader.epoch(0), label_filter=label_filter
         )
     return out
 

@@ -25,6 +25,7 @@ from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax import cli
 from hpe_jax import train as train_lib
 from hpe_jax.configs import PRESETS, STUDENT_FIELDS, Config, get_config, parse_overrides
+from hpe_jax.data import official
 from hpe_jax.data.crops import eval_spec_for
 from hpe_jax.data.datasets import show_build_progress
 from hpe_jax.evaluate import evaluate_export, format_row
@@ -223,6 +224,7 @@ def run_cli(args) -> int:
     show_build_progress(not args.no_progress)
     try:
         cfg = get_config(args.preset, **parse_overrides(args.set)).check_occluders()
+        official.check_present(train_lib.sets_used(cfg, clean=not cfg.teacher_store))
         check_writable_dir(args.workdir)
         out = run_two_stage(cfg, args.workdir, progress=not args.no_progress)
     except Preempted as e:

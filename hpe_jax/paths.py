@@ -43,3 +43,17 @@ def default_workdir() -> Path:
     """Root of experiment outputs: ``$HPE_WORKDIR``, else ``<base>/workdir``."""
     env = os.environ.get("HPE_WORKDIR")
     return Path(env) if env else base_dir() / "workdir"
+
+
+def manual_dir_for(builder: str) -> Path | None:
+    """Manual-download dir: ``$HPE_MANUAL_DIR/<builder>`` or ``~/tensorflow_datasets/downloads/manual/<builder>``."""
+    for r in manual_roots():
+        if (r / builder).exists():
+            return r / builder
+    return None
+
+
+def manual_roots() -> list[Path]:
+    """Where manual downloads are looked for, in order: ``$HPE_MANUAL_DIR``, TFDS's manual folder."""
+    env = os.environ.get("HPE_MANUAL_DIR")
+    return [*([Path(env)] if env else []), Path.home() / "tensorflow_datasets" / "downloads" / "manual"]

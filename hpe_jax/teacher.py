@@ -50,11 +50,12 @@ from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax import cli
 from hpe_jax.data import mat_labels, official
 from hpe_jax.data.crops import OFFICIAL_FAMILY, CropSpec
-from hpe_jax.data.datasets import builder_module, manual_dir_for, open_source
+from hpe_jax.data.datasets import builder_module, open_source
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.fsutil import atomic_directory
 from hpe_jax.inference import ExportRunner
+from hpe_jax.paths import manual_dir_for
 from hpe_jax.spec import STORE_DTYPES
 
 FORMAT = "hpe_jax.teacher_store"

@@ -37,10 +37,11 @@ from tqdm.auto import tqdm
 from hpe_jax import checkpoint as ckpt_lib
 from hpe_jax import cli
 from hpe_jax.configs import Config, get_config, parse_overrides
+from hpe_jax.data import official
 from hpe_jax.data.crops import eval_spec_for, train_spec_for
 from hpe_jax.data.datasets import open_source, show_build_progress
 from hpe_jax.data.occluder_source import occluder_library_env
-from hpe_jax.data.pipeline import ConcatSource, Loader, host_shard, normalize_images
+from hpe_jax.data.pipeline import ConcatSource, Loader, batch_for, host_shard, normalize_images
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluate import evaluate_batches, format_row
 from hpe_jax.fsutil import check_writable_dir, remove_orphan_temps
@@ -619,17 +620,18 @@ def eval_batch_size(cfg: Config) -> int:
 def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, Loader]:
     bs = batch_size or eval_batch_size(cfg)
     with occluder_library_env(cfg.occluder_library):
-        return {
-            spec: Loader(
-                open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples),
-                bs,
-                cfg.crop_spec(),
-                train=False,
-                num_threads=cfg.num_threads,
-                shard=host_shard(),
-            )
-            for spec in cfg.eval_sets
-        }
+        sources = {spec: open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples) for spec in cfg.eval_sets}
+    return {
+        spec: Loader(
+            source,
+            batch_for(bs, len(source), jax.device_count()),
+            cfg.crop_spec(),
+            train=False,
+            num_threads=cfg.num_threads,
+            shard=host_shard(),
+        )
+        for spec, source in sources.items()
+    }
 
 
 def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
@@ -670,11 +672,20 @@ def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
         dataset_name=DatasetRef.parse(cfg.train_sets[0]).builder,
         dataset_version=info.get("version"),
         dataset_spec=cfg.clean_train_set,
-        count=len(first) if first is not None else None,
+        # The official latents cover the whole official set: a capped training set (max_train_examples)
+        # is a subset of its ids, each looked up by id (an unknown id is an error naming it).
+        count=len(first) if first is not None and not (store.is_official and cfg.max_train_examples) else None,
         teacher_fingerprint=ckpt_lib.fingerprint(teacher) if teacher and not store.is_official else None,
         mirrored=cfg.flip_prob > 0,
     )
     return store
+
+
+def sets_used(cfg: Config, *, clean: bool | None = None) -> tuple[str, ...]:
+    """The datasets a run of ``cfg`` reads: its training and evaluation sets, and the clean twins when
+    ``clean`` (default: when the online teacher reads them)."""
+    clean = cfg.latent_loss == "online" if clean is None else clean
+    return (*cfg.train_sets, *((cfg.clean_train_set,) if clean else ()), *cfg.eval_sets)
 
 
 def run(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
@@ -696,6 +707,7 @@ def run_cli(args) -> int:
     show_build_progress(not args.no_progress)
     try:
         cfg = get_config(args.preset, **parse_overrides(args.set)).check_occluders()
+        official.check_present(sets_used(cfg))
         check_writable_dir(args.workdir)
         enable_compilation_cache()
         res = run(cfg, args.workdir, progress=not args.no_progress)

@@ -46,14 +46,41 @@ def test_bn_modes_and_paper_preset():
         get_config("smoke", bn_mode="eval")
     with pytest.raises(ValueError, match="student_bn_mode must be one of"):
         get_config("smoke", student_bn_mode="eval")
-    paper = PRESETS["paper"]
+    paper = PRESETS["paper_raw"]
     assert paper.bn_mode == paper.student_bn_mode == "hopenet"
     assert "biwi_kinect/clean:test_01_05" in paper.eval_sets
     assert "biwi_kinect/occluded_recorded:test_01_05" in paper.eval_sets
 
 
-def test_the_paper_preset_keeps_the_aspect_on_hopenets_boxes_and_the_synthetic_presets_squash():
+def test_the_paper_preset_is_the_official_release_as_train_latent_trains():
+    """Issue 37: --preset paper trains and evaluates on the official sets, no flip, no blur, in every entry
+    point (the preset itself holds them, not a sweep's override)."""
     paper = get_config("paper", teacher_checkpoint="workdir/hopenet")
+    assert paper.train_sets == ("the300w_lp_occluded/official_occluded:train",)
+    assert paper.clean_train_set == "the300w_lp_occluded/official:train"
+    assert paper.eval_sets == (
+        "aflw2000_3d/official_occluded:test",
+        "aflw2000_3d/official:test",
+        "biwi_kinect/official_occluded:test",
+        "biwi_kinect/official:test",
+    )
+    assert paper.flip_prob == paper.blur_prob == 0.0 and paper.teacher_mode == "store"
+    assert (paper.depth, paper.image_size, paper.batch_size, paper.epochs, paper.lr) == (50, 224, 128, 25, 1e-5)
+    raw = PRESETS["paper_raw"]
+    same = {f for f in paper.to_dict() if getattr(raw, f) == getattr(paper, f)}
+    assert set(paper.to_dict()) - same == {
+        "preset",
+        "teacher_checkpoint",
+        "flip_prob",
+        "blur_prob",
+        "train_sets",
+        "clean_train_set",
+        "eval_sets",
+    }
+
+
+def test_the_paper_raw_preset_keeps_the_aspect_on_hopenets_boxes_and_the_synthetic_presets_squash():
+    paper = get_config("paper_raw", teacher_checkpoint="workdir/hopenet")
     assert paper.crop_spec().geometry == "keep_aspect"
     assert "aflw2000_3d/clean_hopenet_box:test" in paper.eval_sets
     assert "aflw2000_3d/occluded_recorded_hopenet_box:test" in paper.eval_sets

@@ -24,30 +24,31 @@ def no_library_env(monkeypatch):
 def test_the_paper_preset_refuses_to_paste_the_synthetic_library_on_real_faces_unasked():
     with pytest.raises(
         ValueError,
-        match=r"paper preset pastes occluders on real faces \(the300w_lp_occluded/"
+        match=r"paper_raw preset pastes occluders on real faces \(the300w_lp_occluded/"
         r"occluded_recorded:train.*occluder_library=synthetic",
     ):
-        get_config("paper", **PAPER_TEACHER).check_occluders()
+        get_config("paper_raw", **PAPER_TEACHER).check_occluders()
     assert (
-        get_config("paper", occluder_library="synthetic", **PAPER_TEACHER).check_occluders().occluder_library
+        get_config("paper_raw", occluder_library="synthetic", **PAPER_TEACHER).check_occluders().occluder_library
         == "synthetic"
     )
     official = dict(
         train_sets=("the300w_lp_occluded/official_occluded:train",),
         eval_sets=("aflw2000_3d/official_occluded:test", "aflw2000_3d/official:test"),
     )
-    get_config("paper", **official, **PAPER_TEACHER).check_occluders()  # the official folders paste nothing
+    get_config("paper_raw", **official, **PAPER_TEACHER).check_occluders()  # the official folders paste nothing
+    get_config("paper", **PAPER_TEACHER).check_occluders()  # the paper preset reads the official folders
     get_config("default").check_occluders()  # the synthetic world's own occluders
 
 
 def test_a_named_library_must_exist_and_the_variable_counts_as_named(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match=f"occluder_library={tmp_path / 'none'}: no such directory"):
-        get_config("paper", occluder_library=str(tmp_path / "none"), **PAPER_TEACHER).check_occluders()
+        get_config("paper_raw", occluder_library=str(tmp_path / "none"), **PAPER_TEACHER).check_occluders()
     with pytest.raises(ValueError, match=f"occluder_library={tmp_path}: no manifest.json: not an occluder library"):
-        get_config("paper", occluder_library=str(tmp_path), **PAPER_TEACHER).check_occluders()
+        get_config("paper_raw", occluder_library=str(tmp_path), **PAPER_TEACHER).check_occluders()
     (tmp_path / "manifest.json").write_text("{}")
     monkeypatch.setenv(OCCLUDER_LIBRARY_ENV, str(tmp_path))
-    get_config("paper", **PAPER_TEACHER).check_occluders()
+    get_config("paper_raw", **PAPER_TEACHER).check_occluders()
 
 
 def test_which_sets_paste_and_what_the_plan_says(tmp_path):
@@ -97,7 +98,7 @@ def test_a_paper_sweep_without_a_library_fails_before_anything_is_built(tmp_path
         main(
             [
                 "--preset",
-                "paper",
+                "paper_raw",
                 "--workdir",
                 str(tmp_path),
                 "--dry-run",
@@ -108,7 +109,7 @@ def test_a_paper_sweep_without_a_library_fails_before_anything_is_built(tmp_path
         == 2
     )
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: invalid config: the paper preset pastes occluders"), err
+    assert len(err) == 1 and err[0].startswith("error: invalid config: the paper_raw preset pastes occluders"), err
 
 
 def test_the_dry_run_prints_each_sets_occluders_the_augmentation_and_the_starting_weights(tmp_path):
@@ -120,6 +121,7 @@ def test_the_dry_run_prints_each_sets_occluders_the_augmentation_and_the_startin
     plan = "\n".join(lines)
     assert "synthetic_heads/clean_smoke:test" in plan or "clean" in plan
     assert "; occluders: the synthetic world's own occluders" in plan and "; occluders: no occluders" in plan
-    assert "augmentation (every cell alike): crop " in plan and "flip " in plan
+    assert "augmentation (every cell alike): the landmark box loosened (k in [0.2, 0.4)) squashed" in plan
+    assert "flip 0.5" in plan
     assert "starting weights: " in plan and "angle decoding: " in plan
     assert not (tmp_path / "beta_sweep").exists()  # a plan builds and writes nothing

@@ -23,7 +23,7 @@ from PIL import Image
 
 from data_builders.testing import fabricate_official_aflw, fabricate_official_biwi
 from experiments import reproduce
-from experiments.paper_results import PAIRS, SEVERITY
+from experiments.paper_results import PAIRS, SEVERITY, notebook_pairs_row, notebook_severity_row
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.evaluate import evaluate_export
@@ -223,30 +223,41 @@ def test_the_fabricated_tree_needs_natural_order(release):
 def table_rows(stdout: str, title_start: str) -> list[list[str]]:
     block = stdout.split(f"### {title_start}", 1)[1].split("###", 1)[0]
     lines = [l for l in block.splitlines() if l.startswith("| ")]
-    assert lines[0] == "| model | column | this run | paper | diff |"
+    assert lines[0] == "| model | column | this run | official notebook | Δ notebook | paper | Δ paper |"
     return [[c.strip() for c in l.strip("|").split("|")] for l in lines[1:]]
 
 
-def test_reproduce_prints_this_run_the_paper_and_the_difference(release):
+def test_reproduce_prints_this_run_the_notebook_the_paper_and_the_differences(release):
     res = release.results["results"]
     rows = table_rows(release.stdout, "aflw2000_3d: the paper's β table")
     by = {(r[0], r[1]): r[2:] for r in rows}
     paper = PAIRS["beta_sweep"]["aflw2000_3d"]
+    notebook = notebook_pairs_row("aflw2000_3d")
     for label in ("Hopenet", "β = 0.999"):
-        for col, ours, want in zip(
-            reproduce.PAIR_COLUMNS,
-            reproduce.pair_values(
-                res[label]["aflw2000_3d/official_occluded:test"], res[label]["aflw2000_3d/official:test"]
-            ),
-            paper[label],
+        for k, (col, ours, want) in enumerate(
+            zip(
+                reproduce.PAIR_COLUMNS,
+                reproduce.pair_values(
+                    res[label]["aflw2000_3d/official_occluded:test"], res[label]["aflw2000_3d/official:test"]
+                ),
+                paper[label],
+            )
         ):
-            this_run, p, diff = by[(label, col)]
+            this_run, nb, d_nb, p, diff = by[(label, col)]
             assert this_run == f"{ours:.3f}" and p == f"{want:.3f}" and diff == f"{ours - want:+.3f}"
-    assert by[("β = 0.999", "occluded yaw")][1] == "4.741"  # the example cell
+            if label == "β = 0.999":  # the model the notebooks load: their printed outputs too
+                assert nb == f"{notebook[k]:.3f}" and d_nb == f"{ours - notebook[k]:+.3f}"
+            else:
+                assert nb == d_nb == "–"
+    assert by[("β = 0.999", "occluded yaw")][3] == "4.741"  # the example cell
+    # The notebook's own print (Test_Latent_Datasets.ipynb) beside the paper's table, where they differ.
+    assert by[("β = 0.999", "occluded yaw")][1] == "4.645" and by[("β = 0.999", "non-occluded avg")][1] == "4.373"
+    assert "Official notebook: Latent_model_0,999.pkl as printed by Test_Latent_Datasets.ipynb cell 6" in release.stdout
     assert [r[0] for r in rows][::9] == ["Hopenet", "β = 0.999"]
     sev = table_rows(release.stdout, "biwi_kinect: the paper's severity table")
     lsr = [r for r in sev if r[0] == "β = 0.999 (LSR)"]
-    assert [r[3] for r in lsr] == [f"{v:.3f}" for v in SEVERITY["biwi_kinect"]["LSR"]]
+    assert [r[5] for r in lsr] == [f"{v:.3f}" for v in SEVERITY["biwi_kinect"]["LSR"]]
+    assert [r[3] for r in lsr] == [f"{v:.3f}" for v in notebook_severity_row("biwi_kinect")]
     assert re.search(r"2 models x 16 sets: \d+ images in [\d.]+ s of evaluation \([\d.]+ img/s\)", release.stdout)
     assert release.tables_md in release.stdout
 
@@ -308,7 +319,7 @@ def test_sets_selects_what_is_evaluated(release, tmp_path, capsys):
     out = capsys.readouterr()
     assert "imported" not in out.err  # the exports of the first run are reused (same sha256)
     assert "2 models x 1 sets" in out.out and "| my Hopenet | occluded yaw |" in out.out
-    assert "| β = 0.999 | non-occluded yaw | – | 3.813 | – |" in out.out  # a missing set: this run "–"
+    assert "| β = 0.999 | non-occluded yaw | – | 3.737 | – | 3.813 | – |" in out.out  # a missing set: this run "–"
 
 
 def test_peers_get_rows_beside_the_models(release, fsanet_dir, tmp_path, capsys):
@@ -337,5 +348,5 @@ def test_peers_get_rows_beside_the_models(release, fsanet_dir, tmp_path, capsys)
     out = capsys.readouterr().out
     rows = table_rows(out, "aflw2000_3d: the paper's β table")
     peer = [r for r in rows if r[0] == "fsanet (peer)"]
-    assert len(peer) == 9 and all(r[3] == "–" and r[4] == "–" for r in peer)
+    assert len(peer) == 9 and all(r[3:] == ["–"] * 4 for r in peer)
     assert all(0 < float(r[2]) < 180 for r in peer)

@@ -260,6 +260,26 @@ def train_spec_for(source_name: str, spec: CropSpec) -> CropSpec:
     return dataclasses.replace(spec, **rule) if rule else spec
 
 
+def describe(spec: CropSpec, *, train: bool) -> str:
+    """A crop rule in words, as a plan prints it (``the whole image: Resize(240) + RandomCrop(224), no flip,
+    no blur``)."""
+    size = spec.image_size
+    if spec.geometry == "squash":
+        k = f"k in [{spec.train_k[0]:g}, {spec.train_k[1]:g})" if train else f"k = {spec.eval_k:g}"
+        text = f"the landmark box loosened ({k}) squashed to {size} px" + (f", shift {spec.shift:.3g}" * train)
+    else:
+        region = "the whole image" if spec.geometry == "whole_image" else "Hopenet's box"
+        if spec.geometry != "whole_image":
+            region += f" (k in [{spec.train_k[0]:g}, {spec.train_k[1]:g}))" if train else f" (k = {spec.eval_k:g})"
+        side = spec.resize_side(spec.train_resize if train else spec.eval_resize)
+        text = f"{region}: Resize({side}) + {'RandomCrop' if train else 'CenterCrop'}({size})"
+    if not train:
+        return text
+    flip = f"flip {spec.flip_prob:g}" if spec.flip_prob else "no flip"
+    blur = f"blur {spec.blur_prob:g}" if spec.blur_prob else "no blur"
+    return f"{text}, {flip}, {blur}"
+
+
 # ---------------------------------------------------------------------------------------------------
 # Evaluation crops.
 

@@ -23,7 +23,7 @@ from hpe_jax.data.pipeline import Source, SubsetSource
 from hpe_jax.data.refs import DatasetRef, as_ref
 from hpe_jax.fsutil import remove_matching
 from hpe_jax.locks import locked
-from hpe_jax.paths import default_data_dir
+from hpe_jax.paths import default_data_dir, manual_dir_for
 
 SYNTHETIC_BUILDERS = ("synthetic_heads",)  # built on first use: no download needed
 
@@ -86,15 +86,6 @@ def builder_module(builder: str):
         if e.name and e.name.startswith("data_builders"):
             raise DataError(f"unknown dataset builder {builder!r}: no module data_builders.{builder}") from None
         raise
-
-
-def manual_dir_for(builder: str) -> Path | None:
-    """Manual-download dir: ``$HPE_MANUAL_DIR/<builder>`` or ``~/tensorflow_datasets/downloads/manual/<builder>``."""
-    roots = [os.environ.get("HPE_MANUAL_DIR"), str(Path.home() / "tensorflow_datasets" / "downloads" / "manual")]
-    for r in roots:
-        if r and (Path(r) / builder).exists():
-            return Path(r) / builder
-    return None
 
 
 SOURCE_RECORD = "hpe_source.json"  # beside a built real dataset: what its manual directory held

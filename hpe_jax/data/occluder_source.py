@@ -58,9 +58,9 @@ def describe(spec: str, occluder_library: str | None) -> str:
     return f"the occluder library {choice}"
 
 
-def check_paper_occluders(preset: str, sets, occluder_library: str | None) -> None:
-    """The ``paper`` preset pastes occluders on real faces only from a library the user named: a dir
-    (``occluder_library=DIR`` or ``$HPE_OCCLUDER_LIBRARY``) or ``occluder_library=synthetic``."""
+def check_paper_occluders(preset: str, sets, occluder_library: str | None, *, strict: bool) -> None:
+    """A ``strict`` preset (the paper's) pastes occluders on real faces only from a library the user
+    named: a dir (``occluder_library=DIR`` or ``$HPE_OCCLUDER_LIBRARY``) or ``occluder_library=synthetic``."""
     choice = library_choice(occluder_library)
     if choice not in (None, SYNTHETIC) and not (Path(choice) / "manifest.json").is_file():
         what = "no manifest.json: not an occluder library" if Path(choice).is_dir() else "no such directory"
@@ -68,9 +68,9 @@ def check_paper_occluders(preset: str, sets, occluder_library: str | None) -> No
             f"invalid config: occluder_library={choice}: {what} (cut one with hpe-extract-occluders, or 'synthetic')"
         )
     pasted = [s for s in sets if pastes_on_real_faces(s)]
-    if preset == "paper" and pasted and choice is None:
+    if strict and pasted and choice is None:
         raise ValueError(
-            f"invalid config: the paper preset pastes occluders on real faces ({', '.join(pasted)}) but no occluder "
+            f"invalid config: the {preset} preset pastes occluders on real faces ({', '.join(pasted)}) but no occluder "
             "library is named: set occluder_library=DIR (cut from real RGB-D recordings by hpe-extract-occluders), or "
             "occluder_library=synthetic to paste the synthetic default library, or use the official occluded sets "
             "(e.g. aflw2000_3d/official_occluded:test)"

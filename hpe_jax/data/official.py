@@ -37,6 +37,8 @@ import numpy as np
 
 from hpe_jax.data import biwi, mat_labels
 from hpe_jax.data.errors import DataError
+from hpe_jax.data.refs import DatasetRef
+from hpe_jax.paths import manual_dir_for, manual_roots
 
 IMAGE_EXT = ".jpg"
 SPOON_DIR = "Occlusion Level Datasets"
@@ -45,6 +47,7 @@ BIWI_LABELS = tuple(f"faces_biwi/{s:02d}" for s in range(1, 6))  # the paper's B
 W300LP_LABELS = tuple(f"300W_LP/{s}" for s in ("AFW", "HELEN", "IBUG", "LFPW"))
 NUM_SPOON_LEVELS = 6
 SEARCH_DEPTH = 2  # the layout may sit this many folders below the manual dir (e.g. datasets/)
+DOCS = "docs/official_release.md, section 1 (Folder layout)"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,10 +93,6 @@ def layout_of(builder: str, config: str) -> Layout:
 
 
 # ---------------------------------------------------------------------------------------------------
-# Builder configs.
-
-
-# ---------------------------------------------------------------------------------------------------
 # The official pairing.
 
 
@@ -115,7 +114,7 @@ def find_folder(manual_dir: Path, rel: str, where: str) -> Path:
             return hits[0]
     raise DataError(
         f"{where}: no folder {rel!r} in the manual directory {manual_dir} (nor up to {SEARCH_DEPTH} "
-        "folders below it); extract the official zip there with its folder names"
+        f"folders below it); extract the official zip there with its folder names ({DOCS})"
     )
 
 
@@ -179,3 +178,58 @@ def read_angles(label: Path) -> np.ndarray:
     except (OSError, UnicodeDecodeError) as e:
         raise DataError(f"{label}: not a readable pose file ({e})") from e
     return biwi.hopenet_euler(biwi.parse_pose_txt(text, str(label)).rotation)
+
+
+# ---------------------------------------------------------------------------------------------------
+# The official sets of a run: found before anything trains, counted without building.
+
+
+def is_official_ref(ref: DatasetRef) -> bool:
+    return ref.family == "official" and ref.config in LAYOUTS.get(ref.builder, {})
+
+
+def missing_folders(ref: DatasetRef, manual_dir: Path | None) -> list[str]:
+    """The folders of the official set ``ref`` that are not under ``manual_dir`` (every one without it)."""
+    layout = layout_of(ref.builder, ref.config)
+    out = []
+    for rel in (layout.images, *layout.labels):
+        try:
+            if manual_dir is None:
+                raise DataError(rel)
+            find_folder(manual_dir, rel, str(ref))
+        except DataError:
+            out.append(rel)
+    return out
+
+
+def check_present(specs) -> None:
+    """Every official set among ``specs`` has its folders in its manual directory
+    (``$HPE_MANUAL_DIR/<builder>/``, :func:`hpe_jax.paths.manual_dir_for`); else one :class:`DataError`
+    naming each set, the folders looked for and where, and the docs. No other set stands in for one."""
+    problems = []
+    for spec in specs:
+        ref = DatasetRef.parse(spec) if isinstance(spec, str) else spec
+        if not is_official_ref(ref):
+            continue
+        manual = manual_dir_for(ref.builder)
+        missing = missing_folders(ref, manual)
+        if missing:
+            where = manual or " or ".join(str(r / ref.builder) for r in manual_roots())
+            problems.append(f"{ref} needs {', '.join(repr(m) for m in missing)} under {where}")
+    if problems:
+        raise DataError(
+            "the official OcclusionHPE folders are missing: " + "; ".join(problems) + f" (see {DOCS}; "
+            "--preset paper_raw runs the protocol on the raw datasets instead)"
+        )
+
+
+def count(ref: DatasetRef) -> int | None:
+    """The examples of the official set ``ref`` as its folders hold them (paired, counts checked), read
+    from the manual directory without building; None when its folders are not there."""
+    manual = manual_dir_for(ref.builder)
+    if manual is None or missing_folders(ref, manual):
+        return None
+    try:
+        return len(official_pairs(manual, layout_of(ref.builder, ref.config), str(ref)))
+    except DataError:
+        return None

@@ -157,6 +157,14 @@ def epoch_plan(
     return plan.reshape(steps, count, batch_size // count)[start_step:, p]
 
 
+def batch_for(batch_size: int, n: int, multiple: int = 1) -> int:
+    """The evaluation batch of a set of ``n`` examples: ``batch_size``, or fewer rows (a multiple of
+    ``multiple``, the devices) when the whole set fits in one batch, so that a small set is not padded to
+    a large batch and evaluated ``batch_size / n`` times over."""
+    whole = -(-max(n, 1) // multiple) * multiple
+    return min(batch_size, whole)
+
+
 def default_workers() -> int:
     """The CPUs this process may use (its affinity mask, as SLURM and containers set it), not the host's count."""
     try:
