@@ -4,7 +4,7 @@
         [--data-dir DIR] [--dataset synthetic_heads/clean:train] [--json PATH]
 
 The dataset is built into ``--data-dir`` on first use (``clean``: 3000 + 600 images, ~17 s). The
-loop is :func:`hpe_jax.train.fit`'s: ``Loader`` batches (threaded decode + Hopenet crop + flip/blur),
+loop is :func:`hpe_jax.training.train.fit`'s: ``Loader`` batches (threaded decode + Hopenet crop + flip/blur),
 ``Trainer.train_step`` (host -> device put, jitted donated step), metrics kept on the device. The
 same step on a fixed device batch gives the model-only rate; ``e2e_over_model`` is their ratio (what
 the input pipeline costs when it shares the CPU with the step). Peak host RSS is reported.
@@ -17,11 +17,11 @@ import time
 
 from benchmarks.common import block, peak_rss_mib, rate, report, usable_cores
 from benchmarks.train_step import random_batch
-from hpe_jax.configs import get_config
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.pipeline import Loader
-from hpe_jax.model import resolve_conv_path
-from hpe_jax.train import Trainer
+from hpe_jax.nn.model import resolve_conv_path
+from hpe_jax.training.configs import get_config
+from hpe_jax.training.train import Trainer
 
 COLUMNS = (
     "depth",

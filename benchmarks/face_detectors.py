@@ -10,7 +10,7 @@ A detection is the labelled face when its IoU with the box of the present ``pt2d
 (AFLW2000 images hold one labelled face; a real background face would count too). CPU time is the
 process time of one detector call, one OpenCV / dlib thread, after one warm-up call. The MAE rows use the
 best-matching detected box of each in-range image a detector found (the peers' landmark rules then start
-from that box, as in ``hpe_jax.predict``), against the same peers with the landmark box on the same images.
+from that box, as in ``hpe_jax.tools.predict``), against the same peers with the landmark box on the same images.
 ``dlib_hog`` needs ``pip install dlib-bin`` (not a dependency of hpe_jax: a candidate measured here).
 """
 
@@ -25,13 +25,13 @@ import cv2
 import numpy as np
 
 from benchmarks.common import parse_str_list, report
+from hpe_jax.core.paths import shared_dir
 from hpe_jax.data.images import read_image
 from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
-from hpe_jax.metrics import in_range_mask, mae_metrics
+from hpe_jax.evaluation.metrics import in_range_mask, mae_metrics
+from hpe_jax.harness.peers import load_peer
 from hpe_jax.occlusion import face_detect
 from hpe_jax.occlusion.face_detect import box_iou
-from hpe_jax.paths import shared_dir
-from hpe_jax.peers import load_peer
 
 BUCKETS = (("<30", 0.0, 30.0), ("30-60", 30.0, 60.0), (">60", 60.0, 1e9))
 MATCH_IOU = 0.3

@@ -1,4 +1,4 @@
-"""ONNX export (``hpe_jax.export_onnx``): parity with the JAX forward on real crops, and onnxruntime CPU
+"""ONNX export (``hpe_jax.harness.export_onnx``): parity with the JAX forward on real crops, and onnxruntime CPU
 inference images/s against JAX's jitted forward, side by side in one run.
 
     python -m benchmarks.onnx_export [--pairs 18x64,50x224] [--crops 64] [--batch 16] [--windows 5]
@@ -8,7 +8,7 @@ Each pair is an export with random weights (:func:`random_export`: He-normal ker
 the identity, logits as peaked as a trained model's), converted by jax2onnx. Parity: max |difference| of
 the angles (deg), logits and latent over ``--crops`` evaluation crops of the AFLW2000 sample (Hopenet's
 box, k = 0.2; random images when the sample is absent). Speed: the same batch of crops through
-``ExportRunner.outputs`` (jit, the CPU conv paths of ``hpe_jax.model``) and through an onnxruntime CPU
+``ExportRunner.outputs`` (jit, the CPU conv paths of ``hpe_jax.nn.model``) and through an onnxruntime CPU
 session (all cores, its default graph optimisations), windows alternating between the two so load from
 other processes hits both alike; medians of ``--windows``.
 """
@@ -25,14 +25,14 @@ import numpy as np
 from flax import nnx
 
 from benchmarks.common import block, rate, report, usable_cores
-from hpe_jax import export_onnx
-from hpe_jax.checkpoint import export_model, model_record
+from hpe_jax.core.paths import shared_dir
 from hpe_jax.data.crops import CropSpec, eval_crop
 from hpe_jax.data.images import read_image
 from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
-from hpe_jax.inference import ExportRunner
-from hpe_jax.model import create_model
-from hpe_jax.paths import shared_dir
+from hpe_jax.evaluation.inference import ExportRunner
+from hpe_jax.harness import export_onnx
+from hpe_jax.nn.checkpoint import export_model, model_record
+from hpe_jax.nn.model import create_model
 
 COLUMNS = (
     "depth",

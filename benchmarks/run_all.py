@@ -18,7 +18,7 @@ import time
 import traceback
 from pathlib import Path
 
-from hpe_jax.paths import default_workdir
+from hpe_jax.core.paths import default_workdir
 
 
 def suite(data_dir: str | None, quick: bool) -> list[tuple[str, list[str]]]:

@@ -4,7 +4,7 @@
         [--depth 18] [--size 64] [--json PATH]
 
 A store of ``count`` random latents is written as ``latents.npy`` in a temporary directory and
-opened memory-mapped, as :meth:`hpe_jax.teacher.TeacherStore.open` does; lookups draw random ids
+opened memory-mapped, as :meth:`hpe_jax.training.teacher.TeacherStore.open` does; lookups draw random ids
 (shuffled training order). Target: lookup < 1% of the step (``lookup_over_step``).
 """
 
@@ -19,7 +19,7 @@ import numpy as np
 
 from benchmarks.common import report
 from benchmarks.train_step import jax_runner
-from hpe_jax.teacher import TeacherStore
+from hpe_jax.training.teacher import TeacherStore
 
 COLUMNS = ("count", "dim", "batch", "lookup_ms", "step_ms", "lookup_over_step")
 

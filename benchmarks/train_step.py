@@ -4,7 +4,7 @@
         [--conv-paths im2col,lax] [--dtypes float32] [--stem frozen|trained] [--steps 5] [--windows 3]
         [--no-torch] [--json PATH]
 
-JAX: :class:`hpe_jax.train.Trainer`'s jitted step (donated state, default config: Adam with Hopenet's
+JAX: :class:`hpe_jax.training.train.Trainer`'s jitted step (donated state, default config: Adam with Hopenet's
 groups — heads at 5x — loss CE + alpha * MSE of the expected angle, BatchNorm in train mode) on a
 fixed random uint8 batch already on the device. PyTorch: the same ResNet + three 66-bin heads
 (``benchmarks.torch_resnet``), the same groups, loss, batch and normalisation,
@@ -35,7 +35,7 @@ import traceback
 import numpy as np
 
 from benchmarks.common import block, parse_int_list, parse_str_list, rate, report, usable_cores
-from hpe_jax.configs import get_config
+from hpe_jax.training.configs import get_config
 
 # jax, torch and the hpe_jax modules that import jax stay inside the functions that need them: each
 # runner's spawned process (RunnerProcess) re-imports this module, and the PyTorch one must not load jax
@@ -77,9 +77,9 @@ STEMS = ("frozen", "trained")
 def frozen_stem_overrides(depth: int, workdir) -> dict:
     """Config overrides for an lr-0 stem: the config demands weights to start from (a random stem would
     stay random), so the seed-0 model is exported into ``workdir`` and named as ``init_checkpoint``."""
-    from hpe_jax.checkpoint import export_model, model_record
-    from hpe_jax.model import create_model
-    from hpe_jax.train import split_model
+    from hpe_jax.nn.checkpoint import export_model, model_record
+    from hpe_jax.nn.model import create_model
+    from hpe_jax.training.train import split_model
 
     _, params, batch_stats = split_model(create_model(depth, conv_path="lax"))
     path = export_model(f"{workdir}/init_r{depth}", params, batch_stats, model_record(depth, 224))
@@ -90,8 +90,8 @@ def jax_runner(depth: int, size: int, batch: int, conv_path: str, dtype: str, *,
     """``(run(n_steps), row)``: compiled JAX train step on a device batch; ``row`` has its settings."""
     import jax
 
-    from hpe_jax.model import resolve_conv_path
-    from hpe_jax.train import Trainer
+    from hpe_jax.nn.model import resolve_conv_path
+    from hpe_jax.training.train import Trainer
 
     cfg = get_config(
         "default",
@@ -156,8 +156,8 @@ def torch_runner(
     """``(run(n_steps), row)`` for the same step in PyTorch."""
     import torch
 
-    from hpe_jax.bins import bin_centres
     from hpe_jax.data.pipeline import IMAGENET_MEAN, IMAGENET_STD
+    from hpe_jax.nn.bins import bin_centres
 
     cfg = get_config("default")
     # XLA:CPU flushes denormals; PyTorch does not by default, and this step produces them (12x slower

@@ -28,12 +28,12 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 import tensorflow_datasets as tfds
 
+from hpe_jax.core.fsutil import atomic_directory
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.features import make_example, tfds_features
 from hpe_jax.data.images import ImageTooLargeError, decode_image_noting_corruption, encode_jpeg
 from hpe_jax.data.occluder_source import OCCLUDER_LIBRARY_ENV as OCCLUDER_LIBRARY_ENV  # the builders name it here
 from hpe_jax.data.occluder_source import library_choice
-from hpe_jax.fsutil import atomic_directory
 from hpe_jax.occlusion import superimpose
 from hpe_jax.occlusion.default_library import default_library
 from hpe_jax.occlusion.library import load_library

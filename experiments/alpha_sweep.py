@@ -12,7 +12,7 @@ import sys
 
 from experiments.cli import main as sweep_main
 from experiments.sweep import Cell, Inferred, Sweep
-from hpe_jax.configs import PRESETS
+from hpe_jax.training.configs import PRESETS
 
 ALPHAS = (0.5, 1.0, 2.0, 5.0, 10.0)
 

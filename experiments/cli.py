@@ -7,10 +7,11 @@ from __future__ import annotations
 import argparse
 import sys
 
+from experiments import reproduce as reproduce_command
 from experiments.launch import LAUNCHERS
 from experiments.sweep import KEEP_CHECKPOINTS, STAGES, Sweep
-from hpe_jax.configs import add_config_arguments
-from hpe_jax.paths import default_workdir
+from hpe_jax.core.paths import default_workdir
+from hpe_jax.training.configs import add_config_arguments
 
 
 def build_parser(sweep: Sweep) -> argparse.ArgumentParser:
@@ -55,41 +56,9 @@ def build_parser(sweep: Sweep) -> argparse.ArgumentParser:
     return p
 
 
-REPRODUCE_DESCRIPTION = "The paper's rows from the official OcclusionHPE release, on a CPU: nothing is trained."
-
-
-def reproduce_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.reproduce",
-        description=REPRODUCE_DESCRIPTION,
-        epilog="See docs/official_release.md for the folder layout and the whole sequence.",
-    )
-    p.add_argument("--models", required=True, help="folder of the official models (*.pkl / *.pth)")
-    p.add_argument("--data", required=True, help="the manual root holding <builder>/ folders ($HPE_MANUAL_DIR)")
-    p.add_argument("--workdir", default=None, help="imports, results.json and tables.md (default WORKDIR/reproduce)")
-    p.add_argument("--data-dir", default=None, help="TFDS data dir the official sets are built into")
-    p.add_argument("--peers", default="", help="comma-separated peer models evaluated too (e.g. fsanet,whenet)")
-    p.add_argument("--peer-dir", default=None, help="peer model dir (default $HPE_PEER_DIR or ../shared/models)")
-    p.add_argument("--label", action="append", metavar="FILE=LABEL", help="the paper row of a model file")
-    p.add_argument(
-        "--sets",
-        default="",
-        help="comma-separated builder/config names to evaluate (default: every "
-        "official set found), e.g. aflw2000_3d/official_occluded",
-    )
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--max-examples", type=int, default=None, help="cap per set (a quick look; not the paper's rows)")
-    p.add_argument("--num-threads", type=int, default=0, help="input-pipeline threads (0: all CPUs)")
-    p.add_argument("--no-progress", action="store_true", help="no dataset-build progress bars")
-    return p
-
-
 def reproduce(argv=None) -> int:
-    """``hpe-reproduce``: parse first, then load the reproduction (JAX, TFDS)."""
-    args = reproduce_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    from experiments import reproduce as reproduce_lib  # after parsing, as in main below
-
-    return reproduce_lib.run_cli(args)
+    """``hpe-reproduce``: :func:`experiments.reproduce.main` (it parses first, then loads the reproduction)."""
+    return reproduce_command.main(argv)
 
 
 def main(sweep: Sweep, argv=None) -> int:

@@ -12,14 +12,14 @@ Layout of a sweep's results::
       tables/                         <table>.md / .tex / .csv (see experiments.tables)
 
 With ``pretrain_epochs`` set (the synthetic presets), one pretraining stage is shared by every sweep of a
-work directory: ``<workdir>/pretrained/<key>/`` (key: :func:`hpe_jax.keys.result_key` of
-:func:`hpe_jax.lsr.pretrain_config`, built once under a lock, like the datasets). Cells of sweeps without
+work directory: ``<workdir>/pretrained/<key>/`` (key: :func:`hpe_jax.training.keys.result_key` of
+:func:`hpe_jax.training.lsr.pretrain_config`, built once under a lock, like the datasets). Cells of sweeps without
 a teacher (alpha) start from its backbone with fresh heads (``init_parts="backbone"``); in sweeps with a
 teacher (beta, severity) it *is* the teacher, and its teacher store lives beside it.
 
 Every ``metrics.json`` holds the per-set MAE (yaw, pitch, roll, mean, kept/dropped counts), the paper's
 combined averages, wall time, the full resolved config and its key, seed, package versions, the git
-commit and the device. A stage's key (:func:`hpe_jax.keys.result_key`) holds only the fields that
+commit and the device. A stage's key (:func:`hpe_jax.training.keys.result_key`) holds only the fields that
 change its result: the teacher's own config, a student's config plus the teacher's fingerprint;
 bookkeeping fields never. A cell is *done* when its ``metrics.json`` carries the key it would run now; a
 finished cell whose key changed is moved to ``superseded/`` and rerun (``--rerun CELL`` replaces one
@@ -50,32 +50,32 @@ from tqdm.auto import tqdm
 from experiments.estimate import describe_plan
 from experiments.launch import JobSpec, launch
 from experiments.peer_rows import evaluate_peers
-from experiments.stages import _done, _prepare_dir, _read_json, _summary, pretrained_dir, run_stage, stage_key
+from experiments.stages import _done, _prepare_dir, _summary, pretrained_dir, run_stage, stage_key
 from experiments.sweep import KEEP_CHECKPOINTS, PRETRAINED, STAGES, TEACHER, PlannedCell, Sweep, seed_dir, sweep_root
 from experiments.tables import write_tables
-from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax import lsr as lsr_lib
-from hpe_jax.configs import PRESETS, WEIGHT_FILES, WEIGHT_HINTS, Config, parse_overrides, require_init
+from hpe_jax.core.fsutil import check_writable_dir, read_json, write_json_atomic
+from hpe_jax.core.locks import lock_path, locked
+from hpe_jax.core.paths import default_workdir
 from hpe_jax.data import official
 from hpe_jax.data.datasets import open_source, show_build_progress
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.occluder_source import occluder_library_env
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.evaluate import check_export
-from hpe_jax.fsutil import check_writable_dir, write_json_atomic
-from hpe_jax.locks import lock_path, locked
-from hpe_jax.lsr import (
+from hpe_jax.evaluation.evaluate import check_export
+from hpe_jax.evaluation.results import severity_levels
+from hpe_jax.harness.peers import PeerError, check_peer
+from hpe_jax.nn import checkpoint as ckpt_lib
+from hpe_jax.training import lsr as lsr_lib
+from hpe_jax.training.configs import PRESETS, WEIGHT_FILES, WEIGHT_HINTS, Config, parse_overrides, require_init
+from hpe_jax.training.lsr import (
     pretrain_config,
     student_config,
     teacher_config,
     teacher_export_dir,
     teacher_runner,
 )
-from hpe_jax.paths import default_workdir
-from hpe_jax.peers import PeerError, check_peer
-from hpe_jax.results import severity_levels
-from hpe_jax.teacher import TeacherStore
-from hpe_jax.train import NonFiniteLossError, Preempted, enable_compilation_cache, sets_used
+from hpe_jax.training.teacher import TeacherStore
+from hpe_jax.training.train import NonFiniteLossError, Preempted, enable_compilation_cache, sets_used
 
 
 @dataclasses.dataclass
@@ -201,7 +201,7 @@ def update_plan(
     root.mkdir(parents=True, exist_ok=True)
     f = root / "plan.json"
     with locked(lock_path(f), f"{f}"):
-        old = _read_json(f)
+        old = read_json(f)
         for cell in sweep.cells:
             _migrate_single_seed(root / cell.name)
         rec = plan_record(sweep, preset, base, root, seeds, old, overrides)
@@ -218,8 +218,8 @@ def _migrate_single_seed(cell_dir: Path) -> None:
     )
     if not entries:
         return
-    rec = _read_json(cell_dir / "metrics.json") or {}
-    seed = rec.get("seed", (_read_json(cell_dir / "config.json") or {}).get("seed", 0))
+    rec = read_json(cell_dir / "metrics.json") or {}
+    seed = rec.get("seed", (read_json(cell_dir / "config.json") or {}).get("seed", 0))
     dest = seed_dir(cell_dir.parent, cell_dir.name, int(seed))
     dest.mkdir(parents=True, exist_ok=True)
     for e in entries:
@@ -368,7 +368,7 @@ def run_shared_stages(
     """The stages every cell starts from, each cached and locked: the pretrained model (the sweep's
     teacher when no ``teacher_checkpoint`` is given), else the given teacher evaluated as it is, and the
     teacher store of the students that read one. Which configs those stages train with is
-    :mod:`hpe_jax.lsr`'s (``pretrain_config``, ``teacher_config``, ``students_store``)."""
+    :mod:`hpe_jax.training.lsr`'s (``pretrain_config``, ``teacher_config``, ``students_store``)."""
     results: list[CellResult] = []
     teacher_export = store_dir = pre_export = None
     teacher_fp = pre_fp = ""
@@ -492,10 +492,10 @@ def cell_stage(pc: PlannedCell, shared: SharedStages) -> tuple[Config, str, dict
 def record_expected(sweep: Sweep, base: Config, root: Path, shared: SharedStages, teacher_key: str | None) -> dict:
     """Write into ``plan.json`` the key every (cell, seed) of the plan must carry to be part of the tables
     under this job's config (and the teacher row's), so that a table never mixes results of another
-    config or teacher (:func:`hpe_jax.results.load_rows` leaves those out and lists them)."""
+    config or teacher (:func:`hpe_jax.evaluation.results.load_rows` leaves those out and lists them)."""
     f = root / "plan.json"
     with locked(lock_path(f), f"{f}"):
-        rec = _read_json(f) or {}
+        rec = read_json(f) or {}
         cells = {}
         for cell in sweep.cells:
             for seed in rec.get("seeds", [base.seed]):

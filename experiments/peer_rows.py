@@ -1,19 +1,19 @@
-"""Peer models (ONNX, :mod:`hpe_jax.peers`) evaluated on a sweep's very sets, as extra table rows."""
+"""Peer models (ONNX, :mod:`hpe_jax.harness.peers`) evaluated on a sweep's very sets, as extra table rows."""
 
 from __future__ import annotations
 
 import datetime
 from pathlib import Path
 
-from hpe_jax.configs import Config
+from hpe_jax.core.fsutil import write_json_atomic
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.fsutil import write_json_atomic
-from hpe_jax.metrics import mae_metrics
-from hpe_jax.peers import evaluate_records, iter_tfds_records, load_peer
+from hpe_jax.evaluation.metrics import mae_metrics
+from hpe_jax.harness.peers import evaluate_records, iter_tfds_records, load_peer
+from hpe_jax.training.configs import Config
 
 
 def evaluate_peers(peers, cfg: Config, root: Path, out=print) -> None:
-    for target in peers:  # a shipped peer's name or a spec file (hpe_jax.peers.resolve_peer)
+    for target in peers:  # a shipped peer's name or a spec file (hpe_jax.harness.peers.resolve_peer)
         peer = load_peer(target)
         name = peer.spec.name
         ev = {}

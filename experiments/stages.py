@@ -1,5 +1,5 @@
 """A sweep's stages as cached, locked units of work: a stage runs unless its directory holds a result with
-the key it would get now (:func:`hpe_jax.keys.result_key` of its config plus the identity of its
+the key it would get now (:func:`hpe_jax.training.keys.result_key` of its config plus the identity of its
 inputs); finished work of another key is moved aside, never deleted; the stage holds an ``fcntl`` lock
 beside its directory while it runs. Each result records its provenance (package versions, git commit,
 device).
@@ -23,15 +23,15 @@ from pathlib import Path
 import jax
 
 from experiments.sweep import PRETRAINED, Sweep
-from hpe_jax import train as train_lib
-from hpe_jax.configs import Config
-from hpe_jax.fsutil import write_json_atomic
-from hpe_jax.keys import result_key
-from hpe_jax.locks import holder, lock_path, locked, try_locked
-from hpe_jax.lsr import pretrain_config
-from hpe_jax.paths import source_checkout
-from hpe_jax.results import combined_rows
-from hpe_jax.train import resolve_angle_mode
+from hpe_jax.core.fsutil import read_json, write_json_atomic
+from hpe_jax.core.locks import holder, lock_path, locked, try_locked
+from hpe_jax.core.paths import source_checkout
+from hpe_jax.evaluation.results import combined_rows
+from hpe_jax.training import train as train_lib
+from hpe_jax.training.configs import Config
+from hpe_jax.training.keys import result_key
+from hpe_jax.training.lsr import pretrain_config
+from hpe_jax.training.train import resolve_angle_mode
 
 
 def package_versions() -> dict:
@@ -98,12 +98,12 @@ def _work_key(directory: Path, key_extra: str, normalize: Callable[[Config], Con
     """The key of the work in ``directory`` (None when there is none): its ``cell.json``, or, for work of
     older versions of this runner, the key of the config it recorded, if its old key proves it was made
     with the same inputs (``key_extra``). ``normalize`` maps a recorded config to this stage's form."""
-    marker = _read_json(directory / "cell.json") or {}
+    marker = read_json(directory / "cell.json") or {}
     if marker.get("key_version") == KEY_VERSION:
         return marker.get("key")
-    metrics = _read_json(directory / "metrics.json") or {}
+    metrics = read_json(directory / "metrics.json") or {}
     legacy = marker.get("key") or metrics.get("key")
-    for d in (metrics.get("config"), _read_json(directory / "config.json")):
+    for d in (metrics.get("config"), read_json(directory / "config.json")):
         if not isinstance(d, dict) or legacy not in (_legacy_key(d, key_extra), _legacy_key(d, "")):
             continue
         try:
@@ -139,7 +139,7 @@ def _prepare_dir(directory: Path, key: str, key_extra: str, out, normalize=lambd
 
 
 def _done(directory: Path, key: str, key_extra: str, normalize=lambda c: c) -> dict | None:
-    rec = _read_json(directory / "metrics.json")
+    rec = read_json(directory / "metrics.json")
     if rec is None:
         return None
     if rec.get("key") == key:
@@ -240,13 +240,6 @@ def prune_checkpoints(directory: Path) -> int:
     freed = sum(f.stat().st_size for f in latest.rglob("*") if f.is_file())
     shutil.rmtree(latest)
     return freed
-
-
-def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
 
 
 def _summary(name: str, rec: dict, skipped: bool) -> str:

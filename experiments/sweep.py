@@ -9,7 +9,7 @@ import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 
-from hpe_jax.configs import Config
+from hpe_jax.training.configs import Config
 
 STAGES = ("all", "shared", "finish")  # what one job of a sweep runs (--stages; experiments.launch)
 KEEP_CHECKPOINTS = ("best", "all")  # what a finished stage keeps (--keep-checkpoints)

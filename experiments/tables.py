@@ -40,8 +40,8 @@ import numpy as np
 
 from experiments.paper_results import pairs_rows, severity_rows
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.metrics import GEODESIC_KEYS, MAE_KEYS, markdown_table
-from hpe_jax.results import TEACHER_LABEL, Row, load_rows, pair_sets, severity_levels
+from hpe_jax.evaluation.metrics import GEODESIC_KEYS, MAE_KEYS, markdown_table
+from hpe_jax.evaluation.results import TEACHER_LABEL, Row, load_rows, pair_sets, severity_levels
 
 ANGLES = MAE_KEYS
 ANGLE_HEAD = ("Yaw", "Pitch", "Roll", "Avg")
@@ -321,7 +321,7 @@ def treatment_note(plan: dict, rows: list[Row]) -> str:
 
 
 def stale_note(plan: dict) -> str:
-    """The results the rows leave out (:func:`hpe_jax.results.load_rows`), with the command that reruns them
+    """The results the rows leave out (:func:`hpe_jax.evaluation.results.load_rows`), with the command that reruns them
     under the plan's config; or that nothing could be checked."""
     if plan.get("unverified"):
         return (

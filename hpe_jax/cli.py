@@ -1,7 +1,7 @@
 """The command lines of hpe_jax's tools, parsed before any tool (or JAX) is imported: ``hpe-* --help``
 and bad arguments answer at once. Each ``<tool>_parser()`` builds one parser; each entry point
 (``hpe-train`` -> :func:`train`, ...) parses, then imports its tool and runs ``<tool>.run_cli(args)``.
-``python -m hpe_jax.<tool>`` runs the same parser through the tool's own ``main``.
+``python -m hpe_jax.<tool>`` runs the same parser through the command module of that name (``hpe_jax/<tool>.py``).
 """
 
 from __future__ import annotations
@@ -10,10 +10,11 @@ import argparse
 import importlib
 import sys
 
-from hpe_jax.configs import add_config_arguments
+from hpe_jax.core.spec import IMPORT_KINDS, IMPORT_READERS, IMPORTED_IMAGE_SIZE, ONNX_LAYOUTS, ONNX_OPSET, STORE_DTYPES
+from hpe_jax.harness.peer_spec import SHIPPED_DIR
+from hpe_jax.occlusion.extract_args import extract_parser
 from hpe_jax.occlusion.face_detect import DETECTORS, MTCNN_PACKAGE
-from hpe_jax.peer_spec import SHIPPED_DIR
-from hpe_jax.spec import IMPORT_KINDS, IMPORT_READERS, IMPORTED_IMAGE_SIZE, ONNX_LAYOUTS, ONNX_OPSET, STORE_DTYPES
+from hpe_jax.training.configs import add_config_arguments
 
 NO_PROGRESS_HELP = "no progress bars (dataset builds included)"
 MODEL_DIR_HELP = "peer model dir (default $HPE_PEER_DIR or ../shared/models)"
@@ -110,23 +111,6 @@ def pretrained_parser() -> argparse.ArgumentParser:
         default=IMPORTED_IMAGE_SIZE,
         help=f"input side the export records (default {IMPORTED_IMAGE_SIZE}; smaller for quick tests)",
     )
-    return p
-
-
-def extract_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m hpe_jax.occlusion.extract",
-        description="Cut occluders out of RGB-D recordings into an occluder library.",
-    )
-    p.add_argument("recordings", nargs="+", metavar="RECORDING_DIR", help="recording directories or .npz files")
-    p.add_argument("--out", required=True, metavar="LIBRARY_DIR", help="occluder library directory to write")
-    p.add_argument("--kind", help="occluder kind (default: each recording's directory name)")
-    p.add_argument(
-        "--face-box", metavar="x0,y0,x1,y1", help="face box in the first frame (default: face_boxes.json or detector)"
-    )
-    p.add_argument("--margin-mm", type=float, default=10.0, help="occluder must be this much nearer than the face (mm)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing library")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
@@ -250,11 +234,26 @@ PARSERS = {
 }
 
 
+# Each tool's implementation, imported only once its arguments are parsed.
+TOOL_MODULES = {
+    "train": "hpe_jax.training.train",
+    "lsr": "hpe_jax.training.lsr",
+    "evaluate": "hpe_jax.evaluation.evaluate",
+    "teacher": "hpe_jax.training.teacher",
+    "pretrained": "hpe_jax.harness.pretrained",
+    "occlusion.extract": "hpe_jax.occlusion.extract",
+    "export_onnx": "hpe_jax.harness.export_onnx",
+    "peers": "hpe_jax.harness.peers",
+    "predict": "hpe_jax.tools.predict",
+}
+
+
 def run(tool: str, argv=None) -> int:
-    """Parse ``argv`` with ``tool``'s parser, then import ``hpe_jax.<tool>`` and run its ``run_cli``."""
+    """Parse ``argv`` with ``tool``'s parser, then import its module (:data:`TOOL_MODULES`) and run its
+    ``run_cli``."""
     args = PARSERS[tool]().parse_args(sys.argv[1:] if argv is None else argv)
     # Only now: the tools import JAX, TFDS or onnxruntime (seconds); --help must not wait for them.
-    return importlib.import_module(f"hpe_jax.{tool}").run_cli(args)
+    return importlib.import_module(TOOL_MODULES[tool]).run_cli(args)
 
 
 def train(argv=None) -> int:

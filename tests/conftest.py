@@ -10,7 +10,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import pytest
 
-from hpe_jax.paths import shared_dir
+from hpe_jax.core.paths import shared_dir
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""hpe_jax.analysis: numeric companions against independent computations, yaw binning, tidy rows
+"""hpe_jax.evaluation.analysis: numeric companions against independent computations, yaw binning, tidy rows
 from a fake sweep directory, and the figures (Agg backend)."""
 
 import json
@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from hpe_jax import analysis, plotting
+from hpe_jax.evaluation import analysis, plotting
 
 
 @pytest.fixture
@@ -223,7 +223,7 @@ def test_compare_runs_matches_methods_by_label(tmp_path):
 
 
 def write_log(path, evals, steps_per_epoch=3, final=True, per_epoch=True):
-    """A training log as hpe_jax.train.fit writes it: training windows every 2 steps and at epoch ends
+    """A training log as hpe_jax.training.train.fit writes it: training windows every 2 steps and at epoch ends
     (0-based epoch of their last step), an ``eval`` row after each epoch in ``evals`` ((occluded, clean)
     average MAEs) unless not ``per_epoch``, and the final per-set rows unless not ``final``."""
     rows, step = [], 0
@@ -337,12 +337,12 @@ def test_uncertainty_study_rows_groups_and_reliability(tmp_path):
     from flax import nnx
     from scipy import stats
 
-    from hpe_jax.checkpoint import export_model, model_record
     from hpe_jax.data.features import make_example
     from hpe_jax.data.pipeline import ArraySource
-    from hpe_jax.inference import ExportRunner
-    from hpe_jax.model import create_model
-    from hpe_jax.uncertainty import bin_uncertainty
+    from hpe_jax.evaluation.inference import ExportRunner
+    from hpe_jax.evaluation.uncertainty import bin_uncertainty
+    from hpe_jax.nn.checkpoint import export_model, model_record
+    from hpe_jax.nn.model import create_model
 
     model = create_model(18, seed=1)
     _, params, stats_ = nnx.split(model, nnx.Param, nnx.BatchStat)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from benchmarks import common
+from hpe_jax import evaluate as evaluate_cmd
 
 pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
 
@@ -106,8 +107,8 @@ def test_frozen_stem_is_not_trained_by_the_jax_step(tmp_path):
     import numpy as np
 
     from benchmarks.train_step import frozen_stem_overrides, random_batch
-    from hpe_jax.configs import get_config
-    from hpe_jax.train import Trainer
+    from hpe_jax.training.configs import get_config
+    from hpe_jax.training.train import Trainer
 
     cfg = get_config("default", lr_schedule="constant", depth=18, image_size=32, batch_size=2)
     trainer = Trainer(cfg.replace(**frozen_stem_overrides(18, tmp_path)))
@@ -166,7 +167,7 @@ def test_torch_model_matches_the_jax_parameter_count():
     from flax import nnx
 
     from benchmarks.train_step import torch_model
-    from hpe_jax.model import create_model
+    from hpe_jax.nn.model import create_model
 
     tm = torch_model(18)
     n_torch = sum(p.numel() for p in tm.parameters())
@@ -246,11 +247,10 @@ def test_end_to_end_refuses_too_many_steps(tmp_path, monkeypatch):
 
 
 def test_evaluate_memory_source(tmp_path):
-    from benchmarks import evaluate
 
     out = tmp_path / "ev.json"
     assert (
-        evaluate.main(["--source", "memory", "--sizes", "32", "--batch", "4", "--batches", "2", "--json", str(out)])
+        evaluate_cmd.main(["--source", "memory", "--sizes", "32", "--batch", "4", "--batches", "2", "--json", str(out)])
         == 0
     )
     (row,) = read_doc(out, "evaluate")["rows"]

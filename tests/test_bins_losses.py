@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hpe_jax import bins, losses
+from hpe_jax.nn import bins, losses
 
 
 def np_softmax(z):

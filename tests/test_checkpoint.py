@@ -7,12 +7,12 @@ import shutil
 import jax
 import pytest
 
-from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.configs import get_config
-from hpe_jax.evaluate import check_export
 from hpe_jax.evaluate import main as evaluate_main
-from hpe_jax.inference import ExportRunner
-from hpe_jax.train import Trainer, model_meta
+from hpe_jax.evaluation.evaluate import check_export
+from hpe_jax.evaluation.inference import ExportRunner
+from hpe_jax.nn import checkpoint as ckpt_lib
+from hpe_jax.training.configs import get_config
+from hpe_jax.training.train import Trainer, model_meta
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +109,7 @@ def test_a_valid_export_opens(export):
 def test_a_checkpoint_that_does_not_fit_is_refused_before_writing(tmp_path, monkeypatch):
     import collections
 
-    from hpe_jax.train import Trainer
+    from hpe_jax.training.train import Trainer
 
     tr = Trainer(get_config("smoke"))
     st = tr.init_state()

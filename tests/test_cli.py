@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from hpe_jax.configs import PRESETS, Config, config_help, field_docs, parse_overrides
+from hpe_jax.training.configs import PRESETS, Config, config_help, field_docs, parse_overrides
 
 REPO = Path(__file__).resolve().parent.parent
 SCRIPTS = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
@@ -43,7 +43,7 @@ def test_console_scripts_cover_the_tools():
         "hpe-reproduce",
     }
     assert expected <= set(SCRIPTS)
-    assert SCRIPTS.get("hpe-evaluate") == "hpe_jax.cli:evaluate"  # parses, then loads hpe_jax.evaluate
+    assert SCRIPTS.get("hpe-evaluate") == "hpe_jax.cli:evaluate"  # parses, then loads hpe_jax.evaluation.evaluate
 
 
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
@@ -54,6 +54,39 @@ def test_console_script_help_answers_without_loading_jax(name):
     code = (
         f"import sys; sys.argv = [{name!r}, '--help']; import {module}\n"
         f"try:\n    {module}.{func}()\nexcept SystemExit as e:\n    assert e.code == 0, e.code\n"
+        "assert 'jax' not in sys.modules, sorted(m for m in sys.modules if m.startswith('jax'))[:3]"
+    )
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "usage:" in r.stdout, r.stderr[-2000:]
+
+
+# Every `python -m` form the README and docs use (issue 43): the same instant --help as the console scripts.
+MODULE_COMMANDS = (
+    "hpe_jax.train",
+    "hpe_jax.lsr",
+    "hpe_jax.evaluate",
+    "hpe_jax.teacher",
+    "hpe_jax.pretrained",
+    "hpe_jax.export_onnx",
+    "hpe_jax.peers",
+    "hpe_jax.predict",
+    "hpe_jax.occlusion.extract",
+    "experiments.alpha_sweep",
+    "experiments.beta_sweep",
+    "experiments.severity_sweep",
+    "experiments.tables",
+    "experiments.reproduce",
+    "experiments.robustness",
+)
+
+
+@pytest.mark.parametrize("module", MODULE_COMMANDS)
+@pytest.mark.slow
+def test_python_m_help_answers_without_loading_jax(module):
+    code = (
+        f"import runpy, sys; sys.argv = [{module!r}, '--help']\n"
+        f"try:\n    runpy.run_module({module!r}, run_name='__main__')\nexcept SystemExit as e:\n"
+        "    assert e.code == 0, e.code\n"
         "assert 'jax' not in sys.modules, sorted(m for m in sys.modules if m.startswith('jax'))[:3]"
     )
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
@@ -147,7 +180,7 @@ def test_set_errors_name_the_field(pair, message):
 
 
 def test_bool_fields_accept_true_false_only():
-    from hpe_jax.configs import _coerce
+    from hpe_jax.training.configs import _coerce
 
     assert _coerce("yes", bool, "flag") is True and _coerce("False", bool, "flag") is False
     with pytest.raises(ValueError, match="flag: expected true or false, got 'maybe'"):
@@ -157,7 +190,7 @@ def test_bool_fields_accept_true_false_only():
 def test_every_config_field_has_a_doc_in_the_help():
     docs = field_docs()
     for f in dataclasses.fields(Config):
-        assert docs.get(f.name), f"Config.{f.name} has no trailing '# doc' comment in hpe_jax/configs.py"
+        assert docs.get(f.name), f"Config.{f.name} has no trailing '# doc' comment in hpe_jax/training/configs.py"
     text = config_help()
     assert "  epochs (int, default 4): passes over the training data" in text
     # a doc continued on comment lines is joined into one line
@@ -178,7 +211,7 @@ def test_sweep_help_lists_the_config_fields(capsys):
 
 _PROBE = textwrap.dedent("""
     import json, sys
-    import hpe_jax.paths as p
+    import hpe_jax.core.paths as p
     from experiments.stages import git_commit
     print(json.dumps({"module": p.__file__, "checkout": str(p.source_checkout()), "workdir": str(p.default_workdir()),
                       "data_dir": str(p.default_data_dir()), "shared": str(p.shared_dir()), "commit": git_commit()}))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from hpe_jax.locks import FileLock, locked
+from hpe_jax.core.locks import FileLock, locked
 
 pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
 
@@ -24,7 +24,7 @@ def test_a_waiting_job_names_the_holder_and_a_killed_holder_frees_the_lock(tmp_p
         [
             sys.executable,
             "-c",
-            "import sys, time; from hpe_jax.locks import FileLock; "
+            "import sys, time; from hpe_jax.core.locks import FileLock; "
             f"assert FileLock({str(lock)!r}, 'test').try_acquire(); print('held', flush=True); time.sleep(600)",
         ],
         cwd=REPO,

@@ -3,8 +3,8 @@
 import pytest
 
 from data_builders.aflw2000_3d import aflw2000_3d_dataset_builder as aflw
-from hpe_jax.configs import PRESETS, get_config, require_init
 from hpe_jax.data.refs import DatasetRef
+from hpe_jax.training.configs import PRESETS, get_config, require_init
 
 INIT_CMD = "python -m hpe_jax.pretrained import resnet50-0676ba61.pth --out workdir/imagenet_r50"
 TEACHER_CMD = "python -m hpe_jax.pretrained import hopenet_robust_alpha1.pkl --out workdir/hopenet"

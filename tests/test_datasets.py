@@ -6,7 +6,7 @@ import pytest
 from hpe_jax.data import datasets
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.results import pair_sets, severity_levels
+from hpe_jax.evaluation.results import pair_sets, severity_levels
 
 
 def test_parse_and_print_round_trip():

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hpe_jax.drawing import AXIS_COLOURS, axis_endpoints, draw_axis, draw_pose
+from hpe_jax.evaluation.drawing import AXIS_COLOURS, axis_endpoints, draw_axis, draw_pose
 
 
 def _rx(a):

@@ -1,5 +1,5 @@
 """ONNX export of our model exports: the graph's inputs and outputs, parity with the JAX forward on real
-crops, the generated peer spec scoring what hpe_jax.evaluate scores, and the command line."""
+crops, the generated peer spec scoring what hpe_jax.evaluation.evaluate scores, and the command line."""
 
 from __future__ import annotations
 
@@ -13,8 +13,12 @@ pytest.importorskip("jax2onnx")
 ort = pytest.importorskip("onnxruntime")
 
 from benchmarks.onnx_export import random_export, sample_crops  # noqa: E402  (random weights in numpy: fast)
-from hpe_jax import evaluate, export_onnx, peers  # noqa: E402
-from hpe_jax.peer_spec import load_spec_file  # noqa: E402
+from hpe_jax import evaluate as evaluate_cmd  # noqa: E402
+from hpe_jax import export_onnx as export_onnx_cmd  # noqa: E402
+from hpe_jax import peers as peers_cmd  # noqa: E402
+from hpe_jax.evaluation import evaluate  # noqa: E402
+from hpe_jax.harness import export_onnx, peers  # noqa: E402
+from hpe_jax.harness.peer_spec import load_spec_file  # noqa: E402
 
 
 def _make_export(path, depth: int, size: int, seed: int, angle_mode: str = "centre"):
@@ -49,7 +53,7 @@ def test_r18_64px_parity_on_64_real_crops(r18, aflw_sample):
     diff = export_onnx.parity(export, onnx_path, crops)
     assert diff["count"] == 64 and diff["angles"] < 1e-3, diff
     assert diff["logits"] < 1e-3 and diff["latent"] < 1e-3, diff
-    # Independently of hpe_jax.inference: the angles are the softmax expectation of the ONNX logits over the
+    # Independently of hpe_jax.evaluation.inference: the angles are the softmax expectation of the ONNX logits over the
     # bin centres, and the yaw really varies across the faces (not a constant that would match anyway).
     yaw, _, _, logits, _ = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"]).run(
         None, {"input": crops.astype(np.float32)}
@@ -122,14 +126,14 @@ def _maes(text: str, set_name: str) -> list[str]:
 def test_the_onnx_file_scores_what_hpe_jax_evaluate_scores(r18, built_sample, capsys):
     export, _, spec_path = r18
     assert (
-        evaluate.main(
+        evaluate_cmd.main(
             ["--checkpoint", str(export), "--dataset", "aflw2000_3d/clean:test", "--data-dir", str(built_sample)]
         )
         == 0
     )
     jax_row = _maes(capsys.readouterr().out, "aflw2000_3d/clean:test")
     assert (
-        peers.main(
+        peers_cmd.main(
             [
                 "evaluate",
                 "--peer-spec",
@@ -166,7 +170,7 @@ def test_the_onnx_file_scores_what_hpe_jax_evaluate_scores(r18, built_sample, ca
 def test_cli_writes_both_files_and_checks_them(module_tmp, capsys):
     export = _make_export(module_tmp / "cli" / "model", 18, 32, seed=9)
     out = module_tmp / "out" / "m.onnx"
-    assert export_onnx.main([str(export), str(out)]) == 0
+    assert export_onnx_cmd.main([str(export), str(out)]) == 0
     text = capsys.readouterr().out
     assert f"wrote {out}" in text and "m.peer.json" in text and "check (4 random images" in text
     assert out.is_file() and (out.parent / "m.peer.json").is_file() and not list(out.parent.glob(".*tmp*"))
@@ -181,7 +185,7 @@ def test_cli_writes_both_files_and_checks_them(module_tmp, capsys):
 )
 def test_cli_errors_are_one_line_and_write_nothing(r18, tmp_path, capsys, args, message):
     argv = [a.format(tmp=tmp_path, export=r18[0]) for a in args]
-    assert export_onnx.main(argv) == 2
+    assert export_onnx_cmd.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and message in err[0]
     assert not list(tmp_path.glob("x.*"))

@@ -19,11 +19,11 @@ import cv2
 import numpy as np
 import pytest
 
+from hpe_jax.core.pose import Camera
 from hpe_jax.occlusion import extract as ex
 from hpe_jax.occlusion.face_detect import CASCADE_PATH, detect_faces, largest_face
 from hpe_jax.occlusion.library import LibraryError, load_library
 from hpe_jax.occlusion.recording import RecordingError, open_recording
-from hpe_jax.pose import Camera
 
 W, H = 640, 480
 K = Camera(575.8, 575.8, W / 2, H / 2, W, H)

@@ -1,4 +1,4 @@
-"""hpe_jax.inference: the one forward over a model export, against the model called directly; padded
+"""hpe_jax.evaluation.inference: the one forward over a model export, against the model called directly; padded
 batches; the export's crop and normalisation; the users that share it (analysis, predict)."""
 
 import cv2
@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from hpe_jax import analysis, inference
-from hpe_jax.bins import bin_centres, expected_angle
-from hpe_jax.checkpoint import CheckpointError, export_model, load_model, model_record
+from hpe_jax.core.spec import NUM_BINS
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.features import make_example
 from hpe_jax.data.pipeline import ArraySource
-from hpe_jax.inference import ExportPredictor
-from hpe_jax.model import create_model
-from hpe_jax.spec import NUM_BINS
+from hpe_jax.evaluation import analysis, inference
+from hpe_jax.evaluation.inference import ExportPredictor
+from hpe_jax.nn.bins import bin_centres, expected_angle
+from hpe_jax.nn.checkpoint import CheckpointError, export_model, load_model, model_record
+from hpe_jax.nn.model import create_model
 
 META = model_record(18, 32)
 
@@ -141,7 +141,7 @@ def test_compute_latents_matches_the_predict_path_and_its_own_heads(export):
 
 
 def test_forward_gives_the_logits_behind_the_angles_and_their_uncertainty(export, runner):
-    from hpe_jax.uncertainty import bin_uncertainty
+    from hpe_jax.evaluation.uncertainty import bin_uncertainty
 
     x = crops(5, seed=4)
     latents, logits = runner.forward(x[:3])

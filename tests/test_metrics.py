@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hpe_jax import metrics
-from hpe_jax.metrics import combined_average, geodesic_deg, mae_metrics, rotation_matrices
+from hpe_jax.evaluation import metrics
+from hpe_jax.evaluation.metrics import combined_average, geodesic_deg, mae_metrics, rotation_matrices
 
 
 def scipy_pose_para(angles) -> Rotation:

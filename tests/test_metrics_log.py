@@ -6,10 +6,10 @@ import struct
 import numpy as np
 import pytest
 
-from hpe_jax.configs import get_config
 from hpe_jax.data.pipeline import ArraySource, Loader
-from hpe_jax.metrics_log import read_jsonl, scalars
-from hpe_jax.train import Trainer, fit
+from hpe_jax.evaluation.metrics_log import read_jsonl, scalars
+from hpe_jax.training.configs import get_config
+from hpe_jax.training.train import Trainer, fit
 from tests.helpers.toy_data import toy_examples
 
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from hpe_jax import model as model_module
-from hpe_jax.model import (
+from hpe_jax.nn import model as model_module
+from hpe_jax.nn.model import (
     BatchNorm,
     batch_norm_train,
     bn_use_for,
@@ -24,7 +24,7 @@ from hpe_jax.model import (
     relu,
     residual_relu,
 )
-from hpe_jax.xla_cpu import EIGEN_CONV_FLAG
+from hpe_jax.nn.xla_cpu import EIGEN_CONV_FLAG
 
 
 @pytest.mark.parametrize(
@@ -98,7 +98,7 @@ def test_phase_dx_equals_lax_forward_and_gradients(hw):
 
 
 def test_phase_dx_gradient_under_the_trainers_explicit_mesh():
-    """The batch-sharded input, as :class:`hpe_jax.train.Trainer` shards it: the phase interleave
+    """The batch-sharded input, as :class:`hpe_jax.training.train.Trainer` shards it: the phase interleave
     must name its output sharding there."""
     from jax.sharding import NamedSharding, PartitionSpec
 

@@ -9,9 +9,9 @@ import types
 
 import pytest
 
-from hpe_jax.configs import get_config
 from hpe_jax.data import datasets, occluder_source
 from hpe_jax.data.occluder_source import OCCLUDER_LIBRARY_ENV
+from hpe_jax.training.configs import get_config
 
 PAPER_TEACHER = {"teacher_checkpoint": "workdir/hopenet"}  # validation does not open it
 

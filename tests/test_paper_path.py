@@ -15,9 +15,9 @@ import pytest
 
 from experiments import alpha_sweep, beta_sweep, severity_sweep
 from experiments.grid import plan
-from hpe_jax import evaluate
-from hpe_jax.checkpoint import load_model
-from hpe_jax.configs import get_config
+from hpe_jax import evaluate as evaluate_cmd
+from hpe_jax.nn.checkpoint import load_model
+from hpe_jax.training.configs import get_config
 
 pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
 
@@ -78,7 +78,7 @@ def test_pretrained_teacher_row_is_the_export_evaluated_and_nothing_trains_it(ho
     assert "Teacher (Hopenet, clean-trained)" in stdout
 
     args = ["--checkpoint", str(export), "--data-dir", str(root / "tfds"), "--max-examples", str(N_EVAL)]
-    assert evaluate.main(args + [a for s in SETS for a in ("--dataset", s)]) == 0
+    assert evaluate_cmd.main(args + [a for s in SETS for a in ("--dataset", s)]) == 0
     lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| hopenet |")]
     assert len(lines) == len(SETS)
     for line in lines:
@@ -164,11 +164,11 @@ def test_dry_run_reports_the_misconfiguration(tmp_path):
 
 
 def test_evaluate_errors_name_the_export_and_the_dataset(tmp_path, capsys):
-    assert evaluate.main(["--checkpoint", str(tmp_path / "none"), "--dataset", SETS[0]]) == 2
+    assert evaluate_cmd.main(["--checkpoint", str(tmp_path / "none"), "--dataset", SETS[0]]) == 2
     assert "error:" in capsys.readouterr().err
     (tmp_path / "e").mkdir()
     (tmp_path / "e" / "model.json").write_text("{}")
-    assert evaluate.main(["--checkpoint", str(tmp_path / "e"), "--dataset", "no_such_set/clean:test"]) == 2
+    assert evaluate_cmd.main(["--checkpoint", str(tmp_path / "e"), "--dataset", "no_such_set/clean:test"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and "no_such_set" in err
 
@@ -177,8 +177,8 @@ def test_the_dry_run_refuses_a_teacher_of_another_depth_and_size(tmp_path):
     """Issue 29: --dry-run accepted a ResNet-18 / 32 px export as the teacher of a ResNet-50 / 224 px run."""
     import jax
 
-    from hpe_jax import checkpoint as ckpt_lib
-    from hpe_jax.train import Trainer, model_meta
+    from hpe_jax.nn import checkpoint as ckpt_lib
+    from hpe_jax.training.train import Trainer, model_meta
 
     cfg = get_config("smoke")
     tr = Trainer(cfg)

@@ -2,7 +2,7 @@
 names, a dozen faces per folder, fabricated ``Xi`` latents) the real command lines of both sweeps run end
 to end with ResNet-50 at 224 px, at a toy budget. Checked: the plan lists only the official sets with the
 official transforms and their real counts, and marks every inferred choice; the teacher row is
-``hpe_jax.evaluate`` of the imported Hopenet-format snapshot; each cell's first batch is a RandomCrop(224)
+``hpe_jax.evaluation.evaluate`` of the imported Hopenet-format snapshot; each cell's first batch is a RandomCrop(224)
 of Pillow's Resize(240) of the very file, bit for bit; a student's latent target is the imported ``Xi``
 row of the very image; ``paper_raw`` still plans the raw datasets."""
 
@@ -29,14 +29,14 @@ from data_builders.testing import (
 )
 from experiments import alpha_sweep, beta_sweep, grid
 from experiments.paper_results import PAIRS
-from hpe_jax import evaluate
-from hpe_jax.configs import PRESETS
 from hpe_jax.data import official
 from hpe_jax.data.datasets import open_source
-from hpe_jax.train import make_train_loader, open_teacher_store
+from hpe_jax.training.configs import PRESETS
+from hpe_jax.training.train import make_train_loader, open_teacher_store
 
 torch = pytest.importorskip("torch")
 from benchmarks.torch_resnet import make_torch_resnet  # noqa: E402
+from hpe_jax import evaluate as evaluate_cmd  # noqa: E402
 
 pytestmark = pytest.mark.slow  # ResNet-50 at 224 px through both sweeps on CPU: a few minutes
 REPO = Path(__file__).resolve().parent.parent
@@ -217,7 +217,7 @@ def test_the_teacher_row_is_hpe_jax_evaluate_of_the_import(manual_env, capsys):
     assert teacher["train_steps"] == 0 and teacher["angle_mode"] == "hopenet"
     specs = PRESETS["paper"].eval_sets
     args = ["--checkpoint", str(release["hopenet"]), "--max-examples", str(N_EVAL)]
-    assert evaluate.main(args + [a for s in specs for a in ("--dataset", s)]) == 0
+    assert evaluate_cmd.main(args + [a for s in specs for a in ("--dataset", s)]) == 0
     lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| hopenet |")]
     assert len(lines) == len(specs)
     for line in lines:

@@ -14,9 +14,10 @@ import cv2
 import numpy as np
 import pytest
 
-from hpe_jax import peers
-from hpe_jax.peer_spec import Bins, PeerSpecError, spec_from_dict, spec_to_dict
-from hpe_jax.peers import (
+from hpe_jax import peers as peers_cmd
+from hpe_jax.harness import peers
+from hpe_jax.harness.peer_spec import Bins, PeerSpecError, spec_from_dict, spec_to_dict
+from hpe_jax.harness.peers import (
     FSANET,
     LIGHTWEIGHT,
     WHENET,
@@ -119,8 +120,8 @@ def test_corrupt_model_file_is_a_clear_error(tmp_path):
         peers.load_peer("fsanet", tmp_path)
 
 
-def test_markdown_table_layout():
-    t = peers.markdown_table(
+def test_peer_table_layout():
+    t = peers.peer_table(
         [
             {
                 "model": "m",
@@ -243,7 +244,7 @@ def test_fsanet_mae_in_published_band(sample_eval):
 def test_evaluate_cli_on_folder(fsanet_dir, aflw_sample, tmp_path, capsys):
     pytest.importorskip("onnxruntime")
     out = tmp_path / "pred.jsonl"
-    rc = peers.main(
+    rc = peers_cmd.main(
         [
             "evaluate",
             "--peer",
@@ -265,7 +266,7 @@ def test_evaluate_cli_on_folder(fsanet_dir, aflw_sample, tmp_path, capsys):
 
 
 def test_evaluate_cli_missing_dataset_exit_2(tmp_path, capsys):
-    rc = peers.main(["evaluate", "--dataset-dir", str(tmp_path / "nope")])
+    rc = peers_cmd.main(["evaluate", "--dataset-dir", str(tmp_path / "nope")])
     assert rc == 2 and "nope" in capsys.readouterr().err
 
 
@@ -352,9 +353,9 @@ def test_whenet_chunked_batches_equal_one_run(whenet, aflw_sample):
 def test_whenet_cli_on_folder_and_built_dataset(whenet_dir, aflw_sample, built_tfds, whenet_eval, capsys):
     pytest.importorskip("onnxruntime")
     common = ["--peer", "whenet", "--model-dir", str(whenet_dir.parent), "--threads", "1"]
-    assert peers.main(["evaluate", "--dataset-dir", str(aflw_sample), *common]) == 0
+    assert peers_cmd.main(["evaluate", "--dataset-dir", str(aflw_sample), *common]) == 0
     folder_text = capsys.readouterr().out
-    assert peers.main(["evaluate", "--dataset", "aflw2000_3d/clean", "--data-dir", str(built_tfds), *common]) == 0
+    assert peers_cmd.main(["evaluate", "--dataset", "aflw2000_3d/clean", "--data-dir", str(built_tfds), *common]) == 0
     tfds_text = capsys.readouterr().out
     row = peers.mae_row(whenet_eval.predictions, whenet_eval.labels)
     for text in (folder_text, tfds_text):
@@ -371,7 +372,7 @@ def test_folder_images_without_a_mat_are_counted_as_skipped(fsanet_dir, aflw_sam
         shutil.copy(aflw_sample / f"{stem}.jpg", d)
         if stem != stems[-1]:
             shutil.copy(aflw_sample / f"{stem}.mat", d)
-    rc = peers.main(
+    rc = peers_cmd.main(
         ["evaluate", "--peer", "fsanet", "--dataset-dir", str(d), "--model-dir", str(fsanet_dir), "--threads", "1"]
     )
     err = capsys.readouterr().err
@@ -393,7 +394,7 @@ def test_tfds_dataset_is_built_on_first_use(tmp_path, monkeypatch):
 def test_evaluate_cli_unbuilt_real_dataset_names_the_manual_dir(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "manual"))
     monkeypatch.setenv("HOME", str(tmp_path))
-    rc = peers.main(["evaluate", "--dataset", "aflw2000_3d/clean", "--data-dir", str(tmp_path / "tfds")])
+    rc = peers_cmd.main(["evaluate", "--dataset", "aflw2000_3d/clean", "--data-dir", str(tmp_path / "tfds")])
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("error: ") and "$HPE_MANUAL_DIR/aflw2000_3d" in err
 
@@ -460,7 +461,7 @@ def test_bins_decoding_is_the_softmax_expectation():
 
 
 def test_shipped_peers_are_spec_files_in_the_package():
-    from hpe_jax.peer_spec import SHIPPED_DIR, load_spec_file
+    from hpe_jax.harness.peer_spec import SHIPPED_DIR, load_spec_file
 
     assert sorted(p.stem for p in SHIPPED_DIR.glob("*.toml")) == ["fsanet", "lightweight", "whenet"]
     for spec in (FSANET, WHENET, LIGHTWEIGHT):
@@ -528,7 +529,7 @@ def test_spec_file_syntax_errors_and_missing_files_are_one_line(tmp_path, capsys
         peers.resolve_peer(str(tmp_path / "nope.json"))
     with pytest.raises(PeerError, match="unknown peer 'hopenet'.*lightweight.*spec file"):
         peers.resolve_peer("hopenet")
-    rc = peers.main(["evaluate", "--peer-spec", str(bad), "--dataset-dir", str(tmp_path)])
+    rc = peers_cmd.main(["evaluate", "--peer-spec", str(bad), "--dataset-dir", str(tmp_path)])
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("error: ") and err.count("\n") == 1 and "bad.toml" in err
 
@@ -619,7 +620,7 @@ def test_lightweight_reproduces_the_readme_sample_figures(lightweight_eval, ligh
 
 
 def test_lightweight_cli_prints_the_readme_figures(lightweight_dir, aflw_sample, capsys):
-    rc = peers.main(
+    rc = peers_cmd.main(
         [
             "evaluate",
             "--peer",
@@ -645,7 +646,7 @@ def test_a_user_spec_file_evaluates_a_model_without_code(
     shutil.copy(lightweight_dir / "lightweight.onnx", tmp_path / "my_model.onnx")
     doc = _user_spec_doc(files=["my_model.onnx"])
     (tmp_path / "my_model.json").write_text(json.dumps(doc))
-    rc = peers.main(
+    rc = peers_cmd.main(
         [
             "evaluate",
             "--peer-spec",
@@ -668,7 +669,7 @@ def test_a_user_spec_file_evaluates_a_model_without_code(
         ]
     )
     np.testing.assert_allclose(got, lightweight_eval.predictions, atol=1e-9)
-    assert peers.main(["check", "--peer", str(tmp_path / "my_model.json")]) == 0
+    assert peers_cmd.main(["check", "--peer", str(tmp_path / "my_model.json")]) == 0
     assert "ok: peer 'mine'" in capsys.readouterr().out
 
 

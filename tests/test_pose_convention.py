@@ -13,8 +13,8 @@ import itertools
 import numpy as np
 import pytest
 
+from hpe_jax.core.pose import rot_x, rot_y, rot_z, rotation_matrix
 from hpe_jax.data.mat_labels import angles_from_mat, load_mat
-from hpe_jax.pose import rot_x, rot_y, rot_z, rotation_matrix
 from hpe_jax.synthetic import head as head_model
 from hpe_jax.synthetic.render import Scene, dataset_camera, render
 

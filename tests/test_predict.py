@@ -9,8 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from hpe_jax import predict
-from hpe_jax.predict import PoseSmoother, box_iou
+from hpe_jax import predict as predict_cmd
+from hpe_jax.tools import predict
+from hpe_jax.tools.predict import PoseSmoother, box_iou
 
 # Near-frontal AFLW2000 samples (|yaw| < 15 deg) that the Haar cascade finds exactly once.
 FRONTAL = ("image00014", "image00047")
@@ -54,7 +55,7 @@ def test_folder_with_bad_items_reports_them_and_processes_the_rest(inputs, model
     from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
 
     out = tmp_path / "out"
-    rc = predict.main(
+    rc = predict_cmd.main(
         [str(inputs), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1", "--smooth", "3"]
     )
     log = capsys.readouterr().out
@@ -112,7 +113,7 @@ def test_box_file_replaces_detection_and_all_ok_exits_0(inputs, model_dir, tmp_p
     ]
     boxes.write_text("".join(json.dumps(x) + "\n" for x in lines))
     out = tmp_path / "out"
-    rc = predict.main(
+    rc = predict_cmd.main(
         [
             str(inputs / "blank.png"),
             str(inputs / "image00014.jpg"),
@@ -139,12 +140,12 @@ def test_box_file_replaces_detection_and_all_ok_exits_0(inputs, model_dir, tmp_p
 def test_bad_box_file_is_a_usage_error(tmp_path, capsys):
     boxes = tmp_path / "boxes.jsonl"
     boxes.write_text('{"file": "a.jpg", "box": [0, 0, 10, 10]}\n{"file": "b.jpg", "box": [5, 5, 1, 1]}\n')
-    rc = predict.main(["whatever.jpg", "--out", str(tmp_path / "out"), "--box-file", str(boxes)])
+    rc = predict_cmd.main(["whatever.jpg", "--out", str(tmp_path / "out"), "--box-file", str(boxes)])
     assert rc == predict.EXIT_USAGE and f"{boxes}:2" in capsys.readouterr().err
 
 
 def test_missing_checkpoint_is_a_usage_error(tmp_path, capsys):
-    rc = predict.main(["x.jpg", "--out", str(tmp_path / "out"), "--checkpoint", str(tmp_path / "nope")])
+    rc = predict_cmd.main(["x.jpg", "--out", str(tmp_path / "out"), "--checkpoint", str(tmp_path / "nope")])
     assert rc == predict.EXIT_USAGE and "nope" in capsys.readouterr().err
 
 
@@ -167,7 +168,7 @@ def test_no_input_ok_exits_2(model_dir, tmp_path):
     d = tmp_path / "in"
     d.mkdir()
     (d / "broken.jpg").write_bytes(b"this is not a jpeg")
-    rc = predict.main([str(d), "--out", str(tmp_path / "out"), "--model-dir", str(model_dir), "--threads", "1"])
+    rc = predict_cmd.main([str(d), "--out", str(tmp_path / "out"), "--model-dir", str(model_dir), "--threads", "1"])
     assert rc == predict.EXIT_USAGE
 
 
@@ -176,7 +177,7 @@ def test_truncated_jpeg_is_a_failed_item_not_a_prediction_on_grey(model_dir, afl
     d.mkdir()
     data = (aflw_sample / f"{FRONTAL[0]}.jpg").read_bytes()
     (d / "cut.jpg").write_bytes(data[: int(len(data) * 0.85)])  # OpenCV alone decodes it with grey rows
-    rc = predict.main([str(d), "--out", str(tmp_path / "out"), "--model-dir", str(model_dir), "--threads", "1"])
+    rc = predict_cmd.main([str(d), "--out", str(tmp_path / "out"), "--model-dir", str(model_dir), "--threads", "1"])
     assert rc == predict.EXIT_USAGE
     (item,) = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert not item["ok"] and "truncated JPEG" in item["error"]
@@ -190,8 +191,8 @@ def test_truncated_jpeg_is_a_failed_item_not_a_prediction_on_grey(model_dir, afl
 def tiny_export(tmp_path_factory):
     from flax import nnx
 
-    from hpe_jax.checkpoint import export_model, model_record
-    from hpe_jax.model import create_model
+    from hpe_jax.nn.checkpoint import export_model, model_record
+    from hpe_jax.nn.model import create_model
 
     model = create_model(18, seed=5)
     _, params, stats = nnx.split(model, nnx.Param, nnx.BatchStat)
@@ -212,20 +213,20 @@ def _uncertainty_inputs(tmp_path):
 @pytest.mark.slow
 def test_checkpoint_predictions_carry_the_bin_uncertainty_and_can_draw_it(tiny_export, tmp_path):
     from hpe_jax.data.crops import eval_crop
-    from hpe_jax.inference import ExportRunner
-    from hpe_jax.uncertainty import bin_uncertainty
+    from hpe_jax.evaluation.inference import ExportRunner
+    from hpe_jax.evaluation.uncertainty import bin_uncertainty
 
     image, boxes = _uncertainty_inputs(tmp_path)
     plain, drawn = tmp_path / "plain", tmp_path / "drawn"
     for out, extra in ((plain, []), (drawn, ["--draw-uncertainty"])):
-        rc = predict.main(
+        rc = predict_cmd.main(
             [str(image), "--out", str(out), "--checkpoint", str(tiny_export), "--box-file", str(boxes), *extra]
         )
         assert rc == predict.EXIT_OK
     recs = _records(plain)
     assert len(recs) == 2 and _records(drawn) == recs  # drawing changes the picture, not the numbers
 
-    # Independently: the export's forward on the same crops, its logits through hpe_jax.uncertainty.
+    # Independently: the export's forward on the same crops, its logits through hpe_jax.evaluation.uncertainty.
     runner = ExportRunner(tiny_export)
     rgb = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
     crops = np.stack([eval_crop(rgb, np.asarray(r["box"], np.float64), runner.crop) for r in recs])
@@ -251,7 +252,7 @@ def test_peer_predictions_have_null_uncertainty_and_cannot_draw_it(inputs, model
     boxes = tmp_path / "boxes.jsonl"
     boxes.write_text(json.dumps({"file": "image00014.jpg", "box": [110, 120, 350, 360]}) + "\n")
     out = tmp_path / "out"
-    rc = predict.main(
+    rc = predict_cmd.main(
         [
             str(inputs / "image00014.jpg"),
             "--out",
@@ -267,7 +268,7 @@ def test_peer_predictions_have_null_uncertainty_and_cannot_draw_it(inputs, model
     assert rc == predict.EXIT_OK
     (rec,) = _records(out)
     assert "uncertainty" in rec and rec["uncertainty"] is None
-    rc = predict.main(
+    rc = predict_cmd.main(
         [
             str(inputs / "image00014.jpg"),
             "--out",
@@ -290,7 +291,7 @@ def test_peer_predictions_have_null_uncertainty_and_cannot_draw_it(inputs, model
 
 
 def test_tracks_break_on_a_box_jump_a_size_change_or_a_hard_cut():
-    from hpe_jax.predict import TrackGate
+    from hpe_jax.tools.predict import TrackGate
 
     sm = PoseSmoother(window=5)
     rng = np.random.default_rng(0)
@@ -340,7 +341,7 @@ def test_a_clip_with_hard_cuts_yields_one_track_per_person(aflw_sample, model_di
         (tmp_path / "boxes.jsonl").write_text(json.dumps({"file": "cuts.mp4", "box": [110, 110, 340, 380]}) + "\n")
         extra = ["--box-file", str(tmp_path / "boxes.jsonl")]
     out = tmp_path / "out"
-    rc = predict.main(
+    rc = predict_cmd.main(
         [str(clip), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1", "--smooth", "3", *extra]
     )
     assert rc == predict.EXIT_OK
@@ -367,7 +368,7 @@ def test_a_decompression_bomb_is_one_failed_item(inputs, model_dir, tmp_path):
     shutil.copy(inputs / f"{FRONTAL[0]}.jpg", d / "face.jpg")
     cv2.imwrite(str(d / "big.bmp"), np.zeros((60, 50, 3), np.uint8))  # other formats: the header's size too
     out = tmp_path / "out"
-    rc = predict.main(
+    rc = predict_cmd.main(
         [str(d), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1", "--max-pixels", "2999"]
     )
     assert rc == predict.EXIT_USAGE  # every input refused
@@ -377,7 +378,9 @@ def test_a_decompression_bomb_is_one_failed_item(inputs, model_dir, tmp_path):
     )
     assert summary["big.bmp"]["error"].startswith("image declares 50 x 60 pixels")
     assert not summary["face.jpg"]["ok"]  # 450 x 450 is over 2999 pixels too
-    rc = predict.main([str(d), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1"])  # the 50 MP default
+    rc = predict_cmd.main(
+        [str(d), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1"]
+    )  # the 50 MP default
     summary = {r["path"].rsplit("/", 1)[-1]: r for r in json.loads((out / "summary.json").read_text())}
     assert (
         rc == predict.EXIT_SOME_FAILED
@@ -402,7 +405,7 @@ def test_outputs_are_written_as_the_run_goes(inputs, model_dir, tmp_path, monkey
     monkeypatch.setattr(predict, "process_image", crash_on_the_third)
     out = tmp_path / "out"
     with pytest.raises(RuntimeError, match="simulated crash"):
-        predict.main([str(d), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1"])
+        predict_cmd.main([str(d), "--out", str(out), "--model-dir", str(model_dir), "--threads", "1"])
     assert [r["file"].rsplit("/", 1)[-1] for r in _records(out)] == ["0.jpg", "1.jpg"]
     assert [r["path"].rsplit("/", 1)[-1] for r in json.loads((out / "summary.json").read_text())] == ["0.jpg", "1.jpg"]
 
@@ -412,7 +415,7 @@ def test_an_unwritable_out_is_one_error_before_any_model_is_loaded(tmp_path, mon
     blocker.write_text("x")
     monkeypatch.setattr(predict, "load_predictor", lambda *a, **k: pytest.fail("the model was loaded first"))
     for out in (blocker, blocker / "sub" / "out"):
-        rc = predict.main(["x.jpg", "--out", str(out)])
+        rc = predict_cmd.main(["x.jpg", "--out", str(out)])
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == predict.EXIT_USAGE and len(err) == 1 and err[0].startswith(f"error: --out {out}: "), err
         assert str(blocker) in err[0]
@@ -421,8 +424,8 @@ def test_an_unwritable_out_is_one_error_before_any_model_is_loaded(tmp_path, mon
 
 def test_a_peer_spec_file_predicts_like_the_shipped_peer(inputs, lightweight_dir, tmp_path):
     pytest.importorskip("onnxruntime")
-    from hpe_jax.peer_spec import spec_to_dict
-    from hpe_jax.peers import LIGHTWEIGHT
+    from hpe_jax.harness.peer_spec import spec_to_dict
+    from hpe_jax.harness.peers import LIGHTWEIGHT
 
     spec = tmp_path / "mine.json"
     spec.write_text(
@@ -431,9 +434,9 @@ def test_a_peer_spec_file_predicts_like_the_shipped_peer(inputs, lightweight_dir
     boxes = tmp_path / "boxes.jsonl"
     boxes.write_text(json.dumps({"file": "image00014.jpg", "box": [110, 120, 350, 360]}) + "\n")
     common = [str(inputs / "image00014.jpg"), "--box-file", str(boxes), "--threads", "1"]
-    assert predict.main([*common, "--out", str(tmp_path / "a"), "--peer-spec", str(spec)]) == predict.EXIT_OK
+    assert predict_cmd.main([*common, "--out", str(tmp_path / "a"), "--peer-spec", str(spec)]) == predict.EXIT_OK
     assert (
-        predict.main(
+        predict_cmd.main(
             [*common, "--out", str(tmp_path / "b"), "--peer", "lightweight", "--model-dir", str(lightweight_dir.parent)]
         )
         == predict.EXIT_OK

@@ -25,9 +25,10 @@ torch = pytest.importorskip("torch")
 nn = torch.nn
 
 from benchmarks.torch_resnet import TorchBasicBlock, TorchResNet, hopenet_angles, make_torch_resnet  # noqa: E402
-from hpe_jax import pretrained  # noqa: E402
-from hpe_jax.bins import expected_angle  # noqa: E402
-from hpe_jax.checkpoint import load_model, load_weights, read_model_meta  # noqa: E402
+from hpe_jax import pretrained as pretrained_cmd  # noqa: E402
+from hpe_jax.harness import pretrained  # noqa: E402
+from hpe_jax.nn.bins import expected_angle  # noqa: E402
+from hpe_jax.nn.checkpoint import load_model, load_weights, read_model_meta  # noqa: E402
 
 torch.set_num_threads(2)
 
@@ -109,7 +110,7 @@ def export_forward(export, conv_path):
     """
     from flax import nnx
 
-    from hpe_jax.model import create_model
+    from hpe_jax.nn.model import create_model
 
     depth = read_model_meta(export)["depth"]
     graphdef, params, stats = nnx.split(
@@ -132,14 +133,14 @@ def test_hopenet50_forward_matches_torch(hopenet50, conv_path):
 
 
 def test_hopenet_export_metadata(hopenet50):
-    from hpe_jax.configs import get_config
-    from hpe_jax.train import model_meta
+    from hpe_jax.training.configs import get_config
+    from hpe_jax.training.train import model_meta
 
     meta = read_model_meta(hopenet50.export)
     assert meta == json.loads(json.dumps(hopenet50.meta))
     required = set(model_meta(get_config("smoke"), types.SimpleNamespace(latent_dim=2048)))
     assert required <= set(meta)
-    assert meta["format"] == "hpe_jax.model" and meta["version"] == 1 and meta["dtype"] == "float32"
+    assert meta["format"] == "hpe_jax.nn.model" and meta["version"] == 1 and meta["dtype"] == "float32"
     assert meta["image_size"] == 224 and meta["normalisation"] == "imagenet" and meta["eval_k"] == 0.2
     assert meta["config"] is None
     src = meta["source"]
@@ -215,7 +216,7 @@ def test_restricted_reader_works_without_torch(tmp_path, resnet18):
     code = (
         "import sys; sys.modules['torch'] = None  # any 'import torch' now fails\n"
         "import hashlib\n"
-        "from hpe_jax.pretrained import read_torch_file\n"
+        "from hpe_jax.harness.pretrained import read_torch_file\n"
         "for path in sys.argv[1:]:\n"
         "    obj, reader = read_torch_file(path)\n"
         "    print(reader, len(obj), hashlib.sha256(obj['layer4.1.conv2.weight'].tobytes()).hexdigest())\n"
@@ -357,7 +358,7 @@ def test_cli_refuses_code_carrying_file_in_one_line(tmp_path):
 
 
 def cli_error(capsys, argv) -> str:
-    assert pretrained.main(argv) == 2
+    assert pretrained_cmd.main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("error: ") and "Traceback" not in err, err
     return err
@@ -439,12 +440,12 @@ def test_state_dict_containers_and_refusal_to_clobber(tmp_path, resnet18):
 
 @pytest.mark.slow
 def test_resnet18_torchvision_import_and_training_init(tmp_path, capsys, resnet18):
-    from hpe_jax.configs import get_config
-    from hpe_jax.model import create_model
-    from hpe_jax.train import Trainer, split_model
+    from hpe_jax.nn.model import create_model
+    from hpe_jax.training.configs import get_config
+    from hpe_jax.training.train import Trainer, split_model
 
     export = tmp_path / "r18"
-    assert pretrained.main(["import", str(resnet18.path), "--out", str(export), "--seed", "3"]) == 0
+    assert pretrained_cmd.main(["import", str(resnet18.path), "--out", str(export), "--seed", "3"]) == 0
     printed = capsys.readouterr().out
     for text in (
         "ResNet-18 (torchvision)",

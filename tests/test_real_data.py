@@ -18,7 +18,7 @@ from data_builders.testing import build_and_read
 from data_builders.the300w_lp_occluded import the300w_lp_occluded_dataset_builder as w300lp
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
-from hpe_jax.metrics import in_range_mask
+from hpe_jax.evaluation.metrics import in_range_mask
 
 
 def _independent_labels(mat_path: Path, drop_missing: bool):

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from hpe_jax.core.pose import Camera
 from hpe_jax.occlusion.recording import (
     RecordingError,
     open_recording,
@@ -16,7 +17,6 @@ from hpe_jax.occlusion.recording import (
     read_biwi_depth,
     register_depth,
 )
-from hpe_jax.pose import Camera
 
 
 def write_biwi_depth(path, depth):

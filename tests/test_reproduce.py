@@ -22,12 +22,12 @@ import scipy.io
 from PIL import Image
 
 from data_builders.testing import fabricate_official_aflw, fabricate_official_biwi
-from experiments import reproduce
+from experiments import reproduce, reproduction
 from experiments.paper_results import PAIRS, SEVERITY, notebook_pairs_row, notebook_severity_row
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.pipeline import Loader
-from hpe_jax.evaluate import evaluate_export
-from hpe_jax.inference import ExportRunner
+from hpe_jax.evaluation.evaluate import evaluate_export
+from hpe_jax.evaluation.inference import ExportRunner
 
 torch = pytest.importorskip("torch")
 from benchmarks.torch_resnet import make_torch_resnet  # noqa: E402
@@ -189,7 +189,7 @@ def reference(release, spec: str, label: str) -> dict:
 
 @pytest.mark.parametrize("spec", list(SETS))
 def test_hpe_jax_agrees_with_the_notebook_on_every_angle(release, spec):
-    """Per face and per angle within 0.01 deg, and the MAEs of hpe_jax.evaluate within 0.01 deg, on the
+    """Per face and per angle within 0.01 deg, and the MAEs of hpe_jax.evaluation.evaluate within 0.01 deg, on the
     clean and the occluded folder of both datasets."""
     label = "β = 0.999"
     ref = reference(release, spec, label)
@@ -236,8 +236,8 @@ def test_reproduce_prints_this_run_the_notebook_the_paper_and_the_differences(re
     for label in ("Hopenet", "β = 0.999"):
         for k, (col, ours, want) in enumerate(
             zip(
-                reproduce.PAIR_COLUMNS,
-                reproduce.pair_values(
+                reproduction.PAIR_COLUMNS,
+                reproduction.pair_values(
                     res[label]["aflw2000_3d/official_occluded:test"], res[label]["aflw2000_3d/official:test"]
                 ),
                 paper[label],
@@ -273,12 +273,12 @@ def test_spoon_levels_use_the_occlusion_level_notebooks_one_sided_filter(release
 
 
 def test_paper_labels_come_from_the_official_file_names():
-    assert reproduce.paper_label("hopenet_robust_alpha1") == "Hopenet"
-    assert reproduce.paper_label("Latent_model_0,999") == "β = 0.999"
-    assert reproduce.paper_label("Latent_model_0.5") == "β = 0.5"
-    assert reproduce.paper_label("Latent_model_1") == "β = 1"
-    assert reproduce.paper_label("Latent_model_alpha_10") == "α = 10"
-    assert reproduce.paper_label("my_model") == "my_model"
+    assert reproduction.paper_label("hopenet_robust_alpha1") == "Hopenet"
+    assert reproduction.paper_label("Latent_model_0,999") == "β = 0.999"
+    assert reproduction.paper_label("Latent_model_0.5") == "β = 0.5"
+    assert reproduction.paper_label("Latent_model_1") == "β = 1"
+    assert reproduction.paper_label("Latent_model_alpha_10") == "α = 10"
+    assert reproduction.paper_label("my_model") == "my_model"
     assert set(PAIRS["beta_sweep"]["aflw2000_3d"]) >= {"Hopenet", "β = 0.999", "β = 0.5", "β = 1"}
 
 

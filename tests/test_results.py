@@ -1,8 +1,8 @@
-"""hpe_jax.results: pairing occluded / clean sets, spoon levels, combined rows and the Markdown writer."""
+"""hpe_jax.evaluation.results: pairing occluded / clean sets, spoon levels, combined rows and the Markdown writer."""
 
 import pytest
 
-from hpe_jax import results
+from hpe_jax.evaluation import results
 
 OCC, CLEAN = "b/occluded_smoke:test", "b/clean_smoke:test"
 

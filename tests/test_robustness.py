@@ -16,8 +16,8 @@ import pytest
 
 import data_builders.synthetic_heads.synthetic_heads_dataset_builder as shb
 from experiments import robustness as cli
-from hpe_jax import robustness as rb
-from hpe_jax.paths import shared_dir
+from hpe_jax.core.paths import shared_dir
+from hpe_jax.harness import robustness as rb
 
 LABELS = [label for _, label in rb.COLUMNS]
 
@@ -34,8 +34,8 @@ def _peers() -> str:
 def _export(path, seed: int):
     from flax import nnx
 
-    from hpe_jax.checkpoint import export_model, model_record
-    from hpe_jax.model import create_model
+    from hpe_jax.nn.checkpoint import export_model, model_record
+    from hpe_jax.nn.model import create_model
 
     _, params, stats = nnx.split(create_model(18, seed=seed), nnx.Param, nnx.BatchStat)
     return export_model(path, params.to_pure_dict(), stats.to_pure_dict(), model_record(18, 32))
@@ -130,7 +130,7 @@ def test_plots_are_written(world, rerun):
 
 
 def test_robustness_curve_draws_one_line_per_model(agg_backend):
-    from hpe_jax import plotting
+    from hpe_jax.evaluation import plotting
 
     lines = {"a": [(0.0, 5.0), (20.0, 8.0), (10.0, 6.0)], "b": [(0.0, 4.0), (10.0, 9.0)]}
     fig = plotting.robustness_curve(lines, {"a": (15.0, 7.0), "b": (15.0, 10.0)})
@@ -190,8 +190,8 @@ def test_peers_on_the_real_aflw2000_sample(aflw_sample, tmp_path, monkeypatch):
             os.symlink(f, manual / f.name)
     monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "manual"))
     # A user's own model by its spec file: here Lightweight's ONNX under another name, next to the spec.
-    from hpe_jax.peer_spec import spec_to_dict
-    from hpe_jax.peers import LIGHTWEIGHT
+    from hpe_jax.harness.peer_spec import spec_to_dict
+    from hpe_jax.harness.peers import LIGHTWEIGHT
 
     mine = tmp_path / "mine"
     mine.mkdir()
@@ -226,8 +226,8 @@ def test_peers_on_the_real_aflw2000_sample(aflw_sample, tmp_path, monkeypatch):
 
 
 def test_a_peers_cache_key_follows_its_model_files(tmp_path):
-    from hpe_jax.peer_spec import spec_to_dict
-    from hpe_jax.peers import LIGHTWEIGHT
+    from hpe_jax.harness.peer_spec import spec_to_dict
+    from hpe_jax.harness.peers import LIGHTWEIGHT
 
     spec = tmp_path / "mine.json"
     spec.write_text(json.dumps(spec_to_dict(LIGHTWEIGHT) | {"name": "mine", "files": ["m.onnx"]}))

@@ -13,16 +13,18 @@ import pytest
 from experiments import cli, grid, stages
 from experiments import sweep as sweep_schema
 from experiments.beta_sweep import SWEEP as BETA
-from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.configs import get_config
-from hpe_jax.keys import result_key
-from hpe_jax.metrics import mae_metrics
-from hpe_jax.train import FitResult
+from hpe_jax import lsr as lsr_cmd
+from hpe_jax import train as train_cmd
+from hpe_jax.evaluation.metrics import mae_metrics
+from hpe_jax.nn import checkpoint as ckpt_lib
+from hpe_jax.training.configs import get_config
+from hpe_jax.training.keys import result_key
+from hpe_jax.training.train import FitResult
 
 
 @pytest.fixture
 def fake(monkeypatch):
-    """``hpe_jax.train.run`` replaced: writes a model export whose bytes depend on the result key."""
+    """``hpe_jax.training.train.run`` replaced: writes a model export whose bytes depend on the result key."""
     calls = []
 
     def run(cfg, workdir, progress=True):
@@ -39,8 +41,8 @@ def fake(monkeypatch):
         metrics = {s: mae_metrics(true + rng.normal(0, 5, true.shape), true) for s in cfg.eval_sets}
         return FitResult(None, metrics, workdir / "model", 3, 0.1, None)
 
-    monkeypatch.setattr("hpe_jax.train.run", run)
-    monkeypatch.setattr("hpe_jax.lsr.ensure_store", lambda *a, **k: None)
+    monkeypatch.setattr("hpe_jax.training.train.run", run)
+    monkeypatch.setattr("hpe_jax.training.lsr.ensure_store", lambda *a, **k: None)
     return calls
 
 
@@ -224,7 +226,7 @@ def _unwritable(tmp_path) -> Path:
 
 
 def test_unwritable_output_dir_is_one_error_line(fake, tmp_path, capsys, monkeypatch):
-    from hpe_jax import lsr, train
+    from hpe_jax.training import lsr, train
 
     monkeypatch.setenv("HPE_WORKDIR", str(tmp_path))
     out = _unwritable(tmp_path)
@@ -232,10 +234,12 @@ def test_unwritable_output_dir_is_one_error_line(fake, tmp_path, capsys, monkeyp
     assert str(out.parent) in _one_error_line(capsys, rc)
     monkeypatch.setattr(train, "run", lambda cfg, workdir, progress=True: Path(workdir).mkdir(parents=True))
     assert "error:" in _one_error_line(
-        capsys, train.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"])
+        capsys, train_cmd.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"])
     )
     monkeypatch.setattr(lsr, "teacher_stage", lambda cfg, workdir, progress=True: Path(workdir).mkdir(parents=True))
-    assert "error:" in _one_error_line(capsys, lsr.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"]))
+    assert "error:" in _one_error_line(
+        capsys, lsr_cmd.main(["--preset", "smoke", "--workdir", str(out), "--no-progress"])
+    )
 
 
 def test_an_unwritable_workdir_fails_before_any_data_is_built(tmp_path, capsys, monkeypatch):
@@ -298,7 +302,7 @@ def test_a_sweep_on_other_sets_reuses_the_pretrained_stage_and_evaluates_its_exp
     fake, tmp_path, monkeypatch
 ):
     from experiments.severity_sweep import SWEEP as SEVERITY
-    from hpe_jax import lsr
+    from hpe_jax.training import lsr
 
     evaluated = []
 

@@ -10,12 +10,12 @@ import pytest
 import scipy.io
 
 from data_builders.testing import fabricate_official_300wlp, write_official_xi
-from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.configs import get_config
 from hpe_jax.data.pipeline import ArraySource
-from hpe_jax.teacher import StoreError, TeacherStore, build_store, preprocessing_of
+from hpe_jax.nn import checkpoint as ckpt_lib
 from hpe_jax.teacher import main as teacher_main
-from hpe_jax.train import Trainer, model_meta
+from hpe_jax.training.configs import get_config
+from hpe_jax.training.teacher import StoreError, TeacherStore, build_store, preprocessing_of
+from hpe_jax.training.train import Trainer, model_meta
 from tests.helpers.toy_data import toy_examples
 
 pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
@@ -126,8 +126,8 @@ def test_interrupted_build_leaves_no_store(export, tmp_path):
 @pytest.fixture(scope="module")
 def two_stage(module_tmp, jax_cache_dir):
     """Teacher on clean smoke data, store, and students with beta = 0 and beta = 0.999."""
-    from hpe_jax.lsr import ensure_store, student_config, teacher_stage
-    from hpe_jax.train import enable_compilation_cache, run
+    from hpe_jax.training.lsr import ensure_store, student_config, teacher_stage
+    from hpe_jax.training.train import enable_compilation_cache, run
 
     root = module_tmp
     enable_compilation_cache(jax_cache_dir)
@@ -170,8 +170,8 @@ def _norm(images):
 
 
 def test_beta_one_leaves_the_heads_as_the_teachers(two_stage, tmp_path):
-    from hpe_jax.lsr import student_config
-    from hpe_jax.train import run
+    from hpe_jax.training.lsr import student_config
+    from hpe_jax.training.train import run
 
     base, teacher, _, store_dir = two_stage
     cfg = student_config(base.replace(beta=1.0, max_steps=3), teacher.export, store_dir)
@@ -265,7 +265,7 @@ def test_store_records_and_checks_its_dataset_spec_count_and_teacher(store, expo
 
 
 def test_student_refuses_a_store_of_the_occluded_set_or_of_another_level(store, export):
-    from hpe_jax.train import open_teacher_store
+    from hpe_jax.training.train import open_teacher_store
 
     cfg = get_config(
         "smoke",
@@ -288,7 +288,7 @@ def test_student_refuses_a_store_of_the_occluded_set_or_of_another_level(store, 
 
 
 def test_sweep_rebuilds_a_damaged_store_and_removes_orphan_temporaries(two_stage, tmp_path):
-    from hpe_jax.lsr import ensure_store
+    from hpe_jax.training.lsr import ensure_store
 
     base, teacher, _, store_dir = two_stage
     copy = tmp_path / "teacher_store"

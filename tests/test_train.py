@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 
 from data_builders.testing import fabricate_official_300wlp, write_official_xi
-from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.configs import get_config
 from hpe_jax.data.datasets import ensure_built
 from hpe_jax.data.pipeline import ArraySource, Loader
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.teacher import StoreError, import_official
-from hpe_jax.train import (
+from hpe_jax.nn import checkpoint as ckpt_lib
+from hpe_jax.training.configs import get_config
+from hpe_jax.training.teacher import StoreError, import_official
+from hpe_jax.training.train import (
     NonFiniteLossError,
     Trainer,
     fit,
@@ -258,7 +258,7 @@ def test_batch_not_divisible_by_devices_is_a_clear_error(monkeypatch):
 
 
 def test_training_log_tolerates_a_torn_last_line_and_names_the_file_for_other_damage(tmp_path):
-    from hpe_jax.metrics_log import truncate_log as _truncate_log
+    from hpe_jax.evaluation.metrics_log import truncate_log as _truncate_log
 
     log = tmp_path / "metrics.jsonl"
     rows = [{"step": s, "loss": 1.0 / s} for s in (1, 2, 3, 4)]
@@ -321,7 +321,7 @@ def test_cosine_schedule_warms_up_decays_to_zero_and_keeps_group_multipliers():
 def test_a_checkpoint_of_another_state_structure_is_one_clear_error(tmp_path):
     import optax
 
-    from hpe_jax.train import param_labels
+    from hpe_jax.training.train import param_labels
 
     cfg = get_config("smoke", lr_schedule="cosine")
     tr = Trainer(cfg, total_steps=10)
@@ -345,7 +345,7 @@ def test_a_checkpoint_of_another_state_structure_is_one_clear_error(tmp_path):
 def test_the_traced_schedule_is_optaxs_warmup_cosine(total, warmup_frac):
     import optax
 
-    from hpe_jax.train import warmup_cosine_lr
+    from hpe_jax.training.train import warmup_cosine_lr
 
     warmup = int(round(warmup_frac * total))
     ref = optax.warmup_cosine_decay_schedule(0.0, 3e-4, warmup, max(total, warmup + 1), end_value=0.0)
@@ -383,7 +383,7 @@ def test_schedule_needs_the_runs_length(tmp_path):
 def test_multi_process_path_assembles_local_rows_and_reads_back_local_rows(monkeypatch):
     # One real process posing as one of several: the jax.distributed code path (make_array_from_process_local_data,
     # per-host read-back) must give what the single-process path gives.
-    from hpe_jax import train as train_mod
+    from hpe_jax.training import train as train_mod
 
     cfg = get_config("smoke", batch_size=8, lr_mult_stem=1.0, num_threads=1)
     tr = Trainer(cfg)
@@ -458,7 +458,7 @@ def test_the_last_epochs_evaluation_is_the_final_one_not_run_twice(tmp_path):
 @pytest.fixture(scope="module")
 def smoke_teacher(module_tmp):
     """A smoke-size teacher export and its (mirrored) store; untrained weights suffice here."""
-    from hpe_jax.lsr import ensure_store
+    from hpe_jax.training.lsr import ensure_store
 
     cfg = get_config("smoke", data_dir=str(module_tmp / "tfds"))
     tr = Trainer(cfg)
@@ -491,7 +491,7 @@ def test_every_cell_of_a_sweep_trains_on_bit_identical_batches(smoke_teacher, tm
     import itertools
 
     from experiments import grid
-    from hpe_jax.train import make_train_loader, open_teacher_store
+    from hpe_jax.training.train import make_train_loader, open_teacher_store
 
     base, export, store_dir = smoke_teacher
     _, cells = grid.plan(_sweep(sweep_name), "smoke", tmp_path, overrides={"data_dir": base.data_dir, **overrides})
@@ -580,7 +580,7 @@ def test_the_official_store_refuses_a_student_not_trained_as_train_latent(offici
 
 @pytest.mark.slow
 def test_run_trains_a_student_on_the_official_layout_with_the_official_store(official_training, tmp_path):
-    """hpe_jax.train.run with teacher_store= the imported store: two steps of ResNet-50 at 224 px."""
+    """hpe_jax.training.train.run with teacher_store= the imported store: two steps of ResNet-50 at 224 px."""
     _, _, _, cfg = official_training
     res = run(cfg.replace(max_steps=2), tmp_path / "run", progress=False)
     assert res.steps == 2 and res.export.is_dir()

@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hpe_jax import uncertainty as U
-from hpe_jax.bins import bin_centres, bin_left_edges, expected_angle
-from hpe_jax.spec import NUM_BINS
+from hpe_jax.core.spec import NUM_BINS
+from hpe_jax.evaluation import uncertainty as U
+from hpe_jax.nn.bins import bin_centres, bin_left_edges, expected_angle
 
 
 def gaussian_logits(mu, sigma):
@@ -137,7 +137,7 @@ def test_reliability_curve_writes_png_and_pdf(tmp_path):
     import matplotlib
 
     matplotlib.use("Agg")
-    from hpe_jax import plotting
+    from hpe_jax.evaluation import plotting
 
     rng = np.random.default_rng(4)
     true = rng.uniform(-40, 40, (60, 3))

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from hpe_jax import xla_cpu
+from hpe_jax.nn import xla_cpu
 
 
 def test_adds_the_flags_once_after_the_users_flags(monkeypatch):
@@ -70,7 +70,7 @@ compiled = jax.jit(jax.grad(convs, argnums=1)).lower(
     [jax.ShapeDtypeStruct((3, 3, 64, 64), jnp.float32)] * 6).compile()
 print(json.dumps({{"ynn": compiled.as_text().count("__ynn_fusion"),
                   "temp": compiled.memory_analysis().temp_size_in_bytes,
-                  "eigen": hpe_jax.xla_cpu.eigen_convolutions()}}))
+                  "eigen": hpe_jax.nn.xla_cpu.eigen_convolutions()}}))
 """
 
 
@@ -134,6 +134,6 @@ def test_the_cpu_flags_are_not_set_when_jax_will_run_on_a_gpu(env, plugin, appli
     env = dict(env)
     assert xla_cpu.apply_defaults(env) is applies
     assert ("XLA_FLAGS" in env) is applies
-    from hpe_jax.model import resolve_conv_path
+    from hpe_jax.nn.model import resolve_conv_path
 
     assert resolve_conv_path("auto") in ("hybrid", "lax")  # hybrid on this CPU, lax on a GPU backend

@@ -7,7 +7,7 @@ are stored as (-1, -1). ``face_box`` is the bounding box of the present landmark
 Hopenet's / FSA-Net's crop reference; cropping happens in the input pipeline.
 
 All 2000 examples are kept. The standard evaluation filter (|yaw|, |pitch|, |roll| < 99 deg:
-1969 of 2000) is applied at evaluation with ``hpe_jax.metrics.in_range_mask``.
+1969 of 2000) is applied at evaluation with ``hpe_jax.evaluation.metrics.in_range_mask``.
 
 Configs: ``clean`` (release JPEG bytes unchanged), ``occluded`` (one occluder of the occluder library
 pasted on the face box, deterministic per id) and ``spoon_level_1..6`` (the spoon occluder at six

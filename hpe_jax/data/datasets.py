@@ -17,15 +17,13 @@ from pathlib import Path
 
 import tensorflow_datasets as tfds
 
+from hpe_jax.core.fsutil import remove_matching
+from hpe_jax.core.locks import locked
+from hpe_jax.core.paths import default_data_dir, manual_dir_for
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.occluder_source import library_identity, pastes_on_real_faces
 from hpe_jax.data.pipeline import Source, SubsetSource
-from hpe_jax.data.refs import DatasetRef, as_ref
-from hpe_jax.fsutil import remove_matching
-from hpe_jax.locks import locked
-from hpe_jax.paths import default_data_dir, manual_dir_for
-
-SYNTHETIC_BUILDERS = ("synthetic_heads",)  # built on first use: no download needed
+from hpe_jax.data.refs import SYNTHETIC_BUILDERS, DatasetRef, as_ref
 
 
 class _QuietTfdsChecks(logging.Filter):

@@ -14,11 +14,10 @@ import contextlib
 import os
 from pathlib import Path
 
-from hpe_jax.data.refs import DatasetRef
+from hpe_jax.data.refs import SYNTHETIC_BUILDERS, DatasetRef
 
 OCCLUDER_LIBRARY_ENV = "HPE_OCCLUDER_LIBRARY"
 SYNTHETIC = "synthetic"  # the embedded default library, by choice
-SYNTHETIC_BUILDERS = ("synthetic_heads",)  # their occluders are part of the synthetic world
 
 
 def pastes_on_real_faces(spec: str | DatasetRef) -> bool:

@@ -22,7 +22,7 @@ crops: no landmark box, no occluder is pasted, the bytes are kept; the pipeline 
 transforms to the whole image (:data:`hpe_jax.data.crops.OFFICIAL_RULES`). The image and label counts
 must match, else one error names both folders and both counts. Example ids come from the label files
 (``image00002``, ``01/frame_00003``, ``AFW/AFW_134212_1_0``: the raw builders' ids), so the clean and
-occluded twins, the spoon levels and the official teacher latents (:mod:`hpe_jax.teacher`) pair by id.
+occluded twins, the spoon levels and the official teacher latents (:mod:`hpe_jax.training.teacher`) pair by id.
 Angles: ``Pose_Para`` of the .mat (pitch, yaw, roll radians -> degrees); BIWI's pose.txt through the
 notebook's Euler formula on the transposed rotation (:func:`hpe_jax.data.biwi.hopenet_euler`).
 """
@@ -35,10 +35,10 @@ from pathlib import Path
 import natsort
 import numpy as np
 
+from hpe_jax.core.paths import manual_dir_for, manual_roots
 from hpe_jax.data import biwi, mat_labels
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.paths import manual_dir_for, manual_roots
 
 IMAGE_EXT = ".jpg"
 SPOON_DIR = "Occlusion Level Datasets"
@@ -204,7 +204,7 @@ def missing_folders(ref: DatasetRef, manual_dir: Path | None) -> list[str]:
 
 def check_present(specs) -> None:
     """Every official set among ``specs`` has its folders in its manual directory
-    (``$HPE_MANUAL_DIR/<builder>/``, :func:`hpe_jax.paths.manual_dir_for`); else one :class:`DataError`
+    (``$HPE_MANUAL_DIR/<builder>/``, :func:`hpe_jax.core.paths.manual_dir_for`); else one :class:`DataError`
     naming each set, the folders looked for and where, and the docs. No other set stands in for one."""
     problems = []
     for spec in specs:

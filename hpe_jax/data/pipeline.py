@@ -179,7 +179,7 @@ def host_shard() -> tuple[int, int]:
 
 
 class TeacherLookup(Protocol):
-    """Teacher latents by example id, of the unflipped or the mirrored crop (see :mod:`hpe_jax.teacher`)."""
+    """Teacher latents by example id, of the unflipped or the mirrored crop (see :mod:`hpe_jax.training.teacher`)."""
 
     def lookup(self, ids: Sequence[str], flipped: Sequence[bool] | None = None) -> np.ndarray: ...
 

@@ -14,6 +14,7 @@ import re
 from hpe_jax.data.crops import OFFICIAL_FAMILY
 from hpe_jax.data.errors import DataError
 
+SYNTHETIC_BUILDERS = ("synthetic_heads",)  # the embedded world: built on first use, its occluders its own
 KINDS = ("occluded", "clean")  # config prefixes of the twin sets; spoon_level_<k> is the third kind
 # Occluded configs that differ in how the occluder is placed or sized, not in the faces: their clean twin
 # is ``clean<suffix>`` too (``occluded_recorded`` -> ``clean``).

@@ -13,9 +13,9 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
+from hpe_jax.core.paths import default_data_dir
 from hpe_jax.occlusion.extract import extract_recording
 from hpe_jax.occlusion.library import LibraryError, OccluderLibrary, load_library, write_library
-from hpe_jax.paths import default_data_dir
 from hpe_jax.synthetic.occluders import OCCLUDER_KINDS
 from hpe_jax.synthetic.recordings import write_synthetic_recording
 

@@ -45,11 +45,11 @@ import numpy as np
 from sklearn.cluster import DBSCAN
 from tqdm import tqdm
 
-from hpe_jax import cli
+from hpe_jax.core.pose import Camera
+from hpe_jax.occlusion.extract_args import extract_parser
 from hpe_jax.occlusion.face_detect import largest_face
 from hpe_jax.occlusion.library import LibraryError, Occluder, write_library
 from hpe_jax.occlusion.recording import Box, Recording, RecordingError, open_recording, parse_box
-from hpe_jax.pose import Camera
 
 FaceBoxProvider = Box | Callable[[np.ndarray], Box | None] | None
 
@@ -390,8 +390,8 @@ def extract_to_library(
 
 
 def main(argv=None) -> int:
-    """``python -m hpe_jax.occlusion.extract``: the arguments of :func:`hpe_jax.cli.extract_parser`."""
-    return run_cli(cli.extract_parser().parse_args(sys.argv[1:] if argv is None else argv))
+    """``python -m hpe_jax.occlusion.extract``: the arguments of :func:`extract_parser`."""
+    return run_cli(extract_parser().parse_args(sys.argv[1:] if argv is None else argv))
 
 
 def run_cli(args) -> int:

@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hpe_jax.fsutil import atomic_directory
+from hpe_jax.core.fsutil import atomic_directory
 
 FORMAT = "hpe_jax.occluder_library"
 VERSION = 1

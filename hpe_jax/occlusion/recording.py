@@ -25,7 +25,6 @@ Frames are read lazily (a BIWI run has ~1000 frames); every read is validated an
 from __future__ import annotations
 
 import dataclasses
-import json
 import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -33,9 +32,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hpe_jax.core.fsutil import read_json
+from hpe_jax.core.pose import Camera
 from hpe_jax.data import biwi
 from hpe_jax.data.errors import DataError
-from hpe_jax.pose import Camera
 
 KINECT_V1_FOCAL_PX = 575.8  # at 640x480 (BIWI depth.cal: 575.816)
 KINECT_V1_WIDTH = 640
@@ -168,15 +168,8 @@ def register_depth(depth_mm: np.ndarray, depth_K: Camera, rgb_K: Camera, R: np.n
 # ----------------------------------------------------------------------------- openers
 
 
-def _read_json(path: Path):
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise RecordingError(f"{path}: unreadable JSON ({e})") from e
-
-
 def _read_intrinsics_json(path: Path) -> Camera:
-    d = _read_json(path)
+    d = read_json(path, RecordingError)
     try:
         return Camera(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
     except (KeyError, TypeError, ValueError) as e:
@@ -199,7 +192,7 @@ def parse_box(value, where: str) -> Box:
 def _read_face_boxes(path: Path) -> dict[str, Box]:
     if not path.is_file():
         return {}
-    d = _read_json(path)
+    d = read_json(path, RecordingError)
     if not isinstance(d, dict):
         raise RecordingError(f"{path}: expected an object {{frame_id: [x0, y0, x1, y1]}}")
     return {str(k): parse_box(v, f"{path} [{k}]") for k, v in d.items()}

@@ -1,6 +1,6 @@
 """Procedural 3-D heads: per-identity shape and colours, per-image expression, as ellipsoid parts.
 
-Head frame = camera frame at pose (0, 0, 0) (see hpe_jax/pose.py): +x subject's left, +y down, the face
+Head frame = camera frame at pose (0, 0, 0) (see hpe_jax/core/pose.py): +x subject's left, +y down, the face
 looks down -z; origin at the centre of the skull, units metres. Every identity is mirror-symmetric
 except its hair parting and the expression's gaze; :meth:`Identity.mirrored` / :meth:`Expression.mirrored`
 give the mirror twins, so a horizontally flipped rendering is the rendering of the mirrored head at
@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 
-from hpe_jax.pose import euler_rotation
+from hpe_jax.core.pose import euler_rotation
 from hpe_jax.synthetic.raster import Part
 
 # Semantic labels of head parts (label buffer values). FACE_LABELS make the face mask: skin of the face

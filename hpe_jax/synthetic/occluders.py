@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hpe_jax.pose import euler_rotation
+from hpe_jax.core.pose import euler_rotation
 from hpe_jax.synthetic.raster import Part
 
 OCCLUDER_KINDS = ("spoon", "hand", "cup", "scarf", "sunglasses", "gripper")

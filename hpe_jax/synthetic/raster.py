@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 
-from hpe_jax.pose import Camera
+from hpe_jax.core.pose import Camera
 
 NEAR = 0.02  # metres: surfaces nearer than this to the camera are ignored
 

@@ -27,8 +27,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hpe_jax.fsutil import atomic_directory
-from hpe_jax.pose import Camera, rotation_matrix
+from hpe_jax.core.fsutil import atomic_directory
+from hpe_jax.core.pose import Camera, rotation_matrix
 from hpe_jax.synthetic import head as head_model
 from hpe_jax.synthetic.occluders import OCCLUDER_KINDS, occluder_parts, place_in_front
 from hpe_jax.synthetic.render import Scene, render

@@ -17,7 +17,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-from hpe_jax.pose import Camera, rotation_matrix
+from hpe_jax.core.pose import Camera, rotation_matrix
 from hpe_jax.synthetic import head as head_model
 from hpe_jax.synthetic.raster import Buffers, Part, draw, shade
 

@@ -11,9 +11,9 @@ import sys
 import jax
 import numpy as np
 
-from hpe_jax.configs import get_config
 from hpe_jax.data.pipeline import ArraySource, Loader, host_shard
-from hpe_jax.train import Trainer
+from hpe_jax.training.configs import get_config
+from hpe_jax.training.train import Trainer
 from tests.helpers.toy_data import toy_examples
 
 

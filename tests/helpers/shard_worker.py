@@ -10,9 +10,9 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from hpe_jax.configs import get_config
 from hpe_jax.data.pipeline import ArraySource, Loader
-from hpe_jax.train import Trainer
+from hpe_jax.training.configs import get_config
+from hpe_jax.training.train import Trainer
 from tests.helpers.toy_data import toy_examples
 
 

@@ -8,9 +8,9 @@ import sys
 import jax
 import numpy as np
 
-from hpe_jax.configs import get_config
 from hpe_jax.data.pipeline import ArraySource, Loader
-from hpe_jax.train import Trainer, fit
+from hpe_jax.training.configs import get_config
+from hpe_jax.training.train import Trainer, fit
 from tests.helpers.toy_data import toy_examples
 
 

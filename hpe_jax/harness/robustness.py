@@ -1,7 +1,7 @@
 """Robustness harness: any list of head-pose models on clean, occluded and spoon levels 1-6 of a dataset.
 
 A *model* is one of our exports (evaluated on its own evaluation crop, :func:`hpe_jax.data.crops.eval_crop`
-with the export's ``image_size`` / ``eval_k``) or a peer (:mod:`hpe_jax.peers`: a shipped one by name or
+with the export's ``image_size`` / ``eval_k``) or a peer (:mod:`hpe_jax.harness.peers`: a shipped one by name or
 any ONNX model by its spec file, with its own crop rule from the landmarks or the face box). Every model sees
 the very same occluded images: the builders
 paste the occluder on the FULL image at build time (``data_builders/synthetic_heads`` and
@@ -11,7 +11,7 @@ each model's own crop cuts the same occluded face out of the same pixels.
 
 Each (model, set) result is a JSON-ready dict (MAE per angle and mean, geodesic mean / median, the mean
 ``occluded_fraction`` of the kept examples and, for our exports, the bin uncertainty of
-:mod:`hpe_jax.uncertainty`) and is cached under ``<out>/cache/`` keyed by the model's fingerprint (peer:
+:mod:`hpe_jax.evaluation.uncertainty`) and is cached under ``<out>/cache/`` keyed by the model's fingerprint (peer:
 its spec), the set and ``max_examples``: adding one model to a study evaluates only that model.
 The command line is ``python -m experiments.robustness``.
 """
@@ -28,18 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
-from hpe_jax import uncertainty as unc_lib
-from hpe_jax.checkpoint import fingerprint, read_model_meta
+from hpe_jax.core.fsutil import atomic_write
 from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import as_str
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.evaluate import predict_samples
-from hpe_jax.fsutil import atomic_write_text
-from hpe_jax.inference import ExportRunner, run_in_batches
-from hpe_jax.metrics import ANGLE_NAMES, METRIC_KEYS, mae_metrics, markdown_table
-from hpe_jax.peers import PeerError, load_peer, model_paths, resolve_peer
+from hpe_jax.evaluation import uncertainty as unc_lib
+from hpe_jax.evaluation.evaluate import predict_samples
+from hpe_jax.evaluation.inference import ExportRunner, run_in_batches
+from hpe_jax.evaluation.metrics import ANGLE_NAMES, METRIC_KEYS, mae_metrics, markdown_table
+from hpe_jax.harness.peers import PeerError, load_peer, model_paths, resolve_peer
+from hpe_jax.nn.checkpoint import fingerprint, read_model_meta
 
 CACHE_VERSION = 1
 NUM_LEVELS = 6
@@ -109,7 +109,7 @@ def batches(samples: Iterator[Sample], size: int) -> Iterator[list[Sample]]:
 
 
 def export_runner(export_dir) -> ExportRunner:
-    """Our export behind the one jitted forward of :mod:`hpe_jax.inference` (exports of one architecture
+    """Our export behind the one jitted forward of :mod:`hpe_jax.evaluation.inference` (exports of one architecture
     share one compilation; batches are padded to one shape). Its logits give the bin uncertainty."""
     try:
         return ExportRunner(export_dir)
@@ -306,7 +306,7 @@ class ResultCache:
     def put(self, model: ModelRef, key: str, result: dict) -> None:
         p = self.path(model, key)
         p.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(p, json.dumps(result, indent=1))
+        atomic_write(p, json.dumps(result, indent=1))
 
 
 @dataclasses.dataclass
@@ -409,7 +409,7 @@ def uncertainty_rows(study: Study) -> list[list]:
 
 
 def markdown(header: Sequence[str], rows: Sequence[Sequence], digits: int = 2) -> str:
-    """List rows as a Markdown table (:func:`hpe_jax.metrics.markdown_table`)."""
+    """List rows as a Markdown table (:func:`hpe_jax.evaluation.metrics.markdown_table`)."""
     return markdown_table([dict(enumerate(r)) for r in rows], range(len(header)), digits, header=header).rstrip("\n")
 
 
@@ -471,7 +471,7 @@ def study_json(study: Study) -> dict:
 
 
 def curve_lines(study: Study, metric: str = "mean") -> tuple[dict, dict]:
-    """For :func:`hpe_jax.plotting.robustness_curve`: per model the (coverage %, metric) points of clean
+    """For :func:`hpe_jax.evaluation.plotting.robustness_curve`: per model the (coverage %, metric) points of clean
     and L1..L6, and the separate point of the mixed-occluder set."""
     cov = coverage(study)
     lines, points = {}, {}
@@ -484,7 +484,7 @@ def curve_lines(study: Study, metric: str = "mean") -> tuple[dict, dict]:
 
 
 def reliability_by_set(study: Study, model: str, columns: Sequence[str] = ("clean", "occluded")) -> dict:
-    """``{"<model>, <column>": reliability table}`` for :func:`hpe_jax.plotting.reliability_curve`."""
+    """``{"<model>, <column>": reliability table}`` for :func:`hpe_jax.evaluation.plotting.reliability_curve`."""
     return {
         f"{model}, {c}": study.results[model][c]["uncertainty"]["reliability"]
         for c in columns

@@ -25,9 +25,17 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
-from hpe_jax.fsutil import atomic_directory
-from hpe_jax.model import create_model
-from hpe_jax.spec import DEPTHS, DTYPE_NAMES, EXPECTATION_MODES, MAX_IMAGE_SIZE, NORMALISATIONS, NUM_BINS, latent_dim_of
+from hpe_jax.core.fsutil import atomic_directory
+from hpe_jax.core.spec import (
+    DEPTHS,
+    DTYPE_NAMES,
+    EXPECTATION_MODES,
+    MAX_IMAGE_SIZE,
+    NORMALISATIONS,
+    NUM_BINS,
+    latent_dim_of,
+)
+from hpe_jax.nn.model import create_model
 
 MODEL_META = "model.json"
 
@@ -199,7 +207,7 @@ def _json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
-EXPORT_FORMAT, EXPORT_VERSION = "hpe_jax.model", 1
+EXPORT_FORMAT, EXPORT_VERSION = "hpe_jax.nn.model", 1
 
 
 def model_record(

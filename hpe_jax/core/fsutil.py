@@ -30,13 +30,16 @@ def atomic_directory(out_dir):
         raise
 
 
-def atomic_write_text(path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary sibling and a rename: readers see the old file or
-    the whole new one, never a part."""
+def atomic_write(path, data: str | bytes) -> Path:
+    """Write ``data`` (text or bytes) to ``path`` through a temporary sibling and a rename: readers see
+    the old file or the whole new one, never a part."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        tmp.write_text(text)
+        if isinstance(data, bytes):
+            tmp.write_bytes(data)
+        else:
+            tmp.write_text(data)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -45,8 +48,8 @@ def atomic_write_text(path, text: str) -> Path:
 
 
 def write_json_atomic(path, obj) -> Path:
-    """``obj`` as indented, key-sorted JSON, written atomically (:func:`atomic_write_text`)."""
-    return atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=True))
+    """``obj`` as indented, key-sorted JSON, written atomically (:func:`atomic_write`)."""
+    return atomic_write(path, json.dumps(obj, indent=1, sort_keys=True))
 
 
 def remove_matching(directory, pattern: str) -> list[Path]:
@@ -64,7 +67,7 @@ def remove_matching(directory, pattern: str) -> list[Path]:
 def remove_orphan_temps(out_dir) -> list[Path]:
     """Remove the temporaries :func:`atomic_directory` left beside ``out_dir`` when a process was killed.
 
-    Call it only while no other process can be writing ``out_dir`` (holding its lock, see hpe_jax.locks).
+    Call it only while no other process can be writing ``out_dir`` (holding its lock, see hpe_jax.core.locks).
     """
     out_dir = Path(out_dir)
     return remove_matching(out_dir.parent, f".{out_dir.name}.tmp-*")
@@ -89,3 +92,15 @@ def check_writable_dir(path) -> Path:
     except OSError as e:
         raise PermissionError(f"{path}: not writable ({probe}: {e.strerror}); choose another directory") from None
     return path
+
+
+def read_json(path, error=None):
+    """The JSON in ``path``; a file that is missing, unreadable or not valid JSON raises ``error(message)``
+    naming the file (``error=None``: returns None instead)."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        if error is None:
+            return None
+        raise error(f"{path}: unreadable JSON ({e})") from None

@@ -1,7 +1,7 @@
 """Cache keys of finished work: a stage's key holds only the config fields that decide its result, plus
 the identity of its inputs (the weights it starts from), so that a bookkeeping change or a moved work
 directory reruns nothing and any change of a result's inputs reruns exactly what it changes
-(``experiments.grid``, ``hpe_jax.train``'s resume check).
+(``experiments.grid``, ``hpe_jax.training.train``'s resume check).
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import hashlib
 import json
 from typing import Any
 
-from hpe_jax.configs import Config
+from hpe_jax.training.configs import Config
 
 # Fields that cannot change a stage's result: how it runs (threads, convolution kernel: same parameters
 # and the same math within float tolerance), what it logs or keeps on the way, and where the datasets

@@ -3,7 +3,7 @@
 The module tree follows torchvision's ResNet names (``conv1``, ``bn1``, ``layer1..4[i].conv1`` ...,
 ``downsample.conv`` / ``downsample.bn`` for torchvision's ``downsample.0`` / ``.1``) and Hopenet's head
 names (``fc_yaw``, ``fc_pitch``, ``fc_roll``), so torchvision / Hopenet state dicts map 1:1
-(:mod:`hpe_jax.pretrained`). Kernels are HWIO.
+(:mod:`hpe_jax.harness.pretrained`). Kernels are HWIO.
 
 Forward: ``latent, logits = model(images, train=...)`` with ``images`` NHWC float (ImageNet-normalised),
 ``latent`` the pooled vector after the last stage (2048-d for ResNet-50, 512-d for 18/34) and
@@ -26,7 +26,7 @@ Convolution paths (same parameters, same results):
   kernel tap (:func:`conv_patch_grad`, a custom VJP): XLA:CPU's YNNPACK weight-gradient convolution
   is what is slow on the large maps.
 - ``"hybrid"``: per convolution, whichever path is fastest on XLA:CPU (:func:`hybrid_path`). With
-  the Eigen convolutions hpe_jax asks XLA:CPU for (:mod:`hpe_jax.xla_cpu`): ``lax``, except
+  the Eigen convolutions hpe_jax asks XLA:CPU for (:mod:`hpe_jax.nn.xla_cpu`): ``lax``, except
   ``im2col`` on the tiny maps where XLA's conv collapses, a 2-D matmul for every 1x1 conv, and for
   the 3x3 stride-2 convs an input gradient without lhs dilation (:func:`conv_phase_dx`).
 - ``"auto"``: ``hybrid`` on the CPU backend, ``lax`` elsewhere.
@@ -44,8 +44,8 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from hpe_jax.spec import BN_MODES, CONV_PATHS, DEPTHS, NUM_BINS
-from hpe_jax.xla_cpu import eigen_convolutions
+from hpe_jax.core.spec import BN_MODES, CONV_PATHS, DEPTHS, NUM_BINS
+from hpe_jax.nn.xla_cpu import eigen_convolutions
 
 ConvPath = Literal["auto", "lax", "im2col", "patch_grad", "hybrid"]
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}  # spec.DTYPE_NAMES
@@ -240,9 +240,9 @@ def conv_lax_phase_dx(x, kernel, stride: int, padding: int):
 def hybrid_path(kernel_shape, stride: int, in_hw: int, *, eigen_convs: bool | None = None) -> str:
     """The path the ``hybrid`` choice runs a conv with: ``lax``, ``phase_dx``, ``patch_grad`` or
     ``im2col`` (a 2-D matmul for 1x1 convs), for the convolutions XLA:CPU runs (``eigen_convs``, default: what
-    :func:`hpe_jax.xla_cpu.eigen_convolutions` says).
+    :func:`hpe_jax.nn.xla_cpu.eigen_convolutions` says).
 
-    Eigen convolutions (hpe_jax's default, :data:`hpe_jax.xla_cpu.EIGEN_CONV_FLAG`): lax, except
+    Eigen convolutions (hpe_jax's default, :data:`hpe_jax.nn.xla_cpu.EIGEN_CONV_FLAG`): lax, except
     im2col where XLA's conv collapses on tiny maps, a 2-D matmul for 1x1 convs (lax's weight gradient
     transposes the activations inside a train step), and lax by output phase (``phase_dx``) for the
     input gradient of 3x3 stride-2 convs from 14 px. YNNPACK convolutions (jaxlib's own default): their
@@ -385,13 +385,8 @@ def relu(z):
     Same values (NaN and infinities included) except the sign of a zero, and a gradient of 1 rather
     than 0 where ``z`` is exactly 0. Why a select: XLA:CPU duplicates a ``max(z, 0)`` (one full-size
     operand) into every consumer, so each block's output fusion recomputed the BatchNorm and residual
-    sums of every block before it in the stage from their conv outputs, and the backward's ReLU masks
-    did the same. A select of two full-size operands is computed once, and its backward keeps a 1-byte
-    mask. Train step, batch 32, both versions in one process, windows in turn, medians of 6 (2-core
-    AMD EPYC): block outputs only, load 1.4-2.1: ResNet-18 / 32 px 101.4 -> 94.1 and 95.7 -> 93.9 ms
-    (two runs), 64 px 288.6 -> 271.0, ResNet-50 / 224 px 8.85 -> 8.56 s. The inner ReLUs as well
-    (their masks kept too: the step's temporaries grow 7%, ResNet-50 / 64 px 50.5 -> 54.1 MB), load
-    1.3-1.9: ResNet-18 / 32 px 92.8 -> 91.8 ms, ResNet-50 / 224 px 7.42 -> 7.31 s (5 windows of 6).
+    sums of every block before it in the stage; a select of two full-size operands is computed once, and
+    its backward keeps a 1-byte mask (timings: docs/benchmarks/measurements.md, "ReLU as a select").
     """
     return jnp.where(z < 0, jnp.zeros((), z.dtype), z)
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 def source_checkout() -> Path | None:
     """The source tree hpe_jax is imported from (it holds ``pyproject.toml``), or None when installed."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]  # hpe_jax/core/paths.py -> the checkout
     return root if (root / "pyproject.toml").is_file() and (root / "hpe_jax").is_dir() else None
 
 

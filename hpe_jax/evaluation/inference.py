@@ -3,7 +3,7 @@
 Every user of a trained model (the analysis notebooks, ``python -m hpe_jax.predict``, the teacher
 store, the trainer's evaluation) runs :func:`latents_and_angles`: uint8 RGB crops, ImageNet-normalised
 on the device, through the network, decoded to degrees with the export's ``angle_mode``. The runner's
-forward also returns the three heads' 66-bin logits, so the uncertainty of :mod:`hpe_jax.uncertainty`
+forward also returns the three heads' 66-bin logits, so the uncertainty of :mod:`hpe_jax.evaluation.uncertainty`
 (std in degrees and entropy per angle) comes from the same call: :meth:`ExportRunner.forward` (one batch,
 latents and logits) and :meth:`ExportRunner.predict_with_uncertainty` (any number of crops).
 :class:`ExportRunner` holds an export behind that forward, jitted once per architecture and decoding
@@ -22,12 +22,12 @@ import jax
 import numpy as np
 from flax import nnx
 
-from hpe_jax import checkpoint as ckpt_lib
-from hpe_jax.bins import expected_angle
+from hpe_jax.core.spec import NORMALISATIONS  # what normalize_images does; an export records which one it expects
 from hpe_jax.data.crops import CropSpec, eval_crop
 from hpe_jax.data.pipeline import normalize_images
-from hpe_jax.spec import NORMALISATIONS  # what normalize_images does; an export records which one it expects
-from hpe_jax.uncertainty import BinUncertainty, bin_uncertainty
+from hpe_jax.evaluation.uncertainty import BinUncertainty, bin_uncertainty
+from hpe_jax.nn import checkpoint as ckpt_lib
+from hpe_jax.nn.bins import expected_angle
 
 
 def crop_spec(meta: dict) -> CropSpec:
@@ -72,7 +72,7 @@ def jitted_forward(graphdef, angle_mode: str):
 
 
 def uncertainty_of(logits, angles, angle_mode: str = "centre") -> BinUncertainty:
-    """:func:`hpe_jax.uncertainty.bin_uncertainty` of ``logits [N, 3, 66]``, its point estimate replaced by
+    """:func:`hpe_jax.evaluation.uncertainty.bin_uncertainty` of ``logits [N, 3, 66]``, its point estimate replaced by
     the forward's own ``angles`` (the same expectation in float32: the angles every other path reports)."""
     unc = bin_uncertainty(logits, angle_mode)
     return dataclasses.replace(unc, angles=np.asarray(angles, np.float64).reshape(unc.angles.shape))
@@ -153,9 +153,9 @@ class ExportRunner:
 
 class Predictor(Protocol):
     """A head-pose model behind one interface, ours (:class:`ExportPredictor`) or a peer
-    (:class:`hpe_jax.peers.Peer`): ``[N, 3]`` (yaw, pitch, roll) degrees of N faces in full images, each
+    (:class:`hpe_jax.harness.peers.Peer`): ``[N, 3]`` (yaw, pitch, roll) degrees of N faces in full images, each
     model cropping them its own way. One that also has ``predict_with_uncertainty(images, boxes) ->
-    BinUncertainty`` (our exports) gives its bin uncertainty too (``hpe_jax.predict`` writes and draws it)."""
+    BinUncertainty`` (our exports) gives its bin uncertainty too (``hpe_jax.tools.predict`` writes and draws it)."""
 
     name: str
 

@@ -1,8 +1,8 @@
 """The names and ranges every layer agrees on, importable without jax (so configs, ``--help`` and the
 sweep plans stay light): model depths, compute dtypes, convolution paths, BatchNorm modes, angle bins
 and decodings, input sizes, and the loss weights' ranges. The modules that use them import them from
-here (:mod:`hpe_jax.model`, :mod:`hpe_jax.bins`, :mod:`hpe_jax.checkpoint`, :mod:`hpe_jax.losses`,
-:mod:`hpe_jax.configs`).
+here (:mod:`hpe_jax.nn.model`, :mod:`hpe_jax.nn.bins`, :mod:`hpe_jax.nn.checkpoint`, :mod:`hpe_jax.nn.losses`,
+:mod:`hpe_jax.training.configs`).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ CONV_PATHS = ("auto", "lax", "im2col", "patch_grad", "hybrid")  # same parameter
 BN_MODES = ("train", "frozen", "hopenet")
 
 # Hopenet's bins: 66 of 3 degrees covering [-99, 99).
+ANGLE_NAMES = ("yaw", "pitch", "roll")  # the order of every angle triple and head
 NUM_BINS = 66
 BIN_WIDTH = 3.0
 ANGLE_MIN = -99.0
@@ -26,11 +27,11 @@ NORMALISATIONS = ("imagenet",)  # input normalisations an export may record
 MAX_IMAGE_SIZE = 1024  # the largest input side an export or a config may ask for: 1024^2 crops
 
 # The tools' choices (their command lines are parsed before the tools load: hpe_jax.cli).
-IMPORT_KINDS = ("auto", "torchvision", "hopenet")  # hpe_jax.pretrained: what a weights file holds
-IMPORT_READERS = ("auto", "restricted", "torch")  # hpe_jax.pretrained: how it is read
+IMPORT_KINDS = ("auto", "torchvision", "hopenet")  # hpe_jax.harness.pretrained: what a weights file holds
+IMPORT_READERS = ("auto", "restricted", "torch")  # hpe_jax.harness.pretrained: how it is read
 IMPORTED_IMAGE_SIZE = 224  # torchvision's ImageNet and Hopenet's training resolution
-STORE_DTYPES = ("float32", "float16")  # hpe_jax.teacher: a store's latents
-ONNX_LAYOUTS = ("NHWC", "NCHW")  # hpe_jax.export_onnx: the exported model's input
+STORE_DTYPES = ("float32", "float16")  # hpe_jax.training.teacher: a store's latents
+ONNX_LAYOUTS = ("NHWC", "NCHW")  # hpe_jax.harness.export_onnx: the exported model's input
 ONNX_OPSET = 18  # ReduceMean with axes as an input (jax2onnx emits it) is opset 18; onnxruntime >= 1.14 runs it
 
 

@@ -1,6 +1,6 @@
 """Exploring sweep results: tidy rows, curves, latent spaces, occlusion severity, bin uncertainty and predictions.
 
-The notebooks under ``notebooks/`` are short calls into this module (and :mod:`hpe_jax.plotting`), so
+The notebooks under ``notebooks/`` are short calls into this module (and :mod:`hpe_jax.evaluation.plotting`), so
 everything here is testable without a notebook. Results come from the sweep layout of
 :mod:`experiments.grid` (``<workdir>/<sweep>/plan.json``, ``teacher/``, ``<cell>/metrics.json`` and
 ``<cell>/model``); dataset names are read from the sweep's ``plan.json`` rather than assumed, so one
@@ -27,18 +27,18 @@ from sklearn.model_selection import KFold, cross_val_predict
 from sklearn.neighbors import KNeighborsRegressor, NearestNeighbors
 from threadpoolctl import threadpool_limits
 
-from hpe_jax import uncertainty as unc_lib
+from hpe_jax.core.paths import default_data_dir
 from hpe_jax.data.crops import EVAL_MARGINS, crop_resize, loosen_box
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import Loader, SubsetSource, as_str
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.inference import ExportRunner  # also called from here by the notebooks
-from hpe_jax.metrics import MAE_KEYS, combined_average, in_range_mask, markdown_table  # noqa: F401  (markdown_table: the notebooks call it from here)
-from hpe_jax.metrics_log import read_jsonl
-from hpe_jax.paths import default_data_dir
-from hpe_jax.results import TEACHER_LABEL, load_rows, pair_sets, set_kind, severity_levels
-from hpe_jax.uncertainty import BinUncertainty
+from hpe_jax.evaluation import uncertainty as unc_lib
+from hpe_jax.evaluation.inference import ExportRunner  # also called from here by the notebooks
+from hpe_jax.evaluation.metrics import MAE_KEYS, combined_average, in_range_mask, markdown_table  # noqa: F401  (markdown_table: the notebooks call it from here)
+from hpe_jax.evaluation.metrics_log import read_jsonl
+from hpe_jax.evaluation.results import TEACHER_LABEL, load_rows, pair_sets, set_kind, severity_levels
+from hpe_jax.evaluation.uncertainty import BinUncertainty
 
 ANGLES = MAE_KEYS
 SWEEPS = ("alpha_sweep", "beta_sweep", "severity_sweep")
@@ -331,7 +331,7 @@ class Latents:
     ids: list[str]
     occluded_fraction: np.ndarray  # float32 [n]
     crops: np.ndarray | None = None  # the model's uint8 input crops [n, S, S, 3], when kept
-    uncertainty: BinUncertainty | None = None  # the bin uncertainty of the predictions (hpe_jax.uncertainty)
+    uncertainty: BinUncertainty | None = None  # the bin uncertainty of the predictions (hpe_jax.evaluation.uncertainty)
 
     @property
     def errors(self) -> np.ndarray:
@@ -655,7 +655,7 @@ def prediction_rows(pairs: Sequence[dict]) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------------------
-# Uncertainty from the bins (hpe_jax.uncertainty): is it informative, and does it rise with occlusion?
+# Uncertainty from the bins (hpe_jax.evaluation.uncertainty): is it informative, and does it rise with occlusion?
 
 
 def sweep_models(root) -> dict[str, Path]:
@@ -694,9 +694,10 @@ def uncertainty_study(
     - ``"sets"``: one row per set ``{"model", "set", "count", "covered_pct", "mae", "std_mean",
       "entropy_mean", "rho", "pvalue", "rho_entropy"}`` (``rho``: Spearman of the three-angle mean
       ``kind`` against the mean absolute error; ``rho_entropy`` the same for the entropy);
-    - ``"by_set"``: :func:`hpe_jax.uncertainty.uncertainty_by_group` of ``kind`` per set label (mean and
+    - ``"by_set"``: :func:`hpe_jax.evaluation.uncertainty.uncertainty_by_group` of ``kind`` per set label (mean and
       median; on spoon levels it should rise with occlusion);
-    - ``"reliability"``: ``{"<model>, <label>": reliability table}`` (:func:`hpe_jax.plotting.reliability_curve`).
+    - ``"reliability"``: ``{"<model>, <label>": reliability table}``
+      (:func:`hpe_jax.evaluation.plotting.reliability_curve`).
     """
     runner = export if isinstance(export, ExportRunner) else ExportRunner(export)
     name = name or runner.export_dir.parent.name

@@ -13,9 +13,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from hpe_jax.bins import ExpectationMode, angle_to_bin, expected_angle
-from hpe_jax.metrics import ANGLE_NAMES
-from hpe_jax.spec import check_alpha, check_beta
+from hpe_jax.core.spec import ANGLE_NAMES, check_alpha, check_beta
+from hpe_jax.nn.bins import ExpectationMode, angle_to_bin, expected_angle
 
 
 def _masked_mean(x, valid):

@@ -12,7 +12,7 @@ Each flag is left alone when ``XLA_FLAGS`` already names its option (the user's 
 alone when JAX will run on a GPU (``JAX_PLATFORMS``, or a GPU plugin installed), when ``HPE_XLA_DEFAULTS=0``,
 on a jaxlib other than 0.10.2 or a newer 0.10.x (an unknown flag
 aborts XLA), or when a JAX backend already started before hpe_jax was imported (too late to take effect).
-:func:`eigen_convolutions` tells :func:`hpe_jax.model.hybrid_path` which of the two it is tuning for.
+:func:`eigen_convolutions` tells :func:`hpe_jax.nn.model.hybrid_path` which of the two it is tuning for.
 """
 
 from __future__ import annotations

@@ -15,9 +15,7 @@ import math
 import typing
 from typing import Any
 
-from hpe_jax.data.crops import CropSpec
-from hpe_jax.data.occluder_source import check_paper_occluders
-from hpe_jax.spec import (
+from hpe_jax.core.spec import (
     BN_MODES,
     CONV_PATHS,
     DEPTHS,
@@ -27,6 +25,8 @@ from hpe_jax.spec import (
     check_alpha,
     check_beta,
 )
+from hpe_jax.data.crops import CropSpec
+from hpe_jax.data.occluder_source import check_paper_occluders
 
 
 def doc(default, text: str):
@@ -47,13 +47,13 @@ class Config:
     angle_mode: str | None = doc(
         None,
         'expected-angle formula: "centre" (paper) or "hopenet" (left edges); None: the init_checkpoint\'s (else '
-        'teacher_checkpoint\'s) recorded mode, "centre" without either (hpe_jax.train.resolve_angle_mode)',
+        'teacher_checkpoint\'s) recorded mode, "centre" without either (hpe_jax.training.train.resolve_angle_mode)',
     )
     bn_mode: str = doc(
         "train",
         'BatchNorm in training: "train" (batch stats, running stats updated), "frozen" (running stats used and kept, '
         'as a BN left in eval mode) or "hopenet" (the official fine-tuning: the blocks\' bn1/bn2/bn3 frozen, the stem '
-        "bn1 and the downsample BNs in train mode; hpe_jax.model.bn_use_for)",
+        "bn1 and the downsample BNs in train mode; hpe_jax.nn.model.bn_use_for)",
     )
 
     # --- data -----------------------------------------------------------------------------------
@@ -458,7 +458,7 @@ PRESETS: dict[str, Config] = {
     # as Train_Latent.py trains: Resize(240) + RandomCrop(224) of the whole image, no flip, no blur (the
     # official sets always use the whole image: hpe_jax.data.crops.OFFICIAL_RULES). Evaluated as the
     # notebooks evaluate: AFLW2000 Resize(260) + CenterCrop(224), BIWI 01-05 Resize(224) + CenterCrop(224).
-    # The students' latent targets: teacher_store= the official Xi (hpe_jax.teacher import-official), else
+    # The students' latent targets: teacher_store= the official Xi (hpe_jax.training.teacher import-official), else
     # the teacher's latents of the clean folder. Needs the official folders, an imported teacher_checkpoint
     # (or init_checkpoint: the frozen stem needs weights) and a GPU.
     PAPER: _paper_official(),

@@ -6,7 +6,7 @@ The standard protocol drops samples with any |angle| >= 99 (AFLW2000-3D: 2000 ->
 never filtered, clipped or wrapped: only the labels decide which samples are kept, and the Euler error is
 the plain ``|pred - true|`` (a peer's yaw of 170 against a label of 90 costs 80). Next to it, the
 geodesic error (6DRepNet and later) is the angle of the rotation that takes the predicted head
-orientation to the true one, through the dataset's ``Pose_Para`` convention (:mod:`hpe_jax.pose`): no
+orientation to the true one, through the dataset's ``Pose_Para`` convention (:mod:`hpe_jax.core.pose`): no
 wrap at +-180 and no gimbal-lock artefacts.
 """
 
@@ -16,10 +16,9 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from hpe_jax.pose import rotation_matrix
-from hpe_jax.spec import ANGLE_MAX, ANGLE_MIN
+from hpe_jax.core.pose import rotation_matrix
+from hpe_jax.core.spec import ANGLE_MAX, ANGLE_MIN, ANGLE_NAMES
 
-ANGLE_NAMES = ("yaw", "pitch", "roll")
 MAE_KEYS = (*ANGLE_NAMES, "mean")  # the per-angle MAE and their average
 GEODESIC_KEYS = ("geodesic_mean", "geodesic_median")
 METRIC_KEYS = (*MAE_KEYS, *GEODESIC_KEYS, "count", "dropped")  # what mae_metrics returns

@@ -1,7 +1,7 @@
 """Uncertainty from the bins: what the three 66-bin softmaxes say beyond their expectation.
 
-Each head gives a distribution ``p`` over the 66 bins of :mod:`hpe_jax.bins`; the point estimate is its
-expectation over :func:`hpe_jax.bins.expectation_points` (bin centres, or Hopenet's left edges). Per
+Each head gives a distribution ``p`` over the 66 bins of :mod:`hpe_jax.nn.bins`; the point estimate is its
+expectation over :func:`hpe_jax.nn.bins.expectation_points` (bin centres, or Hopenet's left edges). Per
 sample and angle this module gives
 
 - ``entropy``: ``-sum p log p`` in nats, 0 (one bin) .. ``log 66`` = 4.19 (uniform);
@@ -11,7 +11,7 @@ sample and angle this module gives
 
 and the analysis that says whether it is informative: the Spearman correlation between uncertainty and
 absolute error, the mean uncertainty per group (e.g. per spoon level: it should rise with occlusion),
-and a reliability table (error per uncertainty decile; :func:`hpe_jax.plotting.reliability_curve`).
+and a reliability table (error per uncertainty decile; :func:`hpe_jax.evaluation.plotting.reliability_curve`).
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ from typing import Literal
 import numpy as np
 from scipy import stats
 
-from hpe_jax.bins import ExpectationMode, expectation_points
-from hpe_jax.metrics import ANGLE_NAMES
-from hpe_jax.spec import NUM_BINS
+from hpe_jax.core.spec import NUM_BINS
+from hpe_jax.evaluation.metrics import ANGLE_NAMES
+from hpe_jax.nn.bins import ExpectationMode, expectation_points
 
 Kind = Literal["std", "entropy"]
 KINDS = ("std", "entropy")
@@ -59,7 +59,7 @@ def angle_mean_std(logits, mode: ExpectationMode = "centre") -> tuple[np.ndarray
 class BinUncertainty:
     """Per-sample point estimate and uncertainty of the three angles, each ``[N, 3]`` (yaw, pitch, roll)."""
 
-    angles: np.ndarray  # degrees, the softmax expectation (as hpe_jax.bins.expected_angle)
+    angles: np.ndarray  # degrees, the softmax expectation (as hpe_jax.nn.bins.expected_angle)
     std: np.ndarray  # degrees
     entropy: np.ndarray  # nats
 
@@ -173,7 +173,7 @@ def reliability_tables(
     models: dict[str, tuple[BinUncertainty, np.ndarray]], kind: Kind = "std", bins: int = 10
 ) -> dict[str, list[dict]]:
     """:func:`reliability_table` of the mean uncertainty against the mean absolute error, per model
-    (``{name: (uncertainty, true [N, 3])}``), ready for :func:`hpe_jax.plotting.reliability_curve`."""
+    (``{name: (uncertainty, true [N, 3])}``), ready for :func:`hpe_jax.evaluation.plotting.reliability_curve`."""
     out = {}
     for name, (unc, true) in models.items():
         err = np.abs(unc.angles - np.asarray(true, np.float64).reshape(-1, 3)).mean(axis=1)

@@ -3,7 +3,7 @@
 A sweep directory (written by :mod:`experiments.grid`) holds ``plan.json``, ``teacher/metrics.json``,
 ``<cell>/[seed_<k>/]metrics.json`` and ``peers/<name>/metrics.json``. :func:`load_rows` reads them into
 one :class:`Row` per method (the seeds of a cell together); the tables of :mod:`experiments.tables` and
-the notebooks' helpers (:mod:`hpe_jax.analysis`) are built on these rows.
+the notebooks' helpers (:mod:`hpe_jax.evaluation.analysis`) are built on these rows.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.metrics import combined_average
+from hpe_jax.evaluation.metrics import combined_average
 
 TEACHER_LABEL = "Teacher (Hopenet, clean-trained)"
 

@@ -1,7 +1,7 @@
-"""Matplotlib figures of the paper's kind, from :mod:`hpe_jax.analysis` outputs.
+"""Matplotlib figures of the paper's kind, from :mod:`hpe_jax.evaluation.analysis` outputs.
 
 Every function draws into ``ax`` (or a new figure) and returns the figure, so notebooks show them and
-scripts can ``fig.savefig(...)``. Nothing here computes results; see :mod:`hpe_jax.analysis`.
+scripts can ``fig.savefig(...)``. Nothing here computes results; see :mod:`hpe_jax.evaluation.analysis`.
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hpe_jax.analysis import ANGLES, OUT_OF_RANGE, YAW_EDGES, yaw_range_labels, yaw_range_names
-from hpe_jax.drawing import draw_axis
+from hpe_jax.evaluation.analysis import ANGLES, OUT_OF_RANGE, YAW_EDGES, yaw_range_labels, yaw_range_names
+from hpe_jax.evaluation.drawing import draw_axis
 
 ANGLE_TITLES = {"yaw": "Yaw", "pitch": "Pitch", "roll": "Roll", "mean": "Avg"}
 # Diverging colours: strong left turn to strong right turn, frontal in the middle (as Figs. 9-10).
@@ -73,7 +73,7 @@ def param_curves(curves: Sequence[dict], ax=None, title: str = ""):
 
 
 def epoch_curves(curves: Sequence[dict], ax=None, title: str = "", key: str = "combined"):
-    """Average MAE after each training epoch, one line per run (:func:`hpe_jax.analysis.epoch_curves`)."""
+    """Average MAE after each training epoch, one line per run (:func:`hpe_jax.evaluation.analysis.epoch_curves`)."""
     fig, ax = _axes(ax, (5, 3.2))
     for c in curves:
         ax.plot(c["epochs"], c[key], marker="o", label=c["label"])
@@ -185,7 +185,8 @@ def reliability_curve(
     uncertainty_label: str = "predicted std (deg)",
     path=None,
 ):
-    """Mean absolute error per uncertainty decile, one line per model (:func:`hpe_jax.uncertainty.reliability_tables`).
+    """Mean absolute error per uncertainty decile, one line per model
+    (:func:`hpe_jax.evaluation.uncertainty.reliability_tables`).
 
     x is each decile's mean uncertainty; a calibrated model's line rises. With ``path`` the figure is also
     written as ``path`` with the suffixes ``.png`` and ``.pdf``.
@@ -220,7 +221,7 @@ def robustness_curve(
     points_label: str = "mixed occluders",
     path=None,
 ):
-    """Error against the % of face covered, one line per model (:func:`hpe_jax.robustness.curve_lines`).
+    """Error against the % of face covered, one line per model (:func:`hpe_jax.harness.robustness.curve_lines`).
 
     ``lines``: per model the (coverage %, error) points of the clean set and the spoon levels, joined;
     ``points``: per model one unjoined point (the mixed-occluder set) as a hollow marker of the same colour.

@@ -1,7 +1,7 @@
 """What a peer is, as data: :class:`PeerSpec`, its crop rule, its output decoding, and spec files.
 
 A peer is any ONNX head-pose model plus the preprocessing it was trained with. The three shipped peers
-(FSA-Net, WHENet, Lightweight) are spec files in ``hpe_jax/peer_specs/``; a user's own model is one more
+(FSA-Net, WHENet, Lightweight) are spec files in ``hpe_jax/harness/peer_specs/``; a user's own model is one more
 file, JSON or TOML, passed wherever a peer name goes (``--peer my_model.toml`` or ``--peer-spec``)::
 
     name = "my_model"
@@ -32,7 +32,7 @@ Crop rules (:data:`CROP_RULES`) and their parameters:
 
 * ``margin`` (FSA-Net's AFLW2000 protocol): the box widened by ``margins`` = (left, top, right, bottom)
   fractions of its width / height (default 0.6 each), FSA-Net's integer arithmetic, clipped to the image,
-  resized to ``size`` (:func:`hpe_jax.peers.crop_box`).
+  resized to ``size`` (:func:`hpe_jax.harness.peers.crop_box`).
 * ``scale_bbox`` (Lightweight's demos): a square of side ``max(w, h) * scale`` on the box centre,
   truncated to int, clipped by array slicing (not padded).
 * ``hopenet``: Hopenet's loosened box (:func:`hpe_jax.data.crops.eval_crop`: ``k``, ``margins`` as
@@ -52,7 +52,7 @@ from typing import Literal
 
 import numpy as np
 
-from hpe_jax.metrics import ANGLE_NAMES
+from hpe_jax.evaluation.metrics import ANGLE_NAMES
 
 SPEC_SUFFIXES = (".json", ".toml")
 SHIPPED_DIR = Path(__file__).with_name("peer_specs")
@@ -382,7 +382,7 @@ def load_spec_file(path, *, shipped: bool = False) -> PeerSpec:
 
 
 def shipped_specs() -> dict[str, PeerSpec]:
-    """The peers that come with hpe_jax (``hpe_jax/peer_specs/*.toml``), by name."""
+    """The peers that come with hpe_jax (``hpe_jax/harness/peer_specs/*.toml``), by name."""
     specs = [load_spec_file(p, shipped=True) for p in sorted(SHIPPED_DIR.glob("*.toml"))]
     return {s.name: s for s in specs}
 

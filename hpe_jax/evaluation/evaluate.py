@@ -1,0 +1,194 @@
+"""Evaluation: mean absolute error of yaw, pitch, roll and their average on in-range samples.
+
+The standard protocol drops samples with any |angle| >= 99 (AFLW2000-3D: 2000 -> 1969); every result
+reports how many were kept and dropped. The paper's tables also give the combined average of an
+occluded and a clean set: the mean of the two sets' average MAEs.
+
+Next to the Euler MAE, the geodesic error (6DRepNet and later) is the angle of the rotation that takes
+the predicted head orientation to the true one, through the dataset's ``Pose_Para`` convention
+(:func:`hpe_jax.core.pose.rotation_matrix`): no wrap at +-180 and no gimbal-lock artefacts.
+
+Predictions are never filtered, clipped or wrapped: only the labels decide which samples are kept, and
+the Euler error is the plain ``|pred - true|`` (a peer's yaw of 170 against a label of 90 costs 80).
+Which labels are kept is a filter of :data:`LABEL_FILTERS`: ``"standard"`` (every angle in [-99, 99)),
+``"official"`` (OcclusionHPE's ``Test_Latent_Datasets.ipynb``: every ``|angle| <= 99``; the same samples
+unless a label is exactly +99) or ``"official_spoon"``, the one-sided test of its occlusion-level
+notebook (``label > abs(99)`` drops only angles above +99, angles below -99 are kept; its severity
+table, the paper's Table 6, was computed with it).
+
+:func:`evaluate_batches` is the one evaluation loop (the trainer's cells, a pretrained teacher's row,
+this module's command); :func:`evaluate_export` runs it over a model export. CLI::
+
+    python -m hpe_jax.evaluate --checkpoint EXPORT --dataset aflw2000_3d/clean:test [--dataset ...]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from hpe_jax.data.crops import CropSpec
+from hpe_jax.data.datasets import builder_module, open_source
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.pipeline import Loader, batch_for
+from hpe_jax.data.refs import DatasetRef
+from hpe_jax.evaluation.inference import ExportRunner
+from hpe_jax.evaluation.metrics import MAE_COLUMNS, MAE_HEADER, label_mask, mae_metrics, markdown_table
+from hpe_jax.nn import checkpoint as ckpt_lib
+
+
+def format_row(name: str, m: dict) -> str:
+    return (
+        f"{name}: yaw {m['yaw']:.2f}  pitch {m['pitch']:.2f}  roll {m['roll']:.2f}  mean {m['mean']:.2f}"
+        f"  (count {m['count']}, dropped {m['dropped']})"
+    )
+
+
+@dataclasses.dataclass
+class SamplePredictions:
+    """What :func:`predict_samples` collected: the kept samples' ids, labels and ``extra`` values in order,
+    the model's output of each batch, how many samples the label filter dropped, and the time taken."""
+
+    ids: list
+    labels: np.ndarray  # [n_kept, 3] degrees
+    extra: list
+    outputs: list  # one entry per batch: whatever ``predict`` returned for it
+    dropped: int
+    seconds: float
+
+
+def _field(sample, key):
+    return sample[key] if isinstance(sample, dict) else getattr(sample, key)
+
+
+def predict_samples(
+    predict: Callable[[list], object],
+    samples: Iterable,
+    batch_size: int,
+    *,
+    extra: str | None = None,
+    label_filter: str = "standard",
+) -> SamplePredictions:
+    """The evaluation loop over decoded samples (dicts or objects with ``id``, ``angles``, ``image``,
+    ``face_box``, ``landmarks``), each model cropping them its own way: samples whose labels the filter
+    rejects are dropped (and counted) before any prediction, the rest predicted ``batch_size`` at a time
+    by ``predict(samples) -> output`` (peers, exports: :mod:`hpe_jax.harness.peers`, :mod:`hpe_jax.harness.robustness`).
+    ``extra``: a field to collect per kept sample (e.g. ``occluded_fraction``)."""
+    t0 = time.perf_counter()
+    ids, labels, extras, outputs, batch = [], [], [], [], []
+    dropped = 0
+
+    def flush():
+        if batch:
+            outputs.append(predict(list(batch)))
+            batch.clear()
+
+    for s in samples:
+        angles = np.asarray(_field(s, "angles"), np.float64)
+        if not label_mask(angles.reshape(1, 3), label_filter)[0]:
+            dropped += 1
+            continue
+        ids.append(_field(s, "id"))
+        labels.append(angles)
+        if extra is not None:
+            extras.append(_field(s, extra))
+        batch.append(s)
+        if len(batch) >= batch_size:
+            flush()
+    flush()
+    return SamplePredictions(
+        ids, np.asarray(labels, np.float64).reshape(-1, 3), extras, outputs, dropped, time.perf_counter() - t0
+    )
+
+
+def evaluate_batches(
+    predict: Callable[[np.ndarray], np.ndarray],
+    batches: Iterable[dict],
+    *,
+    gather: Callable[[np.ndarray], np.ndarray] | None = None,
+    label_filter: str = "standard",
+) -> dict:
+    """:func:`mae_metrics` of ``predict(batch["image"]) -> [B, 3]`` degrees over evaluation batches
+    (``image``, ``angles``, ``valid``: the padding of a last partial batch is not valid). ``gather``
+    maps each concatenated array before scoring (several hosts: all hosts' rows)."""
+    preds, trues, valids = [], [], []
+    for batch in batches:
+        preds.append(np.asarray(predict(batch["image"])))
+        trues.append(batch["angles"])
+        valids.append(batch["valid"])
+    arrays = [np.concatenate(a) for a in (preds, trues, valids)]
+    if gather is not None:
+        arrays = [gather(a) for a in arrays]
+    return mae_metrics(*arrays, label_filter=label_filter)
+
+
+def evaluate_export(
+    export,
+    specs: Sequence[str],
+    *,
+    data_dir=None,
+    max_examples: int | None = None,
+    batch_size: int = 64,
+    num_threads: int = 0,
+    crop: CropSpec | None = None,
+    angle_mode: str | None = None,
+    label_filter: str = "standard",
+) -> dict:
+    """``{spec: metrics}`` of a model export on evaluation sets (built on first use), with the export's
+    crop and decoding unless ``crop`` / ``angle_mode`` are given (each set's own rule applies on top:
+    :func:`hpe_jax.data.crops.eval_spec_for`)."""
+    runner = ExportRunner(export, angle_mode=angle_mode)
+    out = {}
+    for spec in specs:
+        source = open_source(spec, data_dir, max_examples=max_examples)
+        bs = batch_for(batch_size, len(source))
+        loader = Loader(source, bs, crop or runner.crop, train=False, num_threads=num_threads)
+        out[spec] = evaluate_batches(
+            lambda images, bs=bs: runner.run_batched(images, bs)[1], loader.epoch(0), label_filter=label_filter
+        )
+    return out
+
+
+def check_export(path) -> Path:
+    """``path`` if it holds a valid model export (its metadata validated and checked against its weights),
+    else ``FileNotFoundError`` / :class:`~hpe_jax.nn.checkpoint.CheckpointError` naming the file and field."""
+    path = Path(path)
+    if not (path / ckpt_lib.MODEL_META).is_file():
+        raise FileNotFoundError(
+            f"{path}: not a model export (no {ckpt_lib.MODEL_META}); train one with "
+            f"python -m hpe_jax.train or import one with python -m hpe_jax.pretrained import"
+        )
+    ckpt_lib.check_weights_agree(path, ckpt_lib.read_model_meta(path))
+    return path
+
+
+def check_dataset(spec: str) -> str:
+    """``spec`` if it names a known builder (``builder/config:split``), else ``DataError``."""
+    builder_module(DatasetRef.parse(spec).builder)
+    return spec
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
+    try:
+        specs = [check_dataset(s) for s in args.dataset]  # names first: they cost nothing to check
+        export = check_export(args.checkpoint)
+        metrics = evaluate_export(
+            export, specs, data_dir=args.data_dir, max_examples=args.max_examples, batch_size=args.batch_size
+        )
+    except (ckpt_lib.CheckpointError, DataError, FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    rows = [{"model": export.name, "set": spec, **m} for spec, m in metrics.items()]
+    print(markdown_table(rows, MAE_COLUMNS, digits=3, header=MAE_HEADER), end="")
+    for spec, m in metrics.items():
+        print(
+            f"{spec}: kept {m['count']}, dropped {m['dropped']}"
+            f" (a label outside [-99, 99); predictions are not filtered)"
+        )
+    return 0

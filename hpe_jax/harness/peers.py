@@ -1,0 +1,598 @@
+"""Published head-pose models ("peers") run on this project's protocol, from their authors' weights.
+
+A peer is a set of ONNX model files plus the preprocessing it was trained with (:class:`PeerSpec`, from
+:mod:`hpe_jax.harness.peer_spec`): crop rule relative to the face box or the landmarks, input size and layout,
+channel order, normalisation, the outputs and their decoding, and the batch handling. Several files
+form an ensemble whose outputs are averaged (FSA-Net's usual protocol). Predictions always come back as
+``[N, 3]`` (yaw, pitch, roll) in degrees, AFLW2000-3D ``Pose_Para`` convention, so they are scored by
+the same code, on the same filtered samples, as our own models: a sample is dropped when one of its
+LABELS is outside [-99, 99); predictions are neither filtered nor clipped nor wrapped (WHENet's yaw
+covers [-180, 180): a frontal face predicted at 170 costs its full error; see :mod:`hpe_jax.evaluation.evaluate`).
+
+Shipped (spec files in ``hpe_jax/harness/peer_specs/``): ``fsanet`` (FSA-Net, two-model ensemble, 64 px BGR),
+``whenet`` (WHENet, 224 px RGB raw 0..255, normalised inside the model) and ``lightweight``
+(Lightweight, 224 px RGB ImageNet-normalised, the authors' ``scale_bbox`` crop). Any other ONNX model is
+one spec file (JSON or TOML, see :mod:`hpe_jax.harness.peer_spec`), given wherever a peer name goes.
+
+Command line::
+
+    python -m hpe_jax.peers list
+    python -m hpe_jax.peers check --peer-spec my_model.toml
+    python -m hpe_jax.peers evaluate --peer fsanet --dataset aflw2000_3d/clean [--data-dir D] [--split test]
+    python -m hpe_jax.peers evaluate --peer lightweight --dataset-dir ../shared/data/aflw2000_sample
+    python -m hpe_jax.peers evaluate --peer-spec my_model.toml --dataset aflw2000_3d/clean
+
+onnxruntime is an optional dependency (``pip install 'hpe_jax[peers]'``); it is imported only when a
+peer is loaded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from hpe_jax.core.fsutil import atomic_write
+from hpe_jax.core.paths import shared_dir
+from hpe_jax.data.crops import CropSpec, eval_crop
+from hpe_jax.data.datasets import open_source
+from hpe_jax.data.images import decode_image, read_image
+from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
+from hpe_jax.evaluation import metrics
+from hpe_jax.evaluation.evaluate import predict_samples
+from hpe_jax.evaluation.metrics import ANGLE_NAMES, GEODESIC_KEYS, MAE_KEYS, METRIC_TITLES, mae_metrics
+from hpe_jax.harness.peer_spec import (
+    Bins,
+    CropRule,
+    PeerError,
+    PeerSpec,
+    PeerSpecError,
+    load_spec_file,
+    looks_like_spec_path,
+    shipped_specs,
+)
+
+# --------------------------------------------------------------------------------------------- registry
+
+PEERS: dict[str, PeerSpec] = shipped_specs()
+FSANET, WHENET, LIGHTWEIGHT = PEERS["fsanet"], PEERS["whenet"], PEERS["lightweight"]
+
+
+def resolve_peer(name_or_path: str | os.PathLike | PeerSpec) -> PeerSpec:
+    """A registered peer's spec, or the spec in a ``.json`` / ``.toml`` file (validated: a malformed one
+    raises :class:`PeerSpecError` naming the file and the field). Files are not opened: see :func:`check_peer`."""
+    if isinstance(name_or_path, PeerSpec):
+        return name_or_path
+    text = str(name_or_path)
+    if text in PEERS:
+        return PEERS[text]
+    if looks_like_spec_path(text) or Path(text).is_file():
+        if not Path(text).is_file():
+            raise PeerSpecError(f"{text}: peer spec file not found")
+        return load_spec_file(text)
+    raise PeerError(
+        f"unknown peer {text!r}; known peers: {', '.join(sorted(PEERS))} (or give a spec file, "
+        f"NAME.json / NAME.toml: see hpe_jax/harness/peer_spec.py)"
+    )
+
+
+get_spec = resolve_peer  # the older name
+
+
+def check_peer(name_or_spec: str | os.PathLike | PeerSpec, model_dir=None) -> list[Path]:
+    """Resolve a peer and check it can run: its files exist, onnxruntime loads each, and each model's
+    input and outputs match the spec (name, layout, channels, size, output names and widths). Returns
+    the model paths; raises one :class:`PeerError` naming the file and the field."""
+    spec = resolve_peer(name_or_spec)
+    paths = model_paths(spec, model_dir)
+    Peer(spec, paths, threads=1)
+    return paths
+
+
+# --------------------------------------------------------------------------------------------- crop
+
+
+def present_landmarks(landmarks, strict: bool = True) -> np.ndarray:
+    """The landmarks AFLW2000-3D marks as present: x and y > 0 (``strict``, FSA-Net's test) or >= 0
+    (Lightweight's: a column with a negative coordinate is missing; missing ones are (-1, 452))."""
+    if landmarks is None:
+        return np.zeros((0, 2), np.float64)
+    lm = np.asarray(landmarks, np.float64).reshape(-1, 2)
+    ok = (lm[:, 0] > 0) & (lm[:, 1] > 0) if strict else (lm[:, 0] >= 0) & (lm[:, 1] >= 0)
+    return lm[ok]
+
+
+def base_box(face_box, landmarks, rule: CropRule) -> tuple[float, float, float, float]:
+    """The box a rule starts from: the present landmarks' min / max (``source="landmarks"``, falling back
+    to the face box when a sample has none) or the face box, as floats (x0, y0, x1, y1)."""
+    lm = (
+        present_landmarks(landmarks, strict=rule.rule != "scale_bbox")
+        if rule.source == "landmarks"
+        else np.zeros((0, 2))
+    )
+    if len(lm):
+        (x0, y0), (x1, y1) = lm.min(axis=0), lm.max(axis=0)
+        return float(x0), float(y0), float(x1), float(y1)
+    if face_box is not None:
+        x0, y0, x1, y1 = (float(v) for v in np.asarray(face_box, np.float64).reshape(4))
+        return x0, y0, x1, y1
+    raise ValueError("crop needs a face box or landmarks, got neither")
+
+
+def crop_box(image_shape, face_box, landmarks, rule: CropRule) -> tuple[int, int, int, int]:
+    """Integer crop (x0, y0, x1, y1) of a ``margin`` or ``scale_bbox`` rule on an image of ``image_shape``
+    (H, W, ...); the crop is ``image[y0:y1, x0:x1]``.
+
+    ``margin``: integer arithmetic as FSA-Net's ``create_db_type1.py`` (the published AFLW2000 protocol):
+    the base box is truncated to int, widened by ``int(x - margin * w)`` etc., and clipped to
+    ``[0, W - 1]`` x ``[0, H - 1]``. ``scale_bbox``: Lightweight's ``scale_bbox``: side ``max(w, h) * s``
+    centred on the box, corner clipped at 0, all three truncated to int, the far edges clipped by slicing.
+    """
+    h, w = int(image_shape[0]), int(image_shape[1])
+    bx0, by0, bx1, by1 = base_box(face_box, landmarks, rule)
+    if rule.rule == "scale_bbox":
+        bw, bh = bx1 - bx0, by1 - by0
+        side = max(bw, bh) * rule.scale
+        x0, y0 = int(max(bx0 + bw / 2 - side / 2, 0)), int(max(by0 + bh / 2 - side / 2, 0))
+        x1, y1 = min(x0 + int(side), w), min(y0 + int(side), h)
+    elif rule.rule == "margin":
+        bx0, by0, bx1, by1 = int(bx0), int(by0), int(bx1), int(by1)
+        bw, bh = bx1 - bx0, by1 - by0
+        left, top, right, bottom = rule.margins
+        x0 = max(int(bx0 - left * bw), 0)
+        y0 = max(int(by0 - top * bh), 0)
+        x1 = min(int(bx1 + right * bw), w - 1)
+        y1 = min(int(by1 + bottom * bh), h - 1)
+    else:
+        raise ValueError(f"crop_box: rule {rule.rule!r} is not a slice of the image (see crop_for_peer)")
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"empty crop {(x0, y0, x1, y1)} from box {(bx0, by0, bx1, by1)} on a {w}x{h} image")
+    return x0, y0, x1, y1
+
+
+def crop_for_peer(image: np.ndarray, face_box, landmarks, spec: PeerSpec) -> np.ndarray:
+    """The model's view of one face: crop by ``spec.crop``, resized to ``spec.input_size``, uint8 RGB."""
+    rule = spec.crop
+    if rule.rule == "hopenet":
+        crop = CropSpec(
+            image_size=spec.input_size[0], eval_k=rule.k, eval_margins=rule.margins, eval_square=rule.square
+        )
+        return eval_crop(image, base_box(face_box, landmarks, rule), crop)
+    x0, y0, x1, y1 = crop_box(image.shape, face_box, landmarks, rule)
+    out_h, out_w = spec.input_size
+    return cv2.resize(image[y0:y1, x0:x1], (out_w, out_h), interpolation=cv2.INTER_LINEAR)
+
+
+def to_input_tensor(crops_rgb: Sequence[np.ndarray], spec: PeerSpec) -> np.ndarray:
+    """Stack RGB uint8 crops into the model's float32 input (channel order, normalisation, layout)."""
+    x = np.stack([np.asarray(c) for c in crops_rgb]).astype(np.float32)  # N, H, W, 3 (RGB)
+    if spec.channel_order == "BGR":
+        x = x[..., ::-1]
+    x = (x / np.float32(spec.pixel_scale) - np.asarray(spec.mean, np.float32)) / np.asarray(spec.std, np.float32)
+    if spec.layout == "NCHW":
+        x = x.transpose(0, 3, 1, 2)
+    return np.ascontiguousarray(x, np.float32)
+
+
+def to_yaw_pitch_roll(raw: np.ndarray, spec: PeerSpec) -> np.ndarray:
+    """Angles ``[N, 3]`` in the spec's order and unit (degrees / radians) -> (yaw, pitch, roll) degrees."""
+    raw = np.asarray(raw, np.float64).reshape(-1, 3)
+    out = raw[:, [spec.angle_order.index(a) for a in ANGLE_NAMES]]
+    return np.degrees(out) if spec.decoding == "radians" else out
+
+
+def expected_from_logits(logits: np.ndarray, bins: Bins) -> np.ndarray:
+    """Softmax expectation of ``[N, count]`` logits over the bins' points, float64 degrees ``[N]``."""
+    z = np.asarray(logits, np.float64).reshape(len(logits), -1)
+    if z.shape[1] != bins.count:
+        raise PeerError(f"output.bins.count is {bins.count} but the model gives {z.shape[1]} logits")
+    p = np.exp(z - z.max(axis=1, keepdims=True))
+    return (p / p.sum(axis=1, keepdims=True)) @ bins.points()
+
+
+def decode_outputs(outputs: Sequence[np.ndarray], spec: PeerSpec) -> np.ndarray:
+    """The model's outputs (one per ``spec.output_names``) -> ``[N, 3]`` (yaw, pitch, roll) degrees."""
+    n = len(outputs[0])
+    if spec.decoding != "bins":
+        stacked = outputs[0] if len(outputs) == 1 else np.stack([np.asarray(o).reshape(n) for o in outputs], axis=1)
+        return to_yaw_pitch_roll(stacked, spec)
+    per_angle = list(np.moveaxis(np.asarray(outputs[0]), 1, 0)) if len(outputs) == 1 else list(outputs)
+    by_name = dict(zip(spec.angle_order, per_angle))
+    return np.stack([expected_from_logits(by_name[a], b) for a, b in zip(ANGLE_NAMES, spec.bins)], axis=1)
+
+
+# --------------------------------------------------------------------------------------------- runner
+
+
+def resolve_model_dir(model_dir=None) -> Path:
+    """Explicit ``model_dir``, else ``$HPE_PEER_DIR``, else ``shared_dir()/models``."""
+    if model_dir is not None:
+        return Path(model_dir)
+    env = os.environ.get("HPE_PEER_DIR")
+    if env:
+        return Path(env)
+    shared = shared_dir()
+    if shared is None:
+        raise PeerError("no model dir: pass model_dir / --model-dir, set $HPE_PEER_DIR, or provide ../shared/models")
+    return shared / "models"
+
+
+def model_paths(spec: PeerSpec, model_dir=None) -> list[Path]:
+    """Paths of the spec's files: a spec file's are in its folder (``base_dir``); a shipped peer's in
+    ``<dir>/<subdir>/<file>``, or ``<dir>/<file>`` when the dir is the peer's own."""
+    root = Path(spec.base_dir) if spec.base_dir else resolve_model_dir(model_dir)
+    paths = []
+    for f in spec.files:
+        candidates = [root / f] if spec.base_dir else [root / spec.subdir / f, root / f]
+        found = next((c for c in candidates if c.is_file()), None)
+        if found is None:
+            looked = " and ".join(str(c) for c in dict.fromkeys(candidates))
+            raise PeerError(
+                f"peer {spec.name!r}: model file {f!r} not found (looked for {looked}). "
+                f"How to get it: {spec.how_to_get or 'see the peer documentation'}"
+            )
+        paths.append(found)
+    return paths
+
+
+def _import_onnxruntime():
+    try:
+        import onnxruntime
+    except ImportError as e:
+        raise PeerError(
+            "running peer models needs onnxruntime, which is an optional extra: pip install 'hpe_jax[peers]' "
+            "(or pip install onnxruntime)"
+        ) from e
+    return onnxruntime
+
+
+def _dims(shape) -> list:
+    """An ONNX shape with symbolic dims as their names (None when unnamed)."""
+    return [d if isinstance(d, int) else (d or None) for d in shape]
+
+
+def check_session(session, spec: PeerSpec, path) -> int | None:
+    """Raise :class:`PeerError` naming ``path`` and the spec field when the model's input or outputs do
+    not match ``spec``; returns the model's fixed batch size (None when dynamic)."""
+    where = f"peer {spec.name!r}: {path}"
+    inputs = {i.name: i for i in session.get_inputs()}
+    if spec.input_name not in inputs:
+        raise PeerError(
+            f"{where}: input.name {spec.input_name!r} is not an input of the model (it has {sorted(inputs)})"
+        )
+    if len(inputs) > 1:
+        raise PeerError(f"{where}: the model has {len(inputs)} inputs {sorted(inputs)}; a peer has one image input")
+    info = inputs[spec.input_name]
+    if info.type != "tensor(float)":
+        raise PeerError(f"{where}: input {spec.input_name!r} is {info.type}; peers feed float32 images")
+    shape = _dims(info.shape)
+    if len(shape) != 4:
+        raise PeerError(f"{where}: input {spec.input_name!r} has shape {shape}; expected 4-d ({spec.layout})")
+    channels, hw = (shape[1], shape[2:4]) if spec.layout == "NCHW" else (shape[3], shape[1:3])
+    if isinstance(channels, int) and channels != 3:
+        raise PeerError(
+            f"{where}: input.layout {spec.layout} puts channels on a dim of size {channels} (input shape {shape})"
+        )
+    for want, got in zip(spec.input_size, hw):
+        if isinstance(got, int) and got != want:
+            raise PeerError(
+                f"{where}: input.size {list(spec.input_size)} does not match the model's input "
+                f"shape {shape} ({spec.layout})"
+            )
+    outputs = {o.name: _dims(o.shape) for o in session.get_outputs()}
+    for name in spec.output_names:
+        if name not in outputs:
+            raise PeerError(f"{where}: output.names: {name!r} is not an output of the model (it has {sorted(outputs)})")
+    _check_output_widths(where, spec, outputs)
+    return shape[0] if isinstance(shape[0], int) else None
+
+
+def _check_output_widths(where: str, spec: PeerSpec, outputs: dict) -> None:
+    names = spec.output_names
+    if spec.decoding != "bins":
+        want = [3] if len(names) == 1 else [1] * 3
+        for name, w in zip(names, want):
+            tail = outputs[name][1:]
+            width = int(np.prod(tail)) if tail and all(isinstance(d, int) for d in tail) else (1 if not tail else None)
+            if width is not None and width != w:
+                raise PeerError(
+                    f"{where}: output {name!r} has shape {outputs[name]}: with output.names {list(names)} "
+                    f"it should hold {w} angle(s) per image"
+                )
+        return
+    counts = dict(zip(ANGLE_NAMES, (b.count for b in spec.bins)))
+    for k, name in enumerate(names):
+        angle = spec.angle_order[k] if len(names) == 3 else None
+        last = outputs[name][-1] if outputs[name] else None
+        want = counts[angle] if angle else counts["yaw"]
+        if isinstance(last, int) and last != want:
+            field = f"output.bins.{angle}.count" if angle else "output.bins.count"
+            raise PeerError(f"{where}: {field} is {want} but output {name!r} has shape {outputs[name]}")
+
+
+class Peer:
+    """A loaded peer: one ONNX session per file, each checked against the spec; outputs averaged over
+    the ensemble."""
+
+    def __init__(self, spec: PeerSpec, paths: Sequence[Path], threads: int | None = None):
+        ort = _import_onnxruntime()
+        self.spec = spec
+        self.paths = list(paths)
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = int(threads)
+            opts.inter_op_num_threads = 1
+        self.sessions = []
+        for p in self.paths:
+            try:
+                self.sessions.append(
+                    ort.InferenceSession(str(p), sess_options=opts, providers=["CPUExecutionProvider"])
+                )
+            except Exception as e:  # onnxruntime raises its own Fail/InvalidGraph types
+                raise PeerError(f"{p}: not a loadable ONNX model ({type(e).__name__}: {e})") from e
+        # The FSA-Net exports fix the batch dim at 1; a fixed dim means we loop (the API stays batched).
+        self.chunk = [check_session(s, spec, p) or spec.max_batch for s, p in zip(self.sessions, self.paths)]
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    def _run(self, k: int, x: np.ndarray) -> np.ndarray:
+        """Model ``k`` on ``x`` in chunks, decoded to ``[N, 3]`` degrees."""
+        session, step = self.sessions[k], self.chunk[k] or len(x)
+        names, feed = list(self.spec.output_names), self.spec.input_name
+        chunks = [session.run(names, {feed: x[i : i + step]}) for i in range(0, len(x), step)]
+        outputs = [np.concatenate([c[j] for c in chunks], axis=0) for j in range(len(names))]
+        return decode_outputs(outputs, self.spec)
+
+    def predict_crops(self, crops_rgb: Sequence[np.ndarray], *, each: bool = False) -> np.ndarray:
+        """Angles of already-cropped RGB faces: ``[N, 3]`` degrees, or ``[n_models, N, 3]`` with ``each``."""
+        if len(crops_rgb) == 0:
+            return np.zeros((len(self.sessions), 0, 3) if each else (0, 3), np.float64)
+        x = to_input_tensor(crops_rgb, self.spec)
+        per_model = np.stack([self._run(k, x) for k in range(len(self.sessions))])
+        return per_model if each else per_model.mean(axis=0)
+
+    def crops(self, images_rgb, boxes=None, landmarks=None) -> list[np.ndarray]:
+        n = len(images_rgb)
+        if boxes is not None and len(boxes) != n:
+            raise ValueError(f"{n} images but {len(boxes)} boxes")
+        if landmarks is not None and len(landmarks) != n:
+            raise ValueError(f"{n} images but {len(landmarks)} landmark sets")
+        return [
+            crop_for_peer(
+                images_rgb[i],
+                None if boxes is None else boxes[i],
+                None if landmarks is None else landmarks[i],
+                self.spec,
+            )
+            for i in range(n)
+        ]
+
+    def predict(
+        self, images_rgb: Sequence[np.ndarray], boxes=None, landmarks=None, *, each: bool = False
+    ) -> np.ndarray:
+        """(yaw, pitch, roll) degrees ``[N, 3]`` of one face per full RGB image, cropped by the spec."""
+        return self.predict_crops(self.crops(images_rgb, boxes, landmarks), each=each)
+
+
+def load_peer(name_or_spec: str | os.PathLike | PeerSpec, model_dir=None, threads: int | None = None) -> Peer:
+    """Load a registered peer, a spec file or a spec with its files (checked against the spec)."""
+    spec = resolve_peer(name_or_spec)
+    paths = model_paths(spec, model_dir)  # raises naming the missing file before onnxruntime is needed
+    return Peer(spec, paths, threads=threads)
+
+
+# --------------------------------------------------------------------------------------------- data
+
+
+def iter_folder_records(dataset_dir) -> Iterator[dict]:
+    """AFLW2000-style ``imageNNNNN.jpg`` + ``.mat`` pairs as records (id, image RGB, angles, face_box, landmarks).
+
+    The folder is checked now (a clear error before any model is run); the pairs are read lazily.
+    """
+    d = Path(dataset_dir)
+    if not d.is_dir():
+        raise FileNotFoundError(f"{d}: dataset folder not found")
+    mats = sorted(d.glob("*.mat"))
+    if not mats:
+        raise FileNotFoundError(f"{d}: no .mat label files")
+    return _folder_records(mats)
+
+
+def images_without_labels(dataset_dir) -> list[Path]:
+    """The ``.jpg`` files of an AFLW2000-style folder that have no ``.mat`` (the evaluation skips them)."""
+    return sorted(j for j in Path(dataset_dir).glob("*.jpg") if not j.with_suffix(".mat").is_file())
+
+
+def _folder_records(mats: list[Path]) -> Iterator[dict]:
+    for mat in mats:
+        jpg = mat.with_suffix(".jpg")
+        if not jpg.is_file():
+            raise FileNotFoundError(f"{jpg}: image missing for label file {mat.name}")
+        labels = read_pose_mat(mat)
+        yield {
+            "id": mat.stem,
+            "image": read_image(jpg),
+            "angles": labels["angles"],
+            "face_box": landmark_box(labels["landmarks"]),
+            "landmarks": labels["landmarks"],
+        }
+
+
+def iter_tfds_records(dataset: str, data_dir=None, split: str = "test") -> Iterator[dict]:
+    """Records of a TFDS dataset in the shared feature layout (``hpe_jax/data/features.py``).
+
+    The dataset is opened now, built on first use like the training pipeline's (``open_source``: from
+    ``$HPE_MANUAL_DIR`` for the real sets); examples are decoded lazily.
+    """
+    source = open_source(f"{dataset}:{split}", data_dir)
+    return _tfds_records(source, dataset)
+
+
+def _text(v) -> str:
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def _tfds_records(source, dataset: str) -> Iterator[dict]:
+    for i in range(len(source)):
+        ex = source[i]
+        ident = _text(ex["id"])
+        yield {
+            "id": ident,
+            "image": decode_image(ex["image"], f"{dataset}[{ident}]"),
+            "angles": np.array([ex["yaw"], ex["pitch"], ex["roll"]], np.float64),
+            "face_box": np.asarray(ex["face_box"], np.float64),
+            "landmarks": np.asarray(ex["landmarks"], np.float64),
+        }
+
+
+# --------------------------------------------------------------------------------------------- evaluation
+
+
+@dataclasses.dataclass
+class EvalResult:
+    ids: list[str]
+    per_model: np.ndarray  # [n_models, n_kept, 3] degrees, one row per ensemble member
+    labels: np.ndarray  # [n_kept, 3] degrees
+    dropped: int  # samples with a label outside [-99, 99) (predictions are never filtered)
+    seconds: float
+
+    @property
+    def predictions(self) -> np.ndarray:
+        """The ensemble's prediction: mean over members, [n_kept, 3] degrees."""
+        return self.per_model.mean(axis=0)
+
+    @property
+    def kept(self) -> int:
+        return len(self.ids)
+
+
+ROW_KEYS = (*MAE_KEYS, *GEODESIC_KEYS, "count")
+
+
+def mae_row(predictions, labels) -> dict:
+    """MAE per angle, their ``mean``, the geodesic mean / median (degrees) and ``count``, via
+    :func:`hpe_jax.evaluation.metrics.mae_metrics` (the same code that scores our models; it re-applies the
+    in-range label filter, a no-op on kept samples)."""
+    m = mae_metrics(predictions, labels)
+    return {k: m[k] for k in ROW_KEYS}
+
+
+def evaluate_records(peer: Peer, records: Iterable[dict], batch_size: int = 64) -> EvalResult:
+    """Predict the in-range records (standard filter: every |angle| < 99) in batches
+    (:func:`hpe_jax.evaluation.evaluate.predict_samples`, the loop every model is scored by)."""
+    got = predict_samples(
+        lambda batch: peer.predict(
+            [r["image"] for r in batch], [r["face_box"] for r in batch], [r["landmarks"] for r in batch], each=True
+        ),
+        records,
+        batch_size,
+    )
+    per_model = np.concatenate(got.outputs, axis=1) if got.outputs else np.zeros((len(peer.sessions), 0, 3))
+    return EvalResult(ids=got.ids, per_model=per_model, labels=got.labels, dropped=got.dropped, seconds=got.seconds)
+
+
+TABLE_COLUMNS = ("model", "set") + ROW_KEYS
+TABLE_TITLES = ("model", "set", *(METRIC_TITLES[k] for k in ROW_KEYS))
+TABLE_HEADER = "| " + " | ".join(TABLE_TITLES) + " |"
+
+
+def peer_table(rows: Sequence[dict], digits: int = 2) -> str:
+    """:data:`TABLE_HEADER` rows (errors in degrees, ``digits`` decimals) of :func:`mae_row` dicts plus model
+    and set, written by :func:`hpe_jax.evaluation.metrics.markdown_table`."""
+    cells = [{**r, **{k: float(r[k]) for k in ROW_KEYS[:-1]}, "count": int(r["count"])} for r in rows]
+    return metrics.markdown_table(cells, TABLE_COLUMNS, digits, header=TABLE_TITLES).rstrip("\n")
+
+
+# --------------------------------------------------------------------------------------------- CLI
+
+
+def peer_argument(args) -> str | None:
+    """What :func:`add_peer_arguments` parsed: the spec file, the peer, or the default."""
+    if getattr(args, "peer_spec", None):
+        if not Path(args.peer_spec).is_file():
+            raise PeerSpecError(f"--peer-spec {args.peer_spec}: file not found")
+        return args.peer_spec
+    return args.peer or args.default_peer
+
+
+def _write_predictions(path, result: EvalResult) -> None:
+    """Per-sample predictions and labels as JSON lines, written whole
+    (:func:`hpe_jax.core.fsutil.atomic_write`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = []
+    for i, ident in enumerate(result.ids):
+        rec = {"id": ident}
+        rec.update({a: float(result.predictions[i, k]) for k, a in enumerate(ANGLE_NAMES)})
+        rec.update({f"label_{a}": float(result.labels[i, k]) for k, a in enumerate(ANGLE_NAMES)})
+        lines.append(json.dumps(rec) + "\n")
+    atomic_write(path, "".join(lines))
+
+
+def _evaluate_cli(args) -> int:
+    spec = resolve_peer(peer_argument(args))  # a bad spec file fails before any data is read
+    if args.dataset_dir:
+        records, set_name = iter_folder_records(args.dataset_dir), Path(args.dataset_dir).name
+        unlabelled = images_without_labels(args.dataset_dir)
+        if unlabelled:
+            print(
+                f"skipped {len(unlabelled)} image(s) without a .mat label file, e.g. {unlabelled[0].name}",
+                file=sys.stderr,
+            )
+    else:
+        records, set_name = iter_tfds_records(args.dataset, args.data_dir, args.split), f"{args.dataset}:{args.split}"
+    peer = load_peer(spec, args.model_dir, threads=args.threads)
+    result = evaluate_records(peer, records, batch_size=args.batch_size)
+    if result.kept == 0:
+        print(f"no in-range samples in {set_name} ({result.dropped} dropped)", file=sys.stderr)
+        return 1
+    rows = [{"model": peer.spec.name, "set": set_name, **mae_row(result.predictions, result.labels)}]
+    if args.each and len(peer.paths) > 1:
+        for path, member in zip(peer.paths, result.per_model):
+            rows.append({"model": f"{peer.spec.name}:{path.stem}", "set": set_name, **mae_row(member, result.labels)})
+    print(peer_table(rows, args.digits))
+    print(
+        f"\nkept {result.kept}, dropped {result.dropped} (a label outside [-99, 99); predictions are not filtered); "
+        f"{result.kept / max(result.seconds, 1e-9):.1f} samples/s"
+    )
+    if peer.spec.published_mae:
+        pm = peer.spec.published_mae
+        mean = np.mean([pm[a] for a in ANGLE_NAMES])
+        print(
+            f"published ({pm['set']}): yaw {pm['yaw']:g}, pitch {pm['pitch']:g}, roll {pm['roll']:g}, mean {mean:.3f}"
+        )
+    if args.predictions:
+        _write_predictions(args.predictions, result)
+    return 0
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
+    try:
+        if args.command == "list":
+            for name, spec in sorted(PEERS.items()):
+                print(
+                    f"{name}: {len(spec.files)} file(s) in <model dir>/{spec.subdir}/, input {spec.layout} "
+                    f"{spec.input_size} {spec.channel_order}, crop {spec.crop.rule}, output {spec.decoding}"
+                )
+            return 0
+        if args.command == "check":
+            spec = resolve_peer(peer_argument(args))
+            paths = check_peer(spec, args.model_dir)
+            print(
+                f"ok: peer {spec.name!r}: {', '.join(map(str, paths))} match the spec "
+                f"(input {spec.input_name!r} {spec.layout} {list(spec.input_size)}, outputs {list(spec.output_names)})"
+            )
+            return 0
+        return _evaluate_cli(args)
+    except (PeerError, FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2

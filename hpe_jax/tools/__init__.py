@@ -1,0 +1,1 @@
+"""User tools: predict (faces, tracks, drawings). May import every other folder."""

@@ -1,0 +1,590 @@
+"""Teacher-embedding store: the teacher's latent of every clean training image, keyed by example id.
+
+The official code kept one ``.mat`` per image matched by sorted file order. Here a store is one
+directory::
+
+    STORE/
+      latents.npy           float32 (or float16) [count, dim], memory-mapped on open (never loaded whole)
+      latents_mirrored.npy  optional: the same of each image's mirror (students trained with flips)
+      ids.json              the example ids, row order
+      manifest.json         format, teacher fingerprint, dataset (name/config/version/split),
+                            preprocessing (crop rule, k, margins, resolution, normalisation), dim, dtype,
+                            count, mirrored, sha256 checksums of the files
+
+It is written to a temporary sibling directory and renamed into place only when complete, so an
+interrupted build leaves nothing that looks like a store.
+
+The target, as in the official ``Train_Latent.py``: each latent is the teacher's of the clean image
+under the fixed evaluation crop, computed once, while the student sees its own augmented training crop
+of the occluded twin (the same crops, whatever beta, as every other cell of a sweep). A flip mirrors
+the face, so a mirrored training crop is paired with the latent of the mirrored evaluation crop
+(``latents_mirrored.npy``, built when the students train with ``flip_prob > 0``). ``online`` mode
+(:mod:`hpe_jax.training.train`) instead runs the frozen teacher on the clean twin under the very same augmented
+crop inside the train step.
+
+The official teacher latents of OcclusionHPE (``Xi/*.mat``, one ``Xi_values`` 1 x 2048 vector per
+training image) are imported as a store too: natsorted and paired by position with the natsorted labels
+of the official training set, as ``Train_Latent.py`` pairs them (:func:`import_official`). Its
+manifest's preprocessing is ``{"crop": "official_xi", ...}``: it serves only a student trained as
+``Train_Latent.py`` trains (:meth:`TeacherStore.check_official_student`).
+
+CLI::
+
+    python -m hpe_jax.teacher build --checkpoint CKPT --dataset NAME/CONFIG --split train --out DIR
+    python -m hpe_jax.teacher import-official XI_DIR --dataset the300w_lp_occluded/official:train --out DIR
+    python -m hpe_jax.teacher info DIR
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from hpe_jax.core.fsutil import atomic_directory, read_json
+from hpe_jax.core.paths import manual_dir_for
+from hpe_jax.core.spec import STORE_DTYPES
+from hpe_jax.data import mat_labels, official
+from hpe_jax.data.crops import OFFICIAL_FAMILY, CropSpec
+from hpe_jax.data.datasets import builder_module, open_source
+from hpe_jax.data.pipeline import Loader
+from hpe_jax.data.refs import DatasetRef
+from hpe_jax.evaluation.inference import ExportRunner
+from hpe_jax.nn import checkpoint as ckpt_lib
+
+FORMAT = "hpe_jax.teacher_store"
+VERSION = 1
+OFFICIAL_XI_CROP = "official_xi"  # preprocessing["crop"] of an imported official store
+OFFICIAL_XI_KEY = "Xi_values"  # utils.get_xi_from_mat: mat["Xi_values"][0]
+OFFICIAL_XI_DIM = 2048  # LantentNet's latent: ResNet-50's pooled features
+OFFICIAL_IMAGE_SIZE = 224  # Train_Latent.py: Resize(240) + RandomCrop(224)
+
+
+class StoreError(ValueError):
+    """A teacher store that is missing, incomplete, corrupt or incompatible with its use."""
+
+
+def _sha256_files(*paths: Path) -> str:
+    h = hashlib.sha256()
+    for p in paths:
+        with p.open("rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+def _damaged(message: str) -> StoreError:
+    return StoreError(f"{message}; the store is damaged: rebuild it")
+
+
+STORE_FILES = ("latents.npy", "latents_mirrored.npy", "ids.json")
+
+
+def _file_checksums(directory: Path) -> dict[str, str]:
+    return {name: _sha256_files(directory / name) for name in STORE_FILES if (directory / name).exists()}
+
+
+def _verify_files(path: Path, manifest: dict) -> None:
+    """Hash the store's files against the manifest; the error names the file that differs."""
+    files = manifest.get("files")
+    if files:
+        for name, digest in sorted(files.items()):
+            if _sha256_files(path / name) != digest:
+                raise StoreError(
+                    f"{path / name}: checksum mismatch (changed or damaged since the store was "
+                    "built); rebuild the store"
+                )
+    elif _sha256_files(path / "latents.npy", path / "ids.json") != manifest["checksum"]:
+        raise StoreError(f"{path}: checksum mismatch (latents.npy or ids.json changed or corrupt)")
+
+
+def dataset_spec_of(info: dict) -> str:
+    """``builder/config:split`` of a store's dataset record."""
+    return info.get("spec") or f"{info.get('name')}/{info.get('config')}:{info.get('split')}"
+
+
+def preprocessing_of(
+    image_size: int, eval_k: float, eval_margins, *, geometry: str = "squash", eval_resize: float = 1.0
+) -> dict:
+    """The crop a store's latents were made with (squash: the fields of every store so far; other
+    geometries add theirs, so a store of another geometry never matches)."""
+    out = {
+        "crop": "eval",
+        "image_size": int(image_size),
+        "eval_k": float(eval_k),
+        "eval_margins": [float(m) for m in eval_margins],
+        "normalisation": "imagenet",
+    }
+    if geometry != "squash":
+        out.update(geometry=geometry, eval_resize=float(eval_resize))
+    return out
+
+
+def preprocessing_of_spec(spec: CropSpec) -> dict:
+    """:func:`preprocessing_of` a resolved evaluation crop (``Loader.eval_spec``, ``crops.eval_spec_for``)."""
+    return preprocessing_of(
+        spec.image_size, spec.eval_k, spec.eval_margins, geometry=spec.geometry, eval_resize=spec.eval_resize
+    )
+
+
+class TeacherStore:
+    """An opened store: ``lookup(ids)`` gives float32 latents ``[len(ids), dim]``."""
+
+    def __init__(
+        self, path: Path, manifest: dict, latents: np.ndarray, ids: list[str], mirrored: np.ndarray | None = None
+    ):
+        self.path = path
+        self.manifest = manifest
+        self.latents = latents
+        self.mirrored = mirrored  # latents of the mirrored crops, or None
+        self.ids = ids
+        self._row = {i: r for r, i in enumerate(ids)}
+        if len(self._row) != len(ids):
+            raise StoreError(f"{path}: duplicate ids in ids.json")
+
+    @classmethod
+    def open(cls, path, *, verify: bool = True) -> TeacherStore:
+        """Open and check a store; ``verify`` (default) also hashes its files against the manifest.
+
+        Every problem is one :class:`StoreError` naming the file: missing, truncated, not JSON, other
+        bytes than those the manifest was written with.
+        """
+        path = Path(path)
+        mfile = path / "manifest.json"
+        if not mfile.is_file():
+            raise StoreError(
+                f"{path}: no teacher store here (no manifest.json); build one with python -m hpe_jax.teacher build"
+            )
+        manifest = read_json(mfile, _damaged)
+        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
+            raise StoreError(f"{mfile}: not a {FORMAT} v{VERSION} manifest")
+        missing = [k for k in ("count", "dim", "checksum", "dataset", "teacher", "preprocessing") if k not in manifest]
+        if missing:
+            raise StoreError(f"{mfile}: damaged manifest (no {', '.join(missing)})")
+        lfile, ifile = path / "latents.npy", path / "ids.json"
+        for f in (lfile, ifile):
+            if not f.is_file():
+                raise StoreError(f"{f}: missing from the store")
+        if manifest.get("mirrored") and not (path / "latents_mirrored.npy").is_file():
+            raise StoreError(f"{path / 'latents_mirrored.npy'}: missing from the store")
+        if verify:
+            _verify_files(path, manifest)
+        latents = _load_latents(lfile)
+        mirrored = _load_latents(path / "latents_mirrored.npy") if manifest.get("mirrored") else None
+        ids = read_json(ifile, _damaged)
+        if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
+            raise StoreError(f"{ifile}: damaged (not a JSON list of example ids)")
+        for arr, f in ((latents, lfile), (mirrored, path / "latents_mirrored.npy")):
+            if arr is not None and (arr.shape != (manifest["count"], manifest["dim"]) or len(ids) != manifest["count"]):
+                raise StoreError(
+                    f"{f}: latents {arr.shape} / {len(ids)} ids do not match the manifest "
+                    f"({manifest['count']} x {manifest['dim']})"
+                )
+        return cls(path, manifest, latents, ids, mirrored)
+
+    @property
+    def dim(self) -> int:
+        return int(self.manifest["dim"])
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def rows(self, ids: Sequence[str]) -> np.ndarray:
+        try:
+            return np.fromiter((self._row[i] for i in ids), np.int64, count=len(ids))
+        except KeyError:
+            missing = [i for i in ids if i not in self._row]
+            raise StoreError(
+                f"{self.path}: {len(missing)} of {len(ids)} ids are not in the store, e.g. "
+                f"{missing[:3]} (store built from {self.dataset_str()})"
+            ) from None
+
+    def lookup(self, ids: Sequence[str], flipped: Sequence[bool] | None = None) -> np.ndarray:
+        """Latents of ``ids`` (any order) as float32, of the mirrored crop where ``flipped``; a clear error
+        for ids not in the store, or for a flipped row of a store built without mirrored latents."""
+        rows = self.rows(ids)
+        flipped = np.zeros(len(rows), bool) if flipped is None else np.asarray(flipped, bool)
+        if flipped.any() and self.mirrored is None:
+            raise StoreError(
+                f"{self.path}: built without mirrored latents, but the student's crops are flipped "
+                "(flip_prob > 0): rebuild the store (the sweeps do) or set flip_prob=0"
+            )
+        out = np.empty((len(rows), self.dim), np.float32)
+        for table, take in ((self.latents, ~flipped), (self.mirrored, flipped)):
+            if take.any():
+                # Sorted reads from the memory map, then back to the requested order.
+                where = np.flatnonzero(take)
+                order = where[np.argsort(rows[where], kind="stable")]
+                out[order] = table[rows[order]]
+        return out
+
+    def dataset_str(self) -> str:
+        d = self.manifest["dataset"]
+        return f"{d['name']}/{d['config']}:{d['split']} v{d['version']}"
+
+    def check_compatible(
+        self,
+        *,
+        latent_dim: int | None = None,
+        preprocessing: dict | None = None,
+        dataset_name: str | None = None,
+        dataset_version: str | None = None,
+        dataset_spec: str | None = None,
+        count: int | None = None,
+        teacher_fingerprint: str | None = None,
+        mirrored: bool = False,
+    ) -> None:
+        """Raise :class:`StoreError` when the store cannot serve this student / dataset.
+
+        ``dataset_spec``: the clean set (``builder/config:split``) the latents must come from; ``count``:
+        the number of training examples they must cover; ``teacher_fingerprint``: the teacher export's;
+        ``mirrored``: the student's crops may be flipped, so the store needs the mirrored latents.
+        """
+        m = self.manifest
+        if mirrored and self.mirrored is None:
+            raise StoreError(
+                f"{self.path}: built without mirrored latents, but the student trains with flips "
+                "(flip_prob > 0): rebuild the store with mirrored latents"
+            )
+        built_from = dataset_spec_of(m["dataset"])
+        if dataset_spec is not None and built_from != dataset_spec:
+            raise StoreError(
+                f"{self.path}: built from {built_from}, but this student needs the latents of "
+                f"{dataset_spec} (the clean twin of its training set): rebuild the store"
+            )
+        if count is not None and int(count) != len(self):
+            raise StoreError(
+                f"{self.path}: holds {len(self)} examples of {built_from}, but the training set has "
+                f"{count}: rebuild the store (max_train_examples changed?)"
+            )
+        fp = m["teacher"].get("fingerprint")
+        if teacher_fingerprint is not None and fp != teacher_fingerprint:
+            raise StoreError(
+                f"{self.path}: built by another teacher (fingerprint {str(fp)[:12]}, the student's teacher "
+                f"is {teacher_fingerprint[:12]}): rebuild the store"
+            )
+        if latent_dim is not None and int(latent_dim) != self.dim:
+            raise StoreError(
+                f"{self.path}: store latents are {self.dim}-d but the student's latent is "
+                f"{latent_dim}-d (teacher and student must have the same backbone width)"
+            )
+        if preprocessing is not None:
+            keys = sorted(set(preprocessing) | set(m["preprocessing"]))  # a field only one side has differs too
+            diffs = {
+                k: (m["preprocessing"].get(k), preprocessing.get(k))
+                for k in keys
+                if m["preprocessing"].get(k) != preprocessing.get(k)
+            }
+            if diffs:
+                raise StoreError(
+                    f"{self.path}: built with other preprocessing: "
+                    + ", ".join(f"{k} store={a!r} student={b!r}" for k, (a, b) in diffs.items())
+                )
+        d = m["dataset"]
+        if dataset_name is not None and dataset_name != d["name"]:
+            raise StoreError(f"{self.path}: built from dataset {d['name']!r}, not {dataset_name!r}")
+        if dataset_version is not None and dataset_version != d["version"]:
+            raise StoreError(
+                f"{self.path}: built from {d['name']} version {d['version']}, but the training data "
+                f"is version {dataset_version}: rebuild the store"
+            )
+
+    @property
+    def is_official(self) -> bool:
+        """Whether this store holds the imported official teacher latents (:func:`import_official`)."""
+        return self.manifest["preprocessing"].get("crop") == OFFICIAL_XI_CROP
+
+    def check_official_student(
+        self, *, train_sets, image_size: int, flip_prob: float, blur_prob: float, geometry: str
+    ) -> None:
+        """Raise :class:`StoreError` unless the student trains as ``Train_Latent.py`` does: on the official
+        pre-cropped images of the store's builder (``geometry`` "whole_image": Resize(240) +
+        RandomCrop(224)), at 224 px, without flips or blur; the error lists every difference."""
+        builder = self.manifest["dataset"]["name"]
+        refs = [DatasetRef.try_parse(str(t)) for t in train_sets]
+        problems = []
+        if not refs or any(r is None or r.builder != builder or r.family != OFFICIAL_FAMILY for r in refs):
+            problems.append(
+                f"train_sets={','.join(map(str, train_sets))} (must be {builder}/{OFFICIAL_FAMILY}_occluded:"
+                f"{self.manifest['dataset'].get('split')}, whose images the latents pair with by id)"
+            )
+        if geometry != "whole_image":
+            problems.append(f"crop {geometry!r} (must be the official sets' whole-image Resize + RandomCrop)")
+        if int(image_size) != OFFICIAL_IMAGE_SIZE:
+            problems.append(f"image_size={image_size} (must be {OFFICIAL_IMAGE_SIZE})")
+        if flip_prob:
+            problems.append(f"flip_prob={flip_prob} (must be 0: the official training has no flips)")
+        if blur_prob:
+            problems.append(f"blur_prob={blur_prob} (must be 0: the official training has no blur)")
+        if problems:
+            raise StoreError(
+                f"{self.path}: holds the official OcclusionHPE teacher latents, which serve only a "
+                f"student trained as Train_Latent.py; this student has " + "; ".join(problems)
+            )
+
+
+def _load_latents(f: Path) -> np.ndarray:
+    try:
+        return np.load(f, mmap_mode="r")
+    except (ValueError, OSError, EOFError) as e:
+        raise StoreError(f"{f}: truncated or damaged ({e}); rebuild the store") from None
+
+
+def _check_out(out_dir, dtype: str, overwrite: bool) -> Path:
+    if dtype not in STORE_DTYPES:
+        raise StoreError(f"dtype must be one of {STORE_DTYPES}, got {dtype!r}")
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not overwrite:
+        raise StoreError(f"{out_dir} exists (pass --overwrite to replace it)")
+    return out_dir
+
+
+def _write_manifest(
+    tmp: Path, *, teacher: dict, dataset: dict, preprocessing: dict, dim: int, dtype: str, count: int, mirrored: bool
+) -> None:
+    """``manifest.json`` of the store files already in ``tmp`` (their checksums included)."""
+    manifest = {
+        "format": FORMAT,
+        "version": VERSION,
+        "teacher": teacher,
+        "dataset": dataset,
+        "preprocessing": preprocessing,
+        "dim": int(dim),
+        "dtype": dtype,
+        "count": int(count),
+        "mirrored": bool(mirrored),
+        "checksum": _sha256_files(tmp / "latents.npy", tmp / "ids.json"),
+        "files": _file_checksums(tmp),
+    }
+    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
+
+
+def build_store(
+    checkpoint,
+    source,
+    out_dir,
+    *,
+    batch_size: int = 64,
+    dtype: str = "float32",
+    dataset_info: dict | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+    num_threads: int = 0,
+    mirrored: bool = False,
+    crop: CropSpec | None = None,
+) -> TeacherStore:
+    """Run the teacher export ``checkpoint`` over ``source`` (a clean split) and write a store
+    (``mirrored``: also the latents of the mirrored crops). ``crop``: the students' crop (its evaluation
+    crop, with the dataset's rule, makes the latents); default the export's."""
+    out_dir = _check_out(out_dir, dtype, overwrite)
+    runner = ExportRunner(checkpoint)
+    meta, crop = runner.meta, crop or runner.crop
+    # The loader pads the last batch: one batch shape, one compilation.
+    loader = Loader(source, batch_size, crop, train=False, num_threads=num_threads)
+    n, dim = len(source), runner.latent_dim
+    with atomic_directory(out_dir) as tmp:
+        views = {"latents.npy": lambda im: im}
+        if mirrored:
+            views["latents_mirrored.npy"] = lambda im: np.ascontiguousarray(im[:, :, ::-1])  # NHWC: mirror w
+        tables = {
+            f: np.lib.format.open_memmap(tmp / f, mode="w+", dtype=np.dtype(dtype), shape=(n, dim)) for f in views
+        }
+        ids: list[str] = [""] * n
+        seen = 0
+        for batch in tqdm(loader.epoch(0), total=loader.steps_per_epoch, desc="teacher store", disable=not progress):
+            v = batch["valid"]
+            rows = batch["index"][v]
+            for f, view in views.items():
+                tables[f][rows] = runner.latents_and_angles(view(batch["image"]))[0][v].astype(dtype)
+            for r, i in zip(rows, batch["id"][v]):
+                ids[int(r)] = str(i)
+            seen += int(v.sum())
+        for t in tables.values():
+            t.flush()
+        del tables
+        if seen != n:
+            raise StoreError(f"teacher store: wrote {seen} of {n} rows")
+        (tmp / "ids.json").write_text(json.dumps(ids))
+        info = dataset_info or {"name": getattr(source, "name", "unknown"), "config": "", "version": "", "split": ""}
+        teacher = {
+            "path": str(Path(checkpoint).absolute()),
+            "fingerprint": ckpt_lib.fingerprint(checkpoint),
+            "depth": meta["depth"],
+            "angle_mode": meta.get("angle_mode"),
+        }
+        _write_manifest(
+            tmp,
+            teacher=teacher,
+            dataset=info,
+            preprocessing=preprocessing_of_spec(loader.eval_spec),
+            dim=dim,
+            dtype=dtype,
+            count=n,
+            mirrored=mirrored,
+        )
+    return TeacherStore.open(out_dir)
+
+
+def build_store_for_dataset(
+    checkpoint, dataset: str, out_dir, *, data_dir=None, max_examples=None, **kw
+) -> TeacherStore:
+    """:func:`build_store` over ``NAME/CONFIG:SPLIT`` (built on first use for the synthetic world)."""
+    src = open_source(dataset, data_dir, max_examples=max_examples)
+    info = dict(src.base.builder_info) if hasattr(src, "base") else dict(src.builder_info)
+    info["spec"] = str(dataset)
+    if max_examples is not None:
+        info["max_examples"] = int(max_examples)
+    return build_store(checkpoint, src, out_dir, dataset_info=info, **kw)
+
+
+def read_official_xi(path: Path) -> np.ndarray:
+    """The latent of one official ``Xi/*.mat`` (``mat["Xi_values"][0]``, as utils.get_xi_from_mat), float32."""
+    mat = mat_labels.load_mat(path)
+    if OFFICIAL_XI_KEY not in mat:
+        raise StoreError(
+            f"{path}: no {OFFICIAL_XI_KEY!r} field (keys: {sorted(k for k in mat if not k.startswith('__'))})"
+        )
+    xi = np.asarray(mat[OFFICIAL_XI_KEY], np.float64)
+    if xi.ndim != 2 or xi.shape[0] != 1 or xi.shape[1] != OFFICIAL_XI_DIM:
+        raise StoreError(
+            f"{path}: {OFFICIAL_XI_KEY!r} has shape {xi.shape}, expected (1, {OFFICIAL_XI_DIM}) "
+            f"(the official latent size)"
+        )
+    if not np.all(np.isfinite(xi)):
+        raise StoreError(f"{path}: {OFFICIAL_XI_KEY!r} has non-finite values")
+    return xi[0].astype(np.float32)
+
+
+def import_official(
+    xi_dir,
+    dataset: str,
+    out_dir,
+    *,
+    manual_dir=None,
+    dtype: str = "float32",
+    overwrite: bool = False,
+    progress: bool = True,
+) -> TeacherStore:
+    """The official teacher latents (``xi_dir/*.mat``) as a verified store for ``dataset`` (an official clean
+    training set, e.g. ``the300w_lp_occluded/official:train``): the latent files natsorted and paired by
+    position with the set's natsorted labels (``Train_Latent.py``), so row ``i`` gets the id of label ``i``.
+    Checks the count (one error naming both folders) and the latent size (2048); the manifest names the
+    origin. ``manual_dir``: the builder's manual dir (default ``$HPE_MANUAL_DIR/<builder>``)."""
+    out_dir = _check_out(out_dir, dtype, overwrite)
+    ref = DatasetRef.parse(dataset)
+    if ref.family != OFFICIAL_FAMILY or ref.kind != "clean" or ref.builder not in official.LAYOUTS:
+        raise StoreError(
+            f"{ref}: the official latents are the teacher's of the clean official training images: "
+            f"pass --dataset the300w_lp_occluded/{OFFICIAL_FAMILY}:train"
+        )
+    builder = builder_module(ref.builder).Builder
+    split = next(c.official_split for c in builder.BUILDER_CONFIGS if c.name == ref.config)
+    if ref.split != split:
+        raise StoreError(f"{ref}: the official set {ref.tfds_name} has the split {split!r}, not {ref.split!r}")
+    manual = Path(manual_dir) if manual_dir else manual_dir_for(ref.builder)
+    if manual is None:
+        raise StoreError(
+            f"{ref}: no manual directory: pass --manual-dir or put the official folders in "
+            f"$HPE_MANUAL_DIR/{ref.builder}/"
+        )
+    ids = official.example_ids(manual, ref.builder, ref.config)
+    xi_dir = Path(xi_dir)
+    if not xi_dir.is_dir():
+        raise StoreError(f"{xi_dir}: no such folder (the official Xi/ folder of *.mat latents)")
+    files = official.natural_files(xi_dir, ".mat")
+    if len(files) != len(ids):
+        layout = official.layout_of(ref.builder, ref.config)
+        raise StoreError(
+            f"{xi_dir} holds {len(files)} .mat latents but {manual}/{layout.describe_labels()} holds "
+            f"{len(ids)} labels of {ref.tfds_name}; the official code pairs them by position, so the "
+            "counts must match"
+        )
+    with atomic_directory(out_dir) as tmp:
+        table = np.lib.format.open_memmap(
+            tmp / "latents.npy", mode="w+", dtype=np.dtype(dtype), shape=(len(files), OFFICIAL_XI_DIM)
+        )
+        for row, name in enumerate(tqdm(files, desc="official latents", disable=not progress)):
+            table[row] = read_official_xi(xi_dir / name)
+        table.flush()
+        del table
+        (tmp / "ids.json").write_text(json.dumps(ids))
+        teacher = {
+            "origin": "OcclusionHPE official Xi (the authors' teacher latents)",
+            "path": str(xi_dir.absolute()),
+            "fingerprint": None,
+            "depth": 50,
+            "angle_mode": None,
+        }
+        info = {
+            "name": ref.builder,
+            "config": ref.config,
+            "version": str(builder.VERSION),
+            "split": ref.split,
+            "spec": str(ref),
+        }
+        preprocessing = {
+            "crop": OFFICIAL_XI_CROP,
+            "image_size": OFFICIAL_IMAGE_SIZE,
+            "normalisation": "imagenet",
+            "pairing": f"natsorted {xi_dir.name}/*.mat by position with the natsorted labels of "
+            f"{ref.tfds_name} (Train_Latent.py)",
+        }
+        _write_manifest(
+            tmp,
+            teacher=teacher,
+            dataset=info,
+            preprocessing=preprocessing,
+            dim=OFFICIAL_XI_DIM,
+            dtype=dtype,
+            count=len(ids),
+            mirrored=False,
+        )
+    return TeacherStore.open(out_dir)
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
+    try:
+        if args.cmd == "build":
+            spec = args.dataset if ":" in args.dataset else f"{args.dataset}:{args.split}"
+            store = build_store_for_dataset(
+                args.checkpoint,
+                spec,
+                args.out,
+                data_dir=args.data_dir,
+                max_examples=args.max_examples,
+                dtype=args.dtype,
+                batch_size=args.batch_size,
+                overwrite=args.overwrite,
+                mirrored=args.mirrored,
+            )
+            print(
+                f"wrote {len(store)} x {store.dim} {store.manifest['dtype']} latents"
+                f" of {store.dataset_str()} to {store.path}"
+            )
+        elif args.cmd == "import-official":
+            store = import_official(
+                args.xi_dir,
+                args.dataset,
+                args.out,
+                manual_dir=args.manual_dir,
+                dtype=args.dtype,
+                overwrite=args.overwrite,
+                progress=not args.no_progress,
+            )
+            print(
+                f"imported {len(store)} x {store.dim} official latents of {store.dataset_str()} to {store.path} "
+                "(verified)"
+            )
+        else:
+            store = TeacherStore.open(args.store, verify=True)
+            print(json.dumps(store.manifest, indent=1, sort_keys=True))
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,717 @@
+"""Training: the jitted LSR train step, Hopenet's parameter groups, data parallelism, and the loop.
+
+The train state is a pytree of plain arrays (params and BatchNorm statistics as pure dicts split off the
+NNX model, optax state, step, RNG): the step is one ``jax.jit`` with donated buffers, the state is
+replicated and batches are sharded over all local devices (``jax.sharding``), and orbax saves it as is.
+
+BatchNorm: ``bn_mode="train"`` (default) normalises with batch statistics and updates the running
+statistics, as a PyTorch model in ``train()`` mode; ``bn_mode="frozen"`` uses and keeps the running
+statistics (a BN left in eval mode while fine-tuning, the behaviour of code that forgets ``train()``);
+``bn_mode="hopenet"`` freezes the residual blocks' BNs only (:func:`hpe_jax.nn.model.bn_use_for`).
+Non-finite losses never reach a checkpoint: the step flags them, and the loop checks the flags of every
+window before it saves and stops with a clear message at the first one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx, struct
+from jax.experimental import multihost_utils
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+from tqdm.auto import tqdm
+
+from hpe_jax.core.fsutil import check_writable_dir, remove_orphan_temps
+from hpe_jax.core.paths import default_workdir
+from hpe_jax.data import official
+from hpe_jax.data.crops import eval_spec_for, train_spec_for
+from hpe_jax.data.datasets import open_source, show_build_progress
+from hpe_jax.data.occluder_source import occluder_library_env
+from hpe_jax.data.pipeline import ConcatSource, Loader, batch_for, host_shard, normalize_images
+from hpe_jax.data.refs import DatasetRef
+from hpe_jax.evaluation.evaluate import evaluate_batches, format_row
+from hpe_jax.evaluation.inference import latents_and_angles
+from hpe_jax.evaluation.metrics_log import MetricsLog
+from hpe_jax.nn import checkpoint as ckpt_lib
+from hpe_jax.nn.losses import latent_loss, lsr_loss, pose_loss
+from hpe_jax.nn.model import DTYPES, HeadPoseResNet, bn_use_for, create_model
+from hpe_jax.training.configs import Config, get_config, parse_overrides
+from hpe_jax.training.keys import result_key
+from hpe_jax.training.teacher import StoreError, TeacherStore, preprocessing_of_spec
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss became NaN/Inf; the last good checkpoint is kept."""
+
+
+class Preempted(RuntimeError):
+    """SIGTERM (a scheduler's preemption) or SIGINT during training: the current step finished and was
+    checkpointed. The command line exits with 128 + the signal's number (143, 130); rerun it to resume."""
+
+    def __init__(self, signum: int, step: int, directory):
+        self.signum, self.step, self.exit_code = signum, step, 128 + signum
+        super().__init__(
+            f"stopped by {signal.Signals(signum).name} after step {step}; checkpoint saved in "
+            f"{directory} (step {step}): rerun the same command to resume from it"
+        )
+
+
+class StopSignals:
+    """While active, SIGTERM and SIGINT only set ``received`` (the loop stops after the current step);
+    a second SIGINT interrupts at once. Only the main thread can install handlers: elsewhere a no-op."""
+
+    def __init__(self):
+        self.received: int | None = None
+        self._old = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.received == signal.SIGINT and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.received = signum
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        return False
+
+
+@struct.dataclass
+class TrainState:
+    step: jax.Array
+    params: Any
+    batch_stats: Any
+    opt_state: Any
+    rng: jax.Array
+
+
+# ---------------------------------------------------------------------------------------------------
+# Optimizer with Hopenet's parameter groups.
+
+STEM = ("conv1", "bn1")
+HEADS = ("fc_yaw", "fc_pitch", "fc_roll")
+
+
+def param_group(path: tuple) -> str:
+    """'stem' (conv1, bn1), 'heads' (fc_*), or 'stages' (layer1..4) for a params-tree path."""
+    top = str(getattr(path[0], "key", path[0]))
+    if top in STEM:
+        return "stem"
+    if top in HEADS:
+        return "heads"
+    return "stages"
+
+
+def with_fresh_heads(loaded, fresh):
+    """``loaded`` params with the heads (fc_yaw/fc_pitch/fc_roll) of ``fresh``: ``init_parts="backbone"``."""
+    return {k: (fresh[k] if k in HEADS else v) for k, v in loaded.items()}
+
+
+def param_labels(params):
+    return jax.tree_util.tree_map_with_path(lambda p, _: param_group(p), params)
+
+
+LR_SCHEDULES = ("constant", "cosine")
+
+
+class RunScheduleState(NamedTuple):
+    """The step count and the schedule's length, as state: a compile-time length would give every run
+    length its own compiled train step (a sweep whose cells train for different epochs compiles once)."""
+
+    count: jax.Array  # updates applied so far
+    warmup: jax.Array  # steps of linear warm-up from 0
+    decay: jax.Array  # the schedule's length, warm-up included (>= warmup + 1)
+
+
+def warmup_cosine_lr(peak: float, count, warmup, decay):
+    """``optax.warmup_cosine_decay_schedule(0, peak, warmup, decay, end_value=0)(count)``'s formula with
+    ``warmup`` and ``decay`` traced (equal to float32 rounding: XLA no longer folds them as constants)."""
+    warm = (0.0 - peak) * (1 - jnp.clip(count, 0, warmup) / jnp.maximum(warmup, 1)) + peak
+    t = jnp.minimum(count - warmup, (decay - warmup).astype(jnp.float32))
+    cosine = peak * (0.5 * (1 + jnp.cos(jnp.pi * t / (decay - warmup).astype(jnp.float32))))
+    return jnp.where(count < warmup, warm, cosine)
+
+
+def scale_by_run_schedule(cfg: Config, base_lr: float, total_steps: int | None) -> optax.GradientTransformation:
+    """Updates times ``-lr(step)``: ``base_lr`` constant, or warm-up + cosine decay to 0 over
+    ``total_steps`` (``cfg.lr_schedule``), the length held in the optimizer state."""
+    if cfg.lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {cfg.lr_schedule!r}")
+    if cfg.lr_schedule == "constant":
+        return optax.scale_by_learning_rate(base_lr)
+    if not total_steps or total_steps < 1:
+        raise ValueError(f"lr_schedule={cfg.lr_schedule!r} needs the run's total steps, got {total_steps!r}")
+    warmup = int(round(cfg.warmup_frac * total_steps))
+
+    def init(params):
+        del params
+        return RunScheduleState(
+            jnp.zeros([], jnp.int32),
+            jnp.asarray(warmup, jnp.int32),
+            jnp.asarray(max(total_steps, warmup + 1), jnp.int32),
+        )
+
+    def update(updates, state, params=None):
+        del params
+        lr = warmup_cosine_lr(base_lr, state.count, state.warmup, state.decay)
+        updates = jax.tree.map(lambda u: jnp.array(-lr, dtype=u.dtype) * u, updates)
+        return updates, state._replace(count=optax.safe_int32_increment(state.count))
+
+    return optax.GradientTransformation(init, update)
+
+
+def make_optimizer(cfg: Config, params, total_steps: int | None = None) -> optax.GradientTransformation:
+    """Adam per group at lr x multiplier; a group with multiplier 0 is frozen (no Adam state).
+
+    ``total_steps`` (the run's length) is needed by ``lr_schedule="cosine"`` only.
+    """
+    mults = {"stem": cfg.lr_mult_stem, "stages": cfg.lr_mult_stages, "heads": cfg.lr_mult_heads}
+    transforms = {
+        g: optax.set_to_zero()
+        if m == 0
+        else optax.chain(optax.scale_by_adam(), scale_by_run_schedule(cfg, cfg.lr * m, total_steps))
+        for g, m in mults.items()
+    }
+    return optax.multi_transform(transforms, param_labels(params))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Model <-> state.
+
+
+def split_model(model: HeadPoseResNet):
+    graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    return graphdef, params.to_pure_dict(), batch_stats.to_pure_dict()
+
+
+def merge_model(graphdef, params, batch_stats) -> HeadPoseResNet:
+    return nnx.merge(graphdef, nnx.State(params), nnx.State(batch_stats))
+
+
+def model_meta(cfg: Config, model: HeadPoseResNet, **extra) -> dict:
+    """What an export needs to be used correctly: architecture, input, decoding, provenance."""
+    del model  # its latent size follows from the depth (checked against the weights when opened)
+    return ckpt_lib.model_record(
+        cfg.depth,
+        cfg.image_size,
+        angle_mode=resolve_angle_mode(cfg).angle_mode,
+        eval_k=cfg.eval_k,
+        dtype=cfg.dtype,
+        config=cfg.to_dict(),
+        **extra,
+    )
+
+
+def host_rows(x: jax.Array) -> np.ndarray:
+    """This process's rows of a batch-sharded array (the whole array in a single process)."""
+    if jax.process_count() == 1:
+        return np.asarray(x)
+    shards = {s.index[0].start or 0: s.data for s in x.addressable_shards}  # replicas share a start
+    return np.concatenate([np.asarray(shards[k]) for k in sorted(shards)])
+
+
+def resolve_angle_mode(cfg: Config) -> Config:
+    """``cfg`` with ``angle_mode`` decided (the one place it is): the config's own when set, else the mode
+    recorded by the weights it starts from (``init_checkpoint``, else ``teacher_checkpoint``: a Hopenet
+    import records ``"hopenet"``), else ``"centre"``."""
+    if cfg.angle_mode is not None:
+        return cfg
+    source = cfg.init_checkpoint or cfg.teacher_checkpoint
+    mode = ckpt_lib.read_model_meta(source).get("angle_mode", "centre") if source else "centre"
+    return cfg.replace(angle_mode=mode)
+
+
+class Trainer:
+    """Holds the model definition, optimizer, mesh and jitted functions for one config."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        init_export: str | None = None,
+        teacher_export: str | None = None,
+        total_steps: int | None = None,
+    ):
+        self.cfg = cfg = resolve_angle_mode(cfg.validate())
+        self.total_steps = total_steps  # the run's length, for a learning-rate schedule
+        init_export = init_export or cfg.init_checkpoint
+        build = functools.partial(create_model, cfg.depth, conv_path=cfg.conv_path, dtype=cfg.dtype, seed=cfg.seed)
+        # Every weight comes from the export: shapes suffice (the random initialisers are slow on CPU).
+        model = nnx.eval_shape(build) if init_export and cfg.init_parts == "all" else build()
+        self.latent_dim = model.latent_dim
+        self.graphdef, params, batch_stats = split_model(model)
+        self.init_meta = None
+        if init_export:
+            self.init_meta = ckpt_lib.read_model_meta(init_export)
+            ckpt_lib.check_weights_agree(init_export, self.init_meta)
+            if int(self.init_meta["depth"]) != cfg.depth:
+                raise ckpt_lib.CheckpointError(
+                    f"{init_export}: a ResNet-{self.init_meta['depth']} export cannot initialise a ResNet-{cfg.depth}"
+                )
+            loaded, batch_stats = ckpt_lib.load_weights(init_export, params, batch_stats)
+            params = with_fresh_heads(loaded, params) if cfg.init_parts == "backbone" else loaded
+        self.tx = make_optimizer(cfg, params, total_steps)
+        # Kept so init_state() needs no second model construction (slow on CPU for ResNet-50).
+        self._init_weights = (params, batch_stats)
+        if cfg.batch_size % jax.device_count():
+            raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {jax.device_count()} devices")
+        self.mesh = jax.make_mesh((jax.device_count(),), ("data",))
+        self.replicated = NamedSharding(self.mesh, P())
+        self.data_sharding = NamedSharding(self.mesh, P("data"))
+        self.teacher = None
+        if cfg.latent_loss == "online":
+            teacher_export = teacher_export or init_export
+            if not teacher_export:
+                raise ValueError("teacher_mode='online' needs a teacher export (init_checkpoint)")
+            t = ckpt_lib.load_weights(teacher_export, params, batch_stats)
+            self.teacher = jax.device_put(t, self.replicated)
+        self._train_step = jax.jit(self._step, donate_argnums=(0,))
+        self._hyper = jax.device_put({"alpha": np.float32(cfg.alpha), "beta": np.float32(cfg.beta)}, self.replicated)
+        self._predict = jax.jit(self._predict_fn)
+
+    # -- state ----------------------------------------------------------------------------------
+    def init_state(self, params=None, batch_stats=None) -> TrainState:
+        if params is None:
+            # Fresh copies: the train step donates (invalidates) the state's buffers.
+            params, batch_stats = jax.tree.map(lambda x: jnp.array(x, copy=True), self._init_weights)
+        state = TrainState(
+            step=jnp.zeros((), jnp.int32),
+            params=params,
+            batch_stats=batch_stats,
+            opt_state=self.tx.init(params),
+            rng=jax.random.key_data(jax.random.key(self.cfg.seed)),
+        )
+        return jax.device_put(state, self.replicated)
+
+    def model(self, state: TrainState) -> HeadPoseResNet:
+        return merge_model(self.graphdef, state.params, state.batch_stats)
+
+    def learning_rate(self, step: int) -> float:
+        """The residual stages' learning rate at update ``step`` (0-based): ``lr``, or the cosine schedule's
+        value there (the stem and the heads train at their multiples of it)."""
+        if self.cfg.lr_schedule == "constant" or not self.total_steps:
+            return float(self.cfg.lr)
+        warmup = int(round(self.cfg.warmup_frac * self.total_steps))
+        decay = max(self.total_steps, warmup + 1)
+        return float(warmup_cosine_lr(self.cfg.lr, jnp.asarray(step), jnp.asarray(warmup), jnp.asarray(decay)))
+
+    # -- step -----------------------------------------------------------------------------------
+    def _step(self, state: TrainState, batch: dict, hyper: dict):
+        # alpha and beta are traced, not baked in: cells of a sweep then share one compiled step
+        # (and the persistent compilation cache hits across processes).
+        cfg = self.cfg
+        alpha, beta = hyper["alpha"], hyper["beta"]
+        dtype = DTYPES[cfg.dtype]
+        x = normalize_images(batch["image"], dtype)
+        valid = batch["valid"]
+        teacher_latent = None
+        if cfg.latent_loss == "online":
+            t_params, t_stats = self.teacher
+            tmodel = merge_model(self.graphdef, t_params, t_stats)
+            teacher_latent = jax.lax.stop_gradient(
+                tmodel.embed(normalize_images(batch["clean_image"], dtype), train=False)
+            )
+        elif cfg.latent_loss == "store":
+            teacher_latent = batch["teacher_latent"]
+
+        def loss_fn(params):
+            model = merge_model(self.graphdef, params, state.batch_stats)
+            latent, logits = model(x, train=True, use_running_average=bn_use_for(cfg.bn_mode))
+            pose, terms = pose_loss(logits, batch["angles"], alpha, mode=cfg.angle_mode, valid=valid)
+            terms = dict(terms, pose=pose)
+            total = pose
+            if teacher_latent is not None:
+                lat = latent_loss(latent, teacher_latent, valid=valid)
+                terms["latent"] = lat
+                total = lsr_loss(pose, lat, beta)
+            new_stats = nnx.state(model, nnx.BatchStat).to_pure_dict()
+            return total, (terms, new_stats)
+
+        (loss, (terms, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = self.tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        new = state.replace(step=state.step + 1, params=params, batch_stats=new_stats, opt_state=opt_state)
+        # A non-finite loss is flagged, not masked (a select over the whole state cost 5-8% of the step
+        # at 32 px): the loop checks every window before it checkpoints and stops at the first one.
+        metrics = dict(terms, loss=loss, nonfinite=(~jnp.isfinite(loss)).astype(jnp.int32))
+        return new, metrics
+
+    def train_step(self, state: TrainState, batch: dict):
+        return self._train_step(state, self.shard_batch(batch), self._hyper)
+
+    def shard_batch(self, batch: dict) -> dict:
+        keys = ["image", "angles", "valid"]
+        extra = {"none": [], "online": ["clean_image"], "store": ["teacher_latent"]}
+        keys += extra[self.cfg.latent_loss]
+        missing = [k for k in keys if k not in batch]
+        if missing:
+            raise KeyError(f"batch lacks {missing} (beta={self.cfg.beta}, teacher_mode={self.cfg.teacher_mode!r})")
+        return {k: self._global(batch[k]) for k in keys}
+
+    def _global(self, rows):
+        # Under jax.distributed the Loader gives each host its rows of the global batch.
+        if jax.process_count() > 1:
+            return jax.make_array_from_process_local_data(self.data_sharding, np.asarray(rows))
+        return jax.device_put(rows, self.data_sharding)
+
+    # -- inference ------------------------------------------------------------------------------
+    def _predict_fn(self, params, batch_stats, images):
+        model = merge_model(self.graphdef, params, batch_stats)
+        latent, angles = latents_and_angles(model, images, self.cfg.angle_mode, DTYPES[self.cfg.dtype])
+        return angles, latent
+
+    def predict(self, state: TrainState, images):
+        """Angles and latents of ``images`` (under jax.distributed: this host's rows, as it passed them)."""
+        angles, latent = self._predict(state.params, state.batch_stats, self._global(images))
+        return host_rows(angles), host_rows(latent)
+
+    def evaluate(self, state: TrainState, loader: Loader) -> dict:
+        # Every host scores the whole set: gather the hosts' rows first.
+        gather = (
+            None
+            if jax.process_count() == 1
+            else (lambda a: np.asarray(multihost_utils.process_allgather(a, tiled=True)))
+        )
+        return evaluate_batches(lambda images: self.predict(state, images)[0], loader.epoch(0), gather=gather)
+
+
+# ---------------------------------------------------------------------------------------------------
+# The loop.
+
+
+@dataclasses.dataclass
+class FitResult:
+    state: TrainState
+    metrics: dict  # eval set name -> MAE metrics
+    export: Path
+    steps: int
+    wall_s: float
+    resumed_from: int | None
+
+
+def resume_key(cfg: Config) -> str:
+    """What a checkpoint must have been made with to be resumed by ``cfg``: its result key (so a
+    bookkeeping change such as ``num_threads`` resumes) plus the fingerprint of its initial weights."""
+    return result_key(cfg, ckpt_lib.fingerprint(cfg.init_checkpoint) if cfg.init_checkpoint else "")
+
+
+def _checkpoint_key(meta: dict, extra_of: Config) -> str | None:
+    if "result_key" in meta:
+        return meta["result_key"]
+    if "config_json" in meta:  # checkpoints of older versions: the whole config only
+        old = Config.from_dict(json.loads(meta["config_json"]))
+        return result_key(old, ckpt_lib.fingerprint(extra_of.init_checkpoint) if extra_of.init_checkpoint else "")
+    return None
+
+
+def run_steps(cfg: Config, steps_per_epoch: int) -> int:
+    """The number of steps a run of ``cfg`` takes: ``epochs`` passes, capped by ``max_steps``."""
+    total = cfg.epochs * steps_per_epoch
+    return total if cfg.max_steps is None else min(cfg.max_steps, total)
+
+
+def fit(
+    cfg: Config,
+    workdir,
+    train_loader: Loader,
+    eval_loaders: dict[str, Loader] | None = None,
+    *,
+    trainer: Trainer | None = None,
+    progress: bool = True,
+    stop_after_steps: int | None = None,
+) -> FitResult:
+    """Train (resuming from ``workdir/checkpoints`` if present), evaluate, export ``workdir/model``.
+
+    ``stop_after_steps`` ends the process-local run early without finishing (tests of resume).
+    """
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    cfg = resolve_angle_mode(cfg)  # as the trainer resolved it
+    eval_loaders = eval_loaders or {}
+    ckpts = train_checkpoints(cfg, workdir)
+    spe = train_loader.steps_per_epoch
+    total = run_steps(cfg, spe)
+    trainer = trainer or Trainer(cfg, total_steps=total)
+    if cfg.lr_schedule != "constant" and trainer.total_steps != total:
+        raise ValueError(
+            f"the trainer's lr schedule spans {trainer.total_steps} steps, this run has {total}: "
+            f"build it with Trainer(cfg, total_steps={total})"
+        )
+    state = trainer.init_state()
+    key = resume_key(cfg)
+    resumed_from = ckpts.latest_step()
+    if resumed_from is not None:
+        state, meta = ckpts.restore(state)
+        state = jax.device_put(state, trainer.replicated)
+        if _checkpoint_key(meta, cfg) != key:
+            raise ckpt_lib.CheckpointError(
+                f"{workdir}: its checkpoints were made with a different config; use a new workdir or delete it"
+            )
+    log = MetricsLog(workdir, resume_step=resumed_from or 0, tensorboard=cfg.tensorboard)
+    remove_orphan_temps(workdir / "model")
+    step = int(state.step)
+    (workdir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, sort_keys=True))
+
+    t0 = time.time()
+    bar = tqdm(total=total, initial=step, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
+    window: list[dict] = []
+    window_t, window_imgs = time.time(), 0
+    last_eval: tuple[int, dict] | None = None  # (step, metrics) of the latest per-epoch evaluation
+
+    def check_and_log():
+        nonlocal window, window_t, window_imgs
+        if not window:
+            return
+        rows = jax.device_get(window)
+        if any(int(r["nonfinite"]) for r in rows):
+            bad = next(i for i, r in enumerate(rows) if int(r["nonfinite"]))
+            bad_step = step - len(rows) + bad + 1
+            raise NonFiniteLossError(
+                f"loss became non-finite at step {bad_step} (lr={cfg.lr}, alpha={cfg.alpha}, beta={cfg.beta}); "
+                f"training stopped, last good checkpoint kept in {ckpts.directory} (step {ckpts.latest_step()})"
+            )
+        mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "nonfinite"}
+        dt = max(time.time() - window_t, 1e-9)
+        row = {
+            "step": step,
+            "epoch": (step - 1) // spe,
+            "images_per_s": window_imgs / dt,
+            "lr": trainer.learning_rate(step - 1),
+            **mean,
+        }
+        log.append(row)
+        # The parts, not the total: the pose loss's scale grows with alpha (CE + alpha * MSE in deg^2,
+        # summed over the angles) and the total's with beta, so a total alone is not comparable across
+        # cells. metrics.jsonl keeps the total and every part.
+        parts = {k: f"{mean[k]:.3f}" for k in ("pose", "latent") if k in mean}
+        bar.set_postfix(**parts, img_s=f"{row['images_per_s']:.0f}")
+        window, window_t, window_imgs = [], time.time(), 0
+
+    def save(at: int):
+        ckpts.save(at, state, {"step": at, "epoch": at // spe, "config_json": cfg.to_json(), "result_key": key})
+
+    try:
+        with StopSignals() as stop:
+            while step < total:
+                epoch, pos = divmod(step, spe)
+                for batch in train_loader.epoch(epoch, pos):
+                    state, m = trainer.train_step(state, batch)
+                    step += 1
+                    window.append(m)
+                    window_imgs += int(batch["valid"].sum())
+                    bar.update(1)
+                    end_of_epoch = step % spe == 0
+                    if step % cfg.log_every_steps == 0 or end_of_epoch or step == total:
+                        check_and_log()
+                    if step % cfg.checkpoint_every_steps == 0 or end_of_epoch or step == total:
+                        check_and_log()  # never checkpoint a state whose window had a NaN
+                        save(step)
+                    if (
+                        end_of_epoch
+                        and cfg.eval_every_epochs
+                        and (step // spe) % cfg.eval_every_epochs == 0
+                        and eval_loaders
+                    ):
+                        ev = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
+                        last_eval = (step, ev)
+                        log.append({"step": step, "eval": ev})
+                        if cfg.best_metric:
+                            first = next(iter(ev.values()))
+                            ckpts.save_best(
+                                step,
+                                state,
+                                {"step": step, "config_json": cfg.to_json(), "result_key": key},
+                                {cfg.best_metric: first[cfg.best_metric]},
+                            )
+                    if stop.received:  # preempted: checkpoint this step, so that nothing finished is lost
+                        check_and_log()
+                        save(step)
+                        ckpts.close()
+                        raise Preempted(stop.received, step, ckpts.directory)
+                    if stop_after_steps is not None and step >= stop_after_steps:
+                        bar.close()
+                        ckpts.close()
+                        return FitResult(state, {}, workdir / "model", step, time.time() - t0, resumed_from)
+                    if step >= total:
+                        break
+    finally:
+        bar.close()
+        log.close()
+
+    if last_eval is not None and last_eval[0] == step:  # the last epoch's evaluation is of this very state
+        metrics = last_eval[1]
+    else:
+        metrics = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
+    for name, m in metrics.items():
+        log.append({"step": step, "eval_set": name, **m})
+    model = trainer.model(state)
+    export = ckpt_lib.export_model(
+        workdir / "model",
+        state.params,
+        state.batch_stats,
+        model_meta(cfg, model, steps=step, eval=metrics, init_checkpoint=cfg.init_checkpoint),
+    )
+    ckpts.close()
+    return FitResult(state, metrics, export, step, time.time() - t0, resumed_from)
+
+
+def enable_compilation_cache(directory=None) -> None:
+    """Persist compiled XLA programs (``<workdir>/jax_cache``): later cells and runs skip compiling."""
+    d = Path(directory) if directory else default_workdir() / "jax_cache"
+    d.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(d))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def train_checkpoints(cfg: Config, workdir: Path) -> ckpt_lib.TrainCheckpoints:
+    return ckpt_lib.TrainCheckpoints(workdir / "checkpoints", keep=cfg.keep_checkpoints, best_metric=cfg.best_metric)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Building loaders from a config.
+
+
+def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
+    """The training loader of ``cfg`` (several train sets are concatenated)."""
+    with occluder_library_env(cfg.occluder_library):  # what a first build pastes
+        sources = [open_source(s, cfg.data_dir, max_examples=cfg.max_train_examples) for s in cfg.train_sets]
+    source = sources[0] if len(sources) == 1 else ConcatSource(sources)
+    # The crops come from the config alone, never from the latent loss: every cell of a sweep, whatever
+    # its beta or teacher mode, sees the same images under the same crops (tests/test_train.py checks it).
+    clean_twin = open_source(cfg.clean_train_set, cfg.data_dir) if cfg.latent_loss == "online" else None
+    return Loader(
+        source,
+        cfg.batch_size,
+        cfg.crop_spec(),
+        train=True,
+        seed=cfg.seed,
+        num_threads=cfg.num_threads,
+        teacher=teacher,
+        clean_twin=clean_twin,
+        shard=host_shard(),
+    )
+
+
+def eval_batch_size(cfg: Config) -> int:
+    """The evaluation batch: at least 64 (a multiple of the device count), at least the training batch."""
+    return max(cfg.batch_size, 64 - 64 % max(jax.device_count(), 1))
+
+
+def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, Loader]:
+    bs = batch_size or eval_batch_size(cfg)
+    with occluder_library_env(cfg.occluder_library):
+        sources = {spec: open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples) for spec in cfg.eval_sets}
+    return {
+        spec: Loader(
+            source,
+            batch_for(bs, len(source), jax.device_count()),
+            cfg.crop_spec(),
+            train=False,
+            num_threads=cfg.num_threads,
+            shard=host_shard(),
+        )
+        for spec, source in sources.items()
+    }
+
+
+def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
+    """The store of ``cfg.teacher_store``, verified and checked against the student and its training data:
+    built from ``cfg.clean_train_set`` (the clean twin of the training set), by the student's teacher,
+    with as many examples as the training set, on the same crop. An imported official store (the
+    authors' ``Xi``, :func:`hpe_jax.training.teacher.import_official`) has no teacher export and its own crop: it
+    serves a student trained as ``Train_Latent.py`` (official 300W-LP sets, whole-image Resize(240) +
+    RandomCrop(224), no flip, no blur) and is refused for any other, naming what differs."""
+    if not cfg.teacher_store:
+        raise ValueError("beta > 0 in store mode needs teacher_store (build one with python -m hpe_jax.teacher build)")
+    ref = DatasetRef.try_parse(cfg.train_sets[0])
+    twin = str(ref.clean_twin()) if ref is not None and ref.kind == "occluded" else None
+    if twin is not None and twin != cfg.clean_train_set:
+        raise StoreError(
+            f"clean_train_set {cfg.clean_train_set} is not the clean twin of the training set "
+            f"{cfg.train_sets[0]} (expected {twin})"
+        )
+    store = TeacherStore.open(cfg.teacher_store)
+    first = train_loader_source
+    if isinstance(first, ConcatSource):
+        first = first.parts[0]
+    info = getattr(getattr(first, "base", first), "builder_info", None) or {}
+    teacher = getattr(cfg, "teacher_checkpoint", None) or cfg.init_checkpoint
+    if store.is_official:  # the authors' latents: no teacher export to match, the official crop
+        store.check_official_student(
+            train_sets=cfg.train_sets,
+            image_size=cfg.image_size,
+            flip_prob=cfg.flip_prob,
+            blur_prob=cfg.blur_prob,
+            geometry=train_spec_for("+".join(cfg.train_sets), cfg.crop_spec()).geometry,
+        )
+    store.check_compatible(
+        latent_dim=latent_dim,
+        preprocessing=None
+        if store.is_official
+        else preprocessing_of_spec(eval_spec_for(cfg.clean_train_set, cfg.crop_spec())),
+        dataset_name=DatasetRef.parse(cfg.train_sets[0]).builder,
+        dataset_version=info.get("version"),
+        dataset_spec=cfg.clean_train_set,
+        # The official latents cover the whole official set: a capped training set (max_train_examples)
+        # is a subset of its ids, each looked up by id (an unknown id is an error naming it).
+        count=len(first) if first is not None and not (store.is_official and cfg.max_train_examples) else None,
+        teacher_fingerprint=ckpt_lib.fingerprint(teacher) if teacher and not store.is_official else None,
+        mirrored=cfg.flip_prob > 0,
+    )
+    return store
+
+
+def sets_used(cfg: Config, *, clean: bool | None = None) -> tuple[str, ...]:
+    """The datasets a run of ``cfg`` reads: its training and evaluation sets, and the clean twins when
+    ``clean`` (default: when the online teacher reads them)."""
+    clean = cfg.latent_loss == "online" if clean is None else clean
+    return (*cfg.train_sets, *((cfg.clean_train_set,) if clean else ()), *cfg.eval_sets)
+
+
+def run(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
+    """Train ``cfg`` on its datasets and evaluate on its eval sets (with the teacher store if beta > 0)."""
+    loader = make_train_loader(cfg)
+    trainer = Trainer(cfg, total_steps=run_steps(cfg, loader.steps_per_epoch))
+    if cfg.latent_loss == "store":
+        loader.teacher = open_teacher_store(cfg, trainer.latent_dim, loader.source)
+    return fit(cfg, workdir, loader, make_eval_loaders(cfg), trainer=trainer, progress=progress)
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
+    show_build_progress(not args.no_progress)
+    try:
+        cfg = get_config(args.preset, **parse_overrides(args.set)).check_occluders()
+        official.check_present(sets_used(cfg))
+        check_writable_dir(args.workdir)
+        enable_compilation_cache()
+        res = run(cfg, args.workdir, progress=not args.no_progress)
+    except Preempted as e:
+        print(f"preempted: {e}", file=sys.stderr)
+        return e.exit_code
+    except (ValueError, FileNotFoundError, PermissionError, NonFiniteLossError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for name, m in res.metrics.items():
+        print(format_row(name, m))
+    print(f"model exported to {res.export} after {res.steps} steps in {res.wall_s:.0f} s")
+    return 0
