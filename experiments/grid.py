@@ -67,6 +67,7 @@ from hpe_jax.harness.peers import PeerError, check_peer
 from hpe_jax.nn import checkpoint as ckpt_lib
 from hpe_jax.training import lsr as lsr_lib
 from hpe_jax.training.configs import PRESETS, WEIGHT_FILES, WEIGHT_HINTS, Config, parse_overrides, require_init
+from hpe_jax.training.loaders import sets_used
 from hpe_jax.training.lsr import (
     pretrain_config,
     student_config,
@@ -75,7 +76,7 @@ from hpe_jax.training.lsr import (
     teacher_runner,
 )
 from hpe_jax.training.teacher import TeacherStore
-from hpe_jax.training.train import NonFiniteLossError, Preempted, enable_compilation_cache, sets_used
+from hpe_jax.training.train import NonFiniteLossError, Preempted, enable_compilation_cache
 
 
 @dataclasses.dataclass

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from hpe_jax.evaluation import analysis, plotting
+from hpe_jax.evaluation import analysis, plotting, studies
 
 
 @pytest.fixture
@@ -40,14 +40,14 @@ def test_neighbourhood_preservation_of_an_isometry_is_one():
     x = rng.normal(size=(80, 6))
     q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
     y = x @ q * 3.0 + 7.0  # rotation, scale and shift keep every neighbour ranking
-    assert analysis.neighbourhood_preservation(x, y, k=8) == pytest.approx(1.0)
+    assert studies.neighbourhood_preservation(x, y, k=8) == pytest.approx(1.0)
 
 
 def test_neighbourhood_preservation_of_a_random_map_is_near_chance():
     rng = np.random.default_rng(1)
     n, k = 300, 10
     x, y = rng.normal(size=(n, 5)), rng.normal(size=(n, 2))
-    got = analysis.neighbourhood_preservation(x, y, k=k)
+    got = studies.neighbourhood_preservation(x, y, k=k)
     assert got == pytest.approx(brute_force_preservation(x, y, k))
     assert abs(got - k / (n - 1)) < 0.02
 
@@ -56,7 +56,7 @@ def test_neighbourhood_preservation_matches_brute_force_on_a_lossy_projection():
     rng = np.random.default_rng(2)
     x = rng.normal(size=(120, 4))
     y = x[:, :2]  # dropping two of four dimensions keeps some neighbourhoods, not all
-    got = analysis.neighbourhood_preservation(x, y, k=7)
+    got = studies.neighbourhood_preservation(x, y, k=7)
     assert got == pytest.approx(brute_force_preservation(x, y, 7))
     assert 0.1 < got < 0.95
 
@@ -64,9 +64,9 @@ def test_neighbourhood_preservation_matches_brute_force_on_a_lossy_projection():
 def test_neighbourhood_preservation_rejects_bad_input():
     x = np.zeros((10, 3))
     with pytest.raises(ValueError, match="k must be"):
-        analysis.neighbourhood_preservation(x, x[:, :2], k=10)
+        studies.neighbourhood_preservation(x, x[:, :2], k=10)
     with pytest.raises(ValueError, match="10 points in the latent space but 9"):
-        analysis.neighbourhood_preservation(x, x[:9, :2], k=3)
+        studies.neighbourhood_preservation(x, x[:9, :2], k=3)
 
 
 def test_knn_yaw_error_is_near_zero_for_a_recoverable_map_and_large_for_noise():
@@ -74,10 +74,10 @@ def test_knn_yaw_error_is_near_zero_for_a_recoverable_map_and_large_for_noise():
     yaw = rng.uniform(-90, 90, size=400)
     # A 2-D curve from which yaw is an exact (smooth) function: neighbours share yaw.
     points = np.stack([np.cos(np.radians(yaw)), np.sin(np.radians(yaw))], axis=1)
-    assert analysis.knn_yaw_error(points, yaw, k=5) < 1.5
+    assert studies.knn_yaw_error(points, yaw, k=5) < 1.5
     noise = rng.normal(size=(400, 2))
     # Uninformative map: kNN averaging gives roughly the yaw spread's mean absolute deviation.
-    assert analysis.knn_yaw_error(noise, yaw, k=5) > 30
+    assert studies.knn_yaw_error(noise, yaw, k=5) > 30
 
 
 def test_knn_yaw_error_matches_a_hand_written_cross_validation():
@@ -91,41 +91,41 @@ def test_knn_yaw_error_matches_a_hand_written_cross_validation():
         d = ((pts[test][:, None] - pts[train][None]) ** 2).sum(-1)
         nearest = np.argsort(d, axis=1)[:, :5]
         preds[test] = yaw[train][nearest].mean(1)
-    assert analysis.knn_yaw_error(pts, yaw, k=5, folds=5, seed=0) == pytest.approx(np.abs(preds - yaw).mean())
+    assert studies.knn_yaw_error(pts, yaw, k=5, folds=5, seed=0) == pytest.approx(np.abs(preds - yaw).mean())
 
 
 def test_mean_latent_distance_and_distances_need_aligned_ids():
     a = np.array([[0.0, 0.0], [1.0, 1.0]])
     b = np.array([[3.0, 4.0], [1.0, 1.0]])
-    assert analysis.mean_latent_distance(a, b) == pytest.approx(2.5)
+    assert studies.mean_latent_distance(a, b) == pytest.approx(2.5)
 
     def lat(name, z, ids):
         z = np.asarray(z, np.float32)
-        return analysis.Latents(name, "s", z, np.zeros((len(z), 3)), np.zeros((len(z), 3)), ids, np.zeros(len(z)))
+        return studies.Latents(name, "s", z, np.zeros((len(z), 3)), np.zeros((len(z), 3)), ids, np.zeros(len(z)))
 
     t_clean = lat("tc", b, ["x", "y"])
-    d = analysis.latent_distances(lat("so", b, ["x", "y"]), lat("to", a, ["x", "y"]), t_clean)
+    d = studies.latent_distances(lat("so", b, ["x", "y"]), lat("to", a, ["x", "y"]), t_clean)
     assert d["student_occ_vs_teacher_clean"] == 0.0
     assert d["teacher_occ_vs_teacher_clean"] == pytest.approx(2.5)
     assert d["teacher_clean_norm"] == pytest.approx((5 + np.sqrt(2)) / 2, rel=1e-6)
     with pytest.raises(ValueError, match="different examples"):
-        analysis.latent_distances(lat("so", b, ["y", "x"]), lat("to", a, ["x", "y"]), t_clean)
+        studies.latent_distances(lat("so", b, ["y", "x"]), lat("to", a, ["x", "y"]), t_clean)
 
 
 def test_tsne_2d_is_seeded_keeps_clusters_apart_and_keeps_local_neighbourhoods():
     rng = np.random.default_rng(5)
     centres = rng.normal(scale=20, size=(3, 64))
     x = np.concatenate([c + rng.normal(size=(30, 64)) for c in centres])
-    xy = analysis.tsne_2d(x, seed=0)
+    xy = studies.tsne_2d(x, seed=0)
     assert xy.shape == (90, 2)
-    np.testing.assert_allclose(xy, analysis.tsne_2d(x, seed=0))
+    np.testing.assert_allclose(xy, studies.tsne_2d(x, seed=0))
     # Well separated clusters stay apart: the cluster index is recovered exactly from map neighbours.
     labels = np.repeat(np.arange(3), 30).astype(float)
-    assert analysis.knn_yaw_error(xy, labels, k=5) == 0.0
+    assert studies.knn_yaw_error(xy, labels, k=5) == 0.0
     # A 2-D sheet hidden in 64 dimensions: the map keeps most neighbourhoods (chance is 5 / 89).
     q, _ = np.linalg.qr(rng.normal(size=(64, 64)))
     sheet = rng.uniform(-1, 1, size=(90, 2)) @ q[:2] * 10
-    assert analysis.neighbourhood_preservation(sheet, analysis.tsne_2d(sheet, seed=0), k=5) > 0.5
+    assert studies.neighbourhood_preservation(sheet, studies.tsne_2d(sheet, seed=0), k=5) > 0.5
 
 
 # ------------------------------------------------------------------ yaw ranges, ordering
@@ -135,19 +135,19 @@ def test_yaw_range_labels_follow_half_open_bins_with_a_closed_last_bin():
     yaw = np.array([-90, -45.0001, -45, -15, 0, 14.999, 15, 45, 89.9, 90, 90.01, -90.01, np.nan])
     want = [0, 0, 1, 2, 2, 2, 3, 4, 4, 4, -1, -1, -1]
     # Independent derivation: the bin whose [lo, hi) (or [lo, hi] for the last) contains each yaw.
-    edges = analysis.YAW_EDGES
+    edges = studies.YAW_EDGES
     derived = []
     for y in yaw:
         hit = [i for i in range(5) if edges[i] <= y < edges[i + 1] or (i == 4 and y == edges[5])]
         derived.append(hit[0] if hit else -1)
     assert derived == want
-    assert analysis.yaw_range_labels(yaw).tolist() == want
-    assert analysis.yaw_range_names() == ["[-90, -45)", "[-45, -15)", "[-15, 15)", "[15, 45)", "[45, 90]"]
+    assert studies.yaw_range_labels(yaw).tolist() == want
+    assert studies.yaw_range_names() == ["[-90, -45)", "[-45, -15)", "[-15, 15)", "[15, 45)", "[45, 90]"]
 
 
 def test_worst_first_orders_by_mean_error():
     err = np.array([[1, 1, 1], [9, 0, 0], [0, 0, 0], [2, 2, 2]], float)
-    assert analysis.worst_first(err).tolist() == [1, 3, 0, 2]
+    assert studies.worst_first(err).tolist() == [1, 3, 0, 2]
 
 
 # ------------------------------------------------------------------ a fake sweep directory
@@ -275,7 +275,7 @@ def test_missing_results_name_the_command_that_creates_them(tmp_path):
         analysis.model_dir(root, "beta_0.999")
     assert analysis.occluded_clean_pair(root) == (OCC, CLEAN)
     with pytest.raises(ValueError, match="spoon_level"):
-        analysis.severity_sets(root)
+        studies.severity_sets(root)
 
 
 def test_severity_mae_reads_levels_and_coverage(tmp_path, agg):
@@ -297,7 +297,7 @@ def test_severity_mae_reads_levels_and_coverage(tmp_path, agg):
     }
     (sweep / "plan.json").write_text(json.dumps(plan))
     (sweep / "severity_levels.json").write_text(json.dumps({sets[0]: 0.2, sets[1]: 0.1}))
-    rows = analysis.severity_mae(sweep)
+    rows = studies.severity_mae(sweep)
     assert [(r["method"], r["level"], r["mean"], r["coverage"]) for r in rows] == [
         ("LSR", 1, 11.0, 0.1),
         ("LSR", 2, 12.0, 0.2),
@@ -368,7 +368,7 @@ def test_uncertainty_study_rows_groups_and_reliability(tmp_path):
         return ArraySource(exs)
 
     sets = {"clean": source(10, [0, 20, -40, 60, 10, 30]), "L1": source(60, [5, 120, -10, 45, 80, -70])}
-    study = analysis.uncertainty_study(export, sets, n=6, bins=3, name="tiny")
+    study = studies.uncertainty_study(export, sets, n=6, bins=3, name="tiny")
     rows = {r["set"]: r for r in study["sets"]}
     assert [r["set"] for r in study["sets"]] == ["clean", "L1"] and rows["L1"]["count"] == 5  # yaw 120 dropped
     assert rows["clean"]["covered_pct"] == pytest.approx(10.0) and rows["L1"]["covered_pct"] == pytest.approx(60.0)
@@ -376,7 +376,7 @@ def test_uncertainty_study_rows_groups_and_reliability(tmp_path):
 
     # Independently: the runner's logits of the kept crops, their std, and scipy's Spearman.
     runner = ExportRunner(export)
-    lat = analysis.compute_latents(runner, sets["L1"], n=6, keep_crops=True)
+    lat = studies.compute_latents(runner, sets["L1"], n=6, keep_crops=True)
     keep = np.abs(lat.angles).max(axis=1) < 99
     _, logits = runner.forward(lat.crops)
     unc = bin_uncertainty(logits[keep])

@@ -12,7 +12,7 @@ from hpe_jax.core.spec import NUM_BINS
 from hpe_jax.data.crops import CropSpec
 from hpe_jax.data.features import make_example
 from hpe_jax.data.pipeline import ArraySource
-from hpe_jax.evaluation import analysis, inference
+from hpe_jax.evaluation import inference, studies
 from hpe_jax.evaluation.inference import ExportPredictor
 from hpe_jax.nn.bins import bin_centres, expected_angle
 from hpe_jax.nn.checkpoint import CheckpointError, export_model, load_model, model_record
@@ -125,7 +125,7 @@ def test_compute_latents_matches_the_predict_path_and_its_own_heads(export):
             for i, (img, b) in enumerate(zip(images, boxes))
         ]
     )
-    lat = analysis.compute_latents(export, src, n=4, batch_size=3)  # 4 of 5 examples, a padded last batch
+    lat = studies.compute_latents(export, src, n=4, batch_size=3)  # 4 of 5 examples, a padded last batch
 
     assert lat.ids == ["ex0", "ex1", "ex2", "ex3"] and lat.latents.shape == (4, 512)
     np.testing.assert_allclose(lat.angles[:, 0], [0, 10, 20, 30])

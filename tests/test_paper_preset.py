@@ -32,7 +32,7 @@ from experiments.paper_results import PAIRS
 from hpe_jax.data import official
 from hpe_jax.data.datasets import open_source
 from hpe_jax.training.configs import PRESETS
-from hpe_jax.training.train import make_train_loader, open_teacher_store
+from hpe_jax.training.loaders import make_train_loader, open_teacher_store
 
 torch = pytest.importorskip("torch")
 from benchmarks.torch_resnet import make_torch_resnet  # noqa: E402

@@ -26,7 +26,7 @@ nn = torch.nn
 
 from benchmarks.torch_resnet import TorchBasicBlock, TorchResNet, hopenet_angles, make_torch_resnet  # noqa: E402
 from hpe_jax import pretrained as pretrained_cmd  # noqa: E402
-from hpe_jax.harness import pretrained  # noqa: E402
+from hpe_jax.harness import pretrained, torch_reader  # noqa: E402
 from hpe_jax.nn.bins import expected_angle  # noqa: E402
 from hpe_jax.nn.checkpoint import load_model, load_weights, read_model_meta  # noqa: E402
 
@@ -156,7 +156,7 @@ def test_hopenet_export_metadata(hopenet50):
 
 
 def test_legacy_dataparallel_file_imports_the_same_weights(hopenet50):
-    obj, reader = pretrained.read_torch_file(hopenet50.legacy_file)
+    obj, reader = torch_reader.read_torch_file(hopenet50.legacy_file)
     assert reader == "restricted"
     sd, prefix = pretrained.extract_state_dict(obj, "legacy")
     assert prefix == "module."
@@ -199,8 +199,8 @@ def test_restricted_reader_equals_torch_load(tmp_path, zip_format):
     }
     path = tmp_path / "mixed.pt"
     torch.save(obj, path, _use_new_zipfile_serialization=zip_format)
-    ours = pretrained.read_restricted(path)
-    theirs = pretrained.read_with_torch(path)
+    ours = torch_reader.read_restricted(path)
+    theirs = torch_reader.read_with_torch(path)
     assert list(ours) == list(obj)
     for k, v in obj.items():
         ref = v.detach().float() if v.dtype == torch.bfloat16 else v.detach()
@@ -257,8 +257,8 @@ def write_torch03_legacy(path, storages: dict, tensors: dict):
 
     with open(path, "wb") as f:
         for header in (
-            pretrained.TORCH_MAGIC_NUMBER,
-            pretrained.TORCH_PROTOCOL_VERSION,
+            torch_reader.TORCH_MAGIC_NUMBER,
+            torch_reader.TORCH_PROTOCOL_VERSION,
             {"protocol_version": 1001, "little_endian": True, "type_sizes": {"short": 2, "int": 4, "long": 8}},
         ):
             pickle.dump(header, f, protocol=2)
@@ -280,19 +280,19 @@ def test_torch03_style_legacy_file_with_cuda_storages_and_views(tmp_path):
     )
     path = tmp_path / "hopenet_torch03.pkl"
     write_torch03_legacy(path, {"140001": root}, tensors)
-    got = pretrained.read_restricted(path)
+    got = torch_reader.read_restricted(path)
     grid = root.reshape(4, 6)
     np.testing.assert_array_equal(got["w"], grid)
     np.testing.assert_array_equal(got["wt"], grid.T)
     np.testing.assert_array_equal(got["tail"], root[20:])
     np.testing.assert_array_equal(got["v"], root[12:18].reshape(2, 3))
-    theirs = pretrained.read_with_torch(path)  # torch's own legacy loader (CUDA storages mapped to CPU)
+    theirs = torch_reader.read_with_torch(path)  # torch's own legacy loader (CUDA storages mapped to CPU)
     for k in tensors:
         np.testing.assert_array_equal(got[k], theirs[k], err_msg=k)
     # A tensor reaching past its storage is refused rather than read out of bounds.
     write_torch03_legacy(path, {"140001": root}, {"bad": _OldTensor(whole, 20, (5,), (1,))})
     with pytest.raises(pretrained.WeightsImportError, match="reaches past its storage"):
-        pretrained.read_restricted(path)
+        torch_reader.read_restricted(path)
 
 
 class Payload:
@@ -320,8 +320,8 @@ def test_code_carrying_files_are_refused_without_running_them(tmp_path, reader):
     files = code_carrying_files(tmp_path, marker)
     forbidden = f"{os.system.__module__}.system"  # posix.system on Linux
     for f in files:
-        with pytest.raises(pretrained.UnsafeWeightsError) as e:
-            pretrained.read_torch_file(f, reader=reader)
+        with pytest.raises(torch_reader.UnsafeWeightsError) as e:
+            torch_reader.read_torch_file(f, reader=reader)
         msg = str(e.value)
         assert f.name in msg and forbidden in msg and "\n" not in msg, msg
         assert not marker.exists(), f"{f.name}: the payload ran"
@@ -333,8 +333,8 @@ def test_code_carrying_files_are_refused_without_running_them(tmp_path, reader):
 def test_pickled_module_is_refused(tmp_path):
     path = tmp_path / "whole_model.pth"
     torch.save(nn.Linear(2, 2), path)
-    with pytest.raises(pretrained.UnsafeWeightsError, match=r"whole_model\.pth.*torch\.nn\.modules\.linear\.Linear"):
-        pretrained.read_torch_file(path)
+    with pytest.raises(torch_reader.UnsafeWeightsError, match=r"whole_model\.pth.*torch\.nn\.modules\.linear\.Linear"):
+        torch_reader.read_torch_file(path)
 
 
 def test_cli_refuses_code_carrying_file_in_one_line(tmp_path):

@@ -265,7 +265,7 @@ def test_store_records_and_checks_its_dataset_spec_count_and_teacher(store, expo
 
 
 def test_student_refuses_a_store_of_the_occluded_set_or_of_another_level(store, export):
-    from hpe_jax.training.train import open_teacher_store
+    from hpe_jax.training.loaders import open_teacher_store
 
     cfg = get_config(
         "smoke",

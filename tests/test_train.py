@@ -19,18 +19,10 @@ from hpe_jax.data.pipeline import ArraySource, Loader
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.nn import checkpoint as ckpt_lib
 from hpe_jax.training.configs import get_config
+from hpe_jax.training.loaders import make_train_loader, open_teacher_store
+from hpe_jax.training.optim import make_optimizer, param_group
 from hpe_jax.training.teacher import StoreError, import_official
-from hpe_jax.training.train import (
-    NonFiniteLossError,
-    Trainer,
-    fit,
-    make_optimizer,
-    make_train_loader,
-    model_meta,
-    open_teacher_store,
-    param_group,
-    run,
-)
+from hpe_jax.training.train import NonFiniteLossError, Trainer, fit, model_meta, run
 from tests.helpers.toy_data import toy_examples
 
 pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
@@ -321,7 +313,7 @@ def test_cosine_schedule_warms_up_decays_to_zero_and_keeps_group_multipliers():
 def test_a_checkpoint_of_another_state_structure_is_one_clear_error(tmp_path):
     import optax
 
-    from hpe_jax.training.train import param_labels
+    from hpe_jax.training.optim import param_labels
 
     cfg = get_config("smoke", lr_schedule="cosine")
     tr = Trainer(cfg, total_steps=10)
@@ -345,7 +337,7 @@ def test_a_checkpoint_of_another_state_structure_is_one_clear_error(tmp_path):
 def test_the_traced_schedule_is_optaxs_warmup_cosine(total, warmup_frac):
     import optax
 
-    from hpe_jax.training.train import warmup_cosine_lr
+    from hpe_jax.training.optim import warmup_cosine_lr
 
     warmup = int(round(warmup_frac * total))
     ref = optax.warmup_cosine_decay_schedule(0.0, 3e-4, warmup, max(total, warmup + 1), end_value=0.0)
@@ -491,7 +483,7 @@ def test_every_cell_of_a_sweep_trains_on_bit_identical_batches(smoke_teacher, tm
     import itertools
 
     from experiments import grid
-    from hpe_jax.training.train import make_train_loader, open_teacher_store
+    from hpe_jax.training.loaders import make_train_loader, open_teacher_store
 
     base, export, store_dir = smoke_teacher
     _, cells = grid.plan(_sweep(sweep_name), "smoke", tmp_path, overrides={"data_dir": base.data_dir, **overrides})

@@ -11,8 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hpe_jax.evaluation.analysis import ANGLES, OUT_OF_RANGE, YAW_EDGES, yaw_range_labels, yaw_range_names
+from hpe_jax.evaluation.analysis import ANGLES
 from hpe_jax.evaluation.drawing import draw_axis
+from hpe_jax.evaluation.studies import OUT_OF_RANGE, YAW_EDGES, yaw_range_labels, yaw_range_names
 
 ANGLE_TITLES = {"yaw": "Yaw", "pitch": "Pitch", "roll": "Roll", "mean": "Avg"}
 # Diverging colours: strong left turn to strong right turn, frontal in the middle (as Figs. 9-10).

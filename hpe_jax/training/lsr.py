@@ -30,8 +30,9 @@ from hpe_jax.evaluation.evaluate import evaluate_export, format_row
 from hpe_jax.nn import checkpoint as ckpt_lib
 from hpe_jax.training import train as train_lib
 from hpe_jax.training.configs import PRESETS, STUDENT_FIELDS, Config, get_config, parse_overrides
+from hpe_jax.training.loaders import eval_batch_size, sets_used
 from hpe_jax.training.teacher import StoreError, TeacherStore, build_store_for_dataset, preprocessing_of_spec
-from hpe_jax.training.train import FitResult, NonFiniteLossError, Preempted, eval_batch_size, resolve_angle_mode, run
+from hpe_jax.training.train import FitResult, NonFiniteLossError, Preempted, resolve_angle_mode, run
 
 PRETRAIN_ALPHA = 1.0  # the pretraining stage's regression weight (Hopenet's released robust_alpha1)
 
@@ -189,7 +190,7 @@ def store_preprocessing(cfg: Config) -> dict:
 
 def students_store(cfg: Config, teacher_export, store_dir, *, progress: bool = True, out=None) -> Path:
     """Where the students' latent targets are: the user's ``teacher_store`` (an imported official one, say:
-    used as it is, never rebuilt; :func:`hpe_jax.training.train.open_teacher_store` checks it against each
+    used as it is, never rebuilt; :func:`hpe_jax.training.loaders.open_teacher_store` checks it against each
     student), else this teacher's store in ``store_dir``, built unless a sound one exists."""
     if cfg.teacher_store:
         TeacherStore.open(cfg.teacher_store)  # verified now, before any student trains
@@ -218,7 +219,7 @@ def run_cli(args) -> int:
     show_build_progress(not args.no_progress)
     try:
         cfg = get_config(args.preset, **parse_overrides(args.set)).check_occluders()
-        official.check_present(train_lib.sets_used(cfg, clean=not cfg.teacher_store))
+        official.check_present(sets_used(cfg, clean=not cfg.teacher_store))
         check_writable_dir(args.workdir)
         out = run_two_stage(cfg, args.workdir, progress=not args.no_progress)
     except Preempted as e:

@@ -1,4 +1,5 @@
-"""Training: the jitted LSR train step, Hopenet's parameter groups, data parallelism, and the loop.
+"""Training: the jitted LSR train step, data parallelism and the loop (the optimiser's groups:
+:mod:`hpe_jax.training.optim`; the loaders: :mod:`hpe_jax.training.loaders`).
 
 The train state is a pytree of plain arrays (params and BatchNorm statistics as pure dicts split off the
 NNX model, optax state, step, RNG): the step is one ``jax.jit`` with donated buffers, the state is
@@ -22,7 +23,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -37,11 +38,8 @@ from tqdm.auto import tqdm
 from hpe_jax.core.fsutil import check_writable_dir, remove_orphan_temps
 from hpe_jax.core.paths import default_workdir
 from hpe_jax.data import official
-from hpe_jax.data.crops import eval_spec_for, train_spec_for
-from hpe_jax.data.datasets import open_source, show_build_progress
-from hpe_jax.data.occluder_source import occluder_library_env
-from hpe_jax.data.pipeline import ConcatSource, Loader, batch_for, host_shard, normalize_images
-from hpe_jax.data.refs import DatasetRef
+from hpe_jax.data.datasets import show_build_progress
+from hpe_jax.data.pipeline import Loader, normalize_images
 from hpe_jax.evaluation.evaluate import evaluate_batches, format_row
 from hpe_jax.evaluation.inference import latents_and_angles
 from hpe_jax.evaluation.metrics_log import MetricsLog
@@ -50,7 +48,8 @@ from hpe_jax.nn.losses import latent_loss, lsr_loss, pose_loss
 from hpe_jax.nn.model import DTYPES, HeadPoseResNet, bn_use_for, create_model
 from hpe_jax.training.configs import Config, get_config, parse_overrides
 from hpe_jax.training.keys import result_key
-from hpe_jax.training.teacher import StoreError, TeacherStore, preprocessing_of_spec
+from hpe_jax.training.loaders import make_eval_loaders, make_train_loader, open_teacher_store, sets_used
+from hpe_jax.training.optim import make_optimizer, warmup_cosine_lr, with_fresh_heads
 
 
 class NonFiniteLossError(RuntimeError):
@@ -101,96 +100,6 @@ class TrainState:
     batch_stats: Any
     opt_state: Any
     rng: jax.Array
-
-
-# ---------------------------------------------------------------------------------------------------
-# Optimizer with Hopenet's parameter groups.
-
-STEM = ("conv1", "bn1")
-HEADS = ("fc_yaw", "fc_pitch", "fc_roll")
-
-
-def param_group(path: tuple) -> str:
-    """'stem' (conv1, bn1), 'heads' (fc_*), or 'stages' (layer1..4) for a params-tree path."""
-    top = str(getattr(path[0], "key", path[0]))
-    if top in STEM:
-        return "stem"
-    if top in HEADS:
-        return "heads"
-    return "stages"
-
-
-def with_fresh_heads(loaded, fresh):
-    """``loaded`` params with the heads (fc_yaw/fc_pitch/fc_roll) of ``fresh``: ``init_parts="backbone"``."""
-    return {k: (fresh[k] if k in HEADS else v) for k, v in loaded.items()}
-
-
-def param_labels(params):
-    return jax.tree_util.tree_map_with_path(lambda p, _: param_group(p), params)
-
-
-LR_SCHEDULES = ("constant", "cosine")
-
-
-class RunScheduleState(NamedTuple):
-    """The step count and the schedule's length, as state: a compile-time length would give every run
-    length its own compiled train step (a sweep whose cells train for different epochs compiles once)."""
-
-    count: jax.Array  # updates applied so far
-    warmup: jax.Array  # steps of linear warm-up from 0
-    decay: jax.Array  # the schedule's length, warm-up included (>= warmup + 1)
-
-
-def warmup_cosine_lr(peak: float, count, warmup, decay):
-    """``optax.warmup_cosine_decay_schedule(0, peak, warmup, decay, end_value=0)(count)``'s formula with
-    ``warmup`` and ``decay`` traced (equal to float32 rounding: XLA no longer folds them as constants)."""
-    warm = (0.0 - peak) * (1 - jnp.clip(count, 0, warmup) / jnp.maximum(warmup, 1)) + peak
-    t = jnp.minimum(count - warmup, (decay - warmup).astype(jnp.float32))
-    cosine = peak * (0.5 * (1 + jnp.cos(jnp.pi * t / (decay - warmup).astype(jnp.float32))))
-    return jnp.where(count < warmup, warm, cosine)
-
-
-def scale_by_run_schedule(cfg: Config, base_lr: float, total_steps: int | None) -> optax.GradientTransformation:
-    """Updates times ``-lr(step)``: ``base_lr`` constant, or warm-up + cosine decay to 0 over
-    ``total_steps`` (``cfg.lr_schedule``), the length held in the optimizer state."""
-    if cfg.lr_schedule not in LR_SCHEDULES:
-        raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {cfg.lr_schedule!r}")
-    if cfg.lr_schedule == "constant":
-        return optax.scale_by_learning_rate(base_lr)
-    if not total_steps or total_steps < 1:
-        raise ValueError(f"lr_schedule={cfg.lr_schedule!r} needs the run's total steps, got {total_steps!r}")
-    warmup = int(round(cfg.warmup_frac * total_steps))
-
-    def init(params):
-        del params
-        return RunScheduleState(
-            jnp.zeros([], jnp.int32),
-            jnp.asarray(warmup, jnp.int32),
-            jnp.asarray(max(total_steps, warmup + 1), jnp.int32),
-        )
-
-    def update(updates, state, params=None):
-        del params
-        lr = warmup_cosine_lr(base_lr, state.count, state.warmup, state.decay)
-        updates = jax.tree.map(lambda u: jnp.array(-lr, dtype=u.dtype) * u, updates)
-        return updates, state._replace(count=optax.safe_int32_increment(state.count))
-
-    return optax.GradientTransformation(init, update)
-
-
-def make_optimizer(cfg: Config, params, total_steps: int | None = None) -> optax.GradientTransformation:
-    """Adam per group at lr x multiplier; a group with multiplier 0 is frozen (no Adam state).
-
-    ``total_steps`` (the run's length) is needed by ``lr_schedule="cosine"`` only.
-    """
-    mults = {"stem": cfg.lr_mult_stem, "stages": cfg.lr_mult_stages, "heads": cfg.lr_mult_heads}
-    transforms = {
-        g: optax.set_to_zero()
-        if m == 0
-        else optax.chain(optax.scale_by_adam(), scale_by_run_schedule(cfg, cfg.lr * m, total_steps))
-        for g, m in mults.items()
-    }
-    return optax.multi_transform(transforms, param_labels(params))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -584,107 +493,6 @@ def enable_compilation_cache(directory=None) -> None:
 
 def train_checkpoints(cfg: Config, workdir: Path) -> ckpt_lib.TrainCheckpoints:
     return ckpt_lib.TrainCheckpoints(workdir / "checkpoints", keep=cfg.keep_checkpoints, best_metric=cfg.best_metric)
-
-
-# ---------------------------------------------------------------------------------------------------
-# Building loaders from a config.
-
-
-def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
-    """The training loader of ``cfg`` (several train sets are concatenated)."""
-    with occluder_library_env(cfg.occluder_library):  # what a first build pastes
-        sources = [open_source(s, cfg.data_dir, max_examples=cfg.max_train_examples) for s in cfg.train_sets]
-    source = sources[0] if len(sources) == 1 else ConcatSource(sources)
-    # The crops come from the config alone, never from the latent loss: every cell of a sweep, whatever
-    # its beta or teacher mode, sees the same images under the same crops (tests/test_train.py checks it).
-    clean_twin = open_source(cfg.clean_train_set, cfg.data_dir) if cfg.latent_loss == "online" else None
-    return Loader(
-        source,
-        cfg.batch_size,
-        cfg.crop_spec(),
-        train=True,
-        seed=cfg.seed,
-        num_threads=cfg.num_threads,
-        teacher=teacher,
-        clean_twin=clean_twin,
-        shard=host_shard(),
-    )
-
-
-def eval_batch_size(cfg: Config) -> int:
-    """The evaluation batch: at least 64 (a multiple of the device count), at least the training batch."""
-    return max(cfg.batch_size, 64 - 64 % max(jax.device_count(), 1))
-
-
-def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, Loader]:
-    bs = batch_size or eval_batch_size(cfg)
-    with occluder_library_env(cfg.occluder_library):
-        sources = {spec: open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples) for spec in cfg.eval_sets}
-    return {
-        spec: Loader(
-            source,
-            batch_for(bs, len(source), jax.device_count()),
-            cfg.crop_spec(),
-            train=False,
-            num_threads=cfg.num_threads,
-            shard=host_shard(),
-        )
-        for spec, source in sources.items()
-    }
-
-
-def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
-    """The store of ``cfg.teacher_store``, verified and checked against the student and its training data:
-    built from ``cfg.clean_train_set`` (the clean twin of the training set), by the student's teacher,
-    with as many examples as the training set, on the same crop. An imported official store (the
-    authors' ``Xi``, :func:`hpe_jax.training.teacher.import_official`) has no teacher export and its own crop: it
-    serves a student trained as ``Train_Latent.py`` (official 300W-LP sets, whole-image Resize(240) +
-    RandomCrop(224), no flip, no blur) and is refused for any other, naming what differs."""
-    if not cfg.teacher_store:
-        raise ValueError("beta > 0 in store mode needs teacher_store (build one with python -m hpe_jax.teacher build)")
-    ref = DatasetRef.try_parse(cfg.train_sets[0])
-    twin = str(ref.clean_twin()) if ref is not None and ref.kind == "occluded" else None
-    if twin is not None and twin != cfg.clean_train_set:
-        raise StoreError(
-            f"clean_train_set {cfg.clean_train_set} is not the clean twin of the training set "
-            f"{cfg.train_sets[0]} (expected {twin})"
-        )
-    store = TeacherStore.open(cfg.teacher_store)
-    first = train_loader_source
-    if isinstance(first, ConcatSource):
-        first = first.parts[0]
-    info = getattr(getattr(first, "base", first), "builder_info", None) or {}
-    teacher = getattr(cfg, "teacher_checkpoint", None) or cfg.init_checkpoint
-    if store.is_official:  # the authors' latents: no teacher export to match, the official crop
-        store.check_official_student(
-            train_sets=cfg.train_sets,
-            image_size=cfg.image_size,
-            flip_prob=cfg.flip_prob,
-            blur_prob=cfg.blur_prob,
-            geometry=train_spec_for("+".join(cfg.train_sets), cfg.crop_spec()).geometry,
-        )
-    store.check_compatible(
-        latent_dim=latent_dim,
-        preprocessing=None
-        if store.is_official
-        else preprocessing_of_spec(eval_spec_for(cfg.clean_train_set, cfg.crop_spec())),
-        dataset_name=DatasetRef.parse(cfg.train_sets[0]).builder,
-        dataset_version=info.get("version"),
-        dataset_spec=cfg.clean_train_set,
-        # The official latents cover the whole official set: a capped training set (max_train_examples)
-        # is a subset of its ids, each looked up by id (an unknown id is an error naming it).
-        count=len(first) if first is not None and not (store.is_official and cfg.max_train_examples) else None,
-        teacher_fingerprint=ckpt_lib.fingerprint(teacher) if teacher and not store.is_official else None,
-        mirrored=cfg.flip_prob > 0,
-    )
-    return store
-
-
-def sets_used(cfg: Config, *, clean: bool | None = None) -> tuple[str, ...]:
-    """The datasets a run of ``cfg`` reads: its training and evaluation sets, and the clean twins when
-    ``clean`` (default: when the online teacher reads them)."""
-    clean = cfg.latent_loss == "online" if clean is None else clean
-    return (*cfg.train_sets, *((cfg.clean_train_set,) if clean else ()), *cfg.eval_sets)
 
 
 def run(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
