@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from benchmarks.common import parse_int_list, rate, report, usable_cores
-from hpe_jax.data.crops import CropSpec
+from hpe_jax.data.crop_spec import CropSpec
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.features import make_example
 from hpe_jax.data.images import encode_png

@@ -26,7 +26,8 @@ from flax import nnx
 
 from benchmarks.common import block, rate, report, usable_cores
 from hpe_jax.core.paths import shared_dir
-from hpe_jax.data.crops import CropSpec, eval_crop
+from hpe_jax.data.crop_spec import CropSpec
+from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.images import read_image
 from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
 from hpe_jax.evaluation.inference import ExportRunner

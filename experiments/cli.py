@@ -11,7 +11,7 @@ from experiments import reproduce as reproduce_command
 from experiments.launch import LAUNCHERS
 from experiments.sweep import KEEP_CHECKPOINTS, STAGES, Sweep
 from hpe_jax.core.paths import default_workdir
-from hpe_jax.training.configs import add_config_arguments
+from hpe_jax.training.config_args import add_config_arguments
 
 
 def build_parser(sweep: Sweep) -> argparse.ArgumentParser:

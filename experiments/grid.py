@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -50,7 +49,8 @@ from tqdm.auto import tqdm
 from experiments.estimate import describe_plan
 from experiments.launch import JobSpec, launch
 from experiments.peer_rows import evaluate_peers
-from experiments.stages import _done, _prepare_dir, _summary, pretrained_dir, run_stage, stage_key
+from experiments.planning import plan, update_plan
+from experiments.stages import finished_record, prepare_dir, pretrained_dir, run_stage, stage_key, stage_summary
 from experiments.sweep import KEEP_CHECKPOINTS, PRETRAINED, STAGES, TEACHER, PlannedCell, Sweep, seed_dir, sweep_root
 from experiments.tables import write_tables
 from hpe_jax.core.fsutil import check_writable_dir, read_json, write_json_atomic
@@ -61,12 +61,12 @@ from hpe_jax.data.datasets import open_source, show_build_progress
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.occluder_source import occluder_library_env
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.evaluation.evaluate import check_export
 from hpe_jax.evaluation.results import severity_levels
 from hpe_jax.harness.peers import PeerError, check_peer
 from hpe_jax.nn import checkpoint as ckpt_lib
 from hpe_jax.training import lsr as lsr_lib
-from hpe_jax.training.configs import PRESETS, WEIGHT_FILES, WEIGHT_HINTS, Config, parse_overrides, require_init
+from hpe_jax.training.config_args import parse_overrides
+from hpe_jax.training.configs import Config
 from hpe_jax.training.loaders import sets_used
 from hpe_jax.training.lsr import (
     pretrain_config,
@@ -89,143 +89,6 @@ class CellResult:
 
 # ---------------------------------------------------------------------------------------------------
 # Provenance.
-
-
-# ---------------------------------------------------------------------------------------------------
-# Planning.
-
-
-def base_config(sweep: Sweep, preset: str, overrides: dict) -> Config:
-    cfg = PRESETS[preset].replace(**sweep.base_overrides.get(preset, {}))  # validated with the overrides
-    if sweep.eval_sets is not None:
-        cfg = cfg.replace(eval_sets=sweep.eval_sets(cfg))
-    cfg = require_init(cfg.replace(**overrides).validate(), needs_teacher=sweep.uses_teacher).check_occluders()
-    for field in WEIGHT_FILES:
-        path = getattr(cfg, field)
-        if path and not Path(path).exists():  # the dry-run too says where the paper's weights come from
-            raise ValueError(
-                f"{field}={path}: no such model export; it comes from {WEIGHT_FILES[field]}: set {WEIGHT_HINTS[field]}"
-            )
-        if path:
-            check_export(path)  # a typo or a damaged export fails here, before any data is touched
-    if cfg.teacher_checkpoint:
-        lsr_lib.check_teacher_export(cfg)  # the dry-run too: a 32 px ResNet-18 cannot teach the paper preset
-    if cfg.init_checkpoint and (depth := ckpt_lib.read_model_meta(cfg.init_checkpoint)["depth"]) != cfg.depth:
-        raise ValueError(f"init_checkpoint {cfg.init_checkpoint}: depth {depth} but the config has depth={cfg.depth}")
-    return cfg
-
-
-def plan(
-    sweep: Sweep,
-    preset: str,
-    workdir,
-    *,
-    seeds: Sequence[int] = (0,),
-    only: Sequence[str] | None = None,
-    overrides: dict | None = None,
-) -> tuple[Config, list[PlannedCell]]:
-    """The cells (x seeds) this job runs: all of them, or those named by ``only``."""
-    if not seeds:
-        raise ValueError("--seeds must be >= 1")
-    base = base_config(sweep, preset, overrides or {})
-    root = sweep_root(sweep, workdir)
-    names = [c.name for c in sweep.cells]
-    if only:
-        unknown = sorted(set(only) - set(names) - {TEACHER})
-        if unknown:
-            raise ValueError(f"--only: unknown cell(s) {unknown}; {sweep.name} has {names}")
-    cells = []
-    for cell in sweep.cells:
-        if only and cell.name not in only:
-            continue
-        for seed in seeds:
-            cfg = cell.config(base, seed)
-            cells.append(PlannedCell(cell, seed, cfg, seed_dir(root, cell.name, seed)))
-    return base, cells
-
-
-def plan_record(
-    sweep: Sweep,
-    preset: str,
-    base: Config,
-    root: Path,
-    seeds: Sequence[int],
-    old: dict | None,
-    overrides: dict | None = None,
-) -> dict:
-    """``plan.json``: the whole sweep (every cell, whatever ``--only`` says) for every seed run so far, the
-    config of the latest job (``base``, its ``--set`` overrides) and, once its shared stages are known,
-    the keys its results must carry (``expected``, :func:`record_expected`; kept while the config is
-    the same)."""
-    old = old or {}
-    seen = sorted({*seeds, *(old.get("seeds") or [])})
-    cells = [
-        {
-            "name": c.name,
-            "label": c.label,
-            "seed": s,
-            "dir": str(seed_dir(root, c.name, s).relative_to(root)),
-            "value": c.overrides.get(sweep.param),
-        }
-        for c in sweep.cells
-        for s in seen
-    ]
-    rec = {
-        "sweep": sweep.name,
-        "preset": preset,
-        "seeds": seen,
-        "param": sweep.param,
-        "teacher_row": sweep.teacher_row,
-        "tables": list(sweep.tables),
-        "cells": cells,
-        "base": base.to_dict(),
-        "overrides": override_args(overrides or {}),
-    }
-    if old.get("base") == rec["base"] and old.get("seeds") == seen and "expected" in old:
-        rec["expected"] = old["expected"]
-    return rec
-
-
-def override_args(overrides: dict) -> list[str]:
-    """``--set`` arguments that give ``overrides`` again (tuples comma-separated)."""
-
-    def text(v):
-        return ",".join(map(str, v)) if isinstance(v, (tuple, list)) else ("none" if v is None else str(v))
-
-    return [f"{k}={text(v)}" for k, v in sorted(overrides.items())]
-
-
-def update_plan(
-    sweep: Sweep, preset: str, base: Config, root: Path, seeds: Sequence[int], overrides: dict | None = None
-) -> dict:
-    """Merge this job's seeds into ``root/plan.json`` (under a lock, written atomically)."""
-    root.mkdir(parents=True, exist_ok=True)
-    f = root / "plan.json"
-    with locked(lock_path(f), f"{f}"):
-        old = read_json(f)
-        for cell in sweep.cells:
-            _migrate_single_seed(root / cell.name)
-        rec = plan_record(sweep, preset, base, root, seeds, old, overrides)
-        write_json_atomic(f, rec)
-    return rec
-
-
-def _migrate_single_seed(cell_dir: Path) -> None:
-    """Older single-seed layout (``<cell>/metrics.json``): move its files into ``<cell>/seed_<n>/``."""
-    entries = (
-        [p for p in cell_dir.iterdir() if not p.name.startswith((".", "seed_")) and p.name != "superseded"]
-        if cell_dir.is_dir()
-        else []
-    )
-    if not entries:
-        return
-    rec = read_json(cell_dir / "metrics.json") or {}
-    seed = rec.get("seed", (read_json(cell_dir / "config.json") or {}).get("seed", 0))
-    dest = seed_dir(cell_dir.parent, cell_dir.name, int(seed))
-    dest.mkdir(parents=True, exist_ok=True)
-    for e in entries:
-        if not (dest / e.name).exists():
-            os.replace(e, dest / e.name)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -344,7 +207,7 @@ def _run_job(
             busy.append(pc.cell.name)
             continue
         results.append(CellResult(pc.cell.name, pc.seed, rec, skipped))
-        say(_summary(pc.cell.name, rec, skipped))
+        say(stage_summary(pc.cell.name, rec, skipped))
     bar.close()
     finish_sweep(sweep, base, root, peers, locking=locking, out=out)
     if busy:
@@ -391,7 +254,7 @@ def run_shared_stages(
             out=out,
             **keep,
         )
-        out(_summary(PRETRAINED, rec, skipped))
+        out(stage_summary(PRETRAINED, rec, skipped))
         pre_export, pre_fp = pdir / "model", ckpt_lib.fingerprint(pdir / "model")
         if wants_teacher:  # the pretrained model is the teacher: its row, its store
             if set(base.eval_sets) <= set(rec["eval"]):
@@ -413,7 +276,7 @@ def run_shared_stages(
                     train_fn=lsr_lib.evaluate_teacher,
                     **keep,
                 )
-                out(_summary(TEACHER, rec, skipped))
+                out(stage_summary(TEACHER, rec, skipped))
             results.append(CellResult(TEACHER, base.seed, rec, skipped))
             teacher_export, teacher_fp, store_dir = pre_export, pre_fp, pdir / "teacher_store"
     elif wants_teacher:
@@ -436,7 +299,7 @@ def run_shared_stages(
             train_fn=teacher_runner(base),
             **keep,
         )
-        out(_summary(TEACHER, rec, skipped))
+        out(stage_summary(TEACHER, rec, skipped))
         results.append(CellResult(TEACHER, base.seed, rec, skipped))
         teacher_fp = ckpt_lib.fingerprint(teacher_export)
         store_dir = root / "teacher_store"
@@ -537,10 +400,10 @@ def write_teacher_row(root: Path, rec: dict, pdir: Path, out=print) -> None:
     """``root/teacher/metrics.json``: the pretrained stage's record as the sweep's teacher row (a copy;
     an older trained teacher there is moved aside, never deleted)."""
     directory = root / TEACHER
-    done = _done(directory, rec["key"], "")
+    done = finished_record(directory, rec["key"], "")
     if done is not None and done.get("finished_at") == rec.get("finished_at"):
         return
-    _prepare_dir(directory, rec["key"], "", out)
+    prepare_dir(directory, rec["key"], "", out)
     write_json_atomic(directory / "metrics.json", {**rec, "cell": TEACHER, "pretrained_dir": str(pdir)})
 
 

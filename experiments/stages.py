@@ -128,7 +128,7 @@ def _set_aside(directory: Path, old_key: str | None, out) -> Path:
     return dest
 
 
-def _prepare_dir(directory: Path, key: str, key_extra: str, out, normalize=lambda c: c) -> None:
+def prepare_dir(directory: Path, key: str, key_extra: str, out, normalize=lambda c: c) -> None:
     """Make ``directory`` hold work for ``key``: work of another key is moved aside, never deleted."""
     if directory.exists() and any(p.name != "superseded" for p in directory.iterdir()):
         old = _work_key(directory, key_extra, normalize)
@@ -138,7 +138,7 @@ def _prepare_dir(directory: Path, key: str, key_extra: str, out, normalize=lambd
     write_json_atomic(directory / "cell.json", {"key": key, "key_version": KEY_VERSION})
 
 
-def _done(directory: Path, key: str, key_extra: str, normalize=lambda c: c) -> dict | None:
+def finished_record(directory: Path, key: str, key_extra: str, normalize=lambda c: c) -> dict | None:
     rec = read_json(directory / "metrics.json")
     if rec is None:
         return None
@@ -218,10 +218,10 @@ def run_stage(
         if rerun and directory.exists():
             shutil.rmtree(directory)
             out(f"--rerun {name}: removed {directory}")
-        done = _done(directory, key, key_extra, normalize)
+        done = finished_record(directory, key, key_extra, normalize)
         if done is not None:
             return done, True
-        _prepare_dir(directory, key, key_extra, out, normalize)
+        prepare_dir(directory, key, key_extra, out, normalize)
         t0 = time.time()
         res = (train_fn or train_lib.run)(cfg, directory, progress=progress)  # looked up now: replaceable
         record = _result_record(name, sweep, cfg, key, res, time.time() - t0, extra)
@@ -242,7 +242,7 @@ def prune_checkpoints(directory: Path) -> int:
     return freed
 
 
-def _summary(name: str, rec: dict, skipped: bool) -> str:
+def stage_summary(name: str, rec: dict, skipped: bool) -> str:
     parts = [f"{s.split('/')[-1]} {m['mean']:.2f}" for s, m in rec["eval"].items()]
     tag = "cached" if skipped else f"{rec['wall_s']:.0f} s"
     return f"[{tag}] {name}: avg MAE " + ", ".join(parts)

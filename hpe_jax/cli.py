@@ -10,11 +10,19 @@ import argparse
 import importlib
 import sys
 
-from hpe_jax.core.spec import IMPORT_KINDS, IMPORT_READERS, IMPORTED_IMAGE_SIZE, ONNX_LAYOUTS, ONNX_OPSET, STORE_DTYPES
+from hpe_jax.core.spec import (
+    DETECTORS,
+    IMPORT_KINDS,
+    IMPORT_READERS,
+    IMPORTED_IMAGE_SIZE,
+    MTCNN_PACKAGE,
+    ONNX_LAYOUTS,
+    ONNX_OPSET,
+    STORE_DTYPES,
+)
 from hpe_jax.harness.peer_spec import SHIPPED_DIR
 from hpe_jax.occlusion.extract_args import extract_parser
-from hpe_jax.occlusion.face_detect import DETECTORS, MTCNN_PACKAGE
-from hpe_jax.training.configs import add_config_arguments
+from hpe_jax.training.config_args import add_config_arguments
 
 NO_PROGRESS_HELP = "no progress bars (dataset builds included)"
 MODEL_DIR_HELP = "peer model dir (default $HPE_PEER_DIR or ../shared/models)"

@@ -316,7 +316,7 @@ def test_teacher_modes(tmp_path):
 
 def test_gpu_script_pieces_and_fail_fast_without_gpu(tmp_path, capsys):
     from benchmarks import gpu
-    from hpe_jax.data.crops import CropSpec
+    from hpe_jax.data.crop_spec import CropSpec
     from hpe_jax.data.pipeline import ArraySource, Loader
 
     assert gpu.peak_flops("NVIDIA H100 80GB HBM3") == 989e12

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from hpe_jax.training.configs import PRESETS, Config, config_help, field_docs, parse_overrides
+from hpe_jax.training.config_args import config_help, field_docs, parse_overrides
+from hpe_jax.training.configs import PRESETS, Config
 
 REPO = Path(__file__).resolve().parent.parent
 SCRIPTS = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
@@ -51,10 +52,12 @@ def test_console_scripts_cover_the_tools():
 def test_console_script_help_answers_without_loading_jax(name):
     """Issue 30: ``hpe-* --help`` parsed before any tool (or JAX) is imported, so it answers at once."""
     module, func = SCRIPTS[name].split(":")
+    heavy = ("jax", "cv2", "PIL")  # nor OpenCV or Pillow (issue 40)
     code = (
         f"import sys; sys.argv = [{name!r}, '--help']; import {module}\n"
         f"try:\n    {module}.{func}()\nexcept SystemExit as e:\n    assert e.code == 0, e.code\n"
-        "assert 'jax' not in sys.modules, sorted(m for m in sys.modules if m.startswith('jax'))[:3]"
+        f"heavy = [m for m in {heavy!r} if m in sys.modules]\n"
+        "assert not heavy, heavy"
     )
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "usage:" in r.stdout, r.stderr[-2000:]
@@ -83,11 +86,14 @@ MODULE_COMMANDS = (
 @pytest.mark.parametrize("module", MODULE_COMMANDS)
 @pytest.mark.slow
 def test_python_m_help_answers_without_loading_jax(module):
+    """Nor OpenCV or Pillow (issue 40), but for the occluder extraction, whose module is the tool."""
+    heavy = ("jax",) if module == "hpe_jax.occlusion.extract" else ("jax", "cv2", "PIL")
     code = (
         f"import runpy, sys; sys.argv = [{module!r}, '--help']\n"
         f"try:\n    runpy.run_module({module!r}, run_name='__main__')\nexcept SystemExit as e:\n"
         "    assert e.code == 0, e.code\n"
-        "assert 'jax' not in sys.modules, sorted(m for m in sys.modules if m.startswith('jax'))[:3]"
+        f"heavy = [m for m in {heavy!r} if m in sys.modules]\n"
+        "assert not heavy, heavy"
     )
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "usage:" in r.stdout, r.stderr[-2000:]
@@ -180,7 +186,7 @@ def test_set_errors_name_the_field(pair, message):
 
 
 def test_bool_fields_accept_true_false_only():
-    from hpe_jax.training.configs import _coerce
+    from hpe_jax.training.config_args import _coerce
 
     assert _coerce("yes", bool, "flag") is True and _coerce("False", bool, "flag") is False
     with pytest.raises(ValueError, match="flag: expected true or false, got 'maybe'"):

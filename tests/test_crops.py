@@ -12,7 +12,7 @@ import pytest
 from PIL import Image, ImageFilter
 
 from hpe_jax.data import crops
-from hpe_jax.data.crops import CropSpec
+from hpe_jax.data.crop_spec import CropSpec
 from hpe_jax.data.mat_labels import read_pose_mat
 from hpe_jax.data.pipeline import ArraySource, Loader
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from hpe_jax.data import images
-from hpe_jax.data.crops import CropSpec
+from hpe_jax.data.crop_spec import CropSpec
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image, encode_jpeg, encode_png, read_image
 from hpe_jax.data.pipeline import ArraySource, Loader

@@ -9,7 +9,7 @@ import pytest
 from flax import nnx
 
 from hpe_jax.core.spec import NUM_BINS
-from hpe_jax.data.crops import CropSpec
+from hpe_jax.data.crop_spec import CropSpec
 from hpe_jax.data.features import make_example
 from hpe_jax.data.pipeline import ArraySource
 from hpe_jax.evaluation import inference, studies

@@ -15,19 +15,10 @@ import numpy as np
 import pytest
 
 from hpe_jax import peers as peers_cmd
-from hpe_jax.harness import peers
+from hpe_jax.harness import peer_io, peers
+from hpe_jax.harness.peer_io import crop_box, crop_for_peer, to_input_tensor, to_yaw_pitch_roll
 from hpe_jax.harness.peer_spec import Bins, PeerSpecError, spec_from_dict, spec_to_dict
-from hpe_jax.harness.peers import (
-    FSANET,
-    LIGHTWEIGHT,
-    WHENET,
-    CropRule,
-    PeerError,
-    crop_box,
-    crop_for_peer,
-    to_input_tensor,
-    to_yaw_pitch_roll,
-)
+from hpe_jax.harness.peers import FSANET, LIGHTWEIGHT, WHENET, CropRule, PeerError
 
 # --------------------------------------------------------------------------------------------- no model needed
 
@@ -426,7 +417,8 @@ def test_scale_bbox_crop_hand_computed():
 
 
 def test_hopenet_rule_is_our_evaluation_crop():
-    from hpe_jax.data.crops import CropSpec, eval_crop
+    from hpe_jax.data.crop_spec import CropSpec
+    from hpe_jax.data.crops import eval_crop
 
     spec = dataclasses.replace(FSANET, input_size=(32, 32), crop=CropRule(rule="hopenet", source="box", k=0.3))
     assert spec.crop.margins == (2.0, 2.0, 2.0, 0.6)  # the rule's default, not FSA-Net's 0.6
@@ -451,13 +443,13 @@ def test_bins_decoding_is_the_softmax_expectation():
     yaw_logits = np.log([[0.1, 0.2, 0.3, 0.4]])  # expectation -6 * .1 - 2 * .2 + 2 * .3 + 6 * .4 = 2.0
     pitch_logits = np.array([[0.0, 0.0, 50.0]])  # all mass on the last point: 3.0
     roll_logits = np.zeros((1, 3))  # uniform: 0.0
-    out = peers.decode_outputs([pitch_logits, yaw_logits, roll_logits], spec)
+    out = peer_io.decode_outputs([pitch_logits, yaw_logits, roll_logits], spec)
     np.testing.assert_allclose(out, [[2.0, 3.0, 0.0]], atol=1e-9)
     one = dataclasses.replace(spec, output_names=("all",), bins=(Bins(3, -3.0, 3.0),) * 3)
     stacked = np.stack([pitch_logits, np.zeros((1, 3)), roll_logits], axis=1)  # [N, 3, bins] in angle_order
-    np.testing.assert_allclose(peers.decode_outputs([stacked], one), [[0.0, 3.0, 0.0]], atol=1e-9)
+    np.testing.assert_allclose(peer_io.decode_outputs([stacked], one), [[0.0, 3.0, 0.0]], atol=1e-9)
     with pytest.raises(PeerError, match="bins.count is 4 but the model gives 3"):
-        peers.expected_from_logits(np.zeros((1, 3)), Bins(4, 0.0, 1.0))
+        peer_io.expected_from_logits(np.zeros((1, 3)), Bins(4, 0.0, 1.0))
 
 
 def test_shipped_peers_are_spec_files_in_the_package():

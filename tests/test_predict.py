@@ -11,7 +11,8 @@ import pytest
 
 from hpe_jax import predict as predict_cmd
 from hpe_jax.tools import predict
-from hpe_jax.tools.predict import PoseSmoother, box_iou
+from hpe_jax.tools.predict import box_iou
+from hpe_jax.tools.tracks import PoseSmoother
 
 # Near-frontal AFLW2000 samples (|yaw| < 15 deg) that the Haar cascade finds exactly once.
 FRONTAL = ("image00014", "image00047")
@@ -291,7 +292,7 @@ def test_peer_predictions_have_null_uncertainty_and_cannot_draw_it(inputs, model
 
 
 def test_tracks_break_on_a_box_jump_a_size_change_or_a_hard_cut():
-    from hpe_jax.tools.predict import TrackGate
+    from hpe_jax.tools.tracks import TrackGate
 
     sm = PoseSmoother(window=5)
     rng = np.random.default_rng(0)

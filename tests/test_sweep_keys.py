@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import cli, grid, stages
+from experiments import cli, grid, planning, stages
 from experiments import sweep as sweep_schema
 from experiments.beta_sweep import SWEEP as BETA
 from hpe_jax import lsr as lsr_cmd
@@ -321,7 +321,7 @@ def test_a_sweep_on_other_sets_reuses_the_pretrained_stage_and_evaluates_its_exp
     assert "[cached] pretrained" in out and trained(fake) == ["beta_0/seed_0", "lsr_beta_0.999/seed_0"], out
     (tcfg,) = evaluated
     assert tcfg.teacher_checkpoint == tcfg.init_checkpoint == str(pdir / "model")
-    spoon = tuple(grid.base_config(SEVERITY, "smoke", {"pretrain_epochs": 2}).eval_sets)
+    spoon = tuple(planning.base_config(SEVERITY, "smoke", {"pretrain_epochs": 2}).eval_sets)
     assert tuple(tcfg.eval_sets) == spoon and all("spoon" in s for s in spoon)
     row = json.loads((tmp_path / "severity_sweep" / "teacher" / "metrics.json").read_text())
     assert sorted(row["eval"]) == sorted(spoon) and row["pretrained_dir"] == str(pdir)

@@ -42,7 +42,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hpe_jax.data.crops import CropSpec, apply_train_crop, draw_train_crop, eval_crop, eval_spec_for, train_spec_for
+from hpe_jax.data.crop_spec import CropSpec
+from hpe_jax.data.crops import apply_train_crop, draw_train_crop, eval_crop, eval_spec_for, train_spec_for
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 

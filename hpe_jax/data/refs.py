@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import re
 
-from hpe_jax.data.crops import OFFICIAL_FAMILY
+from hpe_jax.data.crop_spec import OFFICIAL_FAMILY
 from hpe_jax.data.errors import DataError
 
 SYNTHETIC_BUILDERS = ("synthetic_heads",)  # the embedded world: built on first use, its occluders its own

@@ -23,7 +23,8 @@ import numpy as np
 from flax import nnx
 
 from hpe_jax.core.spec import NORMALISATIONS  # what normalize_images does; an export records which one it expects
-from hpe_jax.data.crops import CropSpec, eval_crop
+from hpe_jax.data.crop_spec import CropSpec
+from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.pipeline import normalize_images
 from hpe_jax.evaluation.uncertainty import BinUncertainty, bin_uncertainty
 from hpe_jax.nn import checkpoint as ckpt_lib

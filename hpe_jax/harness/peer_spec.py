@@ -32,7 +32,7 @@ Crop rules (:data:`CROP_RULES`) and their parameters:
 
 * ``margin`` (FSA-Net's AFLW2000 protocol): the box widened by ``margins`` = (left, top, right, bottom)
   fractions of its width / height (default 0.6 each), FSA-Net's integer arithmetic, clipped to the image,
-  resized to ``size`` (:func:`hpe_jax.harness.peers.crop_box`).
+  resized to ``size`` (:func:`hpe_jax.harness.peer_io.crop_box`).
 * ``scale_bbox`` (Lightweight's demos): a square of side ``max(w, h) * scale`` on the box centre,
   truncated to int, clipped by array slicing (not padded).
 * ``hopenet``: Hopenet's loosened box (:func:`hpe_jax.data.crops.eval_crop`: ``k``, ``margins`` as

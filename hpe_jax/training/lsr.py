@@ -29,7 +29,8 @@ from hpe_jax.data.datasets import show_build_progress
 from hpe_jax.evaluation.evaluate import evaluate_export, format_row
 from hpe_jax.nn import checkpoint as ckpt_lib
 from hpe_jax.training import train as train_lib
-from hpe_jax.training.configs import PRESETS, STUDENT_FIELDS, Config, get_config, parse_overrides
+from hpe_jax.training.config_args import parse_overrides
+from hpe_jax.training.configs import PRESETS, STUDENT_FIELDS, Config, get_config
 from hpe_jax.training.loaders import eval_batch_size, sets_used
 from hpe_jax.training.teacher import StoreError, TeacherStore, build_store_for_dataset, preprocessing_of_spec
 from hpe_jax.training.train import FitResult, NonFiniteLossError, Preempted, resolve_angle_mode, run

@@ -46,7 +46,8 @@ from hpe_jax.evaluation.metrics_log import MetricsLog
 from hpe_jax.nn import checkpoint as ckpt_lib
 from hpe_jax.nn.losses import latent_loss, lsr_loss, pose_loss
 from hpe_jax.nn.model import DTYPES, HeadPoseResNet, bn_use_for, create_model
-from hpe_jax.training.configs import Config, get_config, parse_overrides
+from hpe_jax.training.config_args import parse_overrides
+from hpe_jax.training.configs import Config, get_config
 from hpe_jax.training.keys import result_key
 from hpe_jax.training.loaders import make_eval_loaders, make_train_loader, open_teacher_store, sets_used
 from hpe_jax.training.optim import make_optimizer, warmup_cosine_lr, with_fresh_heads
