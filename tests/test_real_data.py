@@ -14,11 +14,11 @@ import pytest
 import scipy.io
 
 from data_builders.aflw2000_3d import aflw2000_3d_dataset_builder as aflw
-from data_builders.testing import build_and_read
 from data_builders.the300w_lp_occluded import the300w_lp_occluded_dataset_builder as w300lp
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 from hpe_jax.evaluation.metrics import in_range_mask
+from tests.helpers.release import build_and_read
 
 
 def _independent_labels(mat_path: Path, drop_missing: bool):

@@ -21,13 +21,13 @@ import pytest
 import scipy.io
 from PIL import Image
 
-from data_builders.testing import fabricate_official_aflw, fabricate_official_biwi
 from experiments import reproduce, reproduction
 from experiments.paper_results import PAIRS, SEVERITY, notebook_pairs_row, notebook_severity_row
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.evaluation.evaluate import evaluate_export
 from hpe_jax.evaluation.inference import ExportRunner
+from tests.helpers.release import fabricate_official_aflw, fabricate_official_biwi
 
 torch = pytest.importorskip("torch")
 from benchmarks.torch_resnet import make_torch_resnet  # noqa: E402

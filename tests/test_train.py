@@ -13,7 +13,6 @@ import jax
 import numpy as np
 import pytest
 
-from data_builders.testing import fabricate_official_300wlp, write_official_xi
 from hpe_jax.data.datasets import ensure_built
 from hpe_jax.data.pipeline import ArraySource, Loader
 from hpe_jax.data.refs import DatasetRef
@@ -23,6 +22,7 @@ from hpe_jax.training.loaders import make_train_loader, open_teacher_store
 from hpe_jax.training.optim import make_optimizer, param_group
 from hpe_jax.training.teacher import StoreError, import_official
 from hpe_jax.training.train import NonFiniteLossError, Trainer, fit, model_meta, run
+from tests.helpers.release import fabricate_official_300wlp, write_official_xi
 from tests.helpers.toy_data import toy_examples
 
 pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from data_builders.pandora import pandora_dataset_builder as mod
-from data_builders.testing import build_and_read, load_dummy_generator
 from hpe_jax.data.errors import DataError
+from tests.helpers.release import build_and_read, load_dummy_generator
 
 DUMMY = Path(__file__).parent / "dummy_data"
 

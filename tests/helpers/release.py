@@ -1,4 +1,5 @@
-"""Test support shared by the builder tests (colocated and tests/test_real_data.py; not used at run time)."""
+"""Fabricated releases and build helpers for the builder tests (colocated in data_builders/ and
+tests/test_real_data.py): test support, not shipped in a package."""
 
 from __future__ import annotations
 
