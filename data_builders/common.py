@@ -401,7 +401,19 @@ def paired_stems(files: Iterable[str], first_ext: str, second_ext: str, where: C
 # ----------------------------------------------------------------------------------------------
 
 
-class ReleaseBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
+class QuietBuild:
+    """Builder mixin: TFDS's two bold prints around a build ("Downloading and preparing dataset Unknown
+    size ...", "... downloaded and prepared") go to the log instead; hpe_jax prints its own one line
+    (:func:`hpe_jax.data.datasets.ensure_built`), and a local build downloads nothing."""
+
+    def _log_download_bytes(self) -> None:
+        logging.info("preparing %s/%s in %s", self.name, self.builder_config_name, self.data_dir)
+
+    def _log_download_done(self) -> None:
+        logging.info("prepared %s/%s in %s", self.name, self.builder_config_name, self.data_dir)
+
+
+class ReleaseBuilder(QuietBuild, tfds.core.GeneratorBasedBuilder, skip_registration=True):
     """A builder that reads one release folder (or its archive) from TFDS's manual directory.
 
     A subclass sets ``FOLDER`` (the release's folder name), ``ARCHIVES`` (archive names accepted in its

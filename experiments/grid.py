@@ -210,6 +210,7 @@ def _run_job(
         say(stage_summary(pc.cell.name, rec, skipped))
     bar.close()
     finish_sweep(sweep, base, root, peers, locking=locking, out=out)
+    out(models_note(cells, shared, base))
     if busy:
         out(f"note: {', '.join(busy)} still running in another job; the job that finishes last writes the full tables")
     return results
@@ -309,6 +310,19 @@ def run_shared_stages(
         if base.teacher_store:  # the user's store (e.g. the official latents): its content is part of the keys
             store_id = TeacherStore.open(store_dir, verify=False).manifest["checksum"]
     return results, SharedStages(teacher_export, store_dir, pre_export, teacher_fp, pre_fp, store_id)
+
+
+def models_note(cells: Sequence[PlannedCell], shared: SharedStages, base: Config) -> str:
+    """Where this job's models are, and the command that evaluates one."""
+    paths = [("teacher", shared.teacher_export)] if shared.teacher_export else []
+    paths += [(f"{pc.cell.name}/seed_{pc.seed}", pc.directory / "model") for pc in cells]
+    found = [(name, path) for name, path in paths if path and (Path(path) / "model.json").is_file()]
+    if not found:
+        return "no model exported yet"
+    width = max(len(n) for n, _ in found)
+    lines = ["models:", *(f"  {n.ljust(width)}  {p}" for n, p in found)]
+    lines.append(f"evaluate one: python -m hpe_jax.evaluate --checkpoint {found[-1][1]} --dataset {base.eval_sets[0]}")
+    return "\n".join(lines)
 
 
 def finish_sweep(sweep: Sweep, base: Config, root: Path, peers: Sequence[str], *, locking: bool, out=print) -> list:

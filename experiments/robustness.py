@@ -45,7 +45,12 @@ def _parse_args(argv):
         help="builder name (repeatable): synthetic_heads (default, built on first use), aflw2000_3d, "
         "biwi_kinect (built from $HPE_MANUAL_DIR/<builder>)",
     )
-    p.add_argument("--suffix", default="", help="config suffix, e.g. _smoke for synthetic_heads/clean_smoke")
+    p.add_argument(
+        "--suffix",
+        default=None,
+        help="config suffix, e.g. _smoke for synthetic_heads/clean_smoke (default: the one the checkpoints were "
+        "evaluated on, else none)",
+    )
     p.add_argument("--split", default="test")
     p.add_argument("--max-examples", type=int, default=None, help="first N examples of each set")
     p.add_argument("--data-dir", default=None, help="TFDS data dir (default $HPE_DATA_DIR or workdir/tfds)")

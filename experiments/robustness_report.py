@@ -71,11 +71,12 @@ def run_cli(args) -> int:
             args.data_dir, batch_size=args.batch_size, peer_dir=args.model_dir, threads=args.threads
         )
         for dataset in args.dataset or ["synthetic_heads"]:
+            suffix = args.suffix if args.suffix is not None else rb.matching_suffix(models, dataset)
             study = rb.run_study(
                 models,
                 dataset,
                 split=args.split,
-                suffix=args.suffix,
+                suffix=suffix,
                 max_examples=args.max_examples,
                 data_dir=args.data_dir,
                 out=out,

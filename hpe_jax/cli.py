@@ -53,9 +53,16 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--dataset",
         action="append",
-        required=True,
+        default=[],
         metavar="SPEC",
         help="builder/config:split, e.g. aflw2000_3d/clean:test (repeatable; built on first use)",
+    )
+    p.add_argument(
+        "--dataset-dir",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="a folder of AFLW2000-style imageNNNNN.jpg + .mat pairs, read as it is (repeatable; no build)",
     )
     p.add_argument("--data-dir", default=None, help="TFDS data dir (default $HPE_DATA_DIR or workdir/tfds)")
     p.add_argument("--max-examples", type=int, default=None, help="cap per dataset")

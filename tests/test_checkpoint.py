@@ -3,6 +3,7 @@ problem is one error naming the file and the field."""
 
 import json
 import shutil
+from pathlib import Path
 
 import jax
 import pytest
@@ -177,3 +178,23 @@ def test_training_on_a_full_disk_is_one_error_line(small_disk, tmp_path):
     ]
     assert "MB free" in lines[0]
     assert not list((small_disk / "w").rglob("*orbax-checkpoint-tmp*"))
+
+
+def test_evaluate_reads_a_folder_of_pairs_as_its_built_dataset_scores_it(export, tmp_path, capsys, monkeypatch):
+    """Issue 43: ``--dataset-dir`` (AFLW2000-style image + .mat pairs) needs no build, scores what the built
+    ``aflw2000_3d/clean`` of the same folder scores, and a synthetic-world model says it is not for real faces."""
+    folder = Path(__file__).resolve().parent.parent / "data_builders" / "aflw2000_3d" / "dummy_data" / "AFLW2000"
+    assert evaluate_main(["--checkpoint", str(export), "--dataset-dir", str(folder)]) == 0
+    out = capsys.readouterr()
+    assert "not meant for real faces" in out.err and out.err.count("note:") == 1
+    (row,) = [line for line in out.out.splitlines() if f"| {folder} |" in line]
+    manual = tmp_path / "manual" / "aflw2000_3d"
+    manual.mkdir(parents=True)
+    (manual / "AFLW2000").symlink_to(folder)
+    monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "manual"))
+    built = ["--dataset", "aflw2000_3d/clean:test", "--data-dir", str(tmp_path / "tfds")]
+    assert evaluate_main(["--checkpoint", str(export), *built]) == 0
+    (ref,) = [line for line in capsys.readouterr().out.splitlines() if "| aflw2000_3d/clean:test |" in line]
+    assert row.split("|")[3:] == ref.split("|")[3:]  # yaw .. geodesic, kept, dropped
+    assert evaluate_main(["--checkpoint", str(export), "--dataset-dir", str(tmp_path / "none")]) == 2
+    assert capsys.readouterr().err.startswith(f"error: --dataset-dir {tmp_path / 'none'}: no such folder")

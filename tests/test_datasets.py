@@ -86,7 +86,12 @@ def test_build_progress_bars_follow_the_switch(tmp_path, capfd):
         assert "Generating splits" not in capfd.readouterr().err
         datasets.show_build_progress(True)
         datasets.ensure_built(ref, tmp_path / "shown")
-        assert "Generating splits" in capfd.readouterr().err
+        out = capfd.readouterr()
+        assert "Generating splits" in out.err
+        # TFDS's own bold lines ("Downloading and preparing dataset Unknown size ...") stay in the log
+        # (issue 43): a local build downloads nothing, and hpe_jax prints its own one line.
+        assert "Downloading and preparing" not in out.out + out.err and "\x1b[1m" not in out.out + out.err
+        assert "built synthetic_heads/clean_smoke in " in out.err
     finally:
         datasets.show_build_progress(True)
 

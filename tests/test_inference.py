@@ -161,3 +161,35 @@ def test_forward_gives_the_logits_behind_the_angles_and_their_uncertainty(export
     np.testing.assert_allclose(unc.entropy[:4], ref.entropy, rtol=1e-5)
     np.testing.assert_allclose(unc.angles[:4], ref.angles, atol=1e-3)  # float32 expectation vs numpy's
     assert unc.std.shape == (5, 3) and (unc.std > 0).all()
+
+
+# ---------------------------------------------------------------------------------------------------
+# Provenance (issue 43): a row names what a model is, and a synthetic-world model says it is not for real faces.
+
+
+def test_an_exports_row_says_which_sweep_cell_and_seed_it_is(tmp_path):
+    from hpe_jax.evaluation.inference import export_label
+
+    assert export_label(tmp_path / "w" / "beta_sweep" / "beta_0.999" / "seed_2" / "model") == (
+        "beta_sweep/beta_0.999/seed_2"
+    )
+    assert export_label(tmp_path / "beta_sweep" / "teacher" / "model") == "teacher"
+    assert export_label(tmp_path / "pretrained" / "3f2a" / "model") == "pretrained/3f2a"
+    assert export_label(tmp_path / "hopenet") == "hopenet"
+    assert export_label(tmp_path / "x" / "model", {"name": "mine"}) == "mine"
+
+
+def test_a_model_of_the_synthetic_world_says_it_is_not_for_real_faces():
+    from hpe_jax.evaluation.inference import note_if_synthetic_on_real, synthetic_world_note
+
+    smoke = {"image_size": 32, "config": {"train_sets": ["synthetic_heads/occluded_smoke:train"]}}
+    note = synthetic_world_note("beta_sweep/beta_1/seed_0", smoke)
+    assert note.startswith("note: beta_sweep/beta_1/seed_0 was trained on synthetic_heads/occluded_smoke:train")
+    assert "not meant for real faces" in note and "32 px" in note
+    real = {"image_size": 224, "config": {"train_sets": ["the300w_lp_occluded/official_occluded:train"]}}
+    imported = {"image_size": 224, "source": {"kind": "hopenet"}}
+    assert synthetic_world_note("r", real) is None and synthetic_world_note("h", imported) is None
+    said = []
+    assert note_if_synthetic_on_real("m", smoke, ["aflw2000_3d/clean:test"], say=said.append) and len(said) == 1
+    assert not note_if_synthetic_on_real("m", smoke, ["synthetic_heads/clean_smoke:test"], say=said.append)
+    assert note_if_synthetic_on_real("m", smoke, real_images=True, say=said.append) and len(said) == 2

@@ -239,3 +239,28 @@ def test_a_peers_cache_key_follows_its_model_files(tmp_path):
     first = rb.model_key(ref)
     (tmp_path / "m.onnx").write_bytes(b"weights, re-exported")  # same spec, same file name, a new model
     assert rb.model_key(ref) != first and rb.model_key(ref) == rb.model_key(ref)
+
+
+def test_the_sets_follow_the_checkpoints_preset_and_a_synthetic_model_is_noted_on_real_faces(tmp_path):
+    """Issue 43: smoke checkpoints meet the _smoke sets they were trained and tested on, unless --suffix
+    says otherwise; a model of the synthetic world evaluated on a real dataset says it is not for real faces."""
+    from flax import nnx
+
+    from hpe_jax.nn.checkpoint import export_model, model_record
+    from hpe_jax.nn.model import create_model
+
+    def export(path, eval_sets):
+        _, params, stats = nnx.split(create_model(18, seed=0), nnx.Param, nnx.BatchStat)
+        cfg = {"train_sets": ["synthetic_heads/occluded_smoke:train"], "eval_sets": eval_sets}
+        return export_model(path, params.to_pure_dict(), stats.to_pure_dict(), model_record(18, 32, config=cfg))
+
+    smoke = rb.parse_checkpoint(str(export(tmp_path / "s" / "model", ["synthetic_heads/occluded_smoke:test"])))
+    plain = rb.parse_checkpoint(str(export(tmp_path / "p" / "model", ["synthetic_heads/clean:test"])))
+    assert rb.matching_suffix([smoke], "synthetic_heads") == "_smoke"
+    assert rb.matching_suffix([plain], "synthetic_heads") == ""
+    assert rb.matching_suffix([smoke, plain], "synthetic_heads") == ""  # they disagree: the plain sets
+    assert rb.matching_suffix([smoke], "aflw2000_3d") == ""
+    said = []
+    with pytest.raises(rb.RobustnessError):  # stops at the first set it cannot open, after the note
+        rb.run_study([smoke], "aflw2000_3d", data_dir=tmp_path / "none", log=said.append)
+    assert said and said[0].startswith("note: s was trained on synthetic_heads/occluded_smoke:train only")

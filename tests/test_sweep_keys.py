@@ -478,3 +478,27 @@ def test_tables_of_a_work_directory_regenerate_every_sweep_in_it(fake, tmp_path,
     assert "alpha_sweep: MAE" in out and "beta_sweep: MAE" in out
     assert (tmp_path / "alpha_sweep" / "tables" / "alpha_sweep_synthetic_heads.md").exists()
     assert (tmp_path / "beta_sweep" / "tables" / "beta_sweep_synthetic_heads.md").exists()
+
+
+def test_a_sweep_ends_with_where_its_models_are_and_how_to_evaluate_one(tmp_path):
+    """Issue 43: the paths of the teacher's and each cell's model, and a command that evaluates one."""
+    from experiments.sweep import Cell, PlannedCell
+
+    base = get_config("smoke")
+    cells = [
+        PlannedCell(Cell(n, n, {"beta": b}, student=True), 0, base, tmp_path / n / "seed_0")
+        for n, b in (("beta_0", 0.0), ("beta_1", 1.0))
+    ]
+    teacher = tmp_path / "teacher" / "model"
+    for d in (teacher, cells[0].directory / "model"):
+        d.mkdir(parents=True)
+        (d / "model.json").write_text("{}")
+    note = grid.models_note(cells, grid.SharedStages(teacher_export=teacher), base)
+    lines = note.splitlines()
+    assert lines[0] == "models:" and lines[1].split() == ["teacher", str(teacher)]
+    assert lines[2].split() == ["beta_0/seed_0", str(cells[0].directory / "model")]
+    assert len(lines) == 4  # beta_1 has no model yet: not listed
+    assert lines[3] == (
+        f"evaluate one: python -m hpe_jax.evaluate --checkpoint {cells[0].directory / 'model'} "
+        f"--dataset {base.eval_sets[0]}"
+    )

@@ -137,7 +137,7 @@ def sequence_split(seed: int = SPLIT_SEED, num_train: int = NUM_TRAIN_SEQUENCES)
     return tuple(sorted(train)), tuple(sorted(test))
 
 
-class Builder(official_configs.OfficialSplits, tfds.core.GeneratorBasedBuilder):
+class Builder(official_configs.OfficialSplits, common.QuietBuild, tfds.core.GeneratorBasedBuilder):
     """BIWI, splits test / test_01_05 / train70 / test30, configs clean / occluded[_recorded] / spoon_level_1..6."""
 
     VERSION = tfds.core.Version(_VERSION)

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import tensorflow_datasets as tfds
 
+from data_builders import common
 from data_builders.common import PoseConfig, paste_occluder
 from hpe_jax.data.features import make_example, tfds_features
 from hpe_jax.data.images import decode_image, encode_png
@@ -123,7 +124,7 @@ def _configs():
     return cfgs
 
 
-class Builder(tfds.core.GeneratorBasedBuilder):
+class Builder(common.QuietBuild, tfds.core.GeneratorBasedBuilder):
     """Synthetic heads with exact AFLW2000-convention poses."""
 
     VERSION = tfds.core.Version("1.0.0")

@@ -25,6 +25,7 @@ this module's command); :func:`evaluate_export` runs it over a model export. CLI
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -35,9 +36,10 @@ import numpy as np
 from hpe_jax.data.crop_spec import CropSpec
 from hpe_jax.data.datasets import builder_module, open_source
 from hpe_jax.data.errors import DataError
+from hpe_jax.data.folders import iter_folder_records
 from hpe_jax.data.pipeline import Loader, batch_for
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.evaluation.inference import ExportRunner
+from hpe_jax.evaluation.inference import ExportPredictor, ExportRunner, export_label, note_if_synthetic_on_real
 from hpe_jax.evaluation.metrics import MAE_COLUMNS, MAE_HEADER, label_mask, mae_metrics, markdown_table
 from hpe_jax.nn import checkpoint as ckpt_lib
 
@@ -154,6 +156,29 @@ def evaluate_export(
     return out
 
 
+def evaluate_records(predictor, records: Iterable, *, batch_size: int = 64, label_filter: str = "standard") -> dict:
+    """:func:`mae_metrics` of a :class:`~hpe_jax.evaluation.inference.Predictor` over decoded records
+    (full images, face boxes, landmarks: :func:`predict_samples`, the model cropping each its own way)."""
+    got = predict_samples(
+        lambda batch: predictor.predict([r["image"] for r in batch], [r["face_box"] for r in batch]),
+        records,
+        batch_size,
+        label_filter=label_filter,
+    )
+    preds = np.concatenate(got.outputs) if got.outputs else np.zeros((0, 3))
+    return {**mae_metrics(preds, got.labels, label_filter=label_filter), "dropped": got.dropped}
+
+
+def check_folder(path) -> Path:
+    """``path`` if it is a folder holding ``.mat`` labels, else one ``FileNotFoundError`` naming it."""
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"--dataset-dir {path}: no such folder")
+    if not any(path.glob("*.mat")):
+        raise FileNotFoundError(f"--dataset-dir {path}: no .mat label files (AFLW2000-style image + .mat pairs)")
+    return path
+
+
 def check_export(path) -> Path:
     """``path`` if it holds a valid model export (its metadata validated and checked against its weights),
     else ``FileNotFoundError`` / :class:`~hpe_jax.nn.checkpoint.CheckpointError` naming the file and field."""
@@ -176,15 +201,27 @@ def check_dataset(spec: str) -> str:
 def run_cli(args) -> int:
     """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
     try:
+        if not args.dataset and not args.dataset_dir:
+            raise ValueError("give --dataset SPEC or --dataset-dir DIR (each repeatable)")
         specs = [check_dataset(s) for s in args.dataset]  # names first: they cost nothing to check
+        folders = [check_folder(d) for d in args.dataset_dir]
         export = check_export(args.checkpoint)
+        meta = ckpt_lib.read_model_meta(export)
+        label = export_label(export, meta)
+        note_if_synthetic_on_real(label, meta, specs, real_images=bool(folders), say=_stderr)
         metrics = evaluate_export(
             export, specs, data_dir=args.data_dir, max_examples=args.max_examples, batch_size=args.batch_size
         )
+        predictor = ExportPredictor(export) if folders else None
+        for d in folders:
+            records = iter_folder_records(d)
+            if args.max_examples:
+                records = itertools.islice(records, args.max_examples)
+            metrics[str(d)] = evaluate_records(predictor, records, batch_size=args.batch_size)
     except (ckpt_lib.CheckpointError, DataError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    rows = [{"model": export.name, "set": spec, **m} for spec, m in metrics.items()]
+    rows = [{"model": label, "set": spec, **m} for spec, m in metrics.items()]
     print(markdown_table(rows, MAE_COLUMNS, digits=3, header=MAE_HEADER), end="")
     for spec, m in metrics.items():
         print(
@@ -192,3 +229,7 @@ def run_cli(args) -> int:
             f" (a label outside [-99, 99); predictions are not filtered)"
         )
     return 0
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)

@@ -26,6 +26,7 @@ from hpe_jax.core.spec import NORMALISATIONS  # what normalize_images does; an e
 from hpe_jax.data.crop_spec import CropSpec
 from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.pipeline import normalize_images
+from hpe_jax.data.refs import SYNTHETIC_BUILDERS, DatasetRef
 from hpe_jax.evaluation.uncertainty import BinUncertainty, bin_uncertainty
 from hpe_jax.nn import checkpoint as ckpt_lib
 from hpe_jax.nn.bins import expected_angle
@@ -149,6 +150,44 @@ class ExportRunner:
         return latent, self.uncertainty(logits, angles)
 
 
+# --------------------------------------------------------------------------------------------- provenance
+
+
+def export_label(path, meta: dict | None = None) -> str:
+    """What an export is, for a table row: its recorded ``name``, else ``<sweep>/<cell>/seed_<n>`` for a
+    sweep cell's ``model/``, else the folder it is in (``teacher``, ``pretrained/<key>``), else its name."""
+    p = Path(path)
+    name = (meta or {}).get("name")
+    if name:
+        return str(name)
+    if p.name != "model":
+        return p.name
+    if p.parent.name.startswith("seed_") and p.parent.parent.parent.name:
+        return "/".join(p.parts[-4:-1])
+    return "/".join(p.parts[-3:-1]) if p.parent.parent.name == "pretrained" else p.parent.name
+
+
+def synthetic_world_note(label: str, meta: dict) -> str | None:
+    """One line saying that a model trained on the embedded synthetic world only is not meant for real
+    faces (None for any other model: an import, or one trained on a real dataset)."""
+    sets = tuple((meta.get("config") or {}).get("train_sets") or ())
+    if not sets or meta.get("source") or not all(DatasetRef.parse(s).builder in SYNTHETIC_BUILDERS for s in sets):
+        return None
+    return (
+        f"note: {label} was trained on {', '.join(sets)} only ({meta.get('image_size')} px heads of the embedded "
+        "synthetic world): it is not meant for real faces, and its errors on them say little"
+    )
+
+
+def note_if_synthetic_on_real(label: str, meta: dict, datasets=(), real_images: bool = False, say=print) -> bool:
+    """Print :func:`synthetic_world_note` when ``real_images`` or any of ``datasets`` is a real dataset."""
+    real = real_images or any(DatasetRef.parse(str(d)).builder not in SYNTHETIC_BUILDERS for d in datasets)
+    note = synthetic_world_note(label, meta) if real else None
+    if note:
+        say(note)
+    return note is not None
+
+
 # --------------------------------------------------------------------------------------------- predictors
 
 
@@ -177,7 +216,7 @@ class ExportPredictor:
 
     def __init__(self, path):
         self.runner = ExportRunner(path)
-        self.name = str(self.runner.meta.get("name") or Path(path).name)
+        self.name = export_label(path, self.runner.meta)
         self.crop = self.runner.crop
 
     def _crops(self, images_rgb, boxes) -> np.ndarray:

@@ -40,8 +40,8 @@ import numpy as np
 from hpe_jax.core.fsutil import atomic_write
 from hpe_jax.core.paths import shared_dir
 from hpe_jax.data.datasets import open_source
-from hpe_jax.data.images import decode_image, read_image
-from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
+from hpe_jax.data.folders import images_without_labels, iter_folder_records
+from hpe_jax.data.images import decode_image
 from hpe_jax.evaluation import metrics
 from hpe_jax.evaluation.evaluate import predict_samples
 from hpe_jax.evaluation.metrics import ANGLE_NAMES, GEODESIC_KEYS, MAE_KEYS, METRIC_TITLES, mae_metrics
@@ -275,40 +275,6 @@ def load_peer(name_or_spec: str | os.PathLike | PeerSpec, model_dir=None, thread
 
 
 # --------------------------------------------------------------------------------------------- data
-
-
-def iter_folder_records(dataset_dir) -> Iterator[dict]:
-    """AFLW2000-style ``imageNNNNN.jpg`` + ``.mat`` pairs as records (id, image RGB, angles, face_box, landmarks).
-
-    The folder is checked now (a clear error before any model is run); the pairs are read lazily.
-    """
-    d = Path(dataset_dir)
-    if not d.is_dir():
-        raise FileNotFoundError(f"{d}: dataset folder not found")
-    mats = sorted(d.glob("*.mat"))
-    if not mats:
-        raise FileNotFoundError(f"{d}: no .mat label files")
-    return _folder_records(mats)
-
-
-def images_without_labels(dataset_dir) -> list[Path]:
-    """The ``.jpg`` files of an AFLW2000-style folder that have no ``.mat`` (the evaluation skips them)."""
-    return sorted(j for j in Path(dataset_dir).glob("*.jpg") if not j.with_suffix(".mat").is_file())
-
-
-def _folder_records(mats: list[Path]) -> Iterator[dict]:
-    for mat in mats:
-        jpg = mat.with_suffix(".jpg")
-        if not jpg.is_file():
-            raise FileNotFoundError(f"{jpg}: image missing for label file {mat.name}")
-        labels = read_pose_mat(mat)
-        yield {
-            "id": mat.stem,
-            "image": read_image(jpg),
-            "angles": labels["angles"],
-            "face_box": landmark_box(labels["landmarks"]),
-            "landmarks": labels["landmarks"],
-        }
 
 
 def iter_tfds_records(dataset: str, data_dir=None, split: str = "test") -> Iterator[dict]:

@@ -36,7 +36,7 @@ from hpe_jax.data.pipeline import as_str
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluation import uncertainty as unc_lib
 from hpe_jax.evaluation.evaluate import predict_samples
-from hpe_jax.evaluation.inference import ExportRunner, run_in_batches
+from hpe_jax.evaluation.inference import ExportRunner, export_label, note_if_synthetic_on_real, run_in_batches
 from hpe_jax.evaluation.metrics import ANGLE_NAMES, METRIC_KEYS, mae_metrics, markdown_table
 from hpe_jax.harness.peers import PeerError, load_peer, model_paths, resolve_peer
 from hpe_jax.nn.checkpoint import fingerprint, read_model_meta
@@ -64,6 +64,21 @@ def set_specs(dataset: str, split: str = "test", suffix: str = "") -> list[tuple
     if not dataset or "/" in dataset or ":" in dataset:
         raise RobustnessError(f"dataset {dataset!r}: give a builder name such as synthetic_heads or aflw2000_3d")
     return [(label, f"{dataset}/{config}{suffix}:{split}") for config, label in COLUMNS]
+
+
+def matching_suffix(models: Sequence[ModelRef], dataset: str) -> str:
+    """The config suffix of ``dataset`` the exports among ``models`` were evaluated on (``"_smoke"`` for
+    a smoke run's checkpoints, so they meet the sets they were trained and tested on); ``""`` when no export
+    names one, or they disagree."""
+    found = set()
+    for m in models:
+        if m.kind != "export":
+            continue
+        for spec in (read_model_meta(m.target).get("config") or {}).get("eval_sets") or ():
+            ref = DatasetRef.parse(spec)
+            if ref.builder == dataset and ref.kind in ("clean", "occluded"):
+                found.add(ref.suffix)
+    return found.pop() if len(found) == 1 else ""
 
 
 @dataclasses.dataclass
@@ -131,12 +146,6 @@ class ModelRef:
         return self.kind == "export"
 
 
-def default_export_name(path) -> str:
-    """``.../teacher/model`` -> ``teacher``; any other dir -> its own name."""
-    p = Path(path).absolute()
-    return p.parent.name if p.name == "model" else p.name
-
-
 def parse_checkpoint(arg: str) -> ModelRef:
     """``PATH`` or ``NAME=PATH`` -> an export :class:`ModelRef` (checked: it must be an export)."""
     name, sep, path = arg.partition("=")
@@ -145,10 +154,10 @@ def parse_checkpoint(arg: str) -> ModelRef:
     if sep and not name:
         raise RobustnessError(f"--checkpoint {arg!r}: empty name before '='")
     try:
-        read_model_meta(path)
+        meta = read_model_meta(path)
     except ValueError as e:  # CheckpointError: no model_meta.json
         raise RobustnessError(f"--checkpoint {path}: {e}") from None
-    return ModelRef(name or default_export_name(path), "export", str(Path(path)))
+    return ModelRef(name or export_label(Path(path).absolute(), meta), "export", str(Path(path)))
 
 
 def parse_peers(arg: str | None) -> list[ModelRef]:
@@ -348,6 +357,9 @@ def run_study(
         raise RobustnessError("no model to evaluate: give --checkpoint and/or --peers")
     models = unique_names(models)
     sets = set_specs(dataset, split, suffix)
+    for m in models:
+        if m.kind == "export":
+            note_if_synthetic_on_real(m.name, read_model_meta(m.target), [sets[0][1]], say=log)
     evaluator = evaluator or Evaluator(data_dir)
     cache = ResultCache(Path(out) / "cache") if out is not None else None
     ids = {m.name: model_key(m, evaluator.peer_dir) for m in models}

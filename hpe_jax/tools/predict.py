@@ -34,7 +34,7 @@ from hpe_jax.data.images import (
     max_pixels_from_env,
 )
 from hpe_jax.evaluation.drawing import draw_pose
-from hpe_jax.evaluation.inference import ExportPredictor, Predictor, has_uncertainty
+from hpe_jax.evaluation.inference import ExportPredictor, Predictor, has_uncertainty, note_if_synthetic_on_real
 from hpe_jax.harness.peers import PeerError, load_peer
 from hpe_jax.nn.checkpoint import CheckpointError
 from hpe_jax.occlusion.face_detect import Detector, detect_faces, make_detector, resolve_detector_name
@@ -70,9 +70,15 @@ def _checkpoint_predictor(checkpoint: str) -> Predictor:
     if not Path(checkpoint).exists():
         raise UsageError(f"--checkpoint {checkpoint}: not found")
     try:
-        return ExportPredictor(checkpoint)
+        predictor = ExportPredictor(checkpoint)
     except (CheckpointError, OSError, KeyError) as e:
         raise UsageError(f"--checkpoint {checkpoint}: {e}") from e
+    note_if_synthetic_on_real(predictor.name, predictor.runner.meta, real_images=True, say=_stderr)
+    return predictor
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
 
 
 # --------------------------------------------------------------------------------------------- inputs
