@@ -33,7 +33,7 @@ from hpe_jax.data.errors import DataError
 from hpe_jax.data.features import make_example, tfds_features
 from hpe_jax.data.images import ImageTooLargeError, decode_image_noting_corruption, encode_jpeg
 from hpe_jax.data.occluder_source import OCCLUDER_LIBRARY_ENV as OCCLUDER_LIBRARY_ENV  # the builders name it here
-from hpe_jax.data.occluder_source import library_choice
+from hpe_jax.data.occluder_source import SYNTHETIC, library_choice
 from hpe_jax.occlusion import superimpose
 from hpe_jax.occlusion.default_library import default_library
 from hpe_jax.occlusion.library import load_library
@@ -288,8 +288,10 @@ def with_occluder_library(config: PoseConfig, library_dir, name: str) -> PoseCon
 
 
 def library_dir_for(config: PoseConfig) -> str | None:
-    """The library dir a config uses: its own, else ``$HPE_OCCLUDER_LIBRARY``, else None (default)."""
-    return library_choice(config.occluder_library)
+    """The library dir a config uses: its own, else the user's default (``$HPE_OCCLUDER_LIBRARY``, read by
+    :func:`hpe_jax.data.occluder_source.library_choice`), else None: the synthetic default library."""
+    choice = library_choice(config.occluder_library)
+    return None if choice == SYNTHETIC else choice
 
 
 @functools.lru_cache(maxsize=4)
@@ -402,9 +404,21 @@ def paired_stems(files: Iterable[str], first_ext: str, second_ext: str, where: C
 
 
 class QuietBuild:
-    """Builder mixin: TFDS's two bold prints around a build ("Downloading and preparing dataset Unknown
-    size ...", "... downloaded and prepared") go to the log instead; hpe_jax prints its own one line
-    (:func:`hpe_jax.data.datasets.ensure_built`), and a local build downloads nothing."""
+    """Builder mixin. ``occluder_library``: the library this build pastes from, set by the caller
+    (:func:`hpe_jax.data.datasets.ensure_built` passes the run's ``occluder_library`` down; a TFDS name
+    cannot carry it, since a config of the same name must have the same values); None: the config's own,
+    else the user's default (:func:`library_dir_for`). TFDS's two bold prints around a build ("Downloading
+    and preparing dataset Unknown size ...") go to the log instead: hpe_jax prints its own one line, and a
+    local build downloads nothing."""
+
+    occluder_library: str | None = None
+
+    def paste_config(self) -> PoseConfig:
+        """The builder config the examples are made with: this build's occluder library in it."""
+        cfg = self.builder_config
+        if self.occluder_library is None or not isinstance(cfg, PoseConfig) or not cfg.occluded:
+            return cfg
+        return dataclasses.replace(cfg, occluder_library=self.occluder_library)
 
     def _log_download_bytes(self) -> None:
         logging.info("preparing %s/%s in %s", self.name, self.builder_config_name, self.data_dir)

@@ -59,7 +59,6 @@ from hpe_jax.core.paths import default_workdir
 from hpe_jax.data import official
 from hpe_jax.data.datasets import open_source, show_build_progress
 from hpe_jax.data.errors import DataError
-from hpe_jax.data.occluder_source import occluder_library_env
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluation.results import severity_levels
 from hpe_jax.harness.peers import PeerError, check_peer
@@ -137,24 +136,23 @@ def run_sweep(
     # The official folders, before anything is built: a missing one is an error, never another set.
     official.check_present(sets_used(base, clean=sweep.uses_teacher and not base.teacher_store))
     check_writable_dir(root)
-    with occluder_library_env(base.occluder_library):  # what every stage's first builds paste
-        return _run_job(
-            sweep,
-            preset,
-            base,
-            cells,
-            workdir,
-            root,
-            seeds,
-            overrides,
-            only=only,
-            progress=progress,
-            peers=peers,
-            rerun=rerun,
-            stages=stages,
-            keep=keep,
-            out=out,
-        )
+    return _run_job(
+        sweep,
+        preset,
+        base,
+        cells,
+        workdir,
+        root,
+        seeds,
+        overrides,
+        only=only,
+        progress=progress,
+        peers=peers,
+        rerun=rerun,
+        stages=stages,
+        keep=keep,
+        out=out,
+    )
 
 
 def _run_job(
@@ -427,7 +425,7 @@ def write_severity_levels(root: Path, cfg: Config) -> None:
     for _, spec in severity_levels(cfg.eval_sets):
         if official.is_official_ref(DatasetRef.parse(spec)):  # pre-occluded images: no occluder mask, no cover
             continue
-        src = open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples)
+        src = open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples, occluder_library=cfg.occluder_library)
         cover[spec] = float(np.mean([float(src[i]["occluded_fraction"]) for i in range(len(src))]))
     write_json_atomic(root / "severity_levels.json", cover)
 

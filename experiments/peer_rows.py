@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import itertools
 from pathlib import Path
 
 from hpe_jax.core.fsutil import write_json_atomic
@@ -19,7 +20,9 @@ def evaluate_peers(peers, cfg: Config, root: Path, out=print) -> None:
         ev = {}
         for spec in cfg.eval_sets:
             ref = DatasetRef.parse(spec)
-            res = evaluate_records(peer, iter_tfds_records(ref.tfds_name, cfg.data_dir, ref.split))
+            records = iter_tfds_records(ref.tfds_name, cfg.data_dir, ref.split, cfg.occluder_library)
+            # The cells' own cap (their first max_eval_examples examples), so the rows are comparable.
+            res = evaluate_records(peer, itertools.islice(records, cfg.max_eval_examples))
             m = mae_metrics(res.predictions, res.labels)
             m["dropped"] = res.dropped
             ev[spec] = m

@@ -12,7 +12,7 @@ import pytest
 from PIL import Image, ImageFilter
 
 from hpe_jax.data import crops
-from hpe_jax.data.crop_spec import CropSpec
+from hpe_jax.data.crop_spec import EVAL_MARGINS, CropSpec
 from hpe_jax.data.mat_labels import read_pose_mat
 from hpe_jax.data.pipeline import ArraySource, Loader
 
@@ -180,7 +180,7 @@ def test_squash_draws_and_crops_are_unchanged():
     np.testing.assert_array_equal(got, want)
     np.testing.assert_array_equal(
         crops.eval_crop(img, (20, 20, 60, 70), spec),
-        crops.crop_resize(img, crops.loosen_box((20, 20, 60, 70), 0.2, crops.EVAL_MARGINS), 32),
+        crops.crop_resize(img, crops.loosen_box((20, 20, 60, 70), 0.2, EVAL_MARGINS), 32),
     )
 
 

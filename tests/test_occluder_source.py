@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import types
+from pathlib import Path
 
 import pytest
 
@@ -64,18 +65,25 @@ def test_which_sets_paste_and_what_the_plan_says(tmp_path):
     assert say("aflw2000_3d/clean:test", None) == "no occluders"
 
 
-def test_the_config_sets_the_variable_while_datasets_are_built_and_restores_it(tmp_path, monkeypatch):
+def test_the_library_is_an_argument_and_the_variable_only_the_users_default(tmp_path, monkeypatch):
+    """Issue 40: one route. A run's occluder_library reaches the build as an argument; the code never sets
+    $HPE_OCCLUDER_LIBRARY, which only stands in when the run names no library."""
     monkeypatch.setenv(OCCLUDER_LIBRARY_ENV, "/theirs")
-    with occluder_source.occluder_library_env(str(tmp_path)):
-        assert os.environ[OCCLUDER_LIBRARY_ENV] == str(tmp_path)
-    with occluder_source.occluder_library_env("synthetic"):
-        assert OCCLUDER_LIBRARY_ENV not in os.environ
-    with occluder_source.occluder_library_env(None):
-        assert os.environ[OCCLUDER_LIBRARY_ENV] == "/theirs"
-    assert os.environ[OCCLUDER_LIBRARY_ENV] == "/theirs"
+    assert datasets.pasted_library(str(tmp_path)) == str(tmp_path.absolute())
+    assert datasets.pasted_library("synthetic") is None  # the synthetic default library, by choice
+    assert datasets.pasted_library(None) == "/theirs"  # the user's default
+    monkeypatch.delenv(OCCLUDER_LIBRARY_ENV)
+    assert datasets.pasted_library(None) is None
+    src = Path(datasets.__file__).parent.parent.parent
+    setters = [
+        f
+        for f in (src / "hpe_jax").rglob("*.py")
+        if "os.environ[OCCLUDER_LIBRARY_ENV]" in f.read_text() or "setenv(OCCLUDER" in f.read_text()
+    ]
+    assert not setters, setters
 
 
-def test_a_set_built_with_another_occluder_library_is_stale(tmp_path, monkeypatch):
+def test_a_set_built_with_another_occluder_library_is_stale(tmp_path):
     manual, built, lib = tmp_path / "manual", tmp_path / "built", tmp_path / "lib"
     for d in (manual, built, lib):
         d.mkdir()
@@ -85,10 +93,25 @@ def test_a_set_built_with_another_occluder_library_is_stale(tmp_path, monkeypatc
     (built / datasets.SOURCE_RECORD).write_text(json.dumps(record))
     builder = types.SimpleNamespace(data_dir=str(built))
     assert datasets.source_changed(builder, manual, pasted=True) is None
-    monkeypatch.setenv(OCCLUDER_LIBRARY_ENV, str(lib))
-    why = datasets.source_changed(builder, manual, pasted=True)
+    why = datasets.source_changed(builder, manual, pasted=True, occluder_library=str(lib))
     assert why == f"its occluders were pasted from synthetic; this run pastes from {lib}"
     assert datasets.source_changed(builder, manual, pasted=False) is None  # a clean set pastes nothing
+
+
+def test_a_build_pastes_from_the_library_it_is_given(tmp_path, monkeypatch):
+    """The library passed to open_source is the one the examples carry, whatever the variable says."""
+    from tests.helpers.release import tiny_library
+
+    raw = tmp_path / "manual"
+    raw.mkdir()
+    (raw / "aflw2000_3d").symlink_to(Path(__file__).resolve().parent.parent / "data_builders/aflw2000_3d/dummy_data")
+    monkeypatch.setenv("HPE_MANUAL_DIR", str(raw))
+    monkeypatch.setenv(OCCLUDER_LIBRARY_ENV, str(tmp_path / "not_a_library"))
+    lib = tiny_library(tmp_path / "lib")
+    src = datasets.open_source("aflw2000_3d/occluded:test", tmp_path / "tfds", occluder_library=str(lib))
+    names = {src[i]["occluder"].decode() for i in range(len(src))}
+    assert names <= {"spoon_0", "cup_0"} and names, names
+    assert os.environ[OCCLUDER_LIBRARY_ENV] == str(tmp_path / "not_a_library")  # left as it was
 
 
 def test_a_paper_sweep_without_a_library_fails_before_anything_is_built(tmp_path, capsys):

@@ -17,8 +17,8 @@ import pytest
 from hpe_jax import peers as peers_cmd
 from hpe_jax.harness import peer_io, peers
 from hpe_jax.harness.peer_io import crop_box, crop_for_peer, to_input_tensor, to_yaw_pitch_roll
-from hpe_jax.harness.peer_spec import Bins, PeerSpecError, spec_from_dict, spec_to_dict
-from hpe_jax.harness.peers import FSANET, LIGHTWEIGHT, WHENET, CropRule, PeerError
+from hpe_jax.harness.peer_spec import Bins, CropRule, PeerSpecError, spec_from_dict, spec_to_dict
+from hpe_jax.harness.peers import FSANET, LIGHTWEIGHT, WHENET, PeerError
 
 # --------------------------------------------------------------------------------------------- no model needed
 

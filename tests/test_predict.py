@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from hpe_jax import predict as predict_cmd
+from hpe_jax.occlusion.face_detect import box_iou
 from hpe_jax.tools import predict
-from hpe_jax.tools.predict import box_iou
 from hpe_jax.tools.tracks import PoseSmoother
 
 # Near-frontal AFLW2000 samples (|yaw| < 15 deg) that the Haar cascade finds exactly once.

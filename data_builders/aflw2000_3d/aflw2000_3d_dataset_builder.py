@@ -138,7 +138,7 @@ class Builder(official_configs.OfficialSplits, common.ReleaseBuilder):
             yield (
                 stem,
                 common.finish_example(
-                    config=self.builder_config,
+                    config=self.paste_config(),
                     id=stem,
                     image_bytes=image_bytes,
                     image_rgb=image_rgb,

@@ -200,7 +200,7 @@ class Builder(official_configs.OfficialSplits, common.QuietBuild, tfds.core.Gene
             yield (
                 frame_id,
                 common.finish_example(
-                    config=self.builder_config,
+                    config=self.paste_config(),
                     id=frame_id,
                     image_bytes=image_bytes,
                     image_rgb=image_rgb,

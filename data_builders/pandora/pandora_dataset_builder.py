@@ -100,7 +100,7 @@ class Builder(common.ReleaseBuilder):
             yield (
                 row["id"],
                 common.finish_example(
-                    config=self.builder_config,
+                    config=self.paste_config(),
                     id=row["id"],
                     image_bytes=image_bytes,
                     image_rgb=image_rgb,

@@ -21,7 +21,7 @@ from hpe_jax.core.fsutil import remove_matching
 from hpe_jax.core.locks import locked
 from hpe_jax.core.paths import default_data_dir, manual_dir_for
 from hpe_jax.data.errors import DataError
-from hpe_jax.data.occluder_source import library_identity, pastes_on_real_faces
+from hpe_jax.data.occluder_source import SYNTHETIC, library_choice, library_identity, pastes_on_real_faces
 from hpe_jax.data.pipeline import Source, SubsetSource
 from hpe_jax.data.refs import SYNTHETIC_BUILDERS, DatasetRef, as_ref
 
@@ -108,13 +108,19 @@ def _describe_source(fp: dict) -> str:
     return f"{fp['files']} files, {fp['bytes'] / 1e6:.1f} MB"
 
 
-def build_record(manual_dir, pasted: bool) -> dict:
+def pasted_library(occluder_library: str | None) -> str | None:
+    """The library dir a build pastes from (absolute), or None for the synthetic default library."""
+    choice = library_choice(occluder_library)
+    return None if choice in (None, SYNTHETIC) else str(Path(choice).absolute())
+
+
+def build_record(manual_dir, pasted: bool, occluder_library: str | None = None) -> dict:
     """What a real dataset is built from: its manual directory and, where occluders are pasted at build
-    time, the occluder library (:func:`hpe_jax.data.occluder_source.library_identity`)."""
-    return {**source_fingerprint(manual_dir), **(library_identity() if pasted else {})}
+    time, the occluder library (a dir or None, the synthetic one: :func:`library_identity`)."""
+    return {**source_fingerprint(manual_dir), **(library_identity(occluder_library) if pasted else {})}
 
 
-def source_changed(builder, manual_dir, pasted: bool = False) -> str | None:
+def source_changed(builder, manual_dir, pasted: bool = False, occluder_library: str | None = None) -> str | None:
     """Why a prepared real dataset no longer matches its manual directory (or, ``pasted``, its occluder
     library), or None when it does (or when nothing can be compared: no record, e.g. a ``tfds build``
     from the command line, or no manual dir)."""
@@ -125,7 +131,7 @@ def source_changed(builder, manual_dir, pasted: bool = False) -> str | None:
         built = json.loads(record.read_text())
     except (OSError, ValueError):
         return f"{record} is damaged"
-    now = build_record(manual_dir, pasted)
+    now = build_record(manual_dir, pasted, occluder_library)
     if pasted and "occluder_library" in built and built["occluder_library"] != now["occluder_library"]:
         return (
             f"its occluders were pasted from {built['occluder_library']}; this run pastes from "
@@ -139,11 +145,14 @@ def source_changed(builder, manual_dir, pasted: bool = False) -> str | None:
     )
 
 
-def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=None, out=None):
+def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=None, out=None, occluder_library=None):
     """The TFDS builder of ``ref``, built into ``data_dir`` if it is not yet (synthetic: always possible).
 
     A real dataset records what its manual directory held when it was built; if that has changed (the
-    120-image sample replaced by the full release, say), it is rebuilt, with one line saying why."""
+    120-image sample replaced by the full release, say), it is rebuilt, with one line saying why.
+    ``occluder_library``: where a set that pastes occluders takes them (a run's ``occluder_library``, a dir
+    or ``"synthetic"``; None: the user's default, :func:`~hpe_jax.data.occluder_source.library_choice`),
+    passed to the builder and recorded with the build (another library rebuilds the set)."""
     say = out or (lambda msg: print(msg, file=sys.stderr, flush=True))
     mod = builder_module(ref.builder)
     check_file_format(mod.Builder, ref, data_dir)
@@ -160,7 +169,8 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
         else Path(builder.data_dir).joinpath("dataset_info.json").exists()
     )
     pasted = pastes_on_real_faces(ref)
-    stale = source_changed(builder, manual_dir, pasted) if prepared and real else None
+    library = pasted_library(occluder_library) if pasted else None
+    stale = source_changed(builder, manual_dir, pasted, library) if prepared and real else None
     if prepared and stale is None:
         return builder
     if not build:
@@ -179,14 +189,15 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
     # One build per dataset at a time: a second job waits, then reuses what the first one built.
     with locked(Path(data_dir) / f".{ref.builder}-{ref.config}.build.lock", f"the build of {ref.tfds_name}"):
         builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
-        stale = source_changed(builder, manual_dir, pasted) if real and builder.is_prepared() else None
+        stale = source_changed(builder, manual_dir, pasted, library) if real and builder.is_prepared() else None
         if stale is not None:  # a derived copy of a source that is gone: rebuilt from the new one
             say(f"rebuilding {ref.tfds_name}: {stale}")
             shutil.rmtree(builder.data_dir)
             builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
         if not builder.is_prepared():
             remove_matching(Path(builder.data_dir).parent, "incomplete.*")  # left by killed builds
-            fingerprint = build_record(manual_dir, pasted) if real else None
+            fingerprint = build_record(manual_dir, pasted, library) if real else None
+            builder.occluder_library = library  # the run's library, passed to the builder (QuietBuild)
             builder.download_and_prepare(download_config=cfg)
             if fingerprint is not None:
                 (Path(builder.data_dir) / SOURCE_RECORD).write_text(json.dumps(fingerprint, indent=1))
@@ -215,12 +226,19 @@ def check_file_format(builder_cls, ref: DatasetRef, data_dir) -> None:
 
 
 def open_source(
-    spec: str | DatasetRef, data_dir=None, *, build: bool = True, max_examples: int | None = None
+    spec: str | DatasetRef,
+    data_dir=None,
+    *,
+    build: bool = True,
+    max_examples: int | None = None,
+    occluder_library: str | None = None,
+    manual_dir=None,
 ) -> Source:
-    """Open ``builder/config:split`` as a random-access source (building it first if needed)."""
+    """Open ``builder/config:split`` as a random-access source (building it first if needed, from
+    ``manual_dir`` or the default one, pasting from ``occluder_library``: :func:`ensure_built`)."""
     ref = as_ref(spec)
     data_dir = Path(data_dir) if data_dir else default_data_dir()
-    builder = ensure_built(ref, data_dir, build=build)
+    builder = ensure_built(ref, data_dir, build=build, manual_dir=manual_dir, occluder_library=occluder_library)
     splits = builder.info.splits
     if ref.split not in splits:
         raise DataError(f"{ref}: no split {ref.split!r} (has {sorted(splits.keys())})")

@@ -3,14 +3,14 @@
 Occluded configs of the real builders paste occluders from ``$HPE_OCCLUDER_LIBRARY`` (a library cut
 from RGB-D recordings by ``hpe-extract-occluders``), else the synthetic default library. The official
 pre-cropped sets (``official_*``) and the synthetic world's own sets paste nothing here. A config's
-``occluder_library`` field (a library dir, or ``"synthetic"``) is what a run sets the variable to while
-it builds its datasets, so that the ``paper`` preset never pastes synthetic occluders on real faces
-unless asked to (:func:`check_paper_occluders`).
+``occluder_library`` field (a library dir, or ``"synthetic"``) is passed down to every build the run makes
+(``hpe_jax.data.datasets.open_source``); ``$HPE_OCCLUDER_LIBRARY`` is only the user's default, read by
+:func:`library_choice` alone, and no code sets it. The paper presets never paste synthetic occluders on
+real faces unless asked to (:func:`check_paper_occluders`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
 from pathlib import Path
 
@@ -76,35 +76,14 @@ def check_paper_occluders(preset: str, sets, occluder_library: str | None, *, st
         )
 
 
-@contextlib.contextmanager
-def occluder_library_env(occluder_library: str | None):
-    """``$HPE_OCCLUDER_LIBRARY`` as the config says while datasets are built: a dir sets it,
-    ``"synthetic"`` unsets it, None leaves it alone."""
-    if occluder_library is None:
-        yield
-        return
-    old = os.environ.get(OCCLUDER_LIBRARY_ENV)
-    if occluder_library == SYNTHETIC:
-        os.environ.pop(OCCLUDER_LIBRARY_ENV, None)
-    else:
-        os.environ[OCCLUDER_LIBRARY_ENV] = str(Path(occluder_library).absolute())
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop(OCCLUDER_LIBRARY_ENV, None)
-        else:
-            os.environ[OCCLUDER_LIBRARY_ENV] = old
-
-
-def library_identity() -> dict:
-    """What the builds of this process paste from, for a built dataset's source record: a change rebuilds."""
-    choice = os.environ.get(OCCLUDER_LIBRARY_ENV)
-    if not choice:
+def library_identity(library: str | None) -> dict:
+    """What a build pastes from (a library dir, or None: the synthetic default), for a built dataset's
+    source record: a change rebuilds."""
+    if not library:
         return {"occluder_library": SYNTHETIC}
-    manifest = Path(choice) / "manifest.json"
+    manifest = Path(library) / "manifest.json"
     stat = manifest.stat() if manifest.is_file() else None
     return {
-        "occluder_library": str(Path(choice).absolute()),
+        "occluder_library": str(Path(library).absolute()),
         "occluder_manifest": [stat.st_size, int(stat.st_mtime)] if stat else None,
     }

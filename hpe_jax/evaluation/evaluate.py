@@ -140,6 +140,7 @@ def evaluate_export(
     crop: CropSpec | None = None,
     angle_mode: str | None = None,
     label_filter: str = "standard",
+    occluder_library: str | None = None,
 ) -> dict:
     """``{spec: metrics}`` of a model export on evaluation sets (built on first use), with the export's
     crop and decoding unless ``crop`` / ``angle_mode`` are given (each set's own rule applies on top:
@@ -147,7 +148,7 @@ def evaluate_export(
     runner = ExportRunner(export, angle_mode=angle_mode)
     out = {}
     for spec in specs:
-        source = open_source(spec, data_dir, max_examples=max_examples)
+        source = open_source(spec, data_dir, max_examples=max_examples, occluder_library=occluder_library)
         bs = batch_for(batch_size, len(source))
         loader = Loader(source, bs, crop or runner.crop, train=False, num_threads=num_threads)
         out[spec] = evaluate_batches(

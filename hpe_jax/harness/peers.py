@@ -277,13 +277,13 @@ def load_peer(name_or_spec: str | os.PathLike | PeerSpec, model_dir=None, thread
 # --------------------------------------------------------------------------------------------- data
 
 
-def iter_tfds_records(dataset: str, data_dir=None, split: str = "test") -> Iterator[dict]:
+def iter_tfds_records(dataset: str, data_dir=None, split: str = "test", occluder_library=None) -> Iterator[dict]:
     """Records of a TFDS dataset in the shared feature layout (``hpe_jax/data/features.py``).
 
     The dataset is opened now, built on first use like the training pipeline's (``open_source``: from
     ``$HPE_MANUAL_DIR`` for the real sets); examples are decoded lazily.
     """
-    source = open_source(f"{dataset}:{split}", data_dir)
+    source = open_source(f"{dataset}:{split}", data_dir, occluder_library=occluder_library)
     return _tfds_records(source, dataset)
 
 

@@ -7,7 +7,6 @@ import jax
 
 from hpe_jax.data.crops import eval_spec_for, train_spec_for
 from hpe_jax.data.datasets import open_source
-from hpe_jax.data.occluder_source import occluder_library_env
 from hpe_jax.data.pipeline import ConcatSource, Loader, batch_for, host_shard
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.nn import checkpoint as ckpt_lib
@@ -17,8 +16,10 @@ from hpe_jax.training.teacher import StoreError, TeacherStore, preprocessing_of_
 
 def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
     """The training loader of ``cfg`` (several train sets are concatenated)."""
-    with occluder_library_env(cfg.occluder_library):  # what a first build pastes
-        sources = [open_source(s, cfg.data_dir, max_examples=cfg.max_train_examples) for s in cfg.train_sets]
+    sources = [
+        open_source(s, cfg.data_dir, max_examples=cfg.max_train_examples, occluder_library=cfg.occluder_library)
+        for s in cfg.train_sets
+    ]
     source = sources[0] if len(sources) == 1 else ConcatSource(sources)
     # The crops come from the config alone, never from the latent loss: every cell of a sweep, whatever
     # its beta or teacher mode, sees the same images under the same crops (tests/test_train.py checks it).
@@ -43,8 +44,10 @@ def eval_batch_size(cfg: Config) -> int:
 
 def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, Loader]:
     bs = batch_size or eval_batch_size(cfg)
-    with occluder_library_env(cfg.occluder_library):
-        sources = {spec: open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples) for spec in cfg.eval_sets}
+    sources = {
+        spec: open_source(spec, cfg.data_dir, max_examples=cfg.max_eval_examples, occluder_library=cfg.occluder_library)
+        for spec in cfg.eval_sets
+    }
     return {
         spec: Loader(
             source,

@@ -91,6 +91,7 @@ def evaluate_teacher(tcfg: Config, workdir=None, *, progress: bool = True) -> Fi
         num_threads=tcfg.num_threads,
         crop=tcfg.crop_spec(),
         angle_mode=tcfg.angle_mode,
+        occluder_library=tcfg.occluder_library,
     )
     return FitResult(None, metrics, Path(tcfg.init_checkpoint), 0, time.time() - t0, None)
 
