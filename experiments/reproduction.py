@@ -31,8 +31,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from experiments.paper_results import (
     NOTEBOOK,
     NOTEBOOK_MODEL,
@@ -46,13 +44,12 @@ from hpe_jax.core.paths import default_data_dir, default_workdir
 from hpe_jax.data import official
 from hpe_jax.data.datasets import ensure_built, open_source, show_build_progress
 from hpe_jax.data.errors import DataError
-from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.evaluation.evaluate import evaluate_batches
+from hpe_jax.evaluation.evaluate import evaluate_batches, score_records
 from hpe_jax.evaluation.inference import ExportRunner
-from hpe_jax.evaluation.metrics import MAE_KEYS, mae_metrics, markdown_table
-from hpe_jax.harness.peers import PeerError, load_peer
+from hpe_jax.evaluation.metrics import MAE_KEYS, markdown_table
+from hpe_jax.harness.peers import PeerError, load_peer, source_records
 from hpe_jax.harness.pretrained import WeightsImportError, import_weights, sha256_file
 from hpe_jax.nn import checkpoint as ckpt_lib
 
@@ -226,14 +223,8 @@ def evaluate_peer(name: str, refs, data_dir, *, peer_dir, max_examples, batch_si
     peer = load_peer(name, peer_dir)
     out = {}
     for ref in refs:
-        source = open_source(ref, data_dir, build=False, max_examples=max_examples)
-        preds, labels = [], []
-        for start in range(0, len(source), batch_size):
-            recs = [source[i] for i in range(start, min(start + batch_size, len(source)))]
-            images = [decode_image(r["image"], f"{ref} example {r['id']!r}") for r in recs]
-            preds.append(peer.predict(images, [np.asarray(r["face_box"], np.float64) for r in recs], None))
-            labels += [[r["yaw"], r["pitch"], r["roll"]] for r in recs]
-        out[str(ref)] = m = mae_metrics(np.concatenate(preds), np.asarray(labels), label_filter=label_filter_of(ref))
+        records = source_records(open_source(ref, data_dir, build=False, max_examples=max_examples), str(ref))
+        out[str(ref)] = m = score_records(peer, records, batch_size=batch_size, label_filter=label_filter_of(ref))
         say(f"{name} (peer) on {ref}: yaw {m['yaw']:.3f} pitch {m['pitch']:.3f} roll {m['roll']:.3f}")
     return out
 

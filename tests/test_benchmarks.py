@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from benchmarks import common
-from hpe_jax import evaluate as evaluate_cmd
 
 pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
 
@@ -247,10 +246,11 @@ def test_end_to_end_refuses_too_many_steps(tmp_path, monkeypatch):
 
 
 def test_evaluate_memory_source(tmp_path):
+    from benchmarks import evaluate
 
     out = tmp_path / "ev.json"
     assert (
-        evaluate_cmd.main(["--source", "memory", "--sizes", "32", "--batch", "4", "--batches", "2", "--json", str(out)])
+        evaluate.main(["--source", "memory", "--sizes", "32", "--batch", "4", "--batches", "2", "--json", str(out)])
         == 0
     )
     (row,) = read_doc(out, "evaluate")["rows"]

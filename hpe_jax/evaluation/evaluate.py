@@ -16,8 +16,11 @@ unless a label is exactly +99) or ``"official_spoon"``, the one-sided test of it
 notebook (``label > abs(99)`` drops only angles above +99, angles below -99 are kept; its severity
 table, the paper's Table 6, was computed with it).
 
-:func:`evaluate_batches` is the one evaluation loop (the trainer's cells, a pretrained teacher's row,
-this module's command); :func:`evaluate_export` runs it over a model export. CLI::
+:func:`forward_batches` is the one evaluation loop: every model is run over its batches there, ours on
+the loader's crops (:func:`evaluate_batches`: the trainer's cells, a teacher's row, ``reproduce``; the
+teacher store; the latent studies) and any :class:`~hpe_jax.evaluation.inference.Predictor` on decoded
+samples it crops its own way (:func:`predict_samples`: peers, robustness, ``--dataset-dir``).
+:func:`evaluate_export` runs it over a model export. CLI::
 
     python -m hpe_jax.evaluate --checkpoint EXPORT --dataset aflw2000_3d/clean:test [--dataset ...]
 """
@@ -28,7 +31,7 @@ import dataclasses
 import itertools
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +71,30 @@ def _field(sample, key):
     return sample[key] if isinstance(sample, dict) else getattr(sample, key)
 
 
+def forward_batches(predict: Callable, batches: Iterable) -> Iterator[tuple[object, object]]:
+    """The evaluation loop: ``(batch, predict(batch))`` for each batch, in order (loader batches, whose
+    padding rows are not ``valid``, or lists of decoded samples). Every consumer, whatever it keeps of the
+    outputs (metrics, latents, a store on disk), runs its model here."""
+    for batch in batches:
+        yield batch, predict(batch)
+
+
+def _kept_samples(samples: Iterable, batch_size: int, label_filter: str, keep: dict) -> Iterator[list]:
+    """Lists of ``batch_size`` decoded samples whose labels the filter keeps (the rest counted, unread)."""
+    batch = []
+    for s in samples:
+        angles = np.asarray(_field(s, "angles"), np.float64)
+        if not label_mask(angles.reshape(1, 3), label_filter)[0]:
+            keep["dropped"] += 1
+            continue
+        batch.append(s)
+        if len(batch) >= batch_size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
 def predict_samples(
     predict: Callable[[list], object],
     samples: Iterable,
@@ -76,33 +103,23 @@ def predict_samples(
     extra: str | None = None,
     label_filter: str = "standard",
 ) -> SamplePredictions:
-    """The evaluation loop over decoded samples (dicts or objects with ``id``, ``angles``, ``image``,
-    ``face_box``, ``landmarks``), each model cropping them its own way: samples whose labels the filter
+    """Decoded samples (dicts or objects with ``id``, ``angles``, ``image``, ``face_box``, ``landmarks``)
+    through :func:`forward_batches`, each model cropping them its own way: samples whose labels the filter
     rejects are dropped (and counted) before any prediction, the rest predicted ``batch_size`` at a time
     by ``predict(samples) -> output`` (peers, exports: :mod:`hpe_jax.harness.peers`, :mod:`hpe_jax.harness.robustness`).
     ``extra``: a field to collect per kept sample (e.g. ``occluded_fraction``)."""
     t0 = time.perf_counter()
-    ids, labels, extras, outputs, batch = [], [], [], [], []
-    dropped = 0
-
-    def flush():
-        if batch:
-            outputs.append(predict(list(batch)))
-            batch.clear()
-
-    for s in samples:
-        angles = np.asarray(_field(s, "angles"), np.float64)
-        if not label_mask(angles.reshape(1, 3), label_filter)[0]:
-            dropped += 1
-            continue
-        ids.append(_field(s, "id"))
-        labels.append(angles)
-        if extra is not None:
-            extras.append(_field(s, extra))
-        batch.append(s)
-        if len(batch) >= batch_size:
-            flush()
-    flush()
+    ids, labels, extras, outputs, count = [], [], [], [], {"dropped": 0}
+    for batch, out in forward_batches(
+        lambda b: predict(list(b)), _kept_samples(samples, batch_size, label_filter, count)
+    ):
+        outputs.append(out)
+        for s in batch:
+            ids.append(_field(s, "id"))
+            labels.append(np.asarray(_field(s, "angles"), np.float64))
+            if extra is not None:
+                extras.append(_field(s, extra))
+    dropped = count["dropped"]
     return SamplePredictions(
         ids, np.asarray(labels, np.float64).reshape(-1, 3), extras, outputs, dropped, time.perf_counter() - t0
     )
@@ -119,8 +136,8 @@ def evaluate_batches(
     (``image``, ``angles``, ``valid``: the padding of a last partial batch is not valid). ``gather``
     maps each concatenated array before scoring (several hosts: all hosts' rows)."""
     preds, trues, valids = [], [], []
-    for batch in batches:
-        preds.append(np.asarray(predict(batch["image"])))
+    for batch, out in forward_batches(lambda b: predict(b["image"]), batches):
+        preds.append(np.asarray(out))
         trues.append(batch["angles"])
         valids.append(batch["valid"])
     arrays = [np.concatenate(a) for a in (preds, trues, valids)]
@@ -157,7 +174,7 @@ def evaluate_export(
     return out
 
 
-def evaluate_records(predictor, records: Iterable, *, batch_size: int = 64, label_filter: str = "standard") -> dict:
+def score_records(predictor, records: Iterable, *, batch_size: int = 64, label_filter: str = "standard") -> dict:
     """:func:`mae_metrics` of a :class:`~hpe_jax.evaluation.inference.Predictor` over decoded records
     (full images, face boxes, landmarks: :func:`predict_samples`, the model cropping each its own way)."""
     got = predict_samples(
@@ -218,7 +235,7 @@ def run_cli(args) -> int:
             records = iter_folder_records(d)
             if args.max_examples:
                 records = itertools.islice(records, args.max_examples)
-            metrics[str(d)] = evaluate_records(predictor, records, batch_size=args.batch_size)
+            metrics[str(d)] = score_records(predictor, records, batch_size=args.batch_size)
     except (ckpt_lib.CheckpointError, DataError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

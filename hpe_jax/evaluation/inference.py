@@ -214,25 +214,28 @@ class ExportPredictor:
     mode. Batches are padded to powers of two so that jit compiles a few shapes only.
     """
 
-    def __init__(self, path):
-        self.runner = ExportRunner(path)
-        self.name = export_label(path, self.runner.meta)
+    def __init__(self, path, batch_size: int | None = None):
+        self.runner = path if isinstance(path, ExportRunner) else ExportRunner(path)
+        self.name = export_label(self.runner.export_dir, self.runner.meta)
         self.crop = self.runner.crop
+        self.batch_size = batch_size  # None: the next power of two of each call's faces
 
     def _crops(self, images_rgb, boxes) -> np.ndarray:
         return np.stack([eval_crop(img, box, self.crop) for img, box in zip(images_rgb, boxes)])
+
+    def _batch(self, n: int) -> int:
+        return self.batch_size or 1 << (n - 1).bit_length()
 
     def predict(self, images_rgb, boxes, landmarks=None) -> np.ndarray:
         n = len(images_rgb)
         if n == 0:
             return np.zeros((0, 3))
-        _, angles = self.runner.run_batched(self._crops(images_rgb, boxes), batch_size=1 << (n - 1).bit_length())
+        _, angles = self.runner.run_batched(self._crops(images_rgb, boxes), batch_size=self._batch(n))
         return angles.astype(np.float64)
 
     def predict_with_uncertainty(self, images_rgb, boxes, landmarks=None) -> BinUncertainty:
         """The same angles as :meth:`predict` and the bin uncertainty of each face (N >= 1)."""
-        n = len(images_rgb)
         _, unc = self.runner.predict_with_uncertainty(
-            self._crops(images_rgb, boxes), batch_size=1 << (n - 1).bit_length()
+            self._crops(images_rgb, boxes), batch_size=self._batch(len(images_rgb))
         )
         return unc

@@ -31,6 +31,7 @@ from hpe_jax.evaluation.analysis import (
     read_plan,
     sweep_command,
 )
+from hpe_jax.evaluation.evaluate import forward_batches
 from hpe_jax.evaluation.inference import ExportRunner  # also called from here by the notebooks
 from hpe_jax.evaluation.metrics import MAE_KEYS, combined_average, in_range_mask, markdown_table  # noqa: F401  (markdown_table: the notebooks call it from here)
 from hpe_jax.evaluation.results import TEACHER_LABEL, severity_levels
@@ -88,9 +89,8 @@ def compute_latents(
     # A fixed batch shape (the loader pads the last batch): one compilation per export.
     loader = Loader(sub, min(batch_size, max(len(sub), 1)), runner.crop, train=False, num_threads=2)
     lat, logits, pred, true, ids, crops = [], [], [], [], [], []
-    for batch in loader.epoch(0):
+    for batch, (z, lg, a) in forward_batches(lambda b: runner.outputs(b["image"]), loader.epoch(0)):
         v = batch["valid"]
-        z, lg, a = runner.outputs(batch["image"])
         lat.append(z[v])
         logits.append(lg[v])
         pred.append(a[v])

@@ -74,6 +74,11 @@ class BinUncertainty:
             raise ValueError(f"angle must be one of {ANGLE_NAMES} or None, got {angle!r}")
         return values[:, ANGLE_NAMES.index(angle)]
 
+    @classmethod
+    def concat(cls, parts) -> BinUncertainty:
+        """The rows of ``parts`` (one per batch) in order."""
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("angles", "std", "entropy")))
+
     def records(self) -> list[dict]:
         """One JSON-ready dict per sample: ``{"std": {"yaw": ..}, "entropy": {"yaw": ..}}``."""
         return [

@@ -284,14 +284,15 @@ def iter_tfds_records(dataset: str, data_dir=None, split: str = "test", occluder
     ``$HPE_MANUAL_DIR`` for the real sets); examples are decoded lazily.
     """
     source = open_source(f"{dataset}:{split}", data_dir, occluder_library=occluder_library)
-    return _tfds_records(source, dataset)
+    return source_records(source, dataset)
 
 
 def _text(v) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
 
 
-def _tfds_records(source, dataset: str) -> Iterator[dict]:
+def source_records(source, dataset: str) -> Iterator[dict]:
+    """The examples of a built source as decoded records (id, image RGB, angles, face_box, landmarks)."""
     for i in range(len(source)):
         ex = source[i]
         ident = _text(ex["id"])

@@ -29,15 +29,15 @@ from pathlib import Path
 import numpy as np
 
 from hpe_jax.core.fsutil import atomic_write
-from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.datasets import open_source
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import as_str
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluation import uncertainty as unc_lib
 from hpe_jax.evaluation.evaluate import predict_samples
-from hpe_jax.evaluation.inference import ExportRunner, export_label, note_if_synthetic_on_real, run_in_batches
+from hpe_jax.evaluation.inference import ExportPredictor, ExportRunner, export_label, note_if_synthetic_on_real
 from hpe_jax.evaluation.metrics import ANGLE_NAMES, METRIC_KEYS, mae_metrics, markdown_table
+from hpe_jax.evaluation.uncertainty import BinUncertainty
 from hpe_jax.harness.peers import PeerError, load_peer, model_paths, resolve_peer
 from hpe_jax.nn.checkpoint import fingerprint, read_model_meta
 
@@ -244,7 +244,7 @@ class Evaluator:
     def _load(self, model: ModelRef):
         if model.name not in self._loaded:
             if model.is_export:
-                self._loaded[model.name] = export_runner(model.target)
+                self._loaded[model.name] = ExportPredictor(export_runner(model.target), batch_size=self.batch_size)
             else:
                 try:
                     self._loaded[model.name] = load_peer(model.target, self.peer_dir, threads=self.threads)
@@ -254,24 +254,22 @@ class Evaluator:
 
     def evaluate(self, model: ModelRef, source, set_spec: str, max_examples: int | None = None) -> dict:
         """The result dict of ``model`` on ``source`` (labels outside [-99, 99) dropped, as everywhere)."""
-        runner = self._load(model)
-        if model.is_export:
+        predictor = self._load(model)
+        if model.is_export:  # the angles and their bin uncertainty, in one batch shape (one compilation)
 
             def predict(kept):
-                crops = np.stack([eval_crop(s.image, s.face_box, runner.crop) for s in kept])
-                _, lg, ang = run_in_batches(runner.outputs, crops, self.batch_size)  # one batch shape
-                return lg, ang
+                return predictor.predict_with_uncertainty([s.image for s in kept], [s.face_box for s in kept])
         else:
 
             def predict(kept):
-                return runner.predict([s.image for s in kept], [s.face_box for s in kept], [s.landmarks for s in kept])
+                return predictor.predict(
+                    [s.image for s in kept], [s.face_box for s in kept], [s.landmarks for s in kept]
+                )
 
         got = predict_samples(predict, iter_samples(source, max_examples), self.batch_size, extra="occluded_fraction")
         unc = None
         if model.is_export and got.outputs:
-            unc = runner.uncertainty(
-                np.concatenate([o[0] for o in got.outputs]), np.concatenate([o[1] for o in got.outputs])
-            )
+            unc = BinUncertainty.concat(got.outputs)
             pred_arr = unc.angles
         else:
             pred_arr = np.concatenate(got.outputs) if got.outputs else np.zeros((0, 3))

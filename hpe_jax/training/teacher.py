@@ -54,6 +54,7 @@ from hpe_jax.data.crop_spec import OFFICIAL_FAMILY, CropSpec
 from hpe_jax.data.datasets import builder_module, open_source
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.data.refs import DatasetRef
+from hpe_jax.evaluation.evaluate import forward_batches
 from hpe_jax.evaluation.inference import ExportRunner
 from hpe_jax.nn import checkpoint as ckpt_lib
 
@@ -396,11 +397,16 @@ def build_store(
         }
         ids: list[str] = [""] * n
         seen = 0
-        for batch in tqdm(loader.epoch(0), total=loader.steps_per_epoch, desc="teacher store", disable=not progress):
+        batches = tqdm(loader.epoch(0), total=loader.steps_per_epoch, desc="teacher store", disable=not progress)
+
+        def latents(batch):
+            return {f: runner.latents_and_angles(view(batch["image"]))[0] for f, view in views.items()}
+
+        for batch, out in forward_batches(latents, batches):
             v = batch["valid"]
             rows = batch["index"][v]
-            for f, view in views.items():
-                tables[f][rows] = runner.latents_and_angles(view(batch["image"]))[0][v].astype(dtype)
+            for f, z in out.items():
+                tables[f][rows] = z[v].astype(dtype)
             for r, i in zip(rows, batch["id"][v]):
                 ids[int(r)] = str(i)
             seen += int(v.sum())
