@@ -1,4 +1,5 @@
-"""ResNet backbone with three 66-bin heads (Hopenet / the paper's model), in Flax NNX.
+"""ResNet backbone with three 66-bin heads (Hopenet / the paper's model), in Flax NNX. One module (~540
+lines) on purpose: the layers, their convolution paths and BatchNorm modes are one network, read together.
 
 The module tree follows torchvision's ResNet names (``conv1``, ``bn1``, ``layer1..4[i].conv1`` ...,
 ``downsample.conv`` / ``downsample.bn`` for torchvision's ``downsample.0`` / ``.1``) and Hopenet's head

@@ -1,4 +1,6 @@
 """Teacher-embedding store: the teacher's latent of every clean training image, keyed by example id.
+One module (~590 lines) on purpose: the store's format, its verification, its building and the import of
+the official latents share one set of invariants (manifest, checksums, ids), read best together.
 
 The official code kept one ``.mat`` per image matched by sorted file order. Here a store is one
 directory::
