@@ -17,7 +17,7 @@ import time
 
 from benchmarks.common import block, peak_rss_mib, rate, report, usable_cores
 from benchmarks.train_step import random_batch
-from hpe_jax.data.datasets import open_source
+from hpe_jax.builds.datasets import open_source
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.nn.model import resolve_conv_path
 from hpe_jax.training.configs import get_config

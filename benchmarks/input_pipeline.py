@@ -24,8 +24,8 @@ import cv2
 import numpy as np
 
 from benchmarks.common import parse_int_list, rate, report, usable_cores
+from hpe_jax.builds.datasets import open_source
 from hpe_jax.data.crop_spec import CropSpec
-from hpe_jax.data.datasets import open_source
 from hpe_jax.data.features import make_example
 from hpe_jax.data.images import encode_png
 from hpe_jax.data.pipeline import ArraySource, Loader, SubsetSource

@@ -405,7 +405,7 @@ def paired_stems(files: Iterable[str], first_ext: str, second_ext: str, where: C
 
 class QuietBuild:
     """Builder mixin. ``occluder_library``: the library this build pastes from, set by the caller
-    (:func:`hpe_jax.data.datasets.ensure_built` passes the run's ``occluder_library`` down; a TFDS name
+    (:func:`hpe_jax.builds.datasets.ensure_built` passes the run's ``occluder_library`` down; a TFDS name
     cannot carry it, since a config of the same name must have the same values); None: the config's own,
     else the user's default (:func:`library_dir_for`). TFDS's two bold prints around a build ("Downloading
     and preparing dataset Unknown size ...") go to the log instead: hpe_jax prints its own one line, and a

@@ -14,9 +14,9 @@ import jax
 
 from experiments.stages import pretrained_dir
 from experiments.sweep import PlannedCell, Sweep
+from hpe_jax.builds.datasets import builder_module
 from hpe_jax.core.paths import default_data_dir, manual_dir_for
 from hpe_jax.data import crops, occluder_source, official
-from hpe_jax.data.datasets import builder_module
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.training.configs import PAPER_RAW, RAW_DEPARTURE, Config
 from hpe_jax.training.lsr import pretrain_config

@@ -53,11 +53,11 @@ from experiments.planning import plan, update_plan
 from experiments.stages import finished_record, prepare_dir, pretrained_dir, run_stage, stage_key, stage_summary
 from experiments.sweep import KEEP_CHECKPOINTS, PRETRAINED, STAGES, TEACHER, PlannedCell, Sweep, seed_dir, sweep_root
 from experiments.tables import write_tables
+from hpe_jax.builds.datasets import open_source, show_build_progress
 from hpe_jax.core.fsutil import check_writable_dir, read_json, write_json_atomic
 from hpe_jax.core.locks import lock_path, locked
 from hpe_jax.core.paths import default_workdir
 from hpe_jax.data import official
-from hpe_jax.data.datasets import open_source, show_build_progress
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluation.results import severity_levels

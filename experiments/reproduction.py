@@ -39,10 +39,10 @@ from experiments.paper_results import (
     pairs_rows,
     severity_rows,
 )
+from hpe_jax.builds.datasets import ensure_built, open_source, show_build_progress
 from hpe_jax.core.fsutil import atomic_write, write_json_atomic
 from hpe_jax.core.paths import default_data_dir, default_workdir
 from hpe_jax.data import official
-from hpe_jax.data.datasets import ensure_built, open_source, show_build_progress
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.data.refs import DatasetRef

@@ -10,7 +10,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("hpe_jax", "experiments", "data_builders", "benchmarks")
 # hpe_jax's folders, lowest first: a module may import its own folder and the folders before it.
-FOLDER_ORDER = ("core", "data", "synthetic", "occlusion", "nn", "evaluation", "training", "harness", "tools")
+FOLDER_ORDER = ("core", "data", "synthetic", "occlusion", "builds", "nn", "evaluation", "training", "harness", "tools")
 TOP = "<top>"  # hpe_jax/*.py: the parsers (cli) and one command module per `python -m hpe_jax.<tool>`
 COMMANDS = {"train", "lsr", "evaluate", "teacher", "pretrained", "export_onnx", "peers", "predict"}
 
@@ -93,3 +93,19 @@ def test_the_top_level_holds_the_commands_and_the_parsers_only():
         tree = ast.parse((REPO / "hpe_jax" / f"{name}.py").read_text())
         deps = {a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names}
         assert deps <= {"cli"}, (name, deps)
+
+
+def test_only_builds_loads_the_dataset_builders():
+    """The builders (data_builders/) import occlusion and synthetic: the folder that loads them, even by
+    name through importlib, sits above those two (the order above), and no other hpe_jax module names them."""
+    names = [
+        str(p.relative_to(REPO))
+        for p in (REPO / "hpe_jax").rglob("*.py")
+        if "data_builders"
+        in "".join(
+            ast.unparse(n)
+            for n in ast.walk(ast.parse(p.read_text()))
+            if isinstance(n, (ast.Import, ast.ImportFrom, ast.Call))
+        )
+    ]
+    assert names == ["hpe_jax/builds/datasets.py"], names

@@ -1,9 +1,9 @@
-"""hpe_jax.data.datasets: the dataset-name type, the naming scheme of the evaluation sets, and the builds'
+"""hpe_jax.builds.datasets: the dataset-name type, the naming scheme of the evaluation sets, and the builds'
 progress bars."""
 
 import pytest
 
-from hpe_jax.data import datasets
+from hpe_jax.builds import datasets
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluation.results import pair_sets, severity_levels
@@ -77,7 +77,7 @@ def test_recorded_placement_pairs_with_the_plain_clean_set():
 
 
 def test_build_progress_bars_follow_the_switch(tmp_path, capfd):
-    from hpe_jax.data import datasets
+    from hpe_jax.builds import datasets
 
     ref = DatasetRef.parse("synthetic_heads/clean_smoke:test")
     try:

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from hpe_jax.data import datasets, occluder_source
+from hpe_jax.builds import datasets
+from hpe_jax.data import occluder_source
 from hpe_jax.data.occluder_source import OCCLUDER_LIBRARY_ENV
 from hpe_jax.training.configs import get_config
 

@@ -22,8 +22,8 @@ from PIL import Image
 
 from experiments import alpha_sweep, beta_sweep, grid
 from experiments.paper_results import PAIRS
+from hpe_jax.builds.datasets import open_source
 from hpe_jax.data import official
-from hpe_jax.data.datasets import open_source
 from hpe_jax.training.configs import PRESETS
 from hpe_jax.training.loaders import make_train_loader, open_teacher_store
 from tests.helpers.release import (

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from hpe_jax.builds.datasets import open_source
 from hpe_jax.data.crop_spec import CropSpec
 from hpe_jax.data.crops import crop_resize, loosen_box, project_points, train_crop
-from hpe_jax.data.datasets import open_source
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import ArraySource, ConcatSource, Loader, SubsetSource, normalize_images

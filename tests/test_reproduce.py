@@ -23,7 +23,7 @@ from PIL import Image
 
 from experiments import reproduce, reproduction
 from experiments.paper_results import PAIRS, SEVERITY, notebook_pairs_row, notebook_severity_row
-from hpe_jax.data.datasets import open_source
+from hpe_jax.builds.datasets import open_source
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.evaluation.evaluate import evaluate_export
 from hpe_jax.evaluation.inference import ExportRunner

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from hpe_jax.data.datasets import open_source
+from hpe_jax.builds.datasets import open_source
 from hpe_jax.data.pipeline import example_angles
 from hpe_jax.evaluation.metrics import mae_metrics
 from hpe_jax.training.configs import get_config

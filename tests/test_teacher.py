@@ -143,7 +143,7 @@ def two_stage(module_tmp, jax_cache_dir):
 
 
 def test_latent_loss_pulls_occluded_student_latents_to_the_clean_teacher(two_stage):
-    from hpe_jax.data.datasets import open_source
+    from hpe_jax.builds.datasets import open_source
     from hpe_jax.data.pipeline import Loader
 
     base, teacher, students, _ = two_stage

@@ -55,7 +55,7 @@ def _build(tmp_path: Path, *target: str) -> Path:
 )
 @pytest.mark.slow
 def test_tfds_build_command_builds_our_builder_and_the_pipeline_reads_it(tmp_path, target):
-    from hpe_jax.data.datasets import open_source
+    from hpe_jax.builds.datasets import open_source
 
     data_dir = _build(tmp_path, *target)
     files = sorted((data_dir / "aflw2000_3d" / "clean").glob("*/aflw2000_3d-test.array_record-*"))

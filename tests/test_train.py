@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from hpe_jax.data.datasets import ensure_built
+from hpe_jax.builds.datasets import ensure_built
 from hpe_jax.data.pipeline import ArraySource, Loader
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.nn import checkpoint as ckpt_lib

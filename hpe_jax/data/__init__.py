@@ -1,2 +1,2 @@
-"""Datasets: TFDS access, the input pipeline, crops, images, label formats and the official release's layouts.
-May import core (the builders in data_builders/ are looked up by name at run time)."""
+"""Datasets as data: the input pipeline, crops, images, label formats, folders of image + label pairs and
+the official release's layouts. May import core (building a dataset is hpe_jax.builds' part)."""

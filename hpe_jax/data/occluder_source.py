@@ -4,7 +4,7 @@ Occluded configs of the real builders paste occluders from ``$HPE_OCCLUDER_LIBRA
 from RGB-D recordings by ``hpe-extract-occluders``), else the synthetic default library. The official
 pre-cropped sets (``official_*``) and the synthetic world's own sets paste nothing here. A config's
 ``occluder_library`` field (a library dir, or ``"synthetic"``) is passed down to every build the run makes
-(``hpe_jax.data.datasets.open_source``); ``$HPE_OCCLUDER_LIBRARY`` is only the user's default, read by
+(``hpe_jax.builds.datasets.open_source``); ``$HPE_OCCLUDER_LIBRARY`` is only the user's default, read by
 :func:`library_choice` alone, and no code sets it. The paper presets never paste synthetic occluders on
 real faces unless asked to (:func:`check_paper_occluders`).
 """

@@ -2,7 +2,7 @@
 
 A *source* is random access over examples in the shared feature layout (:mod:`hpe_jax.data.features`):
 a built TFDS dataset read with ``tfds.data_source`` (no TensorFlow; opened by name through
-:mod:`hpe_jax.data.datasets`), or an in-memory list.
+:mod:`hpe_jax.builds.datasets`), or an in-memory list.
 
 :class:`Loader` turns a source into numpy batches::
 

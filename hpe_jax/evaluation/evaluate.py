@@ -36,8 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hpe_jax.builds.datasets import builder_module, open_source
 from hpe_jax.data.crop_spec import CropSpec
-from hpe_jax.data.datasets import builder_module, open_source
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.folders import iter_folder_records
 from hpe_jax.data.pipeline import Loader, batch_for

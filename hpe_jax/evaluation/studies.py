@@ -16,9 +16,9 @@ from sklearn.model_selection import KFold, cross_val_predict
 from sklearn.neighbors import KNeighborsRegressor, NearestNeighbors
 from threadpoolctl import threadpool_limits
 
+from hpe_jax.builds.datasets import open_source
 from hpe_jax.data.crop_spec import EVAL_MARGINS
 from hpe_jax.data.crops import crop_resize, loosen_box
-from hpe_jax.data.datasets import open_source
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import Loader, SubsetSource, as_str
 from hpe_jax.data.refs import DatasetRef

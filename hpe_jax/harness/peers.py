@@ -37,9 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
+from hpe_jax.builds.datasets import open_source
 from hpe_jax.core.fsutil import atomic_write
 from hpe_jax.core.paths import shared_dir
-from hpe_jax.data.datasets import open_source
 from hpe_jax.data.folders import images_without_labels, iter_folder_records
 from hpe_jax.data.images import decode_image
 from hpe_jax.evaluation import metrics

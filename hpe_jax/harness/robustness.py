@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hpe_jax.builds.datasets import open_source
 from hpe_jax.core.fsutil import atomic_write
-from hpe_jax.data.datasets import open_source
 from hpe_jax.data.images import decode_image
 from hpe_jax.data.pipeline import as_str
 from hpe_jax.data.refs import DatasetRef

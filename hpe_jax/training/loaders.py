@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import jax
 
+from hpe_jax.builds.datasets import open_source
 from hpe_jax.data.crops import eval_spec_for, train_spec_for
-from hpe_jax.data.datasets import open_source
 from hpe_jax.data.pipeline import ConcatSource, Loader, batch_for, host_shard
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.nn import checkpoint as ckpt_lib

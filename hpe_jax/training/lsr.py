@@ -21,11 +21,11 @@ import sys
 import time
 from pathlib import Path
 
+from hpe_jax.builds.datasets import show_build_progress
 from hpe_jax.core.fsutil import check_writable_dir, remove_orphan_temps
 from hpe_jax.core.locks import lock_path, locked
 from hpe_jax.data import official
 from hpe_jax.data.crops import eval_spec_for
-from hpe_jax.data.datasets import show_build_progress
 from hpe_jax.evaluation.evaluate import evaluate_export, format_row
 from hpe_jax.nn import checkpoint as ckpt_lib
 from hpe_jax.training import train as train_lib

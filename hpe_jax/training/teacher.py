@@ -48,12 +48,12 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from hpe_jax.builds.datasets import builder_module, open_source
 from hpe_jax.core.fsutil import atomic_directory, read_json
 from hpe_jax.core.paths import manual_dir_for
 from hpe_jax.core.spec import STORE_DTYPES
 from hpe_jax.data import mat_labels, official
 from hpe_jax.data.crop_spec import OFFICIAL_FAMILY, CropSpec
-from hpe_jax.data.datasets import builder_module, open_source
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluation.evaluate import forward_batches

@@ -35,10 +35,10 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm.auto import tqdm
 
+from hpe_jax.builds.datasets import show_build_progress
 from hpe_jax.core.fsutil import check_writable_dir, remove_orphan_temps
 from hpe_jax.core.paths import default_workdir
 from hpe_jax.data import official
-from hpe_jax.data.datasets import show_build_progress
 from hpe_jax.data.pipeline import Loader, normalize_images
 from hpe_jax.evaluation.evaluate import evaluate_batches, format_row
 from hpe_jax.evaluation.inference import latents_and_angles
