@@ -47,7 +47,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from experiments.estimate import describe_plan
-from experiments.launch import JobSpec, launch
+from experiments.launch import LaunchJob, launch
 from experiments.peer_rows import evaluate_peers
 from experiments.planning import plan, update_plan
 from experiments.stages import finished_record, prepare_dir, pretrained_dir, run_stage, stage_key, stage_summary
@@ -481,7 +481,7 @@ def launch_sweep(sweep: Sweep, args, seeds: list[int]) -> int:
         *(["--set", *args.set] if args.set else []),
         *(["--rerun", *args.rerun] if args.rerun else []),
     ]
-    spec = JobSpec(
+    spec = LaunchJob(
         sweep.name,
         tuple(base),
         root / "jobs",

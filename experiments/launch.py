@@ -24,7 +24,7 @@ LAUNCHERS = ("slurm", "local")
 
 
 @dataclasses.dataclass(frozen=True)
-class JobSpec:
+class LaunchJob:
     """What every job gets: the sweep module's name and the arguments that reproduce this command line
     (preset, workdir, ``--set``, seeds), and the resources of one job."""
 
@@ -47,7 +47,7 @@ def run_job(sweep: str, argv: Sequence[str]) -> int:
     return rc
 
 
-def executor(spec: JobSpec, kind: str):
+def executor(spec: LaunchJob, kind: str):
     """A submitit executor for ``kind`` ("slurm" or "local") with the job's resources."""
     import submitit  # the cluster extra: only launches need it
 
@@ -73,7 +73,7 @@ def cell_args(cells: Sequence[tuple[str, int]]) -> list[list[str]]:
 
 
 def launch(
-    spec: JobSpec, kind: str, cells: Sequence[tuple[str, int]], *, finish_args: Sequence[str] = (), out=print
+    spec: LaunchJob, kind: str, cells: Sequence[tuple[str, int]], *, finish_args: Sequence[str] = (), out=print
 ) -> int:
     """Submit the shared stages, the cells and the tables job; for ``local``, wait for each and return the
     number of failed jobs (0: the tables are written)."""

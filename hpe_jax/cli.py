@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-from hpe_jax.core.spec import (
+from hpe_jax.core.names import (
     DETECTORS,
     IMPORT_KINDS,
     IMPORT_READERS,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from hpe_jax.core.spec import NUM_BINS
+from hpe_jax.core.names import NUM_BINS
 from hpe_jax.data.crop_spec import CropSpec
 from hpe_jax.data.features import make_example
 from hpe_jax.data.pipeline import ArraySource

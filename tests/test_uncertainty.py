@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hpe_jax.core.spec import NUM_BINS
+from hpe_jax.core.names import NUM_BINS
 from hpe_jax.evaluation import uncertainty as U
 from hpe_jax.nn.bins import bin_centres, bin_left_edges, expected_angle
 

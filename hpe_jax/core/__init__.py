@@ -1,2 +1,2 @@
-"""The small pieces every layer shares: names and ranges (spec), the pose convention, atomic files, locks, paths.
+"""The small pieces every layer shares: names and ranges (names), the pose convention, atomic files, locks, paths.
 Imports nothing of hpe_jax."""

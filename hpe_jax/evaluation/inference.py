@@ -22,7 +22,7 @@ import jax
 import numpy as np
 from flax import nnx
 
-from hpe_jax.core.spec import NORMALISATIONS  # what normalize_images does; an export records which one it expects
+from hpe_jax.core.names import NORMALISATIONS  # what normalize_images does; an export records which one it expects
 from hpe_jax.data.crop_spec import CropSpec
 from hpe_jax.data.crops import eval_crop
 from hpe_jax.data.pipeline import normalize_images

@@ -16,8 +16,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from hpe_jax.core.names import ANGLE_MAX, ANGLE_MIN, ANGLE_NAMES
 from hpe_jax.core.pose import rotation_matrix
-from hpe_jax.core.spec import ANGLE_MAX, ANGLE_MIN, ANGLE_NAMES
 
 MAE_KEYS = (*ANGLE_NAMES, "mean")  # the per-angle MAE and their average
 GEODESIC_KEYS = ("geodesic_mean", "geodesic_median")

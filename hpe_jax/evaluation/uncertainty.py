@@ -22,7 +22,7 @@ from typing import Literal
 import numpy as np
 from scipy import stats
 
-from hpe_jax.core.spec import NUM_BINS
+from hpe_jax.core.names import NUM_BINS
 from hpe_jax.evaluation.metrics import ANGLE_NAMES
 from hpe_jax.nn.bins import ExpectationMode, expectation_points
 

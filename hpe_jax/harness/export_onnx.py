@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from hpe_jax.core.fsutil import atomic_write
-from hpe_jax.core.spec import ONNX_LAYOUTS, ONNX_OPSET
+from hpe_jax.core.names import ONNX_LAYOUTS, ONNX_OPSET
 from hpe_jax.evaluation.inference import check_normalisation, crop_spec
 from hpe_jax.evaluation.metrics import ANGLE_NAMES
 from hpe_jax.harness.peer_spec import CropRule, PeerSpec, spec_to_dict

@@ -28,7 +28,7 @@ import jax
 import numpy as np
 from flax import nnx
 
-from hpe_jax.core.spec import DEPTHS, IMPORT_KINDS, IMPORTED_IMAGE_SIZE
+from hpe_jax.core.names import DEPTHS, IMPORT_KINDS, IMPORTED_IMAGE_SIZE
 from hpe_jax.harness.torch_reader import WeightsImportError, read_torch_file
 from hpe_jax.nn.checkpoint import MODEL_META, CheckpointError, export_model, model_record
 from hpe_jax.nn.model import create_model

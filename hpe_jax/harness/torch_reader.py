@@ -35,7 +35,7 @@ from typing import Any
 import ml_dtypes  # numpy has no bfloat16
 import numpy as np
 
-from hpe_jax.core.spec import IMPORT_READERS
+from hpe_jax.core.names import IMPORT_READERS
 
 TORCH_MAGIC_NUMBER = 0x1950A86A20F9469CFC6C  # torch/serialization.py, legacy stream format
 TORCH_PROTOCOL_VERSION = 1001

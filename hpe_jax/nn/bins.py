@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hpe_jax.core.spec import ANGLE_MAX, ANGLE_MIN, BIN_WIDTH, EXPECTATION_MODES, NUM_BINS
+from hpe_jax.core.names import ANGLE_MAX, ANGLE_MIN, BIN_WIDTH, EXPECTATION_MODES, NUM_BINS
 
 ExpectationMode = Literal["centre", "hopenet"]  # spec.EXPECTATION_MODES
 

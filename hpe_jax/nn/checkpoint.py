@@ -26,7 +26,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from hpe_jax.core.fsutil import atomic_directory
-from hpe_jax.core.spec import (
+from hpe_jax.core.names import (
     DEPTHS,
     DTYPE_NAMES,
     EXPECTATION_MODES,

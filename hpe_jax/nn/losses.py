@@ -13,7 +13,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from hpe_jax.core.spec import ANGLE_NAMES, check_alpha, check_beta
+from hpe_jax.core.names import ANGLE_NAMES, check_alpha, check_beta
 from hpe_jax.nn.bins import ExpectationMode, angle_to_bin, expected_angle
 
 

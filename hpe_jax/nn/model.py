@@ -45,7 +45,7 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from hpe_jax.core.spec import BN_MODES, CONV_PATHS, DEPTHS, NUM_BINS
+from hpe_jax.core.names import BN_MODES, CONV_PATHS, DEPTHS, NUM_BINS
 from hpe_jax.nn.xla_cpu import eigen_convolutions
 
 ConvPath = Literal["auto", "lax", "im2col", "patch_grad", "hybrid"]

@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hpe_jax.core.spec import DETECTORS, MTCNN_PACKAGE
+from hpe_jax.core.names import DETECTORS, MTCNN_PACKAGE
 
 Box = tuple[int, int, int, int]
 Detector = Callable[[np.ndarray], list[Box]]

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from hpe_jax.core.fsutil import atomic_write, check_writable_dir
-from hpe_jax.core.spec import MTCNN_PACKAGE
+from hpe_jax.core.names import MTCNN_PACKAGE
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import (
     JPEG_SOI,

@@ -12,7 +12,7 @@ import json
 import math
 from typing import Any
 
-from hpe_jax.core.spec import (
+from hpe_jax.core.names import (
     BN_MODES,
     CONV_PATHS,
     DEPTHS,

@@ -50,8 +50,8 @@ from tqdm.auto import tqdm
 
 from hpe_jax.builds.datasets import builder_module, open_source
 from hpe_jax.core.fsutil import atomic_directory, read_json
+from hpe_jax.core.names import STORE_DTYPES
 from hpe_jax.core.paths import manual_dir_for
-from hpe_jax.core.spec import STORE_DTYPES
 from hpe_jax.data import mat_labels, official
 from hpe_jax.data.crop_spec import OFFICIAL_FAMILY, CropSpec
 from hpe_jax.data.pipeline import Loader
