@@ -11,27 +11,7 @@ Layout of a sweep's results::
       <cell>/superseded/, superseded/ finished work whose key changed: moved aside, never deleted
       tables/                         <table>.md / .tex / .csv (see experiments.tables)
 
-With ``pretrain_epochs`` set (the synthetic presets), one pretraining stage is shared by every sweep of a
-work directory: ``<workdir>/pretrained/<key>/`` (key: :func:`hpe_jax.training.keys.result_key` of
-:func:`hpe_jax.training.lsr.pretrain_config`, built once under a lock, like the datasets). Cells of sweeps without
-a teacher (alpha) start from its backbone with fresh heads (``init_parts="backbone"``); in sweeps with a
-teacher (beta, severity) it *is* the teacher, and its teacher store lives beside it.
-
-Every ``metrics.json`` holds the per-set MAE (yaw, pitch, roll, mean, kept/dropped counts), the paper's
-combined averages, wall time, the full resolved config and its key, seed, package versions, the git
-commit and the device. A stage's key (:func:`hpe_jax.training.keys.result_key`) holds only the fields that
-change its result: the teacher's own config, a student's config plus the teacher's fingerprint;
-bookkeeping fields never. A cell is *done* when its ``metrics.json`` carries the key it would run now; a
-finished cell whose key changed is moved to ``superseded/`` and rerun (``--rerun CELL`` replaces one
-explicitly); an interrupted cell resumes from its last checkpoint (orbax saves are atomic), so killing
-the sweep at any moment loses at most the work since the last checkpoint.
-
-Several jobs on one ``--workdir`` (e.g. one ``--only CELL`` per machine on a shared disk): every stage
-holds an ``fcntl.flock`` lock beside its directory. A job waits for a shared stage (dataset build,
-teacher, teacher store) another job holds, printing whose it is, and skips a cell another job is
-running; each job writes the tables of what is finished, the last one to finish writes them complete.
-Several devices on one machine are used data-parallel by every cell; several hosts of one job:
-``--distributed`` calls ``jax.distributed.initialize()`` (no locks between its processes).
+Details: docs/internals.md, ``experiments.grid``.
 """
 
 from __future__ import annotations

@@ -5,24 +5,7 @@
 three decimals, as in the paper.
 Tables:
 
-* **pairs** (Tables 1-4): one table per dataset with an occluded and a clean evaluation set: rows are
-  the cells (plus the teacher and peers where present); column blocks "Occluded", "Non-occluded" and
-  the combined average of the two blocks' averages. Layout ``blocks`` (default): each block is yaw,
-  pitch, roll, avg, geodesic mean, geodesic median. Layout ``paper``: the paper's nine columns first
-  (yaw, pitch, roll, avg per block, then combined), the four geodesic columns (occluded mean / median,
-  non-occluded mean / median) at the end. Best (lowest) per column in bold. Several seeds: mean ± std,
-  and a best mean within the seeds' spread of the second best (their difference not above the larger
-  of the two stds) is not bolded. One seed per row: the bold is only the lowest value, and the
-  table's note says so.
-* **single** (Table 5, e.g. Pandora's real occlusions): sets without a clean twin, yaw/pitch/roll/avg
-  and the geodesic mean / median.
-* **severity** (Table 6): average MAE per spoon level (with the mean % of face pixels covered), the
-  same for the geodesic mean, plus a plot of average MAE per level (``tables/severity_<builder>.png``,
-  if matplotlib is installed).
-
-Results saved before the geodesic error existed show "–" there. When a sweep ran on the real test
-sets (AFLW2000-3D, BIWI), the paper's own rows (:mod:`experiments.paper_results`) follow this run's
-rows, marked "(paper)" (never bold: the best is this run's).
+Details: docs/internals.md, ``experiments.tables``.
 """
 
 from __future__ import annotations

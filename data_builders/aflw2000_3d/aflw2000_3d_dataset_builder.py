@@ -9,20 +9,7 @@ Hopenet's / FSA-Net's crop reference; cropping happens in the input pipeline.
 All 2000 examples are kept. The standard evaluation filter (|yaw|, |pitch|, |roll| < 99 deg:
 1969 of 2000) is applied at evaluation with ``hpe_jax.evaluation.metrics.in_range_mask``.
 
-Configs: ``clean`` (release JPEG bytes unchanged), ``occluded`` (one occluder of the occluder library
-pasted on the face box, deterministic per id) and ``spoon_level_1..6`` (the spoon occluder at six
-sizes); occluded images are re-encoded as JPEG quality 95. The library is
-``$HPE_OCCLUDER_LIBRARY`` when set, else the synthetic default library; for another library build a
-renamed config with ``data_builders.common.with_occluder_library``.
-
-Face box, two rules: the configs above store the box of the PRESENT landmarks (FSA-Net's and the peers'
-reference); their ``<config>_hopenet_box`` twins store Hopenet's AFLW2000 box (``datasets.AFLW2000``:
-min / max over ALL ``pt2d`` entries, the -1 / 452 placeholders of missing points included), the box the
-paper preset evaluates on. A twin's occluder is pasted on the present-landmark face, so its pixels are
-those of its twin config; only the stored box differs.
-
-The official pre-cropped sets of OcclusionHPE are the configs ``official``, ``official_occluded`` and
-``official_spoon_level_1..6`` (:mod:`hpe_jax.data.official`).
+Details: docs/internals.md, ``data_builders.aflw2000_3d.aflw2000_3d_dataset_builder``.
 """
 
 from __future__ import annotations

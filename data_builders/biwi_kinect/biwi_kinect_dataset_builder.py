@@ -3,34 +3,7 @@
 Read from the raw release ``hpdb/NN/frame_XXXXX_{rgb.png,pose.txt}`` (+ ``rgb.cal``; ``depth.bin`` and
 ``depth.cal`` are not needed). Per frame:
 
-* image: the full 640x480 RGB frame (release PNG bytes unchanged for ``clean``; occluded configs are
-  re-encoded as JPEG quality 95);
-* yaw, pitch, roll: from pose.txt's rotation exactly as Hopenet's ``datasets.BIWI`` (transpose, then
-  ``hpe_jax.data.biwi.hopenet_euler``);
-* face_box: a face-sized box (x0, y0, x1, y1, pixels; not clipped to the image), from the first of
-  1. the face-box file ``Biwi_Dockerface.npz`` (headposeplus's release of Hopenet's Dockerface boxes:
-     ``images`` such as ``01/frame_00003_rgb.png``, ``bbox`` as x, y, w, h) at ``$HPE_BIWI_FACE_BOXES``
-     or in the manual directory (beside ``hpdb/``), for the frames it lists;
-  2. else the head centre (pose.txt translation, mm, depth-camera frame) mapped into the RGB camera with
-     rgb.cal's extrinsics and projected with its intrinsics, with ``hpe_jax.data.biwi.FACE_BOX_MM``
-     (150 x 180 mm) at that depth around it (``hpe_jax.data.biwi.face_box``).
-  The box source is fixed when the dataset is built: rebuild after adding or removing the file.
-  Evaluation crops BIWI with Hopenet's BIWI test rule (``hpe_jax.data.crops.BIWI_EVAL``: k = 0.35,
-  margins 0.6 / 1 / 0.6 / 0.6, then the central square, no squashing);
-* landmarks: none (0 x 2). id = ``NN/frame_XXXXX``.
-
-Splits: ``test`` = every frame (the usual protocol: test on all of BIWI); ``test_01_05`` = the frames
-of sequences 01-05 found in the tree (the official evaluation of the LSR paper: 3,430 frames);
-``train70`` / ``test30`` = a fixed 70/30 split BY SEQUENCE (:data:`TRAIN70_SEQUENCES`,
-:data:`TEST30_SEQUENCES`: 17 / 7 of the 24).
-It is derived by :func:`sequence_split` from seed 0 and, so no person is on both sides, keeps the
-sequences of a person recorded twice (01/22, 02/21, 03/15, 05/18 per the release README) together.
-
-Configs: ``clean``, ``occluded``, ``spoon_level_1..6`` (see ``data_builders.common``). The official
-pre-cropped sets of OcclusionHPE (sequences 01-05, 3,430 frames, split ``test``) are the configs
-``official`` (``faces_biwi_wide``), ``official_occluded`` (``faces_biwi_wide_oclusion``) and
-``official_spoon_level_1..6``, paired with the natsorted ``faces_biwi/01..05/*.txt``
-(:mod:`hpe_jax.data.official`).
+Details: docs/internals.md, ``data_builders.biwi_kinect.biwi_kinect_dataset_builder``.
 """
 
 from __future__ import annotations

@@ -6,24 +6,7 @@ Per sequence ``NN`` (01..24): ``frame_XXXXX_rgb.png`` (640x480), ``frame_XXXXX_p
 ``pose.txt``: three rows of the head rotation matrix, a blank line, then the head centre
 (x, y, z in mm, depth-camera coordinates).
 
-``*.cal``: 3x3 intrinsics, blank, distortion coefficients, blank, 3x3 extrinsic rotation, blank,
-extrinsic translation (mm), optionally a last ``width height`` line. ``depth.cal`` has the
-identity/zero extrinsics: the depth camera is the reference frame, and ``rgb.cal``'s extrinsics map
-depth-camera points into the RGB camera as ``X_rgb = R @ X_depth + t`` (OpenCV's world-to-camera
-convention).
-
-This module is the one reader of these files: the builder and the occluder-recording reader
-(:mod:`hpe_jax.occlusion.recording`) both use it.
-
-Face box: no detector. Either a published box file (headposeplus's ``Biwi_Dockerface.npz``: Hopenet's
-Dockerface boxes, :func:`read_face_box_file`), or a face-sized box derived from the head centre
-(:func:`face_box`): :data:`FACE_BOX_MM` (width, height) at the head centre's depth, centred on the
-projected head centre. 150 x 180 mm is a face (bizygomatic width ~140 mm, hairline to chin ~180 mm),
-the extent a face detector boxes; the previous 200 mm head box (face and hair) made crops about
-390 mm wide after Hopenet's loosening.
-
-Angles follow Hopenet's ``datasets.BIWI`` exactly (the convention every BIWI number in the
-literature that uses this family of models is computed with).
+Details: docs/internals.md, ``hpe_jax.data.biwi``.
 """
 
 from __future__ import annotations

@@ -8,35 +8,7 @@ Hopenet (``datasets.py``) loosens the landmark bounding box with k ~ U[0.2, 0.4)
     x_max += 0.6 * k * |x_max - x_min|      # uses the already-moved x_min, as in Hopenet
     y_max += 0.6 * k * |y_max - y_min|      # likewise
 
-and for AFLW2000 evaluation uses k = 0.2 with margins (2, 2, 2, 0.6). Both are reproduced exactly,
-including the sequential updates. The crop is then resized straight to a square (Hopenet resizes the
-shorter side to 240 and random-crops 224; here the random crop becomes a random shift of up to
-``shift`` of the crop size, and aspect ratio is not kept — documented deviations). Pixels outside the
-image are black, as PIL's ``crop`` gives.
-
-BIWI is evaluated with Hopenet's BIWI rule (``datasets.BIWI``: k = 0.35, margins 0.6 / 1 / 0.6 / 0.6
-around a face box) and with its test transform ``Scale(224)`` + ``CenterCrop(224)``: the central square
-of the loosened box, side = its shorter side, so the aspect ratio is kept (:data:`DATASET_EVAL_RULES`,
-chosen by dataset name with :func:`eval_spec_for`).
-
-Geometries (``CropSpec.geometry``):
-
-* ``"squash"`` (the default and smoke presets): the box above, warped straight to a square in one
-  OpenCV warp. Kept there because their published tables and the tests' batches are made with it, and
-  the synthetic world's boxes are near-square, so squashing changes little.
-* ``"keep_aspect"`` (the paper preset): Hopenet's own pipeline, exact to torchvision's PIL transforms:
-  the loosened box cut as PIL's ``img.crop((int(x0), int(y0), int(x1), int(y1)))`` (black outside),
-  flipped / blurred (``ImageFilter.BLUR``) as Hopenet's dataset does, then ``Scale(N)`` (shorter side to
-  N, the long side ``int(N * long / short)``, PIL bilinear) and ``RandomCrop(S)`` in training
-  (``train_hopenet.py``: N = 240 for S = 224) or ``CenterCrop(S)`` at evaluation (``test_hopenet.py``:
-  N = 224; offset ``int(round((h - S) / 2))``).
-* ``"whole_image"`` (the official pre-cropped sets of OcclusionHPE, forced by :data:`OFFICIAL_RULES`
-  whatever the preset): the same Resize + crop on the whole image, no face box (``Train_Latent.py``:
-  ``Resize(240) + RandomCrop(224)``; ``Test_Latent_Datasets.ipynb``: AFLW2000 ``Resize(260) +
-  CenterCrop(224)``, BIWI ``Resize(224) + CenterCrop(224)``).
-
-The RandomCrop position is part of the draw (:class:`TrainDraw`), so an image and its clean twin get
-the very same crop.
+Details: docs/internals.md, ``hpe_jax.data.crops``.
 """
 
 from __future__ import annotations

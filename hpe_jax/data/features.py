@@ -4,26 +4,7 @@ Each example keeps the full image plus the face box, so cropping happens in the 
 stable ``id`` that is identical for an example's clean and occluded versions (the teacher store and the
 online teacher match twins by it).
 
-=================== ============== ==========================================================
-key                 type           meaning
-=================== ============== ==========================================================
-id                  str            stable example id, same for the clean and occluded twin
-image               bytes          encoded image (PNG or JPEG), full frame, RGB when decoded
-yaw, pitch, roll    float32        degrees, AFLW2000-3D ``Pose_Para`` convention
-face_box            float32[4]     x_min, y_min, x_max, y_max in pixels of the full image
-landmarks           float32[n,2]   x, y per landmark (300W-LP: 68, AFLW2000-3D: 21 from pt2d);
-                                   -1 where missing; n = 0 when the dataset has none
-occluded_fraction   float32        fraction of face pixels covered by the pasted occluder (0 if clean)
-occluder            str            occluder name ('' if clean)
-=================== ============== ==========================================================
-
-Images are stored encoded (not as ``tfds.features.Image``) so that building and reading need no
-TensorFlow: array_record files are read with ``tfds.data_source``.
-
-Words: the label triple (yaw, pitch, roll) in degrees is called ``angles`` everywhere in code (batches,
-``pipeline.example_angles``, ``sources.finish_example(angles=...)``, ``mat_labels.angles_from_mat``);
-the stored layout keeps the three scalar features ``yaw`` / ``pitch`` / ``roll`` (renaming them would
-change the on-disk layout and force every dataset to be rebuilt).
+Details: docs/internals.md, ``hpe_jax.data.features``.
 """
 
 from __future__ import annotations

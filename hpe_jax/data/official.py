@@ -6,25 +6,7 @@ The official code pairs images and labels BY POSITION: each list sorted as ``nat
 it, the label folders concatenated in a fixed order (``Train_Latent.py``, ``Test_Latent_Datasets.ipynb``,
 ``Test_Occlusion_Dimension_Inference.ipynb``). This module does exactly that, with :mod:`natsort` itself:
 
-* ``aflw2000_3d/official``: ``AFLW2000_3D_Full_Faces/*.jpg``; ``official_occluded``:
-  ``Data_Ocluded_AFLW2000_Full_Faces/*.jpg``; ``official_spoon_level_<k>``: ``Occlusion Level
-  Datasets/AFLW_Spoon_Level<k>/*.jpg``; all paired with ``AFLW2000-3D/AFLW2000/*.mat``.
-* ``biwi_kinect/official``: ``faces_biwi_wide/*.jpg``; ``official_occluded``: ``faces_biwi_wide_oclusion/*.jpg``;
-  ``official_spoon_level_<k>``: ``Occlusion Level Datasets/BIWI_Spoon_Level<k>/*.jpg``; all paired with
-  ``faces_biwi/01/*.txt`` + ... + ``faces_biwi/05/*.txt`` (each natsorted, in that order).
-* ``the300w_lp_occluded/official``: ``300W-LP_Full/*.jpg``; ``official_occluded``:
-  ``Data_Ocluded_300WLP_FULL_25_2/*.jpg``; both paired with ``300W_LP/AFW/*.mat`` + ``HELEN`` + ``IBUG`` +
-  ``LFPW`` (each natsorted, in that order).
-
-Every path is relative to the builder's manual directory (``$HPE_MANUAL_DIR/<builder>/``), or to one or
-two folders below it (e.g. the official repository's ``datasets/`` folder). The images are already face
-crops: no landmark box, no occluder is pasted, the bytes are kept; the pipeline applies the official
-transforms to the whole image (:data:`hpe_jax.data.crops.OFFICIAL_RULES`). The image and label counts
-must match, else one error names both folders and both counts. Example ids come from the label files
-(``image00002``, ``01/frame_00003``, ``AFW/AFW_134212_1_0``: the raw builders' ids), so the clean and
-occluded twins, the spoon levels and the official teacher latents (:mod:`hpe_jax.training.teacher`) pair by id.
-Angles: ``Pose_Para`` of the .mat (pitch, yaw, roll radians -> degrees); BIWI's pose.txt through the
-notebook's Euler formula on the transposed rotation (:func:`hpe_jax.data.biwi.hopenet_euler`).
+Details: docs/internals.md, ``hpe_jax.data.official``.
 """
 
 from __future__ import annotations

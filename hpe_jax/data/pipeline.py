@@ -10,20 +10,7 @@ a built TFDS dataset read with ``tfds.data_source`` (no TensorFlow; opened by na
      "valid": bool [B], "index": int64 [B], "id": object [B], "flipped": bool [B],
      optional "teacher_latent": float32 [B, D], optional "clean_image": uint8 [B, S, S, 3]}
 
-Images stay uint8 until the jitted step normalises them (ImageNet mean/std) on the device: 4x less
-to transfer. Order and augmentation are pure functions of (seed, epoch, example index), so resuming at
-(epoch, step) reproduces the uninterrupted stream exactly. Evaluation pads the last batch (``valid``
-False) so every batch has one shape and nothing recompiles.
-
-Scheduling: ``backend="threads"`` (the default, a thread pool; OpenCV releases the GIL) or
-``backend="grain"`` (``grain.MapDataset`` of the epoch's batches -> ``map`` (decode, crop, collate) ->
-``to_iter_dataset(ReadOptions)``, optionally worker processes with ``mp_prefetch(MultiprocessingOptions)``;
-not the default: slower with 2 threads here, see docs/performance.md). Both read the same per-epoch plan of indices
-(:func:`epoch_plan`) with the same per-example random numbers (:func:`example_rng`), so they yield
-identical batches; the backend is a speed choice only. With ``shard=host_shard()`` (the training
-loop's loaders) each host under ``jax.distributed`` reads only its own rows of every global batch
-(``batch_size`` is global; a host gets ``batch_size / process_count``), the rows that
-``jax.make_array_from_process_local_data`` places on its devices.
+Details: docs/internals.md, ``hpe_jax.data.pipeline``.
 """
 
 from __future__ import annotations

@@ -8,21 +8,7 @@ Next to the Euler MAE, the geodesic error (6DRepNet and later) is the angle of t
 the predicted head orientation to the true one, through the dataset's ``Pose_Para`` convention
 (:func:`hpe_jax.core.pose.rotation_matrix`): no wrap at +-180 and no gimbal-lock artefacts.
 
-Predictions are never filtered, clipped or wrapped: only the labels decide which samples are kept, and
-the Euler error is the plain ``|pred - true|`` (a peer's yaw of 170 against a label of 90 costs 80).
-Which labels are kept is a filter of :data:`LABEL_FILTERS`: ``"standard"`` (every angle in [-99, 99)),
-``"official"`` (OcclusionHPE's ``Test_Latent_Datasets.ipynb``: every ``|angle| <= 99``; the same samples
-unless a label is exactly +99) or ``"official_spoon"``, the one-sided test of its occlusion-level
-notebook (``label > abs(99)`` drops only angles above +99, angles below -99 are kept; its severity
-table, the paper's Table 6, was computed with it).
-
-:func:`forward_batches` is the one evaluation loop: every model is run over its batches there, ours on
-the loader's crops (:func:`evaluate_batches`: the trainer's cells, a teacher's row, ``reproduce``; the
-teacher store; the latent studies) and any :class:`~hpe_jax.evaluation.inference.Predictor` on decoded
-samples it crops its own way (:func:`predict_samples`: peers, robustness, ``--dataset-dir``).
-:func:`evaluate_export` runs it over a model export. CLI::
-
-    python -m hpe_jax.evaluate --checkpoint EXPORT --dataset aflw2000_3d/clean:test [--dataset ...]
+Details: docs/internals.md, ``hpe_jax.evaluation.evaluate``.
 """
 
 from __future__ import annotations

@@ -7,38 +7,7 @@ file, JSON or TOML, passed wherever a peer name goes (``--peer my_model.toml`` o
     name = "my_model"
     files = ["my_model.onnx"]          # relative to this file's folder (several files: an averaged ensemble)
 
-    [input]
-    name = "input"                     # the ONNX input
-    layout = "NCHW"                    # or NHWC
-    channels = "RGB"                   # or BGR
-    size = [224, 224]                  # height, width
-    scale = 255.0                      # tensor = (pixel / scale - mean) / std, per channel
-    mean = [0.485, 0.456, 0.406]
-    std = [0.229, 0.224, 0.225]
-
-    [crop]
-    rule = "scale_bbox"                # margin (FSA-Net) | scale_bbox (Lightweight) | hopenet
-    source = "landmarks"               # landmarks (their box) | box (the face box)
-    scale = 1.2
-
-    [output]
-    decoding = "degrees"               # degrees | radians | bins
-    names = ["yaw", "pitch", "roll"]   # three outputs of one angle each, or one [N, 3] (or [N, 3, bins])
-    order = ["yaw", "pitch", "roll"]   # which angle each name / column holds
-    # bins = { count = 66, first = -97.5, step = 3.0 }   # decoding "bins": softmax expectation over
-    #                                                     # first + step * i; or one table per angle
-
-Crop rules (:data:`CROP_RULES`) and their parameters:
-
-* ``margin`` (FSA-Net's AFLW2000 protocol): the box widened by ``margins`` = (left, top, right, bottom)
-  fractions of its width / height (default 0.6 each), FSA-Net's integer arithmetic, clipped to the image,
-  resized to ``size`` (:func:`hpe_jax.harness.peer_io.crop_box`).
-* ``scale_bbox`` (Lightweight's demos): a square of side ``max(w, h) * scale`` on the box centre,
-  truncated to int, clipped by array slicing (not padded).
-* ``hopenet``: Hopenet's loosened box (:func:`hpe_jax.data.crops.eval_crop`: ``k``, ``margins`` as
-  multipliers of k, default (2, 2, 2, 0.6), ``square``), black outside the image; the crop of our exports.
-
-A malformed spec raises one :class:`PeerSpecError` naming the file and the field.
+Details: docs/internals.md, ``hpe_jax.harness.peer_spec``.
 """
 
 from __future__ import annotations

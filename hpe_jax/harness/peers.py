@@ -9,21 +9,7 @@ the same code, on the same filtered samples, as our own models: a sample is drop
 LABELS is outside [-99, 99); predictions are neither filtered nor clipped nor wrapped (WHENet's yaw
 covers [-180, 180): a frontal face predicted at 170 costs its full error; see :mod:`hpe_jax.evaluation.evaluate`).
 
-Shipped (spec files in ``hpe_jax/harness/peer_specs/``): ``fsanet`` (FSA-Net, two-model ensemble, 64 px BGR),
-``whenet`` (WHENet, 224 px RGB raw 0..255, normalised inside the model) and ``lightweight``
-(Lightweight, 224 px RGB ImageNet-normalised, the authors' ``scale_bbox`` crop). Any other ONNX model is
-one spec file (JSON or TOML, see :mod:`hpe_jax.harness.peer_spec`), given wherever a peer name goes.
-
-Command line::
-
-    python -m hpe_jax.peers list
-    python -m hpe_jax.peers check --peer-spec my_model.toml
-    python -m hpe_jax.peers evaluate --peer fsanet --dataset aflw2000_3d/clean [--data-dir D] [--split test]
-    python -m hpe_jax.peers evaluate --peer lightweight --dataset-dir ../shared/data/aflw2000_sample
-    python -m hpe_jax.peers evaluate --peer-spec my_model.toml --dataset aflw2000_3d/clean
-
-onnxruntime is an optional dependency (``pip install 'hpe_jax[peers]'``); it is imported only when a
-peer is loaded.
+Details: docs/internals.md, ``hpe_jax.harness.peers``.
 """
 
 from __future__ import annotations

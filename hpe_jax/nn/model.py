@@ -10,27 +10,7 @@ Forward: ``latent, logits = model(images, train=...)`` with ``images`` NHWC floa
 ``latent`` the pooled vector after the last stage (2048-d for ResNet-50, 512-d for 18/34) and
 ``logits`` of shape ``[batch, 3, 66]`` in the order yaw, pitch, roll.
 
-BatchNorm (:class:`BatchNorm`) is Flax's, with a closed-form gradient in batch-statistics mode
-(:func:`batch_norm_train`). Modes (:data:`BN_MODES`, :func:`bn_use_for`): ``use_running_average`` is
-one bool for every BN or a :class:`BNUse` per BN role (the stem ``bn1``, the blocks'
-``bn1``/``bn2``/``bn3``, ``downsample.bn``).
-``"hopenet"`` is how Hopenet-derived training ran (``Train_Latent.py`` puts the modules whose names
-contain "bn" inside ``layer1..4`` in eval mode; the stem's ``bn1`` and the ``downsample.1`` BNs stay in
-train mode).
-
-Convolution paths (same parameters, same results):
-- ``"lax"``: ``lax.conv_general_dilated`` (best on GPU/TPU).
-- ``"im2col"``: each k x k conv as strided slices concatenated into patches + one matmul, 1x1 convs as
-  a matmul. XLA:CPU's convolution (and especially its gradient) is pathological on small feature maps
-  (two orders of magnitude slower on 2x2 maps: ``docs/performance.md``).
-- ``"patch_grad"``: lax's forward and input gradient, the weight gradient as one 2-D matmul per
-  kernel tap (:func:`conv_patch_grad`, a custom VJP): XLA:CPU's YNNPACK weight-gradient convolution
-  is what is slow on the large maps.
-- ``"hybrid"``: per convolution, whichever path is fastest on XLA:CPU (:func:`hybrid_path`). With
-  the Eigen convolutions hpe_jax asks XLA:CPU for (:mod:`hpe_jax.nn.xla_cpu`): ``lax``, except
-  ``im2col`` on the tiny maps where XLA's conv collapses, a 2-D matmul for every 1x1 conv, and for
-  the 3x3 stride-2 convs an input gradient without lhs dilation (:func:`conv_phase_dx`).
-- ``"auto"``: ``hybrid`` on the CPU backend, ``lax`` elsewhere.
+Details: docs/internals.md, ``hpe_jax.nn.model``.
 """
 
 from __future__ import annotations

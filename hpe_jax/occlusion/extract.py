@@ -3,32 +3,7 @@
 A recording starts with an occluder-free frame of the face; in the later frames an object is held in
 front of it. Procedure:
 
-1. **Reference frame** (the first): find the face box (explicit box or callable, the recording's
-   ``face_boxes.json``, else OpenCV's Haar detector), back-project the reliable depth pixels inside it
-   to 3-D, cluster them with DBSCAN and keep the largest cluster as the face (this drops sensor
-   outliers: specular speckles, background seen past the cheeks). The occluder threshold is the
-   face's nearest depth minus ``margin_mm`` (default 10 mm, about 3x the Kinect v1 depth noise at 1 m).
-2. **Later frames**: reliable depth nearer than the threshold is the occluder where it lies in the
-   face box widened by ``box_widen`` (default 0.25 of its size on every side); a connected part of
-   it may extend further, up to the face box widened by ``search_widen`` (default 1.0), so an object
-   sticking out of the face region is not cut at the box edge. The mask is cleaned -- a 5x5 close and
-   hole filling over pixels *without* reliable depth only (gaps where the face is seen past the object,
-   e.g. between fingers, stay open; no opening, which would erase 1-2 px thin parts such as glasses
-   frames), components under ``min_component_frac`` of the face region dropped -- and cut out as RGBA
-   (tight crop, alpha 255 on the mask). A frame whose mask is under ``min_occluder_frac`` of the face
-   region is skipped with its reason.
-
-Sensor problems handled: depth 0 is invalid everywhere; "flying pixels" (depth interpolated between
-a foreground edge and the background) and isolated outliers are dropped: a pixel needs at least
-``min_support`` of its 8 neighbours within ``flying_mm`` of its own depth (a neighbourhood-median test
-would also erase thin real structures). Bad input raises :class:`ExtractionError` / :class:`RecordingError`
-naming the file;
-the library is written (atomically) only after every recording has been processed.
-
-CLI::
-
-    python -m hpe_jax.occlusion.extract RECORDING_DIR [RECORDING_DIR ...] --out LIBRARY_DIR \\
-        [--kind K] [--face-box x0,y0,x1,y1] [--margin-mm 10] [--overwrite]
+Details: docs/internals.md, ``hpe_jax.occlusion.extract``.
 """
 
 from __future__ import annotations

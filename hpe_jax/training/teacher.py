@@ -2,39 +2,10 @@
 One module (~590 lines) on purpose: the store's format, its verification, its building and the import of
 the official latents share one set of invariants (manifest, checksums, ids), read best together.
 
-The official code kept one ``.mat`` per image matched by sorted file order. Here a store is one
-directory::
+The official code kept one ``.mat`` per image matched by sorted file order; here a store is one verified
+directory (its layout below the link).
 
-    STORE/
-      latents.npy           float32 (or float16) [count, dim], memory-mapped on open (never loaded whole)
-      latents_mirrored.npy  optional: the same of each image's mirror (students trained with flips)
-      ids.json              the example ids, row order
-      manifest.json         format, teacher fingerprint, dataset (name/config/version/split),
-                            preprocessing (crop rule, k, margins, resolution, normalisation), dim, dtype,
-                            count, mirrored, sha256 checksums of the files
-
-It is written to a temporary sibling directory and renamed into place only when complete, so an
-interrupted build leaves nothing that looks like a store.
-
-The target, as in the official ``Train_Latent.py``: each latent is the teacher's of the clean image
-under the fixed evaluation crop, computed once, while the student sees its own augmented training crop
-of the occluded twin (the same crops, whatever beta, as every other cell of a sweep). A flip mirrors
-the face, so a mirrored training crop is paired with the latent of the mirrored evaluation crop
-(``latents_mirrored.npy``, built when the students train with ``flip_prob > 0``). ``online`` mode
-(:mod:`hpe_jax.training.train`) instead runs the frozen teacher on the clean twin under the very same augmented
-crop inside the train step.
-
-The official teacher latents of OcclusionHPE (``Xi/*.mat``, one ``Xi_values`` 1 x 2048 vector per
-training image) are imported as a store too: natsorted and paired by position with the natsorted labels
-of the official training set, as ``Train_Latent.py`` pairs them (:func:`import_official`). Its
-manifest's preprocessing is ``{"crop": "official_xi", ...}``: it serves only a student trained as
-``Train_Latent.py`` trains (:meth:`TeacherStore.check_official_student`).
-
-CLI::
-
-    python -m hpe_jax.teacher build --checkpoint CKPT --dataset NAME/CONFIG --split train --out DIR
-    python -m hpe_jax.teacher import-official XI_DIR --dataset the300w_lp_occluded/official:train --out DIR
-    python -m hpe_jax.teacher info DIR
+Details: docs/internals.md, ``hpe_jax.training.teacher``.
 """
 
 from __future__ import annotations
