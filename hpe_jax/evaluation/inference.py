@@ -9,6 +9,11 @@ latents and logits) and :meth:`ExportRunner.predict_with_uncertainty` (any numbe
 :class:`ExportRunner` holds an export behind that forward, jitted once per architecture and decoding
 (a teacher and its students share the compilation); :meth:`ExportRunner.run_batched` runs any number
 of crops in batches of one fixed shape (the last one zero-padded), so nothing recompiles.
+
+Two levels, one idea each: :class:`ExportRunner` is an export on crops (the loaders crop for it);
+:class:`Predictor` is any model on full images, cropping them its own way, with two implementations,
+:class:`ExportPredictor` (an :class:`ExportRunner` behind its export's crop) and the ONNX peers
+(:class:`hpe_jax.harness.peers.Peer`).
 """
 
 from __future__ import annotations
