@@ -224,7 +224,15 @@ def predict_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--draw-uncertainty",
         action="store_true",
-        help="checkpoints: draw each angle's predicted std (deg) as a label under the box",
+        help="insist on drawing each angle's predicted std (deg) under the box: an error for a model that gives "
+        "none (our checkpoints always have it drawn, unless --no-uncertainty)",
+    )
+    p.add_argument("--no-uncertainty", action="store_true", help="do not draw the predicted std")
+    p.add_argument(
+        "--image-format",
+        choices=("same", "png", "jpg"),
+        default="same",
+        help="annotated images: the input's format (same, default), or PNG / JPEG",
     )
     p.add_argument(
         "--max-pixels",

@@ -219,7 +219,7 @@ def test_checkpoint_predictions_carry_the_bin_uncertainty_and_can_draw_it(tiny_e
 
     image, boxes = _uncertainty_inputs(tmp_path)
     plain, drawn = tmp_path / "plain", tmp_path / "drawn"
-    for out, extra in ((plain, []), (drawn, ["--draw-uncertainty"])):
+    for out, extra in ((plain, ["--no-uncertainty"]), (drawn, ["--draw-uncertainty"])):
         rc = predict_cmd.main(
             [str(image), "--out", str(out), "--checkpoint", str(tiny_export), "--box-file", str(boxes), *extra]
         )
@@ -444,3 +444,28 @@ def test_a_peer_spec_file_predicts_like_the_shipped_peer(inputs, lightweight_dir
     )
     (a,), (b,) = _records(tmp_path / "a"), _records(tmp_path / "b")
     assert all(a[k] == b[k] for k in ("yaw", "pitch", "roll", "box"))
+
+
+@pytest.mark.slow
+def test_the_doubt_is_drawn_by_default_and_png_is_offered(tiny_export, tmp_path):
+    """Issue 43: a checkpoint's predicted std is drawn unless --no-uncertainty, a video's track ids are
+    drawn, and --image-format png writes PNG whatever the input."""
+    image, boxes = _uncertainty_inputs(tmp_path)
+    jpg = tmp_path / "faces.jpg"
+    cv2.imwrite(str(jpg), cv2.imread(str(image)))
+    (tmp_path / "boxes_jpg.jsonl").write_text(boxes.read_text().replace("faces.png", "faces.jpg"))
+    outs = {}
+    for name, extra in (("default", []), ("bare", ["--no-uncertainty"]), ("png", ["--image-format", "png"])):
+        argv = [str(jpg), "--out", str(tmp_path / name), "--checkpoint", str(tiny_export)]
+        assert predict_cmd.main(argv + ["--box-file", str(tmp_path / "boxes_jpg.jsonl"), *extra]) == predict.EXIT_OK
+        outs[name] = sorted((tmp_path / name).glob("faces_pose.*"))
+    assert [p.suffix for p in outs["default"]] == [".jpg"] and [p.suffix for p in outs["png"]] == [".png"]
+    default, bare = (cv2.imread(str(outs[k][0])) for k in ("default", "bare"))
+    h = default.shape[0]
+    assert np.abs(default.astype(int) - bare.astype(int))[h // 2 :].sum() > 0  # the std label under the boxes
+    rgb = np.zeros((80, 120, 3), np.uint8)
+    with_id = predict._annotate(rgb, [[10, 20, 60, 70]], [(5.0, 0.0, 0.0)], tracks=[3])
+    without = predict._annotate(rgb, [[10, 20, 60, 70]], [(5.0, 0.0, 0.0)])
+    assert not np.array_equal(with_id, without)  # "#3" before the angles
+    err_rc = predict_cmd.main([str(jpg), "--out", str(tmp_path / "x"), "--draw-uncertainty", "--no-uncertainty"])
+    assert err_rc == predict.EXIT_USAGE

@@ -70,18 +70,27 @@ def draw_axis(
 
 
 def draw_pose(
-    image: np.ndarray, box, yaw: float, pitch: float, roll: float, label: bool = True, copy: bool = True, std=None
+    image: np.ndarray,
+    box,
+    yaw: float,
+    pitch: float,
+    roll: float,
+    label: bool = True,
+    copy: bool = True,
+    std=None,
+    track: int | None = None,
 ) -> np.ndarray:
     """Face box, pose axes at the box centre (length half the box height, as Hopenet's test script)
-    and an optional ``y/p/r`` text label above the box. ``std`` (yaw, pitch, roll) in degrees, the
-    predicted uncertainty, is written as a ``sd y/p/r`` label under the box."""
+    and an optional ``y/p/r`` text label above the box (``#<track>`` before it for a video's face
+    track). ``std`` (yaw, pitch, roll) in degrees, the predicted uncertainty, is written as a
+    ``sd y/p/r`` label under the box."""
     out = image.copy() if copy else image
     x0, y0, x1, y1 = (float(v) for v in np.asarray(box, np.float64).reshape(4))
     thick = max(1, int(round((y1 - y0) / 100)))
     cv2.rectangle(out, (int(x0), int(y0)), (int(x1), int(y1)), (255, 255, 0), thick)
     draw_axis(out, yaw, pitch, roll, centre=((x0 + x1) / 2, (y0 + y1) / 2), size=(y1 - y0) / 2, copy=False)
     if label:
-        text = f"y{yaw:+.0f} p{pitch:+.0f} r{roll:+.0f}"
+        text = ("" if track is None else f"#{track} ") + f"y{yaw:+.0f} p{pitch:+.0f} r{roll:+.0f}"
         scale = max(0.4, (y1 - y0) / 300)
         org = (int(x0), max(int(y0) - 5, 12))
         cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 0), max(1, thick), cv2.LINE_AA)

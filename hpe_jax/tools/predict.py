@@ -182,11 +182,12 @@ class Run:
         smooth: int,
         batch_frames: int,
         detector: Detector = detect_faces,
-        draw_uncertainty: bool = False,
+        draw_uncertainty: bool = True,
         max_pixels: int | None = None,
+        image_format: str = "same",
     ):
         self.predictor, self.out_dir, self.box_file, self.detector = predictor, out_dir, box_file, detector
-        self.draw_uncertainty = draw_uncertainty
+        self.draw_uncertainty, self.image_format = draw_uncertainty, image_format
         self.smooth, self.batch_frames = smooth, max(1, batch_frames)
         self.max_pixels = max_pixels_from_env() if max_pixels is None else int(max_pixels)
         self.model_seconds = 0.0
@@ -239,15 +240,30 @@ class Run:
         rec["uncertainty"] = uncertainty
         self.records.append(rec)
 
-    def annotate(self, rgb: np.ndarray, boxes, poses, uncertainties) -> np.ndarray:
+    def annotate(self, rgb: np.ndarray, boxes, poses, uncertainties, tracks=None) -> np.ndarray:
         stds = [u["std"] if (self.draw_uncertainty and u) else None for u in uncertainties]
-        return _annotate(rgb, boxes, poses, stds)
+        return _annotate(rgb, boxes, poses, stds, tracks)
+
+    def image_suffix(self, path: Path) -> str:
+        """The annotated image's extension: the input's (``same``; PNG for a format OpenCV cannot write
+        back), or ``--image-format``'s."""
+        if self.image_format != "same":
+            return f".{self.image_format}"
+        return path.suffix.lower() if path.suffix.lower() in IMAGE_EXTS else ".png"
 
 
-def _annotate(rgb: np.ndarray, boxes, poses, stds=None) -> np.ndarray:
+def _annotate(rgb: np.ndarray, boxes, poses, stds=None, tracks=None) -> np.ndarray:
     out = rgb.copy()
-    for b, p, sd in zip(boxes, poses, stds or [None] * len(boxes)):
-        draw_pose(out, b, *p, copy=False, std=None if sd is None else (sd["yaw"], sd["pitch"], sd["roll"]))
+    for k, (b, p) in enumerate(zip(boxes, poses)):
+        sd = stds[k] if stds else None
+        draw_pose(
+            out,
+            b,
+            *p,
+            copy=False,
+            std=None if sd is None else (sd["yaw"], sd["pitch"], sd["roll"]),
+            track=None if tracks is None else tracks[k],
+        )
     return out
 
 
@@ -279,7 +295,7 @@ def process_image(run: Run, path: Path) -> ItemReport:
     if not boxes:
         raise ItemError("no face found")
     (poses,), (uncs,) = run.predict([rgb], [boxes])
-    out_path = run.output_path(path, path.suffix.lower() if path.suffix.lower() in IMAGE_EXTS else ".png")
+    out_path = run.output_path(path, run.image_suffix(path))
     if not cv2.imwrite(str(out_path), cv2.cvtColor(run.annotate(rgb, boxes, poses, uncs), cv2.COLOR_RGB2BGR)):
         raise ItemError(f"cannot write {out_path}")
     for k, (b, p, u) in enumerate(zip(boxes, poses, uncs)):
@@ -347,7 +363,7 @@ def _video_frames(run: Run, path: Path, cap, first: list, writer, report: ItemRe
             for k in range(len(bs)):
                 raw = ps[k] if run.smooth > 1 else None
                 run.record(path, idx, k, bs[k], smoothed[k], track=tracks[k], raw=raw, uncertainty=us[k])
-            writer.write(cv2.cvtColor(run.annotate(frame_rgb, bs, smoothed, us), cv2.COLOR_RGB2BGR))
+            writer.write(cv2.cvtColor(run.annotate(frame_rgb, bs, smoothed, us, tracks), cv2.COLOR_RGB2BGR))
             report.frames += 1
             report.faces += len(bs)
         chunk = _read_frames(cap, run.batch_frames)
@@ -413,8 +429,9 @@ def run_predict(
     batch_frames: int = 16,
     log=print,
     detector: Detector | None = None,
-    draw_uncertainty: bool = False,
+    draw_uncertainty: bool = True,
     max_pixels: int | None = None,
+    image_format: str = "same",
 ) -> list[ItemReport]:
     """Process every input; writes ``predictions.jsonl``, annotated files and ``summary.json`` as it goes
     (``detector``: default ``make_detector("auto")``; ``draw_uncertainty``: the std label on faces whose
@@ -423,7 +440,7 @@ def run_predict(
     detector = make_detector("auto") if detector is None else detector
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    run = Run(predictor, out_dir, box_file, smooth, batch_frames, detector, draw_uncertainty, max_pixels)
+    run = Run(predictor, out_dir, box_file, smooth, batch_frames, detector, draw_uncertainty, max_pixels, image_format)
     files = OutputFiles(out_dir)
     t0 = time.perf_counter()
     try:
@@ -479,6 +496,8 @@ def run_cli(args) -> int:
         box_file = BoxFile(args.box_file) if args.box_file else None
         detector = _load_detector(args.detector, args.detector_model, log=lambda m: print(m, file=sys.stderr))
         predictor = load_predictor(args.peer_spec or args.peer, args.checkpoint, args.model_dir, args.threads)
+        if args.draw_uncertainty and args.no_uncertainty:
+            raise UsageError("--draw-uncertainty and --no-uncertainty contradict each other")
         if args.draw_uncertainty and not has_uncertainty(predictor):
             raise UsageError(f"--draw-uncertainty needs --checkpoint: {predictor.name} gives no uncertainty")
     except UsageError as e:
@@ -492,8 +511,9 @@ def run_cli(args) -> int:
         args.smooth,
         args.batch_frames,
         detector=detector,
-        draw_uncertainty=args.draw_uncertainty,
+        draw_uncertainty=not args.no_uncertainty,
         max_pixels=args.max_pixels,
+        image_format=args.image_format,
     )
     if not any(r.ok for r in reports):
         return EXIT_USAGE  # nothing processed
