@@ -46,6 +46,12 @@ def _parse_args(argv):
         "biwi_kinect (built from $HPE_MANUAL_DIR/<builder>)",
     )
     p.add_argument(
+        "--dataset-dir",
+        metavar="DIR",
+        help="a folder of AFLW2000-style imageNNNNN.jpg + .mat pairs: its clean, occluded and spoon-level sets "
+        "are built from it (as aflw2000_3d, pasting the occluder library) instead of $HPE_MANUAL_DIR's",
+    )
+    p.add_argument(
         "--suffix",
         default=None,
         help="config suffix, e.g. _smoke for synthetic_heads/clean_smoke (default: the one the checkpoints were "

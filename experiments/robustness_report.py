@@ -5,6 +5,7 @@ Markdown, CSV, JSON, a plot of MAE versus face cover, and per export its reliabi
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import re
@@ -56,6 +57,21 @@ def write_outputs(study: rb.Study, out: Path) -> list[Path]:
     return written
 
 
+def folder_manual_dir(dataset_dir, out: Path) -> tuple[Path, Path]:
+    """``(manual dir, data dir)`` for building the AFLW2000 sets from a folder of pairs: the folder linked as
+    ``<out>/folders/<name>/AFLW2000`` (the builder's release layout), built into ``<out>/folders/<name>/tfds``
+    (never over the builds of $HPE_MANUAL_DIR's release)."""
+    folder = Path(dataset_dir).resolve()
+    if not folder.is_dir() or not any(folder.glob("*.mat")):
+        raise rb.RobustnessError(f"--dataset-dir {dataset_dir}: not a folder of image + .mat pairs")
+    root = out / "folders" / f"{folder.name}-{hashlib.sha256(str(folder).encode()).hexdigest()[:8]}"
+    link = root / "manual" / "AFLW2000"
+    link.parent.mkdir(parents=True, exist_ok=True)
+    if not link.is_symlink():
+        link.symlink_to(folder, target_is_directory=True)
+    return link.parent, root / "tfds"
+
+
 def run_cli(args) -> int:
     """The command once its arguments are parsed (:mod:`experiments.robustness`)."""
     out = Path(args.out) if args.out else default_workdir() / "robustness"
@@ -70,7 +86,10 @@ def run_cli(args) -> int:
         evaluator = rb.Evaluator(
             args.data_dir, batch_size=args.batch_size, peer_dir=args.model_dir, threads=args.threads
         )
-        for dataset in args.dataset or ["synthetic_heads"]:
+        manual_dir, data_dir = folder_manual_dir(args.dataset_dir, out) if args.dataset_dir else (None, args.data_dir)
+        if args.dataset_dir and args.dataset and args.dataset != ["aflw2000_3d"]:
+            raise rb.RobustnessError("--dataset-dir is an AFLW2000-style folder: give no --dataset, or aflw2000_3d")
+        for dataset in (["aflw2000_3d"] if args.dataset_dir else args.dataset) or ["synthetic_heads"]:
             suffix = args.suffix if args.suffix is not None else rb.matching_suffix(models, dataset)
             study = rb.run_study(
                 models,
@@ -78,10 +97,11 @@ def run_cli(args) -> int:
                 split=args.split,
                 suffix=suffix,
                 max_examples=args.max_examples,
-                data_dir=args.data_dir,
+                data_dir=data_dir,
                 out=out,
                 evaluator=evaluator,
                 log=lambda s: print(s, file=sys.stderr, flush=True),
+                manual_dir=manual_dir,
             )
             print(rb.report_markdown(study))
             written = write_outputs(study, out)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -264,3 +265,21 @@ def test_the_sets_follow_the_checkpoints_preset_and_a_synthetic_model_is_noted_o
     with pytest.raises(rb.RobustnessError):  # stops at the first set it cannot open, after the note
         rb.run_study([smoke], "aflw2000_3d", data_dir=tmp_path / "none", log=said.append)
     assert said and said[0].startswith("note: s was trained on synthetic_heads/occluded_smoke:train only")
+
+
+@pytest.mark.slow
+def test_a_folder_of_pairs_is_a_study_of_its_own(tmp_path, capsys):
+    """Issue 43: --dataset-dir builds the clean, occluded and spoon-level sets of an AFLW2000-style folder
+    (no symlink into $HPE_MANUAL_DIR by hand), into the study's own folder, and caches them apart."""
+    folder = Path(__file__).resolve().parent.parent / "data_builders" / "aflw2000_3d" / "dummy_data" / "AFLW2000"
+    export = _export(tmp_path / "m" / "model", 3)
+    argv = ["--checkpoint", f"mine={export}", "--dataset-dir", str(folder), "--out", str(tmp_path / "out")]
+    assert cli.main(argv + ["--batch-size", "4"]) == 0
+    err = capsys.readouterr().err
+    assert "[1/8] mine on aflw2000_3d/clean:test ..." in err and re.search(r"\[8/8\] .* ~\d+ s left", err)
+    (table,) = (tmp_path / "out").glob("robustness_aflw2000_3d.md")
+    text = table.read_text()
+    assert "| mine |" in text and "L6" in text
+    built = {p.name for p in (tmp_path / "out" / "folders").glob("*/tfds/aflw2000_3d/*")}
+    assert {"clean", "occluded", "spoon_level_6"} <= built
+    assert cli.main(argv + ["--dataset", "biwi_kinect"]) == 2

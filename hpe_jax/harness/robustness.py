@@ -328,12 +328,33 @@ class Study:
     evaluated: int = 0
 
 
-def open_set(set_spec: str, data_dir=None):
+def open_set(set_spec: str, data_dir=None, manual_dir=None):
     """``open_source`` with the pipeline's DataError turned into one :class:`RobustnessError`."""
     try:
-        return open_source(DatasetRef.parse(set_spec), data_dir)
+        return open_source(DatasetRef.parse(set_spec), data_dir, manual_dir=manual_dir)
     except ValueError as e:  # DataError (not built, no manual dir, no split), builder ValueErrors
         raise RobustnessError(str(e).strip().splitlines()[0]) from None  # one line: the instructions follow it
+
+
+class Progress:
+    """One line per evaluation of a study: how far it is, and the time left at the pace so far."""
+
+    def __init__(self, total: int, log: Callable[[str], None]):
+        self.total, self.log, self.count, self.timed, self.seconds, self._t0 = total, log, 0, 0, 0.0, 0.0
+
+    def skip(self) -> None:
+        self.count += 1
+
+    def start(self, what: str) -> None:
+        self.count += 1
+        left = self.total - self.count + 1
+        eta = f", ~{left * self.seconds / self.timed:.0f} s left" if self.timed else ""
+        self.log(f"[{self.count}/{self.total}] {what} ...{eta}")
+        self._t0 = time.perf_counter()
+
+    def done(self) -> None:
+        self.timed += 1
+        self.seconds += time.perf_counter() - self._t0
 
 
 def run_study(
@@ -347,6 +368,7 @@ def run_study(
     out=None,
     evaluator: Evaluator | None = None,
     log: Callable[[str], None] = lambda s: None,
+    manual_dir=None,
 ) -> Study:
     """Evaluate ``models`` on the clean / occluded / L1..L6 sets of ``dataset``, reusing cached results
     under ``<out>/cache`` (no cache when ``out`` is None). Sets are opened (and built) only when a model
@@ -362,19 +384,23 @@ def run_study(
     cache = ResultCache(Path(out) / "cache") if out is not None else None
     ids = {m.name: model_key(m, evaluator.peer_dir) for m in models}
     study = Study(dataset, sets, list(models), {m.name: {} for m in models})
+    progress = Progress(len(sets) * len(models), log)
     for label, spec in sets:
+        set_key = spec if manual_dir is None else f"{spec}@{Path(manual_dir).resolve()}"  # a folder's own sets
         source = None
         for m in models:
-            key = cache_key(ids[m.name], spec, max_examples)
+            key = cache_key(ids[m.name], set_key, max_examples)
             hit = cache.get(m, key) if cache else None
             if hit is not None:
                 study.results[m.name][label] = hit
                 study.cache_hits += 1
+                progress.skip()
                 continue
             if source is None:
-                source = open_set(spec, data_dir)
-            log(f"{m.name} on {spec} ...")
+                source = open_set(spec, data_dir, manual_dir)
+            progress.start(f"{m.name} on {spec}")
             res = evaluator.evaluate(m, source, spec, max_examples)
+            progress.done()
             res["column"] = label
             if cache:
                 cache.put(m, key, res)
