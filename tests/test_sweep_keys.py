@@ -185,11 +185,20 @@ def test_results_of_the_older_single_seed_layout_are_adopted(fake, tmp_path):
         ({"train_k": (0.5, 0.2)}, "train_k"),
         ({"shift": 2.0}, "shift"),
         ({"warmup_frac": 1.0}, "warmup_frac"),
+        ({"seed": -1}, "seed"),  # issue 38: failed in training, naming no field
+        ({"seed": 1.5}, "seed"),
     ],
 )
 def test_out_of_range_values_name_the_field(override, field):
     with pytest.raises(ValueError, match=f"invalid config: {field} "):
         get_config("smoke", **override)
+
+
+@pytest.mark.parametrize("alpha", [float("inf"), float("nan"), -1.0])
+def test_a_non_finite_alpha_is_refused_before_anything_runs(alpha):
+    """Issue 38: --set alpha=inf passed the dry-run and stopped at step 1."""
+    with pytest.raises(ValueError, match="alpha .* must be finite and >= 0"):
+        get_config("smoke", alpha=alpha)
 
 
 def _one_error_line(capsys, rc):

@@ -41,8 +41,8 @@ def latent_dim_of(depth: int) -> int:
 
 
 def check_alpha(alpha) -> None:
-    if isinstance(alpha, numbers.Number) and not (alpha >= 0):
-        raise ValueError(f"alpha (regression weight) must be >= 0, got {alpha!r}")
+    if isinstance(alpha, numbers.Number) and not (0 <= alpha < float("inf")):
+        raise ValueError(f"alpha (regression weight) must be finite and >= 0, got {alpha!r}")
 
 
 def check_beta(beta) -> None:

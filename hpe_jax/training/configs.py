@@ -328,6 +328,10 @@ def _check_values(cfg: Config) -> None:
         ),
         (is_int(cfg.epochs), f"epochs must be an integer, got {cfg.epochs!r}"),
         (
+            is_int(cfg.seed) and 0 <= cfg.seed < 2**32,
+            f"seed must be an integer in [0, 2**32), got {cfg.seed!r}",
+        ),
+        (
             cfg.student_epochs is None or (is_int(cfg.student_epochs) and cfg.student_epochs > 0),
             f"student_epochs must be a positive integer or None, got {cfg.student_epochs!r}",
         ),
