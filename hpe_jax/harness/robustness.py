@@ -1,4 +1,5 @@
 """Robustness harness: any list of head-pose models on clean, occluded and spoon levels 1-6 of a dataset.
+One module (~530 lines) on purpose: the study, its cache and its tables share one result record.
 
 A *model* is one of our exports (evaluated on its own evaluation crop, :func:`hpe_jax.data.crops.eval_crop`
 with the export's ``image_size`` / ``eval_k``) or a peer (:mod:`hpe_jax.harness.peers`: a shipped one by name or

@@ -5,7 +5,8 @@ Faces come from the detector (:mod:`hpe_jax.occlusion.face_detect`) or a box fil
 with the model's own crop rule and predicted in batches by a shipped peer, a peer spec file or one of our
 exports. Videos follow faces in tracks (:mod:`hpe_jax.tools.tracks`). The outputs (``predictions.jsonl``,
 annotated copies, ``summary.json``) are written as the run goes, so a crash loses at most the input in
-progress; their fields, the box-file format and the exit codes: docs/harness.md, "predict".
+progress; their fields, the box-file format and the exit codes: docs/harness.md, "predict". One module
+(~520 lines) on purpose: the inputs, the run and its outputs are one command's flow, read in order.
 """
 
 from __future__ import annotations

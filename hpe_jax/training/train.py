@@ -1,5 +1,6 @@
 """Training: the jitted LSR train step, data parallelism and the loop (the optimiser's groups:
-:mod:`hpe_jax.training.optim`; the loaders: :mod:`hpe_jax.training.loaders`).
+:mod:`hpe_jax.training.optim`; the loaders: :mod:`hpe_jax.training.loaders`). One module (~530 lines) on
+purpose: the state, the step and the loop that checkpoints and resumes it are one thing.
 
 The train state is a pytree of plain arrays (params and BatchNorm statistics as pure dicts split off the
 NNX model, optax state, step, RNG): the step is one ``jax.jit`` with donated buffers, the state is
