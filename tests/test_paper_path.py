@@ -79,7 +79,8 @@ def test_pretrained_teacher_row_is_the_export_evaluated_and_nothing_trains_it(ho
 
     args = ["--checkpoint", str(export), "--data-dir", str(root / "tfds"), "--max-examples", str(N_EVAL)]
     assert evaluate_cmd.main(args + [a for s in SETS for a in ("--dataset", s)]) == 0
-    lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| hopenet |")]
+    row = "| hopenet_robust_alpha1 |"  # the row is the export's recorded name (issue 43)
+    lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith(row)]
     assert len(lines) == len(SETS)
     for line in lines:
         cells = [c.strip() for c in line.strip("|").split("|")]

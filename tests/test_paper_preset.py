@@ -218,7 +218,8 @@ def test_the_teacher_row_is_hpe_jax_evaluate_of_the_import(manual_env, capsys):
     specs = PRESETS["paper"].eval_sets
     args = ["--checkpoint", str(release["hopenet"]), "--max-examples", str(N_EVAL)]
     assert evaluate_cmd.main(args + [a for s in specs for a in ("--dataset", s)]) == 0
-    lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| hopenet |")]
+    row = "| hopenet_robust_alpha1 |"  # the row is the export's recorded name (issue 43)
+    lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith(row)]
     assert len(lines) == len(specs)
     for line in lines:
         cells = [c.strip() for c in line.strip("|").split("|")]
