@@ -8,20 +8,8 @@ import dataclasses
 import io
 import textwrap
 
-from hpe_jax.evaluation.metrics import GEODESIC_KEYS, MAE_KEYS, markdown_table
+from hpe_jax.evaluation.metrics import markdown_table
 from hpe_jax.evaluation.results import TEACHER_LABEL
-
-ANGLES = MAE_KEYS
-ANGLE_HEAD = ("Yaw", "Pitch", "Roll", "Avg")
-GEODESIC = GEODESIC_KEYS
-GEODESIC_HEAD = ("Geo mean", "Geo median")
-LAYOUTS = ("blocks", "paper")
-DIGITS = 3  # as in the paper
-PAPER = " (paper)"
-PAPER_TEACHER = "Hopenet"  # the paper's name of the teacher row
-PAPER_ROWS_NOTE = " Rows marked (paper): the paper's published numbers; the others: this run."
-PAPER_COLUMN_NOTE = " Paper: the paper's combined average for the row (its every column is in the files)."
-TERMINAL_WIDTH = 100  # what a sweep prints fits a terminal; the files keep every column
 
 DIGITS = 3  # as in the paper
 PAPER = " (paper)"

@@ -17,13 +17,7 @@ from hpe_jax.harness.peer_spec import (
     CropRule,
     PeerError,
     PeerSpec,
-    shipped_specs,
 )
-
-# --------------------------------------------------------------------------------------------- registry
-
-PEERS: dict[str, PeerSpec] = shipped_specs()
-FSANET, WHENET, LIGHTWEIGHT = PEERS["fsanet"], PEERS["whenet"], PEERS["lightweight"]
 
 
 def present_landmarks(landmarks, strict: bool = True) -> np.ndarray:
