@@ -72,15 +72,17 @@ def random_weights(tree, rng: np.random.Generator):
     return jax.tree_util.tree_map_with_path(draw, tree)
 
 
-def random_export(path, depth: int, size: int, seed: int = 0, angle_mode: str = "centre", head_gain: float = 6.0):
+def random_export(
+    path, depth: int, size: int, seed: int = 0, angle_mode: str = "centre", head_gain: float = 6.0, config=None
+):
     """A model export with :func:`random_weights` (heads x ``head_gain``: logits std ~3, peaks like a
-    trained model's rather than a flat softmax)."""
+    trained model's rather than a flat softmax); ``config``: the training config it records."""
     _, params, stats = nnx.split(nnx.eval_shape(lambda: create_model(depth)), nnx.Param, nnx.BatchStat)
     rng = np.random.default_rng(seed)
     params, stats = random_weights(params.to_pure_dict(), rng), random_weights(stats.to_pure_dict(), rng)
     for head in ("fc_yaw", "fc_pitch", "fc_roll"):
         params[head]["kernel"] = params[head]["kernel"] * head_gain
-    meta = model_record(depth, size, angle_mode=angle_mode, name=f"r{depth}_{size}")
+    meta = model_record(depth, size, angle_mode=angle_mode, name=f"r{depth}_{size}", config=config)
     return export_model(path, params, stats, meta)
 
 

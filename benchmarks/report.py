@@ -44,11 +44,19 @@ LAYOUT = {
         ("rate <30", "rate 30-60", "rate >60", "rate all", "false boxes/img", "cpu ms/img"),
     ),
     "gpu": (("what", "batch"), ("images_per_s", "mfu", "e2e_over_model")),
+    "box_shift": (
+        ("model", "set", "shift_px"),
+        ("shift_pct", "faces", "yaw", "pitch", "roll", "mean", "p95_max", "mae_mean"),
+    ),
 }
 TITLES = {
     "sweep_time": "Default sweeps from nothing (data build, pretraining, cells, compiles), with the PyTorch "
     "ResNet-18 / 64 px yardstick before and after; `scaled_min` = wall x mean yardstick / 58 img/s",
     "train_step": "Model-only train step, JAX vs PyTorch, batch 32 (each framework in its own process)",
+    "box_shift": "Mean absolute change of each angle (deg) when the face box and landmarks move `shift_px` left, "
+    "right, up or down, against the unshifted prediction; `shift_pct` = the shift / the median box side; "
+    "`p95_max` = 95th percentile of each face's largest change; `mae_mean` = the unshifted mean MAE "
+    "(`docs/harness.md`, box shifts)",
 }
 
 

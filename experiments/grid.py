@@ -392,7 +392,7 @@ def write_teacher_row(root: Path, rec: dict, pdir: Path, out=print) -> None:
     """``root/teacher/metrics.json``: the pretrained stage's record as the sweep's teacher row (a copy;
     an older trained teacher there is moved aside, never deleted)."""
     directory = root / TEACHER
-    done = finished_record(directory, rec["key"], "")
+    done = finished_record(directory, rec["key"], "", out=out)
     if done is not None and done.get("finished_at") == rec.get("finished_at"):
         return
     prepare_dir(directory, rec["key"], "", out)

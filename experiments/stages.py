@@ -26,7 +26,7 @@ from experiments.sweep import PRETRAINED, Sweep
 from hpe_jax.core.fsutil import read_json, write_json_atomic
 from hpe_jax.core.locks import holder, lock_path, locked, try_locked
 from hpe_jax.core.paths import source_checkout
-from hpe_jax.evaluation.results import combined_rows
+from hpe_jax.evaluation.results import combined_rows, result_problem
 from hpe_jax.training import train as train_lib
 from hpe_jax.training.configs import Config
 from hpe_jax.training.keys import result_key
@@ -138,9 +138,25 @@ def prepare_dir(directory: Path, key: str, key_extra: str, out, normalize=lambda
     write_json_atomic(directory / "cell.json", {"key": key, "key_version": KEY_VERSION})
 
 
-def finished_record(directory: Path, key: str, key_extra: str, normalize=lambda c: c) -> dict | None:
-    rec = read_json(directory / "metrics.json")
-    if rec is None:
+def set_damaged_aside(path: Path, problem: str, out=print) -> Path:
+    """Rename a damaged result ``path`` to ``<name>.damaged[-k]`` (kept for a look, never deleted)."""
+    dest, n = path.with_name(path.name + ".damaged"), 1
+    while dest.exists():
+        n += 1
+        dest = path.with_name(f"{path.name}.damaged-{n}")
+    os.replace(path, dest)
+    out(f"{path}: damaged ({problem}); moved to {dest.name}, the stage runs again")
+    return dest
+
+
+def finished_record(directory: Path, key: str, key_extra: str, normalize=lambda c: c, out=print) -> dict | None:
+    path = directory / "metrics.json"
+    if not path.is_file():
+        return None
+    rec = read_json(path)
+    problem = "not a JSON object" if not isinstance(rec, dict) else result_problem(rec)
+    if problem:  # a damaged result is no result: set aside, and the stage resumes from its checkpoint
+        set_damaged_aside(path, problem, out)
         return None
     if rec.get("key") == key:
         return rec
@@ -215,10 +231,11 @@ def run_stage(
         if not held:
             out(f"[busy] {name}: running in another job ({holder(lock)}); skipped here")
             return None, True
-        if rerun and directory.exists():
-            shutil.rmtree(directory)
-            out(f"--rerun {name}: removed {directory}")
-        done = finished_record(directory, key, key_extra, normalize)
+        if rerun and (directory / "metrics.json").is_file():  # finished: kept in superseded/, never deleted
+            dest = _set_aside(directory, _work_key(directory, key_extra, normalize), lambda msg: None)
+            out(f"--rerun {name}: its finished result moved to {dest}")
+        # An unfinished directory (an interrupted rerun, too) is resumed: rerunning the command continues it.
+        done = finished_record(directory, key, key_extra, normalize, out)
         if done is not None:
             return done, True
         prepare_dir(directory, key, key_extra, out, normalize)

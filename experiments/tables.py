@@ -27,6 +27,7 @@ from experiments.table_formats import (
     to_markdown,
     to_text,
 )
+from hpe_jax.core.fsutil import atomic_write
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluation.metrics import GEODESIC_KEYS, MAE_KEYS
 from hpe_jax.evaluation.results import Row, load_rows, pair_sets, severity_levels
@@ -336,9 +337,10 @@ def write_tables(root, layout: str = "blocks") -> str:
     out_dir.mkdir(parents=True, exist_ok=True)
     text = []
     for t in tables:
-        (out_dir / f"{t.name}.md").write_text(to_markdown(t))
-        (out_dir / f"{t.name}.tex").write_text(to_latex(t))
-        (out_dir / f"{t.name}.csv").write_text(to_csv(t))
+        # Whole or not at all (a full disk left a 0-byte .md): each file replaces the old one atomically.
+        atomic_write(out_dir / f"{t.name}.md", to_markdown(t))
+        atomic_write(out_dir / f"{t.name}.tex", to_latex(t))
+        atomic_write(out_dir / f"{t.name}.csv", to_csv(t))
         text.append(to_text(t) + f"(every column: {out_dir / t.name}.md)\n")
     return "\n".join(text)
 
@@ -382,6 +384,9 @@ def main(argv=None) -> int:
             print(f"(written to {root / 'tables'})")
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a full disk, a read-only folder: one line naming the file
+        print(f"error: {e.filename or args.sweep_dir}: cannot write the tables ({e.strerror or e})", file=sys.stderr)
         return 2
     return 0
 

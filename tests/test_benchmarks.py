@@ -435,3 +435,30 @@ def test_onnx_export(tmp_path):
     (row,) = read_doc(out, "onnx_export")["rows"]
     positive(row, "jax_images_per_s", "onnxruntime_images_per_s")
     assert float(row["max_angle_diff_deg"]) < 1e-3 and row["crops"] == 4
+
+
+def test_box_shift_measures_the_change_against_the_unshifted_prediction():
+    """A model whose yaw follows the box centre by 0.5 deg / px moves by 0.5 s on left / right shifts and
+    not at all on up / down ones: the mean over the four directions is 0.25 s."""
+    from benchmarks import box_shift
+
+    class CentreModel:
+        def predict(self, images, boxes, landmarks):
+            cx = np.array([(b[0] + b[2]) / 2 for b in boxes])
+            cy = np.array([(b[1] + b[3]) / 2 for b in boxes])
+            return np.stack([0.5 * cx, 0.25 * cy, np.zeros_like(cx)], axis=1)
+
+    records = [
+        {
+            "image": np.zeros((8, 8, 3), np.uint8),
+            "face_box": np.array([10.0 + i, 20.0, 50.0 + i, 60.0]),
+            "landmarks": np.full((3, 2), 30.0),
+            "angles": np.array([5.0, 10.0, 0.0]),
+        }
+        for i in range(5)
+    ]
+    rows = box_shift.shift_rows("m", "s", CentreModel(), records, [2, 6], batch=2)
+    assert [r["shift_px"] for r in rows] == [2, 6] and rows[0]["shift_pct"] == 5.0  # 2 px of a 40 px side
+    for r, s in zip(rows, (2, 6)):
+        assert r["yaw"] == pytest.approx(0.25 * s) and r["pitch"] == pytest.approx(0.125 * s) and r["roll"] == 0
+        assert r["p95_max"] == pytest.approx(0.5 * s) and r["faces"] == 5

@@ -96,6 +96,33 @@ def test_build_progress_bars_follow_the_switch(tmp_path, capfd):
         datasets.show_build_progress(True)
 
 
+@pytest.mark.parametrize("config", ["occluded", "spoon_level_4"])
+def test_a_few_examples_of_an_unbuilt_synthetic_set_are_rendered_not_built(config, tmp_path, monkeypatch):
+    """Issue 43: evaluating 40 examples built 8 sets of 3000 + 600 images. Unbuilt, the first n are rendered
+    alone, and they are the built set's first n, in its order (TFDS's key hashes)."""
+    import numpy as np
+
+    import data_builders.synthetic_heads.synthetic_heads_dataset_builder as shb
+
+    monkeypatch.setattr(shb.Builder, "SPLIT_SIZES", {"train": 1, "test": 20})
+    spec = f"synthetic_heads/{config}:test"
+    rendered = datasets.open_source(spec, tmp_path / "fresh", max_examples=6, build_all=False)
+    assert isinstance(rendered, datasets.RenderedSource) and len(rendered) == 6
+    assert not (tmp_path / "fresh" / "synthetic_heads").exists()  # nothing built
+    built = datasets.open_source(spec, tmp_path / "built", max_examples=6)
+    assert isinstance(built.base, datasets.TfdsSource)
+    for i in range(6):
+        got, want = rendered[i], built[i]
+        assert sorted(got) == sorted(want)
+        for key in want:
+            np.testing.assert_array_equal(np.asarray(got[key]), np.asarray(want[key]), err_msg=f"{key} of {i}")
+    # Built already, or asked for the whole split: the build is read.
+    again = datasets.open_source(spec, tmp_path / "built", max_examples=6, build_all=False)
+    assert not isinstance(again, datasets.RenderedSource)
+    whole = datasets.open_source(spec, tmp_path / "whole", max_examples=20, build_all=False)
+    assert not isinstance(whole, datasets.RenderedSource) and (tmp_path / "whole" / "synthetic_heads").is_dir()
+
+
 def test_a_real_dataset_is_rebuilt_when_its_manual_directory_changes(tmp_path, monkeypatch, capsys):
     """Issue 33: a set built from a few files was reused without a word after more were put in place."""
     import shutil

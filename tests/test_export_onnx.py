@@ -168,12 +168,25 @@ def test_the_onnx_file_scores_what_hpe_jax_evaluate_scores(r18, built_sample, ca
 
 
 def test_cli_writes_both_files_and_checks_them(module_tmp, capsys):
-    export = _make_export(module_tmp / "cli" / "model", 18, 32, seed=9)
+    """...and the spec records what the model was trained on: run on real faces, a model of the synthetic
+    world says it is not meant for them (issue 43)."""
+    from pathlib import Path
+
+    config = {"train_sets": ["synthetic_heads/occluded_smoke:train"]}
+    export = random_export(module_tmp / "cli" / "model", 18, 32, seed=9, config=config)
     out = module_tmp / "out" / "m.onnx"
     assert export_onnx_cmd.main([str(export), str(out)]) == 0
     text = capsys.readouterr().out
     assert f"wrote {out}" in text and "m.peer.json" in text and "check (4 random images" in text
     assert out.is_file() and (out.parent / "m.peer.json").is_file() and not list(out.parent.glob(".*tmp*"))
+    spec_path = out.parent / "m.peer.json"
+    assert json.loads(spec_path.read_text())["trained_on"] == config["train_sets"]
+    folder = Path(__file__).resolve().parent.parent / "data_builders" / "aflw2000_3d" / "dummy_data" / "AFLW2000"
+    argv = ["evaluate", "--peer-spec", str(spec_path), "--dataset-dir", str(folder), "--threads", "1"]
+    assert peers_cmd.main(argv) == 0
+    notes = [x for x in capsys.readouterr().err.splitlines() if x.startswith("note: ")]
+    assert len(notes) == 1 and "trained on synthetic_heads/occluded_smoke:train only" in notes[0], notes
+    assert "not meant for real faces" in notes[0]
 
 
 @pytest.mark.parametrize(

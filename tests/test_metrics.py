@@ -97,3 +97,13 @@ def test_markdown_table_formats_cells_and_takes_a_header():
 def test_in_range_mask_per_sample():
     a = np.array([[0, 0, 0], [0, 99, 0], [-98.9, 50, 98.9], [np.nan, 0, 0]])
     assert metrics.in_range_mask(a).tolist() == [True, False, True, False]
+
+
+def test_non_finite_predictions_are_an_error_not_a_number():
+    """Issue 38: a model that outputs NaN or inf got a table of nan; only in-range samples are counted."""
+    true = np.array([[1.0, 2, 3], [4, 5, 6], [7, 8, 9], [150, 0, 0]])
+    pred = true.copy()
+    pred[0, 1], pred[2, 0], pred[3, 0] = np.nan, np.inf, np.nan  # the last sample's label is out of range
+    with pytest.raises(metrics.NonFiniteError, match=r"^2 of 3 predictions are not finite"):
+        metrics.mae_metrics(pred, true)
+    assert metrics.mae_metrics(np.where(np.isfinite(pred), pred, 0.0)[:2], true[:2])["count"] == 2

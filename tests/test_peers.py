@@ -711,3 +711,44 @@ def test_whenet_logits_decoded_by_a_bins_spec_equal_its_degrees(whenet, aflw_sam
     )
     with pytest.raises(PeerError, match=r"output\.bins\.yaw\.count is 66 but output 'yaw_logits' has shape"):
         peers.Peer(wrong, whenet.paths, threads=1)
+
+
+def _nan_peer(tmp_path, bad: float) -> str:
+    """A spec file and an ONNX model whose yaw is ``bad`` (NaN or inf) for every face."""
+    onnx = pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from onnx import TensorProto, helper
+
+    x = helper.make_tensor_value_info("input", TensorProto.FLOAT, ["N", 3, 16, 16])
+    y = helper.make_tensor_value_info("output", TensorProto.FLOAT, ["N", 3])
+    scale = helper.make_tensor("scale", TensorProto.FLOAT, [3], [bad, 1.0, 1.0])
+    nodes = [
+        helper.make_node("GlobalAveragePool", ["input"], ["pooled"]),
+        helper.make_node("Flatten", ["pooled"], ["flat"]),
+        helper.make_node("Mul", ["flat", "scale"], ["output"]),
+    ]
+    graph = helper.make_graph(nodes, "nan_peer", [x], [y], initializer=[scale])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, str(tmp_path / "nan.onnx"))
+    spec = spec_to_dict(dataclasses.replace(FSANET, name="broken", files=("nan.onnx",), input_size=(16, 16)))
+    spec.pop("subdir", None)
+    (tmp_path / "broken.json").write_text(json.dumps(spec))
+    return str(tmp_path / "broken.json")
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_a_peer_that_outputs_non_finite_angles_is_an_error_not_a_table(tmp_path, capsys, bad):
+    """Issue 38: a table of nan, exit 0."""
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parent.parent / "data_builders" / "aflw2000_3d" / "dummy_data" / "AFLW2000"
+    spec = _nan_peer(tmp_path, bad)
+    assert peers_cmd.main(["evaluate", "--peer-spec", spec, "--dataset-dir", str(folder)]) == 2
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    n = len(list(folder.glob("*.mat")))
+    assert "|" not in out and len(lines) == 1, (out, err)
+    assert re.fullmatch(r"error: broken on AFLW2000: \d+ of \d+ predictions are not finite .*", lines[0]), lines
+    kept = int(re.search(r"(\d+) of", lines[0]).group(1))
+    assert 0 < kept <= n

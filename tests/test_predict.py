@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -469,3 +471,38 @@ def test_the_doubt_is_drawn_by_default_and_png_is_offered(tiny_export, tmp_path)
     assert not np.array_equal(with_id, without)  # "#3" before the angles
     err_rc = predict_cmd.main([str(jpg), "--out", str(tmp_path / "x"), "--draw-uncertainty", "--no-uncertainty"])
     assert err_rc == predict.EXIT_USAGE
+
+
+@pytest.fixture(scope="module")
+def nan_export(tmp_path_factory):
+    """A 32 px export whose yaw head has a NaN bias: every yaw it predicts is NaN."""
+    from flax import nnx
+
+    from hpe_jax.nn.checkpoint import export_model, model_record
+    from hpe_jax.nn.model import create_model
+
+    _, params, stats = nnx.split(create_model(18, seed=6), nnx.Param, nnx.BatchStat)
+    params = params.to_pure_dict()
+    params["fc_yaw"]["bias"] = np.full_like(np.asarray(params["fc_yaw"]["bias"]), np.nan)
+    meta = model_record(18, 32, name="nan_model")
+    return export_model(tmp_path_factory.mktemp("nan") / "model", params, stats.to_pure_dict(), meta)
+
+
+def test_a_model_that_predicts_nan_fails_in_evaluate_and_in_predict(nan_export, tmp_path, capsys):
+    """Issue 38: evaluate printed a table of nan (exit 0); predict died on "cannot convert float NaN to integer"."""
+    from hpe_jax import evaluate as evaluate_cmd
+
+    folder = Path(__file__).resolve().parent.parent / "data_builders" / "aflw2000_3d" / "dummy_data" / "AFLW2000"
+    assert evaluate_cmd.main(["--checkpoint", str(nan_export), "--dataset-dir", str(folder)]) == 2
+    out, err = capsys.readouterr()
+    lines = [x for x in err.strip().splitlines() if not x.startswith("note: ")]
+    assert "|" not in out and len(lines) == 1, (out, err)
+    assert re.fullmatch(
+        rf"error: nan_model: on {re.escape(str(folder))}: \d+ of \d+ predictions are not finite .*", lines[0]
+    )
+    image, boxes = _uncertainty_inputs(tmp_path)
+    argv = [str(image), "--checkpoint", str(nan_export), "--box-file", str(boxes), "--out", str(tmp_path / "out")]
+    assert predict_cmd.main(argv) != 0
+    text = "".join(capsys.readouterr())
+    assert "NonFiniteError: nan_model: 2 of 2 faces' logits are not finite" in text and "Traceback" not in text, text
+    assert not list((tmp_path / "out").glob("*.jpg"))

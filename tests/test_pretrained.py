@@ -408,6 +408,13 @@ def test_strict_mapping_errors(resnet18):
     heads = dict(sd, **{"fc_yaw.weight": np.zeros((66, 512), np.float32)})
     with pytest.raises(pretrained.WeightsImportError, match="--kind hopenet"):
         pretrained.convert_state_dict(heads, kind="torchvision", source="r18")
+    # Issue 38: weights with NaN / inf imported, then every table printed nan.
+    broken = dict(sd, **{"layer2.0.conv1.weight": sd["layer2.0.conv1.weight"].copy()})
+    broken["layer2.0.conv1.weight"].flat[[3, 9]] = [np.nan, np.inf]
+    with pytest.raises(
+        pretrained.WeightsImportError, match=r"r18: layer2\.0\.conv1\.weight has 2 value\(s\) that are not finite"
+    ):
+        pretrained.convert_state_dict(broken, source="r18")
 
 
 def test_depth_detection():

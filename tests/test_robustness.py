@@ -267,6 +267,17 @@ def test_the_sets_follow_the_checkpoints_preset_and_a_synthetic_model_is_noted_o
     assert said and said[0].startswith("note: s was trained on synthetic_heads/occluded_smoke:train only")
 
 
+def test_a_capped_study_builds_nothing(tmp_path):
+    """Issue 43: ``--max-examples 40`` built all eight synthetic sets whole (556 MB); now none is built."""
+    export = _export(tmp_path / "m" / "model", 4)
+    argv = ["--checkpoint", f"mine={export}", "--data-dir", str(tmp_path / "tfds"), "--out", str(tmp_path / "out")]
+    assert cli.main(argv + ["--max-examples", "3", "--batch-size", "4"]) == 0
+    assert not list((tmp_path / "tfds").glob("synthetic_heads/*/*/dataset_info.json"))
+    study = json.loads(next((tmp_path / "out").glob("robustness_*.json")).read_text())
+    results = study["results"]["mine"]
+    assert len(results) == 8 and all(r["metrics"]["count"] + r["metrics"]["dropped"] == 3 for r in results.values())
+
+
 @pytest.mark.slow
 def test_a_folder_of_pairs_is_a_study_of_its_own(tmp_path, capsys):
     """Issue 43: --dataset-dir builds the clean, occluded and spoon-level sets of an AFLW2000-style folder

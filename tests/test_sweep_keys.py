@@ -137,8 +137,24 @@ def test_rerun_replaces_a_finished_cell(fake, tmp_path):
     sweep(tmp_path, only=["beta_0"])
     fake.clear()
     assert sweep(tmp_path, only=["beta_0"]).count("[cached]") == 2
-    sweep(tmp_path, only=["beta_0"], rerun=["beta_0"])
+    cell = tmp_path / "beta_sweep" / "beta_0" / "seed_0"
+    first = (cell / "metrics.json").read_text()
+    out = sweep(tmp_path, only=["beta_0"], rerun=["beta_0"])
     assert trained(fake) == ["beta_0/seed_0"]
+    # Issue 38: the replaced result is moved to superseded/, not deleted.
+    (moved,) = (cell.parent / "superseded").iterdir()
+    assert (
+        moved / "metrics.json"
+    ).read_text() == first and f"--rerun beta_0: its finished result moved to {moved}" in out
+    # A rerun that was interrupted (no metrics.json yet, a resume checkpoint) is resumed by the same command.
+    (cell / "metrics.json").unlink()
+    marker = cell / "checkpoints" / "latest" / "4" / "progress"
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    marker.write_text("step 4")
+    fake.clear()
+    sweep(tmp_path, only=["beta_0"], rerun=["beta_0"], checkpoints="all")
+    assert trained(fake) == ["beta_0/seed_0"] and marker.read_text() == "step 4"
+    assert len(list((cell.parent / "superseded").iterdir())) == 1
     with pytest.raises(ValueError, match="--rerun: unknown"):
         sweep(tmp_path, rerun=["beta_7"])
 
@@ -511,3 +527,19 @@ def test_a_sweep_ends_with_where_its_models_are_and_how_to_evaluate_one(tmp_path
         f"evaluate one: python -m hpe_jax.evaluate --checkpoint {cells[0].directory / 'model'} "
         f"--dataset {base.eval_sets[0]}"
     )
+
+
+@pytest.mark.parametrize(
+    "damage", [lambda rec: {"key": rec["key"]}, lambda rec: {**rec, "eval": {"s": {"mean": "abc"}}}]
+)
+def test_a_damaged_cell_result_is_set_aside_and_the_cell_runs_again(fake, tmp_path, damage):
+    """Issue 38: a metrics.json without its eval results (or with a mean that is no number) was a KeyError."""
+    sweep(tmp_path, only=["beta_0"])
+    path = tmp_path / "beta_sweep" / "beta_0" / "seed_0" / "metrics.json"
+    bad = json.dumps(damage(json.loads(path.read_text())))
+    path.write_text(bad)
+    fake.clear()
+    out = sweep(tmp_path, only=["beta_0"])
+    assert trained(fake) == ["beta_0/seed_0"] and f"{path}: damaged (" in out, out
+    assert (path.parent / "metrics.json.damaged").read_text() == bad  # kept for a look
+    assert "eval" in json.loads(path.read_text())

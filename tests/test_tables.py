@@ -132,3 +132,44 @@ def test_write_tables_prints_text_and_writes_the_full_markdown(tmp_path):
     md = (root / "tables" / "beta_sweep_synthetic_heads.md").read_text()
     assert "|" not in printed and md.count("|") > 40 and "Geo median" in md
     assert str(root / "tables" / "beta_sweep_synthetic_heads.md") in printed
+
+
+@pytest.mark.parametrize(
+    "damage, problem",
+    [
+        (lambda rec: {k: v for k, v in rec.items() if k != "eval"}, "no 'eval' results"),
+        (lambda rec: {"eval": {s: {**m, "mean": "abc"} for s, m in rec["eval"].items()}}, "mean is 'abc'"),
+        (lambda rec: {"eval": {s: {**m, "mean": float("nan")} for s, m in rec["eval"].items()}}, "mean is nan"),
+        (lambda rec: {"eval": {s: {**m, "yaw": float("inf")} for s, m in rec["eval"].items()}}, "yaw is inf"),
+    ],
+)
+def test_a_damaged_or_non_finite_result_is_one_error_naming_it_and_writes_no_table(tmp_path, capsys, damage, problem):
+    """Issue 38: a KeyError / TypeError traceback, or a table of nan, from one bad metrics.json."""
+    root = write_sweep(tmp_path / "beta_sweep", "beta_sweep", "synthetic_heads")
+    bad = root / "beta_0" / "metrics.json"
+    bad.write_text(json.dumps(damage(json.loads(bad.read_text()))))
+    assert tables.main([str(root)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {bad}: damaged (") and problem in err[0], err
+    assert not (root / "tables").exists()
+
+
+def test_tables_that_cannot_be_written_are_one_error_and_leave_no_partial_file(tmp_path, capsys, monkeypatch):
+    """Issue 38: a full disk left a 0-byte .md and a traceback."""
+    import errno
+    from pathlib import Path
+
+    root = write_sweep(tmp_path / "beta_sweep", "beta_sweep", "synthetic_heads")
+    real_write = Path.write_text
+
+    def full_disk(self, data, *a, **k):
+        if self.suffix == ".md" or ".md.tmp" in self.name:
+            real_write(self, data[:0])  # the bytes that made it before the disk filled up
+            raise OSError(errno.ENOSPC, "No space left on device", str(self))
+        return real_write(self, data, *a, **k)
+
+    monkeypatch.setattr(Path, "write_text", full_disk)
+    assert tables.main([str(root)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "No space left on device" in err[0], err
+    assert not [p for p in (root / "tables").iterdir() if p.suffix == ".md" or ".tmp" in p.name]

@@ -367,3 +367,27 @@ def test_import_official_checks_count_size_and_dataset_leaving_nothing(official_
     assert import_official_cli(root / "Xi", manual, tmp_path / "s3", "the300w_lp_occluded/official_occluded:train") == 2
     assert "clean official training images" in capsys.readouterr().err
     assert not [p for p in tmp_path.iterdir() if p.name.startswith((".s", "s"))]  # nothing half-written
+
+
+@pytest.mark.parametrize(
+    "value, dtype, message",
+    [
+        (1e6, "float16", "1 latent value(s) not finite as float16 (beyond float16's range"),
+        (np.nan, "float32", "'Xi_values' has non-finite values"),
+    ],
+)
+def test_import_official_refuses_latents_that_are_not_finite_in_the_store(
+    official_tree, tmp_path, capsys, value, dtype, message
+):
+    """Issue 38: --dtype float16 stored 1e6 as inf and called the store verified."""
+    root, manual, _, _ = official_tree
+    xi = tmp_path / "Xi_big"
+    shutil.copytree(root / "Xi", xi)
+    z = scipy.io.loadmat(xi / "xi5.mat")["Xi_values"].astype(np.float64)
+    z[0, 7] = value
+    scipy.io.savemat(xi / "xi5.mat", {"Xi_values": z})
+    argv = ["import-official", str(xi), "--dataset", "the300w_lp_occluded/official:train", "--out", str(tmp_path / "s")]
+    assert teacher_main([*argv, "--manual-dir", str(manual), "--no-progress", "--dtype", dtype]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {xi / 'xi5.mat'}: {message}"), err
+    assert not (tmp_path / "s").exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".s")]

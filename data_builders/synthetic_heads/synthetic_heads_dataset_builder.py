@@ -162,25 +162,26 @@ class Builder(common.QuietBuild, tfds.core.GeneratorBasedBuilder):
         return {split: self._generate_examples(split, sizes[split], library) for split in ("train", "test")}
 
     def _generate_examples(self, split: str, n: int, library):
-        cfg = self.builder_config
         for index in range(n):
-            base = base_rendering(split, index, self.IMAGE_SIZE)
-            png, frac, name = base.png, 0.0, ""
-            if cfg.occluded:
-                res = paste_occluder(base.image(), base.face_box, base.id, cfg, library, face_mask=base.face_mask())
-                png, frac, name = encode_png(res.image), res.occluded_fraction, res.occluder_name
-            yaw, pitch, roll = base.pose
-            yield (
-                index,
-                make_example(
-                    id=base.id,
-                    image=png,
-                    yaw=yaw,
-                    pitch=pitch,
-                    roll=roll,
-                    face_box=base.face_box,
-                    landmarks=base.landmarks,
-                    occluded_fraction=frac,
-                    occluder=name,
-                ),
-            )
+            yield index, self.example(split, index, library)
+
+    def example(self, split: str, index: int, library) -> dict:
+        """Example ``index`` of ``split`` (what the build writes under key ``index``), rendered alone."""
+        cfg = self.builder_config
+        base = base_rendering(split, index, self.IMAGE_SIZE)
+        png, frac, name = base.png, 0.0, ""
+        if cfg.occluded:
+            res = paste_occluder(base.image(), base.face_box, base.id, cfg, library, face_mask=base.face_mask())
+            png, frac, name = encode_png(res.image), res.occluded_fraction, res.occluder_name
+        yaw, pitch, roll = base.pose
+        return make_example(
+            id=base.id,
+            image=png,
+            yaw=yaw,
+            pitch=pitch,
+            roll=roll,
+            face_box=base.face_box,
+            landmarks=base.landmarks,
+            occluded_fraction=frac,
+            occluder=name,
+        )

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import tensorflow_datasets as tfds
+from tensorflow_datasets.core import hashing
 
 from hpe_jax.core.fsutil import remove_matching
 from hpe_jax.core.locks import locked
@@ -75,6 +76,32 @@ class TfdsSource:
                 return f
             start += n
         return self.shards[-1][0] if self.shards else self.name
+
+
+@dataclasses.dataclass
+class RenderedSource:
+    """The first ``n`` examples of an unbuilt synthetic split, rendered one at a time when read: the same
+    examples, in the same order, as the first ``n`` of the built split (TFDS writes a split in the order of
+    its keys' salted hashes, :class:`tensorflow_datasets.core.hashing.Hasher`), without building the rest."""
+
+    builder: object
+    ref: DatasetRef
+    n: int
+
+    def __post_init__(self):
+        size = self.builder._split_sizes()[self.ref.split]
+        hasher = hashing.Hasher(self.ref.split)
+        self.indices = sorted(range(size), key=hasher.hash_key)[: self.n]
+        self.library = self.builder._library() if self.builder.builder_config.occluded else None
+        self.name = f"{self.ref}[:{len(self.indices)}]"
+
+    def __len__(self):
+        return len(self.indices)
+
+    def __getitem__(self, index):
+        example = self.builder.example(self.ref.split, self.indices[int(index)], self.library)
+        features = self.builder.info.features
+        return features.deserialize_example_np(features.serialize_example(example))
 
 
 def builder_module(builder: str):
@@ -205,6 +232,22 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
     return builder
 
 
+def rendered_source(ref: DatasetRef, data_dir, n: int) -> RenderedSource | None:
+    """A :class:`RenderedSource` of ``ref``'s first ``n``, or None where the set is built (or ``n`` covers
+    it): reading the build is faster then."""
+    mod = builder_module(ref.builder)
+    try:
+        builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
+    except ValueError as e:
+        raise DataError(f"{ref}: {e}") from None
+    sizes = builder._split_sizes()
+    if ref.split not in sizes:
+        raise DataError(f"{ref}: no split {ref.split!r} (has {sorted(sizes)})")
+    if builder.is_prepared() or n >= sizes[ref.split]:
+        return None
+    return RenderedSource(builder, ref, n)
+
+
 def show_build_progress(enabled: bool) -> None:
     """TFDS's own progress bars (those of dataset builds) on or off; TFDS keeps this switch per process."""
     tfds.display_progress_bar(enabled)
@@ -233,11 +276,19 @@ def open_source(
     max_examples: int | None = None,
     occluder_library: str | None = None,
     manual_dir=None,
+    build_all: bool = True,
 ) -> Source:
     """Open ``builder/config:split`` as a random-access source (building it first if needed, from
-    ``manual_dir`` or the default one, pasting from ``occluder_library``: :func:`ensure_built`)."""
+    ``manual_dir`` or the default one, pasting from ``occluder_library``: :func:`ensure_built`).
+
+    ``build_all=False`` with ``max_examples``: an unbuilt synthetic set is not built; its first
+    ``max_examples`` are rendered when read (:class:`RenderedSource`, the same examples)."""
     ref = as_ref(spec)
     data_dir = Path(data_dir) if data_dir else default_data_dir()
+    if not build_all and max_examples is not None and ref.builder in SYNTHETIC_BUILDERS:
+        rendered = rendered_source(ref, data_dir, int(max_examples))
+        if rendered is not None:
+            return rendered
     builder = ensure_built(ref, data_dir, build=build, manual_dir=manual_dir, occluder_library=occluder_library)
     splits = builder.info.splits
     if ref.split not in splits:

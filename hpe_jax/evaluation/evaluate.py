@@ -29,7 +29,14 @@ from hpe_jax.data.folders import iter_folder_records
 from hpe_jax.data.pipeline import Loader, batch_for
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluation.inference import ExportPredictor, ExportRunner, export_label, note_if_synthetic_on_real
-from hpe_jax.evaluation.metrics import MAE_COLUMNS, MAE_HEADER, label_mask, mae_metrics, markdown_table
+from hpe_jax.evaluation.metrics import (
+    MAE_COLUMNS,
+    MAE_HEADER,
+    NonFiniteError,
+    label_mask,
+    mae_metrics,
+    markdown_table,
+)
 from hpe_jax.nn import checkpoint as ckpt_lib
 
 
@@ -151,12 +158,17 @@ def evaluate_export(
     runner = ExportRunner(export, angle_mode=angle_mode)
     out = {}
     for spec in specs:
-        source = open_source(spec, data_dir, max_examples=max_examples, occluder_library=occluder_library)
+        source = open_source(
+            spec, data_dir, max_examples=max_examples, occluder_library=occluder_library, build_all=False
+        )
         bs = batch_for(batch_size, len(source))
         loader = Loader(source, bs, crop or runner.crop, train=False, num_threads=num_threads)
-        out[spec] = evaluate_batches(
-            lambda images, bs=bs: runner.run_batched(images, bs)[1], loader.epoch(0), label_filter=label_filter
-        )
+        try:
+            out[spec] = evaluate_batches(
+                lambda images, bs=bs: runner.run_batched(images, bs)[1], loader.epoch(0), label_filter=label_filter
+            )
+        except NonFiniteError as e:
+            raise NonFiniteError(f"on {spec}: {e}") from None
     return out
 
 
@@ -221,7 +233,13 @@ def run_cli(args) -> int:
             records = iter_folder_records(d)
             if args.max_examples:
                 records = itertools.islice(records, args.max_examples)
-            metrics[str(d)] = score_records(predictor, records, batch_size=args.batch_size)
+            try:
+                metrics[str(d)] = score_records(predictor, records, batch_size=args.batch_size)
+            except NonFiniteError as e:
+                raise NonFiniteError(f"on {d}: {e}") from None
+    except NonFiniteError as e:
+        print(f"error: {label}: {e}", file=sys.stderr)
+        return 2
     except (ckpt_lib.CheckpointError, DataError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

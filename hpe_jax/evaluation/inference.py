@@ -184,6 +184,12 @@ def synthetic_world_note(label: str, meta: dict) -> str | None:
     )
 
 
+def spec_meta(trained_on, image_size) -> dict:
+    """The part of a model's metadata :func:`synthetic_world_note` reads, for a model known only by its peer
+    spec (an ONNX export's ``trained_on``)."""
+    return {"config": {"train_sets": list(trained_on)}, "image_size": image_size}
+
+
 def note_if_synthetic_on_real(label: str, meta: dict, datasets=(), real_images: bool = False, say=print) -> bool:
     """Print :func:`synthetic_world_note` when ``real_images`` or any of ``datasets`` is a real dataset."""
     real = real_images or any(DatasetRef.parse(str(d)).builder not in SYNTHETIC_BUILDERS for d in datasets)

@@ -95,6 +95,18 @@ def geodesic_deg(pred, true) -> np.ndarray:
     return np.degrees(np.arctan2(np.linalg.norm(axis, axis=1) / 2.0, cos))
 
 
+class NonFiniteError(ValueError):
+    """Predictions with NaN or inf: no table prints them (callers add the model's name)."""
+
+
+def check_finite(pred, what: str = "predictions") -> None:
+    """:class:`NonFiniteError` "N of M predictions are not finite" when a row of ``pred`` [N, 3] has NaN / inf."""
+    pred = np.asarray(pred, np.float64).reshape(len(pred), -1)
+    bad = int((~np.isfinite(pred).all(axis=1)).sum())
+    if bad:
+        raise NonFiniteError(f"{bad} of {len(pred)} {what} are not finite (NaN or inf): the model's output is broken")
+
+
 def mae_metrics(pred, true, valid=None, label_filter: str = "standard") -> dict:
     """MAE per angle and ``mean`` over samples whose three true angles are in range (and ``valid``),
     plus ``geodesic_mean`` / ``geodesic_median`` (degrees, :func:`geodesic_deg`) over the same samples.
@@ -108,6 +120,7 @@ def mae_metrics(pred, true, valid=None, label_filter: str = "standard") -> dict:
     out = {"count": int(keep.sum()), "dropped": int((base & ~keep).sum())}
     if out["count"] == 0:
         raise ValueError("no in-range sample to evaluate")
+    check_finite(pred[keep])
     err = np.abs(pred[keep] - true[keep])
     for i, name in enumerate(ANGLE_NAMES):
         out[name] = float(err[:, i].mean())

@@ -105,6 +105,36 @@ def read_record(path: Path) -> dict:
     return rec
 
 
+REQUIRED_METRICS = ("yaw", "pitch", "roll", "mean")
+
+
+def result_problem(rec: dict) -> str | None:
+    """What makes a ``metrics.json`` record unusable (no ``eval`` results, a metric that is not a finite
+    number), or None: tables never print a number that is not one."""
+    ev = rec.get("eval")
+    if not isinstance(ev, dict) or not ev:
+        return "no 'eval' results"
+    for set_name, m in ev.items():
+        if not isinstance(m, dict):
+            return f"eval.{set_name} is not a table of metrics"
+        for key in (*REQUIRED_METRICS, *(k for k in m if k not in REQUIRED_METRICS)):
+            v = m.get(key)
+            if key in REQUIRED_METRICS or isinstance(v, (int, float)):
+                ok = isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
+                if not ok:
+                    return f"eval.{set_name}.{key} is {v!r}, not a finite number"
+    return None
+
+
+def read_result(path: Path) -> dict:
+    """A saved ``metrics.json`` (:func:`read_record`) whose results are numbers; else one ``ValueError``."""
+    rec = read_record(path)
+    problem = result_problem(rec)
+    if problem:
+        raise ValueError(f"{path}: damaged ({problem}); rerun the stage that wrote it or move the file aside")
+    return rec
+
+
 def _stale_reason(rec: dict, expected: dict) -> str:
     fp = expected.get("teacher_fingerprint")
     if fp and rec.get("teacher_fingerprint") not in (None, fp):
@@ -140,7 +170,7 @@ def load_rows(root) -> tuple[dict, list[Row]]:
 
     teacher_file = root / "teacher" / "metrics.json"
     if plan.get("teacher_row") and teacher_file.exists():
-        rec = read_record(teacher_file)
+        rec = read_result(teacher_file)
         if keep(rec, (expected or {}).get("teacher"), "teacher", None, "teacher"):
             rows.append(Row(TEACHER_LABEL, "teacher", None, [rec]))
     by_cell: dict[str, Row] = {}
@@ -148,7 +178,7 @@ def load_rows(root) -> tuple[dict, list[Row]]:
         f = root / c["dir"] / "metrics.json"
         if not f.exists():
             continue
-        rec = read_record(f)
+        rec = read_result(f)
         if not keep(rec, (expected or {}).get("cells", {}).get(c["dir"]), c["label"], c.get("seed"), c["dir"]):
             continue
         row = by_cell.setdefault(c["name"], Row(c["label"], "cell", c.get("value"), []))
@@ -156,7 +186,7 @@ def load_rows(root) -> tuple[dict, list[Row]]:
     rows.extend(by_cell.values())
     eval_sets = sorted((plan.get("base") or {}).get("eval_sets") or [])
     for f in sorted((root / "peers").glob("*/metrics.json")):
-        rec = read_record(f)
+        rec = read_result(f)
         label = rec.get("label", f.parent.name)
         if expected is not None and eval_sets and sorted(rec.get("eval", {})) != eval_sets:
             plan["stale"].append(Stale(label, None, str(f.parent.relative_to(root)), "evaluated on other sets"))

@@ -23,7 +23,7 @@ import numpy as np
 from scipy import stats
 
 from hpe_jax.core.names import NUM_BINS
-from hpe_jax.evaluation.metrics import ANGLE_NAMES
+from hpe_jax.evaluation.metrics import ANGLE_NAMES, check_finite
 from hpe_jax.nn.bins import ExpectationMode, expectation_points
 
 Kind = Literal["std", "entropy"]
@@ -36,7 +36,8 @@ def bin_probabilities(logits) -> np.ndarray:
     if z.ndim < 1 or z.shape[-1] != NUM_BINS:
         raise ValueError(f"expected {NUM_BINS} logits on the last axis, got shape {z.shape}")
     if not np.all(np.isfinite(z)):
-        raise ValueError("logits hold NaN or inf")
+        faces = z.reshape(z.shape[0], -1) if z.ndim > 1 else z.reshape(1, -1)
+        check_finite(faces, "faces' logits")
     e = np.exp(z - z.max(axis=-1, keepdims=True))
     return e / e.sum(axis=-1, keepdims=True)
 

@@ -143,6 +143,7 @@ def peer_spec_for(onnx_path, meta: dict, layout: str, name: str) -> PeerSpec:
         output_names=ANGLE_NAMES,
         decoding="degrees",
         max_batch=64,
+        trained_on=tuple((meta.get("config") or {}).get("train_sets") or ()) if not meta.get("source") else (),
         how_to_get=f"python -m hpe_jax.export_onnx {meta.get('source_export', '<EXPORT>')} {Path(onnx_path).name}",
     )
 

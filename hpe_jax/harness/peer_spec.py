@@ -119,6 +119,9 @@ class PeerSpec:
     # Reference figures {"set": ..., "yaw": ..., "pitch": ..., "roll": ...}; not hashed (a dict), so specs
     # stay hashable.
     published_mae: dict | None = dataclasses.field(default=None, hash=False)
+    # The datasets the model was trained on, where known (our ONNX exports record theirs): a model trained
+    # only on the synthetic world gets a note when it is run on real faces.
+    trained_on: tuple[str, ...] = ()
 
     def __post_init__(self):
         bad = lambda field, msg: PeerSpecError(f"peer {self.name!r}: {field}: {msg}")  # noqa: E731
@@ -152,7 +155,18 @@ class PeerSpec:
 
 # --------------------------------------------------------------------------------------------- spec files
 
-TOP_FIELDS = ("name", "files", "subdir", "how_to_get", "max_batch", "published_mae", "input", "crop", "output")
+TOP_FIELDS = (
+    "name",
+    "files",
+    "subdir",
+    "how_to_get",
+    "max_batch",
+    "published_mae",
+    "trained_on",
+    "input",
+    "crop",
+    "output",
+)
 INPUT_FIELDS = ("name", "layout", "channels", "size", "scale", "mean", "std")
 OUTPUT_FIELDS = ("decoding", "names", "order", "bins")
 BINS_FIELDS = ("count", "first", "step")
@@ -322,6 +336,7 @@ def spec_from_dict(doc: dict, where: str, base_dir: str = "") -> PeerSpec:
         "how_to_get": f.get("how_to_get", "str", ""),
         "max_batch": max_batch,
         "published_mae": published,
+        "trained_on": tuple(f.get("trained_on", "strs", [])),
         "base_dir": base_dir,
         **_input_fields(f.get("input", "table", required=True), where),
         "crop": _crop_rule(f.get("crop", "table", required=True), where),
@@ -378,9 +393,10 @@ def spec_to_dict(spec: PeerSpec) -> dict:
         "crop": crop,
         "output": out,
     }
-    for key in ("subdir", "how_to_get", "max_batch", "published_mae"):
+    for key in ("subdir", "how_to_get", "max_batch", "published_mae", "trained_on"):
         if getattr(spec, key):
-            doc[key] = getattr(spec, key)
+            value = getattr(spec, key)
+            doc[key] = list(value) if isinstance(value, tuple) else value
     return doc
 
 

@@ -30,6 +30,7 @@ from hpe_jax.data.folders import images_without_labels, iter_folder_records
 from hpe_jax.data.images import decode_image
 from hpe_jax.evaluation import metrics
 from hpe_jax.evaluation.evaluate import predict_samples
+from hpe_jax.evaluation.inference import note_if_synthetic_on_real, spec_meta
 from hpe_jax.evaluation.metrics import ANGLE_NAMES, GEODESIC_KEYS, MAE_KEYS, METRIC_TITLES, mae_metrics
 from hpe_jax.harness.peer_io import crop_for_peer, decode_outputs, to_input_tensor
 from hpe_jax.harness.peer_spec import (
@@ -387,12 +388,23 @@ def _evaluate_cli(args) -> int:
             )
     else:
         records, set_name = iter_tfds_records(args.dataset, args.data_dir, args.split), f"{args.dataset}:{args.split}"
+    datasets = [] if args.dataset_dir else [args.dataset]
+    note_if_synthetic_on_real(
+        spec.name,
+        spec_meta(spec.trained_on, spec.input_size[0]),
+        datasets,
+        real_images=bool(args.dataset_dir),
+        say=lambda line: print(line, file=sys.stderr),
+    )
     peer = load_peer(spec, args.model_dir, threads=args.threads)
     result = evaluate_records(peer, records, batch_size=args.batch_size)
     if result.kept == 0:
         print(f"no in-range samples in {set_name} ({result.dropped} dropped)", file=sys.stderr)
         return 1
-    rows = [{"model": peer.spec.name, "set": set_name, **mae_row(result.predictions, result.labels)}]
+    try:
+        rows = [{"model": peer.spec.name, "set": set_name, **mae_row(result.predictions, result.labels)}]
+    except metrics.NonFiniteError as e:
+        raise PeerError(f"{peer.spec.name} on {set_name}: {e}") from None
     if args.each and len(peer.paths) > 1:
         for path, member in zip(peer.paths, result.per_model):
             rows.append({"model": f"{peer.spec.name}:{path.stem}", "set": set_name, **mae_row(member, result.labels)})

@@ -196,7 +196,11 @@ def _take(state_dict, abstract: dict, skip: tuple, source: str):
         elif not (np.issubdtype(w.dtype, np.floating) or w.dtype.name == "bfloat16"):
             raise WeightsImportError(f"{source}: {key} has dtype {w.dtype}, expected floating point")
         else:
-            _set_path(out, path, np.ascontiguousarray(_to_model_layout(w.astype(np.float32))))
+            w32 = w.astype(np.float32)
+            bad = int(np.size(w32) - np.count_nonzero(np.isfinite(w32)))
+            if bad:  # a model with NaN / inf weights predicts NaN: refused, not imported
+                raise WeightsImportError(f"{source}: {key} has {bad} value(s) that are not finite (NaN or inf)")
+            _set_path(out, path, np.ascontiguousarray(_to_model_layout(w32)))
     return out, used, missing, mismatched
 
 

@@ -36,8 +36,14 @@ from hpe_jax.data.pipeline import as_str
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluation import uncertainty as unc_lib
 from hpe_jax.evaluation.evaluate import predict_samples
-from hpe_jax.evaluation.inference import ExportPredictor, ExportRunner, export_label, note_if_synthetic_on_real
-from hpe_jax.evaluation.metrics import ANGLE_NAMES, METRIC_KEYS, mae_metrics, markdown_table
+from hpe_jax.evaluation.inference import (
+    ExportPredictor,
+    ExportRunner,
+    export_label,
+    note_if_synthetic_on_real,
+    spec_meta,
+)
+from hpe_jax.evaluation.metrics import ANGLE_NAMES, METRIC_KEYS, NonFiniteError, mae_metrics, markdown_table
 from hpe_jax.evaluation.uncertainty import BinUncertainty
 from hpe_jax.harness.peers import PeerError, load_peer, model_paths, resolve_peer
 from hpe_jax.nn.checkpoint import fingerprint, read_model_meta
@@ -175,6 +181,14 @@ def parse_peers(arg: str | None) -> list[ModelRef]:
     return out
 
 
+def model_meta(model: ModelRef) -> dict:
+    """What is known of how a model was trained: an export's metadata, or its peer spec's ``trained_on``."""
+    if model.is_export:
+        return read_model_meta(model.target)
+    spec = resolve_peer(model.target)
+    return spec_meta(spec.trained_on, spec.input_size[0])
+
+
 def unique_names(models: Sequence[ModelRef]) -> list[ModelRef]:
     """Models with distinct names (a repeated name gets ``-2``, ``-3``...)."""
     seen: dict[str, int] = {}
@@ -201,6 +215,13 @@ def model_key(model: ModelRef, peer_dir=None) -> str:
 # --------------------------------------------------------------------------------------------- evaluation
 
 
+def _scored(model: ModelRef, set_spec: str, pred, true) -> dict:
+    try:
+        return mae_metrics(pred, true)
+    except NonFiniteError as e:
+        raise RobustnessError(f"{model.name} on {set_spec}: {e}") from None
+
+
 def _result(model: ModelRef, set_spec: str, ids, pred, true, frac, dropped: int, seconds: float, unc=None) -> dict:
     if not ids:
         raise RobustnessError(f"{set_spec}: no example with all labels in range for {model.name}")
@@ -209,7 +230,7 @@ def _result(model: ModelRef, set_spec: str, ids, pred, true, frac, dropped: int,
         "kind": model.kind,
         "set": set_spec,
         "ids": list(ids),
-        "metrics": {k: v for k, v in mae_metrics(pred, true).items() if k in METRIC_KEYS},
+        "metrics": {k: v for k, v in _scored(model, set_spec, pred, true).items() if k in METRIC_KEYS},
         "occluded_fraction": float(np.mean(frac)),
         "seconds": float(seconds),
     }
@@ -329,10 +350,13 @@ class Study:
     evaluated: int = 0
 
 
-def open_set(set_spec: str, data_dir=None, manual_dir=None):
-    """``open_source`` with the pipeline's DataError turned into one :class:`RobustnessError`."""
+def open_set(set_spec: str, data_dir=None, manual_dir=None, max_examples: int | None = None):
+    """``open_source`` with the pipeline's DataError turned into one :class:`RobustnessError`; an unbuilt
+    synthetic set is read as its first ``max_examples`` only, not built whole."""
     try:
-        return open_source(DatasetRef.parse(set_spec), data_dir, manual_dir=manual_dir)
+        return open_source(
+            DatasetRef.parse(set_spec), data_dir, manual_dir=manual_dir, max_examples=max_examples, build_all=False
+        )
     except ValueError as e:  # DataError (not built, no manual dir, no split), builder ValueErrors
         raise RobustnessError(str(e).strip().splitlines()[0]) from None  # one line: the instructions follow it
 
@@ -379,8 +403,7 @@ def run_study(
     models = unique_names(models)
     sets = set_specs(dataset, split, suffix)
     for m in models:
-        if m.kind == "export":
-            note_if_synthetic_on_real(m.name, read_model_meta(m.target), [sets[0][1]], say=log)
+        note_if_synthetic_on_real(m.name, model_meta(m), [sets[0][1]], real_images=manual_dir is not None, say=log)
     evaluator = evaluator or Evaluator(data_dir)
     cache = ResultCache(Path(out) / "cache") if out is not None else None
     ids = {m.name: model_key(m, evaluator.peer_dir) for m in models}
@@ -398,7 +421,7 @@ def run_study(
                 progress.skip()
                 continue
             if source is None:
-                source = open_set(spec, data_dir, manual_dir)
+                source = open_set(spec, data_dir, manual_dir, max_examples)
             progress.start(f"{m.name} on {spec}")
             res = evaluator.evaluate(m, source, spec, max_examples)
             progress.done()

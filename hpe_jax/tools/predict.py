@@ -36,6 +36,7 @@ from hpe_jax.data.images import (
 )
 from hpe_jax.evaluation.drawing import draw_pose
 from hpe_jax.evaluation.inference import ExportPredictor, Predictor, has_uncertainty, note_if_synthetic_on_real
+from hpe_jax.evaluation.metrics import NonFiniteError, check_finite
 from hpe_jax.harness.peers import PeerError, load_peer
 from hpe_jax.nn.checkpoint import CheckpointError
 from hpe_jax.occlusion.face_detect import Detector, detect_faces, make_detector, resolve_detector_name
@@ -215,13 +216,17 @@ class Run:
         boxes = [np.asarray(b, np.float64) for bs in boxes_per_frame for b in bs]
         t0 = time.perf_counter()
         uncs: list = [None] * len(boxes)
-        if not boxes:
-            poses = np.zeros((0, 3))
-        elif has_uncertainty(self.predictor):
-            unc = self.predictor.predict_with_uncertainty(images, boxes, None)
-            poses, uncs = unc.angles, unc.records()
-        else:
-            poses = self.predictor.predict(images, boxes, None)
+        try:  # NaN drawn as axes, or written as a number, would pass for a result
+            if not boxes:
+                poses = np.zeros((0, 3))
+            elif has_uncertainty(self.predictor):
+                unc = self.predictor.predict_with_uncertainty(images, boxes, None)
+                poses, uncs = unc.angles, unc.records()
+            else:
+                poses = self.predictor.predict(images, boxes, None)
+            check_finite(np.asarray(poses).reshape(-1, 3), "faces' predictions")
+        except NonFiniteError as e:
+            raise NonFiniteError(f"{self.predictor.name}: {e}") from None
         self.model_seconds += time.perf_counter() - t0
         self.faces += len(boxes)
         splits = np.cumsum([len(bs) for bs in boxes_per_frame])[:-1]

@@ -309,6 +309,22 @@ def _load_latents(f: Path) -> np.ndarray:
         raise StoreError(f"{f}: truncated or damaged ({e}); rebuild the store") from None
 
 
+def finite_rows(values, dtype: str, where: str) -> np.ndarray:
+    """``values`` in the store's ``dtype``, or :class:`StoreError` naming ``where`` when any is not finite
+    there (NaN in the source, or a value beyond the dtype's range: float16 holds |x| < 65504)."""
+    values = np.asarray(values)
+    stored = values.astype(dtype)
+    bad = ~np.isfinite(stored)
+    if bad.any():
+        cause = "NaN or inf in the source" if not np.isfinite(values[bad]).all() else f"beyond {dtype}'s range"
+        raise StoreError(
+            f"{where}: {int(bad.sum())} latent value(s) not finite as {dtype} ({cause}; e.g. "
+            f"{values[bad].flat[0]!r}); nothing was stored"
+            + ("; use --dtype float32" if dtype != "float32" and "range" in cause else "")
+        )
+    return stored
+
+
 def _check_out(out_dir, dtype: str, overwrite: bool) -> Path:
     if dtype not in STORE_DTYPES:
         raise StoreError(f"dtype must be one of {STORE_DTYPES}, got {dtype!r}")
@@ -379,7 +395,9 @@ def build_store(
             v = batch["valid"]
             rows = batch["index"][v]
             for f, z in out.items():
-                tables[f][rows] = z[v].astype(dtype)
+                tables[f][rows] = finite_rows(
+                    z[v], dtype, f"the teacher's latents of batch rows {rows[:3].tolist()}..."
+                )
             for r, i in zip(rows, batch["id"][v]):
                 ids[int(r)] = str(i)
             seen += int(v.sum())
@@ -488,7 +506,7 @@ def import_official(
             tmp / "latents.npy", mode="w+", dtype=np.dtype(dtype), shape=(len(files), OFFICIAL_XI_DIM)
         )
         for row, name in enumerate(tqdm(files, desc="official latents", disable=not progress)):
-            table[row] = read_official_xi(xi_dir / name)
+            table[row] = finite_rows(read_official_xi(xi_dir / name), dtype, str(xi_dir / name))
         table.flush()
         del table
         (tmp / "ids.json").write_text(json.dumps(ids))
