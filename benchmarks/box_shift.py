@@ -36,10 +36,19 @@ def in_range(records, max_examples: int | None) -> list[dict]:
 
 
 def shifted(records: list[dict], dx: float, dy: float) -> tuple[list, list]:
-    """Boxes ``[x0, y0, x1, y1]`` and landmarks ``[K, 2]`` (NaN = absent) of ``records`` moved by (dx, dy)."""
+    """Boxes ``[x0, y0, x1, y1]`` and landmarks ``[K, 2]`` of ``records`` moved by (dx, dy)."""
     boxes = [np.asarray(r["face_box"], np.float64) + np.array([dx, dy, dx, dy]) for r in records]
-    marks = [np.asarray(r["landmarks"], np.float64) + np.array([dx, dy]) for r in records]
-    return boxes, marks
+    return boxes, [shifted_landmarks(r["landmarks"], dx, dy) for r in records]
+
+
+def shifted_landmarks(landmarks, dx: float, dy: float) -> np.ndarray:
+    """The present landmarks moved; AFLW2000's markers of missing ones ((-1, 452), any negative
+    coordinate) stay as they are: moved, (-1, 452) became (1, 452), a "present" point that stretched the
+    box to the image's bottom."""
+    lm = np.asarray(landmarks, np.float64).reshape(-1, 2).copy()
+    present = (lm[:, 0] >= 0) & (lm[:, 1] >= 0)
+    lm[present] += np.array([dx, dy])
+    return lm
 
 
 def predict_all(predictor, records: list[dict], dx: float, dy: float, batch: int) -> np.ndarray:

@@ -41,6 +41,7 @@ from experiments.paper_results import (
 )
 from hpe_jax.builds.datasets import ensure_built, open_source, show_build_progress
 from hpe_jax.core.fsutil import atomic_write, write_json_atomic
+from hpe_jax.core.locks import locked
 from hpe_jax.core.paths import default_data_dir, default_workdir
 from hpe_jax.data import official
 from hpe_jax.data.errors import DataError
@@ -111,12 +112,16 @@ def import_models(files, export_root: Path, labels: dict[str, str], say=print) -
     for f in files:
         export = export_root / f.stem
         digest = sha256_file(f)
-        meta = ckpt_lib.read_model_meta(export) if (export / ckpt_lib.MODEL_META).is_file() else {}
-        if meta.get("source", {}).get("sha256") != digest:
-            meta = import_weights(f, export)
-            say(
-                f"imported {f.name}: ResNet-{meta['depth']} ({meta['source']['kind']}), angle_mode {meta['angle_mode']}"
-            )
+        export_root.mkdir(parents=True, exist_ok=True)
+        # One import per model at a time: a second run waits, then finds the export the first one wrote.
+        with locked(export_root / f".{f.stem}.import.lock", f"the import of {f.name}"):
+            meta = ckpt_lib.read_model_meta(export) if (export / ckpt_lib.MODEL_META).is_file() else {}
+            if meta.get("source", {}).get("sha256") != digest:
+                meta = import_weights(f, export)
+                say(
+                    f"imported {f.name}: ResNet-{meta['depth']} ({meta['source']['kind']}), "
+                    f"angle_mode {meta['angle_mode']}"
+                )
         out.append(Model(labels.get(f.name, labels.get(f.stem, paper_label(f.stem))), f, export))
     seen = {}
     for m in out:

@@ -462,3 +462,5 @@ def test_box_shift_measures_the_change_against_the_unshifted_prediction():
     for r, s in zip(rows, (2, 6)):
         assert r["yaw"] == pytest.approx(0.25 * s) and r["pitch"] == pytest.approx(0.125 * s) and r["roll"] == 0
         assert r["p95_max"] == pytest.approx(0.5 * s) and r["faces"] == 5
+    marks = box_shift.shifted_landmarks(np.array([[10.0, 20.0], [-1.0, 452.0]]), 2, 3)
+    np.testing.assert_array_equal(marks, [[12.0, 23.0], [-1.0, 452.0]])  # a missing point stays missing

@@ -198,3 +198,31 @@ def test_evaluate_reads_a_folder_of_pairs_as_its_built_dataset_scores_it(export,
     assert row.split("|")[3:] == ref.split("|")[3:]  # yaw .. geodesic, kept, dropped
     assert evaluate_main(["--checkpoint", str(export), "--dataset-dir", str(tmp_path / "none")]) == 2
     assert capsys.readouterr().err.startswith(f"error: --dataset-dir {tmp_path / 'none'}: no such folder")
+
+
+def test_a_damaged_resume_checkpoint_falls_back_to_the_one_before(tmp_path):
+    """Issue 38: a corrupt resume checkpoint was a 173-line ValueError. Now it is moved aside with one line,
+    training resumes from the step before, and the damaged step is saved anew; none left is one error."""
+    from hpe_jax.training.train import Trainer
+
+    st = Trainer(get_config("smoke")).init_state()
+    ckpts = ckpt_lib.TrainCheckpoints(tmp_path / "checkpoints")
+    for step in (4, 8):
+        ckpts.save(step, st.replace(step=step), {"step": step})
+    for f in (tmp_path / "checkpoints" / "latest" / "8").rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and f.name != "_CHECKPOINT_METADATA":
+            f.write_bytes(b"\x00garbage" * 16)
+    said = []
+    again = ckpt_lib.TrainCheckpoints(tmp_path / "checkpoints")
+    state, meta, step = again.restore_resumable(st, say=said.append)
+    assert step == 4 and int(state.step) == 4 and meta == {"step": 4}
+    assert len(said) == 1 and said[0].startswith(f"{tmp_path / 'checkpoints' / 'latest' / '8'}: damaged checkpoint (")
+    assert (tmp_path / "checkpoints" / "latest" / "8.damaged").is_dir() and again.latest_step() == 4
+    again.save(8, st.replace(step=8), {"step": 8})  # reached again: saved, not skipped as present
+    assert again.restore_resumable(st)[2] == 8
+    for step in (4, 8):
+        for f in (tmp_path / "checkpoints" / "latest" / str(step)).rglob("*"):
+            if f.is_file() and f.stat().st_size > 0 and f.name != "_CHECKPOINT_METADATA":
+                f.write_bytes(b"\x00garbage" * 16)
+    with pytest.raises(ckpt_lib.CheckpointError, match=r"no resume checkpoint restores \(8\.damaged-2, 4\.damaged"):
+        ckpt_lib.TrainCheckpoints(tmp_path / "checkpoints").restore_resumable(st, say=said.append)

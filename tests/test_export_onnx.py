@@ -211,3 +211,19 @@ def test_r50_224px_parity_on_real_crops(module_tmp, aflw_sample):
     onnx_path, _ = export_onnx.export_onnx(export, module_tmp / "r50.onnx")
     diff = export_onnx.parity(export, onnx_path, sample_crops(aflw_sample, 224, 8))
     assert diff["angles"] < 1e-3 and diff["latent"] < 1e-3, diff
+
+
+def test_an_unwritable_output_is_refused_before_the_conversion(r18, tmp_path, capsys, monkeypatch):
+    """Issue 38: a bare [Errno 30] after the ~24 s conversion."""
+
+    def no_conversion(*a, **k):
+        raise AssertionError("converted before the output path was checked")
+
+    monkeypatch.setattr(export_onnx, "convert", no_conversion)
+    (tmp_path / "a_file").write_text("not a folder")
+    for out in (tmp_path / "a_file" / "m.onnx", tmp_path / "a_dir.onnx"):
+        if out.name == "a_dir.onnx":
+            out.mkdir()
+        assert export_onnx_cmd.main([str(r18[0]), str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"error: {out}: "), err

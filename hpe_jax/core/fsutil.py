@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import os
 import shutil
+import socket
 import tempfile
 from pathlib import Path
 
@@ -15,19 +17,78 @@ def atomic_directory(out_dir):
     """Yield a temporary directory next to ``out_dir``; on success it replaces ``out_dir``.
 
     On any exception (a kill between steps included, as far as Python sees it) the temporary directory
-    is removed and ``out_dir`` is left as it was, so nothing half-written ever looks complete.
+    is removed and ``out_dir`` is left as it was, so nothing half-written ever looks complete. The swap
+    is one atomic exchange (Linux ``renameat2``): a reader sees the old directory or the new one, never
+    none. Temporaries of killed processes of this host (``kill -9``) are removed on the next start.
     """
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+    remove_stale_temps(out_dir)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{_temp_prefix(out_dir)}{_HOST}-{os.getpid()}-", dir=out_dir.parent))
     try:
         yield tmp
         if out_dir.exists():
-            shutil.rmtree(out_dir)
-        os.replace(tmp, out_dir)
+            _replace_directory(tmp, out_dir)
+        else:
+            os.replace(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+_HOST = socket.gethostname().replace("-", "_") or "host"
+_RENAME_EXCHANGE = 2  # linux/fs.h
+
+
+def _temp_prefix(out_dir: Path) -> str:
+    return f".{out_dir.name}.tmp-"
+
+
+def _renameat2_exchange(a: Path, b: Path) -> bool:
+    """Swap ``a`` and ``b`` in one step; False where the system cannot (no renameat2, another FS type)."""
+    fn = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
+    if fn is None:
+        return False
+    at_fdcwd = -100
+    return fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), _RENAME_EXCHANGE) == 0
+
+
+def _replace_directory(new: Path, old: Path) -> None:
+    """``new`` takes ``old``'s place; the old contents are then removed."""
+    if _renameat2_exchange(new, old):
+        shutil.rmtree(new, ignore_errors=True)  # now holds the old contents
+        return
+    aside = Path(tempfile.mkdtemp(prefix=f"{_temp_prefix(old)}{_HOST}-{os.getpid()}-old-", dir=old.parent))
+    os.replace(old, aside / old.name)  # two renames: the gap between them is microseconds, not an rmtree
+    os.replace(new, old)
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_temps(out_dir) -> list[Path]:
+    """Remove the temporaries beside ``out_dir`` that :func:`atomic_directory` left in processes of this host
+    that are gone (a ``kill -9``); those of live processes, and of other hosts, stay."""
+    out_dir = Path(out_dir)
+    prefix = f"{_temp_prefix(out_dir)}{_HOST}-"
+    gone = []
+    for p in out_dir.parent.glob(f"{prefix}*") if out_dir.parent.is_dir() else []:
+        pid = p.name[len(prefix) :].split("-", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            gone.append(p)
+    return gone
 
 
 def atomic_write(path, data: str | bytes) -> Path:

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hpe_jax.core.fsutil import atomic_write
+from hpe_jax.core.fsutil import atomic_write, check_writable_dir
 from hpe_jax.core.names import ONNX_LAYOUTS, ONNX_OPSET
 from hpe_jax.evaluation.inference import check_normalisation, crop_spec
 from hpe_jax.evaluation.metrics import ANGLE_NAMES
@@ -161,6 +161,12 @@ def export_onnx(export_dir, out_path, layout: str = "NHWC", opset: int = ONNX_OP
         raise ExportOnnxError(f"{export_dir}: not a model export (no {ckpt_lib.MODEL_META})")
     if out_path.suffix.lower() != ".onnx":
         raise ExportOnnxError(f"{out_path}: the output file must end in .onnx")
+    if out_path.is_dir():
+        raise ExportOnnxError(f"{out_path}: is a directory; give the .onnx file's path")
+    try:  # before the conversion (~24 s at ResNet-50), not after it
+        check_writable_dir(out_path.parent)
+    except OSError as e:
+        raise ExportOnnxError(f"{out_path}: cannot be written ({e})") from None
     proto, meta = convert(export_dir, layout, opset)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     name = str(meta.get("name") or (export_dir.parent.name if export_dir.name == "model" else export_dir.name))

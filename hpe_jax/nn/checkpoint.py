@@ -17,6 +17,7 @@ from __future__ import annotations
 import errno
 import hashlib
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -148,6 +149,38 @@ class TrainCheckpoints:
 
     def best_step(self) -> int | None:
         return None if self._best is None else self._best.best_step()
+
+    def restore_resumable(self, abstract_state, say=print):
+        """``(state, meta, step)`` of the newest resume checkpoint that restores, or None when there is none.
+
+        A damaged one (a kill or a disk error mid-write, a bad sector) is moved to ``latest/<step>.damaged``
+        with one line, and the one before it is tried: training goes on from the last good step, and saves
+        the damaged step anew when it gets there. When none restores, one :class:`CheckpointError`."""
+        latest = self.directory / "latest"
+        moved = []
+        for step in sorted(self._latest.all_steps(), reverse=True):
+            try:
+                state, meta = self.restore(abstract_state, step)
+                return state, meta, step
+            except CheckpointError:
+                raise  # another structure: not damage
+            except Exception as e:  # orbax / tensorstore / JSON errors of a damaged step
+                cause = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
+                dest = latest / f"{step}.damaged"
+                n = 1
+                while dest.exists():
+                    n += 1
+                    dest = latest / f"{step}.damaged-{n}"
+                os.replace(latest / str(step), dest)
+                self._latest.reload()
+                moved.append(dest.name)
+                say(f"{latest / str(step)}: damaged checkpoint ({type(e).__name__}: {cause}); moved to {dest.name}")
+        if moved:
+            raise CheckpointError(
+                f"{latest}: no resume checkpoint restores ({', '.join(moved)} damaged, moved aside); "
+                "rerun to train from the start"
+            )
+        return None
 
     def restore(self, abstract_state, step: int | None = None, *, best: bool = False):
         """``(state, meta)`` of ``step`` (default: newest / best), shaped like ``abstract_state``."""

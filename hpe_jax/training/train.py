@@ -368,9 +368,10 @@ def fit(
         )
     state = trainer.init_state()
     key = resume_key(cfg)
-    resumed_from = ckpts.latest_step()
-    if resumed_from is not None:
-        state, meta = ckpts.restore(state)
+    restored = ckpts.restore_resumable(state, say=lambda msg: print(msg, file=sys.stderr, flush=True))
+    resumed_from = None
+    if restored is not None:
+        state, meta, resumed_from = restored
         state = jax.device_put(state, trainer.replicated)
         if _checkpoint_key(meta, cfg) != key:
             raise ckpt_lib.CheckpointError(
