@@ -146,6 +146,56 @@ def test_a_real_dataset_is_rebuilt_when_its_manual_directory_changes(tmp_path, m
     assert f"{2 * n} files" in lines[0] and f"{2 * n + 2} files" in lines[0], lines
 
 
+def test_a_label_swapped_for_another_of_the_same_size_rebuilds_the_set(tmp_path, monkeypatch, capsys):
+    """Issue 38: two label files of one size swapped; the old build was reused (fingerprint: path and size)."""
+    import shutil
+    from pathlib import Path
+
+    import numpy as np
+
+    dummy = Path(datasets.__file__).resolve().parents[2] / "data_builders" / "aflw2000_3d" / "dummy_data" / "AFLW2000"
+    manual = tmp_path / "manual" / "aflw2000_3d" / "AFLW2000"
+    shutil.copytree(dummy, manual)
+    monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "manual"))
+    a, b = manual / "image_fake1.mat", manual / "image_fake2.mat"
+    assert a.stat().st_size == b.stat().st_size
+
+    def yaws():
+        src = datasets.open_source("aflw2000_3d/clean:test", tmp_path / "tfds")
+        return {bytes(src[i]["id"]).decode(): float(src[i]["yaw"]) for i in range(len(src))}
+
+    before = yaws()
+    data_a, data_b = a.read_bytes(), b.read_bytes()
+    a.write_bytes(data_b)
+    b.write_bytes(data_a)
+    after = yaws()
+    lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith("rebuilding")]
+    assert len(lines) == 1 and "its manual directory changed" in lines[0], lines
+    assert np.isclose(after["image_fake1"], before["image_fake2"]) and np.isclose(after["image_fake2"], before["image_fake1"])
+    again = yaws()  # unchanged since: reused, and the files' hashes come from the cache
+    assert again == after and "rebuilding" not in capsys.readouterr().err
+    assert (tmp_path / "tfds" / datasets.HASH_CACHE).is_file()
+
+
+def test_a_symlink_loop_or_a_non_utf8_name_in_a_manual_dir_is_one_error_naming_it(tmp_path):
+    """Issue 38: an ELOOP traceback; an encode error that named no file."""
+    import os
+
+    root = tmp_path / "manual"
+    (root / "sub").mkdir(parents=True)
+    (root / "sub" / "a.mat").write_bytes(b"x")
+    os.symlink(root, root / "sub" / "back")  # a folder loop: walked once
+    fp = datasets.source_fingerprint(root)
+    assert fp["files"] == 1
+    os.symlink(root / "self.jpg", root / "self.jpg")  # a link to itself: ELOOP
+    with pytest.raises(DataError, match=r"self\.jpg: cannot be read \(Too many levels of symbolic links\)"):
+        datasets.source_fingerprint(root)
+    os.unlink(root / "self.jpg")
+    (root / os.fsdecode(b"caf\xe9.jpg")).write_bytes(b"y")
+    with pytest.raises(DataError, match=r"caf\\xe9\.jpg'?: the file name is not valid UTF-8"):
+        datasets.source_fingerprint(root)
+
+
 @pytest.mark.slow
 def test_a_damaged_shard_is_one_error_naming_its_file(tmp_path):
     """Issue 33: array_record said only "Corrupted Riegeli/records file ... at byte 934504"."""

@@ -18,7 +18,7 @@ from pathlib import Path
 import tensorflow_datasets as tfds
 from tensorflow_datasets.core import hashing
 
-from hpe_jax.core.fsutil import remove_matching
+from hpe_jax.core.fsutil import read_json, remove_matching, write_json_atomic
 from hpe_jax.core.locks import locked
 from hpe_jax.core.paths import default_data_dir, manual_dir_for
 from hpe_jax.data.errors import DataError
@@ -116,19 +116,76 @@ def builder_module(builder: str):
 SOURCE_RECORD = "hpe_source.json"  # beside a built real dataset: what its manual directory held
 
 
-def source_fingerprint(manual_dir) -> dict:
-    """What a manual directory holds, cheaply: the number of files, their total size and a sha256 over
-    (relative path, size) of each. A build records it; a later use compares (:func:`ensure_built`)."""
-    root = Path(manual_dir)
-    h, n, total = hashlib.sha256(), 0, 0
+HASH_CACHE = ".hpe_file_hashes.json"  # in a data dir: file sha256s by (path, size, mtime), for fingerprints
+
+
+def file_digest(path: Path, stat: os.stat_result, cache: dict) -> str:
+    """sha256 of a file's bytes, from ``cache`` while its (path, size, mtime) are the same."""
+    key = f"{path.absolute()}"
+    hit = cache.get(key)
+    if hit and hit[0] == stat.st_size and hit[1] == stat.st_mtime_ns:
+        return hit[2]
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    cache[key] = [stat.st_size, stat.st_mtime_ns, h.hexdigest()]
+    return cache[key][2]
+
+
+def _walk_files(root: Path):
+    """``(relative name, path, stat)`` of every file under ``root``, symlinks followed, sorted; a folder seen
+    twice (a symlink loop) is walked once. A name that is not UTF-8, or a link that cannot be followed, is one
+    :class:`DataError` naming the path."""
+    seen = set()
     for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+        real = os.path.realpath(dirpath)
+        if real in seen:
+            dirnames[:] = []
+            continue
+        seen.add(real)
         dirnames.sort()
         for name in sorted(filenames):
             f = Path(dirpath) / name
-            size = f.stat().st_size
-            h.update(f"{f.relative_to(root).as_posix()}\0{size}\n".encode())
-            n, total = n + 1, total + size
-    return {"manual_dir": str(root.absolute()), "files": n, "bytes": total, "sha256": h.hexdigest()}
+            rel = f.relative_to(root).as_posix()
+            try:
+                rel.encode("utf-8")
+            except UnicodeEncodeError:
+                raise DataError(
+                    f"{os.fsencode(f)!r}: the file name is not valid UTF-8; rename it (or move it out of {root})"
+                ) from None
+            try:
+                st = f.stat()
+            except OSError as e:  # ELOOP (a link to itself), a dangling link
+                raise DataError(f"{f}: cannot be read ({e.strerror}); remove it or fix the link") from None
+            yield rel, f, st
+
+
+def source_fingerprint(manual_dir, cache_file=None) -> dict:
+    """What a manual directory holds: the number of files, their total size and a sha256 over (relative path,
+    size, sha256 of the bytes) of each, so that a file replaced by another of the same size counts as a
+    change. The files' hashes are cached in ``cache_file`` by (path, size, mtime): a check of an unchanged
+    directory reads no file. A build records the fingerprint; a later use compares (:func:`ensure_built`)."""
+    root = Path(manual_dir)
+    cache = (read_json(cache_file) or {}) if cache_file else {}
+    cache = cache if isinstance(cache, dict) else {}
+    before = len(cache), dict(cache)
+    h, n, total = hashlib.sha256(), 0, 0
+    for rel, f, st in _walk_files(root):
+        h.update(f"{rel}\0{st.st_size}\0{file_digest(f, st, cache)}\n".encode())
+        n, total = n + 1, total + st.st_size
+    if cache_file and (len(cache), cache) != before:
+        try:
+            write_json_atomic(cache_file, cache)
+        except OSError:  # a read-only data dir: hashing again next time is all it costs
+            pass
+    return {
+        "manual_dir": str(root.absolute()),
+        "files": n,
+        "bytes": total,
+        "sha256": h.hexdigest(),
+        "content": True,
+    }
 
 
 def _describe_source(fp: dict) -> str:
@@ -141,13 +198,15 @@ def pasted_library(occluder_library: str | None) -> str | None:
     return None if choice in (None, SYNTHETIC) else str(Path(choice).absolute())
 
 
-def build_record(manual_dir, pasted: bool, occluder_library: str | None = None) -> dict:
+def build_record(manual_dir, pasted: bool, occluder_library: str | None = None, cache_file=None) -> dict:
     """What a real dataset is built from: its manual directory and, where occluders are pasted at build
     time, the occluder library (a dir or None, the synthetic one: :func:`library_identity`)."""
-    return {**source_fingerprint(manual_dir), **(library_identity(occluder_library) if pasted else {})}
+    return {**source_fingerprint(manual_dir, cache_file), **(library_identity(occluder_library) if pasted else {})}
 
 
-def source_changed(builder, manual_dir, pasted: bool = False, occluder_library: str | None = None) -> str | None:
+def source_changed(
+    builder, manual_dir, pasted: bool = False, occluder_library: str | None = None, cache_file=None
+) -> str | None:
     """Why a prepared real dataset no longer matches its manual directory (or, ``pasted``, its occluder
     library), or None when it does (or when nothing can be compared: no record, e.g. a ``tfds build``
     from the command line, or no manual dir)."""
@@ -158,7 +217,7 @@ def source_changed(builder, manual_dir, pasted: bool = False, occluder_library: 
         built = json.loads(record.read_text())
     except (OSError, ValueError):
         return f"{record} is damaged"
-    now = build_record(manual_dir, pasted, occluder_library)
+    now = build_record(manual_dir, pasted, occluder_library, cache_file)
     if pasted and "occluder_library" in built and built["occluder_library"] != now["occluder_library"]:
         return (
             f"its occluders were pasted from {built['occluder_library']}; this run pastes from "
@@ -166,6 +225,8 @@ def source_changed(builder, manual_dir, pasted: bool = False, occluder_library: 
         )
     if built.get("sha256") == now["sha256"]:
         return None
+    if not built.get("content"):
+        return "it was recorded by an older hpe_jax without the files' content hashes, so it is checked by a rebuild"
     return (
         f"its manual directory changed since it was built ({_describe_source(built)} in "
         f"{built.get('manual_dir')} then; {_describe_source(now)} in {now['manual_dir']} now)"
@@ -197,7 +258,8 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
     )
     pasted = pastes_on_real_faces(ref)
     library = pasted_library(occluder_library) if pasted else None
-    stale = source_changed(builder, manual_dir, pasted, library) if prepared and real else None
+    hashes = Path(data_dir) / HASH_CACHE
+    stale = source_changed(builder, manual_dir, pasted, library, hashes) if prepared and real else None
     if prepared and stale is None:
         return builder
     if not build:
@@ -216,14 +278,14 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
     # One build per dataset at a time: a second job waits, then reuses what the first one built.
     with locked(Path(data_dir) / f".{ref.builder}-{ref.config}.build.lock", f"the build of {ref.tfds_name}"):
         builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
-        stale = source_changed(builder, manual_dir, pasted, library) if real and builder.is_prepared() else None
+        stale = source_changed(builder, manual_dir, pasted, library, hashes) if real and builder.is_prepared() else None
         if stale is not None:  # a derived copy of a source that is gone: rebuilt from the new one
             say(f"rebuilding {ref.tfds_name}: {stale}")
             shutil.rmtree(builder.data_dir)
             builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
         if not builder.is_prepared():
             remove_matching(Path(builder.data_dir).parent, "incomplete.*")  # left by killed builds
-            fingerprint = build_record(manual_dir, pasted, library) if real else None
+            fingerprint = build_record(manual_dir, pasted, library, hashes) if real else None
             builder.occluder_library = library  # the run's library, passed to the builder (QuietBuild)
             builder.download_and_prepare(download_config=cfg)
             if fingerprint is not None:
