@@ -27,6 +27,30 @@ def module_tmp(request, tmp_path_factory):
         shutil.rmtree(path, ignore_errors=True)
 
 
+@pytest.fixture
+def tmpfs(tmp_path):
+    """``mount(size_mb) -> Path``: a real small file system (tmpfs), to fill up; skipped where the test
+    cannot mount one (not root). Unmounted at the end of the test."""
+    import subprocess
+
+    mounted = []
+
+    def mount(size_mb: int):
+        mnt = tmp_path / f"tmpfs{len(mounted)}"
+        mnt.mkdir()
+        r = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(mnt)], capture_output=True, text=True
+        )
+        if r.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or r.returncode})")
+        mounted.append(mnt)
+        return mnt
+
+    yield mount
+    for mnt in mounted:
+        subprocess.run(["umount", str(mnt)], check=False)
+
+
 @pytest.fixture(scope="session")
 def jax_cache_dir(tmp_path_factory):
     """The persistent XLA cache for tests that turn it on: jax keeps the directory for the rest of the

@@ -130,17 +130,9 @@ def test_a_checkpoint_that_does_not_fit_is_refused_before_writing(tmp_path, monk
 
 
 @pytest.fixture
-def small_disk(tmp_path):
+def small_disk(tmpfs):
     """A real 40 MB file system (tmpfs), where the test may mount one (root); skipped elsewhere."""
-    import subprocess
-
-    mnt = tmp_path / "small"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=40m", "tmpfs", str(mnt)], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or r.returncode})")
-    yield mnt
-    subprocess.run(["umount", str(mnt)], check=False)
+    return tmpfs(40)
 
 
 @pytest.mark.slow

@@ -171,10 +171,24 @@ def test_a_label_swapped_for_another_of_the_same_size_rebuilds_the_set(tmp_path,
     after = yaws()
     lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith("rebuilding")]
     assert len(lines) == 1 and "its manual directory changed" in lines[0], lines
-    assert np.isclose(after["image_fake1"], before["image_fake2"]) and np.isclose(after["image_fake2"], before["image_fake1"])
+    assert np.isclose(after["image_fake1"], before["image_fake2"]) and np.isclose(
+        after["image_fake2"], before["image_fake1"]
+    )
     again = yaws()  # unchanged since: reused, and the files' hashes come from the cache
     assert again == after and "rebuilding" not in capsys.readouterr().err
     assert (tmp_path / "tfds" / datasets.HASH_CACHE).is_file()
+
+
+def test_a_dataset_build_on_a_full_disk_is_one_error_and_leaves_nothing_half_built(tmpfs):
+    """Issue 38: a 56-line TFDS RuntimeError."""
+    disk = tmpfs(1)
+    with pytest.raises(DataError) as e:
+        datasets.ensure_built(DatasetRef.parse("synthetic_heads/clean_smoke:test"), disk / "tfds")
+    msg = str(e.value)
+    assert (
+        msg.startswith(f"{disk / 'tfds'}: disk full while building synthetic_heads/clean_smoke (") and "\n" not in msg
+    )
+    assert "MB free" in msg and not list((disk / "tfds").rglob("incomplete.*"))
 
 
 def test_a_symlink_loop_or_a_non_utf8_name_in_a_manual_dir_is_one_error_naming_it(tmp_path):

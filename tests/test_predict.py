@@ -506,3 +506,41 @@ def test_a_model_that_predicts_nan_fails_in_evaluate_and_in_predict(nan_export, 
     text = "".join(capsys.readouterr())
     assert "NonFiniteError: nan_model: 2 of 2 faces' logits are not finite" in text and "Traceback" not in text, text
     assert not list((tmp_path / "out").glob("*.jpg"))
+
+
+def test_a_full_output_disk_stops_the_run_with_one_error_keeping_what_was_done(tiny_export, tmp_path, tmpfs, capsys):
+    """Issue 38: libpng's "Write Error" per input after the disk filled up, and a run that went on failing."""
+    rng = np.random.default_rng(0)
+    lines = []
+    for i in range(4):  # noise does not compress: ~750 KB per PNG, the second one does not fit in 1 MB
+        cv2.imwrite(str(tmp_path / f"im{i}.png"), rng.integers(0, 256, (500, 500, 3), dtype=np.uint8))
+        lines.append(json.dumps({"file": f"im{i}.png", "box": [100, 100, 300, 300]}) + "\n")
+    (tmp_path / "boxes.jsonl").write_text("".join(lines))
+    out = tmpfs(1) / "out"
+    argv = [str(tmp_path / f"im{i}.png") for i in range(4)]
+    argv += ["--checkpoint", str(tiny_export), "--box-file", str(tmp_path / "boxes.jsonl"), "--out", str(out)]
+    assert predict_cmd.main(argv) == 2
+    stdout, err = capsys.readouterr()
+    errors = [x for x in err.splitlines() if x.startswith("error:")]
+    assert len(errors) == 1 and errors[0].startswith(f"error: {out}: disk full (") and "after 1 input(s)" in errors[0]
+    assert "Write Error" not in stdout + err and stdout.count("FAILED") == 0, (stdout, err)
+    assert [p.name for p in sorted(out.glob("*.png"))] == ["im0_pose.png"] and not list(out.glob(".*tmp*"))
+    assert len(_records(out)) == 1
+
+
+def test_a_truncated_mp4_is_called_truncated_not_a_missing_codec(tiny_export, tmp_path):
+    """Issue 38: a cut-short mp4 was blamed on a codec this OpenCV build lacks."""
+    frame = np.random.default_rng(1).integers(0, 256, (96, 128, 3), dtype=np.uint8)
+    whole = tmp_path / "whole.mp4"
+    _write_video(whole, frame, 6)
+    assert predict.mp4_problem(whole) is None
+    cut = tmp_path / "cut.mp4"
+    data = whole.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    problem = predict.mp4_problem(cut)
+    assert problem and problem.startswith("the file is truncated"), problem
+    (tmp_path / "boxes.jsonl").write_text(json.dumps({"file": "cut.mp4", "frame": 0, "box": [10, 10, 60, 60]}) + "\n")
+    argv = [str(cut), "--checkpoint", str(tiny_export), "--box-file", str(tmp_path / "boxes.jsonl")]
+    assert predict_cmd.main(argv + ["--out", str(tmp_path / "out")]) == 2
+    (report,) = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert report["error"] == f"cannot decode video ({problem})" and "codec" not in report["error"]

@@ -18,7 +18,7 @@ from pathlib import Path
 import tensorflow_datasets as tfds
 from tensorflow_datasets.core import hashing
 
-from hpe_jax.core.fsutil import read_json, remove_matching, write_json_atomic
+from hpe_jax.core.fsutil import is_disk_full, read_json, remove_matching, write_json_atomic
 from hpe_jax.core.locks import locked
 from hpe_jax.core.paths import default_data_dir, manual_dir_for
 from hpe_jax.data.errors import DataError
@@ -287,7 +287,17 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
             remove_matching(Path(builder.data_dir).parent, "incomplete.*")  # left by killed builds
             fingerprint = build_record(manual_dir, pasted, library, hashes) if real else None
             builder.occluder_library = library  # the run's library, passed to the builder (QuietBuild)
-            builder.download_and_prepare(download_config=cfg)
+            try:
+                builder.download_and_prepare(download_config=cfg)
+            except Exception as e:
+                if not is_disk_full(e):
+                    raise
+                remove_matching(Path(builder.data_dir).parent, "incomplete.*")  # nothing half-built stays
+                free = shutil.disk_usage(data_dir).free / 1e6
+                raise DataError(
+                    f"{data_dir}: disk full while building {ref.tfds_name} ({free:.0f} MB free); free some space "
+                    "(or give another --data-dir) and rerun"
+                ) from None
             if fingerprint is not None:
                 (Path(builder.data_dir) / SOURCE_RECORD).write_text(json.dumps(fingerprint, indent=1))
             say(f"built {ref.tfds_name} in {builder.data_dir}")

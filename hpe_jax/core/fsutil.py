@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import errno
 import json
 import os
 import shutil
@@ -153,6 +154,18 @@ def check_writable_dir(path) -> Path:
     except OSError as e:
         raise PermissionError(f"{path}: not writable ({probe}: {e.strerror}); choose another directory") from None
     return path
+
+
+def is_disk_full(e: BaseException) -> bool:
+    """Whether ``e``, or an exception it was raised from (TFDS and orbax wrap the OSError), is a full disk."""
+    seen = 0
+    while e is not None and seen < 10:
+        if (isinstance(e, OSError) and e.errno == errno.ENOSPC) or any(
+            s in str(e) for s in ("No space left on device", "RESOURCE_EXHAUSTED")
+        ):
+            return True
+        e, seen = e.__cause__ or e.__context__, seen + 1
+    return False
 
 
 def read_json(path, error=None):

@@ -14,7 +14,6 @@ Two kinds of artefact:
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import json
 import os
@@ -26,7 +25,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
-from hpe_jax.core.fsutil import atomic_directory
+from hpe_jax.core.fsutil import atomic_directory, is_disk_full
 from hpe_jax.core.names import (
     DEPTHS,
     DTYPE_NAMES,
@@ -75,15 +74,6 @@ def check_free_space(directory, needed: int, what: str) -> None:
         )
 
 
-def _is_disk_full(e: BaseException) -> bool:
-    return (
-        isinstance(e, OSError)
-        and e.errno == errno.ENOSPC
-        or "No space left on device" in str(e)
-        or "RESOURCE_EXHAUSTED" in str(e)
-    )
-
-
 def _abstract(tree):
     return jax.tree.map(
         lambda x: x if isinstance(x, jax.ShapeDtypeStruct) else ocp.utils.to_shape_dtype_struct(x), tree
@@ -125,7 +115,7 @@ class TrainCheckpoints:
             self._latest.save(step, args=self._args(state, meta), force=True)
             self._latest.wait_until_finished()
         except Exception as e:  # a disk that filled up meanwhile: one line, not orbax's asyncio traces
-            if not _is_disk_full(e):
+            if not is_disk_full(e):
                 raise
             for tmp in (self.directory / "latest").glob(f"{step}.orbax-checkpoint-tmp*"):
                 shutil.rmtree(tmp, ignore_errors=True)

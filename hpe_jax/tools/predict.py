@@ -15,6 +15,7 @@ import collections
 import dataclasses
 import json
 import os
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -23,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hpe_jax.core.fsutil import atomic_write, check_writable_dir
+from hpe_jax.core.fsutil import atomic_write, check_writable_dir, is_disk_full
 from hpe_jax.core.names import MTCNN_PACKAGE
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.images import (
@@ -49,6 +50,10 @@ EXIT_OK, EXIT_SOME_FAILED, EXIT_USAGE = 0, 1, 2
 
 class ItemError(Exception):
     """One input cannot be processed; reported, and the run goes on with the rest."""
+
+
+class OutputFullError(Exception):
+    """The output folder's disk filled up: the run stops, keeping what it finished."""
 
 
 class UsageError(Exception):
@@ -302,8 +307,11 @@ def process_image(run: Run, path: Path) -> ItemReport:
         raise ItemError("no face found")
     (poses,), (uncs,) = run.predict([rgb], [boxes])
     out_path = run.output_path(path, run.image_suffix(path))
-    if not cv2.imwrite(str(out_path), cv2.cvtColor(run.annotate(rgb, boxes, poses, uncs), cv2.COLOR_RGB2BGR)):
-        raise ItemError(f"cannot write {out_path}")
+    # Encoded in memory and written whole: a full disk is an OSError (ENOSPC), not libpng's "Write Error".
+    ok, encoded = cv2.imencode(out_path.suffix, cv2.cvtColor(run.annotate(rgb, boxes, poses, uncs), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ItemError(f"cannot encode {out_path}")
+    atomic_write(out_path, encoded.tobytes())
     for k, (b, p, u) in enumerate(zip(boxes, poses, uncs)):
         run.record(path, None, k, b, p, uncertainty=u)
     report.ok, report.faces, report.outputs = True, len(boxes), [str(out_path)]
@@ -320,6 +328,31 @@ def _read_frames(cap, n: int) -> list[np.ndarray]:
     return frames
 
 
+def mp4_problem(path: Path) -> str | None:
+    """Why an MP4 / MOV (ISO base media) file cannot be read, from its top-level boxes: cut short (it ends
+    inside a box, or has no ``moov`` index: an interrupted copy or recording), or None when it looks whole."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(12)
+        if len(head) < 8 or head[4:8] != b"ftyp":
+            return None  # not an ISO media file: no diagnosis
+        pos, kinds = 0, []
+        while pos + 8 <= size:
+            f.seek(pos)
+            n, kind = int.from_bytes(f.read(4), "big"), f.read(4).decode("latin-1")
+            if n == 1:
+                n = int.from_bytes(f.read(8), "big")
+            elif n == 0:
+                n = size - pos
+            if n < 8:
+                return f"a damaged box at byte {pos}"
+            if pos + n > size:
+                return f"the file is truncated: it ends inside its {kind!r} box ({size} of {pos + n} bytes)"
+            kinds.append(kind)
+            pos += n
+    return None if "moov" in kinds else "the file is truncated or incomplete: it has no 'moov' index box"
+
+
 def process_video(run: Run, path: Path) -> ItemReport:
     report = ItemReport(str(path), "video")
     cap = cv2.VideoCapture(str(path))
@@ -329,7 +362,9 @@ def process_video(run: Run, path: Path) -> ItemReport:
             raise ItemError(f"video frames declare {declared} pixels, over the cap of {run.max_pixels} (--max-pixels)")
         first = _read_frames(cap, 1) if cap.isOpened() else []
         if not first:
-            raise ItemError("cannot decode video (not a video, or a codec this OpenCV build lacks)")
+            raise ItemError(
+                f"cannot decode video ({mp4_problem(path) or 'not a video, or a codec this OpenCV build lacks'})"
+            )
         fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
         fps = fps if 0 < fps < 1000 else 25.0
         h, w = first[0].shape[:2]
@@ -389,7 +424,11 @@ def process_item(run: Run, path: Path) -> ItemReport:
         return process_video(run, path) if kind == "video" else process_image(run, path)
     except ItemError as e:
         return ItemReport(str(path), kind, ok=False, error=str(e))
-    except (ValueError, OSError, cv2.error, MemoryError) as e:  # e.g. a box-file box outside the image: this item only
+    except OSError as e:
+        if is_disk_full(e):
+            raise  # every later input would fail the same way: the run stops (run_predict)
+        return ItemReport(str(path), kind, ok=False, error=f"{type(e).__name__}: {str(e).strip()[:300]}")
+    except (ValueError, cv2.error, MemoryError) as e:  # e.g. a box-file box outside the image: this item only
         return ItemReport(str(path), kind, ok=False, error=f"{type(e).__name__}: {str(e).strip()[:300]}")
 
 
@@ -449,17 +488,31 @@ def run_predict(
     run = Run(predictor, out_dir, box_file, smooth, batch_frames, detector, draw_uncertainty, max_pixels, image_format)
     files = OutputFiles(out_dir)
     t0 = time.perf_counter()
+    done = 0
     try:
         for path in collect_inputs(inputs):
             r = process_item(run, path)
             files.add_item(r, run.records if r.ok else [])
             run.records = []
+            done += 1
             log(
                 f"{'ok    ' if r.ok else 'FAILED'} {r.path}: "
                 + (f"{r.faces} face(s), {r.frames} frame(s)" if r.ok else r.error)
             )
+    except OSError as e:
+        if not is_disk_full(e):
+            raise
+        free = shutil.disk_usage(out_dir).free / 1e6
+        raise OutputFullError(
+            f"{out_dir}: disk full ({free:.1f} MB free) after {done} input(s); predictions.jsonl and summary.json "
+            "hold those: free some space and rerun the rest"
+        ) from None
     finally:
-        files.close()  # even when an input crashes the run: what was done stays written
+        try:
+            files.close()  # even when an input crashes the run: what was done stays written
+        except OSError as e:
+            if not is_disk_full(e):
+                raise  # a full disk keeps the summary written last
     reports = files.reports
     wall = time.perf_counter() - t0
     failed = sum(not r.ok for r in reports)
@@ -509,18 +562,22 @@ def run_cli(args) -> int:
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    reports = run_predict(
-        args.inputs,
-        args.out,
-        predictor,
-        box_file,
-        args.smooth,
-        args.batch_frames,
-        detector=detector,
-        draw_uncertainty=not args.no_uncertainty,
-        max_pixels=args.max_pixels,
-        image_format=args.image_format,
-    )
+    try:
+        reports = run_predict(
+            args.inputs,
+            args.out,
+            predictor,
+            box_file,
+            args.smooth,
+            args.batch_frames,
+            detector=detector,
+            draw_uncertainty=not args.no_uncertainty,
+            max_pixels=args.max_pixels,
+            image_format=args.image_format,
+        )
+    except OutputFullError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
     if not any(r.ok for r in reports):
         return EXIT_USAGE  # nothing processed
     return EXIT_OK if all(r.ok for r in reports) else EXIT_SOME_FAILED
