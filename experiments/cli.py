@@ -39,7 +39,8 @@ def build_parser(sweep: Sweep) -> argparse.ArgumentParser:
         "--stages",
         choices=STAGES,
         default="all",
-        help="shared: the shared stages only; finish: peers and tables only (a launch's first and last jobs)",
+        help="shared: the shared stages only; cells: the shared stages (cached) and the cells, no tables; "
+        "finish: peers and tables only (a launch's first, cell and last jobs)",
     )
     g = p.add_argument_group("cluster launch (experiments.launch, submitit)")
     g.add_argument(

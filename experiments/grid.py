@@ -187,7 +187,8 @@ def _run_job(
         results.append(CellResult(pc.cell.name, pc.seed, rec, skipped))
         say(stage_summary(pc.cell.name, rec, skipped))
     bar.close()
-    finish_sweep(sweep, base, root, peers, locking=locking, out=out)
+    if stages != "cells":  # a launch's cell job: its own cell only; the finish job writes the tables
+        finish_sweep(sweep, base, root, peers, locking=locking, out=out)
     out(models_note(cells, shared, base))
     if busy:
         out(f"note: {', '.join(busy)} still running in another job; the job that finishes last writes the full tables")

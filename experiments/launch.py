@@ -68,8 +68,9 @@ def executor(spec: LaunchJob, kind: str):
 
 
 def cell_args(cells: Sequence[tuple[str, int]]) -> list[list[str]]:
-    """The ``--only CELL --seed N`` arguments of each (cell, seed) job."""
-    return [["--only", name, "--seed", str(seed), "--seeds", "1"] for name, seed in cells]
+    """The ``--only CELL --seed N`` arguments of each (cell, seed) job: its cell only, no tables (a damaged
+    sibling's result fails the finish job, not this one)."""
+    return [["--only", name, "--seed", str(seed), "--seeds", "1", "--stages", "cells"] for name, seed in cells]
 
 
 def launch(
@@ -95,27 +96,36 @@ def launch(
             f"tables job {tables.job_id} after them; rerun this command to resubmit what did not finish"
         )
         return 0
-    failed = _wait([shared], out)
+    failed = wait_jobs([shared], ["the shared stages"], out)
     if failed:
         return failed
     jobs = ex.map_array(run_job, [spec.sweep] * len(cells), [[*base, *a] for a in cell_args(cells)])
     out(f"[launch] {len(jobs)} cell jobs: {', '.join(j.job_id for j in jobs)}")
-    failed = _wait(jobs, out)
-    failed += _wait([ex.submit(run_job, spec.sweep, [*base, "--stages", "finish", *finish_args])], out)
+    failed = wait_jobs(jobs, [f"cell {name} seed {seed}" for name, seed in cells], out)
+    tables = ex.submit(run_job, spec.sweep, [*base, "--stages", "finish", *finish_args])
+    failed += wait_jobs([tables], ["the tables"], out)
     return failed
 
 
-def _wait(jobs, out) -> int:
-    """Wait for ``jobs``; one line per failed job (its exception and log file); the number that failed."""
+def first_error(log: Path) -> str | None:
+    """The first ``error:`` line a job's command printed (its own diagnosis), else its last non-empty line."""
+    try:
+        lines = [x.strip() for x in Path(log).read_text(errors="replace").splitlines() if x.strip()]
+    except OSError:
+        return None
+    return next((x for x in lines if x.startswith("error:")), lines[-1] if lines else None)
+
+
+def wait_jobs(jobs, labels: Sequence[str], out) -> int:
+    """Wait for ``jobs``; one line per failed job naming what it ran (``labels``), its first error line and
+    its log file; the number that failed."""
     failed = 0
-    for job in jobs:
+    for job, label in zip(jobs, labels):
         try:
             job.result()
         except Exception as e:  # submitit re-raises the job's own error (FailedJobError & co)
             failed += 1
             first = str(e).strip().splitlines()
-            out(
-                f"[launch] job {job.job_id} failed: {first[-1] if first else type(e).__name__} "
-                f"(log: {job.paths.stderr})"
-            )
+            cause = first_error(job.paths.stderr) or (first[-1] if first else type(e).__name__)
+            out(f"[launch] {label} (job {job.job_id}) failed: {cause} (log: {job.paths.stderr})")
     return failed

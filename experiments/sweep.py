@@ -11,7 +11,7 @@ from pathlib import Path
 
 from hpe_jax.training.configs import Config
 
-STAGES = ("all", "shared", "finish")  # what one job of a sweep runs (--stages; experiments.launch)
+STAGES = ("all", "shared", "cells", "finish")  # what one job of a sweep runs (--stages; experiments.launch)
 KEEP_CHECKPOINTS = ("best", "all")  # what a finished stage keeps (--keep-checkpoints)
 
 

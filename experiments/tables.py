@@ -144,9 +144,22 @@ def treatment_note(plan: dict, rows: list[Row]) -> str:
     return f" **Not controlled**: besides {plan.get('param')}, the cells differ in " + ", ".join(parts) + "."
 
 
+def missing_note(plan: dict) -> str:
+    """The plan's cells with no finished result (running, failed or not run): a table never drops a row silently."""
+    missing = plan.get("missing") or []
+    if not missing:
+        return ""
+    items = ", ".join(s.label + (f" seed {s.seed}" if s.seed is not None else "") for s in missing)
+    return f" Not in this table, no finished result yet: {items}."
+
+
 def stale_note(plan: dict) -> str:
     """The results the rows leave out (:func:`hpe_jax.evaluation.results.load_rows`), with the command that reruns them
-    under the plan's config; or that nothing could be checked."""
+    under the plan's config; or that nothing could be checked; and the cells not finished (:func:`missing_note`)."""
+    return _stale_note(plan) + missing_note(plan)
+
+
+def _stale_note(plan: dict) -> str:
     if plan.get("unverified"):
         return (
             " Unverified: the plan records no expected keys (a sweep of an older version, or one stopped "

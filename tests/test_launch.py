@@ -111,3 +111,30 @@ def test_a_local_launch_gives_the_in_process_table_and_a_killed_job_resumes_on_r
     assert table(root / "killed") == table(root / "ref")
     other = json.loads((root / "killed" / "beta_sweep" / CELLS[1] / "seed_0" / "metrics.json").read_text())
     assert other["train_steps"] == 6  # the other cell finished in the first launch and was only cached
+
+
+def test_a_failed_job_is_named_by_its_cell_and_its_first_error_line(tmp_path):
+    """Issue 38: "[launch] job 4898 failed: - …log.out", with no cell name and no cause."""
+    import types
+
+    from experiments import launch
+
+    class Job:
+        def __init__(self, job_id, log, error=None):
+            self.job_id, self.paths, self.error = job_id, types.SimpleNamespace(stderr=log), error
+
+        def result(self):
+            if self.error:
+                raise self.error
+
+    log = tmp_path / "4898_0_log.err"
+    log.write_text("built synthetic_heads/clean\nerror: synthetic_heads/occluded: not built\nTraceback ...\nlast\n")
+    jobs = [Job("4897", tmp_path / "none.err"), Job("4898", log, RuntimeError("submitit:\n-"))]
+    said = []
+    assert launch.wait_jobs(jobs, ["cell beta_0 seed 0", "cell beta_0.5 seed 1"], said.append) == 1
+    assert said == [
+        f"[launch] cell beta_0.5 seed 1 (job 4898) failed: error: synthetic_heads/occluded: not built (log: {log})"
+    ]
+    assert launch.cell_args([("beta_0", 2)]) == [
+        ["--only", "beta_0", "--seed", "2", "--seeds", "1", "--stages", "cells"]
+    ]

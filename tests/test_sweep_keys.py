@@ -543,3 +543,14 @@ def test_a_damaged_cell_result_is_set_aside_and_the_cell_runs_again(fake, tmp_pa
     assert trained(fake) == ["beta_0/seed_0"] and f"{path}: damaged (" in out, out
     assert (path.parent / "metrics.json.damaged").read_text() == bad  # kept for a look
     assert "eval" in json.loads(path.read_text())
+
+
+def test_a_cell_job_stands_on_its_own_cell_when_a_sibling_result_is_damaged(fake, tmp_path):
+    """Issue 38: the jobs of 3 finished cells failed, their end-of-job table read a damaged sibling."""
+    sweep(tmp_path, only=["beta_0", "beta_1"])
+    (tmp_path / "beta_sweep" / "beta_1" / "seed_0" / "metrics.json").write_text('{"key": "x"}')
+    lines = []
+    grid.run_sweep(BETA, "smoke", tmp_path, only=["beta_0"], progress=False, stages="cells", out=lines.append)
+    assert any(x.startswith("[cached] beta_0") for x in lines), lines
+    with pytest.raises(ValueError, match=r"beta_1/seed_0/metrics.json: damaged \(no 'eval' results\)"):
+        grid.run_sweep(BETA, "smoke", tmp_path, only=["beta_0"], progress=False, stages="finish", out=lines.append)

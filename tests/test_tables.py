@@ -173,3 +173,12 @@ def test_tables_that_cannot_be_written_are_one_error_and_leave_no_partial_file(t
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and "No space left on device" in err[0], err
     assert not [p for p in (root / "tables").iterdir() if p.suffix == ".md" or ".tmp" in p.name]
+
+
+def test_a_cell_without_a_finished_result_is_named_under_the_table(tmp_path):
+    """Issue 38: a failed cell was left out of the final table with no note."""
+    root = write_sweep(tmp_path / "beta_sweep", "beta_sweep", "synthetic_heads")
+    (root / "beta_0" / "metrics.json").unlink()
+    (t,) = tables.build_tables(root)
+    md = tables.to_markdown(t)
+    assert "| β = 0 |" not in md and "Not in this table, no finished result yet: β = 0." in md

@@ -151,7 +151,7 @@ def load_rows(root) -> tuple[dict, list[Row]]:
     Only results that carry the key the plan expects under its latest job's config (``plan["expected"]``,
     written by the runner) make rows, so a table never mixes results of other configs or teachers, nor
     a mean ± std over seeds of different configs; those left out are listed in ``plan["stale"]``
-    (:class:`Stale`). A plan without expected keys (a sweep still planning, or an older runner's) makes
+    (:class:`Stale`), and the cells with no finished result in ``plan["missing"]``. A plan without expected keys (a sweep still planning, or an older runner's) makes
     rows of everything and says so in ``plan["unverified"]``."""
     root = Path(root)
     plan_file = root / "plan.json"
@@ -159,7 +159,7 @@ def load_rows(root) -> tuple[dict, list[Row]]:
         raise FileNotFoundError(f"{root}: no plan.json — run a sweep first, e.g. python -m experiments.alpha_sweep")
     plan = read_record(plan_file)
     expected = plan.get("expected")
-    plan["stale"], plan["unverified"] = [], expected is None
+    plan["stale"], plan["missing"], plan["unverified"] = [], [], expected is None
     rows: list[Row] = []
 
     def keep(rec: dict, want: str | None, label: str, seed, directory: str) -> bool:
@@ -176,7 +176,8 @@ def load_rows(root) -> tuple[dict, list[Row]]:
     by_cell: dict[str, Row] = {}
     for c in plan["cells"]:
         f = root / c["dir"] / "metrics.json"
-        if not f.exists():
+        if not f.exists():  # not finished (still running, failed, or not run yet): the table says so
+            plan["missing"].append(Stale(c["label"], c.get("seed"), c["dir"], "no finished result"))
             continue
         rec = read_result(f)
         if not keep(rec, (expected or {}).get("cells", {}).get(c["dir"]), c["label"], c.get("seed"), c["dir"]):
