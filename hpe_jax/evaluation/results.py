@@ -151,8 +151,9 @@ def load_rows(root) -> tuple[dict, list[Row]]:
     Only results that carry the key the plan expects under its latest job's config (``plan["expected"]``,
     written by the runner) make rows, so a table never mixes results of other configs or teachers, nor
     a mean ± std over seeds of different configs; those left out are listed in ``plan["stale"]``
-    (:class:`Stale`), and the cells with no finished result in ``plan["missing"]``. A plan without expected keys (a sweep still planning, or an older runner's) makes
-    rows of everything and says so in ``plan["unverified"]``."""
+    (:class:`Stale`), and the cells with no finished result in ``plan["missing"]``. A plan without
+    expected keys (a sweep still planning, or an older runner's) makes rows of everything and says so in
+    ``plan["unverified"]``."""
     root = Path(root)
     plan_file = root / "plan.json"
     if not plan_file.is_file():
