@@ -56,6 +56,9 @@ def _set(**kw):
         (_set(eval_k=-5), "eval_k"),  # issue 33: the same MAE on every set
         (_set(image_size=64), "image_size"),  # a 32 px model silently evaluated at 64 px
         (_set(image_size=100000, **{"config.image_size": 100000}), "image_size"),
+        # issue 38: edited in both places (MAE 22.371 instead of 14.353); the checkpoint sealed 32
+        (_set(image_size=64, **{"config.image_size": 64}), "image_size"),
+        (_set(angle_mode="hopenet", **{"config.angle_mode": "hopenet"}), "angle_mode"),
         (_set(format="something.else"), "format"),
         (_set(version=7), "version"),
         (_set(latent_dim=2048), "latent_dim"),

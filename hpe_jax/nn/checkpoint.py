@@ -215,7 +215,9 @@ def export_model(path, params, batch_stats, meta: dict, *, overwrite: bool = Tru
     check_free_space(path.parent, tree_nbytes((params, batch_stats)), "the model export")
     with atomic_directory(path) as tmp:
         ckpt = ocp.StandardCheckpointer()
-        ckpt.save(tmp / "weights", {"params": params, "batch_stats": batch_stats})
+        # What the weights were made for, kept inside their checkpoint too: an edited model.json is caught.
+        sealed = {k: meta[k] for k in SEALED_FIELDS if k in meta}
+        ckpt.save(tmp / "weights", {"params": params, "batch_stats": batch_stats}, custom_metadata={SEAL: sealed})
         ckpt.wait_until_finished()
         ckpt.close()
         (tmp / MODEL_META).write_text(json.dumps(meta, indent=1, sort_keys=True, default=_json_default))
@@ -343,8 +345,34 @@ def weights_summary(path) -> dict:
     return {"depth": depth, "blocks": blocks, "block": kind, "latent_dim": int(kernel[0]), "bins": int(kernel[1])}
 
 
+SEAL = "hpe_jax_export"  # the key of the weights checkpoint's custom metadata
+# model.json fields no parameter shape fixes (a ResNet pools any input size), sealed in the checkpoint.
+SEALED_FIELDS = ("image_size", "angle_mode", "depth", "latent_dim")
+
+
+def check_sealed_fields(path, meta: dict) -> None:
+    """``model.json`` says what the weights' checkpoint recorded when they were exported (input size,
+    decoding); an export of an older version, which sealed nothing, passes."""
+    where = Path(path) / MODEL_META
+    try:
+        sealed = json.loads((Path(path) / "weights" / "_CHECKPOINT_METADATA").read_text()).get("custom_metadata")
+    except (OSError, ValueError):
+        return
+    sealed = (sealed or {}).get(SEAL) or {}
+    config = meta.get("config") if isinstance(meta.get("config"), dict) else {}
+    for key, value in sealed.items():
+        in_config = config.get(key) if config.get(key) is not None else value  # None there: resolved at the top
+        for field, got in ((key, meta.get(key)), (f"config.{key}", in_config)):
+            if got != value:
+                raise CheckpointError(
+                    f"{where}: field {field!r} is {got!r}, but these weights were exported with {key} = {value!r} "
+                    f"(recorded in {Path(path) / 'weights'}); restore the field, or export the model again"
+                )
+
+
 def check_weights_agree(path, meta: dict) -> None:
-    """The recorded depth and latent size agree with the weights, and the heads have the 66 bins."""
+    """The recorded depth and latent size agree with the weights, the heads have the 66 bins, and the fields
+    sealed in the checkpoint are unchanged (:func:`check_sealed_fields`)."""
     w = weights_summary(path)
     where = Path(path) / MODEL_META
     if w["depth"] != meta["depth"]:
@@ -357,6 +385,7 @@ def check_weights_agree(path, meta: dict) -> None:
             f"{where}: the heads' kernels are {w['latent_dim']} x {w['bins']}, expected "
             f"{meta['latent_dim']} x {NUM_BINS} (field 'latent_dim', {NUM_BINS} bins)"
         )
+    check_sealed_fields(path, meta)
 
 
 def _first_line(e: Exception, limit: int = 200) -> str:
