@@ -360,6 +360,7 @@ def finish_example(
     face_box,
     landmarks=None,
     occluder_box=None,
+    landmarks_68=None,
 ) -> dict:
     """The example in the shared layout: clean keeps the bytes, occluded configs paste an occluder.
 
@@ -380,9 +381,17 @@ def finish_example(
             landmarks=landmarks,
             occluded_fraction=occ.occluded_fraction,
             occluder=occ.occluder,
+            landmarks_68=landmarks_68,
         )
     return make_example(
-        id=id, image=image_bytes, yaw=yaw, pitch=pitch, roll=roll, face_box=face_box, landmarks=landmarks
+        id=id,
+        image=image_bytes,
+        yaw=yaw,
+        pitch=pitch,
+        roll=roll,
+        face_box=face_box,
+        landmarks=landmarks,
+        landmarks_68=landmarks_68,
     )
 
 
@@ -442,8 +451,12 @@ class ReleaseBuilder(QuietBuild, tfds.core.GeneratorBasedBuilder, skip_registrat
     HOMEPAGE: str = ""
     CITATION: str = ""
 
+    LANDMARKS_68 = False  # whether the examples hold the 68 fitted points (features.LANDMARKS_68)
+
     def _info(self) -> tfds.core.DatasetInfo:
-        return self.dataset_info_from_configs(features=tfds_features(), homepage=self.HOMEPAGE, citation=self.CITATION)
+        return self.dataset_info_from_configs(
+            features=tfds_features(landmarks_68=self.LANDMARKS_68), homepage=self.HOMEPAGE, citation=self.CITATION
+        )
 
     def open_tree(self, dl_manager, extract_dir=None) -> FileTree:
         """The release as a :class:`FileTree` (errors name the manual directory or the archive)."""

@@ -184,6 +184,12 @@ def peers_parser() -> argparse.ArgumentParser:
     ev.add_argument("--predictions", help="write per-sample predictions as JSON lines here")
     ev.add_argument("--each", action="store_true", help="also report each ensemble member")
     ev.add_argument("--digits", type=int, default=2, help="decimals of the table (default 2)")
+    ev.add_argument(
+        "--decoding",
+        default=None,
+        help="another decoding of the same outputs, where the peer offers one: tddfa_param_synergynet "
+        "(tddfa_v2_mb05 with SynergyNet's yaw, the published row's decoding)",
+    )
     return p
 
 

@@ -104,3 +104,11 @@ def lightweight_dir(shared):
     if not d.is_dir():
         pytest.skip(f"{d} is absent")
     return d
+
+
+@pytest.fixture(scope="session")
+def tddfa_dir(shared):
+    d = shared / "models" / "tddfa_v2_mb05"
+    if not d.is_dir():
+        pytest.skip(f"{d} is absent")
+    return d

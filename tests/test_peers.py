@@ -455,8 +455,8 @@ def test_bins_decoding_is_the_softmax_expectation():
 def test_shipped_peers_are_spec_files_in_the_package():
     from hpe_jax.harness.peer_spec import SHIPPED_DIR, load_spec_file
 
-    assert sorted(p.stem for p in SHIPPED_DIR.glob("*.toml")) == ["fsanet", "lightweight", "whenet"]
-    for spec in (FSANET, WHENET, LIGHTWEIGHT):
+    assert sorted(p.stem for p in SHIPPED_DIR.glob("*.toml")) == ["fsanet", "lightweight", "tddfa_v2_mb05", "whenet"]
+    for spec in (FSANET, WHENET, LIGHTWEIGHT, peers.PEERS["tddfa_v2_mb05"]):
         assert peers.resolve_peer(spec.name) is spec
         assert load_spec_file(SHIPPED_DIR / f"{spec.name}.toml", shipped=True) == spec
         # The spec-file form reads back to the same spec (what export_onnx writes for our models).
@@ -752,3 +752,102 @@ def test_a_peer_that_outputs_non_finite_angles_is_an_error_not_a_table(tmp_path,
     assert re.fullmatch(r"error: broken on AFLW2000: \d+ of \d+ predictions are not finite .*", lines[0]), lines
     kept = int(re.search(r"(\d+) of", lines[0]).group(1))
     assert 0 < kept <= n
+
+
+# ------------------------------------------------------------------ 3DDFA_V2 (issue 39)
+
+
+def _authors_roi_and_crop(img, pts):
+    """3DDFA_V2's utils/functions.py (commit 1b6c676), verbatim but for the names: parse_roi_box_from_landmark
+    then crop_img, the independent reference of the harness's padded scale_bbox."""
+    pts = np.asarray(pts).T  # 2 x 68, as the repository holds them
+    bbox = [min(pts[0, :]), min(pts[1, :]), max(pts[0, :]), max(pts[1, :])]
+    center = [(bbox[0] + bbox[2]) / 2, (bbox[1] + bbox[3]) / 2]
+    radius = max(bbox[2] - bbox[0], bbox[3] - bbox[1]) / 2
+    bbox = [center[0] - radius, center[1] - radius, center[0] + radius, center[1] + radius]
+    llength = math.sqrt((bbox[2] - bbox[0]) ** 2 + (bbox[3] - bbox[1]) ** 2)
+    center_x, center_y = (bbox[2] + bbox[0]) / 2, (bbox[3] + bbox[1]) / 2
+    roi_box = [center_x - llength / 2, center_y - llength / 2, 0, 0]
+    roi_box[2], roi_box[3] = roi_box[0] + llength, roi_box[1] + llength
+    h, w = img.shape[:2]
+    sx, sy, ex, ey = [int(round(_)) for _ in roi_box]
+    dh, dw = ey - sy, ex - sx
+    res = np.zeros((dh, dw, 3), dtype=np.uint8)
+    if sx < 0:
+        sx, dsx = 0, -sx
+    else:
+        dsx = 0
+    if ex > w:
+        ex, dex = w, dw - (ex - w)
+    else:
+        dex = dw
+    if sy < 0:
+        sy, dsy = 0, -sy
+    else:
+        dsy = 0
+    if ey > h:
+        ey, dey = h, dh - (ey - h)
+    else:
+        dey = dh
+    res[dsy:dey, dsx:dex] = img[sy:ey, sx:ex]
+    return res
+
+
+def test_the_padded_crop_is_3ddfas_crop_img_of_its_roi_box():
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    rule = peers.PEERS["tddfa_v2_mb05"].crop
+    assert (rule.rule, rule.source, rule.pad) == ("scale_bbox", "pt3d_68", True) and rule.scale == math.sqrt(2)
+    for _ in range(200):  # inside, across every border, and corners at .5 (round half to even)
+        c = rng.uniform([0, 0], [160, 120])  # centres on the image: every box overlaps it
+        pts = c + rng.uniform(-30, 30, (68, 2))
+        if _ % 10 == 0:
+            pts = np.round(pts * 2) / 2
+        np.testing.assert_array_equal(peer_io.padded_crop(img, None, pts, rule), _authors_roi_and_crop(img, pts))
+
+
+@pytest.fixture(scope="module")
+def tddfa(tddfa_dir):
+    pytest.importorskip("onnxruntime")
+    return peers.load_peer("tddfa_v2_mb05", tddfa_dir.parent, threads=1)
+
+
+def test_the_parameters_decode_to_the_graphs_own_angles(tddfa, aflw_sample):
+    """tddfa_angles (numpy, from the 62 parameters) against the yaw / pitch / roll the ONNX graph computes."""
+    from hpe_jax.data.folders import iter_folder_records
+
+    records = list(iter_folder_records(aflw_sample))[:32]
+    crops = [peer_io.crop_for_peer(r["image"], r["face_box"], r["landmarks_68"], tddfa.spec) for r in records]
+    x = peer_io.to_input_tensor(crops, tddfa.spec)
+    yaw, pitch, roll, param = tddfa.sessions[0].run(["yaw", "pitch", "roll", "param"], {"input": x})
+    ours = peer_io.tddfa_angles(param)
+    np.testing.assert_allclose(ours, np.stack([yaw, pitch, roll], axis=1), atol=2e-3)
+    synergy = peer_io.tddfa_angles(param, synergynet_yaw=True)
+    np.testing.assert_allclose(synergy[:, 1:], ours[:, 1:])  # the same pitch and roll
+    assert np.abs(synergy[:, 0] - ours[:, 0]).max() > 0.5  # another yaw
+
+
+@pytest.mark.parametrize(
+    "args, row",
+    [
+        (["--peer", "tddfa_v2_mb05"], "| 2.998 | 5.034 | 3.422 | 3.818 |"),  # the authors' crop
+        (["--peer", "tddfa_v2_mb05", "--decoding", "tddfa_param_synergynet"], "| 4.903 | 5.034 | 3.422 | 4.453 |"),
+        (["--peer-spec", "{dir}/tddfa_v2_mb05.toml"], "| 3.311 | 5.317 | 3.640 | 4.089 |"),  # scale_bbox on pt2d
+    ],
+)
+def test_tddfa_reproduces_the_readmes_sample_rows(tddfa_dir, aflw_sample, capsys, args, row):
+    """../shared/models/tddfa_v2_mb05/README.md, 'MAE on the 120-image sample', to the third decimal."""
+    pytest.importorskip("onnxruntime")
+    argv = ["evaluate", *[a.format(dir=tddfa_dir) for a in args], "--dataset-dir", str(aflw_sample)]
+    assert peers_cmd.main([*argv, "--model-dir", str(tddfa_dir.parent), "--digits", "3", "--threads", "1"]) == 0
+    out = capsys.readouterr().out
+    assert row in out and "kept 110" in out, out
+    assert "published (AFLW2000-3D, SynergyNet (3DV 2021)" in out
+
+
+def test_a_pt3d_68_peer_on_a_set_without_the_68_points_is_one_error(tddfa, capsys):
+    rec = {"id": "x", "image": np.zeros((50, 50, 3), np.uint8), "angles": np.zeros(3), "face_box": [5, 5, 40, 40]}
+    with pytest.raises(PeerError, match=r"crops from the 68 fitted points .* x does not hold"):
+        peers.evaluate_records(tddfa, [{**rec, "landmarks": np.zeros((21, 2)), "landmarks_68": np.zeros((0, 2))}])
+    with pytest.raises(PeerSpecError, match=r"--decoding radians: peer 'tddfa_v2_mb05' decodes 'tddfa_param'; it also"):
+        peers.with_decoding(tddfa.spec, "radians")

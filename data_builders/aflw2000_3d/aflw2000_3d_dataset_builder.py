@@ -1,8 +1,8 @@
 """AFLW2000-3D (Zhu et al., 2016) as a TFDS dataset in the shared hpe_jax feature layout.
 
 Every example keeps the full 450x450 image, its pose from ``Pose_Para`` and the 21 ``pt2d``
-landmarks (AFLW2000-3D's .mat files hold 2x21 ``pt2d``, checked on real samples; the 68 fitted points
-are ``pt3d_68``). Missing landmarks (any coordinate <= 0 in the release; x is -1 and y is often 452)
+landmarks (AFLW2000-3D's .mat files hold 2x21 ``pt2d``, checked on real samples), and the x, y of the 68
+fitted points ``pt3d_68`` as ``landmarks_68`` (3DDFA's crop starts from them; empty in the official sets). Missing landmarks (any coordinate <= 0 in the release; x is -1 and y is often 452)
 are stored as (-1, -1). ``face_box`` is the bounding box of the present landmarks (coordinates > 0),
 Hopenet's / FSA-Net's crop reference; cropping happens in the input pipeline.
 
@@ -23,8 +23,9 @@ import tensorflow_datasets as tfds
 from data_builders import common, official_configs
 from hpe_jax.data import mat_labels
 from hpe_jax.data.errors import DataError
+from hpe_jax.data.features import LANDMARKS_68
 
-_VERSION = "1.0.0"
+_VERSION = "1.1.0"
 NUM_EXAMPLES = 2000
 FOLDER = "AFLW2000"
 ARCHIVES = ("AFLW2000-3D.zip", "AFLW2000.zip")
@@ -52,10 +53,12 @@ def hopenet_box(raw_landmarks) -> np.ndarray:
     return np.array([lm[:, 0].min(), lm[:, 1].min(), lm[:, 0].max(), lm[:, 1].max()], np.float64)
 
 
-def read_label(mat_bytes: bytes, where: str) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+def read_label(mat_bytes: bytes, where: str) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
     """(angles (yaw, pitch, roll) deg, landmarks 21x2 with (-1, -1) where missing, face box per rule:
-    ``{"present": box of the present landmarks, "hopenet": Hopenet's box}``)."""
+    ``{"present": box of the present landmarks, "hopenet": Hopenet's box}``, the 68 points ``[68, 2]``
+    (``[0, 2]`` when the file has no ``pt3d_68``))."""
     mat = mat_labels.load_mat_bytes(mat_bytes, where)
+    pts68 = mat_labels.landmarks_from_mat(mat, where, "pt3d_68") if "pt3d_68" in mat else np.zeros((0, 2))
     angles = mat_labels.angles_from_mat(mat, where)
     lm = mat_labels.landmarks_from_mat(mat, where)
     boxes = {"hopenet": hopenet_box(lm)}
@@ -65,7 +68,7 @@ def read_label(mat_bytes: bytes, where: str) -> tuple[np.ndarray, np.ndarray, di
         boxes["present"] = mat_labels.landmark_box(lm)
     except mat_labels.LabelFileError as e:
         raise mat_labels.LabelFileError(f"{where}: {e}") from e
-    return angles, lm, boxes
+    return angles, lm, boxes, pts68
 
 
 @dataclasses.dataclass(eq=False)
@@ -100,12 +103,23 @@ class Builder(official_configs.OfficialSplits, common.ReleaseBuilder):
     twins and the official pre-cropped sets."""
 
     VERSION = tfds.core.Version(_VERSION)
-    RELEASE_NOTES = {_VERSION: "First release: full images, pose, 21 pt2d landmarks, landmark face box."}
+    RELEASE_NOTES = {
+        "1.0.0": "First release: full images, pose, 21 pt2d landmarks, landmark face box.",
+        "1.1.0": "landmarks_68: the x, y of pt3d_68 (3DDFA's crop rule).",
+    }
+    LANDMARKS_68 = True
     MANUAL_DOWNLOAD_INSTRUCTIONS = MANUAL_DOWNLOAD_INSTRUCTIONS
     BUILDER_CONFIGS = builder_configs()
     FOLDER, ARCHIVES, SPLIT = FOLDER, ARCHIVES, "test"
     HOMEPAGE = "http://www.cbsr.ia.ac.cn/users/xiangyuzhu/projects/3DDFA/main.htm"
     CITATION = _CITATION
+
+    def official_splits(self, dl_manager):
+        # The official pre-cropped sets carry no 68 points: an empty landmarks_68, as the features want.
+        return {
+            split: ((k, {LANDMARKS_68: np.zeros((0, 2), np.float32), **ex}) for k, ex in gen)
+            for split, gen in super().official_splits(dl_manager).items()
+        }
 
     def _generate_examples(self, tree: common.FileTree):
         # Only the top-level imageNNNNN pairs (the zip may also hold a Code/ folder).
@@ -117,7 +131,7 @@ class Builder(official_configs.OfficialSplits, common.ReleaseBuilder):
             logging.warning("%s: %d image/.mat pairs, the release has %d", tree.describe(""), len(stems), NUM_EXAMPLES)
         rule = getattr(self.builder_config, "box_rule", "present")
         for stem in stems:
-            angles, landmarks, boxes = read_label(tree.read(stem + ".mat"), tree.describe(stem + ".mat"))
+            angles, landmarks, boxes, pts68 = read_label(tree.read(stem + ".mat"), tree.describe(stem + ".mat"))
             image_bytes = tree.read(stem + ".jpg")
             image_rgb = self.decode(image_bytes, tree.describe(stem + ".jpg"))
             if image_rgb is None:  # over the pixel cap: skipped, named in the build's summary
@@ -133,5 +147,6 @@ class Builder(official_configs.OfficialSplits, common.ReleaseBuilder):
                     face_box=boxes[rule],
                     landmarks=landmarks,
                     occluder_box=boxes["present"],
+                    landmarks_68=pts68,
                 ),
             )

@@ -49,6 +49,10 @@ def test_labels_equal_what_the_generator_wrote(clean):
         present = s["landmarks"][s["present"]]
         np.testing.assert_allclose(ex["face_box"], [*present.min(0), *present.max(0)], atol=1e-4)
         assert ex["occluded_fraction"] == 0.0 and ex["occluder"] == ""
+        # pt3d_68's x, y rows, as written (3DDFA crops from them)
+        pts = mat_labels.landmarks_from_mat(mat_labels.load_mat(DUMMY / "AFLW2000" / f"{ex['id']}.mat"), key="pt3d_68")
+        assert ex["landmarks_68"].shape == (68, 2)
+        np.testing.assert_allclose(ex["landmarks_68"], pts, atol=1e-4)
 
 
 def test_clean_images_are_the_release_bytes(clean):
@@ -191,6 +195,7 @@ def test_official_configs_read_the_pre_cropped_layout(tmp_path):
             h, w = np.asarray(Image.open(s.images[config])).shape[:2]
             np.testing.assert_array_equal(ex["face_box"], [0, 0, w, h])  # already a face crop: the whole image
             assert ex["landmarks"].shape == (0, 2) and ex["occluder"] == ""
+            assert ex["landmarks_68"].shape == (0, 2)
 
 
 def test_official_count_mismatch_fails_the_build_naming_both_folders(tmp_path):

@@ -15,10 +15,19 @@ import tensorflow_datasets as tfds
 FEATURE_KEYS = ("id", "image", "yaw", "pitch", "roll", "face_box", "landmarks", "occluded_fraction", "occluder")
 
 
-def tfds_features():
-    """The ``tfds.features.FeaturesDict`` of the layout above."""
+LANDMARKS_68 = "landmarks_68"  # the 68 fitted points where a release has them (AFLW2000-3D's pt3d_68)
+
+
+def tfds_features(landmarks_68: bool = False):
+    """The ``tfds.features.FeaturesDict`` of the layout above; ``landmarks_68``: with :data:`LANDMARKS_68` too."""
+    extra = {}
+    if landmarks_68:
+        extra[LANDMARKS_68] = tfds.features.Tensor(
+            shape=(None, 2), dtype=np.float32, doc="x, y of the 68 fitted points (pt3d_68[:2]); empty if none"
+        )
     return tfds.features.FeaturesDict(
         {
+            **extra,
             "id": tfds.features.Text(doc="stable id shared by clean and occluded twins"),
             "image": tfds.features.Tensor(shape=(), dtype=np.object_, doc="encoded PNG/JPEG bytes, RGB"),
             "yaw": tfds.features.Scalar(dtype=np.float32, doc="degrees"),
@@ -43,8 +52,10 @@ def make_example(
     landmarks=None,
     occluded_fraction: float = 0.0,
     occluder: str = "",
+    landmarks_68=None,
 ) -> dict:
-    """One example in the shared layout, validated (raises ValueError naming the id)."""
+    """One example in the shared layout, validated (raises ValueError naming the id); ``landmarks_68``
+    (``[68, 2]``, or ``[0, 2]``: none) only for builders whose features hold it."""
     box = np.asarray(face_box, np.float32).reshape(-1)
     if box.shape != (4,) or not np.all(np.isfinite(box)) or box[2] <= box[0] or box[3] <= box[1]:
         raise ValueError(f"example {id!r}: face_box must be finite x0<x1, y0<y1, got {box.tolist()}")
@@ -59,7 +70,14 @@ def make_example(
             raise ValueError(f"example {id!r}: {name} is not finite ({v!r})")
     if not isinstance(image, (bytes, bytearray)) or len(image) == 0:
         raise ValueError(f"example {id!r}: image must be non-empty encoded bytes")
+    extra = {}
+    if landmarks_68 is not None:
+        lm68 = np.asarray(landmarks_68, np.float32).reshape(-1, 2)
+        if not np.all(np.isfinite(lm68)):
+            raise ValueError(f"example {id!r}: landmarks_68 are not finite")
+        extra[LANDMARKS_68] = lm68
     return {
+        **extra,
         "id": str(id),
         "image": bytes(image),
         "yaw": np.float32(yaw),

@@ -11,7 +11,8 @@ from hpe_jax.data.mat_labels import landmark_box, read_pose_mat
 
 
 def iter_folder_records(dataset_dir) -> Iterator[dict]:
-    """AFLW2000-style ``imageNNNNN.jpg`` + ``.mat`` pairs as records (id, image RGB, angles, face_box, landmarks).
+    """AFLW2000-style ``imageNNNNN.jpg`` + ``.mat`` pairs as records (id, image RGB, angles, face_box, landmarks,
+    landmarks_68).
 
     The folder is checked now (a clear error before any model is run); the pairs are read lazily.
     """
@@ -41,4 +42,5 @@ def _folder_records(mats: list[Path]) -> Iterator[dict]:
             "angles": labels["angles"],
             "face_box": landmark_box(labels["landmarks"]),
             "landmarks": labels["landmarks"],
+            "landmarks_68": labels["landmarks_68"],
         }

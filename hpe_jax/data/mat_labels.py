@@ -74,6 +74,11 @@ def landmark_box(landmarks) -> np.ndarray:
 
 
 def read_pose_mat(path) -> dict:
-    """Read one 300W-LP / AFLW2000-3D label file: ``{'angles': (yaw, pitch, roll) deg, 'landmarks': n x 2}``."""
+    """Read one 300W-LP / AFLW2000-3D label file: ``{'angles': (yaw, pitch, roll) deg, 'landmarks': n x 2,
+    'landmarks_68': 68 x 2 (x, y of ``pt3d_68``; 0 x 2 when the file has none)}``."""
     mat = load_mat(path)
-    return {"angles": angles_from_mat(mat, path), "landmarks": landmarks_from_mat(mat, path)}
+    return {
+        "angles": angles_from_mat(mat, path),
+        "landmarks": landmarks_from_mat(mat, path),
+        "landmarks_68": landmarks_from_mat(mat, path, "pt3d_68") if "pt3d_68" in mat else np.zeros((0, 2)),
+    }

@@ -13,6 +13,7 @@ from hpe_jax.data.crop_spec import CropSpec
 from hpe_jax.data.crops import eval_crop
 from hpe_jax.evaluation.metrics import ANGLE_NAMES
 from hpe_jax.harness.peer_spec import (
+    TDDFA_DECODINGS,
     Bins,
     CropRule,
     PeerError,
@@ -32,12 +33,14 @@ def present_landmarks(landmarks, strict: bool = True) -> np.ndarray:
 
 def base_box(face_box, landmarks, rule: CropRule) -> tuple[float, float, float, float]:
     """The box a rule starts from: the present landmarks' min / max (``source="landmarks"``, falling back
-    to the face box when a sample has none) or the face box, as floats (x0, y0, x1, y1)."""
-    lm = (
-        present_landmarks(landmarks, strict=rule.rule != "scale_bbox")
-        if rule.source == "landmarks"
-        else np.zeros((0, 2))
-    )
+    to the face box when a sample has none), every one of the 68 fitted points (``"pt3d_68"``: the caller
+    passes them, :func:`hpe_jax.harness.peers.crop_landmarks`) or the face box, as floats (x0, y0, x1, y1)."""
+    if rule.source == "pt3d_68":
+        lm = np.asarray(landmarks, np.float64).reshape(-1, 2)  # fitted, never missing: all of them
+    elif rule.source == "landmarks":
+        lm = present_landmarks(landmarks, strict=rule.rule != "scale_bbox")
+    else:
+        lm = np.zeros((0, 2))
     if len(lm):
         (x0, y0), (x1, y1) = lm.min(axis=0), lm.max(axis=0)
         return float(x0), float(y0), float(x1), float(y1)
@@ -78,16 +81,38 @@ def crop_box(image_shape, face_box, landmarks, rule: CropRule) -> tuple[int, int
     return x0, y0, x1, y1
 
 
+def padded_crop(image: np.ndarray, face_box, landmarks, rule: CropRule) -> np.ndarray:
+    """3DDFA_V2's crop (``parse_roi_box_from_landmark`` + ``crop_img``): a square of side
+    ``scale * max(w, h)`` on the box's centre (``sqrt(2)``: the diagonal of the max-side square), its corners
+    rounded as Python's ``round`` does, zeros where it leaves the image."""
+    bx0, by0, bx1, by1 = base_box(face_box, landmarks, rule)
+    cx, cy = (bx0 + bx1) / 2, (by0 + by1) / 2
+    side = max(bx1 - bx0, by1 - by0) * rule.scale
+    x0, y0 = cx - side / 2, cy - side / 2
+    sx, sy, ex, ey = (int(round(v)) for v in (x0, y0, x0 + side, y0 + side))
+    h, w = image.shape[:2]
+    if ex <= sx or ey <= sy:
+        raise ValueError(f"empty crop {(sx, sy, ex, ey)} from box {(bx0, by0, bx1, by1)} on a {w}x{h} image")
+    out = np.zeros((ey - sy, ex - sx, *image.shape[2:]), image.dtype)
+    ix0, iy0, ix1, iy1 = max(sx, 0), max(sy, 0), min(ex, w), min(ey, h)
+    if ix1 > ix0 and iy1 > iy0:
+        out[iy0 - sy : iy1 - sy, ix0 - sx : ix1 - sx] = image[iy0:iy1, ix0:ix1]
+    return out
+
+
 def crop_for_peer(image: np.ndarray, face_box, landmarks, spec: PeerSpec) -> np.ndarray:
     """The model's view of one face: crop by ``spec.crop``, resized to ``spec.input_size``, uint8 RGB."""
     rule = spec.crop
+    out_h, out_w = spec.input_size
+    if rule.rule == "scale_bbox" and rule.pad:
+        crop = padded_crop(image, face_box, landmarks, rule)
+        return cv2.resize(crop, (out_w, out_h), interpolation=cv2.INTER_LINEAR)
     if rule.rule == "hopenet":
         crop = CropSpec(
             image_size=spec.input_size[0], eval_k=rule.k, eval_margins=rule.margins, eval_square=rule.square
         )
         return eval_crop(image, base_box(face_box, landmarks, rule), crop)
     x0, y0, x1, y1 = crop_box(image.shape, face_box, landmarks, rule)
-    out_h, out_w = spec.input_size
     return cv2.resize(image[y0:y1, x0:x1], (out_w, out_h), interpolation=cv2.INTER_LINEAR)
 
 
@@ -118,9 +143,29 @@ def expected_from_logits(logits: np.ndarray, bins: Bins) -> np.ndarray:
     return (p / p.sum(axis=1, keepdims=True)) @ bins.points()
 
 
+def tddfa_angles(param, synergynet_yaw: bool = False) -> np.ndarray:
+    """(yaw, pitch, roll) degrees ``[N, 3]`` from 3DDFA's parameters ``[N, 62]``: the camera matrix
+    ``P = param[:12]`` (3 x 4, row-major), ``r1, r2`` its first two rows of ``P[:, :3]`` normalised (the
+    repository's ``P2sRt``), ``r3 = r1 x r2``; ``yaw = asin(-r1.z)`` (``synergynet_yaw``: ``asin(r3.x)``),
+    ``pitch = atan2(r2.z, r3.z)``, ``roll = atan2(r1.y, r1.x)``, in the AFLW2000 ``Pose_Para`` convention."""
+    p = np.asarray(param, np.float64).reshape(len(param), -1)
+    if p.shape[1] < 12:
+        raise PeerError(f"decoding tddfa_param needs the 62 parameters, the model gives {p.shape[1]} values")
+    r = p[:, :12].reshape(-1, 3, 4)[:, :, :3]
+    r1 = r[:, 0] / np.linalg.norm(r[:, 0], axis=1, keepdims=True)
+    r2 = r[:, 1] / np.linalg.norm(r[:, 1], axis=1, keepdims=True)
+    r3 = np.cross(r1, r2)
+    yaw = np.arcsin(np.clip(r3[:, 0] if synergynet_yaw else -r1[:, 2], -1.0, 1.0))
+    pitch = np.arctan2(r2[:, 2], r3[:, 2])
+    roll = np.arctan2(r1[:, 1], r1[:, 0])
+    return np.degrees(np.stack([yaw, pitch, roll], axis=1))
+
+
 def decode_outputs(outputs: Sequence[np.ndarray], spec: PeerSpec) -> np.ndarray:
     """The model's outputs (one per ``spec.output_names``) -> ``[N, 3]`` (yaw, pitch, roll) degrees."""
     n = len(outputs[0])
+    if spec.decoding in TDDFA_DECODINGS:
+        return tddfa_angles(outputs[0], synergynet_yaw=spec.decoding == "tddfa_param_synergynet")
     if spec.decoding != "bins":
         stacked = outputs[0] if len(outputs) == 1 else np.stack([np.asarray(o).reshape(n) for o in outputs], axis=1)
         return to_yaw_pitch_roll(stacked, spec)

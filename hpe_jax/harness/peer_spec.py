@@ -27,12 +27,16 @@ SPEC_SUFFIXES = (".json", ".toml")
 SHIPPED_DIR = Path(__file__).with_name("peer_specs")
 LAYOUTS = ("NCHW", "NHWC")
 CHANNEL_ORDERS = ("RGB", "BGR")
-SOURCES = ("landmarks", "box")
-DECODINGS = ("degrees", "radians", "bins")
+SOURCES = ("landmarks", "box", "pt3d_68")  # pt3d_68: the 68 fitted points of AFLW2000-3D (landmarks_68)
+# tddfa_param: 3DDFA's 62 3DMM parameters ([N, 62]) decoded from the camera matrix as the shipped ONNX
+# graph does (yaw = asin(-r1.z)); tddfa_param_synergynet: with SynergyNet's yaw (asin((r1 x r2).x)), the
+# decoding behind the published 3DDFA-V2 row (../shared/models/tddfa_v2_mb05/README.md).
+TDDFA_DECODINGS = ("tddfa_param", "tddfa_param_synergynet")
+DECODINGS = ("degrees", "radians", "bins", *TDDFA_DECODINGS)
 # Each rule's parameters (besides ``rule``) and their defaults.
 CROP_RULES = {
     "margin": {"source": "landmarks", "margins": (0.6, 0.6, 0.6, 0.6)},
-    "scale_bbox": {"source": "landmarks", "scale": 1.2},
+    "scale_bbox": {"source": "landmarks", "scale": 1.2, "pad": False},
     "hopenet": {"source": "box", "k": 0.2, "margins": (2.0, 2.0, 2.0, 0.6), "square": False},
 }
 
@@ -54,11 +58,14 @@ class CropRule:
     """
 
     rule: Literal["margin", "scale_bbox", "hopenet"] = "margin"
-    source: Literal["landmarks", "box"] = "landmarks"
+    source: Literal["landmarks", "box", "pt3d_68"] = "landmarks"
     margins: tuple[float, float, float, float] | None = None
     scale: float = 1.2
     k: float = 0.2
     square: bool = False
+    # scale_bbox only: 3DDFA's crop_img, the box's corners rounded and zeros where it leaves the image
+    # (else clipped to the image, Lightweight's rule).
+    pad: bool = False
 
     def __post_init__(self):
         if self.rule not in CROP_RULES:
@@ -271,6 +278,7 @@ def _crop_rule(table, where: str) -> CropRule:
         params["scale"] = float(f.get("scale", "number", CROP_RULES[rule]["scale"]))
         if not params["scale"] > 0:
             raise f.error("scale", f"must be > 0, got {params['scale']}")
+        params["pad"] = f.get("pad", "bool", False)
     if rule == "hopenet":
         params["k"] = float(f.get("k", "number", CROP_RULES[rule]["k"]))
         params["square"] = f.get("square", "bool", False)
@@ -304,6 +312,8 @@ def _output_fields(table, where: str) -> dict:
     names = f.get("names", "strs", required=True)
     if len(names) not in (1, 3):
         raise f.error("names", f"one output or three (one per angle), got {names}")
+    if decoding in TDDFA_DECODINGS and len(names) != 1:
+        raise f.error("names", f"decoding {decoding!r} reads one output (the [N, 62] parameters), got {names}")
     order = f.sized("order", "strs", 3, list(ANGLE_NAMES))
     if sorted(order) != sorted(ANGLE_NAMES):
         raise f.error("order", f"must be a permutation of {list(ANGLE_NAMES)}, got {order}")

@@ -34,6 +34,7 @@ from hpe_jax.evaluation.inference import note_if_synthetic_on_real, spec_meta
 from hpe_jax.evaluation.metrics import ANGLE_NAMES, GEODESIC_KEYS, MAE_KEYS, METRIC_TITLES, mae_metrics
 from hpe_jax.harness.peer_io import crop_for_peer, decode_outputs, to_input_tensor
 from hpe_jax.harness.peer_spec import (
+    TDDFA_DECODINGS,
     PeerError,
     PeerSpec,
     PeerSpecError,
@@ -167,6 +168,14 @@ def check_session(session, spec: PeerSpec, path) -> int | None:
 
 def _check_output_widths(where: str, spec: PeerSpec, outputs: dict) -> None:
     names = spec.output_names
+    if spec.decoding in TDDFA_DECODINGS:
+        tail = outputs[names[0]][1:]
+        if len(tail) != 1 or (isinstance(tail[0], int) and tail[0] < 12):
+            raise PeerError(
+                f"{where}: output {names[0]!r} has shape {outputs[names[0]]}: decoding {spec.decoding!r} reads "
+                "3DDFA's [N, 62] parameters"
+            )
+        return
     if spec.decoding != "bins":
         want = [3] if len(names) == 1 else [1] * 3
         for name, w in zip(names, want):
@@ -289,6 +298,7 @@ def source_records(source, dataset: str) -> Iterator[dict]:
             "angles": np.array([ex["yaw"], ex["pitch"], ex["roll"]], np.float64),
             "face_box": np.asarray(ex["face_box"], np.float64),
             "landmarks": np.asarray(ex["landmarks"], np.float64),
+            "landmarks_68": np.asarray(ex.get("landmarks_68", np.zeros((0, 2))), np.float64).reshape(-1, 2),
         }
 
 
@@ -324,12 +334,31 @@ def mae_row(predictions, labels) -> dict:
     return {k: m[k] for k in ROW_KEYS}
 
 
+def crop_landmarks(spec: PeerSpec, record, name: str = "") -> np.ndarray:
+    """The landmarks a peer's crop rule reads from a record (a dict or an object with the fields): the 68
+    fitted points (``crop.source = "pt3d_68"``) or the release's ``landmarks``."""
+    get = record.get if isinstance(record, dict) else lambda k, d=None: getattr(record, k, d)
+    if spec.crop.source != "pt3d_68":
+        return get("landmarks")
+    pts = get("landmarks_68")
+    if pts is None or len(pts) == 0:
+        raise PeerError(
+            f'peer {spec.name!r} crops from the 68 fitted points (crop.source = "pt3d_68"), which '
+            f"{name or 'this sample'} does not hold: AFLW2000-3D's .mat files have them (aflw2000_3d builds "
+            "from version 1.1.0 keep them)"
+        )
+    return pts
+
+
 def evaluate_records(peer: Peer, records: Iterable[dict], batch_size: int = 64) -> EvalResult:
     """Predict the in-range records (standard filter: every |angle| < 99) in batches
     (:func:`hpe_jax.evaluation.evaluate.predict_samples`, the loop every model is scored by)."""
     got = predict_samples(
         lambda batch: peer.predict(
-            [r["image"] for r in batch], [r["face_box"] for r in batch], [r["landmarks"] for r in batch], each=True
+            [r["image"] for r in batch],
+            [r["face_box"] for r in batch],
+            [crop_landmarks(peer.spec, r, r.get("id", "")) for r in batch],
+            each=True,
         ),
         records,
         batch_size,
@@ -376,8 +405,21 @@ def _write_predictions(path, result: EvalResult) -> None:
     atomic_write(path, "".join(lines))
 
 
+def with_decoding(spec: PeerSpec, decoding: str | None) -> PeerSpec:
+    """``spec`` decoding its outputs another way it can (``--decoding``); one error naming the choices."""
+    if decoding is None or decoding == spec.decoding:
+        return spec
+    if spec.decoding in TDDFA_DECODINGS and decoding in TDDFA_DECODINGS:
+        return dataclasses.replace(spec, name=f"{spec.name}:{decoding}", decoding=decoding)
+    offers = [d for d in TDDFA_DECODINGS if d != spec.decoding] if spec.decoding in TDDFA_DECODINGS else []
+    raise PeerSpecError(
+        f"--decoding {decoding}: peer {spec.name!r} decodes {spec.decoding!r}"
+        + (f"; it also offers {', '.join(offers)}" if offers else " and offers no other decoding")
+    )
+
+
 def _evaluate_cli(args) -> int:
-    spec = resolve_peer(peer_argument(args))  # a bad spec file fails before any data is read
+    spec = with_decoding(resolve_peer(peer_argument(args)), args.decoding)  # a bad spec fails before any data
     if args.dataset_dir:
         records, set_name = iter_folder_records(args.dataset_dir), Path(args.dataset_dir).name
         unlabelled = images_without_labels(args.dataset_dir)

@@ -45,7 +45,7 @@ from hpe_jax.evaluation.inference import (
 )
 from hpe_jax.evaluation.metrics import ANGLE_NAMES, METRIC_KEYS, NonFiniteError, mae_metrics, markdown_table
 from hpe_jax.evaluation.uncertainty import BinUncertainty
-from hpe_jax.harness.peers import PeerError, load_peer, model_paths, resolve_peer
+from hpe_jax.harness.peers import PeerError, crop_landmarks, load_peer, model_paths, resolve_peer
 from hpe_jax.nn.checkpoint import fingerprint, read_model_meta
 
 CACHE_VERSION = 1
@@ -98,6 +98,7 @@ class Sample:
     face_box: np.ndarray
     landmarks: np.ndarray
     occluded_fraction: float
+    landmarks_68: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
 
 
 def iter_samples(source, max_examples: int | None = None) -> Iterator[Sample]:
@@ -113,6 +114,7 @@ def iter_samples(source, max_examples: int | None = None) -> Iterator[Sample]:
             face_box=np.asarray(rec["face_box"], np.float64),
             landmarks=np.asarray(rec["landmarks"], np.float64).reshape(-1, 2),
             occluded_fraction=float(rec["occluded_fraction"]),
+            landmarks_68=np.asarray(rec.get("landmarks_68", np.zeros((0, 2))), np.float64).reshape(-1, 2),
         )
 
 
@@ -284,9 +286,8 @@ class Evaluator:
         else:
 
             def predict(kept):
-                return predictor.predict(
-                    [s.image for s in kept], [s.face_box for s in kept], [s.landmarks for s in kept]
-                )
+                marks = [crop_landmarks(predictor.spec, s, f"{set_spec} example {s.id!r}") for s in kept]
+                return predictor.predict([s.image for s in kept], [s.face_box for s in kept], marks)
 
         got = predict_samples(predict, iter_samples(source, max_examples), self.batch_size, extra="occluded_fraction")
         unc = None
