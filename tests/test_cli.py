@@ -80,6 +80,7 @@ MODULE_COMMANDS = (
     "experiments.tables",
     "experiments.reproduce",
     "experiments.robustness",
+    "experiments.leaderboard",
 )
 
 

@@ -2,8 +2,9 @@
 
 Every example keeps the full 450x450 image, its pose from ``Pose_Para`` and the 21 ``pt2d``
 landmarks (AFLW2000-3D's .mat files hold 2x21 ``pt2d``, checked on real samples), and the x, y of the 68
-fitted points ``pt3d_68`` as ``landmarks_68`` (3DDFA's crop starts from them; empty in the official sets). Missing landmarks (any coordinate <= 0 in the release; x is -1 and y is often 452)
-are stored as (-1, -1). ``face_box`` is the bounding box of the present landmarks (coordinates > 0),
+fitted points ``pt3d_68`` as ``landmarks_68`` (3DDFA's crop starts from them; empty in the official
+sets). Missing landmarks (any coordinate <= 0 in the release; x is -1 and y is often 452) are stored as
+(-1, -1). ``face_box`` is the bounding box of the present landmarks (coordinates > 0),
 Hopenet's / FSA-Net's crop reference; cropping happens in the input pipeline.
 
 All 2000 examples are kept. The standard evaluation filter (|yaw|, |pitch|, |roll| < 99 deg:

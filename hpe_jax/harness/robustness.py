@@ -63,13 +63,18 @@ class RobustnessError(ValueError):
 # --------------------------------------------------------------------------------------------- sets
 
 
-def set_specs(dataset: str, split: str = "test", suffix: str = "") -> list[tuple[str, str]]:
+def set_specs(dataset: str, split: str = "test", suffix: str = "", family: str = "") -> list[tuple[str, str]]:
     """``[(column label, "builder/config<suffix>:split")]`` for clean, occluded and spoon levels 1-6.
 
-    ``suffix`` selects a config family, e.g. ``"_smoke"`` for ``synthetic_heads/clean_smoke``.
+    ``suffix`` selects a config family, e.g. ``"_smoke"`` for ``synthetic_heads/clean_smoke``; ``family``
+    a family of pre-occluded sets (``"official"``: ``official``, ``official_occluded``,
+    ``official_spoon_level_<k>``, :mod:`hpe_jax.data.official`).
     """
     if not dataset or "/" in dataset or ":" in dataset:
         raise RobustnessError(f"dataset {dataset!r}: give a builder name such as synthetic_heads or aflw2000_3d")
+    if family:
+        names = {"clean": family, "occluded": f"{family}_occluded"}
+        return [(label, f"{dataset}/{names.get(c, f'{family}_{c}')}:{split}") for c, label in COLUMNS]
     return [(label, f"{dataset}/{config}{suffix}:{split}") for config, label in COLUMNS]
 
 
@@ -395,14 +400,17 @@ def run_study(
     evaluator: Evaluator | None = None,
     log: Callable[[str], None] = lambda s: None,
     manual_dir=None,
+    family: str = "",
+    set_tag: str | None = None,
 ) -> Study:
     """Evaluate ``models`` on the clean / occluded / L1..L6 sets of ``dataset``, reusing cached results
     under ``<out>/cache`` (no cache when ``out`` is None). Sets are opened (and built) only when a model
-    needs them."""
+    needs them. ``family``: :func:`set_specs`; ``set_tag``: what identifies the sets' content in the cache
+    keys (a fingerprint of their source files), else their folder."""
     if not models:
         raise RobustnessError("no model to evaluate: give --checkpoint and/or --peers")
     models = unique_names(models)
-    sets = set_specs(dataset, split, suffix)
+    sets = set_specs(dataset, split, suffix, family)
     for m in models:
         note_if_synthetic_on_real(m.name, model_meta(m), [sets[0][1]], real_images=manual_dir is not None, say=log)
     evaluator = evaluator or Evaluator(data_dir)
@@ -411,7 +419,8 @@ def run_study(
     study = Study(dataset, sets, list(models), {m.name: {} for m in models})
     progress = Progress(len(sets) * len(models), log)
     for label, spec in sets:
-        set_key = spec if manual_dir is None else f"{spec}@{Path(manual_dir).resolve()}"  # a folder's own sets
+        tag = set_tag or (str(Path(manual_dir).resolve()) if manual_dir is not None else None)
+        set_key = spec if tag is None else f"{spec}@{tag}"  # a folder's own sets, or their content
         source = None
         for m in models:
             key = cache_key(ids[m.name], set_key, max_examples)

@@ -1,0 +1,55 @@
+"""A head-pose leaderboard under occlusion: every model on every set of each protocol, ranked.
+
+    python -m experiments.leaderboard [--peers fsanet,whenet,lightweight,tddfa_v2_mb05] [--peer-spec F.toml] \
+        [--checkpoint NAME=EXPORT] [--dataset aflw2000_3d --dataset biwi_kinect | --dataset-dir DIR] \
+        [--max-examples N] [--out workdir/leaderboard]
+
+Models: the built-in peers (all of them unless ``--peers`` names some), each ``--peer-spec`` file and each
+``--checkpoint`` export. Sets, per dataset: clean, occluded and the spoon levels 1-6, plus the official
+pre-cropped sets of the release where their folders are present. Each model sees its own crop of the same
+occluded images (:mod:`hpe_jax.harness.robustness`). Writes ``leaderboard.md`` (one block per dataset, the
+models ranked by the occluded set's mean MAE), ``leaderboard.csv``, ``leaderboard.json`` and one plot per
+dataset of MAE against the share of the face covered. Results are cached per (model files' sha256, the
+sets' source fingerprint) under ``<out>/cache``: adding a model evaluates only that model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _parse_args(argv):
+    p = argparse.ArgumentParser(prog="python -m experiments.leaderboard", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]PATH", help="our model export")
+    p.add_argument(
+        "--peers", default=None, help="comma-separated built-in peers or spec files (default: every built-in)"
+    )
+    p.add_argument("--peer-spec", action="append", default=[], metavar="FILE", help="a peer spec file (repeatable)")
+    p.add_argument(
+        "--dataset",
+        action="append",
+        default=None,
+        help="builder (repeatable; default aflw2000_3d and biwi_kinect, each where its manual download is present)",
+    )
+    p.add_argument("--dataset-dir", metavar="DIR", help="a folder of AFLW2000-style image + .mat pairs, as aflw2000_3d")
+    p.add_argument("--split", default="test")
+    p.add_argument("--max-examples", type=int, default=None, help="first N examples of each set")
+    p.add_argument("--data-dir", default=None, help="TFDS data dir (default $HPE_DATA_DIR or workdir/tfds)")
+    p.add_argument("--out", default=None, help="output dir (default <workdir>/leaderboard)")
+    p.add_argument("--model-dir", default=None, help="peer model dir (default $HPE_PEER_DIR or ../shared/models)")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads for the peers")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    """``python -m experiments.leaderboard``: parsed first, so ``--help`` answers before JAX loads."""
+    args = _parse_args(sys.argv[1:] if argv is None else argv)
+    from experiments import leaderboard_report  # after parsing: it loads JAX, TFDS and onnxruntime
+
+    return leaderboard_report.run_cli(args, sys.argv[1:] if argv is None else list(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
