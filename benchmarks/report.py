@@ -44,6 +44,7 @@ LAYOUT = {
         ("rate <30", "rate 30-60", "rate >60", "rate all", "false boxes/img", "cpu ms/img"),
     ),
     "gpu": (("what", "batch"), ("images_per_s", "mfu", "e2e_over_model")),
+    "peer_sessions": (("peer", "setting", "batch", "threads"), ("images_per_s", "best_images_per_s", "over_default")),
     "box_shift": (
         ("model", "set", "shift_px"),
         ("shift_pct", "faces", "yaw", "pitch", "roll", "mean", "p95_max", "mae_mean"),

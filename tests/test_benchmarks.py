@@ -464,3 +464,15 @@ def test_box_shift_measures_the_change_against_the_unshifted_prediction():
         assert r["p95_max"] == pytest.approx(0.5 * s) and r["faces"] == 5
     marks = box_shift.shifted_landmarks(np.array([[10.0, 20.0], [-1.0, 452.0]]), 2, 3)
     np.testing.assert_array_equal(marks, [[12.0, 23.0], [-1.0, 452.0]])  # a missing point stays missing
+
+
+def test_peer_sessions_times_every_setting(fsanet_dir, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from benchmarks import peer_sessions
+
+    out = tmp_path / "p.json"
+    argv = ["--peers", "fsanet", "--model-dir", str(fsanet_dir.parent), "--batch", "2", "--windows", "1"]
+    assert peer_sessions.main([*argv, "--repeats", "1", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["setting"] for r in rows] == list(peer_sessions.SETTINGS) and all(r["images_per_s"] > 0 for r in rows)
+    assert rows[0]["over_default"] == 1.0

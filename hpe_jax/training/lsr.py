@@ -21,19 +21,16 @@ import sys
 import time
 from pathlib import Path
 
-from hpe_jax.builds.datasets import show_build_progress
-from hpe_jax.core.fsutil import check_writable_dir, remove_orphan_temps
+from hpe_jax.core.fsutil import remove_orphan_temps
 from hpe_jax.core.locks import lock_path, locked
-from hpe_jax.data import official
 from hpe_jax.data.crops import eval_spec_for
 from hpe_jax.evaluation.evaluate import evaluate_export, format_row
 from hpe_jax.nn import checkpoint as ckpt_lib
 from hpe_jax.training import train as train_lib
-from hpe_jax.training.config_args import parse_overrides
-from hpe_jax.training.configs import PRESETS, STUDENT_FIELDS, Config, get_config
-from hpe_jax.training.loaders import eval_batch_size, sets_used
+from hpe_jax.training.configs import PRESETS, STUDENT_FIELDS, Config
+from hpe_jax.training.loaders import eval_batch_size
 from hpe_jax.training.teacher import StoreError, TeacherStore, build_store_for_dataset, preprocessing_of_spec
-from hpe_jax.training.train import FitResult, NonFiniteLossError, Preempted, resolve_angle_mode, run
+from hpe_jax.training.train import FitResult, resolve_angle_mode, run
 
 PRETRAIN_ALPHA = 1.0  # the pretraining stage's regression weight (Hopenet's released robust_alpha1)
 
@@ -218,18 +215,13 @@ def run_two_stage(cfg: Config, workdir, *, progress: bool = True) -> dict:
 
 def run_cli(args) -> int:
     """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
-    show_build_progress(not args.no_progress)
-    try:
-        cfg = get_config(args.preset, **parse_overrides(args.set)).check_occluders()
-        official.check_present(sets_used(cfg, clean=not cfg.teacher_store))
-        check_writable_dir(args.workdir)
-        out = run_two_stage(cfg, args.workdir, progress=not args.no_progress)
-    except Preempted as e:
-        print(f"preempted: {e}", file=sys.stderr)
-        return e.exit_code
-    except (ValueError, FileNotFoundError, PermissionError, NonFiniteLossError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    rc, out = train_lib.run_config_command(
+        args,
+        lambda cfg: run_two_stage(cfg, args.workdir, progress=not args.no_progress),
+        clean=lambda cfg: not cfg.teacher_store,
+    )
+    if rc:
+        return rc
     for stage, res in out.items():
         for name, m in res.metrics.items():
             print(format_row(f"{stage} {name}", m))

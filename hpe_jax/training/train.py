@@ -507,21 +507,35 @@ def run(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
     return fit(cfg, workdir, loader, make_eval_loaders(cfg), trainer=trainer, progress=progress)
 
 
-def run_cli(args) -> int:
-    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
+def run_config_command(args, start, clean=lambda cfg: None):
+    """A training command's common part (``hpe_jax.train``, ``hpe_jax.lsr``): the preset with ``--set``,
+    its occluders, the official folders it reads (``clean(cfg)``: with the clean twins,
+    :func:`~hpe_jax.training.loaders.sets_used`) and the workdir checked, then ``start(cfg)``. Returns
+    ``(0, result)``, or ``(exit status, None)`` after one line on stderr."""
     show_build_progress(not args.no_progress)
     try:
         cfg = get_config(args.preset, **parse_overrides(args.set)).check_occluders()
-        official.check_present(sets_used(cfg))
+        official.check_present(sets_used(cfg, clean=clean(cfg)))
         check_writable_dir(args.workdir)
-        enable_compilation_cache()
-        res = run(cfg, args.workdir, progress=not args.no_progress)
+        return 0, start(cfg)
     except Preempted as e:
         print(f"preempted: {e}", file=sys.stderr)
-        return e.exit_code
+        return e.exit_code, None
     except (ValueError, FileNotFoundError, PermissionError, NonFiniteLossError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return 2, None
+
+
+def run_cli(args) -> int:
+    """The command once its arguments are parsed (:mod:`hpe_jax.cli`)."""
+
+    def start(cfg):
+        enable_compilation_cache()
+        return run(cfg, args.workdir, progress=not args.no_progress)
+
+    rc, res = run_config_command(args, start)
+    if rc:
+        return rc
     for name, m in res.metrics.items():
         print(format_row(name, m))
     print(f"model exported to {res.export} after {res.steps} steps in {res.wall_s:.0f} s")
