@@ -197,6 +197,18 @@ def _check_output_widths(where: str, spec: PeerSpec, outputs: dict) -> None:
             raise PeerError(f"{where}: {field} is {want} but output {name!r} has shape {outputs[name]}")
 
 
+def session_options(ort, threads: int | None = None):
+    """The peers' onnxruntime options: ``threads`` intra-op threads (default: the cores this process may
+    use), one inter-op thread, sequential execution; the graph optimisation stays at onnxruntime's
+    ``ORT_ENABLE_ALL`` (basic: 0.48-0.61x, ``benchmarks.peer_sessions``)."""
+    opts = ort.SessionOptions()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    opts.intra_op_num_threads = int(threads) if threads else cores
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    return opts
+
+
 class Peer:
     """A loaded peer: one ONNX session per file, each checked against the spec; outputs averaged over
     the ensemble."""
@@ -205,10 +217,7 @@ class Peer:
         ort = _import_onnxruntime()
         self.spec = spec
         self.paths = list(paths)
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = int(threads)
-            opts.inter_op_num_threads = 1
+        opts = session_options(ort, threads)
         self.sessions = []
         for p in self.paths:
             try:
@@ -225,10 +234,20 @@ class Peer:
         return self.spec.name
 
     def _run(self, k: int, x: np.ndarray) -> np.ndarray:
-        """Model ``k`` on ``x`` in chunks, decoded to ``[N, 3]`` degrees."""
+        """Model ``k`` on ``x`` in chunks, decoded to ``[N, 3]`` degrees. Through IO binding: 1.07-1.45x
+        the plain ``run`` on the four shipped peers (``benchmarks.peer_sessions``, docs/performance.md)."""
         session, step = self.sessions[k], self.chunk[k] or len(x)
         names, feed = list(self.spec.output_names), self.spec.input_name
-        chunks = [session.run(names, {feed: x[i : i + step]}) for i in range(0, len(x), step)]
+        binding = session.io_binding()
+        chunks = []
+        for i in range(0, len(x), step):
+            binding.bind_cpu_input(feed, np.ascontiguousarray(x[i : i + step]))
+            for name in names:
+                binding.bind_output(name, "cpu")
+            session.run_with_iobinding(binding)
+            chunks.append(binding.copy_outputs_to_cpu())
+            binding.clear_binding_inputs()
+            binding.clear_binding_outputs()
         outputs = [np.concatenate([c[j] for c in chunks], axis=0) for j in range(len(names))]
         return decode_outputs(outputs, self.spec)
 
