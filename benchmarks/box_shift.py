@@ -35,10 +35,14 @@ def in_range(records, max_examples: int | None) -> list[dict]:
     return kept[:max_examples] if max_examples else kept
 
 
-def shifted(records: list[dict], dx: float, dy: float) -> tuple[list, list]:
-    """Boxes ``[x0, y0, x1, y1]`` and landmarks ``[K, 2]`` of ``records`` moved by (dx, dy)."""
+def shifted(records: list[dict], dx: float, dy: float, spec=None) -> tuple[list, list]:
+    """Boxes ``[x0, y0, x1, y1]`` and landmarks ``[K, 2]`` of ``records`` moved by (dx, dy); ``spec``: a
+    peer's, whose crop may read other landmarks (:func:`hpe_jax.harness.peers.crop_landmarks`)."""
+    from hpe_jax.harness.peers import crop_landmarks
+
     boxes = [np.asarray(r["face_box"], np.float64) + np.array([dx, dy, dx, dy]) for r in records]
-    return boxes, [shifted_landmarks(r["landmarks"], dx, dy) for r in records]
+    marks = [crop_landmarks(spec, r) if spec is not None else r["landmarks"] for r in records]
+    return boxes, [shifted_landmarks(m, dx, dy) for m in marks]
 
 
 def shifted_landmarks(landmarks, dx: float, dy: float) -> np.ndarray:
@@ -55,7 +59,7 @@ def predict_all(predictor, records: list[dict], dx: float, dy: float, batch: int
     out = []
     for i in range(0, len(records), batch):
         chunk = records[i : i + batch]
-        boxes, marks = shifted(chunk, dx, dy)
+        boxes, marks = shifted(chunk, dx, dy, getattr(predictor, "spec", None))
         out.append(np.asarray(predictor.predict([r["image"] for r in chunk], boxes, marks), np.float64))
     return np.concatenate(out)
 

@@ -35,8 +35,8 @@ def base_box(face_box, landmarks, rule: CropRule) -> tuple[float, float, float, 
     """The box a rule starts from: the present landmarks' min / max (``source="landmarks"``, falling back
     to the face box when a sample has none), every one of the 68 fitted points (``"pt3d_68"``: the caller
     passes them, :func:`hpe_jax.harness.peers.crop_landmarks`) or the face box, as floats (x0, y0, x1, y1)."""
-    if rule.source == "pt3d_68":
-        lm = np.asarray(landmarks, np.float64).reshape(-1, 2)  # fitted, never missing: all of them
+    if rule.source == "pt3d_68":  # fitted, never missing: all of them (none, e.g. a detector's face: the box)
+        lm = np.zeros((0, 2)) if landmarks is None else np.asarray(landmarks, np.float64).reshape(-1, 2)
     elif rule.source == "landmarks":
         lm = present_landmarks(landmarks, strict=rule.rule != "scale_bbox")
     else:
