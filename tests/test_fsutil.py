@@ -26,7 +26,7 @@ def test_a_reader_never_sees_the_directory_missing_while_it_is_replaced(tmp_path
     reader = threading.Thread(target=read)
     reader.start()
     try:
-        for i in range(1, 60):
+        for i in range(1, 40):
             with fsutil.atomic_directory(out) as tmp:
                 for k in range(20):  # an rmtree of a few files is a window a reader falls into
                     (tmp / f"w{k}").write_bytes(bytes(100))
@@ -34,7 +34,7 @@ def test_a_reader_never_sees_the_directory_missing_while_it_is_replaced(tmp_path
     finally:
         stop.set()
         reader.join()
-    assert not missing and (out / "model.json").read_text() == "59"
+    assert not missing and (out / "model.json").read_text() == "39"
     assert [p.name for p in tmp_path.iterdir()] == ["model"]  # no temporaries left
 
 

@@ -313,7 +313,8 @@ def finite_rows(values, dtype: str, where: str) -> np.ndarray:
     """``values`` in the store's ``dtype``, or :class:`StoreError` naming ``where`` when any is not finite
     there (NaN in the source, or a value beyond the dtype's range: float16 holds |x| < 65504)."""
     values = np.asarray(values)
-    stored = values.astype(dtype)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below, as one error
+        stored = values.astype(dtype)
     bad = ~np.isfinite(stored)
     if bad.any():
         cause = "NaN or inf in the source" if not np.isfinite(values[bad]).all() else f"beyond {dtype}'s range"
