@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from itertools import islice
+from pathlib import Path
 
 import numpy as np
 
@@ -128,20 +128,20 @@ def models(args):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    from hpe_jax.data.folders import iter_folder_records
     from hpe_jax.harness.peers import iter_tfds_records
 
-    if args.dataset_dir:
-        from pathlib import Path
-
-        from hpe_jax.data.folders import iter_folder_records
-
-        records, set_name = iter_folder_records(args.dataset_dir), Path(args.dataset_dir).name
-    else:
-        records, set_name = iter_tfds_records(args.dataset, args.data_dir), args.dataset
-    records = in_range(islice(records, None), args.max_examples)
-    chosen = models(args)
-    if not chosen:
-        print("error: no model: give --peers and/or --checkpoint", file=sys.stderr)
+    try:
+        if args.dataset_dir:
+            records, set_name = iter_folder_records(args.dataset_dir), Path(args.dataset_dir).name
+        else:
+            records, set_name = iter_tfds_records(args.dataset, args.data_dir), args.dataset
+        records = in_range(records, args.max_examples)
+        chosen = models(args)
+        if not chosen:
+            raise ValueError("no model: give --peers and/or --checkpoint")
+    except (ValueError, FileNotFoundError) as e:  # DataError, PeerError, CheckpointError, a missing folder
+        print(f"error: {e}", file=sys.stderr)
         return 2
     rows = []
     for name, predictor in chosen:

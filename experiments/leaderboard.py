@@ -18,6 +18,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from experiments.robustness import add_study_arguments
+
 
 def _parse_args(argv):
     p = argparse.ArgumentParser(prog="python -m experiments.leaderboard", description=__doc__.split("\n\n")[0])
@@ -33,13 +35,7 @@ def _parse_args(argv):
         help="builder (repeatable; default aflw2000_3d and biwi_kinect, each where its manual download is present)",
     )
     p.add_argument("--dataset-dir", metavar="DIR", help="a folder of AFLW2000-style image + .mat pairs, as aflw2000_3d")
-    p.add_argument("--split", default="test")
-    p.add_argument("--max-examples", type=int, default=None, help="first N examples of each set")
-    p.add_argument("--data-dir", default=None, help="TFDS data dir (default $HPE_DATA_DIR or workdir/tfds)")
-    p.add_argument("--out", default=None, help="output dir (default <workdir>/leaderboard)")
-    p.add_argument("--model-dir", default=None, help="peer model dir (default $HPE_PEER_DIR or ../shared/models)")
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads for the peers")
+    add_study_arguments(p, "leaderboard")
     return p.parse_args(argv)
 
 

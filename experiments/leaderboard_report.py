@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import datetime
+import io
 import json
 import os
 import platform
@@ -280,12 +281,11 @@ def write_board(board: Board, out: Path, command: str) -> list[Path]:
     machine = machine_line()
     atomic_write(out / "leaderboard.md", board_markdown(board, command, plots, date, machine))
     rows = csv_rows(board)
-    tmp = out / ".leaderboard.csv.tmp"
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, out / "leaderboard.csv")
+    text = io.StringIO()
+    w = csv.DictWriter(text, fieldnames=list(rows[0]), lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write(out / "leaderboard.csv", text.getvalue())
     doc = {
         "command": command,
         "date": date,

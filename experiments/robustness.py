@@ -57,14 +57,20 @@ def _parse_args(argv):
         help="config suffix, e.g. _smoke for synthetic_heads/clean_smoke (default: the one the checkpoints were "
         "evaluated on, else none)",
     )
+    add_study_arguments(p, "robustness")
+    return p.parse_args(argv)
+
+
+def add_study_arguments(p: argparse.ArgumentParser, out_name: str) -> None:
+    """What every study over sets takes (this one and :mod:`experiments.leaderboard`): the split, the cap,
+    where the data, the outputs and the peers' files are, the batch and onnxruntime's threads."""
     p.add_argument("--split", default="test")
     p.add_argument("--max-examples", type=int, default=None, help="first N examples of each set")
     p.add_argument("--data-dir", default=None, help="TFDS data dir (default $HPE_DATA_DIR or workdir/tfds)")
-    p.add_argument("--out", default=None, help="output dir (default <workdir>/robustness)")
+    p.add_argument("--out", default=None, help=f"output dir (default <workdir>/{out_name})")
     p.add_argument("--model-dir", default=None, help="peer model dir (default $HPE_PEER_DIR or ../shared/models)")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads for the peers")
-    return p.parse_args(argv)
 
 
 def main(argv=None) -> int:

@@ -58,6 +58,14 @@ def jax_cache_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("jax_cache")
 
 
+def _shared_folder(shared, rel: str):
+    """``shared/rel``, or the test skipped when that folder is absent."""
+    d = shared / rel
+    if not d.is_dir():
+        pytest.skip(f"{d} is absent")
+    return d
+
+
 @pytest.fixture(scope="session")
 def shared():
     d = shared_dir()
@@ -68,47 +76,29 @@ def shared():
 
 @pytest.fixture(scope="session")
 def aflw_sample(shared):
-    d = shared / "data" / "aflw2000_sample"
-    if not d.is_dir():
-        pytest.skip(f"{d} is absent")
-    return d
+    return _shared_folder(shared, "data/aflw2000_sample")
 
 
 @pytest.fixture(scope="session")
 def w300lp_sample(shared):
-    d = shared / "data" / "300wlp_sample"
-    if not d.is_dir():
-        pytest.skip(f"{d} is absent")
-    return d
+    return _shared_folder(shared, "data/300wlp_sample")
 
 
 @pytest.fixture(scope="session")
 def fsanet_dir(shared):
-    d = shared / "models" / "fsanet"
-    if not d.is_dir():
-        pytest.skip(f"{d} is absent")
-    return d
+    return _shared_folder(shared, "models/fsanet")
 
 
 @pytest.fixture(scope="session")
 def whenet_dir(shared):
-    d = shared / "models" / "whenet"
-    if not d.is_dir():
-        pytest.skip(f"{d} is absent")
-    return d
+    return _shared_folder(shared, "models/whenet")
 
 
 @pytest.fixture(scope="session")
 def lightweight_dir(shared):
-    d = shared / "models" / "lightweight"
-    if not d.is_dir():
-        pytest.skip(f"{d} is absent")
-    return d
+    return _shared_folder(shared, "models/lightweight")
 
 
 @pytest.fixture(scope="session")
 def tddfa_dir(shared):
-    d = shared / "models" / "tddfa_v2_mb05"
-    if not d.is_dir():
-        pytest.skip(f"{d} is absent")
-    return d
+    return _shared_folder(shared, "models/tddfa_v2_mb05")
