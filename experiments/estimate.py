@@ -227,13 +227,19 @@ def describe_plan(sweep: Sweep, preset: str, base: Config, cells: list[PlannedCe
 
     lines.append(f"  train sets: {', '.join(base.train_sets)} ({n_train} examples)")
     for pc in cells:
-        epochs = (pc.config.student_epochs or pc.config.epochs) if pc.cell.student else pc.config.epochs
-        images = min((pc.config.max_steps or 10**12) * pc.config.batch_size, epochs * n_train)
+        c = pc.config
+        epochs = (c.student_epochs or c.epochs) if pc.cell.student else c.epochs
+        n_cell = max(n_train - c.train_holdout * len(base.train_sets), 0)  # the held-out tail is never trained on
+        if c.student_train_examples is not None:
+            n_cell = min(n_cell, c.student_train_examples * len(base.train_sets))
+        images = min((c.max_steps or 10**12) * c.batch_size, epochs * n_cell)
         stages.append((images, n_eval))
         diff = ", ".join(f"{k}={v}" for k, v in pc.cell.overrides.items())
+        upto = "at most " if c.plateau_checks else ""  # the stopping rule ends it once it has plateaued
         lines.append(
             f"  cell {pc.cell.name} (seed {pc.seed}): {diff}{' [from teacher]' if pc.cell.student else ''}, "
-            f"{epochs} epochs, {images:,} training images (~{seconds(images, n_eval, rate):.0f} s on {backend})"
+            f"{upto}{epochs} epochs of {n_cell} examples, {upto}{images:,} training images "
+            f"(~{seconds(images, n_eval, rate):.0f} s on {backend})"
         )
     lines.append(f"  eval sets: {', '.join(base.eval_sets)}")
     if not n_train:

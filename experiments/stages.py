@@ -179,6 +179,8 @@ def _result_record(name: str, sweep: Sweep, cfg: Config, key: str, res, wall: fl
         "combined": combined_rows(res.metrics),
         "wall_s": wall,
         "train_steps": res.steps,
+        "train_epochs": res.epochs,
+        "stopped_by_plateau": res.stopped_by_plateau,
         "angle_mode": cfg.angle_mode,
         "resumed_from": res.resumed_from,
         "versions": package_versions(),

@@ -62,22 +62,24 @@ class ArraySource:
 
 @dataclasses.dataclass
 class SubsetSource:
-    """The first ``n`` examples of another source (presets that train on less data)."""
+    """The ``n`` examples of another source from ``start`` on (presets that train on less data, a
+    held-out validation tail)."""
 
     base: Source
     n: int
+    start: int = 0
 
     @property
     def name(self):
-        return f"{self.base.name}[:{self.n}]"
+        return f"{self.base.name}[{self.start or ''}:{self.start + self.n}]"
 
     def __len__(self):
-        return min(self.n, len(self.base))
+        return max(0, min(self.n, len(self.base) - self.start))
 
     def __getitem__(self, index):
-        if index >= len(self):
+        if not 0 <= index < len(self):
             raise IndexError(index)
-        return self.base[index]
+        return self.base[self.start + index]
 
 
 @dataclasses.dataclass

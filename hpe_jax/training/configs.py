@@ -79,6 +79,9 @@ class Config:
     epochs: int = doc(4, "passes over the training data")
     student_epochs: int | None = doc(2, "epochs of the LSR student (stage 2); None: same as epochs")
     student_lr: float | None = doc(1e-4, "lr of the LSR student (fine-tuning the teacher); None: same as lr")
+    student_lr_schedule: str | None = doc(
+        None, 'lr_schedule of the LSR student ("constant" suits a stopping rule); None: same as lr_schedule'
+    )
     student_bn_mode: str = doc(
         "frozen",
         "BatchNorm of the student: the store's latents are the teacher's in eval mode, so a \"frozen\" student "
@@ -86,6 +89,23 @@ class Config:
         "bn_mode",
     )
     max_steps: int | None = doc(None, "stop early after this many steps (tests; 0: evaluate the initial weights)")
+    student_train_examples: int | None = doc(
+        None,
+        "train on the first N examples of each training set only (the same ids for every beta and seed; the "
+        "teacher and pretraining stages never: they train on their whole set); None: all of it",
+    )
+    train_holdout: int = doc(
+        0,
+        "the last N examples of each training set are never trained on; those of the first set are the validation "
+        "set of the stopping rule (plateau_checks)",
+    )
+    plateau_checks: int = doc(
+        0,
+        "stopping rule: the validation error (mean MAE on the held-out examples) is checked every eval_every_epochs "
+        "(in place of the eval sets, evaluated at the end), and training stops once it improved by less than "
+        "plateau_tol over the last N checks; epochs (student_epochs) is the cap; 0: no rule, every epoch runs",
+    )
+    plateau_tol: float = doc(0.01, "the stopping rule's relative improvement (0.01: 1%)")
     lr: float = doc(3e-4, "Adam learning rate of the residual stages (paper: 1e-5 from pretrained)")
     lr_mult_stem: float = doc(
         1.0,
@@ -340,6 +360,32 @@ def _check_values(cfg: Config) -> None:
             f"pretrain_epochs must be a positive integer or None, got {cfg.pretrain_epochs!r}",
         ),
         (
+            cfg.student_train_examples is None
+            or (is_int(cfg.student_train_examples) and cfg.student_train_examples > 0),
+            f"student_train_examples must be a positive integer or None, got {cfg.student_train_examples!r}",
+        ),
+        (
+            is_int(cfg.train_holdout) and cfg.train_holdout >= 0,
+            f"train_holdout must be an integer >= 0, got {cfg.train_holdout!r}",
+        ),
+        (
+            is_int(cfg.plateau_checks) and cfg.plateau_checks >= 0,
+            f"plateau_checks must be an integer >= 0, got {cfg.plateau_checks!r}",
+        ),
+        (
+            cfg.plateau_checks == 0 or (cfg.train_holdout > 0 and cfg.eval_every_epochs > 0),
+            "plateau_checks needs a validation set and a schedule: train_holdout > 0 and eval_every_epochs > 0, got "
+            f"train_holdout={cfg.train_holdout!r}, eval_every_epochs={cfg.eval_every_epochs!r}",
+        ),
+        (
+            cfg.student_lr_schedule in (None, "constant", "cosine"),
+            f"student_lr_schedule must be None, 'constant' or 'cosine', got {cfg.student_lr_schedule!r}",
+        ),
+        (
+            isinstance(cfg.plateau_tol, (int, float)) and 0 <= cfg.plateau_tol < 1,
+            f"plateau_tol must be in [0, 1), got {cfg.plateau_tol!r}",
+        ),
+        (
             cfg.max_steps is None or (is_int(cfg.max_steps) and cfg.max_steps >= 0),
             f"max_steps must be an integer >= 0 (0: evaluate the initial weights) or None, got {cfg.max_steps!r}",
         ),
@@ -376,7 +422,18 @@ def _check_values(cfg: Config) -> None:
 
 
 # Settings of the LSR student only (stage 2): the teacher's config resets them, so they never retrain it.
-STUDENT_FIELDS = ("student_epochs", "student_lr", "student_bn_mode")
+# Reset to their defaults for the teacher and pretraining stages (hpe_jax.training.lsr.teacher_config): a
+# student's data cap, holdout and stopping rule never retrain the teacher it starts from.
+STUDENT_FIELDS = (
+    "student_epochs",
+    "student_lr",
+    "student_lr_schedule",
+    "student_bn_mode",
+    "student_train_examples",
+    "train_holdout",
+    "plateau_checks",
+    "plateau_tol",
+)
 
 
 PAPER, PAPER_RAW = "paper", "paper_raw"

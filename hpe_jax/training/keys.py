@@ -31,7 +31,14 @@ PATH_FIELDS = ("init_checkpoint", "teacher_store")
 
 # Result fields added after results were saved with keys: omitted from a key while at their default
 # (which reproduces what those results were trained with), so finished work keeps its key.
-ADDED_FIELDS = {"crop_geometry": "squash"}
+ADDED_FIELDS = {
+    "crop_geometry": "squash",
+    "student_lr_schedule": None,
+    "student_train_examples": None,
+    "train_holdout": 0,
+    "plateau_checks": 0,
+    "plateau_tol": 0.01,
+}
 
 
 def result_fields(cfg: Config) -> dict[str, Any]:

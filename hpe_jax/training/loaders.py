@@ -7,17 +7,38 @@ import jax
 
 from hpe_jax.builds.datasets import open_source
 from hpe_jax.data.crops import eval_spec_for, train_spec_for
-from hpe_jax.data.pipeline import ConcatSource, Loader, batch_for, host_shard
+from hpe_jax.data.errors import DataError
+from hpe_jax.data.pipeline import ConcatSource, Loader, SubsetSource, batch_for, host_shard
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.nn import checkpoint as ckpt_lib
 from hpe_jax.training.configs import Config
 from hpe_jax.training.teacher import StoreError, TeacherStore, preprocessing_of_spec
 
 
+def trained_part(cfg: Config, source):
+    """What of a training set ``cfg`` trains on: its first examples, the holdout tail (``train_holdout``)
+    left out, then at most ``student_train_examples`` (the same ids whatever the beta or seed)."""
+    n = len(source) - cfg.train_holdout
+    if n <= 0:
+        raise DataError(f"{source.name}: {len(source)} examples, none left after train_holdout={cfg.train_holdout}")
+    if cfg.student_train_examples is not None:
+        n = min(n, cfg.student_train_examples)
+    return SubsetSource(source, n) if restricts_training(cfg) else source
+
+
+def restricts_training(cfg: Config) -> bool:
+    """Whether :func:`trained_part` wraps each training set (a prefix of it: a teacher store of the whole
+    set serves it, each example at its own index)."""
+    return bool(cfg.train_holdout) or cfg.student_train_examples is not None
+
+
 def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
     """The training loader of ``cfg`` (several train sets are concatenated)."""
     sources = [
-        open_source(s, cfg.data_dir, max_examples=cfg.max_train_examples, occluder_library=cfg.occluder_library)
+        trained_part(
+            cfg,
+            open_source(s, cfg.data_dir, max_examples=cfg.max_train_examples, occluder_library=cfg.occluder_library),
+        )
         for s in cfg.train_sets
     ]
     source = sources[0] if len(sources) == 1 else ConcatSource(sources)
@@ -40,6 +61,19 @@ def make_train_loader(cfg: Config, *, teacher=None) -> Loader:
 def eval_batch_size(cfg: Config) -> int:
     """The evaluation batch: at least 64 (a multiple of the device count), at least the training batch."""
     return max(cfg.batch_size, 64 - 64 % max(jax.device_count(), 1))
+
+
+def make_validation_loader(cfg: Config) -> Loader | None:
+    """The stopping rule's validation set: the held-out tail of the first training set (``train_holdout``
+    examples, evaluation crops); None without a stopping rule."""
+    if not cfg.plateau_checks:
+        return None
+    full = open_source(
+        cfg.train_sets[0], cfg.data_dir, max_examples=cfg.max_train_examples, occluder_library=cfg.occluder_library
+    )
+    source = SubsetSource(full, cfg.train_holdout, start=len(full) - cfg.train_holdout)
+    bs = batch_for(eval_batch_size(cfg), len(source), jax.device_count())
+    return Loader(source, bs, cfg.crop_spec(), train=False, num_threads=cfg.num_threads, shard=host_shard())
 
 
 def make_eval_loaders(cfg: Config, batch_size: int | None = None) -> dict[str, Loader]:
@@ -81,6 +115,8 @@ def open_teacher_store(cfg: Config, latent_dim: int, train_loader_source=None):
     first = train_loader_source
     if isinstance(first, ConcatSource):
         first = first.parts[0]
+    if first is not None and restricts_training(cfg):
+        first = first.base  # the whole set the store was built for
     info = getattr(getattr(first, "base", first), "builder_info", None) or {}
     teacher = getattr(cfg, "teacher_checkpoint", None) or cfg.init_checkpoint
     if store.is_official:  # the authors' latents: no teacher export to match, the official crop

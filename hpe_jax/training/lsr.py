@@ -107,13 +107,14 @@ def pretrain_config(cfg: Config) -> Config:
     the stage's export on them for its teacher row)."""
     if cfg.pretrain_epochs is None:
         raise ValueError("pretrain_config: pretrain_epochs is None (no pretraining stage)")
-    eval_sets = PRESETS[cfg.preset].eval_sets if cfg.preset in PRESETS else cfg.eval_sets
+    preset = PRESETS.get(cfg.preset, cfg)
     return teacher_config(cfg.replace(pretrain_epochs=None)).replace(
         epochs=cfg.pretrain_epochs,
+        eval_every_epochs=preset.eval_every_epochs,  # a sweep's own check schedule is its cells' (lsr_regimes)
         alpha=PRETRAIN_ALPHA,
         init_checkpoint=None,
         init_parts="all",
-        eval_sets=tuple(eval_sets),
+        eval_sets=tuple(preset.eval_sets),
     )
 
 
@@ -128,6 +129,7 @@ def student_config(cfg: Config, teacher_export, store_dir=None) -> Config:
             init_parts="all",
             epochs=epochs,
             lr=cfg.student_lr or cfg.lr,
+            lr_schedule=cfg.student_lr_schedule or cfg.lr_schedule,
             bn_mode=cfg.student_bn_mode,
             teacher_store=str(store_dir) if cfg.latent_loss == "store" else None,
         )

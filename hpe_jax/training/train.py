@@ -23,6 +23,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +51,13 @@ from hpe_jax.nn.model import DTYPES, HeadPoseResNet, bn_use_for, create_model
 from hpe_jax.training.config_args import parse_overrides
 from hpe_jax.training.configs import Config, get_config
 from hpe_jax.training.keys import result_key
-from hpe_jax.training.loaders import make_eval_loaders, make_train_loader, open_teacher_store, sets_used
+from hpe_jax.training.loaders import (
+    make_eval_loaders,
+    make_train_loader,
+    make_validation_loader,
+    open_teacher_store,
+    sets_used,
+)
 from hpe_jax.training.optim import make_optimizer, warmup_cosine_lr, with_fresh_heads
 
 
@@ -316,6 +323,10 @@ class FitResult:
     steps: int
     wall_s: float
     resumed_from: int | None
+    epochs: float | None = (
+        None  # passes over the training data run (fewer than epochs where the stopping rule ended it)
+    )
+    stopped_by_plateau: bool = False
 
 
 def resume_key(cfg: Config) -> str:
@@ -339,6 +350,20 @@ def run_steps(cfg: Config, steps_per_epoch: int) -> int:
     return total if cfg.max_steps is None else min(cfg.max_steps, total)
 
 
+def plateau_reached(history: Sequence[float], checks: int, tol: float) -> bool:
+    """The stopping rule: the latest validation error improved by less than ``tol`` (relative) on the
+    one ``checks`` checks before it (a worse error counts as no improvement)."""
+    return checks > 0 and len(history) > checks and history[-1] > (1.0 - tol) * history[-1 - checks]
+
+
+def logged_validation(path: Path) -> list[float]:
+    """The validation errors a (resumed) run's ``metrics.jsonl`` holds, in order."""
+    if not path.is_file():
+        return []
+    rows = (json.loads(line) for line in path.read_text().splitlines() if line.strip())
+    return [float(r["val"]["mean"]) for r in rows if "val" in r]
+
+
 def fit(
     cfg: Config,
     workdir,
@@ -348,10 +373,13 @@ def fit(
     trainer: Trainer | None = None,
     progress: bool = True,
     stop_after_steps: int | None = None,
+    val_loader: Loader | None = None,
 ) -> FitResult:
     """Train (resuming from ``workdir/checkpoints`` if present), evaluate, export ``workdir/model``.
 
-    ``stop_after_steps`` ends the process-local run early without finishing (tests of resume).
+    ``val_loader``: the stopping rule's validation set (``cfg.plateau_checks``), measured with the
+    per-epoch evaluations. ``stop_after_steps`` ends the process-local run early without finishing
+    (tests of resume).
     """
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -378,6 +406,8 @@ def fit(
                 f"{workdir}: its checkpoints were made with a different config; use a new workdir or delete it"
             )
     log = MetricsLog(workdir, resume_step=resumed_from or 0, tensorboard=cfg.tensorboard)
+    val_history = logged_validation(log.path) if val_loader is not None else []
+    plateau = plateau_reached(val_history, cfg.plateau_checks, cfg.plateau_tol)  # resumed after it stopped
     remove_orphan_temps(workdir / "model")
     step = int(state.step)
     (workdir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, sort_keys=True))
@@ -422,7 +452,7 @@ def fit(
 
     try:
         with StopSignals() as stop:
-            while step < total:
+            while step < total and not plateau:
                 epoch, pos = divmod(step, spe)
                 for batch in train_loader.epoch(epoch, pos):
                     state, m = trainer.train_step(state, batch)
@@ -442,9 +472,15 @@ def fit(
                         and (step // spe) % cfg.eval_every_epochs == 0
                         and eval_loaders
                     ):
-                        ev = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
-                        last_eval = (step, ev)
-                        log.append({"step": step, "eval": ev})
+                        if val_loader is not None:  # a stopping rule's check: the validation set only
+                            val = trainer.evaluate(state, val_loader)
+                            log.append({"step": step, "val": val})
+                            val_history.append(float(val["mean"]))
+                            plateau = plateau_reached(val_history, cfg.plateau_checks, cfg.plateau_tol)
+                        else:
+                            ev = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
+                            last_eval = (step, ev)
+                            log.append({"step": step, "eval": ev})
                         if cfg.best_metric:
                             first = next(iter(ev.values()))
                             ckpts.save_best(
@@ -462,7 +498,7 @@ def fit(
                         bar.close()
                         ckpts.close()
                         return FitResult(state, {}, workdir / "model", step, time.time() - t0, resumed_from)
-                    if step >= total:
+                    if step >= total or plateau:
                         break
     finally:
         bar.close()
@@ -482,7 +518,7 @@ def fit(
         model_meta(cfg, model, steps=step, eval=metrics, init_checkpoint=cfg.init_checkpoint),
     )
     ckpts.close()
-    return FitResult(state, metrics, export, step, time.time() - t0, resumed_from)
+    return FitResult(state, metrics, export, step, time.time() - t0, resumed_from, step / spe, plateau)
 
 
 def enable_compilation_cache(directory=None) -> None:
@@ -504,7 +540,15 @@ def run(cfg: Config, workdir, *, progress: bool = True) -> FitResult:
     trainer = Trainer(cfg, total_steps=run_steps(cfg, loader.steps_per_epoch))
     if cfg.latent_loss == "store":
         loader.teacher = open_teacher_store(cfg, trainer.latent_dim, loader.source)
-    return fit(cfg, workdir, loader, make_eval_loaders(cfg), trainer=trainer, progress=progress)
+    return fit(
+        cfg,
+        workdir,
+        loader,
+        make_eval_loaders(cfg),
+        trainer=trainer,
+        progress=progress,
+        val_loader=make_validation_loader(cfg),
+    )
 
 
 def run_config_command(args, start, clean=lambda cfg: None):
