@@ -78,9 +78,13 @@ class Regime:
         )
 
 
-# The map, sized to ~2 h of the 2-core machine: every data share at both covers with today's teacher, and
-# the better teacher at the default world's 58% cover (its 30% row is left out, see docs/results.md).
-REGIMES = tuple([Regime(f, c, "t4") for c in (58, 30) for f in FRACTIONS] + [Regime(f, 58, "t16") for f in FRACTIONS])
+# The map, sized to ~1.5 h of the 2-core machine: every data share at the default world's 58% cover with
+# both teachers, and at 30% cover with today's (left out: the better teacher at 30%, and a heavier cover).
+REGIMES = (
+    *(Regime(f, 58, "t4") for f in FRACTIONS),
+    *(Regime(f, 58, "t16") for f in FRACTIONS),
+    *(Regime(f, 30, "t4") for f in FRACTIONS),
+)
 PRESETS = tuple(HOLDOUT)
 
 
