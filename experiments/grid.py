@@ -34,6 +34,7 @@ from experiments.stages import finished_record, prepare_dir, pretrained_dir, run
 from experiments.sweep import KEEP_CHECKPOINTS, PRETRAINED, STAGES, TEACHER, PlannedCell, Sweep, seed_dir, sweep_root
 from experiments.tables import write_tables
 from hpe_jax.builds.datasets import open_source, show_build_progress
+from hpe_jax.core.compile_cache import enable_compilation_cache
 from hpe_jax.core.fsutil import check_writable_dir, read_json, write_json_atomic
 from hpe_jax.core.locks import lock_path, locked
 from hpe_jax.core.paths import default_workdir
@@ -55,7 +56,7 @@ from hpe_jax.training.lsr import (
     teacher_runner,
 )
 from hpe_jax.training.teacher import TeacherStore
-from hpe_jax.training.train import NonFiniteLossError, Preempted, enable_compilation_cache
+from hpe_jax.training.train import NonFiniteLossError, Preempted
 
 
 @dataclasses.dataclass

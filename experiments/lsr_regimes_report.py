@@ -17,11 +17,12 @@ from scipy import stats
 
 from experiments import grid
 from experiments.lsr_regimes import BETAS, COVERS, FRACTIONS, MAX_CHECKS, NAME, REGIMES, TEACHERS, Regime
+from hpe_jax.core.compile_cache import enable_compilation_cache
 from hpe_jax.core.fsutil import atomic_write, read_json
 from hpe_jax.core.paths import default_workdir
 from hpe_jax.data.errors import DataError
 from hpe_jax.training.config_args import parse_overrides
-from hpe_jax.training.train import NonFiniteLossError, Preempted, enable_compilation_cache
+from hpe_jax.training.train import NonFiniteLossError, Preempted
 
 CELL_NAMES = {b: f"beta_{b:g}" for b in BETAS}
 
@@ -79,8 +80,8 @@ def _cell_record(root: Path, regime: Regime, beta: float, seed: int) -> dict | N
 
 
 def _combined(rec: dict) -> float:
-    (value,) = rec["combined"].values()  # one occluded + clean pair per regime
-    return float(value)
+    (value,) = rec["combined"].values()  # one occluded + clean pair per regime: its combined average
+    return float(value["mean"])
 
 
 def _clean_mae(rec: dict) -> float | None:

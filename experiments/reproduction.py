@@ -40,6 +40,7 @@ from experiments.paper_results import (
     severity_rows,
 )
 from hpe_jax.builds.datasets import ensure_built, open_source, show_build_progress
+from hpe_jax.core.compile_cache import enable_compilation_cache
 from hpe_jax.core.fsutil import atomic_write, write_json_atomic
 from hpe_jax.core.locks import locked
 from hpe_jax.core.paths import default_data_dir, default_workdir
@@ -47,7 +48,7 @@ from hpe_jax.data import official
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.evaluation.evaluate import evaluate_batches, score_records
+from hpe_jax.evaluation.evaluate import evaluate_many, score_records
 from hpe_jax.evaluation.inference import ExportRunner
 from hpe_jax.evaluation.metrics import MAE_KEYS, markdown_table
 from hpe_jax.harness.peers import PeerError, load_peer, source_records
@@ -188,38 +189,72 @@ def label_filter_of(ref: DatasetRef) -> str:
 
 @dataclasses.dataclass
 class Timing:
+    """Where an evaluation's seconds went: waiting for decoded batches (``input_s``), in the models'
+    forward passes (``forward_s``, the first one's compilation included) and the rest (``seconds``)."""
+
     images: int = 0
     seconds: float = 0.0
+    input_s: float = 0.0
+    forward_s: float = 0.0
 
     @property
     def images_per_s(self) -> float:
         return self.images / self.seconds if self.seconds else float("nan")
 
 
-def evaluate_model(
-    model: Model, refs, data_dir, *, batch_size: int, max_examples, num_threads: int, timing: Timing, say=print
+def _timed_batches(batches, timing: Timing):
+    """The batches, with the time spent waiting for each added to ``timing.input_s``."""
+    it = iter(batches)
+    while True:
+        t = time.perf_counter()
+        batch = next(it, None)
+        timing.input_s += time.perf_counter() - t
+        if batch is None:
+            return
+        yield batch
+
+
+def _timed(fn, timing: Timing):
+    def run(images):
+        t = time.perf_counter()
+        out = fn(images)
+        timing.forward_s += time.perf_counter() - t
+        return out
+
+    return run
+
+
+def evaluate_models(
+    models, refs, data_dir, *, batch_size: int, max_examples, num_threads: int, timing: Timing, say=print
 ) -> dict:
-    """``{set: metrics}`` of one model on every set (the export's 224 px crop, each set's official rule)."""
-    runner = ExportRunner(model.export)
-    out = {}
+    """``{label: {set: metrics}}`` of every model on every set (each export's 224 px crop, each set's
+    official rule). One pass over each set for all the models that crop alike: each image is decoded and
+    transformed once, then run through each of them in turn."""
+    runners = {m.label: ExportRunner(m.export) for m in models}
+    by_crop: dict = {}
+    for m in models:
+        by_crop.setdefault(runners[m.label].crop, []).append(m.label)
+    out = {m.label: {} for m in models}
     for ref in refs:
-        loader = Loader(
-            open_source(ref, data_dir, build=False, max_examples=max_examples),
-            batch_size,
-            runner.crop,
-            train=False,
-            num_threads=num_threads,
-        )
-        t0 = time.perf_counter()
-        out[str(ref)] = m = evaluate_batches(
-            lambda images: runner.run_batched(images, batch_size)[1], loader.epoch(0), label_filter=label_filter_of(ref)
-        )
-        timing.seconds += time.perf_counter() - t0
-        timing.images += len(loader.source)
-        say(
-            f"{model.label} on {ref}: yaw {m['yaw']:.3f} pitch {m['pitch']:.3f} roll {m['roll']:.3f} "
-            f"(kept {m['count']}, dropped {m['dropped']})"
-        )
+        for crop, labels in by_crop.items():
+            source = open_source(ref, data_dir, build=False, max_examples=max_examples)
+            loader = Loader(source, batch_size, crop, train=False, num_threads=num_threads)
+            predicts = {
+                label: _timed(lambda images, r=runners[label]: r.run_batched(images, batch_size)[1], timing)
+                for label in labels
+            }
+            t0 = time.perf_counter()
+            metrics = evaluate_many(
+                predicts, _timed_batches(loader.epoch(0), timing), label_filter=label_filter_of(ref)
+            )
+            timing.seconds += time.perf_counter() - t0
+            timing.images += len(source) * len(labels)
+            for label, m in metrics.items():
+                out[label][str(ref)] = m
+                say(
+                    f"{label} on {ref}: yaw {m['yaw']:.3f} pitch {m['pitch']:.3f} roll {m['roll']:.3f} "
+                    f"(kept {m['count']}, dropped {m['dropped']})"
+                )
     return out
 
 
@@ -380,25 +415,26 @@ def reproduce(
 ) -> dict:
     """Import, build, evaluate and tabulate (module docstring); returns ``{"results", "tables", "timing"}``."""
     t_start = time.perf_counter()
+    enable_compilation_cache()  # the forward of each architecture compiles once per machine, not per run
     workdir = Path(workdir) if workdir else default_workdir() / "reproduce"
     data_dir = Path(data_dir) if data_dir else default_data_dir()
     files = find_models(models_dir)
     refs = find_sets(data_root, sets, say=say)
     for ref in refs:
         ensure_built(ref, data_dir, manual_dir=Path(data_root) / ref.builder)
+    t_built = time.perf_counter()
     models = import_models(files, workdir / "models", labels or {}, say=say)
-    results, timing = {}, Timing()
-    for model in models:
-        results[model.label] = evaluate_model(
-            model,
-            refs,
-            data_dir,
-            batch_size=batch_size,
-            max_examples=max_examples,
-            num_threads=num_threads,
-            timing=timing,
-            say=say,
-        )
+    t_imported, timing = time.perf_counter(), Timing()
+    results = evaluate_models(
+        models,
+        refs,
+        data_dir,
+        batch_size=batch_size,
+        max_examples=max_examples,
+        num_threads=num_threads,
+        timing=timing,
+        say=say,
+    )
     for name in peers:
         results[f"{name} (peer)"] = evaluate_peer(
             name, refs, data_dir, peer_dir=peer_dir, max_examples=max_examples, batch_size=batch_size, say=say
@@ -408,7 +444,11 @@ def reproduce(
         "models": len(models),
         "sets": len(refs),
         "images": timing.images,
+        "build_s": t_built - t_start,
+        "import_s": t_imported - t_built,
         "inference_s": timing.seconds,
+        "input_wait_s": timing.input_s,
+        "forward_s": timing.forward_s,
         "images_per_s": timing.images_per_s,
         "total_s": time.perf_counter() - t_start,
     }
@@ -448,6 +488,8 @@ def run_cli(args) -> int:
     print(out["tables"], end="")
     print(
         f"\n{t['models']} models x {t['sets']} sets: {t['images']} images in {t['inference_s']:.1f} s of evaluation "
-        f"({t['images_per_s']:.1f} img/s), {t['total_s']:.1f} s in all"
+        f"({t['images_per_s']:.1f} img/s: {t['forward_s']:.1f} s in the forward passes, {t['input_wait_s']:.1f} s "
+        f"waiting for decoded images), {t['total_s']:.1f} s in all (builds {t['build_s']:.1f} s, imports "
+        f"{t['import_s']:.1f} s)"
     )
     return 0

@@ -252,8 +252,8 @@ def test_epoch_curves_read_every_run_after_each_epoch_and_the_teacher_from_its_p
     write_log(root / "beta_0" / "seed_0" / "metrics.jsonl", [(9.0, 8.0)], per_epoch=False)  # none during training
     curves = analysis.epoch_curves(root)
     by = {c["label"]: c for c in curves}
-    assert sorted(by) == ["Teacher (Hopenet, clean-trained)", "β = 0.999, seed 0", "β = 0.999, seed 1"]
-    t = by["Teacher (Hopenet, clean-trained)"]
+    assert sorted(by) == ["Teacher (pretrained here on clean faces)", "β = 0.999, seed 0", "β = 0.999, seed 1"]
+    t = by["Teacher (pretrained here on clean faces)"]
     assert t["epochs"] == [1, 2, 3] and t["occluded"] == [14.0, 13.0, 12.6] and t["clean"] == [12.0, 11.0, 11.2]
     assert t["combined"] == pytest.approx([13.0, 12.0, 11.9])
     assert by["β = 0.999, seed 0"]["epochs"] == [1, 2] and by["β = 0.999, seed 1"]["combined"] == [11.0]
@@ -301,8 +301,8 @@ def test_severity_mae_reads_levels_and_coverage(tmp_path, agg):
     assert [(r["method"], r["level"], r["mean"], r["coverage"]) for r in rows] == [
         ("LSR", 1, 11.0, 0.1),
         ("LSR", 2, 12.0, 0.2),
-        ("Teacher (Hopenet, clean-trained)", 1, 21.0, 0.1),
-        ("Teacher (Hopenet, clean-trained)", 2, 22.0, 0.2),
+        ("Teacher (trained here on clean faces)", 1, 21.0, 0.1),
+        ("Teacher (trained here on clean faces)", 2, 22.0, 0.2),
     ]
     fig = plotting.severity_curve(rows)
     xs = [tuple(line.get_xdata()) for line in fig.axes[0].get_lines()]

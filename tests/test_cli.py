@@ -81,6 +81,7 @@ MODULE_COMMANDS = (
     "experiments.reproduce",
     "experiments.robustness",
     "experiments.leaderboard",
+    "experiments.lsr_regimes",
 )
 
 

@@ -108,7 +108,7 @@ def test_readme_cluster_recipe_as_two_concurrent_jobs(root):
     assert not orphan.exists()
     assert "waiting for" in text  # the second job said whose stage it waited for
     md = root / "w" / "beta_sweep" / "tables" / "beta_sweep_synthetic_heads.md"
-    assert _table_rows(md) == ["Teacher (Hopenet, clean-trained)", "β = 0", "β = 1"]
+    assert _table_rows(md) == ["Teacher (trained here on clean faces)", "β = 0", "β = 1"]
 
 
 def test_two_full_sweeps_at_once_compute_every_stage_once(root):
@@ -117,4 +117,11 @@ def test_two_full_sweeps_at_once_compute_every_stage_once(root):
     names = ["teacher", "beta_0", "beta_0.5", "beta_0.99", "beta_0.999", "beta_1"]
     assert [_computed(text, n) for n in names] == [1] * len(names), text
     md = root / "full" / "beta_sweep" / "tables" / "beta_sweep_synthetic_heads.md"
-    assert _table_rows(md) == ["Teacher (Hopenet, clean-trained)", "β = 0", "β = 0.5", "β = 0.99", "β = 0.999", "β = 1"]
+    assert _table_rows(md) == [
+        "Teacher (trained here on clean faces)",
+        "β = 0",
+        "β = 0.5",
+        "β = 0.99",
+        "β = 0.999",
+        "β = 1",
+    ]

@@ -141,7 +141,7 @@ def test_beta_sweep_teacher_row_and_store(env):
     root, e = env
     r = sweep("beta_sweep", root / "beta", e, "--only", "beta_0.999")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "Teacher (Hopenet, clean-trained)" in r.stdout and "β = 0.999" in r.stdout
+    assert "Teacher (trained here on clean faces)" in r.stdout and "β = 0.999" in r.stdout
     store = json.loads((root / "beta" / "beta_sweep" / "teacher_store" / "manifest.json").read_text())
     assert store["count"] == 256 and store["dataset"]["config"] == "clean_smoke"
     # the tables command regenerates the same Markdown from the saved metrics alone

@@ -25,7 +25,7 @@ EXPECTED = {
         [
             "| α = 1 |",
             "| β = 0.999 |",
-            "Teacher (Hopenet, clean-trained)",
+            "Teacher (trained here on clean faces)",
             "delta_mean",
             "| run | epoch 1 | last epoch change % |",
         ],
@@ -36,7 +36,7 @@ EXPECTED = {
         [
             "L6 (",
             "LSR (β = 0.999)",
-            "| Teacher (Hopenet, clean-trained) | 6 |",
+            "| Teacher (trained here on clean faces) | 6 |",
             "rho_entropy",
             "| LSR (β = 0.999) | L6 |",
         ],

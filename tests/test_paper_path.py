@@ -75,7 +75,7 @@ def test_pretrained_teacher_row_is_the_export_evaluated_and_nothing_trains_it(ho
     assert teacher["train_steps"] == 0 and not (d / "teacher" / "checkpoints").exists()
     assert not (d / "teacher" / "model").exists()  # the export is the teacher: nothing is re-exported
     assert teacher["angle_mode"] == "hopenet" and teacher["config"]["init_checkpoint"] == str(export)
-    assert "Teacher (Hopenet, clean-trained)" in stdout
+    assert "Teacher (Hopenet)" in stdout
 
     args = ["--checkpoint", str(export), "--data-dir", str(root / "tfds"), "--max-examples", str(N_EVAL)]
     assert evaluate_cmd.main(args + [a for s in SETS for a in ("--dataset", s)]) == 0

@@ -192,8 +192,8 @@ def test_both_sweeps_print_their_tables_with_the_paper_column_and_the_teacher_ro
     for dataset in ("aflw2000_3d", "biwi_kinect"):
         rows = _terminal_rows(beta, dataset)
         paper = PAIRS["beta_sweep"][dataset]
-        assert list(rows) == ["Teacher (Hopenet, clean-trained)", "β = 0", "β = 0.5", "β = 0.99", "β = 0.999", "β = 1"]
-        assert rows["Teacher (Hopenet, clean-trained)"][-1] == f"{paper['Hopenet'][-1]:.3f}"
+        assert list(rows) == ["Teacher (Hopenet)", "β = 0", "β = 0.5", "β = 0.99", "β = 0.999", "β = 1"]
+        assert rows["Teacher (Hopenet)"][-1] == f"{paper['Hopenet'][-1]:.3f}"
         for label in list(rows)[1:]:
             assert rows[label][-1] == f"{paper[label][-1]:.3f}", (dataset, label)
         rows = _terminal_rows(alpha, dataset)

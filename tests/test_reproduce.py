@@ -18,8 +18,6 @@ from pathlib import Path
 import natsort
 import numpy as np
 import pytest
-import scipy.io
-from PIL import Image
 
 from experiments import reproduce, reproduction
 from experiments.paper_results import PAIRS, SEVERITY, notebook_pairs_row, notebook_severity_row
@@ -30,13 +28,13 @@ from hpe_jax.evaluation.inference import ExportRunner
 from tests.helpers.release import fabricate_official_aflw, fabricate_official_biwi
 
 torch = pytest.importorskip("torch")
+from benchmarks.notebook_way import notebook_aflw_pose, notebook_biwi_pose, notebook_eval  # noqa: E402
 from benchmarks.torch_resnet import make_torch_resnet  # noqa: E402
 
 pytestmark = pytest.mark.slow  # ResNet-50 at 224 px, torch and JAX, on CPU: a few minutes
 REPO = Path(__file__).resolve().parent.parent
 BIWI_DUMMY = REPO / "data_builders" / "biwi_kinect" / "dummy_data" / "hpdb"
 N_AFLW, BIWI_PER_SEQUENCE = 24, 3
-MEAN, STD = np.array([0.485, 0.456, 0.406], np.float32), np.array([0.229, 0.224, 0.225], np.float32)
 
 
 def lantentnet_snapshot(path: Path, seed: int) -> torch.nn.Module:
@@ -49,70 +47,6 @@ def lantentnet_snapshot(path: Path, seed: int) -> torch.nn.Module:
     assert "fc_finetune.weight" in net.state_dict()
     torch.save(net.state_dict(), path)
     return net
-
-
-# ---------------------------------------------------------------------------------------------------
-# The independent reference: what Test_Latent_Datasets.ipynb does, in torch + Pillow.
-
-
-def notebook_transform(path: str, resize: int) -> np.ndarray:
-    """transforms.Compose([Resize(resize), CenterCrop(224), ToTensor(), Normalize(ImageNet)])."""
-    img = Image.open(path).convert("RGB")
-    w, h = img.size
-    ow, oh = (resize, int(resize * h / w)) if w <= h else (int(resize * w / h), resize)
-    if (ow, oh) != (w, h):
-        img = img.resize((ow, oh), Image.BILINEAR)
-    top, left = int(round((oh - 224) / 2.0)), int(round((ow - 224) / 2.0))
-    x = np.asarray(img.crop((left, top, left + 224, top + 224)), np.float32) / 255.0
-    return ((x - MEAN) / STD).transpose(2, 0, 1)
-
-
-def notebook_biwi_pose(path: str) -> list[float]:
-    """datasets.new_BIWI: the pose file's rows, transposed, Hopenet's Euler formula (degrees)."""
-    rows = []
-    for line in open(path):
-        line = line.strip("\n").split(" ")
-        if line[0] != "":
-            rows.append([float(nb) for nb in line if nb != ""])
-    r = np.transpose(np.array(rows)[:3, :])
-    roll = -np.arctan2(r[1][0], r[0][0]) * 180 / np.pi
-    yaw = -np.arctan2(-r[2][0], np.sqrt(r[2][1] ** 2 + r[2][2] ** 2)) * 180 / np.pi
-    pitch = np.arctan2(r[2][1], r[2][2]) * 180 / np.pi
-    return [yaw, pitch, roll]
-
-
-def notebook_aflw_pose(path: str) -> list[float]:
-    pitch, yaw, roll = scipy.io.loadmat(path)["Pose_Para"][0][:3] * 180 / np.pi
-    return [yaw, pitch, roll]
-
-
-def notebook_eval(net, image_glob: str, pose_paths: list[str], resize: int, read_pose, id_of) -> dict:
-    """The notebook's loop: natsorted images paired by position with ``pose_paths``, skip a sample with
-    any |label| > 99, softmax . idx * 3 - 99, MAE per angle."""
-    image_paths = natsort.natsorted(glob.glob(image_glob))
-    assert len(image_paths) == len(pose_paths) > 0
-    idx = torch.arange(66, dtype=torch.float32)
-    preds, errors = {}, []
-    for start in range(0, len(image_paths), 8):
-        chunk = list(zip(image_paths, pose_paths))[start : start + 8]
-        x = torch.from_numpy(np.stack([notebook_transform(i, resize) for i, _ in chunk]))
-        with torch.no_grad():
-            _, logits = net(x)
-            angles = torch.stack([torch.sum(torch.softmax(l, dim=1) * idx, 1) * 3 - 99 for l in logits], 1).numpy()
-        for (_, pose), a in zip(chunk, angles):
-            label = np.array(read_pose(pose))
-            if np.any(np.abs(label) > 99):
-                continue
-            preds[id_of(pose)] = a
-            errors.append(np.abs(a - label))
-    err = np.array(errors)
-    return {
-        "preds": preds,
-        "yaw": err[:, 0].mean(),
-        "pitch": err[:, 1].mean(),
-        "roll": err[:, 2].mean(),
-        "count": len(errors),
-    }
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -258,7 +192,7 @@ def test_reproduce_prints_this_run_the_notebook_the_paper_and_the_differences(re
     lsr = [r for r in sev if r[0] == "β = 0.999 (LSR)"]
     assert [r[5] for r in lsr] == [f"{v:.3f}" for v in SEVERITY["biwi_kinect"]["LSR"]]
     assert [r[3] for r in lsr] == [f"{v:.3f}" for v in notebook_severity_row("biwi_kinect")]
-    assert re.search(r"2 models x 16 sets: \d+ images in [\d.]+ s of evaluation \([\d.]+ img/s\)", release.stdout)
+    assert re.search(r"2 models x 16 sets: \d+ images in [\d.]+ s of evaluation \([\d.]+ img/s: [\d.]+ s in the forward", release.stdout)
     assert release.tables_md in release.stdout
 
 

@@ -129,7 +129,7 @@ def test_only_jobs_one_after_another_give_the_full_table(fake, tmp_path):
         sweep(tmp_path, only=only)
     md = (tmp_path / "beta_sweep" / "tables" / "beta_sweep_synthetic_heads.md").read_text()
     rows = [line.split("|")[1].strip() for line in md.splitlines() if line.startswith("| ") and "Method" not in line]
-    assert rows == ["Teacher (Hopenet, clean-trained)", "β = 0", "β = 1"], md
+    assert rows == ["Teacher (trained here on clean faces)", "β = 0", "β = 1"], md
     assert trained(fake) == ["beta_0/seed_0", "beta_1/seed_0", "teacher"]
 
 
@@ -432,7 +432,7 @@ def test_a_table_never_mixes_results_of_another_config_or_teacher(fake, tmp_path
     out = sweep(tmp_path, only=["beta_1"], lr=0.0005)  # a teacher change
     md = (tmp_path / "beta_sweep" / "tables" / "beta_sweep_synthetic_heads.md").read_text()
     rows = [line.split("|")[1].strip() for line in md.splitlines() if line.startswith("| ") and "Method" not in line]
-    assert rows == ["Teacher (Hopenet, clean-trained)", "β = 1"], md  # the new teacher and its one student
+    assert rows == ["Teacher (trained here on clean faces)", "β = 1"], md  # the new teacher and its one student
     beta1 = next(line for line in md.splitlines() if line.startswith("| β = 1 |"))
     assert "±" not in beta1  # seed 1 was trained with the old config: no mean ± std over both
     for label in ("β = 0 seed 0", "β = 0.5 seed 0", "β = 0.99 seed 0", "β = 0.999 seed 0"):

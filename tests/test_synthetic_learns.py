@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 
 from hpe_jax.builds.datasets import open_source
+from hpe_jax.core.compile_cache import enable_compilation_cache
 from hpe_jax.data.pipeline import example_angles
 from hpe_jax.evaluation.metrics import mae_metrics
 from hpe_jax.training.configs import get_config
-from hpe_jax.training.train import enable_compilation_cache, run
+from hpe_jax.training.train import run
 
 pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
 

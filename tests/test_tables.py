@@ -111,7 +111,7 @@ def test_severity_tables_carry_the_papers_table_6(tmp_path):
 def test_the_terminal_table_fits_100_columns_with_the_summary_columns(tmp_path):
     root = write_sweep(tmp_path / "beta_sweep", "beta_sweep", "synthetic_heads")
     plan, rows = tables.load_rows(root)
-    rows[0].label = "Teacher (Hopenet, clean-trained)"  # the longest label a sweep prints
+    rows[0].label = "Teacher (pretrained here on clean faces)"  # the longest label a sweep prints
     (t,) = tables.pairs_tables(plan, rows)
     text = tables.to_text(t)
     assert max(map(len, text.splitlines())) <= 100

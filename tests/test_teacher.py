@@ -126,8 +126,9 @@ def test_interrupted_build_leaves_no_store(export, tmp_path):
 @pytest.fixture(scope="module")
 def two_stage(module_tmp, jax_cache_dir):
     """Teacher on clean smoke data, store, and students with beta = 0 and beta = 0.999."""
+    from hpe_jax.core.compile_cache import enable_compilation_cache
     from hpe_jax.training.lsr import ensure_store, student_config, teacher_stage
-    from hpe_jax.training.train import enable_compilation_cache, run
+    from hpe_jax.training.train import run
 
     root = module_tmp
     enable_compilation_cache(jax_cache_dir)

@@ -24,7 +24,6 @@ from collections.abc import Iterator, Sequence
 from typing import Protocol
 
 import cv2
-import grain
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -351,6 +350,8 @@ class Loader:
                 yield self._collate(items)
 
     def _grain_epoch(self, plan: np.ndarray, epoch: int, workers: int) -> Iterator[dict]:
+        import grain  # here: its import takes ~3 s, and only this backend needs it (benchmarks/reproduce.py)
+
         # The plan's order, not MapDataset.shuffle's: the two backends then give identical batches. One
         # grain element is one batch (a row of the plan): a per-example map followed by MapDataset.batch
         # measured 2x slower here on 2 cores (benchmarks/input_pipeline.py).

@@ -25,7 +25,7 @@ import numpy as np
 from hpe_jax.core.paths import default_data_dir
 from hpe_jax.evaluation.metrics import MAE_KEYS, combined_average, in_range_mask, markdown_table  # noqa: F401  (markdown_table: the notebooks call it from here)
 from hpe_jax.evaluation.metrics_log import read_jsonl
-from hpe_jax.evaluation.results import TEACHER_LABEL, load_rows, pair_sets, set_kind
+from hpe_jax.evaluation.results import load_rows, pair_sets, set_kind, teacher_label
 
 ANGLES = MAE_KEYS
 SWEEPS = ("alpha_sweep", "beta_sweep", "severity_sweep")
@@ -147,7 +147,7 @@ def training_logs(root) -> list[tuple[str, int | None, Path]]:
     if teacher.is_file():
         rec = json.loads(teacher.read_text())
         stage = Path(rec["pretrained_dir"]) if rec.get("pretrained_dir") else root / TEACHER_CELL
-        runs.append((TEACHER_LABEL, rec.get("seed"), stage / "metrics.jsonl"))
+        runs.append((teacher_label(rec), rec.get("seed"), stage / "metrics.jsonl"))
     runs += [(c["label"], c.get("seed"), root / c["dir"] / "metrics.jsonl") for c in read_plan(root)["cells"]]
     return [r for r in runs if r[2].is_file()]
 

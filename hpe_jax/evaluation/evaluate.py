@@ -128,15 +128,34 @@ def evaluate_batches(
     """:func:`mae_metrics` of ``predict(batch["image"]) -> [B, 3]`` degrees over evaluation batches
     (``image``, ``angles``, ``valid``: the padding of a last partial batch is not valid). ``gather``
     maps each concatenated array before scoring (several hosts: all hosts' rows)."""
-    preds, trues, valids = [], [], []
-    for batch, out in forward_batches(lambda b: predict(b["image"]), batches):
-        preds.append(np.asarray(out))
+    return evaluate_many({"": predict}, batches, gather=gather, label_filter=label_filter)[""]
+
+
+def evaluate_many(
+    predicts: dict[str, Callable[[np.ndarray], np.ndarray]],
+    batches: Iterable[dict],
+    *,
+    gather: Callable[[np.ndarray], np.ndarray] | None = None,
+    label_filter: str = "standard",
+) -> dict[str, dict]:
+    """``{name: metrics}``: every model of ``predicts`` on the same evaluation batches, each batch decoded
+    once and run through each model in turn (:func:`evaluate_batches` for one)."""
+    preds: dict[str, list] = {name: [] for name in predicts}
+    trues, valids = [], []
+    outputs = forward_batches(lambda b: {name: p(b["image"]) for name, p in predicts.items()}, batches)
+    for batch, out in outputs:
+        for name, angles in out.items():
+            preds[name].append(np.asarray(angles))
         trues.append(batch["angles"])
         valids.append(batch["valid"])
-    arrays = [np.concatenate(a) for a in (preds, trues, valids)]
+    true, valid = np.concatenate(trues), np.concatenate(valids)
     if gather is not None:
-        arrays = [gather(a) for a in arrays]
-    return mae_metrics(*arrays, label_filter=label_filter)
+        true, valid = gather(true), gather(valid)
+    out = {}
+    for name, parts in preds.items():
+        pred = np.concatenate(parts)
+        out[name] = mae_metrics(gather(pred) if gather is not None else pred, true, valid, label_filter=label_filter)
+    return out
 
 
 def evaluate_export(

@@ -18,7 +18,21 @@ import numpy as np
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluation.metrics import combined_average
 
-TEACHER_LABEL = "Teacher (Hopenet, clean-trained)"
+TEACHER_PREFIX = "Teacher"  # every teacher row's label starts so (teacher_label)
+
+
+def teacher_label(rec: dict) -> str:
+    """The teacher row's label, from its record: what the teacher is, not what the paper's was.
+
+    The shared pretraining stage (``pretrained_dir``) or a stage-1 teacher trained here on the clean twins
+    are "trained here on clean faces"; an export evaluated as it is (``max_steps`` 0) is "Hopenet" when it
+    decodes as Hopenet's weights do (the paper's imported teacher), else "imported"."""
+    cfg = rec.get("config") or {}
+    if rec.get("pretrained_dir"):
+        return f"{TEACHER_PREFIX} (pretrained here on clean faces)"
+    if cfg.get("max_steps") == 0 and cfg.get("init_checkpoint"):
+        return f"{TEACHER_PREFIX} (Hopenet)" if cfg.get("angle_mode") == "hopenet" else f"{TEACHER_PREFIX} (imported)"
+    return f"{TEACHER_PREFIX} (trained here on clean faces)"
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -173,7 +187,7 @@ def load_rows(root) -> tuple[dict, list[Row]]:
     if plan.get("teacher_row") and teacher_file.exists():
         rec = read_result(teacher_file)
         if keep(rec, (expected or {}).get("teacher"), "teacher", None, "teacher"):
-            rows.append(Row(TEACHER_LABEL, "teacher", None, [rec]))
+            rows.append(Row(teacher_label(rec), "teacher", None, [rec]))
     by_cell: dict[str, Row] = {}
     for c in plan["cells"]:
         f = root / c["dir"] / "metrics.json"

@@ -34,7 +34,7 @@ from hpe_jax.evaluation.analysis import (
 from hpe_jax.evaluation.evaluate import forward_batches
 from hpe_jax.evaluation.inference import ExportRunner  # also called from here by the notebooks
 from hpe_jax.evaluation.metrics import MAE_KEYS, combined_average, in_range_mask, markdown_table  # noqa: F401  (markdown_table: the notebooks call it from here)
-from hpe_jax.evaluation.results import TEACHER_LABEL, severity_levels
+from hpe_jax.evaluation.results import read_result, severity_levels, teacher_label
 from hpe_jax.evaluation.uncertainty import BinUncertainty
 
 # The paper's Figs. 9-10 colour the t-SNE maps by yaw range (degrees); the last bin is closed at 90.
@@ -389,7 +389,8 @@ def sweep_models(root) -> dict[str, Path]:
     root = Path(root)
     out = {}
     if (root / "teacher" / "model" / "model.json").is_file():
-        out[TEACHER_LABEL] = root / "teacher" / "model"
+        rec_file = root / "teacher" / "metrics.json"
+        out[teacher_label(read_result(rec_file) if rec_file.is_file() else {})] = root / "teacher" / "model"
     for c in read_plan(root)["cells"]:
         d = root / c["dir"] / "model"
         if c["label"] not in out and (d / "model.json").is_file():

@@ -35,7 +35,7 @@ from hpe_jax.core.names import (
     NUM_BINS,
     latent_dim_of,
 )
-from hpe_jax.nn.model import create_model
+from hpe_jax.nn.model import abstract_split
 
 MODEL_META = "model.json"
 
@@ -416,10 +416,7 @@ def load_model(path, *, conv_path: str = "auto"):
     """Restore an export as an NNX model: ``(model, meta)``; ``meta['angle_mode']`` says how to decode."""
     meta = read_model_meta(path)
     # Abstract model: shapes only, no (slow on CPU) initialiser computation before the restore.
-    model = nnx.eval_shape(
-        lambda: create_model(int(meta["depth"]), conv_path=conv_path, dtype=meta.get("dtype", "float32"))
-    )
-    graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    graphdef, params, batch_stats = abstract_split(int(meta["depth"]), conv_path, meta.get("dtype", "float32"))
     p, bs = load_weights(path, params.to_pure_dict(), batch_stats.to_pure_dict())
     return nnx.merge(graphdef, nnx.State(p), nnx.State(bs)), meta
 

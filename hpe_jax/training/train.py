@@ -38,13 +38,13 @@ from jax.sharding import PartitionSpec as P
 from tqdm.auto import tqdm
 
 from hpe_jax.builds.datasets import show_build_progress
+from hpe_jax.core.compile_cache import enable_compilation_cache
 from hpe_jax.core.fsutil import check_writable_dir, remove_orphan_temps
-from hpe_jax.core.paths import default_workdir
 from hpe_jax.data import official
 from hpe_jax.data.pipeline import Loader, normalize_images
 from hpe_jax.evaluation.evaluate import evaluate_batches, format_row
 from hpe_jax.evaluation.inference import latents_and_angles
-from hpe_jax.evaluation.metrics_log import MetricsLog
+from hpe_jax.evaluation.metrics_log import MetricsLog, read_jsonl
 from hpe_jax.nn import checkpoint as ckpt_lib
 from hpe_jax.nn.losses import latent_loss, lsr_loss, pose_loss
 from hpe_jax.nn.model import DTYPES, HeadPoseResNet, bn_use_for, create_model
@@ -358,10 +358,7 @@ def plateau_reached(history: Sequence[float], checks: int, tol: float) -> bool:
 
 def logged_validation(path: Path) -> list[float]:
     """The validation errors a (resumed) run's ``metrics.jsonl`` holds, in order."""
-    if not path.is_file():
-        return []
-    rows = (json.loads(line) for line in path.read_text().splitlines() if line.strip())
-    return [float(r["val"]["mean"]) for r in rows if "val" in r]
+    return [float(r["val"]["mean"]) for r in read_jsonl(path) if "val" in r] if path.is_file() else []
 
 
 def fit(
@@ -519,15 +516,6 @@ def fit(
     )
     ckpts.close()
     return FitResult(state, metrics, export, step, time.time() - t0, resumed_from, step / spe, plateau)
-
-
-def enable_compilation_cache(directory=None) -> None:
-    """Persist compiled XLA programs (``<workdir>/jax_cache``): later cells and runs skip compiling."""
-    d = Path(directory) if directory else default_workdir() / "jax_cache"
-    d.mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(d))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def train_checkpoints(cfg: Config, workdir: Path) -> ckpt_lib.TrainCheckpoints:
