@@ -16,7 +16,7 @@ import numpy as np
 from scipy import stats
 
 from experiments import grid
-from experiments.lsr_regimes import BETAS, COVERS, FRACTIONS, MAX_CHECKS, NAME, REGIMES, TEACHERS, Regime
+from experiments.regimes import BETAS, COVERS, FRACTIONS, MAX_CHECKS, NAME, REGIMES, TEACHERS, Regime
 from hpe_jax.core.compile_cache import enable_compilation_cache
 from hpe_jax.core.fsutil import atomic_write, read_json
 from hpe_jax.core.paths import default_workdir

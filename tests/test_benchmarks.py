@@ -476,3 +476,15 @@ def test_peer_sessions_times_every_setting(fsanet_dir, tmp_path):
     rows = json.loads(out.read_text())["rows"]
     assert [r["setting"] for r in rows] == list(peer_sessions.SETTINGS) and all(r["images_per_s"] > 0 for r in rows)
     assert rows[0]["over_default"] == 1.0
+
+
+def test_reproduce_benchmark_refuses_a_folder_without_labels_and_its_rows_render(tmp_path, capsys):
+    from benchmarks import reproduce
+    from benchmarks.report import current_rows, render
+
+    assert reproduce.main(["--aflw-dir", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.startswith(f"error: --aflw-dir {tmp_path}: no AFLW2000-3D")
+    row = reproduce._row("hpe_jax", "forward, batch 16", 10.0, 140, "crops in memory")
+    assert row["images_per_s"] == 14.0 and reproduce._row("hpe_jax", "import", 2.0, 0)["images_per_s"] is None
+    doc = {"benchmark": "reproduce", "machine": {"cpu": "x", "cores": 2, "date": "d"}, "rows": [row]}
+    assert "| hpe_jax | forward, batch 16 | 10.0 | 140 | 14.0 | crops in memory |" in render(current_rows([doc]))

@@ -12,8 +12,8 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import grid, lsr_regimes, lsr_regimes_report
-from experiments.lsr_regimes import REGIMES, Regime
+from experiments import grid, lsr_regimes_report, regimes
+from experiments.regimes import REGIMES, Regime
 from hpe_jax.data.pipeline import ArraySource, Loader
 from hpe_jax.training import lsr as lsr_lib
 from hpe_jax.training.configs import get_config
@@ -121,7 +121,12 @@ def test_every_regime_differs_from_its_twin_in_beta_alone_and_shares_its_teacher
 def _write_cell(root, regime, beta, seed, combined, epochs=3.0):
     d = root / regime.name / lsr_regimes_report.CELL_NAMES[beta] / f"seed_{seed}"
     d.mkdir(parents=True)
-    rec = {"combined": {"synthetic_heads": {"mean": combined}}, "train_epochs": epochs, "stopped_by_plateau": True, "wall_s": 1}
+    rec = {
+        "combined": {"synthetic_heads": {"mean": combined}},
+        "train_epochs": epochs,
+        "stopped_by_plateau": True,
+        "wall_s": 1,
+    }
     (d / "metrics.json").write_text(json.dumps(rec))
 
 
@@ -175,7 +180,7 @@ def test_the_command_runs_a_regime_then_finds_it_cached(tmp_path):
     ]
     first = subprocess.run(args, capture_output=True, text=True, cwd=REPO, timeout=900)
     assert first.returncode == 0, first.stderr[-3000:]
-    root = tmp_path / lsr_regimes.NAME
+    root = tmp_path / regimes.NAME
     (row,) = json.loads((root / "lsr_regimes.json").read_text())
     assert row["seeds"] == [0, 1] and row["beta_0_capped"] == 0 and row["beta_0_checks"] == 3.0
     assert "Controlled: the cells' training configs differ only in beta" in first.stdout

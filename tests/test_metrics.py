@@ -107,3 +107,23 @@ def test_non_finite_predictions_are_an_error_not_a_number():
     with pytest.raises(metrics.NonFiniteError, match=r"^2 of 3 predictions are not finite"):
         metrics.mae_metrics(pred, true)
     assert metrics.mae_metrics(np.where(np.isfinite(pred), pred, 0.0)[:2], true[:2])["count"] == 2
+
+
+def test_several_models_on_one_pass_score_as_each_alone():
+    from hpe_jax.evaluation.evaluate import evaluate_batches, evaluate_many
+
+    rng = np.random.default_rng(3)
+    batches = [
+        {
+            "image": rng.normal(size=(4, 2)).astype(np.float32),
+            "angles": rng.uniform(-90, 90, (4, 3)).astype(np.float32),
+            "valid": np.array([True, True, True, k < 2]),
+        }
+        for k in range(3)
+    ]
+    models = {"a": lambda x: np.repeat(x[:, :1] * 10, 3, 1), "b": lambda x: np.repeat(x[:, 1:] * 20, 3, 1)}
+    calls = []
+    many = evaluate_many(models, (calls.append(1) or b for b in batches), label_filter="standard")
+    assert len(calls) == 3  # the batches are read once for both models
+    for name, predict in models.items():
+        assert many[name] == evaluate_batches(predict, batches)

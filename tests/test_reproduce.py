@@ -192,7 +192,10 @@ def test_reproduce_prints_this_run_the_notebook_the_paper_and_the_differences(re
     lsr = [r for r in sev if r[0] == "β = 0.999 (LSR)"]
     assert [r[5] for r in lsr] == [f"{v:.3f}" for v in SEVERITY["biwi_kinect"]["LSR"]]
     assert [r[3] for r in lsr] == [f"{v:.3f}" for v in notebook_severity_row("biwi_kinect")]
-    assert re.search(r"2 models x 16 sets: \d+ images in [\d.]+ s of evaluation \([\d.]+ img/s: [\d.]+ s in the forward", release.stdout)
+    assert re.search(
+        r"2 models x 16 sets: \d+ images in [\d.]+ s of evaluation \([\d.]+ img/s: [\d.]+ s in the forward",
+        release.stdout,
+    )
     assert release.tables_md in release.stdout
 
 
