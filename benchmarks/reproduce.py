@@ -148,7 +148,7 @@ def measure_parts(root: Path, batch: int) -> list[dict]:
     n = sum(len(c) for c in crops)
     rows.append(_row("hpe_jax", "decode + transform", time.perf_counter() - t, n, "Loader threads, no model"))
     crops = np.concatenate(crops)
-    whole = len(crops) - len(crops) % batch  # whole batches: the bare rate, no padding
+    whole = max(len(crops) - len(crops) % batch, min(len(crops), batch))  # whole batches: no padding
     for b in (batch, 16) if batch != 16 else (batch,):
         t = time.perf_counter()
         runner.run_batched(crops[:b], b)

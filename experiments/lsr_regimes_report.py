@@ -17,10 +17,12 @@ from scipy import stats
 
 from experiments import grid
 from experiments.regimes import BETAS, COVERS, FRACTIONS, MAX_CHECKS, NAME, REGIMES, TEACHERS, Regime
+from hpe_jax.builds.datasets import show_build_progress
 from hpe_jax.core.compile_cache import enable_compilation_cache
-from hpe_jax.core.fsutil import atomic_write, read_json
+from hpe_jax.core.fsutil import atomic_write
 from hpe_jax.core.paths import default_workdir
 from hpe_jax.data.errors import DataError
+from hpe_jax.evaluation.results import load_rows
 from hpe_jax.training.config_args import parse_overrides
 from hpe_jax.training.train import NonFiniteLossError, Preempted
 
@@ -37,16 +39,22 @@ def selected(only) -> list[Regime]:
     return [names[n] for n in only]
 
 
+SHARED_STAGES = {"pretrained", "teacher"}  # one per teacher, shared by its regimes: rerun once, not per regime
+
+
 def run_cli(args) -> int:
     """Run every regime asked for (cached: finished cells are skipped), then write the report."""
+    show_build_progress(not args.no_progress)
     enable_compilation_cache()
     root = Path(args.workdir or default_workdir()) / NAME
     seeds = list(range(args.seed, args.seed + args.seeds))
     try:
         regimes = selected(args.only)
         overrides = parse_overrides(args.set)
+        rerun_done: set[str] = set()
         for k, r in enumerate(regimes, start=1):
             print(f"[{NAME}] regime {k}/{len(regimes)}: {r.name} ({r.sweep().description})", flush=True)
+            rerun = [c for c in args.rerun if c not in SHARED_STAGES or r.teacher not in rerun_done]
             grid.run_sweep(
                 r.sweep(),
                 args.preset,
@@ -55,18 +63,19 @@ def run_cli(args) -> int:
                 overrides=overrides,
                 progress=not args.no_progress,
                 dry_run=args.dry_run,
-                rerun=args.rerun,
+                rerun=rerun,
             )
+            if SHARED_STAGES & set(rerun):
+                rerun_done.add(r.teacher)
+        if args.dry_run:
+            return 0
+        print(write_report(root, regime_rows(root, regimes, seeds)))
     except Preempted as e:
         print(f"preempted: {e}", file=sys.stderr)
         return e.exit_code
     except (DataError, NonFiniteLossError, ValueError, FileNotFoundError, PermissionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.dry_run:
-        return 0
-    rows = regime_rows(root, regimes, seeds)
-    print(write_report(root, rows))
     return 0
 
 
@@ -74,14 +83,12 @@ def run_cli(args) -> int:
 # The numbers.
 
 
-def _cell_record(root: Path, regime: Regime, beta: float, seed: int) -> dict | None:
-    path = root / regime.name / CELL_NAMES[beta] / f"seed_{seed}" / "metrics.json"
-    return read_json(path) if path.is_file() else None
-
-
-def _combined(rec: dict) -> float:
-    (value,) = rec["combined"].values()  # one occluded + clean pair per regime: its combined average
-    return float(value["mean"])
+def _combined(rec: dict, regime: str) -> float:
+    """The cell's combined average: the map's regimes evaluate one occluded + clean pair."""
+    values = list(rec.get("combined", {}).values())
+    if len(values) != 1:
+        raise ValueError(f"{regime}: a cell's result holds {len(values)} occluded + clean pairs, the map reads one")
+    return float(values[0]["mean"])
 
 
 def _clean_mae(rec: dict) -> float | None:
@@ -99,36 +106,47 @@ def gap_interval(gaps) -> tuple[float, float, float]:
     return mean, mean - half, mean + half
 
 
+def _results(root: Path, regime: Regime) -> tuple[dict | None, dict]:
+    """``(teacher record or None, {beta: {seed: record}})``: a regime's finished results under the keys its
+    plan expects (:func:`hpe_jax.evaluation.results.load_rows`: another config's results are left out)."""
+    try:
+        _, rows = load_rows(root / regime.name)
+    except FileNotFoundError:  # not run yet
+        return None, {}
+    teacher = next((row.runs[0] for row in rows if row.kind == "teacher"), None)
+    cells = {float(row.value): {run["seed"]: run for run in row.runs} for row in rows if row.kind == "cell"}
+    return teacher, cells
+
+
 def regime_rows(root: Path, regimes, seeds) -> list[dict]:
     """One row per regime: the paired gap per seed (only seeds where both cells finished), its interval,
-    each beta's combined mean and epochs, how many cells hit the cap, and the teacher's clean MAE."""
+    each beta's combined mean and checks, how many hit the cap, and the teacher's clean MAE."""
     rows = []
     for r in regimes:
-        recs = {b: {s: _cell_record(root, r, b, s) for s in seeds} for b in BETAS}
+        teacher, cells = _results(root, r)
+        recs = {b: {s: cells.get(b, {}).get(s) for s in seeds} for b in BETAS}
         paired = [s for s in seeds if all(recs[b][s] for b in BETAS)]
-        teacher = root / r.name / "teacher" / "metrics.json"
         row = {
             "regime": r.name,
             "fraction": r.fraction,
             "cover": r.cover,
             "teacher": r.teacher,
             "teacher_pretrain_epochs": TEACHERS[r.teacher],
-            "teacher_clean_mae": _clean_mae(read_json(teacher)) if teacher.is_file() else None,
+            "teacher_clean_mae": _clean_mae(teacher) if teacher else None,
             "seeds": paired,
             "missing": [f"{CELL_NAMES[b]} seed {s}" for b in BETAS for s in seeds if not recs[b][s]],
         }
         if paired:
-            combined = {b: [_combined(recs[b][s]) for s in paired] for b in BETAS}
+            combined = {b: [_combined(recs[b][s], r.name) for s in paired] for b in BETAS}
             gaps = [c0 - c1 for c0, c1 in zip(combined[BETAS[0]], combined[BETAS[1]])]
             row["gap"], row["gap_low"], row["gap_high"] = gap_interval(gaps)
             row["gaps"] = gaps
+            every = r.overrides("default")["eval_every_epochs"]
             for b in BETAS:
                 tag = CELL_NAMES[b]
                 row[f"{tag}_combined"] = float(np.mean(combined[b]))
-                eps = [recs[b][s].get("train_epochs") for s in paired]
-                eps = [e for e in eps if e is not None]
-                # In units of checks, so every data share reads alike (a check = the trainable set once).
-                every = r.overrides("default")["eval_every_epochs"]
+                eps = [e for e in (recs[b][s].get("train_epochs") for s in paired) if e is not None]
+                # In checks, so every data share reads alike (a check: the trainable set seen once).
                 row[f"{tag}_checks"] = float(np.mean(eps)) / every if eps else None
                 row[f"{tag}_capped"] = sum(not recs[b][s].get("stopped_by_plateau", False) for s in paired)
             row["wall_s"] = float(sum(recs[b][s].get("wall_s", 0.0) for b in BETAS for s in paired))
@@ -231,11 +249,17 @@ def heat_map(rows, path: Path) -> None:
 
 
 def write_report(root: Path, rows) -> str:
-    """Write the table (md, csv, json) and the heat map; returns the markdown."""
+    """Write the table (md, csv, json) and the heat map; returns the markdown and what was written."""
     md = markdown(rows)
     atomic_write(root / f"{NAME}.md", md)
     atomic_write(root / f"{NAME}.csv", to_csv(rows))
-    atomic_write(root / f"{NAME}.json", json.dumps(rows, indent=1, allow_nan=True) + "\n")
+    clean = [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()} for r in rows]
+    atomic_write(root / f"{NAME}.json", json.dumps(clean, indent=1) + "\n")
+    written = [f"{root / NAME}.md", ".csv", ".json"]
     if any("gap" in r for r in rows):
-        heat_map(rows, root / f"{NAME}.png")
-    return md + f"(written: {root / NAME}.md, .csv, .json, .png)"
+        try:
+            heat_map(rows, root / f"{NAME}.png")
+            written.append(".png")
+        except ImportError:  # matplotlib: the notebooks extra
+            written.append("no heat map (pip install 'hpe_jax[notebooks-exec]' for matplotlib)")
+    return md + f"(written: {', '.join(written)})"

@@ -21,6 +21,14 @@ MAX_CHECKS = 6  # the cap: a cell that has not plateaued after 6 checks stops th
 BETAS = (0.0, 0.999)
 
 
+def training_size(preset: str) -> int:
+    """The synthetic training split's size the preset reads (the builder's; imported here, at run time:
+    it loads TFDS, which ``--help`` must not wait for)."""
+    from data_builders.synthetic_heads.synthetic_heads_dataset_builder import SMOKE_SIZES, Builder
+
+    return (SMOKE_SIZES if preset == "smoke" else Builder.SPLIT_SIZES)["train"]
+
+
 @dataclasses.dataclass(frozen=True)
 class Regime:
     fraction: float
@@ -35,8 +43,7 @@ class Regime:
         """The regime's config: its data, occluders, teacher and schedule (every cell of it shares them)."""
         suffix = "_smoke" if preset == "smoke" else ""
         occluded = f"synthetic_heads/{COVERS[self.cover]}{suffix}"
-        sizes = {"default": 3000, "smoke": 256}[preset]
-        trainable = sizes - HOLDOUT[preset]
+        trainable = training_size(preset) - HOLDOUT[preset]
         # One check per `trainable` images seen, so the rule sees the same number of steps per check at
         # every data share (1 epoch of all the data, 4 of a quarter, 20 of a twentieth).
         every = round(1 / self.fraction)

@@ -9,7 +9,7 @@ import io
 import textwrap
 
 from hpe_jax.evaluation.metrics import markdown_table
-from hpe_jax.evaluation.results import TEACHER_PREFIX
+from hpe_jax.evaluation.results import TEACHER_LABELS
 
 DIGITS = 3  # as in the paper
 PAPER = " (paper)"
@@ -136,9 +136,7 @@ def paper_column(t: Table, cols: list[int]) -> dict[str, float | None]:
     if not t.reference or not cols:
         return {}
     published = {label.removesuffix(PAPER): means[cols[-1]] for label, means in t.reference}
-    return {
-        label: published.get(PAPER_TEACHER if label.startswith(TEACHER_PREFIX) else label) for label, _, _ in t.rows
-    }
+    return {label: published.get(PAPER_TEACHER if label in TEACHER_LABELS else label) for label, _, _ in t.rows}
 
 
 def to_latex(t: Table) -> str:

@@ -47,20 +47,38 @@ def test_console_scripts_cover_the_tools():
     assert SCRIPTS.get("hpe-evaluate") == "hpe_jax.cli:evaluate"  # parses, then loads hpe_jax.evaluation.evaluate
 
 
-@pytest.mark.parametrize("name", sorted(SCRIPTS))
+# One interpreter runs every --help in turn and names the first after which a heavy module is loaded
+# (a fresh interpreter per command cost ~40 subprocess starts): the ones before it loaded none.
+HELP_CHECK = """
+import importlib, runpy, sys
+for label, kind, target, heavy in COMMANDS:
+    sys.argv = [label, "--help"]
+    try:
+        if kind == "script":
+            module, func = target.split(":")
+            getattr(importlib.import_module(module), func)()
+        else:
+            runpy.run_module(target, run_name="__main__")
+    except SystemExit as e:
+        assert e.code == 0, (label, e.code)
+    loaded = [m for m in heavy if m in sys.modules]
+    assert not loaded, f"{label} --help loaded {loaded}"
+    print("ok", label, file=sys.stderr)
+"""
+
+
+def _help_check(commands):
+    code = f"COMMANDS = {commands!r}\n{HELP_CHECK}"
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.count("usage:") == len(commands) and r.stderr.count("ok ") == len(commands), r.stderr[-2000:]
+
+
 @pytest.mark.slow
-def test_console_script_help_answers_without_loading_jax(name):
-    """Issue 30: ``hpe-* --help`` parsed before any tool (or JAX) is imported, so it answers at once."""
-    module, func = SCRIPTS[name].split(":")
-    heavy = ("jax", "cv2", "PIL")  # nor OpenCV or Pillow (issue 40)
-    code = (
-        f"import sys; sys.argv = [{name!r}, '--help']; import {module}\n"
-        f"try:\n    {module}.{func}()\nexcept SystemExit as e:\n    assert e.code == 0, e.code\n"
-        f"heavy = [m for m in {heavy!r} if m in sys.modules]\n"
-        "assert not heavy, heavy"
-    )
-    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and "usage:" in r.stdout, r.stderr[-2000:]
+def test_console_script_help_answers_without_loading_jax():
+    """Issue 30: ``hpe-* --help`` parsed before any tool (or JAX) is imported, so it answers at once; nor
+    OpenCV or Pillow (issue 40)."""
+    _help_check([(name, "script", SCRIPTS[name], ("jax", "cv2", "PIL")) for name in sorted(SCRIPTS)])
 
 
 # Every `python -m` form the README and docs use (issue 43): the same instant --help as the console scripts.
@@ -85,20 +103,14 @@ MODULE_COMMANDS = (
 )
 
 
-@pytest.mark.parametrize("module", MODULE_COMMANDS)
 @pytest.mark.slow
-def test_python_m_help_answers_without_loading_jax(module):
-    """Nor OpenCV or Pillow (issue 40), but for the occluder extraction, whose module is the tool."""
-    heavy = ("jax",) if module == "hpe_jax.occlusion.extract" else ("jax", "cv2", "PIL")
-    code = (
-        f"import runpy, sys; sys.argv = [{module!r}, '--help']\n"
-        f"try:\n    runpy.run_module({module!r}, run_name='__main__')\nexcept SystemExit as e:\n"
-        "    assert e.code == 0, e.code\n"
-        f"heavy = [m for m in {heavy!r} if m in sys.modules]\n"
-        "assert not heavy, heavy"
+def test_python_m_help_answers_without_loading_jax():
+    """Nor OpenCV or Pillow (issue 40), but for the occluder extraction, whose module is the tool (last:
+    the cv2 it loads would hide another module's)."""
+    order = sorted(MODULE_COMMANDS, key=lambda m: m == "hpe_jax.occlusion.extract")
+    _help_check(
+        [(m, "module", m, ("jax",) if m == "hpe_jax.occlusion.extract" else ("jax", "cv2", "PIL")) for m in order]
     )
-    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and "usage:" in r.stdout, r.stderr[-2000:]
 
 
 @pytest.mark.parametrize("name", sorted(SCRIPTS))

@@ -14,6 +14,7 @@ import pytest
 
 from experiments import grid, lsr_regimes_report, regimes
 from experiments.regimes import REGIMES, Regime
+from hpe_jax.core.compile_cache import enable_compilation_cache
 from hpe_jax.data.pipeline import ArraySource, Loader
 from hpe_jax.training import lsr as lsr_lib
 from hpe_jax.training.configs import get_config
@@ -61,7 +62,8 @@ def _toy_fit(tmp_path, name, *, epochs, val=True, stop_after_steps=None):
 
 
 @pytest.mark.slow
-def test_a_stopped_run_is_the_shorter_run_and_a_resume_stops_where_it_would_have(tmp_path):
+def test_a_stopped_run_is_the_shorter_run_and_a_resume_stops_where_it_would_have(tmp_path, jax_cache_dir):
+    enable_compilation_cache(jax_cache_dir)  # the three runs compile one step
     stopped = _toy_fit(tmp_path, "stopped", epochs=6)
     assert stopped.stopped_by_plateau and stopped.epochs == 2 and stopped.steps == 4
     rows = [json.loads(line) for line in (tmp_path / "stopped" / "metrics.jsonl").read_text().splitlines()]
@@ -73,10 +75,16 @@ def test_a_stopped_run_is_the_shorter_run_and_a_resume_stops_where_it_would_have
     for a, b in zip(jax.tree.leaves(stopped.state.params), jax.tree.leaves(short.state.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert stopped.metrics["toy"]["mean"] == pytest.approx(short.metrics["toy"]["mean"], abs=1e-6)
-    # Interrupted after its first check, the run resumes with that check and stops at the same epoch.
-    _toy_fit(tmp_path, "resumed", epochs=6, stop_after_steps=2)
-    resumed = _toy_fit(tmp_path, "resumed", epochs=6)
-    assert resumed.resumed_from == 2 and resumed.stopped_by_plateau and resumed.steps == 4
+    # Interrupted after its first check, the run resumes with that check and stops at the same epoch;
+    # killed between the epoch's checkpoint and its check, it runs the check first.
+    for name, lose_check in (("resumed", False), ("lost_check", True)):
+        _toy_fit(tmp_path, name, epochs=6, stop_after_steps=2)
+        log = tmp_path / name / "metrics.jsonl"
+        if lose_check:
+            log.write_text("".join(line + "\n" for line in log.read_text().splitlines() if '"val"' not in line))
+        resumed = _toy_fit(tmp_path, name, epochs=6)
+        assert resumed.resumed_from == 2 and resumed.stopped_by_plateau and resumed.steps == 4, name
+        assert [json.loads(line)["step"] for line in log.read_text().splitlines() if '"val"' in line] == [2, 4]
 
 
 @pytest.fixture(scope="module")
@@ -111,11 +119,17 @@ def test_every_regime_differs_from_its_twin_in_beta_alone_and_shares_its_teacher
         base, _ = grid.plan(regime.sweep(), "default", tmp_path)
         keys.setdefault(regime.teacher, set()).add(result_key(lsr_lib.pretrain_config(base)))
     assert all(len(k) == 1 for k in keys.values()) and len(keys["t4"] | keys["t16"]) == 2
-    # Every check sees ~2700 training images, whatever the data share.
+    # Every check sees about the whole trainable set's worth of images, whatever the data share.
+    trainable = regimes.training_size("default") - regimes.HOLDOUT["default"]
     for regime in REGIMES:
         o = regime.overrides("default")
-        n = o["student_train_examples"] or 3000 - o["train_holdout"]
-        assert n * o["eval_every_epochs"] == pytest.approx(2700, rel=0.02), regime.name
+        n = o["student_train_examples"] or trainable
+        assert n * o["eval_every_epochs"] == pytest.approx(trainable, rel=0.02), regime.name
+        assert o["student_epochs"] == regimes.MAX_CHECKS * o["eval_every_epochs"]
+
+
+def _mae(mean):
+    return {"yaw": mean, "pitch": mean, "roll": mean, "mean": mean, "count": 10, "dropped": 0}
 
 
 def _write_cell(root, regime, beta, seed, combined, epochs=3.0):
@@ -123,15 +137,29 @@ def _write_cell(root, regime, beta, seed, combined, epochs=3.0):
     d.mkdir(parents=True)
     rec = {
         "combined": {"synthetic_heads": {"mean": combined}},
+        "eval": {"synthetic_heads/occluded_heavy:test": _mae(combined)},
         "train_epochs": epochs,
         "stopped_by_plateau": True,
         "wall_s": 1,
+        "seed": seed,
     }
     (d / "metrics.json").write_text(json.dumps(rec))
 
 
+def _write_plan(root, regime, seeds, expected=None):
+    cells = [
+        {"name": n, "label": n, "seed": s, "dir": f"{n}/seed_{s}", "value": b}
+        for b, n in lsr_regimes_report.CELL_NAMES.items()
+        for s in seeds
+    ]
+    plan = {"sweep": regime.name, "cells": cells, "teacher_row": True, **({"expected": expected} if expected else {})}
+    (root / regime.name).mkdir(parents=True, exist_ok=True)
+    (root / regime.name / "plan.json").write_text(json.dumps(plan))
+
+
 def test_the_gap_is_paired_by_seed_with_a_student_t_interval(tmp_path):
     r = Regime(0.05, 58, "t4")
+    _write_plan(tmp_path, r, [0, 1, 2])
     for seed, (c0, c1) in enumerate([(12.0, 11.9), (12.5, 12.3), (11.0, 10.7)]):
         _write_cell(tmp_path, r, 0.0, seed, c0, epochs=40.0)
         _write_cell(tmp_path, r, 0.999, seed, c1, epochs=60.0)
@@ -140,8 +168,8 @@ def test_the_gap_is_paired_by_seed_with_a_student_t_interval(tmp_path):
         json.dumps(
             {
                 "eval": {
-                    "synthetic_heads/occluded_heavy:test": {"mean": 14.0},
-                    "synthetic_heads/clean:test": {"mean": 11.4},
+                    "synthetic_heads/occluded_heavy:test": _mae(14.0),
+                    "synthetic_heads/clean:test": _mae(11.4),
                 }
             }
         )
@@ -157,6 +185,16 @@ def test_the_gap_is_paired_by_seed_with_a_student_t_interval(tmp_path):
     assert "| 5% | 58% | 4 epochs (11.400) |" in md and "+0.200" in md and "not run" in md
     assert "Cells without a finished result" in md
     assert (tmp_path / "lsr_regimes.png").stat().st_size > 0 and (tmp_path / "lsr_regimes.csv").is_file()
+    assert json.loads((tmp_path / "lsr_regimes.json").read_text())[1]["teacher_clean_mae"] is None
+    # A result another config made (its key is not the plan's) is left out, not paired.
+    cells = {f"{n}/seed_{s}": "k" for n in lsr_regimes_report.CELL_NAMES.values() for s in (0, 1, 2)}
+    _write_plan(tmp_path, r, [0, 1, 2], {"cells": {**cells, "beta_0/seed_2": "other"}, "teacher": None})
+    for b in lsr_regimes_report.CELL_NAMES.values():
+        for s in (0, 1, 2):
+            f = tmp_path / r.name / b / f"seed_{s}" / "metrics.json"
+            f.write_text(json.dumps({**json.loads(f.read_text()), "key": "k"}))
+    (row,) = lsr_regimes_report.regime_rows(tmp_path, [r], [0, 1, 2])
+    assert row["seeds"] == [0, 1] and row["missing"] == ["beta_0 seed 2"] and row["gap"] == pytest.approx(0.15)
 
 
 @pytest.mark.slow

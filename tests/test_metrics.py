@@ -125,5 +125,8 @@ def test_several_models_on_one_pass_score_as_each_alone():
     calls = []
     many = evaluate_many(models, (calls.append(1) or b for b in batches), label_filter="standard")
     assert len(calls) == 3  # the batches are read once for both models
+    true, valid = (np.concatenate([b[k] for b in batches]) for k in ("angles", "valid"))
     for name, predict in models.items():
-        assert many[name] == evaluate_batches(predict, batches)
+        pred = np.concatenate([predict(b["image"]) for b in batches])
+        assert many[name] == mae_metrics(pred, true, valid, label_filter="standard")
+        assert evaluate_batches(predict, batches) == many[name]

@@ -18,7 +18,12 @@ import numpy as np
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluation.metrics import combined_average
 
-TEACHER_PREFIX = "Teacher"  # every teacher row's label starts so (teacher_label)
+TEACHER_PREFIX = "Teacher"
+# Every label teacher_label gives (a peer or a cell named "Teacher ..." is none of them).
+TEACHER_LABELS = tuple(
+    f"{TEACHER_PREFIX} ({what})"
+    for what in ("pretrained here on clean faces", "trained here on clean faces", "Hopenet", "imported")
+)
 
 
 def teacher_label(rec: dict) -> str:

@@ -96,8 +96,9 @@ class Config:
     )
     train_holdout: int = doc(
         0,
-        "the last N examples of each training set are never trained on; those of the first set are the validation "
-        "set of the stopping rule (plateau_checks)",
+        "the last N examples of each training set are never trained on by this stage (a teacher or pretraining stage "
+        "trains on its whole clean set, their clean twins included); those of the first set are the validation set "
+        "of the stopping rule (plateau_checks)",
     )
     plateau_checks: int = doc(
         0,

@@ -323,9 +323,8 @@ class FitResult:
     steps: int
     wall_s: float
     resumed_from: int | None
-    epochs: float | None = (
-        None  # passes over the training data run (fewer than epochs where the stopping rule ended it)
-    )
+    # Passes over the training data run: fewer than ``epochs`` where the stopping rule ended the run.
+    epochs: float | None = None
     stopped_by_plateau: bool = False
 
 
@@ -356,9 +355,19 @@ def plateau_reached(history: Sequence[float], checks: int, tol: float) -> bool:
     return checks > 0 and len(history) > checks and history[-1] > (1.0 - tol) * history[-1 - checks]
 
 
-def logged_validation(path: Path) -> list[float]:
-    """The validation errors a (resumed) run's ``metrics.jsonl`` holds, in order."""
-    return [float(r["val"]["mean"]) for r in read_jsonl(path) if "val" in r] if path.is_file() else []
+def logged_validation(path: Path) -> list[tuple[int, float]]:
+    """``(step, validation error)`` of every check a (resumed) run's ``metrics.jsonl`` holds, in order."""
+    return [(int(r["step"]), float(r["val"]["mean"])) for r in read_jsonl(path) if "val" in r] if path.is_file() else []
+
+
+def is_check_step(cfg: Config, step: int, steps_per_epoch: int) -> bool:
+    """Whether the per-epoch evaluation (or the stopping rule's check) comes after ``step``."""
+    return (
+        step > 0
+        and step % steps_per_epoch == 0
+        and bool(cfg.eval_every_epochs)
+        and (step // steps_per_epoch) % cfg.eval_every_epochs == 0
+    )
 
 
 def fit(
@@ -374,9 +383,9 @@ def fit(
 ) -> FitResult:
     """Train (resuming from ``workdir/checkpoints`` if present), evaluate, export ``workdir/model``.
 
-    ``val_loader``: the stopping rule's validation set (``cfg.plateau_checks``), measured with the
-    per-epoch evaluations. ``stop_after_steps`` ends the process-local run early without finishing
-    (tests of resume).
+    ``val_loader``: the stopping rule's validation set (``cfg.plateau_checks``), evaluated every
+    ``eval_every_epochs`` in place of the eval sets (those once, at the end). ``stop_after_steps`` ends the
+    process-local run early without finishing (tests of resume).
     """
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -403,10 +412,16 @@ def fit(
                 f"{workdir}: its checkpoints were made with a different config; use a new workdir or delete it"
             )
     log = MetricsLog(workdir, resume_step=resumed_from or 0, tensorboard=cfg.tensorboard)
-    val_history = logged_validation(log.path) if val_loader is not None else []
+    step = int(state.step)
+    checks = logged_validation(log.path) if val_loader is not None else []
+    if val_loader is not None and is_check_step(cfg, step, spe) and (not checks or checks[-1][0] != step):
+        # Killed between its end-of-epoch checkpoint and that epoch's check: the check first.
+        val = trainer.evaluate(state, val_loader)
+        log.append({"step": step, "val": val})
+        checks.append((step, float(val["mean"])))
+    val_history = [v for _, v in checks]
     plateau = plateau_reached(val_history, cfg.plateau_checks, cfg.plateau_tol)  # resumed after it stopped
     remove_orphan_temps(workdir / "model")
-    step = int(state.step)
     (workdir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, sort_keys=True))
 
     t0 = time.time()
@@ -463,23 +478,18 @@ def fit(
                     if step % cfg.checkpoint_every_steps == 0 or end_of_epoch or step == total:
                         check_and_log()  # never checkpoint a state whose window had a NaN
                         save(step)
-                    if (
-                        end_of_epoch
-                        and cfg.eval_every_epochs
-                        and (step // spe) % cfg.eval_every_epochs == 0
-                        and eval_loaders
-                    ):
+                    if end_of_epoch and is_check_step(cfg, step, spe) and (eval_loaders or val_loader is not None):
                         if val_loader is not None:  # a stopping rule's check: the validation set only
-                            val = trainer.evaluate(state, val_loader)
-                            log.append({"step": step, "val": val})
-                            val_history.append(float(val["mean"]))
+                            first = trainer.evaluate(state, val_loader)
+                            log.append({"step": step, "val": first})
+                            val_history.append(float(first["mean"]))
                             plateau = plateau_reached(val_history, cfg.plateau_checks, cfg.plateau_tol)
                         else:
                             ev = {name: trainer.evaluate(state, ld) for name, ld in eval_loaders.items()}
                             last_eval = (step, ev)
                             log.append({"step": step, "eval": ev})
-                        if cfg.best_metric:
                             first = next(iter(ev.values()))
+                        if cfg.best_metric:
                             ckpts.save_best(
                                 step,
                                 state,
