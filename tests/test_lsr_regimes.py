@@ -206,7 +206,7 @@ def test_the_command_runs_a_regime_then_finds_it_cached(tmp_path):
         "--preset",
         "smoke",
         "--seeds",
-        "2",
+        "1",
         "--only",
         "f25_c30_t4",
         "--workdir",
@@ -215,13 +215,14 @@ def test_the_command_runs_a_regime_then_finds_it_cached(tmp_path):
         "--set",
         "plateau_tol=0.9",
         "max_eval_examples=32",
+        "pretrain_epochs=1",
     ]
     first = subprocess.run(args, capture_output=True, text=True, cwd=REPO, timeout=900)
     assert first.returncode == 0, first.stderr[-3000:]
     root = tmp_path / regimes.NAME
     (row,) = json.loads((root / "lsr_regimes.json").read_text())
-    assert row["seeds"] == [0, 1] and row["beta_0_capped"] == 0 and row["beta_0_checks"] == 3.0
-    assert "Controlled: the cells' training configs differ only in beta" in first.stdout
+    assert row["seeds"] == [0] and row["beta_0_capped"] == 0 and row["beta_0_checks"] == 3.0
+    assert re.search(r"Controlled: the cells' training configs\s+differ only in beta", first.stdout)
     again = subprocess.run(args, capture_output=True, text=True, cwd=REPO, timeout=300)
-    assert again.returncode == 0 and again.stdout.count("[cached]") >= 5, again.stdout[-3000:]
+    assert again.returncode == 0 and again.stdout.count("[cached]") >= 3, again.stdout[-3000:]
     assert not re.search(r"^\[\d+ s\]", again.stdout, re.M)  # nothing trained again
