@@ -218,8 +218,8 @@ def heat_map(rows, path: Path) -> None:
         + [abs(r[k]) for r in done for k in ("gap_low", "gap_high") if not math.isnan(r[k])]
         + [0.05]
     )
-    fig, axes = plt.subplots(1, len(teachers), figsize=(3.4 * len(teachers) + 0.8, 3.3), squeeze=False)
-    for ax, t in zip(axes[0], teachers):
+    fig, axes = plt.subplots(1, len(teachers), figsize=(3.6 * len(teachers) + 1.6, 3.4), squeeze=False, sharey=True)
+    for k, (ax, t) in enumerate(zip(axes[0], teachers)):
         grid_ = np.full((len(fractions), len(covers)), np.nan)
         for r in done:
             if r["teacher"] == t:
@@ -240,7 +240,8 @@ def heat_map(rows, path: Path) -> None:
         clean = next((r["teacher_clean_mae"] for r in rows if r["teacher"] == t and r["teacher_clean_mae"]), None)
         ax.set_title(f"teacher: {TEACHERS[t]} epochs (clean {_fmt(clean, 2)})", fontsize=9)
         ax.set_xticks(range(len(covers)), [f"{c}% cover" for c in covers])
-        ax.set_yticks(range(len(fractions)), [f"{100 * f:g}% data" for f in fractions])
+        if k == 0:  # shared: the other panels show none
+            ax.set_yticks(range(len(fractions)), [f"{100 * f:g}% data" for f in fractions])
     fig.colorbar(im, ax=axes[0].tolist(), label="gap (deg), > 0: β = 0.999 better", shrink=0.85)
     fig.suptitle("combined(β = 0) − combined(β = 0.999) at plateau, 95% interval", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
