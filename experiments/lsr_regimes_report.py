@@ -185,7 +185,9 @@ def markdown(rows) -> str:
         "",
         "Combined = mean of the occluded and the clean test averages (deg). Gap > 0: β = 0.999 is better. The "
         "interval is the paired-by-seed Student t interval (each seed: the same teacher, data order and crops for "
-        "both cells). Controlled: in each regime the two cells differ only in beta.",
+        "both cells). Controlled: in each regime the two cells differ only in beta. Checks: the stopping rule's, on "
+        "the held-out tail of the training set (never trained on by the students; its clean twins are in the "
+        "teacher's training set, as every clean training image is).",
     ]
     if missing:
         notes.append("Cells without a finished result (left out of the gaps): " + "; ".join(missing) + ".")
