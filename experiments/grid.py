@@ -419,7 +419,8 @@ def run_cli(sweep: Sweep, args) -> int:
         jax.distributed.initialize()
     enable_compilation_cache()
     seeds = list(range(args.seed, args.seed + args.seeds))
-    try:
+
+    def run() -> int:
         if args.launcher and not args.dry_run:
             return launch_sweep(sweep, args, seeds)
         run_sweep(
@@ -436,13 +437,22 @@ def run_cli(sweep: Sweep, args) -> int:
             stages=args.stages,
             checkpoints=args.keep_checkpoints,
         )
+        return 0
+
+    return command_status(run)
+
+
+def command_status(run) -> int:
+    """A sweep command's exit status: ``run()``'s, a preemption's (its checkpoint kept, for the rerun), or 2
+    after one ``error:`` line for a bad config, data or file (experiments.lsr_regimes too)."""
+    try:
+        return run()
     except Preempted as e:
         print(f"preempted: {e}", file=sys.stderr)
         return e.exit_code
     except (DataError, NonFiniteLossError, ValueError, FileNotFoundError, PermissionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    return 0
 
 
 def launch_sweep(sweep: Sweep, args, seeds: list[int]) -> int:

@@ -9,7 +9,6 @@ import csv
 import io
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,10 +20,8 @@ from hpe_jax.builds.datasets import show_build_progress
 from hpe_jax.core.compile_cache import enable_compilation_cache
 from hpe_jax.core.fsutil import atomic_write
 from hpe_jax.core.paths import default_workdir
-from hpe_jax.data.errors import DataError
 from hpe_jax.evaluation.results import load_rows
 from hpe_jax.training.config_args import parse_overrides
-from hpe_jax.training.train import NonFiniteLossError, Preempted
 
 CELL_NAMES = {b: f"beta_{b:g}" for b in BETAS}
 
@@ -48,7 +45,8 @@ def run_cli(args) -> int:
     enable_compilation_cache()
     root = Path(args.workdir or default_workdir()) / NAME
     seeds = list(range(args.seed, args.seed + args.seeds))
-    try:
+
+    def run() -> int:
         regimes = selected(args.only)
         overrides = parse_overrides(args.set)
         rerun_done: set[str] = set()
@@ -67,16 +65,12 @@ def run_cli(args) -> int:
             )
             if SHARED_STAGES & set(rerun):
                 rerun_done.add(r.teacher)
-        if args.dry_run:
-            return 0
-        print(write_report(root, regime_rows(root, regimes, seeds)))
-    except Preempted as e:
-        print(f"preempted: {e}", file=sys.stderr)
-        return e.exit_code
-    except (DataError, NonFiniteLossError, ValueError, FileNotFoundError, PermissionError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+        if not args.dry_run:
+            # The whole map, whatever --only ran: a partial run never shrinks the report to its regimes.
+            print(write_report(root, regime_rows(root, REGIMES, seeds)))
+        return 0
+
+    return grid.command_status(run)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -220,7 +220,9 @@ def test_the_command_runs_a_regime_then_finds_it_cached(tmp_path):
     first = subprocess.run(args, capture_output=True, text=True, cwd=REPO, timeout=900)
     assert first.returncode == 0, first.stderr[-3000:]
     root = tmp_path / regimes.NAME
-    (row,) = json.loads((root / "lsr_regimes.json").read_text())
+    rows = {r["regime"]: r for r in json.loads((root / "lsr_regimes.json").read_text())}
+    assert len(rows) == len(REGIMES) and all("gap" not in r for n, r in rows.items() if n != "f25_c30_t4")
+    row = rows["f25_c30_t4"]  # the whole map is reported, the regimes not run as such
     assert row["seeds"] == [0] and row["beta_0_capped"] == 0 and row["beta_0_checks"] == 3.0
     assert re.search(r"Controlled: the cells' training configs\s+differ only in beta", first.stdout)
     again = subprocess.run(args, capture_output=True, text=True, cwd=REPO, timeout=300)
