@@ -50,24 +50,27 @@ def notebook_aflw_pose(path: str) -> list[float]:
 def notebook_eval(
     net, image_glob: str, pose_paths: list[str], resize: int, read_pose, id_of, batch_size: int = 8
 ) -> dict:
-    """The notebook's loop: natsorted images paired by position with ``pose_paths``, skip a sample with
-    any |label| > 99, softmax . idx * 3 - 99, MAE per angle."""
+    """The notebook's loop: natsorted images paired by position with ``pose_paths``, a sample with any
+    |label| > 99 skipped before the network sees it, softmax . idx * 3 - 99, MAE per angle. The notebook's
+    ``DataLoader`` has ``batch_size=1``; other sizes give the same figures."""
     import torch
 
     image_paths = natsort.natsorted(glob.glob(image_glob))
     assert len(image_paths) == len(pose_paths) > 0
     idx = torch.arange(66, dtype=torch.float32)
+    kept = []
+    for image, pose in zip(image_paths, pose_paths):
+        label = np.array(read_pose(pose))
+        if not np.any(np.abs(label) > 99):
+            kept.append((image, pose, label))
     preds, errors = {}, []
-    for start in range(0, len(image_paths), batch_size):
-        chunk = list(zip(image_paths, pose_paths))[start : start + batch_size]
-        x = torch.from_numpy(np.stack([notebook_transform(i, resize) for i, _ in chunk]))
+    for start in range(0, len(kept), batch_size):
+        chunk = kept[start : start + batch_size]
+        x = torch.from_numpy(np.stack([notebook_transform(i, resize) for i, _, _ in chunk]))
         with torch.no_grad():
             _, logits = net(x)
             angles = torch.stack([torch.sum(torch.softmax(l, dim=1) * idx, 1) * 3 - 99 for l in logits], 1).numpy()
-        for (_, pose), a in zip(chunk, angles):
-            label = np.array(read_pose(pose))
-            if np.any(np.abs(label) > 99):
-                continue
+        for (_, pose, label), a in zip(chunk, angles):
             preds[id_of(pose)] = a
             errors.append(np.abs(a - label))
     err = np.array(errors)
@@ -100,7 +103,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.notebook_way")
     p.add_argument("manual", type=Path)
     p.add_argument("models", type=Path)
-    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--batch", type=int, default=1, help="1: the notebook's DataLoader(batch_size=1)")
     args = p.parse_args(argv)
     aflw = args.manual / "aflw2000_3d"
     poses = natsort.natsorted(glob.glob(str(aflw / "AFLW2000-3D" / "AFLW2000" / "*.mat")))

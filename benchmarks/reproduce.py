@@ -4,14 +4,17 @@ On a fabricated official AFLW2000 tree (``--images`` faces cut from an AFLW2000-
 clean and the occluded folder) and ``--models`` Hopenet-format ResNet-50 snapshots (random weights), in
 one run:
 
-- end to end, each in a fresh process and a fresh work folder (nothing cached): ``python -m
-  experiments.reproduce`` and the notebook's way (:mod:`benchmarks.notebook_way`: torch + Pillow,
-  ``Resize(260) + CenterCrop(224)``, batches of ``--notebook-batch``); their ratio is the speed-up;
-- the parts of a reproduction, in this process: the import, the builds, decoding + the PIL transform
-  alone, the first forward (compilation), the bare forward at the evaluation batch on crops in memory,
-  and the evaluation of every model as ``reproduce`` runs it (its excess over the bare forward is the
-  bookkeeping and what the input pipeline does not hide); and the notebook's transform and torch forward
-  alone.
+- end to end, each in a fresh process and its own work folder, in turn: the notebook's way
+  (:mod:`benchmarks.notebook_way`: torch + Pillow, ``Resize(260) + CenterCrop(224)``) at each of
+  ``--notebook-batches`` (1 is the notebook's own ``DataLoader(batch_size=1)``), then ``python -m
+  experiments.reproduce`` cold, cold with the 4 KiB pages it ran with before ``hpe_jax.core.host_memory``
+  (``HPE_HUGEPAGES=0``), and warm; then a control: the notebook's way with the huge pages ``reproduce``
+  asks glibc for. The ratios are the speed-up;
+- the parts of a reproduction, in a process of its own: the import, the builds, decoding + the PIL
+  transform alone, the first forward (compilation), the bare forward on crops in memory at ``--batch``
+  and at 16, and the evaluation of every model as ``reproduce`` runs it (its excess over the bare
+  forward is the bookkeeping and what the input pipeline does not hide); and the notebook's transform
+  and its torch forward alone at each notebook batch.
 
     python -m benchmarks.reproduce [--aflw-dir DIR] [--images 500] [--models 1] [--batch 32] [--json PATH]
 """
@@ -20,7 +23,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -30,11 +35,13 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import report, usable_cores
+from hpe_jax.core.host_memory import with_setting
 
 REPO = Path(__file__).resolve().parent.parent
 DUMMY_AFLW = REPO / "data_builders" / "aflw2000_3d" / "dummy_data" / "AFLW2000"
 SHARED_AFLW = REPO.parent / "shared" / "data" / "aflw2000_sample"
 COLUMNS = ("way", "part", "seconds", "images", "images_per_s", "note")
+OTHER_BATCH = 16  # the bare forward at this batch too (the notebook's batch in issue 42)
 CONFIGS = ("official", "official_occluded")
 
 
@@ -62,38 +69,43 @@ def timed_process(argv: list[str], env: dict | None = None) -> tuple[float, str]
     return time.perf_counter() - t, r.stdout + r.stderr
 
 
-def end_to_end(root: Path, manual: Path, model_dir: Path, batch: int, notebook_batch: int) -> list[dict]:
-    """Both ways, each in its own process: the notebook's, then ours cold (a fresh work folder, so no
-    compiled program cached) and warm (the same cache; fresh imports and builds)."""
+# Ours as ``reproduce`` runs, and with the 4 KiB pages it ran with before hpe_jax.core.host_memory (the
+# control of that choice): (label, folder tag, extra environment, compilation cache).
+OUR_RUNS = (
+    ("cold", "cold", {}, "cache"),
+    ("4 KiB pages, cold", "small_pages", {"HPE_HUGEPAGES": "0"}, "cache_small_pages"),
+    ("warm", "warm", {}, "cache"),
+)
+
+
+def end_to_end(root: Path, manual: Path, model_dir: Path, batch: int, notebook_batches) -> list[dict]:
+    """Both ways, each in its own process, in turn (the machine's drift falls on both): the notebook's at
+    each of ``notebook_batches`` (1 is its own ``DataLoader``'s), then ours (:data:`OUR_RUNS`: cold is a
+    fresh work folder and compilation cache, warm reuses the cache; each builds its sets afresh), and
+    last the control: the notebook's way with the huge pages hpe_jax asks glibc for."""
     n_models = len(list(model_dir.glob("*.pkl")))
     images = n_models * sum(len(list((manual / "aflw2000_3d" / d).glob("*.jpg"))) for d in _folders())
-    nb_s, _ = timed_process(
-        [sys.executable, "-m", "benchmarks.notebook_way", str(manual), str(model_dir), "--batch", str(notebook_batch)]
-    )
-    rows = [_row("notebook", "end to end", nb_s, images, f"batch {notebook_batch}, {n_models} model(s)")]
-    env = {"HPE_WORKDIR": str(root / "hpe_workdir")}
-    for run in ("cold", "warm"):
-        ours_s, _ = timed_process(
-            [
-                sys.executable,
-                "-m",
-                "experiments.reproduce",
-                "--models",
-                str(model_dir),
-                "--data",
-                str(manual),
-                "--workdir",
-                str(root / f"work_{run}"),
-                "--data-dir",
-                str(root / f"tfds_{run}"),
-                "--batch-size",
-                str(batch),
-                "--no-progress",
-            ],
-            env,
-        )
-        note = f"x{nb_s / ours_s:.2f} the notebook's way; batch {batch}; {run}"
-        rows.append(_row("hpe_jax", f"end to end, {run}", ours_s, images, note))
+
+    def notebook(b: int, env=None) -> float:
+        argv = [sys.executable, "-m", "benchmarks.notebook_way", str(manual), str(model_dir), "--batch", str(b)]
+        return timed_process(argv, {"HPE_HUGEPAGES": "0", **(env or {})})[0]
+
+    rows, nb = [], {}
+    for b in notebook_batches:
+        nb[b] = notebook(b)
+        own = " (the notebook's own DataLoader)" if b == 1 else ""
+        rows.append(_row("notebook", f"end to end, batch {b}", nb[b], images, f"{n_models} model(s){own}"))
+    for label, tag, env, cache in OUR_RUNS:
+        argv = [sys.executable, "-m", "experiments.reproduce", "--models", str(model_dir), "--data", str(manual)]
+        argv += ["--workdir", str(root / f"work_{tag}"), "--data-dir", str(root / f"tfds_{tag}"), "--no-progress"]
+        argv += ["--batch-size", str(batch)]
+        ours_s, _ = timed_process(argv, {**env, "HPE_WORKDIR": str(root / cache)})
+        ratios = ", ".join(f"x{nb[b] / ours_s:.2f} the notebook's way at batch {b}" for b in notebook_batches)
+        rows.append(_row("hpe_jax", f"end to end, {label}", ours_s, images, f"{ratios}; batch {batch}"))
+    b = max(notebook_batches)
+    control = notebook(b, {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"})
+    note = f"a control: the notebook's way with glibc.malloc.hugetlb=1 (x{nb[b] / control:.2f} its own)"
+    rows.append(_row("notebook", f"end to end, batch {b}, huge pages", control, images, note))
     return rows
 
 
@@ -115,32 +127,50 @@ def _row(way, part, seconds, images, note="") -> dict:
 
 
 def our_parts(root: Path, manual: Path, model_dir: Path, batch: int) -> list[dict]:
-    """The parts of a reproduction, one after the other, in a process of their own: PyTorch, which made
-    the snapshots, slows JAX in a process it ran in (glibc's dynamic mmap threshold, docs/performance.md)."""
+    """The parts of a reproduction, one after the other, in a process of their own (PyTorch, which made the
+    snapshots, slows JAX in a process it ran in: docs/performance.md) with the huge pages ``reproduce``
+    runs with; then the bare forward again in a process with 4 KiB pages (the control of that choice)."""
     out = root / "parts.json"
     argv = [sys.executable, "-m", "benchmarks.reproduce", "--parts-of", str(root), "--batch", str(batch)]
-    timed_process([*argv, "--out", str(out)], {"HPE_WORKDIR": str(root / "parts_workdir")})
-    return json.loads(out.read_text())
+    tunables = os.environ.get("GLIBC_TUNABLES", "")
+    env = {"HPE_WORKDIR": str(root / "parts_workdir"), "GLIBC_TUNABLES": with_setting(tunables)}
+    timed_process([*argv, "--out", str(out)], env)
+    rows = json.loads(out.read_text())
+    timed_process([*argv, "--out", str(out), "--forward-only"], {**env, "GLIBC_TUNABLES": tunables})
+    return rows + json.loads(out.read_text())
 
 
-def measure_parts(root: Path, batch: int) -> list[dict]:
-    """:func:`our_parts`, in this process."""
+def forward_row(runner, crops: np.ndarray, batch: int, suffix: str = "") -> dict:
+    """The bare forward over ``crops`` (whole batches) at ``batch``, with its page faults a batch."""
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    t = time.perf_counter()
+    runner.run_batched(crops, batch)
+    seconds = time.perf_counter() - t
+    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / (len(crops) // batch)
+    note = f"crops in memory; {faults:,.0f} page faults a batch"
+    return _row("hpe_jax", f"forward, batch {batch}{suffix}", seconds, len(crops), note)
+
+
+def measure_parts(root: Path, batch: int, forward_only: bool = False) -> list[dict]:
+    """:func:`our_parts`, in this process (``forward_only``: the import the first run made, its crops and
+    the bare forward at ``batch``, in a process without huge pages)."""
     from experiments import reproduction
     from hpe_jax.builds.datasets import ensure_built, open_source
     from hpe_jax.data.pipeline import Loader
     from hpe_jax.evaluation.inference import ExportRunner
 
     manual, model_dir = root / "manual", root / "models"
-    rows, data_dir, threads = [], root / "tfds_parts", 0
-    t = time.perf_counter()
-    models = reproduction.import_models(reproduction.find_models(model_dir), root / "work_parts" / "models", {})
-    rows.append(_row("hpe_jax", "import", time.perf_counter() - t, 0, f"{len(models)} model(s)"))
+    rows, data_dir, threads, imported = [], root / "tfds_parts", 0, root / "work_parts" / "models"
     refs = reproduction.find_sets(manual, None, say=lambda m: None)
-    t = time.perf_counter()
-    for ref in refs:
-        ensure_built(ref, data_dir, manual_dir=manual / ref.builder)
-    rows.append(_row("hpe_jax", "build", time.perf_counter() - t, 0, f"{len(refs)} sets"))
-    runner = ExportRunner(models[0].export)
+    if not forward_only:
+        t = time.perf_counter()
+        models = reproduction.import_models(reproduction.find_models(model_dir), imported, {})
+        rows.append(_row("hpe_jax", "import", time.perf_counter() - t, 0, f"{len(models)} model(s)"))
+        t = time.perf_counter()
+        for ref in refs:
+            ensure_built(ref, data_dir, manual_dir=manual / ref.builder)
+        rows.append(_row("hpe_jax", "build", time.perf_counter() - t, 0, f"{len(refs)} sets"))
+    runner = ExportRunner(models[0].export if not forward_only else next(p for p in imported.iterdir() if p.is_dir()))
     crops, t = [], time.perf_counter()
     for ref in refs:
         loader = Loader(open_source(ref, data_dir, build=False), batch, runner.crop, train=False, num_threads=threads)
@@ -148,15 +178,16 @@ def measure_parts(root: Path, batch: int) -> list[dict]:
     n = sum(len(c) for c in crops)
     rows.append(_row("hpe_jax", "decode + transform", time.perf_counter() - t, n, "Loader threads, no model"))
     crops = np.concatenate(crops)
-    whole = max(len(crops) - len(crops) % batch, min(len(crops), batch))  # whole batches: no padding
-    for b in (batch, 16) if batch != 16 else (batch,):
+    whole = crops[: max(len(crops) - len(crops) % math.lcm(batch, OTHER_BATCH), batch)]  # whole batches
+    if forward_only:
+        runner.run_batched(crops[:batch], batch)
+        return [forward_row(runner, whole, batch, ", 4 KiB pages")]
+    sizes = (batch, OTHER_BATCH) if batch != OTHER_BATCH else (batch,)
+    for b in sizes:
         t = time.perf_counter()
         runner.run_batched(crops[:b], b)
         rows.append(_row("hpe_jax", f"first forward (compile), batch {b}", time.perf_counter() - t, b))
-    for b in (batch, 16) if batch != 16 else (batch,):
-        t = time.perf_counter()
-        runner.run_batched(crops[:whole], b)
-        rows.append(_row("hpe_jax", f"forward, batch {b}", time.perf_counter() - t, whole, "crops in memory"))
+    rows += [forward_row(runner, whole, b) for b in sizes]
     bare = next(r for r in rows if r["part"] == f"forward, batch {batch}")["images_per_s"]
     timing = reproduction.Timing()
     reproduction.evaluate_models(
@@ -177,8 +208,8 @@ def measure_parts(root: Path, batch: int) -> list[dict]:
     return rows
 
 
-def notebook_parts(manual: Path, model_dir: Path, batch: int) -> list[dict]:
-    """The notebook's transform alone and its torch forward alone, on the same images."""
+def notebook_parts(manual: Path, model_dir: Path, batches) -> list[dict]:
+    """The notebook's transform alone and its torch forward alone at each of ``batches``, on the same images."""
     import torch
 
     from benchmarks.notebook_way import load_hopenet, notebook_transform
@@ -188,19 +219,13 @@ def notebook_parts(manual: Path, model_dir: Path, batch: int) -> list[dict]:
     x = np.stack([notebook_transform(p, 260) for p in paths])
     rows = [_row("notebook", "decode + transform", time.perf_counter() - t, len(paths), "PIL, one process")]
     net = load_hopenet(next(iter(sorted(model_dir.glob("*.pkl")))))
-    with torch.no_grad():
-        net(torch.from_numpy(x[:batch]))
-        t = time.perf_counter()
-        for s in range(0, len(x), batch):
-            net(torch.from_numpy(x[s : s + batch]))
-    rows.append(_row("notebook", "forward", time.perf_counter() - t, len(x), f"torch eval, batch {batch}"))
-    torch.set_flush_denormal(True)  # the control: PyTorch with denormals flushed, as XLA:CPU runs
-    with torch.no_grad():
-        t = time.perf_counter()
-        for s in range(0, len(x), batch):
-            net(torch.from_numpy(x[s : s + batch]))
-    rows.append(_row("notebook", "forward, denormals flushed", time.perf_counter() - t, len(x), "a control"))
-    torch.set_flush_denormal(False)
+    for batch in batches:
+        with torch.no_grad():
+            net(torch.from_numpy(x[:batch]))
+            t = time.perf_counter()
+            for s in range(0, len(x), batch):
+                net(torch.from_numpy(x[s : s + batch]))
+        rows.append(_row("notebook", f"forward, batch {batch}", time.perf_counter() - t, len(x), "torch eval"))
     return rows
 
 
@@ -213,14 +238,17 @@ def main(argv=None) -> int:
     p.add_argument("--images", type=int, default=500, help="faces per folder (clean and occluded)")
     p.add_argument("--models", type=int, default=1, help="Hopenet-format models (reproduce evaluates each)")
     p.add_argument("--batch", type=int, default=32, help="our evaluation batch (reproduce's --batch-size)")
-    p.add_argument("--notebook-batch", type=int, default=16)
+    p.add_argument(
+        "--notebook-batches", default="1,16", help="the notebook's way at each (1: its DataLoader; 16: issue 42's)"
+    )
     p.add_argument("--skip-end-to-end", action="store_true", help="the parts only")
     p.add_argument("--json", default=None)
     p.add_argument("--parts-of", type=Path, help=argparse.SUPPRESS)  # the parts' own process (our_parts)
     p.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    p.add_argument("--forward-only", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.parts_of:
-        args.out.write_text(json.dumps(measure_parts(args.parts_of, args.batch)))
+        args.out.write_text(json.dumps(measure_parts(args.parts_of, args.batch, args.forward_only)))
         return 0
     if not args.aflw_dir.is_dir() or not list(args.aflw_dir.glob("image*.mat")):
         print(f"error: --aflw-dir {args.aflw_dir}: no AFLW2000-3D image*.mat files", file=sys.stderr)
@@ -231,9 +259,10 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_reproduce_") as tmp:
         root = Path(tmp)
         manual, model_dir = fabricate(root, args.aflw_dir, args.images, args.models)
-        rows = [] if args.skip_end_to_end else end_to_end(root, manual, model_dir, args.batch, args.notebook_batch)
+        nb_batches = [int(b) for b in args.notebook_batches.split(",")]
+        rows = [] if args.skip_end_to_end else end_to_end(root, manual, model_dir, args.batch, nb_batches)
         rows += our_parts(root, manual, model_dir, args.batch)
-        rows += notebook_parts(manual, model_dir, args.notebook_batch)
+        rows += notebook_parts(manual, model_dir, nb_batches)
     report(
         "reproduce",
         rows,

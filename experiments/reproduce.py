@@ -7,6 +7,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from hpe_jax.core.host_memory import reexec_with_hugepages
+
 REPRODUCE_DESCRIPTION = "The paper's rows from the official OcclusionHPE release, on a CPU: nothing is trained."
 
 
@@ -37,7 +39,9 @@ def reproduce_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = reproduce_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = reproduce_parser().parse_args(argv)
+    reexec_with_hugepages(argv)  # the forward passes are most of the time: huge pages speed them up
     from experiments import reproduction  # after parsing: it loads JAX and TFDS
 
     return reproduction.run_cli(args)

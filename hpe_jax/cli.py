@@ -10,6 +10,7 @@ import argparse
 import importlib
 import sys
 
+from hpe_jax.core.host_memory import reexec_with_hugepages
 from hpe_jax.core.names import (
     DETECTORS,
     IMPORT_KINDS,
@@ -277,10 +278,17 @@ TOOL_MODULES = {
 }
 
 
+# The tools whose time is forward passes on XLA:CPU: re-executed with huge pages (hpe_jax.core.host_memory).
+HUGEPAGE_TOOLS = ("evaluate",)
+
+
 def run(tool: str, argv=None) -> int:
     """Parse ``argv`` with ``tool``'s parser, then import its module (:data:`TOOL_MODULES`) and run its
     ``run_cli``."""
-    args = PARSERS[tool]().parse_args(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = PARSERS[tool]().parse_args(argv)
+    if tool in HUGEPAGE_TOOLS:
+        reexec_with_hugepages(argv)
     # Only now: the tools import JAX, TFDS or onnxruntime (seconds); --help must not wait for them.
     return importlib.import_module(TOOL_MODULES[tool]).run_cli(args)
 

@@ -392,3 +392,17 @@ def test_synthetic_renderer_recordings_kinect_noise(tmp_path):
     # compact objects also survive the full default noise, shadow band included
     for kind in ("cup", "scarf"):
         assert _renderer_iou(tmp_path / f"{kind}_full", kind, "kinect") >= 0.9, kind
+
+
+def test_a_dataset_build_imports_no_sklearn():
+    # Only an extraction runs DBSCAN; every build imports this module (data_builders.common), and
+    # sklearn with scipy.stats took ~1.8 s of each reproduce / evaluate start.
+    code = "import sys, data_builders.common; assert 'sklearn' not in sys.modules, 'sklearn loaded'"
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=Path(__file__).resolve().parent.parent,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]

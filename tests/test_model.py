@@ -13,6 +13,7 @@ from flax import nnx
 from hpe_jax.nn import model as model_module
 from hpe_jax.nn.model import (
     BatchNorm,
+    abstract_split,
     batch_norm_train,
     bn_use_for,
     conv_im2col,
@@ -363,3 +364,10 @@ def test_bn_modes_on_resnet50(mode, changed_train, changed_eval):
     assert sum(not np.array_equal(b[k], a[k]) for k in b if k not in stem_or_ds) == changed_eval
     with pytest.raises(ValueError, match="bn_mode must be one of"):
         bn_use_for("eval")
+
+
+def test_abstract_split_is_traced_once_however_its_arguments_are_spelt():
+    # The weights' import and the export's runner spell them differently; one trace serves both.
+    first = abstract_split(18)
+    assert abstract_split(18, "auto", dtype="float32") is first
+    assert abstract_split(18, conv_path=model_module.resolve_conv_path("auto")) is first

@@ -20,7 +20,6 @@ import dataclasses
 from typing import Literal
 
 import numpy as np
-from scipy import stats
 
 from hpe_jax.core.names import NUM_BINS
 from hpe_jax.evaluation.metrics import ANGLE_NAMES, check_finite
@@ -119,6 +118,8 @@ def spearman(uncertainty, error) -> dict:
     u, e = _pair(uncertainty, np.abs(np.asarray(error, np.float64)))
     if u.size < 2 or np.ptp(u) == 0 or np.ptp(e) == 0:
         return {"rho": float("nan"), "pvalue": float("nan"), "count": int(u.size)}
+    from scipy import stats  # here: scipy.stats takes ~0.6 s to import, and only this function needs it
+
     res = stats.spearmanr(u, e)
     return {"rho": float(res.statistic), "pvalue": float(res.pvalue), "count": int(u.size)}
 

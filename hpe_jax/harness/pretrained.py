@@ -31,7 +31,7 @@ from flax import nnx
 from hpe_jax.core.names import DEPTHS, IMPORT_KINDS, IMPORTED_IMAGE_SIZE
 from hpe_jax.harness.torch_reader import WeightsImportError, read_torch_file
 from hpe_jax.nn.checkpoint import MODEL_META, CheckpointError, export_model, model_record
-from hpe_jax.nn.model import create_model
+from hpe_jax.nn.model import abstract_split, create_model
 
 HEAD_NAMES = ("fc_yaw", "fc_pitch", "fc_roll")
 IMPORTED_EVAL_K = 0.2  # Hopenet's test-time box loosening
@@ -150,10 +150,11 @@ class ImportedWeights:
 
 @functools.cache
 def _abstract_model(depth: int):
-    # Shapes only: a concrete ResNet-50 init costs ~10 s of CPU here.
-    model = nnx.eval_shape(lambda: create_model(depth, conv_path="lax"))
-    _, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
-    return model.latent_dim, params.to_pure_dict(), batch_stats.to_pure_dict()
+    # Shapes only (a concrete ResNet-50 init costs ~10 s of CPU here), from the split the export's runner
+    # uses too: one ~1.5 s trace a process, not two (the conv path changes no parameter).
+    _, params, batch_stats = abstract_split(depth)
+    params = params.to_pure_dict()
+    return params["fc_yaw"]["kernel"].shape[0], params, batch_stats.to_pure_dict()
 
 
 def fresh_heads(depth: int, seed: int) -> dict:

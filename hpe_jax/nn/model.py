@@ -520,10 +520,15 @@ def create_model(depth: int = 50, *, conv_path: str = "auto", dtype: str = "floa
     return HeadPoseResNet(depth, conv_path=conv_path, dtype=dtype, rngs=nnx.Rngs(seed))
 
 
-@functools.lru_cache(maxsize=8)
 def abstract_split(depth: int, conv_path: str = "auto", dtype: str = "float32"):
     """``(graphdef, params, batch_stats)`` of the model's shapes, no arrays: built once per process and
-    architecture (a ResNet-50's ~270 modules take ~1.6 s to trace on a CPU), and one graphdef, so every
-    export of an architecture shares one jitted forward."""
+    architecture (a ResNet-50's ~270 modules take ~1.3-1.6 s to trace on a CPU), and one graphdef, so
+    every export of an architecture shares one jitted forward."""
+    # One cache key however the arguments are spelt (positional, keyword, "auto").
+    return _abstract_split(int(depth), resolve_conv_path(conv_path), dtype)
+
+
+@functools.lru_cache(maxsize=8)
+def _abstract_split(depth: int, conv_path: str, dtype: str):
     model = nnx.eval_shape(lambda: create_model(depth, conv_path=conv_path, dtype=dtype))
     return nnx.split(model, nnx.Param, nnx.BatchStat)

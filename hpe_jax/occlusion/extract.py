@@ -17,7 +17,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from sklearn.cluster import DBSCAN
 from tqdm import tqdm
 
 from hpe_jax.core.pose import Camera
@@ -111,6 +110,10 @@ def reliable_depth(depth_mm: np.ndarray, flying_mm: float, min_support: int = 2)
 
 
 def _largest_dbscan_cluster(points: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
+    # Imported here: sklearn (with scipy.stats) takes ~1.8 s to import, and every dataset build imports this
+    # module (data_builders.common -> default_library) though only an extraction runs DBSCAN.
+    from sklearn.cluster import DBSCAN
+
     labels = DBSCAN(eps=eps, min_samples=min_samples).fit_predict(points)
     kept = labels[labels >= 0]
     if kept.size == 0:
