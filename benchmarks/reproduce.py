@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import report, usable_cores
+from benchmarks.common import parse_int_list, report, usable_cores
 from hpe_jax.core.host_memory import with_setting
 
 REPO = Path(__file__).resolve().parent.parent
@@ -239,7 +239,10 @@ def main(argv=None) -> int:
     p.add_argument("--models", type=int, default=1, help="Hopenet-format models (reproduce evaluates each)")
     p.add_argument("--batch", type=int, default=32, help="our evaluation batch (reproduce's --batch-size)")
     p.add_argument(
-        "--notebook-batches", default="1,16", help="the notebook's way at each (1: its DataLoader; 16: issue 42's)"
+        "--notebook-batches",
+        type=parse_int_list,
+        default=[1, 16],
+        help="the notebook's way at each (default 1,16; 1: its DataLoader; 16: issue 42's)",
     )
     p.add_argument("--skip-end-to-end", action="store_true", help="the parts only")
     p.add_argument("--json", default=None)
@@ -250,6 +253,12 @@ def main(argv=None) -> int:
     if args.parts_of:
         args.out.write_text(json.dumps(measure_parts(args.parts_of, args.batch, args.forward_only)))
         return 0
+    counts = {"--images": [args.images], "--models": [args.models], "--batch": [args.batch]}
+    counts["--notebook-batches"] = args.notebook_batches or [0]
+    bad = next((name for name, values in counts.items() if min(values) < 1), None)
+    if bad:
+        print(f"error: {bad} must be at least 1, got {','.join(map(str, counts[bad]))}", file=sys.stderr)
+        return 2
     if not args.aflw_dir.is_dir() or not list(args.aflw_dir.glob("image*.mat")):
         print(f"error: --aflw-dir {args.aflw_dir}: no AFLW2000-3D image*.mat files", file=sys.stderr)
         return 2
@@ -259,7 +268,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_reproduce_") as tmp:
         root = Path(tmp)
         manual, model_dir = fabricate(root, args.aflw_dir, args.images, args.models)
-        nb_batches = [int(b) for b in args.notebook_batches.split(",")]
+        nb_batches = args.notebook_batches
         rows = [] if args.skip_end_to_end else end_to_end(root, manual, model_dir, args.batch, nb_batches)
         rows += our_parts(root, manual, model_dir, args.batch)
         rows += notebook_parts(manual, model_dir, nb_batches)

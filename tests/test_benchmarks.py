@@ -484,6 +484,12 @@ def test_reproduce_benchmark_refuses_a_folder_without_labels_and_its_rows_render
 
     assert reproduce.main(["--aflw-dir", str(tmp_path)]) == 2
     assert capsys.readouterr().err.startswith(f"error: --aflw-dir {tmp_path}: no AFLW2000-3D")
+    assert reproduce.main(["--aflw-dir", str(tmp_path), "--notebook-batches", "1,0"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --notebook-batches must be at least 1, got 1,0"
+    assert reproduce.main(["--batch", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --batch must be at least 1, got 0"
+    with pytest.raises(SystemExit):
+        reproduce.main(["--notebook-batches", "1,x"])  # argparse's usage error, exit 2
     row = reproduce._row("hpe_jax", "forward, batch 16", 10.0, 140, "crops in memory")
     assert row["images_per_s"] == 14.0 and reproduce._row("hpe_jax", "import", 2.0, 0)["images_per_s"] is None
     doc = {"benchmark": "reproduce", "machine": {"cpu": "x", "cores": 2, "date": "d"}, "rows": [row]}

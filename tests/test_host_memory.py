@@ -85,7 +85,7 @@ def test_the_process_reexecutes_once_with_huge_pages_and_faults_less():
     assert first[0] == second[0]  # exec keeps the process
     assert first[1] == "" and second[1] == host_memory.SETTING
     assert first[3] == second[3] == "['--flag', 'x y']"
-    # 8 x 64 MiB: ~131,000 faults in 4 KiB pages, a few hundred in 2 MiB ones.
+    # 8 x 64 MiB: ~131,000 faults in 4 KiB pages, ~4,400 with huge pages (measured: 131,080 and 4,352).
     assert int(second[2]) < int(first[2]) / 4, out
 
 
