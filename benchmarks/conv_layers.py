@@ -2,7 +2,10 @@
 k x k conv of a ResNet at a given input size and batch (what :func:`hpe_jax.nn.model.hybrid_path` is derived from).
 
     python -m benchmarks.conv_layers [--pairs 18x48,18x64] [--batch 32] [--calls 3] [--repeats 5]
-        [--paths lax,im2col,patch_grad] [--json PATH]
+        [--paths lax,im2col,patch_grad] [--forward] [--json PATH]
+
+``--forward``: the inference forward instead (conv + ReLU, every conv, 1x1 included), with each layer's
+GFLOP a call, so its rate against the cores' matmul peak shows where an evaluation's time goes.
 
 The layers are read off the jaxpr of the model's forward (every ``conv_general_dilated`` with its
 input shape, kernel, stride and padding), deduplicated. Each timed call is one jitted
@@ -36,6 +39,8 @@ COLUMNS = (
     "cin",
     "cout",
     "count",
+    "mode",
+    "gflop",
     "lax_ms",
     "im2col_ms",
     "patch_grad_ms",
@@ -77,9 +82,44 @@ def grad_fn(path: str, layer: dict):
     return lambda: fn(x, w, ct)
 
 
-def measure_layers(layers: list[dict], paths: list[str], calls: int, repeats: int) -> list[dict[str, float]]:
+def forward_fn(path: str, layer: dict):
+    """A jitted inference forward of one conv through ``path``, with the ReLU that follows it."""
+    conv = CONV_FNS[path]
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=layer["x_shape"]), jnp.float32)
+    w = jnp.asarray(rng.normal(size=layer["w_shape"]) * 0.05, jnp.float32)
+    s, p = layer["stride"], layer["padding"]
+    fn = jax.jit(lambda x, w: jax.nn.relu(conv(x, w, s, p)))
+    return lambda: fn(x, w)
+
+
+def layer_gflop(layer: dict) -> float:
+    """The forward's multiply-adds x 2 of one call, in GFLOP."""
+    n, h, w, _ = layer["x_shape"]
+    kh, kw, cin, cout = layer["w_shape"]
+    s, p = layer["stride"], layer["padding"]
+    ho, wo = (h + 2 * p - kh) // s + 1, (w + 2 * p - kw) // s + 1
+    return 2e-9 * n * ho * wo * cout * kh * kw * cin
+
+
+def matmul_gflop_per_s(n: int = 2048, calls: int = 5) -> float:
+    """The cores' float32 matmul rate (one jitted ``n x n @ n x n``, median of ``calls``): what a conv could reach."""
+    a = jnp.ones((n, n), jnp.float32)
+    f = jax.jit(jnp.matmul)
+    block(f(a, a))
+    secs = []
+    for _ in range(calls):
+        t = time.perf_counter()
+        block(f(a, a))
+        secs.append(time.perf_counter() - t)
+    return round(2e-9 * n**3 / statistics.median(secs), 1)
+
+
+def measure_layers(
+    layers: list[dict], paths: list[str], calls: int, repeats: int, make_fn=grad_fn
+) -> list[dict[str, float]]:
     """Median ms per call of each path on each layer, the (layer, path) pairs interleaved per repeat."""
-    fns = [{path: grad_fn(path, layer) for path in paths} for layer in layers]
+    fns = [{path: make_fn(path, layer) for path in paths} for layer in layers]
     for per_layer in fns:  # compile + warm up
         for f in per_layer.values():
             block(f())
@@ -102,6 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paths", type=parse_str_list, default=["lax", "im2col", "patch_grad"])
     p.add_argument("--calls", type=int, default=3, help="calls per timed window")
     p.add_argument("--repeats", type=int, default=5, help="windows per (layer, path); the median is reported")
+    p.add_argument("--forward", action="store_true", help="the inference forward (conv + ReLU) of every conv")
     p.add_argument("--json", default=None)
     return p
 
@@ -110,8 +151,11 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     rows = []
     for depth, size in args.pairs:
-        layers = [l for l in conv_layers(depth, size, args.batch) if l["w_shape"][0] > 1]  # 1x1s are matmuls
-        ms = measure_layers(layers, args.paths, args.calls, args.repeats)
+        layers = conv_layers(depth, size, args.batch)
+        if not args.forward:
+            layers = [l for l in layers if l["w_shape"][0] > 1]  # a train step's 1x1s are matmuls
+        make_fn = forward_fn if args.forward else grad_fn
+        ms = measure_layers(layers, args.paths, args.calls, args.repeats, make_fn)
         for layer, per in zip(layers, ms):
             k, _, cin, cout = layer["w_shape"]
             row = {
@@ -124,6 +168,8 @@ def main(argv=None) -> int:
                 "cin": cin,
                 "cout": cout,
                 "count": layer["count"],
+                "mode": "forward" if args.forward else "fwd+bwd",
+                "gflop": round(layer_gflop(layer), 3),
                 "best": min(per, key=per.get),
                 "hybrid": hybrid_path(layer["w_shape"], layer["stride"], layer["x_shape"][1]),
             }
@@ -131,11 +177,14 @@ def main(argv=None) -> int:
             print(
                 f"  r{depth} {size}px {row['in_hw']}px k{k} s{row['stride']} {cin}->{cout} x{row['count']}: "
                 + " ".join(f"{path} {v}" for path, v in per.items())
-                + f" -> {row['best']}",
+                + f" -> {row['best']} ({1e3 * row['gflop'] / per[row['best']]:.0f} GFLOP/s)",
                 flush=True,
             )
             rows.append(row)
-    report("conv_layers", rows, COLUMNS, args.json)
+    extra = {"matmul_gflop_per_s": matmul_gflop_per_s()} if args.forward else None
+    if extra:
+        print(f"  yardstick: a 2048 x 2048 float32 matmul at {extra['matmul_gflop_per_s']} GFLOP/s", flush=True)
+    report("conv_layers", rows, COLUMNS, args.json, extra=extra)
     return 0
 
 

@@ -46,6 +46,10 @@ LAYOUT = {
     "gpu": (("what", "batch"), ("images_per_s", "mfu", "e2e_over_model")),
     "peer_sessions": (("peer", "setting", "batch", "threads"), ("images_per_s", "best_images_per_s", "over_default")),
     "reproduce": (("way", "part"), ("seconds", "images", "images_per_s", "note")),
+    "conv_layers": (
+        ("mode", "depth", "size", "batch", "in_hw", "k", "stride", "cin", "cout"),
+        ("count", "gflop", "lax_ms", "im2col_ms", "best"),
+    ),
     "box_shift": (
         ("model", "set", "shift_px"),
         ("shift_pct", "faces", "yaw", "pitch", "roll", "mean", "p95_max", "mae_mean"),
@@ -57,6 +61,9 @@ TITLES = {
     "train_step": "Model-only train step, JAX vs PyTorch, batch 32 (each framework in its own process)",
     "reproduce": "`experiments.reproduce` against the official notebook's way (torch + Pillow) on the same fabricated "
     "official AFLW2000 folders (one Hopenet-format ResNet-50, 224 px), end to end and by part (`benchmarks/README.md`)",
+    "conv_layers": "Each distinct convolution of the model, alone (conv + ReLU, `--forward`; `gflop` a call): "
+    "where an evaluation's forward spends its time, against a float32 matmul's rate (`python -m benchmarks.conv_layers "
+    "--forward`, `docs/official_release.md` section 5)",
     "box_shift": "Mean absolute change of each angle (deg) when the face box and landmarks move `shift_px` left, "
     "right, up or down, against the unshifted prediction; `shift_pct` = the shift / the median box side; "
     "`p95_max` = 95th percentile of each face's largest change; `mae_mean` = the unshifted mean MAE "

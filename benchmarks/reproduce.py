@@ -43,6 +43,7 @@ SHARED_AFLW = REPO.parent / "shared" / "data" / "aflw2000_sample"
 COLUMNS = ("way", "part", "seconds", "images", "images_per_s", "note")
 OTHER_BATCH = 16  # the bare forward at this batch too (the notebook's batch in issue 42)
 CONFIGS = ("official", "official_occluded")
+BOUND = "bound: the forward passes alone"  # derived: the kept faces at the bare forward's rate
 
 
 def fabricate(root: Path, aflw_dir: Path, images: int, models: int) -> tuple[Path, Path]:
@@ -190,7 +191,7 @@ def measure_parts(root: Path, batch: int, forward_only: bool = False) -> list[di
     rows += [forward_row(runner, whole, b) for b in sizes]
     bare = next(r for r in rows if r["part"] == f"forward, batch {batch}")["images_per_s"]
     timing = reproduction.Timing()
-    reproduction.evaluate_models(
+    metrics = reproduction.evaluate_models(
         models,
         refs,
         data_dir,
@@ -200,11 +201,33 @@ def measure_parts(root: Path, batch: int, forward_only: bool = False) -> list[di
         timing=timing,
         say=lambda s: None,
     )
+    counts = [m["count"] for per_set in metrics.values() for m in per_set.values()]
+    rows_run = sum(-(-c // batch) * batch for c in counts)  # the kept faces, each set's last batch padded
+    excess = 100 * (timing.forward_s / rows_run * bare - 1)
     note = (
-        f"{100 * (bare / timing.images_per_s - 1):+.0f}% over the bare forward; forward {timing.forward_s:.1f} s, "
-        f"waiting for input {timing.input_s:.1f} s"
+        f"{rows_run} rows through the forward ({sum(counts)} kept faces + padding), {excess:+.0f}% a row over the"
+        f" bare forward; forward {timing.forward_s:.1f} s, waiting for input {timing.input_s:.1f} s"
     )
     rows.append(_row("hpe_jax", "evaluation", timing.seconds, timing.images, note))
+    note = f"{sum(counts)} kept faces / the bare forward's {bare} img/s: no import, build, compile or input"
+    rows.append(_row("hpe_jax", BOUND, sum(counts) / bare, timing.images, note))
+    return rows
+
+
+def with_bound_ratios(rows: list[dict]) -> list[dict]:
+    """The bound's note with what it is against each notebook run end to end: the most any ``reproduce``
+    could be, as fast as its forward passes alone."""
+    bound = next((r for r in rows if r["part"] == BOUND), None)
+    nb = [
+        r
+        for r in rows
+        if r["way"] == "notebook" and r["part"].startswith("end to end, batch ") and "huge" not in r["part"]
+    ]
+    if bound and nb:
+        ratios = ", ".join(
+            f"x{r['seconds'] / bound['seconds']:.2f} {r['part'].removeprefix('end to end, ')}" for r in nb
+        )
+        bound["note"] += f"; against the notebook's way end to end: {ratios}"
     return rows
 
 
@@ -274,7 +297,7 @@ def main(argv=None) -> int:
         rows += notebook_parts(manual, model_dir, nb_batches)
     report(
         "reproduce",
-        rows,
+        with_bound_ratios(rows),
         COLUMNS,
         args.json,
         extra={"images_per_folder": args.images, "models": args.models, "aflw_dir": args.aflw_dir.name},

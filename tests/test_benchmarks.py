@@ -160,6 +160,13 @@ def test_conv_layers_reads_the_distinct_convs_and_times_every_path(tmp_path):
     for r in rows:
         positive(r, "lax_ms", "patch_grad_ms")
         assert r["best"] in ("lax", "patch_grad") and r["hybrid"] in ("lax", "im2col", "patch_grad")
+        assert r["mode"] == "fwd+bwd"
+    args = ["--pairs", "18x32", "--batch", "2", "--calls", "1", "--repeats", "1", "--paths", "lax", "--forward"]
+    assert conv_layers.main([*args, "--json", str(out)]) == 0
+    rows = read_doc(out, "conv_layers")["rows"]
+    assert len(rows) == len(layers) and {r["mode"] for r in rows} == {"forward"}  # the 1x1s too
+    stem = next(r for r in rows if r["k"] == 7)
+    assert stem["gflop"] == round(2e-9 * 2 * 16 * 16 * 64 * 49 * 3, 3)  # batch 2, 32 px -> 16 px, 3 -> 64
 
 
 def test_torch_model_matches_the_jax_parameter_count():
@@ -494,3 +501,20 @@ def test_reproduce_benchmark_refuses_a_folder_without_labels_and_its_rows_render
     assert row["images_per_s"] == 14.0 and reproduce._row("hpe_jax", "import", 2.0, 0)["images_per_s"] is None
     doc = {"benchmark": "reproduce", "machine": {"cpu": "x", "cores": 2, "date": "d"}, "rows": [row]}
     assert "| hpe_jax | forward, batch 16 | 10.0 | 140 | 14.0 | crops in memory |" in render(current_rows([doc]))
+
+
+def test_reproduce_bound_is_set_against_each_notebook_run_end_to_end():
+    from benchmarks import reproduce
+
+    rows = [
+        reproduce._row("notebook", "end to end, batch 1", 90.0, 1000),
+        reproduce._row("notebook", "end to end, batch 16", 60.0, 1000),
+        reproduce._row("notebook", "end to end, batch 16, huge pages", 45.0, 1000, "a control"),
+        reproduce._row("hpe_jax", reproduce.BOUND, 50.0, 1000, "900 kept faces"),
+    ]
+    bound = reproduce.with_bound_ratios(rows)[-1]
+    assert bound["note"] == "900 kept faces; against the notebook's way end to end: x1.80 batch 1, x1.20 batch 16"
+    alone = [
+        reproduce._row("hpe_jax", reproduce.BOUND, 50.0, 1000, "n")
+    ]  # --skip-end-to-end: nothing to set it against
+    assert reproduce.with_bound_ratios(alone)[0]["note"] == "n"

@@ -130,3 +130,40 @@ def test_several_models_on_one_pass_score_as_each_alone():
         pred = np.concatenate([predict(b["image"]) for b in batches])
         assert many[name] == mae_metrics(pred, true, valid, label_filter="standard")
         assert evaluate_batches(predict, batches) == many[name]
+
+
+def test_dropped_samples_never_reach_the_model():
+    """Issue 42: a sample whose label the filter drops is not predicted (the notebooks skip it before the
+    network); the rest are re-packed into full batches of the loader's size, and the figures, counts and
+    dropped counts are those of scoring every row."""
+    from hpe_jax.evaluation.evaluate import evaluate_many
+
+    rng = np.random.default_rng(4)
+    batches = []
+    for k in range(5):
+        angles = rng.uniform(-90, 90, (8, 3)).astype(np.float32)
+        angles[rng.random(8) < 0.3, k % 3] = 120.0  # out of range
+        batches.append({"image": angles * 2.0, "angles": angles, "valid": np.arange(8) < (8 if k < 4 else 5)})
+    seen = []
+
+    def model(images):
+        seen.append(images.shape[0])
+        assert np.all(np.abs(images) <= 2 * 99) or np.all(images == 0)  # kept rows, or the last batch's padding
+        return images[:, ::-1] / 2.0 + 1.0
+
+    many = evaluate_many({"m": model}, batches, label_filter="standard")["m"]
+    true, valid = (np.concatenate([b[k] for b in batches]) for k in ("angles", "valid"))
+    pred = true[:, ::-1] + 1.0
+    reference = mae_metrics(pred, true, valid, label_filter="standard")
+    assert many == pytest.approx(reference)
+    assert many["dropped"] == reference["dropped"] > 0 and many["count"] == reference["count"]
+    assert seen == [8] * -(-reference["count"] // 8)  # fewer calls than the 5 loader batches, all of size 8
+    assert len(seen) < len(batches)
+
+
+def test_a_set_with_every_label_dropped_is_an_error():
+    from hpe_jax.evaluation.evaluate import evaluate_many
+
+    batch = {"image": np.zeros((2, 3)), "angles": np.full((2, 3), 150.0, np.float32), "valid": np.ones(2, bool)}
+    with pytest.raises(ValueError, match="no in-range sample"):
+        evaluate_many({"m": lambda x: pytest.fail("the model ran")}, [batch])

@@ -118,6 +118,34 @@ def predict_samples(
     )
 
 
+def kept_batches(batches: Iterable[dict], label_filter: str, dropped: list[int]) -> Iterator[dict]:
+    """Evaluation batches (``image``, ``angles``, ``valid``) re-packed, in order and at their own size,
+    with only the rows the metrics keep (``valid``, labels in range): a dropped sample never reaches a
+    model, as in the official notebooks (AFLW2000-3D: 31 of 2000). Dropped rows are counted in
+    ``dropped[0]``; the last batch is padded with rows that are not ``valid``."""
+    size, parts, pending = 0, [], 0
+    for batch in batches:
+        size = size or len(batch["valid"])
+        valid = np.asarray(batch["valid"], bool)
+        keep = valid & label_mask(np.asarray(batch["angles"], np.float64).reshape(-1, 3), label_filter)
+        dropped[0] += int((valid & ~keep).sum())
+        if keep.any():
+            parts.append((np.asarray(batch["image"])[keep], np.asarray(batch["angles"])[keep]))
+            pending += int(keep.sum())
+        while pending >= size:
+            images, angles = (np.concatenate(col) for col in zip(*parts))
+            yield {"image": images[:size], "angles": angles[:size], "valid": np.ones(size, bool)}
+            parts, pending = ([(images[size:], angles[size:])] if len(images) > size else []), pending - size
+    if pending:
+        images, angles = (np.concatenate(col) for col in zip(*parts))
+        pad = size - pending
+        yield {
+            "image": np.concatenate([images, np.zeros((pad, *images.shape[1:]), images.dtype)]),
+            "angles": np.concatenate([angles, np.zeros((pad, *angles.shape[1:]), angles.dtype)]),
+            "valid": np.arange(size) < pending,
+        }
+
+
 def evaluate_batches(
     predict: Callable[[np.ndarray], np.ndarray],
     batches: Iterable[dict],
@@ -139,13 +167,18 @@ def evaluate_many(
     label_filter: str = "standard",
 ) -> dict[str, dict]:
     """``{name: metrics}``: every model of ``predicts`` on the same evaluation batches, each batch decoded
-    once and run through each model in turn (:func:`evaluate_batches` for one)."""
+    once and run through each model in turn (:func:`evaluate_batches` for one). On one host only the
+    rows the metrics keep are predicted (:func:`kept_batches`); with ``gather`` (several hosts, whose
+    collective forwards need the same batches on each) every row is."""
+    dropped = [0]
+    if gather is None:
+        batches = kept_batches(batches, label_filter, dropped)
     preds: dict[str, list] = {name: [] for name in predicts}
-    trues, valids = [], []
+    trues, valids = [np.zeros((0, 3), np.float32)], [np.zeros((0,), bool)]
     outputs = forward_batches(lambda b: {name: p(b["image"]) for name, p in predicts.items()}, batches)
     for batch, out in outputs:
         for name, angles in out.items():
-            preds[name].append(np.asarray(angles))
+            preds[name].append(np.asarray(angles).reshape(-1, 3))
         trues.append(batch["angles"])
         valids.append(batch["valid"])
     true, valid = np.concatenate(trues), np.concatenate(valids)
@@ -153,8 +186,9 @@ def evaluate_many(
         true, valid = gather(true), gather(valid)
     out = {}
     for name, parts in preds.items():
-        pred = np.concatenate(parts)
-        out[name] = mae_metrics(gather(pred) if gather is not None else pred, true, valid, label_filter=label_filter)
+        pred = np.concatenate([np.zeros((0, 3), np.float32), *parts])
+        m = mae_metrics(gather(pred) if gather is not None else pred, true, valid, label_filter=label_filter)
+        out[name] = {**m, "dropped": m["dropped"] + dropped[0]}
     return out
 
 
