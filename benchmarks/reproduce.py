@@ -12,9 +12,11 @@ one run:
   asks glibc for. The ratios are the speed-up;
 - the parts of a reproduction, in a process of its own: the import, the builds, decoding + the PIL
   transform alone, the first forward (compilation), the bare forward on crops in memory at ``--batch``
-  and at 16, and the evaluation of every model as ``reproduce`` runs it (its excess over the bare
-  forward is the bookkeeping and what the input pipeline does not hide); and the notebook's transform
-  and its torch forward alone at each notebook batch.
+  and at 16, and the evaluation of every model as ``reproduce`` runs it (the rows it ran, kept faces and
+  each set's last-batch padding: its excess a row over the bare forward is the bookkeeping and what the
+  input pipeline does not hide); the bound, the kept faces at the bare forward's rate (what no
+  ``reproduce`` can beat), set against each notebook run; and the notebook's transform and its torch
+  forward alone at each notebook batch.
 
     python -m benchmarks.reproduce [--aflw-dir DIR] [--images 500] [--models 1] [--batch 32] [--json PATH]
 """
