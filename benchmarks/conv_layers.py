@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import block, parse_str_list, report
+from benchmarks.common import block, parse_str_list, report, time_windows
 from benchmarks.train_step import parse_pairs
 from hpe_jax.nn.model import CONV_FNS, create_model, hybrid_path
 
@@ -68,13 +68,18 @@ def conv_layers(depth: int, size: int, batch: int) -> list[dict]:
     return list(seen.values())
 
 
-def grad_fn(path: str, layer: dict):
-    """A jitted fwd + bwd of one conv through ``path`` and its arguments."""
-    conv = CONV_FNS[path]
-    rng = np.random.default_rng(0)
+def layer_inputs(layer: dict, rng: np.random.Generator):
+    """A random input and kernel of one layer's shapes (float32)."""
     x = jnp.asarray(rng.normal(size=layer["x_shape"]), jnp.float32)
     w = jnp.asarray(rng.normal(size=layer["w_shape"]) * 0.05, jnp.float32)
-    s, p = layer["stride"], layer["padding"]
+    return x, w
+
+
+def grad_fn(path: str, layer: dict):
+    """A jitted fwd + bwd of one conv through ``path`` and its arguments."""
+    conv, s, p = CONV_FNS[path], layer["stride"], layer["padding"]
+    rng = np.random.default_rng(0)
+    x, w = layer_inputs(layer, rng)
     ct = jnp.asarray(rng.normal(size=jax.eval_shape(lambda: conv(x, w, s, p)).shape), jnp.float32)
     argnums = (1,) if layer["w_shape"][2] <= 4 else (0, 1)
     # ct is an argument, not a closure: XLA would constant-fold work on a captured array.
@@ -84,11 +89,8 @@ def grad_fn(path: str, layer: dict):
 
 def forward_fn(path: str, layer: dict):
     """A jitted inference forward of one conv through ``path``, with the ReLU that follows it."""
-    conv = CONV_FNS[path]
-    rng = np.random.default_rng(0)
-    x = jnp.asarray(rng.normal(size=layer["x_shape"]), jnp.float32)
-    w = jnp.asarray(rng.normal(size=layer["w_shape"]) * 0.05, jnp.float32)
-    s, p = layer["stride"], layer["padding"]
+    conv, s, p = CONV_FNS[path], layer["stride"], layer["padding"]
+    x, w = layer_inputs(layer, np.random.default_rng(0))
     fn = jax.jit(lambda x, w: jax.nn.relu(conv(x, w, s, p)))
     return lambda: fn(x, w)
 
@@ -106,12 +108,7 @@ def matmul_gflop_per_s(n: int = 2048, calls: int = 5) -> float:
     """The cores' float32 matmul rate (one jitted ``n x n @ n x n``, median of ``calls``): what a conv could reach."""
     a = jnp.ones((n, n), jnp.float32)
     f = jax.jit(jnp.matmul)
-    block(f(a, a))
-    secs = []
-    for _ in range(calls):
-        t = time.perf_counter()
-        block(f(a, a))
-        secs.append(time.perf_counter() - t)
+    secs = time_windows(lambda: block(f(a, a)), warmup=lambda: block(f(a, a)), windows=calls)
     return round(2e-9 * n**3 / statistics.median(secs), 1)
 
 
