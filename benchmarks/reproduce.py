@@ -12,11 +12,11 @@ one run:
   asks glibc for. The ratios are the speed-up;
 - the parts of a reproduction, in a process of its own: the import, the builds, decoding + the PIL
   transform alone, the first forward (compilation), the bare forward on crops in memory at ``--batch``
-  and at 16, and the evaluation of every model as ``reproduce`` runs it (the rows it ran, kept faces and
-  each set's last-batch padding: its excess a row over the bare forward is the bookkeeping and what the
-  input pipeline does not hide); the bound, the kept faces at the bare forward's rate (what no
-  ``reproduce`` can beat), set against each notebook run; and the notebook's transform and its torch
-  forward alone at each notebook batch.
+  and at 16, and the evaluation of every model as ``reproduce`` runs it (the rows it ran: the kept
+  faces of all the sets as one stream, and its last batch's padding; its excess a row over the bare
+  forward is the bookkeeping and what the input pipeline does not hide); the bound, the kept faces at
+  the bare forward's rate (what no ``reproduce`` can beat), set against each notebook run; and the
+  notebook's transform and its torch forward alone at each notebook batch.
 
     python -m benchmarks.reproduce [--aflw-dir DIR] [--images 500] [--models 1] [--batch 32] [--json PATH]
 """
@@ -204,7 +204,8 @@ def measure_parts(root: Path, batch: int, forward_only: bool = False) -> list[di
         say=lambda s: None,
     )
     counts = [m["count"] for per_set in metrics.values() for m in per_set.values()]
-    rows_run = sum(-(-c // batch) * batch for c in counts)  # the kept faces, each set's last batch padded
+    # Each model's kept faces of all the sets as one stream (reproduction.evaluate_sets): its last batch padded.
+    rows_run = sum(-(-sum(m["count"] for m in per_set.values()) // batch) * batch for per_set in metrics.values())
     excess = 100 * (timing.forward_s / rows_run * bare - 1)
     note = (
         f"{rows_run} rows through the forward ({sum(counts)} kept faces + padding), {excess:+.0f}% a row over the"

@@ -48,7 +48,7 @@ from hpe_jax.data import official
 from hpe_jax.data.errors import DataError
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.data.refs import DatasetRef
-from hpe_jax.evaluation.evaluate import evaluate_many, score_records
+from hpe_jax.evaluation.evaluate import evaluate_sets, score_records
 from hpe_jax.evaluation.inference import ExportRunner
 from hpe_jax.evaluation.metrics import MAE_KEYS, markdown_table
 from hpe_jax.harness.peers import PeerError, load_peer, source_records
@@ -228,28 +228,30 @@ def evaluate_models(
     models, refs, data_dir, *, batch_size: int, max_examples, num_threads: int, timing: Timing, say=print
 ) -> dict:
     """``{label: {set: metrics}}`` of every model on every set (each export's 224 px crop, each set's
-    official rule). One pass over each set for all the models that crop alike: each image is decoded and
-    transformed once, then run through each of them in turn."""
+    official rule). One pass over the sets for all the models that crop alike: each image is decoded and
+    transformed once, then run through each of them in turn; the sets' kept faces run as one stream of
+    batches (:func:`hpe_jax.evaluation.evaluate.evaluate_sets`: one padded batch, not one a set)."""
     runners = {m.label: ExportRunner(m.export) for m in models}
     by_crop: dict = {}
     for m in models:
         by_crop.setdefault(runners[m.label].crop, []).append(m.label)
     out = {m.label: {} for m in models}
-    for ref in refs:
-        for crop, labels in by_crop.items():
+    for crop, labels in by_crop.items():
+        sets = {}
+        for ref in refs:
             source = open_source(ref, data_dir, build=False, max_examples=max_examples)
             loader = Loader(source, batch_size, crop, train=False, num_threads=num_threads)
-            predicts = {
-                label: _timed(lambda images, r=runners[label]: r.run_batched(images, batch_size)[1], timing)
-                for label in labels
-            }
-            t0 = time.perf_counter()
-            metrics = evaluate_many(
-                predicts, _timed_batches(loader.epoch(0), timing), label_filter=label_filter_of(ref)
-            )
-            timing.seconds += time.perf_counter() - t0
+            sets[str(ref)] = (_timed_batches(loader.epoch(0), timing), label_filter_of(ref))
             timing.images += len(source) * len(labels)
-            for label, m in metrics.items():
+        predicts = {
+            label: _timed(lambda images, r=runners[label]: r.run_batched(images, batch_size)[1], timing)
+            for label in labels
+        }
+        t0 = time.perf_counter()
+        metrics = evaluate_sets(predicts, sets, batch_size)
+        timing.seconds += time.perf_counter() - t0
+        for ref in refs:
+            for label, m in metrics[str(ref)].items():
                 out[label][str(ref)] = m
                 say(
                     f"{label} on {ref}: yaw {m['yaw']:.3f} pitch {m['pitch']:.3f} roll {m['roll']:.3f} "

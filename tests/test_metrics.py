@@ -167,3 +167,47 @@ def test_a_set_with_every_label_dropped_is_an_error():
     batch = {"image": np.zeros((2, 3)), "angles": np.full((2, 3), 150.0, np.float32), "valid": np.ones(2, bool)}
     with pytest.raises(ValueError, match="no in-range sample"):
         evaluate_many({"m": lambda x: pytest.fail("the model ran")}, [batch])
+
+
+def test_several_sets_run_as_one_stream_and_score_as_each_alone():
+    """Issue 42: the kept faces of several sets share batches (a set's last rows with the next set's
+    first), so only the stream's last batch is padded; each set's figures, counts and dropped counts are
+    :func:`evaluate_many`'s on that set alone, for every model, under each set's own label filter."""
+    from hpe_jax.evaluation.evaluate import evaluate_many, evaluate_sets
+
+    rng = np.random.default_rng(5)
+
+    def batches_of(n_batches, last):
+        out = []
+        for k in range(n_batches):
+            angles = rng.uniform(-90, 90, (8, 3)).astype(np.float32)
+            angles[rng.random(8) < 0.2, k % 3] = 120.0
+            out.append(
+                {"image": angles * 2.0, "angles": angles, "valid": np.arange(8) < (8 if k < n_batches - 1 else last)}
+            )
+        return out
+
+    sets = {
+        "a": (batches_of(3, 5), "standard"),
+        "b": (batches_of(2, 3), "standard"),
+        "c": (batches_of(1, 8), "official"),
+    }
+    models = {"m": lambda x: x[:, ::-1] / 2.0 + 1.0, "n": lambda x: x / 2.0 - 3.0}
+    seen = []
+
+    def counting(fn):
+        def run(images):
+            seen.append(len(images))
+            return fn(images)
+
+        return run
+
+    got = evaluate_sets({name: counting(fn) for name, fn in models.items()}, sets, batch_size=8)
+    assert list(got) == ["a", "b", "c"]
+    for set_name, (batches, label_filter) in sets.items():
+        alone = evaluate_many(models, batches, label_filter=label_filter)
+        for name in models:
+            assert got[set_name][name] == pytest.approx(alone[name])
+            assert got[set_name][name]["dropped"] == alone[name]["dropped"]
+    kept = sum(next(iter(got[s].values()))["count"] for s in sets)
+    assert seen == [8] * (2 * -(-kept // 8))  # both models, every batch full size, one padded batch in all

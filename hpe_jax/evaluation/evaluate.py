@@ -118,32 +118,50 @@ def predict_samples(
     )
 
 
+def _kept_rows(batches: Iterable[dict], label_filter: str, dropped: list[int], tag: int | None = None):
+    """The rows of evaluation batches the metrics keep (``valid``, labels in range), batch by batch, as
+    ``image`` / ``angles`` / ``valid`` (and ``set``: ``tag``) columns; the others counted in ``dropped[0]``."""
+    for batch in batches:
+        valid = np.asarray(batch["valid"], bool)
+        keep = valid & label_mask(np.asarray(batch["angles"], np.float64).reshape(-1, 3), label_filter)
+        dropped[0] += int((valid & ~keep).sum())
+        n = int(keep.sum())
+        if n:
+            rows = {"image": np.asarray(batch["image"])[keep], "angles": np.asarray(batch["angles"])[keep]}
+            rows["valid"] = np.ones(n, bool)
+            if tag is not None:
+                rows["set"] = np.full(n, tag, np.int32)
+            yield rows
+
+
+def _repacked(parts: Iterable[dict], size: int) -> Iterator[dict]:
+    """Columns of rows re-packed, in order, into batches of ``size``; the last batch padded with zero rows
+    that are not ``valid``."""
+    pending, count = [], 0
+    for part in parts:
+        pending.append(part)
+        count += len(part["valid"])
+        while count >= size:
+            rows = {key: np.concatenate([p[key] for p in pending]) for key in pending[0]}
+            yield {key: col[:size] for key, col in rows.items()}
+            pending, count = ([{key: col[size:] for key, col in rows.items()}] if count > size else []), count - size
+    if count:
+        rows = {key: np.concatenate([p[key] for p in pending]) for key in pending[0]}
+        pad = size - count
+        batch = {key: np.concatenate([col, np.zeros((pad, *col.shape[1:]), col.dtype)]) for key, col in rows.items()}
+        yield {**batch, "valid": np.arange(size) < count}
+
+
 def kept_batches(batches: Iterable[dict], label_filter: str, dropped: list[int]) -> Iterator[dict]:
     """Evaluation batches (``image``, ``angles``, ``valid``) re-packed, in order and at their own size,
     with only the rows the metrics keep (``valid``, labels in range): a dropped sample never reaches a
     model, as in the official notebooks (AFLW2000-3D: 31 of 2000). Dropped rows are counted in
     ``dropped[0]``; the last batch is padded with rows that are not ``valid``."""
-    size, parts, pending = 0, [], 0
-    for batch in batches:
-        size = size or len(batch["valid"])
-        valid = np.asarray(batch["valid"], bool)
-        keep = valid & label_mask(np.asarray(batch["angles"], np.float64).reshape(-1, 3), label_filter)
-        dropped[0] += int((valid & ~keep).sum())
-        if keep.any():
-            parts.append((np.asarray(batch["image"])[keep], np.asarray(batch["angles"])[keep]))
-            pending += int(keep.sum())
-        while pending >= size:
-            images, angles = (np.concatenate(col) for col in zip(*parts))
-            yield {"image": images[:size], "angles": angles[:size], "valid": np.ones(size, bool)}
-            parts, pending = ([(images[size:], angles[size:])] if len(images) > size else []), pending - size
-    if pending:
-        images, angles = (np.concatenate(col) for col in zip(*parts))
-        pad = size - pending
-        yield {
-            "image": np.concatenate([images, np.zeros((pad, *images.shape[1:]), images.dtype)]),
-            "angles": np.concatenate([angles, np.zeros((pad, *angles.shape[1:]), angles.dtype)]),
-            "valid": np.arange(size) < pending,
-        }
+    it = iter(batches)
+    first = next(it, None)
+    if first is None:
+        return
+    yield from _repacked(_kept_rows(itertools.chain([first], it), label_filter, dropped), len(first["valid"]))
 
 
 def evaluate_batches(
@@ -189,6 +207,44 @@ def evaluate_many(
         pred = np.concatenate([np.zeros((0, 3), np.float32), *parts])
         m = mae_metrics(gather(pred) if gather is not None else pred, true, valid, label_filter=label_filter)
         out[name] = {**m, "dropped": m["dropped"] + dropped[0]}
+    return out
+
+
+def evaluate_sets(
+    predicts: dict[str, Callable[[np.ndarray], np.ndarray]],
+    sets: dict[str, tuple[Iterable[dict], str]],
+    batch_size: int,
+) -> dict[str, dict[str, dict]]:
+    """``{set: {name: metrics}}`` of every model of ``predicts`` on every set of ``sets`` (``{set: (evaluation
+    batches, label filter)}``), one host: :func:`evaluate_many`'s figures, with the kept rows of all the
+    sets run in turn as one stream of batches of ``batch_size`` (a set's last rows share a batch with the
+    next set's first), so only the stream's last batch is padded, not every set's."""
+    names = list(sets)
+    dropped = {name: [0] for name in names}
+
+    def rows():
+        for i, name in enumerate(names):
+            batches, label_filter = sets[name]
+            yield from _kept_rows(batches, label_filter, dropped[name], tag=i)
+
+    preds: dict[str, list] = {name: [np.zeros((0, 3), np.float32)] for name in predicts}
+    trues, valids, tags = [np.zeros((0, 3), np.float32)], [np.zeros((0,), bool)], [np.zeros((0,), np.int32)]
+    batches = _repacked(rows(), batch_size)
+    for batch, out in forward_batches(lambda b: {name: p(b["image"]) for name, p in predicts.items()}, batches):
+        for name, angles in out.items():
+            preds[name].append(np.asarray(angles).reshape(-1, 3))
+        trues.append(batch["angles"])
+        valids.append(batch["valid"])
+        tags.append(batch["set"])
+    true, valid, tag = np.concatenate(trues), np.concatenate(valids), np.concatenate(tags)
+    pred = {name: np.concatenate(parts) for name, parts in preds.items()}
+    out: dict[str, dict[str, dict]] = {}
+    for i, set_name in enumerate(names):
+        rows_of_set = valid & (tag == i)
+        out[set_name] = {}
+        for name in predicts:
+            m = mae_metrics(pred[name][rows_of_set], true[rows_of_set], label_filter=sets[set_name][1])
+            out[set_name][name] = {**m, "dropped": m["dropped"] + dropped[set_name][0]}
     return out
 
 

@@ -34,6 +34,7 @@ from hpe_jax.data.pipeline import normalize_images
 from hpe_jax.data.refs import SYNTHETIC_BUILDERS, DatasetRef
 from hpe_jax.evaluation.uncertainty import BinUncertainty, bin_uncertainty
 from hpe_jax.nn import checkpoint as ckpt_lib
+from hpe_jax.nn import winograd
 from hpe_jax.nn.bins import expected_angle
 
 
@@ -113,6 +114,7 @@ class ExportRunner:
     def __init__(self, export_dir, angle_mode: str | None = None):
         model, meta = ckpt_lib.load_model(export_dir)
         check_normalisation(meta, export_dir)
+        self.winograd_convs = winograd.prepare(model)  # its kernels are final: the fast 3x3s where they run
         self.export_dir = Path(export_dir)
         self.meta = meta
         self.crop = crop_spec(meta)

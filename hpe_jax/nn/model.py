@@ -26,6 +26,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from hpe_jax.core.names import BN_MODES, CONV_PATHS, DEPTHS, NUM_BINS
+from hpe_jax.nn import winograd
 from hpe_jax.nn.xla_cpu import eigen_convolutions
 
 ConvPath = Literal["auto", "lax", "im2col", "patch_grad", "hybrid"]
@@ -263,7 +264,9 @@ CONV_FNS = {
 
 
 class Conv(nnx.Module):
-    """Bias-free 2-D convolution with an HWIO kernel and a selectable computation path."""
+    """Bias-free 2-D convolution with an HWIO kernel and a selectable computation path; in a model
+    :func:`hpe_jax.nn.winograd.prepare` made ready for inference, an eligible one runs its ``winograd``
+    kernel instead."""
 
     def __init__(
         self,
@@ -286,6 +289,9 @@ class Conv(nnx.Module):
         self.dtype = dtype
 
     def __call__(self, x):
+        packed = getattr(self, "winograd", None)  # set by winograd.prepare only
+        if packed is not None:
+            return winograd.conv3x3(x.astype(jnp.float32), packed.value)
         k = self.kernel.value.astype(self.dtype)
         return CONV_FNS[self.conv_path](x.astype(self.dtype), k, self.stride, self.padding)
 
