@@ -5,7 +5,9 @@ k x k conv of a ResNet at a given input size and batch (what :func:`hpe_jax.nn.m
         [--paths lax,im2col,patch_grad] [--forward] [--json PATH]
 
 ``--forward``: the inference forward instead (conv + ReLU, every conv, 1x1 included), with each layer's
-GFLOP a call, so its rate against the cores' matmul peak shows where an evaluation's time goes.
+GFLOP a call, so its rate against the cores' matmul peak shows where an evaluation's time goes; there
+``--paths`` also takes ``winograd`` (:mod:`hpe_jax.nn.winograd`, the stride-1 3x3s a prepared export runs
+on it; '-' elsewhere).
 
 The layers are read off the jaxpr of the model's forward (every ``conv_general_dilated`` with its
 input shape, kernel, stride and padding), deduplicated. Each timed call is one jitted
@@ -27,6 +29,7 @@ import numpy as np
 
 from benchmarks.common import block, parse_str_list, report, time_windows
 from benchmarks.train_step import parse_pairs
+from hpe_jax.nn import winograd
 from hpe_jax.nn.model import CONV_FNS, create_model, hybrid_path
 
 COLUMNS = (
@@ -44,6 +47,7 @@ COLUMNS = (
     "lax_ms",
     "im2col_ms",
     "patch_grad_ms",
+    "winograd_ms",
     "best",
     "hybrid",
 )
@@ -88,9 +92,18 @@ def grad_fn(path: str, layer: dict):
 
 
 def forward_fn(path: str, layer: dict):
-    """A jitted inference forward of one conv through ``path``, with the ReLU that follows it."""
-    conv, s, p = CONV_FNS[path], layer["stride"], layer["padding"]
+    """A jitted inference forward of one conv through ``path``, with the ReLU that follows it; ``winograd``
+    (:mod:`hpe_jax.nn.winograd`, its kernel packed once as a prepared export's) only where it applies,
+    else None."""
+    s, p = layer["stride"], layer["padding"]
     x, w = layer_inputs(layer, np.random.default_rng(0))
+    if path == "winograd":
+        if not (winograd.available() and winograd.eligible(layer["w_shape"], s, p, jnp.float32)):
+            return None
+        packed = jnp.asarray(winograd.pack_kernel(w))
+        fn = jax.jit(lambda x, packed: jax.nn.relu(winograd.conv3x3(x, packed)))
+        return lambda: fn(x, packed)
+    conv = CONV_FNS[path]
     fn = jax.jit(lambda x, w: jax.nn.relu(conv(x, w, s, p)))
     return lambda: fn(x, w)
 
@@ -117,10 +130,11 @@ def measure_layers(
 ) -> list[dict[str, float]]:
     """Median ms per call of each path on each layer, the (layer, path) pairs interleaved per repeat."""
     fns = [{path: make_fn(path, layer) for path in paths} for layer in layers]
+    fns = [{path: f for path, f in per.items() if f is not None} for per in fns]  # paths that apply
     for per_layer in fns:  # compile + warm up
         for f in per_layer.values():
             block(f())
-    secs = [{path: [] for path in paths} for _ in layers]
+    secs = [{path: [] for path in per} for per in fns]
     for _ in range(repeats):
         for i, per_layer in enumerate(fns):
             for path, f in per_layer.items():

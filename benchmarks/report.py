@@ -48,7 +48,7 @@ LAYOUT = {
     "reproduce": (("way", "part"), ("seconds", "images", "images_per_s", "note")),
     "conv_layers": (
         ("mode", "depth", "size", "batch", "in_hw", "k", "stride", "cin", "cout"),
-        ("count", "gflop", "lax_ms", "im2col_ms", "best"),
+        ("count", "gflop", "lax_ms", "im2col_ms", "winograd_ms", "best"),
     ),
     "box_shift": (
         ("model", "set", "shift_px"),
@@ -62,8 +62,9 @@ TITLES = {
     "reproduce": "`experiments.reproduce` against the official notebook's way (torch + Pillow) on the same fabricated "
     "official AFLW2000 folders (one Hopenet-format ResNet-50, 224 px), end to end and by part (`benchmarks/README.md`)",
     "conv_layers": "Each distinct convolution of the model, alone (conv + ReLU, `--forward`; `gflop` a call): "
-    "where an evaluation's forward spends its time, against a float32 matmul's rate (`python -m benchmarks.conv_layers "
-    "--forward`, `docs/official_release.md` section 5)",
+    "where an evaluation's forward spends its time, against a float32 matmul's rate; `winograd_ms` the native "
+    "kernel a prepared export runs its stride-1 3x3s on (`python -m benchmarks.conv_layers --forward --paths "
+    "lax,im2col,winograd`, `docs/official_release.md` section 5)",
     "box_shift": "Mean absolute change of each angle (deg) when the face box and landmarks move `shift_px` left, "
     "right, up or down, against the unshifted prediction; `shift_pct` = the shift / the median box side; "
     "`p95_max` = 95th percentile of each face's largest change; `mae_mean` = the unshifted mean MAE "

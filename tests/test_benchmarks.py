@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from benchmarks import common
+from hpe_jax.nn import winograd
 
 pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves these out
 
@@ -161,12 +162,19 @@ def test_conv_layers_reads_the_distinct_convs_and_times_every_path(tmp_path):
         positive(r, "lax_ms", "patch_grad_ms")
         assert r["best"] in ("lax", "patch_grad") and r["hybrid"] in ("lax", "im2col", "patch_grad")
         assert r["mode"] == "fwd+bwd"
-    args = ["--pairs", "18x32", "--batch", "2", "--calls", "1", "--repeats", "1", "--paths", "lax", "--forward"]
-    assert conv_layers.main([*args, "--json", str(out)]) == 0
+    args = ["--pairs", "18x32", "--batch", "2", "--calls", "1", "--repeats", "1", "--paths", "lax,winograd"]
+    assert conv_layers.main([*args, "--forward", "--json", str(out)]) == 0
     rows = read_doc(out, "conv_layers")["rows"]
     assert len(rows) == len(layers) and {r["mode"] for r in rows} == {"forward"}  # the 1x1s too
     stem = next(r for r in rows if r["k"] == 7)
     assert stem["gflop"] == round(2e-9 * 2 * 16 * 16 * 64 * 49 * 3, 3)  # batch 2, 32 px -> 16 px, 3 -> 64
+    # The native kernel times the stride-1 3x3s only (where it is built), and nothing else.
+    on = [r for r in rows if "winograd_ms" in r]
+    assert all(r["k"] == 3 and r["stride"] == 1 for r in on)
+    if winograd.available():
+        assert len(on) == len([r for r in rows if r["k"] == 3 and r["stride"] == 1]) > 0
+        for r in on:
+            positive(r, "winograd_ms")
 
 
 def test_torch_model_matches_the_jax_parameter_count():

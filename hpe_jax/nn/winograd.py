@@ -134,15 +134,14 @@ def conv3x3(x, packed):
 def prepare(model) -> int:
     """Give each eligible conv of ``model`` (in inference, its kernels final) its :class:`WinogradKernel`;
     returns how many (0 when :func:`status` is off)."""
-    from hpe_jax.nn.model import Conv  # the model imports this module
-
     if not available():
         return 0
     count = 0
     for _, module in model.iter_modules():
-        if isinstance(module, Conv) and eligible(
-            module.kernel.value.shape, module.stride, module.padding, module.dtype
-        ):
+        # hpe_jax.nn.model's Conv modules, known by their attributes (that module imports this one).
+        if not (hasattr(module, "conv_path") and isinstance(getattr(module, "kernel", None), nnx.Param)):
+            continue
+        if eligible(module.kernel.value.shape, module.stride, module.padding, module.dtype):
             module.winograd = WinogradKernel(jnp.asarray(pack_kernel(module.kernel.value)))
             count += 1
     return count
