@@ -152,18 +152,6 @@ def _repacked(parts: Iterable[dict], size: int) -> Iterator[dict]:
         yield {**batch, "valid": np.arange(size) < count}
 
 
-def kept_batches(batches: Iterable[dict], label_filter: str, dropped: list[int]) -> Iterator[dict]:
-    """Evaluation batches (``image``, ``angles``, ``valid``) re-packed, in order and at their own size,
-    with only the rows the metrics keep (``valid``, labels in range): a dropped sample never reaches a
-    model, as in the official notebooks (AFLW2000-3D: 31 of 2000). Dropped rows are counted in
-    ``dropped[0]``; the last batch is padded with rows that are not ``valid``."""
-    it = iter(batches)
-    first = next(it, None)
-    if first is None:
-        return
-    yield from _repacked(_kept_rows(itertools.chain([first], it), label_filter, dropped), len(first["valid"]))
-
-
 def evaluate_batches(
     predict: Callable[[np.ndarray], np.ndarray],
     batches: Iterable[dict],
@@ -186,11 +174,15 @@ def evaluate_many(
 ) -> dict[str, dict]:
     """``{name: metrics}``: every model of ``predicts`` on the same evaluation batches, each batch decoded
     once and run through each model in turn (:func:`evaluate_batches` for one). On one host only the
-    rows the metrics keep are predicted (:func:`kept_batches`); with ``gather`` (several hosts, whose
-    collective forwards need the same batches on each) every row is."""
-    dropped = [0]
+    rows the metrics keep are predicted, re-packed into batches of the loader's size (:func:`evaluate_sets`
+    with one set: a dropped sample never reaches a model, as in the official notebooks); with ``gather``
+    (several hosts, whose collective forwards need the same batches on each) every row is."""
     if gather is None:
-        batches = kept_batches(batches, label_filter, dropped)
+        it = iter(batches)
+        first = next(it, None)
+        rows = () if first is None else itertools.chain([first], it)
+        size = 1 if first is None else len(first["valid"])
+        return evaluate_sets(predicts, {"": (rows, label_filter)}, size)[""]
     preds: dict[str, list] = {name: [] for name in predicts}
     trues, valids = [np.zeros((0, 3), np.float32)], [np.zeros((0,), bool)]
     outputs = forward_batches(lambda b: {name: p(b["image"]) for name, p in predicts.items()}, batches)
@@ -199,15 +191,11 @@ def evaluate_many(
             preds[name].append(np.asarray(angles).reshape(-1, 3))
         trues.append(batch["angles"])
         valids.append(batch["valid"])
-    true, valid = np.concatenate(trues), np.concatenate(valids)
-    if gather is not None:
-        true, valid = gather(true), gather(valid)
-    out = {}
-    for name, parts in preds.items():
-        pred = np.concatenate([np.zeros((0, 3), np.float32), *parts])
-        m = mae_metrics(gather(pred) if gather is not None else pred, true, valid, label_filter=label_filter)
-        out[name] = {**m, "dropped": m["dropped"] + dropped[0]}
-    return out
+    true, valid = gather(np.concatenate(trues)), gather(np.concatenate(valids))
+    return {
+        name: mae_metrics(gather(np.concatenate([np.zeros((0, 3), np.float32), *parts])), true, valid, label_filter)
+        for name, parts in preds.items()
+    }
 
 
 def evaluate_sets(
@@ -218,7 +206,8 @@ def evaluate_sets(
     """``{set: {name: metrics}}`` of every model of ``predicts`` on every set of ``sets`` (``{set: (evaluation
     batches, label filter)}``), one host: :func:`evaluate_many`'s figures, with the kept rows of all the
     sets run in turn as one stream of batches of ``batch_size`` (a set's last rows share a batch with the
-    next set's first), so only the stream's last batch is padded, not every set's."""
+    next set's first), so only the stream's last batch is padded, not every set's. Only the rows the
+    metrics keep (``valid``, labels in range) are predicted; the rest are counted as ``dropped``."""
     names = list(sets)
     dropped = {name: [0] for name in names}
 

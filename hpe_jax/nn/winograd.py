@@ -3,7 +3,7 @@
 The kernel (``hpe_jax/nn/native/winograd.cc``, an XLA FFI handler built with the package where an
 x86-64 C++17 compiler is at hand) runs 36 multiplies per 4x4 output tile where the direct convolution
 runs 144, with the input transform, the matmuls and the output transform of each block of tiles kept in
-cache. About 2x XLA's Eigen convolution on a 224 px ResNet-50's stride-1 3x3 layers at batch 32
+cache. 2-3.7x XLA's Eigen convolution on a 224 px ResNet-50's stride-1 3x3 layers at batch 32
 (``python -m benchmarks.conv_layers --forward --paths lax,winograd``; ``docs/performance.md``).
 
 Inference only: :func:`prepare` gives each eligible :class:`hpe_jax.nn.model.Conv` of a loaded model its
@@ -57,14 +57,15 @@ def _library_path() -> Path | None:
     return None
 
 
-def _cpu_flags() -> set[str]:
+@functools.cache
+def _cpu_flags() -> frozenset[str]:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
+                return frozenset(line.split(":", 1)[1].split())
     except OSError:
         pass
-    return set()
+    return frozenset()
 
 
 @functools.cache
