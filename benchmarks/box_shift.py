@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import parse_int_list, parse_str_list, report
+from hpe_jax.cli import add_occluder_argument
 
 DIRECTIONS = ((-1, 0), (1, 0), (0, -1), (0, 1))  # left, right, up, down
 COLUMNS = ("model", "set", "shift_px", "shift_pct", "faces", "yaw", "pitch", "roll", "mean", "p95_max", "mae_mean")
@@ -103,6 +104,7 @@ def parse_args(argv=None):
     where.add_argument("--dataset-dir", help="a folder of AFLW2000-style imageNNNNN.jpg + .mat pairs")
     where.add_argument("--dataset", help="a TFDS set, builder/config (its test split), built on first use")
     p.add_argument("--data-dir", default=None, help="TFDS data dir for --dataset")
+    add_occluder_argument(p)
     p.add_argument("--peers", type=parse_str_list, default=[], help="shipped peer names or spec files, a,b,c")
     p.add_argument("--checkpoint", action="append", default=[], help="[NAME=]EXPORT of one of our models")
     p.add_argument("--model-dir", default=None, help="where the peers' ONNX files are (default ../shared/models)")
@@ -129,13 +131,15 @@ def models(args):
 def main(argv=None) -> int:
     args = parse_args(argv)
     from hpe_jax.data.folders import iter_folder_records
+    from hpe_jax.data.occluder_source import resolve_library
     from hpe_jax.harness.peers import iter_tfds_records
 
     try:
         if args.dataset_dir:
             records, set_name = iter_folder_records(args.dataset_dir), Path(args.dataset_dir).name
         else:
-            records, set_name = iter_tfds_records(args.dataset, args.data_dir), args.dataset
+            library = resolve_library(args.occluder_library)
+            records, set_name = iter_tfds_records(args.dataset, args.data_dir, occluder_library=library), args.dataset
         records = in_range(records, args.max_examples)
         chosen = models(args)
         if not chosen:

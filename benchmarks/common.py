@@ -59,6 +59,15 @@ def block(tree):
     return jax.block_until_ready(tree)
 
 
+def bench_config(depth: int, size: int, batch: int, **fields):
+    """The config a speed benchmark times: the default preset at a constant learning rate (the step has no
+    schedule to compute), with this model depth, input size and batch, plus ``fields`` (dtype, conv_path,
+    threads)."""
+    from hpe_jax.training.configs import get_config
+
+    return get_config("default", lr_schedule="constant", depth=depth, image_size=size, batch_size=batch, **fields)
+
+
 def time_windows(
     run_window: Callable[[], None], *, warmup: Callable[[], None] | None = None, windows: int = 3
 ) -> list[float]:

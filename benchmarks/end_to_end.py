@@ -15,12 +15,11 @@ from __future__ import annotations
 import argparse
 import time
 
-from benchmarks.common import block, peak_rss_mib, rate, report, usable_cores
+from benchmarks.common import bench_config, block, peak_rss_mib, rate, report, usable_cores
 from benchmarks.train_step import random_batch
 from hpe_jax.builds.datasets import open_source
 from hpe_jax.data.pipeline import Loader
 from hpe_jax.nn.conv import resolve_conv_path
-from hpe_jax.training.configs import get_config
 from hpe_jax.training.trainer import Trainer
 
 COLUMNS = (
@@ -41,16 +40,7 @@ def end_to_end_row(
     depth: int, size: int, batch: int, dtype: str, conv_path: str, steps: int, threads: int, dataset: str, data_dir
 ) -> dict:
     source = open_source(dataset, data_dir)
-    cfg = get_config(
-        "default",
-        lr_schedule="constant",
-        depth=depth,
-        image_size=size,
-        batch_size=batch,
-        dtype=dtype,
-        conv_path=conv_path,
-        num_threads=threads,
-    )
+    cfg = bench_config(depth, size, batch, dtype=dtype, conv_path=conv_path, num_threads=threads)
     loader = Loader(source, batch, cfg.crop_spec(), train=True, seed=0, num_threads=threads)
     if loader.steps_per_epoch < steps + 1:
         raise ValueError(

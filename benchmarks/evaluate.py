@@ -12,27 +12,18 @@ import time
 
 import jax
 
-from benchmarks.common import parse_int_list, rate, report
+from benchmarks.common import bench_config, parse_int_list, rate, report
 from benchmarks.input_pipeline import open_bench_source
 from benchmarks.train_step import random_batch
 from hpe_jax.data.pipeline import Loader, SubsetSource
 from hpe_jax.nn.conv import resolve_conv_path
-from hpe_jax.training.configs import get_config
 from hpe_jax.training.trainer import Trainer
 
 COLUMNS = ("depth", "size", "batch", "dtype", "conv_path", "predict_images_per_s", "evaluate_images_per_s")
 
 
 def eval_row(depth: int, size: int, batch: int, dtype: str, conv_path: str, batches: int, source) -> dict:
-    cfg = get_config(
-        "default",
-        lr_schedule="constant",
-        depth=depth,
-        image_size=size,
-        batch_size=batch,
-        dtype=dtype,
-        conv_path=conv_path,
-    )
+    cfg = bench_config(depth, size, batch, dtype=dtype, conv_path=conv_path)
     trainer = Trainer(cfg)
     state = trainer.init_state()
     images = jax.device_put(random_batch(batch, size)["image"], trainer.data_sharding)

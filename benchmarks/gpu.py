@@ -36,12 +36,11 @@ import cv2
 import jax
 import numpy as np
 
-from benchmarks.common import machine_info
+from benchmarks.common import bench_config, machine_info
 from benchmarks.train_step import random_batch
 from hpe_jax.data.features import make_example
 from hpe_jax.data.pipeline import ArraySource, Loader
 from hpe_jax.nn.conv import resolve_conv_path
-from hpe_jax.training.configs import get_config
 from hpe_jax.training.trainer import Trainer
 
 # Dense bf16 peak FLOP/s by device kind (vendor datasheets, without sparsity).
@@ -153,15 +152,8 @@ def timed_steps(trainer, state, batches, steps: int, max_s: float):
 
 
 def make_trainer(args, batch: int):
-    cfg = get_config(
-        "default",
-        lr_schedule="constant",
-        depth=args.depth,
-        image_size=args.size,
-        batch_size=batch,
-        dtype=args.dtype,
-        conv_path="auto",
-        num_threads=args.loader_threads,
+    cfg = bench_config(
+        args.depth, args.size, batch, dtype=args.dtype, conv_path="auto", num_threads=args.loader_threads
     )
     return cfg, Trainer(cfg)
 

@@ -17,9 +17,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from benchmarks.common import block, rate, report, time_windows
+from benchmarks.common import bench_config, block, rate, report, time_windows
 from hpe_jax.nn import checkpoint as ckpt_lib
-from hpe_jax.training.configs import get_config
 from hpe_jax.training.trainer import Trainer, model_meta
 
 COLUMNS = ("mode", "depth", "size", "batch", "images_per_s", "ms_per_step", "over_pose_only")
@@ -74,7 +73,7 @@ def main(argv=None) -> int:
     p.add_argument("--windows", type=int, default=2)
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
-    cfg = get_config("default", lr_schedule="constant", depth=args.depth, image_size=args.size, batch_size=args.batch)
+    cfg = bench_config(args.depth, args.size, args.batch)
     with tempfile.TemporaryDirectory() as d:
         export = _export(cfg, Path(d))
         rows = [mode_row(m, cfg, export, args.steps, args.windows) for m in ("pose_only", "store", "online")]

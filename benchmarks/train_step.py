@@ -34,7 +34,7 @@ import traceback
 
 import numpy as np
 
-from benchmarks.common import block, parse_int_list, parse_str_list, rate, report, usable_cores
+from benchmarks.common import bench_config, block, parse_int_list, parse_str_list, rate, report, usable_cores
 from hpe_jax.training.configs import get_config
 
 # jax, torch and the hpe_jax modules that import jax stay inside the functions that need them: each
@@ -94,15 +94,7 @@ def jax_runner(depth: int, size: int, batch: int, conv_path: str, dtype: str, *,
     from hpe_jax.nn.conv import resolve_conv_path
     from hpe_jax.training.trainer import Trainer
 
-    cfg = get_config(
-        "default",
-        lr_schedule="constant",
-        depth=depth,
-        image_size=size,
-        batch_size=batch,
-        conv_path=conv_path,
-        dtype=dtype,
-    )
+    cfg = bench_config(depth, size, batch, conv_path=conv_path, dtype=dtype)
     with tempfile.TemporaryDirectory(prefix="hpe_bench_") as workdir:  # the weights are read at init
         trainer = Trainer(cfg.replace(**frozen_stem_overrides(depth, workdir)) if stem == "frozen" else cfg)
         state = trainer.init_state()

@@ -25,8 +25,7 @@ import tensorflow_datasets as tfds
 from data_builders.release_files import FileTree, manual_dir_of, open_release
 from hpe_jax.data.features import make_example, tfds_features
 from hpe_jax.data.images import ImageTooLargeError, decode_image_noting_corruption, encode_jpeg
-from hpe_jax.data.occluder_source import OCCLUDER_LIBRARY_ENV as OCCLUDER_LIBRARY_ENV  # the builders name it here
-from hpe_jax.data.occluder_source import SYNTHETIC, library_choice
+from hpe_jax.data.occluder_source import library_dir
 from hpe_jax.occlusion import superimpose
 from hpe_jax.occlusion.default_library import default_library
 from hpe_jax.occlusion.library import load_library
@@ -44,8 +43,9 @@ NUM_SPOON_LEVELS = 6
 class PoseConfig(tfds.core.BuilderConfig):
     """A builder config: ``occlusion`` is ``"none"``, ``"mixed"`` (an occluder of any kind) or ``"spoon"``.
 
-    ``occluder_library``: a library dir (``hpe_jax.occlusion.library`` format); ``None`` means
-    ``$HPE_OCCLUDER_LIBRARY`` if set, else the synthetic default library. ``seed`` is combined with each
+    ``occluder_library``: a library dir (``hpe_jax.occlusion.library`` format) for a renamed config
+    (:func:`with_occluder_library`, e.g. for ``tfds build``); ``None``: the builder's ``occluder_library``
+    argument (hpe_jax's commands pass the run's), else the synthetic default library. ``seed`` is combined with each
     example's id, so the pasted occluder depends only on (config, id). ``placement``: ``"random"`` or
     ``"recorded"`` (the official generator's: ``hpe_jax.occlusion.superimpose.paste_recorded``).
     """
@@ -108,13 +108,6 @@ def with_occluder_library(config: PoseConfig, library_dir, name: str) -> PoseCon
     return dataclasses.replace(config, name=name, occluder_library=str(library_dir))
 
 
-def library_dir_for(config: PoseConfig) -> str | None:
-    """The library dir a config uses: its own, else the user's default (``$HPE_OCCLUDER_LIBRARY``, read by
-    :func:`hpe_jax.data.occluder_source.library_choice`), else None: the synthetic default library."""
-    choice = library_choice(config.occluder_library)
-    return None if choice == SYNTHETIC else choice
-
-
 @functools.lru_cache(maxsize=4)
 def _load_library(library_dir: str | None):
     if library_dir is None:
@@ -124,7 +117,7 @@ def _load_library(library_dir: str | None):
 
 def occluder_library_for(config: PoseConfig):
     """The (cached) ``OccluderLibrary`` an occluded config pastes from."""
-    return _load_library(library_dir_for(config))
+    return _load_library(library_dir(config.occluder_library))
 
 
 @dataclasses.dataclass
@@ -222,14 +215,16 @@ def finish_example(
 
 
 class QuietBuild:
-    """Builder mixin. ``occluder_library``: the library this build pastes from, set by the caller
-    (:func:`hpe_jax.builds.datasets.ensure_built` passes the run's ``occluder_library`` down; a TFDS name
-    cannot carry it, since a config of the same name must have the same values); None: the config's own,
-    else the user's default (:func:`library_dir_for`). TFDS's two bold prints around a build ("Downloading
-    and preparing dataset Unknown size ...") go to the log instead: hpe_jax prints its own one line, and a
-    local build downloads nothing."""
+    """Builder mixin. ``occluder_library`` (a constructor argument): the library dir this build pastes from
+    (:func:`hpe_jax.builds.datasets.ensure_built` passes the run's; a TFDS config name cannot carry it, since
+    a config of one name must have one set of values); None: the config's own, else the synthetic default
+    library. TFDS's two bold prints around a build ("Downloading and preparing dataset Unknown size ...") go
+    to the log instead: hpe_jax prints its own one line, and a local build downloads nothing."""
 
-    occluder_library: str | None = None
+    def __init__(self, *, occluder_library: str | None = None, **kwargs):
+        self.occluder_library = occluder_library  # before TFDS's constructor, which may read the config
+        super().__init__(**kwargs)
+        self._original_state["occluder_library"] = occluder_library  # a pickled builder keeps it
 
     def paste_config(self) -> PoseConfig:
         """The builder config the examples are made with: this build's occluder library in it."""

@@ -51,6 +51,9 @@ def main(argv=None) -> int:
     from hpe_jax.core.paths import default_workdir
 
     out = Path(args.out) if args.out else default_workdir() / "leaderboard"
+    from hpe_jax.data.occluder_source import resolve_library
+
+    args.occluder_library = resolve_library(args.occluder_library)
     fields = {f.name for f in dataclasses.fields(lb.BoardRequest)}
     req = lb.BoardRequest(**{k: tuple(v) if isinstance(v, list) else v for k, v in vars(args).items() if k in fields})
     try:

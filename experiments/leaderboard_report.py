@@ -48,6 +48,7 @@ class BoardRequest:
     model_dir: str | None = None
     batch_size: int = 32
     threads: int | None = None
+    occluder_library: str | None = None  # resolved by the command (occluder_source.resolve_library)
 
     def check(self) -> None:
         if self.max_examples is not None and self.max_examples < 1:
@@ -157,6 +158,7 @@ def run_board(args: BoardRequest, out: Path, log=lambda s: None) -> Board:
             log=say,
             manual_dir=p.manual_dir,
             set_tag=p.tag,
+            occluder_library=args.occluder_library,
         )
         done.append((p, study))
     return Board(done, skipped, notes)

@@ -19,7 +19,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from hpe_jax.cli import positive_int
+from hpe_jax.cli import add_occluder_argument, positive_int
 
 
 def _parse_args(argv):
@@ -76,6 +76,7 @@ def add_study_arguments(p: argparse.ArgumentParser, out_name: str) -> None:
         "--batch-size", type=positive_int, default=32, help="images per forward (the figures do not depend on it)"
     )
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads for the peers")
+    add_occluder_argument(p)
 
 
 def main(argv=None) -> int:
@@ -83,6 +84,7 @@ def main(argv=None) -> int:
     args = _parse_args(sys.argv[1:] if argv is None else argv)
     from experiments.robustness_report import folder_manual_dir, write_outputs  # after parsing: JAX, TFDS, ORT
     from hpe_jax.core.paths import default_workdir
+    from hpe_jax.data.occluder_source import resolve_library
     from hpe_jax.harness import robustness as rb
     from hpe_jax.harness import robustness_tables as rt
 
@@ -116,6 +118,7 @@ def main(argv=None) -> int:
                 evaluator=evaluator,
                 log=lambda s: print(s, file=sys.stderr, flush=True),
                 manual_dir=manual_dir,
+                occluder_library=resolve_library(args.occluder_library),
             )
             print(rt.report_markdown(study))
             written = write_outputs(study, out)

@@ -22,7 +22,6 @@ def add_peer_arguments(parser, default: str | None = "fsanet") -> None:
     group = parser.add_mutually_exclusive_group()
     group.add_argument(
         "--peer",
-        default=None,
         metavar="NAME_OR_FILE",
         help=f"shipped peer ({', '.join(shipped_peers())}) or a peer spec file (.json / .toml)"
         + (f"; default {default}" if default else ""),
@@ -31,15 +30,23 @@ def add_peer_arguments(parser, default: str | None = "fsanet") -> None:
     parser.set_defaults(default_peer=default)
 
 
+def add_occluder_argument(parser) -> None:
+    """``--occluder-library``; the command resolves it (:func:`hpe_jax.data.occluder_source.resolve_library`)."""
+    parser.add_argument(
+        "--occluder-library",
+        metavar="DIR|synthetic",
+        help="what sets that paste occluders on real faces paste: a library (hpe-extract-occluders) or the "
+        "synthetic one (default $HPE_OCCLUDER_LIBRARY, else synthetic)",
+    )
+
+
 def positive_int(text: str) -> int:
     """An argparse type: an integer >= 1 (a batch of 0 or -3 images is a typo)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
+    if not text.strip().lstrip("+-").isdigit():
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
+    if int(text) < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {int(text)}")
+    return int(text)
 
 
 def error(message) -> int:
@@ -55,15 +62,13 @@ def run_config(args, start, clean=lambda cfg: None):
     from hpe_jax.builds.datasets import show_build_progress
     from hpe_jax.core.fsutil import check_writable_dir
     from hpe_jax.data import official
-    from hpe_jax.training.config_args import parse_overrides
-    from hpe_jax.training.configs import get_config
-    from hpe_jax.training.loaders import sets_used
+    from hpe_jax.training import config_args, configs, loaders
     from hpe_jax.training.train import NonFiniteLossError, Preempted
 
     show_build_progress(not args.no_progress)
     try:
-        cfg = get_config(args.preset, **parse_overrides(args.set)).check_occluders()
-        official.check_present(sets_used(cfg, clean=clean(cfg)))
+        cfg = configs.get_config(args.preset, **config_args.parse_overrides(args.set)).check_occluders()
+        official.check_present(loaders.sets_used(cfg, clean=clean(cfg)))
         check_writable_dir(args.workdir)
         return 0, start(cfg)
     except Preempted as e:

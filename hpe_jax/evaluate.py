@@ -11,7 +11,7 @@ import argparse
 import itertools
 import sys
 
-from hpe_jax.cli import error, positive_int
+from hpe_jax.cli import add_occluder_argument, error, positive_int
 from hpe_jax.core.names import ERRORS
 
 
@@ -36,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a folder of AFLW2000-style imageNNNNN.jpg + .mat pairs, read as it is (repeatable; no build)",
     )
     p.add_argument("--data-dir", default=None, help="TFDS data dir (default $HPE_DATA_DIR or workdir/tfds)")
+    add_occluder_argument(p)
     p.add_argument("--max-examples", type=int, default=None, help="cap per dataset")
     p.add_argument(
         "--batch-size", type=positive_int, default=64, help="images per forward (the figures do not depend on it)"
@@ -61,12 +62,14 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     from hpe_jax.data.errors import DataError
     from hpe_jax.data.folders import iter_folder_records
+    from hpe_jax.data.occluder_source import resolve_library
     from hpe_jax.evaluation import evaluate as ev
     from hpe_jax.evaluation.inference import ExportPredictor, export_label, note_if_synthetic_on_real
     from hpe_jax.evaluation.metrics import MAE_COLUMNS, MAE_HEADER, NonFiniteError, markdown_table
     from hpe_jax.nn import checkpoint as ckpt_lib
 
     label = args.checkpoint
+    args.occluder_library = resolve_library(args.occluder_library)
     try:
         if not args.dataset and not args.dataset_dir:
             raise ValueError("give --dataset SPEC or --dataset-dir DIR (each repeatable)")
@@ -83,6 +86,7 @@ def main(argv=None) -> int:
             data_dir=args.data_dir,
             max_examples=args.max_examples,
             batch_size=args.batch_size,
+            occluder_library=args.occluder_library,
             error=args.error,
         )
         predictor = ExportPredictor(export) if folders else None
@@ -127,6 +131,7 @@ def write_result_file(args, label: str, export, metrics: dict) -> None:
         "export": str(export),
         "fingerprint": ckpt_lib.fingerprint(export),
         "error": args.error,
+        "occluder_library": args.occluder_library,
         "sets": metrics,
         "versions": package_versions(),
         "git_commit": git_commit(),

@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from hpe_jax.cli import MODEL_DIR_HELP, add_peer_arguments, error, positive_int
+from hpe_jax.cli import MODEL_DIR_HELP, add_occluder_argument, add_peer_arguments, error, positive_int
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--dataset-dir", help="raw folder of AFLW2000-style imageNNNNN.jpg + .mat pairs")
     ev.add_argument("--data-dir", help="TFDS data dir (default $HPE_DATA_DIR or workdir/tfds)")
     ev.add_argument("--split", default="test")
+    add_occluder_argument(ev)
     ev.add_argument("--model-dir", help=MODEL_DIR_HELP)
     ev.add_argument(
         "--batch-size", type=positive_int, default=64, help="images per run (the figures do not depend on it)"
@@ -66,6 +67,7 @@ def evaluate(args) -> int:
     import numpy as np
 
     from hpe_jax.data.folders import images_without_labels, iter_folder_records
+    from hpe_jax.data.occluder_source import resolve_library
     from hpe_jax.evaluation.inference import note_if_synthetic_on_real, spec_meta
     from hpe_jax.evaluation.metrics import ANGLE_NAMES, NonFiniteError
     from hpe_jax.harness import peers
@@ -80,7 +82,8 @@ def evaluate(args) -> int:
                 file=sys.stderr,
             )
     else:
-        records = peers.iter_tfds_records(args.dataset, args.data_dir, args.split)
+        library = resolve_library(args.occluder_library)
+        records = peers.iter_tfds_records(args.dataset, args.data_dir, args.split, library)
         set_name = f"{args.dataset}:{args.split}"
     note_if_synthetic_on_real(
         spec.name,

@@ -227,3 +227,35 @@ def test_a_damaged_resume_checkpoint_falls_back_to_the_one_before(tmp_path):
                 f.write_bytes(b"\x00garbage" * 16)
     with pytest.raises(ckpt_lib.CheckpointError, match=r"no resume checkpoint restores \(8\.damaged-2, 4\.damaged"):
         ckpt_lib.TrainCheckpoints(tmp_path / "checkpoints").restore_resumable(st, say=said.append)
+
+
+def test_evaluate_pastes_from_the_library_it_is_given_else_the_variables(export, tmp_path, monkeypatch):
+    """Issue 51: the command resolves the library once (--occluder-library, else $HPE_OCCLUDER_LIBRARY) and
+    the build it makes pastes from that one; --json records it."""
+    import json
+
+    from hpe_jax.builds.datasets import SOURCE_RECORD
+    from hpe_jax.data.occluder_source import OCCLUDER_LIBRARY_ENV
+    from tests.helpers.release import tiny_library
+
+    folder = Path(__file__).resolve().parent.parent / "data_builders" / "aflw2000_3d" / "dummy_data"
+    (tmp_path / "manual").mkdir()
+    (tmp_path / "manual" / "aflw2000_3d").symlink_to(folder)
+    monkeypatch.setenv("HPE_MANUAL_DIR", str(tmp_path / "manual"))
+    ours, theirs = tiny_library(tmp_path / "ours"), tiny_library(tmp_path / "theirs")
+    monkeypatch.setenv(OCCLUDER_LIBRARY_ENV, str(theirs))
+
+    def pasted_from(*flags) -> str:
+        data = tmp_path / f"tfds{len(list(tmp_path.glob('tfds*')))}"
+        run = ["--checkpoint", str(export), "--dataset", "aflw2000_3d/occluded:test", "--data-dir", str(data)]
+        assert evaluate_main([*run, "--json", str(data) + ".json", *flags]) == 0
+        (record,) = data.rglob(SOURCE_RECORD)
+        library = json.loads(record.read_text())["occluder_library"]
+        assert json.loads(Path(str(data) + ".json").read_text())["occluder_library"] == (
+            flags[1] if flags else str(theirs)
+        )
+        return library
+
+    assert pasted_from("--occluder-library", str(ours)) == str(ours)
+    assert pasted_from() == str(theirs)
+    assert pasted_from("--occluder-library", "synthetic") == "synthetic"

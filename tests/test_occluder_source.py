@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import types
 from pathlib import Path
 
@@ -43,14 +44,20 @@ def test_the_paper_preset_refuses_to_paste_the_synthetic_library_on_real_faces_u
     get_config("default").check_occluders()  # the synthetic world's own occluders
 
 
-def test_a_named_library_must_exist_and_the_variable_counts_as_named(tmp_path, monkeypatch):
+def test_a_named_library_must_exist_and_the_variable_counts_as_named_on_the_command_line(tmp_path, monkeypatch):
+    from hpe_jax.training.config_args import parse_overrides
+
     with pytest.raises(ValueError, match=f"occluder_library={tmp_path / 'none'}: no such directory"):
         get_config("paper_raw", occluder_library=str(tmp_path / "none"), **PAPER_TEACHER).check_occluders()
     with pytest.raises(ValueError, match=f"occluder_library={tmp_path}: no manifest.json: not an occluder library"):
         get_config("paper_raw", occluder_library=str(tmp_path), **PAPER_TEACHER).check_occluders()
     (tmp_path / "manifest.json").write_text("{}")
     monkeypatch.setenv(OCCLUDER_LIBRARY_ENV, str(tmp_path))
-    get_config("paper_raw", **PAPER_TEACHER).check_occluders()
+    assert parse_overrides([]) == {"occluder_library": str(tmp_path)}  # the command reads the variable
+    get_config("paper_raw", **parse_overrides([]), **PAPER_TEACHER).check_occluders()
+    assert parse_overrides(["occluder_library=synthetic"]) == {"occluder_library": "synthetic"}  # named wins
+    with pytest.raises(ValueError, match="no occluder library is named"):  # the library code reads none
+        get_config("paper_raw", **PAPER_TEACHER).check_occluders()
 
 
 def test_which_sets_paste_and_what_the_plan_says(tmp_path):
@@ -66,22 +73,31 @@ def test_which_sets_paste_and_what_the_plan_says(tmp_path):
     assert say("aflw2000_3d/clean:test", None) == "no occluders"
 
 
-def test_the_library_is_an_argument_and_the_variable_only_the_users_default(tmp_path, monkeypatch):
-    """Issue 40: one route. A run's occluder_library reaches the build as an argument; the code never sets
-    $HPE_OCCLUDER_LIBRARY, which only stands in when the run names no library."""
-    monkeypatch.setenv(OCCLUDER_LIBRARY_ENV, "/theirs")
-    assert datasets.pasted_library(str(tmp_path)) == str(tmp_path.absolute())
-    assert datasets.pasted_library("synthetic") is None  # the synthetic default library, by choice
-    assert datasets.pasted_library(None) == "/theirs"  # the user's default
+def test_the_library_is_resolved_once_and_passed_down_as_an_argument(tmp_path, monkeypatch):
+    """Issues 40 and 51: the variable is read in one place (resolve_library, called where a command takes
+    its arguments); below that the library is an argument (the builder's constructor), never an attribute set
+    afterwards, and no code sets the variable."""
+    monkeypatch.setenv(OCCLUDER_LIBRARY_ENV, "theirs")
+    resolve = occluder_source.resolve_library
+    assert resolve(str(tmp_path)) == str(tmp_path) and resolve("synthetic") == "synthetic"
+    assert resolve(None) == str(Path("theirs").absolute())  # the user's default, made absolute
     monkeypatch.delenv(OCCLUDER_LIBRARY_ENV)
-    assert datasets.pasted_library(None) is None
-    src = Path(datasets.__file__).parent.parent.parent
-    setters = [
-        f
-        for f in (src / "hpe_jax").rglob("*.py")
-        if "os.environ[OCCLUDER_LIBRARY_ENV]" in f.read_text() or "setenv(OCCLUDER" in f.read_text()
+    assert resolve(None) is None
+    assert occluder_source.library_dir("synthetic") is None and occluder_source.library_dir(None) is None
+    root = Path(datasets.__file__).parent.parent.parent
+    code = {
+        f: f.read_text()
+        for d in ("hpe_jax", "data_builders", "experiments", "benchmarks")
+        for f in (root / d).rglob("*.py")
+    }
+    readers = sorted(
+        f.name for f, text in code.items() if "OCCLUDER_LIBRARY_ENV" in text or 'HPE_OCCLUDER_LIBRARY"' in text
+    )
+    assert readers == ["occluder_source.py"], readers
+    assert not [
+        f for f, text in code.items() if "os.environ[OCCLUDER_LIBRARY_ENV]" in text or "setenv(OCCLUDER" in text
     ]
-    assert not setters, setters
+    assert not [f for f, text in code.items() if re.search(r"builder\.occluder_library\s*=", text)]
 
 
 def test_a_set_built_with_another_occluder_library_is_stale(tmp_path):
@@ -90,13 +106,13 @@ def test_a_set_built_with_another_occluder_library_is_stale(tmp_path):
         d.mkdir()
     (manual / "a.jpg").write_bytes(b"x")
     (lib / "manifest.json").write_text("{}")
-    record = datasets.build_record(manual, pasted=True)  # built with the synthetic library
+    record = datasets.build_record(manual, True, None)  # built with the synthetic library
     (built / datasets.SOURCE_RECORD).write_text(json.dumps(record))
     builder = types.SimpleNamespace(data_dir=str(built))
-    assert datasets.source_changed(builder, manual, pasted=True) is None
-    why = datasets.source_changed(builder, manual, pasted=True, occluder_library=str(lib))
+    assert datasets.source_changed(builder, manual, True, None) is None
+    why = datasets.source_changed(builder, manual, True, str(lib))
     assert why == f"its occluders were pasted from synthetic; this run pastes from {lib}"
-    assert datasets.source_changed(builder, manual, pasted=False) is None  # a clean set pastes nothing
+    assert datasets.source_changed(builder, manual, False, None) is None  # a clean set pastes nothing
 
 
 def test_a_build_pastes_from_the_library_it_is_given(tmp_path, monkeypatch):
@@ -149,3 +165,17 @@ def test_the_dry_run_prints_each_sets_occluders_the_augmentation_and_the_startin
     assert "flip 0.5" in plan
     assert "starting weights: " in plan and "angle decoding: " in plan
     assert not (tmp_path / "beta_sweep").exists()  # a plan builds and writes nothing
+
+
+def test_a_study_keys_a_pasted_set_by_its_library(tmp_path):
+    """A robustness / leaderboard cache entry of a set that pastes occluders is another library's miss."""
+    from hpe_jax.harness.robustness import set_key
+    from tests.helpers.release import tiny_library
+
+    lib = str(tiny_library(tmp_path / "lib"))
+    occluded = "aflw2000_3d/occluded:test"
+    assert set_key(occluded, None, None) == set_key(occluded, None, "synthetic")
+    assert set_key(occluded, None, lib) != set_key(occluded, None, None)
+    assert set_key(occluded, "t", lib).startswith(f"{occluded}@t#")
+    assert set_key("aflw2000_3d/clean:test", None, lib) == "aflw2000_3d/clean:test"  # pastes nothing
+    assert set_key("synthetic_heads/occluded:test", "t", lib) == "synthetic_heads/occluded:test@t"

@@ -11,7 +11,6 @@ import pytest
 from PIL import Image
 
 from benchmarks.official_tree import fabricate_official_aflw
-from data_builders import common
 from data_builders.aflw2000_3d import aflw2000_3d_dataset_builder as mod
 from hpe_jax.data import mat_labels
 from hpe_jax.data.errors import DataError
@@ -141,17 +140,17 @@ def test_image_without_mat_names_it(tmp_path):
         build_and_read(mod.Builder, tmp_path / "tfds", "clean", manual)
 
 
-def test_occluded_and_spoon_configs_keep_ids_and_labels(clean, tmp_path, monkeypatch):
-    monkeypatch.setenv(common.OCCLUDER_LIBRARY_ENV, str(tiny_library(tmp_path / "lib")))
+def test_occluded_and_spoon_configs_keep_ids_and_labels(clean, tmp_path):
+    lib = tiny_library(tmp_path / "lib")
     for config in ("occluded", "spoon_level_3"):
-        occ = build_and_read(mod.Builder, tmp_path / config, config, DUMMY)["test"]
+        occ = build_and_read(mod.Builder, tmp_path / config, config, DUMMY, lib)["test"]
         assert [e["id"] for e in occ] == [e["id"] for e in clean]
         for o, c in zip(occ, clean):
             assert (o["yaw"], o["pitch"], o["roll"]) == (c["yaw"], c["pitch"], c["roll"])
             np.testing.assert_array_equal(o["face_box"], c["face_box"])
             assert o["image"][:2] == b"\xff\xd8" and o["image"] != c["image"]
             assert o["occluder"] and 0.0 < o["occluded_fraction"] <= 1.0
-            assert o["occluder"] in {"spoon_0", "cup_0"}  # from the library $HPE_OCCLUDER_LIBRARY names
+            assert o["occluder"] in {"spoon_0", "cup_0"}  # from the library the builder is given
         if config.startswith("spoon"):
             assert {o["occluder"] for o in occ} == {"spoon_0"}
 
@@ -170,10 +169,10 @@ def test_hopenet_box_is_the_min_max_of_every_pt2d_entry_placeholders_included(cl
     assert widened  # some dummy samples have missing points: the two rules differ there
 
 
-def test_hopenet_box_twin_keeps_its_twins_occluded_pixels(tmp_path, monkeypatch):
-    monkeypatch.setenv(common.OCCLUDER_LIBRARY_ENV, str(tiny_library(tmp_path / "lib")))
-    a = build_and_read(mod.Builder, tmp_path / "a", "spoon_level_2", DUMMY)["test"]
-    b = build_and_read(mod.Builder, tmp_path / "b", "spoon_level_2_hopenet_box", DUMMY)["test"]
+def test_hopenet_box_twin_keeps_its_twins_occluded_pixels(tmp_path):
+    lib = tiny_library(tmp_path / "lib")
+    a = build_and_read(mod.Builder, tmp_path / "a", "spoon_level_2", DUMMY, lib)["test"]
+    b = build_and_read(mod.Builder, tmp_path / "b", "spoon_level_2_hopenet_box", DUMMY, lib)["test"]
     for x, y in zip(a, b):
         assert x["image"] == y["image"] and x["occluder"] == y["occluder"]
 

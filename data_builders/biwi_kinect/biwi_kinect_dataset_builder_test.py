@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from benchmarks.official_tree import fabricate_official_biwi
-from data_builders import common
 from data_builders.biwi_kinect import biwi_kinect_dataset_builder as mod
 from hpe_jax.data import biwi, crops
 from hpe_jax.data.errors import DataError
@@ -111,9 +110,9 @@ def test_pose_without_frame_and_corrupt_png_are_named(tmp_path):
         build_and_read(mod.Builder, tmp_path / "tfds2", "clean", manual)
 
 
-def test_occluded_keeps_ids_and_labels(clean, tmp_path, monkeypatch):
-    monkeypatch.setenv(common.OCCLUDER_LIBRARY_ENV, str(tiny_library(tmp_path / "lib")))
-    occ = build_and_read(mod.Builder, tmp_path / "tfds", "spoon_level_6", DUMMY)
+def test_occluded_keeps_ids_and_labels(clean, tmp_path):
+    lib = tiny_library(tmp_path / "lib")
+    occ = build_and_read(mod.Builder, tmp_path / "tfds", "spoon_level_6", DUMMY, lib)
     for split in ("test", "train70", "test30"):
         assert [e["id"] for e in occ[split]] == [e["id"] for e in clean[split]]
     for o, c in zip(occ["test"], clean["test"]):
@@ -168,15 +167,14 @@ def test_biwi_eval_crop_is_hopenets_rule_and_square():
     assert abs((xs.max() - xs.min()) - (ys.max() - ys.min())) <= 1
 
 
-def test_occluded_recorded_pastes_recorded_occluders(clean, tmp_path, monkeypatch):
+def test_occluded_recorded_pastes_recorded_occluders(clean, tmp_path):
     from hpe_jax.occlusion.library import Occluder, write_library
 
     bar = np.zeros((10, 40, 4), np.uint8)  # recorded over the lower half of a 40 x 40 face box
     bar[..., :3], bar[..., 3] = (20, 200, 20), 255
     meta = {"face_box": [0, 0, 40, 40], "crop_box": [0, 25, 40, 35]}
     lib = write_library(tmp_path / "lib", [Occluder("bar_0", "bar", bar, meta)])
-    monkeypatch.setenv(common.OCCLUDER_LIBRARY_ENV, str(lib))
-    occ = build_and_read(mod.Builder, tmp_path / "tfds", "occluded_recorded", DUMMY)
+    occ = build_and_read(mod.Builder, tmp_path / "tfds", "occluded_recorded", DUMMY, lib)
     assert [e["id"] for e in occ["test_01_05"]] == [e["id"] for e in clean["test_01_05"]]
     for o in occ["test"]:
         assert o["occluder"] == "bar_0" and 0.1 < o["occluded_fraction"] < 0.5

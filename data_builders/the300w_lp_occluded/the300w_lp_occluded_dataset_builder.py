@@ -12,8 +12,9 @@ reference for 300W-LP; the input pipeline adds the loose margins). id = ``<subse
 e.g. ``IBUG/IBUG_image_008_1_0``, identical in both configs.
 
 Configs: ``clean`` and ``occluded`` (one occluder from the occluder library per example, pasted on the
-face box, deterministic per id; JPEG quality 95). The library is ``$HPE_OCCLUDER_LIBRARY`` when set,
-else the synthetic default library; for another library build a renamed config with
+face box, deterministic per id; JPEG quality 95). The library is the builder's ``occluder_library``
+argument (hpe_jax's commands pass the one named by ``--set occluder_library=`` / ``--occluder-library`` or
+``$HPE_OCCLUDER_LIBRARY``), else the synthetic default library; for ``tfds build`` build a renamed config with
 ``data_builders.common.with_occluder_library``. Split ``train``.
 
 The official pre-cropped training sets of OcclusionHPE (``Train_Latent.py``) are the configs ``official``

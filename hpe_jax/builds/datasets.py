@@ -6,6 +6,7 @@ when needed (the synthetic builders always can; the real ones need their manual 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import importlib
 import json
@@ -22,7 +23,7 @@ from hpe_jax.core.fsutil import is_disk_full, read_json, remove_matching, write_
 from hpe_jax.core.locks import locked
 from hpe_jax.core.paths import default_data_dir, manual_dir_for
 from hpe_jax.data.errors import DataError
-from hpe_jax.data.occluder_source import SYNTHETIC, library_choice, library_identity, pastes_on_real_faces
+from hpe_jax.data.occluder_source import library_dir, library_identity, pastes_on_real_faces
 from hpe_jax.data.pipeline import Source, SubsetSource
 from hpe_jax.data.refs import SYNTHETIC_BUILDERS, DatasetRef, as_ref
 
@@ -200,21 +201,13 @@ def _describe_source(fp: dict) -> str:
     return f"{fp['files']} files, {fp['bytes'] / 1e6:.1f} MB"
 
 
-def pasted_library(occluder_library: str | None) -> str | None:
-    """The library dir a build pastes from (absolute), or None for the synthetic default library."""
-    choice = library_choice(occluder_library)
-    return None if choice in (None, SYNTHETIC) else str(Path(choice).absolute())
-
-
-def build_record(manual_dir, pasted: bool, occluder_library: str | None = None, cache_file=None) -> dict:
+def build_record(manual_dir, pasted: bool, library: str | None, cache_file=None) -> dict:
     """What a real dataset is built from: its manual directory and, where occluders are pasted at build
     time, the occluder library (a dir or None, the synthetic one: :func:`library_identity`)."""
-    return {**source_fingerprint(manual_dir, cache_file), **(library_identity(occluder_library) if pasted else {})}
+    return {**source_fingerprint(manual_dir, cache_file), **(library_identity(library) if pasted else {})}
 
 
-def source_changed(
-    builder, manual_dir, pasted: bool = False, occluder_library: str | None = None, cache_file=None
-) -> str | None:
+def source_changed(builder, manual_dir, pasted: bool, library: str | None, cache_file=None) -> str | None:
     """Why a prepared real dataset no longer matches its manual directory (or, ``pasted``, its occluder
     library), or None when it does (or when nothing can be compared: no record, e.g. a ``tfds build``
     from the command line, or no manual dir)."""
@@ -225,7 +218,7 @@ def source_changed(
         built = json.loads(record.read_text())
     except (OSError, ValueError):
         return f"{record} is damaged"
-    now = build_record(manual_dir, pasted, occluder_library, cache_file)
+    now = build_record(manual_dir, pasted, library, cache_file)
     if pasted and "occluder_library" in built and built["occluder_library"] != now["occluder_library"]:
         return (
             f"its occluders were pasted from {built['occluder_library']}; this run pastes from "
@@ -246,14 +239,23 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
 
     A real dataset records what its manual directory held when it was built; if that has changed (the
     120-image sample replaced by the full release, say), it is rebuilt, with one line saying why.
-    ``occluder_library``: where a set that pastes occluders takes them (a run's ``occluder_library``, a dir
-    or ``"synthetic"``; None: the user's default, :func:`~hpe_jax.data.occluder_source.library_choice`),
-    passed to the builder and recorded with the build (another library rebuilds the set)."""
+    ``occluder_library``: where a set that pastes occluders takes them (a dir, or ``"synthetic"`` / None: the
+    synthetic default library; a command resolves it: :func:`~hpe_jax.data.occluder_source.resolve_library`),
+    given to the builder's constructor and recorded with the build (another library rebuilds the set)."""
     say = out or (lambda msg: print(msg, file=sys.stderr, flush=True))
     mod = builder_module(ref.builder)
     check_file_format(mod.Builder, ref, data_dir)
+    pasted = pastes_on_real_faces(ref)
+    library = library_dir(occluder_library) if pasted else None
+    make = functools.partial(
+        mod.Builder,
+        data_dir=str(data_dir),
+        config=ref.config,
+        file_format="array_record",
+        **({"occluder_library": library} if pasted else {}),  # the builders that paste take it (QuietBuild)
+    )
     try:
-        builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
+        builder = make()
     except ValueError as e:
         raise DataError(f"{ref}: {e}") from None
     real = ref.builder not in SYNTHETIC_BUILDERS
@@ -264,8 +266,6 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
         if hasattr(builder, "is_prepared")
         else Path(builder.data_dir).joinpath("dataset_info.json").exists()
     )
-    pasted = pastes_on_real_faces(ref)
-    library = pasted_library(occluder_library) if pasted else None
     hashes = Path(data_dir) / HASH_CACHE
     stale = source_changed(builder, manual_dir, pasted, library, hashes) if prepared and real else None
     if prepared and stale is None:
@@ -285,16 +285,15 @@ def ensure_built(ref: DatasetRef, data_dir, *, build: bool = True, manual_dir=No
         cfg = None
     # One build per dataset at a time: a second job waits, then reuses what the first one built.
     with locked(Path(data_dir) / f".{ref.builder}-{ref.config}.build.lock", f"the build of {ref.tfds_name}"):
-        builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
+        builder = make()
         stale = source_changed(builder, manual_dir, pasted, library, hashes) if real and builder.is_prepared() else None
         if stale is not None:  # a derived copy of a source that is gone: rebuilt from the new one
             say(f"rebuilding {ref.tfds_name}: {stale}")
             shutil.rmtree(builder.data_dir)
-            builder = mod.Builder(data_dir=str(data_dir), config=ref.config, file_format="array_record")
+            builder = make()
         if not builder.is_prepared():
             remove_matching(Path(builder.data_dir).parent, "incomplete.*")  # left by killed builds
             fingerprint = build_record(manual_dir, pasted, library, hashes) if real else None
-            builder.occluder_library = library  # the run's library, passed to the builder (QuietBuild)
             try:
                 builder.download_and_prepare(download_config=cfg)
             except Exception as e:

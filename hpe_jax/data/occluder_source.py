@@ -2,11 +2,14 @@
 
 Occluded configs of the real builders paste occluders from ``$HPE_OCCLUDER_LIBRARY`` (a library cut
 from RGB-D recordings by ``hpe-extract-occluders``), else the synthetic default library. The official
-pre-cropped sets (``official_*``) and the synthetic world's own sets paste nothing here. A config's
-``occluder_library`` field (a library dir, or ``"synthetic"``) is passed down to every build the run makes
-(``hpe_jax.builds.datasets.open_source``); ``$HPE_OCCLUDER_LIBRARY`` is only the user's default, read by
-:func:`library_choice` alone, and no code sets it. The paper presets never paste synthetic occluders on
-real faces unless asked to (:func:`check_paper_occluders`).
+pre-cropped sets (``official_*``) and the synthetic world's own sets paste nothing here.
+
+The library is resolved once, where the user names it: a command's ``--set occluder_library=...`` or
+``--occluder-library``, else ``$HPE_OCCLUDER_LIBRARY`` (:func:`resolve_library`, the one reader of the
+variable; no code sets it). The resolved value (an absolute dir, ``"synthetic"``, or None: nothing named)
+travels down as an argument: a config's ``occluder_library`` field, ``open_source(occluder_library=...)``, the
+builder's constructor. Called from Python, the library functions read no variable. The paper presets never
+paste synthetic occluders on real faces unless asked to (:func:`check_paper_occluders`).
 """
 
 from __future__ import annotations
@@ -32,10 +35,12 @@ def pastes_on_real_faces(spec: str | DatasetRef) -> bool:
     )
 
 
-def library_choice(occluder_library: str | None) -> str | None:
-    """The library a run pastes from: its config's ``occluder_library``, else ``$HPE_OCCLUDER_LIBRARY``,
-    else None (the synthetic default, unasked)."""
-    return occluder_library or os.environ.get(OCCLUDER_LIBRARY_ENV) or None
+def resolve_library(given: str | None) -> str | None:
+    """The library a command pastes from: ``given`` (a dir, or ``"synthetic"``), else
+    ``$HPE_OCCLUDER_LIBRARY``, else None (nothing named: the synthetic default, unasked). A dir comes back
+    absolute, so a run that changes directory pastes from the same one."""
+    choice = given or os.environ.get(OCCLUDER_LIBRARY_ENV) or None
+    return choice if choice in (None, SYNTHETIC) else str(Path(choice).absolute())
 
 
 def describe(spec: str, occluder_library: str | None) -> str:
@@ -51,16 +56,15 @@ def describe(spec: str, occluder_library: str | None) -> str:
         return "the official release's images as they are"
     if not pastes_on_real_faces(spec):
         return "no occluders"
-    choice = library_choice(occluder_library)
-    if choice in (None, SYNTHETIC):
-        return "the synthetic default library" + ("" if choice else " (unasked)")
-    return f"the occluder library {choice}"
+    if occluder_library in (None, SYNTHETIC):
+        return "the synthetic default library" + ("" if occluder_library else " (unasked)")
+    return f"the occluder library {occluder_library}"
 
 
 def check_paper_occluders(preset: str, sets, occluder_library: str | None, *, strict: bool) -> None:
     """A ``strict`` preset (the paper's) pastes occluders on real faces only from a library the user
-    named: a dir (``occluder_library=DIR`` or ``$HPE_OCCLUDER_LIBRARY``) or ``occluder_library=synthetic``."""
-    choice = library_choice(occluder_library)
+    named (``occluder_library``, resolved by :func:`resolve_library`): a dir or ``"synthetic"``."""
+    choice = occluder_library
     if choice not in (None, SYNTHETIC) and not (Path(choice) / "manifest.json").is_file():
         what = "no manifest.json: not an occluder library" if Path(choice).is_dir() else "no such directory"
         raise ValueError(
@@ -74,6 +78,11 @@ def check_paper_occluders(preset: str, sets, occluder_library: str | None, *, st
             "occluder_library=synthetic to paste the synthetic default library, or use the official occluded sets "
             "(e.g. aflw2000_3d/official_occluded:test)"
         )
+
+
+def library_dir(occluder_library: str | None) -> str | None:
+    """The library dir a build pastes from (absolute), or None for the synthetic default library."""
+    return None if occluder_library in (None, SYNTHETIC) else str(Path(occluder_library).absolute())
 
 
 def library_identity(library: str | None) -> dict:

@@ -299,7 +299,7 @@ def iter_tfds_records(dataset: str, data_dir=None, split: str = "test", occluder
     """Records of a TFDS dataset in the shared feature layout (``hpe_jax/data/features.py``).
 
     The dataset is opened now, built on first use like the training pipeline's (``open_source``: from
-    ``$HPE_MANUAL_DIR`` for the real sets); examples are decoded lazily.
+    ``$HPE_MANUAL_DIR`` for the real sets, pasting from ``occluder_library``); examples are decoded lazily.
     """
     source = open_source(f"{dataset}:{split}", data_dir, occluder_library=occluder_library)
     return source_records(source, dataset)

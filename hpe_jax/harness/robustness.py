@@ -32,6 +32,7 @@ import numpy as np
 from hpe_jax.builds.datasets import open_source
 from hpe_jax.core.fsutil import atomic_write
 from hpe_jax.data.images import decode_image
+from hpe_jax.data.occluder_source import library_dir, library_identity, pastes_on_real_faces
 from hpe_jax.data.official import label_filter_of
 from hpe_jax.data.pipeline import as_str
 from hpe_jax.data.refs import DatasetRef
@@ -394,12 +395,17 @@ class Study:
     evaluated: int = 0
 
 
-def open_set(set_spec: str, data_dir=None, manual_dir=None, max_examples: int | None = None):
+def open_set(set_spec: str, data_dir=None, manual_dir=None, max_examples: int | None = None, occluder_library=None):
     """``open_source`` with the pipeline's DataError turned into one :class:`RobustnessError`; an unbuilt
     synthetic set is read as its first ``max_examples`` only, not built whole."""
     try:
         return open_source(
-            DatasetRef.parse(set_spec), data_dir, manual_dir=manual_dir, max_examples=max_examples, build_all=False
+            DatasetRef.parse(set_spec),
+            data_dir,
+            manual_dir=manual_dir,
+            max_examples=max_examples,
+            build_all=False,
+            occluder_library=occluder_library,
         )
     except ValueError as e:  # DataError (not built, no manual dir, no split), builder ValueErrors
         raise RobustnessError(str(e).strip().splitlines()[0]) from None  # one line: the instructions follow it
@@ -426,6 +432,15 @@ class Progress:
         self.seconds += time.perf_counter() - self._t0
 
 
+def set_key(spec: str, tag: str | None, occluder_library: str | None) -> str:
+    """What identifies a set's content in the cache: its spec, ``@tag`` (a folder's sets, or their source
+    fingerprint) and, where it pastes occluders on real faces, the library (another library, another set)."""
+    key = spec if tag is None else f"{spec}@{tag}"
+    if pastes_on_real_faces(spec):
+        key += "#" + json.dumps(library_identity(library_dir(occluder_library)), sort_keys=True)
+    return key
+
+
 def run_study(
     models: Sequence[ModelRef],
     dataset: str,
@@ -440,11 +455,13 @@ def run_study(
     manual_dir=None,
     family: str = "",
     set_tag: str | None = None,
+    occluder_library: str | None = None,
 ) -> Study:
     """Evaluate ``models`` on the clean / occluded / L1..L6 sets of ``dataset``, reusing cached results
     under ``<out>/cache`` (no cache when ``out`` is None). Sets are opened (and built) only when a model
     needs them. ``family``: :func:`set_specs`; ``set_tag``: what identifies the sets' content in the cache
-    keys (a fingerprint of their source files), else their folder."""
+    keys (a fingerprint of their source files), else their folder; a set that pastes occluders on real
+    faces is keyed by ``occluder_library`` too (a dir, or None / ``"synthetic"``)."""
     if not models:
         raise RobustnessError("no model to evaluate: give --checkpoint and/or --peers")
     models = unique_names(models)
@@ -458,10 +475,10 @@ def run_study(
     progress = Progress(len(sets) * len(models), log)
     for label, spec in sets:
         tag = set_tag or (str(Path(manual_dir).resolve()) if manual_dir is not None else None)
-        set_key = spec if tag is None else f"{spec}@{tag}"  # a folder's own sets, or their content
+        key_of_set = set_key(spec, tag, occluder_library)
         source = None
         for m in models:
-            key = cache_key(ids[m.name], set_key, max_examples)
+            key = cache_key(ids[m.name], key_of_set, max_examples)
             hit = cache.get(m, key, spec) if cache else None
             if hit is not None:
                 study.results[m.name][label] = hit
@@ -469,7 +486,7 @@ def run_study(
                 progress.skip()
                 continue
             if source is None:
-                source = open_set(spec, data_dir, manual_dir, max_examples)
+                source = open_set(spec, data_dir, manual_dir, max_examples, occluder_library)
             progress.start(f"{m.name} on {spec}")
             res = evaluator.evaluate(m, source, spec, max_examples)
             progress.done()

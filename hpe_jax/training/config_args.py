@@ -9,6 +9,7 @@ import functools
 import typing
 from typing import Any
 
+from hpe_jax.data.occluder_source import resolve_library
 from hpe_jax.training.config_checks import unknown_field_error
 from hpe_jax.training.configs import PRESETS, Config
 
@@ -17,6 +18,8 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     """``["alpha=2", "train_sets=a/b:train,c/d:train"]`` -> overrides typed by the fields' annotations.
 
     A bad value raises ``ValueError`` naming the field: ``epochs: expected an integer, got 'abc'``.
+    ``occluder_library`` is resolved here, where the user names it: the given one, else
+    ``$HPE_OCCLUDER_LIBRARY`` (:func:`~hpe_jax.data.occluder_source.resolve_library`).
     """
     hints = field_types()
     out: dict[str, Any] = {}
@@ -27,7 +30,8 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
         if k not in hints:
             raise unknown_field_error(k, hints)
         out[k] = _coerce(v, hints[k], k)
-    return out
+    library = resolve_library(out.get("occluder_library"))
+    return out | ({"occluder_library": library} if library else {})
 
 
 @functools.lru_cache(maxsize=1)

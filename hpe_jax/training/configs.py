@@ -166,8 +166,8 @@ class Config:
     occluder_library: str | None = doc(
         None,
         "where occluders pasted on real faces come from while this run builds its datasets: a library dir "
-        '(hpe-extract-occluders) or "synthetic" (the embedded default library); None: $HPE_OCCLUDER_LIBRARY, '
-        "else the synthetic library (refused by the paper preset)",
+        '(hpe-extract-occluders) or "synthetic" (the embedded default library); a command fills it from --set, '
+        "else $HPE_OCCLUDER_LIBRARY; None: the synthetic library, unasked (refused by the paper preset)",
     )
 
     # --- bookkeeping ----------------------------------------------------------------------------

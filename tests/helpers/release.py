@@ -30,11 +30,13 @@ def tiny_library(path: Path) -> Path:
     return write_library(path, [Occluder("spoon_0", "spoon", spoon), Occluder("cup_0", "cup", cup)])
 
 
-def build_and_read(builder_cls, data_dir, config, manual_dir) -> dict[str, list[dict]]:
+def build_and_read(builder_cls, data_dir, config, manual_dir, occluder_library=None) -> dict[str, list[dict]]:
     """Build ``config`` (a name or a ``PoseConfig``) of ``builder_cls`` from ``manual_dir`` into
-    ``data_dir`` (array_record) and read every split back with ``tfds.data_source``:
-    ``{split: [example, ...]}`` sorted by id (ids and occluder names as str)."""
-    builder = builder_cls(data_dir=str(data_dir), config=config, file_format="array_record")
+    ``data_dir`` (array_record), pasting from ``occluder_library`` (a dir; None: the synthetic default), and
+    read every split back with ``tfds.data_source``: ``{split: [example, ...]}`` sorted by id (ids and
+    occluder names as str)."""
+    library = {"occluder_library": str(occluder_library)} if occluder_library else {}
+    builder = builder_cls(data_dir=str(data_dir), config=config, file_format="array_record", **library)
     builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(manual_dir)))
     name = config if isinstance(config, str) else config.name
     sources_by_split = tfds.data_source(f"{builder.name}/{name}", data_dir=str(data_dir))
