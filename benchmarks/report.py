@@ -24,7 +24,18 @@ MEASUREMENTS = DEFAULT_INPUTS / "measurements.md"  # hand-kept: the figures behi
 LAYOUT = {
     "sweep_time": (
         ("sweep", "preset"),
-        ("wall_s", "user_s", "sys_s", "peak_rss_gb", "torch_before", "torch_after", "scaled_min"),
+        (
+            "runs",
+            "wall_s",
+            "wall_range_s",
+            "user_s",
+            "sys_s",
+            "peak_rss_gb",
+            "torch_median",
+            "torch_range",
+            "scaled_min",
+            "scaled_range_min",
+        ),
     ),
     "train_step": (
         ("backend", "depth", "size", "batch", "conv_path", "stem", "isolation"),
@@ -56,8 +67,9 @@ LAYOUT = {
     ),
 }
 TITLES = {
-    "sweep_time": "Default sweeps from nothing (data build, pretraining, cells, compiles), with the PyTorch "
-    "ResNet-18 / 64 px yardstick before and after; `scaled_min` = wall x mean yardstick / 58 img/s",
+    "sweep_time": "Default sweeps from nothing (data build, pretraining, cells, compiles), each run `runs` times, with "
+    "the PyTorch ResNet-18 / 64 px yardstick measured before, between and after the runs; `scaled_min` = median wall "
+    "x median yardstick / 58 img/s, `scaled_range_min` the same at the yardstick's lowest and highest sample",
     "train_step": "Model-only train step, JAX vs PyTorch, batch 32 (each framework in its own process)",
     "reproduce": "`experiments.reproduce` against the official notebook's way (torch + Pillow) on the same fabricated "
     "official AFLW2000 folders (one Hopenet-format ResNet-50, 224 px), end to end and by part (`benchmarks/README.md`)",

@@ -1,12 +1,14 @@
 """A default sweep from nothing (fresh data dir and work dir: data build, pretraining, cells, compiles),
-timed, with PyTorch's ResNet-18 / 64 px train step measured just before and after it: the yardstick that
-scales the wall time to the slow machine the 10-minute budget is stated for (58 img/s there).
+timed, with PyTorch's ResNet-18 / 64 px train step measured before, between and after its runs: the
+yardstick that scales the wall time to the slow machine the 10-minute budget is stated for (58 img/s there).
 
-    python -m benchmarks.sweep_time [--sweeps beta_sweep,alpha_sweep] [--preset default] [--json PATH]
+    python -m benchmarks.sweep_time [--sweeps beta_sweep,alpha_sweep] [--repeats 2] [--samples 3] [--json PATH]
 
-Each sweep runs as ``python -m experiments.<sweep>`` in a child process (``/usr/bin/time``-like figures
-from ``os.wait4``: wall, user and system CPU, peak RSS). A row: the sweep, its wall and CPU seconds, peak
-RSS, the yardstick before / after (img/s) and the wall time scaled by their mean over 58 img/s.
+Each sweep runs ``--repeats`` times as ``python -m experiments.<sweep>`` in a child process (``/usr/bin/time``-like
+figures from ``os.wait4``: wall, user and system CPU, peak RSS); the yardstick is measured ``--samples`` times
+before the first run, between runs and after the last. A row: the sweep, its median wall (and range), CPU
+seconds, peak RSS, the yardstick's median and range (img/s) and the wall scaled by the median over 58 img/s,
+with the range the yardstick's own spread gives it: a machine's load moves the yardstick by +-25%.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import argparse
 import importlib.util
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -22,10 +25,24 @@ import time
 from pathlib import Path
 
 from benchmarks.common import parse_str_list, report
+from hpe_jax.cli import positive_int
 
 SLOW_MACHINE_IMG_S = 58.0  # PyTorch ResNet-18 / 64 px, batch 32, on the machine the budget is stated for
 REPO = Path(__file__).resolve().parent.parent
-COLUMNS = ("sweep", "preset", "wall_s", "user_s", "sys_s", "peak_rss_gb", "torch_before", "torch_after", "scaled_min")
+COLUMNS = (
+    "sweep",
+    "preset",
+    "runs",
+    "wall_s",
+    "wall_range_s",
+    "user_s",
+    "sys_s",
+    "peak_rss_gb",
+    "torch_median",
+    "torch_range",
+    "scaled_min",
+    "scaled_range_min",
+)
 
 
 def yardstick() -> float:
@@ -70,6 +87,31 @@ def timed(cmd: list[str], env: dict) -> dict:
     }
 
 
+def span(values, digits: int = 1) -> str:
+    """``"low-high"`` of ``values``, rounded."""
+    return f"{round(min(values), digits)}-{round(max(values), digits)}"
+
+
+def sweep_row(sweep: str, preset: str, runs: list[dict], samples: list[float]) -> dict:
+    """The row of one sweep's runs and the yardstick samples around them (see the module docstring)."""
+    wall = statistics.median(r["wall_s"] for r in runs)
+    torch = statistics.median(samples)
+    scale = lambda img_s: wall * img_s / SLOW_MACHINE_IMG_S / 60  # noqa: E731
+    return {
+        "sweep": sweep,
+        "preset": preset,
+        "runs": len(runs),
+        "wall_s": round(wall, 1),
+        "wall_range_s": span([r["wall_s"] for r in runs]),
+        **{k: round(statistics.median(r[k] for r in runs), 2) for k in ("user_s", "sys_s", "peak_rss_gb")},
+        "torch_median": round(torch, 1),
+        "torch_range": span(samples),
+        "torch_samples": [round(x, 1) for x in samples],
+        "scaled_min": round(scale(torch), 1),
+        "scaled_range_min": span([scale(min(samples)), scale(max(samples))]),
+    }
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.sweep_time", description=__doc__.split("\n\n")[0])
     p.add_argument(
@@ -79,6 +121,13 @@ def main(argv=None) -> int:
         help="comma-separated experiments modules to time (default beta_sweep,alpha_sweep)",
     )
     p.add_argument("--preset", default="default", help="the preset each sweep runs (default: default)")
+    p.add_argument("--repeats", type=positive_int, default=1, help="runs of each sweep, each from nothing (default 1)")
+    p.add_argument(
+        "--samples",
+        type=positive_int,
+        default=3,
+        help="yardstick measurements before, between and after the runs (default 3)",
+    )
     p.add_argument("--json", default=None, metavar="FILE", help="also write the rows and their machine to FILE")
     p.add_argument(
         "--keep",
@@ -92,30 +141,23 @@ def main(argv=None) -> int:
         return 2
     rows = []
     for sweep in args.sweeps:
-        with tempfile.TemporaryDirectory(prefix=f"sweep_time_{sweep}_") as tmp:
-            root = Path(args.keep) / sweep if args.keep else Path(tmp)
-            if args.keep and root.exists():
-                print(f"error: {root} exists: a timed sweep starts from nothing", file=sys.stderr)
-                return 2
-            env = {**os.environ, "HPE_DATA_DIR": f"{root}/tfds", "HPE_WORKDIR": f"{root}/work"}
-            before = yardstick()
-            run = timed([sys.executable, "-m", f"experiments.{sweep}", "--preset", args.preset, "--no-progress"], env)
-            after = yardstick()
-        if run["status"] != 0:
-            print(run["stderr_tail"], file=sys.stderr)
-            print(f"error: experiments.{sweep} exited with status {run['status']}", file=sys.stderr)
+        if args.keep and (Path(args.keep) / sweep).exists():
+            print(f"error: {Path(args.keep) / sweep} exists: a timed sweep starts from nothing", file=sys.stderr)
             return 2
-        scaled = run["wall_s"] * (before + after) / 2 / SLOW_MACHINE_IMG_S / 60
-        rows.append(
-            {
-                "sweep": sweep,
-                "preset": args.preset,
-                **{k: run[k] for k in COLUMNS if k in run},
-                "torch_before": before,
-                "torch_after": after,
-                "scaled_min": round(scaled, 1),
-            }
-        )
+        samples = [yardstick() for _ in range(args.samples)]
+        runs = []
+        for i in range(args.repeats):
+            with tempfile.TemporaryDirectory(prefix=f"sweep_time_{sweep}_") as tmp:
+                root = Path(args.keep) / sweep / f"run_{i}" if args.keep else Path(tmp)
+                env = {**os.environ, "HPE_DATA_DIR": f"{root}/tfds", "HPE_WORKDIR": f"{root}/work"}
+                cmd = [sys.executable, "-m", f"experiments.{sweep}", "--preset", args.preset, "--no-progress"]
+                runs.append(timed(cmd, env))
+            if runs[-1]["status"] != 0:
+                print(runs[-1]["stderr_tail"], file=sys.stderr)
+                print(f"error: experiments.{sweep} exited with status {runs[-1]['status']}", file=sys.stderr)
+                return 2
+            samples += [yardstick() for _ in range(args.samples)]
+        rows.append(sweep_row(sweep, args.preset, runs, samples))
     report("sweep_time", rows, COLUMNS, args.json)
     return 0
 

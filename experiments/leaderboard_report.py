@@ -296,7 +296,9 @@ def write_board(board: Board, out: Path, command: str) -> list[Path]:
     for p, study in board.protocols:
         stem = out / ("leaderboard_" + "".join(c if c.isalnum() else "_" for c in p.title).strip("_"))
         lines, points = rt.curve_lines(study)
-        fig = plotting.robustness_curve(lines, points, title=f"{p.title}: MAE against the face covered", path=stem)
+        fig = plotting.robustness_curve(
+            lines, points, title=f"{p.title}: MAE against the face covered", path=stem, apart=rt.outliers(lines, points)
+        )
         plt.close(fig)
         plots.append(stem.name + ".png")
     date = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")

@@ -43,7 +43,9 @@ def write_outputs(study: rb.Study, out: Path) -> list[Path]:
     stem.with_suffix(".json").write_text(json.dumps(rt.study_json(study), indent=1))
     written += [stem.with_suffix(s) for s in (".md", ".csv", ".json")]
     lines, points = rt.curve_lines(study)
-    fig = plotting.robustness_curve(lines, points, title=f"{study.dataset}: occlusion robustness", path=stem)
+    fig = plotting.robustness_curve(
+        lines, points, title=f"{study.dataset}: occlusion robustness", path=stem, apart=rt.outliers(lines, points)
+    )
     plt.close(fig)
     written += [stem.with_suffix(".png"), stem.with_suffix(".pdf")]
     for m in study.models:

@@ -298,15 +298,39 @@ def test_severity_mae_reads_levels_and_coverage(tmp_path, agg):
     (sweep / "plan.json").write_text(json.dumps(plan))
     (sweep / "severity_levels.json").write_text(json.dumps({sets[0]: 0.2, sets[1]: 0.1}))
     rows = studies.severity_mae(sweep)
-    assert [(r["method"], r["level"], r["mean"], r["coverage"]) for r in rows] == [
-        ("LSR", 1, 11.0, 0.1),
-        ("LSR", 2, 12.0, 0.2),
-        ("Teacher (trained here on clean faces)", 1, 21.0, 0.1),
-        ("Teacher (trained here on clean faces)", 2, 22.0, 0.2),
+    assert [(r["method"], r["level"], r["mean"], r["covered_pct"]) for r in rows] == [
+        ("LSR", 1, 11.0, 10.0),
+        ("LSR", 2, 12.0, 20.0),
+        ("Teacher (trained here on clean faces)", 1, 21.0, 10.0),
+        ("Teacher (trained here on clean faces)", 2, 22.0, 20.0),
     ]
     fig = plotting.severity_curve(rows)
     xs = [tuple(line.get_xdata()) for line in fig.axes[0].get_lines()]
     assert xs[0] == pytest.approx((10.0, 20.0))  # coverage in percent on x
+
+
+def test_deltas_to_the_baseline_cell_are_paired_by_seed(tmp_path):
+    root = write_fake_sweep(tmp_path, values=(0.0, 0.999), seeds=(0, 1))
+    rows = analysis.load_sweep(root)
+    assert analysis.baseline_method(rows) == "β = 0"
+    (d,) = analysis.deltas_to_baseline(analysis.select(rows, set=OCC), "β = 0")  # cells only: no teacher bar
+    assert (d["method"], d["seeds"], d["mean"], d["mean_std"]) == ("β = 0.999", 2, pytest.approx(2.0), 0.0)
+    d = analysis.deltas_to_baseline(analysis.select(rows, set=OCC), "Teacher (trained here on clean faces)")
+    assert [(r["method"], r["seeds"], r["mean"]) for r in d] == [("β = 0", 2, -19.5), ("β = 0.999", 2, -17.5)]
+    assert d[0]["mean_std"] == pytest.approx(0.5)  # one teacher run against each seed: the cells' seed spread
+    alone = write_fake_sweep(tmp_path / "alpha", values=(0.5,))
+    assert analysis.baseline_method(analysis.load_sweep(alone)).startswith("Teacher")  # no beta-0 cell
+
+
+def test_seeds_of_a_sweep_compare_cell_by_cell(tmp_path):
+    root = write_fake_sweep(tmp_path, values=(0.0, 0.999), seeds=(0, 1))
+    assert analysis.seeds_of(root) == [0, 1]
+    rows = analysis.compare_seeds(root, 0, 1)
+    assert len(rows) == 4  # 2 cells x 2 sets; made-up MAEs: occluded seed 1 = seed 0 + 1, clean alike
+    assert [r["delta_mean"] for r in rows if r["set"] == OCC] == [pytest.approx(1.0)] * 2
+    assert [r["delta_mean"] for r in rows if r["set"] == CLEAN] == [pytest.approx(0.0)] * 2
+    assert {r["method"] for r in rows} == {"β = 0", "β = 0.999"}  # the teacher has no seeds to compare
+    assert analysis.seeds_of(write_fake_sweep(tmp_path / "one", seeds=(0,))) == [0]
 
 
 # ------------------------------------------------------------------ figures
@@ -314,9 +338,11 @@ def test_severity_mae_reads_levels_and_coverage(tmp_path, agg):
 
 def test_figures_draw_what_they_are_given(tmp_path, agg):
     root = write_fake_sweep(tmp_path, values=(0.0, 0.5, 0.999))
-    rows = analysis.select(analysis.mean_over_seeds(analysis.load_sweep(root)), set=OCC)
-    fig = plotting.bar_mae(rows, "occluded")
-    assert len(fig.axes[0].patches) == 4 * len(rows)  # one bar per (angle, method)
+    rows = analysis.deltas_to_baseline(analysis.select(analysis.load_sweep(root), set=OCC), "β = 0")
+    fig = plotting.bar_delta(rows, "β = 0", "occluded")
+    assert len(fig.axes[0].patches) == 4 * len(rows) == 8  # one bar per (angle, cell): the baseline is the zero
+    heights = sorted({round(p.get_height(), 6) for p in fig.axes[0].patches})
+    assert heights == [2.0, 4.0]  # beta 0.5 and 0.999: occluded MAE 12 and 14 against beta 0's 10
     curves = [dict(analysis.param_curve(root, s), name=n) for s, n in ((OCC, "occluded"), (CLEAN, "clean"))]
     fig = plotting.param_curves(curves)
     assert [t.get_text() for t in fig.axes[0].get_xticklabels()] == ["0", "0.5", "0.999"]

@@ -539,3 +539,38 @@ def test_sweep_time_without_torch_is_one_error_naming_the_extra(monkeypatch, cap
     assert sweep_time.main(["--sweeps", "alpha_sweep"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and '".[torch]"' in err[0], err
+
+
+def test_sweep_time_measures_the_yardstick_between_runs_and_reports_its_spread(monkeypatch, tmp_path):
+    """Issue 54 §5: the yardstick is sampled before, between and after the runs; the scaled time comes with
+    the range the yardstick's spread gives it."""
+    import importlib.util
+    import json
+
+    from benchmarks import sweep_time
+
+    calls, speeds = [], iter([100.0, 120.0, 90.0, 110.0, 150.0, 130.0])
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: object() if name == "torch" else real(name, *a))
+    monkeypatch.setattr(sweep_time, "yardstick", lambda: calls.append("y") or next(speeds))
+    walls = iter([116.0, 232.0])
+    run = lambda cmd, env: (
+        calls.append("run")
+        or {  # noqa: E731
+            "wall_s": next(walls),
+            "user_s": 1.0,
+            "sys_s": 0.5,
+            "peak_rss_gb": 1.0,
+            "status": 0,
+            "stderr_tail": "",
+        }
+    )
+    monkeypatch.setattr(sweep_time, "timed", run)
+    out = tmp_path / "t.json"
+    assert sweep_time.main(["--sweeps", "alpha_sweep", "--repeats", "2", "--samples", "2", "--json", str(out)]) == 0
+    assert calls == ["y", "y", "run", "y", "y", "run", "y", "y"]
+    (row,) = json.loads(out.read_text())["rows"]
+    assert (row["runs"], row["wall_s"], row["wall_range_s"]) == (2, 174.0, "116.0-232.0")
+    assert (row["torch_median"], row["torch_range"]) == (115.0, "90.0-150.0")
+    assert row["scaled_min"] == round(174.0 * 115.0 / 58.0 / 60, 1)
+    assert row["scaled_range_min"] == f"{round(174 * 90 / 58 / 60, 1)}-{round(174 * 150 / 58 / 60, 1)}"

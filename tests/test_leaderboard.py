@@ -74,9 +74,10 @@ def test_a_second_run_with_one_more_model_evaluates_only_that_model(boards, caps
     assert "![" not in first["second run"] and f"plot (MAE against the face covered): {out}" in first["second run"]
 
 
-def test_the_cache_counts_on_the_second_run(module_tmp, capsys):
-    """Asked again, nothing is evaluated: 24 results from the cache."""
-    out = module_tmp / "out"
+def test_the_cache_counts_on_the_second_run(boards, module_tmp, capsys):
+    """Asked again, nothing is evaluated: 24 results from the cache (of the boards the fixture ran: under
+    xdist this test may be the first of its module on its worker)."""
+    out, _ = boards
     exports = [module_tmp / f"m{k}" / "model" for k in range(3)]
     argv = ["--dataset-dir", str(FOLDER), "--out", str(out), "--peers", ""]
     argv += [f"--checkpoint={n}={e}" for n, e in zip("abc", exports)]

@@ -1,7 +1,10 @@
 """The notebooks: stored without outputs, parameters first, and every one runs top to bottom on smoke
-sweeps produced here (alpha_sweep and beta_sweep on a subset of cells, severity_sweep whole)."""
+sweeps produced here (alpha_sweep and beta_sweep on a subset of cells, severity_sweep whole), every section
+showing content: a figure with more than one x value (or an image grid), or a table of values."""
 
+import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -14,9 +17,11 @@ pytestmark = pytest.mark.slow  # the fast tier (pytest -m "not slow") leaves the
 
 REPO = Path(__file__).resolve().parent.parent
 NOTEBOOKS = ("01_results", "02_latent_space", "03_occlusion_severity", "04_predictions")
-SWEEPS = (  # the cells the notebooks read (beta_sweep and severity_sweep also train their teacher)
+# The cells the notebooks read (beta_sweep and severity_sweep also train their teacher). The beta sweep has the
+# default preset's shape: students of 2 epochs (a curve per run), and 2 seeds (error bars, a seed comparison).
+SWEEPS = (
     ("alpha_sweep", ["--only", "alpha_1", "alpha_2"]),
-    ("beta_sweep", ["--only", "beta_0", "beta_0.999"]),
+    ("beta_sweep", ["--only", "beta_0", "beta_0.999", "--seeds", "2", "--set", "student_epochs=2"]),
     ("severity_sweep", []),
 )
 # What each executed notebook must show: text in its outputs and at least this many figures.
@@ -27,7 +32,9 @@ EXPECTED = {
             "| β = 0.999 |",
             "Teacher (trained here on clean faces)",
             "delta_mean",
-            "| run | epoch 1 | last epoch change % |",
+            "### beta_sweep: seed 0 vs seed 1",
+            "| run | epoch 1 | epoch 2 | last epoch change % |",
+            "alpha_sweep: no run evaluated after more than one epoch",  # its cells train one epoch each
         ],
         8,
     ),
@@ -44,6 +51,27 @@ EXPECTED = {
     ),
     "04_predictions": (["worst 8 occluded errors", "| beta_0.999 | 32 |"], 2),
 }
+# Figures are recorded as the cells make them (Figure.__init__ patched in a cell run first) and summed up by a
+# cell run last: per figure the execution count of its cell, its image panels and its distinct data x values.
+TRACK_FIGURES = """
+import IPython, matplotlib.figure as _mf
+_FIGURES, _init = [], _mf.Figure.__init__
+def _tracked(self, *args, **kwargs):
+    _init(self, *args, **kwargs)
+    _FIGURES.append((IPython.get_ipython().execution_count - 1, self))  # the counter is the next cell's
+_mf.Figure.__init__ = _tracked
+"""
+SUM_FIGURES = """
+import json
+def _xs(fig):
+    xs = set()
+    for ax in fig.axes:
+        data = [line for line in ax.get_lines() if line.get_transform() == ax.transData]  # not axhline's
+        xs.update(float(x) for line in data for x in line.get_xdata())
+        xs.update(round(p.get_x(), 6) for p in ax.patches)
+    return len(xs)
+print("FIGURES=" + json.dumps([[n, sum(len(ax.images) for ax in f.axes), _xs(f)] for n, f in _FIGURES]))
+"""
 N_IMAGES = {"02_latent_space": "96", "04_predictions": "32"}
 
 
@@ -110,10 +138,13 @@ def smoke_workdir(module_tmp):
     return root
 
 
-def execute(name, kernel_name, env: dict):
+def execute(name, kernel_name, env: dict, track: bool = False):
     from nbclient import NotebookClient
 
     nb = read(name)
+    if track:
+        nb.cells.insert(0, nbformat.v4.new_code_cell(TRACK_FIGURES))
+        nb.cells.append(nbformat.v4.new_code_cell(SUM_FIGURES))
     client = NotebookClient(nb, kernel_name=kernel_name, timeout=300, resources={"metadata": {"path": str(REPO)}})
     client.execute(env={**os.environ, **env})
     return nb
@@ -132,6 +163,63 @@ def outputs_of(nb) -> tuple[str, int]:
     return "\n".join(text), images
 
 
+def sections(nb) -> dict[str, dict]:
+    """Per ``## `` heading: its outputs' text, its markdown tables (rows of cells) and its figures
+    (``[image panels, distinct x values]``, from the tracking cells)."""
+    (figures,) = [
+        json.loads(out.text.split("FIGURES=", 1)[1])
+        for out in nb.cells[-1].get("outputs", [])
+        if out.output_type == "stream" and "FIGURES=" in out.text
+    ]
+    out, heading, of_cell = {}, None, {}
+    for cell in nb.cells[1:-1]:
+        if cell.cell_type == "markdown" and cell.source.startswith("## "):
+            heading = cell.source.splitlines()[0][3:]
+            out[heading] = {"text": "", "tables": [], "figures": []}
+        elif cell.cell_type == "code" and heading is not None:
+            of_cell[cell.execution_count] = heading
+            text = "".join(o.get("text", "") + o.get("data", {}).get("text/markdown", "") for o in cell.outputs)
+            out[heading]["text"] += text
+            out[heading]["tables"] += markdown_tables(text)
+    for count, images, xs in figures:
+        if count in of_cell:
+            out[of_cell[count]]["figures"].append((images, xs))
+    return out
+
+
+def markdown_tables(text: str) -> list[list[list[str]]]:
+    """The markdown tables in ``text``, each a list of its data rows' cells."""
+    tables, rows = [], None
+    for line in [*text.splitlines(), ""]:
+        if re.fullmatch(r"\|(-+\|)+", line):  # the header's underline
+            continue
+        if line.startswith("|"):
+            rows = [] if rows is None else rows + [[c.strip() for c in line.strip("|").split("|")]]
+        elif rows is not None:
+            tables.append(rows)
+            rows = None
+    return tables
+
+
+def empty_sections(name, nb) -> list[str]:
+    """What a newcomer would meet as an empty section: no figure of more than one x value (or images) and
+    no table of values; a table with a column of dashes only; a plot of one column of dots."""
+    problems = []
+    for heading, sec in sections(nb).items():
+        shown = [f for f in sec["figures"] if f[0] or f[1] > 1]
+        valued = [t for t in sec["tables"] if t and any(re.search(r"\d", c) for row in t for c in row)]
+        if not shown and not valued:
+            problems.append(f"{name}: section {heading!r} shows nothing: {sec['text'][:300]!r}")
+        for images, xs in sec["figures"]:
+            if not images and xs < 2:
+                problems.append(f"{name}: section {heading!r} plots {xs} x value(s)")
+        for t in sec["tables"]:
+            for j in range(len(t[0]) if t else 0):
+                if all(row[j] in ("–", "") for row in t if j < len(row)):
+                    problems.append(f"{name}: section {heading!r} has a table column of dashes only: {t[:2]}")
+    return problems
+
+
 @pytest.mark.slow
 def test_every_notebook_runs_on_smoke_results(smoke_workdir, kernel_name):
     # One test, not one per notebook: under pytest-xdist each worker would build its own smoke sweeps.
@@ -144,7 +232,7 @@ def test_every_notebook_runs_on_smoke_results(smoke_workdir, kernel_name):
             env["HPE_NB_N_IMAGES"] = N_IMAGES[name]
         t0 = time.time()
         try:
-            nb = execute(name, kernel_name, env)
+            nb = execute(name, kernel_name, env, track=True)
         except CellExecutionError as e:
             failures.append(f"{name}: a cell raised:\n{str(e)[-3000:]}")
             continue
@@ -154,6 +242,7 @@ def test_every_notebook_runs_on_smoke_results(smoke_workdir, kernel_name):
         failures += [f"{name}: {s!r} not in its outputs" for s in strings if s not in text]
         if images < min_images:
             failures.append(f"{name}: {images} figures, expected at least {min_images}")
+        failures += empty_sections(name, nb)
     assert not failures, "\n".join(failures)
 
 

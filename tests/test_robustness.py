@@ -140,6 +140,25 @@ def test_robustness_curve_draws_one_line_per_model(agg_backend):
     assert drawn == [(0.0, 10.0, 20.0), (0.0, 10.0)]  # sorted by coverage, occluded points unjoined
 
 
+def test_a_model_far_above_the_others_is_drawn_apart(agg_backend):
+    """Issue 54: an 18 deg model beside four ~5 deg peers gets its own panel and scale."""
+    from hpe_jax.evaluation import plotting
+    from hpe_jax.harness import robustness_tables as rt
+
+    peers = {f"peer{i}": [(0.0, 4.0 + i / 4), (30.0, 6.0 + i / 4)] for i in range(4)}
+    lines = {**peers, "ours": [(0.0, 17.0), (30.0, 19.0)]}
+    points = {"ours": (20.0, 18.0), "peer0": (20.0, 5.0)}
+    assert rt.outliers(lines, points) == ["ours"]
+    assert rt.outliers(peers) == []  # no gap: one panel
+    assert rt.outliers({**peers, "close": [(0.0, 7.0), (30.0, 9.0)]}) == []  # 9 < 1.5 x 6.75
+    assert rt.outliers({"a": [(0, 1.0)], "b": [(0, 9.0)]}) == []  # two models: nothing to keep apart from
+    fig = plotting.robustness_curve(lines, points, apart=rt.outliers(lines, points))
+    left, right = fig.axes[:2]
+    names = lambda ax: [line.get_label() for line in ax.get_lines() if not line.get_label().startswith("_")]
+    assert names(right) == ["ours"] and "ours" not in names(left) and len(names(left)) == 5  # 4 peers + marker key
+    assert left.get_ylim()[1] < 10 < right.get_ylim()[0]
+
+
 @pytest.fixture
 def agg_backend():
     import matplotlib

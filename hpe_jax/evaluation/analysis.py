@@ -30,6 +30,7 @@ from hpe_jax.evaluation.results import load_rows, pair_sets, set_kind, teacher_l
 ANGLES = MAE_KEYS
 SWEEPS = ("alpha_sweep", "beta_sweep", "severity_sweep")
 TEACHER_CELL = "teacher"
+BASELINE_VALUES = {"beta": 0.0, "alpha": 1.0}  # the swept value that leaves the method unchanged
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -152,11 +153,12 @@ def training_logs(root) -> list[tuple[str, int | None, Path]]:
     return [r for r in runs if r[2].is_file()]
 
 
-def epoch_curves(root) -> list[dict]:
-    """:func:`epoch_curve` of every run of a sweep that evaluated during training, with ``name``, ``seed``
-    and ``label`` (the name, with the seed where the sweep ran several)."""
+def epoch_curves(root, min_evaluations: int = 1) -> list[dict]:
+    """:func:`epoch_curve` of every run of a sweep that evaluated at least ``min_evaluations`` times during
+    training (2: a curve, not a dot), with ``name``, ``seed`` and ``label`` (the name, with the seed where
+    the sweep ran several)."""
     curves = [{"name": name, "seed": seed, **epoch_curve(log)} for name, seed, log in training_logs(root)]
-    curves = [c for c in curves if c["epochs"]]
+    curves = [c for c in curves if len(c["epochs"]) >= max(1, min_evaluations)]
     seeds = {}
     for c in curves:
         seeds.setdefault(c["name"], set()).add(c["seed"])
@@ -264,15 +266,30 @@ def curve_table(curves: Sequence[dict]) -> list[dict]:
 
 
 def compare_runs(root_a, root_b, names: tuple[str, str] = ("A", "B")) -> list[dict]:
-    """Two sweeps side by side: one row per (method, set) of either, with ``<name>_<angle>`` columns.
+    """Two sweeps side by side (:func:`compare_rows` of their rows): two workdirs of one sweep compare cell
+    by cell."""
+    return compare_rows(load_sweep(root_a), load_sweep(root_b), names)
 
-    ``delta_<angle>`` is ``B - A`` where a method (same label) was evaluated on the same set in both,
-    else None: two workdirs of one sweep compare cell by cell; two different sweeps (alpha vs beta) share
-    only their sets, and the table shows each one's methods.
-    """
+
+def seeds_of(root) -> list:
+    """The seeds a sweep's cells finished, in order."""
+    return sorted({r["seed"] for r in load_sweep(root) if r["kind"] == "cell" and r["seed"] is not None})
+
+
+def compare_seeds(root, seed_a, seed_b) -> list[dict]:
+    """Two seeds of one sweep's cells side by side (:func:`compare_rows`): the seed-to-seed noise that any
+    difference between cells must exceed."""
+    cells = [r for r in load_sweep(root) if r["kind"] == "cell"]
+    return compare_rows(select(cells, seed=seed_a), select(cells, seed=seed_b), (f"seed{seed_a}", f"seed{seed_b}"))
+
+
+def compare_rows(rows_a: Iterable[dict], rows_b: Iterable[dict], names: tuple[str, str] = ("A", "B")) -> list[dict]:
+    """Two sets of rows (:func:`load_sweep`) side by side: one row per (method, set) of either, with
+    ``<name>_<angle>`` columns. ``delta_<angle>`` is ``B - A`` where a method (same label) was evaluated on
+    the same set in both, else None."""
     na, nb = names
-    a = {(r["method"], r["set"]): r for r in mean_over_seeds(load_sweep(root_a))}
-    b = {(r["method"], r["set"]): r for r in mean_over_seeds(load_sweep(root_b))}
+    a = {(r["method"], r["set"]): r for r in mean_over_seeds(rows_a)}
+    b = {(r["method"], r["set"]): r for r in mean_over_seeds(rows_b)}
     out = []
     # Sets sorted; methods in their sweeps' order (teacher, then cells by plan), A's first.
     order = {m: i for i, m in enumerate(dict.fromkeys(k[0] for k in [*a, *b]))}
@@ -286,6 +303,42 @@ def compare_runs(root_a, root_b, names: tuple[str, str] = ("A", "B")) -> list[di
             row[f"{nb}_{a_name}"] = vb
             row[f"delta_{a_name}"] = (vb - va) if (va is not None and vb is not None) else None
         out.append(row)
+    return out
+
+
+def baseline_method(rows: Iterable[dict]) -> str:
+    """The cell a sweep's others are read against: the one whose swept value is the method without the
+    change (:data:`BASELINE_VALUES`: beta 0, the pose loss only; alpha 1, Hopenet's), else the teacher,
+    else the first cell."""
+    rows = list(rows)
+    cells = [r for r in rows if r["kind"] == "cell"]
+    base = [r for r in cells if r["param"] in BASELINE_VALUES and r["value"] == BASELINE_VALUES[r["param"]]]
+    pick = base or [r for r in rows if r["kind"] == "teacher"] or cells
+    if not pick:
+        raise ValueError("no cell and no teacher row to compare against")
+    return pick[0]["method"]
+
+
+def deltas_to_baseline(rows: Iterable[dict], baseline: str) -> list[dict]:
+    """Each cell's MAE minus ``baseline``'s on the same set (rows of :func:`load_sweep`), paired by seed (a
+    baseline of one run, the teacher, pairs with every seed): ``{"method", "set", <angle>, <angle>_std,
+    "seeds"}``, the mean and the std over seeds of the difference (None for one seed). Below 0: better."""
+    rows = list(rows)
+    out = []
+    for spec in dict.fromkeys(r["set"] for r in rows):
+        here = [r for r in rows if r["set"] == spec]
+        base = {r["seed"]: r for r in here if r["method"] == baseline}
+        for method in dict.fromkeys(r["method"] for r in here if r["kind"] == "cell" and r["method"] != baseline):
+            mine = [r for r in here if r["method"] == method]
+            pairs = [(r, base.get(r["seed"]) or (next(iter(base.values())) if len(base) == 1 else None)) for r in mine]
+            pairs = [(r, b) for r, b in pairs if b is not None]
+            if not pairs:
+                continue
+            row = {"method": method, "set": spec, "seeds": len(pairs)}
+            for a in ANGLES:
+                d = [r[a] - b[a] for r, b in pairs]
+                row[a], row[f"{a}_std"] = float(np.mean(d)), (float(np.std(d)) if len(d) > 1 else None)
+            out.append(row)
     return out
 
 

@@ -16,6 +16,8 @@ from hpe_jax.evaluation.drawing import draw_axis
 from hpe_jax.evaluation.studies import OUT_OF_RANGE, YAW_EDGES, yaw_range_labels, yaw_range_names
 
 ANGLE_TITLES = {"yaw": "Yaw", "pitch": "Pitch", "roll": "Roll", "mean": "Avg"}
+LEGEND_FONT = 9  # legible beside 10-pt tick labels
+BIN_WORDS = {3: "tercile", 4: "quartile", 5: "quintile", 10: "decile"}
 # Diverging colours: strong left turn to strong right turn, frontal in the middle (as Figs. 9-10).
 YAW_COLOURS = ("#2166ac", "#67a9cf", "#999999", "#ef8a62", "#b2182b")
 
@@ -26,6 +28,14 @@ def _plt():
     return plt
 
 
+def _legend_beside(ax) -> None:
+    """The legend right of the axes (at a legible size it would cover lines inside them), the figure widened
+    by the legend's width, so the layout does not squeeze the axes to make room for it."""
+    legend = ax.legend(fontsize=LEGEND_FONT, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig = ax.figure
+    fig.set_size_inches(fig.get_figwidth() + legend.get_window_extent().width / fig.dpi + 0.1, fig.get_figheight())
+
+
 def _axes(ax, figsize):
     if ax is not None:
         return ax.figure, ax
@@ -33,20 +43,25 @@ def _axes(ax, figsize):
     return fig, ax
 
 
-def bar_mae(rows: Sequence[dict], title: str = "", ax=None):
-    """Grouped bars: one group per angle (yaw, pitch, roll, avg), one bar per method."""
-    fig, ax = _axes(ax, (7, 3.2))
+def bar_delta(rows: Sequence[dict], baseline: str, title: str = "", ax=None):
+    """Grouped bars, one group per angle (yaw, pitch, roll, avg), one bar per method: its MAE minus
+    ``baseline``'s (:func:`hpe_jax.evaluation.analysis.deltas_to_baseline`), the seed std of the difference
+    as error bars. Tenths of a degree show, which bars of whole MAEs on a 0-25 deg axis hide."""
+    fig, ax = _axes(ax, (7, 3.4))
     methods = list(dict.fromkeys(r["method"] for r in rows))
     width = 0.8 / max(len(methods), 1)
     x = np.arange(len(ANGLES))
     for i, method in enumerate(methods):
         r = next(r for r in rows if r["method"] == method)
-        err = [r.get(f"{a}_std") or 0.0 for a in ANGLES]
-        ax.bar(x + (i - (len(methods) - 1) / 2) * width, [r[a] for a in ANGLES], width, yerr=err, label=method)
+        err = [r.get(f"{a}_std") for a in ANGLES]
+        err = None if all(e is None for e in err) else [e or 0.0 for e in err]  # one seed: no bars, not 0
+        offset = (i - (len(methods) - 1) / 2) * width
+        ax.bar(x + offset, [r[a] for a in ANGLES], width, yerr=err, capsize=2, label=method)
+    ax.axhline(0.0, color="k", linewidth=0.8)
     ax.set_xticks(x, [ANGLE_TITLES[a] for a in ANGLES])
-    ax.set_ylabel("MAE (deg)")
+    ax.set_ylabel(f"MAE - {baseline} (deg)\nbelow 0: better")
     ax.set_title(title)
-    ax.legend(fontsize=7, ncol=2)
+    _legend_beside(ax)
     fig.tight_layout()
     return fig
 
@@ -68,7 +83,7 @@ def param_curves(curves: Sequence[dict], ax=None, title: str = ""):
     ax.set_xlabel(curves[0]["param"])
     ax.set_ylabel("average MAE (deg)")
     ax.set_title(title)
-    ax.legend(fontsize=7)
+    _legend_beside(ax)
     fig.tight_layout()
     return fig
 
@@ -78,10 +93,11 @@ def epoch_curves(curves: Sequence[dict], ax=None, title: str = "", key: str = "c
     fig, ax = _axes(ax, (5, 3.2))
     for c in curves:
         ax.plot(c["epochs"], c[key], marker="o", label=c["label"])
-    ax.set_xlabel("epoch")
+    ax.set_xticks(sorted({e for c in curves for e in c["epochs"]}))
+    ax.set_xlabel("epoch (of each run's own training)")
     ax.set_ylabel(f"{key} average MAE (deg)")
     ax.set_title(title)
-    ax.legend(fontsize=7)
+    _legend_beside(ax)
     fig.tight_layout()
     return fig
 
@@ -102,7 +118,7 @@ def tsne_scatter(xy: np.ndarray, yaw, ax=None, title: str = "", edges: Sequence[
     ax.set_xticks([])
     ax.set_yticks([])
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=6, loc="best")
+    ax.legend(fontsize=LEGEND_FONT - 1, loc="best")
     return fig
 
 
@@ -122,15 +138,15 @@ def tsne_grid(maps: Sequence[tuple[str, np.ndarray, np.ndarray]], ncols: int = 2
 def severity_curve(rows: Sequence[dict], angle: str = "mean", ax=None, title: str = "Occlusion severity"):
     """MAE per spoon level, one line per method; x is the mean face coverage (%) when known."""
     fig, ax = _axes(ax, (5, 3.2))
-    with_cover = all(r.get("coverage") is not None for r in rows)
+    with_cover = all(r.get("covered_pct") is not None for r in rows)
     for method in dict.fromkeys(r["method"] for r in rows):
         mine = sorted((r for r in rows if r["method"] == method), key=lambda r: r["level"])
-        x = [100 * r["coverage"] if with_cover else r["level"] for r in mine]
+        x = [r["covered_pct"] if with_cover else r["level"] for r in mine]
         ax.plot(x, [r[angle] for r in mine], marker="o", label=method)
     ax.set_xlabel("face pixels covered by the spoon (%)" if with_cover else "spoon level")
     ax.set_ylabel(f"{ANGLE_TITLES.get(angle, angle)} MAE (deg)")
     ax.set_title(title)
-    ax.legend(fontsize=7)
+    _legend_beside(ax)
     fig.tight_layout()
     return fig
 
@@ -145,7 +161,7 @@ def image_grid(images: Sequence[np.ndarray], titles: Sequence[str] = (), ncols: 
         if i < len(images):
             ax.imshow(images[i])
             if i < len(titles):
-                ax.set_title(titles[i], fontsize=7)
+                ax.set_title(titles[i], fontsize=8)
     fig.tight_layout()
     return fig
 
@@ -167,16 +183,22 @@ def with_axes(image: np.ndarray, angles) -> np.ndarray:
 
 
 def prediction_pairs_grid(pairs: Sequence[dict], n: int = 8):
-    """Clean vs occluded side by side (predicted axes drawn), worst occluded errors first as given."""
+    """Per face, three panels: the true pose's axes, the prediction on the clean face and on the occluded
+    one (worst occluded errors first, as given); two faces a row."""
     images, titles = [], []
     for p in pairs[:n]:
         t = p["true"]
-        images += [with_axes(p["image_clean"], p["pred_clean"]), with_axes(p["image_occ"], p["pred_occ"])]
+        images += [
+            with_axes(p["image_clean"], t),
+            with_axes(p["image_clean"], p["pred_clean"]),
+            with_axes(p["image_occ"], p["pred_occ"]),
+        ]
         titles += [
-            f"clean: err {p['err_clean']:.1f}°\ntrue y{t[0]:+.0f} p{t[1]:+.0f} r{t[2]:+.0f}",
+            f"true: y{t[0]:+.0f} p{t[1]:+.0f} r{t[2]:+.0f}",
+            f"clean: err {p['err_clean']:.1f}°",
             f"occluded {100 * p['occluded_fraction']:.0f}%: err {p['err_occ']:.1f}°",
         ]
-    return image_grid(images, titles, ncols=4, size=2.2)
+    return image_grid(images, titles, ncols=6, size=2.0)
 
 
 def reliability_curve(
@@ -186,16 +208,18 @@ def reliability_curve(
     uncertainty_label: str = "predicted std (deg)",
     path=None,
 ):
-    """Mean absolute error per uncertainty decile, one line per model
-    (:func:`hpe_jax.evaluation.uncertainty.reliability_tables`).
+    """Mean absolute error per uncertainty bin (equal-count: terciles, deciles, ...), one line per model
+    (:func:`hpe_jax.evaluation.uncertainty.reliability_table`).
 
-    x is each decile's mean uncertainty; a calibrated model's line rises. With ``path`` the figure is also
+    x is each bin's mean uncertainty; a calibrated model's line rises. With ``path`` the figure is also
     written as ``path`` with the suffixes ``.png`` and ``.pdf``.
     """
     fig, ax = _axes(ax, (5, 3.2))
     for name, rows in tables.items():
         ax.plot([r["uncertainty_mean"] for r in rows], [r["error_mean"] for r in rows], marker="o", label=name)
-    ax.set_xlabel(f"{uncertainty_label}, decile mean")
+    n_bins = {len(rows) for rows in tables.values()}
+    word = BIN_WORDS.get(n_bins.pop(), "bin") if len(n_bins) == 1 else "bin"
+    ax.set_xlabel(f"{uncertainty_label}, {word} mean")
     ax.set_ylabel("mean absolute error (deg)")
     ax.set_title(title)
     return _finish(fig, ax, path)
@@ -205,7 +229,7 @@ def _finish(fig, ax, path, legend: bool = True):
     """Legend and layout; with ``path``, also saved as ``path`` with the suffixes ``.png`` and ``.pdf`` (the
     saved box fits the title, labels and a legend outside the axes: nothing is clipped)."""
     if legend:
-        ax.legend(fontsize=7)
+        _legend_beside(ax)
     fig.tight_layout()
     if path is not None:
         for suffix in (".png", ".pdf"):
@@ -223,30 +247,48 @@ def robustness_curve(
     ylabel: str = "mean MAE (deg)",
     points_label: str = "mixed occluders",
     path=None,
+    apart: Sequence[str] = (),
 ):
     """Error against the % of face covered, one line per model (:func:`hpe_jax.harness.robustness_tables.curve_lines`).
 
     ``lines``: per model the (coverage %, error) points of the clean set and the spoon levels, joined;
     ``points``: per model one unjoined point (the mixed-occluder set) as a hollow marker of the same colour.
+    ``apart``: models drawn in a second panel with its own scale
+    (:func:`hpe_jax.harness.robustness_tables.outliers`), so they do not flatten the others.
     With ``path`` the figure is also written as ``path`` with the suffixes ``.png`` and ``.pdf``.
     """
-    fig, ax = _axes(ax, (5.5, 3.6))
-    for name, xy in lines.items():
-        xy = sorted(xy)
-        (line,) = ax.plot([p[0] for p in xy], [p[1] for p in xy], marker="o", label=name)
-        if points and name in points:
-            ax.plot(
-                *points[name],
-                marker="D",
-                markersize=7,
-                markerfacecolor="none",
-                color=line.get_color(),
-                linestyle="none",
-            )
+    apart = [m for m in apart if m in lines]
+    if apart and ax is None:
+        fig, (ax, ax2) = _plt().subplots(1, 2, figsize=(8.5, 3.6), gridspec_kw={"width_ratios": (3, 2)})
+    else:
+        fig, ax = _axes(ax, (5.5, 3.6))
+        ax2, apart = None, []
+    colours = dict(zip(lines, _plt().rcParams["axes.prop_cycle"].by_key()["color"] * len(lines)))
+    for panel, names in ((ax, [m for m in lines if m not in apart]), (ax2, apart)):
+        if panel is None:
+            continue
+        for name in names:
+            xy = sorted(lines[name])
+            panel.plot([p[0] for p in xy], [p[1] for p in xy], marker="o", label=name, color=colours[name])
+            if points and name in points:
+                panel.plot(
+                    *points[name],
+                    marker="D",
+                    markersize=7,
+                    markerfacecolor="none",
+                    color=colours[name],
+                    linestyle="none",
+                )
+        panel.set_xlabel("face pixels covered (%)")
     if points:
         ax.plot([], [], marker="D", markerfacecolor="none", color="k", linestyle="none", label=points_label)
-    ax.set_xlabel("face pixels covered (%)")
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the lines, never over one
+    if ax2 is not None:
+        ax2.set_title("apart: on the left's scale it would flatten the others", fontsize=8)
+        _legend_beside(ax2)
+        below = ax.legend(fontsize=LEGEND_FONT, loc="upper center", bbox_to_anchor=(0.5, -0.25), ncol=2)  # not on ax2
+        fig.set_size_inches(fig.get_figwidth(), fig.get_figheight() + below.get_window_extent().height / fig.dpi)
+    else:
+        _legend_beside(ax)
     return _finish(fig, ax, path, legend=False)

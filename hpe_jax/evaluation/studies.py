@@ -24,10 +24,12 @@ from hpe_jax.data.pipeline import Loader, SubsetSource, as_str
 from hpe_jax.data.refs import DatasetRef
 from hpe_jax.evaluation import uncertainty as unc_lib
 from hpe_jax.evaluation.analysis import (
+    TEACHER_CELL,
     data_dir_of,
     eval_sets,
     load_sweep,
     mean_over_seeds,
+    model_dir,
     read_plan,
     sweep_command,
 )
@@ -300,15 +302,15 @@ def severity_examples(
 
 
 def severity_mae(root) -> list[dict]:
-    """MAE per spoon level and method (mean over seeds), with the level's mean face coverage when the
-    sweep recorded it (``severity_levels.json``): ``{"method", "kind", "level", "set", "coverage", <angles>}``."""
+    """MAE per spoon level and method (mean over seeds), with the level's mean face coverage in % when the
+    sweep recorded it (``severity_levels.json``): ``{"method", "kind", "level", "set", "covered_pct", <angles>}``."""
     root = Path(root)
     levels = dict((spec, lvl) for lvl, spec in severity_sets(root))
     cover_file = root / "severity_levels.json"
     cover = json.loads(cover_file.read_text()) if cover_file.exists() else {}
     rows = [r for r in mean_over_seeds(load_sweep(root)) if r["set"] in levels]
     for r in rows:
-        r["coverage"] = cover.get(r["set"])
+        r["covered_pct"] = 100.0 * cover[r["set"]] if r["set"] in cover else None
     rows.sort(key=lambda r: (r["method"], r["level"]))
     return rows
 
@@ -385,12 +387,13 @@ def prediction_rows(pairs: Sequence[dict]) -> list[dict]:
 
 
 def sweep_models(root) -> dict[str, Path]:
-    """``{label: model export}`` of a sweep's teacher (when trained) and its finished cells (first seed)."""
+    """``{label: model export}`` of a sweep's teacher (trained here, the shared pretraining stage, or the
+    imported export its row evaluated) and its finished cells (first seed)."""
     root = Path(root)
     out = {}
-    if (root / "teacher" / "model" / "model.json").is_file():
-        rec_file = root / "teacher" / "metrics.json"
-        out[teacher_label(read_result(rec_file) if rec_file.is_file() else {})] = root / "teacher" / "model"
+    rec_file = root / TEACHER_CELL / "metrics.json"
+    if rec_file.is_file():
+        out[teacher_label(read_result(rec_file))] = model_dir(root, TEACHER_CELL)
     for c in read_plan(root)["cells"]:
         d = root / c["dir"] / "model"
         if c["label"] not in out and (d / "model.json").is_file():

@@ -118,6 +118,19 @@ def curve_lines(study: Study, metric: str = "mean") -> tuple[dict, dict]:
     return lines, points
 
 
+def outliers(lines: dict, points: dict | None = None, ratio: float = 1.5) -> list[str]:
+    """The models drawn apart from the others (:func:`curve_lines` output): those whose every error is at
+    least ``ratio`` times every error of at least two other models, so that an 18 deg model does not squeeze
+    four 5 deg peers into the bottom of one axis. Empty when no such gap exists."""
+    errors = {m: [e for _, e in xy] + ([points[m][1]] if points and m in points else []) for m, xy in lines.items()}
+    order = sorted(errors, key=lambda m: max(errors[m]))
+    for k in range(2, len(order)):
+        below, above = order[:k], order[k:]
+        if min(min(errors[m]) for m in above) >= ratio * max(max(errors[m]) for m in below):
+            return above
+    return []
+
+
 def reliability_by_set(study: Study, model: str, columns: Sequence[str] = ("clean", "occluded")) -> dict:
     """``{"<model>, <column>": reliability table}`` for :func:`hpe_jax.evaluation.plotting.reliability_curve`."""
     return {
