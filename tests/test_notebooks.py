@@ -36,7 +36,7 @@ EXPECTED = {
             "| run | epoch 1 | epoch 2 | last epoch change % |",
             "alpha_sweep: no run evaluated after more than one epoch",  # its cells train one epoch each
         ],
-        8,
+        7,  # bars: 2 sweeps x 2 sets; alpha and beta curves; the beta sweep's epoch curves
     ),
     "02_latent_space": (["student_occ_vs_teacher_clean", "| student, occluded | 96 |"], 1),
     "03_occlusion_severity": (
