@@ -1,7 +1,7 @@
 """Where a dataset's pasted occluders come from, said out loud.
 
-Occluded configs of the real builders paste occluders from ``$HPE_OCCLUDER_LIBRARY`` (a library cut
-from RGB-D recordings by ``hpe-extract-occluders``), else the synthetic default library. The official
+Occluded configs of the real builders paste occluders from the library a command names (one cut from
+RGB-D recordings by ``hpe-extract-occluders``), else the synthetic default library. The official
 pre-cropped sets (``official_*``) and the synthetic world's own sets paste nothing here.
 
 The library is resolved once, where the user names it: a command's ``--set occluder_library=...`` or

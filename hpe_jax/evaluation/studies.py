@@ -393,7 +393,10 @@ def sweep_models(root) -> dict[str, Path]:
     out = {}
     rec_file = root / TEACHER_CELL / "metrics.json"
     if rec_file.is_file():
-        out[teacher_label(read_result(rec_file))] = model_dir(root, TEACHER_CELL)
+        try:
+            out[teacher_label(read_result(rec_file))] = model_dir(root, TEACHER_CELL)
+        except FileNotFoundError:  # a row whose export is gone (a moved import): the cells still answer
+            pass
     for c in read_plan(root)["cells"]:
         d = root / c["dir"] / "model"
         if c["label"] not in out and (d / "model.json").is_file():
