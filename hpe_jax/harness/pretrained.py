@@ -333,7 +333,7 @@ def export_meta(
     reader: str,
     prefix: str | None,
     seed: int,
-    image_size: int = PAPER_IMAGE_SIZE,
+    image_size: int,
 ) -> dict:
     """``model.json`` of an import: the keys of :func:`hpe_jax.training.train.model_meta` plus provenance (a
     RepVGG import: 6DRepNet's evaluation protocol, :data:`SIXDREPNET_EVAL`)."""
