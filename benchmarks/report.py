@@ -122,7 +122,8 @@ def current_rows(docs: list[dict]) -> dict[str, list[tuple[dict, dict]]]:
 
 def _machine(m: dict) -> str:
     load = f"load {m.get('load_start', '?')}-{m.get('load_end', '?')}" if "load_start" in m else "load not recorded"
-    return f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores, {m.get('date', 'undated')}, {load}"
+    isa = f" ({', '.join(m['vector_extensions'])})" if m.get("vector_extensions") else ""  # AVX-512 or not
+    return f"{m.get('cpu', '?')}{isa}, {m.get('cores', '?')} cores, {m.get('date', 'undated')}, {load}"
 
 
 def render(rows: dict[str, list[tuple[dict, dict]]]) -> str:
