@@ -255,3 +255,27 @@ def test_a_missing_workdir_names_the_command_that_creates_it(tmp_path, kernel_na
         execute(
             "02_latent_space", kernel_name, {"HPE_WORKDIR": str(tmp_path / "nothing"), "HPE_DATA_DIR": str(tmp_path)}
         )
+
+
+def test_the_section_check_flags_what_a_newcomer_met():
+    """The check itself: the alpha sweep's one column of dots, a column of '–' only, a section with a note only."""
+    new = nbformat.v4
+    stream = lambda text: new.new_output("stream", name="stdout", text=text)  # noqa: E731
+    cells = [new.new_code_cell("track")]
+    for k, (heading, text) in enumerate(
+        [
+            ("Epochs", ""),
+            ("Compared", "| set | delta_mean |\n|---|---|\n| a | – |\n"),
+            ("Quiet", "nothing to show\n"),
+            ("Fine", "| set | mean |\n|---|---|\n| a | 1.5 |\n"),
+        ]
+    ):
+        cells += [new.new_markdown_cell(f"## {heading}"), new.new_code_cell("", execution_count=k + 2)]
+        cells[-1].outputs = [stream(text)] if text else []
+    cells.append(new.new_code_cell("sum"))
+    cells[-1].outputs = [stream("FIGURES=[[2, 0, 1], [5, 0, 4]]\n")]  # Epochs: one x value; Fine: four
+    problems = empty_sections("nb", new.new_notebook(cells=cells))
+    assert any("'Epochs' plots 1 x value" in p for p in problems)
+    assert any("'Compared' has a table column of dashes only" in p for p in problems)
+    assert any("'Quiet' shows nothing" in p for p in problems)
+    assert not [p for p in problems if "'Fine'" in p] and len(problems) == 5, problems  # +2: nothing shown
