@@ -15,6 +15,8 @@ import json
 import sys
 from pathlib import Path
 
+from benchmarks import sweep_time
+
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_INPUTS = REPO / "docs" / "benchmarks"
 DEFAULT_OUT = REPO / "docs" / "performance.md"
@@ -22,21 +24,7 @@ MEASUREMENTS = DEFAULT_INPUTS / "measurements.md"  # hand-kept: the figures behi
 
 # Per benchmark: the keys that say what a row measured (its settings) and the figures it reports.
 LAYOUT = {
-    "sweep_time": (
-        ("sweep", "preset"),
-        (
-            "runs",
-            "wall_s",
-            "wall_range_s",
-            "user_s",
-            "sys_s",
-            "peak_rss_gb",
-            "torch_median",
-            "torch_range",
-            "scaled_min",
-            "scaled_range_min",
-        ),
-    ),
+    "sweep_time": (sweep_time.SETTINGS, sweep_time.FIGURES),
     "train_step": (
         ("backend", "depth", "size", "batch", "conv_path", "stem", "isolation"),
         ("images_per_s", "best_images_per_s", "ms_per_step", "ratio_jax_torch"),

@@ -29,9 +29,8 @@ from hpe_jax.cli import positive_int
 
 SLOW_MACHINE_IMG_S = 58.0  # PyTorch ResNet-18 / 64 px, batch 32, on the machine the budget is stated for
 REPO = Path(__file__).resolve().parent.parent
-COLUMNS = (
-    "sweep",
-    "preset",
+SETTINGS = ("sweep", "preset")  # what a row measured; FIGURES what it reports (also docs/performance.md's layout)
+FIGURES = (
     "runs",
     "wall_s",
     "wall_range_s",
@@ -43,6 +42,7 @@ COLUMNS = (
     "scaled_min",
     "scaled_range_min",
 )
+COLUMNS = SETTINGS + FIGURES
 
 
 def yardstick() -> float:
