@@ -65,6 +65,7 @@ def test_a_second_run_with_one_more_model_evaluates_only_that_model(boards, caps
     out, first = boards
     doc = json.loads((out / "leaderboard.json").read_text())
     assert sorted(doc["protocols"][0]["ranking"]) == ["a", "b", "c"]
+    assert doc["protocols"][0]["occluder_library"] == {"occluder_library": "synthetic"}  # what the folder's sets pasted
     for m in ("a", "b"):  # the cached results, unchanged
         assert doc["protocols"][0]["results"][m] == json.loads(first["leaderboard.json"])["protocols"][0]["results"][m]
     with open(out / "leaderboard.csv") as f:

@@ -97,7 +97,9 @@ def test_every_model_sees_the_same_examples_and_coverage_grows_with_level(world,
     for results in by_set.values():
         assert len({tuple(r["ids"]) for r in results}) == 1
         assert len({r["occluded_fraction"] for r in results}) == 1
-    cov = json.loads((world["out"] / "robustness_synthetic_heads.json").read_text())["coverage_pct"]
+    doc = json.loads((world["out"] / "robustness_synthetic_heads.json").read_text())
+    cov = doc["coverage_pct"]
+    assert doc["occluder_library"] is None  # the synthetic world's sets paste nothing at build time
     assert cov["clean"] == 0 and cov["occluded"] > 0
     levels = [cov[f"L{k}"] for k in range(1, 7)]
     assert all(a < b for a, b in zip(levels, levels[1:])), levels

@@ -393,20 +393,15 @@ class Study:
     results: dict[str, dict[str, dict]]
     cache_hits: int = 0
     evaluated: int = 0
+    occluder_library: dict | None = None  # what its pasted sets pasted (library_identity); None: none pasted
 
 
 def open_set(set_spec: str, data_dir=None, manual_dir=None, max_examples: int | None = None, occluder_library=None):
     """``open_source`` with the pipeline's DataError turned into one :class:`RobustnessError`; an unbuilt
     synthetic set is read as its first ``max_examples`` only, not built whole."""
+    kwargs = dict(manual_dir=manual_dir, max_examples=max_examples, build_all=False, occluder_library=occluder_library)
     try:
-        return open_source(
-            DatasetRef.parse(set_spec),
-            data_dir,
-            manual_dir=manual_dir,
-            max_examples=max_examples,
-            build_all=False,
-            occluder_library=occluder_library,
-        )
+        return open_source(DatasetRef.parse(set_spec), data_dir, **kwargs)
     except ValueError as e:  # DataError (not built, no manual dir, no split), builder ValueErrors
         raise RobustnessError(str(e).strip().splitlines()[0]) from None  # one line: the instructions follow it
 
@@ -472,6 +467,8 @@ def run_study(
     cache = ResultCache(Path(out) / "cache") if out is not None else None
     ids = {m.name: model_key(m, evaluator.peer_dir) for m in models}
     study = Study(dataset, sets, list(models), {m.name: {} for m in models})
+    if any(pastes_on_real_faces(spec) for _, spec in sets):
+        study.occluder_library = library_identity(library_dir(occluder_library))
     progress = Progress(len(sets) * len(models), log)
     for label, spec in sets:
         tag = set_tag or (str(Path(manual_dir).resolve()) if manual_dir is not None else None)

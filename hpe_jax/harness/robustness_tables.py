@@ -101,6 +101,7 @@ def study_json(study: Study) -> dict:
         "sets": [{"column": c, "set": s} for c, s in study.sets],
         "models": [dataclasses.asdict(m) for m in study.models],
         "coverage_pct": coverage(study),
+        "occluder_library": study.occluder_library,
         "results": results,
     }
 
